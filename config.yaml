@@ -1,0 +1,66 @@
+# Settings of every stage. A profile (smoke | default | paper) overrides sections below;
+# `--set section.key=value` on any stage's CLI overrides both. Unknown keys are errors.
+
+default_material: leather
+
+synth:
+  renderer: mitsuba          # mitsuba (ray-traced height field, or direct BSDF eval when flat)
+  variant: auto              # auto | llvm_ad_rgb | scalar_rgb (auto: llvm when LLVM 19 is usable)
+  n_dirs: 10                 # n: n×n view and n×n light directions, n⁴ pairs
+  resolution: 128            # R: texels per side of the tileable material
+  samples_per_axis: 2        # s: s×s stratified rays per texel (4 samples)
+  heldout_pairs: 64          # K off-grid (view, light) pairs, never trained on
+  heldout_seed: 7
+  lift: orthographic         # orthographic | equal_area (DESIGN §2)
+  height_scale: 1.0          # multiplies each material's height amplitude
+
+train:
+  quant: int8                # int8 (Brevitas QAT) | none (same network in fp32)
+  channels: 8                # per feature plane
+  hd_resolution: 50          # H and D planes, N×N
+  hidden: 32
+  epochs: 20                 # ends at the first warm restart
+  samples_per_epoch: 1000000
+  batch_size: 16384
+  lr_max: 5.0e-4
+  lr_min: 5.0e-5
+  restart_first: 20          # epochs to the first restart; period doubles after
+  restart_mult: 2
+  weight_decay: 0.01
+  seed: 0
+  eval_every: 5              # epochs between held-out PSNR evaluations
+  eval_pairs: 16             # held-out pairs used for that evaluation
+  max_bad_steps: 50          # consecutive non-finite steps that stop the run
+  threads: 2
+
+export:
+  format_version: 1
+
+infer:
+  backend: auto              # auto (cuda when a GPU is present, else emulator) | emulator | cuda
+  dequant: fp32              # fp32 | half
+  emulator: compiled         # compiled | numpy
+
+bench:
+  repeats: 5
+  warmup: 1
+  samples: 1000000           # samples per timing repeat
+  report_pairs: 4            # held-out pairs shown as reference | prediction | error
+
+materials:
+  leather:  {generator: leather, seed: 11, output_space: linear}
+  fabric:   {generator: fabric,  seed: 12, output_space: linear}
+  tiles:    {generator: tiles,   seed: 13, output_space: linear}
+  metal:    {generator: metal,   seed: 14, output_space: log1p}
+  flat:     {generator: flat,    seed: 15, output_space: linear}
+
+profiles:
+  smoke:
+    synth: {n_dirs: 2, resolution: 16, samples_per_axis: 1, heldout_pairs: 4}
+    train: {epochs: 2, samples_per_epoch: 65536, batch_size: 4096, eval_every: 1, eval_pairs: 4,
+            restart_first: 2, hd_resolution: 8}
+    bench: {repeats: 3, samples: 65536, report_pairs: 2}
+  default: {}
+  paper:
+    synth: {resolution: 800}
+    train: {epochs: 300, samples_per_epoch: 50000000, batch_size: 65536}

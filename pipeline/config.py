@@ -1,0 +1,316 @@
+"""Typed configuration: config.yaml, a profile and CLI overrides resolved into frozen dataclasses.
+
+Resolution order: the top-level sections of config.yaml, then `profiles.<profile>` (which may
+override any key of any section), then `--set section.key=value` overrides (`material.key=value`
+edits the selected material). Unknown keys, wrong types, out-of-range values and unknown
+material or profile names raise ConfigError naming the key path and what is allowed; the CLIs
+turn it into exit code 2.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import types
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_CONFIG = REPO_ROOT / "config.yaml"
+EXIT_CONFIG = 2
+
+# Generators synth registers (synth.materials must provide exactly these; a test checks).
+GENERATORS = ("leather", "fabric", "tiles", "metal", "flat", "image")
+
+
+class ConfigError(Exception):
+    """A configuration problem; the message names the key path and what is allowed."""
+
+    exit_code = EXIT_CONFIG
+
+
+def spec(*, choices=None, lo=None, hi=None):
+    """Field metadata: allowed values (choices) or an inclusive numeric range [lo, hi]."""
+    return field(metadata={"choices": choices, "lo": lo, "hi": hi})
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    renderer: str = spec(choices=("mitsuba",))
+    variant: str = spec(choices=("auto", "llvm_ad_rgb", "scalar_rgb"))
+    n_dirs: int = spec(lo=1, hi=64)
+    resolution: int = spec(lo=1, hi=8192)
+    samples_per_axis: int = spec(lo=1, hi=16)
+    heldout_pairs: int = spec(lo=0, hi=1_000_000)
+    heldout_seed: int = spec(lo=0)
+    lift: str = spec(choices=("orthographic", "equal_area"))
+    height_scale: float = spec(lo=0.0, hi=100.0)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    quant: str = spec(choices=("int8", "none"))
+    channels: int = spec(lo=8, hi=8)
+    hd_resolution: int = spec(lo=2, hi=4096)
+    hidden: int = spec(lo=4, hi=1024)
+    epochs: int = spec(lo=1, hi=100_000)
+    samples_per_epoch: int = spec(lo=1)
+    batch_size: int = spec(lo=1, hi=1 << 24)
+    lr_max: float = spec(lo=0.0, hi=1.0)
+    lr_min: float = spec(lo=0.0, hi=1.0)
+    restart_first: int = spec(lo=1)
+    restart_mult: int = spec(lo=1, hi=16)
+    weight_decay: float = spec(lo=0.0, hi=10.0)
+    seed: int = spec(lo=0)
+    eval_every: int = spec(lo=1)
+    eval_pairs: int = spec(lo=1)
+    max_bad_steps: int = spec(lo=1)
+    threads: int = spec(lo=1, hi=256)
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    format_version: int = spec(lo=1, hi=1)
+
+
+@dataclass(frozen=True)
+class InferConfig:
+    backend: str = spec(choices=("auto", "emulator", "cuda"))
+    dequant: str = spec(choices=("fp32", "half"))
+    emulator: str = spec(choices=("compiled", "numpy"))
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    repeats: int = spec(lo=1, hi=1000)
+    warmup: int = spec(lo=0, hi=100)
+    samples: int = spec(lo=1)
+    report_pairs: int = spec(lo=0, hi=64)
+
+
+@dataclass(frozen=True)
+class MaterialConfig:
+    name: str
+    generator: str = spec(choices=GENERATORS)
+    seed: int = spec(lo=0)
+    output_space: str = spec(choices=("linear", "log1p"))
+    params: Mapping[str, Any] = field(default_factory=lambda: types.MappingProxyType({}))
+
+
+SECTIONS = {"synth": SynthConfig, "train": TrainConfig, "export": ExportConfig,
+            "infer": InferConfig, "bench": BenchConfig}
+
+
+@dataclass(frozen=True)
+class Config:
+    profile: str
+    material_name: str
+    material: MaterialConfig
+    synth: SynthConfig
+    train: TrainConfig
+    export: ExportConfig
+    infer: InferConfig
+    bench: BenchConfig
+    materials: tuple[str, ...]
+    source: str
+
+    def section_dict(self, name: str) -> dict:
+        """Plain-dict view of one section ('material' included), for hashing and writing."""
+        if name == "material":
+            return _plain(self.material)
+        if name not in SECTIONS:
+            raise KeyError(f"unknown config section {name!r}")
+        return _plain(getattr(self, name))
+
+    def to_dict(self) -> dict:
+        d = {name: self.section_dict(name) for name in SECTIONS}
+        d["material"] = self.section_dict("material")
+        d["profile"] = self.profile
+        return d
+
+
+def _plain(obj):
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, Mapping):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+def _freeze(obj):
+    if isinstance(obj, Mapping):
+        return types.MappingProxyType({str(k): _freeze(v) for k, v in obj.items()})
+    if isinstance(obj, list):
+        return tuple(_freeze(v) for v in obj)
+    return obj
+
+
+def section_hash(cfg: Config, names) -> str:
+    """sha256 of the canonical JSON of the named sections."""
+    blob = json.dumps({n: cfg.section_dict(n) for n in sorted(names)}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _type_name(t) -> str:
+    return {int: "an integer", float: "a number", str: "a string"}.get(t, str(t))
+
+
+def _coerce(path: str, value, ftype):
+    """Check one scalar against its annotated type; ints are accepted where floats are."""
+    t = {"int": int, "float": float, "str": str}.get(ftype, ftype)
+    if t is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if t is float and isinstance(value, str):
+        try:  # YAML 1.1 reads "1e-4" (no dot) as a string
+            return float(value)
+        except ValueError:
+            pass
+    if isinstance(value, bool) or not isinstance(value, t):
+        raise ConfigError(f"{path}: expected {_type_name(t)}, got {value!r} "
+                          f"({type(value).__name__})")
+    return value
+
+
+def _build(cls, path: str, data, extra: Mapping | None = None):
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{path}: expected a mapping of keys, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    given = dict(extra or {})
+    given.update(data)
+    unknown = sorted(set(given) - set(fields))
+    if unknown:
+        raise ConfigError(f"{path}.{unknown[0]}: unknown key; allowed keys: "
+                          f"{', '.join(n for n in fields if n not in (extra or {}))}")
+    kwargs = {}
+    for name, f in fields.items():
+        key = f"{path}.{name}"
+        if name not in given:
+            if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
+                continue
+            raise ConfigError(f"{key}: missing required key")
+        value = given[name]
+        if name == "params":
+            if not isinstance(value, Mapping):
+                raise ConfigError(f"{key}: expected a mapping, got {value!r}")
+            kwargs[name] = _freeze(value)
+            continue
+        value = _coerce(key, value, f.type)
+        meta = f.metadata
+        if meta.get("choices") is not None and value not in meta["choices"]:
+            raise ConfigError(f"{key}: {value!r} is not allowed; choose one of "
+                              f"{', '.join(map(str, meta['choices']))}")
+        lo, hi = meta.get("lo"), meta.get("hi")
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            rng = f"[{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]"
+            raise ConfigError(f"{key}: {value!r} is out of range; allowed {rng}")
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _merge(base: dict, over: Mapping, path: str) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = _merge(out[k], v, f"{path}.{k}")
+        else:
+            out[k] = v
+    return out
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """'train.epochs=20' -> (['train', 'epochs'], 20); the value is read as YAML."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected section.key=value")
+    key, raw = text.split("=", 1)
+    parts = [p for p in key.strip().split(".")]
+    if len(parts) < 2 or not all(parts):
+        raise ConfigError(f"--set {text!r}: key must be section.key (e.g. train.epochs)")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as e:
+        raise ConfigError(f"--set {text!r}: value is not valid YAML ({e})") from None
+    return parts, value
+
+
+def load_config(profile: str = "default", material: str | None = None, overrides=(),
+                path=None) -> Config:
+    path = Path(path) if path else DEFAULT_CONFIG
+    try:
+        raw = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML ({e})") from None
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"{path}: top level must be a mapping")
+    allowed_top = set(SECTIONS) | {"materials", "profiles", "default_material"}
+    unknown = sorted(set(raw) - allowed_top)
+    if unknown:
+        raise ConfigError(f"{unknown[0]}: unknown top-level key; allowed: "
+                          f"{', '.join(sorted(allowed_top))}")
+
+    profiles = raw.get("profiles") or {}
+    if not isinstance(profiles, Mapping):
+        raise ConfigError("profiles: expected a mapping of profile names")
+    if profile not in profiles:
+        raise ConfigError(f"profile: {profile!r} is not defined; choose one of "
+                          f"{', '.join(profiles)}")
+    prof = profiles[profile] or {}
+    if not isinstance(prof, Mapping):
+        raise ConfigError(f"profiles.{profile}: expected a mapping of sections")
+    bad = sorted(set(prof) - set(SECTIONS) - {"materials"})
+    if bad:
+        raise ConfigError(f"profiles.{profile}.{bad[0]}: unknown section; allowed: "
+                          f"{', '.join(SECTIONS)}, materials")
+
+    data = {name: dict(raw.get(name) or {}) for name in SECTIONS}
+    materials = dict(raw.get("materials") or {})
+    for name in SECTIONS:
+        if name in prof:
+            if not isinstance(prof[name], Mapping):
+                raise ConfigError(f"profiles.{profile}.{name}: expected a mapping")
+            data[name] = _merge(data[name], prof[name], f"profiles.{profile}.{name}")
+    if "materials" in prof:
+        materials = _merge(materials, prof["materials"], f"profiles.{profile}.materials")
+    if not materials:
+        raise ConfigError("materials: at least one material must be defined")
+
+    mat_name = material or raw.get("default_material")
+    if mat_name not in materials:
+        raise ConfigError(f"material: {mat_name!r} is not defined; choose one of "
+                          f"{', '.join(materials)}")
+    mat_data = dict(materials[mat_name] or {})
+
+    for text in overrides:
+        parts, value = parse_override(text)
+        section = parts[0]
+        if section == "material":
+            target = mat_data
+        elif section in SECTIONS:
+            target = data[section]
+        else:
+            raise ConfigError(f"--set {text}: unknown section {section!r}; allowed: "
+                              f"{', '.join(SECTIONS)}, material")
+        for p in parts[1:-1]:
+            if not isinstance(target.get(p), dict):
+                target[p] = dict(target.get(p) or {})
+            target = target[p]
+        target[parts[-1]] = value
+
+    sections = {name: _build(cls, name, data[name]) for name, cls in SECTIONS.items()}
+    mat = _build(MaterialConfig, f"materials.{mat_name}", mat_data, extra={"name": mat_name})
+    cfg = Config(profile=profile, material_name=mat_name, material=mat,
+                 materials=tuple(materials), source=str(path), **sections)
+    _check_relations(cfg)
+    return cfg
+
+
+def _check_relations(cfg: Config) -> None:
+    t = cfg.train
+    if t.lr_min > t.lr_max:
+        raise ConfigError(f"train.lr_min: {t.lr_min} must not exceed train.lr_max ({t.lr_max})")

@@ -1,0 +1,42 @@
+"""A tiny stage that exercises the runner end to end (used by tests and as an example).
+
+It reads the `bench` section, copies an optional input file and writes a summary; with
+BTF_DEMO_SLEEP set it sleeps half-way so a test can kill it mid-run.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+from .io import write_json_atomic
+from .stage import Stage, StageContext, stage_main
+
+
+class DemoStage(Stage):
+    """Demo stage: writes summary.json from the bench section and an optional input file."""
+
+    name = "demo"
+    sections = ("bench",)
+
+    def inputs(self, ctx: StageContext) -> list[Path]:
+        extra = os.environ.get("BTF_DEMO_INPUT")
+        return [Path(extra)] if extra else []
+
+    def run(self, ctx: StageContext) -> None:
+        counter = ctx.out / "runs.txt"
+        n = int(counter.read_text()) + 1 if counter.exists() else 1
+        counter.write_text(str(n))
+        delay = float(os.environ.get("BTF_DEMO_SLEEP", "0"))
+        if delay:
+            (ctx.out / "started").write_text("1")
+            time.sleep(delay)
+        data = [Path(p).read_text() for p in self.inputs(ctx)]
+        write_json_atomic(ctx.out / "summary.json", {"repeats": ctx.cfg.bench.repeats, "inputs": data})
+
+
+STAGE = DemoStage()
+
+if __name__ == "__main__":
+    sys.exit(stage_main(STAGE))

@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# Set-up on a fresh machine: Debian packages where we are root, the .venv with pinned Python
+# packages, and the project's native code. Idempotent; `make` reruns it when requirements change.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+say() { printf '[setup] %s\n' "$*"; }
+
+# 1. LLVM 19 for Mitsuba's vectorized llvm variant (DEPENDENCIES.md); optional.
+if ! ls /usr/lib/*-linux-gnu/libLLVM.so.19* /usr/lib/*-linux-gnu/libLLVM-19.so >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    say "installing Debian's libllvm19 for Mitsuba's llvm variant"
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libllvm19) \
+      || say "libllvm19 could not be installed: Mitsuba will use scalar_rgb (slower)"
+  else
+    say "libllvm19 absent and not root: Mitsuba will use scalar_rgb (slower)"
+  fi
+fi
+
+# 2. The virtual environment (torch's wheels are for CPython 3.11).
+PY=${PYTHON:-}
+if [ -z "$PY" ]; then
+  for c in python3.11 python3; do command -v "$c" >/dev/null && { PY=$c; break; }; done
+fi
+[ -n "$PY" ] || { echo "[setup] no python3 found" >&2; exit 1; }
+if [ ! -x .venv/bin/python ]; then
+  say "creating .venv with $($PY --version)"
+  "$PY" -m venv .venv
+fi
+PIP=(.venv/bin/python -m pip --disable-pip-version-check -q)
+"${PIP[@]}" install --upgrade pip
+
+# 3. torch: the local CPU build where the machine keeps one (PyPI's default is a multi-GB CUDA build).
+TORCH_PIN=$(grep -E '^torch==' requirements.txt | head -1)
+TORCH_VER=${TORCH_PIN#torch==}
+if ! .venv/bin/python -c "import torch,sys; sys.exit(torch.__version__.split('+')[0] != '$TORCH_VER')" 2>/dev/null; then
+  wheel=$(ls /opt/wheels/torch-"$TORCH_VER"+cpu-*.whl 2>/dev/null | head -1 || true)
+  if [ -n "$wheel" ]; then say "installing $wheel"; "${PIP[@]}" install "$wheel"
+  else say "installing $TORCH_PIN from PyPI"; "${PIP[@]}" install "$TORCH_PIN"; fi
+fi
+
+# 4. Everything else, pinned.
+say "installing requirements.txt"
+"${PIP[@]}" install -r requirements.txt
+
+# 5. Native code: the emulator's compiled CPU path.
+if [ -f infer_cuda/build.py ]; then
+  say "building the emulator's compiled CPU path"
+  .venv/bin/python -m infer_cuda.build cpu
+fi
+date -u +%FT%TZ > .venv/.ready
+say "done"
