@@ -89,3 +89,11 @@ def test_atomic_write_keeps_old_file_on_error(tmp_path):
             raise RuntimeError("interrupted")
     assert target.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["f.bin"]
+
+
+def test_make_help_lists_every_target():
+    r = subprocess.run(["make", "-s", "help"], cwd=REPO, capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0
+    for target in ("setup", "synth", "train", "export", "infer", "bench", "all", "smoke", "test",
+                   "clean", "report", "stress", "cuda"):
+        assert f"make {target} " in r.stdout, target
