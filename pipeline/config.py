@@ -53,6 +53,7 @@ class SynthConfig:
 @dataclass(frozen=True)
 class TrainConfig:
     quant: str = spec(choices=("int8", "none"))
+    loop: str = spec(choices=("fused", "brevitas"))
     channels: int = spec(lo=8, hi=8)
     hd_resolution: int = spec(lo=2, hi=4096)
     hidden: int = spec(lo=4, hi=1024)
@@ -89,6 +90,7 @@ class BenchConfig:
     warmup: int = spec(lo=0, hi=100)
     samples: int = spec(lo=1)
     report_pairs: int = spec(lo=0, hi=64)
+    stress_glossy: int = spec(lo=0, hi=1)
 
 
 @dataclass(frozen=True)
@@ -157,12 +159,16 @@ def section_hash(cfg: Config, names) -> str:
 
 
 def _type_name(t) -> str:
-    return {int: "an integer", float: "a number", str: "a string"}.get(t, str(t))
+    return {int: "an integer", float: "a number", str: "a string", bool: "true/false"}.get(t, str(t))
 
 
 def _coerce(path: str, value, ftype):
     """Check one scalar against its annotated type; ints are accepted where floats are."""
-    t = {"int": int, "float": float, "str": str}.get(ftype, ftype)
+    t = {"int": int, "float": float, "str": str, "bool": bool}.get(ftype, ftype)
+    if t is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: expected true or false, got {value!r}")
+        return value
     if t is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if t is float and isinstance(value, str):
