@@ -16,11 +16,12 @@ synth:
 
 train:
   quant: int8                # int8 (Brevitas QAT) | none (same network in fp32)
+  loop: fused                # fused (Brevitas scales, fused fake-quant op) | brevitas (plain modules)
   channels: 8                # per feature plane
   hd_resolution: 50          # H and D planes, N×N
   hidden: 32
   epochs: 20                 # ends at the first warm restart
-  samples_per_epoch: 1000000
+  samples_per_epoch: 2097152 # 128 batches; 20 epochs = 42M samples (~1-2 min at 2 cores, fused loop)
   batch_size: 16384
   lr_max: 5.0e-4
   lr_min: 5.0e-5
@@ -31,7 +32,8 @@ train:
   eval_every: 5              # epochs between held-out PSNR evaluations
   eval_pairs: 16             # held-out pairs used for that evaluation
   max_bad_steps: 50          # consecutive non-finite steps that stop the run
-  threads: 2
+  threads: 1                 # torch threads; 1 because on 2 shared cores OpenMP's barriers stall
+                             # when another process holds the second core (measured 4x slower at 2)
 
 export:
   format_version: 1
@@ -46,6 +48,7 @@ bench:
   warmup: 1
   samples: 1000000           # samples per timing repeat
   report_pairs: 4            # held-out pairs shown as reference | prediction | error
+  stress_glossy: 1           # 1: make stress trains the glossy material twice (linear, log1p; smoke size)
 
 materials:
   leather:  {generator: leather, seed: 11, output_space: linear}
