@@ -1,0 +1,207 @@
+"""Inference speed of the same int8 network on one set of inputs, in one run: numpy emulator,
+compiled emulator (each ISA, fp32 and half dequant), onnxruntime (QCDQ graph), and the CUDA
+kernel where a GPU is present. `python -m bench.infer_bench` -> build/benchmarks/infer.json.
+
+"end_to_end" = 6D inputs (uv, h2, d2) -> RGB, the kernel's work per sample; "mlp" = 24 features
+-> RGB (what onnxruntime runs); "evaluate" adds the numpy direction mapping (wi, wo -> h2, d2).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.results import commit, jsonable, machine, versions
+from infer_cuda import emulator as emu
+from infer_cuda import kernel, onnx_qcdq
+from infer_cuda.synthetic import random_export
+from pipeline.config import REPO_ROOT
+from pipeline.console import get_logger
+from pipeline.io import write_json_atomic
+
+log = get_logger("bench.infer")
+OUT = REPO_ROOT / "build" / "benchmarks" / "infer.json"
+FRAME_1080P = 1920 * 1080
+TARGET_SAMPLES_PER_S = 20e6       # issue 5: a 1920x1080 frame in at most 0.1 s on this machine
+
+
+def find_export() -> Path | None:
+    """A trained export of the default material, else of the smoke profile."""
+    for profile in ("default", "smoke", "paper"):
+        p = REPO_ROOT / "build" / profile / "leather" / "export"
+        if (p / "model.json").is_file():
+            return p
+    return None
+
+
+def timed(fn, warmup: int, repeats: int) -> dict:
+    """Wall time (median of repeats after warm-up) and CPU time of the process (all threads):
+    on a shared machine the second says what the code costs, the first what a user waits."""
+    for _ in range(warmup):
+        fn()
+    ts, cs = [], []
+    for _ in range(repeats):
+        c0, t0 = time.process_time(), time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+        cs.append(time.process_time() - c0)
+    return {"median_s": float(np.median(ts)), "repeat_s": ts, "median_cpu_s": float(np.median(cs))}
+
+
+def rate(entry: dict, n: int) -> dict:
+    entry["samples"] = n
+    entry["samples_per_s"] = n / entry["median_s"]
+    entry["samples_per_cpu_s"] = n / max(entry["median_cpu_s"], 1e-9)
+    return entry
+
+
+def bit_diff(a, b) -> int:
+    return int(np.count_nonzero(np.ascontiguousarray(a, np.float32).view(np.uint32)
+                                != np.ascontiguousarray(b, np.float32).view(np.uint32)))
+
+
+def run(export: Path | None, samples: int, numpy_samples: int, warmup: int, repeats: int, seed: int = 0) -> dict:
+    tmp = None
+    source = "trained"
+    if export is None:
+        tmp = tempfile.TemporaryDirectory(prefix="infer-bench-")
+        export = random_export(Path(tmp.name) / "export", seed=seed, resolution=128, hd_resolution=50)
+        source = "synthetic (no trained export found)"
+    rng = np.random.default_rng(seed)
+    uv = rng.uniform(0, 1, (samples, 2)).astype(np.float32)
+    h2 = rng.uniform(0, 1, (samples, 2)).astype(np.float32)
+    d2 = rng.uniform(0, 1, (samples, 2)).astype(np.float32)
+    compiled = emu.load(export)
+    features = compiled.features(uv, h2, d2)
+    res = {"export": str(export), "export_source": source, "samples": samples, "warmup": warmup,
+           "repeats": repeats, "load_average_before": list(os.getloadavg()), "backends": {}}
+    B = res["backends"]
+
+    ref = {dq: compiled.infer(uv, h2, d2, dq) for dq in emu.DEQUANTS}
+    for isa in emu.supported_isas():
+        em = emu.load(export, isa=isa)
+        # The portable scalar fallback is timed on the numpy reference's smaller sample.
+        k = min(numpy_samples, samples) if isa == "scalar" else samples
+        for dq in emu.DEQUANTS:
+            e2e = rate(timed(lambda: em.infer(uv[:k], h2[:k], d2[:k], dq), warmup, repeats), k)
+            mlp = rate(timed(lambda: em.mlp(features[:k], dq), warmup, repeats), k)
+            e2e["bit_diff_vs_auto"] = bit_diff(em.infer(uv[:k], h2[:k], d2[:k], dq), ref[dq][:k])
+            B[f"compiled_{isa}_{dq}"] = {"end_to_end": e2e, "mlp": mlp, "threads": em.threads}
+            log.info(f"compiled {isa:12s} {dq}: end to end {e2e['samples_per_s'] / 1e6:7.1f} M samples/s "
+                     f"({e2e['samples_per_cpu_s'] / 1e6:.1f} M/CPU-s), mlp {mlp['samples_per_s'] / 1e6:7.1f} M/s")
+
+    en = emu.load(export, impl="numpy")
+    k = min(numpy_samples, samples)
+    for dq in emu.DEQUANTS:
+        e2e = rate(timed(lambda: en.infer(uv[:k], h2[:k], d2[:k], dq), min(warmup, 1), max(1, repeats // 2)), k)
+        e2e["bit_diff_vs_compiled"] = bit_diff(en.infer(uv[:k], h2[:k], d2[:k], dq), ref[dq][:k])
+        mlp = rate(timed(lambda: en.mlp(features[:k], dq), min(warmup, 1), max(1, repeats // 2)), k)
+        B[f"numpy_{dq}"] = {"end_to_end": e2e, "mlp": mlp}
+        log.info(f"numpy reference {dq}: end to end {e2e['samples_per_s'] / 1e6:.2f} M samples/s")
+
+    # evaluate(): directions in, via pipeline.directions (numpy), then the compiled path.
+    pairs_wi = np.stack([np.sin(np.pi / 2 * h2[:, 0]) * np.cos(2 * np.pi * h2[:, 1]),
+                         np.sin(np.pi / 2 * h2[:, 0]) * np.sin(2 * np.pi * h2[:, 1]),
+                         np.cos(np.pi / 2 * h2[:, 0])], -1).astype(np.float32)
+    pairs_wo = pairs_wi[::-1].copy()
+    B["compiled_auto_fp32_evaluate"] = {"end_to_end": rate(
+        timed(lambda: compiled.evaluate(uv, pairs_wi, pairs_wo, "fp32"), warmup, repeats), samples),
+        "note": "includes numpy half_diff + hemisphere_to_square per sample"}
+
+    try:
+        sess = onnx_qcdq.session(compiled.model, threads=compiled.threads)
+        run_ort = lambda: sess.run(None, {"features": features})[0]
+        ort_out = run_ort()
+        o = rate(timed(run_ort, warmup, repeats), samples)
+        step = float(compiled.model.deq[-1])
+        r = compiled.mlp(features, "fp32")
+        o["equal_fraction_vs_emulator_fp32"] = float(np.mean(ort_out == r))
+        o["within_one_step_fraction"] = float(np.mean(np.abs(ort_out - r) <= step * 1.001)) \
+            if compiled.model.output_space == "linear" else None
+        B["onnxruntime_qcdq"] = {"mlp": o, "threads": compiled.threads}
+        log.info(f"onnxruntime QCDQ: mlp {o['samples_per_s'] / 1e6:.1f} M samples/s "
+                 f"({o['samples_per_cpu_s'] / 1e6:.1f} M/CPU-s)")
+    except Exception as e:  # a missing or failing onnxruntime is reported, not fatal
+        B["onnxruntime_qcdq"] = {"error": f"{type(e).__name__}: {e}"}
+
+    best = max((v["end_to_end"]["samples_per_s"], k) for k, v in B.items() if k.startswith("compiled_") and "evaluate" not in k)
+    auto = B[f"compiled_{compiled.isa_used}_fp32"]
+    ort = B["onnxruntime_qcdq"].get("mlp", {}).get("samples_per_s")
+    cores = min(compiled.threads, os.cpu_count() or 1)
+    res["summary"] = {
+        "auto_isa": compiled.isa_used,
+        "compiled_end_to_end_samples_per_cpu_s": auto["end_to_end"]["samples_per_cpu_s"],
+        # What the wall clock gives when nothing else runs: CPU-time rate times the cores used.
+        "compiled_end_to_end_projected_idle_samples_per_s": auto["end_to_end"]["samples_per_cpu_s"] * cores,
+        "onnxruntime_mlp_samples_per_cpu_s": B["onnxruntime_qcdq"].get("mlp", {}).get("samples_per_cpu_s"),
+        "compiled_mlp_samples_per_cpu_s": auto["mlp"]["samples_per_cpu_s"],
+        "compiled_end_to_end_samples_per_s": auto["end_to_end"]["samples_per_s"],
+        "compiled_1080p_frame_s": FRAME_1080P / auto["end_to_end"]["samples_per_s"],
+        "target_samples_per_s": TARGET_SAMPLES_PER_S,
+        "target_met_wall": auto["end_to_end"]["samples_per_s"] >= TARGET_SAMPLES_PER_S,
+        "target_met_projected_idle": auto["end_to_end"]["samples_per_cpu_s"] * cores >= TARGET_SAMPLES_PER_S,
+        "best": best[1],
+        "compiled_mlp_vs_onnxruntime": (auto["mlp"]["samples_per_s"] / ort) if ort else None,
+        "compiled_mlp_vs_onnxruntime_cpu": (auto["mlp"]["samples_per_cpu_s"]
+                                            / B["onnxruntime_qcdq"]["mlp"]["samples_per_cpu_s"]) if ort else None,
+        "compiled_end_to_end_vs_onnxruntime_mlp": (auto["end_to_end"]["samples_per_s"] / ort) if ort else None,
+        "numpy_vs_compiled_bit_diffs": {dq: B[f"numpy_{dq}"]["end_to_end"]["bit_diff_vs_compiled"] for dq in emu.DEQUANTS},
+    }
+
+    if kernel.gpu_available():
+        try:
+            packed = kernel.pack_inputs(uv, h2, d2)
+            gpu = {}
+            for dq in emu.DEQUANTS:
+                rgb, info = kernel.run_kernel(export, packed, dequant=dq, repeats=repeats, warmup=warmup,
+                                              frames="1920x1080,3840x2160" if dq == "fp32" else "")
+                want = compiled.infer(*kernel.unpack_inputs(packed), dequant=dq)
+                gpu[dq] = {"bit_diff_vs_emulator": bit_diff(rgb, want), "info": info}
+            res["gpu"] = gpu
+        except Exception as e:
+            res["gpu"] = {"error": f"{type(e).__name__}: {e}"}
+    else:
+        res["gpu"] = {"available": False, "note": "no NVIDIA GPU on this machine: kernel not run (it compiles; "
+                                                  "see infer_cuda/gpu_check.sh)"}
+    res["load_average_after"] = list(os.getloadavg())
+    res["machine"] = machine()
+    res["versions"] = versions()
+    try:
+        import onnxruntime
+        res["versions"]["onnxruntime"] = onnxruntime.__version__
+    except ImportError:
+        pass
+    res.update(commit())
+    if tmp is not None:
+        tmp.cleanup()
+    return res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.infer_bench", description=__doc__)
+    ap.add_argument("--export", default=None, help="export folder (default: a trained leather export under build/)")
+    ap.add_argument("--samples", type=int, default=FRAME_1080P)
+    ap.add_argument("--numpy-samples", type=int, default=1 << 18, help="the numpy reference is timed on fewer")
+    ap.add_argument("--warmup", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--out", default=str(OUT))
+    args = ap.parse_args(argv)
+    export = Path(args.export) if args.export else find_export()
+    res = run(export, args.samples, args.numpy_samples, args.warmup, args.repeats)
+    write_json_atomic(args.out, jsonable(res))
+    s = res["summary"]
+    log.info(f"-> {args.out}: compiled ({s['auto_isa']}) {s['compiled_end_to_end_samples_per_s'] / 1e6:.1f} M samples/s "
+             f"end to end (wall, load {res['load_average_before'][0]:.1f}), "
+             f"{s['compiled_end_to_end_samples_per_cpu_s'] / 1e6:.1f} M per CPU-second, "
+             f"1080p frame {s['compiled_1080p_frame_s'] * 1e3:.1f} ms, "
+             f"vs onnxruntime x{(s['compiled_mlp_vs_onnxruntime'] or float('nan')):.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

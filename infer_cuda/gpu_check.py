@@ -1,0 +1,90 @@
+"""GPU check, run by infer_cuda/gpu_check.sh on a machine with an NVIDIA GPU: kernel against the
+compiled emulator byte for byte on random inputs and on a held-out set (count of differing
+values), and CUDA-event timings of 1920x1080 and 3840x2160 frames for both dequant variants.
+Writes one JSON (default build/benchmarks/gpu_check.json)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from infer_cuda import emulator as emu
+from infer_cuda import kernel
+from infer_cuda.synthetic import random_export
+from pipeline.config import REPO_ROOT
+from pipeline.directions import heldout_pairs
+from pipeline.io import write_json_atomic
+
+
+def compare(export: Path, packed: np.ndarray, repeats: int) -> dict:
+    em = emu.load(export)
+    out = {}
+    for dq in emu.DEQUANTS:
+        rgb, info = kernel.run_kernel(export, packed, dequant=dq, repeats=repeats, warmup=1)
+        want = em.infer(*kernel.unpack_inputs(packed), dequant=dq)
+        diff = rgb.view(np.uint32) != want.view(np.uint32)
+        out[dq] = {"values": int(diff.size), "differing_values": int(diff.sum()),
+                   "max_abs_diff": float(np.max(np.abs(rgb - want))) if diff.any() else 0.0,
+                   "kernel_ms_median": info.get("input_kernel_ms_median"), "device": info.get("device")}
+    return out
+
+
+def heldout_inputs(export: Path, k: int, resolution: int, seed: int) -> np.ndarray:
+    """Every texel of K held-out (view, light) pairs, packed as the kernel takes them."""
+    em = emu.load(export)
+    pairs = heldout_pairs(k, seed, lift=em.lift, dtype=np.float32)
+    h2, d2 = em.squares(pairs.wi, pairs.wo)
+    c = ((np.arange(resolution) + 0.5) / resolution).astype(np.float32)
+    uv = np.stack(np.meshgrid(c, c), -1).reshape(-1, 2)
+    n = len(uv)
+    return kernel.pack_inputs(np.tile(uv, (k, 1)), np.repeat(h2, n, 0), np.repeat(d2, n, 0))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m infer_cuda.gpu_check", description=__doc__)
+    ap.add_argument("--export", default=None, help="export folder (default: a seeded synthetic one)")
+    ap.add_argument("--random", type=int, default=1 << 22, help="random 6D inputs compared")
+    ap.add_argument("--heldout-pairs", type=int, default=16)
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--out", default=str(REPO_ROOT / "build" / "benchmarks" / "gpu_check.json"))
+    args = ap.parse_args(argv)
+    if not kernel.gpu_available():
+        print("gpu_check: no NVIDIA GPU visible (nvidia-smi -L); nothing to check here", file=sys.stderr)
+        return 3
+    with tempfile.TemporaryDirectory(prefix="gpu-check-") as tmp:
+        exports = {}
+        if args.export:
+            exports["given"] = Path(args.export)
+        exports["synthetic_linear"] = random_export(Path(tmp) / "lin", seed=1, resolution=128, hd_resolution=50)
+        exports["synthetic_log1p"] = random_export(Path(tmp) / "log", seed=2, resolution=128, hd_resolution=50,
+                                                   output_space="log1p")
+        rng = np.random.default_rng(0)
+        res = {"exports": {}}
+        for name, ex in exports.items():
+            n = args.random
+            # uv over several tiles, square coordinates slightly outside [0,1] (clamped).
+            packed = kernel.pack_inputs(rng.uniform(-4, 4, (n, 2)), rng.uniform(-0.05, 1.05, (n, 2)),
+                                        rng.uniform(0, 1, (n, 2)))
+            res["exports"][name] = {
+                "random": compare(ex, packed, args.repeats),
+                "heldout": compare(ex, heldout_inputs(ex, args.heldout_pairs, emu.load(ex).model.plane_u.shape[1], 7),
+                                   args.repeats),
+            }
+        _, info = kernel.run_kernel(exports["synthetic_linear"], packed[:1024], repeats=args.repeats, warmup=3,
+                                    frames="1920x1080,3840x2160")
+        res["frames"] = info.get("frames")
+        res["device"] = info.get("device")
+        res["sm"] = info.get("sm")
+        res["total_differing_values"] = sum(v[dq]["differing_values"] for e in res["exports"].values()
+                                            for v in e.values() for dq in emu.DEQUANTS)
+    write_json_atomic(args.out, res)
+    print(json.dumps(res, indent=2))
+    return 0 if res["total_differing_values"] == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# For a machine with an NVIDIA GPU: build the CPU emulator and the CUDA program, then compare the
+# kernel with the emulator byte for byte (random + held-out inputs) and time 1920x1080 and
+# 3840x2160 frames for fp32 and half dequant. JSON on stdout and in build/benchmarks/gpu_check.json.
+# Usage: infer_cuda/gpu_check.sh [--export DIR] [--random N] [--repeats R]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-.venv/bin/python}
+[ -x "$PY" ] || PY=python3
+nvidia-smi -L
+"$PY" -m infer_cuda.build cpu
+"$PY" -m infer_cuda.build cuda
+exec "$PY" -m infer_cuda.gpu_check "$@"

@@ -1,0 +1,201 @@
+// File handling of the CUDA host program (plain C++17, no CUDA): reads an export folder
+// (quant_params.h, weights.i8, plane_*.f32; layout in train/export_format.py), the binary input
+// file and writes outputs and timing JSON atomically. Tested without a GPU via `qtp_infer --dry-run`.
+//
+// Input file  (written by infer_cuda/kernel.py::write_input):
+//   bytes 0-7 "QTPIN16\0", bytes 8-15 uint64 n, then n x 6 fp16 (u, v, h2x, h2y, d2x, d2y).
+// Output file: bytes 0-7 "QTPOUT32", bytes 8-15 uint64 n, then n x 3 float32 (r, g, b).
+// (sha256 checks of the export are done by the Python loader that calls this program.)
+#pragma once
+
+#include <cstdint>
+#include <cstdio>
+#include <cstring>
+#include <fstream>
+#include <map>
+#include <sstream>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+namespace qtp_host {
+
+constexpr char kInputMagic[8] = {'Q', 'T', 'P', 'I', 'N', '1', '6', '\0'};
+constexpr char kOutputMagic[8] = {'Q', 'T', 'P', 'O', 'U', 'T', '3', '2'};
+
+struct Error : std::runtime_error {
+    using std::runtime_error::runtime_error;
+};
+
+inline std::vector<uint8_t> read_file(const std::string& path) {
+    std::ifstream f(path, std::ios::binary);
+    if (!f) throw Error(path + ": cannot open (missing?)");
+    std::vector<uint8_t> data((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+    if (f.bad()) throw Error(path + ": read error");
+    return data;
+}
+
+// Writes to path.tmp-<pid-ish> then renames: a reader never sees a partial file.
+inline void write_file_atomic(const std::string& path, const void* data, size_t size) {
+    const std::string tmp = path + ".tmp-qtp";
+    {
+        std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
+        if (!f) throw Error(tmp + ": cannot create");
+        f.write(static_cast<const char*>(data), static_cast<std::streamsize>(size));
+        f.flush();
+        if (!f) throw Error(tmp + ": write error");
+    }
+    if (std::rename(tmp.c_str(), path.c_str()) != 0) throw Error(path + ": cannot rename from " + tmp);
+}
+
+// `#define NAME VALUE` lines of the generated quant_params.h (integers, hex words with a u suffix).
+inline std::map<std::string, uint64_t> parse_defines(const std::string& text, const std::string& path) {
+    std::map<std::string, uint64_t> out;
+    std::istringstream in(text);
+    std::string line;
+    int lineno = 0;
+    while (std::getline(in, line)) {
+        ++lineno;
+        std::istringstream ls(line);
+        std::string hash, name, value;
+        if (!(ls >> hash) || hash != "#define") continue;
+        if (!(ls >> name)) continue;
+        if (!(ls >> value)) continue;  // the include guard has no value
+        if (!value.empty() && (value.back() == 'u' || value.back() == 'U')) value.pop_back();
+        try {
+            size_t used = 0;
+            const uint64_t v = std::stoull(value, &used, 0);
+            if (used != value.size()) throw std::invalid_argument("trailing characters");
+            out[name] = v;
+        } catch (const std::exception&) {
+            throw Error(path + ":" + std::to_string(lineno) + ": cannot parse value '" + value + "' of " + name);
+        }
+    }
+    return out;
+}
+
+inline uint64_t need(const std::map<std::string, uint64_t>& d, const std::string& key, const std::string& path) {
+    auto it = d.find(key);
+    if (it == d.end()) throw Error(path + ": lacks #define " + key);
+    return it->second;
+}
+
+inline float bits_to_float(uint64_t bits) {
+    const uint32_t b = static_cast<uint32_t>(bits);
+    float f;
+    std::memcpy(&f, &b, 4);
+    return f;
+}
+
+struct HostPlane {
+    std::vector<float> data;  // [2][rows][cols][4]
+    int rows = 0, cols = 0;
+};
+
+struct HostModel {
+    int sizes[5] = {0, 0, 0, 0, 0};
+    std::vector<int8_t> weights;
+    HostPlane plane[3];  // u, h, d
+    float inv_s_in[4] = {0, 0, 0, 0};
+    float deq[4] = {0, 0, 0, 0};
+    uint32_t inv_s_in_bits[4] = {0, 0, 0, 0};
+    uint32_t deq_bits[4] = {0, 0, 0, 0};
+    int log1p = 0;
+};
+
+inline HostModel load_export(const std::string& dir) {
+    HostModel m;
+    const std::string hpath = dir + "/quant_params.h";
+    const std::vector<uint8_t> htext = read_file(hpath);
+    const auto d = parse_defines(std::string(htext.begin(), htext.end()), hpath);
+    if (need(d, "QTP_FORMAT_VERSION", hpath) != 1) throw Error(hpath + ": QTP_FORMAT_VERSION is not 1");
+    if (need(d, "QTP_NUM_LAYERS", hpath) != 4) throw Error(hpath + ": QTP_NUM_LAYERS is not 4");
+    const int expect[5] = {24, 32, 32, 32, 3};
+    for (int l = 0; l < 5; ++l) {
+        m.sizes[l] = static_cast<int>(need(d, "QTP_SIZE_" + std::to_string(l), hpath));
+        if (m.sizes[l] != expect[l])
+            throw Error(hpath + ": QTP_SIZE_" + std::to_string(l) + " = " + std::to_string(m.sizes[l]) +
+                        ", this kernel is compiled for 24-32-32-32-3");
+    }
+    for (int l = 0; l < 4; ++l) {
+        m.inv_s_in_bits[l] = static_cast<uint32_t>(need(d, "QTP_INV_S_IN_" + std::to_string(l) + "_BITS", hpath));
+        m.deq_bits[l] = static_cast<uint32_t>(need(d, "QTP_DEQ_" + std::to_string(l) + "_BITS", hpath));
+        m.inv_s_in[l] = bits_to_float(m.inv_s_in_bits[l]);
+        m.deq[l] = bits_to_float(m.deq_bits[l]);
+        if (!(m.inv_s_in[l] > 0.0f && m.inv_s_in[l] < 3.4e38f) || !(m.deq[l] > 0.0f && m.deq[l] < 3.4e38f))
+            throw Error(hpath + ": layer " + std::to_string(l) + " scale is not finite and positive");
+    }
+    m.log1p = static_cast<int>(need(d, "QTP_OUTPUT_LOG1P", hpath));
+
+    const std::string wpath = dir + "/weights.i8";
+    const std::vector<uint8_t> w = read_file(wpath);
+    const uint64_t wbytes = need(d, "QTP_WEIGHT_BYTES", hpath);
+    if (w.size() != wbytes || wbytes != 2912)
+        throw Error(wpath + ": " + std::to_string(w.size()) + " bytes, expected 2912 (QTP_WEIGHT_BYTES " +
+                    std::to_string(wbytes) + ")");
+    m.weights.assign(w.begin(), w.end());
+
+    const char* names[3] = {"U", "H", "D"};
+    const char* files[3] = {"plane_u.f32", "plane_h.f32", "plane_d.f32"};
+    for (int k = 0; k < 3; ++k) {
+        const std::string P = names[k];
+        const uint64_t c = need(d, "QTP_PLANE_" + P + "_CHANNELS", hpath);
+        const uint64_t r = need(d, "QTP_PLANE_" + P + "_ROWS", hpath);
+        const uint64_t cc = need(d, "QTP_PLANE_" + P + "_COLS", hpath);
+        if (c != 8 || r < 1 || cc < 1 || r * cc > (1u << 26))
+            throw Error(hpath + ": plane " + P + " shape [" + std::to_string(c) + "," + std::to_string(r) + "," +
+                        std::to_string(cc) + "] is not supported (8 channels, rows*cols < 2^26)");
+        const std::string ppath = dir + "/" + files[k];
+        const std::vector<uint8_t> p = read_file(ppath);
+        if (p.size() != c * r * cc * 4)
+            throw Error(ppath + ": " + std::to_string(p.size()) + " bytes, expected " + std::to_string(c * r * cc * 4));
+        m.plane[k].rows = static_cast<int>(r);
+        m.plane[k].cols = static_cast<int>(cc);
+        m.plane[k].data.resize(p.size() / 4);
+        std::memcpy(m.plane[k].data.data(), p.data(), p.size());
+    }
+    return m;
+}
+
+// fp16 inputs, 6 per sample.
+inline std::vector<uint16_t> read_input(const std::string& path, uint64_t& n) {
+    const std::vector<uint8_t> b = read_file(path);
+    if (b.size() < 16 || std::memcmp(b.data(), kInputMagic, 8) != 0)
+        throw Error(path + ": not a QTPIN16 input file (bad magic or shorter than 16 bytes)");
+    std::memcpy(&n, b.data() + 8, 8);
+    if (n > (uint64_t(1) << 34) || b.size() != 16 + n * 12)
+        throw Error(path + ": " + std::to_string(b.size()) + " bytes for n = " + std::to_string(n) +
+                    " samples, expected " + std::to_string(16 + n * 12));
+    std::vector<uint16_t> h(n * 6);
+    std::memcpy(h.data(), b.data() + 16, n * 12);
+    return h;
+}
+
+inline void write_output(const std::string& path, const std::vector<float>& rgb) {
+    const uint64_t n = rgb.size() / 3;
+    std::vector<uint8_t> b(16 + rgb.size() * 4);
+    std::memcpy(b.data(), kOutputMagic, 8);
+    std::memcpy(b.data() + 8, &n, 8);
+    std::memcpy(b.data() + 16, rgb.data(), rgb.size() * 4);
+    write_file_atomic(path, b.data(), b.size());
+}
+
+// A string as a JSON string literal (paths may hold quotes or backslashes).
+inline std::string json_string(const std::string& s) {
+    std::string out = "\"";
+    for (const char ch : s) {
+        const unsigned char c = static_cast<unsigned char>(ch);
+        if (c == '"' || c == '\\') { out += '\\'; out += ch; }
+        else if (c < 0x20) { char buf[8]; std::snprintf(buf, sizeof(buf), "\\u%04x", c); out += buf; }
+        else out += ch;
+    }
+    return out + "\"";
+}
+
+inline std::string hex32(uint32_t v) {
+    char buf[16];
+    std::snprintf(buf, sizeof(buf), "0x%08x", v);
+    return buf;
+}
+
+}  // namespace qtp_host

@@ -1,0 +1,63 @@
+"""The exported int8 network as a QCDQ ONNX graph (Clip, QuantizeLinear, DequantizeLinear, MatMul,
+Relu), built from the export folder with onnx.helper, for onnxruntime as a reference backend.
+
+Per layer l: x -> Clip(±127·s_in) -> QuantizeLinear(s_in, int8 0) -> DequantizeLinear ->
+MatMul(DequantizeLinear(W_l^T int8, s_w)) -> Relu; log1p models end with Exp - 1. The clip
+before the quantizer keeps the narrow range [-127, 127] without breaking the Q/DQ pair that
+onnxruntime fuses into integer kernels. QuantizeLinear divides by the scale (the contract
+multiplies by inv_s), so rare ties round differently; bench reports the agreement."""
+from __future__ import annotations
+
+import numpy as np
+
+from train.export_format import ExportedModel
+
+
+def build_model(model: ExportedModel, opset: int = 17):
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    nodes, inits = [], []
+    x = "features"
+    for l, w in enumerate(model.weights):
+        s_in, s_w = np.float32(model.s_in[l]), np.float32(model.s_w[l])
+        inits += [
+            numpy_helper.from_array(np.array(s_in, np.float32), f"s_in_{l}"),
+            numpy_helper.from_array(np.array(s_w, np.float32), f"s_w_{l}"),
+            numpy_helper.from_array(np.array(0, np.int8), f"zp_{l}"),
+            numpy_helper.from_array(np.array(np.float32(-127) * s_in, np.float32), f"lo_{l}"),
+            numpy_helper.from_array(np.array(np.float32(127) * s_in, np.float32), f"hi_{l}"),
+            numpy_helper.from_array(np.ascontiguousarray(w.T.astype(np.int8)), f"w_{l}"),
+        ]
+        nodes += [
+            helper.make_node("Clip", [x, f"lo_{l}", f"hi_{l}"], [f"xc_{l}"]),
+            helper.make_node("QuantizeLinear", [f"xc_{l}", f"s_in_{l}", f"zp_{l}"], [f"xq_{l}"]),
+            helper.make_node("DequantizeLinear", [f"xq_{l}", f"s_in_{l}", f"zp_{l}"], [f"xd_{l}"]),
+            helper.make_node("DequantizeLinear", [f"w_{l}", f"s_w_{l}", f"zp_{l}"], [f"wd_{l}"]),
+            helper.make_node("MatMul", [f"xd_{l}", f"wd_{l}"], [f"mm_{l}"]),
+            helper.make_node("Relu", [f"mm_{l}"], [f"a_{l}"]),
+        ]
+        x = f"a_{l}"
+    if model.output_space == "log1p":
+        inits.append(numpy_helper.from_array(np.array(1.0, np.float32), "one"))
+        nodes += [helper.make_node("Exp", [x], ["ex"]), helper.make_node("Sub", ["ex", "one"], ["rgb"])]
+    else:
+        nodes.append(helper.make_node("Identity", [x], ["rgb"]))
+    graph = helper.make_graph(
+        nodes, "qtp_int8_mlp",
+        [helper.make_tensor_value_info("features", TensorProto.FLOAT, ["n", model.layer_sizes[0]])],
+        [helper.make_tensor_value_info("rgb", TensorProto.FLOAT, ["n", model.layer_sizes[-1]])],
+        initializer=inits)
+    m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)], producer_name="infer_cuda")
+    onnx.checker.check_model(m)
+    return m
+
+
+def session(model: ExportedModel, threads: int = 2):
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(build_model(model).SerializeToString(), opts, providers=["CPUExecutionProvider"])

@@ -1,0 +1,632 @@
+// Compiled CPU path of the integer emulator (DESIGN §4): the contract of qtp_device.cuh, one
+// sample at a time for the features and 16 samples per block for the int8 MLP, with AVX-512 VNNI,
+// AVX2 or portable scalar code picked at run time. Built by `python -m infer_cuda.build cpu` with
+// -ffp-contract=off; called through ctypes from infer_cuda/emulator.py (QtpModel mirrors it).
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <thread>
+#include <vector>
+
+#if defined(__x86_64__) || defined(__i386__)
+// GCC 12's _mm512_undefined_ps() is written `__m512 __Y = __Y;`, which its own -Wuninitialized
+// flags once inlined; the value is never read (all lanes are written), so silence just that.
+#pragma GCC diagnostic ignored "-Wuninitialized"
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+#include <immintrin.h>
+#define QTP_X86 1
+#endif
+
+namespace {
+
+// Fixed network of DESIGN §3 (24 = 3 planes x 8 channels -> 32 -> 32 -> 32 -> 3).
+constexpr int kIn = 24, kHid = 32, kOut = 3, kLayers = 4, kBlock = 16;
+constexpr int kGroups0 = kIn / 4, kGroupsH = kHid / 4;  // int32 words of 4 int8 inputs
+
+}  // namespace
+
+extern "C" {
+
+// Mirrors infer_cuda/emulator.py::_QtpModel.
+struct QtpModel {
+    const float* plane[3];  // u, h, d in file layout [2][rows][cols][4] (train/export_format.py)
+    int32_t rows[3];
+    int32_t cols[3];
+    const int8_t* weights;  // 2912 bytes, w_l[o][i] at off_l + o*IN_l + i
+    float inv_s_in[kLayers];
+    float deq[kLayers];
+    int32_t log1p;
+};
+
+}  // extern "C"
+
+namespace {
+
+inline uint32_t f2u(float f) { uint32_t u; std::memcpy(&u, &f, 4); return u; }
+inline float u2f(uint32_t u) { float f; std::memcpy(&f, &u, 4); return f; }
+inline bool finite(float f) { return (f2u(f) & 0x7f800000u) != 0x7f800000u; }
+
+// fp32 -> fp16 -> fp32 with round to nearest even, overflow to inf (bit exact with numpy's
+// astype(float16) and __float2half_rn); used by the scalar path only.
+inline float half_round(float f) {
+    uint32_t x = f2u(f);
+    const uint32_t sign = x & 0x80000000u;
+    x ^= sign;
+    uint32_t h;
+    if (x >= 0x47800000u) {                       // >= 2^16 (or inf/nan)
+        h = x > 0x7f800000u ? 0x7e00u : 0x7c00u;
+    } else if (x < 0x38800000u) {                 // below 2^-14: half subnormal or zero
+        const uint32_t magic = 126u << 23;        // 0.5: adding it rounds to a multiple of 2^-24
+        h = f2u(u2f(x) + u2f(magic)) - magic;
+    } else {                                      // normal: round the 13 dropped mantissa bits
+        const uint32_t odd = (x >> 13) & 1u;
+        x += 0xc8000fffu + odd;                   // rebias exponent (15-127)<<23 plus rounding
+        h = x >> 13;
+    }
+    // half -> float (exact).
+    const uint32_t e = (h >> 10) & 0x1f, m = h & 0x3ff;
+    float r;
+    if (e == 0) r = static_cast<float>(m) * u2f(0x33800000u);   // m * 2^-24
+    else if (e == 31) r = u2f(0x7f800000u | (m << 13));
+    else r = u2f(((e + 112u) << 23) | (m << 13));
+    return u2f(f2u(r) | sign);
+}
+
+inline int32_t quantize(float y, float inv_s) {
+    float t = y * inv_s;
+    t = t < -127.0f ? -127.0f : (t > 127.0f ? 127.0f : t);
+    return static_cast<int32_t>(std::nearbyint(t));   // rounding mode is nearest-even
+}
+
+// Bilinear fetch of 8 channels, in exactly the order written in qtp_device.cuh.
+inline void fetch8(const float* plane, int rows, int cols, float s0, float s1, bool wrap,
+                   float out[8]) {
+    const bool valid = finite(s0) && finite(s1);
+    if (!valid) { s0 = 0.0f; s1 = 0.0f; }
+    if (wrap) {
+        s0 = s0 - std::floor(s0);
+        s1 = s1 - std::floor(s1);
+    } else {
+        s0 = s0 < 0.0f ? 0.0f : (s0 > 1.0f ? 1.0f : s0);
+        s1 = s1 < 0.0f ? 0.0f : (s1 > 1.0f ? 1.0f : s1);
+    }
+    const float x = s0 * static_cast<float>(cols) - 0.5f;
+    const float y = s1 * static_cast<float>(rows) - 0.5f;
+    const float xf = std::floor(x), yf = std::floor(y);
+    const float tx = x - xf, ty = y - yf;
+    const float ux = 1.0f - tx, uy = 1.0f - ty;
+    const int ix = static_cast<int>(xf), iy = static_cast<int>(yf);
+    int x0, x1, y0, y1;
+    if (wrap) {
+        x0 = ix < 0 ? cols - 1 : ix; x1 = ix + 1 >= cols ? 0 : ix + 1;
+        y0 = iy < 0 ? rows - 1 : iy; y1 = iy + 1 >= rows ? 0 : iy + 1;
+    } else {
+        x0 = ix < 0 ? 0 : ix; x1 = ix + 1 > cols - 1 ? cols - 1 : ix + 1;
+        y0 = iy < 0 ? 0 : iy; y1 = iy + 1 > rows - 1 ? rows - 1 : iy + 1;
+    }
+    const size_t layer = static_cast<size_t>(rows) * cols * 4;
+    for (int L = 0; L < 2; ++L) {
+        const float* p = plane + L * layer;
+        const float* v00 = p + (static_cast<size_t>(y0) * cols + x0) * 4;
+        const float* v01 = p + (static_cast<size_t>(y0) * cols + x1) * 4;
+        const float* v10 = p + (static_cast<size_t>(y1) * cols + x0) * 4;
+        const float* v11 = p + (static_cast<size_t>(y1) * cols + x1) * 4;
+        for (int k = 0; k < 4; ++k) {
+            const float top = v00[k] * ux + v01[k] * tx;
+            const float bot = v10[k] * ux + v11[k] * tx;
+            const float f = top * uy + bot * ty;
+            out[L * 4 + k] = (valid && finite(f)) ? f : 0.0f;
+        }
+    }
+}
+
+inline void features24(const QtpModel& m, const float* uv, const float* h2, const float* d2,
+                       float f[kIn]) {
+    fetch8(m.plane[1], m.rows[1], m.cols[1], h2[0], h2[1], false, f);        // H(8)
+    fetch8(m.plane[0], m.rows[0], m.cols[0], uv[0], uv[1], true, f + 8);     // U(8)
+    fetch8(m.plane[2], m.rows[2], m.cols[2], d2[0], d2[1], false, f + 16);   // D(8)
+}
+
+inline uint32_t pack_int8x4(int32_t a, int32_t b, int32_t c, int32_t d) {
+    return (static_cast<uint32_t>(a) & 0xffu) | ((static_cast<uint32_t>(b) & 0xffu) << 8) |
+           ((static_cast<uint32_t>(c) & 0xffu) << 16) | ((static_cast<uint32_t>(d) & 0xffu) << 24);
+}
+
+// Layer-1 input words of one block: q1 = clamp(rint(f * inv_s_in_0)); non-finite f -> 0.
+inline void quantize_features(const float f[kIn], float inv_s, uint32_t words[kGroups0][kBlock], int s) {
+    for (int g = 0; g < kGroups0; ++g) {
+        int32_t q[4];
+        for (int k = 0; k < 4; ++k) {
+            const float v = f[4 * g + k];
+            q[k] = quantize(finite(v) ? v : 0.0f, inv_s);
+        }
+        words[g][s] = pack_int8x4(q[0], q[1], q[2], q[3]);
+    }
+}
+
+struct Prepared {
+    const QtpModel* m;
+    int32_t w32[kHid * kGroupsH * 3 + kOut * kGroupsH];  // weights as dp4a words
+    const int32_t* wl[kLayers];                            // per layer: word (o*IN/4 + g)
+    int32_t rowsum0[kHid];                                 // sum_i w_0[o][i] (VNNI offset trick)
+    int16_t w16e[2 * kHid * kGroupsH * 3 + 2 * kOut * kGroupsH];  // AVX2: even/odd byte pairs
+    int16_t w16o[2 * kHid * kGroupsH * 3 + 2 * kOut * kGroupsH];
+    int half;
+};
+
+// exp(y) - 1 for log1p models, as the fixed fp32 sequence of qtp_device.cuh (qtp_expm1).
+inline float qtp_expm1(float y) {
+    y = y > 88.0f ? 88.0f : (y < -87.0f ? -87.0f : y);
+    const float k = std::nearbyint(y * 1.44269504f);
+    float r = y - k * 0.693359375f;
+    r = r - k * -2.12194440e-4f;
+    float p = 1.9875691500e-4f;
+    p = p * r + 1.3981999507e-3f;
+    p = p * r + 8.3334519073e-3f;
+    p = p * r + 4.1665795894e-2f;
+    p = p * r + 1.6666665459e-1f;
+    p = p * r + 5.0000001201e-1f;
+    const float e = p * (r * r) + r + 1.0f;
+    const float scale = u2f(static_cast<uint32_t>(static_cast<int32_t>(k) + 127) << 23);
+    return e * scale - 1.0f;
+}
+
+inline float decode(float y, int log1p) { return log1p ? qtp_expm1(y) : y; }
+
+// ---------------------------------------------------------------- portable scalar block
+void mlp_block_scalar(const Prepared& P, const uint32_t in0[kGroups0][kBlock], int n, float* rgb) {
+    const QtpModel& m = *P.m;
+    for (int s = 0; s < n; ++s) {
+        int32_t q[kHid];
+        for (int g = 0; g < kGroups0; ++g)
+            for (int k = 0; k < 4; ++k) q[4 * g + k] = static_cast<int8_t>((in0[g][s] >> (8 * k)) & 0xffu);
+        int n_in = kIn;
+        const int8_t* w = m.weights;
+        for (int l = 0; l < kLayers; ++l) {
+            const int n_out = l == kLayers - 1 ? kOut : kHid;
+            int32_t next[kHid];
+            for (int o = 0; o < n_out; ++o) {
+                int32_t acc = 0;
+                for (int i = 0; i < n_in; ++i) acc += q[i] * static_cast<int32_t>(w[o * n_in + i]);
+                const int32_t a = acc > 0 ? acc : 0;
+                float y = static_cast<float>(a) * m.deq[l];
+                if (l == kLayers - 1) {
+                    rgb[s * 3 + o] = decode(y, m.log1p);
+                } else {
+                    if (P.half) y = half_round(y);
+                    next[o] = quantize(y, m.inv_s_in[l + 1]);
+                }
+            }
+            w += n_out * n_in;
+            if (l < kLayers - 1) { std::memcpy(q, next, sizeof(next)); n_in = n_out; }
+        }
+    }
+}
+
+#ifdef QTP_X86
+// ---------------------------------------------------------------- AVX-512 VNNI block
+#define QTP_TARGET_VNNI __attribute__((target("avx512f,avx512bw,avx512vl,avx512vnni,f16c")))
+#define QTP_TARGET_AVX2 __attribute__((target("avx2,f16c")))
+
+// relu, dequantize (fp32, or rounded to half), requantize to [0, 127] (t >= 0 after relu).
+QTP_TARGET_VNNI inline __m512i requant_vnni(__m512i acc, __m512 deq, __m512 inv, int half) {
+    const __m512i a = _mm512_max_epi32(acc, _mm512_setzero_si512());
+    __m512 y = _mm512_mul_ps(_mm512_cvtepi32_ps(a), deq);
+    if (half) y = _mm512_cvtph_ps(_mm512_cvtps_ph(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
+    const __m512 t = _mm512_min_ps(_mm512_mul_ps(y, inv), _mm512_set1_ps(127.0f));
+    return _mm512_cvt_roundps_epi32(t, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+}
+
+// qtp_expm1, 16 lanes, same operations in the same order.
+QTP_TARGET_VNNI inline __m512 expm1_vnni(__m512 y) {
+    y = _mm512_min_ps(_mm512_max_ps(y, _mm512_set1_ps(-87.0f)), _mm512_set1_ps(88.0f));
+    const __m512 k = _mm512_roundscale_ps(_mm512_mul_ps(y, _mm512_set1_ps(1.44269504f)),
+                                          _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    __m512 r = _mm512_sub_ps(y, _mm512_mul_ps(k, _mm512_set1_ps(0.693359375f)));
+    r = _mm512_sub_ps(r, _mm512_mul_ps(k, _mm512_set1_ps(-2.12194440e-4f)));
+    __m512 p = _mm512_set1_ps(1.9875691500e-4f);
+    p = _mm512_add_ps(_mm512_mul_ps(p, r), _mm512_set1_ps(1.3981999507e-3f));
+    p = _mm512_add_ps(_mm512_mul_ps(p, r), _mm512_set1_ps(8.3334519073e-3f));
+    p = _mm512_add_ps(_mm512_mul_ps(p, r), _mm512_set1_ps(4.1665795894e-2f));
+    p = _mm512_add_ps(_mm512_mul_ps(p, r), _mm512_set1_ps(1.6666665459e-1f));
+    p = _mm512_add_ps(_mm512_mul_ps(p, r), _mm512_set1_ps(5.0000001201e-1f));
+    const __m512 e = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(p, _mm512_mul_ps(r, r)), r), _mm512_set1_ps(1.0f));
+    const __m512i ki = _mm512_cvt_roundps_epi32(k, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    const __m512 scale = _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_add_epi32(ki, _mm512_set1_epi32(127)), 23));
+    return _mm512_sub_ps(_mm512_mul_ps(e, scale), _mm512_set1_ps(1.0f));
+}
+
+QTP_TARGET_VNNI void mlp_block_vnni(const Prepared& P, const uint32_t in0[kGroups0][kBlock], int n, float* rgb) {
+    const QtpModel& m = *P.m;
+    alignas(64) uint32_t buf_a[kGroupsH][kBlock], buf_b[kGroupsH][kBlock];
+    const __m512i zero = _mm512_setzero_si512();
+    // Layer 1: vpdpbusd multiplies unsigned by signed bytes, so the signed q1 is offset by 128
+    // (q ^ 0x80) and 128 * rowsum is subtracted: exact in int32.
+    __m512i x[kGroups0];
+    for (int g = 0; g < kGroups0; ++g)
+        x[g] = _mm512_xor_si512(_mm512_load_si512(in0[g]), _mm512_set1_epi32(static_cast<int>(0x80808080u)));
+    const __m512 deq0 = _mm512_set1_ps(m.deq[0]), inv1 = _mm512_set1_ps(m.inv_s_in[1]);
+    for (int o4 = 0; o4 < kGroupsH; ++o4) {
+        __m512i word = zero, acc[4];
+        for (int k = 0; k < 4; ++k) {
+            const int o = 4 * o4 + k;
+            acc[k] = _mm512_set1_epi32(-128 * P.rowsum0[o]);
+        }
+        // Four independent accumulator chains hide the dpbusd latency.
+        for (int g = 0; g < kGroups0; ++g)
+            for (int k = 0; k < 4; ++k)
+                acc[k] = _mm512_dpbusd_epi32(acc[k], x[g], _mm512_set1_epi32(P.wl[0][(4 * o4 + k) * kGroups0 + g]));
+        for (int k = 0; k < 4; ++k)
+            word = _mm512_or_si512(word, _mm512_slli_epi32(requant_vnni(acc[k], deq0, inv1, P.half), 8 * k));
+        _mm512_store_si512(buf_a[o4], word);
+    }
+    // Hidden layers 2 and 3: inputs are in [0, 127], valid unsigned bytes as they are.
+    uint32_t (*src)[kBlock] = buf_a;
+    uint32_t (*dst)[kBlock] = buf_b;
+    for (int l = 1; l < kLayers - 1; ++l) {
+        __m512i xin[kGroupsH];
+        for (int g = 0; g < kGroupsH; ++g) xin[g] = _mm512_load_si512(src[g]);
+        const __m512 deq = _mm512_set1_ps(m.deq[l]), inv = _mm512_set1_ps(m.inv_s_in[l + 1]);
+        for (int o4 = 0; o4 < kGroupsH; ++o4) {
+            __m512i word = zero, acc[4] = {zero, zero, zero, zero};
+            for (int g = 0; g < kGroupsH; ++g)
+                for (int k = 0; k < 4; ++k)
+                    acc[k] = _mm512_dpbusd_epi32(acc[k], xin[g], _mm512_set1_epi32(P.wl[l][(4 * o4 + k) * kGroupsH + g]));
+            for (int k = 0; k < 4; ++k)
+                word = _mm512_or_si512(word, _mm512_slli_epi32(requant_vnni(acc[k], deq, inv, P.half), 8 * k));
+            _mm512_store_si512(dst[o4], word);
+        }
+        std::swap(src, dst);
+    }
+    __m512i xin[kGroupsH];
+    for (int g = 0; g < kGroupsH; ++g) xin[g] = _mm512_load_si512(src[g]);
+    alignas(64) float out[kOut][kBlock];
+    const __m512 deq3 = _mm512_set1_ps(m.deq[kLayers - 1]);
+    for (int o = 0; o < kOut; ++o) {
+        const int32_t* w = P.wl[kLayers - 1] + o * kGroupsH;
+        __m512i acc = zero;
+        for (int g = 0; g < kGroupsH; ++g) acc = _mm512_dpbusd_epi32(acc, xin[g], _mm512_set1_epi32(w[g]));
+        __m512 y = _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_max_epi32(acc, zero)), deq3);
+        if (m.log1p) y = expm1_vnni(y);
+        _mm512_store_ps(out[o], y);
+    }
+    for (int s = 0; s < n; ++s)
+        for (int o = 0; o < kOut; ++o) rgb[s * 3 + o] = out[o][s];
+}
+
+// ---------------------------------------------------------------- AVX2 block
+// Without VNNI, a dp4a is two vpmaddwd on sign-extended byte pairs: even bytes (0, 2) and odd
+// bytes (1, 3) of each word, against the weights split the same way; exact in int32.
+QTP_TARGET_AVX2 inline __m256i requant_avx2(__m256i acc, __m256 deq, __m256 inv, int half) {
+    const __m256i a = _mm256_max_epi32(acc, _mm256_setzero_si256());
+    __m256 y = _mm256_mul_ps(_mm256_cvtepi32_ps(a), deq);
+    if (half) y = _mm256_cvtph_ps(_mm256_cvtps_ph(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
+    const __m256 t = _mm256_round_ps(_mm256_min_ps(_mm256_mul_ps(y, inv), _mm256_set1_ps(127.0f)),
+                                     _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    return _mm256_cvtps_epi32(t);
+}
+
+// Sign-extended even bytes (0, 2) and odd bytes (1, 3) of each word as int16 pairs.
+QTP_TARGET_AVX2 inline void split_avx2(__m256i w, __m256i& e, __m256i& o) {
+    e = _mm256_srai_epi16(_mm256_slli_epi16(w, 8), 8);
+    o = _mm256_srai_epi16(w, 8);
+}
+
+QTP_TARGET_AVX2 void mlp_block_avx2(const Prepared& P, const uint32_t in0[kGroups0][kBlock], int n, float* rgb) {
+    const QtpModel& m = *P.m;
+    alignas(32) uint32_t buf_a[kGroupsH][kBlock], buf_b[kGroupsH][kBlock];
+    const __m256i zero = _mm256_setzero_si256();
+    size_t woff = 0;
+    const uint32_t (*src)[kBlock] = in0;
+    uint32_t (*bufs[2])[kBlock] = {buf_a, buf_b};
+    for (int l = 0; l < kLayers; ++l) {
+        const int groups = l == 0 ? kGroups0 : kGroupsH;
+        const int n_out = l == kLayers - 1 ? kOut : kHid;
+        uint32_t (*dst)[kBlock] = bufs[l & 1];
+        for (int half8 = 0; half8 < 2; ++half8) {
+            __m256i xe[kGroupsH], xo[kGroupsH];
+            for (int g = 0; g < groups; ++g)
+                split_avx2(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(src[g] + 8 * half8)), xe[g], xo[g]);
+            const __m256 deq = _mm256_set1_ps(m.deq[l]);
+            const __m256 inv = _mm256_set1_ps(l < kLayers - 1 ? m.inv_s_in[l + 1] : 0.0f);
+            __m256i word = zero;
+            for (int o = 0; o < n_out; ++o) {
+                __m256i acc = zero;
+                const size_t base = woff + static_cast<size_t>(o) * groups;
+                for (int g = 0; g < groups; ++g) {
+                    int32_t we, wo;
+                    std::memcpy(&we, &P.w16e[2 * (base + g)], 4);
+                    std::memcpy(&wo, &P.w16o[2 * (base + g)], 4);
+                    acc = _mm256_add_epi32(acc, _mm256_madd_epi16(xe[g], _mm256_set1_epi32(we)));
+                    acc = _mm256_add_epi32(acc, _mm256_madd_epi16(xo[g], _mm256_set1_epi32(wo)));
+                }
+                if (l == kLayers - 1) {
+                    alignas(32) float y[8];
+                    _mm256_store_ps(y, _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_max_epi32(acc, zero)), deq));
+                    for (int s = 0; s < 8 && 8 * half8 + s < n; ++s)
+                        rgb[(8 * half8 + s) * 3 + o] = decode(y[s], m.log1p);
+                } else {
+                    word = _mm256_or_si256(word, _mm256_slli_epi32(requant_avx2(acc, deq, inv, P.half), 8 * (o & 3)));
+                    if ((o & 3) == 3) {
+                        _mm256_storeu_si256(reinterpret_cast<__m256i*>(dst[o >> 2] + 8 * half8), word);
+                        word = zero;
+                    }
+                }
+            }
+        }
+        woff += static_cast<size_t>(n_out) * groups;
+        src = dst;
+    }
+}
+// ---------------------------------------------------------------- AVX2 feature words
+// Coordinates of 8 samples at a time (fetch8's steps, 8 lanes), then per sample the 8 channels of
+// a plane as one ymm (float4 layer 0 | float4 layer 1): the lerps, the finite check, quantize and
+// pack give words 2p and 2p+1 (channels 0-3 and 4-7 of plane p in the order H, U, D).
+struct Coords8 {
+    alignas(32) int32_t off[4][8];   // float offsets of taps (y0,x0) (y0,x1) (y1,x0) (y1,x1)
+    alignas(32) float w[4][8];       // ux, tx, uy, ty
+    alignas(32) int32_t valid[8];    // all ones where both coordinates were finite
+};
+
+QTP_TARGET_AVX2 void coords8(const float* s, int rows, int cols, bool wrap, Coords8& c) {
+    const __m256 a = _mm256_loadu_ps(s), b = _mm256_loadu_ps(s + 8);
+    const __m256i order = _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7);
+    __m256 s0 = _mm256_permutevar8x32_ps(_mm256_shuffle_ps(a, b, _MM_SHUFFLE(2, 0, 2, 0)), order);
+    __m256 s1 = _mm256_permutevar8x32_ps(_mm256_shuffle_ps(a, b, _MM_SHUFFLE(3, 1, 3, 1)), order);
+    const __m256 absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
+    const __m256 inf = _mm256_castsi256_ps(_mm256_set1_epi32(0x7f800000));
+    const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f);
+    const __m256 valid = _mm256_and_ps(_mm256_cmp_ps(_mm256_and_ps(s0, absmask), inf, _CMP_LT_OQ),
+                                       _mm256_cmp_ps(_mm256_and_ps(s1, absmask), inf, _CMP_LT_OQ));
+    s0 = _mm256_and_ps(s0, valid);
+    s1 = _mm256_and_ps(s1, valid);
+    if (wrap) {
+        s0 = _mm256_sub_ps(s0, _mm256_floor_ps(s0));
+        s1 = _mm256_sub_ps(s1, _mm256_floor_ps(s1));
+    } else {
+        s0 = _mm256_min_ps(_mm256_max_ps(s0, zero), one);
+        s1 = _mm256_min_ps(_mm256_max_ps(s1, zero), one);
+    }
+    const __m256 half = _mm256_set1_ps(0.5f);
+    const __m256 x = _mm256_sub_ps(_mm256_mul_ps(s0, _mm256_set1_ps(static_cast<float>(cols))), half);
+    const __m256 y = _mm256_sub_ps(_mm256_mul_ps(s1, _mm256_set1_ps(static_cast<float>(rows))), half);
+    const __m256 xf = _mm256_floor_ps(x), yf = _mm256_floor_ps(y);
+    const __m256 tx = _mm256_sub_ps(x, xf), ty = _mm256_sub_ps(y, yf);
+    _mm256_store_ps(c.w[0], _mm256_sub_ps(one, tx));
+    _mm256_store_ps(c.w[1], tx);
+    _mm256_store_ps(c.w[2], _mm256_sub_ps(one, ty));
+    _mm256_store_ps(c.w[3], ty);
+    const __m256i ix = _mm256_cvttps_epi32(xf), iy = _mm256_cvttps_epi32(yf);
+    const __m256i one_i = _mm256_set1_epi32(1), zero_i = _mm256_setzero_si256();
+    const __m256i colsv = _mm256_set1_epi32(cols), rowsv = _mm256_set1_epi32(rows);
+    __m256i x0, x1, y0, y1;
+    const __m256i ix1 = _mm256_add_epi32(ix, one_i), iy1 = _mm256_add_epi32(iy, one_i);
+    if (wrap) {
+        x0 = _mm256_blendv_epi8(ix, _mm256_sub_epi32(colsv, one_i), _mm256_cmpgt_epi32(zero_i, ix));
+        x1 = _mm256_and_si256(_mm256_cmpgt_epi32(colsv, ix1), ix1);        // ix+1 >= cols -> 0
+        y0 = _mm256_blendv_epi8(iy, _mm256_sub_epi32(rowsv, one_i), _mm256_cmpgt_epi32(zero_i, iy));
+        y1 = _mm256_and_si256(_mm256_cmpgt_epi32(rowsv, iy1), iy1);
+    } else {
+        x0 = _mm256_max_epi32(ix, zero_i);
+        x1 = _mm256_min_epi32(ix1, _mm256_sub_epi32(colsv, one_i));
+        y0 = _mm256_max_epi32(iy, zero_i);
+        y1 = _mm256_min_epi32(iy1, _mm256_sub_epi32(rowsv, one_i));
+    }
+    const __m256i r0 = _mm256_mullo_epi32(y0, colsv), r1 = _mm256_mullo_epi32(y1, colsv);
+    _mm256_store_si256(reinterpret_cast<__m256i*>(c.off[0]), _mm256_slli_epi32(_mm256_add_epi32(r0, x0), 2));
+    _mm256_store_si256(reinterpret_cast<__m256i*>(c.off[1]), _mm256_slli_epi32(_mm256_add_epi32(r0, x1), 2));
+    _mm256_store_si256(reinterpret_cast<__m256i*>(c.off[2]), _mm256_slli_epi32(_mm256_add_epi32(r1, x0), 2));
+    _mm256_store_si256(reinterpret_cast<__m256i*>(c.off[3]), _mm256_slli_epi32(_mm256_add_epi32(r1, x1), 2));
+    _mm256_store_si256(reinterpret_cast<__m256i*>(c.valid), _mm256_castps_si256(valid));
+}
+
+// Finite check, quantize and pack 8 channels (ymm) into two dp4a words.
+QTP_TARGET_AVX2 inline void quantize8(__m256 f, __m256 keep, __m256 inv, uint32_t& w_lo, uint32_t& w_hi) {
+    const __m256 absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
+    const __m256 inf = _mm256_castsi256_ps(_mm256_set1_epi32(0x7f800000));
+    f = _mm256_and_ps(f, _mm256_and_ps(keep, _mm256_cmp_ps(_mm256_and_ps(f, absmask), inf, _CMP_LT_OQ)));
+    __m256 t = _mm256_mul_ps(f, inv);
+    t = _mm256_min_ps(_mm256_max_ps(t, _mm256_set1_ps(-127.0f)), _mm256_set1_ps(127.0f));
+    const __m256i i = _mm256_cvtps_epi32(_mm256_round_ps(t, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
+    const __m256i i16 = _mm256_packs_epi32(i, i);
+    const __m256i i8 = _mm256_packs_epi16(i16, i16);
+    w_lo = static_cast<uint32_t>(_mm_cvtsi128_si32(_mm256_castsi256_si128(i8)));
+    w_hi = static_cast<uint32_t>(_mm_cvtsi128_si32(_mm256_extracti128_si256(i8, 1)));
+}
+
+// The 8 channels of one texel: float4 of layer 0 | float4 of layer 1.
+QTP_TARGET_AVX2 inline __m256 tap8(const float* L0, const float* L1, int32_t o) {
+    return _mm256_insertf128_ps(_mm256_castps128_ps256(_mm_loadu_ps(L0 + o)), _mm_loadu_ps(L1 + o), 1);
+}
+
+QTP_TARGET_AVX2 void feature_words_avx2(const QtpModel& m, const float* uv, const float* h2, const float* d2,
+                                        uint32_t words[kGroups0][kBlock]) {
+    const float* pts[3] = {h2, uv, d2};
+    const int plane_of[3] = {1, 0, 2};            // features [H, U, D]; m.plane is (u, h, d)
+    const __m256 inv = _mm256_set1_ps(m.inv_s_in[0]);
+    Coords8 c;
+    for (int p = 0; p < 3; ++p) {
+        const int k = plane_of[p];
+        const float* L0 = m.plane[k];
+        const float* L1 = L0 + static_cast<size_t>(m.rows[k]) * m.cols[k] * 4;
+        for (int h = 0; h < 2; ++h) {
+            coords8(pts[p] + 16 * h, m.rows[k], m.cols[k], k == 0, c);
+            for (int j = 0; j < 8; ++j) {
+                const __m256 ux = _mm256_broadcast_ss(&c.w[0][j]), tx = _mm256_broadcast_ss(&c.w[1][j]);
+                const __m256 uy = _mm256_broadcast_ss(&c.w[2][j]), ty = _mm256_broadcast_ss(&c.w[3][j]);
+                const __m256 top = _mm256_add_ps(_mm256_mul_ps(tap8(L0, L1, c.off[0][j]), ux), _mm256_mul_ps(tap8(L0, L1, c.off[1][j]), tx));
+                const __m256 bot = _mm256_add_ps(_mm256_mul_ps(tap8(L0, L1, c.off[2][j]), ux), _mm256_mul_ps(tap8(L0, L1, c.off[3][j]), tx));
+                const __m256 f = _mm256_add_ps(_mm256_mul_ps(top, uy), _mm256_mul_ps(bot, ty));
+                const __m256 keep = _mm256_castsi256_ps(_mm256_set1_epi32(c.valid[j]));
+                quantize8(f, keep, inv, words[2 * p][8 * h + j], words[2 * p + 1][8 * h + j]);
+            }
+        }
+    }
+}
+
+QTP_TARGET_AVX2 void quantize_words_avx2(const QtpModel& m, const float* f, uint32_t words[kGroups0][kBlock]) {
+    const __m256 inv = _mm256_set1_ps(m.inv_s_in[0]);
+    const __m256 all = _mm256_castsi256_ps(_mm256_set1_epi32(-1));
+    for (int s = 0; s < kBlock; ++s)
+        for (int p = 0; p < 3; ++p)
+            quantize8(_mm256_loadu_ps(f + s * kIn + 8 * p), all, inv, words[2 * p][s], words[2 * p + 1][s]);
+}
+#endif
+
+enum Isa { kAuto = 0, kScalar = 1, kAvx2 = 2, kVnni = 3 };
+
+bool isa_ok(int isa) {
+    if (isa == kScalar) return true;
+#ifdef QTP_X86
+    __builtin_cpu_init();
+    if (isa == kAvx2) return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("f16c");
+    if (isa == kVnni)
+        return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
+               __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512vnni") &&
+               __builtin_cpu_supports("f16c");
+#endif
+    return false;
+}
+
+int resolve_isa(int isa) {
+    if (isa != kAuto) return isa_ok(isa) ? isa : -1;
+    if (isa_ok(kVnni)) return kVnni;
+    if (isa_ok(kAvx2)) return kAvx2;
+    return kScalar;
+}
+
+void prepare(Prepared& P, const QtpModel* m, int half) {
+    P.m = m;
+    P.half = half;
+    const int ins[kLayers] = {kIn, kHid, kHid, kHid}, outs[kLayers] = {kHid, kHid, kHid, kOut};
+    size_t off = 0, woff = 0;
+    for (int l = 0; l < kLayers; ++l) {
+        P.wl[l] = P.w32 + woff;
+        for (int o = 0; o < outs[l]; ++o)
+            for (int g = 0; g < ins[l] / 4; ++g) {
+                const int8_t* b = m->weights + off + o * ins[l] + 4 * g;
+                const size_t idx = woff + o * (ins[l] / 4) + g;
+                P.w32[idx] = static_cast<int32_t>(pack_int8x4(b[0], b[1], b[2], b[3]));
+                P.w16e[2 * idx] = b[0]; P.w16e[2 * idx + 1] = b[2];
+                P.w16o[2 * idx] = b[1]; P.w16o[2 * idx + 1] = b[3];
+            }
+        off += static_cast<size_t>(outs[l]) * ins[l];
+        woff += static_cast<size_t>(outs[l]) * (ins[l] / 4);
+    }
+    for (int o = 0; o < kHid; ++o) {
+        int32_t s = 0;
+        for (int i = 0; i < kIn; ++i) s += m->weights[o * kIn + i];
+        P.rowsum0[o] = s;
+    }
+}
+
+using BlockFn = void (*)(const Prepared&, const uint32_t[kGroups0][kBlock], int, float*);
+
+BlockFn block_fn(int isa) {
+#ifdef QTP_X86
+    if (isa == kVnni) return mlp_block_vnni;
+    if (isa == kAvx2) return mlp_block_avx2;
+#endif
+    return mlp_block_scalar;
+}
+
+// One worker: samples [begin, end). Either from 6D inputs (features == nullptr) or from features.
+void run_range(const Prepared& P, BlockFn fn, bool simd_features, const float* uv, const float* h2,
+               const float* d2, const float* features, int64_t begin, int64_t end, float* rgb) {
+    alignas(64) uint32_t words[kGroups0][kBlock];
+    for (int64_t b = begin; b < end; b += kBlock) {
+        const int n = static_cast<int>(end - b < kBlock ? end - b : kBlock);
+#ifdef QTP_X86
+        if (simd_features) {
+            // A short last block is copied into zero padding (valid coordinates, never written out).
+            alignas(32) float pad[3][2 * kBlock];
+            alignas(32) float fpad[kBlock * kIn];
+            if (features) {
+                const float* src = features + b * kIn;
+                if (n < kBlock) {
+                    std::memset(fpad, 0, sizeof(fpad));
+                    std::memcpy(fpad, src, sizeof(float) * kIn * n);
+                    src = fpad;
+                }
+                quantize_words_avx2(*P.m, src, words);
+            } else {
+                const float* q[3] = {uv + 2 * b, h2 + 2 * b, d2 + 2 * b};
+                if (n < kBlock) {
+                    for (int k = 0; k < 3; ++k) {
+                        std::memset(pad[k], 0, sizeof(pad[k]));
+                        std::memcpy(pad[k], q[k], sizeof(float) * 2 * n);
+                        q[k] = pad[k];
+                    }
+                }
+                feature_words_avx2(*P.m, q[0], q[1], q[2], words);
+            }
+            fn(P, words, n, rgb + 3 * b);
+            continue;
+        }
+#endif
+        for (int s = 0; s < kBlock; ++s) {
+            float f[kIn];
+            if (s < n) {
+                const int64_t i = b + s;
+                if (features) std::memcpy(f, features + i * kIn, sizeof(f));
+                else features24(*P.m, uv + 2 * i, h2 + 2 * i, d2 + 2 * i, f);
+            } else {
+                std::memset(f, 0, sizeof(f));   // padding lanes, never written out
+            }
+            quantize_features(f, P.m->inv_s_in[0], words, s);
+        }
+        fn(P, words, n, rgb + 3 * b);
+    }
+}
+
+template <class F>
+void parallel(int64_t n, int nthreads, F&& body) {
+    if (nthreads < 1) nthreads = 1;
+    const int64_t min_chunk = 4096;
+    if (n < 2 * min_chunk || nthreads == 1) { body(int64_t{0}, n); return; }
+    if (n / nthreads < min_chunk) nthreads = static_cast<int>(n / min_chunk);
+    // Chunks aligned to whole blocks so that every worker starts a block at its first sample.
+    const int64_t chunk = ((n + nthreads - 1) / nthreads + kBlock - 1) / kBlock * kBlock;
+    std::vector<std::thread> pool;
+    for (int t = 1; t < nthreads; ++t) {
+        const int64_t b = t * chunk, e = b + chunk < n ? b + chunk : n;
+        if (b < e) pool.emplace_back([&body, b, e] { body(b, e); });
+    }
+    body(int64_t{0}, chunk < n ? chunk : n);
+    for (auto& th : pool) th.join();
+}
+
+}  // namespace
+
+extern "C" {
+
+int qtp_isa_supported(int isa) { return isa_ok(isa) ? 1 : 0; }
+
+int qtp_isa_resolve(int isa) { return resolve_isa(isa); }
+
+// 24 features per sample [H(8), U(8), D(8)] into out[n][24].
+int qtp_features(const QtpModel* m, const float* uv, const float* h2, const float* d2, int64_t n,
+                 float* out, int nthreads) {
+    parallel(n, nthreads, [&](int64_t b, int64_t e) {
+        for (int64_t i = b; i < e; ++i) features24(*m, uv + 2 * i, h2 + 2 * i, d2 + 2 * i, out + kIn * i);
+    });
+    return 0;
+}
+
+// RGB [n][3] from 6D inputs (features == NULL) or from features [n][24]. Returns the ISA used,
+// or -1 where the requested ISA is not supported by this CPU.
+int qtp_run(const QtpModel* m, const float* uv, const float* h2, const float* d2, const float* features,
+            int64_t n, int half, float* rgb, int nthreads, int isa) {
+    const int used = resolve_isa(isa);
+    if (used < 0) return -1;
+    Prepared P;
+    prepare(P, m, half);
+    const BlockFn fn = block_fn(used);
+    const bool simd_features = used != kScalar;   // AVX2 feature words serve the AVX2 and VNNI paths
+    parallel(n, nthreads, [&](int64_t b, int64_t e) {
+        run_range(P, fn, simd_features, uv, h2, d2, features, b, e, rgb);
+    });
+    return used;
+}
+
+}  // extern "C"

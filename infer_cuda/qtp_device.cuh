@@ -1,0 +1,206 @@
+// Device helpers of the quantized triple-plane kernel (DESIGN §4): bilinear fetch, quantize,
+// pack_int8x4, layer_int8<IN,OUT> with __dp4a. The CPU emulator (emulator.py, qtp_cpu.cpp)
+// mirrors each helper one for one, with the same names and the same order of operations.
+//
+// ============================ The integer inference contract, step by step =====================
+// All float arithmetic is IEEE binary32, round to nearest even, one rounding per operation, no
+// fused multiply-add (here __fmul_rn/__fadd_rn/__fsub_rn, which nvcc never contracts; the build
+// also passes -fmad=false; the C++ side compiles with -ffp-contract=off).
+//
+// fetch_bilinear(plane, rows, cols, s0, s1, wrap) -> 8 channels   (the interpolation order)
+//   1. valid = isfinite(s0) && isfinite(s1); if !valid: s0 = s1 = 0.
+//   2. wrap (plane U):  s = s - floor(s)            (any finite uv; result in [0, 1])
+//      clamp (H, D):    s = min(max(s, 0), 1)
+//   3. x = s0 * cols - 0.5;  y = s1 * rows - 0.5    (texel centres at (i + 0.5) / N)
+//   4. xf = floor(x); tx = x - xf; ux = 1 - tx;  yf = floor(y); ty = y - yf; uy = 1 - ty
+//      ix = int(xf), iy = int(yf)                   (ix in [-1, cols-1], iy in [-1, rows-1])
+//   5. wrap:  x0 = ix < 0 ? cols-1 : ix;   x1 = ix+1 >= cols ? 0 : ix+1      (same for y)
+//      clamp: x0 = max(ix, 0);             x1 = min(ix+1, cols-1)             (same for y)
+//   6. per channel c, with v_yx = plane[c][y][x]:
+//        top = v00*ux + v01*tx;   bot = v10*ux + v11*tx;   f = top*uy + bot*ty
+//      evaluated exactly in this order: (v00*ux) + (v01*tx), (v10*ux) + (v11*tx),
+//      (top*uy) + (bot*ty).
+//   7. f = (valid && isfinite(f)) ? f : 0           (DESIGN §4: non-finite features become 0)
+//   The first coordinate picks the column x, the second the row y; the plane is stored as
+//   [2][rows][cols][4] (train/export_format.py), so channels 0-3 and 4-7 of a texel are one
+//   float4 each. Hardware texture filtering (8-bit weights) is not used.
+// features = [H(8) at h2, U(8) at uv, D(8) at d2]
+// quantize(y, inv_s) = int(rint(clamp(y * inv_s, -127, 127)))           (rint: nearest even)
+// layer l: acc[o] = sum_i q[i] * w[o][i] in int32 (dp4a over words of 4 int8); a = max(acc, 0)
+//   hidden: y = float(a) * deq_l;  half variant: y = float(half_rn(y));  q' = quantize(y, inv_s_{l+1})
+//   last:   rgb = float(a) * deq_last;  log1p models: rgb = qtp_expm1(rgb)
+// qtp_expm1(y): y = min(max(y, -87), 88); k = rint(y * 1.44269504); r = (y - k*0.693359375)
+//   - k*(-2.12194440e-4); p = 1.9875691500e-4, then p = p*r + c for c in (1.3981999507e-3,
+//   8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1); e = (p*(r*r) + r) + 1;
+//   return e * 2^k - 1. A fixed sequence, because expf differs in the last bit between libraries.
+// ===============================================================================================
+#pragma once
+
+#include <cstdint>
+#include <cuda_fp16.h>
+
+namespace qtp {
+
+constexpr int kIn = 24, kHid = 32, kOut = 3, kLayers = 4;
+// int32 weight words: 728 = (24*32 + 32*32 + 32*32 + 32*3) / 4
+constexpr int kWeightWords = (kIn * kHid + kHid * kHid * 2 + kHid * kOut) / 4;
+// First word of each layer: 0, 192, 448, 704.
+constexpr int kWordOffset0 = 0, kWordOffset1 = kIn * kHid / 4, kWordOffset2 = (kIn * kHid + kHid * kHid) / 4,
+              kWordOffset3 = (kIn * kHid + 2 * kHid * kHid) / 4;
+
+struct Plane {
+    const float4* data;  // [2][rows][cols] float4
+    int rows, cols;
+};
+
+struct Params {
+    float inv_s_in[kLayers];
+    float deq[kLayers];
+    int log1p;
+};
+
+__device__ __forceinline__ bool is_finite(float f) {
+    return (__float_as_uint(f) & 0x7f800000u) != 0x7f800000u;
+}
+
+__device__ __forceinline__ float4 lerp4(float4 a, float wa, float4 b, float wb) {
+    return make_float4(__fadd_rn(__fmul_rn(a.x, wa), __fmul_rn(b.x, wb)),
+                       __fadd_rn(__fmul_rn(a.y, wa), __fmul_rn(b.y, wb)),
+                       __fadd_rn(__fmul_rn(a.z, wa), __fmul_rn(b.z, wb)),
+                       __fadd_rn(__fmul_rn(a.w, wa), __fmul_rn(b.w, wb)));
+}
+
+__device__ __forceinline__ float4 keep_finite(float4 f, bool valid) {
+    return make_float4(valid && is_finite(f.x) ? f.x : 0.0f, valid && is_finite(f.y) ? f.y : 0.0f,
+                       valid && is_finite(f.z) ? f.z : 0.0f, valid && is_finite(f.w) ? f.w : 0.0f);
+}
+
+// Steps 1-7 above; out[0] = channels 0-3, out[1] = channels 4-7.
+template <bool WRAP>
+__device__ __forceinline__ void fetch_bilinear(const Plane& p, float s0, float s1, float4 out[2]) {
+    const bool valid = is_finite(s0) && is_finite(s1);
+    if (!valid) { s0 = 0.0f; s1 = 0.0f; }
+    if (WRAP) {
+        s0 = __fsub_rn(s0, floorf(s0));
+        s1 = __fsub_rn(s1, floorf(s1));
+    } else {
+        s0 = fminf(fmaxf(s0, 0.0f), 1.0f);
+        s1 = fminf(fmaxf(s1, 0.0f), 1.0f);
+    }
+    const float x = __fsub_rn(__fmul_rn(s0, static_cast<float>(p.cols)), 0.5f);
+    const float y = __fsub_rn(__fmul_rn(s1, static_cast<float>(p.rows)), 0.5f);
+    const float xf = floorf(x), yf = floorf(y);
+    const float tx = __fsub_rn(x, xf), ty = __fsub_rn(y, yf);
+    const float ux = __fsub_rn(1.0f, tx), uy = __fsub_rn(1.0f, ty);
+    const int ix = static_cast<int>(xf), iy = static_cast<int>(yf);
+    int x0, x1, y0, y1;
+    if (WRAP) {
+        x0 = ix < 0 ? p.cols - 1 : ix; x1 = ix + 1 >= p.cols ? 0 : ix + 1;
+        y0 = iy < 0 ? p.rows - 1 : iy; y1 = iy + 1 >= p.rows ? 0 : iy + 1;
+    } else {
+        x0 = max(ix, 0); x1 = min(ix + 1, p.cols - 1);
+        y0 = max(iy, 0); y1 = min(iy + 1, p.rows - 1);
+    }
+    const int layer = p.rows * p.cols;
+#pragma unroll
+    for (int L = 0; L < 2; ++L) {
+        const float4* d = p.data + L * layer;
+        const float4 v00 = __ldg(d + y0 * p.cols + x0), v01 = __ldg(d + y0 * p.cols + x1);
+        const float4 v10 = __ldg(d + y1 * p.cols + x0), v11 = __ldg(d + y1 * p.cols + x1);
+        const float4 top = lerp4(v00, ux, v01, tx);
+        const float4 bot = lerp4(v10, ux, v11, tx);
+        out[L] = keep_finite(lerp4(top, uy, bot, ty), valid);
+    }
+}
+
+__device__ __forceinline__ int quantize(float y, float inv_s) {
+    const float t = fminf(fmaxf(__fmul_rn(y, inv_s), -127.0f), 127.0f);
+    return __float2int_rn(t);
+}
+
+__device__ __forceinline__ uint32_t pack_int8x4(int a, int b, int c, int d) {
+    return (static_cast<uint32_t>(a) & 0xffu) | ((static_cast<uint32_t>(b) & 0xffu) << 8) |
+           ((static_cast<uint32_t>(c) & 0xffu) << 16) | ((static_cast<uint32_t>(d) & 0xffu) << 24);
+}
+
+__device__ __forceinline__ uint32_t quantize_pack(float4 f, float inv_s) {
+    return pack_int8x4(quantize(f.x, inv_s), quantize(f.y, inv_s), quantize(f.z, inv_s), quantize(f.w, inv_s));
+}
+
+// relu, dequantize (fp32 or through half), requantize.
+template <bool HALF>
+__device__ __forceinline__ int requantize(int acc, float deq, float inv_s) {
+    float y = __fmul_rn(__int2float_rn(max(acc, 0)), deq);
+    if (HALF) y = __half2float(__float2half_rn(y));
+    return quantize(y, inv_s);
+}
+
+// acc[o] = sum_g dp4a(in[g], w[o*IN/4 + g]); w in shared memory, words as in weights.i8.
+template <int IN, int OUT>
+__device__ __forceinline__ void layer_int8(const int* __restrict__ w, const uint32_t (&in)[IN / 4], int (&acc)[OUT]) {
+#pragma unroll
+    for (int o = 0; o < OUT; ++o) {
+        int a = 0;
+#pragma unroll
+        for (int g = 0; g < IN / 4; ++g) a = __dp4a(static_cast<int>(in[g]), w[o * (IN / 4) + g], a);
+        acc[o] = a;
+    }
+}
+
+template <int OUT, bool HALF>
+__device__ __forceinline__ void requantize_pack(const int (&acc)[OUT], float deq, float inv_s, uint32_t (&out)[OUT / 4]) {
+#pragma unroll
+    for (int o4 = 0; o4 < OUT / 4; ++o4)
+        out[o4] = pack_int8x4(requantize<HALF>(acc[4 * o4], deq, inv_s), requantize<HALF>(acc[4 * o4 + 1], deq, inv_s),
+                              requantize<HALF>(acc[4 * o4 + 2], deq, inv_s), requantize<HALF>(acc[4 * o4 + 3], deq, inv_s));
+}
+
+__device__ __forceinline__ float qtp_expm1(float y) {
+    y = fminf(fmaxf(y, -87.0f), 88.0f);
+    const float k = rintf(__fmul_rn(y, 1.44269504f));
+    float r = __fsub_rn(y, __fmul_rn(k, 0.693359375f));
+    r = __fsub_rn(r, __fmul_rn(k, -2.12194440e-4f));
+    float p = 1.9875691500e-4f;
+    p = __fadd_rn(__fmul_rn(p, r), 1.3981999507e-3f);
+    p = __fadd_rn(__fmul_rn(p, r), 8.3334519073e-3f);
+    p = __fadd_rn(__fmul_rn(p, r), 4.1665795894e-2f);
+    p = __fadd_rn(__fmul_rn(p, r), 1.6666665459e-1f);
+    p = __fadd_rn(__fmul_rn(p, r), 5.0000001201e-1f);
+    const float e = __fadd_rn(__fadd_rn(__fmul_rn(p, __fmul_rn(r, r)), r), 1.0f);
+    const float scale = __uint_as_float(static_cast<uint32_t>(static_cast<int>(k) + 127) << 23);
+    return __fsub_rn(__fmul_rn(e, scale), 1.0f);
+}
+
+// The whole per-sample contract: 6D input (u, v, h2x, h2y, d2x, d2y) -> rgb.
+template <bool HALF>
+__device__ __forceinline__ float3 infer_sample(const float in6[6], const Plane& pu, const Plane& ph, const Plane& pd,
+                                               const int* __restrict__ w, const Params& prm) {
+    float4 f[2];
+    uint32_t q0[kIn / 4];
+    fetch_bilinear<false>(ph, in6[2], in6[3], f);
+    q0[0] = quantize_pack(f[0], prm.inv_s_in[0]); q0[1] = quantize_pack(f[1], prm.inv_s_in[0]);
+    fetch_bilinear<true>(pu, in6[0], in6[1], f);
+    q0[2] = quantize_pack(f[0], prm.inv_s_in[0]); q0[3] = quantize_pack(f[1], prm.inv_s_in[0]);
+    fetch_bilinear<false>(pd, in6[4], in6[5], f);
+    q0[4] = quantize_pack(f[0], prm.inv_s_in[0]); q0[5] = quantize_pack(f[1], prm.inv_s_in[0]);
+
+    int acc[kHid];
+    uint32_t q[kHid / 4];
+    layer_int8<kIn, kHid>(w + kWordOffset0, q0, acc);
+    requantize_pack<kHid, HALF>(acc, prm.deq[0], prm.inv_s_in[1], q);
+    layer_int8<kHid, kHid>(w + kWordOffset1, q, acc);
+    requantize_pack<kHid, HALF>(acc, prm.deq[1], prm.inv_s_in[2], q);
+    layer_int8<kHid, kHid>(w + kWordOffset2, q, acc);
+    requantize_pack<kHid, HALF>(acc, prm.deq[2], prm.inv_s_in[3], q);
+    int out[kOut];
+    layer_int8<kHid, kOut>(w + kWordOffset3, q, out);
+    float rgb[kOut];
+#pragma unroll
+    for (int o = 0; o < kOut; ++o) {
+        rgb[o] = __fmul_rn(__int2float_rn(max(out[o], 0)), prm.deq[kLayers - 1]);
+        if (prm.log1p) rgb[o] = qtp_expm1(rgb[o]);
+    }
+    return make_float3(rgb[0], rgb[1], rgb[2]);
+}
+
+}  // namespace qtp

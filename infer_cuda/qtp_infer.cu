@@ -1,0 +1,254 @@
+// CUDA host program and kernel of quantized triple-plane inference: one thread per sample,
+// int8 weights in shared memory, fp16 6D inputs, fp32 or half dequantization (qtp_device.cuh).
+//   qtp_infer --export DIR [--input IN.qtpin --output OUT.qtpout] [--dequant fp32|half]
+//             [--frames 1920x1080,3840x2160] [--repeats 20] [--warmup 3] [--timing-json T.json]
+//             [--dry-run]
+// --dry-run loads and checks every file and prints a JSON summary without touching the GPU.
+#include <cuda_fp16.h>
+#include <cuda_runtime.h>
+
+#include <algorithm>
+#include <cstdio>
+#include <cstdlib>
+#include <string>
+#include <vector>
+
+#include "host_io.h"
+#include "qtp_device.cuh"
+
+namespace {
+
+constexpr int kThreads = 128;
+
+template <bool HALF>
+__global__ void __launch_bounds__(kThreads) qtp_kernel(const __half2* __restrict__ in, long long n,
+                                                       const int* __restrict__ weights, qtp::Plane pu,
+                                                       qtp::Plane ph, qtp::Plane pd, qtp::Params prm,
+                                                       float* __restrict__ out) {
+    __shared__ int w[qtp::kWeightWords];
+    for (int i = threadIdx.x; i < qtp::kWeightWords; i += blockDim.x) w[i] = weights[i];
+    __syncthreads();
+    const long long i = static_cast<long long>(blockIdx.x) * blockDim.x + threadIdx.x;
+    if (i >= n) return;
+    // 6 halves per sample = 3 half2 (uv, h2, d2), converted exactly to fp32.
+    float in6[6];
+#pragma unroll
+    for (int k = 0; k < 3; ++k) {
+        const float2 v = __half22float2(in[3 * i + k]);
+        in6[2 * k] = v.x;
+        in6[2 * k + 1] = v.y;
+    }
+    const float3 rgb = qtp::infer_sample<HALF>(in6, pu, ph, pd, w, prm);
+    out[3 * i] = rgb.x;
+    out[3 * i + 1] = rgb.y;
+    out[3 * i + 2] = rgb.z;
+}
+
+void check(cudaError_t e, const char* what) {
+    if (e != cudaSuccess) {
+        std::fprintf(stderr, "error: %s: %s\n", what, cudaGetErrorString(e));
+        std::exit(1);
+    }
+}
+
+struct Args {
+    std::string export_dir, input, output, dequant = "fp32", frames, timing_json;
+    int repeats = 20, warmup = 3;
+    bool dry_run = false;
+};
+
+Args parse(int argc, char** argv) {
+    Args a;
+    for (int i = 1; i < argc; ++i) {
+        const std::string k = argv[i];
+        auto val = [&]() -> std::string {
+            if (i + 1 >= argc) throw qtp_host::Error("option " + k + " needs a value");
+            return argv[++i];
+        };
+        if (k == "--export") a.export_dir = val();
+        else if (k == "--input") a.input = val();
+        else if (k == "--output") a.output = val();
+        else if (k == "--dequant") a.dequant = val();
+        else if (k == "--frames") a.frames = val();
+        else if (k == "--timing-json") a.timing_json = val();
+        else if (k == "--repeats") a.repeats = std::atoi(val().c_str());
+        else if (k == "--warmup") a.warmup = std::atoi(val().c_str());
+        else if (k == "--dry-run") a.dry_run = true;
+        else throw qtp_host::Error("unknown option " + k);
+    }
+    if (a.export_dir.empty()) throw qtp_host::Error("--export DIR is required");
+    if (a.dequant != "fp32" && a.dequant != "half") throw qtp_host::Error("--dequant must be fp32 or half, got " + a.dequant);
+    if (a.input.empty() != a.output.empty()) throw qtp_host::Error("--input and --output go together");
+    if (a.repeats < 1 || a.warmup < 0) throw qtp_host::Error("--repeats must be >= 1 and --warmup >= 0");
+    return a;
+}
+
+std::vector<std::pair<int, int>> parse_frames(const std::string& s) {
+    std::vector<std::pair<int, int>> out;
+    size_t pos = 0;
+    while (pos < s.size()) {
+        size_t end = s.find(',', pos);
+        if (end == std::string::npos) end = s.size();
+        const std::string item = s.substr(pos, end - pos);
+        const size_t x = item.find('x');
+        const int w = x == std::string::npos ? 0 : std::atoi(item.substr(0, x).c_str());
+        const int h = x == std::string::npos ? 0 : std::atoi(item.substr(x + 1).c_str());
+        if (w < 1 || h < 1) throw qtp_host::Error("--frames: cannot parse '" + item + "' (expected WxH)");
+        out.emplace_back(w, h);
+        pos = end + 1;
+    }
+    return out;
+}
+
+// Deterministic uniform [0,1) fp16 inputs for timing frames (content does not change the work).
+std::vector<uint16_t> timing_inputs(long long n) {
+    std::vector<uint16_t> h(static_cast<size_t>(n) * 6);
+    uint32_t state = 12345u;
+    for (auto& v : h) {
+        state = state * 1664525u + 1013904223u;
+        v = __half_as_ushort(__float2half_rn(static_cast<float>(state >> 8) * (1.0f / 16777216.0f)));
+    }
+    return h;
+}
+
+struct Device {
+    int* weights = nullptr;
+    float4* planes[3] = {nullptr, nullptr, nullptr};
+    qtp::Plane p[3];
+    qtp::Params prm;
+};
+
+Device upload(const qtp_host::HostModel& m) {
+    Device d;
+    std::vector<int> words(qtp::kWeightWords);
+    std::memcpy(words.data(), m.weights.data(), m.weights.size());   // little-endian: bytes == words
+    check(cudaMalloc(&d.weights, words.size() * 4), "cudaMalloc weights");
+    check(cudaMemcpy(d.weights, words.data(), words.size() * 4, cudaMemcpyHostToDevice), "copy weights");
+    for (int k = 0; k < 3; ++k) {
+        const auto& hp = m.plane[k];
+        check(cudaMalloc(&d.planes[k], hp.data.size() * 4), "cudaMalloc plane");
+        check(cudaMemcpy(d.planes[k], hp.data.data(), hp.data.size() * 4, cudaMemcpyHostToDevice), "copy plane");
+        d.p[k] = qtp::Plane{d.planes[k], hp.rows, hp.cols};
+    }
+    for (int l = 0; l < 4; ++l) {
+        d.prm.inv_s_in[l] = m.inv_s_in[l];
+        d.prm.deq[l] = m.deq[l];
+    }
+    d.prm.log1p = m.log1p;
+    return d;
+}
+
+void launch(const Device& d, bool half, const __half2* in, long long n, float* out) {
+    const unsigned blocks = static_cast<unsigned>((n + kThreads - 1) / kThreads);
+    if (half) qtp_kernel<true><<<blocks, kThreads>>>(in, n, d.weights, d.p[0], d.p[1], d.p[2], d.prm, out);
+    else qtp_kernel<false><<<blocks, kThreads>>>(in, n, d.weights, d.p[0], d.p[1], d.p[2], d.prm, out);
+}
+
+// Median over repeats of CUDA-event time of one launch, after warm-up launches.
+double time_kernel(const Device& d, bool half, const __half2* in, long long n, float* out, int warmup, int repeats) {
+    for (int i = 0; i < warmup; ++i) launch(d, half, in, n, out);
+    check(cudaDeviceSynchronize(), "warm-up");
+    cudaEvent_t a, b;
+    check(cudaEventCreate(&a), "event");
+    check(cudaEventCreate(&b), "event");
+    std::vector<double> ms;
+    for (int i = 0; i < repeats; ++i) {
+        check(cudaEventRecord(a), "record");
+        launch(d, half, in, n, out);
+        check(cudaEventRecord(b), "record");
+        check(cudaEventSynchronize(b), "sync");
+        float t = 0;
+        check(cudaEventElapsedTime(&t, a, b), "elapsed");
+        ms.push_back(t);
+    }
+    check(cudaGetLastError(), "kernel");
+    cudaEventDestroy(a);
+    cudaEventDestroy(b);
+    std::sort(ms.begin(), ms.end());
+    const size_t k = ms.size();
+    return k % 2 ? ms[k / 2] : 0.5 * (ms[k / 2 - 1] + ms[k / 2]);
+}
+
+int run(int argc, char** argv) {
+    const Args a = parse(argc, argv);
+    const qtp_host::HostModel m = qtp_host::load_export(a.export_dir);
+    uint64_t n_in = 0;
+    std::vector<uint16_t> input;
+    if (!a.input.empty()) input = qtp_host::read_input(a.input, n_in);
+    const auto frames = parse_frames(a.frames);
+
+    std::string json = "{\n  \"export\": " + qtp_host::json_string(a.export_dir) + ",\n  \"dequant\": \"" + a.dequant + "\",\n";
+    json += "  \"layer_sizes\": [24, 32, 32, 32, 3],\n  \"planes\": {";
+    const char* pn[3] = {"u", "h", "d"};
+    for (int k = 0; k < 3; ++k)
+        json += std::string(k ? ", " : "") + "\"" + pn[k] + "\": [" + std::to_string(m.plane[k].rows) + ", " +
+                std::to_string(m.plane[k].cols) + "]";
+    json += "},\n  \"inv_s_in_bits\": [";
+    for (int l = 0; l < 4; ++l) json += std::string(l ? ", " : "") + "\"" + qtp_host::hex32(m.inv_s_in_bits[l]) + "\"";
+    json += "],\n  \"deq_bits\": [";
+    for (int l = 0; l < 4; ++l) json += std::string(l ? ", " : "") + "\"" + qtp_host::hex32(m.deq_bits[l]) + "\"";
+    json += "],\n  \"log1p\": " + std::to_string(m.log1p) + ",\n  \"n_input\": " + std::to_string(n_in) + ",\n";
+    json += "  \"weights_bytes\": " + std::to_string(m.weights.size()) + ",\n";
+    if (a.dry_run) {
+        json += "  \"dry_run\": true\n}\n";
+        std::fputs(json.c_str(), stdout);
+        return 0;
+    }
+
+    cudaDeviceProp prop;
+    int dev = 0;
+    check(cudaGetDevice(&dev), "cudaGetDevice");
+    check(cudaGetDeviceProperties(&prop, dev), "cudaGetDeviceProperties");
+    json += "  \"device\": " + qtp_host::json_string(prop.name) + ",\n  \"sm\": \"" + std::to_string(prop.major) + "." +
+            std::to_string(prop.minor) + "\",\n  \"repeats\": " + std::to_string(a.repeats) +
+            ",\n  \"warmup\": " + std::to_string(a.warmup) + ",\n";
+    const Device d = upload(m);
+    const bool half = a.dequant == "half";
+
+    if (n_in) {
+        __half2* din = nullptr;
+        float* dout = nullptr;
+        check(cudaMalloc(&din, n_in * 12), "cudaMalloc input");
+        check(cudaMalloc(&dout, n_in * 12), "cudaMalloc output");
+        check(cudaMemcpy(din, input.data(), n_in * 12, cudaMemcpyHostToDevice), "copy input");
+        const double ms = time_kernel(d, half, din, static_cast<long long>(n_in), dout, a.warmup, a.repeats);
+        std::vector<float> rgb(n_in * 3);
+        check(cudaMemcpy(rgb.data(), dout, n_in * 12, cudaMemcpyDeviceToHost), "copy output");
+        qtp_host::write_output(a.output, rgb);
+        json += "  \"input_kernel_ms_median\": " + std::to_string(ms) + ",\n";
+        cudaFree(din);
+        cudaFree(dout);
+    }
+    json += "  \"frames\": [";
+    for (size_t f = 0; f < frames.size(); ++f) {
+        const long long n = static_cast<long long>(frames[f].first) * frames[f].second;
+        const std::vector<uint16_t> h = timing_inputs(n);
+        __half2* din = nullptr;
+        float* dout = nullptr;
+        check(cudaMalloc(&din, n * 12), "cudaMalloc frame input");
+        check(cudaMalloc(&dout, n * 12), "cudaMalloc frame output");
+        check(cudaMemcpy(din, h.data(), n * 12, cudaMemcpyHostToDevice), "copy frame input");
+        const double t32 = time_kernel(d, false, din, n, dout, a.warmup, a.repeats);
+        const double t16 = time_kernel(d, true, din, n, dout, a.warmup, a.repeats);
+        json += std::string(f ? ", " : "") + "{\"width\": " + std::to_string(frames[f].first) + ", \"height\": " +
+                std::to_string(frames[f].second) + ", \"fp32_ms\": " + std::to_string(t32) + ", \"half_ms\": " +
+                std::to_string(t16) + "}";
+        cudaFree(din);
+        cudaFree(dout);
+    }
+    json += "]\n}\n";
+    if (!a.timing_json.empty()) qtp_host::write_file_atomic(a.timing_json, json.data(), json.size());
+    std::fputs(json.c_str(), stdout);
+    return 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+    try {
+        return run(argc, argv);
+    } catch (const qtp_host::Error& e) {
+        std::fprintf(stderr, "error: %s\n", e.what());
+        return 2;
+    }
+}

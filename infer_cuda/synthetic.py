@@ -1,0 +1,44 @@
+"""Seeded synthetic export folders (random planes and int8 weights with scales calibrated so that
+activations spread over the int8 range): fixtures for the infer tests and the benchmark when no
+trained export exists yet. Not a model of any material."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from train.export_format import write_export
+
+SIZES = (24, 32, 32, 32, 3)
+
+
+def random_export(folder, seed: int = 0, resolution: int = 32, hd_resolution: int = 8,
+                  output_space: str = "linear", lift: str = "orthographic", sizes=SIZES,
+                  saturate: float = 0.999) -> Path:
+    """Write an export folder; each layer's input scale is the `saturate` quantile of |input| / 127
+    over random samples of the planes (so a few values clip, as after real training)."""
+    rng = np.random.default_rng(seed)
+    c = sizes[0] // 3
+    plane_u = rng.normal(0.0, 0.5, (c, resolution, resolution)).astype(np.float32)
+    plane_h = rng.normal(0.0, 0.5, (c, hd_resolution, hd_resolution)).astype(np.float32)
+    plane_d = rng.normal(0.0, 0.5, (c, hd_resolution, hd_resolution)).astype(np.float32)
+    weights, s_in, s_w = [], [], []
+    # Calibration inputs: plane values of random texels, ordered [H, U, D] like the features.
+    n = 4096
+    x = np.concatenate([p.reshape(c, -1)[:, rng.integers(0, p[0].size, n)].T
+                        for p in (plane_h, plane_u, plane_d)], axis=1).astype(np.float64)
+    for l in range(len(sizes) - 1):
+        w_float = rng.normal(0.0, 1.0 / np.sqrt(sizes[l]), (sizes[l + 1], sizes[l]))
+        if l == len(sizes) - 2:
+            w_float = np.abs(w_float) * 0.5 + w_float * 0.5   # mostly positive outputs
+        sw = np.float32(np.abs(w_float).max() / 127.0)
+        w = np.clip(np.rint(w_float / sw), -127, 127).astype(np.int8)
+        si = np.float32(max(np.quantile(np.abs(x), saturate), 1e-6) / 127.0)
+        weights.append(w)
+        s_in.append(si)
+        s_w.append(sw)
+        x = np.maximum(x @ (w.astype(np.float64) * sw).T, 0.0)
+    meta = {"lift": lift, "output_space": output_space, "dataset_hash": f"synthetic-{seed}",
+            "config_hash": f"synthetic-{seed}", "resolution": resolution, "synthetic": True}
+    write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta)
+    return Path(folder)

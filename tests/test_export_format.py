@@ -1,0 +1,159 @@
+"""Export folder format (train/export_format.py): round trip, stored bit patterns, the layout
+formulas of its format block, generated header, determinism, and refusal of bad folders."""
+from __future__ import annotations
+
+import json
+import re
+import struct
+
+import numpy as np
+import pytest
+
+from train import export_format as ef
+
+META = {"lift": "orthographic", "output_space": "linear", "dataset_hash": "d" * 64,
+        "config_hash": "c" * 64, "resolution": 8}
+
+
+def _arrays(seed=0, res=8, hd=4):
+    rng = np.random.default_rng(seed)
+    sizes = [24, 32, 32, 32, 3]
+    w = [rng.integers(-127, 128, (sizes[l + 1], sizes[l])).astype(np.int8) for l in range(4)]
+    s_in = rng.uniform(0.001, 0.1, 4).astype(np.float32)
+    s_w = rng.uniform(0.001, 0.1, 4).astype(np.float32)
+    planes = [rng.normal(size=(8, n, n)).astype(np.float32) for n in (res, hd, hd)]
+    return w, s_in, s_w, planes
+
+
+@pytest.fixture
+def export(tmp_path):
+    w, s_in, s_w, planes = _arrays()
+    ef.write_export(tmp_path / "exp", w, s_in, s_w, *planes, META)
+    return tmp_path / "exp", (w, s_in, s_w, planes)
+
+
+def test_round_trip_and_scales(export):
+    folder, (w, s_in, s_w, planes) = export
+    m = ef.load(folder)
+    assert m.layer_sizes == (24, 32, 32, 32, 3)
+    for a, b in zip(w, m.weights):
+        assert a.dtype == b.dtype == np.int8 and np.array_equal(a, b)
+    for a, b in zip(planes, (m.plane_u, m.plane_h, m.plane_d)):
+        assert np.array_equal(a.view(np.uint32), b.view(np.uint32))
+    assert np.array_equal(m.s_in, s_in) and np.array_equal(m.s_w, s_w)
+    # inv_s_in and deq are fp32 operations done once at export (DESIGN §4).
+    assert np.array_equal(m.inv_s_in, np.float32(1) / s_in)
+    assert np.array_equal(m.deq, s_in * s_w)
+    model = json.loads((folder / "model.json").read_text())
+    for l, e in enumerate(model["layers"]):
+        for key, arr in (("s_in", s_in), ("s_w", s_w), ("inv_s_in", m.inv_s_in), ("deq", m.deq)):
+            assert int(e[key + "_hex"], 16) == int(arr[l:l + 1].view(np.uint32)[0])
+            assert np.float32(e[key]) == arr[l]
+    assert model["planes"]["u"]["addressing"] == "wrap" and model["planes"]["h"]["addressing"] == "clamp"
+    assert model["input_order"] == ["h", "u", "d"] and model["output_space"] == "linear"
+    assert model["dataset_hash"] == META["dataset_hash"] and model["config_hash"] == META["config_hash"]
+
+
+def test_binary_layout_formulas(export):
+    """The index formulas written in the format block, checked against raw bytes."""
+    folder, (w, _, _, planes) = export
+    raw = (folder / "weights.i8").read_bytes()
+    assert len(raw) == 2912 == 24 * 32 + 32 * 32 + 32 * 32 + 32 * 3
+    offs = [0, 768, 1792, 2816]
+    rng = np.random.default_rng(1)
+    for l, off in enumerate(offs):
+        out_n, in_n = w[l].shape
+        for _ in range(20):
+            o, i = rng.integers(out_n), rng.integers(in_n)
+            assert struct.unpack("b", raw[off + o * in_n + i:off + o * in_n + i + 1])[0] == w[l][o, i]
+        # dp4a word (off + o*IN)/4 + g holds inputs 4g..4g+3, little-endian.
+        o, g = out_n - 1, in_n // 4 - 1
+        word = struct.unpack("<i", raw[off + o * in_n + 4 * g: off + o * in_n + 4 * g + 4])[0]
+        b = [(word >> (8 * k)) & 0xff for k in range(4)]
+        assert [x - 256 if x > 127 else x for x in b] == list(w[l][o, 4 * g:4 * g + 4])
+    for name, plane in zip("uhd", planes):
+        data = np.frombuffer((folder / f"plane_{name}.f32").read_bytes(), "<f4")
+        c_n, rows, cols = plane.shape
+        for c, y, x in [(0, 0, 0), (5, rows - 1, 1), (7, 1, cols - 1), (3, rows // 2, cols // 3)]:
+            assert data[((c // 4) * rows + y) * cols * 4 + x * 4 + c % 4] == plane[c, y, x]
+
+
+def test_header_matches_json(export):
+    folder, _ = export
+    m = ef.load(folder)
+    text = (folder / "quant_params.h").read_text()
+    assert "#ifndef QTP_QUANT_PARAMS_H" in text and text.rstrip().endswith("#endif /* QTP_QUANT_PARAMS_H */")
+    defs = dict(re.findall(r"#define (QTP_\w+) (0x[0-9a-f]+|\d+)u?", text))
+    for l in range(4):
+        assert int(defs[f"QTP_INV_S_IN_{l}_BITS"], 16) == int(m.inv_s_in[l:l + 1].view(np.uint32)[0])
+        assert int(defs[f"QTP_DEQ_{l}_BITS"], 16) == int(m.deq[l:l + 1].view(np.uint32)[0])
+    assert int(defs["QTP_WEIGHT_BYTES"]) == 2912 and int(defs["QTP_PLANE_U_ROWS"]) == 8
+
+
+def test_deterministic_bytes(tmp_path):
+    w, s_in, s_w, planes = _arrays(3)
+    for d in ("a", "b"):
+        ef.write_export(tmp_path / d, w, s_in, s_w, *planes, META)
+    for f in ("model.json", "weights.i8", "plane_u.f32", "plane_h.f32", "plane_d.f32", "quant_params.h"):
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+
+
+def _tamper_byte(path, offset=0):
+    b = bytearray(path.read_bytes())
+    b[offset] ^= 0x01
+    path.write_bytes(bytes(b))
+
+
+@pytest.mark.parametrize("case,fname,pattern", [
+    ("missing", "plane_h.f32", "missing"),
+    ("checksum", "weights.i8", "sha256"),
+    ("truncated", "plane_u.f32", "size"),
+    ("version", "model.json", "format_version"),
+    ("header", "quant_params.h", "does not match"),
+    ("hex", "model.json", "disagrees"),
+    ("no_model", "model.json", "missing"),
+])
+def test_refuses_bad_folder(export, case, fname, pattern):
+    folder, _ = export
+    p = folder / fname
+    if case in ("missing", "no_model"):
+        p.unlink()
+    elif case == "checksum":
+        _tamper_byte(p, 100)
+    elif case == "truncated":
+        p.write_bytes(p.read_bytes()[:-4])
+    elif case == "version":
+        m = json.loads(p.read_text())
+        m["format_version"] = 99
+        p.write_text(json.dumps(m))
+    elif case == "header":
+        # A consistent-looking edit: new text and a matching checksum in model.json.
+        text = p.read_text().replace("QTP_OUTPUT_LOG1P 0", "QTP_OUTPUT_LOG1P 1")
+        p.write_text(text)
+        m = json.loads((folder / "model.json").read_text())
+        m["files"][fname] = {"sha256": ef.sha256_bytes(text.encode()), "size": len(text.encode())}
+        (folder / "model.json").write_text(json.dumps(m))
+    elif case == "hex":
+        m = json.loads(p.read_text())
+        m["layers"][1]["deq"] = m["layers"][1]["deq"] * 2
+        p.write_text(json.dumps(m))
+    with pytest.raises(ef.ExportError, match=pattern) as e:
+        ef.load(folder)
+    assert fname in str(e.value)
+
+
+def test_writer_rejects_bad_arrays(tmp_path):
+    w, s_in, s_w, planes = _arrays()
+    bad = [x.copy() for x in w]
+    bad[2][0, 0] = -128
+    with pytest.raises(ef.ExportError, match="-128"):
+        ef.write_export(tmp_path / "x", bad, s_in, s_w, *planes, META)
+    with pytest.raises(ef.ExportError, match="s_in"):
+        ef.write_export(tmp_path / "x", w, np.float32([0.1, 0, 0.1, 0.1]), s_w, *planes, META)
+    with pytest.raises(ef.ExportError, match="meta lacks"):
+        ef.write_export(tmp_path / "x", w, s_in, s_w, *planes, {"lift": "orthographic"})
+    p = [x.copy() for x in planes]
+    p[0][0, 0, 0] = np.nan
+    with pytest.raises(ef.ExportError, match="plane_u"):
+        ef.write_export(tmp_path / "x", w, s_in, s_w, *p, META)
+    assert not (tmp_path / "x" / "model.json").exists()

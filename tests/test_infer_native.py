@@ -1,0 +1,125 @@
+"""Native parts of infer_cuda: build flags, the CUDA sources compiling without warnings, the host
+program's file handling (its --dry-run needs no GPU), and kernel == emulator where a GPU exists."""
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+
+from infer_cuda import build, emulator as emu, kernel
+from infer_cuda.synthetic import random_export
+
+
+@pytest.fixture(scope="module")
+def export(tmp_path_factory):
+    return random_export(tmp_path_factory.mktemp("native") / "exp", seed=2, resolution=16, hd_resolution=8)
+
+
+def test_cpu_build_flags_and_isas():
+    assert "-ffp-contract=off" in build.CXX_FLAGS and "-Werror" in build.CXX_FLAGS
+    assert "-fmad=false" in build.NVCC_FLAGS
+    assert build.build_cpu().is_file()
+    isas = emu.supported_isas()
+    assert "scalar" in isas
+
+
+needs_nvcc = pytest.mark.skipif(build.nvcc_path() is None, reason="nvcc not installed")
+
+
+@pytest.fixture(scope="module")
+def binary():
+    if build.nvcc_path() is None:
+        pytest.skip("nvcc not installed")
+    # A warning fails the build (BuildError): a current stamp means these exact sources and
+    # flags compiled for sm_80, sm_89 and sm_90 with empty compiler output.
+    return build.build_cuda()
+
+
+def _run(binary, *args):
+    return subprocess.run([str(binary), *map(str, args)], capture_output=True, text=True, timeout=60)
+
+
+@needs_nvcc
+def test_cuda_flags_cover_archs():
+    flags = " ".join(build.cuda_flags())
+    for a in ("80", "89", "90"):
+        assert f"arch=compute_{a},code=sm_{a}" in flags
+    assert "-Werror" in flags
+
+
+@needs_nvcc
+def test_dry_run_reads_export_and_input(binary, export, tmp_path):
+    em = emu.load(export)
+    packed = kernel.pack_inputs(np.zeros((7, 2)), np.full((7, 2), 0.5), np.ones((7, 2)))
+    kernel.write_input(tmp_path / "in.qtpin", packed)
+    r = _run(binary, "--export", export, "--input", tmp_path / "in.qtpin", "--output", tmp_path / "o", "--dry-run")
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    model = em.model.model_json
+    assert info["inv_s_in_bits"] == [e["inv_s_in_hex"] for e in model["layers"]]
+    assert info["deq_bits"] == [e["deq_hex"] for e in model["layers"]]
+    assert info["planes"] == {"u": [16, 16], "h": [8, 8], "d": [8, 8]} and info["n_input"] == 7
+    assert info["weights_bytes"] == 2912 and not (tmp_path / "o").exists()
+
+
+@needs_nvcc
+@pytest.mark.parametrize("case,needle", [
+    ("no_weights", "weights.i8"), ("short_plane", "plane_d.f32"), ("header_define", "quant_params.h"),
+    ("bad_magic", "in.qtpin"), ("bad_count", "in.qtpin"), ("bad_option", "--bogus"),
+])
+def test_dry_run_refuses_bad_files(binary, export, tmp_path, case, needle):
+    import shutil
+    exp = tmp_path / "exp"
+    shutil.copytree(export, exp)
+    inp = tmp_path / "in.qtpin"
+    kernel.write_input(inp, kernel.pack_inputs(np.zeros((3, 2)), np.zeros((3, 2)), np.zeros((3, 2))))
+    extra = []
+    if case == "no_weights":
+        (exp / "weights.i8").unlink()
+    elif case == "short_plane":
+        (exp / "plane_d.f32").write_bytes((exp / "plane_d.f32").read_bytes()[:-16])
+    elif case == "header_define":
+        t = (exp / "quant_params.h").read_text().replace("#define QTP_DEQ_2_BITS", "#define QTP_DEQ_X_BITS")
+        (exp / "quant_params.h").write_text(t)
+    elif case == "bad_magic":
+        b = bytearray(inp.read_bytes())
+        b[0] = ord("X")
+        inp.write_bytes(bytes(b))
+    elif case == "bad_count":
+        inp.write_bytes(inp.read_bytes() + b"\0\0")
+    elif case == "bad_option":
+        extra = ["--bogus"]
+    r = _run(binary, "--export", exp, "--input", inp, "--output", tmp_path / "o", "--dry-run", *extra)
+    assert r.returncode == 2 and needle in r.stderr, (r.returncode, r.stderr)
+
+
+def test_input_file_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    uv, h2, d2 = (rng.uniform(0, 1, (10, 2)) for _ in range(3))
+    packed = kernel.pack_inputs(uv, h2, d2)
+    kernel.write_input(tmp_path / "x", packed)
+    b = (tmp_path / "x").read_bytes()
+    assert b[:8] == b"QTPIN16\0" and int.from_bytes(b[8:16], "little") == 10 and len(b) == 16 + 120
+    u2, h22, d22 = kernel.unpack_inputs(packed)
+    assert np.array_equal(u2, uv.astype(np.float16).astype(np.float32))
+    assert np.array_equal(d22, d2.astype(np.float16).astype(np.float32))
+
+
+@pytest.mark.skipif(not kernel.gpu_available(), reason="no NVIDIA GPU: the CPU suite checks the contract via the emulator")
+@pytest.mark.parametrize("dequant", emu.DEQUANTS)
+def test_kernel_equals_emulator(binary, export, dequant):
+    rng = np.random.default_rng(1)
+    n = 1 << 20
+    packed = kernel.pack_inputs(rng.uniform(-3, 3, (n, 2)), rng.uniform(0, 1, (n, 2)), rng.uniform(0, 1, (n, 2)))
+    rgb, _ = kernel.run_kernel(export, packed, dequant=dequant, repeats=1, warmup=0)
+    ref = emu.load(export).infer(*kernel.unpack_inputs(packed), dequant=dequant)
+    assert np.array_equal(rgb.view(np.uint32), ref.view(np.uint32))
+
+
+@pytest.mark.skipif(kernel.gpu_available(), reason="a GPU is present: gpu_check.sh runs for real there")
+def test_gpu_check_says_no_gpu(tmp_path, capsys):
+    from infer_cuda import gpu_check
+    assert gpu_check.main(["--out", str(tmp_path / "g.json")]) == 3
+    assert "no NVIDIA GPU" in capsys.readouterr().err and not (tmp_path / "g.json").exists()

@@ -1,0 +1,381 @@
+"""Writer and validating loader of the export folder of one material (DESIGN §5): int8 weights,
+fp32 feature planes, quantization scales, generated C header. Pure numpy: no torch here.
+
+Export folder, format version 1 (this block is the one description of the format)
+================================================================================
+
+File            Content (all little-endian)
+--------------  ---------------------------------------------------------------------------------
+model.json      format_version; layers[l] = {in, out, weight_offset, s_in, s_w, inv_s_in, deq} with
+                each scale as a float and as its IEEE-754 binary32 bit pattern ("*_hex", "0x%08x");
+                planes {u,h,d} = {file, channels, rows, cols, layout, addressing}; input_order
+                ["h","u","d"]; lift; output_space; cosine_convention; files {name: {sha256, size}}
+                for every other file; dataset_hash; config_hash; resolution; meta (all writer meta).
+weights.i8      int8, layers back to back. Layer l (IN_l inputs, OUT_l outputs) starts at byte
+                off_l = sum_{k<l} OUT_k*IN_k, and w_l[o][i] is byte  off_l + o*IN_l + i  (PyTorch's
+                [out][in]). For 24-32-32-32-3: off = 0, 768, 1792, 2816; total
+                2912 = 24*32 + 32*32 + 32*32 + 32*3 bytes. Every IN_l and off_l is a multiple of 4,
+                so the int32 word  (off_l + o*IN_l)/4 + g  holds w_l[o][4g..4g+3], byte k = input
+                4g+k (little-endian): the operand of __dp4a / vpdpbusd, same bytes.
+plane_X.f32     float32 [2][N_rows][N_cols][4], X in {u, h, d}: channel c of texel (row y, col x) is
+                float  ((c/4)*N_rows + y)*N_cols*4 + x*4 + c%4   (two float4 layers, as a 2-layer
+                float4 CUDA texture wants). In memory (ExportedModel) planes are channel-first
+                [C, N_rows, N_cols]: plane[c, y, x]. The first sampling coordinate picks the column
+                x, the second the row y; texel centres at (i+0.5)/N. U wraps, H and D clamp to edge.
+quant_params.h  generated C/C++/CUDA header: sizes, and every scale as a #define of its bit pattern
+                (QTP_INV_S_IN_<l>_BITS ...) plus a constexpr float in C++ through a bit cast.
+
+Readers and writers
+-------------------
+train/export_format.py  write_export (writes all files), load (reads and validates all files)
+train/export.py         builds the arrays from a trained Brevitas model, calls write_export
+infer_cuda/synthetic.py seeded random exports (test and benchmark fixtures), calls write_export
+infer_cuda/emulator.py  load -> numpy reference and compiled CPU path (infer_cuda/qtp_cpu.cpp)
+infer_cuda/host_io.h    C++ reader of weights.i8, plane_*.f32, quant_params.h (CUDA host program)
+infer_cuda/qtp_device.cuh  consumes the weight words and plane layout on the GPU
+infer_cuda/onnx_qcdq.py load -> ONNX QCDQ graph of the same int8 network (bench/infer_bench.py)
+
+The scales: inv_s_in = float32(1 / s_in) and deq = float32(s_in * s_w), computed here once in fp32;
+every consumer reads the stored bit patterns and never recomputes them (DESIGN §4).
+"""
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.io import atomic_write, canonical_json, sha256_bytes, sha256_file, write_json_atomic
+
+FORMAT_VERSION = 1
+MODEL_JSON = "model.json"
+WEIGHTS_FILE = "weights.i8"
+HEADER_FILE = "quant_params.h"
+PLANE_NAMES = ("u", "h", "d")
+PLANE_FILES = {p: f"plane_{p}.f32" for p in PLANE_NAMES}
+PLANE_ADDRESSING = {"u": "wrap", "h": "clamp", "d": "clamp"}
+INPUT_ORDER = ("h", "u", "d")  # features [H(8), U(8), D(8)] (DESIGN §3)
+OUTPUT_SPACES = ("linear", "log1p")
+LIFTS = ("orthographic", "equal_area")
+COSINE_CONVENTION = "includes_cos_theta_i"  # BTF value, unit irradiance (DESIGN §2)
+REQUIRED_META = ("lift", "output_space", "dataset_hash", "config_hash", "resolution")
+
+
+class ExportError(Exception):
+    """A bad export folder or bad arrays given to the writer; the message names file and problem."""
+
+
+@dataclass(frozen=True)
+class ExportedModel:
+    """A validated export folder in memory. Planes are channel-first float32 [C, rows, cols]."""
+    folder: Path
+    format_version: int
+    layer_sizes: tuple            # (24, 32, 32, 32, 3)
+    weights: list                 # int8 [out, in] per layer
+    s_in: np.ndarray              # float32 [L]
+    s_w: np.ndarray               # float32 [L]
+    inv_s_in: np.ndarray          # float32 [L], as stored
+    deq: np.ndarray               # float32 [L], as stored
+    plane_u: np.ndarray
+    plane_h: np.ndarray
+    plane_d: np.ndarray
+    lift: str
+    output_space: str
+    meta: dict
+    model_json: dict = field(repr=False)
+
+    @property
+    def weights_bytes(self) -> bytes:
+        return b"".join(np.ascontiguousarray(w, dtype=np.int8).tobytes() for w in self.weights)
+
+
+def f32_hex(x) -> str:
+    """IEEE-754 binary32 bit pattern of x as '0x%08x'."""
+    return "0x%08x" % struct.unpack("<I", struct.pack("<f", float(np.float32(x))))[0]
+
+
+def hex_f32(h: str) -> np.float32:
+    return np.frombuffer(struct.pack("<I", int(h, 16)), dtype="<f4")[0]
+
+
+def plane_to_file_layout(plane: np.ndarray) -> np.ndarray:
+    """[C, rows, cols] channel-first -> [C/4, rows, cols, 4] (the file's float4 layers)."""
+    c, r, k = plane.shape
+    return np.ascontiguousarray(plane.reshape(c // 4, 4, r, k).transpose(0, 2, 3, 1), dtype="<f4")
+
+
+def plane_from_file_layout(data: np.ndarray, channels: int, rows: int, cols: int) -> np.ndarray:
+    return np.ascontiguousarray(
+        data.reshape(channels // 4, rows, cols, 4).transpose(0, 3, 1, 2).reshape(channels, rows, cols),
+        dtype=np.float32)
+
+
+def _scales(s_in, s_w, n_layers: int):
+    s_in = np.asarray(s_in, dtype=np.float32).reshape(-1)
+    s_w = np.asarray(s_w, dtype=np.float32).reshape(-1)
+    for name, s in (("s_in", s_in), ("s_w", s_w)):
+        if s.size != n_layers:
+            raise ExportError(f"write_export: {name} has {s.size} values for {n_layers} layers")
+        if not (np.all(np.isfinite(s)) and np.all(s > 0)):
+            raise ExportError(f"write_export: {name} must be finite and > 0, got {s.tolist()}")
+    inv_s_in = (np.float32(1.0) / s_in).astype(np.float32)   # fp32 division, stored as is
+    deq = (s_in * s_w).astype(np.float32)                    # fp32 product, stored as is
+    if not (np.all(np.isfinite(inv_s_in)) and np.all(np.isfinite(deq)) and np.all(deq > 0)):
+        raise ExportError(f"write_export: scales give non-finite or zero inv_s_in={inv_s_in.tolist()} "
+                          f"deq={deq.tolist()}")
+    return s_in, s_w, inv_s_in, deq
+
+
+def _check_weights(weights) -> tuple:
+    if len(weights) < 1:
+        raise ExportError("write_export: no layers given")
+    ws = []
+    for l, w in enumerate(weights):
+        w = np.asarray(w)
+        if w.dtype != np.int8 or w.ndim != 2:
+            raise ExportError(f"write_export: layer {l} weights must be int8 [out,in], got {w.dtype} {w.shape}")
+        if w.min(initial=0) < -127:
+            raise ExportError(f"write_export: layer {l} weights hold -128 (narrow range is [-127,127])")
+        if w.shape[1] % 4:
+            raise ExportError(f"write_export: layer {l} input size {w.shape[1]} is not a multiple of 4")
+        if l and w.shape[1] != ws[-1].shape[0]:
+            raise ExportError(f"write_export: layer {l} takes {w.shape[1]} inputs, layer {l-1} gives "
+                              f"{ws[-1].shape[0]}")
+        ws.append(np.ascontiguousarray(w))
+    sizes = (ws[0].shape[1],) + tuple(w.shape[0] for w in ws)
+    return ws, sizes
+
+
+def _header_text(sizes, planes_shape: dict, inv_s_in, deq, s_in, s_w, output_space: str) -> str:
+    n_layers = len(sizes) - 1
+    lines = [
+        "/* Generated by train/export_format.py (format version %d). Do not edit: re-export. */" % FORMAT_VERSION,
+        "/* Scales as IEEE-754 binary32 bit patterns; read them with a bit cast, never retype them. */",
+        "#ifndef QTP_QUANT_PARAMS_H",
+        "#define QTP_QUANT_PARAMS_H",
+        "",
+        "#define QTP_FORMAT_VERSION %d" % FORMAT_VERSION,
+        "#define QTP_NUM_LAYERS %d" % n_layers,
+    ]
+    for l in range(n_layers + 1):
+        lines.append("#define QTP_SIZE_%d %d" % (l, sizes[l]))
+    lines.append("#define QTP_WEIGHT_BYTES %d" % sum(sizes[l] * sizes[l + 1] for l in range(n_layers)))
+    for p in PLANE_NAMES:
+        c, r, k = planes_shape[p]
+        P = p.upper()
+        lines += ["#define QTP_PLANE_%s_CHANNELS %d" % (P, c), "#define QTP_PLANE_%s_ROWS %d" % (P, r),
+                  "#define QTP_PLANE_%s_COLS %d" % (P, k)]
+    lines.append("#define QTP_OUTPUT_LOG1P %d" % (1 if output_space == "log1p" else 0))
+    for l in range(n_layers):
+        lines += [
+            "#define QTP_S_IN_%d_BITS %su /* %r */" % (l, f32_hex(s_in[l]), float(s_in[l])),
+            "#define QTP_S_W_%d_BITS %su /* %r */" % (l, f32_hex(s_w[l]), float(s_w[l])),
+            "#define QTP_INV_S_IN_%d_BITS %su /* %r */" % (l, f32_hex(inv_s_in[l]), float(inv_s_in[l])),
+            "#define QTP_DEQ_%d_BITS %su /* %r */" % (l, f32_hex(deq[l]), float(deq[l])),
+        ]
+    lines += [
+        "",
+        "#if defined(__cplusplus) && __cplusplus >= 202002L",
+        "#include <bit>",
+        "namespace qtp_params {",
+    ]
+    for what in ("INV_S_IN", "DEQ"):
+        vals = ", ".join("std::bit_cast<float>(QTP_%s_%d_BITS)" % (what, l) for l in range(n_layers))
+        lines.append("inline constexpr float %s[%d] = {%s};" % (what.lower(), n_layers, vals))
+    lines += ["}  // namespace qtp_params", "#endif", "", "#endif /* QTP_QUANT_PARAMS_H */", ""]
+    return "\n".join(lines)
+
+
+def write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta: dict) -> None:
+    """Write an export folder (every file atomic; model.json, which holds the checksums, last)."""
+    folder = Path(folder)
+    ws, sizes = _check_weights(weights)
+    n_layers = len(ws)
+    s_in, s_w, inv_s_in, deq = _scales(s_in, s_w, n_layers)
+    meta = dict(meta)
+    missing = [k for k in REQUIRED_META if k not in meta]
+    if missing:
+        raise ExportError(f"write_export: meta lacks {missing}")
+    if meta["output_space"] not in OUTPUT_SPACES:
+        raise ExportError(f"write_export: meta output_space={meta['output_space']!r}, allowed {OUTPUT_SPACES}")
+    if meta["lift"] not in LIFTS:
+        raise ExportError(f"write_export: meta lift={meta['lift']!r}, allowed {LIFTS}")
+    planes = {"u": plane_u, "h": plane_h, "d": plane_d}
+    shapes = {}
+    for p in PLANE_NAMES:
+        a = np.asarray(planes[p])
+        if a.ndim != 3 or a.shape[0] % 4 or a.shape[1] < 1 or a.shape[2] < 1:
+            raise ExportError(f"write_export: plane_{p} must be float [C,rows,cols] with C a multiple of 4, "
+                              f"got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ExportError(f"write_export: plane_{p} holds non-finite values")
+        planes[p] = a.astype(np.float32)
+        shapes[p] = tuple(int(x) for x in a.shape)
+    n_feat = sum(shapes[p][0] for p in PLANE_NAMES)
+    if n_feat != sizes[0]:
+        raise ExportError(f"write_export: planes give {n_feat} features, layer 0 takes {sizes[0]}")
+
+    folder.mkdir(parents=True, exist_ok=True)
+    blobs = {WEIGHTS_FILE: b"".join(w.tobytes() for w in ws)}
+    for p in PLANE_NAMES:
+        blobs[PLANE_FILES[p]] = plane_to_file_layout(planes[p]).tobytes()
+    blobs[HEADER_FILE] = _header_text(sizes, shapes, inv_s_in, deq, s_in, s_w,
+                                      meta["output_space"]).encode("ascii")
+    for name, b in blobs.items():
+        with atomic_write(folder / name) as f:
+            f.write(b)
+
+    layers, off = [], 0
+    for l, w in enumerate(ws):
+        layers.append({
+            "in": int(w.shape[1]), "out": int(w.shape[0]), "weight_offset": off,
+            "s_in": float(s_in[l]), "s_in_hex": f32_hex(s_in[l]),
+            "s_w": float(s_w[l]), "s_w_hex": f32_hex(s_w[l]),
+            "inv_s_in": float(inv_s_in[l]), "inv_s_in_hex": f32_hex(inv_s_in[l]),
+            "deq": float(deq[l]), "deq_hex": f32_hex(deq[l]),
+        })
+        off += w.size
+    model = {
+        "format_version": FORMAT_VERSION,
+        "layer_sizes": list(sizes),
+        "layers": layers,
+        "activation": "relu after every layer, including the last",
+        "quantization": "per-tensor symmetric int8, narrow range [-127,127], round half to even",
+        "planes": {p: {"file": PLANE_FILES[p], "channels": shapes[p][0], "rows": shapes[p][1],
+                       "cols": shapes[p][2], "layout": "[C/4][rows][cols][4] float32 little-endian",
+                       "addressing": PLANE_ADDRESSING[p], "texel_centres": "(i+0.5)/N"}
+                   for p in PLANE_NAMES},
+        "input_order": list(INPUT_ORDER),
+        "lift": meta["lift"],
+        "output_space": meta["output_space"],
+        "cosine_convention": COSINE_CONVENTION,
+        "dataset_hash": str(meta["dataset_hash"]),
+        "config_hash": str(meta["config_hash"]),
+        "resolution": int(meta["resolution"]),
+        "meta": meta,
+        "files": {name: {"sha256": sha256_bytes(b), "size": len(b)} for name, b in blobs.items()},
+    }
+    try:
+        canonical_json(model)
+    except (TypeError, ValueError) as e:
+        raise ExportError(f"write_export: meta is not plain JSON ({e})") from None
+    write_json_atomic(folder / MODEL_JSON, model)
+
+
+def _fail(path, msg):
+    raise ExportError(f"{path}: {msg}")
+
+
+def _scale_from(entry: dict, key: str, path) -> np.float32:
+    try:
+        v = hex_f32(entry[key + "_hex"])
+        f = np.float32(entry[key])
+    except (KeyError, ValueError, TypeError) as e:
+        _fail(path, f"layer entry lacks a valid {key}/{key}_hex ({e})")
+    if v != f:
+        _fail(path, f"{key}={entry[key]!r} disagrees with {key}_hex={entry[key + '_hex']}")
+    if not (np.isfinite(v) and v > 0):
+        _fail(path, f"{key}={float(v)!r} must be finite and > 0")
+    return v
+
+
+def load(folder) -> ExportedModel:
+    """Read and validate an export folder: version, sizes, checksums of every file."""
+    folder = Path(folder)
+    mpath = folder / MODEL_JSON
+    if not mpath.is_file():
+        _fail(mpath, "missing (not an export folder?)")
+    try:
+        model = json.loads(mpath.read_text(encoding="utf-8"))
+    except (ValueError, UnicodeDecodeError) as e:
+        _fail(mpath, f"not valid JSON ({e})")
+    if not isinstance(model, dict):
+        _fail(mpath, "top level is not an object")
+    if model.get("format_version") != FORMAT_VERSION:
+        _fail(mpath, f"format_version={model.get('format_version')!r}, this loader reads {FORMAT_VERSION}")
+    try:
+        sizes = tuple(int(x) for x in model["layer_sizes"])
+        layers = model["layers"]
+        files = model["files"]
+        planes_meta = model["planes"]
+        lift, output_space = model["lift"], model["output_space"]
+    except (KeyError, TypeError, ValueError) as e:
+        _fail(mpath, f"missing or malformed key {e}")
+    if output_space not in OUTPUT_SPACES:
+        _fail(mpath, f"output_space={output_space!r}, allowed {OUTPUT_SPACES}")
+    if lift not in LIFTS:
+        _fail(mpath, f"lift={lift!r}, allowed {LIFTS}")
+    if len(layers) != len(sizes) - 1 or len(layers) < 1:
+        _fail(mpath, f"{len(layers)} layer entries for layer_sizes {list(sizes)}")
+    if list(model.get("input_order", [])) != list(INPUT_ORDER):
+        _fail(mpath, f"input_order={model.get('input_order')!r}, expected {list(INPUT_ORDER)}")
+
+    expected = {WEIGHTS_FILE, HEADER_FILE, *PLANE_FILES.values()}
+    if set(files) != expected:
+        _fail(mpath, f"files lists {sorted(files)}, expected {sorted(expected)}")
+    raw = {}
+    for name in sorted(expected):
+        p = folder / name
+        if not p.is_file():
+            _fail(p, "missing")
+        size = p.stat().st_size
+        if size != files[name].get("size"):
+            _fail(p, f"size {size} bytes, model.json says {files[name].get('size')}")
+        digest = sha256_file(p)
+        if digest != files[name].get("sha256"):
+            _fail(p, f"sha256 {digest} does not match model.json ({files[name].get('sha256')})")
+        raw[name] = p.read_bytes()
+
+    s_in, s_w, inv_s_in, deq, weights = [], [], [], [], []
+    off = 0
+    wbytes = raw[WEIGHTS_FILE]
+    for l, e in enumerate(layers):
+        n_in, n_out = sizes[l], sizes[l + 1]
+        if e.get("in") != n_in or e.get("out") != n_out or e.get("weight_offset") != off:
+            _fail(mpath, f"layer {l} entry {e.get('in')}x{e.get('out')} at {e.get('weight_offset')} "
+                         f"disagrees with layer_sizes (expected {n_in}x{n_out} at {off})")
+        s_in.append(_scale_from(e, "s_in", mpath))
+        s_w.append(_scale_from(e, "s_w", mpath))
+        inv_s_in.append(_scale_from(e, "inv_s_in", mpath))
+        deq.append(_scale_from(e, "deq", mpath))
+        weights.append(np.frombuffer(wbytes, dtype=np.int8, count=n_in * n_out, offset=off)
+                       .reshape(n_out, n_in).copy())
+        off += n_in * n_out
+    if off != len(wbytes):
+        _fail(folder / WEIGHTS_FILE, f"{len(wbytes)} bytes, layer sizes {list(sizes)} need {off}")
+    if any(int(w.min()) < -127 for w in weights):
+        _fail(folder / WEIGHTS_FILE, "holds -128 (narrow range is [-127,127])")
+
+    planes = {}
+    for p in PLANE_NAMES:
+        pm = planes_meta.get(p, {})
+        try:
+            c, r, k = int(pm["channels"]), int(pm["rows"]), int(pm["cols"])
+        except (KeyError, TypeError, ValueError) as e:
+            _fail(mpath, f"planes.{p} lacks {e}")
+        if pm.get("addressing") != PLANE_ADDRESSING[p] or pm.get("file") != PLANE_FILES[p]:
+            _fail(mpath, f"planes.{p} addressing/file {pm.get('addressing')!r}/{pm.get('file')!r}, expected "
+                         f"{PLANE_ADDRESSING[p]!r}/{PLANE_FILES[p]!r}")
+        data = raw[PLANE_FILES[p]]
+        if c % 4 or c * r * k * 4 != len(data) or r < 1 or k < 1:
+            _fail(folder / PLANE_FILES[p], f"{len(data)} bytes, model.json shape [{c},{r},{k}] needs {c * r * k * 4}")
+        planes[p] = plane_from_file_layout(np.frombuffer(data, dtype="<f4"), c, r, k)
+    n_feat = sum(planes[p].shape[0] for p in PLANE_NAMES)
+    if n_feat != sizes[0]:
+        _fail(mpath, f"planes give {n_feat} features, layer 0 takes {sizes[0]}")
+
+    s_in, s_w = np.array(s_in, np.float32), np.array(s_w, np.float32)
+    inv_s_in, deq = np.array(inv_s_in, np.float32), np.array(deq, np.float32)
+    # The header is generated from the same values: any difference means it was edited or stale.
+    header = _header_text(sizes, {p: planes[p].shape for p in PLANE_NAMES}, inv_s_in, deq, s_in, s_w,
+                          output_space).encode("ascii")
+    if header != raw[HEADER_FILE]:
+        _fail(folder / HEADER_FILE, "does not match the scales and sizes in model.json")
+
+    return ExportedModel(
+        folder=folder, format_version=FORMAT_VERSION, layer_sizes=sizes, weights=weights,
+        s_in=s_in, s_w=s_w, inv_s_in=inv_s_in, deq=deq,
+        plane_u=planes["u"], plane_h=planes["h"], plane_d=planes["d"],
+        lift=lift, output_space=output_space, meta=dict(model.get("meta", {})), model_json=model)
