@@ -7,7 +7,7 @@ ARGS     := --material $(MATERIAL) --profile $(PROFILE) $(if $(SET),$(foreach s,
 READY    := .venv/.ready
 
 .DEFAULT_GOAL := help
-.PHONY: help setup synth train export infer bench report stress all smoke test cuda clean
+.PHONY: help setup synth train export infer bench report stress all smoke test cuda gpu-check benchmarks clean
 
 # A stage's target fails with a message until its module exists.
 define stage
@@ -54,6 +54,14 @@ smoke: ## every stage for real on the tiny 2x2x2x2 profile
 
 cuda: $(READY) ## build the dp4a CUDA kernel and host program with nvcc (sm_80, sm_89, sm_90)
 	$(PY) -m infer_cuda.build cuda
+
+gpu-check: $(READY) ## on a machine with an NVIDIA GPU: kernel vs emulator bytes, frame timings
+	bash infer_cuda/gpu_check.sh
+
+benchmarks: $(READY) ## renderer, training and inference benchmarks (JSON in build/benchmarks/)
+	$(PY) -m bench.synth_bench --profile $(PROFILE)
+	$(PY) -m bench.train_bench
+	$(PY) -m bench.infer_bench
 
 test: $(READY) ## run the test suite
 	$(PY) -m pytest -q tests
