@@ -1,0 +1,254 @@
+"""The synthetic BTF dataset on disk: file layout, checksummed writes, packed float16 caches and
+`load(folder)` for the stages that read it.
+
+Layout of build/<profile>/<material>/synth/ (R = resolution, n = n_dirs, K = held-out pairs):
+
+| file                          | content                                                          |
+|-------------------------------|------------------------------------------------------------------|
+| grid/view_{io:04d}.exr        | half RGB, zip, [n²·R, R]: row ii·R + y of pair io·n² + ii         |
+| heldout/pair_{k:04d}.exr      | half RGB, zip, [R, R]: held-out pair k                           |
+| maps/{name}.exr               | float RGB material maps (grey maps repeated in R, G, B)          |
+| cache_grid.f16.npy            | float16 [n⁴, R, R, 3], cache[p, y, x] = grid pair p              |
+| cache_heldout.f16.npy         | float16 [K, R, R, 3]                                             |
+| manifest.json                 | directions, resolution, versions, config hash, sha256 per file  |
+| .journal/*.json               | sha256 and render key of each finished EXR (resume)              |
+
+Texel (x, y) is u = ((x+0.5)/R, (y+0.5)/R); values are linear RGB BTF (f·cos θi, unit irradiance).
+A cache is rebuilt whenever the checksums of the EXRs it packs change (its record holds their
+digest); the EXRs are the source of truth, the cache is their exact float16 copy.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.io import (atomic_path, canonical_json, read_exr, read_json, sha256_bytes,
+                         sha256_file, write_exr, write_json_atomic)
+
+FORMAT = "btf-synth"
+VERSION = 1
+MANIFEST = "manifest.json"
+JOURNAL = ".journal"
+CACHE_GRID = "cache_grid.f16.npy"
+CACHE_HELDOUT = "cache_heldout.f16.npy"
+HALF_MAX = 65504.0  # largest finite float16; brighter samples are clamped to it
+
+
+class DatasetError(ValueError):
+    """A dataset folder or file that cannot be used; the message names the file."""
+
+
+def grid_file(io: int) -> str:
+    return f"grid/view_{io:04d}.exr"
+
+
+def heldout_file(k: int) -> str:
+    return f"heldout/pair_{k:04d}.exr"
+
+
+def _journal_path(folder: Path, rel: str) -> Path:
+    return folder / JOURNAL / (rel.replace("/", "__") + ".json")
+
+
+def to_half_range(images: np.ndarray) -> tuple[np.ndarray, int, int]:
+    """Non-finite samples become 0 and samples above the float16 range are clamped; returns the
+    cleaned float32 images and how many of each were changed (the caller reports them)."""
+    images = np.asarray(images, np.float32)
+    bad = ~np.isfinite(images)
+    out = np.where(bad, np.float32(0), images)
+    over = out > HALF_MAX
+    out = np.clip(out, 0.0, HALF_MAX).astype(np.float32)
+    return out, int(bad.sum()), int(over.sum())
+
+
+def write_images(folder: Path, rel: str, images: np.ndarray, key: str) -> str:
+    """Write images [L, R, R, 3] stacked vertically as one half EXR, then its journal record
+    (sha256 + render key). Both atomic: a kill leaves either no file or a complete one, and a
+    file without a matching record is rendered again."""
+    path = folder / rel
+    stack = np.ascontiguousarray(images.reshape(-1, images.shape[-2], 3))
+    write_exr(path, stack, half=True)
+    digest = sha256_file(path)
+    write_json_atomic(_journal_path(folder, rel), {"file": rel, "sha256": digest, "key": key,
+                                                   "size": path.stat().st_size})
+    return digest
+
+
+def forget(folder: Path, rel: str) -> None:
+    """Drop the journal record of a file that is no longer part of the dataset."""
+    _journal_path(folder, rel).unlink(missing_ok=True)
+
+
+def check_file(folder: Path, rel: str, key: str) -> tuple[bool, str]:
+    """(True, sha256) when `rel` is complete and unchanged since it was rendered under `key`;
+    else (False, reason) with the reason to print."""
+    path = folder / rel
+    if not path.is_file():
+        return False, "missing"
+    jp = _journal_path(folder, rel)
+    try:
+        rec = read_json(jp)
+    except (FileNotFoundError, ValueError):
+        return False, f"{path}: no checksum record ({jp.name}); rendering it again"
+    if rec.get("key") != key:
+        return False, (f"{path}: rendered under another config, variant, code or input image; "
+                       f"rendering it again")
+    digest = sha256_file(path)
+    if digest != rec.get("sha256"):
+        return False, (f"{path}: checksum mismatch (corrupt or truncated: sha256 {digest[:12]}…, "
+                       f"expected {str(rec.get('sha256'))[:12]}…); rendering it again")
+    return True, digest
+
+
+def sources_digest(checksums: dict[str, str]) -> str:
+    return sha256_bytes(canonical_json(checksums).encode())
+
+
+def cache_record(folder: Path, name: str) -> dict | None:
+    try:
+        return read_json(folder / (name + ".json"))
+    except (FileNotFoundError, ValueError):
+        return None
+
+
+def build_cache(folder: Path, name: str, files: list[str], checksums: dict[str, str],
+                shape: tuple[int, ...], log=None) -> dict:
+    """Pack the EXRs `files` (in order; each holds shape[0] // len(files) images) into
+    folder/name as float16 [P, R, R, 3], unless its record already matches their checksums and
+    the cache itself is intact. Returns the record {sources, sha256, shape}."""
+    src = sources_digest({f: checksums[f] for f in files})
+    path = folder / name
+    rec = cache_record(folder, name)
+    if rec and rec.get("sources") == src and path.is_file() \
+            and sha256_file(path) == rec.get("sha256"):
+        return rec
+    if log:
+        log.info(f"packing {len(files)} EXRs into {path} {list(shape)} float16")
+    per = shape[0] // max(1, len(files))
+    r = shape[1]
+    with atomic_path(path) as tmp:
+        cache = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=shape)
+        for i, rel in enumerate(files):
+            img = read_exr(folder / rel)
+            if img.shape != (per * r, r, 3):
+                raise DatasetError(f"{folder / rel}: shape {img.shape}, expected {(per * r, r, 3)}")
+            cache[i * per:(i + 1) * per] = img.reshape(per, r, r, 3).astype(np.float16)
+        cache.flush()
+        del cache
+    rec = {"sources": src, "sha256": sha256_file(path), "shape": list(shape), "dtype": "float16"}
+    write_json_atomic(folder / (name + ".json"), rec)
+    return rec
+
+
+def directions_dict(vectors: np.ndarray, squares: np.ndarray) -> dict:
+    return {"vectors": np.asarray(vectors, np.float64).tolist(),
+            "squares": np.asarray(squares, np.float64).tolist()}
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+
+@dataclass(frozen=True)
+class Dataset:
+    """A loaded dataset. Images are memory-mapped float16 [P, R, R, 3] ([pair, y, x, rgb])."""
+
+    folder: Path
+    manifest: dict
+    hash: str                    # sha256 of manifest.json
+    resolution: int
+    n_dirs: int
+    lift: str
+    grid_images: np.ndarray
+    grid_wo: np.ndarray          # float32 [n⁴, 3]
+    grid_wi: np.ndarray
+    heldout_images: np.ndarray
+    heldout_wo: np.ndarray       # float32 [K, 3]
+    heldout_wi: np.ndarray
+
+    @property
+    def n_pairs(self) -> int:
+        return int(self.grid_images.shape[0])
+
+
+def _mmap(path: Path, shape: list[int]) -> np.ndarray:
+    if not path.is_file():
+        raise DatasetError(f"{path}: cache file missing (rerun `python -m synth --force`)")
+    try:
+        a = np.load(path, mmap_mode="r", allow_pickle=False)
+    except Exception as e:
+        raise DatasetError(f"{path}: not a readable .npy cache ({e})") from None
+    if a.dtype != np.float16 or list(a.shape) != list(shape):
+        raise DatasetError(f"{path}: {a.dtype} {list(a.shape)}, expected float16 {list(shape)}")
+    return a
+
+
+def load(folder, verify: bool = False) -> Dataset:
+    """Open a dataset folder. Checks the manifest, that every listed file is present with its
+    recorded size and that each cache was packed from the listed EXRs; verify=True also
+    recomputes every file's sha256. Raises DatasetError naming the bad file."""
+    folder = Path(folder)
+    mpath = folder / MANIFEST
+    try:
+        raw = mpath.read_bytes()
+        man = json.loads(raw)
+    except FileNotFoundError:
+        raise DatasetError(f"{mpath}: manifest missing (run `python -m synth`)") from None
+    except ValueError as e:
+        raise DatasetError(f"{mpath}: not valid JSON ({e})") from None
+    if man.get("format") != FORMAT or man.get("version") != VERSION:
+        raise DatasetError(f"{mpath}: format {man.get('format')!r} version {man.get('version')!r}, "
+                           f"expected {FORMAT!r} version {VERSION}")
+    try:
+        r, n = int(man["resolution"]), int(man["n_dirs"])
+        files = man["files"]
+        grid, held = man["grid"], man["heldout"]
+        dirs = np.asarray(grid["directions"]["vectors"], np.float64)
+    except (KeyError, TypeError, ValueError) as e:
+        raise DatasetError(f"{mpath}: missing or malformed key {e}") from None
+    for rel, rec in files.items():
+        p = folder / rel
+        if not p.is_file():
+            raise DatasetError(f"{p}: listed in the manifest but missing")
+        if p.stat().st_size != rec["size"]:
+            raise DatasetError(f"{p}: size {p.stat().st_size}, manifest says {rec['size']}")
+        if verify and sha256_file(p) != rec["sha256"]:
+            raise DatasetError(f"{p}: sha256 does not match the manifest (corrupt)")
+    caches = {}
+    for split, name, rels in (("grid", CACHE_GRID, grid["files"]),
+                              ("heldout", CACHE_HELDOUT, held["files"])):
+        rec = man["caches"][name]
+        src = sources_digest({f: files[f]["sha256"] for f in rels})
+        if rec["sources"] != src:
+            raise DatasetError(f"{folder / name}: packed from other EXRs than the manifest lists "
+                               f"(rerun `python -m synth` to rebuild it)")
+        if verify and sha256_file(folder / name) != rec["sha256"]:
+            raise DatasetError(f"{folder / name}: sha256 does not match the manifest (corrupt)")
+        caches[split] = _mmap(folder / name, rec["shape"])
+    if dirs.shape != (n * n, 3) or caches["grid"].shape[0] != n ** 4:
+        raise DatasetError(f"{mpath}: {dirs.shape[0]} grid directions and "
+                           f"{caches['grid'].shape[0]} cached pairs do not fit n_dirs = {n}")
+    io, ii = np.divmod(np.arange(n ** 4), n * n)
+    hwo = np.asarray(held["wo"], np.float64).reshape(-1, 3)
+    hwi = np.asarray(held["wi"], np.float64).reshape(-1, 3)
+    if len(hwo) != caches["heldout"].shape[0]:
+        raise DatasetError(f"{mpath}: {len(hwo)} held-out directions, "
+                           f"{caches['heldout'].shape[0]} cached images")
+    return Dataset(folder=folder, manifest=man, hash=sha256_bytes(raw), resolution=r, n_dirs=n,
+                   lift=man["lift"], grid_images=caches["grid"],
+                   grid_wo=dirs[io].astype(np.float32), grid_wi=dirs[ii].astype(np.float32),
+                   heldout_images=caches["heldout"], heldout_wo=hwo.astype(np.float32),
+                   heldout_wi=hwi.astype(np.float32))
+
+
+def code_digest(package_dir: Path) -> str:
+    """sha256 over the package's Python sources (part of the render key: new code, new images)."""
+    h = hashlib.sha256()
+    for f in sorted(package_dir.rglob("*.py")):
+        if "__pycache__" in f.parts:
+            continue
+        h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()

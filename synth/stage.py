@@ -1,0 +1,216 @@
+"""The synth stage: render a material's BTF on the direction grid and the held-out pairs,
+resuming partial work, then pack the caches and write manifest.json (last)."""
+from __future__ import annotations
+
+import platform
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import directions
+from pipeline.config import section_hash
+from pipeline.console import get_logger, progress
+from pipeline.io import (TMP_PREFIX, canonical_json, sha256_bytes, sha256_file, write_exr,
+                         write_json_atomic)
+from pipeline.stage import Stage, StageContext, StageError
+
+from . import dataset as ds
+from .materials import generate, input_files
+from .render import REGISTRY as RENDERERS
+
+SECTIONS = ("material", "synth")
+HELDOUT_CHUNK = 16   # held-out pairs per renderer call (one file each)
+log = get_logger("synth")
+
+
+def library_versions() -> dict:
+    import drjit
+    import mitsuba
+    import OpenEXR
+    import OpenImageIO
+    import scipy
+
+    return {"python": platform.python_version(), "mitsuba": mitsuba.__version__,
+            "drjit": drjit.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
+            "OpenEXR": getattr(OpenEXR, "__version__", "unknown"),
+            "OpenImageIO": OpenImageIO.__version__}
+
+
+def tan_max(*dir_sets) -> float:
+    z = np.concatenate([np.asarray(d, np.float64).reshape(-1, 3)[:, 2] for d in dir_sets])
+    z = np.clip(z, 1e-6, 1.0)
+    return float(np.max(np.sqrt(1 - z * z) / z)) if len(z) else 0.0
+
+
+def render_key(cfg, inputs: list[Path], variant: str) -> str:
+    """What decides an image's bytes: the config sections, the Mitsuba variant in use, synth's
+    code and the material's input files. A finished EXR recorded under another key is rendered
+    again."""
+    blob = {"config": section_hash(cfg, SECTIONS), "variant": variant,
+            "code": ds.code_digest(Path(__file__).resolve().parent),
+            "inputs": {str(p): sha256_file(p) for p in inputs}}
+    return sha256_bytes(canonical_json(blob).encode())
+
+
+def write_maps(folder: Path, maps) -> dict[str, np.ndarray]:
+    """The material maps as float EXRs beside the dataset (grey maps repeated in R, G, B)."""
+    out = {"base_color": maps.base_color, "roughness": maps.roughness, "metallic": maps.metallic,
+           "specular": np.full(maps.roughness.shape, maps.specular, np.float32)}
+    if maps.height is not None:
+        out["height"] = maps.height
+    for name, a in out.items():
+        rgb = a if a.ndim == 3 else np.repeat(a[..., None], 3, axis=2)
+        write_exr(folder / "maps" / f"{name}.exr", rgb, half=False)
+    return out
+
+
+def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
+    """Render (or finish rendering) the dataset of cfg into `out`; returns the manifest."""
+    from pipeline.mitsuba_env import select_variant
+
+    sc = cfg.synth
+    variant = select_variant(variant or sc.variant)
+    r, n, s = sc.resolution, sc.n_dirs, sc.samples_per_axis
+    # Temporary files of a killed run: never visible as results, removed before resuming.
+    for tmp in sorted(out.rglob(TMP_PREFIX + "*")) if out.is_dir() else []:
+        tmp.unlink()
+    maps = generate(cfg.material, r, sc.height_scale)
+    map_files = write_maps(out, maps)
+    inputs = input_files(cfg.material)
+    key = render_key(cfg, inputs, variant)
+
+    squares = directions.grid_squares(n)
+    dirs = directions.grid_directions(n, sc.lift)
+    held = directions.heldout_pairs(sc.heldout_pairs, sc.heldout_seed, sc.lift, n=n)
+    renderer = RENDERERS[sc.renderer](maps, s, tan_max=tan_max(dirs, held.wo, held.wi))
+
+    grid_rels = [ds.grid_file(io) for io in range(n * n)]
+    held_rels = [ds.heldout_file(k) for k in range(sc.heldout_pairs)]
+    expected = set(grid_rels + held_rels) | {f"maps/{m}.exr" for m in map_files}
+    for sub in ("grid", "heldout", "maps"):    # left over from a config with more files
+        for p in sorted((out / sub).glob("*.exr")) if (out / sub).is_dir() else []:
+            rel = f"{sub}/{p.name}"
+            if rel not in expected:
+                p.unlink()
+                ds.forget(out, rel)
+    checksums: dict[str, str] = {}
+    todo_grid, todo_held = [], []
+    for rels, todo in ((grid_rels, todo_grid), (held_rels, todo_held)):
+        for i, rel in enumerate(rels):
+            ok, info = ds.check_file(out, rel, key)
+            if ok:
+                checksums[rel] = info
+            else:
+                todo.append(i)
+                if info != "missing":
+                    log.warning(info)
+    done = len(grid_rels) + len(held_rels) - len(todo_grid) - len(todo_held)
+    if done:
+        log.info(f"resuming: {done} of {len(grid_rels) + len(held_rels)} files already complete")
+    per_image = renderer.samples_per_image()
+    total = (len(todo_grid) * n * n + len(todo_held)) * per_image
+    log.info(f"{cfg.material_name}: {n}^4 + {sc.heldout_pairs} pairs at {r}x{r}, {s}x{s} samples "
+             f"per texel, {renderer.path} path, variant {variant}")
+    clamped = [0, 0]
+
+    def clean(images):
+        images, bad, over = ds.to_half_range(images)
+        clamped[0] += bad
+        clamped[1] += over
+        return images
+
+    t0 = time.perf_counter()
+    # EXR compression runs on a writer thread while the next view renders (drjit and zlib both
+    # release the GIL); at most two views wait, which bounds memory.
+    pending: list = []
+
+    def drain(keep: int):
+        while len(pending) > keep:
+            rel, fut = pending.pop(0)
+            checksums[rel] = fut.result()
+
+    with progress(total=total, desc=f"synth {cfg.material_name}", unit="sample",
+                  unit_scale=True) as bar, ThreadPoolExecutor(max_workers=1) as writer:
+        step = lambda k: bar.update(k * per_image)
+        for io in todo_grid:
+            images = clean(renderer.render_view(dirs[io], dirs, on_batch=step))
+            drain(1)
+            pending.append((grid_rels[io], writer.submit(ds.write_images, out, grid_rels[io],
+                                                          images, key)))
+        for c0 in range(0, len(todo_held), HELDOUT_CHUNK):
+            ks = todo_held[c0:c0 + HELDOUT_CHUNK]
+            images = clean(renderer.render_pairs(held.wo[ks], held.wi[ks], on_batch=step))
+            drain(1)
+            for j, k in enumerate(ks):
+                pending.append((held_rels[k], writer.submit(ds.write_images, out, held_rels[k],
+                                                             images[j:j + 1], key)))
+        drain(0)
+    seconds = time.perf_counter() - t0
+    if total:
+        log.info(f"rendered {total / 1e6:.1f} M texel samples in {seconds:.1f} s "
+                 f"({total / max(seconds, 1e-9) / 1e6:.2f} M samples/s)")
+    if clamped[0] or clamped[1]:
+        log.warning(f"{clamped[0]} non-finite samples set to 0, {clamped[1]} samples above "
+                    f"{ds.HALF_MAX:g} clamped to the float16 range")
+
+    caches = {
+        ds.CACHE_GRID: ds.build_cache(out, ds.CACHE_GRID, grid_rels, checksums,
+                                      (n ** 4, r, r, 3), log),
+        ds.CACHE_HELDOUT: ds.build_cache(out, ds.CACHE_HELDOUT, held_rels, checksums,
+                                         (sc.heldout_pairs, r, r, 3), log),
+    }
+    files = {}
+    for rel in [f"maps/{m}.exr" for m in map_files] + grid_rels + held_rels + list(caches):
+        p = out / rel
+        files[rel] = {"sha256": checksums.get(rel) or caches.get(rel, {}).get("sha256")
+                      or sha256_file(p), "size": p.stat().st_size}
+    manifest = {
+        "format": ds.FORMAT, "version": ds.VERSION,
+        "material": cfg.section_dict("material"), "synth": cfg.section_dict("synth"),
+        "config_hash": section_hash(cfg, SECTIONS), "render_key": key,
+        "resolution": r, "n_dirs": n, "samples_per_axis": s, "lift": sc.lift,
+        "value": "linear RGB BTF: radiance towards wo for unit irradiance from wi on a plane "
+                 "perpendicular to wi (includes cos theta_i)",
+        "texels": "pixel (x, y) <-> u = ((x+0.5)/R, (y+0.5)/R) on z = 0, row 0 is v smallest",
+        "renderer": {"name": sc.renderer, "variant": variant, "path": renderer.path,
+                     "bsdf": maps.bsdf, "samples_per_texel": s * s,
+                     "triangles": getattr(renderer, "triangles", 0),
+                     "versions": library_versions()},
+        "inputs": {str(p): sha256_file(p) for p in inputs},
+        "maps": {m: f"maps/{m}.exr" for m in map_files},
+        "grid": {"pairs": n ** 4, "index": "pair = io*n^2 + ii; direction index i*n + j <-> "
+                 "s = ((i+0.5)/n, (j+0.5)/n)",
+                 "layout": "grid/view_{io:04d}.exr, rows [ii*R, (ii+1)*R) = pair io*n^2 + ii",
+                 "directions": ds.directions_dict(dirs, squares), "files": grid_rels},
+        "heldout": {"pairs": sc.heldout_pairs, "seed": sc.heldout_seed,
+                    "wo": np.asarray(held.wo, np.float64).tolist(),
+                    "wi": np.asarray(held.wi, np.float64).tolist(),
+                    "so": np.asarray(held.so, np.float64).tolist(),
+                    "si": np.asarray(held.si, np.float64).tolist(),
+                    "layout": "heldout/pair_{k:04d}.exr", "files": held_rels},
+        "caches": caches,
+        "files": files,
+    }
+    write_json_atomic(out / ds.MANIFEST, manifest)
+    return manifest
+
+
+class SynthStage(Stage):
+    """Render a material's BTF dataset (grid + held-out pairs) with Mitsuba 3."""
+
+    name = "synth"
+    sections = SECTIONS
+
+    def inputs(self, ctx: StageContext) -> list[Path]:
+        return input_files(ctx.cfg.material)
+
+    def run(self, ctx: StageContext) -> None:
+        try:
+            render_dataset(ctx.cfg, ctx.out)
+        except ds.DatasetError as e:
+            raise StageError(str(e)) from None
+
+
+STAGE = SynthStage()
