@@ -3,9 +3,10 @@
 A stage declares the config sections it reads and the files of earlier stages it consumes. Its
 key is the sha256 of those sections, of the content of those files and of the stage package's
 Python sources. After a successful run the runner writes `.stamp.json` (atomically, last) with the
-key and the list of outputs; a later run with the same key whose outputs are all present with the
-recorded sizes is skipped with one line. The stamp is deleted before a run starts, so a stage that
-is killed mid-way leaves none and runs again (and each stage resumes its own partial work).
+key and the sha256 of every output; a later run with the same key whose outputs still hold the
+recorded content is skipped with one line (an output whose size or mtime moved is hashed again).
+The stamp is deleted before a run starts, so a stage that is killed mid-way leaves none and runs
+again (and each stage resumes its own partial work).
 """
 from __future__ import annotations
 
@@ -72,12 +73,29 @@ def _file_digest(path: Path, cache: dict) -> str:
     return sha256_file(path)
 
 
-def _list_outputs(out: Path) -> dict[str, int]:
+def _list_outputs(out: Path) -> dict[str, dict]:
     files = {}
     for p in sorted(out.rglob("*")):
         if p.is_file() and p.name != STAMP and not p.name.startswith(TMP_PREFIX):
-            files[str(p.relative_to(out))] = p.stat().st_size
+            st = p.stat()
+            files[str(p.relative_to(out))] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns,
+                                              "sha256": sha256_file(p)}
     return files
+
+
+def _changed_output(out: Path, outputs: dict) -> str | None:
+    """First recorded output that is missing or whose content changed. Files whose size and
+    mtime are as recorded are trusted; any other is hashed again."""
+    for rel, rec in outputs.items():
+        p = out / rel
+        if not p.is_file():
+            return rel
+        st = p.stat()
+        if not isinstance(rec, dict) or st.st_size != rec.get("size"):
+            return rel
+        if st.st_mtime_ns != rec.get("mtime_ns") and sha256_file(p) != rec.get("sha256"):
+            return rel
+    return None
 
 
 def stage_key(stage: Stage, ctx: StageContext, cache: dict | None = None) -> dict:
@@ -124,13 +142,11 @@ def run_stage(stage: Stage, ctx: StageContext) -> bool:
             old = None
     key = stage_key(stage, ctx, (old or {}).get("key", {}).get("inputs"))
     if old and not ctx.force and _same_key(old.get("key", {}), key):
-        outputs = old.get("outputs", {})
-        missing = [p for p, size in outputs.items()
-                   if not (ctx.out / p).is_file() or (ctx.out / p).stat().st_size != size]
-        if not missing:
+        changed = _changed_output(ctx.out, old.get("outputs", {}))
+        if changed is None:
             log.info(f"{stage.name}: up to date ({ctx.out}), skipped; --force reruns")
             return False
-        log.info(f"{stage.name}: output {ctx.out / missing[0]} missing or changed, rerunning")
+        log.info(f"{stage.name}: output {ctx.out / changed} missing or changed, rerunning")
     ctx.out.mkdir(parents=True, exist_ok=True)
     if stamp_path.exists():
         stamp_path.unlink()

@@ -50,6 +50,14 @@ def test_skip_and_rerun_rules(tmp_path):
     (out / "summary.json").unlink()                                    # output lost
     demo(tmp_path, "--set", "bench.repeats=9", env=env)
     assert runs(tmp_path) == 5 and (out / "summary.json").is_file()
+    summary = out / "summary.json"
+    text = summary.read_text()
+    os.utime(summary, None)                                            # touched, same content
+    demo(tmp_path, "--set", "bench.repeats=9", env=env)
+    assert runs(tmp_path) == 5
+    summary.write_text(text.replace("9", "8"))                         # same size, new content
+    demo(tmp_path, "--set", "bench.repeats=9", env=env)
+    assert runs(tmp_path) == 6
 
 
 def test_missing_input_is_a_clear_error(tmp_path):
