@@ -91,6 +91,7 @@ class BenchConfig:
     samples: int = spec(lo=1)
     report_pairs: int = spec(lo=0, hi=64)
     stress_glossy: int = spec(lo=0, hi=1)
+    stress_max_saturation: float = spec(lo=0.0, hi=1.0)
 
 
 @dataclass(frozen=True)

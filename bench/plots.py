@@ -1,0 +1,124 @@
+"""Figures of the benchmark (matplotlib, Agg): run time against error (Pareto), the training
+curve, and rows of reference | prediction | error heat map for a few held-out pairs."""
+from __future__ import annotations
+
+import io
+import math
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from bench.metrics import display, flip_map  # noqa: E402
+from pipeline.io import write_bytes_atomic  # noqa: E402
+
+# Fixed metadata keeps PNG bytes identical across runs (matplotlib stamps its version otherwise).
+_PNG_META = {"Software": None}
+DPI = 110
+
+
+def png_bytes(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=DPI, metadata=_PNG_META)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def pareto_front(times, errors) -> list[int]:
+    """Indices of the points no other point beats in both time and error (lower is better)."""
+    pts = [(t, e, i) for i, (t, e) in enumerate(zip(times, errors))
+           if math.isfinite(t) and math.isfinite(e)]
+    front = []
+    for t, e, i in pts:
+        dominated = any((t2 <= t and e2 <= e) and (t2 < t or e2 < e) for t2, e2, _ in pts)
+        if not dominated:
+            front.append(i)
+    return sorted(front, key=lambda i: times[i])
+
+
+def pareto_png(series: list[dict], title: str) -> bytes:
+    """series: {name, ms_per_million, flip, psnr_db}; two panels, FLIP and PSNR against time."""
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    names = [s["name"] for s in series]
+    t = [s["ms_per_million"] for s in series]
+    for ax, key, label, better_low in ((axes[0], "flip", "mean FLIP (HDR, lower is better)", True),
+                                       (axes[1], "psnr_db", "mean PSNR dB (higher is better)", False)):
+        e = [s[key] for s in series]
+        err = e if better_low else [-x for x in e]
+        ax.scatter(t, e, s=40, zorder=3)
+        for j, (name, x, y) in enumerate(zip(names, t, e)):
+            if math.isfinite(x) and math.isfinite(y):
+                # Alternate above/below so that neighbours with near-equal values stay legible.
+                ax.annotate(name, (x, y), textcoords="offset points",
+                            xytext=(5, 4 if j % 2 == 0 else -11), fontsize=8)
+        front = pareto_front(t, err)
+        if len(front) > 1:
+            ax.plot([t[i] for i in front], [e[i] for i in front], "--", color="gray", zorder=2,
+                    label="Pareto front")
+            ax.legend(fontsize=8)
+        # A log axis only where the times span a decade; within one its minor tick labels
+        # pile up, and a linear axis reads better.
+        finite_t = [x for x in t if math.isfinite(x) and x > 0]
+        log_x = len(finite_t) > 1 and max(finite_t) / min(finite_t) >= 10
+        if log_x:
+            ax.set_xscale("log")
+        ax.set_xlabel("time per million samples from network inputs (ms"
+                      + (", log scale)" if log_x else ")"))
+        ax.set_ylabel(label)
+        ax.ticklabel_format(axis="y", useOffset=False)  # plain values, no "+1.479e1" offset
+        ax.margins(x=0.15, y=0.15)  # room for the point labels
+        ax.grid(True, alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return png_bytes(fig)
+
+
+def training_curve_png(curve: list[dict], title: str) -> bytes:
+    """curve: rows of train/log.csv with wall_s and heldout_psnr (rows without a PSNR are
+    epochs without an evaluation)."""
+    pts = [(r["wall_s"], r["heldout_psnr"], r.get("epoch")) for r in curve
+           if r.get("heldout_psnr") is not None and math.isfinite(r["heldout_psnr"])]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    if pts:
+        x, y, _ = zip(*pts)
+        ax.plot(x, y, "o-")
+    else:
+        ax.text(0.5, 0.5, "no held-out evaluations in train/log.csv", ha="center",
+                transform=ax.transAxes)
+    ax.set_xlabel("training wall time (s)")
+    ax.set_ylabel("held-out PSNR (dB)")
+    ax.grid(True, alpha=0.3)
+    ax.set_title(title)
+    fig.tight_layout()
+    return png_bytes(fig)
+
+
+def pairs_png(refs, preds, labels: list[str], pred_name: str) -> bytes:
+    """One row per pair: reference | prediction (display transform) | FLIP error heat map."""
+    n = len(refs)
+    fig, axes = plt.subplots(max(n, 1), 3, figsize=(9, 3 * max(n, 1)), squeeze=False)
+    for row in range(n):
+        ref, pred = np.asarray(refs[row]), np.asarray(preds[row])
+        err = flip_map(ref, pred)
+        panels = ((display(ref), "reference", None), (display(pred), pred_name, None),
+                  (err, "FLIP error", "magma"))
+        for col, (img, name, cmap) in enumerate(panels):
+            ax = axes[row][col]
+            # origin='lower': image row 0 is v smallest (DESIGN §2), so v grows upwards.
+            if cmap:
+                im = ax.imshow(img, cmap=cmap, vmin=0.0, vmax=1.0, interpolation="nearest",
+                               origin="lower")
+                fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+            else:
+                ax.imshow(np.clip(img, 0, 1), interpolation="nearest", origin="lower")
+            ax.set_title(f"{name}\n{labels[row]}" if col == 0 else name, fontsize=8)
+            ax.set_xticks([])
+            ax.set_yticks([])
+    fig.tight_layout()
+    return png_bytes(fig)
+
+
+def write_png(path, data: bytes) -> None:
+    write_bytes_atomic(path, data)

@@ -1,0 +1,226 @@
+"""Reports: per material (Markdown next to its PNGs, and one self-contained HTML page with the
+PNGs embedded as base64) and, as `python -m bench.report`, a summary across all materials of a
+profile that have results."""
+from __future__ import annotations
+
+import base64
+import html
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from bench import plots, tables
+from bench.results import number
+from pipeline.console import get_logger
+from pipeline.io import read_json, write_text_atomic
+
+log = get_logger("bench.report")
+
+SUMMARY_DIR = "summary"
+_CSS = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
+        "table{border-collapse:collapse;font-size:13px;margin:1em 0}"
+        "th,td{border:1px solid #bbb;padding:3px 8px;text-align:right}"
+        "th{background:#eee}td:first-child,th:first-child{text-align:left}"
+        "img{max-width:100%;border:1px solid #ddd}code{background:#f4f4f4}")
+
+
+def pick_pairs(psnr: list, n: int) -> list[int]:
+    """n held-out pairs spread over the PSNR ranking, worst first (NaN counts as worst)."""
+    if n <= 0 or not psnr:
+        return []
+    key = [(-math.inf if math.isnan(number(p)) else number(p), i) for i, p in enumerate(psnr)]
+    order = [i for _, i in sorted(key)]
+    if n >= len(order):
+        return order
+    pos = np.linspace(0, len(order) - 1, n).round().astype(int)
+    return [order[p] for p in dict.fromkeys(pos.tolist())]
+
+
+def _b64(png: bytes) -> str:
+    return "data:image/png;base64," + base64.b64encode(png).decode("ascii")
+
+
+def _machine_line(results: dict) -> str:
+    m, c = results["machine"], results["commit"]
+    return (f"{m.get('cpu')} ({m.get('cpu_count')} cores, {m.get('memory_gb')} GB, GPU: "
+            f"{m.get('gpu') or 'none'}), Python {m.get('python')}, commit {c.get('commit')}"
+            f"{' (uncommitted changes)' if c.get('dirty') else ''}")
+
+
+def material_figures(results: dict, images: dict | None) -> dict[str, bytes]:
+    """PNG bytes of the Pareto plot, the training curve and (with images) the pair rows."""
+    df = tables.backend_table(results)
+    ok = df[df["status"] == "ok"]
+    series = [{"name": r.backend, "ms_per_million": r.net_ms_per_million, "flip": r.flip,
+               "psnr_db": r.psnr_db} for r in ok.itertuples()]
+    title = f"{results['material']} ({results['profile']}): time against error"
+    figs = {"pareto.png": plots.pareto_png(series, title),
+            "training_curve.png": plots.training_curve_png(
+                [{k: number(v) if k != "epoch" else v for k, v in row.items()}
+                 for row in results["training_curve"]],
+                f"{results['material']}: held-out PSNR during training")}
+    if images is not None:
+        shown = next(b for b in results["backends"] if b["name"] == images["pred_name"])
+        idx = pick_pairs(shown["psnr"], results["config"]["bench"]["report_pairs"])
+        if idx:
+            labels = [f"pair {i}: PSNR {number(shown['psnr'][i]):.2f} dB, "
+                      f"FLIP {number(shown['flip'][i]):.3f}" for i in idx]
+            figs["pairs.png"] = plots.pairs_png([images["ref"][i] for i in idx],
+                                                [images["pred"][i] for i in idx], labels,
+                                                images["pred_name"])
+    return figs
+
+
+def write_material_report(out: Path, results: dict, images: dict | None) -> None:
+    """results.json's tables (CSV, Markdown), the figures (PNG) and report.md / report.html."""
+    out = Path(out)
+    bt = tables.backend_table(results)
+    pt = tables.per_image_table(results)
+    tables.write_table(bt, out / "backends")
+    tables.write_table(pt, out / "per_image")
+    figs = material_figures(results, images)
+    for name, data in figs.items():
+        plots.write_png(out / name, data)
+
+    inf = results["infer_predictions"]
+    head = f"# Benchmark: {results['material']} ({results['profile']} profile)"
+    facts = [
+        f"Held-out pairs: {results['heldout']['pairs']} at {results['heldout']['resolution']}² "
+        f"texels; output space {results['output_space']}.",
+        f"Timing: {results['timing']['samples']} samples per repeat, {results['timing']['warmup']}"
+        f" warm-up, median of {results['timing']['repeats']} repeats, all backends in this run; "
+        "ms_per_million is end to end from (uv, wo, wi), net_ms_per_million from the network "
+        "inputs (uv, h2, d2) with the direction mapping done beforehand (the kernel's work; the "
+        "Pareto plot uses it).",
+        f"Machine: {_machine_line(results)}.",
+        f"Infer stage predictions on disk ({Path(inf['path']).name}): PSNR "
+        f"{number(inf['mean_psnr']):.3f} dB; identical bytes to {inf['compared_with']}: "
+        f"{inf['identical_bytes']}.",
+        "PSNR and SSIM on display values (clip to [0,1], sRGB, data range 1); FLIP is HDR-FLIP "
+        "on linear values; means are over images.",
+    ]
+    md = [head, "", *[f"- {f}" for f in facts], "", "## Backends", "",
+          tables.to_markdown(bt.drop(columns=["label"])), "## Run time against error", "",
+          "![Pareto plot](pareto.png)", "", "## Training curve", "",
+          "![training curve](training_curve.png)", ""]
+    if "pairs.png" in figs:
+        md += ["## Held-out pairs: reference | prediction | FLIP error", "",
+               "![held-out pairs](pairs.png)", ""]
+    md += ["## Per image", "", tables.to_markdown(pt)]
+    write_text_atomic(out / "report.md", "\n".join(md))
+
+    body = [f"<h1>{html.escape(head[2:])}</h1>", "<ul>"]
+    body += [f"<li>{html.escape(f)}</li>" for f in facts]
+    body += ["</ul>", "<h2>Backends</h2>", _html_table(bt.drop(columns=["label"])),
+             "<h2>Run time against error</h2>", f'<img alt="Pareto plot" src="{_b64(figs["pareto.png"])}">',
+             "<h2>Training curve</h2>",
+             f'<img alt="training curve" src="{_b64(figs["training_curve.png"])}">']
+    if "pairs.png" in figs:
+        body += ["<h2>Held-out pairs: reference | prediction | FLIP error</h2>",
+                 f'<img alt="held-out pairs" src="{_b64(figs["pairs.png"])}">']
+    body += ["<h2>Per image</h2>", _html_table(pt)]
+    write_text_atomic(out / "report.html", _page(head[2:], body))
+
+
+def _html_table(df: pd.DataFrame) -> str:
+    return tables.rounded(df).to_html(index=False, float_format=lambda x: f"{x:.10g}", na_rep="–",
+                                      border=0)
+
+
+def _page(title: str, body: list[str]) -> str:
+    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>\n"
+            + "\n".join(body) + "\n</body></html>\n")
+
+
+# ---------------------------------------------------------------------------------------------
+# Summary across materials (`python -m bench.report`, make report)
+# ---------------------------------------------------------------------------------------------
+
+def collect_results(profile_dir: Path) -> list[dict]:
+    """results.json of every material under build/<profile>/ that has one, by material name."""
+    found = []
+    for p in sorted(Path(profile_dir).glob("*/bench/results.json")):
+        try:
+            found.append(read_json(p))
+        except ValueError as e:
+            log.warning(f"{p}: skipped ({e})")
+    return found
+
+
+def stress_table(profile_dir: Path, materials: list[str]) -> pd.DataFrame:
+    """Outcome of the last stress run of each material (bench.stress's stress.json), if any."""
+    rows = []
+    for mat in materials:
+        p = Path(profile_dir) / mat / "stress" / "stress.json"
+        if not p.is_file():
+            continue
+        try:
+            cases = read_json(p)["cases"]
+        except (ValueError, KeyError) as e:
+            log.warning(f"{p}: skipped ({e})")
+            continue
+        failed = [c["name"] for c in cases if not c["passed"]]
+        rows.append({"material": mat, "stress_passed": f"{len(cases) - len(failed)}/{len(cases)}",
+                     "failed_cases": ", ".join(failed) or "none"})
+    return pd.DataFrame(rows)
+
+
+def write_summary(profile_dir: Path) -> Path:
+    """build/<profile>/summary/: summary.csv/.md/.html and a Pareto plot of every material."""
+    profile_dir = Path(profile_dir)
+    results = collect_results(profile_dir)
+    if not results:
+        raise FileNotFoundError(f"{profile_dir}: no */bench/results.json; run make bench first")
+    out = profile_dir / SUMMARY_DIR
+    st = tables.summary_table(results)
+    tables.write_table(st, out / "summary")
+    series = [{"name": f"{r.material}/{r.backend}", "ms_per_million": r.net_ms_per_million,
+               "flip": r.flip, "psnr_db": r.psnr_db} for r in st.itertuples()]
+    profile = results[0]["profile"]
+    pareto = plots.pareto_png(series, f"all materials ({profile}): time against error")
+    plots.write_png(out / "pareto.png", pareto)
+    title = f"Benchmark summary: {len(results)} material(s), {profile} profile"
+    mats = ", ".join(r["material"] for r in results)
+    md = [f"# {title}", "", f"Materials: {mats}.", f"Machine: {_machine_line(results[0])}.", "",
+          tables.to_markdown(st), "![Pareto plot](pareto.png)", ""]
+    stress = stress_table(profile_dir, [r["material"] for r in results])
+    if not stress.empty:
+        md += ["## Stress suite (make stress)", "", tables.to_markdown(stress)]
+    md += [f"- [{r['material']}](../{r['material']}/bench/report.html)" for r in results]
+    write_text_atomic(out / "summary.md", "\n".join(md) + "\n")
+    body = [f"<h1>{html.escape(title)}</h1>", f"<p>Machine: {html.escape(_machine_line(results[0]))}</p>",
+            _html_table(st), f'<img alt="Pareto plot" src="{_b64(pareto)}">']
+    if not stress.empty:
+        body += ["<h2>Stress suite (make stress)</h2>", _html_table(stress)]
+    body.append("<ul>")
+    body += [f'<li><a href="../{html.escape(r["material"])}/bench/report.html">'
+             f'{html.escape(r["material"])}</a></li>' for r in results]
+    body.append("</ul>")
+    write_text_atomic(out / "summary.html", _page(title, body))
+    return out
+
+
+def main(argv=None) -> int:
+    import os
+
+    from pipeline.stage import parser
+
+    ap = parser("python -m bench.report", "Summary report across all materials of a profile.")
+    args = ap.parse_args(argv)
+    build = Path(args.build_dir) if args.build_dir else Path(os.environ.get(
+        "BTF_BUILD", Path(__file__).resolve().parent.parent / "build"))
+    try:
+        out = write_summary(build / args.profile)
+    except FileNotFoundError as e:
+        log.error(f"error: {e}")
+        return 1
+    log.info(f"summary -> {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,87 @@
+"""Tables rendered from results.json with pandas: one row per backend, one per (backend, image),
+written as CSV and Markdown."""
+from __future__ import annotations
+
+import math
+
+import pandas as pd
+
+from bench.results import number
+from pipeline.io import write_text_atomic
+
+REFERENCE_BACKEND = "fake_quant"  # speed ratios are quoted against the training-time model
+
+
+def backend_table(results: dict) -> pd.DataFrame:
+    """backend, label, mean PSNR/SSIM/FLIP, ms per million samples end to end (from uv, wo, wi)
+    and from the network inputs (uv, h2, d2), the latter's speed-up against the fake-quant
+    model, and the skip reason of a backend that could not run."""
+    rows = []
+    ref_t = None
+    for b in results["backends"]:
+        if b["name"] == REFERENCE_BACKEND and b["status"] == "ok":
+            ref_t = number(b.get("timing_network", {}).get("s_per_million"))
+    for b in results["backends"]:
+        ok = b["status"] == "ok"
+        t = number(b["timing"]["s_per_million"]) if ok else math.nan
+        t_net = number(b.get("timing_network", {}).get("s_per_million")) if ok else math.nan
+        rows.append({
+            "backend": b["name"],
+            "label": b["label"],
+            "psnr_db": number(b["mean_psnr"]) if ok else math.nan,
+            "ssim": number(b["mean_ssim"]) if ok else math.nan,
+            "flip": number(b["mean_flip"]) if ok else math.nan,
+            "ms_per_million": t * 1e3,
+            "net_ms_per_million": t_net * 1e3,
+            "net_speedup_vs_fake_quant": (ref_t / t_net) if (ok and ref_t) else math.nan,
+            "status": "ok" if ok else f"skipped: {b['skip']}",
+        })
+    return pd.DataFrame(rows)
+
+
+def per_image_table(results: dict) -> pd.DataFrame:
+    """One row per backend and held-out pair with its directions and metrics."""
+    rows = []
+    wo, wi = results["heldout"]["wo"], results["heldout"]["wi"]
+    for b in results["backends"]:
+        if b["status"] != "ok":
+            continue
+        for k, (p, s, f) in enumerate(zip(b["psnr"], b["ssim"], b["flip"])):
+            rows.append({"backend": b["name"], "pair": k,
+                         "wo": " ".join(f"{c:.4f}" for c in wo[k]),
+                         "wi": " ".join(f"{c:.4f}" for c in wi[k]),
+                         "psnr_db": number(p), "ssim": number(s), "flip": number(f)})
+    return pd.DataFrame(rows)
+
+
+def summary_table(all_results: list[dict]) -> pd.DataFrame:
+    """Across materials: one row per (material, backend) that ran."""
+    frames = []
+    for r in all_results:
+        df = backend_table(r)
+        df = df[df["status"] == "ok"].drop(columns=["label", "status"])
+        df.insert(0, "material", r["material"])
+        df.insert(1, "output_space", r.get("output_space", ""))
+        frames.append(df)
+    if not frames:
+        return pd.DataFrame()
+    return pd.concat(frames, ignore_index=True)
+
+
+# Decimals shown in Markdown and HTML per column (CSV keeps full precision).
+DECIMALS = {"psnr_db": 2, "ssim": 4, "flip": 4, "ms_per_million": 1, "net_ms_per_million": 1,
+            "net_speedup_vs_fake_quant": 2}
+
+
+def rounded(df: pd.DataFrame) -> pd.DataFrame:
+    return df.round({k: v for k, v in DECIMALS.items() if k in df.columns})
+
+
+def to_markdown(df: pd.DataFrame) -> str:
+    return rounded(df).to_markdown(index=False, floatfmt=".10g") + "\n"
+
+
+def write_table(df: pd.DataFrame, stem) -> None:
+    """stem.csv and stem.md, atomically."""
+    write_text_atomic(f"{stem}.csv", df.to_csv(index=False, float_format="%.6g"))
+    write_text_atomic(f"{stem}.md", to_markdown(df))

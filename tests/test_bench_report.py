@@ -1,0 +1,78 @@
+"""Per-material report and cross-material summary rendered from a results dict built in code."""
+import base64
+import re
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from bench import report, tables
+from bench.results import jsonable
+from pipeline.io import write_json_atomic
+from tests.conftest_bench import synthetic_results
+
+
+def test_material_report_files_tables_and_embedded_pngs(tmp_path):
+    results, images = synthetic_results()
+    report.write_material_report(tmp_path, jsonable(results), images)
+    for name in ("backends.csv", "backends.md", "per_image.csv", "per_image.md", "pareto.png",
+                 "training_curve.png", "pairs.png", "report.md", "report.html"):
+        assert (tmp_path / name).is_file(), name
+    bt = pd.read_csv(tmp_path / "backends.csv")
+    assert list(bt["backend"]) == ["fp32", "fake_quant", "emulator_fp32", "emulator_half", "cuda"]
+    ok = bt[bt["status"] == "ok"]
+    assert np.isfinite(ok[["psnr_db", "ssim", "flip", "ms_per_million",
+                           "net_ms_per_million"]].to_numpy()).all()
+    # The table holds the values of the results, not recomputed ones.
+    emu = next(b for b in results["backends"] if b["name"] == "emulator_fp32")
+    assert ok.set_index("backend").loc["emulator_fp32", "psnr_db"] == pytest.approx(
+        emu["mean_psnr"], rel=1e-5)
+    assert ok.set_index("backend").loc["fake_quant", "net_speedup_vs_fake_quant"] == pytest.approx(1.0)
+    assert bt.set_index("backend").loc["cuda", "status"].startswith("skipped")
+    assert len(pd.read_csv(tmp_path / "per_image.csv")) == 4 * 3
+    page = (tmp_path / "report.html").read_text()
+    imgs = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)
+    assert len(imgs) == 3
+    assert all(base64.b64decode(s)[:8] == b"\x89PNG\r\n\x1a\n" for s in imgs)
+    assert "<table" in page and "src=\"http" not in page  # self-contained
+    md = (tmp_path / "report.md").read_text()
+    assert "| emulator_fp32" in md and "![Pareto plot](pareto.png)" in md
+
+
+def test_figures_are_deterministic():
+    from bench import plots
+    results, images = synthetic_results(k=1)
+    series = [{"name": "a", "ms_per_million": 10.0, "flip": 0.1, "psnr_db": 30.0},
+              {"name": "b", "ms_per_million": 200.0, "flip": 0.05, "psnr_db": 33.0}]
+    assert plots.pareto_png(series, "t") == plots.pareto_png(series, "t")
+    args = ([images["ref"][0]], [images["pred"][0]], ["pair 0"], "emulator_fp32")
+    assert plots.pairs_png(*args) == plots.pairs_png(*args)
+
+
+def test_pick_pairs_spreads_over_ranking():
+    assert report.pick_pairs([30.0, 10.0, 20.0, float("nan"), 40.0], 3) == [3, 2, 4]
+    assert report.pick_pairs([1.0, 2.0], 5) == [0, 1]
+    assert report.pick_pairs([1.0], 0) == []
+
+
+def test_summary_across_materials(tmp_path):
+    for mat, seed in (("leather", 0), ("metal", 1)):
+        results, _ = synthetic_results(seed=seed)
+        results["material"] = mat
+        write_json_atomic(tmp_path / mat / "bench" / "results.json", jsonable(results))
+    (tmp_path / "flat" / "bench").mkdir(parents=True)  # a material without results is ignored
+    write_json_atomic(tmp_path / "metal" / "stress" / "stress.json", {"cases": [
+        {"name": "pole", "passed": True}, {"name": "int32 accumulator bound", "passed": False}]})
+    out = report.write_summary(tmp_path)
+    md = (out / "summary.md").read_text()
+    assert "| metal      | 1/2" in md and "int32 accumulator bound" in md
+    st = pd.read_csv(out / "summary.csv")
+    assert sorted(set(st["material"])) == ["leather", "metal"]
+    assert len(st) == 2 * 4  # four backends ran per material, cuda skipped
+    assert (out / "pareto.png").is_file() and "base64" in (out / "summary.html").read_text()
+    with pytest.raises(FileNotFoundError, match="no"):
+        report.write_summary(tmp_path / "empty")
+
+
+def test_summary_table_of_no_results_is_empty():
+    assert tables.summary_table([]).empty
