@@ -21,7 +21,7 @@ train:
   hd_resolution: 50          # H and D planes, N×N
   hidden: 32
   epochs: 20                 # ends at the first warm restart
-  samples_per_epoch: 2097152 # 128 batches; 20 epochs = 42M samples (~1-2 min at 2 cores, fused loop)
+  samples_per_epoch: 2097152 # 128 batches; 20 epochs = 42M samples (measured 1.2-3.3 min here)
   batch_size: 16384
   lr_max: 5.0e-4
   lr_min: 5.0e-5
@@ -49,6 +49,7 @@ bench:
   samples: 1000000           # samples per timing repeat
   report_pairs: 4            # held-out pairs shown as reference | prediction | error
   stress_glossy: 1           # 1: make stress trains the glossy material twice (linear, log1p; smoke size)
+  stress_max_saturation: 0.01  # make stress fails when more of a layer's int8 inputs clip at ±127
 
 materials:
   leather:  {generator: leather, seed: 11, output_space: linear}
