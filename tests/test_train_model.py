@@ -1,0 +1,214 @@
+"""Model pieces of train/: the fused fake-quant op against Brevitas (values bit for bit,
+gradients to float rounding), the fast percentile against Brevitas's, plane sampling against the
+emulator-order reference, narrow range, the learning-rate schedule."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from brevitas.core.stats import AbsPercentile
+from brevitas.nn import QuantIdentity
+
+from train.model import (FUSED, FastAbsPercentile, Int8NarrowActPerTensorFloat, TriplePlaneModel,
+                         act_scale, fake_quant, fetch_bilinear, sample_plane)
+from train.trainer import lr_at
+
+
+def _trained_ident(n_steps: int, seed: int = 0) -> QuantIdentity:
+    """A narrow int8 QuantIdentity after n training-mode forwards (statistics phase below 300)."""
+    ident = QuantIdentity(act_quant=Int8NarrowActPerTensorFloat, return_quant_tensor=False)
+    ident.train()
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for _ in range(n_steps):
+            ident(torch.randn(512, 32, generator=g) * 2)
+    return ident
+
+
+def test_narrow_range_activation_quantizer():
+    ident = _trained_ident(5)
+    ident.eval()
+    x = torch.linspace(-1e3, 1e3, 4001).reshape(-1, 1)
+    qt = ident.act_quant(x)
+    q = qt.int()
+    assert int(q.min()) == -127 and int(q.max()) == 127
+    assert ident.act_quant.is_narrow_range
+
+
+@pytest.mark.parametrize("steps", [3, 301])   # statistics phase, then learned parameter
+@pytest.mark.parametrize("compiled", [False, True])
+@pytest.mark.parametrize("relu", [False, True])
+def test_fused_fake_quant_matches_brevitas(steps, compiled, relu):
+    FUSED.ensure(compiled)
+    if compiled and not FUSED.compiled:
+        pytest.skip("torch.compile unavailable here")
+    fwd, bwd = FUSED.forward, FUSED.backward
+    if not compiled:
+        from train import model as m
+        FUSED.forward, FUSED.backward = m._fq_forward_math, m._fq_backward_math
+    try:
+        a, b, c = (_trained_ident(steps, seed=1) for _ in range(3))
+        g = torch.Generator().manual_seed(2)
+        x = torch.randn(2048, 32, generator=g) * 3
+        # Values at the clamp boundary and at rounding ties, where the STE and the clamp's
+        # gradients switch; the scale is the learned one (after 300 steps) or c's statistics.
+        s0 = float(act_scale(c, torch.cat([x, torch.zeros(1, 32)])).detach())
+        edge = torch.tensor([127.5, -127.5, 127.0, -127.0, 126.5, 0.5, -0.5, 200.0]) * s0
+        x = torch.cat([x, edge.repeat(4).reshape(1, 32)]).requires_grad_()
+        up = torch.randn(x.shape, generator=g)
+        ya = a(torch.relu(x) if relu else x)
+        (ya * up).sum().backward()
+        ga = x.grad.clone()
+        gsa = [p.grad.clone() for p in a.parameters() if p.grad is not None]
+        x.grad = None
+        yb = fake_quant(x, act_scale(b, torch.relu(x) if relu else x), relu=relu)
+        (yb * up).sum().backward()
+        gb = x.grad.clone()
+        gsb = [p.grad.clone() for p in b.parameters() if p.grad is not None]
+        assert torch.equal(ya, yb)                                   # values: bit for bit
+        torch.testing.assert_close(gb, ga, rtol=1e-5, atol=1e-5)     # x gradient (Brevitas: g·s/s, + the scale path)
+        assert len(gsa) == len(gsb) == 1
+        torch.testing.assert_close(gsb[0], gsa[0], rtol=2e-4, atol=1e-4)   # scale gradient (sum order)
+    finally:
+        FUSED.forward, FUSED.backward = fwd, bwd
+
+
+def test_fast_percentile_equals_brevitas():
+    fast = FastAbsPercentile(99.999)
+    ref = AbsPercentile(high_percentile_q=99.999, stats_reduce_dim=None)
+    g = torch.Generator().manual_seed(3)
+    for trial in range(6):
+        x = torch.randn(16384, 32, generator=g) * (trial + 0.1)
+        if trial % 2:
+            x = torch.relu(x)          # hidden inputs: half zeros
+        x.requires_grad_()
+        vf, vr = fast(x), ref(x)
+        assert torch.equal(vf, vr)
+        gf, = torch.autograd.grad(vf, x)
+        gr, = torch.autograd.grad(vr, x)
+        assert torch.equal(gf, gr)
+    x = torch.randn(1000, 3)           # numel not a multiple of the chunk: falls back, same value
+    assert torch.equal(fast(x), ref(x))
+
+
+@pytest.mark.parametrize("wrap", [True, False])
+def test_grid_sample_matches_emulator_order_reference(wrap):
+    g = torch.Generator().manual_seed(4)
+    plane = torch.randn(8, 12, 12, generator=g)
+    coords = torch.rand(5000, 2, generator=g)
+    edges = torch.tensor([[0.0, 0.0], [1.0, 1.0], [0.0, 1.0], [0.999999, 0.5], [0.02, 0.98],
+                          [0.5 / 12, 0.5 / 12], [11.5 / 12, 0.25]])
+    coords = torch.cat([coords, edges])
+    got = sample_plane(plane, coords, wrap=wrap).numpy()
+    ref = fetch_bilinear(plane.numpy(), coords.numpy(), wrap)
+    # grid_sample unnormalizes its coordinate in another order: ~1e-6 of a texel apart
+    np.testing.assert_allclose(got, ref, rtol=0, atol=3e-5)
+    # texel centres give the texel values exactly (up to rounding)
+    n = 12
+    c = (torch.arange(n, dtype=torch.float32) + 0.5) / n
+    yy, xx = torch.meshgrid(c, c, indexing="ij")
+    pts = torch.stack([xx.reshape(-1), yy.reshape(-1)], 1)
+    np.testing.assert_allclose(sample_plane(plane, pts, wrap).numpy(),
+                               plane.reshape(8, -1).t().numpy(), atol=3e-5)
+
+
+def test_wrap_and_clamp_semantics():
+    plane = np.zeros((8, 4, 4), np.float32)
+    plane[:, :, 0] = 1.0           # column 0 (x smallest)
+    s = np.array([[0.0, 0.5], [1.0, 0.5]], np.float32)
+    wrapped = fetch_bilinear(plane, s, True)
+    clamped = fetch_bilinear(plane, s, False)
+    # x = 0: halfway between column 3 (wrap) and column 0 -> 0.5; clamp gives column 0 -> 1
+    np.testing.assert_allclose(wrapped[:, 0], [0.5, 0.5])
+    np.testing.assert_allclose(clamped[:, 0], [1.0, 0.0])
+
+
+def _grads_close(got, ref, name):
+    """Float sums in another order (and a rare rounding tie moving one quantized value):
+    within 1e-3 of the largest gradient entry, and equal in direction. A quantizer scale's
+    gradient is one sum of ~10⁵ terms of both signs, so it gets 1e-2."""
+    err = float((got - ref).abs().max())
+    top = float(ref.abs().max())
+    tol = 1e-2 if ref.numel() == 1 else 1e-3
+    assert err <= tol * top + 1e-9, f"{name}: max diff {err:.3g} vs max |grad| {top:.3g}"
+    cos = float((got * ref).sum() / (got.norm() * ref.norm() + 1e-30))
+    assert cos > 0.99999 or top == 0, f"{name}: cosine {cos}"
+
+
+def test_fused_and_brevitas_loops_give_same_step():
+    torch.manual_seed(0)
+    a = TriplePlaneModel(16, 8, quant="int8", seed=5)
+    b = TriplePlaneModel(16, 8, quant="int8", seed=5)      # same seed: same initial weights
+    b.use_fast_stats(True)
+    FUSED.ensure(True)
+    g = torch.Generator().manual_seed(6)
+    for step in range(3):
+        uv, hs, ds = (torch.rand(4096, 2, generator=g) for _ in range(3))
+        y = torch.rand(4096, 3, generator=g)
+        la = (a(uv, hs, ds, mode="brevitas") - y).abs().mean()
+        lb = (b(uv, hs, ds, mode="fused") - y).abs().mean()
+        assert torch.equal(la, lb) or abs(float(la) - float(lb)) < 1e-7
+        a.zero_grad()
+        b.zero_grad()
+        la.backward()
+        lb.backward()
+        for (na, pa), (nb, pb) in zip(a.named_parameters(), b.named_parameters()):
+            assert na == nb
+            if pa.grad is None:
+                assert pb.grad is None or float(pb.grad.abs().max()) == 0
+                continue
+            _grads_close(pb.grad, pa.grad, na)
+
+
+def test_fp32_mode_bypasses_quantizers():
+    m = TriplePlaneModel(16, 8, quant="int8", seed=1)
+    n = TriplePlaneModel(16, 8, quant="none", seed=1)
+    n.load_state_dict({k: v for k, v in m.state_dict().items() if "act_quant" not in k})
+    uv, hs, ds = (torch.rand(100, 2) for _ in range(3))
+    with torch.no_grad():
+        assert torch.equal(m(uv, hs, ds, mode="fp32"), n(uv, hs, ds))
+
+
+def test_lr_schedule_restarts():
+    f = lambda t: lr_at(t, 5e-4, 5e-5, 20, 2)   # noqa: E731
+    assert f(0) == pytest.approx(5e-4)
+    assert f(10) == pytest.approx((5e-4 + 5e-5) / 2)
+    assert f(19.9999) == pytest.approx(5e-5, rel=1e-3)
+    for restart in (20, 60, 140, 300):
+        assert f(restart) == pytest.approx(5e-4)
+        assert f(restart - 1e-4) == pytest.approx(5e-5, rel=1e-3)
+    assert f(40) == pytest.approx((5e-4 + 5e-5) / 2)     # middle of the 40-epoch period
+    assert math.isclose(f(100), (5e-4 + 5e-5) / 2)
+
+
+def test_fused_loop_after_statistics_phase_matches_brevitas():
+    """Past Brevitas's 300 statistics steps the fused loop folds the ReLU into the quantizer;
+    forward values stay bit-identical and gradients agree."""
+    a = TriplePlaneModel(16, 8, quant="int8", seed=5)
+    b = TriplePlaneModel(16, 8, quant="int8", seed=5)
+    b.use_fast_stats(True)
+    FUSED.ensure(True)
+    g = torch.Generator().manual_seed(8)
+    with torch.no_grad():
+        for _ in range(300):
+            uv, hs, ds = (torch.rand(256, 2, generator=g) for _ in range(3))
+            a(uv, hs, ds, mode="brevitas")
+            b(uv, hs, ds, mode="fused")
+    for m in (a, b):
+        for ident in m.idents:
+            assert ident.act_quant.fused_activation_quant_proxy.tensor_quant.scaling_impl.counter == 300
+    uv, hs, ds = (torch.rand(4096, 2, generator=g) for _ in range(3))
+    y = torch.rand(4096, 3, generator=g)
+    for step in range(2):
+        pa, pb = a(uv, hs, ds, mode="brevitas"), b(uv, hs, ds, mode="fused")
+        assert torch.equal(pa, pb)
+        a.zero_grad()
+        b.zero_grad()
+        (pa - y).abs().mean().backward()
+        (pb - y).abs().mean().backward()
+        for (na, qa), (_, qb) in zip(a.named_parameters(), b.named_parameters()):
+            if qa.grad is not None:
+                _grads_close(qb.grad, qa.grad, na)

@@ -1,0 +1,259 @@
+"""Training and export end to end: the smoke profile through the CLIs (loss falls, the export
+loads, its header and model.json hold the scales Brevitas used, int8 x scale gives Brevitas's
+weights), byte-identical exports from the same seed, resume, non-finite steps, bad folders."""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.config import load_config
+from pipeline.directions import grid_pairs, heldout_pairs
+from train.export import export_model, load
+from train.export_format import ExportError, hex_f32
+from train.model import load_model_file, load_trained, save_trained
+from train.trainer import TrainingError, train
+
+from conftest import run_stage_cli
+
+EXPORT_FILES = ("model.json", "weights.i8", "plane_u.f32", "plane_h.f32", "plane_d.f32",
+                "quant_params.h")
+
+
+@dataclasses.dataclass(frozen=True)
+class FakeDataset:
+    """The attributes of synth.dataset.Dataset that training reads, built in memory."""
+    folder: Path
+    hash: str
+    resolution: int
+    n_dirs: int
+    lift: str
+    grid_images: np.ndarray
+    grid_wo: np.ndarray
+    grid_wi: np.ndarray
+    heldout_images: np.ndarray
+    heldout_wo: np.ndarray
+    heldout_wi: np.ndarray
+
+
+def _btf(wo, wi, r):
+    """A smooth analytic BTF: a tileable albedo texture times cos θi plus a lobe around the
+    mirror direction, float16 [P, R, R, 3]."""
+    c = (np.arange(r) + 0.5) / r
+    x, y = np.meshgrid(c, c, indexing="xy")
+    albedo = np.stack([0.4 + 0.3 * np.sin(2 * np.pi * x), 0.3 + 0.2 * np.cos(2 * np.pi * y),
+                       0.2 + 0.1 * np.sin(2 * np.pi * (x + y))], -1)
+    refl = np.stack([-wi[:, 0], -wi[:, 1], wi[:, 2]], -1)
+    lobe = np.maximum(np.sum(refl * wo, -1), 0) ** 8
+    v = albedo[None] * wi[:, 2, None, None, None] + 0.5 * lobe[:, None, None, None]
+    return v.astype(np.float16)
+
+
+def fake_dataset(n=2, r=8, k=4, seed=7) -> FakeDataset:
+    g = grid_pairs(n, dtype=np.float32)
+    h = heldout_pairs(k, seed, n=n, dtype=np.float32)
+    return FakeDataset(folder=Path("fake"), hash="fake-dataset", resolution=r, n_dirs=n,
+                       lift="orthographic", grid_images=_btf(g.wo, g.wi, r), grid_wo=g.wo,
+                       grid_wi=g.wi, heldout_images=_btf(h.wo, h.wi, r), heldout_wo=h.wo,
+                       heldout_wi=h.wi)
+
+
+def small_config(**kw):
+    tc = load_config("smoke").train
+    base = dict(epochs=3, samples_per_epoch=4096 * 4, batch_size=4096, restart_first=3,
+                eval_every=1, eval_pairs=2, hd_resolution=8)
+    base.update(kw)
+    return dataclasses.replace(tc, **base)
+
+
+def _meta(ds):
+    return {"lift": ds.lift, "output_space": "linear", "dataset_hash": ds.hash,
+            "config_hash": "test", "resolution": ds.resolution}
+
+
+def _export_bytes(folder: Path) -> dict:
+    return {f: (folder / f).read_bytes() for f in EXPORT_FILES}
+
+
+# ------------------------------------------------------------------ the smoke profile, real CLIs
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    build = tmp_path_factory.mktemp("train_smoke")
+    run_stage_cli("synth", build)
+    r_train = run_stage_cli("train", build)
+    run_stage_cli("train.export", build)
+    return build / "smoke" / "leather", r_train, build
+
+
+def test_smoke_training_loss_falls_and_export_loads(smoke):
+    root, _, build = smoke
+    with open(root / "train" / "log.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["epoch"]) for r in rows] == [1, 2]
+    assert set(rows[0]) == {"epoch", "samples", "wall_s", "loss", "lr", "heldout_psnr", "bad_steps"}
+    assert float(rows[-1]["loss"]) < float(rows[0]["loss"])
+    assert all(float(r["heldout_psnr"]) > 5 for r in rows)
+    assert int(rows[-1]["samples"]) == 2 * 65536
+    ex = load(root / "export")
+    assert ex.layer_sizes == (24, 32, 32, 32, 3)
+    assert ex.plane_u.shape == (8, 16, 16) and ex.plane_h.shape == (8, 8, 8)
+    assert ex.output_space == "linear" and ex.lift == "orthographic"
+    # up to date: a second run is skipped
+    r = run_stage_cli("train", build)
+    assert "up to date" in r.stderr
+
+
+def test_export_scales_header_and_round_trip(smoke):
+    root, _, _ = smoke
+    model, meta = load_model_file(root / "train" / "model.pt")
+    ex = load(root / "export")
+    # scales Brevitas used: activation quantizers' scale in eval mode and quant_weight().scale
+    trained = load_trained(root / "train")
+    g = torch.Generator().manual_seed(0)
+    feats = (torch.randn(1000, 24, generator=g) * 0.2).numpy()
+    trace = trained.quant_trace(feats)
+    np.testing.assert_array_equal(ex.s_in, trace["s_in"])
+    np.testing.assert_array_equal(ex.s_w, trace["s_w"])
+    # model.json: floats and hex words agree with the loaded scales
+    for l, e in enumerate(ex.model_json["layers"]):
+        for key, arr in (("s_in", ex.s_in), ("s_w", ex.s_w), ("inv_s_in", ex.inv_s_in), ("deq", ex.deq)):
+            assert hex_f32(e[key + "_hex"]) == arr[l]
+            assert np.float32(e[key]) == arr[l]
+    np.testing.assert_array_equal(ex.inv_s_in, (np.float32(1) / ex.s_in).astype(np.float32))
+    np.testing.assert_array_equal(ex.deq, (ex.s_in * ex.s_w).astype(np.float32))
+    # quant_params.h: each #define's bit pattern is the value in model.json
+    header = (root / "export" / "quant_params.h").read_text()
+    for l in range(4):
+        for name, arr in (("S_IN", ex.s_in), ("S_W", ex.s_w), ("INV_S_IN", ex.inv_s_in), ("DEQ", ex.deq)):
+            m = re.search(rf"#define QTP_{name}_{l}_BITS (0x[0-9a-f]{{8}})u", header)
+            assert m, f"QTP_{name}_{l}_BITS missing"
+            assert hex_f32(m.group(1)) == arr[l]
+    # round trip: int8 weights x scale reproduce Brevitas's quantized weights exactly
+    with torch.no_grad():
+        for l, lin in enumerate(model.linears):
+            qw = lin.quant_weight()
+            w = torch.from_numpy(ex.weights[l].astype(np.float32)) * torch.tensor(ex.s_w[l])
+            assert torch.equal(w, qw.value), f"layer {l}"
+            assert np.array_equal(ex.weights[l], qw.int().numpy().astype(np.int8))
+    # planes as trained
+    np.testing.assert_array_equal(ex.plane_u, model.plane_u.detach().numpy())
+    np.testing.assert_array_equal(ex.plane_d, model.plane_d.detach().numpy())
+
+
+def test_predict_api_and_emulator_agree(smoke):
+    root, _, _ = smoke
+    emulator = pytest.importorskip("infer_cuda.emulator")
+    trained = load_trained(root / "train")
+    em = emulator.load(root / "export", impl="numpy")
+    g = np.random.default_rng(1)
+    n = 4000
+    uv = g.random((n, 2)).astype(np.float32)
+    h = heldout_pairs(n, 3, dtype=np.float32)
+    fq = trained.predict(uv, h.wo, h.wi, mode="fake_quant")
+    fp = trained.predict(uv, h.wo, h.wi, mode="fp32")
+    assert fq.shape == fp.shape == (n, 3) and fq.dtype == np.float32
+    assert np.all(fq >= 0) and np.all(np.isfinite(fq))
+    ref = em.evaluate(uv, h.wi, h.wo)
+    # Brevitas divides by the scale, the emulator multiplies by inv_s: rare one-step flips only.
+    close = np.abs(fq - ref) <= 1e-6 + 1e-5 * np.abs(ref)
+    assert close.mean() > 0.99
+    assert np.abs(fq - fp).mean() < 0.05       # quantization error is small, not zero
+    assert np.abs(fq - fp).max() > 0
+    hs, ds = trained.squares(h.wo, h.wi)
+    feats = trained.features(uv, hs, ds)
+    np.testing.assert_array_equal(feats, em.features(uv, hs, ds))
+    t = trained.quant_trace(feats)
+    e = em.mlp_trace(feats)
+    for l in range(4):
+        assert (t["q"][l] == e["q"][l]).mean() > 0.999
+
+
+def test_tampered_export_refused(smoke, tmp_path):
+    root, _, _ = smoke
+    for case in ("truncate", "checksum", "version"):
+        d = tmp_path / case
+        shutil.copytree(root / "export", d)
+        if case == "truncate":
+            (d / "weights.i8").write_bytes((d / "weights.i8").read_bytes()[:-4])
+            with pytest.raises(ExportError, match="weights.i8"):
+                load(d)
+        elif case == "checksum":
+            b = bytearray((d / "plane_u.f32").read_bytes())
+            b[17] ^= 0x40
+            (d / "plane_u.f32").write_bytes(bytes(b))
+            with pytest.raises(ExportError, match="plane_u.f32.*sha256"):
+                load(d)
+        else:
+            text = (d / "model.json").read_text().replace('"format_version": 1', '"format_version": 2')
+            (d / "model.json").write_text(text)
+            with pytest.raises(ExportError, match="model.json.*format_version"):
+                load(d)
+
+
+# ------------------------------------------------------------------ in-process, fake dataset
+def test_same_seed_byte_identical_exports_and_resume(tmp_path):
+    ds = fake_dataset()
+    tc = small_config()
+    outs = []
+    for name in ("a", "b"):
+        res = train(ds, tc, "linear")
+        export_model(res.model, _meta(ds), tmp_path / name)
+        outs.append(_export_bytes(tmp_path / name))
+    assert outs[0] == outs[1]
+    # a run interrupted after epoch 1 and resumed from its checkpoint gives the same export
+    key = {"config": "k", "dataset": ds.hash}
+    train(ds, tc, "linear", out=tmp_path / "run", resume_key=key, stop_after_epochs=1)
+    assert (tmp_path / "run" / "checkpoint.pt").is_file()
+    res = train(ds, tc, "linear", out=tmp_path / "run", resume_key=key)
+    assert res.resumed_from == 1 and len(res.log) == 3
+    export_model(res.model, _meta(ds), tmp_path / "resumed")
+    # Resume restores weights, optimizer and quantizer state exactly (checked by the log); the
+    # continuation can differ from the uninterrupted run by float rounding (measured: one ulp in
+    # a plane value), not more.
+    resumed = load(tmp_path / "resumed")
+    ref = load(tmp_path / "a")
+    nowall = lambda row: {k: v for k, v in row.items() if k != "wall_s"}  # noqa: E731
+    assert nowall(res.log[0]) == nowall(train(ds, tc, "linear", stop_after_epochs=1).log[0])
+    for name in ("plane_u", "plane_h", "plane_d"):
+        np.testing.assert_allclose(getattr(resumed, name), getattr(ref, name), rtol=0, atol=1e-5)
+    for w, v in zip(resumed.weights, ref.weights):
+        assert np.abs(w.astype(int) - v.astype(int)).max() <= 1
+    np.testing.assert_allclose(resumed.s_in, ref.s_in, rtol=1e-4)
+    # another seed gives other weights
+    res = train(ds, small_config(seed=1), "linear")
+    export_model(res.model, _meta(ds), tmp_path / "seed1")
+    assert _export_bytes(tmp_path / "seed1")["weights.i8"] != outs[0]["weights.i8"]
+    # save/load of model.pt keeps the exported values
+    save_trained(tmp_path / "model.pt", res.model, _meta(ds))
+    m2, _ = load_model_file(tmp_path / "model.pt")
+    export_model(m2, _meta(ds), tmp_path / "reloaded")
+    assert _export_bytes(tmp_path / "reloaded") == _export_bytes(tmp_path / "seed1")
+
+
+def test_nonfinite_steps_skipped_then_stop(tmp_path):
+    ds = fake_dataset()
+    bad = ds.grid_images.copy()
+    bad[3, 2, 5, 1] = np.inf                  # one texel of 1024: some batches hit it
+    res = train(dataclasses.replace(ds, grid_images=bad), small_config(batch_size=256,
+                samples_per_epoch=256 * 16, epochs=2), "linear")
+    assert 0 < res.bad_steps < 32
+    assert res.log[-1]["bad_steps"] == res.bad_steps
+    assert all(np.isfinite(p.detach().numpy()).all() for p in res.model.parameters())
+    allbad = np.full_like(ds.grid_images, np.inf)
+    with pytest.raises(TrainingError, match="5 consecutive training steps"):
+        train(dataclasses.replace(ds, grid_images=allbad), small_config(max_bad_steps=5), "linear")
+
+
+def test_log1p_output_space_and_fp32_quant_none():
+    ds = fake_dataset()
+    res = train(ds, small_config(quant="none", epochs=2, restart_first=2), "log1p")
+    assert res.log[-1]["loss"] < res.log[0]["loss"]
+    assert res.model.quant == "none"
+    with pytest.raises(ExportError, match="quant=none"):
+        export_model(res.model, _meta(ds), Path("/nonexistent/never"))

@@ -1,0 +1,1 @@
+"""train/: quantization-aware training of the triple-plane model (Brevitas) and its export."""

@@ -1,0 +1,98 @@
+"""The export stage (`python -m train.export`): int8 weights, fp32 planes and the scales read
+from the trained Brevitas quantizers, written by train.export_format.write_export (DESIGN §5)."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.config import section_hash
+from pipeline.console import get_logger
+from pipeline.stage import Stage, StageContext, StageError, stage_main
+
+from .export_format import ExportError, write_export
+from .export_format import load as _format_load
+from .model import MODEL_FILE, TriplePlaneModel, load_model_file
+
+SECTIONS = ("material", "export")
+
+
+def load(folder):
+    """Validated export folder -> ExportedModel (train.export_format.load)."""
+    return _format_load(folder)
+
+
+@torch.no_grad()
+def export_arrays(model: TriplePlaneModel) -> dict:
+    """Everything write_export needs, taken from the Brevitas quantizers of `model` (eval mode):
+    weights = quant_weight().int() as int8 [out,in]; s_w = quant_weight().scale; s_in = the
+    activation quantizer's scale (the learned parameter, or the statistics buffer if training
+    stopped within the statistics phase). Checks that the integers times the scales give back
+    Brevitas's fake-quant weights exactly."""
+    if model.quant != "int8":
+        raise ExportError("export: the model was trained with train.quant=none; the int8 export "
+                          "needs a quantization-aware model (train.quant=int8)")
+    model.eval()
+    weights, s_w = [], []
+    for l, lin in enumerate(model.linears):
+        qw = lin.quant_weight()
+        w_int = qw.int()
+        if int(w_int.abs().max()) > 127:
+            raise ExportError(f"export: layer {l} weights exceed the narrow int8 range")
+        scale = qw.scale.reshape(())
+        if not torch.equal(w_int.to(torch.float32) * scale, qw.value):
+            raise ExportError(f"export: layer {l}: int8 weights x scale differ from Brevitas's "
+                              f"quantized weights")
+        weights.append(w_int.to(torch.int8).numpy().copy())
+        s_w.append(np.float32(scale))
+    s_in, s_w2 = model.quant_scales()
+    if not np.array_equal(np.array(s_w, np.float32), s_w2):
+        raise ExportError("export: weight scales changed between reads")
+    plane_u, plane_h, plane_d = model.planes_numpy()
+    return {"weights": weights, "s_in": s_in, "s_w": np.array(s_w, np.float32),
+            "plane_u": plane_u, "plane_h": plane_h, "plane_d": plane_d}
+
+
+def export_model(model: TriplePlaneModel, meta: dict, folder) -> None:
+    a = export_arrays(model)
+    write_export(folder, a["weights"], a["s_in"], a["s_w"], a["plane_u"], a["plane_h"],
+                 a["plane_d"], meta)
+
+
+class ExportStage(Stage):
+    """Export a trained model: model.json, weights.i8, plane_{u,h,d}.f32, quant_params.h."""
+
+    name = "export"
+    sections = SECTIONS
+
+    def inputs(self, ctx: StageContext) -> list[Path]:
+        return [ctx.dir("train") / MODEL_FILE]
+
+    def run(self, ctx: StageContext) -> None:
+        log = get_logger(self.name)
+        try:
+            model, tmeta = load_model_file(ctx.dir("train") / MODEL_FILE)
+        except (FileNotFoundError, ValueError) as e:
+            raise StageError(str(e)) from None
+        meta = {"lift": tmeta["lift"], "output_space": tmeta["output_space"],
+                "dataset_hash": tmeta["dataset_hash"],
+                # The export's config hash covers what decided the weights (the train
+                # config, recorded by training) and the export section itself.
+                "config_hash": section_hash(ctx.cfg, SECTIONS + ("train",)),
+                "train_config_hash": tmeta["config_hash"],
+                "resolution": tmeta["resolution"], "material": tmeta.get("material"),
+                "format_version": ctx.cfg.export.format_version}
+        try:
+            export_model(model, meta, ctx.out)
+            load(ctx.out)
+        except ExportError as e:
+            raise StageError(str(e)) from None
+        log.info(f"export: {ctx.out}")
+
+
+STAGE = ExportStage()
+
+if __name__ == "__main__":
+    sys.exit(stage_main(STAGE))

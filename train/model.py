@@ -1,0 +1,533 @@
+"""The quantized triple-plane model of DESIGN §3: U/H/D feature planes sampled bilinearly, then a
+24→32→32→32→3 bias-free ReLU MLP with Brevitas int8 QAT (or the same network in plain fp32)."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from brevitas.nn import QuantIdentity, QuantLinear
+from brevitas.quant import Int8ActPerTensorFloat, Int8WeightPerTensorFloat
+
+QMAX = 127  # narrow signed int8: [-127, 127], the kernel's clamp (DESIGN §3, §4)
+
+
+class Int8NarrowActPerTensorFloat(Int8ActPerTensorFloat):
+    """Per-tensor symmetric signed int8 activation quantizer with narrow range [-127, 127].
+    Brevitas's Int8ActPerTensorFloat is full range [-128, 127]; the kernel clamps to ±127.
+    Scale: learned fp parameter initialised from the 99.999th percentile of |x| over the
+    first 300 training steps (Brevitas's collect_stats_steps)."""
+    narrow_range = True
+
+
+class Int8NarrowWeightPerTensorFloat(Int8WeightPerTensorFloat):
+    """Per-tensor symmetric signed int8 weights, narrow range, scale = max|w| / 127 (stated
+    explicitly although it is Brevitas's default)."""
+    narrow_range = True
+
+
+# --------------------------------------------------------------------------------------------
+# Bilinear plane sampling (DESIGN §3): texel centres at (i+0.5)/N, U wraps, H and D clamp.
+# Prediction (fetch_bilinear below) follows infer_cuda's order of operations exactly. Training
+# uses F.grid_sample on a plane padded by one texel (wrapped for U, edge for H/D): the same
+# bilinear blend (to float rounding) with a fused forward/backward kernel.
+# --------------------------------------------------------------------------------------------
+
+def _pad_plane(plane: torch.Tensor, wrap: bool) -> torch.Tensor:
+    """[C,N,N] -> [1,C,N+2,N+2] with a one-texel border (wrapped or replicated)."""
+    p = plane.unsqueeze(0)
+    if wrap:
+        return F.pad(p, (1, 1, 1, 1), mode="circular")
+    return F.pad(p, (1, 1, 1, 1), mode="replicate")
+
+
+def sample_plane(plane: torch.Tensor, coords: torch.Tensor, wrap: bool) -> torch.Tensor:
+    """plane [C,N,N] (row = second coordinate), coords [B,2] in [0,1] (x = first) -> [B,C]."""
+    n = plane.shape[-1]
+    padded = _pad_plane(plane, wrap)
+    # Texel i of the plane is index i+1 of the padded one; with align_corners=True index k sits
+    # at normalized -1 + 2k/(N+1). x·N − 0.5 + 1 is the padded index of coordinate x.
+    # U wraps: bring the coordinate into [0,1) first so the one-texel border suffices.
+    c = coords - torch.floor(coords) if wrap else coords
+    g = (c * n + 0.5) * (2.0 / (n + 1)) - 1.0
+    out = F.grid_sample(padded, g.view(1, 1, -1, 2), mode="bilinear", padding_mode="border",
+                        align_corners=True)
+    return out.view(plane.shape[0], -1).t()
+
+
+# --------------------------------------------------------------------------------------------
+# Fused fake quantization (the fast training path). Numerically the op Brevitas's IntQuant
+# performs: q = clamp(round_half_even(x / s), -127, 127); y = q·s; gradients as Brevitas's
+# graph gives them (round is straight-through, the clamp passes gradient where |round| <= 127):
+#   dL/dx = g·[|r| <= 127]     dL/ds = Σ g·(q − [|r| <= 127]·x/s)
+# The scale s itself comes from the Brevitas quantizer (statistics phase or learned parameter),
+# so its own gradient path (percentile or parameter) is Brevitas's.
+# --------------------------------------------------------------------------------------------
+
+def _fq_forward_math(x: torch.Tensor, s: torch.Tensor, relu: bool):
+    """y = Brevitas fake-quant of x (of relu(x) when relu): clamp(round(x/s), -127, 127)·s."""
+    if relu:
+        x = torch.relu(x)
+    return torch.round(x / s).clamp(-QMAX, QMAX) * s
+
+
+def _fq_backward_math(g: torch.Tensor, x: torch.Tensor, s: torch.Tensor, relu: bool):
+    """Recomputes z = x/s from the saved input (cheaper in memory traffic than saving masks):
+    inside = [|round(z)| <= 127] exactly when |z| < 127.5 (the tie ±127.5 rounds to even ±128);
+    dL/dx = g·inside (·[x > 0] when relu), dL/ds = Σ g·(q − inside·z)."""
+    if relu:
+        pos = x > 0
+        x = torch.relu(x)
+    z = x / s
+    q = torch.round(z).clamp(-QMAX, QMAX)
+    inside = z.abs() < QMAX + 0.5
+    gx = torch.where(inside & pos if relu else inside, g, 0.0)
+    gs = (g * torch.where(inside, q - z, q)).sum()
+    return gx, gs
+
+
+class _FusedKernels:
+    """torch.compile'd (inductor, C++ on the CPU) versions of the two functions above: one
+    pass over the activations each instead of ~8 (eager PyTorch runs each elementwise op as its
+    own pass, and a binary op with a 0-dim scale tensor is a slow path on this build). Falls back
+    to the eager functions when compilation is unavailable."""
+
+    def __init__(self):
+        self.forward, self.backward = _fq_forward_math, _fq_backward_math
+        self.compiled = False
+        self.tried = False
+
+    def ensure(self, enable: bool, log=None) -> None:
+        if self.tried or not enable:
+            return
+        self.tried = True
+        try:
+            import torch._dynamo
+            # One specialized kernel per (shape, relu) pair; tests and benchmarks that train
+            # several configurations in one process need more than the default 8.
+            cfg = torch._dynamo.config
+            cfg.recompile_limit = max(getattr(cfg, "recompile_limit", 8), 256)
+            if hasattr(cfg, "accumulated_recompile_limit"):
+                cfg.accumulated_recompile_limit = max(cfg.accumulated_recompile_limit, 4096)
+            fwd = torch.compile(_fq_forward_math, dynamic=False, fullgraph=True)
+            bwd = torch.compile(_fq_backward_math, dynamic=False, fullgraph=True)
+            x = torch.linspace(-300.0, 300.0, 4096).reshape(128, 32)
+            s = torch.tensor(1.3)
+            for relu in (False, True):
+                if not torch.equal(fwd(x, s, relu), _fq_forward_math(x, s, relu)):
+                    raise RuntimeError("compiled fake-quant differs from eager")
+                bwd(x, x, s, relu)
+            self.forward, self.backward, self.compiled = fwd, bwd, True
+        except Exception as e:  # no compiler, unsupported platform: eager is correct, slower
+            if log is not None:
+                log.warning(f"torch.compile of the fused fake-quant failed ({type(e).__name__}: "
+                            f"{str(e).splitlines()[0] if str(e) else ''}); using eager ops")
+
+
+    def call(self, which: str, *args):
+        """Run the compiled kernel; if it fails at run time (e.g. a new shape it cannot
+        compile), switch to the eager functions for the rest of the process."""
+        fn = getattr(self, which)
+        if not self.compiled:
+            return fn(*args)
+        try:
+            return fn(*args)
+        except Exception as e:
+            from pipeline.console import get_logger
+            get_logger("train").warning(f"compiled fake-quant failed at run time ({type(e).__name__}); "
+                                        f"using eager ops from now on")
+            self.forward, self.backward, self.compiled = _fq_forward_math, _fq_backward_math, False
+            return getattr(self, which)(*args)
+
+
+FUSED = _FusedKernels()
+
+
+class _FakeQuant(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, s, relu):
+        ctx.save_for_backward(x, s)
+        ctx.relu = relu
+        return FUSED.call("forward", x, s, relu)
+
+    @staticmethod
+    def backward(ctx, g):
+        x, s = ctx.saved_tensors
+        gx, gs = FUSED.call("backward", g.contiguous(), x, s, ctx.relu)
+        return gx, gs.reshape(s.shape), None
+
+
+def fake_quant(x: torch.Tensor, s: torch.Tensor, relu: bool = False) -> torch.Tensor:
+    """Brevitas's fake quantization of x (or of relu(x), fused) with the scale s."""
+    return _FakeQuant.apply(x, s, relu)
+
+
+class FastAbsPercentile(nn.Module):
+    """Drop-in for Brevitas's AbsPercentile over the whole tensor, same value: the k-th smallest
+    |x| with k = floor(0.01·q·numel + 0.5) is the (numel−k+1)-th largest, which topk finds in one
+    pass (for q = 99.999 and 16384×32 values: the 6th largest) where kthvalue selects over all."""
+
+    def __init__(self, q: float):
+        super().__init__()
+        self.q = float(q)
+
+    CHUNK = 64
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a = x.abs().reshape(-1)
+        n = a.numel()
+        k = int(math.floor(0.01 * self.q * n + 0.5))
+        m = n - k + 1
+        if m > 64 or n % self.CHUNK or n // self.CHUNK < m:
+            return torch.kthvalue(a, k)[0]
+        # The m largest chunk maxima are m distinct elements, so the m-th largest of them is a
+        # lower bound t of the m-th largest |x|: every one of the top m is >= t. Selecting
+        # a >= t leaves a few hundred candidates for topk.
+        with torch.no_grad():
+            chunk_max = a.detach().view(-1, self.CHUNK).amax(dim=1)
+            t = torch.topk(chunk_max, m, sorted=True)[0][-1]
+            idx = torch.nonzero(a.detach() >= t).view(-1)
+        cand = a.index_select(0, idx)
+        return torch.topk(cand, m, sorted=True)[0][-1]
+
+
+def _act_tensor_quant(ident: QuantIdentity):
+    return ident.act_quant.fused_activation_quant_proxy.tensor_quant
+
+
+def act_scale(ident: QuantIdentity, x: torch.Tensor) -> torch.Tensor:
+    """The scale Brevitas's activation quantizer uses for x (same call its forward makes, so the
+    statistics phase, the 300-step counter and the learned parameter all advance as in Brevitas)."""
+    tq = _act_tensor_quant(ident)
+    bit_width = tq.msb_clamp_bit_width_impl()
+    threshold = tq.int_scaling_impl(bit_width)
+    return tq.scaling_impl(x, threshold)
+
+
+# --------------------------------------------------------------------------------------------
+# The network
+# --------------------------------------------------------------------------------------------
+
+class TriplePlaneModel(nn.Module):
+    """Feature planes U [C,R,R], H and D [C,N,N] + MLP 3C→hidden→hidden→hidden→3.
+    quant='int8': QuantIdentity (narrow int8) before each QuantLinear (narrow int8 weights, no
+    bias); quant='none': the same layers as plain nn.Linear in fp32."""
+
+    def __init__(self, resolution: int, hd_resolution: int = 50, channels: int = 8,
+                 hidden: int = 32, quant: str = "int8", seed: int = 0):
+        super().__init__()
+        if quant not in ("int8", "none"):
+            raise ValueError(f"train.quant: {quant!r} is not one of int8, none")
+        self.quant = quant
+        self.channels = channels
+        gen = torch.Generator().manual_seed(int(seed))
+        # Small random features break the symmetry between channels; the MLP learns the scale.
+        init = 0.1
+        self.plane_u = nn.Parameter(torch.randn(channels, resolution, resolution, generator=gen) * init)
+        self.plane_h = nn.Parameter(torch.randn(channels, hd_resolution, hd_resolution, generator=gen) * init)
+        self.plane_d = nn.Parameter(torch.randn(channels, hd_resolution, hd_resolution, generator=gen) * init)
+        sizes = [3 * channels, hidden, hidden, hidden, 3]
+        self.sizes = sizes
+        linears, idents = [], []
+        for l, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+            if quant == "int8":
+                idents.append(QuantIdentity(act_quant=Int8NarrowActPerTensorFloat,
+                                            return_quant_tensor=False))
+                lin = QuantLinear(fan_in, fan_out, bias=False,
+                                  weight_quant=Int8NarrowWeightPerTensorFloat,
+                                  return_quant_tensor=False)
+            else:
+                idents.append(nn.Identity())
+                lin = nn.Linear(fan_in, fan_out, bias=False)
+            # Kaiming-uniform for ReLU, drawn from our generator so the seed decides the init.
+            bound = math.sqrt(6.0 / fan_in)
+            with torch.no_grad():
+                w = torch.rand(fan_out, fan_in, generator=gen) * 2 * bound - bound
+                if l == len(sizes) - 2:
+                    # Output layer: its inputs are ReLU outputs (>= 0) and it has a ReLU too, so
+                    # a channel whose weights are mostly negative can start dead (zero gradient
+                    # everywhere) and never learn. Flipping the sign of a row that sums
+                    # negative keeps the init's magnitudes and avoids that.
+                    w = w * torch.where(w.sum(dim=1, keepdim=True) < 0, -1.0, 1.0)
+                lin.weight.copy_(w)
+            linears.append(lin)
+        self.idents = nn.ModuleList(idents)
+        self.linears = nn.ModuleList(linears)
+
+    # features ---------------------------------------------------------------------------
+    def features(self, uv: torch.Tensor, hs: torch.Tensor, ds: torch.Tensor) -> torch.Tensor:
+        """[B,24] = [H(8), U(8), D(8)] sampled at hs, uv, ds."""
+        fh = sample_plane(self.plane_h, hs, wrap=False)
+        fu = sample_plane(self.plane_u, uv, wrap=True)
+        fd = sample_plane(self.plane_d, ds, wrap=False)
+        return torch.cat([fh, fu, fd], dim=1)
+
+    # MLP ----------------------------------------------------------------------------------
+    def mlp(self, f: torch.Tensor, mode: str = "brevitas") -> torch.Tensor:
+        """mode: 'brevitas' (Brevitas modules as they are), 'fused' (Brevitas scales, fused
+        fake-quant op), 'fp32' (same weights, quantizers bypassed)."""
+        x = f
+        if self.quant == "none" or mode == "fp32":
+            for lin in self.linears:
+                x = torch.relu(F.linear(x, lin.weight))
+            return x
+        if mode == "brevitas":
+            for ident, lin in zip(self.idents, self.linears):
+                x = torch.relu(lin(ident(x)))
+            return x
+        if mode == "fused":
+            pre = False   # x holds the previous layer's accumulator, ReLU not yet applied
+            for ident, lin in zip(self.idents, self.linears):
+                sc = _act_tensor_quant(ident).scaling_impl
+                if pre and (not sc.training or sc.counter >= sc.collect_stats_steps):
+                    # Learned scale: the quantizer never reads x, so the ReLU fuses into it.
+                    x = fake_quant(x, act_scale(ident, x), relu=True)
+                else:
+                    if pre:
+                        x = torch.relu(x)   # statistics phase: Brevitas's percentile reads x
+                    x = fake_quant(x, act_scale(ident, x))
+                # Brevitas's weight quantizer itself (scale = max|w|/127, round, clamp), called
+                # without the proxy and QuantTensor wrapping; a 32×32 tensor, cheap.
+                w = lin.weight_quant.tensor_quant(lin.weight)[0]
+                x = F.linear(x, w)
+                pre = True
+            return torch.relu(x)
+        raise ValueError(f"mlp mode {mode!r} is not one of brevitas, fused, fp32")
+
+    def use_fast_stats(self, enable: bool = True) -> None:
+        """Swap the percentile of each activation quantizer's statistics phase for
+        FastAbsPercentile (same value) or back to Brevitas's AbsPercentile."""
+        if self.quant != "int8":
+            return
+        for ident in self.idents:
+            stats = _act_tensor_quant(ident).scaling_impl.stats
+            cur = stats.stats_impl
+            if enable and not isinstance(cur, FastAbsPercentile):
+                if cur.stats_reduce_dim is not None:
+                    raise ValueError("use_fast_stats: expected a per-tensor percentile")
+                fast = FastAbsPercentile(cur.q)
+                object.__setattr__(fast, "brevitas_impl", cur)  # kept outside the module tree
+                stats.stats_impl = fast
+            elif not enable and isinstance(cur, FastAbsPercentile):
+                stats.stats_impl = cur.brevitas_impl
+
+    def forward(self, uv, hs, ds, mode: str = "brevitas"):
+        return self.mlp(self.features(uv, hs, ds), mode)
+
+    # export helpers ------------------------------------------------------------------------
+    @torch.no_grad()
+    def quant_scales(self):
+        """(s_in, s_w) per layer as float32, read from the Brevitas quantizers in eval mode."""
+        if self.quant != "int8":
+            raise ValueError("quant_scales: model was trained with train.quant=none")
+        was = self.training
+        self.eval()
+        s_in, s_w = [], []
+        for ident, lin in zip(self.idents, self.linears):
+            probe = torch.zeros(1, lin.in_features)
+            s_in.append(float(act_scale(ident, probe).reshape(())))
+            s_w.append(float(lin.quant_weight().scale.reshape(())))
+        self.train(was)
+        return np.array(s_in, np.float32), np.array(s_w, np.float32)
+
+    @torch.no_grad()
+    def int_weights(self):
+        """int8 [out,in] per layer from Brevitas's quant_weight()."""
+        out = []
+        for lin in self.linears:
+            qw = lin.quant_weight()
+            out.append(qw.int().to(torch.int8).numpy().copy())
+        return out
+
+    def planes_numpy(self):
+        return (self.plane_u.detach().numpy().astype(np.float32).copy(),
+                self.plane_h.detach().numpy().astype(np.float32).copy(),
+                self.plane_d.detach().numpy().astype(np.float32).copy())
+
+
+def direction_coords(wo: np.ndarray, wi: np.ndarray, lift: str):
+    """(hs, ds) float32 [N,2]: concentric-square coordinates of the Rusinkiewicz h and d,
+    computed from float32 directions in float32 (as infer_cuda/emulator.py's squares() does, so
+    fake-quant predictions and the emulator see the same inputs)."""
+    from pipeline.directions import half_diff, hemisphere_to_square
+
+    h, d = half_diff(np.asarray(wi, np.float32), np.asarray(wo, np.float32))
+    return (hemisphere_to_square(h, lift=lift).astype(np.float32),
+            hemisphere_to_square(d, lift=lift).astype(np.float32))
+
+
+# --------------------------------------------------------------------------------------------
+# Trained model on disk (train/model.pt) and the prediction API used by bench
+# --------------------------------------------------------------------------------------------
+
+MODEL_FILE = "model.pt"
+MODEL_FORMAT = "qtp-train-model"
+MODEL_VERSION = 1
+
+
+def fetch_bilinear(plane: np.ndarray, s: np.ndarray, wrap: bool) -> np.ndarray:
+    """plane [C, rows, cols] float32, s [N,2] -> [N, C] float32, in the order of operations of
+    infer_cuda (qtp_device.cuh / emulator.py): wrap u − floor(u) or clamp to [0,1]; x = s·N −
+    0.5; t = x − floor(x); top = v00·(1−tx) + v01·tx; f = top·(1−ty) + bot·ty. Non-finite
+    coordinates or features give 0."""
+    f32 = np.float32
+    plane = np.asarray(plane, dtype=np.float32)
+    c, rows, cols = plane.shape
+    s = np.asarray(s, dtype=np.float32)
+    s0, s1 = s[:, 0].copy(), s[:, 1].copy()
+    valid = np.isfinite(s0) & np.isfinite(s1)
+    s0[~valid] = 0
+    s1[~valid] = 0
+    if wrap:
+        s0, s1 = s0 - np.floor(s0), s1 - np.floor(s1)
+    else:
+        s0 = np.minimum(np.maximum(s0, f32(0)), f32(1))
+        s1 = np.minimum(np.maximum(s1, f32(0)), f32(1))
+    x = s0 * f32(cols) - f32(0.5)
+    y = s1 * f32(rows) - f32(0.5)
+    xf, yf = np.floor(x), np.floor(y)
+    tx, ty = x - xf, y - yf
+    ux, uy = f32(1) - tx, f32(1) - ty
+    ix, iy = xf.astype(np.int64), yf.astype(np.int64)
+    if wrap:
+        x0, x1 = np.mod(ix, cols), np.mod(ix + 1, cols)
+        y0, y1 = np.mod(iy, rows), np.mod(iy + 1, rows)
+    else:
+        x0, x1 = np.maximum(ix, 0), np.minimum(ix + 1, cols - 1)
+        y0, y1 = np.maximum(iy, 0), np.minimum(iy + 1, rows - 1)
+    p = np.ascontiguousarray(plane.transpose(1, 2, 0))
+    ux, tx, uy, ty = ux[:, None], tx[:, None], uy[:, None], ty[:, None]
+    top = p[y0, x0] * ux + p[y0, x1] * tx
+    bot = p[y1, x0] * ux + p[y1, x1] * tx
+    f = top * uy + bot * ty
+    ok = valid[:, None] & np.isfinite(f)
+    return np.where(ok, f, f32(0)).astype(np.float32, copy=False)
+
+
+def save_trained(path, model: TriplePlaneModel, meta: dict) -> None:
+    """model.pt: architecture, Brevitas state and meta (lift, output_space, hashes)."""
+    import io as _io
+
+    from pipeline.io import atomic_write
+
+    from .trainer import quantizer_state
+
+    payload = {"format": MODEL_FORMAT, "version": MODEL_VERSION,
+               "arch": {"resolution": int(model.plane_u.shape[-1]),
+                        "hd_resolution": int(model.plane_h.shape[-1]),
+                        "channels": model.channels, "hidden": model.sizes[1], "quant": model.quant},
+               "state_dict": model.state_dict(), "quantizers": quantizer_state(model),
+               "meta": dict(meta)}
+    buf = _io.BytesIO()
+    torch.save(payload, buf)
+    with atomic_write(path, "wb") as f:
+        f.write(buf.getvalue())
+
+
+def load_model_file(path) -> tuple[TriplePlaneModel, dict]:
+    """(model in eval mode, meta) from a model.pt; names the file on any problem."""
+    from .trainer import restore_quantizer_state
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: trained model missing (run `python -m train`)")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise ValueError(f"{path}: unreadable model file ({type(e).__name__}: {e})") from None
+    if not isinstance(payload, dict) or payload.get("format") != MODEL_FORMAT or \
+            payload.get("version") != MODEL_VERSION:
+        raise ValueError(f"{path}: not a {MODEL_FORMAT} version {MODEL_VERSION} file")
+    a = payload["arch"]
+    model = TriplePlaneModel(a["resolution"], a["hd_resolution"], a["channels"], a["hidden"],
+                             a["quant"], seed=0)
+    model.load_state_dict(payload["state_dict"])
+    restore_quantizer_state(model, payload["quantizers"])
+    model.eval()
+    return model, dict(payload["meta"])
+
+
+class TrainedModel:
+    """A trained model for prediction: .predict(uv, wo, wi, mode) -> linear RGB; .brevitas_model
+    (the nn.Module, for ONNX/QCDQ export); .quant_trace(features) (Brevitas's integers)."""
+
+    def __init__(self, model: TriplePlaneModel, meta: dict):
+        self.brevitas_model = model
+        self.meta = meta
+        self.lift = meta["lift"]
+        self.output_space = meta["output_space"]
+
+    def squares(self, wo, wi):
+        return direction_coords(wo, wi, self.lift)
+
+    def features(self, uv, hs, ds) -> np.ndarray:
+        """[N,24] float32 features [H, U, D], interpolated in the emulator's order."""
+        m = self.brevitas_model
+        pu, ph, pd = m.planes_numpy()
+        uv = np.asarray(uv, np.float32).reshape(-1, 2)
+        return np.concatenate([fetch_bilinear(ph, np.asarray(hs, np.float32).reshape(-1, 2), False),
+                               fetch_bilinear(pu, uv, True),
+                               fetch_bilinear(pd, np.asarray(ds, np.float32).reshape(-1, 2), False)],
+                              axis=1)
+
+    @torch.no_grad()
+    def mlp_space(self, features: np.ndarray, mode: str = "fake_quant", chunk: int = 1 << 16) -> np.ndarray:
+        """Network output in training space (log1p or linear) for [N,24] features."""
+        if mode not in ("fake_quant", "fp32"):
+            raise ValueError(f"predict mode {mode!r} is not one of fake_quant, fp32")
+        m = self.brevitas_model
+        m.eval()
+        mlp_mode = "brevitas" if mode == "fake_quant" else "fp32"
+        f = np.asarray(features, np.float32).reshape(-1, m.sizes[0])
+        f = np.where(np.isfinite(f), f, np.float32(0))
+        out = [m.mlp(torch.from_numpy(np.ascontiguousarray(f[a:a + chunk])), mlp_mode).numpy()
+               for a in range(0, len(f), chunk)]
+        return np.concatenate(out, axis=0) if out else np.zeros((0, 3), np.float32)
+
+    def predict(self, uv, wo, wi, mode: str = "fake_quant") -> np.ndarray:
+        """Linear RGB float32 [N,3] at texel coords uv [N,2] for view wo and light wi [N,3].
+        mode 'fake_quant': Brevitas int8 fake quantization; 'fp32': the same trained weights
+        with the quantizers disabled."""
+        from .trainer import decode_output
+
+        uv = np.asarray(uv, np.float32).reshape(-1, 2)
+        wo = np.broadcast_to(np.asarray(wo, np.float32), (len(uv), 3))
+        wi = np.broadcast_to(np.asarray(wi, np.float32), (len(uv), 3))
+        hs, ds = self.squares(wo, wi)
+        y = self.mlp_space(self.features(uv, hs, ds), mode)
+        return decode_output(y, self.output_space)
+
+    @torch.no_grad()
+    def quant_trace(self, features) -> dict:
+        """Brevitas's integers per layer for [N,24] features: q[l] int8 [N, in_l] (input of
+        layer l as Brevitas quantized it), acc[l] int32 [N, out_l] (its float accumulation
+        divided by s_in·s_w and rounded), s_in, s_w float32, and rgb (training space)."""
+        m = self.brevitas_model
+        if m.quant != "int8":
+            raise ValueError("quant_trace: model was trained with train.quant=none")
+        m.eval()
+        x = torch.from_numpy(np.where(np.isfinite(f := np.asarray(features, np.float32).reshape(-1, m.sizes[0])),
+                                      f, np.float32(0)))
+        qs, accs, s_in, s_w = [], [], [], []
+        for ident, lin in zip(m.idents, m.linears):
+            qt = ident.act_quant(x)
+            qw = lin.quant_weight()
+            qs.append(qt.int().to(torch.int8).numpy())
+            y = F.linear(qt.value, qw.value)
+            scale = (qt.scale * qw.scale).reshape(())
+            accs.append(torch.round(y / scale).to(torch.int32).numpy())
+            s_in.append(float(qt.scale.reshape(())))
+            s_w.append(float(qw.scale.reshape(())))
+            x = torch.relu(y)
+        return {"q": qs, "acc": accs, "s_in": np.array(s_in, np.float32),
+                "s_w": np.array(s_w, np.float32), "rgb": x.numpy()}
+
+
+def load_trained(train_folder) -> TrainedModel:
+    """The model a train stage left in `train_folder` (its model.pt)."""
+    model, meta = load_model_file(Path(train_folder) / MODEL_FILE)
+    return TrainedModel(model, meta)

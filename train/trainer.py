@@ -1,0 +1,277 @@
+"""The training loop: AdamW, L1, cosine annealing with warm restarts, per-epoch CSV log with the
+held-out PSNR, checkpoints with resume, and skipping (and counting) non-finite steps."""
+from __future__ import annotations
+
+import csv
+import io
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.console import get_logger, progress
+from pipeline.io import atomic_write
+
+from .data import HeldoutSet, TrainSamples
+from .model import FUSED, TriplePlaneModel, _act_tensor_quant
+
+LOG_COLUMNS = ("epoch", "samples", "wall_s", "loss", "lr", "heldout_psnr", "bad_steps")
+CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_FORMAT = "qtp-train-checkpoint"
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (diverged, bad input); the message says why and what to change."""
+
+
+def lr_at(t_epochs: float, lr_max: float, lr_min: float, first: int, mult: int) -> float:
+    """Cosine annealing with warm restarts (SGDR) at fractional epoch t: restarts at first,
+    first·(1+mult), ... (20, 60, 140, 300 for first=20, mult=2)."""
+    period, t = float(first), float(t_epochs)
+    while t >= period:
+        t -= period
+        period *= mult
+    return lr_min + (lr_max - lr_min) * 0.5 * (1.0 + math.cos(math.pi * t / period))
+
+
+def epoch_seed(seed: int, epoch: int) -> int:
+    """Batches of epoch e depend on (seed, e) only, so a resumed run draws the same batches."""
+    return (int(seed) * 1_000_003 + int(epoch) * 7919 + 12345) % (1 << 62)
+
+
+def quantizer_state(model: TriplePlaneModel) -> list:
+    """Brevitas's activation-scale state that its state_dict does not carry faithfully: the
+    statistics counter, the running buffer and the raw parameter (during the statistics phase
+    state_dict stores the buffer as the value, which would be multiplied in again at step 300)."""
+    out = []
+    if model.quant != "int8":
+        return out
+    for ident in model.idents:
+        sc = _act_tensor_quant(ident).scaling_impl
+        out.append({"counter": int(sc.counter), "buffer": sc.buffer.detach().clone(),
+                    "value": sc.value.detach().clone()})
+    return out
+
+
+def restore_quantizer_state(model: TriplePlaneModel, state: list) -> None:
+    if model.quant != "int8":
+        return
+    with torch.no_grad():
+        for ident, st in zip(model.idents, state):
+            sc = _act_tensor_quant(ident).scaling_impl
+            sc.counter = int(st["counter"])
+            sc.buffer.copy_(st["buffer"])
+            sc.value.copy_(st["value"])
+
+
+def build_optimizer(model: TriplePlaneModel, tc) -> torch.optim.Optimizer:
+    """AdamW; weight decay on planes and MLP weights, none on the quantizers' scale parameters
+    (decaying them would shrink the learned scales, and during the statistics phase it would
+    scale the initial value that Brevitas multiplies the statistics into)."""
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        (no_decay if ("act_quant" in name or "scaling_impl" in name) else decay).append(p)
+    groups = [{"params": decay, "weight_decay": tc.weight_decay}]
+    if no_decay:
+        groups.append({"params": no_decay, "weight_decay": 0.0})
+    return torch.optim.AdamW(groups, lr=tc.lr_max, betas=(0.9, 0.999), eps=1e-8)
+
+
+@dataclass
+class TrainResult:
+    model: TriplePlaneModel
+    log: list = field(default_factory=list)
+    samples: int = 0
+    wall_s: float = 0.0
+    bad_steps: int = 0
+    resumed_from: int = 0
+    compiled: bool = False
+    optimizer: object = None
+
+
+def _grads_finite(params) -> bool:
+    for p in params:
+        if p.grad is not None and not bool(torch.isfinite(p.grad).all()):
+            return False
+    return True
+
+
+@torch.no_grad()
+def predict_space(model: TriplePlaneModel, uv, hs, ds, mode: str, chunk: int = 1 << 16) -> np.ndarray:
+    """Network output (training space) for numpy inputs, in chunks, model in eval mode."""
+    was = model.training
+    model.eval()
+    out = []
+    try:
+        for a in range(0, len(uv), chunk):
+            b = a + chunk
+            out.append(model(torch.from_numpy(np.ascontiguousarray(uv[a:b])),
+                             torch.from_numpy(np.ascontiguousarray(hs[a:b])),
+                             torch.from_numpy(np.ascontiguousarray(ds[a:b])), mode=mode).numpy())
+    finally:
+        model.train(was)
+    return np.concatenate(out, axis=0) if out else np.zeros((0, 3), np.float32)
+
+
+def decode_output(y: np.ndarray, output_space: str) -> np.ndarray:
+    """Network output -> linear RGB float32 (exp(y)-1 in float64, rounded once, like the
+    emulator)."""
+    if output_space == "log1p":
+        return np.expm1(np.asarray(y, np.float64)).astype(np.float32)
+    return np.asarray(y, np.float32)
+
+
+def heldout_psnr(model: TriplePlaneModel, held: HeldoutSet, output_space: str,
+                 mode: str = "brevitas") -> float:
+    """Mean over the held-out pairs of the display-transform PSNR (DESIGN §6)."""
+    from bench.metrics import display, psnr
+
+    y = predict_space(model, held.uv, held.hs, held.ds, mode)
+    pred = decode_output(y, output_space).reshape(held.images.shape)
+    vals = [psnr(display(held.images[k]), display(pred[k])) for k in range(held.k)]
+    return float(np.mean(vals))
+
+
+def _save_checkpoint(path: Path, payload: dict) -> None:
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    with atomic_write(path, "wb") as f:
+        f.write(buf.getvalue())
+
+
+def _load_checkpoint(path: Path, resume_key: dict, log):
+    if not path.is_file():
+        return None
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # truncated or foreign file: start over, say so
+        log.warning(f"{path}: unreadable checkpoint ({type(e).__name__}: {e}); starting from epoch 0")
+        return None
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+        log.warning(f"{path}: not a training checkpoint; starting from epoch 0")
+        return None
+    if ck.get("resume_key") != resume_key:
+        log.info(f"{path}: checkpoint is of another config or dataset; starting from epoch 0")
+        return None
+    return ck
+
+
+def write_log_csv(path: Path, rows: list) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=LOG_COLUMNS, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r.get(k) is None else r[k]) for k in LOG_COLUMNS})
+    with atomic_write(path, "wb") as f:
+        f.write(buf.getvalue().encode("utf-8"))
+
+
+def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: dict | None = None,
+          loop: str | None = None, stop_after_epochs: int | None = None,
+          time_budget_s: float | None = None, log_name: str = "train") -> TrainResult:
+    """Train a model on `dataset` with the train config `tc`. With `out`, write a checkpoint
+    after every epoch and the CSV log, and resume from a checkpoint whose resume_key matches.
+    loop: 'fused' (fast path) or 'brevitas' (Brevitas modules as they are); default tc.loop.
+    stop_after_epochs / time_budget_s end the run early (tests, benchmarks)."""
+    log = get_logger(log_name)
+    torch.set_num_threads(int(tc.threads))
+    loop = loop or getattr(tc, "loop", "fused")
+    if loop not in ("fused", "brevitas"):
+        raise TrainingError(f"train.loop: {loop!r} is not one of fused, brevitas")
+    mode = "fp32" if tc.quant == "none" else loop
+    samples = TrainSamples(dataset, output_space)
+    held = HeldoutSet(dataset, tc.eval_pairs)
+    model = TriplePlaneModel(dataset.resolution, tc.hd_resolution, tc.channels, tc.hidden,
+                             tc.quant, tc.seed)
+    if mode == "fused":
+        model.use_fast_stats(True)
+        FUSED.ensure(True, log)
+    opt = build_optimizer(model, tc)
+    params = [p for g in opt.param_groups for p in g["params"]]
+    steps = max(1, math.ceil(tc.samples_per_epoch / tc.batch_size))
+    res = TrainResult(model=model, compiled=FUSED.compiled and mode == "fused")
+    start_epoch, wall, bad_run = 0, 0.0, 0
+    resume_key = dict(resume_key or {})
+    ck_path = Path(out) / CHECKPOINT if out is not None else None
+    if ck_path is not None:
+        ck = _load_checkpoint(ck_path, resume_key, log)
+        if ck is not None:
+            model.load_state_dict(ck["model"])
+            restore_quantizer_state(model, ck["quantizers"])
+            opt.load_state_dict(ck["optimizer"])
+            start_epoch, wall = int(ck["epoch"]), float(ck["wall_s"])
+            res.log, res.samples, res.bad_steps = list(ck["log"]), int(ck["samples"]), int(ck["bad_steps"])
+            bad_run = int(ck["bad_run"])
+            res.resumed_from = start_epoch
+            log.info(f"resuming from {ck_path} after epoch {start_epoch}")
+    end_epoch = tc.epochs if stop_after_epochs is None else min(tc.epochs, stop_after_epochs)
+    model.train()
+    for epoch in range(start_epoch, end_epoch):
+        gen = torch.Generator().manual_seed(epoch_seed(tc.seed, epoch))
+        t0 = time.perf_counter()
+        loss_sum, loss_n = 0.0, 0
+        lr = tc.lr_max
+        bar = progress(range(steps), total=steps, desc=f"epoch {epoch + 1}/{tc.epochs}", unit="step")
+        for step in bar:
+            lr = lr_at(epoch + step / steps, tc.lr_max, tc.lr_min, tc.restart_first, tc.restart_mult)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            uv, hs, ds, target = samples.batch(gen, tc.batch_size)
+            qstate = quantizer_state(model)
+            pred = model(uv, hs, ds, mode=mode)
+            loss = (pred - target).abs().mean()
+            opt.zero_grad(set_to_none=True)
+            ok = bool(torch.isfinite(loss))
+            if ok:
+                loss.backward()
+                ok = _grads_finite(params)
+            if not ok:
+                # Skip: no update, and undo what the statistics phase took from this batch.
+                opt.zero_grad(set_to_none=True)
+                restore_quantizer_state(model, qstate)
+                res.bad_steps += 1
+                bad_run += 1
+                if bad_run >= tc.max_bad_steps:
+                    raise TrainingError(
+                        f"{bad_run} consecutive training steps had a non-finite loss or gradient "
+                        f"(epoch {epoch + 1}, step {step + 1}, lr {lr:.3g}); stopping. Check the "
+                        f"dataset for inf/NaN values or lower train.lr_max")
+                continue
+            bad_run = 0
+            opt.step()
+            loss_sum += float(loss.detach())
+            loss_n += 1
+            res.samples += tc.batch_size
+            if step % 8 == 0:
+                el = time.perf_counter() - t0
+                bar.set_postfix_str(f"loss {loss_sum / max(loss_n, 1):.4g} "
+                                    f"{(step + 1) * tc.batch_size / max(el, 1e-9) / 1e3:.0f} k samples/s")
+        bar.close()
+        wall += time.perf_counter() - t0
+        last = epoch + 1 == tc.epochs or epoch + 1 == end_epoch
+        psnr = None
+        if (epoch + 1) % tc.eval_every == 0 or last:
+            psnr = heldout_psnr(model, held, output_space)
+        row = {"epoch": epoch + 1, "samples": res.samples, "wall_s": round(wall, 3),
+               "loss": float(loss_sum / loss_n) if loss_n else float("nan"),
+               "lr": lr,  # of the epoch's last step
+               "heldout_psnr": None if psnr is None else round(psnr, 4), "bad_steps": res.bad_steps}
+        res.log.append(row)
+        log.info(f"epoch {epoch + 1}/{tc.epochs}: loss {row['loss']:.5g}, "
+                 f"{steps * tc.batch_size / max(time.perf_counter() - t0, 1e-9) / 1e3:.0f} k samples/s"
+                 + (f", held-out PSNR {psnr:.2f} dB" if psnr is not None else ""))
+        if out is not None:
+            write_log_csv(Path(out) / "log.csv", res.log)
+            _save_checkpoint(ck_path, {
+                "format": CHECKPOINT_FORMAT, "resume_key": resume_key, "epoch": epoch + 1,
+                "model": model.state_dict(), "quantizers": quantizer_state(model),
+                "optimizer": opt.state_dict(), "wall_s": wall, "log": res.log,
+                "samples": res.samples, "bad_steps": res.bad_steps, "bad_run": bad_run})
+        if time_budget_s is not None and wall >= time_budget_s:
+            break
+    res.wall_s = wall
+    res.optimizer = opt
+    return res
