@@ -23,7 +23,7 @@ from bench.results import jsonable
 from pipeline.config import REPO_ROOT
 from pipeline.console import get_logger
 from pipeline.io import sha256_file, write_bytes_atomic, write_json_atomic
-from pipeline.stage import Stage, StageContext, StageError, make_context, parser, run_stage
+from pipeline.stage import Stage, StageContext, StageError, stage_main
 
 log = get_logger("bench.stress")
 
@@ -587,24 +587,12 @@ class StressStage(Stage):
 
 
 def main(argv=None) -> int:
-    from pipeline.config import ConfigError, load_config
+    def add_plant(ap):
+        ap.add_argument("--plant", choices=PLANTS, default=None,
+                        help="corrupt a copy of the export first (the suite must then fail)")
 
-    ap = parser("python -m bench.stress", StressStage.__doc__)
-    ap.add_argument("--plant", choices=PLANTS, default=None,
-                    help="corrupt a copy of the export first (the suite must then fail)")
-    args = ap.parse_args(argv)
-    stage = StressStage(args.plant)
-    try:
-        cfg = load_config(args.profile, args.material, args.overrides, args.config)
-        ctx = make_context(stage, cfg, args.build_dir, args.force)
-        run_stage(stage, ctx)
-    except ConfigError as e:
-        print(f"config error: {e}", file=sys.stderr)
-        return e.exit_code
-    except StageError as e:
-        log.error(f"error: {e}")
-        return 1
-    return 0
+    return stage_main(StressStage(), argv, add_arguments=add_plant,
+                      configure=lambda _stage, args: StressStage(args.plant))
 
 
 if __name__ == "__main__":

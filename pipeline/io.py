@@ -28,16 +28,17 @@ _FILE_MODE = 0o666 & ~_umask()  # what open() would give; mkstemp's temporaries 
 
 
 @contextlib.contextmanager
-def atomic_write(path, mode: str = "wb"):
-    """Open a temporary file next to `path`; on a clean exit fsync and rename it to `path`,
-    on an exception remove it and leave `path` untouched."""
+def atomic_path(path):
+    """Yield a temporary path next to `path` for libraries that write by file name (EXR, np.save);
+    on a clean exit fsync it and rename it to `path`, on an exception remove it and leave `path`
+    untouched. The temporary name keeps the suffix for libraries that choose a format by it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=TMP_PREFIX + path.name + ".", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=TMP_PREFIX, suffix=path.name, dir=path.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, mode) as f:
-            yield f
-            f.flush()
+        yield Path(tmp)
+        with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.chmod(tmp, _FILE_MODE)
         os.replace(tmp, path)
@@ -47,29 +48,12 @@ def atomic_write(path, mode: str = "wb"):
         raise
 
 
-def atomic_path(path):
-    """Context manager yielding a temporary path for libraries that write by file name (EXR,
-    np.save); renamed to `path` on success. The temporary name keeps the suffix so that libraries
-    that choose a format by extension still work."""
-    path = Path(path)
-
-    @contextlib.contextmanager
-    def _cm():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=TMP_PREFIX, suffix=path.name, dir=path.parent)
-        os.close(fd)
-        try:
-            yield Path(tmp)
-            with open(tmp, "rb+") as f:
-                os.fsync(f.fileno())
-            os.chmod(tmp, _FILE_MODE)
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
-            raise
-
-    return _cm()
+@contextlib.contextmanager
+def atomic_write(path, mode: str = "wb"):
+    """Open a temporary file next to `path`; it replaces `path` only when the block completes."""
+    with atomic_path(path) as tmp:
+        with open(tmp, mode) as f:
+            yield f
 
 
 def write_bytes_atomic(path, data: bytes) -> None:

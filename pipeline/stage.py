@@ -180,9 +180,16 @@ def parser(prog: str, description: str = "") -> argparse.ArgumentParser:
     return ap
 
 
-def stage_main(stage: Stage, argv=None) -> int:
-    """CLI entry of a stage: `python -m <stage> --material M --profile P [--set k=v] [--force]`."""
-    args = parser(f"python -m {stage.name}", (type(stage).__doc__ or "").strip()).parse_args(argv)
+def stage_main(stage: Stage, argv=None, add_arguments=None, configure=None) -> int:
+    """CLI entry of a stage: `python -m <stage> --material M --profile P [--set k=v] [--force]`.
+    A stage with options of its own adds them with add_arguments(parser) and builds the stage
+    from the parsed arguments with configure(stage, args) -> Stage."""
+    ap = parser(f"python -m {stage.name}", (type(stage).__doc__ or "").strip())
+    if add_arguments:
+        add_arguments(ap)
+    args = ap.parse_args(argv)
+    if configure:
+        stage = configure(stage, args)
     log = get_logger(stage.name)
     try:
         cfg = load_config(args.profile, args.material, args.overrides, args.config)

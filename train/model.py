@@ -32,7 +32,7 @@ class Int8NarrowWeightPerTensorFloat(Int8WeightPerTensorFloat):
 
 # --------------------------------------------------------------------------------------------
 # Bilinear plane sampling (DESIGN §3): texel centres at (i+0.5)/N, U wraps, H and D clamp.
-# Prediction (fetch_bilinear below) follows infer_cuda's order of operations exactly. Training
+# Prediction uses infer_cuda.emulator.fetch_bilinear (the kernel's order of operations). Training
 # uses F.grid_sample on a plane padded by one texel (wrapped for U, edge for H/D): the same
 # bilinear blend (to float rounding) with a fused forward/backward kernel.
 # --------------------------------------------------------------------------------------------
@@ -369,43 +369,9 @@ MODEL_FORMAT = "qtp-train-model"
 MODEL_VERSION = 1
 
 
-def fetch_bilinear(plane: np.ndarray, s: np.ndarray, wrap: bool) -> np.ndarray:
-    """plane [C, rows, cols] float32, s [N,2] -> [N, C] float32, in the order of operations of
-    infer_cuda (qtp_device.cuh / emulator.py): wrap u − floor(u) or clamp to [0,1]; x = s·N −
-    0.5; t = x − floor(x); top = v00·(1−tx) + v01·tx; f = top·(1−ty) + bot·ty. Non-finite
-    coordinates or features give 0."""
-    f32 = np.float32
-    plane = np.asarray(plane, dtype=np.float32)
-    c, rows, cols = plane.shape
-    s = np.asarray(s, dtype=np.float32)
-    s0, s1 = s[:, 0].copy(), s[:, 1].copy()
-    valid = np.isfinite(s0) & np.isfinite(s1)
-    s0[~valid] = 0
-    s1[~valid] = 0
-    if wrap:
-        s0, s1 = s0 - np.floor(s0), s1 - np.floor(s1)
-    else:
-        s0 = np.minimum(np.maximum(s0, f32(0)), f32(1))
-        s1 = np.minimum(np.maximum(s1, f32(0)), f32(1))
-    x = s0 * f32(cols) - f32(0.5)
-    y = s1 * f32(rows) - f32(0.5)
-    xf, yf = np.floor(x), np.floor(y)
-    tx, ty = x - xf, y - yf
-    ux, uy = f32(1) - tx, f32(1) - ty
-    ix, iy = xf.astype(np.int64), yf.astype(np.int64)
-    if wrap:
-        x0, x1 = np.mod(ix, cols), np.mod(ix + 1, cols)
-        y0, y1 = np.mod(iy, rows), np.mod(iy + 1, rows)
-    else:
-        x0, x1 = np.maximum(ix, 0), np.minimum(ix + 1, cols - 1)
-        y0, y1 = np.maximum(iy, 0), np.minimum(iy + 1, rows - 1)
-    p = np.ascontiguousarray(plane.transpose(1, 2, 0))
-    ux, tx, uy, ty = ux[:, None], tx[:, None], uy[:, None], ty[:, None]
-    top = p[y0, x0] * ux + p[y0, x1] * tx
-    bot = p[y1, x0] * ux + p[y1, x1] * tx
-    f = top * uy + bot * ty
-    ok = valid[:, None] & np.isfinite(f)
-    return np.where(ok, f, f32(0)).astype(np.float32, copy=False)
+# Prediction samples the planes with the emulator's own fetch (one order of operations, written
+# down in infer_cuda/qtp_device.cuh), so features here equal the emulator's byte for byte.
+from infer_cuda.emulator import fetch_bilinear  # noqa: E402
 
 
 def save_trained(path, model: TriplePlaneModel, meta: dict) -> None:
