@@ -56,6 +56,7 @@ class TrainConfig:
     loop: str = spec(choices=("fused", "brevitas"))
     channels: int = spec(lo=8, hi=8)
     hd_resolution: int = spec(lo=2, hi=4096)
+    plane_init: float = spec(lo=0.0, hi=10.0)
     hidden: int = spec(lo=4, hi=1024)
     epochs: int = spec(lo=1, hi=100_000)
     samples_per_epoch: int = spec(lo=1)

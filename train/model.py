@@ -218,7 +218,7 @@ class TriplePlaneModel(nn.Module):
     bias); quant='none': the same layers as plain nn.Linear in fp32."""
 
     def __init__(self, resolution: int, hd_resolution: int = 50, channels: int = 8,
-                 hidden: int = 32, quant: str = "int8", seed: int = 0):
+                 hidden: int = 32, quant: str = "int8", seed: int = 0, plane_init: float = 0.01):
         super().__init__()
         if quant not in ("int8", "none"):
             raise ValueError(f"train.quant: {quant!r} is not one of int8, none")
@@ -226,7 +226,8 @@ class TriplePlaneModel(nn.Module):
         self.channels = channels
         gen = torch.Generator().manual_seed(int(seed))
         # Small random features break the symmetry between channels; the MLP learns the scale.
-        init = 0.1
+        # (train.plane_init: their standard deviation; the saved model keeps the trained values.)
+        init = float(plane_init)
         self.plane_u = nn.Parameter(torch.randn(channels, resolution, resolution, generator=gen) * init)
         self.plane_h = nn.Parameter(torch.randn(channels, hd_resolution, hd_resolution, generator=gen) * init)
         self.plane_d = nn.Parameter(torch.randn(channels, hd_resolution, hd_resolution, generator=gen) * init)

@@ -185,7 +185,7 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
     samples = TrainSamples(dataset, output_space)
     held = HeldoutSet(dataset, tc.eval_pairs)
     model = TriplePlaneModel(dataset.resolution, tc.hd_resolution, tc.channels, tc.hidden,
-                             tc.quant, tc.seed)
+                             tc.quant, tc.seed, tc.plane_init)
     if mode == "fused":
         model.use_fast_stats(True)
         FUSED.ensure(True, log)
