@@ -50,15 +50,18 @@ bench:
   samples: 1000000           # samples per timing repeat
   report_pairs: 4            # held-out pairs shown as reference | prediction | error
   stress_glossy: 1           # 1: make stress trains the glossy material twice (linear, log1p; smoke size)
-  # make stress fails when more of a layer's int8 inputs than this clip at ±127. QAT learns the
-  # clip point of layer 1's input (LSQ-style): about 7% of leather's features clip, at no PSNR cost.
-  stress_max_saturation: 0.10
+  # make stress fails when more of a layer's int8 inputs than this clip at ±127 (default profile,
+  # measured: at most 0.6% in any layer of the five materials).
+  stress_max_saturation: 0.01
 
 materials:
+  # A material may set its own train keys. metal keeps planes at std 0.1: at 0.01 its held-out
+  # PSNR fell from 44.1 to 37.9 dB (int8, bench.quant_vs_fp32), while leather gained 3.6 dB,
+  # flat 2.6, fabric 0.7 and tiles lost 0.15.
   leather:  {generator: leather, seed: 11, output_space: linear}
   fabric:   {generator: fabric,  seed: 12, output_space: linear}
   tiles:    {generator: tiles,   seed: 13, output_space: linear}
-  metal:    {generator: metal,   seed: 14, output_space: log1p}
+  metal:    {generator: metal,   seed: 14, output_space: log1p, train: {plane_init: 0.1}}
   flat:     {generator: flat,    seed: 15, output_space: linear}
 
 profiles:

@@ -1,8 +1,8 @@
 """Typed configuration: config.yaml, a profile and CLI overrides resolved into frozen dataclasses.
 
 Resolution order: the top-level sections of config.yaml, then `profiles.<profile>` (which may
-override any key of any section), then `--set section.key=value` overrides (`material.key=value`
-edits the selected material). Unknown keys, wrong types, out-of-range values and unknown
+override any key of any section), then the selected material's own `train:` keys, then
+`--set section.key=value` overrides (`material.key=value` edits the selected material). Unknown keys, wrong types, out-of-range values and unknown
 material or profile names raise ConfigError naming the key path and what is allowed; the CLIs
 turn it into exit code 2.
 """
@@ -293,6 +293,18 @@ def load_config(profile: str = "default", material: str | None = None, overrides
         raise ConfigError(f"material: {mat_name!r} is not defined; choose one of "
                           f"{', '.join(materials)}")
     mat_data = dict(materials[mat_name] or {})
+    # A material may tune its own training (materials.<m>.train: any train key); it applies after
+    # the profile and before --set.
+    mat_train = mat_data.pop("train", None)
+    if mat_train is not None:
+        where = f"materials.{mat_name}.train"
+        if not isinstance(mat_train, Mapping):
+            raise ConfigError(f"{where}: expected a mapping of train keys")
+        allowed = [f.name for f in dataclasses.fields(TrainConfig)]
+        bad = sorted(set(mat_train) - set(allowed))
+        if bad:
+            raise ConfigError(f"{where}.{bad[0]}: unknown key; allowed keys: {', '.join(allowed)}")
+        data["train"] = _merge(data["train"], mat_train, where)
 
     for text in overrides:
         parts, value = parse_override(text)

@@ -54,6 +54,20 @@ def test_bad_values_name_the_key(overrides, key):
         load_config("smoke", None, overrides)
 
 
+def test_material_train_keys(tmp_path):
+    p = _write(tmp_path, "")
+    text = p.read_text().replace("flat:     {generator: flat,    seed: 15, output_space: linear}",
+                                 "flat:     {generator: flat,    seed: 15, output_space: linear, "
+                                 "train: {plane_init: 0.5}}")
+    p.write_text(text)
+    assert load_config("smoke", "flat", (), p).train.plane_init == 0.5
+    assert load_config("smoke", "flat", ["train.plane_init=0.2"], p).train.plane_init == 0.2
+    assert load_config("smoke", "leather", (), p).train.plane_init != 0.5
+    p.write_text(text.replace("plane_init: 0.5", "plane_size: 0.5"))
+    with pytest.raises(ConfigError, match=r"materials\.flat\.train\.plane_size"):
+        load_config("smoke", "flat", (), p)
+
+
 def test_unknown_material_and_profile():
     with pytest.raises(ConfigError, match="material: 'wood'.*leather"):
         load_config("smoke", "wood")
