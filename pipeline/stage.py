@@ -64,6 +64,19 @@ class Stage:
         return sorted(p for p in pkg.rglob("*.py") if "__pycache__" not in p.parts)
 
 
+def code_digest(files) -> str:
+    """sha256 over source files (their repository paths and contents): the code part of a key."""
+    h = hashlib.sha256()
+    for f in files:
+        f = Path(f).resolve()
+        try:
+            name = str(f.relative_to(REPO_ROOT))
+        except ValueError:
+            name = str(f)
+        h.update(name.encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
 def _file_digest(path: Path, cache: dict) -> str:
     """Content hash, reusing the previous stamp's value when size and mtime are unchanged."""
     st = path.stat()
@@ -110,11 +123,8 @@ def stage_key(stage: Stage, ctx: StageContext, cache: dict | None = None) -> dic
         st = p.stat()
         inputs[str(p)] = {"sha256": _file_digest(p, cache), "size": st.st_size,
                           "mtime_ns": st.st_mtime_ns}
-    code = hashlib.sha256()
-    for f in stage.code_files():
-        code.update(str(f.relative_to(REPO_ROOT)).encode() + b"\0" + f.read_bytes() + b"\0")
     return {"stage": stage.name, "config": section_hash(ctx.cfg, stage.sections),
-            "inputs": inputs, "code": code.hexdigest()}
+            "inputs": inputs, "code": code_digest(stage.code_files())}
 
 
 def _producer(path: Path, ctx: StageContext) -> str:

@@ -19,7 +19,6 @@ digest); the EXRs are the source of truth, the cache is their exact float16 copy
 """
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -246,9 +245,6 @@ def load(folder, verify: bool = False) -> Dataset:
 
 def code_digest(package_dir: Path) -> str:
     """sha256 over the package's Python sources (part of the render key: new code, new images)."""
-    h = hashlib.sha256()
-    for f in sorted(package_dir.rglob("*.py")):
-        if "__pycache__" in f.parts:
-            continue
-        h.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
-    return h.hexdigest()
+    from pipeline.stage import code_digest as digest
+
+    return digest(sorted(f for f in package_dir.rglob("*.py") if "__pycache__" not in f.parts))

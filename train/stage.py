@@ -2,7 +2,6 @@
 model.pt, log.csv (per epoch), train.json (summary) and checkpoint.pt (resume) into ctx.out."""
 from __future__ import annotations
 
-import hashlib
 import platform
 import time
 from pathlib import Path
@@ -12,7 +11,7 @@ import torch
 from pipeline.config import section_hash
 from pipeline.console import get_logger
 from pipeline.io import write_json_atomic
-from pipeline.stage import Stage, StageContext, StageError
+from pipeline.stage import Stage, StageContext, StageError, code_digest
 
 from .model import MODEL_FILE, save_trained
 from .data import HeldoutSet
@@ -53,8 +52,8 @@ class TrainStage(Stage):
         tc = cfg.train
         dataset = load_dataset(ctx.dir("synth"))
         config_hash = section_hash(cfg, SECTIONS)
-        code = hashlib.sha256(b"".join(f.read_bytes() for f in self.code_files())).hexdigest()
-        resume_key = {"config": config_hash, "dataset": dataset.hash, "code": code}
+        resume_key = {"config": config_hash, "dataset": dataset.hash,
+                      "code": code_digest(self.code_files())}
         log.info(f"{cfg.material_name}: {tc.quant} {tc.loop} loop, {tc.epochs} epochs x "
                  f"{tc.samples_per_epoch} samples, batch {tc.batch_size}, {tc.threads} threads")
         t0 = time.perf_counter()
