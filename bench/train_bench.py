@@ -1,7 +1,9 @@
-"""Training-speed benchmark (`python -m bench.train_bench`): the straightforward Brevitas loop and
-the fused loop (Brevitas scales, fused fake-quant op) side by side on one dataset, with the plain
-fp32 network for reference; medians of repeats, their ratio, and the held-out PSNR each reaches
-in the same wall time. Writes build/benchmarks/train.json."""
+"""Training-speed benchmark (`python -m bench.train_bench`): the straightforward Brevitas loop
+(Brevitas modules, F.grid_sample, autograd) and the fused loop (train/fastpath.py: native plane
+fetch, fused fake-quant, and past Brevitas's statistics steps one native call for the MLP, its
+loss and gradients) side by side on one dataset, with the plain fp32 network for reference:
+medians of repeats, their ratio, the held-out PSNR each reaches in the same wall time, and a
+per-step profile of where each loop spends its time. Writes build/benchmarks/train.json."""
 from __future__ import annotations
 
 import argparse
@@ -16,6 +18,55 @@ from pipeline.console import get_logger
 from pipeline.io import write_json_atomic
 
 LOOPS = ("brevitas", "fused", "fp32")
+PHASES = ("batch", "forward", "backward", "finite_check", "optimizer")
+
+
+def _profile_steps(ds, tc, output_space: str, loop: str, steps: int, warm: int) -> dict:
+    """Median milliseconds per training step and phase, for `steps` steps after `warm`
+    untimed ones (warm >= 300 puts an int8 model past Brevitas's statistics phase). The same
+    calls as train.trainer.train, timed one phase at a time."""
+    import torch
+
+    from train.data import TrainSamples
+    from train.model import FUSED, NATIVE, TriplePlaneModel
+    from train.trainer import _grads_finite, build_optimizer
+
+    quant = "none" if loop == "fp32" else "int8"
+    mode = "fp32" if loop == "fp32" else loop
+    torch.set_num_threads(int(tc.threads))
+    samples = TrainSamples(ds, output_space)
+    model = TriplePlaneModel(ds.resolution, tc.hd_resolution, tc.channels, tc.hidden, quant,
+                             tc.seed, tc.plane_init)
+    if mode == "fused":
+        model.use_fast_stats(True)
+        FUSED.ensure(True)
+    if mode in ("fused", "fp32"):
+        NATIVE.load()
+    opt = build_optimizer(model, tc)
+    params = [p for g in opt.param_groups for p in g["params"]]
+    gen = torch.Generator().manual_seed(tc.seed)
+    times = {k: [] for k in PHASES}
+    model.train()
+    for it in range(warm + steps):
+        t = [time.perf_counter()]
+        uv, hs, dd, target = samples.batch(gen, tc.batch_size)
+        t.append(time.perf_counter())
+        loss = model.l1_loss(uv, hs, dd, target, mode=mode)
+        t.append(time.perf_counter())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        t.append(time.perf_counter())
+        _grads_finite(params)
+        t.append(time.perf_counter())
+        opt.step()
+        t.append(time.perf_counter())
+        if it >= warm:
+            for k, a, b in zip(PHASES, t[:-1], t[1:]):
+                times[k].append((b - a) * 1e3)
+    med = {k: round(statistics.median(v), 3) for k, v in times.items()}
+    totals = [sum(x) for x in zip(*times.values())]
+    med["total"] = round(statistics.median(totals), 3)
+    return med
 
 
 def _run(ds, tc, output_space: str, loop: str):
@@ -28,7 +79,7 @@ def _run(ds, tc, output_space: str, loop: str):
     return {"samples": res.samples, "wall_s": round(res.wall_s, 3),
             "samples_per_s": round(res.samples / res.wall_s, 1),
             "heldout_psnr": res.log[-1]["heldout_psnr"], "final_loss": res.log[-1]["loss"],
-            "compiled": res.compiled}
+            "compiled": res.compiled, "native": res.native}
 
 
 def main(argv=None) -> int:
@@ -39,6 +90,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--epochs", type=int, default=6, help="epochs of each timed run (one cosine period)")
     ap.add_argument("--batches-per-epoch", type=int, default=128)
+    ap.add_argument("--profile-steps", type=int, default=40,
+                    help="timed steps per loop and phase in the per-step profile (0: none)")
     ap.add_argument("--out", default=str(REPO_ROOT / "build" / "benchmarks" / "train.json"))
     args = ap.parse_args(argv)
     log = get_logger("train_bench")
@@ -78,6 +131,14 @@ def main(argv=None) -> int:
     per_epoch = max(1, int(args.batches_per_epoch * ratio))
     tc_eq = dataclasses.replace(tc, samples_per_epoch=per_epoch * b)
     eq = _run(ds, tc_eq, out_space, "fused")
+    profile = {}
+    if args.profile_steps > 0:
+        # Statistics phase (first 300 steps: the scales come from a percentile of each batch, so
+        # the fused loop runs its torch-op path) and learned phase (native MLP step) apart.
+        for name, loop, warm in (("brevitas", "brevitas", 300), ("fused_statistics_phase", "fused", 10),
+                                 ("fused", "fused", 300), ("fp32", "fp32", 10)):
+            profile[name] = _profile_steps(ds, tc, out_space, loop, args.profile_steps, warm)
+            log.info(f"profile {name}: " + ", ".join(f"{k} {v:.2f}" for k, v in profile[name].items()) + " ms/step")
     result = {
         "benchmark": "train", "material": cfg.material_name, "profile": cfg.profile,
         "dataset": str(folder), "dataset_hash": ds.hash, "resolution": ds.resolution,
@@ -98,6 +159,11 @@ def main(argv=None) -> int:
             "target_wall_s": bre_wall},
         "heldout_pairs": min(tc.eval_pairs, int(ds.heldout_images.shape[0])),
         "fused_compiled": runs["fused"][0]["compiled"],
+        "fused_native": runs["fused"][0]["native"],
+        "step_profile_ms": profile,
+        "step_profile_note": ("median ms per step and phase; 'forward' is features + MLP + loss "
+                              "(for the fused loop past the statistics steps it also computes the "
+                              "MLP's gradients, natively), 'backward' is autograd's pass"),
         "bench_wall_s": round(time.perf_counter() - t0, 1),
     }
     from bench.results import commit, machine, versions

@@ -22,6 +22,11 @@ OUT_DIR = ROOT / "build" / "infer_cuda"
 CPU_SOURCES = (HERE / "qtp_cpu.cpp",)
 CUDA_SOURCES = (HERE / "qtp_infer.cu", HERE / "qtp_device.cuh", HERE / "host_io.h")
 CPU_LIB = OUT_DIR / "libqtp_cpu.so"
+# The training kernels (train/train_cpu.cpp: plane fetch, int8 MLP step) are built here too,
+# with the same flags, so one command (`python -m infer_cuda.build cpu`, run by setup) builds
+# every native CPU part.
+TRAIN_SOURCES = (ROOT / "train" / "train_cpu.cpp",)
+TRAIN_LIB = ROOT / "build" / "train" / "libqtp_train.so"
 CUDA_BIN = OUT_DIR / "qtp_infer"
 CUDA_ARCHS = ("80", "89", "90")
 # No FMA contraction anywhere in the contract arithmetic (DESIGN §4); -O3 vectorizes the
@@ -78,14 +83,24 @@ def _compile(cmd_of, target: Path, sources, flags) -> Path:
     return target
 
 
-def build_cpu(force: bool = False) -> Path:
-    if not force and is_current(CPU_LIB, CPU_SOURCES, CXX_FLAGS):
-        return CPU_LIB
+def _build_shared(target: Path, sources, force: bool) -> Path:
+    if not force and is_current(target, sources, CXX_FLAGS):
+        return target
     cxx = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
     if not cxx:
         raise BuildError("no C++ compiler found (set CXX or install g++)")
-    return _compile(lambda out: [cxx, *CXX_FLAGS, *map(str, CPU_SOURCES), "-o", out],
-                    CPU_LIB, CPU_SOURCES, CXX_FLAGS)
+    return _compile(lambda out: [cxx, *CXX_FLAGS, *map(str, sources), "-o", out],
+                    target, sources, CXX_FLAGS)
+
+
+def build_cpu(force: bool = False) -> Path:
+    """The compiled emulator (infer_cuda/qtp_cpu.cpp)."""
+    return _build_shared(CPU_LIB, CPU_SOURCES, force)
+
+
+def build_train_cpu(force: bool = False) -> Path:
+    """The training kernels (train/train_cpu.cpp)."""
+    return _build_shared(TRAIN_LIB, TRAIN_SOURCES, force)
 
 
 def nvcc_path() -> str | None:
@@ -119,6 +134,7 @@ def main(argv=None) -> int:
     try:
         if args.target in ("cpu", "all"):
             print(build_cpu(args.force))
+            print(build_train_cpu(args.force))
         if args.target in ("cuda", "all"):
             print(build_cuda(args.force))
     except BuildError as e:

@@ -1,6 +1,7 @@
 """Model pieces of train/: the fused fake-quant op against Brevitas (values bit for bit,
-gradients to float rounding), the fast percentile against Brevitas's, plane sampling against the
-emulator-order reference, narrow range, the learning-rate schedule."""
+gradients to float rounding), the fast percentile against Brevitas's, plane sampling (grid_sample
+and the native gather) against the emulator, the native MLP step against autograd through
+Brevitas's modules, narrow range, the learning-rate schedule."""
 from __future__ import annotations
 
 import math
@@ -12,8 +13,10 @@ import torch
 from brevitas.core.stats import AbsPercentile
 from brevitas.nn import QuantIdentity
 
-from train.model import (FUSED, FastAbsPercentile, Int8NarrowActPerTensorFloat, TriplePlaneModel,
-                         act_scale, fake_quant, fetch_bilinear, sample_plane)
+from train.fastpath import fetch_forward_reference
+from train.model import (FUSED, NATIVE, FastAbsPercentile, Int8NarrowActPerTensorFloat,
+                         TriplePlaneModel, act_scale, fake_quant, fetch_bilinear, quant_mlp,
+                         quant_mlp_l1, sample_plane, sample_planes)
 from train.trainer import lr_at
 
 
@@ -47,7 +50,7 @@ def test_fused_fake_quant_matches_brevitas(steps, compiled, relu):
         pytest.skip("torch.compile unavailable here")
     fwd, bwd = FUSED.forward, FUSED.backward
     if not compiled:
-        from train import model as m
+        from train import fastpath as m
         FUSED.forward, FUSED.backward = m._fq_forward_math, m._fq_backward_math
     try:
         a, b, c = (_trained_ident(steps, seed=1) for _ in range(3))
@@ -139,6 +142,8 @@ def _grads_close(got, ref, name):
 
 
 def test_fused_and_brevitas_loops_give_same_step():
+    """Statistics phase: the fused loop (torch ops) against Brevitas's modules on the same
+    features; values equal, gradients to float rounding."""
     torch.manual_seed(0)
     a = TriplePlaneModel(16, 8, quant="int8", seed=5)
     b = TriplePlaneModel(16, 8, quant="int8", seed=5)      # same seed: same initial weights
@@ -148,8 +153,9 @@ def test_fused_and_brevitas_loops_give_same_step():
     for step in range(3):
         uv, hs, ds = (torch.rand(4096, 2, generator=g) for _ in range(3))
         y = torch.rand(4096, 3, generator=g)
-        la = (a(uv, hs, ds, mode="brevitas") - y).abs().mean()
-        lb = (b(uv, hs, ds, mode="fused") - y).abs().mean()
+        la = a.l1_loss(uv, hs, ds, y, mode="brevitas", sampler="gather")
+        lb = b.l1_loss(uv, hs, ds, y, mode="fused")
+        assert not b.scales_learned()
         assert torch.equal(la, lb) or abs(float(la) - float(lb)) < 1e-7
         a.zero_grad()
         b.zero_grad()
@@ -169,7 +175,8 @@ def test_fp32_mode_bypasses_quantizers():
     n.load_state_dict({k: v for k, v in m.state_dict().items() if "act_quant" not in k})
     uv, hs, ds = (torch.rand(100, 2) for _ in range(3))
     with torch.no_grad():
-        assert torch.equal(m(uv, hs, ds, mode="fp32"), n(uv, hs, ds))
+        assert torch.equal(m(uv, hs, ds, mode="fp32"), n(uv, hs, ds, mode="fp32"))
+        assert torch.equal(m(uv, hs, ds, mode="fp32", sampler="grid"), n(uv, hs, ds))
 
 
 def test_lr_schedule_restarts():
@@ -184,31 +191,152 @@ def test_lr_schedule_restarts():
     assert math.isclose(f(100), (5e-4 + 5e-5) / 2)
 
 
-def test_fused_loop_after_statistics_phase_matches_brevitas():
-    """Past Brevitas's 300 statistics steps the fused loop folds the ReLU into the quantizer;
-    forward values stay bit-identical and gradients agree."""
-    a = TriplePlaneModel(16, 8, quant="int8", seed=5)
-    b = TriplePlaneModel(16, 8, quant="int8", seed=5)
+def _past_statistics(seed: int = 5, n: int = 16):
+    """Two identical int8 models (a: Brevitas modules, b: fused loop) after Brevitas's 300
+    statistics steps."""
+    a = TriplePlaneModel(n, 8, quant="int8", seed=seed)
+    b = TriplePlaneModel(n, 8, quant="int8", seed=seed)
     b.use_fast_stats(True)
     FUSED.ensure(True)
     g = torch.Generator().manual_seed(8)
     with torch.no_grad():
         for _ in range(300):
             uv, hs, ds = (torch.rand(256, 2, generator=g) for _ in range(3))
-            a(uv, hs, ds, mode="brevitas")
+            a(uv, hs, ds, mode="brevitas", sampler="gather")
             b(uv, hs, ds, mode="fused")
     for m in (a, b):
         for ident in m.idents:
             assert ident.act_quant.fused_activation_quant_proxy.tensor_quant.scaling_impl.counter == 300
-    uv, hs, ds = (torch.rand(4096, 2, generator=g) for _ in range(3))
-    y = torch.rand(4096, 3, generator=g)
-    for step in range(2):
-        pa, pb = a(uv, hs, ds, mode="brevitas"), b(uv, hs, ds, mode="fused")
-        assert torch.equal(pa, pb)
-        a.zero_grad()
-        b.zero_grad()
-        (pa - y).abs().mean().backward()
-        (pb - y).abs().mean().backward()
-        for (na, qa), (_, qb) in zip(a.named_parameters(), b.named_parameters()):
-            if qa.grad is not None:
-                _grads_close(qb.grad, qa.grad, na)
+    return a, b, g
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_fused_loop_after_statistics_phase_matches_brevitas(native):
+    """Past the statistics steps the fused loop is one autograd node (torch ops) or one native
+    call (MLP, loss and gradients): forward values bit-identical to Brevitas's modules (torch
+    node), loss and gradients to float rounding (both)."""
+    if native and NATIVE.load() is None:
+        pytest.skip("native training library unavailable")
+    a, b, g = _past_statistics()
+    lib = NATIVE.lib
+    if not native:
+        NATIVE.lib = None
+    try:
+        uv, hs, ds = (torch.rand(4096, 2, generator=g) for _ in range(3))
+        y = torch.rand(4096, 3, generator=g)
+        for step in range(2):
+            pa = a(uv, hs, ds, mode="brevitas", sampler="gather")
+            pb = b(uv, hs, ds, mode="fused")
+            assert b.scales_learned()
+            assert torch.equal(pa, pb)
+            a.zero_grad()
+            b.zero_grad()
+            la = (pa - y).abs().mean()
+            lb = b.l1_loss(uv, hs, ds, y, mode="fused")
+            assert abs(float(la) - float(lb)) <= 1e-6 * float(la)
+            la.backward()
+            lb.backward()
+            for (na, qa), (_, qb) in zip(a.named_parameters(), b.named_parameters()):
+                if qa.grad is not None:
+                    _grads_close(qb.grad, qa.grad, na)
+    finally:
+        NATIVE.lib = lib
+
+
+def test_native_mlp_step_matches_torch_node():
+    """The native step against the torch node on random inputs spanning the clamp: same loss
+    and gradients to float rounding (the sums run in another order), also for a batch that is
+    not a multiple of the native block, and for a weight of zero gradient."""
+    if NATIVE.load() is None:
+        pytest.skip("native training library unavailable")
+    FUSED.ensure(True)
+    g = torch.Generator().manual_seed(11)
+    for b in (4096, 1037, 1):
+        f = (torch.randn(b, 24, generator=g) * 0.5).requires_grad_()
+        y = torch.rand(b, 3, generator=g) * 0.5
+        w = [torch.randn(o, i, generator=g) * 0.3 for o, i in ((32, 24), (32, 32), (32, 32), (3, 32))]
+        w[3] = w[3].abs()                          # outputs mostly positive: ReLU passes
+        s = [torch.tensor(v) for v in (0.6 / 127, 1.0 / 127, 1.0 / 127, 1.0 / 127)]
+        leaves = [f, *[x.requires_grad_() for x in w], *[x.requires_grad_() for x in s]]
+
+        def grads(fn):
+            for t in leaves:
+                t.grad = None
+            loss = fn()
+            loss.backward()
+            return float(loss), [t.grad.clone() for t in leaves]
+
+        lt, gt = grads(lambda: (quant_mlp(f, s, w) - y).abs().mean())
+        ln, gn = grads(lambda: quant_mlp_l1(f, y, s, w))
+        ln2, gn2 = grads(lambda: quant_mlp_l1(f, y, s, w))
+        assert ln == ln2 and all(torch.equal(x, z) for x, z in zip(gn, gn2))   # deterministic
+        assert abs(lt - ln) <= 1e-6 * abs(lt)
+        for k, (x, z) in enumerate(zip(gt, gn)):
+            assert x.shape == z.shape
+            if b == 1 and k == 0:
+                continue      # one sample: a single rounding flip changes its whole gradient
+            _grads_close(z, x, f"leaf {k} (batch {b})")
+
+
+def test_native_mlp_step_propagates_non_finite():
+    """A NaN feature must reach the loss (the trainer then skips the step), as it does through
+    torch's ReLU and clamp; an infinite one clamps to ±127 like Brevitas."""
+    if NATIVE.load() is None:
+        pytest.skip("native training library unavailable")
+    w = [torch.full((o, i), 0.05) for o, i in ((32, 24), (32, 32), (32, 32), (3, 32))]
+    s = [torch.tensor(0.01)] * 4
+    f = torch.rand(64, 24)
+    y = torch.zeros(64, 3)
+    assert torch.isfinite(quant_mlp_l1(f, y, s, w))
+    f[7, 3] = float("nan")
+    assert torch.isnan(quant_mlp_l1(f, y, s, w))
+    f[7, 3] = float("inf")
+    ref = (quant_mlp(f, s, w) - y).abs().mean()
+    got = quant_mlp_l1(f, y, s, w)
+    assert torch.isfinite(got) and abs(float(got) - float(ref)) <= 1e-6 * float(ref)
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_gather_sampler_is_the_emulator_fetch(native):
+    """The training sampler (native or torch ops) gives the emulator's features bit for bit
+    for finite coordinates inside and outside [0,1]; its backward is the adjoint of the fetch
+    (checked against torch's autograd of the same blend, and close to grid_sample's)."""
+    if native and NATIVE.load() is None:
+        pytest.skip("native training library unavailable")
+    lib = NATIVE.lib
+    if not native:
+        NATIVE.lib = None
+    try:
+        g = torch.Generator().manual_seed(12)
+        planes = [torch.randn(8, n, n, generator=g).requires_grad_() for n in (6, 10, 7)]
+        coords = [torch.rand(3000, 2, generator=g) * 1.6 - 0.3 for _ in range(3)]
+        edges = torch.tensor([[0.0, 0.0], [1.0, 1.0], [-1e-9, 0.5], [0.999999, 0.5], [5.25, -3.5]])
+        coords = [torch.cat([c, edges]) for c in coords]
+        f = sample_planes(*planes, *coords)
+        ref = np.concatenate([fetch_bilinear(p.detach().numpy(), c.numpy(), w)
+                              for p, c, w in zip(planes, coords, (False, True, False))], axis=1)
+        assert np.array_equal(f.detach().numpy(), ref)
+        up = torch.randn(f.shape, generator=g)
+        (f * up).sum().backward()
+        got = [p.grad.clone() for p in planes]
+        for k, (p, c, w) in enumerate(zip(planes, coords, (False, True, False))):
+            q = p.detach().clone().requires_grad_()
+            (fetch_forward_reference(q, c, w) * up[:, 8 * k:8 * k + 8]).sum().backward()
+            torch.testing.assert_close(got[k], q.grad, rtol=1e-5, atol=1e-5)
+            r = p.detach().clone().requires_grad_()
+            (sample_plane(r, c, w) * up[:, 8 * k:8 * k + 8]).sum().backward()
+            torch.testing.assert_close(got[k], r.grad, rtol=1e-3, atol=1e-3)
+    finally:
+        NATIVE.lib = lib
+
+
+def test_native_sampler_non_finite_coordinate_gives_zero():
+    if NATIVE.load() is None:
+        pytest.skip("native training library unavailable")
+    planes = [torch.ones(8, 4, 4, requires_grad=True) for _ in range(3)]
+    c = torch.tensor([[0.5, 0.5], [float("nan"), 0.5], [0.25, float("inf")]])
+    f = sample_planes(*planes, c, c, c)
+    assert torch.equal(f[0], torch.ones(24)) and torch.equal(f[1:], torch.zeros(2, 24))
+    f.sum().backward()
+    # only the valid sample spreads gradient: weights summing to 1, for each of 8 channels
+    assert all(float(p.grad.sum()) == pytest.approx(8.0) for p in planes)

@@ -13,7 +13,8 @@ from torch import nn
 from brevitas.nn import QuantIdentity, QuantLinear
 from brevitas.quant import Int8ActPerTensorFloat, Int8WeightPerTensorFloat
 
-QMAX = 127  # narrow signed int8: [-127, 127], the kernel's clamp (DESIGN §3, §4)
+from .fastpath import (FUSED, NATIVE, QMAX, FastAbsPercentile, fake_quant,  # noqa: F401
+                       native_mlp_available, quant_mlp, quant_mlp_l1, sample_planes)
 
 
 class Int8NarrowActPerTensorFloat(Int8ActPerTensorFloat):
@@ -57,142 +58,6 @@ def sample_plane(plane: torch.Tensor, coords: torch.Tensor, wrap: bool) -> torch
     out = F.grid_sample(padded, g.view(1, 1, -1, 2), mode="bilinear", padding_mode="border",
                         align_corners=True)
     return out.view(plane.shape[0], -1).t()
-
-
-# --------------------------------------------------------------------------------------------
-# Fused fake quantization (the fast training path). Numerically the op Brevitas's IntQuant
-# performs: q = clamp(round_half_even(x / s), -127, 127); y = q·s; gradients as Brevitas's
-# graph gives them (round is straight-through, the clamp passes gradient where |round| <= 127):
-#   dL/dx = g·[|r| <= 127]     dL/ds = Σ g·(q − [|r| <= 127]·x/s)
-# The scale s itself comes from the Brevitas quantizer (statistics phase or learned parameter),
-# so its own gradient path (percentile or parameter) is Brevitas's.
-# --------------------------------------------------------------------------------------------
-
-def _fq_forward_math(x: torch.Tensor, s: torch.Tensor, relu: bool):
-    """y = Brevitas fake-quant of x (of relu(x) when relu): clamp(round(x/s), -127, 127)·s."""
-    if relu:
-        x = torch.relu(x)
-    return torch.round(x / s).clamp(-QMAX, QMAX) * s
-
-
-def _fq_backward_math(g: torch.Tensor, x: torch.Tensor, s: torch.Tensor, relu: bool):
-    """Recomputes z = x/s from the saved input (cheaper in memory traffic than saving masks):
-    inside = [|round(z)| <= 127] exactly when |z| < 127.5 (the tie ±127.5 rounds to even ±128);
-    dL/dx = g·inside (·[x > 0] when relu), dL/ds = Σ g·(q − inside·z)."""
-    if relu:
-        pos = x > 0
-        x = torch.relu(x)
-    z = x / s
-    q = torch.round(z).clamp(-QMAX, QMAX)
-    inside = z.abs() < QMAX + 0.5
-    gx = torch.where(inside & pos if relu else inside, g, 0.0)
-    gs = (g * torch.where(inside, q - z, q)).sum()
-    return gx, gs
-
-
-class _FusedKernels:
-    """torch.compile'd (inductor, C++ on the CPU) versions of the two functions above: one
-    pass over the activations each instead of ~8 (eager PyTorch runs each elementwise op as its
-    own pass, and a binary op with a 0-dim scale tensor is a slow path on this build). Falls back
-    to the eager functions when compilation is unavailable."""
-
-    def __init__(self):
-        self.forward, self.backward = _fq_forward_math, _fq_backward_math
-        self.compiled = False
-        self.tried = False
-
-    def ensure(self, enable: bool, log=None) -> None:
-        if self.tried or not enable:
-            return
-        self.tried = True
-        try:
-            import torch._dynamo
-            # One specialized kernel per (shape, relu) pair; tests and benchmarks that train
-            # several configurations in one process need more than the default 8.
-            cfg = torch._dynamo.config
-            cfg.recompile_limit = max(getattr(cfg, "recompile_limit", 8), 256)
-            if hasattr(cfg, "accumulated_recompile_limit"):
-                cfg.accumulated_recompile_limit = max(cfg.accumulated_recompile_limit, 4096)
-            fwd = torch.compile(_fq_forward_math, dynamic=False, fullgraph=True)
-            bwd = torch.compile(_fq_backward_math, dynamic=False, fullgraph=True)
-            x = torch.linspace(-300.0, 300.0, 4096).reshape(128, 32)
-            s = torch.tensor(1.3)
-            for relu in (False, True):
-                if not torch.equal(fwd(x, s, relu), _fq_forward_math(x, s, relu)):
-                    raise RuntimeError("compiled fake-quant differs from eager")
-                bwd(x, x, s, relu)
-            self.forward, self.backward, self.compiled = fwd, bwd, True
-        except Exception as e:  # no compiler, unsupported platform: eager is correct, slower
-            if log is not None:
-                log.warning(f"torch.compile of the fused fake-quant failed ({type(e).__name__}: "
-                            f"{str(e).splitlines()[0] if str(e) else ''}); using eager ops")
-
-
-    def call(self, which: str, *args):
-        """Run the compiled kernel; if it fails at run time (e.g. a new shape it cannot
-        compile), switch to the eager functions for the rest of the process."""
-        fn = getattr(self, which)
-        if not self.compiled:
-            return fn(*args)
-        try:
-            return fn(*args)
-        except Exception as e:
-            from pipeline.console import get_logger
-            get_logger("train").warning(f"compiled fake-quant failed at run time ({type(e).__name__}); "
-                                        f"using eager ops from now on")
-            self.forward, self.backward, self.compiled = _fq_forward_math, _fq_backward_math, False
-            return getattr(self, which)(*args)
-
-
-FUSED = _FusedKernels()
-
-
-class _FakeQuant(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, x, s, relu):
-        ctx.save_for_backward(x, s)
-        ctx.relu = relu
-        return FUSED.call("forward", x, s, relu)
-
-    @staticmethod
-    def backward(ctx, g):
-        x, s = ctx.saved_tensors
-        gx, gs = FUSED.call("backward", g.contiguous(), x, s, ctx.relu)
-        return gx, gs.reshape(s.shape), None
-
-
-def fake_quant(x: torch.Tensor, s: torch.Tensor, relu: bool = False) -> torch.Tensor:
-    """Brevitas's fake quantization of x (or of relu(x), fused) with the scale s."""
-    return _FakeQuant.apply(x, s, relu)
-
-
-class FastAbsPercentile(nn.Module):
-    """Drop-in for Brevitas's AbsPercentile over the whole tensor, same value: the k-th smallest
-    |x| with k = floor(0.01·q·numel + 0.5) is the (numel−k+1)-th largest, which topk finds in one
-    pass (for q = 99.999 and 16384×32 values: the 6th largest) where kthvalue selects over all."""
-
-    def __init__(self, q: float):
-        super().__init__()
-        self.q = float(q)
-
-    CHUNK = 64
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        a = x.abs().reshape(-1)
-        n = a.numel()
-        k = int(math.floor(0.01 * self.q * n + 0.5))
-        m = n - k + 1
-        if m > 64 or n % self.CHUNK or n // self.CHUNK < m:
-            return torch.kthvalue(a, k)[0]
-        # The m largest chunk maxima are m distinct elements, so the m-th largest of them is a
-        # lower bound t of the m-th largest |x|: every one of the top m is >= t. Selecting
-        # a >= t leaves a few hundred candidates for topk.
-        with torch.no_grad():
-            chunk_max = a.detach().view(-1, self.CHUNK).amax(dim=1)
-            t = torch.topk(chunk_max, m, sorted=True)[0][-1]
-            idx = torch.nonzero(a.detach() >= t).view(-1)
-        cand = a.index_select(0, idx)
-        return torch.topk(cand, m, sorted=True)[0][-1]
 
 
 def _act_tensor_quant(ident: QuantIdentity):
@@ -260,17 +125,34 @@ class TriplePlaneModel(nn.Module):
         self.linears = nn.ModuleList(linears)
 
     # features ---------------------------------------------------------------------------
-    def features(self, uv: torch.Tensor, hs: torch.Tensor, ds: torch.Tensor) -> torch.Tensor:
-        """[B,24] = [H(8), U(8), D(8)] sampled at hs, uv, ds."""
+    def features(self, uv: torch.Tensor, hs: torch.Tensor, ds: torch.Tensor,
+                 sampler: str = "grid") -> torch.Tensor:
+        """[B,24] = [H(8), U(8), D(8)] sampled at hs, uv, ds. sampler 'grid': F.grid_sample on
+        padded planes (the straightforward way); 'gather': fastpath.sample_planes (the emulator's
+        order of operations, gather forward, index_add_ backward)."""
+        if sampler == "gather":
+            return sample_planes(self.plane_h, self.plane_u, self.plane_d, hs, uv, ds)
+        if sampler != "grid":
+            raise ValueError(f"sampler {sampler!r} is not one of grid, gather")
         fh = sample_plane(self.plane_h, hs, wrap=False)
         fu = sample_plane(self.plane_u, uv, wrap=True)
         fd = sample_plane(self.plane_d, ds, wrap=False)
         return torch.cat([fh, fu, fd], dim=1)
 
+    def scales_learned(self) -> bool:
+        """True when no activation quantizer is in Brevitas's statistics phase any more (eval
+        mode, or past collect_stats_steps training steps): the scales no longer read x."""
+        for ident in self.idents:
+            sc = _act_tensor_quant(ident).scaling_impl
+            if sc.training and sc.counter < sc.collect_stats_steps:
+                return False
+        return True
+
     # MLP ----------------------------------------------------------------------------------
     def mlp(self, f: torch.Tensor, mode: str = "brevitas") -> torch.Tensor:
         """mode: 'brevitas' (Brevitas modules as they are), 'fused' (Brevitas scales, fused
-        fake-quant op), 'fp32' (same weights, quantizers bypassed)."""
+        fake-quant op; one autograd node for the whole MLP once the scales are learned),
+        'fp32' (same weights, quantizers bypassed)."""
         x = f
         if self.quant == "none" or mode == "fp32":
             for lin in self.linears:
@@ -280,24 +162,44 @@ class TriplePlaneModel(nn.Module):
             for ident, lin in zip(self.idents, self.linears):
                 x = torch.relu(lin(ident(x)))
             return x
-        if mode == "fused":
-            pre = False   # x holds the previous layer's accumulator, ReLU not yet applied
-            for ident, lin in zip(self.idents, self.linears):
-                sc = _act_tensor_quant(ident).scaling_impl
-                if pre and (not sc.training or sc.counter >= sc.collect_stats_steps):
-                    # Learned scale: the quantizer never reads x, so the ReLU fuses into it.
-                    x = fake_quant(x, act_scale(ident, x), relu=True)
-                else:
-                    if pre:
-                        x = torch.relu(x)   # statistics phase: Brevitas's percentile reads x
-                    x = fake_quant(x, act_scale(ident, x))
-                # Brevitas's weight quantizer itself (scale = max|w|/127, round, clamp), called
-                # without the proxy and QuantTensor wrapping; a 32×32 tensor, cheap.
-                w = lin.weight_quant.tensor_quant(lin.weight)[0]
-                x = F.linear(x, w)
-                pre = True
-            return torch.relu(x)
-        raise ValueError(f"mlp mode {mode!r} is not one of brevitas, fused, fp32")
+        if mode != "fused":
+            raise ValueError(f"mlp mode {mode!r} is not one of brevitas, fused, fp32")
+        # Brevitas's weight quantizer itself (scale = max|w|/127, round, clamp), called without
+        # the proxy and QuantTensor wrapping; 32×32 tensors, cheap.
+        weights = [lin.weight_quant.tensor_quant(lin.weight)[0] for lin in self.linears]
+        if self.scales_learned():
+            # The scales do not depend on x here (Brevitas's learned parameter), so act_scale
+            # may be called before the layers run.
+            scales = [act_scale(ident, f) for ident in self.idents]
+            return quant_mlp(f, scales, weights)
+        pre = False   # x holds the previous layer's accumulator, ReLU not yet applied
+        for ident, w in zip(self.idents, weights):
+            sc = _act_tensor_quant(ident).scaling_impl
+            if pre and (not sc.training or sc.counter >= sc.collect_stats_steps):
+                # Learned scale: the quantizer never reads x, so the ReLU fuses into it.
+                x = fake_quant(x, act_scale(ident, x), relu=True)
+            else:
+                if pre:
+                    x = torch.relu(x)   # statistics phase: Brevitas's percentile reads x
+                x = fake_quant(x, act_scale(ident, x))
+            x = F.linear(x, w)
+            pre = True
+        return torch.relu(x)
+
+    def l1_loss(self, uv, hs, ds, target, mode: str = "brevitas",
+                sampler: str | None = None) -> torch.Tensor:
+        """mean |forward(uv, hs, ds, mode, sampler) - target|, the training loss. In the fused
+        mode with learned scales and the native library, the MLP, the loss and their gradients
+        are one native call (fastpath.quant_mlp_l1); otherwise autograd through forward()."""
+        if sampler is None:
+            sampler = "grid" if mode == "brevitas" else "gather"
+        if (mode == "fused" and self.quant == "int8" and native_mlp_available(self.sizes)
+                and self.scales_learned()):
+            f = self.features(uv, hs, ds, sampler)
+            weights = [lin.weight_quant.tensor_quant(lin.weight)[0] for lin in self.linears]
+            scales = [act_scale(ident, f) for ident in self.idents]
+            return quant_mlp_l1(f, target, scales, weights)
+        return (self.forward(uv, hs, ds, mode, sampler) - target).abs().mean()
 
     def use_fast_stats(self, enable: bool = True) -> None:
         """Swap the percentile of each activation quantizer's statistics phase for
@@ -316,8 +218,12 @@ class TriplePlaneModel(nn.Module):
             elif not enable and isinstance(cur, FastAbsPercentile):
                 stats.stats_impl = cur.brevitas_impl
 
-    def forward(self, uv, hs, ds, mode: str = "brevitas"):
-        return self.mlp(self.features(uv, hs, ds), mode)
+    def forward(self, uv, hs, ds, mode: str = "brevitas", sampler: str | None = None):
+        """sampler: default 'grid' for mode 'brevitas' (the straightforward loop end to end),
+        'gather' for 'fused' and 'fp32'."""
+        if sampler is None:
+            sampler = "grid" if mode == "brevitas" else "gather"
+        return self.mlp(self.features(uv, hs, ds, sampler), mode)
 
     # export helpers ------------------------------------------------------------------------
     @torch.no_grad()

@@ -19,7 +19,8 @@ from .trainer import TrainingError, heldout_psnr, train, write_log_csv
 
 SECTIONS = ("material", "train")
 # Files of train/ that decide the trained weights; export*.py only change the export stage.
-TRAIN_CODE = ("__init__.py", "data.py", "model.py", "stage.py", "trainer.py")
+TRAIN_CODE = ("__init__.py", "data.py", "fastpath.py", "model.py", "stage.py", "trainer.py",
+              "train_cpu.cpp")
 
 
 def load_dataset(folder: Path):

@@ -16,7 +16,7 @@ from pipeline.console import get_logger, progress
 from pipeline.io import atomic_write
 
 from .data import HeldoutSet, TrainSamples
-from .model import FUSED, TriplePlaneModel, _act_tensor_quant
+from .model import FUSED, NATIVE, TriplePlaneModel, _act_tensor_quant
 
 LOG_COLUMNS = ("epoch", "samples", "wall_s", "loss", "lr", "heldout_psnr", "bad_steps")
 CHECKPOINT = "checkpoint.pt"
@@ -77,7 +77,10 @@ def build_optimizer(model: TriplePlaneModel, tc) -> torch.optim.Optimizer:
     groups = [{"params": decay, "weight_decay": tc.weight_decay}]
     if no_decay:
         groups.append({"params": no_decay, "weight_decay": 0.0})
-    return torch.optim.AdamW(groups, lr=tc.lr_max, betas=(0.9, 0.999), eps=1e-8)
+    try:   # the fused CPU kernel (one pass per parameter): half the time of the foreach one here
+        return torch.optim.AdamW(groups, lr=tc.lr_max, betas=(0.9, 0.999), eps=1e-8, fused=True)
+    except (RuntimeError, TypeError, ValueError):
+        return torch.optim.AdamW(groups, lr=tc.lr_max, betas=(0.9, 0.999), eps=1e-8)
 
 
 @dataclass
@@ -89,6 +92,7 @@ class TrainResult:
     bad_steps: int = 0
     resumed_from: int = 0
     compiled: bool = False
+    native: bool = False       # the native fetch and MLP step were used
     optimizer: object = None
 
 
@@ -101,7 +105,8 @@ def _grads_finite(params) -> bool:
 
 @torch.no_grad()
 def predict_space(model: TriplePlaneModel, uv, hs, ds, mode: str, chunk: int = 1 << 16) -> np.ndarray:
-    """Network output (training space) for numpy inputs, in chunks, model in eval mode."""
+    """Network output (training space) for numpy inputs, in chunks, model in eval mode; the
+    features are the emulator's (gather sampler) whichever loop trained the model."""
     was = model.training
     model.eval()
     out = []
@@ -110,7 +115,8 @@ def predict_space(model: TriplePlaneModel, uv, hs, ds, mode: str, chunk: int = 1
             b = a + chunk
             out.append(model(torch.from_numpy(np.ascontiguousarray(uv[a:b])),
                              torch.from_numpy(np.ascontiguousarray(hs[a:b])),
-                             torch.from_numpy(np.ascontiguousarray(ds[a:b])), mode=mode).numpy())
+                             torch.from_numpy(np.ascontiguousarray(ds[a:b])), mode=mode,
+                             sampler="gather").numpy())
     finally:
         model.train(was)
     return np.concatenate(out, axis=0) if out else np.zeros((0, 3), np.float32)
@@ -189,10 +195,13 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
     if mode == "fused":
         model.use_fast_stats(True)
         FUSED.ensure(True, log)
+    if mode in ("fused", "fp32"):
+        NATIVE.load(log)
     opt = build_optimizer(model, tc)
     params = [p for g in opt.param_groups for p in g["params"]]
     steps = max(1, math.ceil(tc.samples_per_epoch / tc.batch_size))
-    res = TrainResult(model=model, compiled=FUSED.compiled and mode == "fused")
+    res = TrainResult(model=model, compiled=FUSED.compiled and mode == "fused",
+                      native=NATIVE.lib is not None and mode in ("fused", "fp32"))
     start_epoch, wall, bad_run = 0, 0.0, 0
     resume_key = dict(resume_key or {})
     ck_path = Path(out) / CHECKPOINT if out is not None else None
@@ -221,8 +230,7 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
                 g["lr"] = lr
             uv, hs, ds, target = samples.batch(gen, tc.batch_size)
             qstate = quantizer_state(model)
-            pred = model(uv, hs, ds, mode=mode)
-            loss = (pred - target).abs().mean()
+            loss = model.l1_loss(uv, hs, ds, target, mode=mode)
             opt.zero_grad(set_to_none=True)
             ok = bool(torch.isfinite(loss))
             if ok:

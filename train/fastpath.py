@@ -1,0 +1,408 @@
+"""The fast training path of train/ (train.loop: fused), every piece checked against the
+straightforward one in tests/test_train_model.py:
+  - fake_quant: Brevitas's activation fake quantization as one fused op (torch.compile'd);
+  - FastAbsPercentile: the statistics phase's percentile, same value, found with topk;
+  - sample_planes: the three bilinear plane fetches in the emulator's order of operations,
+    with a gather forward and an index_add_ backward (in place of F.grid_sample on padded
+    planes, whose CPU backward was the largest single cost of a step);
+  - quant_mlp: the whole int8 MLP (fake-quant, matmul, ReLU for four layers) as one autograd
+    node with a hand-written backward, for the learned-scale phase after Brevitas's statistics
+    steps. Autograd's graph for it had ~60 nodes per step, each a pass over a 2 MB activation
+    or a dispatch of a tiny op;
+  - quant_mlp_l1: the same MLP with its L1 loss as one native call (train_cpu.cpp) that
+    computes the loss and every gradient block by block in cache, the fast path of a step.
+Scales always come from the Brevitas quantizers; this module only does the arithmetic."""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+QMAX = 127  # narrow signed int8: [-127, 127], the kernel's clamp (DESIGN §3, §4)
+
+
+# --------------------------------------------------------------------------------------------
+# Fused fake quantization (the fast training path). Numerically the op Brevitas's IntQuant
+# performs: q = clamp(round_half_even(x / s), -127, 127); y = q·s; gradients as Brevitas's
+# graph gives them (round is straight-through, the clamp passes gradient where |round| <= 127):
+#   dL/dx = g·[|r| <= 127]     dL/ds = Σ g·(q − [|r| <= 127]·x/s)
+# The scale s itself comes from the Brevitas quantizer (statistics phase or learned parameter),
+# so its own gradient path (percentile or parameter) is Brevitas's.
+# --------------------------------------------------------------------------------------------
+
+def _fq_forward_math(x: torch.Tensor, s: torch.Tensor, relu: bool):
+    """y = Brevitas fake-quant of x (of relu(x) when relu): clamp(round(x/s), -127, 127)·s."""
+    if relu:
+        x = torch.relu(x)
+    return torch.round(x / s).clamp(-QMAX, QMAX) * s
+
+
+def _fq_backward_math(g: torch.Tensor, x: torch.Tensor, s: torch.Tensor, relu: bool):
+    """Recomputes z = x/s from the saved input (cheaper in memory traffic than saving masks):
+    inside = [|round(z)| <= 127] exactly when |z| < 127.5 (the tie ±127.5 rounds to even ±128);
+    dL/dx = g·inside (·[x > 0] when relu), dL/ds = Σ g·(q − inside·z)."""
+    if relu:
+        pos = x > 0
+        x = torch.relu(x)
+    z = x / s
+    q = torch.round(z).clamp(-QMAX, QMAX)
+    inside = z.abs() < QMAX + 0.5
+    gx = torch.where(inside & pos if relu else inside, g, 0.0)
+    gs = (g * torch.where(inside, q - z, q)).sum()
+    return gx, gs
+
+
+def _raise_recompile_limits() -> None:
+    """One specialized kernel per shape (and relu flag); tests and benchmarks that train several
+    configurations in one process need more than dynamo's default 8."""
+    import torch._dynamo
+
+    cfg = torch._dynamo.config
+    cfg.recompile_limit = max(getattr(cfg, "recompile_limit", 8), 256)
+    if hasattr(cfg, "accumulated_recompile_limit"):
+        cfg.accumulated_recompile_limit = max(cfg.accumulated_recompile_limit, 4096)
+
+
+class _FusedKernels:
+    """torch.compile'd (inductor, C++ on the CPU) versions of the two functions above: one
+    pass over the activations each instead of ~8 (eager PyTorch runs each elementwise op as its
+    own pass, and a binary op with a 0-dim scale tensor is a slow path on this build). Falls back
+    to the eager functions when compilation is unavailable."""
+
+    def __init__(self):
+        self.forward, self.backward = _fq_forward_math, _fq_backward_math
+        self.compiled = False
+        self.tried = False
+
+    def ensure(self, enable: bool, log=None) -> None:
+        if self.tried or not enable:
+            return
+        self.tried = True
+        try:
+            _raise_recompile_limits()
+            fwd = torch.compile(_fq_forward_math, dynamic=False, fullgraph=True)
+            bwd = torch.compile(_fq_backward_math, dynamic=False, fullgraph=True)
+            x = torch.linspace(-300.0, 300.0, 4096).reshape(128, 32)
+            s = torch.tensor(1.3)
+            for relu in (False, True):
+                if not torch.equal(fwd(x, s, relu), _fq_forward_math(x, s, relu)):
+                    raise RuntimeError("compiled fake-quant differs from eager")
+                bwd(x, x, s, relu)
+            self.forward, self.backward, self.compiled = fwd, bwd, True
+        except Exception as e:  # no compiler, unsupported platform: eager is correct, slower
+            if log is not None:
+                log.warning(f"torch.compile of the fused fake-quant failed ({type(e).__name__}: "
+                            f"{str(e).splitlines()[0] if str(e) else ''}); using eager ops")
+
+
+    def call(self, which: str, *args):
+        """Run the compiled kernel; if it fails at run time (e.g. a new shape it cannot
+        compile), switch to the eager functions for the rest of the process."""
+        fn = getattr(self, which)
+        if not self.compiled:
+            return fn(*args)
+        try:
+            return fn(*args)
+        except Exception as e:
+            from pipeline.console import get_logger
+            get_logger("train").warning(f"compiled fake-quant failed at run time ({type(e).__name__}); "
+                                        f"using eager ops from now on")
+            self.forward, self.backward, self.compiled = _fq_forward_math, _fq_backward_math, False
+            return getattr(self, which)(*args)
+
+
+FUSED = _FusedKernels()
+
+
+class _FakeQuant(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, s, relu):
+        ctx.save_for_backward(x, s)
+        ctx.relu = relu
+        return FUSED.call("forward", x, s, relu)
+
+    @staticmethod
+    def backward(ctx, g):
+        x, s = ctx.saved_tensors
+        gx, gs = FUSED.call("backward", g.contiguous(), x, s, ctx.relu)
+        return gx, gs.reshape(s.shape), None
+
+
+def fake_quant(x: torch.Tensor, s: torch.Tensor, relu: bool = False) -> torch.Tensor:
+    """Brevitas's fake quantization of x (or of relu(x), fused) with the scale s."""
+    return _FakeQuant.apply(x, s, relu)
+
+
+class FastAbsPercentile(nn.Module):
+    """Drop-in for Brevitas's AbsPercentile over the whole tensor, same value: the k-th smallest
+    |x| with k = floor(0.01·q·numel + 0.5) is the (numel−k+1)-th largest, which topk finds in one
+    pass (for q = 99.999 and 16384×32 values: the 6th largest) where kthvalue selects over all."""
+
+    def __init__(self, q: float):
+        super().__init__()
+        self.q = float(q)
+
+    CHUNK = 64
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a = x.abs().reshape(-1)
+        n = a.numel()
+        k = int(math.floor(0.01 * self.q * n + 0.5))
+        m = n - k + 1
+        if m > 64 or n % self.CHUNK or n // self.CHUNK < m:
+            return torch.kthvalue(a, k)[0]
+        # The m largest chunk maxima are m distinct elements, so the m-th largest of them is a
+        # lower bound t of the m-th largest |x|: every one of the top m is >= t. Selecting
+        # a >= t leaves a few hundred candidates for topk.
+        with torch.no_grad():
+            chunk_max = a.detach().view(-1, self.CHUNK).amax(dim=1)
+            t = torch.topk(chunk_max, m, sorted=True)[0][-1]
+            idx = torch.nonzero(a.detach() >= t).view(-1)
+        cand = a.index_select(0, idx)
+        return torch.topk(cand, m, sorted=True)[0][-1]
+
+
+# --------------------------------------------------------------------------------------------
+# Plane sampling (DESIGN §3) as the emulator does it (infer_cuda.emulator.fetch_bilinear, the
+# order of qtp_device.cuh): the training features equal the kernel's bit for bit. Unlike the
+# emulator, a non-finite plane value propagates (a diverging plane must show up as a non-finite
+# loss, not be zeroed away). The native fetch zeroes a sample with a non-finite coordinate, as
+# the kernel does; the torch reference expects finite coordinates (the dataset's are).
+# --------------------------------------------------------------------------------------------
+
+def _bilinear_taps(coords: torch.Tensor, n: int, wrap: bool):
+    """coords [B,2] float32 (x = column, y = row) on an n×n plane -> (idx [4,B] int64 row-major
+    texel indices of (y0,x0), (y0,x1), (y1,x0), (y1,x1); ux, tx, uy, ty [B,1] float32)."""
+    s = coords - torch.floor(coords) if wrap else coords.clamp(0.0, 1.0)
+    p = s * float(n) - 0.5
+    pf = torch.floor(p)
+    t = p - pf
+    u = 1.0 - t
+    i0 = pf.to(torch.int64)
+    i1 = i0 + 1
+    if wrap:
+        i0 = torch.where(i0 < 0, i0 + n, i0)
+        i1 = torch.where(i1 >= n, i1 - n, i1)
+    else:
+        i0 = i0.clamp_min(0)
+        i1 = i1.clamp_max(n - 1)
+    x0, y0, x1, y1 = i0[:, 0], i0[:, 1], i1[:, 0], i1[:, 1]
+    r0, r1 = y0 * n, y1 * n
+    idx = torch.stack([r0 + x0, r0 + x1, r1 + x0, r1 + x1])
+    return idx, u[:, :1], t[:, :1], u[:, 1:], t[:, 1:]
+
+
+def fetch_forward_reference(plane: torch.Tensor, coords: torch.Tensor, wrap: bool) -> torch.Tensor:
+    """The fetch in torch ops, same order (used when the native library is unavailable, and
+    by the tests): plane [C,N,N], coords [B,2] -> [B,C]."""
+    c, n = plane.shape[0], plane.shape[-1]
+    idx, ux, tx, uy, ty = _bilinear_taps(coords, n, wrap)
+    rows = plane.permute(1, 2, 0).contiguous().view(n * n, c)
+    g00, g01, g10, g11 = (rows.index_select(0, idx[k]) for k in range(4))
+    top = g00 * ux + g01 * tx
+    bot = g10 * ux + g11 * tx
+    return top * uy + bot * ty
+
+
+def fetch_backward_reference(grad: torch.Tensor, coords: torch.Tensor, n: int, wrap: bool) -> torch.Tensor:
+    """d(features)/d(plane) applied to grad [B,C] -> [C,N,N], in torch ops."""
+    c = grad.shape[1]
+    idx, ux, tx, uy, ty = _bilinear_taps(coords, n, wrap)
+    gt, gb = grad * uy, grad * ty
+    rows = torch.zeros(n * n, c, dtype=grad.dtype)
+    rows.index_add_(0, idx.reshape(-1), torch.cat([gt * ux, gt * tx, gb * ux, gb * tx]))
+    return rows.view(n, n, c).permute(2, 0, 1).contiguous()
+
+
+class _NativeTrain:
+    """train/train_cpu.cpp through ctypes (built on first use, like the compiled emulator).
+    The fetch: a sample's four texels of all channels are two cache lines of a channels-last
+    plane, where torch makes ~15 passes over the batch per plane. The MLP step: see below."""
+
+    def __init__(self):
+        self.lib = None
+        self.tried = False
+
+    def load(self, log=None):
+        if self.tried:
+            return self.lib
+        self.tried = True
+        try:
+            import ctypes
+
+            from infer_cuda.build import build_train_cpu
+            lib = ctypes.CDLL(str(build_train_cpu()))
+            P, I32, I64 = ctypes.c_void_p, ctypes.c_int32, ctypes.c_int64
+            lib.qtp_train_fetch_forward.argtypes = [P, I32, I32, I32, P, I64, P, I64]
+            lib.qtp_train_fetch_forward.restype = None
+            lib.qtp_train_fetch_backward.argtypes = [P, I64, I32, I32, I32, P, I64, P]
+            lib.qtp_train_fetch_backward.restype = None
+            lib.qtp_train_mlp_l1_step.argtypes = [P, P, I64, P, P, P, P, P, P]
+            lib.qtp_train_mlp_l1_step.restype = None
+            self.lib = lib
+        except Exception as e:   # no compiler: the torch ops are correct, slower
+            if log is not None:
+                log.warning(f"native training kernels unavailable ({type(e).__name__}: {e}); "
+                            f"using torch ops")
+        return self.lib
+
+
+NATIVE = _NativeTrain()
+PLANES = (("h", False), ("u", True), ("d", False))   # feature order [H, U, D]; U wraps
+
+
+def _f32c(t: torch.Tensor) -> torch.Tensor:
+    if t.dtype != torch.float32:
+        raise TypeError(f"plane fetch: expected float32, got {t.dtype}")
+    return t.contiguous()
+
+
+class _SamplePlanes(torch.autograd.Function):
+    """[B, 3C] = [H(C), U(C), D(C)]: one node for the three fetches."""
+
+    @staticmethod
+    def forward(ctx, plane_h, plane_u, plane_d, hs, uv, ds):
+        planes, coords = (plane_h, plane_u, plane_d), tuple(_f32c(t) for t in (hs, uv, ds))
+        ctx.save_for_backward(*coords)
+        ctx.shapes = [tuple(p.shape) for p in planes]
+        lib = NATIVE.lib
+        b, c = coords[0].shape[0], plane_u.shape[0]
+        if lib is None:
+            return torch.cat([fetch_forward_reference(p.detach(), s, w)
+                              for p, s, (_, w) in zip(planes, coords, PLANES)], dim=1)
+        out = torch.empty(b, 3 * c, dtype=torch.float32)
+        for k, (p, s, (_, wrap)) in enumerate(zip(planes, coords, PLANES)):
+            n = p.shape[-1]
+            rows = _f32c(p.detach()).permute(1, 2, 0).contiguous()      # [N, N, C]
+            lib.qtp_train_fetch_forward(rows.data_ptr(), n, c, int(wrap), s.data_ptr(), b,
+                                        out.data_ptr() + 4 * k * c, 3 * c)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        coords = ctx.saved_tensors
+        grad = _f32c(grad)
+        lib = NATIVE.lib
+        out = []
+        for k, (shape, s, (_, wrap)) in enumerate(zip(ctx.shapes, coords, PLANES)):
+            if not ctx.needs_input_grad[k]:
+                out.append(None)
+                continue
+            c, n = shape[0], shape[-1]
+            if lib is None:
+                out.append(fetch_backward_reference(grad[:, k * c:(k + 1) * c], s, n, wrap))
+                continue
+            rows = torch.zeros(n, n, c, dtype=torch.float32)
+            lib.qtp_train_fetch_backward(grad.data_ptr() + 4 * k * c, grad.shape[1], n, c,
+                                         int(wrap), s.data_ptr(), s.shape[0], rows.data_ptr())
+            out.append(rows.permute(2, 0, 1).contiguous())
+        return (*out, None, None, None)
+
+
+def sample_planes(plane_h, plane_u, plane_d, hs, uv, ds) -> torch.Tensor:
+    """Features [B, 3C] = [H, U, D] sampled at hs, uv (wrapped), ds (clamped)."""
+    return _SamplePlanes.apply(plane_h, plane_u, plane_d, hs, uv, ds)
+
+
+# --------------------------------------------------------------------------------------------
+# The int8 MLP as one autograd node (learned-scale phase). Per layer l, with x_0 = features and
+# x_l = the accumulator of layer l-1 (ReLU not applied yet):
+#   xq_l = fq(x_l, s_l) (fq of relu(x_l) for l > 0), x_{l+1} = xq_l · W_lᵀ, out = relu(x_4).
+# Backward, from g = dL/dout·[x_4 > 0] down: dL/dW_l = gᵀ·xq_l, dL/dxq_l = g·W_l, then the fused
+# fake-quant backward gives dL/dx_l (ReLU mask included) and dL/ds_l. These are the gradients
+# autograd computes through Brevitas's modules (tests/test_train_model.py compares them).
+# W_l are the quantized weights (Brevitas's weight quantizer output) and s_l Brevitas's scales,
+# so their own gradient paths stay Brevitas's.
+# --------------------------------------------------------------------------------------------
+
+class _QuantMLP(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, f, *scales_and_weights):
+        n = len(scales_and_weights) // 2
+        scales, weights = scales_and_weights[:n], scales_and_weights[n:]
+        xs, xqs = [], []
+        x = f
+        for l in range(n):
+            xq = FUSED.call("forward", x, scales[l], l > 0)
+            xs.append(x)
+            xqs.append(xq)
+            x = torch.mm(xq, weights[l].t())
+        ctx.n = n
+        ctx.save_for_backward(x, *xs, *xqs, *scales, *weights)
+        return torch.relu(x)
+
+    @staticmethod
+    def backward(ctx, grad):
+        n = ctx.n
+        saved = ctx.saved_tensors
+        acc_last, xs, xqs = saved[0], saved[1:1 + n], saved[1 + n:1 + 2 * n]
+        scales, weights = saved[1 + 2 * n:1 + 3 * n], saved[1 + 3 * n:]
+        g = torch.where(acc_last > 0, grad, 0.0)
+        gs, gw = [None] * n, [None] * n
+        for l in reversed(range(n)):
+            gw[l] = torch.mm(g.t(), xqs[l])
+            gxq = torch.mm(g, weights[l])
+            g, gsl = FUSED.call("backward", gxq, xs[l], scales[l], l > 0)
+            gs[l] = gsl.reshape(scales[l].shape)
+        return (g, *gs, *gw)
+
+
+def quant_mlp(f: torch.Tensor, scales, weights) -> torch.Tensor:
+    """relu(fq(...relu(fq(f, s_0)·W_0ᵀ)...)·W_{n-1}ᵀ) with scales s_l (0-dim) and quantized
+    weights W_l [out, in]; one autograd node."""
+    return _QuantMLP.apply(f, *scales, *weights)
+
+
+# --------------------------------------------------------------------------------------------
+# MLP + L1 loss in one native call (train_cpu.cpp qtp_train_mlp_l1_step): the forward, the loss
+# and every gradient of a batch, block by block in cache. The node returns the loss; its
+# backward hands out the gradients computed with it (times the incoming gradient).
+# --------------------------------------------------------------------------------------------
+
+NATIVE_SIZES = (24, 32, 32, 32, 3)
+
+
+class _QuantMLPL1(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, f, target, *scales_and_weights):
+        n = len(scales_and_weights) // 2
+        scales, weights = scales_and_weights[:n], scales_and_weights[n:]
+        f, target = _f32c(f.detach()), _f32c(target.detach())
+        b = f.shape[0]
+        w = torch.cat([_f32c(x.detach()).reshape(-1) for x in weights])
+        s = torch.stack([x.detach().reshape(()) for x in scales]).to(torch.float32).contiguous()
+        loss = torch.zeros((), dtype=torch.float64)
+        gf = torch.empty_like(f)
+        gw = torch.empty_like(w)
+        gs = torch.empty(n, dtype=torch.float64)
+        NATIVE.lib.qtp_train_mlp_l1_step(f.data_ptr(), target.data_ptr(), b, w.data_ptr(),
+                                         s.data_ptr(), loss.data_ptr(), gf.data_ptr(),
+                                         gw.data_ptr(), gs.data_ptr())
+        ctx.grads = (gf, gw, gs, [tuple(x.shape) for x in weights],
+                     [(x.shape, x.dtype) for x in scales])
+        return (loss / (3 * b)).to(torch.float32)
+
+    @staticmethod
+    def backward(ctx, go):
+        gf, gw, gs, wshapes, sinfo = ctx.grads
+        ctx.grads = None
+        if float(go) != 1.0:
+            gf, gw, gs = gf * go, gw * go, gs * go.double()
+        out_w, off = [], 0
+        for shape in wshapes:
+            k = shape[0] * shape[1]
+            out_w.append(gw[off:off + k].view(shape))
+            off += k
+        out_s = [gs[l].to(dt).reshape(shape) for l, (shape, dt) in enumerate(sinfo)]
+        return (gf, None, *out_s, *out_w)
+
+
+def native_mlp_available(sizes) -> bool:
+    return NATIVE.lib is not None and tuple(sizes) == NATIVE_SIZES
+
+
+def quant_mlp_l1(f: torch.Tensor, target: torch.Tensor, scales, weights) -> torch.Tensor:
+    """mean |quant_mlp(f, scales, weights) - target| as one native call (see
+    native_mlp_available), with gradients for f, the scales and the weights."""
+    return _QuantMLPL1.apply(f, target, *scales, *weights)

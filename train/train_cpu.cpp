@@ -1,0 +1,393 @@
+// Native training kernels of train/fastpath.py, called through ctypes; built with
+// -ffp-contract=off by `python -m infer_cuda.build cpu`.
+//
+// 1. Bilinear plane fetch, forward and backward. The forward is the emulator's fetch
+//    (infer_cuda/emulator.py fetch_bilinear, the order of qtp_device.cuh) for finite
+//    coordinates, so training sees the kernel's features bit for bit; the backward spreads each
+//    gradient over the four texels with the same blend weights. Planes are channels last,
+//    [n*n][c] row-major (row = second coordinate). On purpose unlike the inference fetch, a
+//    non-finite plane value propagates (a diverging plane must show up as a non-finite loss);
+//    a non-finite coordinate gives zero features and no gradient, as in the kernel.
+// 2. One int8 QAT step of the MLP (24 -> 32 -> 32 -> 32 -> 3, DESIGN §3) with its L1 loss:
+//    forward, loss and backward for blocks of samples that stay in the L1/L2 cache, where torch
+//    makes a pass over a 2 MB activation per op. The arithmetic is Brevitas's fake quantization
+//    with learned scales (see the comment above qtp_train_mlp_l1_step).
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+
+namespace {
+
+struct Taps {
+    int64_t i00, i01, i10, i11;  // texel indices (y0,x0) (y0,x1) (y1,x0) (y1,x1)
+    float ux, tx, uy, ty;
+    bool valid;
+};
+
+inline void axis(float s, int n, bool wrap, int64_t* i0, int64_t* i1, float* u, float* t) {
+    if (wrap) {
+        s = s - std::floor(s);
+    } else {
+        s = std::fmin(std::fmax(s, 0.0f), 1.0f);
+    }
+    const float p = s * static_cast<float>(n) - 0.5f;
+    const float pf = std::floor(p);
+    *t = p - pf;
+    *u = 1.0f - *t;
+    const int64_t ip = static_cast<int64_t>(pf);
+    if (wrap) {
+        *i0 = ip < 0 ? n - 1 : ip;
+        *i1 = ip + 1 >= n ? 0 : ip + 1;
+    } else {
+        *i0 = ip < 0 ? 0 : ip;
+        *i1 = ip + 1 > n - 1 ? n - 1 : ip + 1;
+    }
+}
+
+inline Taps taps_of(const float* st, int n, bool wrap) {
+    Taps k{};
+    const float s0 = st[0], s1 = st[1];
+    k.valid = std::isfinite(s0) && std::isfinite(s1);
+    int64_t x0, x1, y0, y1;
+    axis(k.valid ? s0 : 0.0f, n, wrap, &x0, &x1, &k.ux, &k.tx);
+    axis(k.valid ? s1 : 0.0f, n, wrap, &y0, &y1, &k.uy, &k.ty);
+    k.i00 = y0 * n + x0;
+    k.i01 = y0 * n + x1;
+    k.i10 = y1 * n + x0;
+    k.i11 = y1 * n + x1;
+    return k;
+}
+
+}  // namespace
+
+// floor and the float->int conversions are single instructions from SSE4.1 on; the clones let
+// the loader pick the best the CPU has (GCC ifunc), the default clone runs anywhere.
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+#define QTP_CLONES __attribute__((target_clones("avx2", "sse4.1", "default")))
+#else
+#define QTP_CLONES
+#endif
+
+extern "C" {
+
+// out[i*out_stride + ch] = fetch of plane rows at coords[i] (ch < c).
+QTP_CLONES void qtp_train_fetch_forward(const float* rows, int32_t n, int32_t c, int32_t wrap,
+                             const float* coords, int64_t count, float* out, int64_t out_stride) {
+    for (int64_t i = 0; i < count; ++i) {
+        const Taps k = taps_of(coords + 2 * i, n, wrap != 0);
+        float* o = out + i * out_stride;
+        if (!k.valid) {
+            for (int32_t ch = 0; ch < c; ++ch) o[ch] = 0.0f;
+            continue;
+        }
+        const float* p00 = rows + k.i00 * c;
+        const float* p01 = rows + k.i01 * c;
+        const float* p10 = rows + k.i10 * c;
+        const float* p11 = rows + k.i11 * c;
+        for (int32_t ch = 0; ch < c; ++ch) {
+            const float top = p00[ch] * k.ux + p01[ch] * k.tx;
+            const float bot = p10[ch] * k.ux + p11[ch] * k.tx;
+            o[ch] = top * k.uy + bot * k.ty;
+        }
+    }
+}
+
+// grad_rows[texel*c + ch] += blend weight * grad[i*grad_stride + ch], samples in order (the
+// result does not depend on anything but the inputs).
+QTP_CLONES void qtp_train_fetch_backward(const float* grad, int64_t grad_stride, int32_t n, int32_t c,
+                              int32_t wrap, const float* coords, int64_t count,
+                              float* grad_rows) {
+    for (int64_t i = 0; i < count; ++i) {
+        const Taps k = taps_of(coords + 2 * i, n, wrap != 0);
+        if (!k.valid) continue;
+        const float* g = grad + i * grad_stride;
+        float* q00 = grad_rows + k.i00 * c;
+        float* q01 = grad_rows + k.i01 * c;
+        float* q10 = grad_rows + k.i10 * c;
+        float* q11 = grad_rows + k.i11 * c;
+        for (int32_t ch = 0; ch < c; ++ch) {
+            const float gt = g[ch] * k.uy;
+            const float gb = g[ch] * k.ty;
+            q00[ch] += gt * k.ux;
+            q01[ch] += gt * k.tx;
+            q10[ch] += gb * k.ux;
+            q11[ch] += gb * k.tx;
+        }
+    }
+}
+
+}  // extern "C"
+
+// ------------------------------------------------------------------------------------------
+// 2. The MLP step. Multiply-adds may contract to FMA here (this is training arithmetic, not the
+//    inference contract; torch's own matmuls use FMA too); divisions, roundings and clamps are
+//    the exact IEEE operations of Brevitas's fake quantization.
+// ------------------------------------------------------------------------------------------
+#pragma GCC push_options
+#pragma GCC optimize("fp-contract=fast")
+// The 8-float vectors below are passed between inline functions of this file only; the
+// default (SSE) clone passing them differently from an AVX build is no ABI concern.
+#pragma GCC diagnostic ignored "-Wpsabi"
+#define QTP_INLINE inline __attribute__((always_inline))
+
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+#define QTP_MLP_CLONES __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+#else
+#define QTP_MLP_CLONES
+#endif
+
+namespace {
+
+constexpr int kIn = 24, kHid = 32, kOut = 3, kLayers = 4, kBlock = 64;
+
+// Eight floats; GCC lowers the operators to one AVX register (x86-64-v3/v4 clones) or two
+// SSE registers (default clone). Rows of 24 and 32 values are 3 and 4 of them.
+typedef float V8 __attribute__((vector_size(32)));
+typedef int32_t I8 __attribute__((vector_size(32)));
+constexpr int kLanes = 8;
+
+QTP_INLINE V8 load8(const float* p) {
+    V8 v;
+    std::memcpy(&v, p, sizeof v);
+    return v;
+}
+QTP_INLINE void store8(float* p, const V8& v) { std::memcpy(p, &v, sizeof v); }
+QTP_INLINE V8 splat(float x) { return V8{x, x, x, x, x, x, x, x}; }
+QTP_INLINE V8 select(const I8& m, const V8& a, const V8& b) { return m ? a : b; }   // m lanes are 0 or -1
+
+// torch.relu and torch.clamp keep NaN; so do these (a NaN must reach the loss): a comparison
+// with NaN is false, so the NaN lane passes through.
+QTP_INLINE V8 relu_nan(const V8& x) { return select(x < splat(0.0f), splat(0.0f), x); }
+QTP_INLINE V8 clamp_abs(const V8& x, float m) {
+    return select(x > splat(m), splat(m), select(x < splat(-m), splat(-m), x));
+}
+
+// Round half to even, as std::nearbyint in the default rounding mode, for |x| <= 2^22 (callers
+// clamp to ±128 first): adding 1.5*2^23, an even integer, rounds x at the unit with the same
+// parity. The sign is copied back so that -0.3 gives -0.0, as nearbyint does.
+QTP_INLINE V8 round_even(const V8& x) {
+    const V8 magic = splat(12582912.0f);
+    V8 r = (x + magic) - magic;
+    I8 ri, xi;
+    std::memcpy(&ri, &r, sizeof r);
+    std::memcpy(&xi, &x, sizeof x);
+    const I8 sign = I8{} + static_cast<int32_t>(0x80000000u);
+    ri = (ri & ~sign) | (xi & sign);
+    std::memcpy(&r, &ri, sizeof r);
+    return r;
+}
+
+// Brevitas's fake quantization: clamp(round_half_even(x / s), -127, 127) * s. Clamping z to
+// ±128 before rounding gives the same value (anything beyond rounds to at least 128 and is
+// clamped to 127).
+QTP_INLINE V8 quantize(const V8& z) { return clamp_abs(round_even(clamp_abs(z, 128.0f)), 127.0f); }
+
+template <int N, bool Relu>
+inline void fake_quant_row(const float* x, float s, float* xq) {
+    for (int k = 0; k < N; k += kLanes) {
+        V8 v = load8(x + k);
+        if (Relu) v = relu_nan(v);
+        store8(xq + k, quantize(v / s) * s);
+    }
+}
+
+// The loops below keep two rows (samples, or output channels) in flight so that eight or six
+// independent multiply-add chains hide the FMA latency; the order of every sum is fixed.
+
+// a[r][o] = sum_i xq[r][i] * w[o][i] for Out = 32 and rows r0, r1; w given transposed.
+template <int In>
+inline void matvec32_x2(const float* xa, const float* xb, const float* wt, float* aa, float* ab) {
+    constexpr int kV = kHid / kLanes;
+    V8 acc_a[kV] = {}, acc_b[kV] = {};
+    for (int i = 0; i < In; ++i) {
+        const float va = xa[i], vb = xb[i];
+        for (int k = 0; k < kV; ++k) {
+            const V8 w = load8(wt + i * kHid + k * kLanes);
+            acc_a[k] += va * w;
+            acc_b[k] += vb * w;
+        }
+    }
+    for (int k = 0; k < kV; ++k) {
+        store8(aa + k * kLanes, acc_a[k]);
+        store8(ab + k * kLanes, acc_b[k]);
+    }
+}
+
+// gw[o][i] += sum_r g[r][o] * xq[r][i] for the rows o0 and o1 (o1 may equal o0: counted once).
+template <int In, int Out>
+inline void grad_weight_x2(int n, const float (*g)[Out], const float (*xq)[In], int o0, int o1,
+                           float* gw) {
+    constexpr int kV = In / kLanes;
+    V8 acc0[kV], acc1[kV];
+    for (int k = 0; k < kV; ++k) {
+        acc0[k] = load8(gw + o0 * In + k * kLanes);
+        acc1[k] = load8(gw + o1 * In + k * kLanes);
+    }
+    for (int r = 0; r < n; ++r) {
+        const float g0 = g[r][o0], g1 = g[r][o1];
+        for (int k = 0; k < kV; ++k) {
+            const V8 x = load8(xq[r] + k * kLanes);
+            acc0[k] += g0 * x;
+            acc1[k] += g1 * x;
+        }
+    }
+    for (int k = 0; k < kV; ++k) store8(gw + o0 * In + k * kLanes, acc0[k]);
+    if (o1 != o0)
+        for (int k = 0; k < kV; ++k) store8(gw + o1 * In + k * kLanes, acc1[k]);
+}
+
+// gxq[i] = sum_o g[o] * w[o][i] for two rows ga, gb at once.
+template <int In, int Out>
+inline void grad_input_x2(const float* ga, const float* gb, const float* w, V8* out_a, V8* out_b) {
+    constexpr int kV = In / kLanes;
+    for (int k = 0; k < kV; ++k) out_a[k] = out_b[k] = V8{};
+    for (int o = 0; o < Out; ++o) {
+        const float fa = ga[o], fb = gb[o];
+        for (int k = 0; k < kV; ++k) {
+            const V8 wv = load8(w + o * In + k * kLanes);
+            out_a[k] += fa * wv;
+            out_b[k] += fb * wv;
+        }
+    }
+}
+
+// The fake-quant backward of one row: z = relu(x)/s, q = clamp(round(z)), inside = |z| < 127.5
+// (exactly when |round(z)| <= 127): gx = gxq * inside (* [x > 0] when Relu),
+// lane += gxq * (inside ? q - z : q) (the scale's gradient, summed per lane).
+template <int In, bool Relu>
+inline void fq_backward_row(const V8* gxq, const float* x, float s, float* gx, V8* lane) {
+    constexpr int kV = In / kLanes;
+    const V8 zero = splat(0.0f), edge = splat(127.5f);
+    for (int k = 0; k < kV; ++k) {
+        const V8 xv = load8(x + k * kLanes);
+        const V8 z = (Relu ? relu_nan(xv) : xv) / s;
+        const V8 q = quantize(z);
+        const I8 inside = (z < edge) & (z > -edge);
+        const I8 pass = Relu ? (inside & (xv > zero)) : inside;
+        store8(gx + k * kLanes, select(pass, gxq[k], zero));
+        lane[k] += gxq[k] * select(inside, q - z, q);
+    }
+}
+
+// Backward of layer a = xq . w^T (w [Out][In]) over a block of n samples, from g = dL/da
+// ([n][Out]); x is the layer's input before fake quantization ([n][In]): gw += g^T . xq,
+// gxq = g . w, then the fake-quant backward into gx and *gs (lanes summed in a fixed order).
+template <int In, int Out, bool Relu>
+inline void layer_backward(int n, const float (*g)[Out], const float (*x)[In],
+                           const float (*xq)[In], const float* w, float s, float* gw,
+                           float (*gx)[In], double* gs) {
+    constexpr int kV = In / kLanes;
+    for (int o = 0; o < Out; o += 2)
+        grad_weight_x2<In, Out>(n, g, xq, o, o + 1 < Out ? o + 1 : o, gw);
+    V8 lane[kV] = {};
+    for (int r = 0; r < n; r += 2) {
+        const int rb = r + 1 < n ? r + 1 : r;   // an odd last row is computed twice, kept once
+        V8 ga[kV], gb[kV];
+        grad_input_x2<In, Out>(g[r], g[rb], w, ga, gb);
+        fq_backward_row<In, Relu>(ga, x[r], s, gx[r], lane);
+        if (rb != r) fq_backward_row<In, Relu>(gb, x[rb], s, gx[rb], lane);
+    }
+    double sum = 0.0;
+    for (int k = 0; k < kV; ++k)
+        for (int j = 0; j < kLanes; ++j) sum += lane[k][j];
+    *gs += sum;
+}
+
+}  // namespace
+
+extern "C" {
+
+// One training step's MLP part, loss L = mean |relu(x_4) - target| over count*3 values:
+//   x_0 = features [count][24]; for l = 0..3: xq_l = fq(x_l, s[l]) (fq of relu for l > 0),
+//   x_{l+1} = xq_l . W_l^T; pred = relu(x_4).
+// W_l are the Brevitas-quantized weights, row-major [out][in], packed one after the other
+// (24*32 + 32*32 + 32*32 + 32*3 floats); s[l] the activation scales.
+// Outputs: the sum of |pred - target| (double), grad_features [count][24] = dL/dx_0,
+// grad_w (same packing as w) = dL/dW_l, grad_s[l] = dL/ds[l]. The loss gradient is
+// sign(pred - target) / (3 count) (sign(0) = 0), through relu as [x_4 > 0]: the gradients
+// autograd computes through Brevitas's modules (round straight-through, the clamp passing
+// gradient inside, the scale's path), compared with them in tests/test_train_model.py.
+// Blocks go in order and every sum has a fixed order: the result depends on the inputs only.
+QTP_MLP_CLONES void qtp_train_mlp_l1_step(const float* features, const float* target,
+                                          int64_t count, const float* w, const float* s,
+                                          double* loss_sum, float* grad_features,
+                                          float* grad_w, double* grad_s) {
+    constexpr int kW0 = kIn * kHid, kW1 = kHid * kHid, kW3 = kHid * kOut;
+    constexpr int kWAll = kW0 + 2 * kW1 + kW3;
+    const float* w0 = w;
+    const float* w1 = w0 + kW0;
+    const float* w2 = w1 + kW1;
+    const float* w3 = w2 + kW1;
+    alignas(64) float wt0[kW0], wt1[kW1], wt2[kW1];  // transposed, [in][out]
+    for (int o = 0; o < kHid; ++o)
+        for (int i = 0; i < kIn; ++i) wt0[i * kHid + o] = w0[o * kIn + i];
+    for (int o = 0; o < kHid; ++o)
+        for (int i = 0; i < kHid; ++i) {
+            wt1[i * kHid + o] = w1[o * kHid + i];
+            wt2[i * kHid + o] = w2[o * kHid + i];
+        }
+    alignas(64) float gw[kWAll] = {};
+    double gs[kLayers] = {0.0, 0.0, 0.0, 0.0};
+    double loss = 0.0;
+    const float inv_n = 1.0f / (3.0f * static_cast<float>(count));
+
+    alignas(64) float xq0[kBlock][kIn];
+    alignas(64) float a1[kBlock][kHid], xq1[kBlock][kHid];
+    alignas(64) float a2[kBlock][kHid], xq2[kBlock][kHid];
+    alignas(64) float a3[kBlock][kHid], xq3[kBlock][kHid];
+    alignas(64) float a4[kBlock][kOut], g4[kBlock][kOut];
+    alignas(64) float g3[kBlock][kHid], g2[kBlock][kHid], g1[kBlock][kHid];
+    for (int64_t base = 0; base < count; base += kBlock) {
+        const int n = static_cast<int>(count - base < kBlock ? count - base : kBlock);
+        const float (*f)[kIn] = reinterpret_cast<const float (*)[kIn]>(features + base * kIn);
+        for (int r = 0; r < n; ++r) fake_quant_row<kIn, false>(f[r], s[0], xq0[r]);
+        for (int r = 0; r < n; r += 2) {
+            const int rb = r + 1 < n ? r + 1 : r;
+            matvec32_x2<kIn>(xq0[r], xq0[rb], wt0, a1[r], a1[rb]);
+        }
+        for (int r = 0; r < n; ++r) fake_quant_row<kHid, true>(a1[r], s[1], xq1[r]);
+        for (int r = 0; r < n; r += 2) {
+            const int rb = r + 1 < n ? r + 1 : r;
+            matvec32_x2<kHid>(xq1[r], xq1[rb], wt1, a2[r], a2[rb]);
+        }
+        for (int r = 0; r < n; ++r) fake_quant_row<kHid, true>(a2[r], s[2], xq2[r]);
+        for (int r = 0; r < n; r += 2) {
+            const int rb = r + 1 < n ? r + 1 : r;
+            matvec32_x2<kHid>(xq2[r], xq2[rb], wt2, a3[r], a3[rb]);
+        }
+        for (int r = 0; r < n; ++r) {
+            fake_quant_row<kHid, true>(a3[r], s[3], xq3[r]);
+            for (int o = 0; o < kOut; ++o) {          // 32 -> 3: a dot product per output
+                V8 acc = V8{};
+                for (int k = 0; k < kHid; k += kLanes) acc += load8(xq3[r] + k) * load8(w3 + o * kHid + k);
+                float sum = 0.0f;
+                for (int j = 0; j < kLanes; ++j) sum += acc[j];
+                a4[r][o] = sum;
+            }
+        }
+        double block_loss = 0.0;
+        for (int r = 0; r < n; ++r) {
+            const float* t = target + (base + r) * kOut;
+            for (int o = 0; o < kOut; ++o) {
+                const float d = (a4[r][o] < 0.0f ? 0.0f : a4[r][o]) - t[o];
+                block_loss += std::fabs(d);
+                const float sign = d > 0.0f ? 1.0f : (d < 0.0f ? -1.0f : 0.0f);
+                g4[r][o] = a4[r][o] > 0.0f ? sign * inv_n : 0.0f;
+            }
+        }
+        loss += block_loss;
+        layer_backward<kHid, kOut, true>(n, g4, a3, xq3, w3, s[3], gw + kW0 + 2 * kW1, g3, &gs[3]);
+        layer_backward<kHid, kHid, true>(n, g3, a2, xq2, w2, s[2], gw + kW0 + kW1, g2, &gs[2]);
+        layer_backward<kHid, kHid, true>(n, g2, a1, xq1, w1, s[1], gw + kW0, g1, &gs[1]);
+        layer_backward<kIn, kHid, false>(
+            n, g1, f, xq0, w0, s[0], gw,
+            reinterpret_cast<float (*)[kIn]>(grad_features + base * kIn), &gs[0]);
+    }
+    std::memcpy(grad_w, gw, sizeof(gw));
+    *loss_sum = loss;
+    for (int l = 0; l < kLayers; ++l) grad_s[l] = gs[l];
+}
+
+}  // extern "C"
+
+#pragma GCC pop_options
