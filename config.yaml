@@ -16,7 +16,7 @@ synth:
 
 train:
   quant: int8                # int8 (Brevitas QAT) | none (same network in fp32)
-  loop: fused                # fused (Brevitas scales, fused fake-quant op) | brevitas (plain modules)
+  loop: fused                # fused (train/fastpath.py: native fetch and MLP step, Brevitas's scales) | brevitas (Brevitas modules, grid_sample)
   channels: 8                # per feature plane
   hd_resolution: 50          # H and D planes, N×N
   plane_init: 0.01           # std of the planes' random initial features (0.1 traps ~10% of layer-1 inputs in clipping)

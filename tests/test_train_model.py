@@ -129,44 +129,66 @@ def test_wrap_and_clamp_semantics():
     np.testing.assert_allclose(clamped[:, 0], [1.0, 0.0])
 
 
-def _grads_close(got, ref, name):
+def _grads_close(got, ref, name, flips: bool = False):
     """Float sums in another order (and a rare rounding tie moving one quantized value):
     within 1e-3 of the largest gradient entry, and equal in direction. A quantizer scale's
-    gradient is one sum of ~10⁵ terms of both signs, so it gets 1e-2."""
+    gradient is one sum of ~10⁵ terms of both signs, so it gets 1e-2.
+    flips: the native step accumulates each layer in its own order, so an accumulator can
+    differ from torch's in the last bit and, about once per 10⁵ values, round to the next
+    int8 value; that sample's gradient then differs (a few % of one plane texel's gradient in
+    these small tests): within 5e-2 of the largest entry, cosine above 0.9999. The native
+    arithmetic itself is checked exactly in test_native_mlp_step_matches_torch_node."""
     err = float((got - ref).abs().max())
     top = float(ref.abs().max())
-    tol = 1e-2 if ref.numel() == 1 else 1e-3
+    tol = 5e-2 if flips else (1e-2 if ref.numel() == 1 else 1e-3)
     assert err <= tol * top + 1e-9, f"{name}: max diff {err:.3g} vs max |grad| {top:.3g}"
     cos = float((got * ref).sum() / (got.norm() * ref.norm() + 1e-30))
-    assert cos > 0.99999 or top == 0, f"{name}: cosine {cos}"
+    assert cos > (0.9999 if flips else 0.99999) or top == 0, f"{name}: cosine {cos}"
 
 
-def test_fused_and_brevitas_loops_give_same_step():
-    """Statistics phase: the fused loop (torch ops) against Brevitas's modules on the same
-    features; values equal, gradients to float rounding."""
-    torch.manual_seed(0)
-    a = TriplePlaneModel(16, 8, quant="int8", seed=5)
-    b = TriplePlaneModel(16, 8, quant="int8", seed=5)      # same seed: same initial weights
-    b.use_fast_stats(True)
-    FUSED.ensure(True)
-    g = torch.Generator().manual_seed(6)
-    for step in range(3):
-        uv, hs, ds = (torch.rand(4096, 2, generator=g) for _ in range(3))
-        y = torch.rand(4096, 3, generator=g)
-        la = a.l1_loss(uv, hs, ds, y, mode="brevitas", sampler="gather")
-        lb = b.l1_loss(uv, hs, ds, y, mode="fused")
-        assert not b.scales_learned()
-        assert torch.equal(la, lb) or abs(float(la) - float(lb)) < 1e-7
-        a.zero_grad()
-        b.zero_grad()
-        la.backward()
-        lb.backward()
-        for (na, pa), (nb, pb) in zip(a.named_parameters(), b.named_parameters()):
-            assert na == nb
-            if pa.grad is None:
-                assert pb.grad is None or float(pb.grad.abs().max()) == 0
-                continue
-            _grads_close(pb.grad, pa.grad, na)
+@pytest.mark.parametrize("native", [False, True])
+def test_fused_and_brevitas_loops_give_same_step(native):
+    """Statistics phase: the fused loop (torch ops, or the native step plus the scales'
+    gradient through the percentile) against Brevitas's modules on the same features; loss
+    equal to float rounding, gradients too, the statistics buffers equal."""
+    if native and NATIVE.load() is None:
+        pytest.skip("native training library unavailable")
+    lib = NATIVE.lib
+    if not native:
+        NATIVE.lib = None
+    try:
+        torch.manual_seed(0)
+        a = TriplePlaneModel(16, 8, quant="int8", seed=5)
+        b = TriplePlaneModel(16, 8, quant="int8", seed=5)      # same seed: same initial weights
+        b.use_fast_stats(True)
+        FUSED.ensure(True)
+        g = torch.Generator().manual_seed(6)
+        for step in range(3):
+            uv, hs, ds = (torch.rand(4096, 2, generator=g) for _ in range(3))
+            y = torch.rand(4096, 3, generator=g)
+            la = a.l1_loss(uv, hs, ds, y, mode="brevitas", sampler="gather")
+            lb = b.l1_loss(uv, hs, ds, y, mode="fused")
+            assert not b.scales_learned()
+            assert abs(float(la) - float(lb)) <= 1e-6 * float(la)
+            a.zero_grad()
+            b.zero_grad()
+            la.backward()
+            lb.backward()
+            for (na, pa), (nb, pb) in zip(a.named_parameters(), b.named_parameters()):
+                assert na == nb
+                if pa.grad is None:
+                    assert pb.grad is None or float(pb.grad.abs().max()) == 0
+                    continue
+                _grads_close(pb.grad, pa.grad, na, flips=native)
+            for ia, ib in zip(a.idents, b.idents):
+                sa = ia.act_quant.fused_activation_quant_proxy.tensor_quant.scaling_impl
+                sb = ib.act_quant.fused_activation_quant_proxy.tensor_quant.scaling_impl
+                assert sa.counter == sb.counter == step + 1
+                # native: the statistic comes from the native forward, whose accumulators
+                # may differ from torch's in the last bit
+                torch.testing.assert_close(sb.buffer, sa.buffer, rtol=1e-6 if native else 0, atol=0)
+    finally:
+        NATIVE.lib = lib
 
 
 def test_fp32_mode_bypasses_quantizers():
@@ -238,25 +260,32 @@ def test_fused_loop_after_statistics_phase_matches_brevitas(native):
             lb.backward()
             for (na, qa), (_, qb) in zip(a.named_parameters(), b.named_parameters()):
                 if qa.grad is not None:
-                    _grads_close(qb.grad, qa.grad, na)
+                    _grads_close(qb.grad, qa.grad, na, flips=native)
     finally:
         NATIVE.lib = lib
 
 
+def _dyadic(g, shape, lo, hi, scale):
+    return torch.randint(lo, hi + 1, shape, generator=g).float() * scale
+
+
 def test_native_mlp_step_matches_torch_node():
-    """The native step against the torch node on random inputs spanning the clamp: same loss
-    and gradients to float rounding (the sums run in another order), also for a batch that is
-    not a multiple of the native block, and for a weight of zero gradient."""
+    """The native step against the torch node, on inputs where every forward value is exact
+    in float32 whatever the summation order (features, weights and scales are small dyadic
+    numbers): the quantized values, ReLU and clamp masks are then the same, so loss and
+    gradients agree to the rounding of the backward's sums. Features reach past the clamp;
+    batches that are not a multiple of the native block and a single sample are included;
+    two calls give the same bytes."""
     if NATIVE.load() is None:
         pytest.skip("native training library unavailable")
     FUSED.ensure(True)
     g = torch.Generator().manual_seed(11)
     for b in (4096, 1037, 1):
-        f = (torch.randn(b, 24, generator=g) * 0.5).requires_grad_()
-        y = torch.rand(b, 3, generator=g) * 0.5
-        w = [torch.randn(o, i, generator=g) * 0.3 for o, i in ((32, 24), (32, 32), (32, 32), (3, 32))]
-        w[3] = w[3].abs()                          # outputs mostly positive: ReLU passes
-        s = [torch.tensor(v) for v in (0.6 / 127, 1.0 / 127, 1.0 / 127, 1.0 / 127)]
+        f = _dyadic(g, (b, 24), -200, 200, 2.0 ** -6).requires_grad_()    # z = f/s0 up to ±200
+        y = _dyadic(g, (b, 3), 0, 64, 2.0 ** -6)
+        w = [_dyadic(g, shape, -8, 8, 2.0 ** -5) for shape in ((32, 24), (32, 32), (32, 32))]
+        w.append(_dyadic(g, (3, 32), -2, 8, 2.0 ** -5))
+        s = [torch.tensor(v) for v in (2.0 ** -6, 2.0 ** -5, 2.0 ** -4, 2.0 ** -4)]
         leaves = [f, *[x.requires_grad_() for x in w], *[x.requires_grad_() for x in s]]
 
         def grads(fn):
@@ -273,9 +302,30 @@ def test_native_mlp_step_matches_torch_node():
         assert abs(lt - ln) <= 1e-6 * abs(lt)
         for k, (x, z) in enumerate(zip(gt, gn)):
             assert x.shape == z.shape
-            if b == 1 and k == 0:
-                continue      # one sample: a single rounding flip changes its whole gradient
-            _grads_close(z, x, f"leaf {k} (batch {b})")
+            top = float(x.abs().max())
+            # A scale's gradient is one sum of up to 10⁵ terms of both signs: 1e-4 of it.
+            rel = 1e-4 if x.numel() == 1 else 1e-5
+            assert float((x - z).abs().max()) <= rel * top + 1e-12, f"leaf {k} (batch {b})"
+
+
+def test_native_layer_forward_and_statistic():
+    """The statistics-phase layer forward: a = fq(x)·Wᵀ as the torch ops compute it (to the
+    last bits of the sums), and the m-th largest relu(a) with an index that points at it,
+    equal to topk over the same a."""
+    if NATIVE.load() is None:
+        pytest.skip("native training library unavailable")
+    from train.fastpath import native_layer_forward
+    g = torch.Generator().manual_seed(13)
+    for n_in, relu, b in ((24, False, 4096), (32, True, 1037), (32, True, 1)):
+        x = torch.randn(b, n_in, generator=g) * 0.4
+        w = torch.randn(32, n_in, generator=g) * 0.3
+        s = 0.9 / 127
+        a, value, index = native_layer_forward(x, s, w, relu, 6 if b > 1 else 1)
+        ref = torch.mm(fake_quant(x, torch.tensor(s), relu), w.t())
+        torch.testing.assert_close(a, ref, rtol=1e-5, atol=1e-6)
+        m = 6 if b > 1 else 1
+        top = torch.topk(torch.relu(a).reshape(-1), m)[0][-1]
+        assert value == float(top) and float(torch.relu(a).reshape(-1)[index]) == value
 
 
 def test_native_mlp_step_propagates_non_finite():

@@ -197,6 +197,29 @@ def test_tampered_export_refused(smoke, tmp_path):
 
 
 # ------------------------------------------------------------------ in-process, fake dataset
+def test_native_phase_deterministic_and_resumes_byte_identical(tmp_path):
+    """Past Brevitas's 300 statistics steps the fused loop runs the native MLP step: two runs
+    give the same bytes, and so does a run stopped at the statistics boundary and resumed."""
+    from train.model import NATIVE
+    if NATIVE.load() is None:
+        pytest.skip("native training library unavailable")
+    ds = fake_dataset()
+    tc = small_config(epochs=4, restart_first=4, batch_size=256, samples_per_epoch=256 * 100,
+                      channels=8, hidden=32)
+    res = train(ds, tc, "linear")
+    assert res.native and res.model.scales_learned()
+    export_model(res.model, _meta(ds), tmp_path / "a")
+    res = train(ds, tc, "linear")
+    export_model(res.model, _meta(ds), tmp_path / "b")
+    assert _export_bytes(tmp_path / "a") == _export_bytes(tmp_path / "b")
+    key = {"config": "k", "dataset": ds.hash}
+    train(ds, tc, "linear", out=tmp_path / "run", resume_key=key, stop_after_epochs=3)
+    res = train(ds, tc, "linear", out=tmp_path / "run", resume_key=key)
+    assert res.resumed_from == 3
+    export_model(res.model, _meta(ds), tmp_path / "resumed")
+    assert _export_bytes(tmp_path / "resumed") == _export_bytes(tmp_path / "a")
+
+
 def test_same_seed_byte_identical_exports_and_resume(tmp_path):
     ds = fake_dataset()
     tc = small_config()
@@ -213,18 +236,11 @@ def test_same_seed_byte_identical_exports_and_resume(tmp_path):
     res = train(ds, tc, "linear", out=tmp_path / "run", resume_key=key)
     assert res.resumed_from == 1 and len(res.log) == 3
     export_model(res.model, _meta(ds), tmp_path / "resumed")
-    # Resume restores weights, optimizer and quantizer state exactly (checked by the log); the
-    # continuation can differ from the uninterrupted run by float rounding (measured: one ulp in
-    # a plane value), not more.
-    resumed = load(tmp_path / "resumed")
-    ref = load(tmp_path / "a")
+    # Resume restores weights, optimizer and quantizer state exactly, and the fused loop's
+    # fast percentile after Brevitas rebuilt its quantizers on load: the same bytes.
     nowall = lambda row: {k: v for k, v in row.items() if k != "wall_s"}  # noqa: E731
     assert nowall(res.log[0]) == nowall(train(ds, tc, "linear", stop_after_epochs=1).log[0])
-    for name in ("plane_u", "plane_h", "plane_d"):
-        np.testing.assert_allclose(getattr(resumed, name), getattr(ref, name), rtol=0, atol=1e-5)
-    for w, v in zip(resumed.weights, ref.weights):
-        assert np.abs(w.astype(int) - v.astype(int)).max() <= 1
-    np.testing.assert_allclose(resumed.s_in, ref.s_in, rtol=1e-4)
+    assert _export_bytes(tmp_path / "resumed") == outs[0]
     # another seed gives other weights
     res = train(ds, small_config(seed=1), "linear")
     export_model(res.model, _meta(ds), tmp_path / "seed1")

@@ -137,21 +137,34 @@ def fake_quant(x: torch.Tensor, s: torch.Tensor, relu: bool = False) -> torch.Te
 class FastAbsPercentile(nn.Module):
     """Drop-in for Brevitas's AbsPercentile over the whole tensor, same value: the k-th smallest
     |x| with k = floor(0.01·q·numel + 0.5) is the (numel−k+1)-th largest, which topk finds in one
-    pass (for q = 99.999 and 16384×32 values: the 6th largest) where kthvalue selects over all."""
+    pass (for q = 99.999 and 16384×32 values: the 6th largest) where kthvalue selects over all.
+
+    With .capture set (the native statistics-phase step), forward returns the value as a new
+    leaf tensor and keeps (leaf, flat index of the chosen element) in .captured: the caller
+    then applies d(scale)/d(leaf) to that one element itself, which is what autograd does
+    through the percentile (its gradient reaches the chosen element only). With .provided =
+    (value, flat index) as well, that selection (made natively) is used instead of x's."""
+
+    CHUNK = 64
 
     def __init__(self, q: float):
         super().__init__()
         self.q = float(q)
+        self.capture = False
+        self.captured = None
+        self.provided = None
 
-    CHUNK = 64
+    def rank_from_top(self, numel: int) -> int:
+        """m: the selected value is the m-th largest of numel."""
+        return numel - int(math.floor(0.01 * self.q * numel + 0.5)) + 1
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        a = x.abs().reshape(-1)
+    def _select(self, a: torch.Tensor, k: int):
+        """(value, flat index) of the k-th smallest of a (1-D), the value attached to a."""
         n = a.numel()
-        k = int(math.floor(0.01 * self.q * n + 0.5))
         m = n - k + 1
         if m > 64 or n % self.CHUNK or n // self.CHUNK < m:
-            return torch.kthvalue(a, k)[0]
+            v, i = torch.kthvalue(a, k)
+            return v, i
         # The m largest chunk maxima are m distinct elements, so the m-th largest of them is a
         # lower bound t of the m-th largest |x|: every one of the top m is >= t. Selecting
         # a >= t leaves a few hundred candidates for topk.
@@ -160,7 +173,22 @@ class FastAbsPercentile(nn.Module):
             t = torch.topk(chunk_max, m, sorted=True)[0][-1]
             idx = torch.nonzero(a.detach() >= t).view(-1)
         cand = a.index_select(0, idx)
-        return torch.topk(cand, m, sorted=True)[0][-1]
+        vals, pos = torch.topk(cand, m, sorted=True)
+        return vals[-1], idx[pos[-1]]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        k = int(math.floor(0.01 * self.q * x.numel() + 0.5))
+        if self.capture:
+            if self.provided is not None:
+                v, i = self.provided
+                self.provided = None
+            else:
+                with torch.no_grad():
+                    v, i = self._select(x.detach().abs().reshape(-1), k)
+            leaf = torch.as_tensor(v, dtype=x.dtype).detach().clone().requires_grad_()
+            self.captured = (leaf, int(i))
+            return leaf
+        return self._select(x.abs().reshape(-1), k)[0]
 
 
 # --------------------------------------------------------------------------------------------
@@ -240,6 +268,8 @@ class _NativeTrain:
             lib.qtp_train_fetch_backward.restype = None
             lib.qtp_train_mlp_l1_step.argtypes = [P, P, I64, P, P, P, P, P, P]
             lib.qtp_train_mlp_l1_step.restype = None
+            lib.qtp_train_layer_forward.argtypes = [P, I64, I32, I32, ctypes.c_float, P, P, I32, P, P]
+            lib.qtp_train_layer_forward.restype = None
             self.lib = lib
         except Exception as e:   # no compiler: the torch ops are correct, slower
             if log is not None:
@@ -363,46 +393,93 @@ def quant_mlp(f: torch.Tensor, scales, weights) -> torch.Tensor:
 NATIVE_SIZES = (24, 32, 32, 32, 3)
 
 
-class _QuantMLPL1(torch.autograd.Function):
+def native_mlp_l1_raw(f: torch.Tensor, target: torch.Tensor, scales, weights):
+    """One native call, nothing attached to autograd: (mean loss, dL/df [B,24], [dL/dW_l],
+    [dL/ds_l] as floats) with the scales taken as given numbers."""
+    f, target = _f32c(f.detach()), _f32c(target.detach())
+    b = f.shape[0]
+    w = torch.cat([_f32c(x.detach()).reshape(-1) for x in weights])
+    s = torch.tensor([float(x) for x in scales], dtype=torch.float32)
+    loss = torch.zeros((), dtype=torch.float64)
+    gf = torch.empty_like(f)
+    gw = torch.empty_like(w)
+    gs = torch.empty(len(scales), dtype=torch.float64)
+    NATIVE.lib.qtp_train_mlp_l1_step(f.data_ptr(), target.data_ptr(), b, w.data_ptr(),
+                                     s.data_ptr(), loss.data_ptr(), gf.data_ptr(),
+                                     gw.data_ptr(), gs.data_ptr())
+    out_w, off = [], 0
+    for x in weights:
+        out_w.append(gw[off:off + x.numel()].view(x.shape))
+        off += x.numel()
+    return float(loss) / (3 * b), gf, out_w, [float(g) for g in gs]
+
+
+class _Precomputed(torch.autograd.Function):
+    """A loss whose gradients for `inputs` are already known (one per input, None for none):
+    backward hands them out, times the incoming gradient."""
+
     @staticmethod
-    def forward(ctx, f, target, *scales_and_weights):
-        n = len(scales_and_weights) // 2
-        scales, weights = scales_and_weights[:n], scales_and_weights[n:]
-        f, target = _f32c(f.detach()), _f32c(target.detach())
-        b = f.shape[0]
-        w = torch.cat([_f32c(x.detach()).reshape(-1) for x in weights])
-        s = torch.stack([x.detach().reshape(()) for x in scales]).to(torch.float32).contiguous()
-        loss = torch.zeros((), dtype=torch.float64)
-        gf = torch.empty_like(f)
-        gw = torch.empty_like(w)
-        gs = torch.empty(n, dtype=torch.float64)
-        NATIVE.lib.qtp_train_mlp_l1_step(f.data_ptr(), target.data_ptr(), b, w.data_ptr(),
-                                         s.data_ptr(), loss.data_ptr(), gf.data_ptr(),
-                                         gw.data_ptr(), gs.data_ptr())
-        ctx.grads = (gf, gw, gs, [tuple(x.shape) for x in weights],
-                     [(x.shape, x.dtype) for x in scales])
-        return (loss / (3 * b)).to(torch.float32)
+    def forward(ctx, loss: float, grads, *inputs):
+        ctx.grads = grads
+        return torch.tensor(loss, dtype=torch.float32)
 
     @staticmethod
     def backward(ctx, go):
-        gf, gw, gs, wshapes, sinfo = ctx.grads
-        ctx.grads = None
+        grads, ctx.grads = ctx.grads, None
         if float(go) != 1.0:
-            gf, gw, gs = gf * go, gw * go, gs * go.double()
-        out_w, off = [], 0
-        for shape in wshapes:
-            k = shape[0] * shape[1]
-            out_w.append(gw[off:off + k].view(shape))
-            off += k
-        out_s = [gs[l].to(dt).reshape(shape) for l, (shape, dt) in enumerate(sinfo)]
-        return (gf, None, *out_s, *out_w)
+            grads = [None if g is None else g * go for g in grads]
+        return (None, None, *grads)
+
+
+def quant_mlp_l1(f: torch.Tensor, target: torch.Tensor, scales, weights) -> torch.Tensor:
+    """mean |quant_mlp(f, scales, weights) - target| as one native call (see
+    native_mlp_available), with gradients for f, the scales and the weights."""
+    loss, gf, gw, gs = native_mlp_l1_raw(f, target, scales, weights)
+    g_s = [torch.tensor(g, dtype=x.dtype).reshape(x.shape) for g, x in zip(gs, scales)]
+    return _Precomputed.apply(loss, (gf, *g_s, *gw), f, *scales, *weights)
+
+
+def native_layer_forward(x: torch.Tensor, s: float, w: torch.Tensor, relu_in: bool, m: int):
+    """a = fq(x, s)·wᵀ (fq of relu(x) when relu_in) natively, with the m-th largest value of
+    relu(a) and its flat index (the next layer's statistic): (a, value, index)."""
+    x, w = _f32c(x.detach()), _f32c(w.detach())
+    b, n_in = x.shape
+    a = torch.empty(b, w.shape[0], dtype=torch.float32)
+    top_v = torch.empty(m, dtype=torch.float32)
+    top_i = torch.empty(m, dtype=torch.int64)
+    NATIVE.lib.qtp_train_layer_forward(x.data_ptr(), b, n_in, int(relu_in), float(s), w.data_ptr(),
+                                       a.data_ptr(), m, top_v.data_ptr(), top_i.data_ptr())
+    return a, float(top_v[m - 1]), int(top_i[m - 1])
+
+
+def fq_row(x: torch.Tensor, s: torch.Tensor, relu: bool) -> torch.Tensor:
+    """Fake quantization of one row (the forward of fastpath's fused op)."""
+    return _fq_forward_math(x, s, relu)
+
+
+def fq_backward_row(gxq: torch.Tensor, x: torch.Tensor, s: float, relu: bool):
+    """The fused fake-quant backward for one row (1-D): (dL/dx, dL/ds)."""
+    v = torch.relu(x) if relu else x
+    z = v / s
+    q = torch.round(z).clamp(-QMAX, QMAX)
+    inside = z.abs() < QMAX + 0.5
+    gx = torch.where(inside & (x > 0) if relu else inside, gxq, 0.0)
+    return gx, float((gxq * torch.where(inside, q - z, q)).sum())
+
+
+def propagate_row(e: torch.Tensor, layer: int, row: int, xs, xqs, weights, scales, gw, gs, gf):
+    """Add to gw (per layer), gs (floats) and gf the gradient that e = dL/dx_layer[row] (the
+    input of `layer` before its fake quantization) sends down through the layers below, for
+    that one sample: the same chain as the native backward, in torch ops. xqs: the quantized
+    inputs, or None to requantize the row from xs."""
+    for m in range(layer - 1, -1, -1):
+        gw[m] += torch.outer(e, xqs[m][row] if xqs is not None else fq_row(xs[m][row], scales[m], m > 0))
+        e, d_s = fq_backward_row(e @ weights[m], xs[m][row], scales[m], m > 0)
+        gs[m] += d_s
+    gf[row] += e
 
 
 def native_mlp_available(sizes) -> bool:
     return NATIVE.lib is not None and tuple(sizes) == NATIVE_SIZES
 
 
-def quant_mlp_l1(f: torch.Tensor, target: torch.Tensor, scales, weights) -> torch.Tensor:
-    """mean |quant_mlp(f, scales, weights) - target| as one native call (see
-    native_mlp_available), with gradients for f, the scales and the weights."""
-    return _QuantMLPL1.apply(f, target, *scales, *weights)

@@ -13,8 +13,9 @@ from torch import nn
 from brevitas.nn import QuantIdentity, QuantLinear
 from brevitas.quant import Int8ActPerTensorFloat, Int8WeightPerTensorFloat
 
-from .fastpath import (FUSED, NATIVE, QMAX, FastAbsPercentile, fake_quant,  # noqa: F401
-                       native_mlp_available, quant_mlp, quant_mlp_l1, sample_planes)
+from .fastpath import (FUSED, NATIVE, QMAX, FastAbsPercentile, _Precomputed,  # noqa: F401
+                       fake_quant, native_layer_forward, native_mlp_available,
+                       native_mlp_l1_raw, propagate_row, quant_mlp, quant_mlp_l1, sample_planes)
 
 
 class Int8NarrowActPerTensorFloat(Int8ActPerTensorFloat):
@@ -189,17 +190,81 @@ class TriplePlaneModel(nn.Module):
     def l1_loss(self, uv, hs, ds, target, mode: str = "brevitas",
                 sampler: str | None = None) -> torch.Tensor:
         """mean |forward(uv, hs, ds, mode, sampler) - target|, the training loss. In the fused
-        mode with learned scales and the native library, the MLP, the loss and their gradients
-        are one native call (fastpath.quant_mlp_l1); otherwise autograd through forward()."""
+        mode with the native library, the MLP, the loss and their gradients are one native
+        call (fastpath.quant_mlp_l1; in Brevitas's statistics phase with the scale's gradient
+        through the percentile added, see _statistics_phase_l1); otherwise autograd through
+        forward()."""
         if sampler is None:
             sampler = "grid" if mode == "brevitas" else "gather"
-        if (mode == "fused" and self.quant == "int8" and native_mlp_available(self.sizes)
-                and self.scales_learned()):
-            f = self.features(uv, hs, ds, sampler)
-            weights = [lin.weight_quant.tensor_quant(lin.weight)[0] for lin in self.linears]
-            scales = [act_scale(ident, f) for ident in self.idents]
-            return quant_mlp_l1(f, target, scales, weights)
+        if mode == "fused" and self.quant == "int8" and native_mlp_available(self.sizes):
+            learned = self.scales_learned()
+            if learned or (self._fast_stats_on() and self._native_statistics_ok(target.shape[0])):
+                f = self.features(uv, hs, ds, sampler)
+                weights = [lin.weight_quant.tensor_quant(lin.weight)[0] for lin in self.linears]
+                if not learned:
+                    return self._statistics_phase_l1(f, target, weights)
+                scales = [act_scale(ident, f) for ident in self.idents]
+                return quant_mlp_l1(f, target, scales, weights)
         return (self.forward(uv, hs, ds, mode, sampler) - target).abs().mean()
+
+    def _fast_stats_on(self) -> bool:
+        return all(isinstance(_act_tensor_quant(i).scaling_impl.stats.stats_impl, FastAbsPercentile)
+                   for i in self.idents)
+
+    def _statistics_phase_l1(self, f: torch.Tensor, target: torch.Tensor, weights) -> torch.Tensor:
+        """The native step during Brevitas's statistics phase. Each layer's scale is Brevitas's:
+        its quantizer is called once per step, as in Brevitas, so the statistics buffer and
+        counter advance the same, on the statistic of that layer's input, which a native
+        forward of the layers below selects (FastAbsPercentile's own selection for the first
+        layer). The native step then takes the scales as numbers; what that leaves out is the
+        scale's own gradient path: through the percentile it reaches one element of the
+        layer's input and from there the layers below, for that one sample. Those are added
+        here, top layer first (a lower layer's scale gradient includes what the upper ones sent
+        it). The scale parameter's gradient is Brevitas's zero (its stats + 0·value)."""
+        wd = [w.detach() for w in weights]
+        n_layers = len(self.idents)
+        xs, scales, caps = [], [], []
+        x, provided = f.detach(), None
+        for l, ident in enumerate(self.idents):
+            fast = _act_tensor_quant(ident).scaling_impl.stats.stats_impl
+            fast.capture, fast.provided = True, provided
+            try:
+                with torch.enable_grad():
+                    s = act_scale(ident, x)    # the statistic is provided from l = 1 on
+            finally:
+                fast.capture, fast.provided = False, None
+            leaf, flat = fast.captured
+            fast.captured = None
+            sd = s.detach().reshape(())
+            xs.append(x)
+            scales.append(sd)
+            caps.append((s, leaf, flat))
+            if l + 1 < n_layers:
+                m = fast.rank_from_top(x.shape[0] * wd[l].shape[0])
+                x, value, index = native_layer_forward(x, float(sd), wd[l], l > 0, m)
+                provided = (value, index)
+        loss, gf, gw, gs = native_mlp_l1_raw(f, target, scales, wd)
+        for l in reversed(range(n_layers)):
+            s, leaf, flat = caps[l]
+            d_stat, = torch.autograd.grad(s, leaf, torch.full_like(s, gs[l]))
+            row, col = divmod(flat, xs[l].shape[1])
+            v = float(xs[l][row, col])
+            # d|x|/dx at the chosen element: sign(x) for the first layer's input, and
+            # d relu(x)/dx = [x > 0] for the hidden ones (abs and relu have derivative 0 at 0).
+            slope = (1.0 if v > 0 else 0.0) if l > 0 else float(np.sign(v))
+            if slope == 0.0 or float(d_stat) == 0.0:
+                continue
+            e = torch.zeros(xs[l].shape[1])
+            e[col] = d_stat.reshape(()) * slope
+            propagate_row(e, l, row, xs, None, wd, scales, gw, gs, gf)
+        values = [_act_tensor_quant(i).scaling_impl.value for i in self.idents]
+        zeros = [torch.zeros_like(v) for v in values]
+        return _Precomputed.apply(loss, (gf, *gw, *zeros), f, *weights, *values)
+
+    def _native_statistics_ok(self, batch: int) -> bool:
+        """The native statistic keeps the top m values (m <= 64: batches up to ~190k)."""
+        fast = _act_tensor_quant(self.idents[1]).scaling_impl.stats.stats_impl
+        return fast.rank_from_top(batch * self.sizes[1]) <= 64
 
     def use_fast_stats(self, enable: bool = True) -> None:
         """Swap the percentile of each activation quantizer's statistics phase for

@@ -388,6 +388,68 @@ QTP_MLP_CLONES void qtp_train_mlp_l1_step(const float* features, const float* ta
     for (int l = 0; l < kLayers; ++l) grad_s[l] = gs[l];
 }
 
+// One layer's forward for Brevitas's statistics phase, with the statistic the next layer's
+// quantizer needs: a = fq(x, s) . W^T (fq of relu(x) when relu_in; W [32][in_dim], in_dim 24
+// or 32), the same arithmetic as qtp_train_mlp_l1_step (same functions, so the same bits),
+// and the m largest values of relu(a) over all count*32 elements with their flat indices,
+// largest first (top_val[m-1] is the m-th largest; ties keep the lower index first). A NaN is
+// never selected (a NaN input still reaches the loss through the full step).
+QTP_MLP_CLONES void qtp_train_layer_forward(const float* x, int64_t count, int32_t in_dim,
+                                            int32_t relu_in, float s, const float* w,
+                                            float* a_out, int32_t m, float* top_val,
+                                            int64_t* top_idx) {
+    alignas(64) float wt[kHid * kHid];
+    for (int o = 0; o < kHid; ++o)
+        for (int i = 0; i < in_dim; ++i) wt[i * kHid + o] = w[o * in_dim + i];
+    for (int j = 0; j < m; ++j) {
+        top_val[j] = -1.0f;   // below any relu output
+        top_idx[j] = -1;
+    }
+    alignas(64) float xq[2][kHid];
+    for (int64_t r = 0; r < count; r += 2) {
+        const int64_t rb = r + 1 < count ? r + 1 : r;
+        const float* xa = x + r * in_dim;
+        const float* xb = x + rb * in_dim;
+        float* aa = a_out + r * kHid;
+        float* ab = a_out + rb * kHid;
+        if (in_dim == kIn) {
+            if (relu_in) {
+                fake_quant_row<kIn, true>(xa, s, xq[0]);
+                fake_quant_row<kIn, true>(xb, s, xq[1]);
+            } else {
+                fake_quant_row<kIn, false>(xa, s, xq[0]);
+                fake_quant_row<kIn, false>(xb, s, xq[1]);
+            }
+            matvec32_x2<kIn>(xq[0], xq[1], wt, aa, ab);
+        } else {
+            if (relu_in) {
+                fake_quant_row<kHid, true>(xa, s, xq[0]);
+                fake_quant_row<kHid, true>(xb, s, xq[1]);
+            } else {
+                fake_quant_row<kHid, false>(xa, s, xq[0]);
+                fake_quant_row<kHid, false>(xb, s, xq[1]);
+            }
+            matvec32_x2<kHid>(xq[0], xq[1], wt, aa, ab);
+        }
+        for (int64_t rr = r; rr <= rb; ++rr) {
+            const float* a = a_out + rr * kHid;
+            for (int o = 0; o < kHid; ++o) {
+                const float v = a[o] < 0.0f ? 0.0f : a[o];
+                if (!(v > top_val[m - 1])) continue;   // also skips NaN
+                int j = m - 1;                          // insertion into the sorted top m
+                while (j > 0 && v > top_val[j - 1]) {
+                    top_val[j] = top_val[j - 1];
+                    top_idx[j] = top_idx[j - 1];
+                    --j;
+                }
+                top_val[j] = v;
+                top_idx[j] = rr * kHid + o;
+            }
+            if (rb == r) break;
+        }
+    }
+}
+
 }  // extern "C"
 
 #pragma GCC pop_options

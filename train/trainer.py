@@ -193,29 +193,34 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
     model = TriplePlaneModel(dataset.resolution, tc.hd_resolution, tc.channels, tc.hidden,
                              tc.quant, tc.seed, tc.plane_init)
     if mode == "fused":
-        model.use_fast_stats(True)
         FUSED.ensure(True, log)
     if mode in ("fused", "fp32"):
         NATIVE.load(log)
-    opt = build_optimizer(model, tc)
-    params = [p for g in opt.param_groups for p in g["params"]]
     steps = max(1, math.ceil(tc.samples_per_epoch / tc.batch_size))
     res = TrainResult(model=model, compiled=FUSED.compiled and mode == "fused",
                       native=NATIVE.lib is not None and mode in ("fused", "fp32"))
     start_epoch, wall, bad_run = 0, 0.0, 0
     resume_key = dict(resume_key or {})
     ck_path = Path(out) / CHECKPOINT if out is not None else None
-    if ck_path is not None:
-        ck = _load_checkpoint(ck_path, resume_key, log)
-        if ck is not None:
-            model.load_state_dict(ck["model"])
-            restore_quantizer_state(model, ck["quantizers"])
-            opt.load_state_dict(ck["optimizer"])
-            start_epoch, wall = int(ck["epoch"]), float(ck["wall_s"])
-            res.log, res.samples, res.bad_steps = list(ck["log"]), int(ck["samples"]), int(ck["bad_steps"])
-            bad_run = int(ck["bad_run"])
-            res.resumed_from = start_epoch
-            log.info(f"resuming from {ck_path} after epoch {start_epoch}")
+    ck = _load_checkpoint(ck_path, resume_key, log) if ck_path is not None else None
+    if ck is not None:
+        model.load_state_dict(ck["model"])
+        restore_quantizer_state(model, ck["quantizers"])
+    # Only now the optimizer and the fast percentile: Brevitas rebuilds its activation
+    # quantizers on load_state_dict, so their scale parameters are new objects (an optimizer
+    # built before would step the old ones and freeze the learned scales), and the percentile
+    # would silently be Brevitas's own again (same value, another tie-breaking).
+    if mode == "fused":
+        model.use_fast_stats(True)
+    opt = build_optimizer(model, tc)
+    params = [p for g in opt.param_groups for p in g["params"]]
+    if ck is not None:
+        opt.load_state_dict(ck["optimizer"])
+        start_epoch, wall = int(ck["epoch"]), float(ck["wall_s"])
+        res.log, res.samples, res.bad_steps = list(ck["log"]), int(ck["samples"]), int(ck["bad_steps"])
+        bad_run = int(ck["bad_run"])
+        res.resumed_from = start_epoch
+        log.info(f"resuming from {ck_path} after epoch {start_epoch}")
     end_epoch = tc.epochs if stop_after_epochs is None else min(tc.epochs, stop_after_epochs)
     model.train()
     for epoch in range(start_epoch, end_epoch):
