@@ -20,6 +20,19 @@ from train.model import (FUSED, NATIVE, FastAbsPercentile, Int8NarrowActPerTenso
 from train.trainer import lr_at
 
 
+@pytest.fixture(params=[False, True], ids=["torch-ops", "native"])
+def native(request):
+    """Runs a test with the fast path's torch ops and with the native library (skipped when
+    it cannot be built)."""
+    if request.param and NATIVE.load() is None:
+        pytest.skip("native training library unavailable")
+    lib = NATIVE.lib
+    if not request.param:
+        NATIVE.lib = None
+    yield request.param
+    NATIVE.lib = lib
+
+
 def _trained_ident(n_steps: int, seed: int = 0) -> QuantIdentity:
     """A narrow int8 QuantIdentity after n training-mode forwards (statistics phase below 300)."""
     ident = QuantIdentity(act_quant=Int8NarrowActPerTensorFloat, return_quant_tensor=False)
@@ -146,49 +159,40 @@ def _grads_close(got, ref, name, flips: bool = False):
     assert cos > (0.9999 if flips else 0.99999) or top == 0, f"{name}: cosine {cos}"
 
 
-@pytest.mark.parametrize("native", [False, True])
 def test_fused_and_brevitas_loops_give_same_step(native):
     """Statistics phase: the fused loop (torch ops, or the native step plus the scales'
     gradient through the percentile) against Brevitas's modules on the same features; loss
     equal to float rounding, gradients too, the statistics buffers equal."""
-    if native and NATIVE.load() is None:
-        pytest.skip("native training library unavailable")
-    lib = NATIVE.lib
-    if not native:
-        NATIVE.lib = None
-    try:
-        torch.manual_seed(0)
-        a = TriplePlaneModel(16, 8, quant="int8", seed=5)
-        b = TriplePlaneModel(16, 8, quant="int8", seed=5)      # same seed: same initial weights
-        b.use_fast_stats(True)
-        FUSED.ensure(True)
-        g = torch.Generator().manual_seed(6)
-        for step in range(3):
-            uv, hs, ds = (torch.rand(4096, 2, generator=g) for _ in range(3))
-            y = torch.rand(4096, 3, generator=g)
-            la = a.l1_loss(uv, hs, ds, y, mode="brevitas", sampler="gather")
-            lb = b.l1_loss(uv, hs, ds, y, mode="fused")
-            assert not b.scales_learned()
-            assert abs(float(la) - float(lb)) <= 1e-6 * float(la)
-            a.zero_grad()
-            b.zero_grad()
-            la.backward()
-            lb.backward()
-            for (na, pa), (nb, pb) in zip(a.named_parameters(), b.named_parameters()):
-                assert na == nb
-                if pa.grad is None:
-                    assert pb.grad is None or float(pb.grad.abs().max()) == 0
-                    continue
-                _grads_close(pb.grad, pa.grad, na, flips=native)
-            for ia, ib in zip(a.idents, b.idents):
-                sa = ia.act_quant.fused_activation_quant_proxy.tensor_quant.scaling_impl
-                sb = ib.act_quant.fused_activation_quant_proxy.tensor_quant.scaling_impl
-                assert sa.counter == sb.counter == step + 1
-                # native: the statistic comes from the native forward, whose accumulators
-                # may differ from torch's in the last bit
-                torch.testing.assert_close(sb.buffer, sa.buffer, rtol=1e-6 if native else 0, atol=0)
-    finally:
-        NATIVE.lib = lib
+    torch.manual_seed(0)
+    a = TriplePlaneModel(16, 8, quant="int8", seed=5)
+    b = TriplePlaneModel(16, 8, quant="int8", seed=5)      # same seed: same initial weights
+    b.use_fast_stats(True)
+    FUSED.ensure(True)
+    g = torch.Generator().manual_seed(6)
+    for step in range(3):
+        uv, hs, ds = (torch.rand(4096, 2, generator=g) for _ in range(3))
+        y = torch.rand(4096, 3, generator=g)
+        la = a.l1_loss(uv, hs, ds, y, mode="brevitas", sampler="gather")
+        lb = b.l1_loss(uv, hs, ds, y, mode="fused")
+        assert not b.scales_learned()
+        assert abs(float(la) - float(lb)) <= 1e-6 * float(la)
+        a.zero_grad()
+        b.zero_grad()
+        la.backward()
+        lb.backward()
+        for (na, pa), (nb, pb) in zip(a.named_parameters(), b.named_parameters()):
+            assert na == nb
+            if pa.grad is None:
+                assert pb.grad is None or float(pb.grad.abs().max()) == 0
+                continue
+            _grads_close(pb.grad, pa.grad, na, flips=native)
+        for ia, ib in zip(a.idents, b.idents):
+            sa = ia.act_quant.fused_activation_quant_proxy.tensor_quant.scaling_impl
+            sb = ib.act_quant.fused_activation_quant_proxy.tensor_quant.scaling_impl
+            assert sa.counter == sb.counter == step + 1
+            # native: the statistic comes from the native forward, whose accumulators
+            # may differ from torch's in the last bit
+            torch.testing.assert_close(sb.buffer, sa.buffer, rtol=1e-6 if native else 0, atol=0)
 
 
 def test_fp32_mode_bypasses_quantizers():
@@ -232,37 +236,28 @@ def _past_statistics(seed: int = 5, n: int = 16):
     return a, b, g
 
 
-@pytest.mark.parametrize("native", [False, True])
 def test_fused_loop_after_statistics_phase_matches_brevitas(native):
     """Past the statistics steps the fused loop is one autograd node (torch ops) or one native
     call (MLP, loss and gradients): forward values bit-identical to Brevitas's modules (torch
     node), loss and gradients to float rounding (both)."""
-    if native and NATIVE.load() is None:
-        pytest.skip("native training library unavailable")
     a, b, g = _past_statistics()
-    lib = NATIVE.lib
-    if not native:
-        NATIVE.lib = None
-    try:
-        uv, hs, ds = (torch.rand(4096, 2, generator=g) for _ in range(3))
-        y = torch.rand(4096, 3, generator=g)
-        for step in range(2):
-            pa = a(uv, hs, ds, mode="brevitas", sampler="gather")
-            pb = b(uv, hs, ds, mode="fused")
-            assert b.scales_learned()
-            assert torch.equal(pa, pb)
-            a.zero_grad()
-            b.zero_grad()
-            la = (pa - y).abs().mean()
-            lb = b.l1_loss(uv, hs, ds, y, mode="fused")
-            assert abs(float(la) - float(lb)) <= 1e-6 * float(la)
-            la.backward()
-            lb.backward()
-            for (na, qa), (_, qb) in zip(a.named_parameters(), b.named_parameters()):
-                if qa.grad is not None:
-                    _grads_close(qb.grad, qa.grad, na, flips=native)
-    finally:
-        NATIVE.lib = lib
+    uv, hs, ds = (torch.rand(4096, 2, generator=g) for _ in range(3))
+    y = torch.rand(4096, 3, generator=g)
+    for step in range(2):
+        pa = a(uv, hs, ds, mode="brevitas", sampler="gather")
+        pb = b(uv, hs, ds, mode="fused")
+        assert b.scales_learned()
+        assert torch.equal(pa, pb)
+        a.zero_grad()
+        b.zero_grad()
+        la = (pa - y).abs().mean()
+        lb = b.l1_loss(uv, hs, ds, y, mode="fused")
+        assert abs(float(la) - float(lb)) <= 1e-6 * float(la)
+        la.backward()
+        lb.backward()
+        for (na, qa), (_, qb) in zip(a.named_parameters(), b.named_parameters()):
+            if qa.grad is not None:
+                _grads_close(qb.grad, qa.grad, na, flips=native)
 
 
 def _dyadic(g, shape, lo, hi, scale):
@@ -346,38 +341,29 @@ def test_native_mlp_step_propagates_non_finite():
     assert torch.isfinite(got) and abs(float(got) - float(ref)) <= 1e-6 * float(ref)
 
 
-@pytest.mark.parametrize("native", [False, True])
 def test_gather_sampler_is_the_emulator_fetch(native):
     """The training sampler (native or torch ops) gives the emulator's features bit for bit
     for finite coordinates inside and outside [0,1]; its backward is the adjoint of the fetch
     (checked against torch's autograd of the same blend, and close to grid_sample's)."""
-    if native and NATIVE.load() is None:
-        pytest.skip("native training library unavailable")
-    lib = NATIVE.lib
-    if not native:
-        NATIVE.lib = None
-    try:
-        g = torch.Generator().manual_seed(12)
-        planes = [torch.randn(8, n, n, generator=g).requires_grad_() for n in (6, 10, 7)]
-        coords = [torch.rand(3000, 2, generator=g) * 1.6 - 0.3 for _ in range(3)]
-        edges = torch.tensor([[0.0, 0.0], [1.0, 1.0], [-1e-9, 0.5], [0.999999, 0.5], [5.25, -3.5]])
-        coords = [torch.cat([c, edges]) for c in coords]
-        f = sample_planes(*planes, *coords)
-        ref = np.concatenate([fetch_bilinear(p.detach().numpy(), c.numpy(), w)
-                              for p, c, w in zip(planes, coords, (False, True, False))], axis=1)
-        assert np.array_equal(f.detach().numpy(), ref)
-        up = torch.randn(f.shape, generator=g)
-        (f * up).sum().backward()
-        got = [p.grad.clone() for p in planes]
-        for k, (p, c, w) in enumerate(zip(planes, coords, (False, True, False))):
-            q = p.detach().clone().requires_grad_()
-            (fetch_forward_reference(q, c, w) * up[:, 8 * k:8 * k + 8]).sum().backward()
-            torch.testing.assert_close(got[k], q.grad, rtol=1e-5, atol=1e-5)
-            r = p.detach().clone().requires_grad_()
-            (sample_plane(r, c, w) * up[:, 8 * k:8 * k + 8]).sum().backward()
-            torch.testing.assert_close(got[k], r.grad, rtol=1e-3, atol=1e-3)
-    finally:
-        NATIVE.lib = lib
+    g = torch.Generator().manual_seed(12)
+    planes = [torch.randn(8, n, n, generator=g).requires_grad_() for n in (6, 10, 7)]
+    coords = [torch.rand(3000, 2, generator=g) * 1.6 - 0.3 for _ in range(3)]
+    edges = torch.tensor([[0.0, 0.0], [1.0, 1.0], [-1e-9, 0.5], [0.999999, 0.5], [5.25, -3.5]])
+    coords = [torch.cat([c, edges]) for c in coords]
+    f = sample_planes(*planes, *coords)
+    ref = np.concatenate([fetch_bilinear(p.detach().numpy(), c.numpy(), w)
+                          for p, c, w in zip(planes, coords, (False, True, False))], axis=1)
+    assert np.array_equal(f.detach().numpy(), ref)
+    up = torch.randn(f.shape, generator=g)
+    (f * up).sum().backward()
+    got = [p.grad.clone() for p in planes]
+    for k, (p, c, w) in enumerate(zip(planes, coords, (False, True, False))):
+        q = p.detach().clone().requires_grad_()
+        (fetch_forward_reference(q, c, w) * up[:, 8 * k:8 * k + 8]).sum().backward()
+        torch.testing.assert_close(got[k], q.grad, rtol=1e-5, atol=1e-5)
+        r = p.detach().clone().requires_grad_()
+        (sample_plane(r, c, w) * up[:, 8 * k:8 * k + 8]).sum().backward()
+        torch.testing.assert_close(got[k], r.grad, rtol=1e-3, atol=1e-3)
 
 
 def test_native_sampler_non_finite_coordinate_gives_zero():

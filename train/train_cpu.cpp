@@ -293,6 +293,21 @@ inline void layer_backward(int n, const float (*g)[Out], const float (*x)[In],
     *gs += sum;
 }
 
+// a = fq(x, s) . W^T for two rows (fq of relu(x) when relu), as the step's forward does it.
+template <int In>
+inline void forward_pair(const float* xa, const float* xb, bool relu, float s, const float* wt,
+                         float* aa, float* ab) {
+    alignas(64) float xq[2][kHid];
+    if (relu) {
+        fake_quant_row<In, true>(xa, s, xq[0]);
+        fake_quant_row<In, true>(xb, s, xq[1]);
+    } else {
+        fake_quant_row<In, false>(xa, s, xq[0]);
+        fake_quant_row<In, false>(xb, s, xq[1]);
+    }
+    matvec32_x2<In>(xq[0], xq[1], wt, aa, ab);
+}
+
 }  // namespace
 
 extern "C" {
@@ -405,32 +420,14 @@ QTP_MLP_CLONES void qtp_train_layer_forward(const float* x, int64_t count, int32
         top_val[j] = -1.0f;   // below any relu output
         top_idx[j] = -1;
     }
-    alignas(64) float xq[2][kHid];
     for (int64_t r = 0; r < count; r += 2) {
         const int64_t rb = r + 1 < count ? r + 1 : r;
-        const float* xa = x + r * in_dim;
-        const float* xb = x + rb * in_dim;
-        float* aa = a_out + r * kHid;
-        float* ab = a_out + rb * kHid;
-        if (in_dim == kIn) {
-            if (relu_in) {
-                fake_quant_row<kIn, true>(xa, s, xq[0]);
-                fake_quant_row<kIn, true>(xb, s, xq[1]);
-            } else {
-                fake_quant_row<kIn, false>(xa, s, xq[0]);
-                fake_quant_row<kIn, false>(xb, s, xq[1]);
-            }
-            matvec32_x2<kIn>(xq[0], xq[1], wt, aa, ab);
-        } else {
-            if (relu_in) {
-                fake_quant_row<kHid, true>(xa, s, xq[0]);
-                fake_quant_row<kHid, true>(xb, s, xq[1]);
-            } else {
-                fake_quant_row<kHid, false>(xa, s, xq[0]);
-                fake_quant_row<kHid, false>(xb, s, xq[1]);
-            }
-            matvec32_x2<kHid>(xq[0], xq[1], wt, aa, ab);
-        }
+        if (in_dim == kIn)
+            forward_pair<kIn>(x + r * in_dim, x + rb * in_dim, relu_in != 0, s, wt,
+                              a_out + r * kHid, a_out + rb * kHid);
+        else
+            forward_pair<kHid>(x + r * in_dim, x + rb * in_dim, relu_in != 0, s, wt,
+                               a_out + r * kHid, a_out + rb * kHid);
         for (int64_t rr = r; rr <= rb; ++rr) {
             const float* a = a_out + rr * kHid;
             for (int o = 0; o < kHid; ++o) {
