@@ -399,7 +399,7 @@ def native_mlp_l1_raw(f: torch.Tensor, target: torch.Tensor, scales, weights):
     f, target = _f32c(f.detach()), _f32c(target.detach())
     b = f.shape[0]
     w = torch.cat([_f32c(x.detach()).reshape(-1) for x in weights])
-    s = torch.tensor([float(x) for x in scales], dtype=torch.float32)
+    s = torch.tensor([float(x.detach()) for x in scales], dtype=torch.float32)
     loss = torch.zeros((), dtype=torch.float64)
     gf = torch.empty_like(f)
     gw = torch.empty_like(w)
