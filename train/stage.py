@@ -74,7 +74,8 @@ class TrainStage(Stage):
         final = res.log[-1] if res.log else {}
         write_json_atomic(ctx.out / "train.json", {
             "material": cfg.material_name, "profile": cfg.profile, "quant": tc.quant,
-            "loop": tc.loop, "compiled_fake_quant": res.compiled, "epochs": len(res.log),
+            "loop": tc.loop, "compiled_fake_quant": res.compiled, "native_kernels": res.native,
+            "epochs": len(res.log),
             "samples": res.samples, "train_wall_s": round(res.wall_s, 3),
             "stage_wall_s": round(time.perf_counter() - t0, 3),
             "samples_per_s": round(res.samples / res.wall_s, 1) if res.wall_s > 0 else None,
