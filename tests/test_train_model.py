@@ -175,7 +175,7 @@ def test_fused_and_brevitas_loops_give_same_step(native):
         la = a.l1_loss(uv, hs, ds, y, mode="brevitas", sampler="gather")
         lb = b.l1_loss(uv, hs, ds, y, mode="fused")
         assert not b.scales_learned()
-        assert abs(float(la) - float(lb)) <= 1e-6 * float(la)
+        assert abs(float(la.detach()) - float(lb.detach())) <= 1e-6 * float(la.detach())
         a.zero_grad()
         b.zero_grad()
         la.backward()
@@ -252,7 +252,7 @@ def test_fused_loop_after_statistics_phase_matches_brevitas(native):
         b.zero_grad()
         la = (pa - y).abs().mean()
         lb = b.l1_loss(uv, hs, ds, y, mode="fused")
-        assert abs(float(la) - float(lb)) <= 1e-6 * float(la)
+        assert abs(float(la.detach()) - float(lb.detach())) <= 1e-6 * float(la.detach())
         la.backward()
         lb.backward()
         for (na, qa), (_, qb) in zip(a.named_parameters(), b.named_parameters()):
