@@ -24,25 +24,18 @@ PHASES = ("batch", "forward", "backward", "finite_check", "optimizer")
 def _profile_steps(ds, tc, output_space: str, loop: str, steps: int, warm: int) -> dict:
     """Median milliseconds per training step and phase, for `steps` steps after `warm`
     untimed ones (warm >= 300 puts an int8 model past Brevitas's statistics phase). The same
-    calls as train.trainer.train, timed one phase at a time."""
+    calls as train.trainer.train (its setup_training included), timed one phase at a time."""
     import torch
 
     from train.data import TrainSamples
-    from train.model import FUSED, NATIVE, TriplePlaneModel
-    from train.trainer import _grads_finite, build_optimizer
+    from train.trainer import _grads_finite, setup_training
 
-    quant = "none" if loop == "fp32" else "int8"
+    if loop == "fp32":
+        tc = dataclasses.replace(tc, quant="none")
     mode = "fp32" if loop == "fp32" else loop
     torch.set_num_threads(int(tc.threads))
     samples = TrainSamples(ds, output_space)
-    model = TriplePlaneModel(ds.resolution, tc.hd_resolution, tc.channels, tc.hidden, quant,
-                             tc.seed, tc.plane_init)
-    if mode == "fused":
-        model.use_fast_stats(True)
-        FUSED.ensure(True)
-    if mode in ("fused", "fp32"):
-        NATIVE.load()
-    opt = build_optimizer(model, tc)
+    model, opt = setup_training(ds, tc, mode)
     params = [p for g in opt.param_groups for p in g["params"]]
     gen = torch.Generator().manual_seed(tc.seed)
     times = {k: [] for k in PHASES}

@@ -10,7 +10,9 @@ straightforward one in tests/test_train_model.py:
     steps. Autograd's graph for it had ~60 nodes per step, each a pass over a 2 MB activation
     or a dispatch of a tiny op;
   - quant_mlp_l1: the same MLP with its L1 loss as one native call (train_cpu.cpp) that
-    computes the loss and every gradient block by block in cache, the fast path of a step.
+    computes the loss and every gradient block by block in cache, the fast path of a step;
+    during the statistics steps native_layer_forward supplies each layer's statistic and
+    propagate_row adds the percentile's gradient (train/model.py _statistics_phase_l1).
 Scales always come from the Brevitas quantizers; this module only does the arithmetic."""
 from __future__ import annotations
 
@@ -279,12 +281,12 @@ class _NativeTrain:
 
 
 NATIVE = _NativeTrain()
-PLANES = (("h", False), ("u", True), ("d", False))   # feature order [H, U, D]; U wraps
+WRAPS = (False, True, False)   # feature order [H, U, D]: U wraps, H and D clamp
 
 
 def _f32c(t: torch.Tensor) -> torch.Tensor:
     if t.dtype != torch.float32:
-        raise TypeError(f"plane fetch: expected float32, got {t.dtype}")
+        raise TypeError(f"native training kernels: expected float32, got {t.dtype}")
     return t.contiguous()
 
 
@@ -300,9 +302,9 @@ class _SamplePlanes(torch.autograd.Function):
         b, c = coords[0].shape[0], plane_u.shape[0]
         if lib is None:
             return torch.cat([fetch_forward_reference(p.detach(), s, w)
-                              for p, s, (_, w) in zip(planes, coords, PLANES)], dim=1)
+                              for p, s, w in zip(planes, coords, WRAPS)], dim=1)
         out = torch.empty(b, 3 * c, dtype=torch.float32)
-        for k, (p, s, (_, wrap)) in enumerate(zip(planes, coords, PLANES)):
+        for k, (p, s, wrap) in enumerate(zip(planes, coords, WRAPS)):
             n = p.shape[-1]
             rows = _f32c(p.detach()).permute(1, 2, 0).contiguous()      # [N, N, C]
             lib.qtp_train_fetch_forward(rows.data_ptr(), n, c, int(wrap), s.data_ptr(), b,
@@ -315,7 +317,7 @@ class _SamplePlanes(torch.autograd.Function):
         grad = _f32c(grad)
         lib = NATIVE.lib
         out = []
-        for k, (shape, s, (_, wrap)) in enumerate(zip(ctx.shapes, coords, PLANES)):
+        for k, (shape, s, wrap) in enumerate(zip(ctx.shapes, coords, WRAPS)):
             if not ctx.needs_input_grad[k]:
                 out.append(None)
                 continue
@@ -452,30 +454,15 @@ def native_layer_forward(x: torch.Tensor, s: float, w: torch.Tensor, relu_in: bo
     return a, float(top_v[m - 1]), int(top_i[m - 1])
 
 
-def fq_row(x: torch.Tensor, s: torch.Tensor, relu: bool) -> torch.Tensor:
-    """Fake quantization of one row (the forward of fastpath's fused op)."""
-    return _fq_forward_math(x, s, relu)
-
-
-def fq_backward_row(gxq: torch.Tensor, x: torch.Tensor, s: float, relu: bool):
-    """The fused fake-quant backward for one row (1-D): (dL/dx, dL/ds)."""
-    v = torch.relu(x) if relu else x
-    z = v / s
-    q = torch.round(z).clamp(-QMAX, QMAX)
-    inside = z.abs() < QMAX + 0.5
-    gx = torch.where(inside & (x > 0) if relu else inside, gxq, 0.0)
-    return gx, float((gxq * torch.where(inside, q - z, q)).sum())
-
-
-def propagate_row(e: torch.Tensor, layer: int, row: int, xs, xqs, weights, scales, gw, gs, gf):
+def propagate_row(e: torch.Tensor, layer: int, row: int, xs, weights, scales, gw, gs, gf):
     """Add to gw (per layer), gs (floats) and gf the gradient that e = dL/dx_layer[row] (the
     input of `layer` before its fake quantization) sends down through the layers below, for
-    that one sample: the same chain as the native backward, in torch ops. xqs: the quantized
-    inputs, or None to requantize the row from xs."""
+    that one sample: the same chain as the native backward, with the fused op's formulas."""
     for m in range(layer - 1, -1, -1):
-        gw[m] += torch.outer(e, xqs[m][row] if xqs is not None else fq_row(xs[m][row], scales[m], m > 0))
-        e, d_s = fq_backward_row(e @ weights[m], xs[m][row], scales[m], m > 0)
-        gs[m] += d_s
+        x, relu = xs[m][row], m > 0
+        gw[m] += torch.outer(e, _fq_forward_math(x, scales[m], relu))
+        e, d_s = _fq_backward_math(e @ weights[m], x, scales[m], relu)
+        gs[m] += float(d_s)
     gf[row] += e
 
 

@@ -256,7 +256,7 @@ class TriplePlaneModel(nn.Module):
                 continue
             e = torch.zeros(xs[l].shape[1])
             e[col] = d_stat.reshape(()) * slope
-            propagate_row(e, l, row, xs, None, wd, scales, gw, gs, gf)
+            propagate_row(e, l, row, xs, wd, scales, gw, gs, gf)
         values = [_act_tensor_quant(i).scaling_impl.value for i in self.idents]
         zeros = [torch.zeros_like(v) for v in values]
         return _Precomputed.apply(loss, (gf, *gw, *zeros), f, *weights, *values)
@@ -348,11 +348,7 @@ from infer_cuda.emulator import fetch_bilinear  # noqa: E402
 
 def save_trained(path, model: TriplePlaneModel, meta: dict) -> None:
     """model.pt: architecture, Brevitas state and meta (lift, output_space, hashes)."""
-    import io as _io
-
-    from pipeline.io import atomic_write
-
-    from .trainer import quantizer_state
+    from .trainer import quantizer_state, save_torch_atomic
 
     payload = {"format": MODEL_FORMAT, "version": MODEL_VERSION,
                "arch": {"resolution": int(model.plane_u.shape[-1]),
@@ -360,10 +356,7 @@ def save_trained(path, model: TriplePlaneModel, meta: dict) -> None:
                         "channels": model.channels, "hidden": model.sizes[1], "quant": model.quant},
                "state_dict": model.state_dict(), "quantizers": quantizer_state(model),
                "meta": dict(meta)}
-    buf = _io.BytesIO()
-    torch.save(payload, buf)
-    with atomic_write(path, "wb") as f:
-        f.write(buf.getvalue())
+    save_torch_atomic(path, payload)
 
 
 def load_model_file(path) -> tuple[TriplePlaneModel, dict]:

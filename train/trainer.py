@@ -83,6 +83,30 @@ def build_optimizer(model: TriplePlaneModel, tc) -> torch.optim.Optimizer:
         return torch.optim.AdamW(groups, lr=tc.lr_max, betas=(0.9, 0.999), eps=1e-8)
 
 
+def setup_training(dataset, tc, mode: str, log=None, checkpoint: dict | None = None):
+    """(model, optimizer) for a run in `mode` ('fused', 'brevitas' or 'fp32'), from the
+    checkpoint when one is given. The optimizer and the fast percentile come after loading:
+    Brevitas rebuilds its activation quantizers on load_state_dict, so their scale parameters
+    are new objects (an optimizer built before would step the old ones and freeze the learned
+    scales), and the percentile would silently be Brevitas's own again (same value, another
+    tie-breaking)."""
+    model = TriplePlaneModel(dataset.resolution, tc.hd_resolution, tc.channels, tc.hidden,
+                             tc.quant, tc.seed, tc.plane_init)
+    if mode == "fused":
+        FUSED.ensure(True, log)
+    if mode in ("fused", "fp32"):
+        NATIVE.load(log)
+    if checkpoint is not None:
+        model.load_state_dict(checkpoint["model"])
+        restore_quantizer_state(model, checkpoint["quantizers"])
+    if mode == "fused":
+        model.use_fast_stats(True)
+    opt = build_optimizer(model, tc)
+    if checkpoint is not None:
+        opt.load_state_dict(checkpoint["optimizer"])
+    return model, opt
+
+
 @dataclass
 class TrainResult:
     model: TriplePlaneModel
@@ -141,7 +165,8 @@ def heldout_psnr(model: TriplePlaneModel, held: HeldoutSet, output_space: str,
     return float(np.mean(vals))
 
 
-def _save_checkpoint(path: Path, payload: dict) -> None:
+def save_torch_atomic(path: Path, payload: dict) -> None:
+    """torch.save into a temporary file, then rename (checkpoints and model.pt)."""
     buf = io.BytesIO()
     torch.save(payload, buf)
     with atomic_write(path, "wb") as f:
@@ -190,32 +215,16 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
     mode = "fp32" if tc.quant == "none" else loop
     samples = TrainSamples(dataset, output_space)
     held = HeldoutSet(dataset, tc.eval_pairs)
-    model = TriplePlaneModel(dataset.resolution, tc.hd_resolution, tc.channels, tc.hidden,
-                             tc.quant, tc.seed, tc.plane_init)
-    if mode == "fused":
-        FUSED.ensure(True, log)
-    if mode in ("fused", "fp32"):
-        NATIVE.load(log)
     steps = max(1, math.ceil(tc.samples_per_epoch / tc.batch_size))
-    res = TrainResult(model=model, compiled=FUSED.compiled and mode == "fused",
-                      native=NATIVE.lib is not None and mode in ("fused", "fp32"))
-    start_epoch, wall, bad_run = 0, 0.0, 0
     resume_key = dict(resume_key or {})
     ck_path = Path(out) / CHECKPOINT if out is not None else None
     ck = _load_checkpoint(ck_path, resume_key, log) if ck_path is not None else None
-    if ck is not None:
-        model.load_state_dict(ck["model"])
-        restore_quantizer_state(model, ck["quantizers"])
-    # Only now the optimizer and the fast percentile: Brevitas rebuilds its activation
-    # quantizers on load_state_dict, so their scale parameters are new objects (an optimizer
-    # built before would step the old ones and freeze the learned scales), and the percentile
-    # would silently be Brevitas's own again (same value, another tie-breaking).
-    if mode == "fused":
-        model.use_fast_stats(True)
-    opt = build_optimizer(model, tc)
+    model, opt = setup_training(dataset, tc, mode, log, ck)
     params = [p for g in opt.param_groups for p in g["params"]]
+    res = TrainResult(model=model, compiled=FUSED.compiled and mode == "fused",
+                      native=NATIVE.lib is not None and mode in ("fused", "fp32"))
+    start_epoch, wall, bad_run = 0, 0.0, 0
     if ck is not None:
-        opt.load_state_dict(ck["optimizer"])
         start_epoch, wall = int(ck["epoch"]), float(ck["wall_s"])
         res.log, res.samples, res.bad_steps = list(ck["log"]), int(ck["samples"]), int(ck["bad_steps"])
         bad_run = int(ck["bad_run"])
@@ -278,7 +287,7 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
                  + (f", held-out PSNR {psnr:.2f} dB" if psnr is not None else ""))
         if out is not None:
             write_log_csv(Path(out) / "log.csv", res.log)
-            _save_checkpoint(ck_path, {
+            save_torch_atomic(ck_path, {
                 "format": CHECKPOINT_FORMAT, "resume_key": resume_key, "epoch": epoch + 1,
                 "model": model.state_dict(), "quantizers": quantizer_state(model),
                 "optimizer": opt.state_dict(), "wall_s": wall, "log": res.log,
