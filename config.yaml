@@ -9,8 +9,10 @@ synth:
   n_dirs: 10                 # n: n×n view and n×n light directions, n⁴ pairs
   resolution: 128            # R: texels per side of the tileable material
   samples_per_axis: 2        # s: s×s stratified rays per texel (4 samples)
-  heldout_pairs: 64          # K off-grid (view, light) pairs, never trained on
+  heldout_pairs: 64          # K off-grid (view, light) test pairs: only ever reported
   heldout_seed: 7
+  validation_pairs: 64       # V off-grid pairs for every choice during or about training
+  validation_seed: 8
   lift: orthographic         # orthographic | equal_area (DESIGN §2)
   height_scale: 1.0          # multiplies each material's height amplitude
 
@@ -66,7 +68,7 @@ materials:
 
 profiles:
   smoke:
-    synth: {n_dirs: 2, resolution: 16, samples_per_axis: 1, heldout_pairs: 4}
+    synth: {n_dirs: 2, resolution: 16, samples_per_axis: 1, heldout_pairs: 4, validation_pairs: 4}
     train: {epochs: 2, samples_per_epoch: 65536, batch_size: 4096, eval_every: 1, eval_pairs: 4,
             restart_first: 2, hd_resolution: 8}
     bench: {repeats: 3, samples: 65536, report_pairs: 2}

@@ -76,19 +76,19 @@ def pareto_png(series: list[dict], title: str) -> bytes:
 
 
 def training_curve_png(curve: list[dict], title: str) -> bytes:
-    """curve: rows of train/log.csv with wall_s and heldout_psnr (rows without a PSNR are
+    """curve: rows of train/log.csv with wall_s and val_psnr (rows without a PSNR are
     epochs without an evaluation)."""
-    pts = [(r["wall_s"], r["heldout_psnr"], r.get("epoch")) for r in curve
-           if r.get("heldout_psnr") is not None and math.isfinite(r["heldout_psnr"])]
+    pts = [(r["wall_s"], r["val_psnr"], r.get("epoch")) for r in curve
+           if r.get("val_psnr") is not None and math.isfinite(r["val_psnr"])]
     fig, ax = plt.subplots(figsize=(6, 4))
     if pts:
         x, y, _ = zip(*pts)
         ax.plot(x, y, "o-")
     else:
-        ax.text(0.5, 0.5, "no held-out evaluations in train/log.csv", ha="center",
+        ax.text(0.5, 0.5, "no validation evaluations in train/log.csv", ha="center",
                 transform=ax.transAxes)
     ax.set_xlabel("training wall time (s)")
-    ax.set_ylabel("held-out PSNR (dB)")
+    ax.set_ylabel("validation PSNR (dB)")
     ax.grid(True, alpha=0.3)
     ax.set_title(title)
     fig.tight_layout()

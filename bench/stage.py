@@ -35,14 +35,14 @@ def stage_files(folder: Path) -> list[Path]:
 
 
 def read_training_log(path: Path) -> list[dict]:
-    """Rows of train/log.csv as numbers; an empty heldout_psnr cell (no evaluation that epoch)
+    """Rows of train/log.csv as numbers; an empty val_psnr cell (no evaluation that epoch)
     becomes None."""
     if not path.is_file():
         raise StageError(f"{path}: training log missing; run make train")
     rows = []
     with open(path, newline="", encoding="utf-8") as f:
         reader = csv.DictReader(f)
-        need = {"epoch", "wall_s", "heldout_psnr"}
+        need = {"epoch", "wall_s", "val_psnr"}
         if not need <= set(reader.fieldnames or ()):
             raise StageError(f"{path}: columns {reader.fieldnames}, need {sorted(need)}")
         for r in reader:
@@ -175,7 +175,7 @@ def run_benchmark(ctx: StageContext):
         "backends": rows,
         "infer_predictions": infer,
         "training_curve": [{"epoch": x.get("epoch"), "wall_s": x.get("wall_s"),
-                            "heldout_psnr": x.get("heldout_psnr")} for x in curve],
+                            "val_psnr": x.get("val_psnr")} for x in curve],
     }
     shown = "emulator_fp32" if "emulator_fp32" in preds else next(iter(preds))
     images = {"ref": ref, "pred": preds[shown], "pred_name": shown}

@@ -71,7 +71,7 @@ def _run(ds, tc, output_space: str, loop: str):
     res = train(ds, tc, output_space, loop=loop, log_name="train_bench.run")
     return {"samples": res.samples, "wall_s": round(res.wall_s, 3),
             "samples_per_s": round(res.samples / res.wall_s, 1),
-            "heldout_psnr": res.log[-1]["heldout_psnr"], "final_loss": res.log[-1]["loss"],
+            "val_psnr": res.log[-1]["val_psnr"], "final_loss": res.log[-1]["loss"],
             "compiled": res.compiled, "native": res.native}
 
 
@@ -114,7 +114,7 @@ def main(argv=None) -> int:
         for loop in LOOPS:          # interleaved, so a change in machine load hits every loop
             runs[loop].append(_run(ds, tc, out_space, loop))
             log.info(f"repeat {r + 1} {loop}: {runs[loop][-1]['samples_per_s'] / 1e3:.0f} k samples/s, "
-                     f"PSNR {runs[loop][-1]['heldout_psnr']} dB")
+                     f"PSNR {runs[loop][-1]['val_psnr']} dB")
     med = {k: statistics.median(x["samples_per_s"] for x in v) for k, v in runs.items()}
     ratio = med["fused"] / med["brevitas"]
     # Equal wall time: the fused loop gets the samples it can process in the Brevitas loop's
@@ -142,13 +142,13 @@ def main(argv=None) -> int:
         "median_samples_per_s": med,
         "speed_ratio_fused_over_brevitas": round(ratio, 3),
         "speed_ratio_fp32_over_brevitas": round(med["fp32"] / med["brevitas"], 3),
-        "equal_samples_psnr": {k: statistics.median(x["heldout_psnr"] for x in v) for k, v in runs.items()},
+        "equal_samples_psnr": {k: statistics.median(x["val_psnr"] for x in v) for k, v in runs.items()},
         "equal_wall_time": {
             "brevitas": {"wall_s": bre_run["wall_s"], "samples": bre_run["samples"],
-                         "heldout_psnr": bre_run["heldout_psnr"]},
+                         "val_psnr": bre_run["val_psnr"]},
             "fused": {"wall_s": eq["wall_s"], "samples": eq["samples"],
-                      "heldout_psnr": eq["heldout_psnr"]},
-            "psnr_gain_db": round(eq["heldout_psnr"] - bre_run["heldout_psnr"], 4),
+                      "val_psnr": eq["val_psnr"]},
+            "psnr_gain_db": round(eq["val_psnr"] - bre_run["val_psnr"], 4),
             "target_wall_s": bre_wall},
         "heldout_pairs": min(tc.eval_pairs, int(ds.heldout_images.shape[0])),
         "fused_compiled": runs["fused"][0]["compiled"],
@@ -163,7 +163,7 @@ def main(argv=None) -> int:
     result.update(machine=machine(), versions=versions(), commit=commit())
     write_json_atomic(args.out, result)
     log.info(f"fused / Brevitas: {ratio:.2f}x samples/s; equal wall time "
-             f"({bre_wall:.1f} s): Brevitas {bre_run['heldout_psnr']} dB, fused {eq['heldout_psnr']} dB "
+             f"({bre_wall:.1f} s): Brevitas {bre_run['val_psnr']} dB, fused {eq['val_psnr']} dB "
              f"-> {args.out}")
     return 0
 

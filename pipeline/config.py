@@ -46,6 +46,8 @@ class SynthConfig:
     samples_per_axis: int = spec(lo=1, hi=16)
     heldout_pairs: int = spec(lo=0, hi=1_000_000)
     heldout_seed: int = spec(lo=0)
+    validation_pairs: int = spec(lo=0, hi=1_000_000)
+    validation_seed: int = spec(lo=0)
     lift: str = spec(choices=("orthographic", "equal_area"))
     height_scale: float = spec(lo=0.0, hi=100.0)
 
@@ -331,6 +333,10 @@ def load_config(profile: str = "default", material: str | None = None, overrides
 
 
 def _check_relations(cfg: Config) -> None:
+    s = cfg.synth
+    if s.validation_pairs and s.heldout_pairs and s.validation_seed == s.heldout_seed:
+        raise ConfigError(f"synth.validation_seed: {s.validation_seed} equals synth.heldout_seed; "
+                          f"the validation and test pairs must come from different seeds")
     t = cfg.train
     if t.lr_min > t.lr_max:
         raise ConfigError(f"train.lr_min: {t.lr_min} must not exceed train.lr_max ({t.lr_max})")

@@ -6,10 +6,12 @@ Layout of build/<profile>/<material>/synth/ (R = resolution, n = n_dirs, K = hel
 | file                          | content                                                          |
 |-------------------------------|------------------------------------------------------------------|
 | grid/view_{io:04d}.exr        | half RGB, zip, [n²·R, R]: row ii·R + y of pair io·n² + ii         |
-| heldout/pair_{k:04d}.exr      | half RGB, zip, [R, R]: held-out pair k                           |
+| heldout/pair_{k:04d}.exr      | half RGB, zip, [R, R]: held-out test pair k (reported only)      |
+| validation/pair_{k:04d}.exr   | half RGB, zip, [R, R]: validation pair k (training decisions)    |
 | maps/{name}.exr               | float RGB material maps (grey maps repeated in R, G, B)          |
 | cache_grid.f16.npy            | float16 [n⁴, R, R, 3], cache[p, y, x] = grid pair p              |
 | cache_heldout.f16.npy         | float16 [K, R, R, 3]                                             |
+| cache_validation.f16.npy      | float16 [V, R, R, 3]                                             |
 | manifest.json                 | directions, resolution, versions, config hash, sha256 per file  |
 | .journal/*.json               | sha256 and render key of each finished EXR (resume)              |
 
@@ -29,11 +31,21 @@ from pipeline.io import (atomic_path, canonical_json, read_exr, read_json, sha25
                          sha256_file, write_exr, write_json_atomic)
 
 FORMAT = "btf-synth"
-VERSION = 1
+VERSION = 2          # 2: the validation split
 MANIFEST = "manifest.json"
 JOURNAL = ".journal"
 CACHE_GRID = "cache_grid.f16.npy"
-CACHE_HELDOUT = "cache_heldout.f16.npy"
+# Off-grid splits, each rendered from its own seed: "heldout" holds the test pairs (only ever
+# reported), "validation" the pairs every choice during or about training is made on.
+OFF_GRID_SPLITS = ("heldout", "validation")
+
+
+def cache_file(split: str) -> str:
+    return f"cache_{split}.f16.npy"
+
+
+CACHE_HELDOUT = cache_file("heldout")
+CACHE_VALIDATION = cache_file("validation")
 HALF_MAX = 65504.0  # largest finite float16; brighter samples are clamped to it
 
 
@@ -45,8 +57,12 @@ def grid_file(io: int) -> str:
     return f"grid/view_{io:04d}.exr"
 
 
+def split_file(split: str, k: int) -> str:
+    return f"{split}/pair_{k:04d}.exr"
+
+
 def heldout_file(k: int) -> str:
-    return f"heldout/pair_{k:04d}.exr"
+    return split_file("heldout", k)
 
 
 def _journal_path(folder: Path, rel: str) -> Path:
@@ -167,6 +183,16 @@ class Dataset:
     heldout_images: np.ndarray
     heldout_wo: np.ndarray       # float32 [K, 3]
     heldout_wi: np.ndarray
+    validation_images: np.ndarray
+    validation_wo: np.ndarray    # float32 [V, 3]
+    validation_wi: np.ndarray
+
+    def split(self, name: str):
+        """(images, wo, wi) of an off-grid split: 'heldout' (test) or 'validation'."""
+        if name not in OFF_GRID_SPLITS:
+            raise ValueError(f"split {name!r} is not one of {', '.join(OFF_GRID_SPLITS)}")
+        return (getattr(self, f"{name}_images"), getattr(self, f"{name}_wo"),
+                getattr(self, f"{name}_wi"))
 
     @property
     def n_pairs(self) -> int:
@@ -204,7 +230,8 @@ def load(folder, verify: bool = False) -> Dataset:
     try:
         r, n = int(man["resolution"]), int(man["n_dirs"])
         files = man["files"]
-        grid, held = man["grid"], man["heldout"]
+        grid = man["grid"]
+        offgrid = {name: man[name] for name in OFF_GRID_SPLITS}
         dirs = np.asarray(grid["directions"]["vectors"], np.float64)
     except (KeyError, TypeError, ValueError) as e:
         raise DatasetError(f"{mpath}: missing or malformed key {e}") from None
@@ -218,7 +245,7 @@ def load(folder, verify: bool = False) -> Dataset:
             raise DatasetError(f"{p}: sha256 does not match the manifest (corrupt)")
     caches = {}
     for split, name, rels in (("grid", CACHE_GRID, grid["files"]),
-                              ("heldout", CACHE_HELDOUT, held["files"])):
+                              *((k, cache_file(k), v["files"]) for k, v in offgrid.items())):
         rec = man["caches"][name]
         src = sources_digest({f: files[f]["sha256"] for f in rels})
         if rec["sources"] != src:
@@ -231,16 +258,19 @@ def load(folder, verify: bool = False) -> Dataset:
         raise DatasetError(f"{mpath}: {dirs.shape[0]} grid directions and "
                            f"{caches['grid'].shape[0]} cached pairs do not fit n_dirs = {n}")
     io, ii = np.divmod(np.arange(n ** 4), n * n)
-    hwo = np.asarray(held["wo"], np.float64).reshape(-1, 3)
-    hwi = np.asarray(held["wi"], np.float64).reshape(-1, 3)
-    if len(hwo) != caches["heldout"].shape[0]:
-        raise DatasetError(f"{mpath}: {len(hwo)} held-out directions, "
-                           f"{caches['heldout'].shape[0]} cached images")
+    split_fields = {}
+    for name, rec in offgrid.items():
+        wo = np.asarray(rec["wo"], np.float64).reshape(-1, 3)
+        wi = np.asarray(rec["wi"], np.float64).reshape(-1, 3)
+        if len(wo) != caches[name].shape[0] or len(wi) != len(wo):
+            raise DatasetError(f"{mpath}: {len(wo)} {name} directions, "
+                               f"{caches[name].shape[0]} cached images")
+        split_fields.update({f"{name}_images": caches[name], f"{name}_wo": wo.astype(np.float32),
+                             f"{name}_wi": wi.astype(np.float32)})
     return Dataset(folder=folder, manifest=man, hash=sha256_bytes(raw), resolution=r, n_dirs=n,
                    lift=man["lift"], grid_images=caches["grid"],
                    grid_wo=dirs[io].astype(np.float32), grid_wi=dirs[ii].astype(np.float32),
-                   heldout_images=caches["heldout"], heldout_wo=hwo.astype(np.float32),
-                   heldout_wi=hwi.astype(np.float32))
+                   **split_fields)
 
 
 def code_digest(package_dir: Path) -> str:

@@ -83,21 +83,29 @@ def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
 
     squares = directions.grid_squares(n)
     dirs = directions.grid_directions(n, sc.lift)
-    held = directions.heldout_pairs(sc.heldout_pairs, sc.heldout_seed, sc.lift, n=n)
-    renderer = RENDERERS[sc.renderer](maps, s, tan_max=tan_max(dirs, held.wo, held.wi))
+    # Off-grid splits: held-out test pairs (reported only) and validation pairs (every choice
+    # made during or about training), each from its own seed.
+    splits = {"heldout": directions.heldout_pairs(sc.heldout_pairs, sc.heldout_seed, sc.lift, n=n),
+              "validation": directions.heldout_pairs(sc.validation_pairs, sc.validation_seed,
+                                                     sc.lift, n=n)}
+    renderer = RENDERERS[sc.renderer](
+        maps, s, tan_max=tan_max(dirs, *(d for p in splits.values() for d in (p.wo, p.wi))))
 
     grid_rels = [ds.grid_file(io) for io in range(n * n)]
-    held_rels = [ds.heldout_file(k) for k in range(sc.heldout_pairs)]
-    expected = set(grid_rels + held_rels) | {f"maps/{m}.exr" for m in map_files}
-    for sub in ("grid", "heldout", "maps"):    # left over from a config with more files
+    split_rels = {name: [ds.split_file(name, k) for k in range(len(p.wo))]
+                  for name, p in splits.items()}
+    expected = set(grid_rels) | {r for rels in split_rels.values() for r in rels} \
+        | {f"maps/{m}.exr" for m in map_files}
+    for sub in ("grid", *ds.OFF_GRID_SPLITS, "maps"):    # left over from a config with more files
         for p in sorted((out / sub).glob("*.exr")) if (out / sub).is_dir() else []:
             rel = f"{sub}/{p.name}"
             if rel not in expected:
                 p.unlink()
                 ds.forget(out, rel)
     checksums: dict[str, str] = {}
-    todo_grid, todo_held = [], []
-    for rels, todo in ((grid_rels, todo_grid), (held_rels, todo_held)):
+    todo_grid = []
+    todo_split = {name: [] for name in splits}
+    for rels, todo in ((grid_rels, todo_grid), *((split_rels[k], todo_split[k]) for k in splits)):
         for i, rel in enumerate(rels):
             ok, info = ds.check_file(out, rel, key)
             if ok:
@@ -106,13 +114,15 @@ def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
                 todo.append(i)
                 if info != "missing":
                     log.warning(info)
-    done = len(grid_rels) + len(held_rels) - len(todo_grid) - len(todo_held)
+    n_files = len(grid_rels) + sum(map(len, split_rels.values()))
+    done = n_files - len(todo_grid) - sum(map(len, todo_split.values()))
     if done:
-        log.info(f"resuming: {done} of {len(grid_rels) + len(held_rels)} files already complete")
+        log.info(f"resuming: {done} of {n_files} files already complete")
     per_image = renderer.samples_per_image()
-    total = (len(todo_grid) * n * n + len(todo_held)) * per_image
-    log.info(f"{cfg.material_name}: {n}^4 + {sc.heldout_pairs} pairs at {r}x{r}, {s}x{s} samples "
-             f"per texel, {renderer.path} path, variant {variant}")
+    total = (len(todo_grid) * n * n + sum(map(len, todo_split.values()))) * per_image
+    log.info(f"{cfg.material_name}: {n}^4 grid + {sc.heldout_pairs} test + {sc.validation_pairs} "
+             f"validation pairs at {r}x{r}, {s}x{s} samples per texel, {renderer.path} path, "
+             f"variant {variant}")
     clamped = [0, 0]
 
     def clean(images):
@@ -139,13 +149,15 @@ def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
             drain(1)
             pending.append((grid_rels[io], writer.submit(ds.write_images, out, grid_rels[io],
                                                           images, key)))
-        for c0 in range(0, len(todo_held), HELDOUT_CHUNK):
-            ks = todo_held[c0:c0 + HELDOUT_CHUNK]
-            images = clean(renderer.render_pairs(held.wo[ks], held.wi[ks], on_batch=step))
-            drain(1)
-            for j, k in enumerate(ks):
-                pending.append((held_rels[k], writer.submit(ds.write_images, out, held_rels[k],
-                                                             images[j:j + 1], key)))
+        for name, pairs in splits.items():
+            todo, rels = todo_split[name], split_rels[name]
+            for c0 in range(0, len(todo), HELDOUT_CHUNK):
+                ks = todo[c0:c0 + HELDOUT_CHUNK]
+                images = clean(renderer.render_pairs(pairs.wo[ks], pairs.wi[ks], on_batch=step))
+                drain(1)
+                for j, k in enumerate(ks):
+                    pending.append((rels[k], writer.submit(ds.write_images, out, rels[k],
+                                                           images[j:j + 1], key)))
         drain(0)
     seconds = time.perf_counter() - t0
     if total:
@@ -155,14 +167,14 @@ def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
         log.warning(f"{clamped[0]} non-finite samples set to 0, {clamped[1]} samples above "
                     f"{ds.HALF_MAX:g} clamped to the float16 range")
 
-    caches = {
-        ds.CACHE_GRID: ds.build_cache(out, ds.CACHE_GRID, grid_rels, checksums,
-                                      (n ** 4, r, r, 3), log),
-        ds.CACHE_HELDOUT: ds.build_cache(out, ds.CACHE_HELDOUT, held_rels, checksums,
-                                         (sc.heldout_pairs, r, r, 3), log),
-    }
+    caches = {ds.CACHE_GRID: ds.build_cache(out, ds.CACHE_GRID, grid_rels, checksums,
+                                            (n ** 4, r, r, 3), log)}
+    for name, rels in split_rels.items():
+        caches[ds.cache_file(name)] = ds.build_cache(out, ds.cache_file(name), rels, checksums,
+                                                     (len(rels), r, r, 3), log)
     files = {}
-    for rel in [f"maps/{m}.exr" for m in map_files] + grid_rels + held_rels + list(caches):
+    for rel in ([f"maps/{m}.exr" for m in map_files] + grid_rels
+                + [r for rels in split_rels.values() for r in rels] + list(caches)):
         p = out / rel
         files[rel] = {"sha256": checksums.get(rel) or caches.get(rel, {}).get("sha256")
                       or sha256_file(p), "size": p.stat().st_size}
@@ -184,12 +196,13 @@ def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
                  "s = ((i+0.5)/n, (j+0.5)/n)",
                  "layout": "grid/view_{io:04d}.exr, rows [ii*R, (ii+1)*R) = pair io*n^2 + ii",
                  "directions": ds.directions_dict(dirs, squares), "files": grid_rels},
-        "heldout": {"pairs": sc.heldout_pairs, "seed": sc.heldout_seed,
-                    "wo": np.asarray(held.wo, np.float64).tolist(),
-                    "wi": np.asarray(held.wi, np.float64).tolist(),
-                    "so": np.asarray(held.so, np.float64).tolist(),
-                    "si": np.asarray(held.si, np.float64).tolist(),
-                    "layout": "heldout/pair_{k:04d}.exr", "files": held_rels},
+        **{name: {"pairs": len(split_rels[name]), "seed": seed,
+                  "wo": np.asarray(splits[name].wo, np.float64).tolist(),
+                  "wi": np.asarray(splits[name].wi, np.float64).tolist(),
+                  "so": np.asarray(splits[name].so, np.float64).tolist(),
+                  "si": np.asarray(splits[name].si, np.float64).tolist(),
+                  "layout": name + "/pair_{k:04d}.exr", "files": split_rels[name]}
+           for name, seed in (("heldout", sc.heldout_seed), ("validation", sc.validation_seed))},
         "caches": caches,
         "files": files,
     }

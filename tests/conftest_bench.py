@@ -43,9 +43,9 @@ def synthetic_results(k: int = 3, r: int = 16, seed: int = 0):
         "infer_predictions": {"path": "infer/pred_heldout.f32.npy",
                               "mean_psnr": rows[2]["mean_psnr"], "compared_with": "emulator_fp32",
                               "identical_bytes": True},
-        "training_curve": [{"epoch": 1.0, "wall_s": 1.5, "heldout_psnr": 20.0},
-                           {"epoch": 2.0, "wall_s": 3.0, "heldout_psnr": None},
-                           {"epoch": 3.0, "wall_s": 4.5, "heldout_psnr": 24.5}],
+        "training_curve": [{"epoch": 1.0, "wall_s": 1.5, "val_psnr": 20.0},
+                           {"epoch": 2.0, "wall_s": 3.0, "val_psnr": None},
+                           {"epoch": 3.0, "wall_s": 4.5, "val_psnr": 24.5}],
     }
     images = {"ref": ref, "pred": preds["emulator_fp32"], "pred_name": "emulator_fp32"}
     return results, images

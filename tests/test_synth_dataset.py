@@ -20,7 +20,7 @@ from synth import dataset as ds
 from synth.stage import render_dataset
 
 SMALL = ["synth.n_dirs=2", "synth.resolution=8", "synth.samples_per_axis=2",
-         "synth.heldout_pairs=3"]
+         "synth.heldout_pairs=3", "synth.validation_pairs=2"]
 
 
 def cfg_of(material="leather", sets=SMALL):
@@ -73,6 +73,10 @@ def test_caches_are_the_exrs_and_load(clean_run):
     n, r = 2, 8
     assert d.grid_images.shape == (n ** 4, r, r, 3) and d.grid_images.dtype == np.float16
     assert d.heldout_images.shape == (3, r, r, 3)
+    assert d.validation_images.shape == (2, r, r, 3)
+    val = directions.heldout_pairs(2, cfg.synth.validation_seed, n=n)
+    np.testing.assert_array_equal(d.validation_wo, val.wo.astype(np.float32))
+    assert cfg.synth.validation_seed != cfg.synth.heldout_seed
     assert isinstance(d.grid_images, np.memmap)
     pairs = directions.grid_pairs(n)
     np.testing.assert_array_equal(d.grid_wo, pairs.wo.astype(np.float32))
@@ -262,10 +266,12 @@ def test_image_material_end_to_end(tmp_path, caplog):
 def test_smaller_config_drops_stale_files(tmp_path):
     out = tmp_path / "synth"
     render_dataset(cfg_of("tiles", ["synth.n_dirs=3", "synth.resolution=8",
-                                    "synth.heldout_pairs=4"]), out)
+                                    "synth.heldout_pairs=4", "synth.validation_pairs=3"]), out)
     assert (out / ds.grid_file(8)).is_file()
+    assert (out / ds.split_file("validation", 2)).is_file()
     man = render_dataset(cfg_of("tiles", SMALL), out)
     exrs = sorted(str(p.relative_to(out)) for p in out.rglob("*.exr"))
-    assert exrs == sorted(man["files"].keys() - {ds.CACHE_GRID, ds.CACHE_HELDOUT})
-    assert len(list((out / ds.JOURNAL).glob("*.json"))) == 4 + 3
+    assert exrs == sorted(man["files"].keys() - {ds.CACHE_GRID, ds.CACHE_HELDOUT,
+                                                 ds.CACHE_VALIDATION})
+    assert len(list((out / ds.JOURNAL).glob("*.json"))) == 4 + 3 + 2
     ds.load(out, verify=True)

@@ -15,6 +15,7 @@ import torch
 
 from pipeline.config import load_config
 from pipeline.directions import grid_pairs, heldout_pairs
+from synth.dataset import Dataset
 from train.export import export_model, load
 from train.export_format import ExportError, hex_f32
 from train.model import load_model_file, load_trained, save_trained
@@ -26,20 +27,6 @@ EXPORT_FILES = ("model.json", "weights.i8", "plane_u.f32", "plane_h.f32", "plane
                 "quant_params.h")
 
 
-@dataclasses.dataclass(frozen=True)
-class FakeDataset:
-    """The attributes of synth.dataset.Dataset that training reads, built in memory."""
-    folder: Path
-    hash: str
-    resolution: int
-    n_dirs: int
-    lift: str
-    grid_images: np.ndarray
-    grid_wo: np.ndarray
-    grid_wi: np.ndarray
-    heldout_images: np.ndarray
-    heldout_wo: np.ndarray
-    heldout_wi: np.ndarray
 
 
 def _btf(wo, wi, r):
@@ -55,13 +42,16 @@ def _btf(wo, wi, r):
     return v.astype(np.float16)
 
 
-def fake_dataset(n=2, r=8, k=4, seed=7) -> FakeDataset:
+def fake_dataset(n=2, r=8, k=4, seed=7) -> Dataset:
+    """A synth Dataset held in memory, with an analytic BTF."""
     g = grid_pairs(n, dtype=np.float32)
     h = heldout_pairs(k, seed, n=n, dtype=np.float32)
-    return FakeDataset(folder=Path("fake"), hash="fake-dataset", resolution=r, n_dirs=n,
-                       lift="orthographic", grid_images=_btf(g.wo, g.wi, r), grid_wo=g.wo,
-                       grid_wi=g.wi, heldout_images=_btf(h.wo, h.wi, r), heldout_wo=h.wo,
-                       heldout_wi=h.wi)
+    v = heldout_pairs(k, seed + 1, n=n, dtype=np.float32)
+    return Dataset(folder=Path("fake"), manifest={}, hash="fake-dataset", resolution=r, n_dirs=n,
+                   lift="orthographic", grid_images=_btf(g.wo, g.wi, r), grid_wo=g.wo,
+                   grid_wi=g.wi, heldout_images=_btf(h.wo, h.wi, r), heldout_wo=h.wo,
+                   heldout_wi=h.wi, validation_images=_btf(v.wo, v.wi, r), validation_wo=v.wo,
+                   validation_wi=v.wi)
 
 
 def small_config(**kw):
@@ -96,9 +86,9 @@ def test_smoke_training_loss_falls_and_export_loads(smoke):
     with open(root / "train" / "log.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert [int(r["epoch"]) for r in rows] == [1, 2]
-    assert set(rows[0]) == {"epoch", "samples", "wall_s", "loss", "lr", "heldout_psnr", "bad_steps"}
+    assert set(rows[0]) == {"epoch", "samples", "wall_s", "loss", "lr", "val_psnr", "bad_steps"}
     assert float(rows[-1]["loss"]) < float(rows[0]["loss"])
-    assert all(float(r["heldout_psnr"]) > 5 for r in rows)
+    assert all(float(r["val_psnr"]) > 5 for r in rows)
     assert int(rows[-1]["samples"]) == 2 * 65536
     ex = load(root / "export")
     assert ex.layer_sizes == (24, 32, 32, 32, 3)

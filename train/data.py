@@ -60,19 +60,31 @@ class TrainSamples:
                 self.ds.index_select(0, pair), encode_target(y, self.output_space))
 
 
-class HeldoutSet:
-    """All texels of the first `k` held-out pairs, for the per-epoch PSNR."""
+GRID_SAMPLE_SEED = 20251   # which training pairs the "grid" evaluation set holds
 
-    def __init__(self, dataset, k: int):
-        k = min(int(k), int(dataset.heldout_images.shape[0]))
+
+class EvalSet:
+    """All texels of `k` pairs of one split, for PSNR: 'validation' (the per-epoch curve and
+    every training decision), 'heldout' (the test pairs, reported only) or 'grid' (k training
+    pairs drawn with a fixed seed, to show the gap between training and off-grid pairs)."""
+
+    def __init__(self, dataset, split: str, k: int | None = None):
+        if split == "grid":
+            total = dataset.n_pairs
+            k = total if k is None else min(int(k), total)
+            rng = np.random.default_rng(GRID_SAMPLE_SEED)
+            pick = np.sort(rng.choice(total, size=k, replace=False)) if k < total else np.arange(total)
+            images, wo, wi = dataset.grid_images, dataset.grid_wo, dataset.grid_wi
+        else:
+            images, wo, wi = dataset.split(split)
+            k = len(wo) if k is None else min(int(k), len(wo))
+            pick = np.arange(k)
         if k < 1:
-            raise ValueError(f"{dataset.folder}: no held-out pairs to evaluate on")
+            raise ValueError(f"{dataset.folder}: no {split} pairs to evaluate on")
         r = dataset.resolution
-        self.k, self.resolution = k, r
-        self.images = np.asarray(dataset.heldout_images[:k], dtype=np.float32)   # [k, R, R, 3]
-        uv = texel_uv(r)
-        self.uv = np.tile(uv, (k, 1))                                             # [k·R·R, 2]
-        self.wo = np.repeat(dataset.heldout_wo[:k], r * r, axis=0)
-        self.wi = np.repeat(dataset.heldout_wi[:k], r * r, axis=0)
-        hs, ds = direction_coords(self.wo, self.wi, dataset.lift)
-        self.hs, self.ds = hs, ds
+        self.split, self.k, self.resolution, self.pairs = split, k, r, pick
+        self.images = np.asarray(images[pick], dtype=np.float32)                  # [k, R, R, 3]
+        self.uv = np.tile(texel_uv(r), (k, 1))                                   # [k·R·R, 2]
+        self.wo = np.repeat(np.asarray(wo)[pick], r * r, axis=0)
+        self.wi = np.repeat(np.asarray(wi)[pick], r * r, axis=0)
+        self.hs, self.ds = direction_coords(self.wo, self.wi, dataset.lift)

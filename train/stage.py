@@ -14,8 +14,8 @@ from pipeline.io import write_json_atomic
 from pipeline.stage import Stage, StageContext, StageError, code_digest
 
 from .model import MODEL_FILE, save_trained
-from .data import HeldoutSet
-from .trainer import TrainingError, heldout_psnr, train, write_log_csv
+from .data import EvalSet
+from .trainer import TrainingError, eval_psnr, train, write_log_csv
 
 SECTIONS = ("material", "train")
 # Files of train/ that decide the trained weights; export*.py only change the export stage.
@@ -40,8 +40,8 @@ class TrainStage(Stage):
 
     def inputs(self, ctx: StageContext) -> list[Path]:
         synth = ctx.dir("synth")
-        from synth.dataset import CACHE_GRID, CACHE_HELDOUT, MANIFEST
-        return [synth / MANIFEST, synth / CACHE_GRID, synth / CACHE_HELDOUT]
+        from synth.dataset import CACHE_GRID, CACHE_VALIDATION, MANIFEST
+        return [synth / MANIFEST, synth / CACHE_GRID, synth / CACHE_VALIDATION]
 
     def code_files(self) -> list[Path]:
         here = Path(__file__).resolve().parent
@@ -67,9 +67,13 @@ class TrainStage(Stage):
                 "resolution": dataset.resolution, "material": cfg.material_name,
                 "quant": tc.quant, "seed": tc.seed}
         save_trained(ctx.out / MODEL_FILE, res.model, meta)
-        # The final model on every held-out pair (the log's PSNR uses the first eval_pairs).
-        held_all = HeldoutSet(dataset, int(dataset.heldout_images.shape[0]))
-        psnr_all = heldout_psnr(res.model, held_all, cfg.material.output_space)
+        # The final model on every validation pair (the log's PSNR uses the first eval_pairs)
+        # and on as many training pairs, drawn with a fixed seed: the gap between the two is
+        # how well the model generalizes between grid directions. Test pairs are bench's.
+        val_all = EvalSet(dataset, "validation")
+        grid_sample = EvalSet(dataset, "grid", val_all.k)
+        psnr_val = eval_psnr(res.model, val_all, cfg.material.output_space)
+        psnr_grid = eval_psnr(res.model, grid_sample, cfg.material.output_space)
         write_log_csv(ctx.out / "log.csv", res.log)
         final = res.log[-1] if res.log else {}
         write_json_atomic(ctx.out / "train.json", {
@@ -79,9 +83,10 @@ class TrainStage(Stage):
             "samples": res.samples, "train_wall_s": round(res.wall_s, 3),
             "stage_wall_s": round(time.perf_counter() - t0, 3),
             "samples_per_s": round(res.samples / res.wall_s, 1) if res.wall_s > 0 else None,
-            "final_loss": final.get("loss"), "heldout_psnr": final.get("heldout_psnr"),
-            "heldout_pairs_evaluated": min(tc.eval_pairs, int(dataset.heldout_images.shape[0])),
-            "heldout_psnr_all_pairs": round(psnr_all, 4), "heldout_pairs_all": held_all.k,
+            "final_loss": final.get("loss"), "val_psnr": final.get("val_psnr"),
+            "val_pairs_evaluated": min(tc.eval_pairs, val_all.k),
+            "val_psnr_all_pairs": round(psnr_val, 4), "val_pairs_all": val_all.k,
+            "grid_psnr": round(psnr_grid, 4), "grid_pairs": grid_sample.k,
             "bad_steps": res.bad_steps, "resumed_from_epoch": res.resumed_from,
             "dataset_hash": dataset.hash, "config_hash": config_hash,
             "torch": torch.__version__, "threads": tc.threads, "machine": platform.processor() or platform.machine()})

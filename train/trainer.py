@@ -15,10 +15,10 @@ import torch
 from pipeline.console import get_logger, progress
 from pipeline.io import atomic_write
 
-from .data import HeldoutSet, TrainSamples
+from .data import EvalSet, TrainSamples
 from .model import FUSED, NATIVE, TriplePlaneModel, _act_tensor_quant
 
-LOG_COLUMNS = ("epoch", "samples", "wall_s", "loss", "lr", "heldout_psnr", "bad_steps")
+LOG_COLUMNS = ("epoch", "samples", "wall_s", "loss", "lr", "val_psnr", "bad_steps")
 CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_FORMAT = "qtp-train-checkpoint"
 
@@ -154,9 +154,9 @@ def decode_output(y: np.ndarray, output_space: str) -> np.ndarray:
     return np.asarray(y, np.float32)
 
 
-def heldout_psnr(model: TriplePlaneModel, held: HeldoutSet, output_space: str,
-                 mode: str = "brevitas") -> float:
-    """Mean over the held-out pairs of the display-transform PSNR (DESIGN §6)."""
+def eval_psnr(model: TriplePlaneModel, held: EvalSet, output_space: str,
+              mode: str = "brevitas") -> float:
+    """Mean over the set's pairs of the display-transform PSNR (DESIGN §6)."""
     from bench.metrics import display, psnr
 
     y = predict_space(model, held.uv, held.hs, held.ds, mode)
@@ -214,7 +214,7 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
         raise TrainingError(f"train.loop: {loop!r} is not one of fused, brevitas")
     mode = "fp32" if tc.quant == "none" else loop
     samples = TrainSamples(dataset, output_space)
-    held = HeldoutSet(dataset, tc.eval_pairs)
+    held = EvalSet(dataset, "validation", tc.eval_pairs)
     steps = max(1, math.ceil(tc.samples_per_epoch / tc.batch_size))
     resume_key = dict(resume_key or {})
     ck_path = Path(out) / CHECKPOINT if out is not None else None
@@ -276,15 +276,15 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
         last = epoch + 1 == tc.epochs or epoch + 1 == end_epoch
         psnr = None
         if (epoch + 1) % tc.eval_every == 0 or last:
-            psnr = heldout_psnr(model, held, output_space)
+            psnr = eval_psnr(model, held, output_space)
         row = {"epoch": epoch + 1, "samples": res.samples, "wall_s": round(wall, 3),
                "loss": float(loss_sum / loss_n) if loss_n else float("nan"),
                "lr": lr,  # of the epoch's last step
-               "heldout_psnr": None if psnr is None else round(psnr, 4), "bad_steps": res.bad_steps}
+               "val_psnr": None if psnr is None else round(psnr, 4), "bad_steps": res.bad_steps}
         res.log.append(row)
         log.info(f"epoch {epoch + 1}/{tc.epochs}: loss {row['loss']:.5g}, "
                  f"{steps * tc.batch_size / max(time.perf_counter() - t0, 1e-9) / 1e3:.0f} k samples/s"
-                 + (f", held-out PSNR {psnr:.2f} dB" if psnr is not None else ""))
+                 + (f", validation PSNR {psnr:.2f} dB" if psnr is not None else ""))
         if out is not None:
             write_log_csv(Path(out) / "log.csv", res.log)
             save_torch_atomic(ck_path, {
