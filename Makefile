@@ -7,7 +7,7 @@ ARGS     := --material $(MATERIAL) --profile $(PROFILE) $(if $(SET),$(foreach s,
 READY    := .venv/.ready
 
 .DEFAULT_GOAL := help
-.PHONY: help setup synth train export infer bench report stress all smoke test cuda gpu-check benchmarks clean
+.PHONY: help setup synth train export infer bench report stress all smoke test cuda gpu-check benchmarks accuracy clean
 
 # A stage's target fails with a message until its module exists.
 define stage
@@ -60,8 +60,11 @@ gpu-check: $(READY) ## on a machine with an NVIDIA GPU: kernel vs emulator bytes
 
 benchmarks: $(READY) ## renderer, training and inference benchmarks (JSON in build/benchmarks/)
 	$(PY) -m bench.synth_bench --profile $(PROFILE)
-	$(PY) -m bench.train_bench
+	$(PY) -m bench.train_bench --profile $(PROFILE) --material $(MATERIAL)
 	$(PY) -m bench.infer_bench
+
+accuracy: $(READY) ## every material's pipeline, fp32 twin, baselines, diagnosis (build/benchmarks/accuracy.json)
+	$(PY) -m bench.accuracy --profile $(PROFILE)
 
 test: $(READY) ## run the test suite
 	$(PY) -m pytest -q tests

@@ -13,18 +13,29 @@ synth:
   heldout_seed: 7
   validation_pairs: 64       # V off-grid pairs for every choice during or about training
   validation_seed: 8
-  lift: orthographic         # orthographic | equal_area (DESIGN §2)
+  lift: orthographic         # orthographic | equal_area (docs/conventions.md)
   height_scale: 1.0          # multiplies each material's height amplitude
 
 train:
+  # Every default below was chosen on validation pairs (display PSNR, default profile, the five
+  # materials; the test pairs were not looked at). Figures are validation PSNR in dB.
   quant: int8                # int8 (Brevitas QAT) | none (same network in fp32)
+  loss: display              # display | l1. display: L1 after the sRGB-shaped map (docs/model.md);
+                             # at 20 epochs flat 27.3 -> 33.0, leather 31.1 -> 31.6, tiles 20.7 -> 21.1
+  interp: 0.5                # share of each batch at continuous directions, targets blended from
+                             # the grid in the loss's space. 0 -> 0.5: leather 31.6 -> 34.8 (20
+                             # epochs); at 60 epochs 0.5 beats 0.75 and 1.0 on flat (40.9, 40.5, 40.4)
+                             # and 0.75 on fabric (35.3, 34.9)
   loop: fused                # fused (train/fastpath.py: native fetch and MLP step, Brevitas's scales) | brevitas (Brevitas modules, grid_sample)
   channels: 8                # per feature plane
-  hd_resolution: 50          # H and D planes, N×N
-  plane_init: 0.01           # std of the planes' random initial features (0.1 traps ~10% of layer-1 inputs in clipping)
-  hidden: 32
-  epochs: 20                 # ends at the first warm restart
-  samples_per_epoch: 2097152 # 128 batches; 20 epochs = 42M samples (measured 1.2-3.3 min here)
+  hd_resolution: 25          # H and D planes, N×N. 50 -> 25 at 20 epochs: flat 37.3 -> 38.2, leather
+                             # 34.8 -> 35.1, fabric 31.8 -> 32.2, tiles 22.1 -> 22.3, metal 47.5 -> 47.4
+  plane_init: 0.01           # std of the planes' random initial features (0.1 traps ~10% of layer-1
+                             # inputs in clipping; metal, once kept at 0.1: 46.6 there, 48.3 at 0.01)
+  hidden: 32                 # 16 | 32 | 64 (the widths the kernels are built for). 64 on tiles: no
+                             # gain (22.2 at epoch 30 either way)
+  epochs: 60                 # ends at the second warm restart. leather 34.8 (20), 37.1 (40), 37.9 (60)
+  samples_per_epoch: 2097152 # 128 batches; 60 epochs = 126M samples, 0.77 passes over the texel-pairs
   batch_size: 16384
   lr_max: 5.0e-4
   lr_min: 5.0e-5
@@ -32,11 +43,12 @@ train:
   restart_mult: 2
   weight_decay: 0.01
   seed: 0
-  eval_every: 5              # epochs between held-out PSNR evaluations
-  eval_pairs: 16             # held-out pairs used for that evaluation
+  eval_every: 10             # epochs between validation PSNR evaluations (log.csv)
+  eval_pairs: 16             # validation pairs used for that evaluation
   max_bad_steps: 50          # consecutive non-finite steps that stop the run
-  threads: 1                 # torch threads; 1 because on 2 shared cores OpenMP's barriers stall
-                             # when another process holds the second core (measured 4x slower at 2)
+  threads: 1                 # threads of the native MLP step (torch's ops stay on one). 2 measured
+                             # slower end to end here (299k against 320k samples/s): the next batch
+                             # is already made on the second core
 
 export:
   format_version: 1
@@ -50,6 +62,7 @@ bench:
   repeats: 5
   warmup: 1
   samples: 1000000           # samples per timing repeat
+  slow_samples: 131072       # of those, for the torch simulations (fp32, fake_quant): 20-100x slower
   report_pairs: 4            # held-out pairs shown as reference | prediction | error
   stress_glossy: 1           # 1: make stress trains the glossy material twice (linear, log1p; smoke size)
   # make stress fails when more of a layer's int8 inputs than this clip at ±127 (default profile,
@@ -57,13 +70,11 @@ bench:
   stress_max_saturation: 0.01
 
 materials:
-  # A material may set its own train keys. metal keeps planes at std 0.1: at 0.01 its held-out
-  # PSNR fell from 44.1 to 37.9 dB (int8, bench.quant_vs_fp32), while leather gained 3.6 dB,
-  # flat 2.6, fabric 0.7 and tiles lost 0.15.
+  # A material may set its own train keys (materials.<m>.train); none needs one today.
   leather:  {generator: leather, seed: 11, output_space: linear}
   fabric:   {generator: fabric,  seed: 12, output_space: linear}
   tiles:    {generator: tiles,   seed: 13, output_space: linear}
-  metal:    {generator: metal,   seed: 14, output_space: log1p, train: {plane_init: 0.1}}
+  metal:    {generator: metal,   seed: 14, output_space: log1p}
   flat:     {generator: flat,    seed: 15, output_space: linear}
 
 profiles:

@@ -1,2 +1,2 @@
 """bench/: accuracy against run time on the held-out pairs, per-material reports and the
-numerical stability suite (DESIGN §6)."""
+numerical stability suite (docs/benchmarks.md)."""

@@ -9,9 +9,15 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import torch
+import torch.nn.functional as F
+
+from pipeline import reference as ref
+from pipeline.reference import network_inputs, texel_uv
 
 # Order of the rows in every table and plot.
 BACKENDS = ("fp32", "fake_quant", "emulator_fp32", "emulator_half", "cuda")
+SLOW = ("fp32", "fake_quant")   # torch simulations of the model, timed on fewer samples
 
 LABELS = {
     "fp32": "fp32 model (quantizers bypassed)",
@@ -42,10 +48,85 @@ def gpu_present() -> bool:
     return gpu_available()
 
 
-def _model_backend(train_dir: Path, mode: str, name: str) -> Backend:
-    from train.model import load_trained
-    from train.trainer import decode_output
+# ---------------------------------------------------------------------------------------------
+# The trained Brevitas model as a backend (fake quantization, or its fp32 network)
+# ---------------------------------------------------------------------------------------------
 
+class TrainedModel:
+    """A trained model for prediction: .predict(uv, wo, wi, mode) -> linear RGB; .brevitas_model
+    (the nn.Module, for ONNX/QCDQ export); .quant_trace(features) (Brevitas's integers)."""
+
+    def __init__(self, model, meta: dict):
+        self.brevitas_model = model
+        self.meta = meta
+        self.lift = meta["lift"]
+        self.output_space = meta["output_space"]
+
+    def features(self, uv, hs, ds) -> np.ndarray:
+        """[N,24] float32 features [H, U, D], interpolated in the emulator's order."""
+        pu, ph, pd = self.brevitas_model.planes_numpy()
+        return ref.features({"u": pu, "h": ph, "d": pd}, uv, hs, ds)
+
+    @torch.no_grad()
+    def mlp_space(self, features: np.ndarray, mode: str = "fake_quant", chunk: int = 1 << 16) -> np.ndarray:
+        """Network output in training space (log1p or linear) for [N,24] features."""
+        if mode not in ("fake_quant", "fp32"):
+            raise ValueError(f"predict mode {mode!r} is not one of fake_quant, fp32")
+        m = self.brevitas_model
+        m.eval()
+        mlp_mode = "brevitas" if mode == "fake_quant" else "fp32"
+        f = np.asarray(features, np.float32).reshape(-1, m.sizes[0])
+        f = np.where(np.isfinite(f), f, np.float32(0))
+        out = [m.mlp(torch.from_numpy(np.ascontiguousarray(f[a:a + chunk])), mlp_mode).numpy()
+               for a in range(0, len(f), chunk)]
+        return np.concatenate(out, axis=0) if out else np.zeros((0, 3), np.float32)
+
+    def predict(self, uv, wo, wi, mode: str = "fake_quant") -> np.ndarray:
+        """Linear RGB float32 [N,3] at texel coords uv [N,2] for view wo and light wi [N,3].
+        mode 'fake_quant': Brevitas int8 fake quantization; 'fp32': the same trained weights
+        with the quantizers disabled."""
+        uv = np.asarray(uv, np.float32).reshape(-1, 2)
+        wo = np.broadcast_to(np.asarray(wo, np.float32), (len(uv), 3))
+        wi = np.broadcast_to(np.asarray(wi, np.float32), (len(uv), 3))
+        hs, ds = ref.network_inputs(wo, wi, self.lift)
+        y = self.mlp_space(self.features(uv, hs, ds), mode)
+        return ref.decode(y, self.output_space)
+
+    @torch.no_grad()
+    def quant_trace(self, features) -> dict:
+        """Brevitas's integers per layer for [N,24] features: q[l] int8 [N, in_l] (input of
+        layer l as Brevitas quantized it), acc[l] int32 [N, out_l] (its float accumulation
+        divided by s_in·s_w and rounded), s_in, s_w float32, and rgb (training space)."""
+        m = self.brevitas_model
+        if m.quant != "int8":
+            raise ValueError("quant_trace: model was trained with train.quant=none")
+        m.eval()
+        f = np.asarray(features, np.float32).reshape(-1, m.sizes[0])
+        x = torch.from_numpy(np.where(np.isfinite(f), f, np.float32(0)))
+        qs, accs, s_in, s_w = [], [], [], []
+        for ident, lin in zip(m.idents, m.linears):
+            qt = ident.act_quant(x)
+            qw = lin.quant_weight()
+            qs.append(qt.int().to(torch.int8).numpy())
+            y = F.linear(qt.value, qw.value)
+            scale = (qt.scale * qw.scale).reshape(())
+            accs.append(torch.round(y / scale).to(torch.int32).numpy())
+            s_in.append(float(qt.scale.reshape(())))
+            s_w.append(float(qw.scale.reshape(())))
+            x = torch.relu(y)
+        return {"q": qs, "acc": accs, "s_in": np.array(s_in, np.float32),
+                "s_w": np.array(s_w, np.float32), "rgb": x.numpy()}
+
+
+def load_trained(train_folder) -> TrainedModel:
+    """The model a train stage left in `train_folder` (its model.pt)."""
+    from train.model import MODEL_FILE, load_model_file
+
+    model, meta = load_model_file(Path(train_folder) / MODEL_FILE)
+    return TrainedModel(model, meta)
+
+
+def model_backend(train_dir: Path, mode: str, name: str) -> Backend:
     model = load_trained(train_dir)
 
     def predict(uv, wo, wi):
@@ -53,7 +134,7 @@ def _model_backend(train_dir: Path, mode: str, name: str) -> Backend:
 
     def predict_net(uv, h2, d2):
         y = model.mlp_space(model.features(uv, h2, d2), mode)
-        return np.asarray(decode_output(y, model.output_space), dtype=np.float32)
+        return np.asarray(ref.decode(y, model.output_space), dtype=np.float32)
 
     return Backend(name, LABELS[name], predict, predict_net=predict_net)
 
@@ -65,7 +146,7 @@ def _emulator_backend(export_dir: Path, dequant: str, name: str, impl: str) -> B
 
     def predict(uv, wo, wi):
         # The emulator takes (uv, wi, wo): light first, as the kernel's argument order.
-        return np.asarray(em.evaluate(uv, wi, wo, dequant=dequant), dtype=np.float32)
+        return np.asarray(em.evaluate(uv, wo, wi, dequant=dequant), dtype=np.float32)
 
     def predict_net(uv, h2, d2):
         return np.asarray(em.infer(uv, h2, d2, dequant=dequant), dtype=np.float32)
@@ -91,7 +172,7 @@ def _cuda_backend(export_dir: Path, dequant: str) -> Backend:
         return np.asarray(out, dtype=np.float32)
 
     def predict(uv, wo, wi):
-        h2, d2 = em.squares(wi, wo)
+        h2, d2 = network_inputs(wo, wi, em.lift)
         return predict_net(uv, h2, d2)
 
     def timed_net(uv, h2, d2, warmup: int, repeats: int) -> dict:
@@ -112,8 +193,8 @@ def make_backends(train_dir: Path, export_dir: Path, impl: str = "compiled",
                   dequant_cuda: str = "fp32") -> list[Backend]:
     """All backends in table order; the CUDA one carries a skip reason where no GPU is present."""
     return [
-        _model_backend(train_dir, "fp32", "fp32"),
-        _model_backend(train_dir, "fake_quant", "fake_quant"),
+        model_backend(train_dir, "fp32", "fp32"),
+        model_backend(train_dir, "fake_quant", "fake_quant"),
         _emulator_backend(export_dir, "fp32", "emulator_fp32", impl),
         _emulator_backend(export_dir, "half", "emulator_half", impl),
         _cuda_backend(export_dir, dequant_cuda),
@@ -122,25 +203,14 @@ def make_backends(train_dir: Path, export_dir: Path, impl: str = "compiled",
 
 def heldout_samples(resolution: int, wo: np.ndarray, wi: np.ndarray):
     """Per-sample inputs of the held-out images [K,R,R,3]: sample index k·R² + y·R + x has
-    uv = ((x+.5)/R, (y+.5)/R) and the pair's wo, wi. Returns float32 (uv, wo, wi) [K·R²,·]."""
+    uv = texel_uv(R)[y·R + x] and the pair's wo, wi. Returns float32 (uv, wo, wi) [K·R²,·]."""
     r = int(resolution)
-    c = (np.arange(r, dtype=np.float64) + 0.5) / r
-    u, v = np.meshgrid(c, c, indexing="xy")  # u varies along x (columns), v along y (rows)
-    uv_img = np.stack([u, v], axis=-1).reshape(r * r, 2).astype(np.float32)
+    uv_img = texel_uv(r)
     k = np.asarray(wo).shape[0]
     uv = np.tile(uv_img, (k, 1))
     wo_s = np.repeat(np.asarray(wo, dtype=np.float32), r * r, axis=0)
     wi_s = np.repeat(np.asarray(wi, dtype=np.float32), r * r, axis=0)
     return uv, wo_s, wi_s
-
-
-def network_inputs(lift: str, wo, wi):
-    """(h2, d2) float32: concentric-square coordinates of the Rusinkiewicz h and d (DESIGN §2)."""
-    from pipeline.directions import half_diff, hemisphere_to_square
-
-    h, d = half_diff(np.asarray(wi, np.float32), np.asarray(wo, np.float32))
-    return (hemisphere_to_square(h, lift).astype(np.float32),
-            hemisphere_to_square(d, lift).astype(np.float32))
 
 
 def predict_chunked(backend: Backend, uv, wo, wi, chunk: int = 1 << 18, net: bool = False):

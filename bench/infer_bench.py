@@ -18,8 +18,9 @@ import numpy as np
 
 from bench.results import commit, jsonable, machine, versions
 from infer_cuda import emulator as emu
-from infer_cuda import kernel, onnx_qcdq
-from infer_cuda.synthetic import random_export
+from bench import onnx_peer
+from infer_cuda import kernel
+from bench.synthetic import random_export
 from pipeline.config import REPO_ROOT
 from pipeline.console import get_logger
 from pipeline.io import write_json_atomic
@@ -110,11 +111,11 @@ def run(export: Path | None, samples: int, numpy_samples: int, warmup: int, repe
                          np.cos(np.pi / 2 * h2[:, 0])], -1).astype(np.float32)
     pairs_wo = pairs_wi[::-1].copy()
     B["compiled_auto_fp32_evaluate"] = {"end_to_end": rate(
-        timed(lambda: compiled.evaluate(uv, pairs_wi, pairs_wo, "fp32"), warmup, repeats), samples),
+        timed(lambda: compiled.evaluate(uv, pairs_wo, pairs_wi, "fp32"), warmup, repeats), samples),
         "note": "includes numpy half_diff + hemisphere_to_square per sample"}
 
     try:
-        sess = onnx_qcdq.session(compiled.model, threads=compiled.threads)
+        sess = onnx_peer.session(compiled.model, threads=compiled.threads)
         run_ort = lambda: sess.run(None, {"features": features})[0]
         ort_out = run_ort()
         o = rate(timed(run_ort, warmup, repeats), samples)

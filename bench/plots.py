@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bench.metrics import display, flip_map  # noqa: E402
+from pipeline.metrics import display, flip_map  # noqa: E402
 from pipeline.io import write_bytes_atomic  # noqa: E402
 
 # Fixed metadata keeps PNG bytes identical across runs (matplotlib stamps its version otherwise).
@@ -106,7 +106,7 @@ def pairs_png(refs, preds, labels: list[str], pred_name: str) -> bytes:
                   (err, "FLIP error", "magma"))
         for col, (img, name, cmap) in enumerate(panels):
             ax = axes[row][col]
-            # origin='lower': image row 0 is v smallest (DESIGN §2), so v grows upwards.
+            # origin='lower': image row 0 is v smallest (docs/conventions.md), so v grows upwards.
             if cmap:
                 im = ax.imshow(img, cmap=cmap, vmin=0.0, vmax=1.0, interpolation="nearest",
                                origin="lower")

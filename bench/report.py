@@ -79,7 +79,9 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
     out = Path(out)
     bt = tables.backend_table(results)
     pt = tables.per_image_table(results)
+    bl = tables.baseline_table(results)
     tables.write_table(bt, out / "backends")
+    tables.write_table(bl, out / "baselines")
     tables.write_table(pt, out / "per_image")
     figs = material_figures(results, images)
     for name, data in figs.items():
@@ -102,8 +104,13 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
         "PSNR and SSIM on display values (clip to [0,1], sRGB, data range 1); FLIP is HDR-FLIP "
         "on linear values; means are over images.",
     ]
+    base_note = ("The model beside non-neural baselines on the same test pairs; bytes: what each "
+                 "keeps (the model's planes and weights, the baselines' whole half-float grid); "
+                 "grid_psnr_db: the model on as many training pairs (the baselines reproduce "
+                 "them exactly).")
     md = [head, "", *[f"- {f}" for f in facts], "", "## Backends", "",
-          tables.to_markdown(bt.drop(columns=["label"])), "## Run time against error", "",
+          tables.to_markdown(bt.drop(columns=["label"])), "## Against the data it was trained on",
+          "", base_note, "", tables.to_markdown(bl), "## Run time against error", "",
           "![Pareto plot](pareto.png)", "", "## Training curve", "",
           "![training curve](training_curve.png)", ""]
     if "pairs.png" in figs:
@@ -115,6 +122,8 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
     body = [f"<h1>{html.escape(head[2:])}</h1>", "<ul>"]
     body += [f"<li>{html.escape(f)}</li>" for f in facts]
     body += ["</ul>", "<h2>Backends</h2>", _html_table(bt.drop(columns=["label"])),
+             "<h2>Against the data it was trained on</h2>", f"<p>{html.escape(base_note)}</p>",
+             _html_table(bl),
              "<h2>Run time against error</h2>", f'<img alt="Pareto plot" src="{_b64(figs["pareto.png"])}">',
              "<h2>Training curve</h2>",
              f'<img alt="training curve" src="{_b64(figs["training_curve.png"])}">']
@@ -185,7 +194,11 @@ def write_summary(profile_dir: Path) -> Path:
     plots.write_png(out / "pareto.png", pareto)
     title = f"Benchmark summary: {len(results)} material(s), {profile} profile"
     mats = ", ".join(r["material"] for r in results)
+    acc = tables.accuracy_table(results)
+    tables.write_table(acc, out / "accuracy")
     md = [f"# {title}", "", f"Materials: {mats}.", f"Machine: {_machine_line(results[0])}.", "",
+          "## Accuracy against the grid baselines (display PSNR, test pairs unless named)", "",
+          tables.to_markdown(acc), "## Backends", "",
           tables.to_markdown(st), "![Pareto plot](pareto.png)", ""]
     stress = stress_table(profile_dir, [r["material"] for r in results])
     if not stress.empty:
@@ -193,7 +206,8 @@ def write_summary(profile_dir: Path) -> Path:
     md += [f"- [{r['material']}](../{r['material']}/bench/report.html)" for r in results]
     write_text_atomic(out / "summary.md", "\n".join(md) + "\n")
     body = [f"<h1>{html.escape(title)}</h1>", f"<p>Machine: {html.escape(_machine_line(results[0]))}</p>",
-            _html_table(st), f'<img alt="Pareto plot" src="{_b64(pareto)}">']
+            "<h2>Accuracy against the grid baselines</h2>", _html_table(acc),
+            "<h2>Backends</h2>", _html_table(st), f'<img alt="Pareto plot" src="{_b64(pareto)}">']
     if not stress.empty:
         body += ["<h2>Stress suite (make stress)</h2>", _html_table(stress)]
     body.append("<ul>")

@@ -11,27 +11,22 @@ import numpy as np
 
 from bench import backends as bk
 from bench import report
-from bench.metrics import batch_metrics
+from pipeline.metrics import batch_metrics
 from bench.results import RESULTS_VERSION, commit, jsonable, machine, versions
 from bench.timing import time_per_million, timing_inputs
 from pipeline.console import get_logger, progress
-from pipeline.io import TMP_PREFIX, write_json_atomic
-from pipeline.stage import RESOLVED_CONFIG, STAMP, Stage, StageContext, StageError
+from pipeline.reference import network_inputs
+from pipeline.io import write_json_atomic
+from infer_cuda.stage import PRED_FILE
+from pipeline.formats.dataset import MANIFEST
+from pipeline.formats.export import MODEL_JSON
+from pipeline.stage import Stage, StageContext, StageError, stage_files
+from train.data import GRID_SAMPLE_SEED
+from train.trainer import LOG_FILE
 
 log = get_logger("bench")
 
-PRED_HELDOUT = "pred_heldout.f32.npy"
 RESULTS = "results.json"
-_SKIP_NAMES = {STAMP, RESOLVED_CONFIG}
-
-
-def stage_files(folder: Path) -> list[Path]:
-    """The files another stage left in its folder (its stamp, resolved config and temporaries
-    excluded), sorted; the folder's stamp-less state is caught by the runner naming the file."""
-    if not folder.is_dir():
-        return []
-    return sorted(p for p in folder.rglob("*") if p.is_file() and p.name not in _SKIP_NAMES
-                  and not p.name.startswith(TMP_PREFIX) and "__pycache__" not in p.parts)
 
 
 def read_training_log(path: Path) -> list[dict]:
@@ -58,7 +53,7 @@ def read_training_log(path: Path) -> list[dict]:
 
 def read_lift(export_dir: Path) -> str:
     """The hemisphere lift the export records (model.json), for the network inputs."""
-    from train import export_format
+    from pipeline.formats import export as export_format
 
     return export_format.load(export_dir).lift
 
@@ -70,10 +65,10 @@ class BenchStage(Stage):
     sections = ("bench", "infer")  # infer: the emulator implementation and dequant compared
 
     def inputs(self, ctx: StageContext) -> list[Path]:
-        files = [ctx.dir("synth") / "manifest.json"]
-        files += stage_files(ctx.dir("train")) or [ctx.dir("train") / "log.csv"]
-        files += stage_files(ctx.dir("export")) or [ctx.dir("export") / "model.json"]
-        files.append(ctx.dir("infer") / PRED_HELDOUT)
+        files = [ctx.dir("synth") / MANIFEST]
+        files += stage_files(ctx.dir("train")) or [ctx.dir("train") / LOG_FILE]
+        files += stage_files(ctx.dir("export")) or [ctx.dir("export") / MODEL_JSON]
+        files.append(ctx.dir("infer") / PRED_FILE)
         return files
 
     def run(self, ctx: StageContext) -> None:
@@ -84,7 +79,7 @@ class BenchStage(Stage):
 
 def run_benchmark(ctx: StageContext):
     """Measure everything; returns (results dict, {'ref','pred','pred_name'} for the figures)."""
-    from synth import dataset
+    from pipeline.formats import dataset
 
     cfg = ctx.cfg
     b = cfg.bench
@@ -115,28 +110,34 @@ def run_benchmark(ctx: StageContext):
     # kernel's work without the direction mapping (the only one the CUDA program reports).
     lift = read_lift(ctx.dir("export"))
     t_uv, t_wo, t_wi = timing_inputs(uv, wo, wi, b.samples)
-    t_h2, t_d2 = bk.network_inputs(lift, t_wo, t_wi)
-    calls = {}
+    t_h2, t_d2 = network_inputs(t_wo, t_wi, lift)
+    calls, n_of = {}, {}
     for be in runnable:
         if be.timed_net is not None:
             continue  # times itself (CUDA: a process per call, whose wall time is not the kernel's)
-        calls[(be.name, "timing")] = lambda be=be: bk.predict_chunked(be, t_uv, t_wo, t_wi)
+        # The torch simulations of the model run 20-100x slower than the emulator: they are
+        # timed on bench.slow_samples of the same inputs (the repeats and spread still shown).
+        n = min(b.samples, b.slow_samples) if be.name in bk.SLOW else b.samples
+        n_of[be.name] = n
+        calls[(be.name, "timing")] = lambda be=be, n=n: bk.predict_chunked(
+            be, t_uv[:n], t_wo[:n], t_wi[:n])
         if be.predict_net is not None:
-            calls[(be.name, "timing_network")] = lambda be=be: bk.predict_chunked(
-                be, t_uv, t_h2, t_d2, net=True)
+            calls[(be.name, "timing_network")] = lambda be=be, n=n: bk.predict_chunked(
+                be, t_uv[:n], t_h2[:n], t_d2[:n], net=True)
     for _ in range(b.warmup):
         for fn in calls.values():
             fn()
     times = {key: [] for key in calls}
     for _ in progress(range(b.repeats), desc="bench timing", unit="repeat"):
         for key, fn in calls.items():
-            times[key].append(time_per_million(fn, b.samples, warmup=0, repeats=1)["repeat_s"][0])
+            times[key].append(time_per_million(fn, n_of[key[0]], warmup=0, repeats=1)["repeat_s"][0])
     for e in entries.values():
         e["timing"] = {"s_per_million": math.nan, "note": "not measured"}
     for (name, kind), ts in times.items():
         median = float(np.median(ts))
-        entries[name][kind] = {"repeat_s": ts, "median_s": median, "samples": b.samples,
-                               "s_per_million": median * 1e6 / b.samples,
+        entries[name][kind] = {"repeat_s": ts, "median_s": median, "samples": n_of[name],
+                               "min_s": float(np.min(ts)), "max_s": float(np.max(ts)),
+                               "s_per_million": median * 1e6 / n_of[name],
                                "source": "perf_counter around the call, inputs in host memory"}
     for be in runnable:
         if be.timed_net is not None:
@@ -155,7 +156,10 @@ def run_benchmark(ctx: StageContext):
                          "timing": {}})
 
     infer = check_infer_predictions(ctx, ref, preds)
-    curve = read_training_log(ctx.dir("train") / "log.csv")
+    shipped = "emulator_fp32" if "emulator_fp32" in preds else next(iter(preds))
+    base = baseline_entries(ds, ref)
+    splits = split_psnr(ds, next(x for x in runnable if x.name == shipped), preds[shipped], ref)
+    curve = read_training_log(ctx.dir("train") / LOG_FILE)
     results = {
         "version": RESULTS_VERSION,
         "material": cfg.material_name,
@@ -173,19 +177,71 @@ def run_benchmark(ctx: StageContext):
                    "order": "warm-up of every backend, then repeats interleaved across backends",
                    "chunk": 1 << 18},
         "backends": rows,
+        "baselines": base,
+        "model_bytes": export_bytes(ctx.dir("export")),
+        "splits": {"backend": shipped, **splits},
         "infer_predictions": infer,
         "training_curve": [{"epoch": x.get("epoch"), "wall_s": x.get("wall_s"),
                             "val_psnr": x.get("val_psnr")} for x in curve],
     }
-    shown = "emulator_fp32" if "emulator_fp32" in preds else next(iter(preds))
-    images = {"ref": ref, "pred": preds[shown], "pred_name": shown}
+    images = {"ref": ref, "pred": preds[shipped], "pred_name": shipped}
     return results, images
+
+
+def baseline_entries(ds, ref: np.ndarray) -> list[dict]:
+    """The non-neural baselines on the test pairs: metrics, bytes they keep, lookup time."""
+    from bench import baselines
+
+    so, si = ds.squares("heldout")
+    out = []
+    for name, (label, _) in baselines.BASELINES.items():
+        pred, seconds = baselines.predict(ds, so, si, name)
+        m = batch_metrics(ref, pred)
+        out.append({"name": name, "label": label, **m, "bytes": baselines.grid_bytes(ds),
+                    "lookup": {"seconds": seconds, "samples": int(pred[..., 0].size),
+                               "s_per_million": seconds * 1e6 / max(1, pred[..., 0].size),
+                               "source": "numpy, whole images from the in-memory grid cache"}})
+        log.info(f"baseline {name}: PSNR {m['mean_psnr']:.2f} dB")
+    return out
+
+
+def split_psnr(ds, backend, test_pred: np.ndarray, test_ref: np.ndarray) -> dict:
+    """Display PSNR of the shipped model on the test pairs, the validation pairs and as many
+    training pairs (a fixed sample): the gap between grid and off-grid pairs."""
+    from pipeline.metrics import display, psnr
+
+    def mean_psnr(images, wo, wi, pred=None):
+        images = np.asarray(images, np.float32)
+        if pred is None:
+            uv, w_o, w_i = bk.heldout_samples(ds.resolution, wo, wi)
+            pred = bk.predict_chunked(backend, uv, w_o, w_i).reshape(images.shape)
+        return float(np.mean([psnr(display(a), display(b)) for a, b in zip(images, pred)]))
+
+    k = len(test_ref)
+    rng = np.random.default_rng(GRID_SAMPLE_SEED)
+    pick = np.sort(rng.choice(ds.n_pairs, size=min(k, ds.n_pairs), replace=False))
+    out = {"test": mean_psnr(test_ref, None, None, test_pred), "test_pairs": k,
+           "grid": mean_psnr(ds.grid_images[pick], ds.grid_wo[pick], ds.grid_wi[pick]),
+           "grid_pairs": int(len(pick))}
+    v_images, v_wo, v_wi = ds.split("validation")
+    if len(v_wo):
+        out.update(validation=mean_psnr(v_images, v_wo, v_wi), validation_pairs=int(len(v_wo)))
+    out["grid_minus_test_db"] = out["grid"] - out["test"]
+    return out
+
+
+def export_bytes(export_dir: Path) -> int:
+    """Bytes of the exported model's binary files (weights and planes)."""
+    from pipeline.formats.export import PLANE_FILES, WEIGHTS_FILE
+
+    return int(sum((Path(export_dir) / f).stat().st_size
+                   for f in (WEIGHTS_FILE, *PLANE_FILES.values())))
 
 
 def check_infer_predictions(ctx: StageContext, ref: np.ndarray, preds: dict) -> dict:
     """Metrics of the infer stage's predictions on disk, and whether they are byte-identical to
-    this run's emulator with the same dequant variant (DESIGN §4: identical bytes)."""
-    path = ctx.dir("infer") / PRED_HELDOUT
+    this run's emulator with the same dequant variant (docs/contract.md: identical bytes)."""
+    path = ctx.dir("infer") / PRED_FILE
     pred = np.load(path, mmap_mode="r")
     if pred.size != ref.size:
         raise StageError(f"{path}: {pred.shape} predictions for held-out images {ref.shape}")

@@ -5,11 +5,7 @@ export first, to show that the suite catches the fault."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
-import shutil
-import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,23 +15,25 @@ import pandas as pd
 
 from bench import tables
 from bench.backends import heldout_samples
+from bench.faults import PLANTS, plant_fault, plant_in_memory
 from bench.results import jsonable
-from pipeline.config import REPO_ROOT
+from infer_cuda.stage import PRED_FILE
 from pipeline.console import get_logger
-from pipeline.io import sha256_file, write_bytes_atomic, write_json_atomic
-from pipeline.stage import Stage, StageContext, StageError, stage_main
+from pipeline.formats import dataset as ds_format
+from pipeline.formats import export as ef
+from pipeline.io import sha256_file, write_json_atomic
+from pipeline.reference import acc_bound, network_inputs
+from pipeline.stage import (Stage, StageContext, StageError, recorded_input_digest, stage_files,
+                            stage_main)
 
 log = get_logger("bench.stress")
 
-PLANTS = ("nan_feature", "zero_scale")
-ACC_BOUND = 32 * 127 * 127  # 516128: 32 inputs of |q| <= 127 times |w| <= 127 (DESIGN §4)
 MAX_REAL_SAMPLES = 1 << 18  # enough for rates of 1e-5; keeps mlp_trace's intermediates < 1 GB
 # Thresholds of the cases (why each value):
-MAX_MISMATCH = 0.01        # fake-quant differs by rare one-step rounding ties (DESIGN §4)
+MAX_MISMATCH = 0.01        # fake-quant differs by rare one-step rounding ties (docs/contract.md)
 MAX_HALF_UNDERFLOW = 1e-3  # a value a·deq >= deq never flushes unless deq < 2^-24
 FEATURE_JUMP = 1e-3        # continuity: a 1e-6 step of the input may move features this much
                            # (relative to the plane's largest |value|)
-GLOSSY_MARGIN_DB = 1.0     # smoke-size trainings are noisy; log1p must not lose more than this
 
 
 @dataclass
@@ -47,63 +45,12 @@ class Case:
 
 
 # ---------------------------------------------------------------------------------------------
-# Planted faults: corrupt a copy of the export (on disk, checksums kept consistent so that only
-# the values are wrong) and the same model in memory for the numerical cases.
-# ---------------------------------------------------------------------------------------------
-
-def plant_fault(export_dir: Path, dest: Path, fault: str) -> Path:
-    """Copy export_dir to dest and corrupt it: nan_feature puts NaN into one texel of plane_u
-    (channel 0 of the texel nearest uv (0.5, 0.5)); zero_scale sets layer 0's input scale s_in
-    to 0 (so inv_s_in = inf, deq = 0). model.json's checksums are updated, so the loader's
-    checksum test does not hide the fault."""
-    from train import export_format as ef
-
-    if fault not in PLANTS:
-        raise StageError(f"--plant {fault!r}: choose one of {', '.join(PLANTS)}")
-    if dest.exists():
-        shutil.rmtree(dest)
-    shutil.copytree(export_dir, dest)
-    model = json.loads((dest / ef.MODEL_JSON).read_text(encoding="utf-8"))
-    if fault == "nan_feature":
-        pm = model["planes"]["u"]
-        rows, cols = int(pm["rows"]), int(pm["cols"])
-        path = dest / ef.PLANE_FILES["u"]
-        data = np.fromfile(path, dtype="<f4").copy()
-        y, x = rows // 2, cols // 2
-        data[(0 * rows + y) * cols * 4 + x * 4 + 0] = np.nan  # layout of export_format.py
-        write_bytes_atomic(path, data.tobytes())
-        model["files"][path.name] = {"sha256": sha256_file(path), "size": path.stat().st_size}
-    else:
-        layer = model["layers"][0]
-        zero, inf = np.float32(0.0), np.float32(np.inf)
-        layer.update({"s_in": 0.0, "s_in_hex": ef.f32_hex(zero), "deq": 0.0,
-                      "deq_hex": ef.f32_hex(zero)})
-        layer["inv_s_in"], layer["inv_s_in_hex"] = "inf", ef.f32_hex(inf)
-    write_json_atomic(dest / ef.MODEL_JSON, model)
-    return dest
-
-
-def plant_in_memory(model, fault: str):
-    """The same corruption as plant_fault on a validated ExportedModel (the loader refuses a zero
-    scale, so the numerical cases see the fault through this copy)."""
-    if fault == "nan_feature":
-        u = model.plane_u.copy()
-        u[0, u.shape[1] // 2, u.shape[2] // 2] = np.nan
-        return dataclasses.replace(model, plane_u=u)
-    s_in, inv, deq = model.s_in.copy(), model.inv_s_in.copy(), model.deq.copy()
-    s_in[0], inv[0], deq[0] = 0.0, np.inf, 0.0
-    return dataclasses.replace(model, s_in=s_in, inv_s_in=inv, deq=deq)
-
-
-# ---------------------------------------------------------------------------------------------
 # The cases
 # ---------------------------------------------------------------------------------------------
 
 def case_export_valid(export_dir: Path):
     """The loader accepts the folder and every plane value and scale is finite (the loader does
     not look at plane values)."""
-    from train import export_format as ef
-
     try:
         m = ef.load(export_dir)
     except ef.ExportError as e:
@@ -150,8 +97,8 @@ def case_pole(em):
              "wo tilted 1e-6, wi at pole": (tilt, z), "wo = wi tilted 1e-6": (tilt, tilt)}
     bad = []
     for name, (wo, wi) in cases.items():
-        rgb = em.evaluate(uv, np.broadcast_to(wi, uv.shape[:1] + (3,)),
-                          np.broadcast_to(wo, uv.shape[:1] + (3,)))
+        rgb = em.evaluate(uv, np.broadcast_to(wo, uv.shape[:1] + (3,)),
+                          np.broadcast_to(wi, uv.shape[:1] + (3,)))
         if not _finite_nonneg(rgb)[0]:
             bad.append(name)
     h_a, d_a = half_diff(z[None].astype(np.float64), z[None].astype(np.float64))
@@ -211,7 +158,7 @@ def case_grazing(em):
         w = np.stack([r * np.cos(phi), r * np.sin(phi), np.full_like(phi, z)], 1).astype(np.float32)
         bad = []
         for wo, wi, tag in ((w, up, "wo"), (up, w, "wi"), (w, w[::-1].copy(), "both")):
-            good, _ = _finite_nonneg(em.evaluate(uv, wi, wo))
+            good, _ = _finite_nonneg(em.evaluate(uv, wo, wi))
             if not good:
                 bad.append(tag)
         ok &= not bad
@@ -231,7 +178,7 @@ def case_below_horizon(em):
     for wo, wi, tag in ((w, up, "wo below"), (up, w, "wi below"), (w, w, "both below"),
                         (up, -up, "wi = -wo")):
         try:
-            good, o = _finite_nonneg(em.evaluate(uv, wi, wo))
+            good, o = _finite_nonneg(em.evaluate(uv, wo, wi))
         except Exception as e:  # noqa: BLE001 - an exception is the observation
             good, o = False, f"raised {type(e).__name__}: {e}"
         ok &= good
@@ -258,15 +205,15 @@ def case_nonfinite_inputs(em):
     wo = np.stack([p[2] for p in probes])
     wi = np.stack([p[3] for p in probes])
     try:
-        rgb = em.evaluate(uv, wi, wo)
+        rgb = em.evaluate(uv, wo, wi)
         good, obs = _finite_nonneg(rgb)
     except Exception as e:  # noqa: BLE001
         good, obs = False, f"raised {type(e).__name__}: {e}"
     # Scaling both directions by a power of two changes no rounding: the bytes must not change.
     w1 = np.array([[0.3, -0.2, 0.93]], np.float32)
     w2 = np.array([[-0.1, 0.4, 0.91]], np.float32)
-    a = em.evaluate(base_uv[None], w2, w1)
-    b = em.evaluate(base_uv[None], w2 * 2, w1 * 2)
+    a = em.evaluate(base_uv[None], w1, w2)
+    b = em.evaluate(base_uv[None], w1 * 2, w2 * 2)
     same = bool(np.array_equal(a.view(np.uint32), b.view(np.uint32)))
     return Case("non-finite and out-of-range inputs",
                 "NaN/inf/zero/huge inputs give finite, >= 0 outputs; 2x-length directions give "
@@ -299,7 +246,7 @@ def case_uv_far(em):
 
 
 def _real_inputs(synth_dir: Path):
-    from synth import dataset
+    from pipeline.formats import dataset
 
     ds = dataset.load(synth_dir)
     uv, wo, wi = heldout_samples(ds.resolution, ds.heldout_wo, ds.heldout_wi)
@@ -309,7 +256,7 @@ def _real_inputs(synth_dir: Path):
 
 def _nonfinite_corners(plane: np.ndarray, coords: np.ndarray, wrap: bool) -> int:
     """How many (sample, channel) bilinear blends read a non-finite texel: the four corner
-    texels of DESIGN §3 (centres at (i+0.5)/N; U wraps, H and D clamp). Any such blend is
+    texels of docs/model.md (centres at (i+0.5)/N; U wraps, H and D clamp). Any such blend is
     non-finite in IEEE arithmetic, even with a zero weight (0·NaN = NaN)."""
     c, rows, cols = plane.shape
     s = np.asarray(coords, np.float64)
@@ -330,7 +277,7 @@ def _nonfinite_corners(plane: np.ndarray, coords: np.ndarray, wrap: bool) -> int
 
 def case_nonfinite_features(em, uv, h2, d2):
     """Non-finite features the real inputs would meet: the emulator zeroes them silently
-    (DESIGN §4), so they are counted here from the planes directly."""
+    (docs/contract.md), so they are counted here from the planes directly."""
     m = em.model
     counts = {name: _nonfinite_corners(plane, coords, wrap) for name, plane, coords, wrap in
               (("h", m.plane_h, h2, False), ("u", m.plane_u, uv, True), ("d", m.plane_d, d2, False))}
@@ -353,11 +300,11 @@ def case_saturation_and_acc(em, feats, dequant_traces, max_saturation: float = 0
                all(r <= max_saturation for r in rates))
     obs_acc = [int(np.max(np.abs(a))) if a.size else 0 for a in tr["acc"]]
     worst = [int(np.max(np.abs(w.astype(np.int64)).sum(axis=1) * 127)) for w in m.weights]
-    bounds = [w.shape[1] * 127 * 127 for w in m.weights]
-    ok = all(o <= b for o, b in zip(obs_acc, bounds)) and max(worst) <= ACC_BOUND < 2 ** 24
+    bounds = [acc_bound(w.shape[1]) for w in m.weights]
+    top = max(bounds)
+    ok = all(o <= b for o, b in zip(obs_acc, bounds)) and max(worst) <= top < 2 ** 24
     acc = Case("int32 accumulator bound",
-               f"max |acc| <= in·127·127 (<= {ACC_BOUND} = 32·127·127 < 2^24, exact in fp32 "
-               "and int32)",
+               f"max |acc| <= in·127·127 (<= {top} < 2^24, exact in fp32 and int32)",
                "observed max |acc| per layer " + ", ".join(map(str, obs_acc))
                + "; worst case from the weights " + ", ".join(map(str, worst)), bool(ok))
     return [sat, acc]
@@ -378,7 +325,7 @@ def case_mismatch(em, fq_predict, uv, wo, wi):
     if fq_predict is None:
         return Case("emulator vs fake-quant", f"mismatch rate <= {MAX_MISMATCH:g}",
                     "not run: no trained model (train/ missing)", False)
-    emu = em.evaluate(uv, wi, wo, dequant="fp32")
+    emu = em.evaluate(uv, wo, wi, dequant="fp32")
     fq = np.asarray(fq_predict(uv, wo, wi), np.float32)
     step = float(em.model.deq[-1])
     if em.output_space == "log1p":
@@ -398,35 +345,23 @@ def case_mismatch(em, fq_predict, uv, wo, wi):
 
 
 def infer_is_current(infer_dir: Path) -> bool:
-    """True when the infer stage's stamp records the current content of the export's model.json
+    """True when the infer stage last ran on the current content of the export's model.json
     (which holds the checksums of every other export file)."""
-    from pipeline.io import read_json
-    from pipeline.stage import STAMP
-
-    stamp = infer_dir / STAMP
-    model_json = infer_dir.parent / "export" / "model.json"
-    if not stamp.is_file() or not model_json.is_file():
-        return False
-    try:
-        inputs = read_json(stamp)["key"]["inputs"]
-    except (ValueError, KeyError, TypeError):
-        return False
-    digest = sha256_file(model_json)
-    return any(Path(p).name == "model.json" and Path(p).parent.name == "export"
-               and v.get("sha256") == digest for p, v in inputs.items())
+    model_json = infer_dir.parent / "export" / ef.MODEL_JSON
+    return model_json.is_file() and recorded_input_digest(infer_dir, model_json) == sha256_file(model_json)
 
 
 def case_repeat(em, export_model, uv, wo, wi, infer_pred: Path | None, heldout_all=None):
     from infer_cuda.emulator import Emulator
 
-    a = em.evaluate(uv, wi, wo)
-    b = em.evaluate(uv, wi, wo)
+    a = em.evaluate(uv, wo, wi)
+    b = em.evaluate(uv, wo, wi)
     obs = [f"twice: {'identical' if np.array_equal(a.view(np.uint32), b.view(np.uint32)) else 'DIFFERENT'}"]
     ok = np.array_equal(a.view(np.uint32), b.view(np.uint32))
     other = Emulator(export_model, impl="numpy" if em.impl == "compiled" else "compiled")
     for dq in ("fp32", "half"):
-        x = em.evaluate(uv, wi, wo, dequant=dq)
-        y = other.evaluate(uv, wi, wo, dequant=dq)
+        x = em.evaluate(uv, wo, wi, dequant=dq)
+        y = other.evaluate(uv, wo, wi, dequant=dq)
         same = np.array_equal(x.view(np.uint32), y.view(np.uint32))
         ok &= same
         obs.append(f"{em.impl} vs {other.impl} ({dq}): {'identical' if same else 'DIFFERENT'}")
@@ -437,7 +372,7 @@ def case_repeat(em, export_model, uv, wo, wi, infer_pred: Path | None, heldout_a
     elif infer_pred is not None and infer_pred.is_file() and heldout_all is not None:
         uv_a, wo_a, wi_a, dequant = heldout_all
         disk = np.load(infer_pred).reshape(-1, 3)
-        now = em.evaluate(uv_a, wi_a, wo_a, dequant=dequant)
+        now = em.evaluate(uv_a, wo_a, wi_a, dequant=dequant)
         same = disk.shape == now.shape and np.array_equal(disk.view(np.uint32), now.view(np.uint32))
         ok &= same
         obs.append(f"infer/{infer_pred.name} vs now: {'identical' if same else 'DIFFERENT'}")
@@ -446,63 +381,12 @@ def case_repeat(em, export_model, uv, wo, wi, infer_pred: Path | None, heldout_a
                 "; ".join(obs), bool(ok))
 
 
-def case_glossy(cfg, work: Path, material: str = "metal"):
-    """Two smoke-size trainings of the glossy material through the stage CLIs, output space
-    linear and log1p (--set material.output_space=...), each evaluated with fake-quant on its
-    held-out pairs: display PSNR, HDR-FLIP and L1 of log(1+x) (where highlights weigh in)."""
-    from bench.metrics import batch_metrics
-    from synth import dataset
-    from train.model import load_trained
-
-    name = "glossy: linear vs log1p"
-    expect = (f"{material} (smoke size): both trainings finish with no bad steps and finite "
-              f"metrics; log1p held-out PSNR >= linear - {GLOSSY_MARGIN_DB:g} dB")
-    got = {}
-    try:
-        for space in ("linear", "log1p"):
-            build = work / space
-            for module in ("synth", "train"):
-                cmd = [sys.executable, "-m", module, "--material", material, "--profile", "smoke",
-                       "--build-dir", str(build), "--set", f"material.output_space={space}"]
-                if cfg.source:
-                    cmd += ["--config", cfg.source]
-                r = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True,
-                                   env=dict(os.environ), timeout=1800)
-                if r.returncode != 0:
-                    tail = (r.stderr or r.stdout).strip().splitlines()[-1:] or [""]
-                    return Case(name, expect, f"{module} ({space}) failed: {tail[0]}", False)
-            root = build / "smoke" / material
-            ds = dataset.load(root / "synth")
-            ref = np.asarray(ds.heldout_images, np.float32)
-            uv, wo, wi = heldout_samples(ds.resolution, ds.heldout_wo, ds.heldout_wi)
-            pred = load_trained(root / "train").predict(uv, wo, wi, mode="fake_quant")
-            pred = np.asarray(pred, np.float32).reshape(ref.shape)
-            m = batch_metrics(ref, pred)
-            train_log = pd.read_csv(root / "train" / "log.csv")
-            got[space] = {"psnr": m["mean_psnr"], "flip": m["mean_flip"],
-                          "log_l1": float(np.mean(np.abs(np.log1p(np.maximum(pred, 0))
-                                                         - np.log1p(ref)))),
-                          "bad_steps": int(train_log["bad_steps"].max()),
-                          "ref_max": float(ref.max())}
-    except (OSError, subprocess.SubprocessError, KeyError, ValueError) as e:
-        return Case(name, expect, f"error: {type(e).__name__}: {e}", False)
-    finite = all(math.isfinite(g[k]) for g in got.values() for k in ("psnr", "flip", "log_l1"))
-    stable = all(g["bad_steps"] == 0 for g in got.values())
-    ok = finite and stable and got["log1p"]["psnr"] >= got["linear"]["psnr"] - GLOSSY_MARGIN_DB
-    obs = "; ".join(f"{sp}: PSNR {g['psnr']:.2f} dB, FLIP {g['flip']:.3f}, log-L1 "
-                    f"{g['log_l1']:.4f}, bad steps {g['bad_steps']}" for sp, g in got.items())
-    obs += f" (held-out reference peak {got['linear']['ref_max']:.3g})"
-    return Case(name, expect, obs, bool(ok))
-
-
 # ---------------------------------------------------------------------------------------------
 # The suite
 # ---------------------------------------------------------------------------------------------
 
 def run_suite(ctx: StageContext, plant: str | None = None, glossy: bool = True) -> list[Case]:
     from infer_cuda.emulator import Emulator
-    from train import export_format as ef
-
     export_dir = ctx.dir("export")
     if not (export_dir / ef.MODEL_JSON).is_file():
         raise StageError(f"{export_dir / ef.MODEL_JSON}: missing; run make export first")
@@ -523,7 +407,7 @@ def run_suite(ctx: StageContext, plant: str | None = None, glossy: bool = True) 
         cases += [case_pole(em), case_diagonals(em), case_grazing(em), case_below_horizon(em),
                   case_nonfinite_inputs(em), case_uv_far(em)]
         uv, wo, wi, ds = _real_inputs(ctx.dir("synth"))
-        h2, d2 = em.squares(wi, wo)
+        h2, d2 = network_inputs(wo, wi, em.lift)
         feats = em.features(uv, h2, d2)
         cases.append(case_nonfinite_features(em, uv, h2, d2))
         traces = {dq: em.mlp_trace(feats, dq) for dq in ("fp32", "half")}
@@ -531,7 +415,7 @@ def run_suite(ctx: StageContext, plant: str | None = None, glossy: bool = True) 
         cases.append(case_half(traces))
         fq = None
         try:
-            from train.model import load_trained
+            from bench.backends import load_trained
             trained = load_trained(ctx.dir("train"))
             fq = lambda u, o, i: trained.predict(u, o, i, mode="fake_quant")  # noqa: E731
         except (ImportError, FileNotFoundError, OSError) as e:
@@ -540,11 +424,12 @@ def run_suite(ctx: StageContext, plant: str | None = None, glossy: bool = True) 
         all_uv, all_wo, all_wi = heldout_samples(ds.resolution, ds.heldout_wo, ds.heldout_wi)
         # The infer stage's predictions on disk come from the intact export: compared only
         # when nothing was planted.
-        disk = None if plant else ctx.dir("infer") / "pred_heldout.f32.npy"
+        disk = None if plant else ctx.dir("infer") / PRED_FILE
         cases.append(case_repeat(em, model, uv, wo, wi, disk,
                                  (all_uv, all_wo, all_wi, ctx.cfg.infer.dequant)))
     if glossy:
-        cases.append(case_glossy(ctx.cfg, ctx.out / "glossy"))
+        from bench.stress_glossy import case_glossy
+        cases.append(Case(*case_glossy(ctx.cfg, ctx.out / "glossy")))
     return cases
 
 
@@ -564,11 +449,10 @@ class StressStage(Stage):
         self.name = "stress" if not plant else f"stress_plant_{plant}"
 
     def inputs(self, ctx: StageContext) -> list[Path]:
-        from bench.stage import stage_files
-        files = [ctx.dir("synth") / "manifest.json"]
-        files += stage_files(ctx.dir("export")) or [ctx.dir("export") / "model.json"]
+        files = [ctx.dir("synth") / ds_format.MANIFEST]
+        files += stage_files(ctx.dir("export")) or [ctx.dir("export") / ef.MODEL_JSON]
         files += stage_files(ctx.dir("train"))
-        pred = ctx.dir("infer") / "pred_heldout.f32.npy"
+        pred = ctx.dir("infer") / PRED_FILE
         return files + ([pred] if pred.is_file() else [])
 
     def run(self, ctx: StageContext) -> None:

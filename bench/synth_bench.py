@@ -152,7 +152,7 @@ def main(argv=None) -> int:
         print(f"config error: {e}", file=sys.stderr)
         return e.exit_code
 
-    from pipeline.mitsuba_env import select_variant
+    from synth.mitsuba_env import select_variant
 
     variant = select_variant(cfg.synth.variant)
     from synth.materials import generate

@@ -39,6 +39,26 @@ def backend_table(results: dict) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def baseline_table(results: dict) -> pd.DataFrame:
+    """The shipped model beside the non-neural baselines on the same test pairs: quality,
+    bytes stored, and (for the model) its PSNR on validation and on training pairs."""
+    sp = results.get("splits", {})
+    model = next((b for b in results["backends"] if b["name"] == sp.get("backend")), None)
+    rows = []
+    if model is not None:
+        rows.append({"method": f"model ({model['name']})", "psnr_db": number(model["mean_psnr"]),
+                     "ssim": number(model["mean_ssim"]), "flip": number(model["mean_flip"]),
+                     "bytes": results.get("model_bytes"),
+                     "validation_psnr_db": number(sp.get("validation")),
+                     "grid_psnr_db": number(sp.get("grid"))})
+    for b in results.get("baselines", []):
+        rows.append({"method": b["name"], "psnr_db": number(b["mean_psnr"]),
+                     "ssim": number(b["mean_ssim"]), "flip": number(b["mean_flip"]),
+                     "bytes": b["bytes"], "validation_psnr_db": math.nan,
+                     "grid_psnr_db": math.inf})
+    return pd.DataFrame(rows)
+
+
 def per_image_table(results: dict) -> pd.DataFrame:
     """One row per backend and held-out pair with its directions and metrics."""
     rows = []
@@ -68,9 +88,30 @@ def summary_table(all_results: list[dict]) -> pd.DataFrame:
     return pd.concat(frames, ignore_index=True)
 
 
+def accuracy_table(all_results: list[dict]) -> pd.DataFrame:
+    """One row per material: the shipped model's display PSNR on test, validation and training
+    pairs against the nearest and interpolated grid baselines on the test pairs."""
+    rows = []
+    for r in all_results:
+        sp = r.get("splits", {})
+        base = {b["name"]: number(b["mean_psnr"]) for b in r.get("baselines", [])}
+        model = next((b for b in r["backends"] if b["name"] == sp.get("backend")), None)
+        test = number(model["mean_psnr"]) if model else math.nan
+        rows.append({"material": r["material"], "test_psnr_db": test,
+                     "validation_psnr_db": number(sp.get("validation")),
+                     "grid_psnr_db": number(sp.get("grid")),
+                     "nearest_psnr_db": base.get("nearest", math.nan),
+                     "interpolated_psnr_db": base.get("interpolated", math.nan),
+                     "test_minus_nearest_db": test - base.get("nearest", math.nan),
+                     "grid_minus_test_db": number(sp.get("grid")) - test})
+    return pd.DataFrame(rows)
+
+
 # Decimals shown in Markdown and HTML per column (CSV keeps full precision).
 DECIMALS = {"psnr_db": 2, "ssim": 4, "flip": 4, "ms_per_million": 1, "net_ms_per_million": 1,
-            "net_speedup_vs_fake_quant": 2}
+            "net_speedup_vs_fake_quant": 2, "validation_psnr_db": 2, "grid_psnr_db": 2,
+            "test_psnr_db": 2, "nearest_psnr_db": 2, "interpolated_psnr_db": 2,
+            "test_minus_nearest_db": 2, "grid_minus_test_db": 2}
 
 
 def rounded(df: pd.DataFrame) -> pd.DataFrame:

@@ -28,13 +28,18 @@ def _profile_steps(ds, tc, output_space: str, loop: str, steps: int, warm: int) 
     import torch
 
     from train.data import TrainSamples
-    from train.trainer import _grads_finite, setup_training
+    from train.fastpath import LOSS_SPACES, NATIVE
+    from train.trainer import grads_finite, setup_training
 
     if loop == "fp32":
         tc = dataclasses.replace(tc, quant="none")
     mode = "fp32" if loop == "fp32" else loop
-    torch.set_num_threads(int(tc.threads))
-    samples = TrainSamples(ds, output_space)
+    # torch's own ops stay on one thread: on 2 shared cores its OpenMP barriers stall when
+    # another process holds a core (measured 4x slower); the native step splits its batch.
+    torch.set_num_threads(1)
+    NATIVE.threads = int(tc.threads)
+    loss_space = LOSS_SPACES[(tc.loss, output_space)]
+    samples = TrainSamples(ds, output_space, loss_space, tc.interp)
     model, opt = setup_training(ds, tc, mode)
     params = [p for g in opt.param_groups for p in g["params"]]
     gen = torch.Generator().manual_seed(tc.seed)
@@ -44,12 +49,12 @@ def _profile_steps(ds, tc, output_space: str, loop: str, steps: int, warm: int) 
         t = [time.perf_counter()]
         uv, hs, dd, target = samples.batch(gen, tc.batch_size)
         t.append(time.perf_counter())
-        loss = model.l1_loss(uv, hs, dd, target, mode=mode)
+        loss = model.l1_loss(uv, hs, dd, target, mode=mode, loss_space=loss_space)
         t.append(time.perf_counter())
         opt.zero_grad(set_to_none=True)
         loss.backward()
         t.append(time.perf_counter())
-        _grads_finite(params)
+        grads_finite(params)
         t.append(time.perf_counter())
         opt.step()
         t.append(time.perf_counter())
@@ -93,7 +98,7 @@ def main(argv=None) -> int:
     except ConfigError as e:
         print(f"config error: {e}", file=sys.stderr)
         return e.exit_code
-    from synth.dataset import DatasetError, load
+    from pipeline.formats.dataset import DatasetError, load
 
     build = Path(args.build_dir) if args.build_dir else REPO_ROOT / "build"
     folder = build / cfg.profile / cfg.material_name / "synth"

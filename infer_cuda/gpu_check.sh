@@ -10,4 +10,4 @@ PY=${PYTHON:-.venv/bin/python}
 nvidia-smi -L
 "$PY" -m infer_cuda.build cpu
 "$PY" -m infer_cuda.build cuda
-exec "$PY" -m infer_cuda.gpu_check "$@"
+exec "$PY" -m bench.gpu_check "$@"

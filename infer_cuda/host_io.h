@@ -110,13 +110,14 @@ inline HostModel load_export(const std::string& dir) {
     const auto d = parse_defines(std::string(htext.begin(), htext.end()), hpath);
     if (need(d, "QTP_FORMAT_VERSION", hpath) != 1) throw Error(hpath + ": QTP_FORMAT_VERSION is not 1");
     if (need(d, "QTP_NUM_LAYERS", hpath) != 4) throw Error(hpath + ": QTP_NUM_LAYERS is not 4");
-    const int expect[5] = {24, 32, 32, 32, 3};
-    for (int l = 0; l < 5; ++l) {
-        m.sizes[l] = static_cast<int>(need(d, "QTP_SIZE_" + std::to_string(l), hpath));
-        if (m.sizes[l] != expect[l])
-            throw Error(hpath + ": QTP_SIZE_" + std::to_string(l) + " = " + std::to_string(m.sizes[l]) +
-                        ", this kernel is compiled for 24-32-32-32-3");
-    }
+    for (int l = 0; l < 5; ++l) m.sizes[l] = static_cast<int>(need(d, "QTP_SIZE_" + std::to_string(l), hpath));
+    const int hid = m.sizes[1];
+    const bool width_ok = hid == 16 || hid == 32 || hid == 64;
+    if (m.sizes[0] != 24 || !width_ok || m.sizes[2] != hid || m.sizes[3] != hid || m.sizes[4] != 3)
+        throw Error(hpath + ": layer sizes " + std::to_string(m.sizes[0]) + "-" + std::to_string(m.sizes[1]) + "-" +
+                    std::to_string(m.sizes[2]) + "-" + std::to_string(m.sizes[3]) + "-" + std::to_string(m.sizes[4]) +
+                    ": this kernel is compiled for 24-H-H-H-3 with H in {16, 32, 64}");
+    const uint64_t expect_bytes = static_cast<uint64_t>(24 * hid + 2 * hid * hid + 3 * hid);
     for (int l = 0; l < 4; ++l) {
         m.inv_s_in_bits[l] = static_cast<uint32_t>(need(d, "QTP_INV_S_IN_" + std::to_string(l) + "_BITS", hpath));
         m.deq_bits[l] = static_cast<uint32_t>(need(d, "QTP_DEQ_" + std::to_string(l) + "_BITS", hpath));
@@ -130,9 +131,9 @@ inline HostModel load_export(const std::string& dir) {
     const std::string wpath = dir + "/weights.i8";
     const std::vector<uint8_t> w = read_file(wpath);
     const uint64_t wbytes = need(d, "QTP_WEIGHT_BYTES", hpath);
-    if (w.size() != wbytes || wbytes != 2912)
-        throw Error(wpath + ": " + std::to_string(w.size()) + " bytes, expected 2912 (QTP_WEIGHT_BYTES " +
-                    std::to_string(wbytes) + ")");
+    if (w.size() != wbytes || wbytes != expect_bytes)
+        throw Error(wpath + ": " + std::to_string(w.size()) + " bytes, expected " + std::to_string(expect_bytes) +
+                    " (QTP_WEIGHT_BYTES " + std::to_string(wbytes) + ")");
     m.weights.assign(w.begin(), w.end());
 
     const char* names[3] = {"U", "H", "D"};

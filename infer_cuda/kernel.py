@@ -10,14 +10,15 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.errors import UserError
 from pipeline.io import atomic_write
 
 INPUT_MAGIC = b"QTPIN16\0"
 OUTPUT_MAGIC = b"QTPOUT32"
 
 
-class KernelError(RuntimeError):
-    pass
+class KernelError(UserError, RuntimeError):
+    """The CUDA host program is missing, failed, or gave malformed output."""
 
 
 def pack_inputs(uv, h2, d2) -> np.ndarray:

@@ -1,4 +1,4 @@
-// Compiled CPU path of the integer emulator (DESIGN §4): the contract of qtp_device.cuh, one
+// Compiled CPU path of the integer emulator (docs/contract.md): the contract of qtp_device.cuh, one
 // sample at a time for the features and 16 samples per block for the int8 MLP, with AVX-512 VNNI,
 // AVX2 or portable scalar code picked at run time. Built by `python -m infer_cuda.build cpu` with
 // -ffp-contract=off; called through ctypes from infer_cuda/emulator.py (QtpModel mirrors it).
@@ -19,9 +19,10 @@
 
 namespace {
 
-// Fixed network of DESIGN §3 (24 = 3 planes x 8 channels -> 32 -> 32 -> 32 -> 3).
-constexpr int kIn = 24, kHid = 32, kOut = 3, kLayers = 4, kBlock = 16;
-constexpr int kGroups0 = kIn / 4, kGroupsH = kHid / 4;  // int32 words of 4 int8 inputs
+// The network 24 = 3 planes x 8 channels -> H -> H -> H -> 3, H in {16, 32, 64}: each block
+// function is a template on H, instantiated for those widths and chosen at run time.
+constexpr int kIn = 24, kOut = 3, kLayers = 4, kBlock = 16, kMaxHid = 64;
+constexpr int kGroups0 = kIn / 4, kMaxGroupsH = kMaxHid / 4;  // int32 words of 4 int8 inputs
 
 }  // namespace
 
@@ -32,10 +33,11 @@ struct QtpModel {
     const float* plane[3];  // u, h, d in file layout [2][rows][cols][4] (train/export_format.py)
     int32_t rows[3];
     int32_t cols[3];
-    const int8_t* weights;  // 2912 bytes, w_l[o][i] at off_l + o*IN_l + i
+    const int8_t* weights;  // 24H + 2H² + 3H bytes, w_l[o][i] at off_l + o*IN_l + i
     float inv_s_in[kLayers];
     float deq[kLayers];
     int32_t log1p;
+    int32_t hidden;         // H: 16, 32 or 64
 };
 
 }  // extern "C"
@@ -144,13 +146,14 @@ inline void quantize_features(const float f[kIn], float inv_s, uint32_t words[kG
     }
 }
 
+constexpr int kMaxWords = kMaxHid * kMaxGroupsH * 3 + kOut * kMaxGroupsH;
 struct Prepared {
     const QtpModel* m;
-    int32_t w32[kHid * kGroupsH * 3 + kOut * kGroupsH];  // weights as dp4a words
-    const int32_t* wl[kLayers];                            // per layer: word (o*IN/4 + g)
-    int32_t rowsum0[kHid];                                 // sum_i w_0[o][i] (VNNI offset trick)
-    int16_t w16e[2 * kHid * kGroupsH * 3 + 2 * kOut * kGroupsH];  // AVX2: even/odd byte pairs
-    int16_t w16o[2 * kHid * kGroupsH * 3 + 2 * kOut * kGroupsH];
+    int32_t w32[kMaxWords];                   // weights as dp4a words
+    const int32_t* wl[kLayers];               // per layer: word (o*IN/4 + g)
+    int32_t rowsum0[kMaxHid];                 // sum_i w_0[o][i] (VNNI offset trick)
+    int16_t w16e[2 * kMaxWords];              // AVX2: even/odd byte pairs
+    int16_t w16o[2 * kMaxWords];
     int half;
 };
 
@@ -174,17 +177,18 @@ inline float qtp_expm1(float y) {
 inline float decode(float y, int log1p) { return log1p ? qtp_expm1(y) : y; }
 
 // ---------------------------------------------------------------- portable scalar block
+template <int H>
 void mlp_block_scalar(const Prepared& P, const uint32_t in0[kGroups0][kBlock], int n, float* rgb) {
     const QtpModel& m = *P.m;
     for (int s = 0; s < n; ++s) {
-        int32_t q[kHid];
+        int32_t q[H > kIn ? H : kIn];
         for (int g = 0; g < kGroups0; ++g)
             for (int k = 0; k < 4; ++k) q[4 * g + k] = static_cast<int8_t>((in0[g][s] >> (8 * k)) & 0xffu);
         int n_in = kIn;
         const int8_t* w = m.weights;
         for (int l = 0; l < kLayers; ++l) {
-            const int n_out = l == kLayers - 1 ? kOut : kHid;
-            int32_t next[kHid];
+            const int n_out = l == kLayers - 1 ? kOut : H;
+            int32_t next[H];
             for (int o = 0; o < n_out; ++o) {
                 int32_t acc = 0;
                 for (int i = 0; i < n_in; ++i) acc += q[i] * static_cast<int32_t>(w[o * n_in + i]);
@@ -236,7 +240,9 @@ QTP_TARGET_VNNI inline __m512 expm1_vnni(__m512 y) {
     return _mm512_sub_ps(_mm512_mul_ps(e, scale), _mm512_set1_ps(1.0f));
 }
 
+template <int H>
 QTP_TARGET_VNNI void mlp_block_vnni(const Prepared& P, const uint32_t in0[kGroups0][kBlock], int n, float* rgb) {
+    constexpr int kGroupsH = H / 4;
     const QtpModel& m = *P.m;
     alignas(64) uint32_t buf_a[kGroupsH][kBlock], buf_b[kGroupsH][kBlock];
     const __m512i zero = _mm512_setzero_si512();
@@ -312,7 +318,9 @@ QTP_TARGET_AVX2 inline void split_avx2(__m256i w, __m256i& e, __m256i& o) {
     o = _mm256_srai_epi16(w, 8);
 }
 
+template <int H>
 QTP_TARGET_AVX2 void mlp_block_avx2(const Prepared& P, const uint32_t in0[kGroups0][kBlock], int n, float* rgb) {
+    constexpr int kGroupsH = H / 4;
     const QtpModel& m = *P.m;
     alignas(32) uint32_t buf_a[kGroupsH][kBlock], buf_b[kGroupsH][kBlock];
     const __m256i zero = _mm256_setzero_si256();
@@ -321,10 +329,10 @@ QTP_TARGET_AVX2 void mlp_block_avx2(const Prepared& P, const uint32_t in0[kGroup
     uint32_t (*bufs[2])[kBlock] = {buf_a, buf_b};
     for (int l = 0; l < kLayers; ++l) {
         const int groups = l == 0 ? kGroups0 : kGroupsH;
-        const int n_out = l == kLayers - 1 ? kOut : kHid;
+        const int n_out = l == kLayers - 1 ? kOut : H;
         uint32_t (*dst)[kBlock] = bufs[l & 1];
         for (int half8 = 0; half8 < 2; ++half8) {
-            __m256i xe[kGroupsH], xo[kGroupsH];
+            __m256i xe[kGroupsH > kGroups0 ? kGroupsH : kGroups0], xo[kGroupsH > kGroups0 ? kGroupsH : kGroups0];
             for (int g = 0; g < groups; ++g)
                 split_avx2(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(src[g] + 8 * half8)), xe[g], xo[g]);
             const __m256 deq = _mm256_set1_ps(m.deq[l]);
@@ -498,7 +506,8 @@ int resolve_isa(int isa) {
 void prepare(Prepared& P, const QtpModel* m, int half) {
     P.m = m;
     P.half = half;
-    const int ins[kLayers] = {kIn, kHid, kHid, kHid}, outs[kLayers] = {kHid, kHid, kHid, kOut};
+    const int hid = m->hidden;
+    const int ins[kLayers] = {kIn, hid, hid, hid}, outs[kLayers] = {hid, hid, hid, kOut};
     size_t off = 0, woff = 0;
     for (int l = 0; l < kLayers; ++l) {
         P.wl[l] = P.w32 + woff;
@@ -513,7 +522,7 @@ void prepare(Prepared& P, const QtpModel* m, int half) {
         off += static_cast<size_t>(outs[l]) * ins[l];
         woff += static_cast<size_t>(outs[l]) * (ins[l] / 4);
     }
-    for (int o = 0; o < kHid; ++o) {
+    for (int o = 0; o < hid; ++o) {
         int32_t s = 0;
         for (int i = 0; i < kIn; ++i) s += m->weights[o * kIn + i];
         P.rowsum0[o] = s;
@@ -522,12 +531,22 @@ void prepare(Prepared& P, const QtpModel* m, int half) {
 
 using BlockFn = void (*)(const Prepared&, const uint32_t[kGroups0][kBlock], int, float*);
 
-BlockFn block_fn(int isa) {
+template <int H>
+BlockFn block_fn_width(int isa) {
 #ifdef QTP_X86
-    if (isa == kVnni) return mlp_block_vnni;
-    if (isa == kAvx2) return mlp_block_avx2;
+    if (isa == kVnni) return mlp_block_vnni<H>;
+    if (isa == kAvx2) return mlp_block_avx2<H>;
 #endif
-    return mlp_block_scalar;
+    return mlp_block_scalar<H>;
+}
+
+BlockFn block_fn(int isa, int hid) {
+    switch (hid) {
+        case 16: return block_fn_width<16>(isa);
+        case 32: return block_fn_width<32>(isa);
+        case 64: return block_fn_width<64>(isa);
+        default: return nullptr;
+    }
 }
 
 // One worker: samples [begin, end). Either from 6D inputs (features == nullptr) or from features.
@@ -614,14 +633,15 @@ int qtp_features(const QtpModel* m, const float* uv, const float* h2, const floa
 }
 
 // RGB [n][3] from 6D inputs (features == NULL) or from features [n][24]. Returns the ISA used,
-// or -1 where the requested ISA is not supported by this CPU.
+// -1 where the requested ISA is not supported by this CPU, -2 for a hidden width not compiled.
 int qtp_run(const QtpModel* m, const float* uv, const float* h2, const float* d2, const float* features,
             int64_t n, int half, float* rgb, int nthreads, int isa) {
     const int used = resolve_isa(isa);
     if (used < 0) return -1;
+    const BlockFn fn = block_fn(used, m->hidden);
+    if (fn == nullptr) return -2;
     Prepared P;
     prepare(P, m, half);
-    const BlockFn fn = block_fn(used);
     const bool simd_features = used != kScalar;   // AVX2 feature words serve the AVX2 and VNNI paths
     parallel(n, nthreads, [&](int64_t b, int64_t e) {
         run_range(P, fn, simd_features, uv, h2, d2, features, b, e, rgb);

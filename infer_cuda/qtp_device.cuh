@@ -1,6 +1,7 @@
-// Device helpers of the quantized triple-plane kernel (DESIGN §4): bilinear fetch, quantize,
-// pack_int8x4, layer_int8<IN,OUT> with __dp4a. The CPU emulator (emulator.py, qtp_cpu.cpp)
-// mirrors each helper one for one, with the same names and the same order of operations.
+// Device helpers of the quantized triple-plane kernel (docs/contract.md): bilinear fetch, quantize,
+// pack_int8x4, layer_int8<IN,OUT> with __dp4a. The numpy reference (pipeline/reference.py)
+// mirrors each helper one for one, with the same name and the same order of operations; the
+// compiled emulator (qtp_cpu.cpp) fuses them per ISA (docs/contract.md has the table).
 //
 // ============================ The integer inference contract, step by step =====================
 // All float arithmetic is IEEE binary32, round to nearest even, one rounding per operation, no
@@ -20,7 +21,7 @@
 //        top = v00*ux + v01*tx;   bot = v10*ux + v11*tx;   f = top*uy + bot*ty
 //      evaluated exactly in this order: (v00*ux) + (v01*tx), (v10*ux) + (v11*tx),
 //      (top*uy) + (bot*ty).
-//   7. f = (valid && isfinite(f)) ? f : 0           (DESIGN §4: non-finite features become 0)
+//   7. f = (valid && isfinite(f)) ? f : 0           (docs/contract.md: non-finite features become 0)
 //   The first coordinate picks the column x, the second the row y; the plane is stored as
 //   [2][rows][cols][4] (train/export_format.py), so channels 0-3 and 4-7 of a texel are one
 //   float4 each. Hardware texture filtering (8-bit weights) is not used.
@@ -41,12 +42,20 @@
 
 namespace qtp {
 
-constexpr int kIn = 24, kHid = 32, kOut = 3, kLayers = 4;
-// int32 weight words: 728 = (24*32 + 32*32 + 32*32 + 32*3) / 4
-constexpr int kWeightWords = (kIn * kHid + kHid * kHid * 2 + kHid * kOut) / 4;
-// First word of each layer: 0, 192, 448, 704.
-constexpr int kWordOffset0 = 0, kWordOffset1 = kIn * kHid / 4, kWordOffset2 = (kIn * kHid + kHid * kHid) / 4,
-              kWordOffset3 = (kIn * kHid + 2 * kHid * kHid) / 4;
+constexpr int kIn = 24, kOut = 3, kLayers = 4;
+
+// The network 24 -> HID -> HID -> HID -> 3 for one hidden width (16, 32 or 64: the widths the
+// host program instantiates, pipeline/reference.py HIDDEN_WIDTHS). Weight words as in weights.i8.
+template <int HID>
+struct Net {
+    static_assert(HID % 4 == 0 && HID <= 64, "hidden width: a multiple of 4, at most 64");
+    // int32 weight words, e.g. 728 = (24*32 + 32*32 + 32*32 + 32*3) / 4 for HID = 32.
+    static constexpr int kWeightWords = (kIn * HID + HID * HID * 2 + HID * kOut) / 4;
+    // First word of each layer (0, 192, 448, 704 for HID = 32).
+    static constexpr int kWordOffset0 = 0, kWordOffset1 = kIn * HID / 4,
+                         kWordOffset2 = (kIn * HID + HID * HID) / 4,
+                         kWordOffset3 = (kIn * HID + 2 * HID * HID) / 4;
+};
 
 struct Plane {
     const float4* data;  // [2][rows][cols] float4
@@ -172,9 +181,10 @@ __device__ __forceinline__ float qtp_expm1(float y) {
 }
 
 // The whole per-sample contract: 6D input (u, v, h2x, h2y, d2x, d2y) -> rgb.
-template <bool HALF>
+template <int HID, bool HALF>
 __device__ __forceinline__ float3 infer_sample(const float in6[6], const Plane& pu, const Plane& ph, const Plane& pd,
                                                const int* __restrict__ w, const Params& prm) {
+    using N = Net<HID>;
     float4 f[2];
     uint32_t q0[kIn / 4];
     fetch_bilinear<false>(ph, in6[2], in6[3], f);
@@ -184,16 +194,16 @@ __device__ __forceinline__ float3 infer_sample(const float in6[6], const Plane& 
     fetch_bilinear<false>(pd, in6[4], in6[5], f);
     q0[4] = quantize_pack(f[0], prm.inv_s_in[0]); q0[5] = quantize_pack(f[1], prm.inv_s_in[0]);
 
-    int acc[kHid];
-    uint32_t q[kHid / 4];
-    layer_int8<kIn, kHid>(w + kWordOffset0, q0, acc);
-    requantize_pack<kHid, HALF>(acc, prm.deq[0], prm.inv_s_in[1], q);
-    layer_int8<kHid, kHid>(w + kWordOffset1, q, acc);
-    requantize_pack<kHid, HALF>(acc, prm.deq[1], prm.inv_s_in[2], q);
-    layer_int8<kHid, kHid>(w + kWordOffset2, q, acc);
-    requantize_pack<kHid, HALF>(acc, prm.deq[2], prm.inv_s_in[3], q);
+    int acc[HID];
+    uint32_t q[HID / 4];
+    layer_int8<kIn, HID>(w + N::kWordOffset0, q0, acc);
+    requantize_pack<HID, HALF>(acc, prm.deq[0], prm.inv_s_in[1], q);
+    layer_int8<HID, HID>(w + N::kWordOffset1, q, acc);
+    requantize_pack<HID, HALF>(acc, prm.deq[1], prm.inv_s_in[2], q);
+    layer_int8<HID, HID>(w + N::kWordOffset2, q, acc);
+    requantize_pack<HID, HALF>(acc, prm.deq[2], prm.inv_s_in[3], q);
     int out[kOut];
-    layer_int8<kHid, kOut>(w + kWordOffset3, q, out);
+    layer_int8<HID, kOut>(w + N::kWordOffset3, q, out);
     float rgb[kOut];
 #pragma unroll
     for (int o = 0; o < kOut; ++o) {

@@ -20,13 +20,14 @@ namespace {
 
 constexpr int kThreads = 128;
 
-template <bool HALF>
+template <int HID, bool HALF>
 __global__ void __launch_bounds__(kThreads) qtp_kernel(const __half2* __restrict__ in, long long n,
                                                        const int* __restrict__ weights, qtp::Plane pu,
                                                        qtp::Plane ph, qtp::Plane pd, qtp::Params prm,
                                                        float* __restrict__ out) {
-    __shared__ int w[qtp::kWeightWords];
-    for (int i = threadIdx.x; i < qtp::kWeightWords; i += blockDim.x) w[i] = weights[i];
+    constexpr int kWords = qtp::Net<HID>::kWeightWords;
+    __shared__ int w[kWords];
+    for (int i = threadIdx.x; i < kWords; i += blockDim.x) w[i] = weights[i];
     __syncthreads();
     const long long i = static_cast<long long>(blockIdx.x) * blockDim.x + threadIdx.x;
     if (i >= n) return;
@@ -38,7 +39,7 @@ __global__ void __launch_bounds__(kThreads) qtp_kernel(const __half2* __restrict
         in6[2 * k] = v.x;
         in6[2 * k + 1] = v.y;
     }
-    const float3 rgb = qtp::infer_sample<HALF>(in6, pu, ph, pd, w, prm);
+    const float3 rgb = qtp::infer_sample<HID, HALF>(in6, pu, ph, pd, w, prm);
     out[3 * i] = rgb.x;
     out[3 * i + 1] = rgb.y;
     out[3 * i + 2] = rgb.z;
@@ -112,6 +113,7 @@ std::vector<uint16_t> timing_inputs(long long n) {
 }
 
 struct Device {
+    int hidden = 32;
     int* weights = nullptr;
     float4* planes[3] = {nullptr, nullptr, nullptr};
     qtp::Plane p[3];
@@ -120,7 +122,8 @@ struct Device {
 
 Device upload(const qtp_host::HostModel& m) {
     Device d;
-    std::vector<int> words(qtp::kWeightWords);
+    d.hidden = m.sizes[1];
+    std::vector<int> words(m.weights.size() / 4);
     std::memcpy(words.data(), m.weights.data(), m.weights.size());   // little-endian: bytes == words
     check(cudaMalloc(&d.weights, words.size() * 4), "cudaMalloc weights");
     check(cudaMemcpy(d.weights, words.data(), words.size() * 4, cudaMemcpyHostToDevice), "copy weights");
@@ -138,10 +141,21 @@ Device upload(const qtp_host::HostModel& m) {
     return d;
 }
 
-void launch(const Device& d, bool half, const __half2* in, long long n, float* out) {
+template <int HID>
+void launch_width(const Device& d, bool half, const __half2* in, long long n, float* out) {
     const unsigned blocks = static_cast<unsigned>((n + kThreads - 1) / kThreads);
-    if (half) qtp_kernel<true><<<blocks, kThreads>>>(in, n, d.weights, d.p[0], d.p[1], d.p[2], d.prm, out);
-    else qtp_kernel<false><<<blocks, kThreads>>>(in, n, d.weights, d.p[0], d.p[1], d.p[2], d.prm, out);
+    if (half) qtp_kernel<HID, true><<<blocks, kThreads>>>(in, n, d.weights, d.p[0], d.p[1], d.p[2], d.prm, out);
+    else qtp_kernel<HID, false><<<blocks, kThreads>>>(in, n, d.weights, d.p[0], d.p[1], d.p[2], d.prm, out);
+}
+
+// One instantiation per hidden width the export format allows (host_io.h checks the width).
+void launch(const Device& d, bool half, const __half2* in, long long n, float* out) {
+    switch (d.hidden) {
+        case 16: launch_width<16>(d, half, in, n, out); break;
+        case 32: launch_width<32>(d, half, in, n, out); break;
+        case 64: launch_width<64>(d, half, in, n, out); break;
+        default: std::fprintf(stderr, "error: hidden width %d not instantiated\n", d.hidden); std::exit(2);
+    }
 }
 
 // Median over repeats of CUDA-event time of one launch, after warm-up launches.
@@ -178,7 +192,9 @@ int run(int argc, char** argv) {
     const auto frames = parse_frames(a.frames);
 
     std::string json = "{\n  \"export\": " + qtp_host::json_string(a.export_dir) + ",\n  \"dequant\": \"" + a.dequant + "\",\n";
-    json += "  \"layer_sizes\": [24, 32, 32, 32, 3],\n  \"planes\": {";
+    json += "  \"layer_sizes\": [";
+    for (int l = 0; l < 5; ++l) json += std::string(l ? ", " : "") + std::to_string(m.sizes[l]);
+    json += "],\n  \"planes\": {";
     const char* pn[3] = {"u", "h", "d"};
     for (int k = 0; k < 3; ++k)
         json += std::string(k ? ", " : "") + "\"" + pn[k] + "\": [" + std::to_string(m.plane[k].rows) + ", " +

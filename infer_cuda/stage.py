@@ -15,23 +15,18 @@ import numpy as np
 from pipeline.console import get_logger, progress
 from pipeline.io import save_npy_atomic, write_json_atomic
 from pipeline.stage import Stage, StageContext, StageError
+from pipeline.formats.dataset import MANIFEST
+from pipeline.formats.export import EXPORT_FILES
+from pipeline.reference import network_inputs, texel_uv
 
 from . import emulator as emu
 from . import kernel
-from .build import CPU_SOURCES, CUDA_SOURCES, BuildError
+from .build import BuildError
 
 PRED_FILE = "pred_heldout.f32.npy"
 META_FILE = "meta.json"
-EXPORT_FILES = ("model.json", "weights.i8", "plane_u.f32", "plane_h.f32", "plane_d.f32", "quant_params.h")
 
 log = get_logger("infer")
-
-
-def texel_uv(resolution: int) -> np.ndarray:
-    """[R, R, 2] float32 uv of image pixel (y, x): ((x+0.5)/R, (y+0.5)/R) (DESIGN §2)."""
-    c = ((np.arange(resolution, dtype=np.float64) + 0.5) / resolution).astype(np.float32)
-    u, v = np.meshgrid(c, c, indexing="xy")
-    return np.stack([u, v], axis=-1)
 
 
 def choose_backend(requested: str) -> str:
@@ -46,8 +41,8 @@ def predict_heldout(em: emu.Emulator, wo, wi, resolution: int, backend: str,
                     dequant: str) -> tuple[np.ndarray, dict]:
     """[K, R, R, 3] predictions. The emulator takes the fp32 6D inputs; the kernel takes them
     rounded to fp16 (its packed format)."""
-    uv = texel_uv(resolution).reshape(-1, 2)
-    h2, d2 = em.squares(wi, wo)                       # [K, 2] each
+    uv = texel_uv(resolution)
+    h2, d2 = network_inputs(wo, wi, em.lift)                       # [K, 2] each
     k = len(wo)
     pred = np.empty((k, resolution, resolution, 3), np.float32)
     info = {"backend": backend, "dequant": dequant}
@@ -74,15 +69,11 @@ class InferStage(Stage):
 
     def inputs(self, ctx: StageContext) -> list[Path]:
         export = ctx.dir("export")
-        return [export / f for f in EXPORT_FILES] + [ctx.dir("synth") / "manifest.json"]
-
-    def code_files(self) -> list[Path]:
-        # The native sources decide the bytes as much as the Python does.
-        return sorted(set(super().code_files()) | set(CPU_SOURCES) | set(CUDA_SOURCES))
+        return [export / f for f in EXPORT_FILES] + [ctx.dir("synth") / MANIFEST]
 
     def run(self, ctx: StageContext) -> None:
-        from synth.dataset import DatasetError, load as load_dataset
-        from train.export_format import ExportError
+        from pipeline.formats.dataset import DatasetError, load as load_dataset
+        from pipeline.formats.export import ExportError
 
         icfg = ctx.cfg.infer
         try:

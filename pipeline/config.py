@@ -18,15 +18,26 @@ from typing import Any, Mapping
 
 import yaml
 
+from .directions import LIFTS
+from .errors import EXIT_CONFIG, UserError
+from .formats.export import FORMAT_VERSIONS
+from .reference import CHANNELS, DEQUANTS, EMULATORS, HIDDEN_WIDTHS, OUTPUT_SPACES
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIG = REPO_ROOT / "config.yaml"
-EXIT_CONFIG = 2
 
-# Generators synth registers (synth.materials must provide exactly these; a test checks).
-GENERATORS = ("leather", "fabric", "tiles", "metal", "flat", "image")
+# Names the stages register, written here once so that config can validate them without
+# importing the stages (each registry asserts it holds exactly these).
+GENERATORS = ("leather", "fabric", "tiles", "metal", "flat", "image")   # synth/materials.py
+RENDERERS = ("mitsuba",)                                              # synth/render.py
+VARIANTS = ("auto", "llvm_ad_rgb", "scalar_rgb")                      # synth/mitsuba_env.py
+QUANTS = ("int8", "none")            # train: Brevitas QAT, or the same network in fp32
+LOOPS = ("fused", "brevitas")        # train/trainer.py
+LOSSES = ("l1", "display")           # train/fastpath.py LOSS_SPACES
+BACKENDS = ("auto", "emulator", "cuda")                               # infer_cuda/stage.py
 
 
-class ConfigError(Exception):
+class ConfigError(UserError):
     """A configuration problem; the message names the key path and what is allowed."""
 
     exit_code = EXIT_CONFIG
@@ -39,8 +50,8 @@ def spec(*, choices=None, lo=None, hi=None):
 
 @dataclass(frozen=True)
 class SynthConfig:
-    renderer: str = spec(choices=("mitsuba",))
-    variant: str = spec(choices=("auto", "llvm_ad_rgb", "scalar_rgb"))
+    renderer: str = spec(choices=RENDERERS)
+    variant: str = spec(choices=VARIANTS)
     n_dirs: int = spec(lo=1, hi=64)
     resolution: int = spec(lo=1, hi=8192)
     samples_per_axis: int = spec(lo=1, hi=16)
@@ -48,18 +59,20 @@ class SynthConfig:
     heldout_seed: int = spec(lo=0)
     validation_pairs: int = spec(lo=0, hi=1_000_000)
     validation_seed: int = spec(lo=0)
-    lift: str = spec(choices=("orthographic", "equal_area"))
+    lift: str = spec(choices=LIFTS)
     height_scale: float = spec(lo=0.0, hi=100.0)
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    quant: str = spec(choices=("int8", "none"))
-    loop: str = spec(choices=("fused", "brevitas"))
-    channels: int = spec(lo=8, hi=8)
+    quant: str = spec(choices=QUANTS)
+    loop: str = spec(choices=LOOPS)
+    loss: str = spec(choices=LOSSES)
+    interp: float = spec(lo=0.0, hi=1.0)
+    channels: int = spec(choices=(CHANNELS,))
     hd_resolution: int = spec(lo=2, hi=4096)
     plane_init: float = spec(lo=0.0, hi=10.0)
-    hidden: int = spec(lo=4, hi=1024)
+    hidden: int = spec(choices=HIDDEN_WIDTHS)
     epochs: int = spec(lo=1, hi=100_000)
     samples_per_epoch: int = spec(lo=1)
     batch_size: int = spec(lo=1, hi=1 << 24)
@@ -77,14 +90,14 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class ExportConfig:
-    format_version: int = spec(lo=1, hi=1)
+    format_version: int = spec(choices=FORMAT_VERSIONS)
 
 
 @dataclass(frozen=True)
 class InferConfig:
-    backend: str = spec(choices=("auto", "emulator", "cuda"))
-    dequant: str = spec(choices=("fp32", "half"))
-    emulator: str = spec(choices=("compiled", "numpy"))
+    backend: str = spec(choices=BACKENDS)
+    dequant: str = spec(choices=DEQUANTS)
+    emulator: str = spec(choices=EMULATORS)
 
 
 @dataclass(frozen=True)
@@ -92,6 +105,7 @@ class BenchConfig:
     repeats: int = spec(lo=1, hi=1000)
     warmup: int = spec(lo=0, hi=100)
     samples: int = spec(lo=1)
+    slow_samples: int = spec(lo=1)
     report_pairs: int = spec(lo=0, hi=64)
     stress_glossy: int = spec(lo=0, hi=1)
     stress_max_saturation: float = spec(lo=0.0, hi=1.0)
@@ -102,7 +116,7 @@ class MaterialConfig:
     name: str
     generator: str = spec(choices=GENERATORS)
     seed: int = spec(lo=0)
-    output_space: str = spec(choices=("linear", "log1p"))
+    output_space: str = spec(choices=OUTPUT_SPACES)
     params: Mapping[str, Any] = field(default_factory=lambda: types.MappingProxyType({}))
 
 

@@ -1,4 +1,4 @@
-"""Direction conventions of DESIGN §2: concentric square<->disk map, hemisphere lifts, the
+"""Direction conventions of docs/conventions.md: concentric square<->disk map, hemisphere lifts, the
 dataset's direction grid, held-out pairs and the Rusinkiewicz half/difference vectors.
 
 Every stage imports these; nobody re-implements them. All functions are vectorized over leading
@@ -199,14 +199,15 @@ def _frame_of(h: np.ndarray):
     return cos_p, sin_p, h[..., 2], rho
 
 
-def half_diff(wi, wo):
-    """Rusinkiewicz half and difference vectors: h = normalize(wi + wo); d = wi rotated by -phi_h
-    about z, then by -theta_h about y. wi + wo = 0 (or non-finite) gives h at the pole."""
-    wi = _as_float(wi)
+def half_diff(wo, wi):
+    """Rusinkiewicz half and difference vectors of view wo and light wi (the project's one order
+    of directions: view, then light): h = normalize(wi + wo); d = wi rotated by -phi_h about z,
+    then by -theta_h about y. wi + wo = 0 (or non-finite) gives h at the pole."""
     wo = _as_float(wo)
-    _check_last(wi, 3, "half_diff wi")
+    wi = _as_float(wi)
     _check_last(wo, 3, "half_diff wo")
-    dt = np.result_type(wi, wo).type
+    _check_last(wi, 3, "half_diff wi")
+    dt = np.result_type(wo, wi).type
     wi, wo = wi.astype(dt, copy=False), wo.astype(dt, copy=False)
     h = _normalize(wi + wo)
     cos_p, sin_p, cos_t, sin_t = _frame_of(h)
@@ -221,7 +222,8 @@ def half_diff(wi, wo):
 
 
 def half_diff_inverse(h, d):
-    """Inverse of half_diff: wi = Rz(phi_h) Ry(theta_h) d, wo = reflection of wi about h."""
+    """Inverse of half_diff, returning (wo, wi): wi = Rz(phi_h) Ry(theta_h) d, wo = reflection of
+    wi about h."""
     h = _normalize(_as_float(h))
     d = _as_float(d)
     _check_last(h, 3, "half_diff_inverse h")
@@ -237,4 +239,4 @@ def half_diff_inverse(h, d):
     wi[..., 1] = x * sin_p + y * cos_p
     wi[..., 2] = z
     wo = dt(2) * np.sum(wi * h, axis=-1, keepdims=True) * h - wi
-    return wi, wo
+    return wo, wi

@@ -5,7 +5,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 say() { printf '[setup] %s\n' "$*"; }
 
-# 1. LLVM 19 for Mitsuba's vectorized llvm variant (DEPENDENCIES.md); optional.
+# 1. LLVM 19 for Mitsuba's vectorized llvm variant (docs/setup.md); optional.
 if ! ls /usr/lib/*-linux-gnu/libLLVM.so.19* /usr/lib/*-linux-gnu/libLLVM-19.so >/dev/null 2>&1; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
     say "installing Debian's libllvm19 for Mitsuba's llvm variant"
@@ -42,10 +42,9 @@ fi
 say "installing requirements.txt"
 "${PIP[@]}" install -r requirements.txt
 
-# 5. Native code: the emulator's compiled CPU path.
-if [ -f infer_cuda/build.py ]; then
-  say "building the emulator's compiled CPU path"
-  .venv/bin/python -m infer_cuda.build cpu
-fi
+# 5. Native code: the emulator's compiled CPU path and the training kernels.
+say "building the compiled emulator and the training kernels"
+.venv/bin/python -m infer_cuda.build cpu
+.venv/bin/python -m train.native
 date -u +%FT%TZ > .venv/.ready
 say "done"

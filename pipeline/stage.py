@@ -13,24 +13,24 @@ from __future__ import annotations
 import argparse
 import hashlib
 import os
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
 
+from . import codegraph
 from .config import REPO_ROOT, Config, ConfigError, load_config, section_hash
+from .errors import EXIT_INTERRUPTED, UserError
 from .console import get_logger
 from .io import TMP_PREFIX, read_json, sha256_file, write_json_atomic, write_text_atomic
 
 STAMP = ".stamp.json"
 RESOLVED_CONFIG = "config.resolved.yaml"
-EXIT_STAGE = 1
 
 
-class StageError(Exception):
-    """A problem a user can act on (missing or bad input); printed without a traceback."""
+class StageError(UserError):
+    """A stage's input is missing or unusable; printed without a traceback."""
 
 
 @dataclass(frozen=True)
@@ -58,14 +58,42 @@ class Stage:
         raise NotImplementedError(f"stage {self.name!r} has no run()")
 
     def code_files(self) -> list[Path]:
-        """Python sources whose change reruns the stage: the package the stage class lives in."""
-        mod = sys.modules[type(self).__module__]
-        pkg = Path(mod.__file__).resolve().parent
-        return sorted(p for p in pkg.rglob("*.py") if "__pycache__" not in p.parts)
+        """Python sources whose change reruns the stage: every project module the stage's
+        module imports, directly or through others (pipeline/codegraph.py)."""
+        return codegraph.closure_files(type(self).__module__)
+
+    def native_targets(self) -> list:
+        """The native binaries those modules define (pipeline.native.NativeTarget at module
+        level): their sources and compiler flags decide results as much as the Python does."""
+        return native_targets_of(codegraph.closure(type(self).__module__))
+
+    def code_key(self) -> str:
+        """The code part of the stage's key: its Python closure, native sources and flags."""
+        return code_digest(self.code_files(), self.native_targets())
 
 
-def code_digest(files) -> str:
-    """sha256 over source files (their repository paths and contents): the code part of a key."""
+def native_targets_of(modules) -> list:
+    """NativeTarget objects defined at module level in any of `modules` (imported to read them;
+    only modules whose source mentions NativeTarget are)."""
+    import importlib
+
+    from .native import NativeTarget
+
+    found = {}
+    for name in modules:
+        path = codegraph.module_file(name)
+        if path is None or "NativeTarget(" not in path.read_text(encoding="utf-8"):
+            continue
+        mod = importlib.import_module(name)
+        for value in vars(mod).values():
+            if isinstance(value, NativeTarget):
+                found[str(value.output)] = value
+    return [found[k] for k in sorted(found)]
+
+
+def code_digest(files, native=()) -> str:
+    """sha256 over source files (their repository paths and contents) and the digests of
+    native targets (sources and flags): the code part of a key."""
     h = hashlib.sha256()
     for f in files:
         f = Path(f).resolve()
@@ -74,6 +102,8 @@ def code_digest(files) -> str:
         except ValueError:
             name = str(f)
         h.update(name.encode() + b"\0" + f.read_bytes() + b"\0")
+    for t in native:
+        h.update(b"native\0" + t.digest().encode())
     return h.hexdigest()
 
 
@@ -124,7 +154,7 @@ def stage_key(stage: Stage, ctx: StageContext, cache: dict | None = None) -> dic
         inputs[str(p)] = {"sha256": _file_digest(p, cache), "size": st.st_size,
                           "mtime_ns": st.st_mtime_ns}
     return {"stage": stage.name, "config": section_hash(ctx.cfg, stage.sections),
-            "inputs": inputs, "code": code_digest(stage.code_files())}
+            "inputs": inputs, "code": stage.code_key()}
 
 
 def _producer(path: Path, ctx: StageContext) -> str:
@@ -132,6 +162,29 @@ def _producer(path: Path, ctx: StageContext) -> str:
         return path.resolve().relative_to(ctx.root.resolve()).parts[0]
     except (ValueError, IndexError):
         return "all"
+
+
+def stage_files(folder: Path) -> list[Path]:
+    """The files a stage left in its folder (its stamp, resolved config and temporaries
+    excluded), sorted: what a later stage that reads the whole folder depends on."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    skip = {STAMP, RESOLVED_CONFIG}
+    return sorted(p for p in folder.rglob("*") if p.is_file() and p.name not in skip
+                  and not p.name.startswith(TMP_PREFIX) and "__pycache__" not in p.parts)
+
+
+def recorded_input_digest(stage_folder: Path, input_path: Path) -> str | None:
+    """The sha256 that a stage's last successful run recorded for one of its inputs (None when
+    the stage has no stamp or did not read that file)."""
+    stamp = Path(stage_folder) / STAMP
+    want = Path(input_path).resolve()
+    try:
+        inputs = read_json(stamp)["key"]["inputs"]
+        return next((v["sha256"] for p, v in inputs.items() if Path(p).resolve() == want), None)
+    except (FileNotFoundError, ValueError, KeyError, TypeError, AttributeError):
+        return None
 
 
 def _same_key(a: dict, b: dict) -> bool:
@@ -190,25 +243,58 @@ def parser(prog: str, description: str = "") -> argparse.ArgumentParser:
     return ap
 
 
+def cli_name(stage: Stage) -> str:
+    """The command that runs a stage: `python -m synth` for synth/stage.py's stage,
+    `python -m train.export` for a stage defined in train/export.py."""
+    module = type(stage).__module__
+    return "python -m " + (module[:-len(".stage")] if module.endswith(".stage") else module)
+
+
+def report_user_error(e: UserError, name: str) -> int:
+    """One line on stderr for a problem the user can act on; returns its exit code."""
+    what = "config error" if isinstance(e, ConfigError) else "error"
+    get_logger(name).error(f"{what}: {e}")
+    return e.exit_code
+
+
+def interrupted(name: str, where: Path | None = None) -> int:
+    """One line for Ctrl-C: what was kept and how to go on; exit code 130."""
+    kept = f"complete outputs in {where} are kept; " if where else ""
+    get_logger(name).error(f"{name}: interrupted. {kept}run the same command again to resume "
+                           f"(--force starts over)")
+    return EXIT_INTERRUPTED
+
+
+def cli_main(name: str, main, argv=None) -> int:
+    """Run a non-stage command main(argv) -> int with the stages' handling of user errors and
+    Ctrl-C (benchmarks, reports, the build CLIs)."""
+    try:
+        return int(main(argv) or 0)
+    except UserError as e:
+        return report_user_error(e, name)
+    except KeyboardInterrupt:
+        return interrupted(name)
+
+
 def stage_main(stage: Stage, argv=None, add_arguments=None, configure=None) -> int:
     """CLI entry of a stage: `python -m <stage> --material M --profile P [--set k=v] [--force]`.
     A stage with options of its own adds them with add_arguments(parser) and builds the stage
-    from the parsed arguments with configure(stage, args) -> Stage."""
-    ap = parser(f"python -m {stage.name}", (type(stage).__doc__ or "").strip())
+    from the parsed arguments with configure(stage, args) -> Stage. A UserError anywhere below
+    (config, dataset, export, build, training) prints one line and exits with its code; Ctrl-C
+    prints what was kept and exits 130."""
+    ap = parser(cli_name(stage), (type(stage).__doc__ or "").strip())
     if add_arguments:
         add_arguments(ap)
     args = ap.parse_args(argv)
-    if configure:
-        stage = configure(stage, args)
-    log = get_logger(stage.name)
+    ctx = None
     try:
+        if configure:
+            stage = configure(stage, args)
         cfg = load_config(args.profile, args.material, args.overrides, args.config)
         ctx = make_context(stage, cfg, args.build_dir, args.force)
         run_stage(stage, ctx)
-    except ConfigError as e:
-        print(f"config error: {e}", file=sys.stderr)
-        return e.exit_code
-    except StageError as e:
-        log.error(f"error: {e}")
-        return EXIT_STAGE
+    except UserError as e:
+        return report_user_error(e, stage.name)
+    except KeyboardInterrupt:
+        return interrupted(stage.name, ctx.out if ctx else None)
     return 0

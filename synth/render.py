@@ -1,7 +1,7 @@
 """The `mitsuba` renderer: BTF images of a material as Mitsuba's principled BSDF, by our own rays
 over a periodic height-field mesh, or by direct BSDF evaluation when the material is flat.
 
-Value of texel (x, y) for a pair (wo, wi) (DESIGN §2): the box average over s×s stratified points
+Value of texel (x, y) for a pair (wo, wi) (docs/conventions.md): the box average over s×s stratified points
 u = ((x·s + a + 0.5)/(R·s), (y·s + b + 0.5)/(R·s)) on the reference plane z = 0 of
     f(wo, wi)·cos θi  at the nearest hit of the ray from far along +wo towards (u, v, 0),
     (θi measured from the hit's shading normal), times 0 when the shadow ray from the hit
@@ -15,9 +15,10 @@ import math
 
 import numpy as np
 
+from pipeline.config import RENDERERS
 from pipeline.console import get_logger
 
-from .materials import Maps
+from .materials import Maps, texel_centres
 
 LANES = 1 << 20        # rays per vectorized call: amortizes launches, bounded memory
 MAX_MARGIN = 4.0       # neighbouring tiles (tile units) kept around the centre tile at most
@@ -313,7 +314,7 @@ class MitsubaRenderer:
         mi, dr = self.mi, self.dr
         r = self.r
         n = r * r
-        c = (np.arange(r, dtype=np.float64) + 0.5) / r
+        c = texel_centres(r)
         u, v = np.meshgrid(c, c, indexing="xy")
         count = n * len(lights)
         lane = dr.arange(mi.UInt32, count)
@@ -336,7 +337,7 @@ class MitsubaRenderer:
         mi = self.mi
         r, s = self.r, self.s
         out = np.empty((len(wo), r, r, 3), np.float32)
-        c = (np.arange(r) + 0.5) / r
+        c = texel_centres(r)
         for p in range(len(wo)):
             o = mi.Vector3f(*map(float, np.float32(wo[p])))
             l = mi.Vector3f(*map(float, np.float32(wi[p])))
@@ -381,3 +382,4 @@ def _to_numpy(dr, value, count: int) -> np.ndarray:
 
 
 REGISTRY = {"mitsuba": MitsubaRenderer}
+assert tuple(REGISTRY) == RENDERERS, "synth.render must register exactly pipeline.config.RENDERERS"

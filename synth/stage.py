@@ -16,7 +16,7 @@ from pipeline.io import (TMP_PREFIX, canonical_json, sha256_bytes, sha256_file, 
                          write_json_atomic)
 from pipeline.stage import Stage, StageContext, StageError
 
-from . import dataset as ds
+from pipeline.formats import dataset as ds
 from .materials import generate, input_files
 from .render import REGISTRY as RENDERERS
 
@@ -49,7 +49,7 @@ def render_key(cfg, inputs: list[Path], variant: str) -> str:
     code and the material's input files. A finished EXR recorded under another key is rendered
     again."""
     blob = {"config": section_hash(cfg, SECTIONS), "variant": variant,
-            "code": ds.code_digest(Path(__file__).resolve().parent),
+            "code": SynthStage().code_key(),
             "inputs": {str(p): sha256_file(p) for p in inputs}}
     return sha256_bytes(canonical_json(blob).encode())
 
@@ -68,7 +68,7 @@ def write_maps(folder: Path, maps) -> dict[str, np.ndarray]:
 
 def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
     """Render (or finish rendering) the dataset of cfg into `out`; returns the manifest."""
-    from pipeline.mitsuba_env import select_variant
+    from synth.mitsuba_env import select_variant
 
     sc = cfg.synth
     variant = select_variant(variant or sc.variant)

@@ -4,7 +4,8 @@ import math
 import numpy as np
 import pytest
 
-from bench import metrics
+from pipeline import metrics
+from pipeline.reference import network_inputs
 from bench.plots import pareto_front
 from bench.results import jsonable, number
 from bench.timing import time_per_million, timing_inputs
@@ -118,10 +119,10 @@ def test_jsonable_roundtrip_and_pareto_front():
 
 def test_cuda_backend_reads_kernel_outputs_and_event_timing(monkeypatch, tmp_path):
     # No GPU here: the host program is replaced by the emulator on the same fp16-packed inputs,
-    # which is what the kernel must return byte for byte (DESIGN §4).
+    # which is what the kernel must return byte for byte (docs/contract.md).
     from bench import backends
     from infer_cuda import emulator, kernel
-    from infer_cuda.synthetic import random_export
+    from bench.synthetic import random_export
 
     export = random_export(tmp_path / "export", seed=1, resolution=16, hd_resolution=8)
     em = emulator.load(export, impl="numpy")
@@ -139,7 +140,7 @@ def test_cuda_backend_reads_kernel_outputs_and_event_timing(monkeypatch, tmp_pat
     uv = rng.random((100, 2), dtype=np.float32)
     wo = np.tile(np.array([[0.3, 0.1, 0.95]], np.float32), (100, 1))
     wi = np.tile(np.array([[-0.2, 0.4, 0.89]], np.float32), (100, 1))
-    h2, d2 = em.squares(wi, wo)
+    h2, d2 = network_inputs(wo, wi, em.lift)
     expected = em.infer(*kernel.unpack_inputs(kernel.pack_inputs(uv, h2, d2)), dequant="half")
     assert np.array_equal(be.predict(uv, wo, wi), expected)
     t = be.timed_net(uv, h2, d2, 2, 7)

@@ -9,7 +9,7 @@ import pytest
 from bench import report, tables
 from bench.results import jsonable
 from pipeline.io import write_json_atomic
-from tests.conftest_bench import synthetic_results
+from bench_fixtures import synthetic_results
 
 
 def test_material_report_files_tables_and_embedded_pngs(tmp_path):

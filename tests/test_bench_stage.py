@@ -54,7 +54,7 @@ def _srgb(x):
 
 
 def test_emulator_psnr_matches_predictions_on_disk(smoke_root, results):
-    from synth import dataset
+    from pipeline.formats import dataset
 
     ref = np.asarray(dataset.load(smoke_root / "synth").heldout_images, np.float64)
     pred = np.load(smoke_root / "infer" / "pred_heldout.f32.npy").reshape(ref.shape)
@@ -64,3 +64,32 @@ def test_emulator_psnr_matches_predictions_on_disk(smoke_root, results):
     emu = next(b for b in results["backends"] if b["name"] == f"emulator_{dequant}")
     assert emu["mean_psnr"] == pytest.approx(expected, abs=1e-9)
     assert results["infer_predictions"]["identical_bytes"] is True
+
+
+def test_baselines_and_splits(smoke_root, results, bench_dir):
+    """Both grid baselines on the test pairs with their bytes, recomputed here by hand (the
+    nearest image by brute-force distance on the square); the model on validation and grid
+    pairs beside its test PSNR."""
+    from pipeline.directions import grid_squares
+    from pipeline.formats import dataset
+
+    ds = dataset.load(smoke_root / "synth")
+    base = {b["name"]: b for b in results["baselines"]}
+    assert set(base) == {"nearest", "interpolated"}
+    n, r = ds.n_dirs, ds.resolution
+    assert all(b["bytes"] == n ** 4 * r * r * 3 * 2 for b in base.values())
+    assert results["model_bytes"] < base["nearest"]["bytes"] * 10
+    grid = grid_squares(n)
+    so, si = ds.squares("heldout")
+    ref = np.asarray(ds.heldout_images, np.float64)
+    io = np.argmin(((so[:, None] - grid[None]) ** 2).sum(-1), axis=1)
+    ii = np.argmin(((si[:, None] - grid[None]) ** 2).sum(-1), axis=1)
+    pred = np.asarray(ds.grid_images, np.float64)[io * n * n + ii]
+    mse = ((_srgb(ref) - _srgb(pred)) ** 2).reshape(len(ref), -1).mean(axis=1)
+    assert base["nearest"]["mean_psnr"] == pytest.approx(float(np.mean(10 * np.log10(1 / mse))),
+                                                         abs=1e-6)
+    sp = results["splits"]
+    assert sp["backend"] == "emulator_fp32"
+    assert all(math.isfinite(sp[k]) for k in ("test", "validation", "grid"))
+    assert sp["validation_pairs"] == len(ds.validation_wo)
+    assert (bench_dir / "baselines.md").is_file()

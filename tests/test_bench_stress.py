@@ -35,7 +35,7 @@ def test_planted_fault_fails_naming_case(stress_build, plant, cases):
     for c in cases:
         assert c in r.stderr, (c, r.stderr)
     # The intact export is untouched by the plant.
-    from train import export_format
+    from pipeline.formats import export as export_format
     export_format.load(stress_build / "smoke" / "leather" / "export")
 
 
@@ -43,7 +43,7 @@ def test_planted_fault_fails_naming_case(stress_build, plant, cases):
 
 @pytest.fixture(scope="module")
 def synthetic_export(tmp_path_factory):
-    from infer_cuda.synthetic import random_export
+    from bench.synthetic import random_export
     return random_export(tmp_path_factory.mktemp("export") / "export", seed=3, resolution=16,
                          hd_resolution=8)
 
@@ -57,7 +57,7 @@ def test_direction_and_input_cases_pass_on_intact_export(synthetic_export):
     import numpy as np
 
     from bench import stress
-    from train import export_format
+    from pipeline.formats import export as export_format
 
     em = _emulator(export_format.load(synthetic_export))
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
@@ -71,7 +71,7 @@ def test_plants_corrupt_a_copy(synthetic_export, tmp_path):
     import numpy as np
 
     from bench import stress
-    from train import export_format
+    from pipeline.formats import export as export_format
 
     nan_dir = stress.plant_fault(synthetic_export, tmp_path / "nan", "nan_feature")
     c, model = stress.case_export_valid(nan_dir)

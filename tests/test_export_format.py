@@ -9,7 +9,7 @@ import struct
 import numpy as np
 import pytest
 
-from train import export_format as ef
+from pipeline.formats import export as ef
 
 META = {"lift": "orthographic", "output_space": "linear", "dataset_hash": "d" * 64,
         "config_hash": "c" * 64, "resolution": 8}
@@ -41,7 +41,7 @@ def test_round_trip_and_scales(export):
     for a, b in zip(planes, (m.plane_u, m.plane_h, m.plane_d)):
         assert np.array_equal(a.view(np.uint32), b.view(np.uint32))
     assert np.array_equal(m.s_in, s_in) and np.array_equal(m.s_w, s_w)
-    # inv_s_in and deq are fp32 operations done once at export (DESIGN §4).
+    # inv_s_in and deq are fp32 operations done once at export (docs/contract.md).
     assert np.array_equal(m.inv_s_in, np.float32(1) / s_in)
     assert np.array_equal(m.deq, s_in * s_w)
     model = json.loads((folder / "model.json").read_text())

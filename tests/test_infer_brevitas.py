@@ -10,7 +10,7 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("brevitas")
 
 from infer_cuda import emulator as emu            # noqa: E402
-from train.export_format import write_export       # noqa: E402
+from pipeline.formats.export import write_export       # noqa: E402
 
 
 @pytest.fixture(scope="module")

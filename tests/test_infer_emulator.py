@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from infer_cuda import emulator as emu
-from infer_cuda.synthetic import random_export
+from bench.synthetic import random_export
+from pipeline import reference
 from pipeline.directions import heldout_pairs
 
 N_RANDOM = 1_000_000
@@ -127,7 +128,7 @@ def test_trace_against_int64_and_half_steps(linear_export):
 
 def test_expm1_decode_accuracy():
     y = np.linspace(0, 12, 200001, dtype=np.float32)
-    got = emu.qtp_expm1(y).astype(np.float64)
+    got = reference.qtp_expm1(y).astype(np.float64)
     ref = np.expm1(y.astype(np.float64))
     rel = np.abs(got - ref) / np.maximum(ref, 1.0)
     assert rel.max() < 4e-7
@@ -161,8 +162,8 @@ def test_compiled_equals_numpy_end_to_end(export, dequant):
     uv_all = np.tile(uv, (len(pairs.wo), 1))
     wo = np.repeat(pairs.wo, len(uv), 0)
     wi = np.repeat(pairs.wi, len(uv), 0)
-    a = em_n.evaluate(uv_all, wi, wo, dequant)
-    assert same_bytes(a, em_c.evaluate(uv_all, wi, wo, dequant)) == 0
+    a = em_n.evaluate(uv_all, wo, wi, dequant)
+    assert same_bytes(a, em_c.evaluate(uv_all, wo, wi, dequant)) == 0
     assert np.mean(a > 0) > 0.3
     rng = np.random.default_rng(4)
     uvf = rng.uniform(-1e4, 1e4, (50000, 2)).astype(np.float16).astype(np.float32)
@@ -200,3 +201,24 @@ def test_edge_coordinates_all_paths(export):
             em = emu.load(export, isa=isa)
             assert same_bytes(want, em.infer(pts, h2, d2, dq)) == 0, (isa, dq)
     assert same_bytes(em_n.features(pts, h2, d2), emu.load(export).features(pts, h2, d2)) == 0
+
+
+@pytest.mark.parametrize("hidden", [h for h in reference.HIDDEN_WIDTHS if h != 32])
+def test_every_hidden_width_compiled_equals_numpy(tmp_path, hidden):
+    """The compiled path is instantiated for each width of HIDDEN_WIDTHS (32 is the fixture's):
+    same bytes as the reference, every ISA, both dequant variants, features and end to end."""
+    ex = random_export(tmp_path / "e", seed=hidden, resolution=16, hd_resolution=8,
+                       sizes=reference.layer_sizes(hidden), output_space="log1p")
+    rng = np.random.default_rng(hidden)
+    n = 60_000
+    uv = rng.uniform(-2, 3, (n, 2)).astype(np.float32)
+    h2, d2 = rng.random((n, 2), dtype=np.float32), rng.random((n, 2), dtype=np.float32)
+    em_n = emu.load(ex, impl="numpy")
+    f = em_n.features(uv, h2, d2)
+    for dq in emu.DEQUANTS:
+        want = em_n.infer(uv, h2, d2, dq)
+        assert np.mean(want > 0) > 0.2
+        for isa in emu.supported_isas():
+            em_c = emu.load(ex, isa=isa)
+            assert same_bytes(want, em_c.infer(uv, h2, d2, dq)) == 0, (isa, dq)
+            assert same_bytes(want, em_c.mlp(f, dq)) == 0, (isa, dq)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from infer_cuda import build, emulator as emu, kernel
-from infer_cuda.synthetic import random_export
+from bench.synthetic import random_export
 
 
 @pytest.fixture(scope="module")
@@ -120,6 +120,6 @@ def test_kernel_equals_emulator(binary, export, dequant):
 
 @pytest.mark.skipif(kernel.gpu_available(), reason="a GPU is present: gpu_check.sh runs for real there")
 def test_gpu_check_says_no_gpu(tmp_path, capsys):
-    from infer_cuda import gpu_check
+    from bench import gpu_check
     assert gpu_check.main(["--out", str(tmp_path / "g.json")]) == 3
     assert "no NVIDIA GPU" in capsys.readouterr().err and not (tmp_path / "g.json").exists()

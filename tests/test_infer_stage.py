@@ -5,15 +5,18 @@ from __future__ import annotations
 import numpy as np
 
 from infer_cuda import emulator as emu
-from infer_cuda.stage import META_FILE, PRED_FILE, predict_heldout, texel_uv
-from infer_cuda.synthetic import random_export
+from infer_cuda.stage import META_FILE, PRED_FILE, predict_heldout
+from pipeline.reference import texel_uv
+from bench.synthetic import random_export
 from pipeline.directions import heldout_pairs
 
 
 def test_texel_uv_convention():
     uv = texel_uv(4)
-    assert uv.shape == (4, 4, 2)
-    assert uv[0, 3].tolist() == [3.5 / 4, 0.5 / 4]   # pixel (y=0, x=3): u from x, v from y
+    assert uv.shape == (16, 2) and uv.dtype == np.float32
+    assert uv[0 * 4 + 3].tolist() == [3.5 / 4, 0.5 / 4]   # pixel (y=0, x=3): u from x, v from y
+    r = 800   # float32 arithmetic, correctly rounded: the quotient rounded once
+    assert np.array_equal(texel_uv(r)[:r, 0], ((np.arange(r) + 0.5) / r).astype(np.float32))
 
 
 def test_predictions_equal_pointwise_evaluation(tmp_path):
@@ -28,12 +31,12 @@ def test_predictions_equal_pointwise_evaluation(tmp_path):
         for k in range(3):
             for y, x in [(0, 0), (2, 5), (7, 7), (6, 1)]:
                 uv = np.float32([[(x + 0.5) / r, (y + 0.5) / r]])
-                want = ref_em.evaluate(uv, pairs.wi[k:k + 1], pairs.wo[k:k + 1], dq)[0]
+                want = ref_em.evaluate(uv, pairs.wo[k:k + 1], pairs.wi[k:k + 1], dq)[0]
                 assert np.array_equal(pred[k, y, x].view(np.uint32), want.view(np.uint32))
 
 
 def test_smoke_stage_outputs(smoke_root):
-    from synth.dataset import load as load_dataset
+    from pipeline.formats.dataset import load as load_dataset
     from pipeline.io import read_json
 
     pred = np.load(smoke_root / "infer" / PRED_FILE)

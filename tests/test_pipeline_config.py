@@ -89,7 +89,7 @@ def test_unknown_key_in_file(tmp_path):
 ])
 def test_cli_exit_code_2(tmp_path, args, key):
     # pipeline's own demo stage exercises the shared CLI without depending on the other stages.
-    r = subprocess.run([sys.executable, "-m", "pipeline.demo", "--profile", "smoke",
+    r = subprocess.run([sys.executable, "-m", "tests.demo_stage", "--profile", "smoke",
                         "--build-dir", str(tmp_path), *args],
                        cwd=REPO, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2, r.stderr

@@ -1,4 +1,4 @@
-"""Direction conventions (DESIGN §2) against Mitsuba's own warps and closed-form properties."""
+"""Direction conventions (docs/conventions.md) against Mitsuba's own warps and closed-form properties."""
 import numpy as np
 import pytest
 
@@ -9,7 +9,7 @@ RNG = np.random.default_rng(1)
 
 @pytest.fixture(scope="module")
 def mi():
-    from pipeline.mitsuba_env import select_variant
+    from synth.mitsuba_env import select_variant
     select_variant("auto")
     import mitsuba
     return mitsuba
@@ -93,12 +93,12 @@ def test_heldout_pairs_seeded_and_off_grid():
 def test_half_diff_inverts_and_h_is_normalized_sum(dtype):
     wi = D.square_to_hemisphere(RNG.random((100_000, 2))).astype(dtype)
     wo = D.square_to_hemisphere(RNG.random((100_000, 2))).astype(dtype)
-    h, d = D.half_diff(wi, wo)
+    h, d = D.half_diff(wo, wi)
     s = (wi + wo).astype(np.float64)
     tol = 1e-6 if dtype == np.float64 else 2e-6
     assert np.abs(h - s / np.linalg.norm(s, axis=-1, keepdims=True)).max() < tol
     assert np.abs(np.linalg.norm(d.astype(np.float64), axis=-1) - 1).max() < tol
-    wi2, wo2 = D.half_diff_inverse(h, d)
+    wo2, wi2 = D.half_diff_inverse(h, d)
     assert np.abs(wi2 - wi).max() < tol and np.abs(wo2 - wo).max() < tol * 5
 
 
@@ -106,13 +106,17 @@ def test_half_diff_closed_forms():
     # Mirror configuration: wi and wo symmetric about the normal -> h = +z, d = wi rotated by -phi_h.
     wi = np.array([np.sin(0.5), 0.0, np.cos(0.5)])
     wo = np.array([-np.sin(0.5), 0.0, np.cos(0.5)])
-    h, d = D.half_diff(wi, wo)
+    h, d = D.half_diff(wo, wi)
     assert np.allclose(h, [0, 0, 1]) and np.allclose(d, wi)
+    # The order is (view, light): d is the light in the half-vector frame, so swapping the
+    # arguments mirrors it.
+    h2, d2 = D.half_diff(wi, wo)
+    assert np.allclose(h2, h) and np.allclose(d2, wo)
     # wi = wo: d is the pole.
     h, d = D.half_diff(wi, wi)
     assert np.allclose(h, wi) and np.allclose(d, [0, 0, 1])
     # Opposite vectors: h falls back to the pole, everything finite.
-    h, d = D.half_diff(np.array([1.0, 0, 0]), np.array([-1.0, 0, 0]))
+    h, d = D.half_diff(np.array([-1.0, 0, 0]), np.array([1.0, 0, 0]))
     assert np.isfinite(h).all() and np.isfinite(d).all()
 
 

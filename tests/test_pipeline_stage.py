@@ -14,7 +14,7 @@ REPO = Path(__file__).resolve().parent.parent
 
 def demo(tmp_path, *args, env=None):
     e = dict(os.environ, **(env or {}))
-    r = subprocess.run([sys.executable, "-m", "pipeline.demo", "--profile", "smoke",
+    r = subprocess.run([sys.executable, "-m", "tests.demo_stage", "--profile", "smoke",
                         "--build-dir", str(tmp_path), *args],
                        cwd=REPO, capture_output=True, text=True, timeout=120, env=e)
     assert r.returncode == 0, r.stderr
@@ -62,7 +62,7 @@ def test_skip_and_rerun_rules(tmp_path):
 
 def test_missing_input_is_a_clear_error(tmp_path):
     e = dict(os.environ, BTF_DEMO_INPUT=str(tmp_path / "nope.txt"))
-    r = subprocess.run([sys.executable, "-m", "pipeline.demo", "--profile", "smoke",
+    r = subprocess.run([sys.executable, "-m", "tests.demo_stage", "--profile", "smoke",
                         "--build-dir", str(tmp_path)], cwd=REPO, capture_output=True,
                        text=True, timeout=60, env=e)
     assert r.returncode == 1 and "nope.txt" in r.stderr
@@ -72,7 +72,7 @@ def test_killed_stage_leaves_no_stamp_and_reruns(tmp_path):
     demo(tmp_path)
     out = tmp_path / "smoke" / "leather" / "demo"
     env = dict(os.environ, BTF_DEMO_SLEEP="30")
-    p = subprocess.Popen([sys.executable, "-m", "pipeline.demo", "--profile", "smoke", "--force",
+    p = subprocess.Popen([sys.executable, "-m", "tests.demo_stage", "--profile", "smoke", "--force",
                           "--build-dir", str(tmp_path)], cwd=REPO, env=env,
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 60

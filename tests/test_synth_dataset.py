@@ -16,7 +16,7 @@ from pipeline import directions
 from pipeline.config import REPO_ROOT, load_config
 from pipeline.io import read_exr, sha256_file
 
-from synth import dataset as ds
+from pipeline.formats import dataset as ds
 from synth.stage import render_dataset
 
 SMALL = ["synth.n_dirs=2", "synth.resolution=8", "synth.samples_per_axis=2",

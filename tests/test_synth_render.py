@@ -7,7 +7,7 @@ import pytest
 
 from pipeline import directions
 from pipeline.config import load_config
-from pipeline.mitsuba_env import select_variant
+from synth.mitsuba_env import select_variant
 
 select_variant("auto")
 

@@ -15,9 +15,10 @@ from brevitas.nn import QuantIdentity
 
 from train.fastpath import fetch_forward_reference
 from train.model import (FUSED, NATIVE, FastAbsPercentile, Int8NarrowActPerTensorFloat,
-                         TriplePlaneModel, act_scale, fake_quant, fetch_bilinear, quant_mlp,
+                         TriplePlaneModel, act_scale, fake_quant, quant_mlp,
                          quant_mlp_l1, sample_plane, sample_planes)
 from train.trainer import lr_at
+from pipeline.reference import HIDDEN_WIDTHS, fetch_bilinear
 
 
 @pytest.fixture(params=[False, True], ids=["torch-ops", "native"])
@@ -264,7 +265,8 @@ def _dyadic(g, shape, lo, hi, scale):
     return torch.randint(lo, hi + 1, shape, generator=g).float() * scale
 
 
-def test_native_mlp_step_matches_torch_node():
+@pytest.mark.parametrize("hidden", HIDDEN_WIDTHS)
+def test_native_mlp_step_matches_torch_node(hidden):
     """The native step against the torch node, on inputs where every forward value is exact
     in float32 whatever the summation order (features, weights and scales are small dyadic
     numbers): the quantized values, ReLU and clamp masks are then the same, so loss and
@@ -278,8 +280,9 @@ def test_native_mlp_step_matches_torch_node():
     for b in (4096, 1037, 1):
         f = _dyadic(g, (b, 24), -200, 200, 2.0 ** -6).requires_grad_()    # z = f/s0 up to ±200
         y = _dyadic(g, (b, 3), 0, 64, 2.0 ** -6)
-        w = [_dyadic(g, shape, -8, 8, 2.0 ** -5) for shape in ((32, 24), (32, 32), (32, 32))]
-        w.append(_dyadic(g, (3, 32), -2, 8, 2.0 ** -5))
+        h = hidden
+        w = [_dyadic(g, shape, -8, 8, 2.0 ** -5) for shape in ((h, 24), (h, h), (h, h))]
+        w.append(_dyadic(g, (3, h), -2, 8, 2.0 ** -5))
         s = [torch.tensor(v) for v in (2.0 ** -6, 2.0 ** -5, 2.0 ** -4, 2.0 ** -4)]
         leaves = [f, *[x.requires_grad_() for x in w], *[x.requires_grad_() for x in s]]
 
@@ -303,7 +306,8 @@ def test_native_mlp_step_matches_torch_node():
             assert float((x - z).abs().max()) <= rel * top + 1e-12, f"leaf {k} (batch {b})"
 
 
-def test_native_layer_forward_and_statistic():
+@pytest.mark.parametrize("hidden", HIDDEN_WIDTHS)
+def test_native_layer_forward_and_statistic(hidden):
     """The statistics-phase layer forward: a = fq(x)·Wᵀ as the torch ops compute it (to the
     last bits of the sums), and the m-th largest relu(a) with an index that points at it,
     equal to topk over the same a."""
@@ -311,9 +315,9 @@ def test_native_layer_forward_and_statistic():
         pytest.skip("native training library unavailable")
     from train.fastpath import native_layer_forward
     g = torch.Generator().manual_seed(13)
-    for n_in, relu, b in ((24, False, 4096), (32, True, 1037), (32, True, 1)):
+    for n_in, relu, b in ((24, False, 4096), (hidden, True, 1037), (hidden, True, 1)):
         x = torch.randn(b, n_in, generator=g) * 0.4
-        w = torch.randn(32, n_in, generator=g) * 0.3
+        w = torch.randn(hidden, n_in, generator=g) * 0.3
         s = 0.9 / 127
         a, value, index = native_layer_forward(x, s, w, relu, 6 if b > 1 else 1)
         ref = torch.mm(fake_quant(x, torch.tensor(s), relu), w.t())
@@ -376,3 +380,44 @@ def test_native_sampler_non_finite_coordinate_gives_zero():
     f.sum().backward()
     # only the valid sample spreads gradient: weights summing to 1, for each of 8 channels
     assert all(float(p.grad.sum()) == pytest.approx(8.0) for p in planes)
+
+
+@pytest.mark.parametrize("loss_space", [1, 2])
+def test_native_display_loss_matches_torch(loss_space):
+    """train.loss=display: the native step's map of the prediction (train_cpu.cpp loss_map)
+    against autograd through fastpath.loss_map on the torch node, for a linear (1) and a log1p
+    (2) model; values span the sRGB toe, the curve and the log tail above 1."""
+    if NATIVE.load() is None:
+        pytest.skip("native training library unavailable")
+    from train.fastpath import loss_map
+    FUSED.ensure(True)
+    g = torch.Generator().manual_seed(21)
+    b = 2048
+    f = (torch.rand(b, 24, generator=g) * 2).requires_grad_()
+    w = [torch.randn(s, generator=g) * 0.3 for s in ((32, 24), (32, 32), (32, 32))]
+    w.append(torch.rand(3, 32, generator=g) * 0.2)
+    s = [torch.tensor(v) for v in (0.02, 0.05, 0.05, 0.05)]
+    y = loss_map(torch.rand(b, 3, generator=g) * 3, loss_space)
+    leaves = [f, *[x.requires_grad_() for x in w]]
+
+    def grads(fn):
+        for t in leaves:
+            t.grad = None
+        loss = fn()
+        loss.backward()
+        return float(loss.detach()), [t.grad.clone() for t in leaves]
+
+    lt, gt = grads(lambda: (loss_map(quant_mlp(f, s, w), loss_space) - y).abs().mean())
+    ln, gn = grads(lambda: quant_mlp_l1(f, y, s, w, loss_space))
+    assert abs(lt - ln) <= 1e-5 * abs(lt)
+    for x, z in zip(gt, gn):
+        assert float((x - z).abs().max()) <= 1e-3 * float(x.abs().max()) + 1e-9
+
+
+def test_display_map_is_the_srgb_curve_with_a_log_tail():
+    from pipeline.metrics import srgb_encode
+    from train.fastpath import display_map
+    x = torch.linspace(0, 1, 1001, dtype=torch.float64)
+    np.testing.assert_allclose(display_map(x).numpy(), srgb_encode(x.numpy()), atol=1e-12)
+    hi = torch.tensor([1.0, 2.0, 100.0], dtype=torch.float64)
+    np.testing.assert_allclose(display_map(hi).numpy(), 1 + 1.055 / 2.4 * np.log(hi.numpy()))

@@ -15,16 +15,16 @@ import torch
 
 from pipeline.config import load_config
 from pipeline.directions import grid_pairs, heldout_pairs
-from synth.dataset import Dataset
-from train.export import export_model, load
-from train.export_format import ExportError, hex_f32
-from train.model import load_model_file, load_trained, save_trained
+from pipeline.reference import network_inputs
+from pipeline.formats.dataset import Dataset
+from pipeline.formats.export import load
+from train.export import export_model
+from pipeline.formats.export import EXPORT_FILES, ExportError, hex_f32
+from bench.backends import load_trained
+from train.model import load_model_file, save_trained
 from train.trainer import TrainingError, train
 
 from conftest import run_stage_cli
-
-EXPORT_FILES = ("model.json", "weights.i8", "plane_u.f32", "plane_h.f32", "plane_d.f32",
-                "quant_params.h")
 
 
 
@@ -149,13 +149,13 @@ def test_predict_api_and_emulator_agree(smoke):
     fp = trained.predict(uv, h.wo, h.wi, mode="fp32")
     assert fq.shape == fp.shape == (n, 3) and fq.dtype == np.float32
     assert np.all(fq >= 0) and np.all(np.isfinite(fq))
-    ref = em.evaluate(uv, h.wi, h.wo)
+    ref = em.evaluate(uv, h.wo, h.wi)
     # Brevitas divides by the scale, the emulator multiplies by inv_s: rare one-step flips only.
     close = np.abs(fq - ref) <= 1e-6 + 1e-5 * np.abs(ref)
     assert close.mean() > 0.99
     assert np.abs(fq - fp).mean() < 0.05       # quantization error is small, not zero
     assert np.abs(fq - fp).max() > 0
-    hs, ds = trained.squares(h.wo, h.wi)
+    hs, ds = network_inputs(h.wo, h.wi, trained.lift)
     feats = trained.features(uv, hs, ds)
     np.testing.assert_array_equal(feats, em.features(uv, hs, ds))
     t = trained.quant_trace(feats)
@@ -263,3 +263,73 @@ def test_log1p_output_space_and_fp32_quant_none():
     assert res.model.quant == "none"
     with pytest.raises(ExportError, match="quant=none"):
         export_model(res.model, _meta(ds), Path("/nonexistent/never"))
+
+
+@pytest.mark.parametrize("hidden", [16, 64])
+def test_hidden_width_end_to_end(tmp_path, hidden):
+    """train.hidden other than 32 goes through the native training step, the export, both
+    emulators (same bytes) and agrees with Brevitas's fake quantization; config refuses a
+    width no kernel is instantiated for."""
+    from infer_cuda import emulator
+    from pipeline.config import ConfigError
+    from pipeline.reference import layer_sizes
+
+    ds = fake_dataset()
+    tc = small_config(epochs=2, restart_first=2, batch_size=256, samples_per_epoch=256 * 40,
+                      hidden=hidden)
+    res = train(ds, tc, "linear")
+    assert res.native
+    export_model(res.model, _meta(ds), tmp_path / "e")
+    em_c, em_n = emulator.load(tmp_path / "e"), emulator.load(tmp_path / "e", impl="numpy")
+    assert em_c.model.layer_sizes == layer_sizes(hidden)
+    g = np.random.default_rng(2)
+    uv = g.random((5000, 2), dtype=np.float32)
+    h = heldout_pairs(5000, 4, dtype=np.float32)
+    a, b = em_c.evaluate(uv, h.wo, h.wi), em_n.evaluate(uv, h.wo, h.wi)
+    assert np.array_equal(a.view(np.uint32), b.view(np.uint32))
+    save_trained(tmp_path / "t" / "model.pt", res.model, _meta(ds))
+    fq = load_trained(tmp_path / "t").predict(uv, h.wo, h.wi)
+    assert (np.abs(fq - a) <= 1e-6 + 1e-5 * np.abs(a)).mean() > 0.99
+    with pytest.raises(ConfigError, match="train.hidden.*16, 32, 64"):
+        load_config("smoke", None, ["train.hidden=48"])
+
+
+def test_interpolated_targets_native_torch_and_grid_points(tmp_path):
+    """train.interp: the native blend equals the torch fallback byte for byte; a continuous
+    pair on grid points gives the cached value; batches come out of the prefetching thread
+    in the same order and bytes as from a plain loop."""
+    from pipeline.gridlookup import pair_weights
+    from train import fastpath
+    from train.data import TrainSamples, encode_target
+    from train.trainer import prefetched
+
+    ds = fake_dataset(n=3, r=8)
+    s = TrainSamples(ds, "linear", 1, 0.5)
+    a = s.batch(torch.Generator().manual_seed(3), 1000)
+    lib = fastpath.NATIVE.load()
+    fastpath.NATIVE.lib = None
+    try:
+        b = s.batch(torch.Generator().manual_seed(3), 1000)
+    finally:
+        fastpath.NATIVE.lib = lib
+    assert all(torch.equal(x, y) for x, y in zip(a, b))
+    c = (np.arange(3) + 0.5) / 3
+    idx, w = pair_weights(np.array([[c[1], c[2]]]), np.array([[c[0], c[0]]]), 3, "linear")
+    got = s._blend(idx, w, torch.zeros(4, dtype=torch.int64), torch.arange(4))
+    pair = (1 * 3 + 2) * 9 + 0
+    lin = torch.from_numpy(np.asarray(ds.grid_images[pair].reshape(-1, 3)[:4], np.float32))
+    # (the weights of the other 15 corners are float rounding, not exactly 0)
+    torch.testing.assert_close(got, encode_target(lin, "linear", 1), rtol=1e-6, atol=1e-7)
+    # Exact samples go through the same table: the display map of the cached value.
+    ex = TrainSamples(ds, "log1p", 2, 0.0)
+    uv, hs, dd, y = ex.batch(torch.Generator().manual_seed(1), 64)
+    assert torch.isfinite(y).all() and (y >= 0).all()
+    g1, g2 = torch.Generator().manual_seed(9), torch.Generator().manual_seed(9)
+    plain = [s.batch(g1, 500) for _ in range(5)]
+    threaded = list(prefetched(lambda: s.batch(g2, 500), 5))
+    assert all(torch.equal(x, y) for p, q in zip(plain, threaded) for x, y in zip(p, q))
+
+    def boom():
+        raise ValueError("bad batch")
+    with pytest.raises(ValueError, match="bad batch"):
+        list(prefetched(boom, 3))

@@ -5,59 +5,119 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .model import direction_coords
+from pipeline.directions import square_to_hemisphere
+from pipeline.gridlookup import pair_weights
+from pipeline.reference import network_inputs, texel_uv
+
+from .fastpath import NATIVE, loss_map
 
 # Above this many bytes the grid cache stays memory-mapped instead of being read into RAM
 # (the paper profile's 10⁴·800²·3 float16 cache is 38 GB).
 RAM_LIMIT_BYTES = 6 << 30
 
 
-def texel_uv(resolution: int) -> np.ndarray:
-    """[R·R, 2] float32, row t = y·R + x holds ((x+0.5)/R, (y+0.5)/R)."""
-    r = resolution
-    c = (np.arange(r, dtype=np.float32) + np.float32(0.5)) / np.float32(r)
-    uu, vv = np.meshgrid(c, c, indexing="xy")   # uu[y, x] = c[x], vv[y, x] = c[y]
-    return np.stack([uu.reshape(-1), vv.reshape(-1)], axis=1).astype(np.float32)
+def encode_target(linear: torch.Tensor, output_space: str, loss_space: int = 0) -> torch.Tensor:
+    """A linear target in the space the L1 loss is taken in: the model's output space (linear or
+    log1p), then the loss's map (fastpath.loss_map; loss_space 0 maps nothing)."""
+    y = torch.log1p(linear.clamp_min(0)) if output_space == "log1p" else linear
+    return loss_map(y, loss_space)
 
 
-def encode_target(linear: torch.Tensor, output_space: str) -> torch.Tensor:
-    """The space the L1 loss (and the network output) lives in."""
-    if output_space == "log1p":
-        return torch.log1p(linear.clamp_min(0))
-    return linear
+# Interpolated targets: each continuous (view, light) pair of a batch serves this many
+# neighbouring texels of one row (a batch of 16384 at interp 0.5: 1024 pairs).
+INTERP_RUN = 8
 
 
 class TrainSamples:
-    """Random (pair, texel) batches of the grid split. Each pair's h and d square coordinates
-    are computed once; a batch gathers them with the texel's uv and the cached value."""
+    """Random (pair, texel) batches. A share `interp` of each batch sits at continuous
+    directions, uniform on the view and light squares, with targets blended from the 16 grid
+    images around them (pipeline/gridlookup.py): the model sees every h and d, not only the
+    grid's 10⁴ points. The rest are exact grid pairs. Targets live in the loss's space
+    (encode_target): each cached half value is mapped through one 65536-entry table, and the
+    blend is taken there, so a highlight in one corner image counts as the loss sees it. Each
+    grid pair's h and d square coordinates are computed once."""
 
-    def __init__(self, dataset, output_space: str):
+    def __init__(self, dataset, output_space: str, loss_space: int = 0, interp: float = 0.0):
         imgs = dataset.grid_images
         p, r = int(imgs.shape[0]), int(imgs.shape[1])
         if imgs.shape[1:] != (r, r, 3):
             raise ValueError(f"{dataset.folder}: grid cache shape {imgs.shape}, expected [P,R,R,3]")
+        if not 0.0 <= interp <= 1.0:
+            raise ValueError(f"train.interp: {interp} is not in [0, 1]")
         self.n_pairs, self.resolution, self.n_texels = p, r, r * r
-        self.output_space = output_space
+        self.n_dirs, self.lift = int(dataset.n_dirs), dataset.lift
+        self.output_space, self.loss_space, self.interp = output_space, int(loss_space), float(interp)
         self.in_ram = imgs.nbytes <= RAM_LIMIT_BYTES
         # In RAM: one sequential read of the cache (a copy; the memmap is read-only), then
         # random gathers from memory instead of page faults.
         flat = (np.array(imgs, dtype=np.float16, copy=True) if self.in_ram else np.asarray(imgs))
-        flat = flat.reshape(p * r * r, 3)
-        self.values = torch.from_numpy(flat) if self.in_ram else flat
-        hs, ds = direction_coords(dataset.grid_wo, dataset.grid_wi, dataset.lift)
+        self.bits = flat.reshape(p * r * r, 3).view(np.uint16)
+        halves = torch.from_numpy(np.arange(1 << 16, dtype=np.uint32).astype(np.uint16)
+                                  .view(np.float16).astype(np.float32))
+        # Non-finite halves stay non-finite (synth never writes them; a corrupted cache must
+        # show up as a skipped step, not as a number).
+        self.table = encode_target(halves, output_space, self.loss_space).contiguous()
+        hs, ds = network_inputs(dataset.grid_wo, dataset.grid_wi, dataset.lift)
         self.hs, self.ds = torch.from_numpy(hs), torch.from_numpy(ds)
         self.uv = torch.from_numpy(texel_uv(r))
 
+    def _grid_targets(self, flat: torch.Tensor) -> torch.Tensor:
+        """[m, 3] targets (loss space) of cache rows `flat`."""
+        rows = self.bits[flat.numpy()]
+        return self.table.index_select(0, torch.from_numpy(rows.astype(np.int64)).view(-1)).view(-1, 3)
+
+    def _blend(self, pairs: np.ndarray, weights: np.ndarray, which: torch.Tensor,
+               texel: torch.Tensor) -> torch.Tensor:
+        """[m, 3] float32: sample i is sum_k weights[j, k] · target(pairs[j, k], texel[i]) with
+        j = which[i], summed in k order (natively when the library is built)."""
+        lib = NATIVE.load()
+        m, k = len(which), pairs.shape[1]
+        if lib is not None:
+            out = torch.empty(m, 3, dtype=torch.float32)
+            pairs = np.ascontiguousarray(pairs, np.int64)
+            weights = np.ascontiguousarray(weights, np.float32)
+            which, texel = which.contiguous(), texel.contiguous()
+            lib.qtp_train_blend_targets(self.bits.ctypes.data, self.n_texels, self.table.data_ptr(),
+                                        pairs.ctypes.data, weights.ctypes.data, k,
+                                        which.data_ptr(), texel.data_ptr(), m, out.data_ptr())
+            return out
+        w_all = torch.from_numpy(weights.astype(np.float32)).index_select(0, which)
+        flat = torch.from_numpy(pairs).index_select(0, which) * self.n_texels + texel[:, None]
+        vals = self._grid_targets(flat.reshape(-1)).view(m, k, 3)
+        out = vals[:, 0] * w_all[:, 0, None]
+        for j in range(1, k):        # in k order, as the native sum
+            out = out + vals[:, j] * w_all[:, j, None]
+        return out
+
     def batch(self, gen: torch.Generator, size: int):
-        pair = torch.randint(self.n_pairs, (size,), generator=gen)
-        texel = torch.randint(self.n_texels, (size,), generator=gen)
-        flat = pair * self.n_texels + texel
-        if self.in_ram:
-            y = self.values.index_select(0, flat).float()
-        else:
-            y = torch.from_numpy(self.values[flat.numpy()].astype(np.float32))
-        return (self.uv.index_select(0, texel), self.hs.index_select(0, pair),
-                self.ds.index_select(0, pair), encode_target(y, self.output_space))
+        m = int(round(self.interp * size))
+        g = size - m
+        pair = torch.randint(self.n_pairs, (g,), generator=gen)
+        texel = torch.randint(self.n_texels, (g,), generator=gen)
+        # An exact sample is a blend of one grid pair with weight 1.
+        y = self._blend(pair.numpy()[:, None], np.ones((g, 1), np.float32), torch.arange(g), texel)
+        uv, hs, ds = (self.uv.index_select(0, texel), self.hs.index_select(0, pair),
+                      self.ds.index_select(0, pair))
+        if m:
+            # Each continuous pair serves a run of INTERP_RUN neighbouring texels of one row:
+            # their 16 grid values share cache lines, where scattered texels would cost a
+            # memory round trip each.
+            n_dir = -(-m // INTERP_RUN)
+            sq = torch.rand((n_dir, 4), generator=gen, dtype=torch.float64).numpy()
+            start = torch.randint(self.n_texels, (n_dir,), generator=gen)
+            which = torch.arange(m) // INTERP_RUN
+            r = self.resolution
+            row, col = start.index_select(0, which) // r, start.index_select(0, which) % r
+            tex_i = row * r + (col + torch.arange(m) % INTERP_RUN) % r
+            idx, w = pair_weights(sq[:, :2], sq[:, 2:], self.n_dirs, "linear")
+            wo = square_to_hemisphere(sq[:, :2], self.lift).astype(np.float32)
+            wi = square_to_hemisphere(sq[:, 2:], self.lift).astype(np.float32)
+            h2, d2 = network_inputs(wo, wi, self.lift)
+            y = torch.cat([y, self._blend(idx, w, which, tex_i)])
+            uv = torch.cat([uv, self.uv.index_select(0, tex_i)])
+            hs = torch.cat([hs, torch.from_numpy(h2).index_select(0, which)])
+            ds = torch.cat([ds, torch.from_numpy(d2).index_select(0, which)])
+        return uv, hs, ds, y
 
 
 GRID_SAMPLE_SEED = 20251   # which training pairs the "grid" evaluation set holds
@@ -87,4 +147,4 @@ class EvalSet:
         self.uv = np.tile(texel_uv(r), (k, 1))                                   # [k·R·R, 2]
         self.wo = np.repeat(np.asarray(wo)[pick], r * r, axis=0)
         self.wi = np.repeat(np.asarray(wi)[pick], r * r, axis=0)
-        self.hs, self.ds = direction_coords(self.wo, self.wi, dataset.lift)
+        self.hs, self.ds = network_inputs(self.wo, self.wi, dataset.lift)

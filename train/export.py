@@ -1,5 +1,5 @@
 """The export stage (`python -m train.export`): int8 weights, fp32 planes and the scales read
-from the trained Brevitas quantizers, written by train.export_format.write_export (DESIGN §5)."""
+from the trained Brevitas quantizers, written by pipeline.formats.export.write_export (docs/formats.md)."""
 from __future__ import annotations
 
 import sys
@@ -9,19 +9,13 @@ import numpy as np
 import torch
 
 from pipeline.config import section_hash
-from pipeline.console import get_logger
 from pipeline.stage import Stage, StageContext, StageError, stage_main
 
-from .export_format import ExportError, write_export
-from .export_format import load as _format_load
+from pipeline.formats.export import FORMAT_VERSION, ExportError, write_export
+from pipeline.formats.export import load
 from .model import MODEL_FILE, TriplePlaneModel, load_model_file
 
 SECTIONS = ("material", "export")
-
-
-def load(folder):
-    """Validated export folder -> ExportedModel (train.export_format.load)."""
-    return _format_load(folder)
 
 
 @torch.no_grad()
@@ -55,10 +49,11 @@ def export_arrays(model: TriplePlaneModel) -> dict:
             "plane_u": plane_u, "plane_h": plane_h, "plane_d": plane_d}
 
 
-def export_model(model: TriplePlaneModel, meta: dict, folder) -> None:
+def export_model(model: TriplePlaneModel, meta: dict, folder,
+                 format_version: int = FORMAT_VERSION) -> None:
     a = export_arrays(model)
     write_export(folder, a["weights"], a["s_in"], a["s_w"], a["plane_u"], a["plane_h"],
-                 a["plane_d"], meta)
+                 a["plane_d"], meta, format_version)
 
 
 class ExportStage(Stage):
@@ -71,7 +66,6 @@ class ExportStage(Stage):
         return [ctx.dir("train") / MODEL_FILE]
 
     def run(self, ctx: StageContext) -> None:
-        log = get_logger(self.name)
         try:
             model, tmeta = load_model_file(ctx.dir("train") / MODEL_FILE)
         except (FileNotFoundError, ValueError) as e:
@@ -82,14 +76,12 @@ class ExportStage(Stage):
                 # config, recorded by training) and the export section itself.
                 "config_hash": section_hash(ctx.cfg, SECTIONS + ("train",)),
                 "train_config_hash": tmeta["config_hash"],
-                "resolution": tmeta["resolution"], "material": tmeta.get("material"),
-                "format_version": ctx.cfg.export.format_version}
+                "resolution": tmeta["resolution"], "material": tmeta.get("material")}
         try:
-            export_model(model, meta, ctx.out)
+            export_model(model, meta, ctx.out, ctx.cfg.export.format_version)
             load(ctx.out)
         except ExportError as e:
             raise StageError(str(e)) from None
-        log.info(f"export: {ctx.out}")
 
 
 STAGE = ExportStage()

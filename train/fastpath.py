@@ -21,7 +21,8 @@ import math
 import torch
 from torch import nn
 
-QMAX = 127  # narrow signed int8: [-127, 127], the kernel's clamp (DESIGN §3, §4)
+from pipeline.reference import HIDDEN_WIDTHS, QMAX, layer_sizes
+
 
 
 # --------------------------------------------------------------------------------------------
@@ -194,7 +195,7 @@ class FastAbsPercentile(nn.Module):
 
 
 # --------------------------------------------------------------------------------------------
-# Plane sampling (DESIGN §3) as the emulator does it (infer_cuda.emulator.fetch_bilinear, the
+# Plane sampling (docs/model.md) as the emulator does it (pipeline.reference.fetch_bilinear, the
 # order of qtp_device.cuh): the training features equal the kernel's bit for bit. Unlike the
 # emulator, a non-finite plane value propagates (a diverging plane must show up as a non-finite
 # loss, not be zeroed away). The native fetch zeroes a sample with a non-finite coordinate, as
@@ -253,6 +254,7 @@ class _NativeTrain:
     def __init__(self):
         self.lib = None
         self.tried = False
+        self.threads = 1      # threads of the native MLP step (train.threads)
 
     def load(self, log=None):
         if self.tried:
@@ -261,17 +263,20 @@ class _NativeTrain:
         try:
             import ctypes
 
-            from infer_cuda.build import build_train_cpu
-            lib = ctypes.CDLL(str(build_train_cpu()))
+            from .native import TARGET
+            lib = ctypes.CDLL(str(TARGET.build()))
             P, I32, I64 = ctypes.c_void_p, ctypes.c_int32, ctypes.c_int64
             lib.qtp_train_fetch_forward.argtypes = [P, I32, I32, I32, P, I64, P, I64]
             lib.qtp_train_fetch_forward.restype = None
             lib.qtp_train_fetch_backward.argtypes = [P, I64, I32, I32, I32, P, I64, P]
             lib.qtp_train_fetch_backward.restype = None
-            lib.qtp_train_mlp_l1_step.argtypes = [P, P, I64, P, P, P, P, P, P]
-            lib.qtp_train_mlp_l1_step.restype = None
-            lib.qtp_train_layer_forward.argtypes = [P, I64, I32, I32, ctypes.c_float, P, P, I32, P, P]
-            lib.qtp_train_layer_forward.restype = None
+            lib.qtp_train_blend_targets.argtypes = [P, I64, P, P, P, I32, P, P, I64, P]
+            lib.qtp_train_blend_targets.restype = None
+            lib.qtp_train_mlp_l1_step.argtypes = [P, P, I64, P, P, P, P, P, P, I32, I32, I32]
+            lib.qtp_train_mlp_l1_step.restype = I32
+            lib.qtp_train_layer_forward.argtypes = [P, I64, I32, I32, ctypes.c_float, P, P, I32, P, P,
+                                                    I32]
+            lib.qtp_train_layer_forward.restype = I32
             self.lib = lib
         except Exception as e:   # no compiler: the torch ops are correct, slower
             if log is not None:
@@ -392,10 +397,40 @@ def quant_mlp(f: torch.Tensor, scales, weights) -> torch.Tensor:
 # backward hands out the gradients computed with it (times the incoming gradient).
 # --------------------------------------------------------------------------------------------
 
-NATIVE_SIZES = (24, 32, 32, 32, 3)
+# The native MLP step is instantiated for these networks (train_cpu.cpp).
+NATIVE_SIZES = frozenset(layer_sizes(h) for h in HIDDEN_WIDTHS)
 
 
-def native_mlp_l1_raw(f: torch.Tensor, target: torch.Tensor, scales, weights):
+# --------------------------------------------------------------------------------------------
+# The loss's map (train.loss): L = mean |map(prediction) - map(target)|. 'l1' maps nothing (L1 in
+# the model's output space, linear or log1p); 'display' maps a linear value x to the sRGB
+# transfer of x for x <= 1 and continues it by 1 + (1.055/2.4)·ln(x) above (equal value and
+# slope at 1): the display PSNR's own curve where it can see, and a gentle pull on highlights it
+# clips. A log1p model's output is decoded (expm1) first. The native step computes the same map
+# (train_cpu.cpp loss_map); the index below is its loss_space argument.
+# --------------------------------------------------------------------------------------------
+LOSS_SPACES = {("l1", "linear"): 0, ("l1", "log1p"): 0,
+               ("display", "linear"): 1, ("display", "log1p"): 2}
+_SLOPE1 = 1.055 / 2.4
+
+
+def display_map(x: torch.Tensor) -> torch.Tensor:
+    """The display map of linear values x >= 0 (the torch twin of train_cpu.cpp's loss_map)."""
+    x = x.clamp_min(0.0)
+    lo = 12.92 * x
+    mid = 1.055 * x.clamp(0.0031308, 1.0) ** (1.0 / 2.4) - 0.055
+    hi = 1.0 + _SLOPE1 * torch.log(x.clamp_min(1.0))
+    return torch.where(x <= 0.0031308, lo, torch.where(x <= 1.0, mid, hi))
+
+
+def loss_map(y: torch.Tensor, loss_space: int) -> torch.Tensor:
+    """Network outputs (or encoded targets) y -> the space the L1 is taken in."""
+    if loss_space == 0:
+        return y
+    return display_map(torch.expm1(y) if loss_space == 2 else y)
+
+
+def native_mlp_l1_raw(f: torch.Tensor, target: torch.Tensor, scales, weights, loss_space: int = 0):
     """One native call, nothing attached to autograd: (mean loss, dL/df [B,24], [dL/dW_l],
     [dL/ds_l] as floats) with the scales taken as given numbers."""
     f, target = _f32c(f.detach()), _f32c(target.detach())
@@ -406,9 +441,13 @@ def native_mlp_l1_raw(f: torch.Tensor, target: torch.Tensor, scales, weights):
     gf = torch.empty_like(f)
     gw = torch.empty_like(w)
     gs = torch.empty(len(scales), dtype=torch.float64)
-    NATIVE.lib.qtp_train_mlp_l1_step(f.data_ptr(), target.data_ptr(), b, w.data_ptr(),
-                                     s.data_ptr(), loss.data_ptr(), gf.data_ptr(),
-                                     gw.data_ptr(), gs.data_ptr())
+    rc = NATIVE.lib.qtp_train_mlp_l1_step(f.data_ptr(), target.data_ptr(), b, w.data_ptr(),
+                                          s.data_ptr(), loss.data_ptr(), gf.data_ptr(),
+                                          gw.data_ptr(), gs.data_ptr(), weights[0].shape[0],
+                                          int(loss_space), NATIVE.threads)
+    if rc != 0:
+        raise ValueError(f"native MLP step: hidden width {weights[0].shape[0]} or loss space "
+                         f"{loss_space} is not compiled")
     out_w, off = [], 0
     for x in weights:
         out_w.append(gw[off:off + x.numel()].view(x.shape))
@@ -416,7 +455,7 @@ def native_mlp_l1_raw(f: torch.Tensor, target: torch.Tensor, scales, weights):
     return float(loss) / (3 * b), gf, out_w, [float(g) for g in gs]
 
 
-class _Precomputed(torch.autograd.Function):
+class Precomputed(torch.autograd.Function):
     """A loss whose gradients for `inputs` are already known (one per input, None for none):
     backward hands them out, times the incoming gradient."""
 
@@ -433,12 +472,13 @@ class _Precomputed(torch.autograd.Function):
         return (None, None, *grads)
 
 
-def quant_mlp_l1(f: torch.Tensor, target: torch.Tensor, scales, weights) -> torch.Tensor:
+def quant_mlp_l1(f: torch.Tensor, target: torch.Tensor, scales, weights,
+                 loss_space: int = 0) -> torch.Tensor:
     """mean |quant_mlp(f, scales, weights) - target| as one native call (see
     native_mlp_available), with gradients for f, the scales and the weights."""
-    loss, gf, gw, gs = native_mlp_l1_raw(f, target, scales, weights)
+    loss, gf, gw, gs = native_mlp_l1_raw(f, target, scales, weights, loss_space)
     g_s = [torch.tensor(g, dtype=x.dtype).reshape(x.shape) for g, x in zip(gs, scales)]
-    return _Precomputed.apply(loss, (gf, *g_s, *gw), f, *scales, *weights)
+    return Precomputed.apply(loss, (gf, *g_s, *gw), f, *scales, *weights)
 
 
 def native_layer_forward(x: torch.Tensor, s: float, w: torch.Tensor, relu_in: bool, m: int):
@@ -449,8 +489,11 @@ def native_layer_forward(x: torch.Tensor, s: float, w: torch.Tensor, relu_in: bo
     a = torch.empty(b, w.shape[0], dtype=torch.float32)
     top_v = torch.empty(m, dtype=torch.float32)
     top_i = torch.empty(m, dtype=torch.int64)
-    NATIVE.lib.qtp_train_layer_forward(x.data_ptr(), b, n_in, int(relu_in), float(s), w.data_ptr(),
-                                       a.data_ptr(), m, top_v.data_ptr(), top_i.data_ptr())
+    rc = NATIVE.lib.qtp_train_layer_forward(x.data_ptr(), b, n_in, int(relu_in), float(s),
+                                            w.data_ptr(), a.data_ptr(), m, top_v.data_ptr(),
+                                            top_i.data_ptr(), w.shape[0])
+    if rc != 0:
+        raise ValueError(f"native layer forward: hidden width {w.shape[0]} is not compiled")
     return a, float(top_v[m - 1]), int(top_i[m - 1])
 
 
@@ -467,6 +510,6 @@ def propagate_row(e: torch.Tensor, layer: int, row: int, xs, weights, scales, gw
 
 
 def native_mlp_available(sizes) -> bool:
-    return NATIVE.lib is not None and tuple(sizes) == NATIVE_SIZES
+    return NATIVE.lib is not None and tuple(sizes) in NATIVE_SIZES
 
 

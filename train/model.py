@@ -1,7 +1,8 @@
-"""The quantized triple-plane model of DESIGN §3: U/H/D feature planes sampled bilinearly, then a
+"""The quantized triple-plane model of docs/model.md: U/H/D feature planes sampled bilinearly, then a
 24→32→32→32→3 bias-free ReLU MLP with Brevitas int8 QAT (or the same network in plain fp32)."""
 from __future__ import annotations
 
+import io
 import math
 from pathlib import Path
 
@@ -12,9 +13,12 @@ from torch import nn
 
 from brevitas.nn import QuantIdentity, QuantLinear
 from brevitas.quant import Int8ActPerTensorFloat, Int8WeightPerTensorFloat
+from pipeline.config import QUANTS
+from pipeline.io import atomic_write
+from pipeline.reference import layer_sizes
 
-from .fastpath import (FUSED, NATIVE, QMAX, FastAbsPercentile, _Precomputed,  # noqa: F401
-                       fake_quant, native_layer_forward, native_mlp_available,
+from .fastpath import (FUSED, NATIVE, QMAX, FastAbsPercentile, Precomputed,  # noqa: F401
+                       fake_quant, loss_map, native_layer_forward, native_mlp_available,
                        native_mlp_l1_raw, propagate_row, quant_mlp, quant_mlp_l1, sample_planes)
 
 
@@ -33,8 +37,8 @@ class Int8NarrowWeightPerTensorFloat(Int8WeightPerTensorFloat):
 
 
 # --------------------------------------------------------------------------------------------
-# Bilinear plane sampling (DESIGN §3): texel centres at (i+0.5)/N, U wraps, H and D clamp.
-# Prediction uses infer_cuda.emulator.fetch_bilinear (the kernel's order of operations). Training
+# Bilinear plane sampling (docs/model.md): texel centres at (i+0.5)/N, U wraps, H and D clamp.
+# Prediction uses pipeline.reference.fetch_bilinear (the kernel's order of operations). Training
 # uses F.grid_sample on a plane padded by one texel (wrapped for U, edge for H/D): the same
 # bilinear blend (to float rounding) with a fused forward/backward kernel.
 # --------------------------------------------------------------------------------------------
@@ -61,14 +65,14 @@ def sample_plane(plane: torch.Tensor, coords: torch.Tensor, wrap: bool) -> torch
     return out.view(plane.shape[0], -1).t()
 
 
-def _act_tensor_quant(ident: QuantIdentity):
+def act_tensor_quant(ident: QuantIdentity):
     return ident.act_quant.fused_activation_quant_proxy.tensor_quant
 
 
 def act_scale(ident: QuantIdentity, x: torch.Tensor) -> torch.Tensor:
     """The scale Brevitas's activation quantizer uses for x (same call its forward makes, so the
     statistics phase, the 300-step counter and the learned parameter all advance as in Brevitas)."""
-    tq = _act_tensor_quant(ident)
+    tq = act_tensor_quant(ident)
     bit_width = tq.msb_clamp_bit_width_impl()
     threshold = tq.int_scaling_impl(bit_width)
     return tq.scaling_impl(x, threshold)
@@ -86,8 +90,8 @@ class TriplePlaneModel(nn.Module):
     def __init__(self, resolution: int, hd_resolution: int = 50, channels: int = 8,
                  hidden: int = 32, quant: str = "int8", seed: int = 0, plane_init: float = 0.01):
         super().__init__()
-        if quant not in ("int8", "none"):
-            raise ValueError(f"train.quant: {quant!r} is not one of int8, none")
+        if quant not in QUANTS:
+            raise ValueError(f"train.quant: {quant!r} is not one of {', '.join(QUANTS)}")
         self.quant = quant
         self.channels = channels
         gen = torch.Generator().manual_seed(int(seed))
@@ -97,7 +101,7 @@ class TriplePlaneModel(nn.Module):
         self.plane_u = nn.Parameter(torch.randn(channels, resolution, resolution, generator=gen) * init)
         self.plane_h = nn.Parameter(torch.randn(channels, hd_resolution, hd_resolution, generator=gen) * init)
         self.plane_d = nn.Parameter(torch.randn(channels, hd_resolution, hd_resolution, generator=gen) * init)
-        sizes = [3 * channels, hidden, hidden, hidden, 3]
+        sizes = list(layer_sizes(hidden, channels))
         self.sizes = sizes
         linears, idents = [], []
         for l, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:])):
@@ -144,7 +148,7 @@ class TriplePlaneModel(nn.Module):
         """True when no activation quantizer is in Brevitas's statistics phase any more (eval
         mode, or past collect_stats_steps training steps): the scales no longer read x."""
         for ident in self.idents:
-            sc = _act_tensor_quant(ident).scaling_impl
+            sc = act_tensor_quant(ident).scaling_impl
             if sc.training and sc.counter < sc.collect_stats_steps:
                 return False
         return True
@@ -175,7 +179,7 @@ class TriplePlaneModel(nn.Module):
             return quant_mlp(f, scales, weights)
         pre = False   # x holds the previous layer's accumulator, ReLU not yet applied
         for ident, w in zip(self.idents, weights):
-            sc = _act_tensor_quant(ident).scaling_impl
+            sc = act_tensor_quant(ident).scaling_impl
             if pre and (not sc.training or sc.counter >= sc.collect_stats_steps):
                 # Learned scale: the quantizer never reads x, so the ReLU fuses into it.
                 x = fake_quant(x, act_scale(ident, x), relu=True)
@@ -188,8 +192,9 @@ class TriplePlaneModel(nn.Module):
         return torch.relu(x)
 
     def l1_loss(self, uv, hs, ds, target, mode: str = "brevitas",
-                sampler: str | None = None) -> torch.Tensor:
-        """mean |forward(uv, hs, ds, mode, sampler) - target|, the training loss. In the fused
+                sampler: str | None = None, loss_space: int = 0) -> torch.Tensor:
+        """mean |map(forward(uv, hs, ds, mode, sampler)) - target|, the training loss, with
+        `target` already mapped (fastpath.loss_map; loss_space 0 maps nothing). In the fused
         mode with the native library, the MLP, the loss and their gradients are one native
         call (fastpath.quant_mlp_l1; in Brevitas's statistics phase with the scale's gradient
         through the percentile added, see _statistics_phase_l1); otherwise autograd through
@@ -202,16 +207,17 @@ class TriplePlaneModel(nn.Module):
                 f = self.features(uv, hs, ds, sampler)
                 weights = [lin.weight_quant.tensor_quant(lin.weight)[0] for lin in self.linears]
                 if not learned:
-                    return self._statistics_phase_l1(f, target, weights)
+                    return self._statistics_phase_l1(f, target, weights, loss_space)
                 scales = [act_scale(ident, f) for ident in self.idents]
-                return quant_mlp_l1(f, target, scales, weights)
-        return (self.forward(uv, hs, ds, mode, sampler) - target).abs().mean()
+                return quant_mlp_l1(f, target, scales, weights, loss_space)
+        return (loss_map(self.forward(uv, hs, ds, mode, sampler), loss_space) - target).abs().mean()
 
     def _fast_stats_on(self) -> bool:
-        return all(isinstance(_act_tensor_quant(i).scaling_impl.stats.stats_impl, FastAbsPercentile)
+        return all(isinstance(act_tensor_quant(i).scaling_impl.stats.stats_impl, FastAbsPercentile)
                    for i in self.idents)
 
-    def _statistics_phase_l1(self, f: torch.Tensor, target: torch.Tensor, weights) -> torch.Tensor:
+    def _statistics_phase_l1(self, f: torch.Tensor, target: torch.Tensor, weights,
+                             loss_space: int = 0) -> torch.Tensor:
         """The native step during Brevitas's statistics phase. Each layer's scale is Brevitas's:
         its quantizer is called once per step, as in Brevitas, so the statistics buffer and
         counter advance the same, on the statistic of that layer's input, which a native
@@ -226,7 +232,7 @@ class TriplePlaneModel(nn.Module):
         xs, scales, caps = [], [], []
         x, provided = f.detach(), None
         for l, ident in enumerate(self.idents):
-            fast = _act_tensor_quant(ident).scaling_impl.stats.stats_impl
+            fast = act_tensor_quant(ident).scaling_impl.stats.stats_impl
             fast.capture, fast.provided = True, provided
             try:
                 with torch.enable_grad():
@@ -243,7 +249,7 @@ class TriplePlaneModel(nn.Module):
                 m = fast.rank_from_top(x.shape[0] * wd[l].shape[0])
                 x, value, index = native_layer_forward(x, float(sd), wd[l], l > 0, m)
                 provided = (value, index)
-        loss, gf, gw, gs = native_mlp_l1_raw(f, target, scales, wd)
+        loss, gf, gw, gs = native_mlp_l1_raw(f, target, scales, wd, loss_space)
         for l in reversed(range(n_layers)):
             s, leaf, flat = caps[l]
             d_stat, = torch.autograd.grad(s, leaf, torch.full_like(s, gs[l]))
@@ -257,13 +263,13 @@ class TriplePlaneModel(nn.Module):
             e = torch.zeros(xs[l].shape[1])
             e[col] = d_stat.reshape(()) * slope
             propagate_row(e, l, row, xs, wd, scales, gw, gs, gf)
-        values = [_act_tensor_quant(i).scaling_impl.value for i in self.idents]
+        values = [act_tensor_quant(i).scaling_impl.value for i in self.idents]
         zeros = [torch.zeros_like(v) for v in values]
-        return _Precomputed.apply(loss, (gf, *gw, *zeros), f, *weights, *values)
+        return Precomputed.apply(loss, (gf, *gw, *zeros), f, *weights, *values)
 
     def _native_statistics_ok(self, batch: int) -> bool:
         """The native statistic keeps the top m values (m <= 64: batches up to ~190k)."""
-        fast = _act_tensor_quant(self.idents[1]).scaling_impl.stats.stats_impl
+        fast = act_tensor_quant(self.idents[1]).scaling_impl.stats.stats_impl
         return fast.rank_from_top(batch * self.sizes[1]) <= 64
 
     def use_fast_stats(self, enable: bool = True) -> None:
@@ -272,7 +278,7 @@ class TriplePlaneModel(nn.Module):
         if self.quant != "int8":
             return
         for ident in self.idents:
-            stats = _act_tensor_quant(ident).scaling_impl.stats
+            stats = act_tensor_quant(ident).scaling_impl.stats
             cur = stats.stats_impl
             if enable and not isinstance(cur, FastAbsPercentile):
                 if cur.stats_reduce_dim is not None:
@@ -321,17 +327,6 @@ class TriplePlaneModel(nn.Module):
                 self.plane_d.detach().numpy().astype(np.float32).copy())
 
 
-def direction_coords(wo: np.ndarray, wi: np.ndarray, lift: str):
-    """(hs, ds) float32 [N,2]: concentric-square coordinates of the Rusinkiewicz h and d,
-    computed from float32 directions in float32 (as infer_cuda/emulator.py's squares() does, so
-    fake-quant predictions and the emulator see the same inputs)."""
-    from pipeline.directions import half_diff, hemisphere_to_square
-
-    h, d = half_diff(np.asarray(wi, np.float32), np.asarray(wo, np.float32))
-    return (hemisphere_to_square(h, lift=lift).astype(np.float32),
-            hemisphere_to_square(d, lift=lift).astype(np.float32))
-
-
 # --------------------------------------------------------------------------------------------
 # Trained model on disk (train/model.pt) and the prediction API used by bench
 # --------------------------------------------------------------------------------------------
@@ -341,15 +336,41 @@ MODEL_FORMAT = "qtp-train-model"
 MODEL_VERSION = 1
 
 
-# Prediction samples the planes with the emulator's own fetch (one order of operations, written
-# down in infer_cuda/qtp_device.cuh), so features here equal the emulator's byte for byte.
-from infer_cuda.emulator import fetch_bilinear  # noqa: E402
+def quantizer_state(model: TriplePlaneModel) -> list:
+    """Brevitas's activation-scale state that its state_dict does not carry faithfully: the
+    statistics counter, the running buffer and the raw parameter (during the statistics phase
+    state_dict stores the buffer as the value, which would be multiplied in again at step 300)."""
+    out = []
+    if model.quant != "int8":
+        return out
+    for ident in model.idents:
+        sc = act_tensor_quant(ident).scaling_impl
+        out.append({"counter": int(sc.counter), "buffer": sc.buffer.detach().clone(),
+                    "value": sc.value.detach().clone()})
+    return out
+
+
+def restore_quantizer_state(model: TriplePlaneModel, state: list) -> None:
+    if model.quant != "int8":
+        return
+    with torch.no_grad():
+        for ident, st in zip(model.idents, state):
+            sc = act_tensor_quant(ident).scaling_impl
+            sc.counter = int(st["counter"])
+            sc.buffer.copy_(st["buffer"])
+            sc.value.copy_(st["value"])
+
+
+def save_torch_atomic(path: Path, payload: dict) -> None:
+    """torch.save into a temporary file, then rename (checkpoints and model.pt)."""
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    with atomic_write(path, "wb") as f:
+        f.write(buf.getvalue())
 
 
 def save_trained(path, model: TriplePlaneModel, meta: dict) -> None:
     """model.pt: architecture, Brevitas state and meta (lift, output_space, hashes)."""
-    from .trainer import quantizer_state, save_torch_atomic
-
     payload = {"format": MODEL_FORMAT, "version": MODEL_VERSION,
                "arch": {"resolution": int(model.plane_u.shape[-1]),
                         "hd_resolution": int(model.plane_h.shape[-1]),
@@ -361,8 +382,6 @@ def save_trained(path, model: TriplePlaneModel, meta: dict) -> None:
 
 def load_model_file(path) -> tuple[TriplePlaneModel, dict]:
     """(model in eval mode, meta) from a model.pt; names the file on any problem."""
-    from .trainer import restore_quantizer_state
-
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: trained model missing (run `python -m train`)")
@@ -382,83 +401,3 @@ def load_model_file(path) -> tuple[TriplePlaneModel, dict]:
     return model, dict(payload["meta"])
 
 
-class TrainedModel:
-    """A trained model for prediction: .predict(uv, wo, wi, mode) -> linear RGB; .brevitas_model
-    (the nn.Module, for ONNX/QCDQ export); .quant_trace(features) (Brevitas's integers)."""
-
-    def __init__(self, model: TriplePlaneModel, meta: dict):
-        self.brevitas_model = model
-        self.meta = meta
-        self.lift = meta["lift"]
-        self.output_space = meta["output_space"]
-
-    def squares(self, wo, wi):
-        return direction_coords(wo, wi, self.lift)
-
-    def features(self, uv, hs, ds) -> np.ndarray:
-        """[N,24] float32 features [H, U, D], interpolated in the emulator's order."""
-        m = self.brevitas_model
-        pu, ph, pd = m.planes_numpy()
-        uv = np.asarray(uv, np.float32).reshape(-1, 2)
-        return np.concatenate([fetch_bilinear(ph, np.asarray(hs, np.float32).reshape(-1, 2), False),
-                               fetch_bilinear(pu, uv, True),
-                               fetch_bilinear(pd, np.asarray(ds, np.float32).reshape(-1, 2), False)],
-                              axis=1)
-
-    @torch.no_grad()
-    def mlp_space(self, features: np.ndarray, mode: str = "fake_quant", chunk: int = 1 << 16) -> np.ndarray:
-        """Network output in training space (log1p or linear) for [N,24] features."""
-        if mode not in ("fake_quant", "fp32"):
-            raise ValueError(f"predict mode {mode!r} is not one of fake_quant, fp32")
-        m = self.brevitas_model
-        m.eval()
-        mlp_mode = "brevitas" if mode == "fake_quant" else "fp32"
-        f = np.asarray(features, np.float32).reshape(-1, m.sizes[0])
-        f = np.where(np.isfinite(f), f, np.float32(0))
-        out = [m.mlp(torch.from_numpy(np.ascontiguousarray(f[a:a + chunk])), mlp_mode).numpy()
-               for a in range(0, len(f), chunk)]
-        return np.concatenate(out, axis=0) if out else np.zeros((0, 3), np.float32)
-
-    def predict(self, uv, wo, wi, mode: str = "fake_quant") -> np.ndarray:
-        """Linear RGB float32 [N,3] at texel coords uv [N,2] for view wo and light wi [N,3].
-        mode 'fake_quant': Brevitas int8 fake quantization; 'fp32': the same trained weights
-        with the quantizers disabled."""
-        from .trainer import decode_output
-
-        uv = np.asarray(uv, np.float32).reshape(-1, 2)
-        wo = np.broadcast_to(np.asarray(wo, np.float32), (len(uv), 3))
-        wi = np.broadcast_to(np.asarray(wi, np.float32), (len(uv), 3))
-        hs, ds = self.squares(wo, wi)
-        y = self.mlp_space(self.features(uv, hs, ds), mode)
-        return decode_output(y, self.output_space)
-
-    @torch.no_grad()
-    def quant_trace(self, features) -> dict:
-        """Brevitas's integers per layer for [N,24] features: q[l] int8 [N, in_l] (input of
-        layer l as Brevitas quantized it), acc[l] int32 [N, out_l] (its float accumulation
-        divided by s_in·s_w and rounded), s_in, s_w float32, and rgb (training space)."""
-        m = self.brevitas_model
-        if m.quant != "int8":
-            raise ValueError("quant_trace: model was trained with train.quant=none")
-        m.eval()
-        x = torch.from_numpy(np.where(np.isfinite(f := np.asarray(features, np.float32).reshape(-1, m.sizes[0])),
-                                      f, np.float32(0)))
-        qs, accs, s_in, s_w = [], [], [], []
-        for ident, lin in zip(m.idents, m.linears):
-            qt = ident.act_quant(x)
-            qw = lin.quant_weight()
-            qs.append(qt.int().to(torch.int8).numpy())
-            y = F.linear(qt.value, qw.value)
-            scale = (qt.scale * qw.scale).reshape(())
-            accs.append(torch.round(y / scale).to(torch.int32).numpy())
-            s_in.append(float(qt.scale.reshape(())))
-            s_w.append(float(qw.scale.reshape(())))
-            x = torch.relu(y)
-        return {"q": qs, "acc": accs, "s_in": np.array(s_in, np.float32),
-                "s_w": np.array(s_w, np.float32), "rgb": x.numpy()}
-
-
-def load_trained(train_folder) -> TrainedModel:
-    """The model a train stage left in `train_folder` (its model.pt)."""
-    model, meta = load_model_file(Path(train_folder) / MODEL_FILE)
-    return TrainedModel(model, meta)

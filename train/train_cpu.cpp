@@ -8,13 +8,16 @@
 //    [n*n][c] row-major (row = second coordinate). On purpose unlike the inference fetch, a
 //    non-finite plane value propagates (a diverging plane must show up as a non-finite loss);
 //    a non-finite coordinate gives zero features and no gradient, as in the kernel.
-// 2. One int8 QAT step of the MLP (24 -> 32 -> 32 -> 32 -> 3, DESIGN §3) with its L1 loss:
+// 2. One int8 QAT step of the MLP (24 -> H -> H -> H -> 3, H in {16, 32, 64}) with its L1 loss:
 //    forward, loss and backward for blocks of samples that stay in the L1/L2 cache, where torch
 //    makes a pass over a 2 MB activation per op. The arithmetic is Brevitas's fake quantization
 //    with learned scales (see the comment above qtp_train_mlp_l1_step).
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <thread>
+#include <utility>
+#include <vector>
 
 namespace {
 
@@ -119,6 +122,45 @@ QTP_CLONES void qtp_train_fetch_backward(const float* grad, int64_t grad_stride,
 }  // extern "C"
 
 // ------------------------------------------------------------------------------------------
+// 3. Targets at continuous directions (train.interp): the grid BTF blended multilinearly in
+//    concentric-square coordinates, in the space the loss is taken in:
+//    out[i][c] = sum_k w[j][k] * table[cache[pair[j][k]][texel[i]][c]] with j = which[i], over
+//    the K = 16 grid pairs around direction pair j (pipeline/gridlookup.py gives the pairs and
+//    weights), summed in k order in float32. The cache is float16 [P][texels][3] as synth packs
+//    it (in RAM or memory-mapped); `table` maps each of the 65536 half bit patterns to its value
+//    in the loss's space (train/data.py), so a highlight in one corner image is blended as the
+//    loss sees it, not as a linear value 20x the others.
+// ------------------------------------------------------------------------------------------
+extern "C" {
+
+void qtp_train_blend_targets(const uint16_t* cache, int64_t n_texels, const float* table,
+                             const int64_t* pairs, const float* weights, int32_t k,
+                             const int64_t* which, const int64_t* texels, int64_t count,
+                             float* out) {
+    constexpr int64_t kAhead = 8;   // samples whose reads are prefetched while one is summed
+    auto prefetch = [&](int64_t i) {
+        const int64_t* p = pairs + which[i] * k;
+        for (int32_t j = 0; j < k; ++j) __builtin_prefetch(cache + (p[j] * n_texels + texels[i]) * 3);
+    };
+    for (int64_t i = 0; i < kAhead && i < count; ++i) prefetch(i);
+    for (int64_t i = 0; i < count; ++i) {
+        if (i + kAhead < count) prefetch(i + kAhead);
+        float acc[3] = {0.0f, 0.0f, 0.0f};
+        const int64_t t = texels[i];
+        const int64_t* p = pairs + which[i] * k;
+        const float* wt = weights + which[i] * k;
+        for (int32_t j = 0; j < k; ++j) {
+            if (wt[j] == 0.0f) continue;
+            const uint16_t* v = cache + (p[j] * n_texels + t) * 3;
+            for (int c = 0; c < 3; ++c) acc[c] += wt[j] * table[v[c]];
+        }
+        for (int c = 0; c < 3; ++c) out[i * 3 + c] = acc[c];
+    }
+}
+
+}  // extern "C"
+
+// ------------------------------------------------------------------------------------------
 // 2. The MLP step. Multiply-adds may contract to FMA here (this is training arithmetic, not the
 //    inference contract; torch's own matmuls use FMA too); divisions, roundings and clamps are
 //    the exact IEEE operations of Brevitas's fake quantization.
@@ -138,7 +180,7 @@ QTP_CLONES void qtp_train_fetch_backward(const float* grad, int64_t grad_stride,
 
 namespace {
 
-constexpr int kIn = 24, kHid = 32, kOut = 3, kLayers = 4, kBlock = 64;
+constexpr int kIn = 24, kOut = 3, kLayers = 4, kBlock = 64, kMaxHid = 64;
 
 // Eight floats; GCC lowers the operators to one AVX register (x86-64-v3/v4 clones) or two
 // SSE registers (default clone). Rows of 24 and 32 values are 3 and 4 of them.
@@ -183,7 +225,7 @@ QTP_INLINE V8 round_even(const V8& x) {
 QTP_INLINE V8 quantize(const V8& z) { return clamp_abs(round_even(clamp_abs(z, 128.0f)), 127.0f); }
 
 template <int N, bool Relu>
-inline void fake_quant_row(const float* x, float s, float* xq) {
+QTP_INLINE void fake_quant_row(const float* x, float s, float* xq) {
     for (int k = 0; k < N; k += kLanes) {
         V8 v = load8(x + k);
         if (Relu) v = relu_nan(v);
@@ -194,15 +236,16 @@ inline void fake_quant_row(const float* x, float s, float* xq) {
 // The loops below keep two rows (samples, or output channels) in flight so that eight or six
 // independent multiply-add chains hide the FMA latency; the order of every sum is fixed.
 
-// a[r][o] = sum_i xq[r][i] * w[o][i] for Out = 32 and rows r0, r1; w given transposed.
-template <int In>
-inline void matvec32_x2(const float* xa, const float* xb, const float* wt, float* aa, float* ab) {
-    constexpr int kV = kHid / kLanes;
+// a[r][o] = sum_i xq[r][i] * w[o][i] for Out outputs (a multiple of 8) and rows r0, r1; w given
+// transposed ([In][Out]).
+template <int In, int Out>
+QTP_INLINE void matvec_x2(const float* xa, const float* xb, const float* wt, float* aa, float* ab) {
+    constexpr int kV = Out / kLanes;
     V8 acc_a[kV] = {}, acc_b[kV] = {};
     for (int i = 0; i < In; ++i) {
         const float va = xa[i], vb = xb[i];
         for (int k = 0; k < kV; ++k) {
-            const V8 w = load8(wt + i * kHid + k * kLanes);
+            const V8 w = load8(wt + i * Out + k * kLanes);
             acc_a[k] += va * w;
             acc_b[k] += vb * w;
         }
@@ -215,7 +258,7 @@ inline void matvec32_x2(const float* xa, const float* xb, const float* wt, float
 
 // gw[o][i] += sum_r g[r][o] * xq[r][i] for the rows o0 and o1 (o1 may equal o0: counted once).
 template <int In, int Out>
-inline void grad_weight_x2(int n, const float (*g)[Out], const float (*xq)[In], int o0, int o1,
+QTP_INLINE void grad_weight_x2(int n, const float (*g)[Out], const float (*xq)[In], int o0, int o1,
                            float* gw) {
     constexpr int kV = In / kLanes;
     V8 acc0[kV], acc1[kV];
@@ -238,7 +281,7 @@ inline void grad_weight_x2(int n, const float (*g)[Out], const float (*xq)[In], 
 
 // gxq[i] = sum_o g[o] * w[o][i] for two rows ga, gb at once.
 template <int In, int Out>
-inline void grad_input_x2(const float* ga, const float* gb, const float* w, V8* out_a, V8* out_b) {
+QTP_INLINE void grad_input_x2(const float* ga, const float* gb, const float* w, V8* out_a, V8* out_b) {
     constexpr int kV = In / kLanes;
     for (int k = 0; k < kV; ++k) out_a[k] = out_b[k] = V8{};
     for (int o = 0; o < Out; ++o) {
@@ -255,7 +298,7 @@ inline void grad_input_x2(const float* ga, const float* gb, const float* w, V8* 
 // (exactly when |round(z)| <= 127): gx = gxq * inside (* [x > 0] when Relu),
 // lane += gxq * (inside ? q - z : q) (the scale's gradient, summed per lane).
 template <int In, bool Relu>
-inline void fq_backward_row(const V8* gxq, const float* x, float s, float* gx, V8* lane) {
+QTP_INLINE void fq_backward_row(const V8* gxq, const float* x, float s, float* gx, V8* lane) {
     constexpr int kV = In / kLanes;
     const V8 zero = splat(0.0f), edge = splat(127.5f);
     for (int k = 0; k < kV; ++k) {
@@ -273,7 +316,7 @@ inline void fq_backward_row(const V8* gxq, const float* x, float s, float* gx, V
 // ([n][Out]); x is the layer's input before fake quantization ([n][In]): gw += g^T . xq,
 // gxq = g . w, then the fake-quant backward into gx and *gs (lanes summed in a fixed order).
 template <int In, int Out, bool Relu>
-inline void layer_backward(int n, const float (*g)[Out], const float (*x)[In],
+QTP_INLINE void layer_backward(int n, const float (*g)[Out], const float (*x)[In],
                            const float (*xq)[In], const float* w, float s, float* gw,
                            float (*gx)[In], double* gs) {
     constexpr int kV = In / kLanes;
@@ -294,10 +337,10 @@ inline void layer_backward(int n, const float (*g)[Out], const float (*x)[In],
 }
 
 // a = fq(x, s) . W^T for two rows (fq of relu(x) when relu), as the step's forward does it.
-template <int In>
-inline void forward_pair(const float* xa, const float* xb, bool relu, float s, const float* wt,
+template <int In, int H>
+QTP_INLINE void forward_pair(const float* xa, const float* xb, bool relu, float s, const float* wt,
                          float* aa, float* ab) {
-    alignas(64) float xq[2][kHid];
+    alignas(64) float xq[2][In];
     if (relu) {
         fake_quant_row<In, true>(xa, s, xq[0]);
         fake_quant_row<In, true>(xb, s, xq[1]);
@@ -305,28 +348,50 @@ inline void forward_pair(const float* xa, const float* xb, bool relu, float s, c
         fake_quant_row<In, false>(xa, s, xq[0]);
         fake_quant_row<In, false>(xb, s, xq[1]);
     }
-    matvec32_x2<In>(xq[0], xq[1], wt, aa, ab);
+    matvec_x2<In, H>(xq[0], xq[1], wt, aa, ab);
 }
 
-}  // namespace
-
-extern "C" {
-
-// One training step's MLP part, loss L = mean |relu(x_4) - target| over count*3 values:
+// One training step's MLP part, loss L = mean |map(relu(x_4)) - target| over count*3 values
+// (map: loss_map above; target already mapped by the caller):
 //   x_0 = features [count][24]; for l = 0..3: xq_l = fq(x_l, s[l]) (fq of relu for l > 0),
 //   x_{l+1} = xq_l . W_l^T; pred = relu(x_4).
 // W_l are the Brevitas-quantized weights, row-major [out][in], packed one after the other
-// (24*32 + 32*32 + 32*32 + 32*3 floats); s[l] the activation scales.
-// Outputs: the sum of |pred - target| (double), grad_features [count][24] = dL/dx_0,
+// (24*H + H*H + H*H + H*3 floats); s[l] the activation scales.
+// Outputs: the sum of |map(pred) - target| (double), grad_features [count][24] = dL/dx_0,
 // grad_w (same packing as w) = dL/dW_l, grad_s[l] = dL/ds[l]. The loss gradient is
-// sign(pred - target) / (3 count) (sign(0) = 0), through relu as [x_4 > 0]: the gradients
+// sign(map(pred) - target)·map'(pred) / (3 count) (sign(0) = 0), through relu as [x_4 > 0]:
+// the gradients
 // autograd computes through Brevitas's modules (round straight-through, the clamp passing
 // gradient inside, the scale's path), compared with them in tests/test_train_model.py.
 // Blocks go in order and every sum has a fixed order: the result depends on the inputs only.
-QTP_MLP_CLONES void qtp_train_mlp_l1_step(const float* features, const float* target,
-                                          int64_t count, const float* w, const float* s,
-                                          double* loss_sum, float* grad_features,
-                                          float* grad_w, double* grad_s) {
+// The loss's map of a prediction p >= 0 (train.loss, fastpath.LOSS_MAPS): 0 = p itself (L1 in
+// the output space); 1 = display(p), 2 = display(expm1(p)) for a log1p model, where display(x)
+// is the sRGB transfer for x <= 1 continued by 1 + (1.055/2.4)·ln(x) above (same value and slope
+// at 1, so a highlight still pulls a prediction up, gently). *t = map, *dt = its derivative.
+QTP_INLINE void loss_map(float p, int space, float* t, float* dt) {
+    float x = p, dx = 1.0f;
+    if (space == 2) {
+        x = std::expm1(p);
+        dx = x + 1.0f;
+    }
+    if (x <= 0.0031308f) {
+        *t = 12.92f * x;
+        *dt = 12.92f * dx;
+    } else if (x <= 1.0f) {
+        const float e = std::pow(x, 1.0f / 2.4f);
+        *t = 1.055f * e - 0.055f;
+        *dt = (1.055f / 2.4f) * (e / x) * dx;
+    } else {
+        *t = 1.0f + (1.055f / 2.4f) * std::log(x);
+        *dt = (1.055f / 2.4f) / x * dx;
+    }
+}
+
+template <int kHid>
+QTP_INLINE void mlp_l1_step(const float* features, const float* target, int64_t begin,
+                            int64_t end, int64_t count, const float* w, const float* s,
+                            double* loss_sum, float* grad_features, float* grad_w,
+                            double* grad_s, int loss_space) {
     constexpr int kW0 = kIn * kHid, kW1 = kHid * kHid, kW3 = kHid * kOut;
     constexpr int kWAll = kW0 + 2 * kW1 + kW3;
     const float* w0 = w;
@@ -352,23 +417,23 @@ QTP_MLP_CLONES void qtp_train_mlp_l1_step(const float* features, const float* ta
     alignas(64) float a3[kBlock][kHid], xq3[kBlock][kHid];
     alignas(64) float a4[kBlock][kOut], g4[kBlock][kOut];
     alignas(64) float g3[kBlock][kHid], g2[kBlock][kHid], g1[kBlock][kHid];
-    for (int64_t base = 0; base < count; base += kBlock) {
-        const int n = static_cast<int>(count - base < kBlock ? count - base : kBlock);
+    for (int64_t base = begin; base < end; base += kBlock) {
+        const int n = static_cast<int>(end - base < kBlock ? end - base : kBlock);
         const float (*f)[kIn] = reinterpret_cast<const float (*)[kIn]>(features + base * kIn);
         for (int r = 0; r < n; ++r) fake_quant_row<kIn, false>(f[r], s[0], xq0[r]);
         for (int r = 0; r < n; r += 2) {
             const int rb = r + 1 < n ? r + 1 : r;
-            matvec32_x2<kIn>(xq0[r], xq0[rb], wt0, a1[r], a1[rb]);
+            matvec_x2<kIn, kHid>(xq0[r], xq0[rb], wt0, a1[r], a1[rb]);
         }
         for (int r = 0; r < n; ++r) fake_quant_row<kHid, true>(a1[r], s[1], xq1[r]);
         for (int r = 0; r < n; r += 2) {
             const int rb = r + 1 < n ? r + 1 : r;
-            matvec32_x2<kHid>(xq1[r], xq1[rb], wt1, a2[r], a2[rb]);
+            matvec_x2<kHid, kHid>(xq1[r], xq1[rb], wt1, a2[r], a2[rb]);
         }
         for (int r = 0; r < n; ++r) fake_quant_row<kHid, true>(a2[r], s[2], xq2[r]);
         for (int r = 0; r < n; r += 2) {
             const int rb = r + 1 < n ? r + 1 : r;
-            matvec32_x2<kHid>(xq2[r], xq2[rb], wt2, a3[r], a3[rb]);
+            matvec_x2<kHid, kHid>(xq2[r], xq2[rb], wt2, a3[r], a3[rb]);
         }
         for (int r = 0; r < n; ++r) {
             fake_quant_row<kHid, true>(a3[r], s[3], xq3[r]);
@@ -384,10 +449,13 @@ QTP_MLP_CLONES void qtp_train_mlp_l1_step(const float* features, const float* ta
         for (int r = 0; r < n; ++r) {
             const float* t = target + (base + r) * kOut;
             for (int o = 0; o < kOut; ++o) {
-                const float d = (a4[r][o] < 0.0f ? 0.0f : a4[r][o]) - t[o];
+                const float p = a4[r][o] < 0.0f ? 0.0f : a4[r][o];
+                float m = p, dm = 1.0f;
+                if (loss_space) loss_map(p, loss_space, &m, &dm);
+                const float d = m - t[o];
                 block_loss += std::fabs(d);
                 const float sign = d > 0.0f ? 1.0f : (d < 0.0f ? -1.0f : 0.0f);
-                g4[r][o] = a4[r][o] > 0.0f ? sign * inv_n : 0.0f;
+                g4[r][o] = a4[r][o] > 0.0f ? sign * dm * inv_n : 0.0f;
             }
         }
         loss += block_loss;
@@ -404,16 +472,16 @@ QTP_MLP_CLONES void qtp_train_mlp_l1_step(const float* features, const float* ta
 }
 
 // One layer's forward for Brevitas's statistics phase, with the statistic the next layer's
-// quantizer needs: a = fq(x, s) . W^T (fq of relu(x) when relu_in; W [32][in_dim], in_dim 24
-// or 32), the same arithmetic as qtp_train_mlp_l1_step (same functions, so the same bits),
+// quantizer needs: a = fq(x, s) . W^T (fq of relu(x) when relu_in; W [H][in_dim], in_dim 24
+// or H), the same arithmetic as qtp_train_mlp_l1_step (same functions, so the same bits),
 // and the m largest values of relu(a) over all count*32 elements with their flat indices,
 // largest first (top_val[m-1] is the m-th largest; ties keep the lower index first). A NaN is
 // never selected (a NaN input still reaches the loss through the full step).
-QTP_MLP_CLONES void qtp_train_layer_forward(const float* x, int64_t count, int32_t in_dim,
-                                            int32_t relu_in, float s, const float* w,
-                                            float* a_out, int32_t m, float* top_val,
-                                            int64_t* top_idx) {
-    alignas(64) float wt[kHid * kHid];
+template <int kHid>
+QTP_INLINE void layer_forward(const float* x, int64_t count, int32_t in_dim, int32_t relu_in,
+                              float s, const float* w, float* a_out, int32_t m, float* top_val,
+                              int64_t* top_idx) {
+    alignas(64) float wt[kHid * kHid > kIn * kHid ? kHid * kHid : kIn * kHid];
     for (int o = 0; o < kHid; ++o)
         for (int i = 0; i < in_dim; ++i) wt[i * kHid + o] = w[o * in_dim + i];
     for (int j = 0; j < m; ++j) {
@@ -423,11 +491,11 @@ QTP_MLP_CLONES void qtp_train_layer_forward(const float* x, int64_t count, int32
     for (int64_t r = 0; r < count; r += 2) {
         const int64_t rb = r + 1 < count ? r + 1 : r;
         if (in_dim == kIn)
-            forward_pair<kIn>(x + r * in_dim, x + rb * in_dim, relu_in != 0, s, wt,
-                              a_out + r * kHid, a_out + rb * kHid);
+            forward_pair<kIn, kHid>(x + r * in_dim, x + rb * in_dim, relu_in != 0, s, wt,
+                                    a_out + r * kHid, a_out + rb * kHid);
         else
-            forward_pair<kHid>(x + r * in_dim, x + rb * in_dim, relu_in != 0, s, wt,
-                               a_out + r * kHid, a_out + rb * kHid);
+            forward_pair<kHid, kHid>(x + r * in_dim, x + rb * in_dim, relu_in != 0, s, wt,
+                                     a_out + r * kHid, a_out + rb * kHid);
         for (int64_t rr = r; rr <= rb; ++rr) {
             const float* a = a_out + rr * kHid;
             for (int o = 0; o < kHid; ++o) {
@@ -444,6 +512,92 @@ QTP_MLP_CLONES void qtp_train_layer_forward(const float* x, int64_t count, int32
             }
             if (rb == r) break;
         }
+    }
+}
+
+// One clone set per width (each a function of its own, so that the inlined step is compiled
+// for the ISA of the clone; one function holding all three would exceed the inliner's budget).
+#define QTP_WIDTH(H)                                                                           \
+    QTP_MLP_CLONES void mlp_l1_step_##H(const float* f, const float* t, int64_t b, int64_t e,   \
+                                        int64_t n, const float* w, const float* s, double* l,   \
+                                        float* gf, float* gw, double* gs, int ls) {             \
+        mlp_l1_step<H>(f, t, b, e, n, w, s, l, gf, gw, gs, ls);                                \
+    }                                                                                          \
+    QTP_MLP_CLONES void layer_forward_##H(const float* x, int64_t n, int32_t in_dim, int32_t relu,\
+                                          float s, const float* w, float* a, int32_t m,         \
+                                          float* tv, int64_t* ti) {                              \
+        layer_forward<H>(x, n, in_dim, relu, s, w, a, m, tv, ti);                              \
+    }
+QTP_WIDTH(16)
+QTP_WIDTH(32)
+QTP_WIDTH(64)
+#undef QTP_WIDTH
+
+using StepFn = void (*)(const float*, const float*, int64_t, int64_t, int64_t, const float*,
+                        const float*, double*, float*, float*, double*, int);
+
+}  // namespace
+
+extern "C" {
+
+// The C entry points take the hidden width H and run the instantiation for it (16, 32 or 64);
+// another width (or loss space) leaves the outputs untouched and returns a negative code.
+// The step splits its samples over `threads` threads in whole blocks: thread t takes the t-th
+// contiguous part into gradient buffers of its own, which are then summed in thread order, so
+// the result depends on the inputs and the thread count only.
+int32_t qtp_train_mlp_l1_step(const float* features, const float* target, int64_t count,
+                              const float* w, const float* s, double* loss_sum,
+                              float* grad_features, float* grad_w, double* grad_s,
+                              int32_t hidden, int32_t loss_space, int32_t threads) {
+    if (loss_space < 0 || loss_space > 2) return -2;
+    StepFn fn = hidden == 16 ? mlp_l1_step_16 : hidden == 32 ? mlp_l1_step_32
+              : hidden == 64 ? mlp_l1_step_64 : nullptr;
+    if (fn == nullptr) return -1;
+    const int64_t n_words = static_cast<int64_t>(kIn) * hidden + 2LL * hidden * hidden + hidden * kOut;
+    const int64_t blocks = (count + kBlock - 1) / kBlock;
+    int t_count = threads < 1 ? 1 : threads;
+    if (t_count > blocks) t_count = static_cast<int>(blocks > 0 ? blocks : 1);
+    if (t_count == 1) {
+        fn(features, target, 0, count, count, w, s, loss_sum, grad_features, grad_w, grad_s, loss_space);
+        return 0;
+    }
+    std::vector<float> gw(static_cast<size_t>(t_count) * n_words);
+    std::vector<double> gs(static_cast<size_t>(t_count) * kLayers), loss(t_count);
+    std::vector<std::thread> pool;
+    auto range = [&](int t) {
+        const int64_t b = blocks * t / t_count * kBlock;
+        const int64_t e = blocks * (t + 1) / t_count * kBlock;
+        return std::pair<int64_t, int64_t>(b, e < count ? e : count);
+    };
+    for (int t = 1; t < t_count; ++t) {
+        const auto [b, e] = range(t);
+        pool.emplace_back(fn, features, target, b, e, count, w, s, &loss[t], grad_features,
+                          gw.data() + t * n_words, gs.data() + t * kLayers, loss_space);
+    }
+    {
+        const auto [b, e] = range(0);
+        fn(features, target, b, e, count, w, s, &loss[0], grad_features, gw.data(), gs.data(), loss_space);
+    }
+    for (auto& th : pool) th.join();
+    *loss_sum = 0.0;
+    for (int l = 0; l < kLayers; ++l) grad_s[l] = 0.0;
+    for (int64_t i = 0; i < n_words; ++i) grad_w[i] = 0.0f;
+    for (int t = 0; t < t_count; ++t) {
+        *loss_sum += loss[t];
+        for (int l = 0; l < kLayers; ++l) grad_s[l] += gs[t * kLayers + l];
+        for (int64_t i = 0; i < n_words; ++i) grad_w[i] += gw[t * n_words + i];
+    }
+    return 0;
+}
+
+int32_t qtp_train_layer_forward(const float* x, int64_t count, int32_t in_dim, int32_t relu_in,
+                                float s, const float* w, float* a_out, int32_t m, float* top_val,
+                                int64_t* top_idx, int32_t hidden) {
+    switch (hidden) {
+        case 16: layer_forward_16(x, count, in_dim, relu_in, s, w, a_out, m, top_val, top_idx); return 0;
+        case 32: layer_forward_32(x, count, in_dim, relu_in, s, w, a_out, m, top_val, top_idx); return 0;
+        case 64: layer_forward_64(x, count, in_dim, relu_in, s, w, a_out, m, top_val, top_idx); return 0;
+        default: return -1;
     }
 }
 

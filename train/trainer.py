@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import io
 import math
+import queue
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -12,18 +14,25 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pipeline.config import LOOPS
 from pipeline.console import get_logger, progress
+from pipeline.errors import UserError
 from pipeline.io import atomic_write
+from pipeline.metrics import display, psnr
+from pipeline.reference import decode
 
 from .data import EvalSet, TrainSamples
-from .model import FUSED, NATIVE, TriplePlaneModel, _act_tensor_quant
+from .fastpath import LOSS_SPACES
+from .model import (FUSED, NATIVE, TriplePlaneModel, quantizer_state, restore_quantizer_state,
+                    save_torch_atomic)
 
+LOG_FILE = "log.csv"
 LOG_COLUMNS = ("epoch", "samples", "wall_s", "loss", "lr", "val_psnr", "bad_steps")
 CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_FORMAT = "qtp-train-checkpoint"
 
 
-class TrainingError(RuntimeError):
+class TrainingError(UserError, RuntimeError):
     """Training cannot go on (diverged, bad input); the message says why and what to change."""
 
 
@@ -40,31 +49,6 @@ def lr_at(t_epochs: float, lr_max: float, lr_min: float, first: int, mult: int) 
 def epoch_seed(seed: int, epoch: int) -> int:
     """Batches of epoch e depend on (seed, e) only, so a resumed run draws the same batches."""
     return (int(seed) * 1_000_003 + int(epoch) * 7919 + 12345) % (1 << 62)
-
-
-def quantizer_state(model: TriplePlaneModel) -> list:
-    """Brevitas's activation-scale state that its state_dict does not carry faithfully: the
-    statistics counter, the running buffer and the raw parameter (during the statistics phase
-    state_dict stores the buffer as the value, which would be multiplied in again at step 300)."""
-    out = []
-    if model.quant != "int8":
-        return out
-    for ident in model.idents:
-        sc = _act_tensor_quant(ident).scaling_impl
-        out.append({"counter": int(sc.counter), "buffer": sc.buffer.detach().clone(),
-                    "value": sc.value.detach().clone()})
-    return out
-
-
-def restore_quantizer_state(model: TriplePlaneModel, state: list) -> None:
-    if model.quant != "int8":
-        return
-    with torch.no_grad():
-        for ident, st in zip(model.idents, state):
-            sc = _act_tensor_quant(ident).scaling_impl
-            sc.counter = int(st["counter"])
-            sc.buffer.copy_(st["buffer"])
-            sc.value.copy_(st["value"])
 
 
 def build_optimizer(model: TriplePlaneModel, tc) -> torch.optim.Optimizer:
@@ -120,7 +104,41 @@ class TrainResult:
     optimizer: object = None
 
 
-def _grads_finite(params) -> bool:
+def prefetched(make, count: int, depth: int = 2):
+    """Yield make() `count` times, each made on a worker thread while the caller works on the
+    one before (the batch's gathers and direction maps overlap the native step, which releases
+    the GIL): the second core's share of a step. make() runs in order on one thread, so the
+    batches are those of a plain loop, byte for byte."""
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def work():
+        try:
+            for _ in range(count):
+                if stop.is_set():
+                    return
+                q.put(("ok", make()))
+        except BaseException as e:      # handed to the consumer, raised there
+            q.put(("error", e))
+
+    t = threading.Thread(target=work, name="batches", daemon=True)
+    t.start()
+    try:
+        for _ in range(count):
+            kind, value = q.get()
+            if kind == "error":
+                raise value
+            yield value
+    finally:
+        stop.set()
+        while t.is_alive():             # unblock a worker waiting on a full queue
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                t.join(0.01)
+
+
+def grads_finite(params) -> bool:
     for p in params:
         if p.grad is not None and not bool(torch.isfinite(p.grad).all()):
             return False
@@ -146,31 +164,13 @@ def predict_space(model: TriplePlaneModel, uv, hs, ds, mode: str, chunk: int = 1
     return np.concatenate(out, axis=0) if out else np.zeros((0, 3), np.float32)
 
 
-def decode_output(y: np.ndarray, output_space: str) -> np.ndarray:
-    """Network output -> linear RGB float32 (exp(y)-1 in float64, rounded once, like the
-    emulator)."""
-    if output_space == "log1p":
-        return np.expm1(np.asarray(y, np.float64)).astype(np.float32)
-    return np.asarray(y, np.float32)
-
-
 def eval_psnr(model: TriplePlaneModel, held: EvalSet, output_space: str,
               mode: str = "brevitas") -> float:
-    """Mean over the set's pairs of the display-transform PSNR (DESIGN §6)."""
-    from bench.metrics import display, psnr
-
+    """Mean over the set's pairs of the display-transform PSNR (docs/benchmarks.md)."""
     y = predict_space(model, held.uv, held.hs, held.ds, mode)
-    pred = decode_output(y, output_space).reshape(held.images.shape)
+    pred = decode(y, output_space).reshape(held.images.shape)
     vals = [psnr(display(held.images[k]), display(pred[k])) for k in range(held.k)]
     return float(np.mean(vals))
-
-
-def save_torch_atomic(path: Path, payload: dict) -> None:
-    """torch.save into a temporary file, then rename (checkpoints and model.pt)."""
-    buf = io.BytesIO()
-    torch.save(payload, buf)
-    with atomic_write(path, "wb") as f:
-        f.write(buf.getvalue())
 
 
 def _load_checkpoint(path: Path, resume_key: dict, log):
@@ -208,12 +208,16 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
     loop: 'fused' (fast path) or 'brevitas' (Brevitas modules as they are); default tc.loop.
     stop_after_epochs / time_budget_s end the run early (tests, benchmarks)."""
     log = get_logger(log_name)
-    torch.set_num_threads(int(tc.threads))
+    # torch's own ops stay on one thread: on 2 shared cores its OpenMP barriers stall when
+    # another process holds a core (measured 4x slower); the native step splits its batch.
+    torch.set_num_threads(1)
+    NATIVE.threads = int(tc.threads)
     loop = loop or getattr(tc, "loop", "fused")
-    if loop not in ("fused", "brevitas"):
-        raise TrainingError(f"train.loop: {loop!r} is not one of fused, brevitas")
+    if loop not in LOOPS:
+        raise TrainingError(f"train.loop: {loop!r} is not one of {', '.join(LOOPS)}")
     mode = "fp32" if tc.quant == "none" else loop
-    samples = TrainSamples(dataset, output_space)
+    loss_space = LOSS_SPACES[(tc.loss, output_space)]
+    samples = TrainSamples(dataset, output_space, loss_space, tc.interp)
     held = EvalSet(dataset, "validation", tc.eval_pairs)
     steps = max(1, math.ceil(tc.samples_per_epoch / tc.batch_size))
     resume_key = dict(resume_key or {})
@@ -238,18 +242,19 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
         loss_sum, loss_n = 0.0, 0
         lr = tc.lr_max
         bar = progress(range(steps), total=steps, desc=f"epoch {epoch + 1}/{tc.epochs}", unit="step")
+        batches = prefetched(lambda: samples.batch(gen, tc.batch_size), steps)
         for step in bar:
             lr = lr_at(epoch + step / steps, tc.lr_max, tc.lr_min, tc.restart_first, tc.restart_mult)
             for g in opt.param_groups:
                 g["lr"] = lr
-            uv, hs, ds, target = samples.batch(gen, tc.batch_size)
+            uv, hs, ds, target = next(batches)
             qstate = quantizer_state(model)
-            loss = model.l1_loss(uv, hs, ds, target, mode=mode)
+            loss = model.l1_loss(uv, hs, ds, target, mode=mode, loss_space=loss_space)
             opt.zero_grad(set_to_none=True)
             ok = bool(torch.isfinite(loss))
             if ok:
                 loss.backward()
-                ok = _grads_finite(params)
+                ok = grads_finite(params)
             if not ok:
                 # Skip: no update, and undo what the statistics phase took from this batch.
                 opt.zero_grad(set_to_none=True)
@@ -286,7 +291,7 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
                  f"{steps * tc.batch_size / max(time.perf_counter() - t0, 1e-9) / 1e3:.0f} k samples/s"
                  + (f", validation PSNR {psnr:.2f} dB" if psnr is not None else ""))
         if out is not None:
-            write_log_csv(Path(out) / "log.csv", res.log)
+            write_log_csv(Path(out) / LOG_FILE, res.log)
             save_torch_atomic(ck_path, {
                 "format": CHECKPOINT_FORMAT, "resume_key": resume_key, "epoch": epoch + 1,
                 "model": model.state_dict(), "quantizers": quantizer_state(model),

@@ -1,4 +1,4 @@
-"""Image quality metrics of DESIGN §6: PSNR and SSIM on display-transformed images (clip to
+"""Image quality metrics of docs/benchmarks.md: PSNR and SSIM on display-transformed images (clip to
 [0,1], sRGB transfer, data_range 1) and FLIP (HDR) on linear values, per image and mean."""
 from __future__ import annotations
 
@@ -29,7 +29,7 @@ def srgb_decode(encoded: np.ndarray) -> np.ndarray:
 
 
 def display(linear: np.ndarray) -> np.ndarray:
-    """Display transform of DESIGN §6: clip to [0,1], then the sRGB transfer. NaN stays NaN, so a
+    """Display transform of docs/benchmarks.md: clip to [0,1], then the sRGB transfer. NaN stays NaN, so a
     broken prediction shows up as a non-finite metric instead of being clipped away."""
     x = np.asarray(linear, dtype=np.float64)
     return srgb_encode(np.clip(x, 0.0, 1.0))

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from bench.backends import BACKENDS, LABELS
-from bench.metrics import batch_metrics
+from pipeline.metrics import batch_metrics
 
 
 def synthetic_results(k: int = 3, r: int = 16, seed: int = 0):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import glob
 import os
 
-from .console import get_logger
+from pipeline.console import get_logger
 
 LLVM19_GLOBS = ("/usr/lib/x86_64-linux-gnu/libLLVM.so.19*", "/usr/lib/x86_64-linux-gnu/libLLVM-19.so",
                 "/usr/lib/aarch64-linux-gnu/libLLVM.so.19*", "/usr/lib/aarch64-linux-gnu/libLLVM-19.so",

@@ -14,10 +14,11 @@ import numpy as np
 
 from infer_cuda import emulator as emu
 from infer_cuda import kernel
-from infer_cuda.synthetic import random_export
+from bench.synthetic import random_export
 from pipeline.config import REPO_ROOT
 from pipeline.directions import heldout_pairs
 from pipeline.io import write_json_atomic
+from pipeline.reference import network_inputs, texel_uv
 
 
 def compare(export: Path, packed: np.ndarray, repeats: int) -> dict:
@@ -37,15 +38,14 @@ def heldout_inputs(export: Path, k: int, resolution: int, seed: int) -> np.ndarr
     """Every texel of K held-out (view, light) pairs, packed as the kernel takes them."""
     em = emu.load(export)
     pairs = heldout_pairs(k, seed, lift=em.lift, dtype=np.float32)
-    h2, d2 = em.squares(pairs.wi, pairs.wo)
-    c = ((np.arange(resolution) + 0.5) / resolution).astype(np.float32)
-    uv = np.stack(np.meshgrid(c, c), -1).reshape(-1, 2)
+    h2, d2 = network_inputs(pairs.wo, pairs.wi, em.lift)
+    uv = texel_uv(resolution)
     n = len(uv)
     return kernel.pack_inputs(np.tile(uv, (k, 1)), np.repeat(h2, n, 0), np.repeat(d2, n, 0))
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m infer_cuda.gpu_check", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m bench.gpu_check", description=__doc__)
     ap.add_argument("--export", default=None, help="export folder (default: a seeded synthetic one)")
     ap.add_argument("--random", type=int, default=1 << 22, help="random 6D inputs compared")
     ap.add_argument("--heldout-pairs", type=int, default=16)

@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.directions import LIFTS
+from pipeline.errors import UserError
 from pipeline.io import (atomic_path, canonical_json, read_exr, read_json, sha256_bytes,
                          sha256_file, write_exr, write_json_atomic)
 
@@ -49,7 +51,7 @@ CACHE_VALIDATION = cache_file("validation")
 HALF_MAX = 65504.0  # largest finite float16; brighter samples are clamped to it
 
 
-class DatasetError(ValueError):
+class DatasetError(UserError, ValueError):
     """A dataset folder or file that cannot be used; the message names the file."""
 
 
@@ -187,6 +189,15 @@ class Dataset:
     validation_wo: np.ndarray    # float32 [V, 3]
     validation_wi: np.ndarray
 
+    def squares(self, name: str):
+        """(so, si) float64 [K, 2]: concentric-square points of an off-grid split's view and light
+        directions, as drawn (the manifest's exact values)."""
+        if name not in OFF_GRID_SPLITS:
+            raise ValueError(f"split {name!r} is not one of {', '.join(OFF_GRID_SPLITS)}")
+        rec = self.manifest[name]
+        return (np.asarray(rec["so"], np.float64).reshape(-1, 2),
+                np.asarray(rec["si"], np.float64).reshape(-1, 2))
+
     def split(self, name: str):
         """(images, wo, wi) of an off-grid split: 'heldout' (test) or 'validation'."""
         if name not in OFF_GRID_SPLITS:
@@ -211,70 +222,111 @@ def _mmap(path: Path, shape: list[int]) -> np.ndarray:
     return a
 
 
-def load(folder, verify: bool = False) -> Dataset:
-    """Open a dataset folder. Checks the manifest, that every listed file is present with its
-    recorded size and that each cache was packed from the listed EXRs; verify=True also
-    recomputes every file's sha256. Raises DatasetError naming the bad file."""
+def _expect(cond: bool, where: Path, what: str) -> None:
+    if not cond:
+        raise DatasetError(f"{where}: {what}")
+
+
+def _int(value, where: Path, key: str, lo: int = 0) -> int:
+    _expect(isinstance(value, int) and not isinstance(value, bool) and value >= lo, where,
+            f"{key} must be an integer >= {lo}, got {value!r}")
+    return value
+
+
+def _directions(value, where: Path, key: str) -> np.ndarray:
+    try:
+        a = np.asarray(value, np.float64)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{where}: {key} is not a list of numbers") from None
+    _expect(a.ndim == 2 and a.shape[1:] == (3,) and np.all(np.isfinite(a)), where,
+            f"{key} must be finite [N, 3] directions, got shape {a.shape}")
+    return a
+
+
+def load(folder, verify: bool = False, verify_caches: bool | None = None) -> Dataset:
+    """Open a dataset folder. Checks the manifest (types, sizes, directions), that every listed
+    file is present with its recorded size and that each cache was packed from the listed EXRs;
+    verify=True also recomputes every file's sha256, verify_caches (default: verify) that of the
+    caches alone (what training reads: a corrupted cache is refused, never trained on). Raises
+    DatasetError naming the bad file and what to do."""
     folder = Path(folder)
     mpath = folder / MANIFEST
+    verify_caches = verify if verify_caches is None else verify_caches
+    rerun = "rerun `python -m synth --force` to render the dataset again"
     try:
         raw = mpath.read_bytes()
         man = json.loads(raw)
     except FileNotFoundError:
         raise DatasetError(f"{mpath}: manifest missing (run `python -m synth`)") from None
-    except ValueError as e:
-        raise DatasetError(f"{mpath}: not valid JSON ({e})") from None
+    except (ValueError, OSError) as e:
+        raise DatasetError(f"{mpath}: not valid JSON ({e}); {rerun}") from None
+    _expect(isinstance(man, dict), mpath, f"top level is not an object; {rerun}")
     if man.get("format") != FORMAT or man.get("version") != VERSION:
         raise DatasetError(f"{mpath}: format {man.get('format')!r} version {man.get('version')!r}, "
-                           f"expected {FORMAT!r} version {VERSION}")
+                           f"expected {FORMAT!r} version {VERSION}; {rerun}")
     try:
-        r, n = int(man["resolution"]), int(man["n_dirs"])
-        files = man["files"]
-        grid = man["grid"]
+        r = _int(man["resolution"], mpath, "resolution", 1)
+        n = _int(man["n_dirs"], mpath, "n_dirs", 1)
+        files, grid, caches_rec = man["files"], man["grid"], man["caches"]
+        _expect(isinstance(files, dict) and isinstance(grid, dict) and isinstance(caches_rec, dict),
+                mpath, "files, grid and caches must be objects")
+        _expect(man.get("lift") in LIFTS, mpath, f"lift {man.get('lift')!r} is not one of {LIFTS}")
         offgrid = {name: man[name] for name in OFF_GRID_SPLITS}
-        dirs = np.asarray(grid["directions"]["vectors"], np.float64)
-    except (KeyError, TypeError, ValueError) as e:
-        raise DatasetError(f"{mpath}: missing or malformed key {e}") from None
-    for rel, rec in files.items():
-        p = folder / rel
-        if not p.is_file():
-            raise DatasetError(f"{p}: listed in the manifest but missing")
-        if p.stat().st_size != rec["size"]:
-            raise DatasetError(f"{p}: size {p.stat().st_size}, manifest says {rec['size']}")
-        if verify and sha256_file(p) != rec["sha256"]:
-            raise DatasetError(f"{p}: sha256 does not match the manifest (corrupt)")
-    caches = {}
-    for split, name, rels in (("grid", CACHE_GRID, grid["files"]),
-                              *((k, cache_file(k), v["files"]) for k, v in offgrid.items())):
-        rec = man["caches"][name]
-        src = sources_digest({f: files[f]["sha256"] for f in rels})
-        if rec["sources"] != src:
-            raise DatasetError(f"{folder / name}: packed from other EXRs than the manifest lists "
-                               f"(rerun `python -m synth` to rebuild it)")
-        if verify and sha256_file(folder / name) != rec["sha256"]:
-            raise DatasetError(f"{folder / name}: sha256 does not match the manifest (corrupt)")
-        caches[split] = _mmap(folder / name, rec["shape"])
-    if dirs.shape != (n * n, 3) or caches["grid"].shape[0] != n ** 4:
-        raise DatasetError(f"{mpath}: {dirs.shape[0]} grid directions and "
-                           f"{caches['grid'].shape[0]} cached pairs do not fit n_dirs = {n}")
+        _expect(all(isinstance(v, dict) for v in offgrid.values()), mpath,
+                f"{', '.join(OFF_GRID_SPLITS)} must be objects")
+        dirs = _directions(grid["directions"]["vectors"], mpath, "grid.directions.vectors")
+        for rel, rec in files.items():
+            _expect(isinstance(rec, dict) and isinstance(rec.get("sha256"), str), mpath,
+                    f"files[{rel!r}] lacks its sha256")
+            size = _int(rec.get("size"), mpath, f"files[{rel!r}].size")
+            p = folder / rel
+            if not p.is_file():
+                raise DatasetError(f"{p}: listed in the manifest but missing; {rerun}")
+            if p.stat().st_size != size:
+                raise DatasetError(f"{p}: size {p.stat().st_size}, manifest says {size} "
+                                   f"(truncated or replaced); {rerun}")
+            if verify and sha256_file(p) != rec["sha256"]:
+                raise DatasetError(f"{p}: sha256 does not match the manifest (corrupt); {rerun}")
+        caches = {}
+        for split, name, rels in (("grid", CACHE_GRID, grid["files"]),
+                                  *((k, cache_file(k), v["files"]) for k, v in offgrid.items())):
+            rec = caches_rec[name]
+            _expect(isinstance(rec, dict) and isinstance(rels, list), mpath, f"caches[{name!r}] "
+                    f"and the {split} file list are malformed")
+            _expect(all(isinstance(f, str) and f in files for f in rels), mpath,
+                    f"the {split} split lists files the manifest does not record")
+            src = sources_digest({f: files[f]["sha256"] for f in rels})
+            if rec.get("sources") != src:
+                raise DatasetError(f"{folder / name}: packed from other EXRs than the manifest "
+                                   f"lists; {rerun}")
+            shape = rec.get("shape")
+            _expect(isinstance(shape, list) and len(shape) == 4 and shape[1:] == [r, r, 3]
+                    and all(isinstance(x, int) and x >= 0 for x in shape), mpath,
+                    f"caches[{name!r}].shape {shape!r} is not [pairs, {r}, {r}, 3]")
+            if verify_caches and sha256_file(folder / name) != rec.get("sha256"):
+                raise DatasetError(f"{folder / name}: sha256 does not match the manifest (corrupt); "
+                                   f"{rerun}")
+            caches[split] = _mmap(folder / name, shape)
+        if dirs.shape != (n * n, 3) or caches["grid"].shape[0] != n ** 4:
+            raise DatasetError(f"{mpath}: {dirs.shape[0]} grid directions and "
+                               f"{caches['grid'].shape[0]} cached pairs do not fit n_dirs = {n}")
+        split_fields = {}
+        for name, rec in offgrid.items():
+            wo = _directions(rec["wo"], mpath, f"{name}.wo") if rec["wo"] else np.zeros((0, 3))
+            wi = _directions(rec["wi"], mpath, f"{name}.wi") if rec["wi"] else np.zeros((0, 3))
+            if len(wo) != caches[name].shape[0] or len(wi) != len(wo):
+                raise DatasetError(f"{mpath}: {len(wo)} {name} directions, "
+                                   f"{caches[name].shape[0]} cached images")
+            split_fields.update({f"{name}_images": caches[name],
+                                 f"{name}_wo": wo.astype(np.float32),
+                                 f"{name}_wi": wi.astype(np.float32)})
+    except DatasetError:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
+        raise DatasetError(f"{mpath}: missing or malformed entry ({type(e).__name__}: {e}); "
+                           f"{rerun}") from None
     io, ii = np.divmod(np.arange(n ** 4), n * n)
-    split_fields = {}
-    for name, rec in offgrid.items():
-        wo = np.asarray(rec["wo"], np.float64).reshape(-1, 3)
-        wi = np.asarray(rec["wi"], np.float64).reshape(-1, 3)
-        if len(wo) != caches[name].shape[0] or len(wi) != len(wo):
-            raise DatasetError(f"{mpath}: {len(wo)} {name} directions, "
-                               f"{caches[name].shape[0]} cached images")
-        split_fields.update({f"{name}_images": caches[name], f"{name}_wo": wo.astype(np.float32),
-                             f"{name}_wi": wi.astype(np.float32)})
     return Dataset(folder=folder, manifest=man, hash=sha256_bytes(raw), resolution=r, n_dirs=n,
                    lift=man["lift"], grid_images=caches["grid"],
                    grid_wo=dirs[io].astype(np.float32), grid_wi=dirs[ii].astype(np.float32),
                    **split_fields)
-
-
-def code_digest(package_dir: Path) -> str:
-    """sha256 over the package's Python sources (part of the render key: new code, new images)."""
-    from pipeline.stage import code_digest as digest
-
-    return digest(sorted(f for f in package_dir.rglob("*.py") if "__pycache__" not in f.parts))

@@ -7,9 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
-from train.export_format import write_export
+from pipeline.formats.export import write_export
+from pipeline.reference import layer_sizes
 
-SIZES = (24, 32, 32, 32, 3)
+SIZES = layer_sizes(32)
 
 
 def random_export(folder, seed: int = 0, resolution: int = 32, hd_resolution: int = 8,

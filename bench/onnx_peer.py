@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from train.export_format import ExportedModel
+from pipeline.formats.export import ExportedModel
 
 
 def build_model(model: ExportedModel, opset: int = 17):

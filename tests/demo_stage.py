@@ -10,8 +10,8 @@ import sys
 import time
 from pathlib import Path
 
-from .io import write_json_atomic
-from .stage import Stage, StageContext, stage_main
+from pipeline.io import write_json_atomic
+from pipeline.stage import Stage, StageContext, stage_main
 
 
 class DemoStage(Stage):

@@ -1,0 +1,282 @@
+"""Accuracy between the grid directions, every material: the figures behind the README's
+accuracy table, and a diagnosis of where the error sits (`make accuracy`, docs/benchmarks.md).
+
+`python -m bench.accuracy --profile default [--materials leather tiles] [--no-fp32]` runs each
+material's stages (skipped when up to date), trains the same network in fp32
+(`--set train.quant=none`, in <build>/accuracy_fp32/, sharing the dataset), and writes
+<build>/benchmarks/accuracy.json and accuracy.md:
+
+- display PSNR of the shipped int8 model (the integer emulator) on the test, validation and a
+  sample of training pairs; the nearest and interpolated grid baselines on the same test pairs;
+  the fp32 network on the test pairs;
+- the diagnosis: PSNR by kind of pair (grazing view or light, near the specular peak), the share
+  of H and D texels that no grid pair reaches, int8 clipping per layer, the training budget
+  against the texel-pairs of the dataset, and where the display error sits (texels whose
+  reference the display clips, dark texels);
+- the issue's checks against their targets, as booleans (the exit code is 0 either way: these
+  are measurements, the tests check correctness).
+Choices are made on validation pairs; the test figures are only reported.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.config import REPO_ROOT, load_config
+from pipeline.console import get_logger
+
+log = get_logger("bench.accuracy")
+
+STAGES = ("synth", "train", "train.export", "infer_cuda", "bench")
+GRAZING_Z = 0.3          # cos θ below which a view or light counts as grazing (θ > 72.5°)
+SPECULAR_DEG = 15.0      # θ_h below which a pair is near the specular peak of the macro surface
+DARK = 0.1               # display value below which a reference texel counts as dark
+TARGETS = {"mean_test_psnr_db": 37.0, "within_nearest_db": 2.0, "nearest_exempt_above_db": 50.0,
+           "exempt_min_db": 47.0, "tiles_min_db": 28.0, "max_grid_gap_db": 1.5,
+           "max_fp32_gap_db": 0.3}
+# What the issue measured before this work (default profile, test pairs): no material may fall
+# below its figure.
+BEFORE = {"leather": 30.07, "fabric": 28.36, "tiles": 20.70, "metal": 44.04, "flat": 26.70}
+
+
+def _run(module: str, material: str, profile: str, build: Path, sets=()) -> float:
+    cmd = [sys.executable, "-m", module, "--material", material, "--profile", profile,
+           "--build-dir", str(build)]
+    for s in sets:
+        cmd += ["--set", s]
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, cwd=REPO_ROOT)
+    if r.returncode != 0:
+        raise SystemExit(r.returncode)
+    return time.perf_counter() - t0
+
+
+def _pair_kinds(wo: np.ndarray, wi: np.ndarray) -> dict[str, np.ndarray]:
+    h = wo + wi
+    h = h / np.linalg.norm(h, axis=1, keepdims=True)
+    theta_h = np.degrees(np.arccos(np.clip(h[:, 2], -1, 1)))
+    kinds = {"grazing view": wo[:, 2] < GRAZING_Z, "grazing light": wi[:, 2] < GRAZING_Z,
+             "near specular": theta_h < SPECULAR_DEG}
+    kinds["other"] = ~(kinds["grazing view"] | kinds["grazing light"] | kinds["near specular"])
+    return kinds
+
+
+def _unreached(coords: np.ndarray, n: int) -> float:
+    """Share of an n×n clamped plane's texels outside every bilinear footprint of coords."""
+    s = np.clip(np.asarray(coords, np.float64), 0, 1) * n - 0.5
+    i0 = np.clip(np.floor(s), 0, n - 1).astype(int)
+    i1 = np.clip(np.floor(s) + 1, 0, n - 1).astype(int)
+    hit = np.zeros((n, n), bool)
+    for x in (i0[:, 0], i1[:, 0]):
+        for y in (i0[:, 1], i1[:, 1]):
+            hit[y, x] = True
+    return float(1 - hit.mean())
+
+
+def diagnose(root: Path, results: dict) -> dict:
+    """Where the error of one material's shipped model sits (see the module docstring)."""
+    from bench.backends import heldout_samples
+    from infer_cuda import emulator
+    from pipeline.formats import dataset
+    from pipeline.io import read_json
+    from pipeline.metrics import display, psnr
+    from pipeline.reference import network_inputs
+
+    ds = dataset.load(root / "synth")
+    ref = np.asarray(ds.heldout_images, np.float32)
+    em = emulator.load(root / "export")
+    uv, wo, wi = heldout_samples(ds.resolution, ds.heldout_wo, ds.heldout_wi)
+    pred = em.evaluate(uv, wo, wi).reshape(ref.shape)
+    model_psnr = np.array([psnr(display(a), display(b)) for a, b in zip(ref, pred)])
+    base = {b["name"]: np.array(b["psnr"], np.float64) for b in results.get("baselines", [])}
+    by_kind = {}
+    for name, mask in _pair_kinds(ds.heldout_wo, ds.heldout_wi).items():
+        row = {"pairs": int(mask.sum())}
+        if mask.any():
+            row["model_psnr_db"] = float(model_psnr[mask].mean())
+            row.update({f"{k}_psnr_db": float(v[mask].mean()) for k, v in base.items()})
+        by_kind[name] = row
+    worst = [int(i) for i in np.argsort(model_psnr)[:5]]
+
+    n_hd = em.model.plane_h.shape[1]
+    h2, d2 = network_inputs(ds.grid_wo, ds.grid_wi, ds.lift)
+    reach = {"hd_resolution": int(n_hd), "h_unreached_share": _unreached(h2, n_hd),
+             "d_unreached_share": _unreached(d2, n_hd)}
+
+    sample = slice(None, None, max(1, uv.shape[0] // (1 << 18)))
+    h2t, d2t = network_inputs(wo[sample], wi[sample], em.lift)
+    trace = em.mlp_trace(em.features(uv[sample], h2t, d2t))
+    clipping = [float(np.mean(np.abs(q.astype(np.int16)) == 127)) for q in trace["q"]]
+
+    train = read_json(root / "train" / "train.json")
+    texel_pairs = int(ds.grid_images.shape[0]) * ds.resolution ** 2
+    err = (display(ref) - display(pred)) ** 2
+    total = float(err.sum()) or 1.0
+    clipped = ref.max(-1) > 1
+    dark = display(ref).mean(-1) < DARK
+    return {
+        "by_pair_kind": by_kind,
+        "worst_pairs": [{"pair": i, "psnr_db": float(model_psnr[i]),
+                         "wo": ds.heldout_wo[i].tolist(), "wi": ds.heldout_wi[i].tolist()}
+                        for i in worst],
+        "hd_reach_by_grid_pairs": reach,
+        "int8_clip_share_per_layer": clipping,
+        "budget": {"samples": int(train["samples"]), "texel_pairs": texel_pairs,
+                   "passes": int(train["samples"]) / texel_pairs,
+                   "train_wall_s": train["train_wall_s"]},
+        "error_share": {"clipped_reference_texels": float(err[clipped].sum() / total),
+                        "clipped_texel_share": float(clipped.mean()),
+                        "dark_reference_texels": float(err[dark].sum() / total),
+                        "dark_texel_share": float(dark.mean())},
+    }
+
+
+def fp32_psnr(profile: str, material: str, build: Path, fp32_build: Path) -> dict:
+    """Train the fp32 network of the same budget (train.quant=none) and measure it."""
+    from bench.backends import heldout_samples, model_backend, predict_chunked
+    from pipeline.formats import dataset
+    from pipeline.metrics import batch_metrics
+
+    synth = build / profile / material / "synth"
+    link = fp32_build / profile / material / "synth"
+    link.parent.mkdir(parents=True, exist_ok=True)
+    if not link.exists():
+        os.symlink(synth.resolve(), link)
+    seconds = _run("train", material, profile, fp32_build, ["train.quant=none"])
+    ds = dataset.load(synth)
+    be = model_backend(fp32_build / profile / material / "train", "fp32", "fp32")
+    uv, wo, wi = heldout_samples(ds.resolution, ds.heldout_wo, ds.heldout_wi)
+    pred = predict_chunked(be, uv, wo, wi).reshape(ds.heldout_images.shape)
+    m = batch_metrics(np.asarray(ds.heldout_images, np.float32), pred)
+    return {"test_psnr_db": m["mean_psnr"], "test_flip": m["mean_flip"],
+            "stage_seconds_incl_skip": seconds}
+
+
+def checks(rows: dict) -> dict:
+    """The issue's targets, each with the measured value."""
+    t = TARGETS
+    out = {}
+    tests = [r["test_psnr_db"] for r in rows.values()]
+    out["mean_test_psnr"] = {"value": float(np.mean(tests)), "target": f">= {t['mean_test_psnr_db']}",
+                             "ok": bool(np.mean(tests) >= t["mean_test_psnr_db"])}
+    for m, r in rows.items():
+        near = r["nearest_psnr_db"]
+        if near > t["nearest_exempt_above_db"]:
+            out[f"{m}: test"] = {"value": r["test_psnr_db"], "target": f">= {t['exempt_min_db']}",
+                                 "ok": r["test_psnr_db"] >= t["exempt_min_db"]}
+        else:
+            out[f"{m}: test vs nearest"] = {"value": r["test_psnr_db"] - near,
+                                            "target": f">= -{t['within_nearest_db']}",
+                                            "ok": r["test_psnr_db"] - near >= -t["within_nearest_db"]}
+        out[f"{m}: grid - test"] = {"value": r["grid_psnr_db"] - r["test_psnr_db"],
+                                    "target": f"<= {t['max_grid_gap_db']}",
+                                    "ok": r["grid_psnr_db"] - r["test_psnr_db"] <= t["max_grid_gap_db"]}
+        if "fp32_test_psnr_db" in r:
+            gap = r["fp32_test_psnr_db"] - r["test_psnr_db"]
+            out[f"{m}: fp32 - int8"] = {"value": gap, "target": f"<= {t['max_fp32_gap_db']}",
+                                        "ok": gap <= t["max_fp32_gap_db"]}
+        if m in BEFORE:
+            out[f"{m}: not below before"] = {"value": r["test_psnr_db"], "target": f">= {BEFORE[m]}",
+                                             "ok": r["test_psnr_db"] >= BEFORE[m]}
+    if "tiles" in rows:
+        out["tiles"] = {"value": rows["tiles"]["test_psnr_db"], "target": f">= {t['tiles_min_db']}",
+                        "ok": rows["tiles"]["test_psnr_db"] >= t["tiles_min_db"]}
+    return out
+
+
+def markdown(doc: dict) -> str:
+    import pandas as pd
+
+    from bench import tables
+
+    rows = [{"material": m, **{k: v for k, v in r.items() if not isinstance(v, dict)}}
+            for m, r in doc["materials"].items()]
+    df = pd.DataFrame(rows)
+    mean = {"material": "mean", **{c: df[c].mean() for c in df.columns if c != "material"}}
+    df = pd.concat([df, pd.DataFrame([mean])], ignore_index=True)
+    ck = pd.DataFrame([{"check": k, **v} for k, v in doc["checks"].items()])
+    kinds = pd.DataFrame([{"material": m, "pairs": kind, **row}
+                          for m, r in doc["materials"].items()
+                          for kind, row in r["diagnosis"]["by_pair_kind"].items()])
+    diag = pd.DataFrame([{"material": m,
+                          "h_unreached": r["diagnosis"]["hd_reach_by_grid_pairs"]["h_unreached_share"],
+                          "d_unreached": r["diagnosis"]["hd_reach_by_grid_pairs"]["d_unreached_share"],
+                          "max_int8_clip": max(r["diagnosis"]["int8_clip_share_per_layer"]),
+                          "passes_over_texel_pairs": r["diagnosis"]["budget"]["passes"],
+                          "err_share_clipped": r["diagnosis"]["error_share"]["clipped_reference_texels"],
+                          "err_share_dark": r["diagnosis"]["error_share"]["dark_reference_texels"],
+                          "dark_texels": r["diagnosis"]["error_share"]["dark_texel_share"]}
+                         for m, r in doc["materials"].items()])
+    return "\n".join([
+        f"# Accuracy between the grid directions ({doc['profile']} profile)", "",
+        "Display PSNR (dB, clip, sRGB, mean over images) of the shipped int8 model (integer "
+        "emulator) on the test pairs, beside validation, a sample of training pairs (grid), the "
+        "non-neural baselines on the same test pairs and the fp32 network of the same budget.", "",
+        tables.to_markdown(df.round(3)), "## Checks", "", tables.to_markdown(ck.round(3)),
+        "## Diagnosis: PSNR by kind of test pair", "", tables.to_markdown(kinds.round(2)),
+        "## Diagnosis: reach, clipping, budget, where the error sits", "",
+        tables.to_markdown(diag.round(4)), ""])
+
+
+def main(argv=None) -> int:
+    from bench.results import commit, jsonable, machine, versions
+    from pipeline.io import read_json, write_json_atomic, write_text_atomic
+
+    ap = argparse.ArgumentParser(prog="python -m bench.accuracy", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--profile", default="default")
+    ap.add_argument("--materials", nargs="+", default=None,
+                    help="materials (default: the five of the issue's table that config defines)")
+    ap.add_argument("--build-dir", default=os.environ.get("BTF_BUILD") or str(REPO_ROOT / "build"))
+    ap.add_argument("--no-fp32", action="store_true", help="skip the fp32 network")
+    ap.add_argument("--out", default=None, help="JSON path (default <build>/benchmarks/accuracy.json)")
+    args = ap.parse_args(argv)
+    build = Path(args.build_dir)
+    cfg = load_config(args.profile)
+    materials = args.materials or [m for m in BEFORE if m in cfg.materials]
+    for m in materials:
+        load_config(args.profile, m)          # an unknown material stops here, with a hint
+    rows = {}
+    for m in materials:
+        seconds = {s: _run(s, m, args.profile, build) for s in STAGES}
+        root = build / args.profile / m
+        results = read_json(root / "bench" / "results.json")
+        sp = results["splits"]
+        test = next(b["mean_psnr"] for b in results["backends"] if b["name"] == sp["backend"])
+        base = {b["name"]: b["mean_psnr"] for b in results["baselines"]}
+        row = {"test_psnr_db": test, "validation_psnr_db": sp.get("validation"),
+               "grid_psnr_db": sp["grid"], "nearest_psnr_db": base["nearest"],
+               "interpolated_psnr_db": base["interpolated"],
+               "before_psnr_db": BEFORE.get(m, math.nan)}
+        if not args.no_fp32:
+            f = fp32_psnr(args.profile, m, build, build / "accuracy_fp32")
+            row["fp32_test_psnr_db"] = f["test_psnr_db"]
+            seconds["train_fp32"] = f["stage_seconds_incl_skip"]
+        row["diagnosis"] = diagnose(root, results)
+        row["stage_seconds_incl_skips"] = seconds
+        rows[m] = row
+        log.info(f"{m}: test {test:.2f} dB (validation {row['validation_psnr_db']:.2f}, grid "
+                 f"{row['grid_psnr_db']:.2f}, nearest {row['nearest_psnr_db']:.2f}, interpolated "
+                 f"{row['interpolated_psnr_db']:.2f}"
+                 + (f", fp32 {row['fp32_test_psnr_db']:.2f}" if "fp32_test_psnr_db" in row else "")
+                 + ")")
+    doc = {"profile": args.profile, "materials": rows, "checks": checks(rows),
+           "targets": TARGETS, "machine": machine(), "versions": versions(), **commit()}
+    out = Path(args.out) if args.out else build / "benchmarks" / "accuracy.json"
+    write_json_atomic(out, jsonable(doc))
+    write_text_atomic(out.with_suffix(".md"), markdown(doc))
+    log.info(f"wrote {out} and {out.with_suffix('.md')}")
+    return 0
+
+
+if __name__ == "__main__":
+    from pipeline.stage import cli_main
+
+    sys.exit(cli_main("bench.accuracy", main))

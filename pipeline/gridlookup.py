@@ -1,0 +1,66 @@
+"""Non-neural lookups of a grid BTF at continuous directions: the nearest grid image, and
+multilinear interpolation of the grid in concentric-square coordinates (docs/benchmarks.md baselines).
+
+The dataset's n×n direction grid sits at square points s = ((i+0.5)/n, (j+0.5)/n) (direction
+index i·n + j, pipeline.directions.grid_squares). Along one square axis a coordinate s has the
+grid position p = s·n − 0.5: 'nearest' takes index clamp(rint(p), 0, n−1), 'linear' blends
+i0 = clamp(floor(p), 0, n−1) and i1 = min(i0 + 1, n−1) with weight t = clamp(p − i0, 0, 1) on i1
+(outside the outermost grid points the edge value is held). A (view, light) pair then reads
+K⁴ grid pairs (1 or 16) with pair index io·n² + ii and the product of its four axis weights.
+Train uses the same weights to make targets at continuous directions from the grid images.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+MODES = ("nearest", "linear")
+
+
+def _axis(s: np.ndarray, n: int, mode: str):
+    """Per square coordinate: (indices [..., K], weights [..., K]) on one axis."""
+    p = np.asarray(s, np.float64) * n - 0.5
+    if mode == "nearest":
+        i = np.clip(np.rint(p), 0, n - 1).astype(np.int64)
+        return i[..., None], np.ones(i.shape + (1,), np.float64)
+    i0 = np.clip(np.floor(p), 0, n - 1).astype(np.int64)
+    i1 = np.minimum(i0 + 1, n - 1)
+    t = np.clip(p - i0, 0.0, 1.0)
+    return np.stack([i0, i1], -1), np.stack([1.0 - t, t], -1)
+
+
+def direction_weights(s, n: int, mode: str):
+    """Square points s [..., 2] -> (direction indices i·n + j [..., K²], weights [..., K²])."""
+    if mode not in MODES:
+        raise ValueError(f"grid lookup mode {mode!r} is not one of {', '.join(MODES)}")
+    s = np.asarray(s, np.float64)
+    if s.shape[-1:] != (2,):
+        raise ValueError(f"direction_weights: expected [..., 2] square points, got {s.shape}")
+    ii, wi = _axis(s[..., 0], n, mode)
+    ij, wj = _axis(s[..., 1], n, mode)
+    idx = ii[..., :, None] * n + ij[..., None, :]
+    w = wi[..., :, None] * wj[..., None, :]
+    return idx.reshape(idx.shape[:-2] + (-1,)), w.reshape(w.shape[:-2] + (-1,))
+
+
+def pair_weights(so, si, n: int, mode: str):
+    """View and light square points [..., 2] -> (grid pair indices io·n² + ii [..., K⁴],
+    weights [..., K⁴] float64, summing to 1)."""
+    io, wo = direction_weights(so, n, mode)
+    ii, wi = direction_weights(si, n, mode)
+    idx = io[..., :, None] * (n * n) + ii[..., None, :]
+    w = wo[..., :, None] * wi[..., None, :]
+    return idx.reshape(idx.shape[:-2] + (-1,)), w.reshape(w.shape[:-2] + (-1,))
+
+
+def lookup_images(grid_images: np.ndarray, so, si, n: int, mode: str) -> np.ndarray:
+    """Whole images of the grid BTF [n⁴, R, R, 3] at the pairs (so, si) [K, 2]: float32
+    [K, R, R, 3], accumulated in float64 in the order of pair_weights."""
+    idx, w = pair_weights(np.asarray(so).reshape(-1, 2), np.asarray(si).reshape(-1, 2), n, mode)
+    if grid_images.shape[0] != n ** 4:
+        raise ValueError(f"lookup_images: {grid_images.shape[0]} grid images, expected {n ** 4}")
+    out = np.zeros((idx.shape[0],) + tuple(grid_images.shape[1:]), np.float64)
+    for k in range(idx.shape[0]):
+        for j in range(idx.shape[1]):
+            if w[k, j] != 0.0:
+                out[k] += w[k, j] * np.asarray(grid_images[idx[k, j]], np.float64)
+    return out.astype(np.float32)

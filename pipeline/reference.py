@@ -1,0 +1,226 @@
+"""The model's arithmetic, once, in numpy: the reference every stage shares (docs/contract.md).
+
+What lives here is a contract between stages, so no stage keeps its own copy:
+- the network's shape (three 8-channel planes, a bias-free ReLU MLP 24 -> H -> H -> H -> 3 with
+  H in HIDDEN_WIDTHS) and the allowed output spaces and dequant variants;
+- texel_uv: the texel centres of a resolution-R image (docs/conventions.md);
+- network_inputs: directions (wo, wi) -> the concentric-square coordinates (h2, d2) of the
+  Rusinkiewicz half and difference vectors, in float32;
+- the integer inference contract (docs/contract.md), one numpy function per device helper of
+  infer_cuda/qtp_device.cuh, with the same name and the same order of operations:
+
+  | qtp_device.cuh        | here                  | infer_cuda/qtp_cpu.cpp           |
+  |-----------------------|-----------------------|----------------------------------|
+  | is_finite             | is_finite             | finite                           |
+  | lerp4                 | lerp4                 | (inline in fetch8)               |
+  | keep_finite           | keep_finite           | (inline in fetch8)               |
+  | fetch_bilinear        | fetch_bilinear        | fetch8                           |
+  | quantize              | quantize              | quantize                         |
+  | pack_int8x4           | pack_int8x4           | pack_int8x4                      |
+  | quantize_pack         | quantize_pack         | quantize_features                |
+  | requantize            | requantize            | requant_* (per ISA)              |
+  | layer_int8            | layer_int8            | mlp_block_* (per ISA)            |
+  | requantize_pack       | requantize_pack       | mlp_block_* (per ISA)            |
+  | qtp_expm1             | qtp_expm1             | qtp_expm1, expm1_* (per ISA)     |
+  | infer_sample          | infer_sample          | run_range                        |
+
+Every function is vectorized over samples (axis 0) and works in float32/int32 exactly as the
+kernel does per sample; argument order of directions is always (wo, wi): view, then light.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.directions import half_diff, hemisphere_to_square
+
+CHANNELS = 8                      # per plane: two float4 layers (docs/formats.md)
+PLANES = ("h", "u", "d")          # feature order [H(8), U(8), D(8)]
+WRAPS = {"h": False, "u": True, "d": False}
+HIDDEN_WIDTHS = (16, 32, 64)      # what the native and CUDA kernels are instantiated for
+N_LAYERS = 4
+QMAX = 127                        # narrow signed int8 [-127, 127]
+OUTPUT_SPACES = ("linear", "log1p")
+DEQUANTS = ("fp32", "half")
+EMULATORS = ("compiled", "numpy")  # implementations of this contract on the CPU (infer_cuda)
+
+
+def layer_sizes(hidden: int, channels: int = CHANNELS) -> tuple[int, ...]:
+    """(3·C, H, H, H, 3): the network's layer widths."""
+    return (len(PLANES) * channels, hidden, hidden, hidden, 3)
+
+
+def acc_bound(fan_in: int) -> int:
+    """Largest |int32 accumulator| of a layer with fan_in int8 inputs: fan_in·127·127."""
+    return int(fan_in) * QMAX * QMAX
+
+
+def texel_uv(resolution: int) -> np.ndarray:
+    """[R·R, 2] float32; row y·R + x holds ((x+0.5)/R, (y+0.5)/R) in float32 arithmetic."""
+    r = int(resolution)
+    c = (np.arange(r, dtype=np.float32) + np.float32(0.5)) / np.float32(r)
+    uu, vv = np.meshgrid(c, c, indexing="xy")   # uu[y, x] = c[x], vv[y, x] = c[y]
+    return np.stack([uu.reshape(-1), vv.reshape(-1)], axis=1).astype(np.float32)
+
+
+def network_inputs(wo, wi, lift: str):
+    """(h2, d2) float32 [..., 2]: concentric-square coordinates of the Rusinkiewicz half and
+    difference vectors of view wo and light wi [..., 3], computed in float32."""
+    h, d = half_diff(np.asarray(wo, np.float32), np.asarray(wi, np.float32))
+    return (hemisphere_to_square(h, lift).astype(np.float32),
+            hemisphere_to_square(d, lift).astype(np.float32))
+
+
+# ------------------------------------------------------------------ the integer contract
+def is_finite(f: np.ndarray) -> np.ndarray:
+    """Exponent bits not all ones (the kernel's test, no float compare)."""
+    return (np.asarray(f, np.float32).view(np.uint32) & np.uint32(0x7F800000)) != np.uint32(0x7F800000)
+
+
+def lerp4(a: np.ndarray, wa: np.ndarray, b: np.ndarray, wb: np.ndarray) -> np.ndarray:
+    """(a·wa) + (b·wb), two products and one sum, each rounded to float32."""
+    return a * wa + b * wb
+
+
+def keep_finite(f: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """f where the coordinate was valid and f is finite, else 0."""
+    return np.where(valid[:, None] & is_finite(f), f, np.float32(0)).astype(np.float32, copy=False)
+
+
+def fetch_bilinear(plane: np.ndarray, s: np.ndarray, wrap: bool) -> np.ndarray:
+    """plane [C, rows, cols] float32, s [N, 2] float32 -> [N, C] float32 (steps 1-7 of the
+    contract): texel centres at (i+0.5)/N, wrap (U) or clamp to edge (H, D)."""
+    f32 = np.float32
+    c, rows, cols = plane.shape
+    s = np.asarray(s, np.float32)
+    s0, s1 = s[:, 0].copy(), s[:, 1].copy()
+    valid = is_finite(s0) & is_finite(s1)
+    s0[~valid] = 0
+    s1[~valid] = 0
+    if wrap:
+        s0 = s0 - np.floor(s0)
+        s1 = s1 - np.floor(s1)
+    else:
+        s0 = np.minimum(np.maximum(s0, f32(0)), f32(1))
+        s1 = np.minimum(np.maximum(s1, f32(0)), f32(1))
+    x = s0 * f32(cols) - f32(0.5)
+    y = s1 * f32(rows) - f32(0.5)
+    xf, yf = np.floor(x), np.floor(y)
+    tx, ty = x - xf, y - yf
+    ux, uy = f32(1) - tx, f32(1) - ty
+    ix, iy = xf.astype(np.int64), yf.astype(np.int64)
+    if wrap:
+        x0 = np.where(ix < 0, cols - 1, ix)
+        x1 = np.where(ix + 1 >= cols, 0, ix + 1)
+        y0 = np.where(iy < 0, rows - 1, iy)
+        y1 = np.where(iy + 1 >= rows, 0, iy + 1)
+    else:
+        x0, x1 = np.maximum(ix, 0), np.minimum(ix + 1, cols - 1)
+        y0, y1 = np.maximum(iy, 0), np.minimum(iy + 1, rows - 1)
+    p = np.ascontiguousarray(plane.transpose(1, 2, 0), dtype=np.float32)    # [rows, cols, C]
+    ux, tx, uy, ty = ux[:, None], tx[:, None], uy[:, None], ty[:, None]
+    top = lerp4(p[y0, x0], ux, p[y0, x1], tx)
+    bot = lerp4(p[y1, x0], ux, p[y1, x1], tx)
+    return keep_finite(lerp4(top, uy, bot, ty), valid)
+
+
+def features(planes: dict, uv, h2, d2) -> np.ndarray:
+    """[N, 3C] = [H at h2, U at uv, D at d2]; planes {'u','h','d'} -> [C, rows, cols]."""
+    coords = {"h": h2, "u": uv, "d": d2}
+    return np.concatenate([fetch_bilinear(planes[p], np.asarray(coords[p], np.float32).reshape(-1, 2),
+                                          WRAPS[p]) for p in PLANES], axis=1)
+
+
+def quantize(y: np.ndarray, inv_s: np.float32) -> np.ndarray:
+    """int(rint(clamp(y·inv_s, -127, 127))) as int32; a product that overflows to inf clamps."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        t = np.asarray(y, np.float32) * np.float32(inv_s)
+    t = np.minimum(np.maximum(t, np.float32(-QMAX)), np.float32(QMAX))
+    return np.rint(t).astype(np.int32)
+
+
+def pack_int8x4(q: np.ndarray) -> np.ndarray:
+    """[..., 4k] integers in [-127, 127] -> [..., k] uint32 words, byte j of word g = q[4g + j]
+    (little-endian: the operand layout of dp4a)."""
+    b = np.ascontiguousarray(np.asarray(q).astype(np.int8))
+    return b.view("<u4").astype(np.uint32)
+
+
+def unpack_int8x4(words: np.ndarray) -> np.ndarray:
+    """Inverse of pack_int8x4: [..., k] uint32 -> [..., 4k] int8."""
+    return np.ascontiguousarray(np.asarray(words, "<u4")).view(np.int8)
+
+
+def quantize_pack(f: np.ndarray, inv_s: np.float32) -> np.ndarray:
+    """Layer-1 input words: quantize then pack, 4 channels per word ([N, 4k] -> [N, k])."""
+    return pack_int8x4(quantize(f, inv_s))
+
+
+def requantize(acc: np.ndarray, deq: np.float32, inv_s: np.float32, half: bool) -> np.ndarray:
+    """relu, dequantize (fp32, or rounded through half), requantize: y = float(max(acc, 0))·deq;
+    half: y = float(half_rn(y)); q = quantize(y, inv_s)."""
+    y = np.maximum(acc, 0).astype(np.float32) * np.float32(deq)
+    if half:
+        with np.errstate(over="ignore"):
+            y = y.astype(np.float16).astype(np.float32)
+    return quantize(y, inv_s)
+
+
+def layer_int8(w_words: np.ndarray, in_words: np.ndarray) -> np.ndarray:
+    """acc[n, o] = Σ_i q[n, i]·w[o, i] in int32 over the packed words (w_words [OUT, IN/4],
+    in_words [N, IN/4]). Computed as a float32 matmul, which is exact here: every partial sum
+    is an integer of magnitude <= IN·127² < 2^24 for IN <= 64."""
+    q = unpack_int8x4(in_words).astype(np.float32)
+    w = unpack_int8x4(w_words).astype(np.float32)
+    return (q @ w.T).astype(np.int32)
+
+
+def requantize_pack(acc: np.ndarray, deq: np.float32, inv_s: np.float32, half: bool) -> np.ndarray:
+    """A hidden layer's output as the next layer's input words."""
+    return pack_int8x4(requantize(acc, deq, inv_s, half))
+
+
+def qtp_expm1(y: np.ndarray) -> np.ndarray:
+    """exp(y) - 1 as the fixed fp32 operation sequence of the contract (library exp functions
+    differ in the last bit between numpy, libm and CUDA; this one does not)."""
+    f32 = np.float32
+    y = np.minimum(np.maximum(np.asarray(y, np.float32), f32(-87.0)), f32(88.0))
+    k = np.rint(y * f32(1.44269504))
+    r = y - k * f32(0.693359375)
+    r = r - k * f32(-2.12194440e-4)
+    p = np.full_like(r, f32(1.9875691500e-4))
+    for c in (1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1):
+        p = p * r + f32(c)
+    e = p * (r * r) + r + f32(1.0)
+    scale = ((k.astype(np.int32) + 127) << 23).view(np.float32)
+    return e * scale - f32(1.0)
+
+
+def decode(y: np.ndarray, output_space: str) -> np.ndarray:
+    """Network output -> linear RGB float32: qtp_expm1(y) for log1p models, y for linear."""
+    if output_space not in OUTPUT_SPACES:
+        raise ValueError(f"output space {output_space!r} is not one of {', '.join(OUTPUT_SPACES)}")
+    y = np.asarray(y, np.float32)
+    return qtp_expm1(y) if output_space == "log1p" else y
+
+
+def mlp_from_features(model, f: np.ndarray, dequant: str = "fp32") -> np.ndarray:
+    """The network part of the contract: features [N, 3C] -> RGB [N, 3] float32 (non-finite
+    features count as 0). `model` is a pipeline.formats.export.ExportedModel."""
+    if dequant not in DEQUANTS:
+        raise ValueError(f"dequant {dequant!r} is not one of {', '.join(DEQUANTS)}")
+    half = dequant == "half"
+    f = np.asarray(f, np.float32)
+    q = quantize_pack(np.where(is_finite(f), f, np.float32(0)), model.inv_s_in[0])
+    last = len(model.weights) - 1
+    for l, w in enumerate(model.weights):
+        acc = layer_int8(pack_int8x4(w), q)
+        if l == last:
+            rgb = np.maximum(acc, 0).astype(np.float32) * np.float32(model.deq[l])
+            return decode(rgb, model.output_space)
+        q = requantize_pack(acc, model.deq[l], model.inv_s_in[l + 1], half)
+
+
+def infer_sample(model, uv, h2, d2, dequant: str = "fp32") -> np.ndarray:
+    """The whole contract for N samples: [N, 2] coordinates (uv, h2, d2) -> RGB [N, 3] float32."""
+    planes = {"u": model.plane_u, "h": model.plane_h, "d": model.plane_d}
+    return mlp_from_features(model, features(planes, uv, h2, d2), dequant)
