@@ -62,7 +62,7 @@ bench:
   repeats: 5
   warmup: 1
   samples: 1000000           # samples per timing repeat
-  slow_samples: 131072       # of those, for the torch simulations (fp32, fake_quant): 20-100x slower
+  slow_samples: 32768        # of those, for the torch simulations (fp32, fake_quant): 20-100x slower
   report_pairs: 4            # held-out pairs shown as reference | prediction | error
   stress_glossy: 1           # 1: make stress trains the glossy material twice (linear, log1p; smoke size)
   # make stress fails when more of a layer's int8 inputs than this clip at ±127 (default profile,

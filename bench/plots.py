@@ -39,12 +39,15 @@ def pareto_front(times, errors) -> list[int]:
 
 
 def pareto_png(series: list[dict], title: str) -> bytes:
-    """series: {name, ms_per_million, flip, psnr_db}; two panels, FLIP and PSNR against time."""
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    """series: {name, ms_per_million, flip, psnr_db}; PSNR against time, and FLIP against
+    time where more than one point has a FLIP."""
+    panels = [("psnr_db", "mean PSNR dB (higher is better)", False)]
+    if sum(math.isfinite(s.get("flip", math.nan)) for s in series) > 1:
+        panels.insert(0, ("flip", "mean FLIP (HDR, lower is better)", True))
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4), squeeze=False)
     names = [s["name"] for s in series]
     t = [s["ms_per_million"] for s in series]
-    for ax, key, label, better_low in ((axes[0], "flip", "mean FLIP (HDR, lower is better)", True),
-                                       (axes[1], "psnr_db", "mean PSNR dB (higher is better)", False)):
+    for ax, (key, label, better_low) in zip(axes[0], panels):
         e = [s[key] for s in series]
         err = e if better_low else [-x for x in e]
         ax.scatter(t, e, s=40, zorder=3)

@@ -93,16 +93,21 @@ def run_benchmark(ctx: StageContext):
     backends = bk.make_backends(ctx.dir("train"), ctx.dir("export"), impl=cfg.infer.emulator,
                                 dequant_cuda=cfg.infer.dequant)
     runnable = [x for x in backends if x.predict is not None]
+    # The shipped model: the integer contract with fp32 dequantization (what infer writes).
+    shipped = "emulator_fp32" if any(x.name == "emulator_fp32" for x in runnable) else runnable[0].name
 
     entries, preds = {}, {}
     for be in progress(runnable, desc="bench quality", unit="backend"):
         t0 = time.perf_counter()
         pred = bk.predict_chunked(be, uv, wo, wi).reshape(k, r, r, 3)
         preds[be.name] = pred
-        m = batch_metrics(ref, pred)
+        # HDR-FLIP costs ~0.2 s an image: computed for the shipped model only; the other
+        # backends are the same network within rounding, reported by PSNR and SSIM.
+        m = batch_metrics(ref, pred, flip=be.name == shipped)
         entries[be.name] = {"name": be.name, "label": be.label, "status": "ok", "skip": "", **m}
-        log.info(f"{be.name}: PSNR {m['mean_psnr']:.2f} dB, SSIM {m['mean_ssim']:.4f}, "
-                 f"FLIP {m['mean_flip']:.4f} ({time.perf_counter() - t0:.1f} s)")
+        log.info(f"{be.name}: PSNR {m['mean_psnr']:.2f} dB, SSIM {m['mean_ssim']:.4f}"
+                 + (f", FLIP {m['mean_flip']:.4f}" if be.name == shipped else "")
+                 + f" ({time.perf_counter() - t0:.1f} s)")
 
     # Timing: all backends in one run, warm-ups first, then repeats interleaved across backends
     # so that slow drift of the machine (turbo, other load) hits every backend alike. Two
@@ -155,8 +160,7 @@ def run_benchmark(ctx: StageContext):
             rows.append({"name": be.name, "label": be.label, "status": "skipped", "skip": be.skip,
                          "timing": {}})
 
-    infer = check_infer_predictions(ctx, ref, preds)
-    shipped = "emulator_fp32" if "emulator_fp32" in preds else next(iter(preds))
+    infer = check_infer_predictions(ctx, ref, preds, entries)
     base = baseline_entries(ds, ref)
     splits = split_psnr(ds, next(x for x in runnable if x.name == shipped), preds[shipped], ref)
     curve = read_training_log(ctx.dir("train") / LOG_FILE)
@@ -196,7 +200,7 @@ def baseline_entries(ds, ref: np.ndarray) -> list[dict]:
     out = []
     for name, (label, _) in baselines.BASELINES.items():
         pred, seconds = baselines.predict(ds, so, si, name)
-        m = batch_metrics(ref, pred)
+        m = batch_metrics(ref, pred, flip=False)
         out.append({"name": name, "label": label, **m, "bytes": baselines.grid_bytes(ds),
                     "lookup": {"seconds": seconds, "samples": int(pred[..., 0].size),
                                "s_per_million": seconds * 1e6 / max(1, pred[..., 0].size),
@@ -238,21 +242,23 @@ def export_bytes(export_dir: Path) -> int:
                    for f in (WEIGHTS_FILE, *PLANE_FILES.values())))
 
 
-def check_infer_predictions(ctx: StageContext, ref: np.ndarray, preds: dict) -> dict:
+def check_infer_predictions(ctx: StageContext, ref: np.ndarray, preds: dict,
+                            entries: dict) -> dict:
     """Metrics of the infer stage's predictions on disk, and whether they are byte-identical to
-    this run's emulator with the same dequant variant (docs/contract.md: identical bytes)."""
+    this run's emulator with the same dequant variant (docs/contract.md: identical bytes);
+    identical predictions reuse that backend's metrics instead of computing them again."""
     path = ctx.dir("infer") / PRED_FILE
     pred = np.load(path, mmap_mode="r")
     if pred.size != ref.size:
         raise StageError(f"{path}: {pred.shape} predictions for held-out images {ref.shape}")
     pred = np.asarray(pred, dtype=np.float32).reshape(ref.shape)
-    m = batch_metrics(ref, pred)
     same_as = f"emulator_{ctx.cfg.infer.dequant}"
     identical = None
     if same_as in preds:
         identical = bool(np.array_equal(preds[same_as].view(np.uint32), pred.view(np.uint32)))
         if not identical:
             log.warning(f"{path}: predictions differ from this run's {same_as} backend")
+    m = entries[same_as] if identical else batch_metrics(ref, pred)
     return {"path": str(path), "mean_psnr": m["mean_psnr"], "mean_ssim": m["mean_ssim"],
             "mean_flip": m["mean_flip"], "psnr": m["psnr"], "compared_with": same_as,
             "identical_bytes": identical}

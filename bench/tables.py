@@ -119,7 +119,10 @@ def rounded(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def to_markdown(df: pd.DataFrame) -> str:
-    return rounded(df).to_markdown(index=False, floatfmt=".10g") + "\n"
+    """Missing values (a skipped backend, FLIP not computed) show as an em dash, not "nan"."""
+    shown = rounded(df).astype(object)
+    shown = shown.where(shown.notna(), None)
+    return shown.to_markdown(index=False, floatfmt=".10g", missingval="—") + "\n"
 
 
 def write_table(df: pd.DataFrame, stem) -> None:

@@ -122,29 +122,31 @@ def flip_map(ref_linear: np.ndarray, test_linear: np.ndarray) -> np.ndarray:
     return np.asarray(err, dtype=np.float32).reshape(ref.shape[:2])
 
 
-def image_metrics(ref_linear: np.ndarray, test_linear: np.ndarray) -> dict:
-    """PSNR, SSIM (display) and FLIP (linear) of one image pair."""
+def image_metrics(ref_linear: np.ndarray, test_linear: np.ndarray, flip: bool = True) -> dict:
+    """PSNR, SSIM (display) and FLIP (linear; NaN when flip=False) of one image pair."""
     ref_d, test_d = display(ref_linear), display(test_linear)
     return {"psnr": psnr(ref_d, test_d), "ssim": ssim(ref_d, test_d),
-            "flip": flip_hdr(ref_linear, test_linear)}
+            "flip": flip_hdr(ref_linear, test_linear) if flip else math.nan}
 
 
-def batch_metrics(ref: np.ndarray, pred: np.ndarray) -> dict:
+def batch_metrics(ref: np.ndarray, pred: np.ndarray, flip: bool = True) -> dict:
     """Per-image and mean metrics of [K,H,W,3] references and predictions. The mean is over
     images of the per-image values (an inf PSNR makes the mean inf; a NaN FLIP of a black
-    reference is left out of the FLIP mean and counted)."""
+    reference is left out of the FLIP mean and counted). flip=False leaves FLIP out (about
+    0.2 s per 128² image, the largest cost of a bench run): its values are then NaN."""
     ref = np.asarray(ref)
     pred = np.asarray(pred)
     _same_shape(ref, pred)
     if ref.ndim != 4 or ref.shape[-1] != 3:
         raise ValueError(f"batch_metrics: images must be [K,H,W,3], got {ref.shape}")
-    per = [image_metrics(ref[k], pred[k]) for k in range(ref.shape[0])]
+    per = [image_metrics(ref[k], pred[k], flip) for k in range(ref.shape[0])]
     out = {m: [p[m] for p in per] for m in ("psnr", "ssim", "flip")}
     out["mean_psnr"] = _mean(out["psnr"])
     out["mean_ssim"] = _mean(out["ssim"])
     flips = [f for f in out["flip"] if not math.isnan(f)]
     out["mean_flip"] = float(np.mean(flips)) if flips else math.nan
-    out["flip_skipped"] = len(out["flip"]) - len(flips)
+    out["flip_skipped"] = len(out["flip"]) - len(flips) if flip else 0
+    out["flip_computed"] = bool(flip)
     out["nonfinite_pred"] = int(np.size(pred) - np.count_nonzero(np.isfinite(pred)))
     return out
 

@@ -9,6 +9,7 @@ import pytest
 from bench.backends import gpu_present
 
 EXPECTED_OK = ("fp32", "fake_quant", "emulator_fp32", "emulator_half")
+SHIPPED = "emulator_fp32"
 
 
 @pytest.fixture(scope="module")
@@ -34,10 +35,14 @@ def test_every_backend_row_finite(results):
     for name in EXPECTED_OK:
         b = rows[name]
         assert b["status"] == "ok", name
-        for key in ("mean_psnr", "mean_ssim", "mean_flip"):
+        # FLIP is computed for the shipped model only (bench/stage.py); the others record none.
+        keys = ("mean_psnr", "mean_ssim") + (("mean_flip",) if name == SHIPPED else ())
+        for key in keys:
             assert isinstance(b[key], float) and math.isfinite(b[key]), (name, key, b[key])
+        assert b["flip_computed"] is (name == SHIPPED), name
         assert len(b["psnr"]) == len(b["ssim"]) == len(b["flip"]) == k
-        assert all(isinstance(v, float) and math.isfinite(v) for v in b["psnr"] + b["ssim"] + b["flip"])
+        values = b["psnr"] + b["ssim"] + (b["flip"] if name == SHIPPED else [])
+        assert all(isinstance(v, float) and math.isfinite(v) for v in values)
         for kind in ("timing", "timing_network"):
             t = b[kind]
             assert len(t["repeat_s"]) == results["timing"]["repeats"]
