@@ -3,21 +3,28 @@
 MATERIAL ?= leather
 PROFILE  ?= default
 PY       := .venv/bin/python
-ARGS     := --material $(MATERIAL) --profile $(PROFILE) $(if $(SET),$(foreach s,$(SET),--set $(s)))
+ARGS     := --material $(MATERIAL) --profile $(PROFILE) $(if $(SET),$(foreach s,$(SET),--set $(s))) \
+            $(if $(RUN),--run $(RUN))
 READY    := .venv/.ready
+# Output root: BTF_BUILD=/elsewhere moves every output (and what make clean removes).
+BUILD    := $(or $(BTF_BUILD),build)
+# FORCE=1 redoes, from nothing, the stages named on the command line (every stage for all).
+FORCED    = $(if $(and $(filter 1 yes true,$(FORCE)),$(filter $@ all,$(MAKECMDGOALS))),--force)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup synth train export infer bench report stress all smoke test cuda gpu-check benchmarks accuracy clean
+.PHONY: help setup names synth train export infer bench report stress all smoke test cuda gpu-check benchmarks accuracy clean
 
 # A stage's target fails with a message until its module exists.
 define stage
 	@if [ ! -f $(1)/__main__.py ] && [ ! -f $(subst .,/,$(1)).py ]; then \
 	  echo "make: stage '$(1)' is not implemented yet ($(1) missing)"; exit 1; fi
-	$(PY) -m $(1) $(ARGS) $(2)
+	$(PY) -m $(1) $(ARGS) $(FORCED) $(2)
 endef
 
 help: ## list the targets
-	@echo "Neural BTF pipeline. Variables: MATERIAL=$(MATERIAL) PROFILE=$(PROFILE) (smoke|default|paper) SET='key=value ...'"
+	@echo "Neural BTF pipeline. Variables: MATERIAL=$(MATERIAL) PROFILE=$(PROFILE) (smoke|default|paper)"
+	@echo "  SET='key=value ...' overrides settings; RUN=name keeps a run's outputs apart ($(BUILD)/runs/name/);"
+	@echo "  FORCE=1 redoes the named stages from nothing; BTF_BUILD=dir moves every output (now $(BUILD))."
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/^([a-z-]+):.*## (.*)/  make \1\t\2/' | expand -t 22
 
 $(READY): requirements.txt pipeline/setup.sh
@@ -26,7 +33,12 @@ $(READY): requirements.txt pipeline/setup.sh
 setup: ## create .venv, install pinned packages (and libllvm19 as root), build native code
 	bash pipeline/setup.sh
 
-synth: $(READY) ## render the BTF dataset of MATERIAL (EXR + manifest + packed cache)
+# MATERIAL, PROFILE and SET are checked once before any target that uses them: an unknown name
+# stops make with one line (and a "did you mean").
+names: $(READY)
+	@$(PY) -m pipeline.config --material $(MATERIAL) --profile $(PROFILE) $(if $(SET),$(foreach s,$(SET),--set $(s)))
+
+synth: names ## render the BTF dataset of MATERIAL (EXR + manifest + packed cache)
 	$(call stage,synth)
 
 train: synth ## quantization-aware training of the triple-plane model
@@ -43,13 +55,15 @@ bench: infer ## PSNR/SSIM/FLIP and timings of every backend, tables, plots, repo
 
 all: bench ## the whole pipeline for MATERIAL and PROFILE
 
-report: $(READY) ## summary report across all materials run in PROFILE
+report: names ## summary report across all materials run in PROFILE
 	$(call stage,bench.report)
 
 stress: export ## numerical stability suite (exits non-zero on a failed case)
 	$(call stage,bench.stress)
 
 smoke: ## every stage for real on the tiny 2x2x2x2 profile
+	@if [ "$(origin PROFILE)" = "command line" ] && [ "$(PROFILE)" != smoke ]; then \
+	  echo "make smoke runs PROFILE=smoke; for PROFILE=$(PROFILE) run make all PROFILE=$(PROFILE)" >&2; exit 2; fi
 	$(MAKE) all PROFILE=smoke MATERIAL=$(MATERIAL)
 
 cuda: $(READY) ## build the dp4a CUDA kernel and host program with nvcc (sm_80, sm_89, sm_90)
@@ -58,16 +72,16 @@ cuda: $(READY) ## build the dp4a CUDA kernel and host program with nvcc (sm_80, 
 gpu-check: $(READY) ## on a machine with an NVIDIA GPU: kernel vs emulator bytes, frame timings
 	bash infer_cuda/gpu_check.sh
 
-benchmarks: $(READY) ## renderer, training and inference benchmarks (JSON in build/benchmarks/)
-	$(PY) -m bench.synth_bench --profile $(PROFILE)
-	$(PY) -m bench.train_bench --profile $(PROFILE) --material $(MATERIAL)
-	$(PY) -m bench.infer_bench
+benchmarks: synth ## renderer, training and inference benchmarks (JSON and Markdown tables in build/benchmarks/)
+	$(PY) -m bench.synth_bench --profile $(PROFILE) --material $(MATERIAL) --build-dir $(BUILD)
+	$(PY) -m bench.train_bench --profile $(PROFILE) --material $(MATERIAL) --build-dir $(BUILD)
+	$(PY) -m bench.infer_bench --profile $(PROFILE) --material $(MATERIAL) --build-dir $(BUILD)
 
-accuracy: $(READY) ## every material's pipeline, fp32 twin, baselines, diagnosis (build/benchmarks/accuracy.json)
+accuracy: names ## every material's pipeline, fp32 twin, baselines, diagnosis (build/benchmarks/accuracy.json)
 	$(PY) -m bench.accuracy --profile $(PROFILE)
 
 test: $(READY) ## run the test suite
 	$(PY) -m pytest -q tests
 
-clean: ## remove build outputs (keeps .venv)
-	rm -rf build
+clean: ## remove build outputs (BTF_BUILD when set; keeps .venv)
+	rm -rf -- "$(BUILD)"

@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import html
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -149,22 +150,48 @@ def _page(title: str, body: list[str]) -> str:
 # Summary across materials (`python -m bench.report`, make report)
 # ---------------------------------------------------------------------------------------------
 
-def collect_results(profile_dir: Path) -> list[dict]:
-    """results.json of every material under build/<profile>/ that has one, by material name."""
+DEFAULT_RUN = "default"
+
+
+def collect_results(profile_dir: Path, runs_dir: Path | None = None) -> list[dict]:
+    """results.json of every material of the default run (build/<profile>/<material>/) and of
+    every named run (build/runs/<run>/<profile>/<material>/), by run then material. Each gets
+    "run" (its name, "default" for the default run) and "_root" (its material folder)."""
+    profile_dir = Path(profile_dir)
+    runs_dir = Path(runs_dir) if runs_dir else profile_dir.parent / "runs"
+    places = [(DEFAULT_RUN, profile_dir)]
+    if runs_dir.is_dir():
+        places += [(d.name, d / profile_dir.name) for d in sorted(runs_dir.iterdir()) if d.is_dir()]
     found = []
-    for p in sorted(Path(profile_dir).glob("*/bench/results.json")):
-        try:
-            found.append(read_json(p))
-        except ValueError as e:
-            log.warning(f"{p}: skipped ({e})")
+    for run, folder in places:
+        for p in sorted(folder.glob("*/bench/results.json")):
+            try:
+                found.append({**read_json(p), "run": run, "_root": str(p.parent.parent)})
+            except ValueError as e:
+                log.warning(f"{p}: skipped ({e})")
     return found
 
 
-def stress_table(profile_dir: Path, materials: list[str]) -> pd.DataFrame:
+def _runs_shown(df: pd.DataFrame) -> pd.DataFrame:
+    """The "run" column is shown only when a named run is among the rows."""
+    if "run" in df.columns and set(df["run"]) <= {DEFAULT_RUN}:
+        return df.drop(columns=["run"])
+    return df
+
+
+def _run_overrides(r: dict) -> str:
+    """The overrides a named run was invoked with (its run.json), for the runs table."""
+    try:
+        return " ".join(read_json(Path(r["_root"]) / "run.json").get("overrides") or []) or "none"
+    except (FileNotFoundError, ValueError, KeyError, AttributeError):
+        return "none" if r.get("run") == DEFAULT_RUN else "?"
+
+
+def stress_table(results: list[dict]) -> pd.DataFrame:
     """Outcome of the last stress run of each material (bench.stress's stress.json), if any."""
     rows = []
-    for mat in materials:
-        p = Path(profile_dir) / mat / "stress" / "stress.json"
+    for r in results:
+        p = Path(r["_root"]) / "stress" / "stress.json"
         if not p.is_file():
             continue
         try:
@@ -173,67 +200,82 @@ def stress_table(profile_dir: Path, materials: list[str]) -> pd.DataFrame:
             log.warning(f"{p}: skipped ({e})")
             continue
         failed = [c["name"] for c in cases if not c["passed"]]
-        rows.append({"material": mat, "stress_passed": f"{len(cases) - len(failed)}/{len(cases)}",
+        rows.append({"run": r["run"], "material": r["material"],
+                     "stress_passed": f"{len(cases) - len(failed)}/{len(cases)}",
                      "failed_cases": ", ".join(failed) or "none"})
     return pd.DataFrame(rows)
 
 
 def write_summary(profile_dir: Path) -> Path:
-    """build/<profile>/summary/: summary.csv/.md/.html and a Pareto plot of every material."""
+    """build/<profile>/summary/: summary.csv/.md/.html and a Pareto plot of every material of
+    the default run and of every named run (build/runs/<run>/<profile>/), side by side."""
     profile_dir = Path(profile_dir)
     results = collect_results(profile_dir)
     if not results:
         raise FileNotFoundError(f"{profile_dir}: no */bench/results.json; run make bench first")
     out = profile_dir / SUMMARY_DIR
-    st = tables.summary_table(results)
+    st = _runs_shown(tables.summary_table(results))
     tables.write_table(st, out / "summary")
-    series = [{"name": f"{r.material}/{r.backend}", "ms_per_million": r.net_ms_per_million,
-               "flip": r.flip, "psnr_db": r.psnr_db} for r in st.itertuples()]
+    named = "run" in st.columns
+    series = [{"name": (f"{r.run}/" if named else "") + f"{r.material}/{r.backend}",
+               "ms_per_million": r.net_ms_per_million, "flip": r.flip, "psnr_db": r.psnr_db}
+              for r in st.itertuples()]
     profile = results[0]["profile"]
     pareto = plots.pareto_png(series, f"all materials ({profile}): time against error")
     plots.write_png(out / "pareto.png", pareto)
-    title = f"Benchmark summary: {len(results)} material(s), {profile} profile"
-    mats = ", ".join(r["material"] for r in results)
-    acc = tables.accuracy_table(results)
+    runs = list(dict.fromkeys(r["run"] for r in results))
+    title = (f"Benchmark summary: {len(results)} material run(s), {profile} profile"
+             + (f", runs {', '.join(runs)}" if named else ""))
+    mats = ", ".join(dict.fromkeys(r["material"] for r in results))
+    acc = _runs_shown(tables.accuracy_table(results))
     tables.write_table(acc, out / "accuracy")
-    md = [f"# {title}", "", f"Materials: {mats}.", f"Machine: {_machine_line(results[0])}.", "",
-          "## Accuracy against the grid baselines (display PSNR, test pairs unless named)", "",
-          tables.to_markdown(acc), "## Backends", "",
-          tables.to_markdown(st), "![Pareto plot](pareto.png)", ""]
-    stress = stress_table(profile_dir, [r["material"] for r in results])
+    md = [f"# {title}", "", f"Materials: {mats}.", f"Machine: {_machine_line(results[0])}.", ""]
+    run_rows = pd.DataFrame([{"run": r["run"], "material": r["material"],
+                              "overrides": _run_overrides(r)} for r in results])
+    if named:
+        md += ["## Runs and their overrides", "", tables.to_markdown(run_rows)]
+    md += ["## Accuracy against the grid baselines (display PSNR, test pairs unless named)", "",
+           tables.to_markdown(acc), "## Backends", "",
+           tables.to_markdown(st), "![Pareto plot](pareto.png)", ""]
+    stress = _runs_shown(stress_table(results))
     if not stress.empty:
         md += ["## Stress suite (make stress)", "", tables.to_markdown(stress)]
-    md += [f"- [{r['material']}](../{r['material']}/bench/report.html)" for r in results]
+    links = [(f"{r['run']}/{r['material']}" if named else r["material"],
+              os.path.relpath(Path(r["_root"]) / "bench" / "report.html", out)) for r in results]
+    md += [f"- [{name}]({href})" for name, href in links]
     write_text_atomic(out / "summary.md", "\n".join(md) + "\n")
-    body = [f"<h1>{html.escape(title)}</h1>", f"<p>Machine: {html.escape(_machine_line(results[0]))}</p>",
-            "<h2>Accuracy against the grid baselines</h2>", _html_table(acc),
-            "<h2>Backends</h2>", _html_table(st), f'<img alt="Pareto plot" src="{_b64(pareto)}">']
+    body = [f"<h1>{html.escape(title)}</h1>", f"<p>Machine: {html.escape(_machine_line(results[0]))}</p>"]
+    if named:
+        body += ["<h2>Runs and their overrides</h2>", _html_table(run_rows)]
+    body += ["<h2>Accuracy against the grid baselines</h2>", _html_table(acc),
+             "<h2>Backends</h2>", _html_table(st), f'<img alt="Pareto plot" src="{_b64(pareto)}">']
     if not stress.empty:
         body += ["<h2>Stress suite (make stress)</h2>", _html_table(stress)]
     body.append("<ul>")
-    body += [f'<li><a href="../{html.escape(r["material"])}/bench/report.html">'
-             f'{html.escape(r["material"])}</a></li>' for r in results]
+    body += [f'<li><a href="{html.escape(href)}">{html.escape(name)}</a></li>' for name, href in links]
     body.append("</ul>")
     write_text_atomic(out / "summary.html", _page(title, body))
     return out
 
 
 def main(argv=None) -> int:
-    import os
+    from pipeline.config import load_config
+    from pipeline.stage import build_root, cli_main, parser
 
-    from pipeline.stage import parser
+    def summarize(argv) -> int:
+        ap = parser("python -m bench.report", "Summary report across all materials of a "
+                    "profile, the default run and every named run side by side.")
+        args = ap.parse_args(argv)
+        load_config(args.profile, args.material)     # an unknown profile or material stops here
+        try:
+            out = write_summary(build_root(args.build_dir) / args.profile)
+        except FileNotFoundError as e:
+            log.error(f"error: {e}")
+            return 1
+        log.info(f"summary -> {out}")
+        return 0
 
-    ap = parser("python -m bench.report", "Summary report across all materials of a profile.")
-    args = ap.parse_args(argv)
-    build = Path(args.build_dir) if args.build_dir else Path(os.environ.get(
-        "BTF_BUILD", Path(__file__).resolve().parent.parent / "build"))
-    try:
-        out = write_summary(build / args.profile)
-    except FileNotFoundError as e:
-        log.error(f"error: {e}")
-        return 1
-    log.info(f"summary -> {out}")
-    return 0
+    return cli_main("report", summarize, argv)
 
 
 if __name__ == "__main__":

@@ -200,6 +200,14 @@ def _coerce(path: str, value, ftype):
     return value
 
 
+def did_you_mean(name, allowed) -> str:
+    """' (did you mean 'x'?)' for the closest allowed name, or '' when none is close."""
+    import difflib
+
+    close = difflib.get_close_matches(str(name), [str(a) for a in allowed], n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
 def _build(cls, path: str, data, extra: Mapping | None = None):
     if not isinstance(data, Mapping):
         raise ConfigError(f"{path}: expected a mapping of keys, got {type(data).__name__}")
@@ -208,8 +216,9 @@ def _build(cls, path: str, data, extra: Mapping | None = None):
     given.update(data)
     unknown = sorted(set(given) - set(fields))
     if unknown:
-        raise ConfigError(f"{path}.{unknown[0]}: unknown key; allowed keys: "
-                          f"{', '.join(n for n in fields if n not in (extra or {}))}")
+        allowed = [n for n in fields if n not in (extra or {})]
+        raise ConfigError(f"{path}.{unknown[0]}: unknown key{did_you_mean(unknown[0], allowed)}; "
+                          f"allowed keys: {', '.join(allowed)}")
     kwargs = {}
     for name, f in fields.items():
         key = f"{path}.{name}"
@@ -275,21 +284,24 @@ def load_config(profile: str = "default", material: str | None = None, overrides
     allowed_top = set(SECTIONS) | {"materials", "profiles", "default_material"}
     unknown = sorted(set(raw) - allowed_top)
     if unknown:
-        raise ConfigError(f"{unknown[0]}: unknown top-level key; allowed: "
+        raise ConfigError(f"{unknown[0]}: unknown top-level key"
+                          f"{did_you_mean(unknown[0], allowed_top)}; allowed: "
                           f"{', '.join(sorted(allowed_top))}")
 
     profiles = raw.get("profiles") or {}
     if not isinstance(profiles, Mapping):
         raise ConfigError("profiles: expected a mapping of profile names")
     if profile not in profiles:
-        raise ConfigError(f"profile: {profile!r} is not defined; choose one of "
+        raise ConfigError(f"profile: {profile!r} is not defined{did_you_mean(profile, profiles)}; "
+                          f"choose one of "
                           f"{', '.join(profiles)}")
     prof = profiles[profile] or {}
     if not isinstance(prof, Mapping):
         raise ConfigError(f"profiles.{profile}: expected a mapping of sections")
     bad = sorted(set(prof) - set(SECTIONS) - {"materials"})
     if bad:
-        raise ConfigError(f"profiles.{profile}.{bad[0]}: unknown section; allowed: "
+        raise ConfigError(f"profiles.{profile}.{bad[0]}: unknown section"
+                          f"{did_you_mean(bad[0], [*SECTIONS, 'materials'])}; allowed: "
                           f"{', '.join(SECTIONS)}, materials")
 
     data = {name: dict(raw.get(name) or {}) for name in SECTIONS}
@@ -306,7 +318,8 @@ def load_config(profile: str = "default", material: str | None = None, overrides
 
     mat_name = material or raw.get("default_material")
     if mat_name not in materials:
-        raise ConfigError(f"material: {mat_name!r} is not defined; choose one of "
+        raise ConfigError(f"material: {mat_name!r} is not defined"
+                          f"{did_you_mean(mat_name, materials)}; choose one of "
                           f"{', '.join(materials)}")
     mat_data = dict(materials[mat_name] or {})
     # A material may tune its own training (materials.<m>.train: any train key); it applies after
@@ -319,7 +332,8 @@ def load_config(profile: str = "default", material: str | None = None, overrides
         allowed = [f.name for f in dataclasses.fields(TrainConfig)]
         bad = sorted(set(mat_train) - set(allowed))
         if bad:
-            raise ConfigError(f"{where}.{bad[0]}: unknown key; allowed keys: {', '.join(allowed)}")
+            raise ConfigError(f"{where}.{bad[0]}: unknown key{did_you_mean(bad[0], allowed)}; "
+                              f"allowed keys: {', '.join(allowed)}")
         data["train"] = _merge(data["train"], mat_train, where)
 
     for text in overrides:
@@ -330,7 +344,8 @@ def load_config(profile: str = "default", material: str | None = None, overrides
         elif section in SECTIONS:
             target = data[section]
         else:
-            raise ConfigError(f"--set {text}: unknown section {section!r}; allowed: "
+            raise ConfigError(f"--set {text}: unknown section {section!r}"
+                              f"{did_you_mean(section, [*SECTIONS, 'material'])}; allowed: "
                               f"{', '.join(SECTIONS)}, material")
         for p in parts[1:-1]:
             if not isinstance(target.get(p), dict):
@@ -354,3 +369,26 @@ def _check_relations(cfg: Config) -> None:
     t = cfg.train
     if t.lr_min > t.lr_max:
         raise ConfigError(f"train.lr_min: {t.lr_min} must not exceed train.lr_max ({t.lr_max})")
+
+
+def main(argv=None) -> int:
+    """`python -m pipeline.config --material M --profile P [--set k=v]`: check names and
+    settings (what make runs before any target); exit 0, or one line and exit 2."""
+    import argparse
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m pipeline.config", description=main.__doc__)
+    ap.add_argument("--material", default=None)
+    ap.add_argument("--profile", default="default")
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    args = ap.parse_args(argv)
+    try:
+        load_config(args.profile, args.material or None, args.overrides)
+    except ConfigError as e:
+        print(f"config error: {e}", file=sys.stderr)
+        return e.exit_code
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

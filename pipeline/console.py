@@ -13,11 +13,25 @@ def quiet() -> bool:
     return os.environ.get("CI", "").lower() in ("1", "true", "yes")
 
 
+class _BarSafeHandler(logging.Handler):
+    """Writes each record on stderr through tqdm: an open progress bar is cleared, the line is
+    written whole, and the bar is drawn again below it, so a line never lands inside a bar."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            msg = self.format(record)
+            from tqdm import tqdm
+
+            tqdm.write(msg, file=sys.stderr)
+        except Exception:
+            self.handleError(record)
+
+
 def _configure() -> None:
     global _CONFIGURED
     if _CONFIGURED:
         return
-    handler = logging.StreamHandler(sys.stderr)
+    handler = _BarSafeHandler()
     handler.setFormatter(logging.Formatter("[%(name)s] %(message)s"))
     root = logging.getLogger("btf")
     root.addHandler(handler)

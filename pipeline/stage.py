@@ -11,8 +11,12 @@ again (and each stage resumes its own partial work).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import os
+import re
+import shutil
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,19 +61,34 @@ class Stage:
     def run(self, ctx: StageContext) -> None:
         raise NotImplementedError(f"stage {self.name!r} has no run()")
 
+    def module(self) -> str:
+        """The module that defines the stage, also when it runs as `python -m <module>` (where
+        Python names it __main__)."""
+        return defining_module(type(self))
+
     def code_files(self) -> list[Path]:
         """Python sources whose change reruns the stage: every project module the stage's
         module imports, directly or through others (pipeline/codegraph.py)."""
-        return codegraph.closure_files(type(self).__module__)
+        return codegraph.closure_files(self.module())
 
     def native_targets(self) -> list:
         """The native binaries those modules define (pipeline.native.NativeTarget at module
         level): their sources and compiler flags decide results as much as the Python does."""
-        return native_targets_of(codegraph.closure(type(self).__module__))
+        return native_targets_of(codegraph.closure(self.module()))
 
     def code_key(self) -> str:
         """The code part of the stage's key: its Python closure, native sources and flags."""
         return code_digest(self.code_files(), self.native_targets())
+
+
+def defining_module(cls) -> str:
+    """cls.__module__, with __main__ resolved to the name it was run under (`-m name`)."""
+    name = cls.__module__
+    if name == "__main__":
+        spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+        if spec is not None and spec.name:
+            return spec.name
+    return name
 
 
 def native_targets_of(modules) -> list:
@@ -193,9 +212,59 @@ def _same_key(a: dict, b: dict) -> bool:
     return strip(a) == strip(b)
 
 
+def _staging(out: Path, what: str) -> Path:
+    """Sibling folder of a stage's outputs: where a forced run works ("force") and where the
+    previous outputs wait while the new ones move in ("old"); hidden as temporaries."""
+    return out.parent / f"{TMP_PREFIX}{out.name}.{what}"
+
+
+def _recover(out: Path, log) -> None:
+    """Undo what a kill during a forced run left: a half-done staging folder is dropped, and
+    previous outputs caught between the two renames of the swap are put back."""
+    old, staging = _staging(out, "old"), _staging(out, "force")
+    if old.is_dir():
+        if out.is_dir():
+            shutil.rmtree(old)
+        else:
+            old.rename(out)
+            log.info(f"{out}: restored the previous outputs (a forced run was interrupted)")
+    if staging.is_dir():
+        shutil.rmtree(staging)
+
+
+def _swap_in(staging: Path, out: Path) -> None:
+    """Make the complete outputs in `staging` the stage's outputs: the previous folder is moved
+    aside, the new one renamed into place, then the previous one deleted."""
+    old = _staging(out, "old")
+    if out.exists():
+        out.rename(old)
+    staging.rename(out)
+    if old.exists():
+        shutil.rmtree(old)
+
+
 def run_stage(stage: Stage, ctx: StageContext) -> bool:
-    """Run `stage` unless it is up to date; returns True when it ran."""
+    """Run `stage` unless it is up to date; returns True when it ran.
+
+    With ctx.force the stage works from nothing in a staging folder beside its outputs (no
+    resumed files, no checkpoint) and the complete result replaces the previous outputs only at
+    the end; a forced run that is killed leaves the previous outputs and their stamp as they
+    were."""
     log = get_logger(stage.name)
+    _recover(ctx.out, log)
+    if ctx.force:
+        staging = _staging(ctx.out, "force")
+        forced = dataclasses.replace(ctx, out=staging)
+        key = stage_key(stage, forced)
+        staging.mkdir(parents=True)
+        try:
+            elapsed = _execute(stage, forced, key)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)    # the previous outputs stay as they were
+            raise
+        _swap_in(staging, ctx.out)
+        log.info(f"{stage.name}: done in {elapsed:.1f} s, from nothing (--force) -> {ctx.out}")
+        return True
     stamp_path = ctx.out / STAMP
     old = None
     if stamp_path.is_file():
@@ -204,7 +273,7 @@ def run_stage(stage: Stage, ctx: StageContext) -> bool:
         except (ValueError, OSError):
             old = None
     key = stage_key(stage, ctx, (old or {}).get("key", {}).get("inputs"))
-    if old and not ctx.force and _same_key(old.get("key", {}), key):
+    if old and _same_key(old.get("key", {}), key):
         changed = _changed_output(ctx.out, old.get("outputs", {}))
         if changed is None:
             log.info(f"{stage.name}: up to date ({ctx.out}), skipped; --force reruns")
@@ -213,19 +282,68 @@ def run_stage(stage: Stage, ctx: StageContext) -> bool:
     ctx.out.mkdir(parents=True, exist_ok=True)
     if stamp_path.exists():
         stamp_path.unlink()
-    write_text_atomic(ctx.out / RESOLVED_CONFIG, yaml.safe_dump(ctx.cfg.to_dict(), sort_keys=True))
-    t0 = time.perf_counter()
-    stage.run(ctx)
-    elapsed = time.perf_counter() - t0
-    write_json_atomic(stamp_path, {"key": key, "outputs": _list_outputs(ctx.out),
-                                   "seconds": round(elapsed, 3)})
+    elapsed = _execute(stage, ctx, key)
     log.info(f"{stage.name}: done in {elapsed:.1f} s -> {ctx.out}")
     return True
 
 
-def make_context(stage: Stage, cfg: Config, build_dir=None, force: bool = False) -> StageContext:
-    build = Path(build_dir) if build_dir else Path(os.environ.get("BTF_BUILD", REPO_ROOT / "build"))
-    root = build / cfg.profile / cfg.material_name
+def _execute(stage: Stage, ctx: StageContext, key: dict) -> float:
+    """Run the stage into ctx.out and write its stamp last; returns the seconds it took."""
+    write_text_atomic(ctx.out / RESOLVED_CONFIG, yaml.safe_dump(ctx.cfg.to_dict(), sort_keys=True))
+    t0 = time.perf_counter()
+    stage.run(ctx)
+    elapsed = time.perf_counter() - t0
+    write_json_atomic(ctx.out / STAMP, {"key": key, "outputs": _list_outputs(ctx.out),
+                                        "seconds": round(elapsed, 3)})
+    return elapsed
+
+
+RUNS_DIR = "runs"
+RUN_RECORD = "run.json"
+_RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+
+
+def build_root(build_dir=None) -> Path:
+    """The output root: --build-dir, else $BTF_BUILD, else build/ in the repository."""
+    return Path(build_dir) if build_dir else Path(os.environ.get("BTF_BUILD") or REPO_ROOT / "build")
+
+
+def check_run_name(run: str) -> str:
+    if not _RUN_NAME.fullmatch(run):
+        raise ConfigError(f"run: {run!r} is not a usable run name; use letters, digits, '.', '_' "
+                          f"and '-' (at most 64, starting with a letter or digit)")
+    return run
+
+
+def material_root(build: Path, profile: str, material: str, run: str | None = None) -> Path:
+    """build/<profile>/<material> for the default run; build/runs/<run>/<profile>/<material>
+    for a named run, so that an experiment never writes over the default run's outputs."""
+    if run:
+        return Path(build) / RUNS_DIR / check_run_name(run) / profile / material
+    return Path(build) / profile / material
+
+
+def record_run(root: Path, run: str, cfg: Config, overrides) -> None:
+    """run.json of a named run: its name and the overrides it was last invoked with."""
+    path = root / RUN_RECORD
+    rec = {"run": run, "profile": cfg.profile, "material": cfg.material_name,
+           "overrides": list(overrides)}
+    try:
+        prev = read_json(path)
+    except (FileNotFoundError, ValueError):
+        prev = None
+    if isinstance(prev, dict) and {k: prev.get(k) for k in rec} == rec:
+        return
+    if isinstance(prev, dict) and prev.get("overrides") != rec["overrides"]:
+        get_logger("run").info(f"run {run}: overrides {prev.get('overrides')} -> "
+                               f"{rec['overrides']} (changed stages rerun)")
+    root.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(path, {**rec, "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+
+
+def make_context(stage: Stage, cfg: Config, build_dir=None, force: bool = False,
+                 run: str | None = None) -> StageContext:
+    root = material_root(build_root(build_dir), cfg.profile, cfg.material_name, run)
     return StageContext(cfg=cfg, root=root, out=root / stage.name, force=force)
 
 
@@ -238,15 +356,21 @@ def parser(prog: str, description: str = "") -> argparse.ArgumentParser:
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override a setting, e.g. --set train.epochs=20 (repeatable)")
     ap.add_argument("--config", default=None, help="config file (default: config.yaml)")
-    ap.add_argument("--build-dir", default=None, help="output root (default: build/)")
-    ap.add_argument("--force", action="store_true", help="run even when up to date")
+    ap.add_argument("--build-dir", default=None,
+                    help="output root (default: $BTF_BUILD, else build/)")
+    ap.add_argument("--run", default=None, metavar="NAME",
+                    help="named run: outputs under <build>/runs/NAME/<profile>/<material>, "
+                         "apart from the default run")
+    ap.add_argument("--force", action="store_true",
+                    help="do the stage's work again from nothing (no resumed files or "
+                         "checkpoints); the previous outputs are replaced once it completes")
     return ap
 
 
 def cli_name(stage: Stage) -> str:
     """The command that runs a stage: `python -m synth` for synth/stage.py's stage,
     `python -m train.export` for a stage defined in train/export.py."""
-    module = type(stage).__module__
+    module = stage.module()
     return "python -m " + (module[:-len(".stage")] if module.endswith(".stage") else module)
 
 
@@ -291,7 +415,9 @@ def stage_main(stage: Stage, argv=None, add_arguments=None, configure=None) -> i
         if configure:
             stage = configure(stage, args)
         cfg = load_config(args.profile, args.material, args.overrides, args.config)
-        ctx = make_context(stage, cfg, args.build_dir, args.force)
+        ctx = make_context(stage, cfg, args.build_dir, args.force, args.run)
+        if args.run:
+            record_run(ctx.root, args.run, cfg, args.overrides)
         run_stage(stage, ctx)
     except UserError as e:
         return report_user_error(e, stage.name)

@@ -66,6 +66,21 @@ def write_maps(folder: Path, maps) -> dict[str, np.ndarray]:
     return out
 
 
+def warn_collapsed(log, messages: list[str], show: int = 1) -> None:
+    """One warning per reason instead of one per file: "164 files: rendered under another
+    config, ...; rendering them again (first: grid/view_0000.exr)"."""
+    by_reason: dict[str, list[str]] = {}
+    for m in messages:
+        path, _, reason = m.partition(": ")
+        by_reason.setdefault(reason or path, []).append(path if reason else "")
+    for reason, paths in by_reason.items():
+        if len(paths) == 1:
+            log.warning(f"{paths[0]}: {reason}" if paths[0] else reason)
+        else:
+            first = ", ".join(p for p in paths[:show] if p)
+            log.warning(f"{len(paths)} files: {reason} (first: {first})")
+
+
 def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
     """Render (or finish rendering) the dataset of cfg into `out`; returns the manifest."""
     from synth.mitsuba_env import select_variant
@@ -105,6 +120,7 @@ def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
     checksums: dict[str, str] = {}
     todo_grid = []
     todo_split = {name: [] for name in splits}
+    stale: list[str] = []
     for rels, todo in ((grid_rels, todo_grid), *((split_rels[k], todo_split[k]) for k in splits)):
         for i, rel in enumerate(rels):
             ok, info = ds.check_file(out, rel, key)
@@ -113,7 +129,8 @@ def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
             else:
                 todo.append(i)
                 if info != "missing":
-                    log.warning(info)
+                    stale.append(info)
+    warn_collapsed(log, stale)
     n_files = len(grid_rels) + sum(map(len, split_rels.values()))
     done = n_files - len(todo_grid) - sum(map(len, todo_split.values()))
     if done:

@@ -25,12 +25,15 @@ class DemoStage(Stage):
         return [Path(extra)] if extra else []
 
     def run(self, ctx: StageContext) -> None:
-        counter = ctx.out / "runs.txt"
+        # The run counter and the started marker live beside the stage folder (a forced run
+        # works from nothing in a staging folder), so tests can count runs of either kind.
+        counter = ctx.root / "demo_runs.txt"
         n = int(counter.read_text()) + 1 if counter.exists() else 1
         counter.write_text(str(n))
+        (ctx.out / "run_number.txt").write_text(str(n))
         delay = float(os.environ.get("BTF_DEMO_SLEEP", "0"))
         if delay:
-            (ctx.out / "started").write_text("1")
+            (ctx.root / "demo_started").write_text(str(n))
             time.sleep(delay)
         data = [Path(p).read_text() for p in self.inputs(ctx)]
         write_json_atomic(ctx.out / "summary.json", {"repeats": ctx.cfg.bench.repeats, "inputs": data})

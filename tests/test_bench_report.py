@@ -74,5 +74,28 @@ def test_summary_across_materials(tmp_path):
         report.write_summary(tmp_path / "empty")
 
 
+def test_summary_lists_named_runs_side_by_side(tmp_path):
+    """The default run and named runs (build/runs/<run>/<profile>/) in one summary, each with
+    its overrides and a working link to its report."""
+    profile_dir = tmp_path / "default"
+    places = {"default": profile_dir / "leather",
+              "hd12": tmp_path / "runs" / "hd12" / "default" / "leather"}
+    for seed, (run, root) in enumerate(places.items()):
+        results, _ = synthetic_results(seed=seed)
+        results["material"] = "leather"
+        write_json_atomic(root / "bench" / "results.json", jsonable(results))
+        (root / "bench" / "report.html").write_text("<html></html>")
+    write_json_atomic(places["hd12"] / "run.json", {"run": "hd12", "overrides": ["train.hd_resolution=12"]})
+    out = report.write_summary(profile_dir)
+    st = pd.read_csv(out / "summary.csv")
+    assert list(st.columns[:2]) == ["run", "material"] and sorted(set(st["run"])) == ["default", "hd12"]
+    acc = pd.read_csv(out / "accuracy.csv")
+    assert list(acc["run"]) == ["default", "hd12"]
+    md = (out / "summary.md").read_text()
+    assert "train.hd_resolution=12" in md
+    for href in re.findall(r"\]\(([^)]+report\.html)\)", md):
+        assert (out / href).resolve().is_file(), href
+
+
 def test_summary_table_of_no_results_is_empty():
     assert tables.summary_table([]).empty

@@ -59,3 +59,23 @@ def test_the_checks_can_fail():
     # The reader sees imports inside functions too.
     assert "pipeline.formats.export" in codegraph.direct_imports("infer_cuda.stage")
     assert "train.native" in codegraph.direct_imports("train.fastpath")
+
+
+def test_stage_keys_on_disk_hold_the_stages_code(smoke_root):
+    """The code part of each stamp written by the smoke run (stages run as `python -m ...`, as
+    make runs them) equals the digest of the stage's import closure computed here: a stage run
+    as __main__ must still key on its own module's closure, not on an empty one."""
+    import importlib
+    import json
+
+    from pipeline import codegraph
+
+    for folder, module in (("synth", "synth.stage"), ("train", "train.stage"),
+                           ("export", "train.export"), ("infer", "infer_cuda.stage"),
+                           ("bench", "bench.stage")):
+        stage = importlib.import_module(module).STAGE
+        assert stage.module() == module
+        files = codegraph.closure_files(module)
+        assert any(f.name == module.split(".")[-1] + ".py" for f in files), module
+        stamp = json.loads((smoke_root / folder / ".stamp.json").read_text())
+        assert stamp["key"]["code"] == stage.code_key(), folder

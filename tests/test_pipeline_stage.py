@@ -1,5 +1,7 @@
 """Stage runner: skip when unchanged, rerun on its own config section, input content or
---force, and a stage killed mid-way leaves no stamp and runs again."""
+--force; --force works from nothing and swaps the outputs in at the end; a stage killed mid-way
+leaves no stamp and runs again, a forced run killed mid-way leaves the previous outputs; named
+runs keep apart."""
 import os
 import signal
 import subprocess
@@ -21,8 +23,8 @@ def demo(tmp_path, *args, env=None):
     return r
 
 
-def runs(tmp_path):
-    return int((tmp_path / "smoke" / "leather" / "demo" / "runs.txt").read_text())
+def runs(tmp_path, root=None):
+    return int(((root or tmp_path / "smoke" / "leather") / "demo_runs.txt").read_text())
 
 
 def test_skip_and_rerun_rules(tmp_path):
@@ -46,7 +48,7 @@ def test_skip_and_rerun_rules(tmp_path):
     demo(tmp_path, "--set", "bench.repeats=9", env=env)
     assert runs(tmp_path) == 3
     demo(tmp_path, "--set", "bench.repeats=9", "--force", env=env)
-    assert runs(tmp_path) == 4
+    assert runs(tmp_path) == 4 and (out / "run_number.txt").read_text() == "4"
     (out / "summary.json").unlink()                                    # output lost
     demo(tmp_path, "--set", "bench.repeats=9", env=env)
     assert runs(tmp_path) == 5 and (out / "summary.json").is_file()
@@ -68,23 +70,92 @@ def test_missing_input_is_a_clear_error(tmp_path):
     assert r.returncode == 1 and "nope.txt" in r.stderr
 
 
-def test_killed_stage_leaves_no_stamp_and_reruns(tmp_path):
-    demo(tmp_path)
-    out = tmp_path / "smoke" / "leather" / "demo"
+def _kill_mid_run(tmp_path, *args):
+    """Start the demo stage with a sleep half-way and SIGKILL it there."""
+    root = tmp_path / "smoke" / "leather"
+    (root / "demo_started").unlink(missing_ok=True)
     env = dict(os.environ, BTF_DEMO_SLEEP="30")
-    p = subprocess.Popen([sys.executable, "-m", "tests.demo_stage", "--profile", "smoke", "--force",
+    p = subprocess.Popen([sys.executable, "-m", "tests.demo_stage", "--profile", "smoke", *args,
                           "--build-dir", str(tmp_path)], cwd=REPO, env=env,
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 60
-    while not (out / "started").exists() and time.time() < deadline:
+    while not (root / "demo_started").exists() and time.time() < deadline:
         time.sleep(0.05)
+    assert (root / "demo_started").exists(), "the demo stage did not start"
     p.send_signal(signal.SIGKILL)
     p.wait(timeout=30)
+
+
+def test_killed_stage_leaves_no_stamp_and_reruns(tmp_path):
+    demo(tmp_path)
+    out = tmp_path / "smoke" / "leather" / "demo"
+    _kill_mid_run(tmp_path, "--set", "bench.repeats=7")     # a changed setting: a normal rerun
     assert not (out / ".stamp.json").exists()
     assert not [f for f in out.iterdir() if f.name.startswith(".tmp-")]
     n = runs(tmp_path)
     demo(tmp_path)
     assert runs(tmp_path) == n + 1 and (out / ".stamp.json").exists()
+
+
+def test_force_starts_from_nothing_and_swaps_at_the_end(tmp_path):
+    root = tmp_path / "smoke" / "leather"
+    out = root / "demo"
+    demo(tmp_path)
+    (out / "leftover.txt").write_text("from an earlier run")
+    stamp = (out / ".stamp.json").read_bytes()
+    r = demo(tmp_path, "--force")
+    assert "from nothing" in r.stderr
+    assert runs(tmp_path) == 2 and (out / "run_number.txt").read_text() == "2"
+    assert not (out / "leftover.txt").exists()                   # nothing carried over
+    assert (out / ".stamp.json").read_bytes() != stamp           # a new stamp (new mtimes)
+    assert sorted(p.name for p in root.iterdir()) == ["demo", "demo_runs.txt"]
+    # Killed mid-way through a forced run: the previous outputs and their stamp stay usable.
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    _kill_mid_run(tmp_path, "--force")
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    r = demo(tmp_path)
+    assert "up to date" in r.stderr and runs(tmp_path) == 3      # the killed run counted once
+    assert sorted(p.name for p in root.iterdir()) == ["demo", "demo_runs.txt", "demo_started"]
+
+
+def test_swap_interrupted_between_renames_is_undone(tmp_path):
+    """A kill between moving the old outputs aside and renaming the new ones in: the next run
+    puts the old outputs back and finds them up to date."""
+    root = tmp_path / "smoke" / "leather"
+    demo(tmp_path)
+    (root / "demo").rename(root / ".tmp-demo.old")
+    (root / ".tmp-demo.force").mkdir()
+    r = demo(tmp_path)
+    assert "restored the previous outputs" in r.stderr and "up to date" in r.stderr
+    assert sorted(p.name for p in root.iterdir()) == ["demo", "demo_runs.txt"]
+
+
+def test_named_runs_keep_apart(tmp_path):
+    """Two named runs with different settings, and the default run, leave each other's outputs
+    untouched byte for byte; each named run records its overrides."""
+    import json
+
+    def snapshot(folder):
+        return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+                if p.is_file()}
+
+    demo(tmp_path)
+    default = tmp_path / "smoke" / "leather"
+    a = tmp_path / "runs" / "a" / "smoke" / "leather"
+    b = tmp_path / "runs" / "b" / "smoke" / "leather"
+    demo(tmp_path, "--run", "a", "--set", "bench.repeats=3")
+    snap_default, snap_a = snapshot(default), snapshot(a)
+    demo(tmp_path, "--run", "b", "--set", "bench.repeats=11")
+    demo(tmp_path, "--run", "b", "--set", "bench.repeats=11", "--force")
+    assert snapshot(default) == snap_default and snapshot(a) == snap_a
+    assert json.loads((a / "demo" / "summary.json").read_text())["repeats"] == 3
+    assert json.loads((b / "demo" / "summary.json").read_text())["repeats"] == 11
+    rec = json.loads((b / "run.json").read_text())
+    assert rec["run"] == "b" and rec["overrides"] == ["bench.repeats=11"]
+    r = subprocess.run([sys.executable, "-m", "tests.demo_stage", "--profile", "smoke",
+                        "--build-dir", str(tmp_path), "--run", "../x"], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "not a usable run name" in r.stderr
 
 
 def test_atomic_write_keeps_old_file_on_error(tmp_path):

@@ -259,7 +259,10 @@ def test_image_material_end_to_end(tmp_path, caplog):
     write_png(rng.integers(0, 256, (8, 8, 3), dtype=np.uint8))
     with caplog.at_level("WARNING", logger="btf.synth"):
         render_dataset(cfg, out)
-    assert "rendered under another config" in caplog.text
+    # One line for all files re-rendered for the same reason, with their count.
+    stale = [r.getMessage() for r in caplog.records if "rendered under another config" in r.getMessage()]
+    n_files = len(man["grid"]["files"]) + man["heldout"]["pairs"] + man["validation"]["pairs"]
+    assert len(stale) == 1 and stale[0].startswith(f"{n_files} files: "), stale
     assert not np.array_equal(ds.load(out, verify=True).grid_images, before)
 
 

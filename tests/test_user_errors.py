@@ -83,7 +83,7 @@ def test_ctrl_c_says_what_was_kept(tmp_path):
                          env=dict(os.environ, BTF_DEMO_SLEEP="30"), stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
-    while not (out / "started").exists() and time.time() < deadline:
+    while not (out.parent / "demo_started").exists() and time.time() < deadline:
         time.sleep(0.05)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=30)
