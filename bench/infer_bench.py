@@ -1,6 +1,8 @@
 """Inference speed of the same int8 network on one set of inputs, in one run: numpy emulator,
 compiled emulator (each ISA, fp32 and half dequant), onnxruntime (QCDQ graph), and the CUDA
-kernel where a GPU is present. `python -m bench.infer_bench` -> build/benchmarks/infer.json.
+kernel where a GPU is present. `python -m bench.infer_bench [--profile P] [--material M]` ->
+<build>/benchmarks/infer.json and infer.md, on the export of that profile and material (a random
+export of the same shape when none is trained). Smoke sizes are a check that it runs.
 
 "end_to_end" = 6D inputs (uv, h2, d2) -> RGB, the kernel's work per sample; "mlp" = 24 features
 -> RGB (what onnxruntime runs); "evaluate" adds the numpy direction mapping (wi, wo -> h2, d2).
@@ -8,6 +10,7 @@ kernel where a GPU is present. `python -m bench.infer_bench` -> build/benchmarks
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import tempfile
@@ -21,23 +24,20 @@ from infer_cuda import emulator as emu
 from bench import onnx_peer
 from infer_cuda import kernel
 from bench.synthetic import random_export
-from pipeline.config import REPO_ROOT
+from pipeline.config import ConfigError, load_config
 from pipeline.console import get_logger
-from pipeline.io import write_json_atomic
+from pipeline.io import write_json_atomic, write_text_atomic
+from pipeline.stage import build_root
 
 log = get_logger("bench.infer")
-OUT = REPO_ROOT / "build" / "benchmarks" / "infer.json"
 FRAME_1080P = 1920 * 1080
 TARGET_SAMPLES_PER_S = 20e6       # issue 5: a 1920x1080 frame in at most 0.1 s on this machine
 
 
-def find_export() -> Path | None:
-    """A trained export of the default material, else of the smoke profile."""
-    for profile in ("default", "smoke", "paper"):
-        p = REPO_ROOT / "build" / profile / "leather" / "export"
-        if (p / "model.json").is_file():
-            return p
-    return None
+def find_export(build: Path, profile: str, material: str) -> Path | None:
+    """The trained export of that profile and material, when there is one."""
+    p = Path(build) / profile / material / "export"
+    return p if (p / "model.json").is_file() else None
 
 
 def timed(fn, warmup: int, repeats: int) -> dict:
@@ -185,16 +185,40 @@ def run(export: Path | None, samples: int, numpy_samples: int, warmup: int, repe
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.infer_bench", description=__doc__)
-    ap.add_argument("--export", default=None, help="export folder (default: a trained leather export under build/)")
-    ap.add_argument("--samples", type=int, default=FRAME_1080P)
-    ap.add_argument("--numpy-samples", type=int, default=1 << 18, help="the numpy reference is timed on fewer")
+    ap.add_argument("--profile", default="default")
+    ap.add_argument("--material", default=None, help="default: config.yaml's default material")
+    ap.add_argument("--build-dir", default=None, help="output root (default: $BTF_BUILD, else build/)")
+    ap.add_argument("--export", default=None,
+                    help="export folder (default: <build>/<profile>/<material>/export)")
+    ap.add_argument("--samples", type=int, default=None, help="default a 1080p frame (smoke: 2^16)")
+    ap.add_argument("--numpy-samples", type=int, default=None,
+                    help="the numpy reference is timed on fewer: default 2^18 (smoke: 2^14)")
     ap.add_argument("--warmup", type=int, default=1)
-    ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--out", default=str(OUT))
+    ap.add_argument("--repeats", type=int, default=None, help="default 7 (smoke: 3)")
+    ap.add_argument("--out", default=None, help="JSON path (default <build>/benchmarks/infer.json)")
     args = ap.parse_args(argv)
-    export = Path(args.export) if args.export else find_export()
+    small = args.profile == "smoke"
+    for name, full, quick in (("samples", FRAME_1080P, 1 << 16), ("numpy_samples", 1 << 18, 1 << 14),
+                              ("repeats", 7, 3)):
+        if getattr(args, name) is None:
+            setattr(args, name, quick if small else full)
+    try:
+        cfg = load_config(args.profile, args.material)
+    except ConfigError as e:
+        log.error(f"config error: {e}")
+        return e.exit_code
+    build = build_root(args.build_dir)
+    out = Path(args.out) if args.out else build / "benchmarks" / "infer.json"
+    export = Path(args.export) if args.export else find_export(build, cfg.profile, cfg.material_name)
+    if export is None:
+        log.warning(f"no trained export in {build / cfg.profile / cfg.material_name / 'export'} "
+                    f"(make export PROFILE={cfg.profile} MATERIAL={cfg.material_name}): timing a "
+                    f"random export of the same shape")
     res = run(export, args.samples, args.numpy_samples, args.warmup, args.repeats)
-    write_json_atomic(args.out, jsonable(res))
+    res["profile"], res["material"] = cfg.profile, cfg.material_name
+    write_json_atomic(out, jsonable(res))
+    write_text_atomic(out.with_suffix(".md"), markdown(res))
+    args.out = out
     s = res["summary"]
     log.info(f"-> {args.out}: compiled ({s['auto_isa']}) {s['compiled_end_to_end_samples_per_s'] / 1e6:.1f} M samples/s "
              f"end to end (wall, load {res['load_average_before'][0]:.1f}), "
@@ -202,6 +226,41 @@ def main(argv=None) -> int:
              f"1080p frame {s['compiled_1080p_frame_s'] * 1e3:.1f} ms, "
              f"vs onnxruntime x{(s['compiled_mlp_vs_onnxruntime'] or float('nan')):.1f}")
     return 0
+
+
+def markdown(res: dict) -> str:
+    """infer.md: per backend the median rate of the repeats, their spread, and CPU time."""
+    import pandas as pd
+
+    from bench import tables
+
+    rows = []
+    for name, b in res["backends"].items():
+        for part in ("end_to_end", "mlp"):
+            e = b.get(part) if isinstance(b, dict) else None
+            if not e or "samples_per_s" not in e:
+                continue
+            rows.append({"backend": name, "measures": part, "samples": e["samples"],
+                         "median_M_samples_per_s": e["samples_per_s"] / 1e6,
+                         "spread_ms": tables.spread([t * 1e3 for t in e.get("repeat_s", [])]),
+                         "M_samples_per_cpu_s": (e.get("samples_per_cpu_s") or math.nan) / 1e6,
+                         "bit_diff": e.get("bit_diff_vs_auto", e.get("bit_diff_vs_compiled", ""))})
+    s = res["summary"]
+    summary = pd.DataFrame([{
+        "auto_isa": s["auto_isa"], "1080p_frame_ms": s["compiled_1080p_frame_s"] * 1e3,
+        "end_to_end_M_per_s": s["compiled_end_to_end_samples_per_s"] / 1e6,
+        "projected_idle_M_per_s": s["compiled_end_to_end_projected_idle_samples_per_s"] / 1e6,
+        "target_M_per_s": s["target_samples_per_s"] / 1e6,
+        "mlp_vs_onnxruntime": s["compiled_mlp_vs_onnxruntime"] or math.nan}])
+    gpu = res.get("gpu", {})
+    notes = ["end_to_end: from network inputs (uv, h2, d2) to RGB, the kernel's work; mlp: 24 "
+             "features to RGB (what onnxruntime runs); evaluate: from directions (wo, wi), with "
+             "numpy's direction mapping. Wall time unless named CPU.",
+             f"Export: {res['export_source']} ({res['export']}).",
+             f"Load average before: {', '.join(f'{x:.2f}' for x in res['load_average_before'])}.",
+             "GPU: " + (gpu.get("note") or ("ran" if "error" not in gpu else gpu["error"]))]
+    return tables.benchmark_markdown("Inference benchmark (make benchmarks)", res,
+                                     [("Summary", summary), ("Backends", pd.DataFrame(rows))], notes)
 
 
 if __name__ == "__main__":

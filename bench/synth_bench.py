@@ -1,6 +1,6 @@
 """Synth renderer benchmark: a full dataset of the profile, this renderer against Mitsuba's own
 `mi.render` (orthographic camera, equal samples per texel) and the flat fast path against ray
-tracing, all measured in one run -> build/benchmarks/synth.json.
+tracing, all measured in one run -> <build>/benchmarks/synth.json and synth.md.
 
     python -m bench.synth_bench [--profile P] [--material M] [--views V] [--repeats K]
 """
@@ -8,9 +8,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -19,38 +17,15 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import directions
-from pipeline.config import REPO_ROOT, ConfigError, load_config
+from pipeline.config import ConfigError, load_config
 from pipeline.console import get_logger
-from pipeline.io import write_json_atomic
+from pipeline.io import write_json_atomic, write_text_atomic
+from pipeline.stage import build_root
+from bench.results import commit, jsonable, machine
 
-OUT = REPO_ROOT / "build" / "benchmarks" / "synth.json"
 TARGET_DATASET_S = 180.0   # default profile: 10⁴ pairs at 128², 4 spp, height field, in 3 minutes
 TARGET_FLAT_SPEEDUP = 3.0
 log = get_logger("bench.synth")
-
-
-def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"platform": platform.platform(), "cpu": cpu, "cores": os.cpu_count(),
-            "python": platform.python_version(), "load_average_1_5_15": list(os.getloadavg())}
-
-
-def commit() -> dict:
-    def git(*args):
-        try:
-            return subprocess.run(["git", *args], cwd=REPO_ROOT, capture_output=True, text=True,
-                                  timeout=10).stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            return ""
-    return {"commit": git("rev-parse", "HEAD") or "none",
-            "dirty": bool(git("status", "--porcelain"))}
 
 
 def timed(fn, repeats: int, warmup: int = 1):
@@ -143,14 +118,17 @@ def main(argv=None) -> int:
                     help="views for the flat comparison (its fast path is short: more views)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-dataset", action="store_true", help="leave out the full dataset run")
-    ap.add_argument("--out", default=str(OUT))
+    ap.add_argument("--build-dir", default=None, help="output root (default: $BTF_BUILD, else build/)")
+    ap.add_argument("--out", default=None, help="JSON path (default <build>/benchmarks/synth.json)")
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args.profile, args.material)
         flat_cfg = load_config(args.profile, args.flat_material)
     except ConfigError as e:
-        print(f"config error: {e}", file=sys.stderr)
+        log.error(f"config error: {e}")
         return e.exit_code
+    build = build_root(args.build_dir)
+    out_json = Path(args.out) if args.out else build / "benchmarks" / "synth.json"
 
     from synth.mitsuba_env import select_variant
 
@@ -212,8 +190,8 @@ def main(argv=None) -> int:
 
     # 3. The whole dataset of the profile (grid + held-out, EXRs, caches, manifest), once.
     if not args.skip_dataset:
-        (REPO_ROOT / "build").mkdir(exist_ok=True)
-        with tempfile.TemporaryDirectory(prefix="synth-bench-", dir=REPO_ROOT / "build") as tmp:
+        build.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(prefix="synth-bench-", dir=build) as tmp:
             t0 = time.perf_counter()
             man = render_dataset(cfg, Path(tmp) / "synth")
             t_ds = time.perf_counter() - t0
@@ -228,9 +206,43 @@ def main(argv=None) -> int:
 
     # Other work on the machine slows every timing alike; the load at the end says how much.
     result["load_average_at_end"] = list(os.getloadavg())
-    write_json_atomic(Path(args.out), result)
-    log.info(f"wrote {args.out}")
+    write_json_atomic(out_json, jsonable(result))
+    write_text_atomic(out_json.with_suffix(".md"), markdown(result))
+    log.info(f"wrote {out_json} and {out_json.with_suffix('.md').name}")
     return 0
+
+
+def markdown(result: dict) -> str:
+    """synth.md: medians, spread and ratios of the JSON."""
+    import pandas as pd
+
+    from bench import tables
+
+    a, f = result["ours_vs_mi_render"], result["flat_fast_vs_traced"]
+    flat_images = len(f["views"]) * result["settings"]["n_dirs"] ** 2
+    rows = [{"timing": "this renderer", "images": a["images"], "median_s": a["ours_s"],
+             "spread_s": tables.spread(a["ours_runs_s"]), "ratio": 1.0},
+            {"timing": "mi.render, same images", "images": a["images"], "median_s": a["mi_render_s"],
+             "spread_s": tables.spread(a["mi_render_runs_s"]),
+             "ratio": a["speedup_ours_over_mi_render"]},
+            {"timing": "flat fast path", "images": flat_images, "median_s": f["fast_s"],
+             "spread_s": tables.spread(f["fast_runs_s"]), "ratio": 1.0},
+            {"timing": "flat ray traced", "images": flat_images, "median_s": f["traced_s"],
+             "spread_s": tables.spread(f["traced_runs_s"]), "ratio": f["speedup"]}]
+    sections = [("Renderer timings (wall seconds; ratio = time / the first row of its pair)",
+                 pd.DataFrame(rows))]
+    if "dataset" in result:
+        d = result["dataset"]
+        sections.append(("Whole dataset (one run)", pd.DataFrame([{
+            "pairs": d["pairs"], "test_pairs": d["heldout_pairs"], "seconds": d["seconds"],
+            "M_samples_per_s": d["samples_per_s"] / 1e6, "path": d["path"],
+            "target_s": d["target_s"], "target_met": d["target_met"]}])))
+    notes = [f"mi.render differs from this renderer by {a['mean_abs_diff_over_mean']:.3g} of the "
+             f"mean (it jitters inside pixels); flat fast path vs traced: max relative difference "
+             f"{f['max_rel_diff']:.3g}.",
+             f"Load average at the end: {', '.join(f'{x:.2f}' for x in result['load_average_at_end'])}."]
+    return tables.benchmark_markdown("Synth renderer benchmark (make benchmarks)", result,
+                                     sections, notes)
 
 
 if __name__ == "__main__":

@@ -80,8 +80,9 @@ def summary_table(all_results: list[dict]) -> pd.DataFrame:
     for r in all_results:
         df = backend_table(r)
         df = df[df["status"] == "ok"].drop(columns=["label", "status"])
-        df.insert(0, "material", r["material"])
-        df.insert(1, "output_space", r.get("output_space", ""))
+        df.insert(0, "run", r.get("run", "default"))
+        df.insert(1, "material", r["material"])
+        df.insert(2, "output_space", r.get("output_space", ""))
         frames.append(df)
     if not frames:
         return pd.DataFrame()
@@ -97,7 +98,7 @@ def accuracy_table(all_results: list[dict]) -> pd.DataFrame:
         base = {b["name"]: number(b["mean_psnr"]) for b in r.get("baselines", [])}
         model = next((b for b in r["backends"] if b["name"] == sp.get("backend")), None)
         test = number(model["mean_psnr"]) if model else math.nan
-        rows.append({"material": r["material"], "test_psnr_db": test,
+        rows.append({"run": r.get("run", "default"), "material": r["material"], "test_psnr_db": test,
                      "validation_psnr_db": number(sp.get("validation")),
                      "grid_psnr_db": number(sp.get("grid")),
                      "nearest_psnr_db": base.get("nearest", math.nan),
@@ -129,3 +130,31 @@ def write_table(df: pd.DataFrame, stem) -> None:
     """stem.csv and stem.md, atomically."""
     write_text_atomic(f"{stem}.csv", df.to_csv(index=False, float_format="%.6g"))
     write_text_atomic(f"{stem}.md", to_markdown(df))
+
+
+def benchmark_markdown(title: str, result: dict, sections: list[tuple[str, pd.DataFrame]],
+                       notes: list[str] = ()) -> str:
+    """The Markdown page written beside a benchmark's JSON (`make benchmarks`): what ran, on
+    which machine and commit, then one table per section."""
+    m = result.get("machine") or {}
+    raw = result.get("commit")
+    cmt, dirty = (raw, result.get("dirty")) if not isinstance(raw, dict) else \
+        (raw.get("commit", "?"), raw.get("dirty"))
+    dirty = " (uncommitted changes)" if dirty else ""
+    lines = [f"# {title}", "",
+             f"Machine: {m.get('cpu', '?')}, {m.get('cpu_count', '?')} cores, GPU: "
+             f"{m.get('gpu') or 'none'}. Commit {str(cmt)[:12]}{dirty}. Profile "
+             f"{result.get('profile', '?')}.", ""]
+    lines += [f"- {n}" for n in notes]
+    if notes:
+        lines.append("")
+    for name, df in sections:
+        shown = df.apply(lambda col: col.map(lambda v: float(f"{v:.4g}") if isinstance(v, float) else v))
+        lines += [f"## {name}", "", to_markdown(shown)]
+    return "\n".join(lines)
+
+
+def spread(values) -> str:
+    """'min–max' of repeat values, for a table cell beside the median."""
+    v = [float(x) for x in values]
+    return f"{min(v):.4g}–{max(v):.4g}" if v else ""

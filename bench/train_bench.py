@@ -3,7 +3,9 @@
 fetch, fused fake-quant, and past Brevitas's statistics steps one native call for the MLP, its
 loss and gradients) side by side on one dataset, with the plain fp32 network for reference:
 medians of repeats, their ratio, the held-out PSNR each reaches in the same wall time, and a
-per-step profile of where each loop spends its time. Writes build/benchmarks/train.json."""
+per-step profile of where each loop spends its time. Writes <build>/benchmarks/train.json and
+train.md. On the smoke profile the sizes default to a few seconds' worth (a check that it runs,
+not a measurement)."""
 from __future__ import annotations
 
 import argparse
@@ -13,9 +15,10 @@ import sys
 import time
 from pathlib import Path
 
-from pipeline.config import REPO_ROOT, ConfigError, load_config
+from bench.results import jsonable
+from pipeline.config import ConfigError, load_config
 from pipeline.console import get_logger
-from pipeline.io import write_json_atomic
+from pipeline.io import write_json_atomic, write_text_atomic
 
 LOOPS = ("brevitas", "fused", "fp32")
 PHASES = ("batch", "forward", "backward", "finite_check", "optimizer")
@@ -84,23 +87,32 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.train_bench", description=__doc__)
     ap.add_argument("--material", default=None)
     ap.add_argument("--profile", default="default", help="profile whose synth dataset and train settings are used")
-    ap.add_argument("--build-dir", default=None)
-    ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--epochs", type=int, default=6, help="epochs of each timed run (one cosine period)")
-    ap.add_argument("--batches-per-epoch", type=int, default=128)
-    ap.add_argument("--profile-steps", type=int, default=40,
-                    help="timed steps per loop and phase in the per-step profile (0: none)")
-    ap.add_argument("--out", default=str(REPO_ROOT / "build" / "benchmarks" / "train.json"))
+    ap.add_argument("--build-dir", default=None, help="output root (default: $BTF_BUILD, else build/)")
+    ap.add_argument("--repeats", type=int, default=None, help="default 3 (smoke: 2)")
+    ap.add_argument("--epochs", type=int, default=None,
+                    help="epochs of each timed run (one cosine period); default 6 (smoke: 2)")
+    ap.add_argument("--batches-per-epoch", type=int, default=None, help="default 128 (smoke: 8)")
+    ap.add_argument("--profile-steps", type=int, default=None,
+                    help="timed steps per loop and phase in the per-step profile (0: none); "
+                         "default 40 (smoke: 0, its 300 warm-up steps per loop take a minute)")
+    ap.add_argument("--out", default=None, help="JSON path (default <build>/benchmarks/train.json)")
     args = ap.parse_args(argv)
+    small = args.profile == "smoke"
+    for name, full, quick in (("repeats", 3, 2), ("epochs", 6, 2), ("batches_per_epoch", 128, 8),
+                              ("profile_steps", 40, 0)):
+        if getattr(args, name) is None:
+            setattr(args, name, quick if small else full)
     log = get_logger("train_bench")
     try:
         cfg = load_config(args.profile, args.material)
     except ConfigError as e:
-        print(f"config error: {e}", file=sys.stderr)
+        log.error(f"config error: {e}")
         return e.exit_code
     from pipeline.formats.dataset import DatasetError, load
+    from pipeline.stage import build_root
 
-    build = Path(args.build_dir) if args.build_dir else REPO_ROOT / "build"
+    build = build_root(args.build_dir)
+    args.out = Path(args.out) if args.out else build / "benchmarks" / "train.json"
     folder = build / cfg.profile / cfg.material_name / "synth"
     try:
         ds = load(folder)
@@ -166,11 +178,42 @@ def main(argv=None) -> int:
     }
     from bench.results import commit, machine, versions
     result.update(machine=machine(), versions=versions(), commit=commit())
-    write_json_atomic(args.out, result)
+    write_json_atomic(args.out, jsonable(result))
+    write_text_atomic(args.out.with_suffix(".md"), markdown(result))
     log.info(f"fused / Brevitas: {ratio:.2f}x samples/s; equal wall time "
              f"({bre_wall:.1f} s): Brevitas {bre_run['val_psnr']} dB, fused {eq['val_psnr']} dB "
-             f"-> {args.out}")
+             f"-> {args.out} and {args.out.with_suffix('.md').name}")
     return 0
+
+
+def markdown(result: dict) -> str:
+    """train.md: per loop the median samples/s of the repeats, their spread and the ratio to
+    the Brevitas loop, the validation PSNR at equal samples and at equal wall time, and the
+    per-step profile."""
+    import pandas as pd
+
+    from bench import tables
+
+    med = result["median_samples_per_s"]
+    rows = [{"loop": k, "median_k_samples_per_s": med[k] / 1e3,
+             "spread_k_samples_per_s": tables.spread([x["samples_per_s"] / 1e3 for x in v]),
+             "ratio_vs_brevitas": med[k] / med["brevitas"],
+             "val_psnr_db_equal_samples": result["equal_samples_psnr"][k]}
+            for k, v in result["runs"].items()]
+    eq = result["equal_wall_time"]
+    wall = [{"loop": k, "wall_s": eq[k]["wall_s"], "samples": eq[k]["samples"],
+             "val_psnr_db": eq[k]["val_psnr"]} for k in ("brevitas", "fused")]
+    sections = [("Training throughput (wall time, repeats interleaved)", pd.DataFrame(rows)),
+                ("Equal wall time", pd.DataFrame(wall))]
+    if result["step_profile_ms"]:
+        prof = pd.DataFrame([{"loop": k, **v} for k, v in result["step_profile_ms"].items()])
+        sections.append(("Milliseconds per step and phase (median)", prof))
+    s = result["settings"]
+    notes = [f"{result['material']}, batch {s['batch_size']}, {s['epochs']} epochs x "
+             f"{s['batches_per_epoch']} batches per run, {s['repeats']} repeats, "
+             f"{s['threads']} native thread(s); native kernels: {result['fused_native']}.",
+             result["step_profile_note"]]
+    return tables.benchmark_markdown("Training benchmark (make benchmarks)", result, sections, notes)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,146 @@
+"""The everyday workflow on a copy of the session's smoke run: --force at every stage redoes its
+work from nothing, log lines never land inside a progress bar, `make benchmarks` on the smoke
+profile writes its JSON and Markdown, and make refuses unknown names before doing anything."""
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import run_stage_cli
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def smoke_copy(smoke_build, tmp_path_factory) -> Path:
+    """A private copy of the smoke build, so that forced runs leave the shared one alone."""
+    dst = tmp_path_factory.mktemp("workflow") / "build"
+    shutil.copytree(smoke_build / "smoke", dst / "smoke", symlinks=True)
+    return dst
+
+
+def _journal_times(synth: Path) -> dict:
+    """mtime of each file's journal record: a re-rendered file gets a new one."""
+    return {str(p.relative_to(synth)): p.stat().st_mtime_ns
+            for p in sorted((synth / ".journal").rglob("*.json"))}
+
+
+def _sha(folder: Path) -> dict:
+    import hashlib
+
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file() and p.name != ".stamp.json"}
+
+
+def test_force_redoes_every_stage_from_nothing(smoke_copy):
+    root = smoke_copy / "smoke" / "leather"
+    journals = _journal_times(root / "synth")
+    stamps = {s: (root / s / ".stamp.json").read_bytes()
+              for s in ("synth", "train", "export", "infer")}
+    synth_before = _sha(root / "synth")
+    r = run_stage_cli("synth", smoke_copy, "--force")
+    assert "resuming" not in r.stderr and "from nothing" in r.stderr
+    after = _journal_times(root / "synth")
+    assert after.keys() == journals.keys()
+    assert all(after[k] != journals[k] for k in journals), "every file rendered again"
+    # The renderer is deterministic: the same bytes again, so later stages stay up to date.
+    synth_after = _sha(root / "synth")
+    assert {k: v for k, v in synth_after.items() if ".journal" not in k} == \
+        {k: v for k, v in synth_before.items() if ".journal" not in k}
+    r = run_stage_cli("train", smoke_copy, "--force")
+    assert "from nothing" in r.stderr and "resum" not in r.stderr.replace("--force", "")
+    train = json.loads((root / "train" / "train.json").read_text())
+    assert train["resumed_from_epoch"] == 0
+    epochs = (root / "train" / "log.csv").read_text().strip().splitlines()[1:]
+    assert [int(e.split(",")[0]) for e in epochs] == list(range(1, train["epochs"] + 1))
+    for stage in ("train.export", "infer_cuda"):
+        r = run_stage_cli(stage, smoke_copy, "--force")
+        assert "from nothing" in r.stderr, stage
+    for s, old in stamps.items():
+        assert (root / s / ".stamp.json").read_bytes() != old, f"{s}: not rewritten"
+    assert not [p.name for p in root.iterdir() if p.name.startswith(".tmp-")]
+
+
+def test_log_lines_never_share_a_line_with_a_progress_bar(smoke_copy):
+    """The bench stage logs one line per backend while its progress bar is open; with bars
+    forced on, each log line must start its own line (tqdm clears the bar and draws it again
+    below), not follow the bar's text."""
+    env = dict(os.environ, BTF_PROGRESS="1")
+    env.pop("CI", None)
+    cmd = [sys.executable, "-m", "bench", "--material", "leather", "--profile", "smoke",
+           "--build-dir", str(smoke_copy), "--force", "--set", "bench.repeats=1",
+           "--set", "bench.samples=32768", "--set", "bench.slow_samples=4096"]
+    r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600, env=env)
+    assert r.returncode == 0, r.stderr
+    assert "bench quality" in r.stderr, "no progress bar was drawn"
+    logged = 0
+    for line in r.stderr.split("\n"):
+        if "[btf." not in line:
+            continue
+        visible = line.split("\r")[-1]
+        assert visible.startswith("[btf."), f"log line drawn after a bar: {line!r}"
+        assert visible.count("[btf.") == 1, line
+        logged += 1
+    assert logged >= 4
+
+
+def test_make_benchmarks_on_smoke(smoke_build):
+    """make benchmarks PROFILE=smoke: the three benchmarks run on small sizes, each writes JSON
+    and a Markdown table beside it, with the profile and material passed through."""
+    env = dict(os.environ, BTF_BUILD=str(smoke_build))
+    r = subprocess.run(["make", "-s", "benchmarks", "PROFILE=smoke", "MATERIAL=leather"], cwd=REPO,
+                       capture_output=True, text=True, timeout=600, env=env)
+    assert r.returncode == 0, r.stdout + r.stderr
+    out = smoke_build / "benchmarks"
+    for name in ("synth", "train", "infer"):
+        res = json.loads((out / f"{name}.json").read_text())
+        md = (out / f"{name}.md").read_text()
+        assert res["profile"] == "smoke", name
+        assert md.startswith("# ") and "\n|" in md and "---|" in md.replace(":", "-"), name
+    infer = json.loads((out / "infer.json").read_text())
+    assert infer["export_source"] == "trained" and infer["material"] == "leather"
+    assert json.loads((out / "train.json").read_text())["material"] == "leather"
+
+
+def _make(*args, env=None):
+    e = dict(os.environ, **(env or {}))
+    return subprocess.run(["make", "-s", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=120, env=e)
+
+
+@pytest.mark.parametrize("args, expect", [
+    (("report", "MATERIAL=lether"), "did you mean 'leather'"),
+    (("synth", "PROFILE=smok"), "did you mean 'smoke'"),
+    (("train", "SET=train.epoch=3"), "did you mean 'epochs'"),
+    (("smoke", "PROFILE=default"), "make smoke runs PROFILE=smoke"),
+])
+def test_make_refuses_unknown_names(args, expect):
+    r = _make(*args)
+    assert r.returncode != 0 and expect in r.stderr, r.stderr
+
+
+def test_make_force_goes_to_the_named_stage_only():
+    """FORCE=1 adds --force to the stages named on the command line, not their prerequisites;
+    BTF_BUILD moves what make clean removes."""
+    r = _make("-n", "train", "FORCE=1", "PROFILE=smoke")
+    lines = [ln for ln in r.stdout.splitlines() if " -m synth " in ln or " -m train " in ln]
+    assert len(lines) == 2, r.stdout
+    assert "--force" not in lines[0] and lines[1].rstrip().endswith("--force")
+    r = _make("-n", "train", "PROFILE=smoke")
+    assert "--force" not in r.stdout
+    r = _make("-n", "clean", env={"BTF_BUILD": "/tmp/somewhere-else"})
+    assert 'rm -rf -- "/tmp/somewhere-else"' in r.stdout
+
+
+@pytest.mark.parametrize("module", ["synth", "train", "train.export", "infer_cuda", "bench",
+                                    "bench.report", "bench.stress"])
+def test_help_names_the_real_command(module):
+    r = subprocess.run([sys.executable, "-m", module, "--help"], cwd=REPO, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith(f"usage: python -m {module} "), r.stdout[:200]
+    assert "--force" in r.stdout and "--run" in r.stdout
