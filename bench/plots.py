@@ -9,6 +9,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pipeline.metrics import display, flip_map  # noqa: E402
@@ -38,9 +39,29 @@ def pareto_front(times, errors) -> list[int]:
     return sorted(front, key=lambda i: times[i])
 
 
-def pareto_png(series: list[dict], title: str) -> bytes:
+# The paper's figure for its quantized triple-plane model (mean PSNR over its measured
+# materials), drawn as a reference line where PSNR is plotted. Its 0.183 ms per 1080p frame is
+# on an RTX 4090 and is not put on a CPU time axis.
+PAPER_QTP_PSNR_DB = 35.79
+# Smallest span of a value axis: differences below it are shown as small as they are.
+MIN_SPAN = {"psnr_db": 3.0, "flip": 0.05}
+
+
+def _widen(ax, values, span: float) -> None:
+    """Y limits covering `values` and at least `span` around their middle."""
+    v = [x for x in values if math.isfinite(x)]
+    if not v:
+        return
+    lo, hi = min(v), max(v)
+    pad = max(span - (hi - lo), 0.0) / 2 + 0.1 * max(hi - lo, span)
+    ax.set_ylim(lo - pad, hi + pad)
+
+
+def pareto_png(series: list[dict], title: str, paper_line: bool = True) -> bytes:
     """series: {name, ms_per_million, flip, psnr_db}; PSNR against time, and FLIP against
-    time where more than one point has a FLIP."""
+    time where more than one point has a FLIP. Value axes span at least MIN_SPAN, so that
+    backends of one model that differ by hundredths of a dB do not look far apart; the paper's
+    PSNR is a dotted reference line."""
     panels = [("psnr_db", "mean PSNR dB (higher is better)", False)]
     if sum(math.isfinite(s.get("flip", math.nan)) for s in series) > 1:
         panels.insert(0, ("flip", "mean FLIP (HDR, lower is better)", True))
@@ -67,11 +88,19 @@ def pareto_png(series: list[dict], title: str) -> bytes:
         log_x = len(finite_t) > 1 and max(finite_t) / min(finite_t) >= 10
         if log_x:
             ax.set_xscale("log")
+            ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel("time per million samples from network inputs (ms"
                       + (", log scale)" if log_x else ")"))
         ax.set_ylabel(label)
         ax.ticklabel_format(axis="y", useOffset=False)  # plain values, no "+1.479e1" offset
-        ax.margins(x=0.15, y=0.15)  # room for the point labels
+        ax.margins(x=0.15)  # room for the point labels
+        shown = list(e)
+        if key == "psnr_db" and paper_line:
+            ax.axhline(PAPER_QTP_PSNR_DB, ls=":", color="tab:red", zorder=1,
+                       label=f"paper QTP {PAPER_QTP_PSNR_DB} dB (measured materials)")
+            ax.legend(fontsize=8)
+            shown.append(PAPER_QTP_PSNR_DB)
+        _widen(ax, shown, MIN_SPAN[key])
         ax.grid(True, alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
@@ -101,7 +130,7 @@ def training_curve_png(curve: list[dict], title: str) -> bytes:
 def pairs_png(refs, preds, labels: list[str], pred_name: str) -> bytes:
     """One row per pair: reference | prediction (display transform) | FLIP error heat map."""
     n = len(refs)
-    fig, axes = plt.subplots(max(n, 1), 3, figsize=(9, 3 * max(n, 1)), squeeze=False)
+    fig, axes = plt.subplots(max(n, 1), 3, figsize=(9, 3.4 * max(n, 1)), squeeze=False)
     for row in range(n):
         ref, pred = np.asarray(refs[row]), np.asarray(preds[row])
         err = flip_map(ref, pred)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import base64
 import html
+import io
 import math
 import os
 import sys
@@ -21,6 +22,10 @@ from pipeline.io import read_json, write_text_atomic
 log = get_logger("bench.report")
 
 SUMMARY_DIR = "summary"
+PAPER_NOTE = (f"For context, the paper reports {plots.PAPER_QTP_PSNR_DB} dB mean PSNR for its "
+              "quantized triple-plane model on measured UBO2014 materials at 800² texels, and "
+              "0.183 ms per 1920×1080 frame on an RTX 4090; the figures here are synthetic "
+              "materials at this profile's size, timed on this machine.")
 _CSS = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
         "table{border-collapse:collapse;font-size:13px;margin:1em 0}"
         "th,td{border:1px solid #bbb;padding:3px 8px;text-align:right}"
@@ -40,8 +45,51 @@ def pick_pairs(psnr: list, n: int) -> list[int]:
     return [order[p] for p in dict.fromkeys(pos.tolist())]
 
 
+def rank_label(rank: int, count: int) -> str:
+    """'worst', 'best', 'median' or 'rank r of n (1 = worst)' for a pair's place in the ranking."""
+    if rank == 0:
+        return "worst"
+    if rank == count - 1:
+        return "best"
+    if rank in ((count - 1) // 2, count // 2):
+        return "median"
+    return f"rank {rank + 1}/{count} from worst"
+
+
+def angles(w) -> str:
+    """'θ 63° φ 212°' of a unit direction (θ from +z, φ from +x towards +y)."""
+    x, y, z = (float(c) for c in w)
+    theta = math.degrees(math.acos(max(-1.0, min(1.0, z))))
+    phi = math.degrees(math.atan2(y, x)) % 360.0
+    return f"θ {theta:.0f}° φ {phi:.0f}°"
+
+
+def pair_labels(results: dict, psnr: list, flip: list, idx: list[int]) -> list[str]:
+    """Panel labels: the pair's place in the PSNR ranking, its view and light angles, PSNR and FLIP."""
+    order = sorted(range(len(psnr)), key=lambda i: (-math.inf if math.isnan(number(psnr[i]))
+                                                    else number(psnr[i]), i))
+    rank = {i: r for r, i in enumerate(order)}
+    wo, wi = results["heldout"]["wo"], results["heldout"]["wi"]
+    return [f"pair {i} ({rank_label(rank[i], len(order))}): {number(psnr[i]):.2f} dB, "
+            f"FLIP {number(flip[i]):.3f}\nview {angles(wo[i])}, light {angles(wi[i])}"
+            for i in idx]
+
+
 def _b64(png: bytes) -> str:
     return "data:image/png;base64," + base64.b64encode(png).decode("ascii")
+
+
+def _b64_photo(png: bytes, quality: int = 80, scale: float = 0.8) -> str:
+    """A photographic figure (the image panel) embedded as a JPEG at 0.8 of its size (each
+    128² image still gets more than 128 pixels): about a fifth of the PNG's bytes, which keeps
+    the page small; the lossless PNG stays beside the report."""
+    from PIL import Image
+
+    im = Image.open(io.BytesIO(png)).convert("RGB")
+    im = im.resize((round(im.width * scale), round(im.height * scale)), Image.LANCZOS)
+    buf = io.BytesIO()
+    im.save(buf, format="JPEG", quality=quality)
+    return "data:image/jpeg;base64," + base64.b64encode(buf.getvalue()).decode("ascii")
 
 
 def _machine_line(results: dict) -> str:
@@ -62,17 +110,48 @@ def material_figures(results: dict, images: dict | None) -> dict[str, bytes]:
             "training_curve.png": plots.training_curve_png(
                 [{k: number(v) if k != "epoch" else v for k, v in row.items()}
                  for row in results["training_curve"]],
-                f"{results['material']}: held-out PSNR during training")}
+                f"{results['material']}: validation PSNR during training")}
     if images is not None:
         shown = next(b for b in results["backends"] if b["name"] == images["pred_name"])
         idx = pick_pairs(shown["psnr"], results["config"]["bench"]["report_pairs"])
         if idx:
-            labels = [f"pair {i}: PSNR {number(shown['psnr'][i]):.2f} dB, "
-                      f"FLIP {number(shown['flip'][i]):.3f}" for i in idx]
+            labels = pair_labels(results, shown["psnr"], shown["flip"], idx)
             figs["pairs.png"] = plots.pairs_png([images["ref"][i] for i in idx],
                                                 [images["pred"][i] for i in idx], labels,
                                                 images["pred_name"])
     return figs
+
+
+def size_line(results: dict) -> str:
+    """The export's bytes against the half-float grid it was trained from."""
+    model = results.get("model_bytes")
+    grid = next((b["bytes"] for b in results.get("baselines", []) if b.get("bytes")), None)
+    if not model:
+        return "Model size: not recorded."
+    text = f"Model size: {model / 1e6:.2f} MB (int8 weights, fp32 planes and scales)"
+    if grid:
+        text += (f" against {grid / 1e6:.0f} MB for the grid of rendered images in half floats: "
+                 f"compression {grid / model:.0f}:1")
+    return text + "."
+
+
+def pairs_used(results: dict) -> list[str]:
+    """Which pairs each figure of the report uses."""
+    sp = results.get("splits", {})
+    k = results["heldout"]["pairs"]
+    cfg = results.get("config", {})
+    ev = cfg.get("train", {}).get("eval_pairs")
+    nv, ng = sp.get("validation_pairs"), sp.get("grid_pairs")
+    return [f"Backends, baselines, Pareto plot and per-image table: all {k} test (held-out) pairs, "
+            f"which nothing in training sees.",
+            f"validation_psnr_db: the {f'{nv} ' if nv else ''}validation pairs (their own seed), "
+            f"on which every training choice was made.",
+            f"grid_psnr_db: {ng or 'a sample of'} training (grid) pairs; its gap to the test "
+            f"PSNR is how well the model generalizes between grid directions.",
+            "Training curve: validation PSNR during training"
+            + (f" on the first {ev} validation pairs" if ev else "")
+            + " (fewer pairs than the table: it is a trend, not the reported figure).",
+            "Image panel: the shipped model's test pairs spread over its PSNR ranking, worst first."]
 
 
 def write_material_report(out: Path, results: dict, images: dict | None) -> None:
@@ -89,49 +168,67 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
         plots.write_png(out / name, data)
 
     inf = results["infer_predictions"]
+    shipped = results.get("splits", {}).get("backend", "emulator_fp32")
     head = f"# Benchmark: {results['material']} ({results['profile']} profile)"
     facts = [
         f"Held-out pairs: {results['heldout']['pairs']} at {results['heldout']['resolution']}² "
         f"texels; output space {results['output_space']}.",
+        size_line(results),
         f"Timing: {results['timing']['samples']} samples per repeat, {results['timing']['warmup']}"
-        f" warm-up, median of {results['timing']['repeats']} repeats, all backends in this run; "
-        "ms_per_million is end to end from (uv, wo, wi), net_ms_per_million from the network "
-        "inputs (uv, h2, d2) with the direction mapping done beforehand (the kernel's work; the "
-        "Pareto plot uses it).",
+        f" warm-up, median of {results['timing']['repeats']} repeats (fastest and slowest shown), "
+        "all backends in this run, wall time; ms_per_million is end to end from (uv, wo, wi), "
+        "net_ms_per_million from the network inputs (uv, h2, d2) with the direction mapping done "
+        "beforehand (the kernel's work; the Pareto plot uses it). onnxruntime is timed by make "
+        "benchmarks (build/benchmarks/infer.md).",
         f"Machine: {_machine_line(results)}.",
         f"Infer stage predictions on disk ({Path(inf['path']).name}): PSNR "
         f"{number(inf['mean_psnr']):.3f} dB; identical bytes to {inf['compared_with']}: "
         f"{inf['identical_bytes']}.",
         "PSNR and SSIM on display values (clip to [0,1], sRGB, data range 1); FLIP is HDR-FLIP "
-        "on linear values; means are over images.",
+        f"on linear values, for the shipped model ({shipped}) only; means are over images.",
+        PAPER_NOTE,
     ]
+    used = pairs_used(results)
+    legend = tables.legend_table([*bt["backend"], *(b["name"] for b in results.get("baselines", []))])
     base_note = ("The model beside non-neural baselines on the same test pairs; bytes: what each "
                  "keeps (the model's planes and weights, the baselines' whole half-float grid); "
-                 "grid_psnr_db: the model on as many training pairs (the baselines reproduce "
+                 "grid_psnr_db: the model on a sample of training pairs (the baselines reproduce "
                  "them exactly).")
-    md = [head, "", *[f"- {f}" for f in facts], "", "## Backends", "",
-          tables.to_markdown(bt.drop(columns=["label"])), "## Against the data it was trained on",
-          "", base_note, "", tables.to_markdown(bl), "## Run time against error", "",
-          "![Pareto plot](pareto.png)", "", "## Training curve", "",
-          "![training curve](training_curve.png)", ""]
+    per_image = (f"{len(pt)} rows (every backend and test pair, with its directions) in "
+                 f"[per_image.csv](per_image.csv).")
+    md = [head, "", *[f"- {f}" for f in facts], "", "## Which pairs each figure uses", "",
+          *[f"- {u}" for u in used], "", "## What the names mean", "", tables.to_markdown(legend),
+          "## Backends", "", tables.to_markdown(bt.drop(columns=["label"])),
+          "## Against the data it was trained on", "", base_note, "", tables.to_markdown(bl),
+          "## Run time against error", "", "![Pareto plot](pareto.png)", "", "## Training curve",
+          "", "![training curve](training_curve.png)", ""]
     if "pairs.png" in figs:
-        md += ["## Held-out pairs: reference | prediction | FLIP error", "",
+        md += ["## Test pairs: reference | prediction | FLIP error", "",
                "![held-out pairs](pairs.png)", ""]
-    md += ["## Per image", "", tables.to_markdown(pt)]
+    md += ["## Per image", "", per_image, ""]
     write_text_atomic(out / "report.md", "\n".join(md))
 
+    shipped_rows = pt[pt["backend"] == shipped] if not pt.empty else pt
     body = [f"<h1>{html.escape(head[2:])}</h1>", "<ul>"]
     body += [f"<li>{html.escape(f)}</li>" for f in facts]
-    body += ["</ul>", "<h2>Backends</h2>", _html_table(bt.drop(columns=["label"])),
+    body += ["</ul>", "<h2>Which pairs each figure uses</h2>", "<ul>"]
+    body += [f"<li>{html.escape(u)}</li>" for u in used]
+    body += ["</ul>", "<h2>What the names mean</h2>", _html_table(legend),
+             "<h2>Backends</h2>", _html_table(bt.drop(columns=["label"])),
              "<h2>Against the data it was trained on</h2>", f"<p>{html.escape(base_note)}</p>",
              _html_table(bl),
              "<h2>Run time against error</h2>", f'<img alt="Pareto plot" src="{_b64(figs["pareto.png"])}">',
              "<h2>Training curve</h2>",
              f'<img alt="training curve" src="{_b64(figs["training_curve.png"])}">']
     if "pairs.png" in figs:
-        body += ["<h2>Held-out pairs: reference | prediction | FLIP error</h2>",
-                 f'<img alt="held-out pairs" src="{_b64(figs["pairs.png"])}">']
-    body += ["<h2>Per image</h2>", _html_table(pt)]
+        body += ["<h2>Test pairs: reference | prediction | FLIP error</h2>",
+                 f'<p>Lossless: <a href="pairs.png">pairs.png</a>.</p>',
+                 f'<img alt="held-out pairs" src="{_b64_photo(figs["pairs.png"])}">']
+    body += ["<h2>Per image</h2>",
+             f'<p>{len(pt)} rows, every backend and test pair: <a href="per_image.csv">'
+             f'per_image.csv</a>.</p>',
+             f"<details><summary>{html.escape(shipped)}: {len(shipped_rows)} test pairs</summary>",
+             _html_table(shipped_rows), "</details>"]
     write_text_atomic(out / "report.html", _page(head[2:], body))
 
 
@@ -229,7 +326,8 @@ def write_summary(profile_dir: Path) -> Path:
     mats = ", ".join(dict.fromkeys(r["material"] for r in results))
     acc = _runs_shown(tables.accuracy_table(results))
     tables.write_table(acc, out / "accuracy")
-    md = [f"# {title}", "", f"Materials: {mats}.", f"Machine: {_machine_line(results[0])}.", ""]
+    md = [f"# {title}", "", f"Materials: {mats}.", f"Machine: {_machine_line(results[0])}.", "",
+          PAPER_NOTE, ""]
     run_rows = pd.DataFrame([{"run": r["run"], "material": r["material"],
                               "overrides": _run_overrides(r)} for r in results])
     if named:

@@ -11,20 +11,52 @@ from pipeline.io import write_text_atomic
 
 REFERENCE_BACKEND = "fake_quant"  # speed ratios are quoted against the training-time model
 
+# What each backend and baseline is, in plain words (the reports' legend).
+LEGEND = {
+    "fp32": "the trained int8 model's weights and planes with its quantizers bypassed, in float "
+            "torch: what quantization costs this model (not a separately trained fp32 network; "
+            "make accuracy trains that one)",
+    "fake_quant": "the Brevitas fake-quantized model, the one training optimizes: int8 simulated "
+                  "in float torch",
+    "emulator_fp32": "the integer contract (int8 weights and activations, int32 accumulators) "
+                     "in compiled C++ with fp32 dequantization: what infer writes, the shipped "
+                     "model",
+    "emulator_half": "the same integer contract with half-precision dequantization",
+    "cuda": "the dp4a CUDA kernel, byte-identical to the emulator (run only where a GPU is "
+            "present)",
+    "nearest": "no network: the rendered grid image whose view and light squares are nearest",
+    "interpolated": "no network: the 16 surrounding grid images blended multilinearly in "
+                    "concentric-square coordinates",
+}
+
+
+def legend_table(names) -> pd.DataFrame:
+    return pd.DataFrame([{"name": n, "what it is": LEGEND.get(n, "")} for n in names])
+
+
+def _spread_ms(timing: dict) -> tuple[float, float]:
+    """Fastest and slowest repeat in ms per million samples."""
+    reps, n = timing.get("repeat_s") or [], timing.get("samples") or 0
+    if not reps or not n:
+        return math.nan, math.nan
+    return min(reps) * 1e9 / n, max(reps) * 1e9 / n
+
 
 def backend_table(results: dict) -> pd.DataFrame:
     """backend, label, mean PSNR/SSIM/FLIP, ms per million samples end to end (from uv, wo, wi)
     and from the network inputs (uv, h2, d2), the latter's speed-up against the fake-quant
     model, and the skip reason of a backend that could not run."""
     rows = []
-    ref_t = None
+    ref_t = fp32_t = None
     for b in results["backends"]:
-        if b["name"] == REFERENCE_BACKEND and b["status"] == "ok":
-            ref_t = number(b.get("timing_network", {}).get("s_per_million"))
+        if b["status"] == "ok" and b["name"] in (REFERENCE_BACKEND, "fp32"):
+            t = number(b.get("timing_network", {}).get("s_per_million"))
+            ref_t, fp32_t = (t, fp32_t) if b["name"] == REFERENCE_BACKEND else (ref_t, t)
     for b in results["backends"]:
         ok = b["status"] == "ok"
         t = number(b["timing"]["s_per_million"]) if ok else math.nan
         t_net = number(b.get("timing_network", {}).get("s_per_million")) if ok else math.nan
+        lo, hi = _spread_ms(b.get("timing_network", {})) if ok else (math.nan, math.nan)
         rows.append({
             "backend": b["name"],
             "label": b["label"],
@@ -33,7 +65,10 @@ def backend_table(results: dict) -> pd.DataFrame:
             "flip": number(b["mean_flip"]) if ok else math.nan,
             "ms_per_million": t * 1e3,
             "net_ms_per_million": t_net * 1e3,
+            "net_ms_min": lo,
+            "net_ms_max": hi,
             "net_speedup_vs_fake_quant": (ref_t / t_net) if (ok and ref_t) else math.nan,
+            "net_speedup_vs_fp32": (fp32_t / t_net) if (ok and fp32_t) else math.nan,
             "status": "ok" if ok else f"skipped: {b['skip']}",
         })
     return pd.DataFrame(rows)
@@ -110,7 +145,8 @@ def accuracy_table(all_results: list[dict]) -> pd.DataFrame:
 
 # Decimals shown in Markdown and HTML per column (CSV keeps full precision).
 DECIMALS = {"psnr_db": 2, "ssim": 4, "flip": 4, "ms_per_million": 1, "net_ms_per_million": 1,
-            "net_speedup_vs_fake_quant": 2, "validation_psnr_db": 2, "grid_psnr_db": 2,
+            "net_ms_min": 1, "net_ms_max": 1, "net_speedup_vs_fake_quant": 2,
+            "net_speedup_vs_fp32": 2, "compression": 0, "validation_psnr_db": 2, "grid_psnr_db": 2,
             "test_psnr_db": 2, "nearest_psnr_db": 2, "interpolated_psnr_db": 2,
             "test_minus_nearest_db": 2, "grid_minus_test_db": 2}
 

@@ -32,11 +32,35 @@ def test_material_report_files_tables_and_embedded_pngs(tmp_path):
     assert len(pd.read_csv(tmp_path / "per_image.csv")) == 4 * 3
     page = (tmp_path / "report.html").read_text()
     imgs = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)
-    assert len(imgs) == 3
+    assert len(imgs) == 2                                   # Pareto plot, training curve
     assert all(base64.b64decode(s)[:8] == b"\x89PNG\r\n\x1a\n" for s in imgs)
+    photos = re.findall(r'src="data:image/jpeg;base64,([A-Za-z0-9+/=]+)"', page)
+    assert len(photos) == 1 and base64.b64decode(photos[0])[:3] == b"\xff\xd8\xff"  # pairs
     assert "<table" in page and "src=\"http" not in page  # self-contained
     md = (tmp_path / "report.md").read_text()
     assert "| emulator_fp32" in md and "![Pareto plot](pareto.png)" in md
+    # The report explains itself: a legend, the pairs behind each figure, the timing spread,
+    # and the per-image table linked and collapsed rather than inline.
+    assert "## What the names mean" in md and "quantizers bypassed" in md
+    assert "## Which pairs each figure uses" in md and "validation" in md
+    assert (ok["net_ms_min"] <= ok["net_ms_per_million"]).all()
+    assert (ok["net_ms_per_million"] <= ok["net_ms_max"]).all()
+    assert ok.set_index("backend").loc["fp32", "net_speedup_vs_fp32"] == pytest.approx(1.0)
+    assert "[per_image.csv](per_image.csv)" in md and "| pair" not in md
+    assert "<details>" in page and 'href="per_image.csv"' in page
+
+
+def test_pair_labels_name_the_rank_and_angles():
+    results, _ = synthetic_results()
+    k = results["heldout"]["pairs"]
+    psnr = [30.0 + i for i in range(k)]
+    labels = report.pair_labels(results, psnr, [0.1] * k, [0, k - 1])
+    assert "worst" in labels[0] and "best" in labels[1]
+    assert "view θ" in labels[0] and "light θ" in labels[0]
+    assert report.angles([0.0, 0.0, 1.0]) == "θ 0° φ 0°"
+    assert report.angles([0.0, -1.0, 0.0]) == "θ 90° φ 270°"
+    assert [report.rank_label(r, 64) for r in (0, 31, 32, 40, 63)] == \
+        ["worst", "median", "median", "rank 41/64 from worst", "best"]
 
 
 def test_figures_are_deterministic():
