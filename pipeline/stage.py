@@ -126,10 +126,10 @@ def code_digest(files, native=()) -> str:
     return h.hexdigest()
 
 
-def _file_digest(path: Path, cache: dict) -> str:
+def _file_digest(name: str, path: Path, cache: dict) -> str:
     """Content hash, reusing the previous stamp's value when size and mtime are unchanged."""
     st = path.stat()
-    prev = cache.get(str(path))
+    prev = cache.get(name)
     if prev and prev.get("size") == st.st_size and prev.get("mtime_ns") == st.st_mtime_ns:
         return prev["sha256"]
     return sha256_file(path)
@@ -160,6 +160,16 @@ def _changed_output(out: Path, outputs: dict) -> str | None:
     return None
 
 
+def input_name(path: Path, root: Path) -> str:
+    """How a stamp names an input: relative to the material's folder when it lies inside it
+    (another stage's output), so that a build folder keeps its stamps when it is moved or
+    copied; absolute otherwise (a material's own image file)."""
+    try:
+        return Path(os.path.abspath(path)).relative_to(os.path.abspath(root)).as_posix()
+    except ValueError:
+        return str(path)
+
+
 def stage_key(stage: Stage, ctx: StageContext, cache: dict | None = None) -> dict:
     cache = cache or {}
     inputs = {}
@@ -170,8 +180,9 @@ def stage_key(stage: Stage, ctx: StageContext, cache: dict | None = None) -> dic
                              f"first (make {_producer(p, ctx)} PROFILE={ctx.cfg.profile} "
                              f"MATERIAL={ctx.cfg.material_name})")
         st = p.stat()
-        inputs[str(p)] = {"sha256": _file_digest(p, cache), "size": st.st_size,
-                          "mtime_ns": st.st_mtime_ns}
+        name = input_name(p, ctx.root)
+        inputs[name] = {"sha256": _file_digest(name, p, cache), "size": st.st_size,
+                        "mtime_ns": st.st_mtime_ns}
     return {"stage": stage.name, "config": section_hash(ctx.cfg, stage.sections),
             "inputs": inputs, "code": stage.code_key()}
 
@@ -198,10 +209,13 @@ def recorded_input_digest(stage_folder: Path, input_path: Path) -> str | None:
     """The sha256 that a stage's last successful run recorded for one of its inputs (None when
     the stage has no stamp or did not read that file)."""
     stamp = Path(stage_folder) / STAMP
+    root = Path(stage_folder).parent
     want = Path(input_path).resolve()
     try:
         inputs = read_json(stamp)["key"]["inputs"]
-        return next((v["sha256"] for p, v in inputs.items() if Path(p).resolve() == want), None)
+        return next((v["sha256"] for p, v in inputs.items()
+                     if (root / p if not Path(p).is_absolute() else Path(p)).resolve() == want),
+                    None)
     except (FileNotFoundError, ValueError, KeyError, TypeError, AttributeError):
         return None
 

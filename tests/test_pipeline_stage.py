@@ -176,3 +176,19 @@ def test_make_help_lists_every_target():
     for target in ("setup", "synth", "train", "export", "infer", "bench", "all", "smoke", "test",
                    "clean", "report", "stress", "cuda"):
         assert f"make {target} " in r.stdout, target
+
+
+def test_a_moved_build_folder_stays_up_to_date(tmp_path):
+    """Stamps name other stages' files relative to the material folder: a copied or moved
+    build is still up to date instead of rerunning every stage."""
+    import shutil
+
+    inp = tmp_path / "a" / "smoke" / "leather" / "extra.txt"
+    inp.parent.mkdir(parents=True)
+    inp.write_text("x")
+    env = {"BTF_DEMO_INPUT": str(inp)}
+    demo(tmp_path / "a", env=env)
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    moved = tmp_path / "b" / "smoke" / "leather" / "extra.txt"
+    r = demo(tmp_path / "b", env={"BTF_DEMO_INPUT": str(moved)})
+    assert "up to date" in r.stderr and runs(tmp_path / "b") == 1

@@ -81,7 +81,10 @@ def test_ctrl_c_says_what_was_kept(tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "tests.demo_stage", "--profile", "smoke",
                           "--build-dir", str(tmp_path)], cwd=REPO,
                          env=dict(os.environ, BTF_DEMO_SLEEP="30"), stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+                         stderr=subprocess.PIPE, text=True,
+                         # A suite started in the background inherits SIGINT ignored, and Python
+                         # then installs no KeyboardInterrupt handler: give the child the default.
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 60
     while not (out.parent / "demo_started").exists() and time.time() < deadline:
         time.sleep(0.05)
