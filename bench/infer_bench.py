@@ -124,11 +124,24 @@ def run(export: Path | None, samples: int, numpy_samples: int, warmup: int, repe
         o["equal_fraction_vs_emulator_fp32"] = float(np.mean(ort_out == r))
         o["within_one_step_fraction"] = float(np.mean(np.abs(ort_out - r) <= step * 1.001)) \
             if compiled.model.output_space == "linear" else None
-        B["onnxruntime_qcdq"] = {"mlp": o, "threads": compiled.threads}
+        B["onnxruntime_qcdq"] = {"mlp": o, "threads": compiled.threads,
+                                 "optimized_graph_ops": onnx_peer.optimized_op_types(
+                                     compiled.model, threads=compiled.threads)}
         log.info(f"onnxruntime QCDQ: mlp {o['samples_per_s'] / 1e6:.1f} M samples/s "
                  f"({o['samples_per_cpu_s'] / 1e6:.1f} M/CPU-s)")
     except Exception as e:  # a missing or failing onnxruntime is reported, not fatal
         B["onnxruntime_qcdq"] = {"error": f"{type(e).__name__}: {e}"}
+
+    # Thread scaling of the compiled path: the same call at 1 and at 2 threads.
+    scaling = {}
+    for t in (1, 2):
+        et = emu.load(export, threads=t)
+        scaling[str(t)] = rate(timed(lambda: et.infer(uv, h2, d2, "fp32"), warmup, repeats), samples)
+    scaling["speedup_2_over_1"] = scaling["2"]["samples_per_s"] / scaling["1"]["samples_per_s"]
+    res["thread_scaling_end_to_end_fp32"] = scaling
+    log.info(f"compiled fp32 end to end: 1 thread {scaling['1']['samples_per_s'] / 1e6:.1f} M/s, "
+             f"2 threads {scaling['2']['samples_per_s'] / 1e6:.1f} M/s "
+             f"({scaling['speedup_2_over_1']:.2f}x)")
 
     best = max((v["end_to_end"]["samples_per_s"], k) for k, v in B.items() if k.startswith("compiled_") and "evaluate" not in k)
     auto = B[f"compiled_{compiled.isa_used}_fp32"]
@@ -252,6 +265,15 @@ def markdown(res: dict) -> str:
         "projected_idle_M_per_s": s["compiled_end_to_end_projected_idle_samples_per_s"] / 1e6,
         "target_M_per_s": s["target_samples_per_s"] / 1e6,
         "mlp_vs_onnxruntime": s["compiled_mlp_vs_onnxruntime"] or math.nan}])
+    sc = res.get("thread_scaling_end_to_end_fp32")
+    sections_extra = []
+    if sc:
+        sections_extra.append(("Thread scaling (compiled, fp32 dequant, end to end from network "
+                               "inputs)", pd.DataFrame([
+            {"threads": t, "median_M_samples_per_s": sc[t]["samples_per_s"] / 1e6,
+             "spread_ms": tables.spread([x * 1e3 for x in sc[t]["repeat_s"]]),
+             "M_samples_per_cpu_s": sc[t]["samples_per_cpu_s"] / 1e6} for t in ("1", "2")])))
+    ops = res["backends"].get("onnxruntime_qcdq", {}).get("optimized_graph_ops")
     gpu = res.get("gpu", {})
     notes = ["end_to_end: from network inputs (uv, h2, d2) to RGB, the kernel's work; mlp: 24 "
              "features to RGB (what onnxruntime runs); evaluate: from directions (wo, wi), with "
@@ -259,8 +281,14 @@ def markdown(res: dict) -> str:
              f"Export: {res['export_source']} ({res['export']}).",
              f"Load average before: {', '.join(f'{x:.2f}' for x in res['load_average_before'])}.",
              "GPU: " + (gpu.get("note") or ("ran" if "error" not in gpu else gpu["error"]))]
+    if ops:
+        notes.append("onnxruntime's optimized graph (what ran): "
+                     + ", ".join(f"{k} ×{v}" for k, v in ops.items())
+                     + ". Float MatMul after DequantizeLinear means that layer ran in float, "
+                       "not as an integer kernel.")
     return tables.benchmark_markdown("Inference benchmark (make benchmarks)", res,
-                                     [("Summary", summary), ("Backends", pd.DataFrame(rows))], notes)
+                                     [("Summary", summary), ("Backends", pd.DataFrame(rows)),
+                                      *sections_extra], notes)
 
 
 if __name__ == "__main__":

@@ -61,3 +61,30 @@ def session(model: ExportedModel, threads: int = 2):
     opts.inter_op_num_threads = 1
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     return ort.InferenceSession(build_model(model).SerializeToString(), opts, providers=["CPUExecutionProvider"])
+
+
+def optimized_op_types(model: ExportedModel, threads: int = 2) -> dict[str, int]:
+    """The op types (domain-qualified where not the default domain) of the graph onnxruntime
+    actually runs after its optimizations, with their counts: whether the Q/DQ pairs became
+    integer kernels or stayed DequantizeLinear -> float MatMul."""
+    import os
+    import tempfile
+
+    import onnx
+    import onnxruntime as ort
+
+    with tempfile.TemporaryDirectory(prefix="ort-opt-") as tmp:
+        path = os.path.join(tmp, "optimized.onnx")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.optimized_model_filepath = path
+        ort.InferenceSession(build_model(model).SerializeToString(), opts,
+                             providers=["CPUExecutionProvider"])
+        graph = onnx.load(path).graph
+    counts: dict[str, int] = {}
+    for node in graph.node:
+        name = node.op_type if node.domain in ("", "ai.onnx") else f"{node.domain}.{node.op_type}"
+        counts[name] = counts.get(name, 0) + 1
+    return dict(sorted(counts.items()))

@@ -103,6 +103,10 @@ def test_make_benchmarks_on_smoke(smoke_build):
         assert md.startswith("# ") and "\n|" in md and "---|" in md.replace(":", "-"), name
     infer = json.loads((out / "infer.json").read_text())
     assert infer["export_source"] == "trained" and infer["material"] == "leather"
+    ort = infer["backends"]["onnxruntime_qcdq"]
+    assert "error" in ort or sum(ort["optimized_graph_ops"].values()) > 0
+    sc = infer["thread_scaling_end_to_end_fp32"]
+    assert sc["1"]["samples_per_s"] > 0 and sc["2"]["samples_per_s"] > 0
     assert json.loads((out / "train.json").read_text())["material"] == "leather"
 
 
