@@ -202,7 +202,7 @@ def markdown(doc: dict) -> str:
     mean = {"material": "mean", **{c: df[c].mean() for c in df.columns if c != "material"}}
     df = pd.concat([df, pd.DataFrame([mean])], ignore_index=True)
     ck = pd.DataFrame([{"check": k, **v} for k, v in doc["checks"].items()])
-    kinds = pd.DataFrame([{"material": m, "pairs": kind, **row}
+    kinds = pd.DataFrame([{"material": m, "kind": kind, **row}
                           for m, r in doc["materials"].items()
                           for kind, row in r["diagnosis"]["by_pair_kind"].items()])
     diag = pd.DataFrame([{"material": m,

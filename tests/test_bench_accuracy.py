@@ -31,7 +31,8 @@ def test_accuracy_command_on_smoke(smoke_build, tmp_path):
     assert d["budget"]["samples"] > 0 and d["budget"]["passes"] > 0
     assert {"mean_test_psnr", "leather: grid - test"} <= set(doc["checks"])
     assert all(isinstance(c["ok"], bool) for c in doc["checks"].values())
-    assert "| leather" in (build / "benchmarks" / "accuracy.md").read_text()
+    md = (build / "benchmarks" / "accuracy.md").read_text()
+    assert "| leather" in md and "grazing view" in md     # the kind of pair names its row
 
 
 def test_unreached_share_by_hand():
