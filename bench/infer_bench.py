@@ -203,16 +203,16 @@ def main(argv=None) -> int:
     ap.add_argument("--build-dir", default=None, help="output root (default: $BTF_BUILD, else build/)")
     ap.add_argument("--export", default=None,
                     help="export folder (default: <build>/<profile>/<material>/export)")
-    ap.add_argument("--samples", type=int, default=None, help="default a 1080p frame (smoke: 2^16)")
+    ap.add_argument("--samples", type=int, default=None, help="default a 1080p frame (smoke: 2^15)")
     ap.add_argument("--numpy-samples", type=int, default=None,
-                    help="the numpy reference is timed on fewer: default 2^18 (smoke: 2^14)")
+                    help="the numpy reference is timed on fewer: default 2^18 (smoke: 2^13)")
     ap.add_argument("--warmup", type=int, default=1)
-    ap.add_argument("--repeats", type=int, default=None, help="default 7 (smoke: 3)")
+    ap.add_argument("--repeats", type=int, default=None, help="default 7 (smoke: 2)")
     ap.add_argument("--out", default=None, help="JSON path (default <build>/benchmarks/infer.json)")
     args = ap.parse_args(argv)
     small = args.profile == "smoke"
-    for name, full, quick in (("samples", FRAME_1080P, 1 << 16), ("numpy_samples", 1 << 18, 1 << 14),
-                              ("repeats", 7, 3)):
+    for name, full, quick in (("samples", FRAME_1080P, 1 << 15), ("numpy_samples", 1 << 18, 1 << 13),
+                              ("repeats", 7, 2)):
         if getattr(args, name) is None:
             setattr(args, name, quick if small else full)
     try:

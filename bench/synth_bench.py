@@ -116,11 +116,13 @@ def main(argv=None) -> int:
     ap.add_argument("--views", type=int, default=2, help="views (each × n² lights) per timing")
     ap.add_argument("--flat-views", type=int, default=10,
                     help="views for the flat comparison (its fast path is short: more views)")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=None, help="default 3 (smoke: 2)")
     ap.add_argument("--skip-dataset", action="store_true", help="leave out the full dataset run")
     ap.add_argument("--build-dir", default=None, help="output root (default: $BTF_BUILD, else build/)")
     ap.add_argument("--out", default=None, help="JSON path (default <build>/benchmarks/synth.json)")
     args = ap.parse_args(argv)
+    if args.repeats is None:
+        args.repeats = 2 if args.profile == "smoke" else 3
     try:
         cfg = load_config(args.profile, args.material)
         flat_cfg = load_config(args.profile, args.flat_material)

@@ -90,15 +90,15 @@ def main(argv=None) -> int:
     ap.add_argument("--build-dir", default=None, help="output root (default: $BTF_BUILD, else build/)")
     ap.add_argument("--repeats", type=int, default=None, help="default 3 (smoke: 2)")
     ap.add_argument("--epochs", type=int, default=None,
-                    help="epochs of each timed run (one cosine period); default 6 (smoke: 2)")
-    ap.add_argument("--batches-per-epoch", type=int, default=None, help="default 128 (smoke: 8)")
+                    help="epochs of each timed run (one cosine period); default 6 (smoke: 1)")
+    ap.add_argument("--batches-per-epoch", type=int, default=None, help="default 128 (smoke: 4)")
     ap.add_argument("--profile-steps", type=int, default=None,
                     help="timed steps per loop and phase in the per-step profile (0: none); "
                          "default 40 (smoke: 0, its 300 warm-up steps per loop take a minute)")
     ap.add_argument("--out", default=None, help="JSON path (default <build>/benchmarks/train.json)")
     args = ap.parse_args(argv)
     small = args.profile == "smoke"
-    for name, full, quick in (("repeats", 3, 2), ("epochs", 6, 2), ("batches_per_epoch", 128, 8),
+    for name, full, quick in (("repeats", 3, 2), ("epochs", 6, 1), ("batches_per_epoch", 128, 4),
                               ("profile_steps", 40, 0)):
         if getattr(args, name) is None:
             setattr(args, name, quick if small else full)

@@ -218,10 +218,17 @@ def test_lr_schedule_restarts():
     assert math.isclose(f(100), (5e-4 + 5e-5) / 2)
 
 
+_BREVITAS_PAST_STATISTICS: dict = {}
+
+
 def _past_statistics(seed: int = 5, n: int = 16):
     """Two identical int8 models (a: Brevitas modules, b: fused loop) after Brevitas's 300
-    statistics steps."""
-    a = TriplePlaneModel(n, 8, quant="int8", seed=seed)
+    statistics steps. Brevitas's model does not depend on the fused loop's torch-ops or native
+    path, so its 300 steps run once per session and each call gets a deep copy."""
+    import copy
+
+    cached = _BREVITAS_PAST_STATISTICS.get((seed, n))
+    a = copy.deepcopy(cached) if cached is not None else TriplePlaneModel(n, 8, quant="int8", seed=seed)
     b = TriplePlaneModel(n, 8, quant="int8", seed=seed)
     b.use_fast_stats(True)
     FUSED.ensure(True)
@@ -229,8 +236,11 @@ def _past_statistics(seed: int = 5, n: int = 16):
     with torch.no_grad():
         for _ in range(300):
             uv, hs, ds = (torch.rand(256, 2, generator=g) for _ in range(3))
-            a(uv, hs, ds, mode="brevitas", sampler="gather")
+            if cached is None:
+                a(uv, hs, ds, mode="brevitas", sampler="gather")
             b(uv, hs, ds, mode="fused")
+    if cached is None:
+        _BREVITAS_PAST_STATISTICS[(seed, n)] = copy.deepcopy(a)
     for m in (a, b):
         for ident in m.idents:
             assert ident.act_quant.fused_activation_quant_proxy.tensor_quant.scaling_impl.counter == 300

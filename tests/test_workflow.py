@@ -140,11 +140,31 @@ def test_make_force_goes_to_the_named_stage_only():
     assert 'rm -rf -- "/tmp/somewhere-else"' in r.stdout
 
 
-@pytest.mark.parametrize("module", ["synth", "train", "train.export", "infer_cuda", "bench",
-                                    "bench.report", "bench.stress"])
-def test_help_names_the_real_command(module):
-    r = subprocess.run([sys.executable, "-m", module, "--help"], cwd=REPO, capture_output=True,
-                       text=True, timeout=120)
+@pytest.mark.parametrize("module", ["synth.stage", "train.stage", "train.export",
+                                    "infer_cuda.stage", "bench.stage", "bench.stress"])
+def test_help_names_the_real_command(module, capsys):
+    """In-process: each stage's --help names `python -m <package or module>`."""
+    import importlib
+
+    from pipeline.stage import stage_main
+
+    mod = importlib.import_module(module)
+    with pytest.raises(SystemExit) as e:
+        if hasattr(mod, "STAGE"):
+            stage_main(mod.STAGE, ["--help"])
+        else:
+            mod.main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    want = module[:-len(".stage")] if module.endswith(".stage") else module
+    assert out.startswith(f"usage: python -m {want} "), out[:200]
+    assert "--force" in out and "--run" in out
+
+
+def test_help_of_a_module_run_as_main():
+    """A stage defined in the module that `python -m` runs is named __main__ by Python: its
+    --help (and its stage key) must still use the real module name."""
+    r = subprocess.run([sys.executable, "-m", "train.export", "--help"], cwd=REPO,
+                       capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.startswith(f"usage: python -m {module} "), r.stdout[:200]
-    assert "--force" in r.stdout and "--run" in r.stdout
+    assert r.stdout.startswith("usage: python -m train.export "), r.stdout[:200]
