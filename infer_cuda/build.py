@@ -36,9 +36,13 @@ def build_cpu(force: bool = False) -> Path:
     return CPU.build(force)
 
 
-def build_cuda(force: bool = False, archs=CUDA_ARCHS) -> Path:
-    target = CUDA if tuple(archs) == CUDA_ARCHS else NativeTarget(
-        CUDA.name, CUDA.output, CUDA.compiled, CUDA.sources, cuda_flags(archs), "nvcc")
+def build_cuda(force: bool = False, archs=CUDA_ARCHS, output: Path | None = None) -> Path:
+    """The host program for `archs` (default: all three, at build/infer_cuda/qtp_infer), or
+    for fewer archs at `output` (a compile check that costs a third per arch left out)."""
+    if tuple(archs) == CUDA_ARCHS and output is None:
+        return CUDA.build(force)
+    target = NativeTarget(CUDA.name, Path(output) if output else CUDA.output, CUDA.compiled,
+                          CUDA.sources, cuda_flags(archs), "nvcc")
     return target.build(force)
 
 

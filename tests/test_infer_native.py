@@ -29,12 +29,16 @@ needs_nvcc = pytest.mark.skipif(build.nvcc_path() is None, reason="nvcc not inst
 
 
 @pytest.fixture(scope="module")
-def binary():
+def binary(tmp_path_factory):
     if build.nvcc_path() is None:
         pytest.skip("nvcc not installed")
     # A warning fails the build (BuildError): a current stamp means these exact sources and
-    # flags compiled for sm_80, sm_89 and sm_90 with empty compiler output.
-    return build.build_cuda()
+    # flags compiled with empty compiler output. On a GPU machine, and wherever make cuda
+    # already built it, that is the three-arch program; without a GPU the suite compiles for
+    # sm_90 alone into a temporary folder (each arch costs about 25 s of nvcc here).
+    if kernel.gpu_available() or build.CUDA.is_current():
+        return build.build_cuda()
+    return build.build_cuda(archs=("90",), output=tmp_path_factory.mktemp("cuda") / "qtp_infer")
 
 
 def _run(binary, *args):
