@@ -19,15 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.results import commit, jsonable, machine, versions
+from bench.results import commit, jsonable, machine, output_json, sized, versions
 from infer_cuda import emulator as emu
 from bench import onnx_peer
 from infer_cuda import kernel
 from bench.synthetic import random_export
-from pipeline.config import ConfigError, load_config
+from pipeline.config import load_config
 from pipeline.console import get_logger
 from pipeline.io import write_json_atomic, write_text_atomic
-from pipeline.stage import build_root
+from pipeline.stage import build_root, cli_main
 
 log = get_logger("bench.infer")
 FRAME_1080P = 1920 * 1080
@@ -197,6 +197,10 @@ def run(export: Path | None, samples: int, numpy_samples: int, warmup: int, repe
 
 
 def main(argv=None) -> int:
+    return cli_main("bench.infer", _main, argv)
+
+
+def _main(argv) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.infer_bench", description=__doc__)
     ap.add_argument("--profile", default="default")
     ap.add_argument("--material", default=None, help="default: config.yaml's default material")
@@ -210,18 +214,11 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=None, help="default 7 (smoke: 2)")
     ap.add_argument("--out", default=None, help="JSON path (default <build>/benchmarks/infer.json)")
     args = ap.parse_args(argv)
-    small = args.profile == "smoke"
-    for name, full, quick in (("samples", FRAME_1080P, 1 << 15), ("numpy_samples", 1 << 18, 1 << 13),
-                              ("repeats", 7, 2)):
-        if getattr(args, name) is None:
-            setattr(args, name, quick if small else full)
-    try:
-        cfg = load_config(args.profile, args.material)
-    except ConfigError as e:
-        log.error(f"config error: {e}")
-        return e.exit_code
+    sized(args, {"samples": (FRAME_1080P, 1 << 15), "numpy_samples": (1 << 18, 1 << 13),
+                 "repeats": (7, 2)})
+    cfg = load_config(args.profile, args.material)
     build = build_root(args.build_dir)
-    out = Path(args.out) if args.out else build / "benchmarks" / "infer.json"
+    out = output_json(args, "infer")
     export = Path(args.export) if args.export else find_export(build, cfg.profile, cfg.material_name)
     if export is None:
         log.warning(f"no trained export in {build / cfg.profile / cfg.material_name / 'export'} "
@@ -231,9 +228,8 @@ def main(argv=None) -> int:
     res["profile"], res["material"] = cfg.profile, cfg.material_name
     write_json_atomic(out, jsonable(res))
     write_text_atomic(out.with_suffix(".md"), markdown(res))
-    args.out = out
     s = res["summary"]
-    log.info(f"-> {args.out}: compiled ({s['auto_isa']}) {s['compiled_end_to_end_samples_per_s'] / 1e6:.1f} M samples/s "
+    log.info(f"-> {out}: compiled ({s['auto_isa']}) {s['compiled_end_to_end_samples_per_s'] / 1e6:.1f} M samples/s "
              f"end to end (wall, load {res['load_average_before'][0]:.1f}), "
              f"{s['compiled_end_to_end_samples_per_cpu_s'] / 1e6:.1f} M per CPU-second, "
              f"1080p frame {s['compiled_1080p_frame_s'] * 1e3:.1f} ms, "

@@ -247,7 +247,7 @@ def _page(title: str, body: list[str]) -> str:
 # Summary across materials (`python -m bench.report`, make report)
 # ---------------------------------------------------------------------------------------------
 
-DEFAULT_RUN = "default"
+DEFAULT_RUN = tables.DEFAULT_RUN
 
 
 def collect_results(profile_dir: Path, runs_dir: Path | None = None) -> list[dict]:

@@ -8,6 +8,8 @@ import platform
 import subprocess
 from importlib import metadata
 
+from pathlib import Path
+
 from pipeline.config import REPO_ROOT
 
 RESULTS_VERSION = 1
@@ -111,3 +113,19 @@ def _torch_threads():
     except ImportError:
         return None
     return torch.get_num_threads()
+
+
+def sized(args, sizes: dict) -> None:
+    """Fill the benchmark options left unset (None) from {option: (full, smoke)}: the smoke
+    profile gets sizes that only check the benchmark runs."""
+    small = args.profile == "smoke"
+    for name, (full, quick) in sizes.items():
+        if getattr(args, name) is None:
+            setattr(args, name, quick if small else full)
+
+
+def output_json(args, name: str) -> Path:
+    """--out, else <build>/benchmarks/<name>.json (build: --build-dir, $BTF_BUILD, build/)."""
+    from pipeline.stage import build_root
+
+    return Path(args.out) if args.out else build_root(args.build_dir) / "benchmarks" / f"{name}.json"

@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import directions
-from pipeline.config import ConfigError, load_config
+from pipeline.config import load_config
 from pipeline.console import get_logger
 from pipeline.io import write_json_atomic, write_text_atomic
-from pipeline.stage import build_root
-from bench.results import commit, jsonable, machine
+from pipeline.stage import build_root, cli_main
+from bench.results import commit, jsonable, machine, output_json, sized
 
 TARGET_DATASET_S = 180.0   # default profile: 10⁴ pairs at 128², 4 spp, height field, in 3 minutes
 TARGET_FLAT_SPEEDUP = 3.0
@@ -109,6 +109,10 @@ class MitsubaReference:
 
 
 def main(argv=None) -> int:
+    return cli_main("bench.synth", _main, argv)
+
+
+def _main(argv) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.synth_bench", description=__doc__)
     ap.add_argument("--profile", default="default")
     ap.add_argument("--material", default="tiles", help="height-field material of the dataset run")
@@ -121,16 +125,11 @@ def main(argv=None) -> int:
     ap.add_argument("--build-dir", default=None, help="output root (default: $BTF_BUILD, else build/)")
     ap.add_argument("--out", default=None, help="JSON path (default <build>/benchmarks/synth.json)")
     args = ap.parse_args(argv)
-    if args.repeats is None:
-        args.repeats = 2 if args.profile == "smoke" else 3
-    try:
-        cfg = load_config(args.profile, args.material)
-        flat_cfg = load_config(args.profile, args.flat_material)
-    except ConfigError as e:
-        log.error(f"config error: {e}")
-        return e.exit_code
+    sized(args, {"repeats": (3, 2)})
+    cfg = load_config(args.profile, args.material)
+    flat_cfg = load_config(args.profile, args.flat_material)
     build = build_root(args.build_dir)
-    out_json = Path(args.out) if args.out else build / "benchmarks" / "synth.json"
+    out_json = output_json(args, "synth")
 
     from synth.mitsuba_env import select_variant
 

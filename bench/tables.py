@@ -10,6 +10,7 @@ from bench.results import number
 from pipeline.io import write_text_atomic
 
 REFERENCE_BACKEND = "fake_quant"  # speed ratios are quoted against the training-time model
+DEFAULT_RUN = "default"           # the run name of build/<profile>/<material> (not a named run)
 
 # What each backend and baseline is, in plain words (the reports' legend).
 LEGEND = {
@@ -115,7 +116,7 @@ def summary_table(all_results: list[dict]) -> pd.DataFrame:
     for r in all_results:
         df = backend_table(r)
         df = df[df["status"] == "ok"].drop(columns=["label", "status"])
-        df.insert(0, "run", r.get("run", "default"))
+        df.insert(0, "run", r.get("run", DEFAULT_RUN))
         df.insert(1, "material", r["material"])
         df.insert(2, "output_space", r.get("output_space", ""))
         frames.append(df)
@@ -133,7 +134,7 @@ def accuracy_table(all_results: list[dict]) -> pd.DataFrame:
         base = {b["name"]: number(b["mean_psnr"]) for b in r.get("baselines", [])}
         model = next((b for b in r["backends"] if b["name"] == sp.get("backend")), None)
         test = number(model["mean_psnr"]) if model else math.nan
-        rows.append({"run": r.get("run", "default"), "material": r["material"], "test_psnr_db": test,
+        rows.append({"run": r.get("run", DEFAULT_RUN), "material": r["material"], "test_psnr_db": test,
                      "validation_psnr_db": number(sp.get("validation")),
                      "grid_psnr_db": number(sp.get("grid")),
                      "nearest_psnr_db": base.get("nearest", math.nan),
@@ -173,10 +174,8 @@ def benchmark_markdown(title: str, result: dict, sections: list[tuple[str, pd.Da
     """The Markdown page written beside a benchmark's JSON (`make benchmarks`): what ran, on
     which machine and commit, then one table per section."""
     m = result.get("machine") or {}
-    raw = result.get("commit")
-    cmt, dirty = (raw, result.get("dirty")) if not isinstance(raw, dict) else \
-        (raw.get("commit", "?"), raw.get("dirty"))
-    dirty = " (uncommitted changes)" if dirty else ""
+    cmt = result.get("commit", "?")
+    dirty = " (uncommitted changes)" if result.get("dirty") else ""
     lines = [f"# {title}", "",
              f"Machine: {m.get('cpu', '?')}, {m.get('cpu_count', '?')} cores, GPU: "
              f"{m.get('gpu') or 'none'}. Commit {str(cmt)[:12]}{dirty}. Profile "

@@ -15,8 +15,8 @@ import sys
 import time
 from pathlib import Path
 
-from bench.results import jsonable
-from pipeline.config import ConfigError, load_config
+from bench.results import jsonable, output_json, sized
+from pipeline.config import load_config
 from pipeline.console import get_logger
 from pipeline.io import write_json_atomic, write_text_atomic
 
@@ -84,6 +84,12 @@ def _run(ds, tc, output_space: str, loop: str):
 
 
 def main(argv=None) -> int:
+    from pipeline.stage import cli_main
+
+    return cli_main("train_bench", _main, argv)
+
+
+def _main(argv) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.train_bench", description=__doc__)
     ap.add_argument("--material", default=None)
     ap.add_argument("--profile", default="default", help="profile whose synth dataset and train settings are used")
@@ -97,28 +103,16 @@ def main(argv=None) -> int:
                          "default 40 (smoke: 0, its 300 warm-up steps per loop take a minute)")
     ap.add_argument("--out", default=None, help="JSON path (default <build>/benchmarks/train.json)")
     args = ap.parse_args(argv)
-    small = args.profile == "smoke"
-    for name, full, quick in (("repeats", 3, 2), ("epochs", 6, 1), ("batches_per_epoch", 128, 4),
-                              ("profile_steps", 40, 0)):
-        if getattr(args, name) is None:
-            setattr(args, name, quick if small else full)
+    sized(args, {"repeats": (3, 2), "epochs": (6, 1), "batches_per_epoch": (128, 4),
+                 "profile_steps": (40, 0)})
     log = get_logger("train_bench")
-    try:
-        cfg = load_config(args.profile, args.material)
-    except ConfigError as e:
-        log.error(f"config error: {e}")
-        return e.exit_code
-    from pipeline.formats.dataset import DatasetError, load
+    cfg = load_config(args.profile, args.material)
+    from pipeline.formats.dataset import load
     from pipeline.stage import build_root
 
-    build = build_root(args.build_dir)
-    args.out = Path(args.out) if args.out else build / "benchmarks" / "train.json"
-    folder = build / cfg.profile / cfg.material_name / "synth"
-    try:
-        ds = load(folder)
-    except DatasetError as e:
-        log.error(f"{e} (run `make synth PROFILE={cfg.profile} MATERIAL={cfg.material_name}` first)")
-        return 1
+    args.out = output_json(args, "train")
+    folder = build_root(args.build_dir) / cfg.profile / cfg.material_name / "synth"
+    ds = load(folder)           # a missing or broken dataset: one line naming it (cli_main)
     b = cfg.train.batch_size
     tc = dataclasses.replace(cfg.train, epochs=args.epochs, restart_first=args.epochs,
                              samples_per_epoch=args.batches_per_epoch * b, eval_every=args.epochs)
@@ -177,7 +171,7 @@ def main(argv=None) -> int:
         "bench_wall_s": round(time.perf_counter() - t0, 1),
     }
     from bench.results import commit, machine, versions
-    result.update(machine=machine(), versions=versions(), commit=commit())
+    result.update(machine=machine(), versions=versions(), **commit())
     write_json_atomic(args.out, jsonable(result))
     write_text_atomic(args.out.with_suffix(".md"), markdown(result))
     log.info(f"fused / Brevitas: {ratio:.2f}x samples/s; equal wall time "

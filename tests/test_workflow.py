@@ -52,7 +52,7 @@ def test_force_redoes_every_stage_from_nothing(smoke_copy):
     assert {k: v for k, v in synth_after.items() if ".journal" not in k} == \
         {k: v for k, v in synth_before.items() if ".journal" not in k}
     r = run_stage_cli("train", smoke_copy, "--force")
-    assert "from nothing" in r.stderr and "resum" not in r.stderr.replace("--force", "")
+    assert "from nothing" in r.stderr and "resum" not in r.stderr
     train = json.loads((root / "train" / "train.json").read_text())
     assert train["resumed_from_epoch"] == 0
     epochs = (root / "train" / "log.csv").read_text().strip().splitlines()[1:]
