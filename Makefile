@@ -12,7 +12,7 @@ BUILD    := $(or $(BTF_BUILD),build)
 FORCED    = $(if $(and $(filter 1 yes true,$(FORCE)),$(filter $@ all,$(MAKECMDGOALS))),--force)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup names synth train export infer bench report stress all smoke test cuda gpu-check benchmarks accuracy clean
+.PHONY: help setup names synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks accuracy clean
 
 # A stage's target fails with a message until its module exists.
 define stage
@@ -57,6 +57,9 @@ all: bench ## the whole pipeline for MATERIAL and PROFILE
 
 report: names ## summary report across all materials run in PROFILE
 	$(call stage,bench.report)
+
+synthesize: export ## U tiled and synthesized (identity, steep, synthesis.curve): images, statistics, cost
+	$(call stage,bench.synthesize)
 
 stress: export ## numerical stability suite (exits non-zero on a failed case)
 	$(call stage,bench.stress)

@@ -51,7 +51,24 @@ train:
                              # is already made on the second core
 
 export:
-  format_version: 1
+  format_version: 2          # 2 adds the U plane's synthesis tables (docs/synthesis.md); 1 still loads
+
+synthesis:
+  # Structure-preserving synthesis of U at render time (docs/synthesis.md). Inference tiles U
+  # unless asked to synthesize (make synthesize, --synthesis); the export stores these settings.
+  tile_scale: 2.0            # tiles per exemplar period along u and v (a tile is half the exemplar)
+  curve: [[0, 0], [0.6, 0.15], [0.9, 0.5], [1, 1]]   # Bézier T on the normalized ACF: identity is
+                             # [[0,0],[1/3,1/3],[2/3,2/3],[1,1]]; lower inner points keep more structure
+  seed: 0                    # draws the offset table
+  n_offsets: 2048            # offsets in the table (a power of two)
+  lut_size: 8192             # entries of each channel's inverse look-up table
+
+synthesize:
+  # make synthesize: one patch rendered tiled and synthesized (identity, steep and the curve above)
+  wo: [0.3, 0.2, 0.93]       # view and light directions (normalized)
+  wi: [-0.4, 0.3, 0.87]
+  size: 2048                 # samples per side of the patch
+  periods: 8                 # exemplar periods across it
 
 infer:
   backend: auto              # auto (cuda when a GPU is present, else emulator) | emulator | cuda
@@ -83,6 +100,8 @@ profiles:
     train: {epochs: 2, samples_per_epoch: 65536, batch_size: 4096, eval_every: 1, eval_pairs: 4,
             restart_first: 2, hd_resolution: 8}
     bench: {repeats: 3, samples: 65536, report_pairs: 2}
+    synthesis: {n_offsets: 256, lut_size: 1024}
+    synthesize: {size: 256, periods: 4}
   default: {}
   paper:
     synth: {resolution: 800}

@@ -1,6 +1,7 @@
 """GPU check, run by infer_cuda/gpu_check.sh on a machine with an NVIDIA GPU: kernel against the
 compiled emulator byte for byte on random inputs and on a held-out set (count of differing
-values), and CUDA-event timings of 1920x1080 and 3840x2160 frames for both dequant variants.
+values), with U tiled and with U synthesized (docs/synthesis.md), and CUDA-event timings of
+1920x1080 and 3840x2160 frames for both dequant variants, without and with synthesis.
 Writes one JSON (default build/benchmarks/gpu_check.json)."""
 from __future__ import annotations
 
@@ -22,15 +23,18 @@ from pipeline.reference import network_inputs, texel_uv
 
 
 def compare(export: Path, packed: np.ndarray, repeats: int) -> dict:
-    em = emu.load(export)
     out = {}
-    for dq in emu.DEQUANTS:
-        rgb, info = kernel.run_kernel(export, packed, dequant=dq, repeats=repeats, warmup=1)
-        want = em.infer(*kernel.unpack_inputs(packed), dequant=dq)
-        diff = rgb.view(np.uint32) != want.view(np.uint32)
-        out[dq] = {"values": int(diff.size), "differing_values": int(diff.sum()),
-                   "max_abs_diff": float(np.max(np.abs(rgb - want))) if diff.any() else 0.0,
-                   "kernel_ms_median": info.get("input_kernel_ms_median"), "device": info.get("device")}
+    has_tables = emu.load(export).model.synthesis is not None
+    for synth in (False, True) if has_tables else (False,):
+        em = emu.load(export, synthesis=synth)
+        for dq in emu.DEQUANTS:
+            rgb, info = kernel.run_kernel(export, packed, dequant=dq, repeats=repeats, warmup=1, synthesis=synth)
+            want = em.infer(*kernel.unpack_inputs(packed), dequant=dq)
+            diff = rgb.view(np.uint32) != want.view(np.uint32)
+            out[f"{dq}_synthesis" if synth else dq] = {
+                "values": int(diff.size), "differing_values": int(diff.sum()),
+                "max_abs_diff": float(np.max(np.abs(rgb - want))) if diff.any() else 0.0,
+                "kernel_ms_median": info.get("input_kernel_ms_median"), "device": info.get("device")}
     return out
 
 
@@ -79,8 +83,8 @@ def main(argv=None) -> int:
         res["frames"] = info.get("frames")
         res["device"] = info.get("device")
         res["sm"] = info.get("sm")
-        res["total_differing_values"] = sum(v[dq]["differing_values"] for e in res["exports"].values()
-                                            for v in e.values() for dq in emu.DEQUANTS)
+        res["total_differing_values"] = sum(r["differing_values"] for e in res["exports"].values()
+                                            for v in e.values() for r in v.values())
     write_json_atomic(args.out, res)
     print(json.dumps(res, indent=2))
     return 0 if res["total_differing_values"] == 0 else 1

@@ -303,6 +303,33 @@ def stress_table(results: list[dict]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def synthesis_rows(results: list[dict]) -> tuple[pd.DataFrame, list[tuple[str, Path]]]:
+    """make synthesize's statistics and cost of every material that has them
+    (synthesize/synthesis.json), and the panels (tiled | identity | steep | curve)."""
+    rows, panels = [], []
+    for r in results:
+        folder = Path(r["_root"]) / "synthesize"
+        p = folder / "synthesis.json"
+        if not p.is_file():
+            continue
+        try:
+            res = read_json(p)
+            t = res["timing"]
+            order = {"tiled": 0, "identity": 1, "steep": 2, "curve": 3}
+            for name, st in sorted(res["statistics"].items(), key=lambda kv: order.get(kv[0], 9)):
+                rows.append({"run": r["run"], "material": r["material"], "variant": name,
+                             "w1_max_share": st["w1_max"], "acf_rmse": st["acf_rmse"],
+                             "repetition_u": st["repetition_u"], "repetition_image": st["repetition_image"],
+                             "cost_vs_tiled": {"tiled": 1.0, "identity": t["ratio_median"]}.get(name)})
+        except (ValueError, KeyError, TypeError) as e:
+            log.warning(f"{p}: skipped ({e})")
+            continue
+        if (folder / "panel.png").is_file():
+            panels.append((f"{r['run']}/{r['material']}" if r["run"] != DEFAULT_RUN else r["material"],
+                           folder / "panel.png"))
+    return pd.DataFrame(rows), panels
+
+
 def write_summary(profile_dir: Path) -> Path:
     """build/<profile>/summary/: summary.csv/.md/.html and a Pareto plot of every material of
     the default run and of every named run (build/runs/<run>/<profile>/), side by side."""
@@ -338,6 +365,17 @@ def write_summary(profile_dir: Path) -> Path:
     stress = _runs_shown(stress_table(results))
     if not stress.empty:
         md += ["## Stress suite (make stress)", "", tables.to_markdown(stress)]
+    synth, panels = synthesis_rows(results)
+    synth = _runs_shown(synth)
+    synth_note = ("U tiled and synthesized at one (view, light) pair over a patch of several exemplar "
+                  "periods (make synthesize; its synthesis.md has the settings): w1_max_share, the largest per-channel Wasserstein-1 distance of U's values "
+                  "to the exemplar's, as a share of the channel's range; repetition, the autocovariance at "
+                  "one exemplar period (tiling: 1); cost_vs_tiled, the compiled emulator's median time "
+                  "against tiling (timed for the identity curve; the others do the same work). Panels: tiled | "
+                  "identity curve | steep curve | synthesis.curve.")
+    if not synth.empty:
+        md += ["## Synthesis of U (make synthesize)", "", synth_note, "", tables.to_markdown(synth)]
+        md += [f"![{name}: synthesis]({os.path.relpath(p, out)})" for name, p in panels] + [""]
     links = [(f"{r['run']}/{r['material']}" if named else r["material"],
               os.path.relpath(Path(r["_root"]) / "bench" / "report.html", out)) for r in results]
     md += [f"- [{name}]({href})" for name, href in links]
@@ -349,6 +387,12 @@ def write_summary(profile_dir: Path) -> Path:
              "<h2>Backends</h2>", _html_table(st), f'<img alt="Pareto plot" src="{_b64(pareto)}">']
     if not stress.empty:
         body += ["<h2>Stress suite (make stress)</h2>", _html_table(stress)]
+    if not synth.empty:
+        body += ["<h2>Synthesis of U (make synthesize)</h2>", f"<p>{html.escape(synth_note)}</p>",
+                 _html_table(synth)]
+        for name, p in panels:
+            body += [f"<h3>{html.escape(name)}</h3>",
+                     f'<img alt="{html.escape(name)}: tiled and synthesized" src="{_b64_photo(p.read_bytes())}">']
     body.append("<ul>")
     body += [f'<li><a href="{html.escape(href)}">{html.escape(name)}</a></li>' for name, href in links]
     body.append("</ul>")

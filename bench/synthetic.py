@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.formats.export import write_export
+from pipeline.formats.export import FORMAT_VERSION, write_export
 from pipeline.reference import layer_sizes
 
 SIZES = layer_sizes(32)
@@ -15,9 +15,10 @@ SIZES = layer_sizes(32)
 
 def random_export(folder, seed: int = 0, resolution: int = 32, hd_resolution: int = 8,
                   output_space: str = "linear", lift: str = "orthographic", sizes=SIZES,
-                  saturate: float = 0.999) -> Path:
+                  saturate: float = 0.999, format_version: int = FORMAT_VERSION) -> Path:
     """Write an export folder; each layer's input scale is the `saturate` quantile of |input| / 127
-    over random samples of the planes (so a few values clip, as after real training)."""
+    over random samples of the planes (so a few values clip, as after real training). Format 2
+    carries write_export's default synthesis tables."""
     rng = np.random.default_rng(seed)
     c = sizes[0] // 3
     plane_u = rng.normal(0.0, 0.5, (c, resolution, resolution)).astype(np.float32)
@@ -41,5 +42,5 @@ def random_export(folder, seed: int = 0, resolution: int = 32, hd_resolution: in
         x = np.maximum(x @ (w.astype(np.float64) * sw).T, 0.0)
     meta = {"lift": lift, "output_space": output_space, "dataset_hash": f"synthetic-{seed}",
             "config_hash": f"synthetic-{seed}", "resolution": resolution, "synthetic": True}
-    write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta)
+    write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta, format_version)
     return Path(folder)

@@ -47,7 +47,10 @@ class _QtpModel(ctypes.Structure):
     """Mirrors struct QtpModel in qtp_cpu.cpp."""
     _fields_ = [("plane", ctypes.c_void_p * 3), ("rows", ctypes.c_int32 * 3), ("cols", ctypes.c_int32 * 3),
                 ("weights", ctypes.c_void_p), ("inv_s_in", ctypes.c_float * 4), ("deq", ctypes.c_float * 4),
-                ("log1p", ctypes.c_int32), ("hidden", ctypes.c_int32)]
+                ("log1p", ctypes.c_int32), ("hidden", ctypes.c_int32),
+                ("synth_g", ctypes.c_void_p), ("synth_lut", ctypes.c_void_p), ("synth_off", ctypes.c_void_p),
+                ("synth_lut_size", ctypes.c_int32), ("synth_mask", ctypes.c_int32),
+                ("synth_tile_scale", ctypes.c_float)]
 
 
 _LIB = None
@@ -81,10 +84,28 @@ def _ptr(a: np.ndarray):
     return a.ctypes.data_as(ctypes.c_void_p)
 
 
-class Emulator:
-    """Integer inference of one export folder; impl 'numpy' (reference) or 'compiled'."""
+def resolve_synthesis(model: ExportedModel, synthesis):
+    """None/False: U is tiled. True: the export's own synthesis tables (format 2). A
+    pipeline.synthesis.Synthesis: those tables (e.g. offsets drawn for another curve)."""
+    if synthesis is None or synthesis is False:
+        return None
+    if synthesis is True:
+        if model.synthesis is None:
+            raise ValueError(f"{model.folder}: export format {model.format_version} holds no synthesis "
+                             f"tables; export again with export.format_version=2")
+        return model.synthesis
+    if tuple(synthesis.plane_g.shape) != tuple(model.plane_u.shape):
+        raise ValueError(f"synthesis tables for a U plane of shape {synthesis.plane_g.shape}, the export's "
+                         f"is {model.plane_u.shape}")
+    return synthesis
 
-    def __init__(self, model: ExportedModel, impl: str = "compiled", isa: str = "auto", threads: int | None = None):
+
+class Emulator:
+    """Integer inference of one export folder; impl 'numpy' (reference) or 'compiled'. With
+    `synthesis` (see resolve_synthesis), U is synthesized instead of tiled (docs/synthesis.md)."""
+
+    def __init__(self, model: ExportedModel, impl: str = "compiled", isa: str = "auto", threads: int | None = None,
+                 synthesis=None):
         if impl not in IMPLS:
             raise ValueError(f"emulator impl={impl!r}, allowed {IMPLS}")
         if isa not in ISAS:
@@ -95,6 +116,7 @@ class Emulator:
         self.threads = threads or _threads()
         self.output_space = model.output_space
         self.lift = model.lift
+        self.synthesis = resolve_synthesis(model, synthesis)
         if impl == "compiled":
             if not compiled_supports(model.layer_sizes) or any(
                     p.shape[0] != ref.CHANNELS for p in (model.plane_u, model.plane_h, model.plane_d)):
@@ -118,6 +140,14 @@ class Emulator:
                 m.deq[l] = float(model.deq[l])
             m.log1p = 1 if model.output_space == "log1p" else 0
             m.hidden = model.layer_sizes[1]
+            if self.synthesis is not None:
+                syn = self.synthesis
+                self._synth = (plane_to_file_layout(syn.plane_g), np.ascontiguousarray(syn.lut, np.float32),
+                               np.ascontiguousarray(syn.offsets, np.float32))
+                m.synth_g, m.synth_lut, m.synth_off = (a.ctypes.data for a in self._synth)
+                m.synth_lut_size = syn.lut.shape[1]
+                m.synth_mask = syn.offsets.shape[0] - 1
+                m.synth_tile_scale = float(syn.tile_scale)
             self._cmodel = m
 
     @property
@@ -135,7 +165,7 @@ class Emulator:
         n = uv.shape[0]
         m = self.model
         if self.impl == "numpy":
-            f = ref.features({"u": m.plane_u, "h": m.plane_h, "d": m.plane_d}, uv, h2, d2)
+            f = ref.features({"u": m.plane_u, "h": m.plane_h, "d": m.plane_d}, uv, h2, d2, self.synthesis)
         else:
             f = np.empty((n, m.layer_sizes[0]), np.float32)
             if n:
@@ -223,6 +253,7 @@ class Emulator:
         return self.infer(uv, h2, d2, dequant)
 
 
-def load(export_folder, impl: str = "compiled", isa: str = "auto", threads: int | None = None) -> Emulator:
+def load(export_folder, impl: str = "compiled", isa: str = "auto", threads: int | None = None,
+         synthesis=None) -> Emulator:
     """Emulator of a validated export folder (pipeline/formats/export.py)."""
-    return Emulator(load_export(Path(export_folder)), impl=impl, isa=isa, threads=threads)
+    return Emulator(load_export(Path(export_folder)), impl=impl, isa=isa, threads=threads, synthesis=synthesis)

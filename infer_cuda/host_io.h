@@ -1,5 +1,6 @@
 // File handling of the CUDA host program (plain C++17, no CUDA): reads an export folder
-// (quant_params.h, weights.i8, plane_*.f32; layout in train/export_format.py), the binary input
+// (quant_params.h, weights.i8, plane_*.f32 and, format 2, synth_*.f32; layout in
+// pipeline/formats/export.py), the binary input
 // file and writes outputs and timing JSON atomically. Tested without a GPU via `qtp_infer --dry-run`.
 //
 // Input file  (written by infer_cuda/kernel.py::write_input):
@@ -101,14 +102,33 @@ struct HostModel {
     uint32_t inv_s_in_bits[4] = {0, 0, 0, 0};
     uint32_t deq_bits[4] = {0, 0, 0, 0};
     int log1p = 0;
+    int version = 1;
+    // Format 2: synthesis of U (docs/synthesis.md).
+    HostPlane synth_g;              // Gaussianized U, U's shape
+    std::vector<float> synth_lut;   // [8][synth_lut_size]
+    std::vector<float> synth_off;   // [synth_n][2]
+    int synth_lut_size = 0, synth_n = 0;
+    uint32_t synth_tile_scale_bits = 0;
+    float synth_tile_scale = 0.0f;
 };
+
+inline std::vector<float> read_floats(const std::string& path, uint64_t count) {
+    const std::vector<uint8_t> b = read_file(path);
+    if (b.size() != count * 4)
+        throw Error(path + ": " + std::to_string(b.size()) + " bytes, expected " + std::to_string(count * 4));
+    std::vector<float> f(count);
+    std::memcpy(f.data(), b.data(), b.size());
+    return f;
+}
 
 inline HostModel load_export(const std::string& dir) {
     HostModel m;
     const std::string hpath = dir + "/quant_params.h";
     const std::vector<uint8_t> htext = read_file(hpath);
     const auto d = parse_defines(std::string(htext.begin(), htext.end()), hpath);
-    if (need(d, "QTP_FORMAT_VERSION", hpath) != 1) throw Error(hpath + ": QTP_FORMAT_VERSION is not 1");
+    const uint64_t version = need(d, "QTP_FORMAT_VERSION", hpath);
+    if (version != 1 && version != 2) throw Error(hpath + ": QTP_FORMAT_VERSION is not 1 or 2");
+    m.version = static_cast<int>(version);
     if (need(d, "QTP_NUM_LAYERS", hpath) != 4) throw Error(hpath + ": QTP_NUM_LAYERS is not 4");
     for (int l = 0; l < 5; ++l) m.sizes[l] = static_cast<int>(need(d, "QTP_SIZE_" + std::to_string(l), hpath));
     const int hid = m.sizes[1];
@@ -154,6 +174,26 @@ inline HostModel load_export(const std::string& dir) {
         m.plane[k].cols = static_cast<int>(cc);
         m.plane[k].data.resize(p.size() / 4);
         std::memcpy(m.plane[k].data.data(), p.data(), p.size());
+    }
+    if (m.version >= 2) {
+        const uint64_t lut = need(d, "QTP_SYNTH_LUT_SIZE", hpath), n = need(d, "QTP_SYNTH_OFFSETS", hpath);
+        if (lut < 2 || lut > 65536 || n < 1 || n > (1u << 20) || (n & (n - 1)))
+            throw Error(hpath + ": synthesis table sizes " + std::to_string(lut) + "/" + std::to_string(n) +
+                        " are out of range (LUT 2..65536, offsets a power of two up to 2^20)");
+        m.synth_lut_size = static_cast<int>(lut);
+        m.synth_n = static_cast<int>(n);
+        m.synth_tile_scale_bits = static_cast<uint32_t>(need(d, "QTP_SYNTH_TILE_SCALE_BITS", hpath));
+        m.synth_tile_scale = bits_to_float(m.synth_tile_scale_bits);
+        if (!(m.synth_tile_scale > 0.0f && m.synth_tile_scale <= 64.0f))
+            throw Error(hpath + ": QTP_SYNTH_TILE_SCALE_BITS is not a tile scale in (0, 64]");
+        const HostPlane& u = m.plane[0];
+        m.synth_g.rows = u.rows;
+        m.synth_g.cols = u.cols;
+        m.synth_g.data = read_floats(dir + "/synth_u.f32", u.data.size());
+        m.synth_lut = read_floats(dir + "/synth_lut.f32", 8 * lut);
+        m.synth_off = read_floats(dir + "/synth_offsets.f32", 2 * n);
+        for (float o : m.synth_off)
+            if (!(o >= 0.0f && o < 1.0f)) throw Error(dir + "/synth_offsets.f32: an offset is outside [0, 1)");
     }
     return m;
 }

@@ -75,8 +75,9 @@ def run_binary(args, timeout: float = 600) -> dict:
 
 
 def run_kernel(export_folder, packed: np.ndarray, dequant: str = "fp32", repeats: int = 5, warmup: int = 1,
-               frames: str = "") -> tuple[np.ndarray, dict]:
-    """Kernel outputs [N,3] float32 for packed fp16 inputs, and the program's JSON (timings)."""
+               frames: str = "", synthesis: bool = False) -> tuple[np.ndarray, dict]:
+    """Kernel outputs [N,3] float32 for packed fp16 inputs, and the program's JSON (timings).
+    synthesis: U synthesized from the export's own tables (format 2)."""
     with tempfile.TemporaryDirectory(prefix="qtp-kernel-") as tmp:
         inp, out = Path(tmp) / "in.qtpin", Path(tmp) / "out.qtpout"
         write_input(inp, packed)
@@ -84,5 +85,7 @@ def run_kernel(export_folder, packed: np.ndarray, dequant: str = "fp32", repeats
                 "--repeats", repeats, "--warmup", warmup]
         if frames:
             args += ["--frames", frames]
+        if synthesis:
+            args.append("--synthesis")
         info = run_binary(args)
         return read_output(out), info

@@ -38,6 +38,13 @@ struct QtpModel {
     float deq[kLayers];
     int32_t log1p;
     int32_t hidden;         // H: 16, 32 or 64
+    // Synthesis of U (docs/synthesis.md); synth_g == NULL: U is tiled.
+    const float* synth_g;   // Gaussianized U, U's rows and cols, file layout
+    const float* synth_lut; // [8][synth_lut_size] inverse look-up tables
+    const float* synth_off; // [synth_mask + 1][2] patch offsets
+    int32_t synth_lut_size;
+    int32_t synth_mask;     // offsets - 1 (a power of two minus one)
+    float synth_tile_scale;
 };
 
 }  // extern "C"
@@ -122,10 +129,71 @@ inline void fetch8(const float* plane, int rows, int cols, float s0, float s1, b
     }
 }
 
+// sin(pi x) for x in [0, 1], the fixed sequence of reference.qtp_sinpi.
+inline float qtp_sinpi(float x) {
+    const float one_minus = 1.0f - x;
+    const float r = one_minus < x ? one_minus : x;
+    const float s = r * r;
+    float p = -7.37043097615242e-3f;
+    p = p * s + 8.214588463306427e-2f;
+    p = p * s + -0.5992645025253296f;
+    p = p * s + 2.550163984298706f;
+    p = p * s + -5.167712688446045f;
+    p = p * s + 3.1415927410125732f;
+    return p * r;
+}
+
+inline uint32_t synth_hash(int32_t ix, int32_t iy, uint32_t lattice) {
+    uint32_t h = static_cast<uint32_t>(ix) * 0x9E3779B1u + static_cast<uint32_t>(iy) * 0x85EBCA77u +
+                 lattice * 0xC2B2AE3Du;
+    h ^= h >> 16;
+    h *= 0x7FEB352Du;
+    h ^= h >> 15;
+    h *= 0x846CA68Bu;
+    h ^= h >> 16;
+    return h;
+}
+
+// U's 8 synthesized features at (u, v): reference.synth_fetch, the same order of operations.
+inline void synth_fetch8(const QtpModel& m, float u, float v, float out[8]) {
+    const bool valid = finite(u) && finite(v);
+    if (!valid) { u = 0.0f; v = 0.0f; }
+    const float lim = 16777216.0f;
+    float t0 = u * m.synth_tile_scale, t1 = v * m.synth_tile_scale;
+    t0 = t0 < -lim ? -lim : (t0 > lim ? lim : t0);
+    t1 = t1 < -lim ? -lim : (t1 > lim ? lim : t1);
+    const float fu = u - std::floor(u), fv = v - std::floor(v);
+    float w[2], g[2][8];
+    for (int k = 0; k < 2; ++k) {
+        const float a0 = k ? t0 + 0.5f : t0, a1 = k ? t1 + 0.5f : t1;
+        const float c0 = std::floor(a0), c1 = std::floor(a1);
+        w[k] = qtp_sinpi(a0 - c0) * qtp_sinpi(a1 - c1);
+        const uint32_t j = synth_hash(static_cast<int32_t>(c0), static_cast<int32_t>(c1), k) &
+                           static_cast<uint32_t>(m.synth_mask);
+        fetch8(m.synth_g, m.rows[0], m.cols[0], fu + m.synth_off[2 * j], fv + m.synth_off[2 * j + 1], true,
+               g[k]);
+    }
+    const float inv = 1.0f / std::sqrt((w[0] * w[0] + w[1] * w[1]) + 1e-4f);
+    const int n = m.synth_lut_size;
+    for (int c = 0; c < 8; ++c) {
+        float z = (w[0] * (g[0][c] - 0.5f) + w[1] * (g[1][c] - 0.5f)) * inv + 0.5f;
+        z = z < 0.0f ? 0.0f : (z > 1.0f ? 1.0f : z);
+        float x = z * static_cast<float>(n) - 0.5f;
+        x = x < 0.0f ? 0.0f : (x > static_cast<float>(n - 1) ? static_cast<float>(n - 1) : x);
+        const float xf = std::floor(x);
+        const float t = x - xf;
+        const int i0 = static_cast<int>(xf), i1 = i0 + 1 > n - 1 ? n - 1 : i0 + 1;
+        const float* lut = m.synth_lut + static_cast<size_t>(c) * n;
+        const float f = lut[i0] * (1.0f - t) + lut[i1] * t;
+        out[c] = (valid && finite(f)) ? f : 0.0f;
+    }
+}
+
 inline void features24(const QtpModel& m, const float* uv, const float* h2, const float* d2,
                        float f[kIn]) {
     fetch8(m.plane[1], m.rows[1], m.cols[1], h2[0], h2[1], false, f);        // H(8)
-    fetch8(m.plane[0], m.rows[0], m.cols[0], uv[0], uv[1], true, f + 8);     // U(8)
+    if (m.synth_g) synth_fetch8(m, uv[0], uv[1], f + 8);                     // U(8), synthesized
+    else fetch8(m.plane[0], m.rows[0], m.cols[0], uv[0], uv[1], true, f + 8); // U(8), tiled
     fetch8(m.plane[2], m.rows[2], m.cols[2], d2[0], d2[1], false, f + 16);   // D(8)
 }
 
@@ -376,11 +444,15 @@ struct Coords8 {
     alignas(32) int32_t valid[8];    // all ones where both coordinates were finite
 };
 
-QTP_TARGET_AVX2 void coords8(const float* s, int rows, int cols, bool wrap, Coords8& c) {
+// 8 interleaved (s0, s1) pairs -> s0 of the 8 samples, s1 of the 8 samples.
+QTP_TARGET_AVX2 inline void deinterleave8(const float* s, __m256& s0, __m256& s1) {
     const __m256 a = _mm256_loadu_ps(s), b = _mm256_loadu_ps(s + 8);
     const __m256i order = _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7);
-    __m256 s0 = _mm256_permutevar8x32_ps(_mm256_shuffle_ps(a, b, _MM_SHUFFLE(2, 0, 2, 0)), order);
-    __m256 s1 = _mm256_permutevar8x32_ps(_mm256_shuffle_ps(a, b, _MM_SHUFFLE(3, 1, 3, 1)), order);
+    s0 = _mm256_permutevar8x32_ps(_mm256_shuffle_ps(a, b, _MM_SHUFFLE(2, 0, 2, 0)), order);
+    s1 = _mm256_permutevar8x32_ps(_mm256_shuffle_ps(a, b, _MM_SHUFFLE(3, 1, 3, 1)), order);
+}
+
+QTP_TARGET_AVX2 void coords8v(__m256 s0, __m256 s1, int rows, int cols, bool wrap, Coords8& c) {
     const __m256 absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
     const __m256 inf = _mm256_castsi256_ps(_mm256_set1_epi32(0x7f800000));
     const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f);
@@ -428,6 +500,12 @@ QTP_TARGET_AVX2 void coords8(const float* s, int rows, int cols, bool wrap, Coor
     _mm256_store_si256(reinterpret_cast<__m256i*>(c.valid), _mm256_castps_si256(valid));
 }
 
+QTP_TARGET_AVX2 void coords8(const float* s, int rows, int cols, bool wrap, Coords8& c) {
+    __m256 s0, s1;
+    deinterleave8(s, s0, s1);
+    coords8v(s0, s1, rows, cols, wrap, c);
+}
+
 // Finite check, quantize and pack 8 channels (ymm) into two dp4a words.
 QTP_TARGET_AVX2 inline void quantize8(__m256 f, __m256 keep, __m256 inv, uint32_t& w_lo, uint32_t& w_hi) {
     const __m256 absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
@@ -447,6 +525,104 @@ QTP_TARGET_AVX2 inline __m256 tap8(const float* L0, const float* L1, int32_t o) 
     return _mm256_insertf128_ps(_mm256_castps128_ps256(_mm_loadu_ps(L0 + o)), _mm_loadu_ps(L1 + o), 1);
 }
 
+// sin(pi x) of 8 lanes, qtp_sinpi's sequence.
+QTP_TARGET_AVX2 inline __m256 sinpi8(__m256 x) {
+    const __m256 r = _mm256_min_ps(_mm256_sub_ps(_mm256_set1_ps(1.0f), x), x);
+    const __m256 s = _mm256_mul_ps(r, r);
+    __m256 p = _mm256_set1_ps(-7.37043097615242e-3f);
+    p = _mm256_add_ps(_mm256_mul_ps(p, s), _mm256_set1_ps(8.214588463306427e-2f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, s), _mm256_set1_ps(-0.5992645025253296f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, s), _mm256_set1_ps(2.550163984298706f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, s), _mm256_set1_ps(-5.167712688446045f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, s), _mm256_set1_ps(3.1415927410125732f));
+    return _mm256_mul_ps(p, r);
+}
+
+QTP_TARGET_AVX2 inline __m256i hash8(__m256i ix, __m256i iy, uint32_t lattice) {
+    __m256i h = _mm256_add_epi32(
+        _mm256_add_epi32(_mm256_mullo_epi32(ix, _mm256_set1_epi32(static_cast<int>(0x9E3779B1u))),
+                         _mm256_mullo_epi32(iy, _mm256_set1_epi32(static_cast<int>(0x85EBCA77u)))),
+        _mm256_set1_epi32(static_cast<int>(lattice * 0xC2B2AE3Du)));
+    h = _mm256_xor_si256(h, _mm256_srli_epi32(h, 16));
+    h = _mm256_mullo_epi32(h, _mm256_set1_epi32(static_cast<int>(0x7FEB352Du)));
+    h = _mm256_xor_si256(h, _mm256_srli_epi32(h, 15));
+    h = _mm256_mullo_epi32(h, _mm256_set1_epi32(static_cast<int>(0x846CA68Bu)));
+    return _mm256_xor_si256(h, _mm256_srli_epi32(h, 16));
+}
+
+// Bilinear fetch of one sample's 8 channels from precomputed coordinates (fetch8's order).
+QTP_TARGET_AVX2 inline __m256 bilinear8(const float* L0, const float* L1, const Coords8& c, int j) {
+    const __m256 ux = _mm256_broadcast_ss(&c.w[0][j]), tx = _mm256_broadcast_ss(&c.w[1][j]);
+    const __m256 uy = _mm256_broadcast_ss(&c.w[2][j]), ty = _mm256_broadcast_ss(&c.w[3][j]);
+    const __m256 top = _mm256_add_ps(_mm256_mul_ps(tap8(L0, L1, c.off[0][j]), ux), _mm256_mul_ps(tap8(L0, L1, c.off[1][j]), tx));
+    const __m256 bot = _mm256_add_ps(_mm256_mul_ps(tap8(L0, L1, c.off[2][j]), ux), _mm256_mul_ps(tap8(L0, L1, c.off[3][j]), tx));
+    return _mm256_add_ps(_mm256_mul_ps(top, uy), _mm256_mul_ps(bot, ty));
+}
+
+// Synthesized U of 8 samples (synth_fetch8, bit for bit): lanes are samples for the tiling,
+// the hash and the weights, then channels for the blend and the look-up; quantized into the
+// words of U (2 and 3).
+QTP_TARGET_AVX2 void synth_words_avx2(const QtpModel& m, const float* uv, __m256 inv_q,
+                                      uint32_t words[kGroups0][kBlock], int first) {
+    __m256 u, v;
+    deinterleave8(uv, u, v);
+    const __m256 absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
+    const __m256 inf = _mm256_castsi256_ps(_mm256_set1_epi32(0x7f800000));
+    const __m256 valid = _mm256_and_ps(_mm256_cmp_ps(_mm256_and_ps(u, absmask), inf, _CMP_LT_OQ),
+                                       _mm256_cmp_ps(_mm256_and_ps(v, absmask), inf, _CMP_LT_OQ));
+    u = _mm256_and_ps(u, valid);
+    v = _mm256_and_ps(v, valid);
+    const __m256 lim = _mm256_set1_ps(16777216.0f), nlim = _mm256_set1_ps(-16777216.0f);
+    const __m256 scale = _mm256_set1_ps(m.synth_tile_scale), half = _mm256_set1_ps(0.5f);
+    const __m256 t0 = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(u, scale), nlim), lim);
+    const __m256 t1 = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(v, scale), nlim), lim);
+    const __m256 fu = _mm256_sub_ps(u, _mm256_floor_ps(u)), fv = _mm256_sub_ps(v, _mm256_floor_ps(v));
+    const __m256i mask = _mm256_set1_epi32(m.synth_mask);
+    Coords8 c[2];
+    __m256 w[2];
+    for (int k = 0; k < 2; ++k) {
+        const __m256 a0 = k ? _mm256_add_ps(t0, half) : t0, a1 = k ? _mm256_add_ps(t1, half) : t1;
+        const __m256 c0 = _mm256_floor_ps(a0), c1 = _mm256_floor_ps(a1);
+        w[k] = _mm256_mul_ps(sinpi8(_mm256_sub_ps(a0, c0)), sinpi8(_mm256_sub_ps(a1, c1)));
+        const __m256i j = _mm256_and_si256(hash8(_mm256_cvttps_epi32(c0), _mm256_cvttps_epi32(c1), k), mask);
+        const __m256i j2 = _mm256_slli_epi32(j, 1);
+        const __m256 ox = _mm256_i32gather_ps(m.synth_off, j2, 4);
+        const __m256 oy = _mm256_i32gather_ps(m.synth_off, _mm256_add_epi32(j2, _mm256_set1_epi32(1)), 4);
+        coords8v(_mm256_add_ps(fu, ox), _mm256_add_ps(fv, oy), m.rows[0], m.cols[0], true, c[k]);
+    }
+    const __m256 n2 = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(w[0], w[0]), _mm256_mul_ps(w[1], w[1])),
+                                    _mm256_set1_ps(1e-4f));
+    alignas(32) float wa[8], wb[8], inv[8];
+    alignas(32) int32_t keep[8];
+    _mm256_store_ps(wa, w[0]);
+    _mm256_store_ps(wb, w[1]);
+    _mm256_store_ps(inv, _mm256_div_ps(_mm256_set1_ps(1.0f), _mm256_sqrt_ps(n2)));
+    _mm256_store_si256(reinterpret_cast<__m256i*>(keep), _mm256_castps_si256(valid));
+    const float* L0 = m.synth_g;
+    const float* L1 = L0 + static_cast<size_t>(m.rows[0]) * m.cols[0] * 4;
+    const int n = m.synth_lut_size;
+    const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f);
+    const __m256 nf = _mm256_set1_ps(static_cast<float>(n)), last = _mm256_set1_ps(static_cast<float>(n - 1));
+    const __m256i lasti = _mm256_set1_epi32(n - 1);
+    const __m256i chan = _mm256_mullo_epi32(_mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7), _mm256_set1_epi32(n));
+    for (int j = 0; j < 8; ++j) {
+        const __m256 ga = bilinear8(L0, L1, c[0], j), gb = bilinear8(L0, L1, c[1], j);
+        __m256 z = _mm256_add_ps(_mm256_mul_ps(_mm256_add_ps(_mm256_mul_ps(_mm256_broadcast_ss(&wa[j]), _mm256_sub_ps(ga, half)),
+                                                             _mm256_mul_ps(_mm256_broadcast_ss(&wb[j]), _mm256_sub_ps(gb, half))),
+                                               _mm256_broadcast_ss(&inv[j])), half);
+        z = _mm256_min_ps(_mm256_max_ps(z, zero), one);
+        const __m256 x = _mm256_min_ps(_mm256_max_ps(_mm256_sub_ps(_mm256_mul_ps(z, nf), half), zero), last);
+        const __m256 xf = _mm256_floor_ps(x);
+        const __m256 t = _mm256_sub_ps(x, xf);
+        const __m256i i0 = _mm256_cvttps_epi32(xf);
+        const __m256i i1 = _mm256_min_epi32(_mm256_add_epi32(i0, _mm256_set1_epi32(1)), lasti);
+        const __m256 l0 = _mm256_i32gather_ps(m.synth_lut, _mm256_add_epi32(i0, chan), 4);
+        const __m256 l1 = _mm256_i32gather_ps(m.synth_lut, _mm256_add_epi32(i1, chan), 4);
+        const __m256 f = _mm256_add_ps(_mm256_mul_ps(l0, _mm256_sub_ps(one, t)), _mm256_mul_ps(l1, t));
+        quantize8(f, _mm256_castsi256_ps(_mm256_set1_epi32(keep[j])), inv_q, words[2][first + j], words[3][first + j]);
+    }
+}
+
 QTP_TARGET_AVX2 void feature_words_avx2(const QtpModel& m, const float* uv, const float* h2, const float* d2,
                                         uint32_t words[kGroups0][kBlock]) {
     const float* pts[3] = {h2, uv, d2};
@@ -455,6 +631,11 @@ QTP_TARGET_AVX2 void feature_words_avx2(const QtpModel& m, const float* uv, cons
     Coords8 c;
     for (int p = 0; p < 3; ++p) {
         const int k = plane_of[p];
+        if (k == 0 && m.synth_g) {
+            synth_words_avx2(m, uv, inv, words, 0);
+            synth_words_avx2(m, uv + 16, inv, words, 8);
+            continue;
+        }
         const float* L0 = m.plane[k];
         const float* L1 = L0 + static_cast<size_t>(m.rows[k]) * m.cols[k] * 4;
         for (int h = 0; h < 2; ++h) {

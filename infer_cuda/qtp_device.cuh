@@ -34,6 +34,9 @@
 //   - k*(-2.12194440e-4); p = 1.9875691500e-4, then p = p*r + c for c in (1.3981999507e-3,
 //   8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1); e = (p*(r*r) + r) + 1;
 //   return e * 2^k - 1. A fixed sequence, because expf differs in the last bit between libraries.
+// synth_fetch (synthesis of U, docs/synthesis.md) replaces U's fetch when synthesis is on: two
+//   lattices of tiles, a hashed offset per tile, two fetches of the Gaussianized U, a blend
+//   normalized by the L2 norm of the sinpi weights, each channel's inverse LUT.
 // ===============================================================================================
 #pragma once
 
@@ -66,6 +69,15 @@ struct Params {
     float inv_s_in[kLayers];
     float deq[kLayers];
     int log1p;
+};
+
+struct Synth {
+    Plane g;              // Gaussianized U, U's shape
+    const float* lut;     // [8][lut_size]
+    const float2* off;    // [mask + 1] offsets (x, y)
+    int lut_size;
+    unsigned mask;
+    float tile_scale;
 };
 
 __device__ __forceinline__ bool is_finite(float f) {
@@ -180,16 +192,84 @@ __device__ __forceinline__ float qtp_expm1(float y) {
     return __fsub_rn(__fmul_rn(e, scale), 1.0f);
 }
 
-// The whole per-sample contract: 6D input (u, v, h2x, h2y, d2x, d2y) -> rgb.
-template <int HID, bool HALF>
+// sin(pi x), x in [0, 1]: reference.qtp_sinpi's sequence.
+__device__ __forceinline__ float qtp_sinpi(float x) {
+    const float r = fminf(__fsub_rn(1.0f, x), x);
+    const float s = __fmul_rn(r, r);
+    float p = -7.37043097615242e-3f;
+    p = __fadd_rn(__fmul_rn(p, s), 8.214588463306427e-2f);
+    p = __fadd_rn(__fmul_rn(p, s), -0.5992645025253296f);
+    p = __fadd_rn(__fmul_rn(p, s), 2.550163984298706f);
+    p = __fadd_rn(__fmul_rn(p, s), -5.167712688446045f);
+    p = __fadd_rn(__fmul_rn(p, s), 3.1415927410125732f);
+    return __fmul_rn(p, r);
+}
+
+__device__ __forceinline__ uint32_t synth_hash(int ix, int iy, uint32_t lattice) {
+    uint32_t h = static_cast<uint32_t>(ix) * 0x9E3779B1u + static_cast<uint32_t>(iy) * 0x85EBCA77u +
+                 lattice * 0xC2B2AE3Du;
+    h ^= h >> 16;
+    h *= 0x7FEB352Du;
+    h ^= h >> 15;
+    h *= 0x846CA68Bu;
+    h ^= h >> 16;
+    return h;
+}
+
+__device__ __forceinline__ float clampf(float x, float lo, float hi) { return fminf(fmaxf(x, lo), hi); }
+
+// U's synthesized features at (u, v) (reference.synth_fetch); out as fetch_bilinear's.
+__device__ __forceinline__ void synth_fetch(const Synth& sy, float u, float v, float4 out[2]) {
+    const bool valid = is_finite(u) && is_finite(v);
+    if (!valid) { u = 0.0f; v = 0.0f; }
+    const float t0 = clampf(__fmul_rn(u, sy.tile_scale), -16777216.0f, 16777216.0f);
+    const float t1 = clampf(__fmul_rn(v, sy.tile_scale), -16777216.0f, 16777216.0f);
+    const float fu = __fsub_rn(u, floorf(u)), fv = __fsub_rn(v, floorf(v));
+    float w[2];
+    float4 g[2][2];
+#pragma unroll
+    for (int k = 0; k < 2; ++k) {
+        const float a0 = k ? __fadd_rn(t0, 0.5f) : t0, a1 = k ? __fadd_rn(t1, 0.5f) : t1;
+        const float c0 = floorf(a0), c1 = floorf(a1);
+        w[k] = __fmul_rn(qtp_sinpi(__fsub_rn(a0, c0)), qtp_sinpi(__fsub_rn(a1, c1)));
+        const uint32_t j = synth_hash(static_cast<int>(c0), static_cast<int>(c1), k) & sy.mask;
+        const float2 o = __ldg(sy.off + j);
+        fetch_bilinear<true>(sy.g, __fadd_rn(fu, o.x), __fadd_rn(fv, o.y), g[k]);
+    }
+    const float n2 = __fadd_rn(__fadd_rn(__fmul_rn(w[0], w[0]), __fmul_rn(w[1], w[1])), 1e-4f);
+    const float inv = __fdiv_rn(1.0f, __fsqrt_rn(n2));
+    const int n = sy.lut_size;
+    float f[8];
+#pragma unroll
+    for (int c = 0; c < 8; ++c) {
+        const float ga = c < 4 ? (&g[0][0].x)[c] : (&g[0][1].x)[c - 4];
+        const float gb = c < 4 ? (&g[1][0].x)[c] : (&g[1][1].x)[c - 4];
+        float z = __fadd_rn(__fmul_rn(__fadd_rn(__fmul_rn(w[0], __fsub_rn(ga, 0.5f)), __fmul_rn(w[1], __fsub_rn(gb, 0.5f))),
+                                      inv), 0.5f);
+        z = clampf(z, 0.0f, 1.0f);
+        const float x = clampf(__fsub_rn(__fmul_rn(z, static_cast<float>(n)), 0.5f), 0.0f, static_cast<float>(n - 1));
+        const float xf = floorf(x);
+        const float t = __fsub_rn(x, xf);
+        const int i0 = static_cast<int>(xf), i1 = min(i0 + 1, n - 1);
+        const float* lut = sy.lut + c * n;
+        const float val = __fadd_rn(__fmul_rn(__ldg(lut + i0), __fsub_rn(1.0f, t)), __fmul_rn(__ldg(lut + i1), t));
+        f[c] = valid && is_finite(val) ? val : 0.0f;
+    }
+    out[0] = make_float4(f[0], f[1], f[2], f[3]);
+    out[1] = make_float4(f[4], f[5], f[6], f[7]);
+}
+
+// The whole per-sample contract: 6D input (u, v, h2x, h2y, d2x, d2y) -> rgb; SYNTH: U synthesized.
+template <int HID, bool HALF, bool SYNTH>
 __device__ __forceinline__ float3 infer_sample(const float in6[6], const Plane& pu, const Plane& ph, const Plane& pd,
-                                               const int* __restrict__ w, const Params& prm) {
+                                               const int* __restrict__ w, const Params& prm, const Synth& sy) {
     using N = Net<HID>;
     float4 f[2];
     uint32_t q0[kIn / 4];
     fetch_bilinear<false>(ph, in6[2], in6[3], f);
     q0[0] = quantize_pack(f[0], prm.inv_s_in[0]); q0[1] = quantize_pack(f[1], prm.inv_s_in[0]);
-    fetch_bilinear<true>(pu, in6[0], in6[1], f);
+    if (SYNTH) synth_fetch(sy, in6[0], in6[1], f);
+    else fetch_bilinear<true>(pu, in6[0], in6[1], f);
     q0[2] = quantize_pack(f[0], prm.inv_s_in[0]); q0[3] = quantize_pack(f[1], prm.inv_s_in[0]);
     fetch_bilinear<false>(pd, in6[4], in6[5], f);
     q0[4] = quantize_pack(f[0], prm.inv_s_in[0]); q0[5] = quantize_pack(f[1], prm.inv_s_in[0]);

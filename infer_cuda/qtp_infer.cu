@@ -2,7 +2,8 @@
 // int8 weights in shared memory, fp16 6D inputs, fp32 or half dequantization (qtp_device.cuh).
 //   qtp_infer --export DIR [--input IN.qtpin --output OUT.qtpout] [--dequant fp32|half]
 //             [--frames 1920x1080,3840x2160] [--repeats 20] [--warmup 3] [--timing-json T.json]
-//             [--dry-run]
+//             [--synthesis] [--dry-run]
+// --synthesis synthesizes U (format-2 exports, docs/synthesis.md); frames are then timed both ways.
 // --dry-run loads and checks every file and prints a JSON summary without touching the GPU.
 #include <cuda_fp16.h>
 #include <cuda_runtime.h>
@@ -20,11 +21,11 @@ namespace {
 
 constexpr int kThreads = 128;
 
-template <int HID, bool HALF>
+template <int HID, bool HALF, bool SYNTH>
 __global__ void __launch_bounds__(kThreads) qtp_kernel(const __half2* __restrict__ in, long long n,
                                                        const int* __restrict__ weights, qtp::Plane pu,
                                                        qtp::Plane ph, qtp::Plane pd, qtp::Params prm,
-                                                       float* __restrict__ out) {
+                                                       qtp::Synth sy, float* __restrict__ out) {
     constexpr int kWords = qtp::Net<HID>::kWeightWords;
     __shared__ int w[kWords];
     for (int i = threadIdx.x; i < kWords; i += blockDim.x) w[i] = weights[i];
@@ -39,7 +40,7 @@ __global__ void __launch_bounds__(kThreads) qtp_kernel(const __half2* __restrict
         in6[2 * k] = v.x;
         in6[2 * k + 1] = v.y;
     }
-    const float3 rgb = qtp::infer_sample<HID, HALF>(in6, pu, ph, pd, w, prm);
+    const float3 rgb = qtp::infer_sample<HID, HALF, SYNTH>(in6, pu, ph, pd, w, prm, sy);
     out[3 * i] = rgb.x;
     out[3 * i + 1] = rgb.y;
     out[3 * i + 2] = rgb.z;
@@ -55,7 +56,7 @@ void check(cudaError_t e, const char* what) {
 struct Args {
     std::string export_dir, input, output, dequant = "fp32", frames, timing_json;
     int repeats = 20, warmup = 3;
-    bool dry_run = false;
+    bool dry_run = false, synthesis = false;
 };
 
 Args parse(int argc, char** argv) {
@@ -75,6 +76,7 @@ Args parse(int argc, char** argv) {
         else if (k == "--repeats") a.repeats = std::atoi(val().c_str());
         else if (k == "--warmup") a.warmup = std::atoi(val().c_str());
         else if (k == "--dry-run") a.dry_run = true;
+        else if (k == "--synthesis") a.synthesis = true;
         else throw qtp_host::Error("unknown option " + k);
     }
     if (a.export_dir.empty()) throw qtp_host::Error("--export DIR is required");
@@ -118,7 +120,17 @@ struct Device {
     float4* planes[3] = {nullptr, nullptr, nullptr};
     qtp::Plane p[3];
     qtp::Params prm;
+    bool has_synth = false;
+    qtp::Synth sy{};
 };
+
+template <class T>
+T* to_device(const void* host, size_t bytes, const char* what) {
+    T* ptr = nullptr;
+    check(cudaMalloc(&ptr, bytes), what);
+    check(cudaMemcpy(ptr, host, bytes, cudaMemcpyHostToDevice), what);
+    return ptr;
+}
 
 Device upload(const qtp_host::HostModel& m) {
     Device d;
@@ -138,29 +150,46 @@ Device upload(const qtp_host::HostModel& m) {
         d.prm.deq[l] = m.deq[l];
     }
     d.prm.log1p = m.log1p;
+    if (m.version >= 2) {
+        d.has_synth = true;
+        d.sy.g = qtp::Plane{to_device<float4>(m.synth_g.data.data(), m.synth_g.data.size() * 4, "copy synth plane"),
+                            m.synth_g.rows, m.synth_g.cols};
+        d.sy.lut = to_device<float>(m.synth_lut.data(), m.synth_lut.size() * 4, "copy synth LUT");
+        d.sy.off = to_device<float2>(m.synth_off.data(), m.synth_off.size() * 4, "copy synth offsets");
+        d.sy.lut_size = m.synth_lut_size;
+        d.sy.mask = static_cast<unsigned>(m.synth_n - 1);
+        d.sy.tile_scale = m.synth_tile_scale;
+    }
     return d;
 }
 
-template <int HID>
-void launch_width(const Device& d, bool half, const __half2* in, long long n, float* out) {
+template <int HID, bool SYNTH>
+void launch_synth(const Device& d, bool half, const __half2* in, long long n, float* out) {
     const unsigned blocks = static_cast<unsigned>((n + kThreads - 1) / kThreads);
-    if (half) qtp_kernel<HID, true><<<blocks, kThreads>>>(in, n, d.weights, d.p[0], d.p[1], d.p[2], d.prm, out);
-    else qtp_kernel<HID, false><<<blocks, kThreads>>>(in, n, d.weights, d.p[0], d.p[1], d.p[2], d.prm, out);
+    if (half) qtp_kernel<HID, true, SYNTH><<<blocks, kThreads>>>(in, n, d.weights, d.p[0], d.p[1], d.p[2], d.prm, d.sy, out);
+    else qtp_kernel<HID, false, SYNTH><<<blocks, kThreads>>>(in, n, d.weights, d.p[0], d.p[1], d.p[2], d.prm, d.sy, out);
+}
+
+template <int HID>
+void launch_width(const Device& d, bool half, bool synth, const __half2* in, long long n, float* out) {
+    if (synth) launch_synth<HID, true>(d, half, in, n, out);
+    else launch_synth<HID, false>(d, half, in, n, out);
 }
 
 // One instantiation per hidden width the export format allows (host_io.h checks the width).
-void launch(const Device& d, bool half, const __half2* in, long long n, float* out) {
+void launch(const Device& d, bool half, bool synth, const __half2* in, long long n, float* out) {
     switch (d.hidden) {
-        case 16: launch_width<16>(d, half, in, n, out); break;
-        case 32: launch_width<32>(d, half, in, n, out); break;
-        case 64: launch_width<64>(d, half, in, n, out); break;
+        case 16: launch_width<16>(d, half, synth, in, n, out); break;
+        case 32: launch_width<32>(d, half, synth, in, n, out); break;
+        case 64: launch_width<64>(d, half, synth, in, n, out); break;
         default: std::fprintf(stderr, "error: hidden width %d not instantiated\n", d.hidden); std::exit(2);
     }
 }
 
 // Median over repeats of CUDA-event time of one launch, after warm-up launches.
-double time_kernel(const Device& d, bool half, const __half2* in, long long n, float* out, int warmup, int repeats) {
-    for (int i = 0; i < warmup; ++i) launch(d, half, in, n, out);
+double time_kernel(const Device& d, bool half, bool synth, const __half2* in, long long n, float* out, int warmup,
+                   int repeats) {
+    for (int i = 0; i < warmup; ++i) launch(d, half, synth, in, n, out);
     check(cudaDeviceSynchronize(), "warm-up");
     cudaEvent_t a, b;
     check(cudaEventCreate(&a), "event");
@@ -168,7 +197,7 @@ double time_kernel(const Device& d, bool half, const __half2* in, long long n, f
     std::vector<double> ms;
     for (int i = 0; i < repeats; ++i) {
         check(cudaEventRecord(a), "record");
-        launch(d, half, in, n, out);
+        launch(d, half, synth, in, n, out);
         check(cudaEventRecord(b), "record");
         check(cudaEventSynchronize(b), "sync");
         float t = 0;
@@ -186,6 +215,9 @@ double time_kernel(const Device& d, bool half, const __half2* in, long long n, f
 int run(int argc, char** argv) {
     const Args a = parse(argc, argv);
     const qtp_host::HostModel m = qtp_host::load_export(a.export_dir);
+    if (a.synthesis && m.version < 2)
+        throw qtp_host::Error(a.export_dir + ": --synthesis needs a format-2 export (this one is format " +
+                              std::to_string(m.version) + ")");
     uint64_t n_in = 0;
     std::vector<uint16_t> input;
     if (!a.input.empty()) input = qtp_host::read_input(a.input, n_in);
@@ -205,6 +237,11 @@ int run(int argc, char** argv) {
     for (int l = 0; l < 4; ++l) json += std::string(l ? ", " : "") + "\"" + qtp_host::hex32(m.deq_bits[l]) + "\"";
     json += "],\n  \"log1p\": " + std::to_string(m.log1p) + ",\n  \"n_input\": " + std::to_string(n_in) + ",\n";
     json += "  \"weights_bytes\": " + std::to_string(m.weights.size()) + ",\n";
+    json += "  \"format_version\": " + std::to_string(m.version) + ",\n  \"synthesis\": " +
+            std::string(a.synthesis ? "true" : "false") + ",\n";
+    if (m.version >= 2)
+        json += "  \"synthesis_tables\": {\"lut_size\": " + std::to_string(m.synth_lut_size) + ", \"offsets\": " +
+                std::to_string(m.synth_n) + ", \"tile_scale_bits\": \"" + qtp_host::hex32(m.synth_tile_scale_bits) + "\"},\n";
     if (a.dry_run) {
         json += "  \"dry_run\": true\n}\n";
         std::fputs(json.c_str(), stdout);
@@ -227,7 +264,7 @@ int run(int argc, char** argv) {
         check(cudaMalloc(&din, n_in * 12), "cudaMalloc input");
         check(cudaMalloc(&dout, n_in * 12), "cudaMalloc output");
         check(cudaMemcpy(din, input.data(), n_in * 12, cudaMemcpyHostToDevice), "copy input");
-        const double ms = time_kernel(d, half, din, static_cast<long long>(n_in), dout, a.warmup, a.repeats);
+        const double ms = time_kernel(d, half, a.synthesis, din, static_cast<long long>(n_in), dout, a.warmup, a.repeats);
         std::vector<float> rgb(n_in * 3);
         check(cudaMemcpy(rgb.data(), dout, n_in * 12, cudaMemcpyDeviceToHost), "copy output");
         qtp_host::write_output(a.output, rgb);
@@ -244,11 +281,17 @@ int run(int argc, char** argv) {
         check(cudaMalloc(&din, n * 12), "cudaMalloc frame input");
         check(cudaMalloc(&dout, n * 12), "cudaMalloc frame output");
         check(cudaMemcpy(din, h.data(), n * 12, cudaMemcpyHostToDevice), "copy frame input");
-        const double t32 = time_kernel(d, false, din, n, dout, a.warmup, a.repeats);
-        const double t16 = time_kernel(d, true, din, n, dout, a.warmup, a.repeats);
+        const double t32 = time_kernel(d, false, false, din, n, dout, a.warmup, a.repeats);
+        const double t16 = time_kernel(d, true, false, din, n, dout, a.warmup, a.repeats);
         json += std::string(f ? ", " : "") + "{\"width\": " + std::to_string(frames[f].first) + ", \"height\": " +
                 std::to_string(frames[f].second) + ", \"fp32_ms\": " + std::to_string(t32) + ", \"half_ms\": " +
-                std::to_string(t16) + "}";
+                std::to_string(t16);
+        if (d.has_synth) {
+            const double s32 = time_kernel(d, false, true, din, n, dout, a.warmup, a.repeats);
+            const double s16 = time_kernel(d, true, true, din, n, dout, a.warmup, a.repeats);
+            json += ", \"synth_fp32_ms\": " + std::to_string(s32) + ", \"synth_half_ms\": " + std::to_string(s16);
+        }
+        json += "}";
         cudaFree(din);
         cudaFree(dout);
     }

@@ -101,6 +101,23 @@ class InferConfig:
 
 
 @dataclass(frozen=True)
+class SynthesisConfig:
+    tile_scale: float = spec(lo=1.0 / 64, hi=64.0)
+    curve: tuple = spec()
+    seed: int = spec(lo=0)
+    n_offsets: int = spec(choices=tuple(1 << k for k in range(4, 21)))
+    lut_size: int = spec(lo=2, hi=65536)
+
+
+@dataclass(frozen=True)
+class SynthesizeConfig:
+    wo: tuple = spec()
+    wi: tuple = spec()
+    size: int = spec(lo=16, hi=8192)
+    periods: int = spec(lo=1, hi=64)
+
+
+@dataclass(frozen=True)
 class BenchConfig:
     repeats: int = spec(lo=1, hi=1000)
     warmup: int = spec(lo=0, hi=100)
@@ -121,7 +138,8 @@ class MaterialConfig:
 
 
 SECTIONS = {"synth": SynthConfig, "train": TrainConfig, "export": ExportConfig,
-            "infer": InferConfig, "bench": BenchConfig}
+            "infer": InferConfig, "synthesis": SynthesisConfig,
+            "synthesize": SynthesizeConfig, "bench": BenchConfig}
 
 
 @dataclass(frozen=True)
@@ -133,6 +151,8 @@ class Config:
     train: TrainConfig
     export: ExportConfig
     infer: InferConfig
+    synthesis: SynthesisConfig
+    synthesize: SynthesizeConfig
     bench: BenchConfig
     materials: tuple[str, ...]
     source: str
@@ -200,6 +220,26 @@ def _coerce(path: str, value, ftype):
     return value
 
 
+def _points(key: str, name: str, value):
+    """synthesis.curve (four control points, checked by pipeline.synthesis) or a direction
+    (three numbers, normalized later) as nested tuples of floats."""
+    from .synthesis import SynthesisError, check_curve
+
+    if name == "curve":
+        try:
+            return check_curve(value, key)
+        except SynthesisError as e:
+            raise ConfigError(str(e)) from None
+    if not (isinstance(value, (list, tuple)) and len(value) == 3
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
+        raise ConfigError(f"{key}: expected a direction [x, y, z] of three numbers, got {value!r}")
+    v = tuple(float(x) for x in value)
+    n = sum(x * x for x in v) ** 0.5
+    if not (n > 0 and v[2] > 0 and all(abs(x) < 1e30 for x in v)):
+        raise ConfigError(f"{key}: {list(value)} must be a direction above the surface (z > 0)")
+    return v
+
+
 def did_you_mean(name, allowed) -> str:
     """' (did you mean 'x'?)' for the closest allowed name, or '' when none is close."""
     import difflib
@@ -231,6 +271,9 @@ def _build(cls, path: str, data, extra: Mapping | None = None):
             if not isinstance(value, Mapping):
                 raise ConfigError(f"{key}: expected a mapping, got {value!r}")
             kwargs[name] = _freeze(value)
+            continue
+        if f.type == "tuple":
+            kwargs[name] = _points(key, name, value)
             continue
         value = _coerce(key, value, f.type)
         meta = f.metadata

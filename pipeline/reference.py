@@ -23,6 +23,9 @@ What lives here is a contract between stages, so no stage keeps its own copy:
   | requantize_pack       | requantize_pack       | mlp_block_* (per ISA)            |
   | qtp_expm1             | qtp_expm1             | qtp_expm1, expm1_* (per ISA)     |
   | infer_sample          | infer_sample          | run_range                        |
+  | qtp_sinpi             | qtp_sinpi             | qtp_sinpi                        |
+  | synth_hash            | synth_hash            | synth_hash                       |
+  | synth_fetch           | synth_fetch           | synth_fetch8                     |
 
 Every function is vectorized over samples (axis 0) and works in float32/int32 exactly as the
 kernel does per sample; argument order of directions is always (wo, wi): view, then light.
@@ -123,11 +126,101 @@ def fetch_bilinear(plane: np.ndarray, s: np.ndarray, wrap: bool) -> np.ndarray:
     return keep_finite(lerp4(top, uy, bot, ty), valid)
 
 
-def features(planes: dict, uv, h2, d2) -> np.ndarray:
-    """[N, 3C] = [H at h2, U at uv, D at d2]; planes {'u','h','d'} -> [C, rows, cols]."""
+def features(planes: dict, uv, h2, d2, synthesis=None) -> np.ndarray:
+    """[N, 3C] = [H at h2, U at uv, D at d2]; planes {'u','h','d'} -> [C, rows, cols]. With
+    `synthesis` (pipeline.synthesis.Synthesis), U's features come from synth_fetch instead."""
     coords = {"h": h2, "u": uv, "d": d2}
-    return np.concatenate([fetch_bilinear(planes[p], np.asarray(coords[p], np.float32).reshape(-1, 2),
-                                          WRAPS[p]) for p in PLANES], axis=1)
+    out = []
+    for p in PLANES:
+        s = np.asarray(coords[p], np.float32).reshape(-1, 2)
+        if p == "u" and synthesis is not None:
+            out.append(synth_fetch(synthesis.plane_g, synthesis.lut, synthesis.offsets,
+                                   synthesis.tile_scale, s))
+        else:
+            out.append(fetch_bilinear(planes[p], s, WRAPS[p]))
+    return np.concatenate(out, axis=1)
+
+
+# ------------------------------------------------------------------ synthesis of U (docs/synthesis.md)
+SINPI_COEFFS = (-7.37043097615242e-3, 8.214588463306427e-2, -0.5992645025253296, 2.550163984298706,
+                -5.167712688446045, 3.1415927410125732)   # sin(πr) = r·P(r²), Taylor, high to low
+SYNTH_EPS2 = np.float32(1e-4)     # the third term: weight² of the Gaussian mean, where both are 0
+TILE_LIMIT = np.float32(16777216.0)   # 2^24: tile coordinates are clamped to ±this before int()
+HASH_MUL = (0x9E3779B1, 0x85EBCA77, 0xC2B2AE3D)       # per tile x, tile y, lattice
+HASH_MIX = (0x7FEB352D, 0x846CA68B)
+
+
+def qtp_sinpi(x: np.ndarray) -> np.ndarray:
+    """sin(π·x) for x in [0, 1] as a fixed fp32 sequence: r = min(x, 1 - x), s = r·r,
+    p = c11; p = p·s + c for c in (c9, c7, c5, c3, c1); return p·r."""
+    f32 = np.float32
+    x = np.asarray(x, np.float32)
+    r = np.minimum(x, f32(1) - x)
+    s = r * r
+    p = np.full_like(r, f32(SINPI_COEFFS[0]))
+    for c in SINPI_COEFFS[1:]:
+        p = p * s + f32(c)
+    return p * r
+
+
+def synth_hash(ix: np.ndarray, iy: np.ndarray, lattice: int) -> np.ndarray:
+    """uint32 hash of an int32 tile id and the lattice (0 or 1), wrapping arithmetic:
+    h = x·M0 + y·M1 + k·M2; h ^= h >> 16; h *= X0; h ^= h >> 15; h *= X1; h ^= h >> 16."""
+    u32 = np.uint32
+    h = (np.asarray(ix).astype(np.int32).view(np.uint32) * u32(HASH_MUL[0])
+         + np.asarray(iy).astype(np.int32).view(np.uint32) * u32(HASH_MUL[1])
+         + u32(lattice) * u32(HASH_MUL[2]))
+    h = h.astype(np.uint32)
+    h ^= h >> u32(16)
+    h *= u32(HASH_MIX[0])
+    h ^= h >> u32(15)
+    h *= u32(HASH_MIX[1])
+    h ^= h >> u32(16)
+    return h
+
+
+def synth_fetch(plane_g: np.ndarray, lut: np.ndarray, offsets: np.ndarray, tile_scale, uv) -> np.ndarray:
+    """U's synthesized features at uv [N, 2] -> [N, C] float32 (docs/contract.md, synthesis):
+    two lattices of tiles (the second shifted by half a tile), one offset per tile from the
+    hash, the Gaussianized plane fetched at fract(uv) + offset for each, blended with weights
+    sinpi·sinpi normalized by their L2 norm (with the third term SYNTH_EPS2), then each channel's
+    inverse LUT."""
+    f32 = np.float32
+    uv = np.asarray(uv, np.float32)
+    u, v = uv[:, 0].copy(), uv[:, 1].copy()
+    valid = is_finite(u) & is_finite(v)
+    u[~valid] = 0
+    v[~valid] = 0
+    s = f32(tile_scale)
+    t0 = np.minimum(np.maximum(u * s, -TILE_LIMIT), TILE_LIMIT)
+    t1 = np.minimum(np.maximum(v * s, -TILE_LIMIT), TILE_LIMIT)
+    fu, fv = u - np.floor(u), v - np.floor(v)
+    mask = np.uint32(len(offsets) - 1)
+    offsets = np.asarray(offsets, np.float32)
+    w, g = [], []
+    for k in (0, 1):
+        a0 = t0 + f32(0.5) if k else t0
+        a1 = t1 + f32(0.5) if k else t1
+        c0, c1 = np.floor(a0), np.floor(a1)
+        w.append(qtp_sinpi(a0 - c0) * qtp_sinpi(a1 - c1))
+        j = (synth_hash(c0.astype(np.int32), c1.astype(np.int32), k) & mask).astype(np.int64)
+        pos = np.stack([fu + offsets[j, 0], fv + offsets[j, 1]], axis=1)
+        g.append(fetch_bilinear(plane_g, pos, True))
+    wa, wb = w[0][:, None], w[1][:, None]
+    inv = f32(1) / np.sqrt((w[0] * w[0] + w[1] * w[1]) + SYNTH_EPS2)
+    half = f32(0.5)
+    z = (wa * (g[0] - half) + wb * (g[1] - half)) * inv[:, None] + half
+    z = np.minimum(np.maximum(z, f32(0)), f32(1))
+    n_lut = lut.shape[1]
+    x = np.minimum(np.maximum(z * f32(n_lut) - half, f32(0)), f32(n_lut - 1))
+    xf = np.floor(x)
+    t = x - xf
+    i0 = xf.astype(np.int64)
+    i1 = np.minimum(i0 + 1, n_lut - 1)
+    ch = np.arange(lut.shape[0])[None, :]
+    lut = np.asarray(lut, np.float32)
+    out = lut[ch, i0] * (f32(1) - t) + lut[ch, i1] * t
+    return keep_finite(out, valid)
 
 
 def quantize(y: np.ndarray, inv_s: np.float32) -> np.ndarray:
@@ -220,7 +313,8 @@ def mlp_from_features(model, f: np.ndarray, dequant: str = "fp32") -> np.ndarray
         q = requantize_pack(acc, model.deq[l], model.inv_s_in[l + 1], half)
 
 
-def infer_sample(model, uv, h2, d2, dequant: str = "fp32") -> np.ndarray:
-    """The whole contract for N samples: [N, 2] coordinates (uv, h2, d2) -> RGB [N, 3] float32."""
+def infer_sample(model, uv, h2, d2, dequant: str = "fp32", synthesis=None) -> np.ndarray:
+    """The whole contract for N samples: [N, 2] coordinates (uv, h2, d2) -> RGB [N, 3] float32
+    (U synthesized where `synthesis` is given)."""
     planes = {"u": model.plane_u, "h": model.plane_h, "d": model.plane_d}
-    return mlp_from_features(model, features(planes, uv, h2, d2), dequant)
+    return mlp_from_features(model, features(planes, uv, h2, d2, synthesis), dequant)

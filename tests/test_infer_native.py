@@ -36,9 +36,17 @@ def binary(tmp_path_factory):
     # flags compiled with empty compiler output. On a GPU machine, and wherever make cuda
     # already built it, that is the three-arch program; without a GPU the suite compiles for
     # sm_90 alone into a temporary folder (each arch costs about 25 s of nvcc here).
+    # conftest starts that compile with the session, so it overlaps the other tests.
     if kernel.gpu_available() or build.CUDA.is_current():
         return build.build_cuda()
-    return build.build_cuda(archs=("90",), output=tmp_path_factory.mktemp("cuda") / "qtp_infer")
+    from conftest import background_cuda_build
+    started = background_cuda_build()
+    if started is None:
+        return build.build_cuda(archs=("90",), output=tmp_path_factory.mktemp("cuda") / "qtp_infer")
+    path, failure = started
+    if failure is not None:
+        pytest.fail(f"the CUDA sources do not compile cleanly for sm_90:\n{failure}")
+    return path
 
 
 def _run(binary, *args):
@@ -72,6 +80,7 @@ def test_dry_run_reads_export_and_input(binary, export, tmp_path):
 @pytest.mark.parametrize("case,needle", [
     ("no_weights", "weights.i8"), ("short_plane", "plane_d.f32"), ("header_define", "quant_params.h"),
     ("bad_magic", "in.qtpin"), ("bad_count", "in.qtpin"), ("bad_option", "--bogus"),
+    ("short_lut", "synth_lut.f32"),
 ])
 def test_dry_run_refuses_bad_files(binary, export, tmp_path, case, needle):
     import shutil
@@ -95,6 +104,8 @@ def test_dry_run_refuses_bad_files(binary, export, tmp_path, case, needle):
         inp.write_bytes(inp.read_bytes() + b"\0\0")
     elif case == "bad_option":
         extra = ["--bogus"]
+    elif case == "short_lut":
+        (exp / "synth_lut.f32").write_bytes((exp / "synth_lut.f32").read_bytes()[:-4])
     r = _run(binary, "--export", exp, "--input", inp, "--output", tmp_path / "o", "--dry-run", *extra)
     assert r.returncode == 2 and needle in r.stderr, (r.returncode, r.stderr)
 
@@ -120,6 +131,30 @@ def test_kernel_equals_emulator(binary, export, dequant):
     rgb, _ = kernel.run_kernel(export, packed, dequant=dequant, repeats=1, warmup=0)
     ref = emu.load(export).infer(*kernel.unpack_inputs(packed), dequant=dequant)
     assert np.array_equal(rgb.view(np.uint32), ref.view(np.uint32))
+
+
+@pytest.mark.skipif(not kernel.gpu_available(), reason="no NVIDIA GPU: the CPU suite checks the contract via the emulator")
+def test_kernel_synthesis_equals_emulator(binary, export):
+    rng = np.random.default_rng(2)
+    n = 1 << 18
+    packed = kernel.pack_inputs(rng.uniform(-6, 6, (n, 2)), rng.uniform(0, 1, (n, 2)), rng.uniform(0, 1, (n, 2)))
+    rgb, _ = kernel.run_kernel(export, packed, repeats=1, warmup=0, synthesis=True)
+    ref = emu.load(export, synthesis=True).infer(*kernel.unpack_inputs(packed))
+    assert np.array_equal(rgb.view(np.uint32), ref.view(np.uint32))
+
+
+@needs_nvcc
+def test_dry_run_reads_synthesis_tables(binary, export, tmp_path):
+    r = _run(binary, "--export", export, "--dry-run", "--synthesis")
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    syn = emu.load(export).model.model_json["synthesis"]
+    assert info["format_version"] == 2 and info["synthesis"] is True
+    assert info["synthesis_tables"] == {"lut_size": syn["lut_size"], "offsets": syn["n_offsets"],
+                                        "tile_scale_bits": syn["tile_scale_hex"]}
+    v1 = random_export(tmp_path / "v1", seed=2, resolution=16, hd_resolution=8, format_version=1)
+    r = _run(binary, "--export", v1, "--dry-run", "--synthesis")
+    assert r.returncode == 2 and "format-2" in r.stderr
 
 
 @pytest.mark.skipif(kernel.gpu_available(), reason="a GPU is present: gpu_check.sh runs for real there")

@@ -180,9 +180,14 @@ def test_tampered_export_refused(smoke, tmp_path):
             with pytest.raises(ExportError, match="plane_u.f32.*sha256"):
                 load(d)
         else:
-            text = (d / "model.json").read_text().replace('"format_version": 1', '"format_version": 2')
-            (d / "model.json").write_text(text)
+            original = (d / "model.json").read_text()
+            assert '"format_version": 2' in original
+            (d / "model.json").write_text(original.replace('"format_version": 2', '"format_version": 7'))
             with pytest.raises(ExportError, match="model.json.*format_version"):
+                load(d)
+            # A format-2 folder relabelled as format 1 lists files that format 1 does not have.
+            (d / "model.json").write_text(original.replace('"format_version": 2', '"format_version": 1'))
+            with pytest.raises(ExportError, match="model.json.*files lists"):
                 load(d)
 
 

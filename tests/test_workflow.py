@@ -141,7 +141,7 @@ def test_make_force_goes_to_the_named_stage_only():
 
 
 @pytest.mark.parametrize("module", ["synth.stage", "train.stage", "train.export",
-                                    "infer_cuda.stage", "bench.stage", "bench.stress"])
+                                    "infer_cuda.stage", "bench.stage", "bench.stress", "bench.synthesize"])
 def test_help_names_the_real_command(module, capsys):
     """In-process: each stage's --help names `python -m <package or module>`."""
     import importlib

@@ -15,7 +15,7 @@ from pipeline.formats.export import FORMAT_VERSION, ExportError, write_export
 from pipeline.formats.export import load
 from .model import MODEL_FILE, TriplePlaneModel, load_model_file
 
-SECTIONS = ("material", "export")
+SECTIONS = ("material", "export", "synthesis")
 
 
 @torch.no_grad()
@@ -50,14 +50,22 @@ def export_arrays(model: TriplePlaneModel) -> dict:
 
 
 def export_model(model: TriplePlaneModel, meta: dict, folder,
-                 format_version: int = FORMAT_VERSION) -> None:
+                 format_version: int = FORMAT_VERSION, synthesis_cfg=None) -> None:
+    """Write the export folder; format 2 with synthesis tables prepared from the trained U plane
+    and `synthesis_cfg` (pipeline.config.SynthesisConfig; None: write_export's defaults)."""
     a = export_arrays(model)
+    syn = None
+    if format_version >= 2 and synthesis_cfg is not None:
+        from pipeline.synthesis import prepare
+        c = synthesis_cfg
+        syn = prepare(a["plane_u"], c.tile_scale, c.curve, c.seed, c.n_offsets, c.lut_size)
     write_export(folder, a["weights"], a["s_in"], a["s_w"], a["plane_u"], a["plane_h"],
-                 a["plane_d"], meta, format_version)
+                 a["plane_d"], meta, format_version, syn)
 
 
 class ExportStage(Stage):
-    """Export a trained model: model.json, weights.i8, plane_{u,h,d}.f32, quant_params.h."""
+    """Export a trained model: model.json, weights.i8, plane_{u,h,d}.f32, quant_params.h (and,
+    format 2, the synthesis tables synth_*.f32)."""
 
     name = "export"
     sections = SECTIONS
@@ -78,7 +86,7 @@ class ExportStage(Stage):
                 "train_config_hash": tmeta["config_hash"],
                 "resolution": tmeta["resolution"], "material": tmeta.get("material")}
         try:
-            export_model(model, meta, ctx.out, ctx.cfg.export.format_version)
+            export_model(model, meta, ctx.out, ctx.cfg.export.format_version, ctx.cfg.synthesis)
             load(ctx.out)
         except ExportError as e:
             raise StageError(str(e)) from None

@@ -1,8 +1,9 @@
 """Writer and validating loader of the export folder of one material (docs/formats.md): int8 weights,
-fp32 feature planes, quantization scales, generated C header. Pure numpy: no torch here.
+fp32 feature planes, quantization scales, generated C header, and (format 2) the tables of the U
+plane's synthesis. Pure numpy: no torch here.
 
-Export folder, format version 1 (this block is the one description of the format)
-================================================================================
+Export folder, format versions 1 and 2 (this block is the one description of the format)
+=======================================================================================
 
 File            Content (all little-endian)
 --------------  ---------------------------------------------------------------------------------
@@ -10,7 +11,9 @@ model.json      format_version; layers[l] = {in, out, weight_offset, s_in, s_w, 
                 each scale as a float and as its IEEE-754 binary32 bit pattern ("*_hex", "0x%08x");
                 planes {u,h,d} = {file, channels, rows, cols, layout, addressing}; input_order
                 ["h","u","d"]; lift; output_space; cosine_convention; files {name: {sha256, size}}
-                for every other file; dataset_hash; config_hash; resolution; meta (all writer meta).
+                for every other file; dataset_hash; config_hash; resolution; meta (all writer meta);
+                format 2 also: synthesis = {tile_scale, tile_scale_hex, curve, seed, lut_size,
+                n_offsets, files} (docs/synthesis.md).
 weights.i8      int8, layers back to back. Layer l (IN_l inputs, OUT_l outputs) starts at byte
                 off_l = sum_{k<l} OUT_k*IN_k, and w_l[o][i] is byte  off_l + o*IN_l + i  (PyTorch's
                 [out][in]). For 24-32-32-32-3: off = 0, 768, 1792, 2816; total
@@ -24,16 +27,19 @@ plane_X.f32     float32 [2][N_rows][N_cols][4], X in {u, h, d}: channel c of tex
                 x, the second the row y; texel centres at (i+0.5)/N. U wraps, H and D clamp to edge.
 quant_params.h  generated C/C++/CUDA header: sizes, and every scale as a #define of its bit pattern
                 (QTP_INV_S_IN_<l>_BITS ...) plus a constexpr float in C++ through a bit cast.
+synth_u.f32     (format 2) the Gaussianized U plane, U's shape and plane_u.f32's layout; wraps.
+synth_lut.f32   (format 2) float32 [C][L]: channel c's inverse look-up table, L = lut_size.
+synth_offsets.f32  (format 2) float32 [n][2]: patch offsets (x, y) in periods of U, n a power of 2.
 
 Readers and writers
 -------------------
-train/export_format.py  write_export (writes all files), load (reads and validates all files)
+pipeline/formats/export.py  write_export (writes all files), load (reads and validates all files)
 train/export.py         builds the arrays from a trained Brevitas model, calls write_export
-infer_cuda/synthetic.py seeded random exports (test and benchmark fixtures), calls write_export
+bench/synthetic.py      seeded random exports (test and benchmark fixtures), calls write_export
 infer_cuda/emulator.py  load -> numpy reference and compiled CPU path (infer_cuda/qtp_cpu.cpp)
-infer_cuda/host_io.h    C++ reader of weights.i8, plane_*.f32, quant_params.h (CUDA host program)
+infer_cuda/host_io.h    C++ reader of weights.i8, plane_*.f32, synth_*.f32, quant_params.h
 infer_cuda/qtp_device.cuh  consumes the weight words and plane layout on the GPU
-infer_cuda/onnx_qcdq.py load -> ONNX QCDQ graph of the same int8 network (bench/infer_bench.py)
+bench/onnx_peer.py      load -> ONNX graph of the same int8 network (bench/infer_bench.py)
 
 The scales: inv_s_in = float32(1 / s_in) and deq = float32(s_in * s_w), computed here once in fp32;
 every consumer reads the stored bit patterns and never recomputes them (docs/contract.md).
@@ -52,15 +58,16 @@ from pipeline.errors import UserError
 from pipeline.reference import OUTPUT_SPACES
 from pipeline.io import atomic_write, canonical_json, sha256_bytes, sha256_file, write_json_atomic
 
-FORMAT_VERSION = 1                 # what write_export writes unless told otherwise
-FORMAT_VERSIONS = (FORMAT_VERSION,)  # what this module can write and read (export.format_version)
+FORMAT_VERSION = 2                 # what write_export writes unless told otherwise
+FORMAT_VERSIONS = (1, 2)           # what this module can write and read (export.format_version)
 MODEL_JSON = "model.json"
 WEIGHTS_FILE = "weights.i8"
 HEADER_FILE = "quant_params.h"
 PLANE_NAMES = ("u", "h", "d")
 PLANE_FILES = {p: f"plane_{p}.f32" for p in PLANE_NAMES}
 PLANE_ADDRESSING = {"u": "wrap", "h": "clamp", "d": "clamp"}
-EXPORT_FILES = (MODEL_JSON, WEIGHTS_FILE, *PLANE_FILES.values(), HEADER_FILE)   # every file
+EXPORT_FILES = (MODEL_JSON, WEIGHTS_FILE, *PLANE_FILES.values(), HEADER_FILE)   # every version's files
+SYNTH_FILES = {"plane_g": "synth_u.f32", "lut": "synth_lut.f32", "offsets": "synth_offsets.f32"}
 INPUT_ORDER = ("h", "u", "d")  # features [H(8), U(8), D(8)] (docs/model.md)
 
 COSINE_CONVENTION = "includes_cos_theta_i"  # BTF value, unit irradiance (docs/conventions.md)
@@ -91,6 +98,7 @@ class ExportedModel:
     output_space: str
     meta: dict
     model_json: dict = field(repr=False)
+    synthesis: object = field(default=None, repr=False)   # pipeline.synthesis.Synthesis (format 2)
 
     @property
     def weights_bytes(self) -> bytes:
@@ -160,7 +168,7 @@ def _check_weights(weights) -> tuple:
 
 
 def _header_text(sizes, planes_shape: dict, inv_s_in, deq, s_in, s_w, output_space: str,
-                 version: int) -> str:
+                 version: int, synthesis=None) -> str:
     n_layers = len(sizes) - 1
     lines = [
         "/* Generated by train/export_format.py (format version %d). Do not edit: re-export. */" % version,
@@ -180,6 +188,11 @@ def _header_text(sizes, planes_shape: dict, inv_s_in, deq, s_in, s_w, output_spa
         lines += ["#define QTP_PLANE_%s_CHANNELS %d" % (P, c), "#define QTP_PLANE_%s_ROWS %d" % (P, r),
                   "#define QTP_PLANE_%s_COLS %d" % (P, k)]
     lines.append("#define QTP_OUTPUT_LOG1P %d" % (1 if output_space == "log1p" else 0))
+    if synthesis is not None:
+        lines += ["#define QTP_SYNTH_LUT_SIZE %d" % synthesis.lut.shape[1],
+                  "#define QTP_SYNTH_OFFSETS %d" % synthesis.offsets.shape[0],
+                  "#define QTP_SYNTH_TILE_SCALE_BITS %su /* %r */" % (f32_hex(synthesis.tile_scale),
+                                                                  float(synthesis.tile_scale))]
     for l in range(n_layers):
         lines += [
             "#define QTP_S_IN_%d_BITS %su /* %r */" % (l, f32_hex(s_in[l]), float(s_in[l])),
@@ -201,9 +214,11 @@ def _header_text(sizes, planes_shape: dict, inv_s_in, deq, s_in, s_w, output_spa
 
 
 def write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta: dict,
-                 format_version: int = FORMAT_VERSION) -> None:
+                 format_version: int = FORMAT_VERSION, synthesis=None) -> None:
     """Write an export folder (every file atomic; model.json, which holds the checksums, last)
-    in format `format_version` (one of FORMAT_VERSIONS)."""
+    in format `format_version` (one of FORMAT_VERSIONS). Format 2 adds the synthesis tables of
+    `synthesis` (pipeline.synthesis.Synthesis, prepared from plane_u); None prepares them with
+    the identity curve, 2 tiles per period and seed 0. Format 1 takes no synthesis."""
     folder = Path(folder)
     if format_version not in FORMAT_VERSIONS:
         raise ExportError(f"write_export: format version {format_version!r} is not one this writer "
@@ -234,12 +249,24 @@ def write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta: di
     if n_feat != sizes[0]:
         raise ExportError(f"write_export: planes give {n_feat} features, layer 0 takes {sizes[0]}")
 
+    if format_version == 1 and synthesis is not None:
+        raise ExportError("write_export: format version 1 holds no synthesis tables; write version 2")
+    if format_version >= 2:
+        if synthesis is None:
+            from pipeline import synthesis as syn
+            synthesis = syn.prepare(planes["u"], 2.0, syn.IDENTITY, 0)
+        _check_synthesis(synthesis, shapes["u"], "write_export")
+
     folder.mkdir(parents=True, exist_ok=True)
     blobs = {WEIGHTS_FILE: b"".join(w.tobytes() for w in ws)}
     for p in PLANE_NAMES:
         blobs[PLANE_FILES[p]] = plane_to_file_layout(planes[p]).tobytes()
+    if synthesis is not None:
+        blobs[SYNTH_FILES["plane_g"]] = plane_to_file_layout(synthesis.plane_g).tobytes()
+        blobs[SYNTH_FILES["lut"]] = np.ascontiguousarray(synthesis.lut, "<f4").tobytes()
+        blobs[SYNTH_FILES["offsets"]] = np.ascontiguousarray(synthesis.offsets, "<f4").tobytes()
     blobs[HEADER_FILE] = _header_text(sizes, shapes, inv_s_in, deq, s_in, s_w,
-                                      meta["output_space"], format_version).encode("ascii")
+                                      meta["output_space"], format_version, synthesis).encode("ascii")
     for name, b in blobs.items():
         with atomic_write(folder / name) as f:
             f.write(b)
@@ -274,6 +301,14 @@ def write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta: di
         "meta": meta,
         "files": {name: {"sha256": sha256_bytes(b), "size": len(b)} for name, b in blobs.items()},
     }
+    if synthesis is not None:
+        model["synthesis"] = {
+            "tile_scale": float(synthesis.tile_scale), "tile_scale_hex": f32_hex(synthesis.tile_scale),
+            "curve": [list(p) for p in synthesis.curve], "seed": int(synthesis.seed),
+            "lut_size": int(synthesis.lut.shape[1]), "n_offsets": int(synthesis.offsets.shape[0]),
+            "files": dict(SYNTH_FILES),
+            "method": "dual square tiling, hash lowbias32 of (tile x, tile y, lattice), Gaussian-space "
+                      "blend normalized by the L2 norm of the weights (docs/synthesis.md)"}
     try:
         canonical_json(model)
     except (TypeError, ValueError) as e:
@@ -283,6 +318,32 @@ def write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta: di
 
 def _fail(path, msg):
     raise ExportError(f"{path}: {msg}")
+
+
+def _check_synthesis(synthesis, u_shape, where) -> None:
+    """The synthesis tables fit plane U and the kernels: shapes, finite values, a power-of-two
+    offset table with offsets in [0, 1), a tile scale in range."""
+    from pipeline import synthesis as syn
+    g, lut, off = (np.asarray(a) for a in (synthesis.plane_g, synthesis.lut, synthesis.offsets))
+    if g.shape != tuple(u_shape):
+        raise ExportError(f"{where}: the Gaussianized U has shape {g.shape}, plane U {tuple(u_shape)}")
+    if lut.ndim != 2 or lut.shape[0] != u_shape[0] or not 2 <= lut.shape[1] <= 1 << 16:
+        raise ExportError(f"{where}: the synthesis LUT has shape {lut.shape}, expected [{u_shape[0]}, L] "
+                          f"with 2 <= L <= 65536")
+    n = off.shape[0] if off.ndim == 2 else 0
+    if off.ndim != 2 or off.shape[1] != 2 or n < 1 or n & (n - 1) or n > 1 << 20:
+        raise ExportError(f"{where}: the synthesis offsets have shape {off.shape}, expected [n, 2] with "
+                          f"n a power of two up to 2^20")
+    for name, a in (("Gaussianized U", g), ("LUT", lut), ("offsets", off)):
+        if not np.all(np.isfinite(a)):
+            raise ExportError(f"{where}: the synthesis {name} holds non-finite values")
+    if off.min() < 0 or off.max() >= 1:
+        raise ExportError(f"{where}: the synthesis offsets must lie in [0, 1)")
+    try:
+        syn.check_curve(synthesis.curve, f"{where}: synthesis curve")
+        syn.check_tile_scale(synthesis.tile_scale, f"{where}: synthesis tile_scale")
+    except syn.SynthesisError as e:
+        raise ExportError(str(e)) from None
 
 
 def _scale_from(entry: dict, key: str, path) -> np.float32:
@@ -352,6 +413,8 @@ def _load_checked(folder: Path, mpath: Path, model: dict, version: int) -> Expor
         _fail(mpath, f"input_order={model.get('input_order')!r}, expected {list(INPUT_ORDER)}")
 
     expected = {WEIGHTS_FILE, HEADER_FILE, *PLANE_FILES.values()}
+    if version >= 2:
+        expected |= set(SYNTH_FILES.values())
     if set(files) != expected:
         _fail(mpath, f"files lists {sorted(files)}, expected {sorted(expected)}")
     raw = {}
@@ -406,11 +469,13 @@ def _load_checked(folder: Path, mpath: Path, model: dict, version: int) -> Expor
     if n_feat != sizes[0]:
         _fail(mpath, f"planes give {n_feat} features, layer 0 takes {sizes[0]}")
 
+    synthesis = _load_synthesis(folder, mpath, model, raw, planes["u"].shape) if version >= 2 else None
+
     s_in, s_w = np.array(s_in, np.float32), np.array(s_w, np.float32)
     inv_s_in, deq = np.array(inv_s_in, np.float32), np.array(deq, np.float32)
     # The header is generated from the same values: any difference means it was edited or stale.
     header = _header_text(sizes, {p: planes[p].shape for p in PLANE_NAMES}, inv_s_in, deq, s_in, s_w,
-                          output_space, version).encode("ascii")
+                          output_space, version, synthesis).encode("ascii")
     if header != raw[HEADER_FILE]:
         _fail(folder / HEADER_FILE, "does not match the scales and sizes in model.json")
 
@@ -418,4 +483,34 @@ def _load_checked(folder: Path, mpath: Path, model: dict, version: int) -> Expor
         folder=folder, format_version=version, layer_sizes=sizes, weights=weights,
         s_in=s_in, s_w=s_w, inv_s_in=inv_s_in, deq=deq,
         plane_u=planes["u"], plane_h=planes["h"], plane_d=planes["d"],
-        lift=lift, output_space=output_space, meta=dict(model.get("meta", {})), model_json=model)
+        lift=lift, output_space=output_space, meta=dict(model.get("meta", {})), model_json=model,
+        synthesis=synthesis)
+
+
+def _load_synthesis(folder: Path, mpath: Path, model: dict, raw: dict, u_shape):
+    """The synthesis tables of a format-2 export, checked against model.json and plane U."""
+    from pipeline.synthesis import Synthesis
+    sm = model.get("synthesis")
+    if not isinstance(sm, dict):
+        _fail(mpath, "format 2 needs a synthesis object")
+    if sm.get("files") != SYNTH_FILES:
+        _fail(mpath, f"synthesis.files={sm.get('files')!r}, expected {SYNTH_FILES}")
+    lut_size, n_off = sm.get("lut_size"), sm.get("n_offsets")
+    if not (_is_int(lut_size) and _is_int(n_off) and lut_size > 0 and n_off > 0):
+        _fail(mpath, f"synthesis lut_size/n_offsets {lut_size!r}/{n_off!r} must be positive integers")
+    c, r, k = u_shape
+    sizes = {"plane_g": c * r * k * 4, "lut": c * lut_size * 4, "offsets": n_off * 2 * 4}
+    for key, name in SYNTH_FILES.items():
+        if len(raw[name]) != sizes[key]:
+            _fail(folder / name, f"{len(raw[name])} bytes, model.json's synthesis entries need {sizes[key]}")
+    tile_scale = _scale_from(sm, "tile_scale", mpath)
+    if not _is_int(sm.get("seed")):
+        _fail(mpath, f"synthesis.seed={sm.get('seed')!r} must be an integer")
+    syn = Synthesis(
+        plane_g=plane_from_file_layout(np.frombuffer(raw[SYNTH_FILES["plane_g"]], "<f4"), c, r, k),
+        lut=np.frombuffer(raw[SYNTH_FILES["lut"]], "<f4").reshape(c, lut_size).astype(np.float32),
+        offsets=np.frombuffer(raw[SYNTH_FILES["offsets"]], "<f4").reshape(n_off, 2).astype(np.float32),
+        tile_scale=tile_scale, curve=tuple(tuple(float(v) for v in p) for p in sm.get("curve", ())),
+        seed=int(sm["seed"]))
+    _check_synthesis(syn, u_shape, str(mpath))
+    return syn
