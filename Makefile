@@ -12,7 +12,7 @@ BUILD    := $(or $(BTF_BUILD),build)
 FORCED    = $(if $(and $(filter 1 yes true,$(FORCE)),$(filter $@ all,$(MAKECMDGOALS))),--force)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup names synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks accuracy clean
+.PHONY: help setup names synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy clean
 
 # A stage's target fails with a message until its module exists.
 define stage
@@ -79,6 +79,9 @@ benchmarks: synth ## renderer, training and inference benchmarks (JSON and Markd
 	$(PY) -m bench.synth_bench --profile $(PROFILE) --material $(MATERIAL) --build-dir $(BUILD)
 	$(PY) -m bench.train_bench --profile $(PROFILE) --material $(MATERIAL) --build-dir $(BUILD)
 	$(PY) -m bench.infer_bench --profile $(PROFILE) --material $(MATERIAL) --build-dir $(BUILD)
+
+sweep: names ## study of time, bytes and error over the model's shape and budget (sweep.points in config.yaml)
+	$(PY) -m bench.sweep --material $(MATERIAL) --profile $(PROFILE) --build-dir $(BUILD) $(if $(SET),$(foreach s,$(SET),--set $(s)))
 
 accuracy: names ## every material's pipeline, fp32 twin, baselines, diagnosis (build/benchmarks/accuracy.json)
 	$(PY) -m bench.accuracy --profile $(PROFILE)

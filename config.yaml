@@ -28,6 +28,7 @@ train:
                              # and 0.75 on fabric (35.3, 34.9)
   loop: fused                # fused (train/fastpath.py: native fetch and MLP step, Brevitas's scales) | brevitas (Brevitas modules, grid_sample)
   channels: 8                # per feature plane
+  u_resolution: 0            # U plane, N×N; 0: the dataset's resolution (synth.resolution)
   hd_resolution: 25          # H and D planes, N×N. 50 -> 25 at 20 epochs: flat 37.3 -> 38.2, leather
                              # 34.8 -> 35.1, fabric 31.8 -> 32.2, tiles 22.1 -> 22.3, metal 47.5 -> 47.4
   plane_init: 0.01           # std of the planes' random initial features (0.1 traps ~10% of layer-1
@@ -86,6 +87,41 @@ bench:
   # measured: at most 0.6% in any layer of the five materials).
   stress_max_saturation: 0.01
 
+sweep:
+  # make sweep: points of sets.<points>, each a list of overrides run as its own named run
+  # (sweep-<point>); a point with none is the default run. docs/benchmarks.md has the study.
+  points: small              # small: about an hour on this 2-core machine | large: for a cluster
+  workers: 1                 # points at a time. Here one: training already keeps both cores busy
+  sets:
+    small:
+      base: []
+      hidden16: [train.hidden=16]
+      hidden64: [train.hidden=64]
+      hd50: [train.hd_resolution=50]
+      hd100: [train.hd_resolution=100]
+      u_half: [train.u_resolution=64]
+      budget2x: [train.samples_per_epoch=4194304]
+      fp32: [train.quant=none]
+    large:
+      base: []
+      hidden16: [train.hidden=16]
+      hidden64: [train.hidden=64]
+      hd50: [train.hd_resolution=50]
+      hd100: [train.hd_resolution=100]
+      u_half: [train.u_resolution=64]
+      budget2x: [train.samples_per_epoch=4194304]
+      budget4x: [train.samples_per_epoch=8388608]
+      hidden64_budget4x: [train.hidden=64, train.samples_per_epoch=8388608]
+      hd50_budget4x: [train.hd_resolution=50, train.samples_per_epoch=8388608]
+      hidden16_hd12: [train.hidden=16, train.hd_resolution=12]
+      fp32: [train.quant=none]
+      fp32_budget4x: [train.quant=none, train.samples_per_epoch=8388608]
+    smoke:                   # the test suite's: four points on the smoke profile
+      base: []
+      hidden16: [train.hidden=16]
+      u_half: [train.u_resolution=8]
+      fp32: [train.quant=none]
+
 materials:
   # A material may set its own train keys (materials.<m>.train); none needs one today.
   leather:  {generator: leather, seed: 11, output_space: linear}
@@ -102,6 +138,7 @@ profiles:
     bench: {repeats: 3, samples: 65536, report_pairs: 2}
     synthesis: {n_offsets: 256, lut_size: 1024}
     synthesize: {size: 256, periods: 4}
+    sweep: {points: smoke, workers: 2}
   default: {}
   paper:
     synth: {resolution: 800}

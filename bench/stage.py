@@ -9,9 +9,6 @@ from pathlib import Path
 
 import numpy as np
 
-from bench import backends as bk
-from bench import report
-from pipeline.metrics import batch_metrics
 from bench.results import RESULTS_VERSION, commit, jsonable, machine, versions
 from bench.timing import time_per_million, timing_inputs
 from pipeline.console import get_logger, progress
@@ -21,8 +18,7 @@ from infer_cuda.stage import PRED_FILE
 from pipeline.formats.dataset import MANIFEST
 from pipeline.formats.export import MODEL_JSON
 from pipeline.stage import Stage, StageContext, StageError, stage_files
-from train.data import GRID_SAMPLE_SEED
-from train.trainer import LOG_FILE
+from train.files import GRID_SAMPLE_SEED, LOG_FILE
 
 log = get_logger("bench")
 
@@ -72,6 +68,8 @@ class BenchStage(Stage):
         return files
 
     def run(self, ctx: StageContext) -> None:
+        from bench import report    # pandas and matplotlib: only when the bench runs
+
         results, images = run_benchmark(ctx)
         write_json_atomic(ctx.out / RESULTS, jsonable(results))
         report.write_material_report(ctx.out, results, images)
@@ -79,7 +77,9 @@ class BenchStage(Stage):
 
 def run_benchmark(ctx: StageContext):
     """Measure everything; returns (results dict, {'ref','pred','pred_name'} for the figures)."""
+    from bench import backends as bk     # torch: only when the bench runs
     from pipeline.formats import dataset
+    from pipeline.metrics import batch_metrics
 
     cfg = ctx.cfg
     b = cfg.bench
@@ -195,6 +195,7 @@ def run_benchmark(ctx: StageContext):
 def baseline_entries(ds, ref: np.ndarray) -> list[dict]:
     """The non-neural baselines on the test pairs: metrics, bytes they keep, lookup time."""
     from bench import baselines
+    from pipeline.metrics import batch_metrics
 
     so, si = ds.squares("heldout")
     out = []
@@ -212,6 +213,7 @@ def baseline_entries(ds, ref: np.ndarray) -> list[dict]:
 def split_psnr(ds, backend, test_pred: np.ndarray, test_ref: np.ndarray) -> dict:
     """Display PSNR of the shipped model on the test pairs, the validation pairs and as many
     training pairs (a fixed sample): the gap between grid and off-grid pairs."""
+    from bench import backends as bk
     from pipeline.metrics import display, psnr
 
     def mean_psnr(images, wo, wi, pred=None):
@@ -247,6 +249,7 @@ def check_infer_predictions(ctx: StageContext, ref: np.ndarray, preds: dict,
     """Metrics of the infer stage's predictions on disk, and whether they are byte-identical to
     this run's emulator with the same dequant variant (docs/contract.md: identical bytes);
     identical predictions reuse that backend's metrics instead of computing them again."""
+    from pipeline.metrics import batch_metrics
     path = ctx.dir("infer") / PRED_FILE
     pred = np.load(path, mmap_mode="r")
     if pred.size != ref.size:

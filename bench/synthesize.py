@@ -183,7 +183,7 @@ class SynthesizeStage(Stage):
         h2 = np.ascontiguousarray(np.broadcast_to(h2, uv.shape))
         d2 = np.ascontiguousarray(np.broadcast_to(d2, uv.shape))
         labels = {"tiled": "tiled (no synthesis)", "identity": "synthesized, identity curve",
-                  "steep": "synthesized, steep curve", "curve": f"synthesized, synthesis.curve"}
+                  "steep": "synthesized, steep curve", "curve": "synthesized, synthesis.curve"}
         stats, shown = {}, {}
         for name in VARIANTS:
             em = emu.Emulator(model, "compiled", synthesis=tabs[name])

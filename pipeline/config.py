@@ -71,6 +71,7 @@ class TrainConfig:
     interp: float = spec(lo=0.0, hi=1.0)
     channels: int = spec(choices=(CHANNELS,))
     hd_resolution: int = spec(lo=2, hi=4096)
+    u_resolution: int = spec(lo=0, hi=8192)
     plane_init: float = spec(lo=0.0, hi=10.0)
     hidden: int = spec(choices=HIDDEN_WIDTHS)
     epochs: int = spec(lo=1, hi=100_000)
@@ -118,6 +119,13 @@ class SynthesizeConfig:
 
 
 @dataclass(frozen=True)
+class SweepConfig:
+    points: str = spec()
+    workers: int = spec(lo=1, hi=256)
+    sets: Mapping[str, Any] = field(default_factory=lambda: types.MappingProxyType({}))
+
+
+@dataclass(frozen=True)
 class BenchConfig:
     repeats: int = spec(lo=1, hi=1000)
     warmup: int = spec(lo=0, hi=100)
@@ -139,7 +147,7 @@ class MaterialConfig:
 
 SECTIONS = {"synth": SynthConfig, "train": TrainConfig, "export": ExportConfig,
             "infer": InferConfig, "synthesis": SynthesisConfig,
-            "synthesize": SynthesizeConfig, "bench": BenchConfig}
+            "synthesize": SynthesizeConfig, "bench": BenchConfig, "sweep": SweepConfig}
 
 
 @dataclass(frozen=True)
@@ -154,6 +162,7 @@ class Config:
     synthesis: SynthesisConfig
     synthesize: SynthesizeConfig
     bench: BenchConfig
+    sweep: SweepConfig
     materials: tuple[str, ...]
     source: str
 
@@ -267,7 +276,7 @@ def _build(cls, path: str, data, extra: Mapping | None = None):
                 continue
             raise ConfigError(f"{key}: missing required key")
         value = given[name]
-        if name == "params":
+        if name in ("params", "sets"):
             if not isinstance(value, Mapping):
                 raise ConfigError(f"{key}: expected a mapping, got {value!r}")
             kwargs[name] = _freeze(value)

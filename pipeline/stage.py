@@ -257,6 +257,17 @@ def _swap_in(staging: Path, out: Path) -> None:
         shutil.rmtree(old)
 
 
+def is_up_to_date(stage: Stage, ctx: StageContext) -> bool:
+    """Whether run_stage would skip `stage` now (its stamp matches its key and its outputs are
+    unchanged); False where an input is missing."""
+    try:
+        old = read_json(ctx.out / STAMP)
+        key = stage_key(stage, ctx, old.get("key", {}).get("inputs"))
+    except (FileNotFoundError, ValueError, OSError, StageError, AttributeError):
+        return False
+    return _same_key(old.get("key", {}), key) and _changed_output(ctx.out, old.get("outputs", {})) is None
+
+
 def run_stage(stage: Stage, ctx: StageContext) -> bool:
     """Run `stage` unless it is up to date; returns True when it ran.
 

@@ -120,7 +120,7 @@ class TrainSamples:
         return uv, hs, ds, y
 
 
-GRID_SAMPLE_SEED = 20251   # which training pairs the "grid" evaluation set holds
+from .files import GRID_SAMPLE_SEED  # noqa: E402  (which training pairs the "grid" set holds)
 
 
 class EvalSet:

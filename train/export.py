@@ -4,31 +4,42 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from pipeline.config import section_hash
 from pipeline.stage import Stage, StageContext, StageError, stage_main
 
 from pipeline.formats.export import FORMAT_VERSION, ExportError, write_export
 from pipeline.formats.export import load
-from .model import MODEL_FILE, TriplePlaneModel, load_model_file
+from .files import MODEL_FILE
+
+if TYPE_CHECKING:
+    from .model import TriplePlaneModel
 
 SECTIONS = ("material", "export", "synthesis")
 
 
-@torch.no_grad()
 def export_arrays(model: TriplePlaneModel) -> dict:
     """Everything write_export needs, taken from the Brevitas quantizers of `model` (eval mode):
     weights = quant_weight().int() as int8 [out,in]; s_w = quant_weight().scale; s_in = the
     activation quantizer's scale (the learned parameter, or the statistics buffer if training
     stopped within the statistics phase). Checks that the integers times the scales give back
     Brevitas's fake-quant weights exactly."""
+    import torch
+
     if model.quant != "int8":
         raise ExportError("export: the model was trained with train.quant=none; the int8 export "
                           "needs a quantization-aware model (train.quant=int8)")
     model.eval()
+    with torch.no_grad():
+        return _arrays(model)
+
+
+def _arrays(model) -> dict:
+    import torch
+
     weights, s_w = [], []
     for l, lin in enumerate(model.linears):
         qw = lin.quant_weight()
@@ -74,6 +85,8 @@ class ExportStage(Stage):
         return [ctx.dir("train") / MODEL_FILE]
 
     def run(self, ctx: StageContext) -> None:
+        from .model import load_model_file   # torch and Brevitas: only when the export runs
+
         try:
             model, tmeta = load_model_file(ctx.dir("train") / MODEL_FILE)
         except (FileNotFoundError, ValueError) as e:

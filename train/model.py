@@ -331,7 +331,7 @@ class TriplePlaneModel(nn.Module):
 # Trained model on disk (train/model.pt) and the prediction API used by bench
 # --------------------------------------------------------------------------------------------
 
-MODEL_FILE = "model.pt"
+from .files import MODEL_FILE  # noqa: E402  (re-exported: the name of the model file)
 MODEL_FORMAT = "qtp-train-model"
 MODEL_VERSION = 1
 

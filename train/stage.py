@@ -6,15 +6,12 @@ import platform
 import time
 from pathlib import Path
 
-import torch
-
 from pipeline.config import section_hash
 from pipeline.console import get_logger
 from pipeline.io import write_json_atomic
 from pipeline.stage import Stage, StageContext, StageError
 
-from .model import MODEL_FILE, save_trained
-from .trainer import LOG_FILE, TrainingError, train, write_log_csv
+from .files import LOG_FILE, MODEL_FILE
 
 SECTIONS = ("material", "train")
 
@@ -39,6 +36,12 @@ class TrainStage(Stage):
         return [synth / MANIFEST, synth / CACHE_GRID, synth / CACHE_VALIDATION]
 
     def run(self, ctx: StageContext) -> None:
+        # torch and Brevitas only here: an up-to-date check never imports them.
+        import torch
+
+        from .model import save_trained
+        from .trainer import TrainingError, train, write_log_csv
+
         log = get_logger(self.name)
         cfg = ctx.cfg
         tc = cfg.train

@@ -26,9 +26,9 @@ from .fastpath import LOSS_SPACES
 from .model import (FUSED, NATIVE, TriplePlaneModel, quantizer_state, restore_quantizer_state,
                     save_torch_atomic)
 
-LOG_FILE = "log.csv"
+from .files import LOG_FILE  # noqa: E402
 LOG_COLUMNS = ("epoch", "samples", "wall_s", "loss", "lr", "val_psnr", "bad_steps")
-CHECKPOINT = "checkpoint.pt"
+from .files import CHECKPOINT  # noqa: E402
 CHECKPOINT_FORMAT = "qtp-train-checkpoint"
 
 
@@ -74,7 +74,7 @@ def setup_training(dataset, tc, mode: str, log=None, checkpoint: dict | None = N
     are new objects (an optimizer built before would step the old ones and freeze the learned
     scales), and the percentile would silently be Brevitas's own again (same value, another
     tie-breaking)."""
-    model = TriplePlaneModel(dataset.resolution, tc.hd_resolution, tc.channels, tc.hidden,
+    model = TriplePlaneModel(tc.u_resolution or dataset.resolution, tc.hd_resolution, tc.channels, tc.hidden,
                              tc.quant, tc.seed, tc.plane_init)
     if mode == "fused":
         FUSED.ensure(True, log)
