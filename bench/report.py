@@ -222,7 +222,7 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
              f'<img alt="training curve" src="{_b64(figs["training_curve.png"])}">']
     if "pairs.png" in figs:
         body += ["<h2>Test pairs: reference | prediction | FLIP error</h2>",
-                 f'<p>Lossless: <a href="pairs.png">pairs.png</a>.</p>',
+                 '<p>Lossless: <a href="pairs.png">pairs.png</a>.</p>',
                  f'<img alt="held-out pairs" src="{_b64_photo(figs["pairs.png"])}">']
     body += ["<h2>Per image</h2>",
              f'<p>{len(pt)} rows, every backend and test pair: <a href="per_image.csv">'
@@ -362,6 +362,18 @@ def write_summary(profile_dir: Path) -> Path:
     md += ["## Accuracy against the grid baselines (display PSNR, test pairs unless named)", "",
            tables.to_markdown(acc), "## Backends", "",
            tables.to_markdown(st), "![Pareto plot](pareto.png)", ""]
+    per_material = {}
+    for m in dict.fromkeys(r["material"] for r in results):
+        rows = [r for r in st.itertuples() if r.material == m]
+        if len(rows) < 2:
+            continue
+        ser = [{"name": (f"{r.run}/" if named else "") + r.backend, "ms_per_million": r.net_ms_per_million,
+                "flip": r.flip, "psnr_db": r.psnr_db} for r in rows]
+        per_material[m] = plots.pareto_png(ser, f"{m} ({profile}): time against error")
+        plots.write_png(out / f"pareto_{m}.png", per_material[m])
+    if per_material:
+        md += ["## Time against error per material", ""]
+        md += [f"![{m}](pareto_{m}.png)" for m in per_material] + [""]
     stress = _runs_shown(stress_table(results))
     if not stress.empty:
         md += ["## Stress suite (make stress)", "", tables.to_markdown(stress)]
@@ -376,6 +388,20 @@ def write_summary(profile_dir: Path) -> Path:
     if not synth.empty:
         md += ["## Synthesis of U (make synthesize)", "", synth_note, "", tables.to_markdown(synth)]
         md += [f"![{name}: synthesis]({os.path.relpath(p, out)})" for name, p in panels] + [""]
+    sweeps = []
+    for m in dict.fromkeys(r["material"] for r in results):
+        sj = profile_dir / m / "sweep" / "sweep.json"
+        if sj.is_file():
+            try:
+                doc = read_json(sj)
+                sweeps.append((m, len(doc["points"]), ", ".join(doc["pareto_front"]),
+                               os.path.relpath(sj.with_name("sweep.md"), out)))
+            except (ValueError, KeyError, TypeError) as e:
+                log.warning(f"{sj}: skipped ({e})")
+    if sweeps:
+        md += ["## Sweeps (make sweep)", "", "The points are the runs named sweep-<point> above.", ""]
+        md += [f"- [{m}]({href}): {n} points; Pareto front (time against test PSNR): {front}"
+               for m, n, front, href in sweeps] + [""]
     links = [(f"{r['run']}/{r['material']}" if named else r["material"],
               os.path.relpath(Path(r["_root"]) / "bench" / "report.html", out)) for r in results]
     md += [f"- [{name}]({href})" for name, href in links]
@@ -384,7 +410,16 @@ def write_summary(profile_dir: Path) -> Path:
     if named:
         body += ["<h2>Runs and their overrides</h2>", _html_table(run_rows)]
     body += ["<h2>Accuracy against the grid baselines</h2>", _html_table(acc),
-             "<h2>Backends</h2>", _html_table(st), f'<img alt="Pareto plot" src="{_b64(pareto)}">']
+             "<h2>Backends</h2>", _html_table(st),
+             '<p>Lossless: <a href="pareto.png">pareto.png</a>.</p>',
+             f'<img alt="Pareto plot" src="{_b64_photo(pareto, quality=70, scale=0.7)}">']
+    if per_material:
+        body += ["<h2>Time against error per material</h2>",
+                 "<p>Each material's backends (and named runs, sweep points among them) on its own axes; "
+                 "lossless PNGs: " + ", ".join(f'<a href="pareto_{m}.png">{html.escape(m)}</a>'
+                                               for m in per_material) + ".</p>"]
+        body += [f'<img alt="{html.escape(m)}: Pareto plot" src="{_b64_photo(png, quality=60, scale=0.5)}">'
+                 for m, png in per_material.items()]
     if not stress.empty:
         body += ["<h2>Stress suite (make stress)</h2>", _html_table(stress)]
     if not synth.empty:
@@ -392,7 +427,14 @@ def write_summary(profile_dir: Path) -> Path:
                  _html_table(synth)]
         for name, p in panels:
             body += [f"<h3>{html.escape(name)}</h3>",
-                     f'<img alt="{html.escape(name)}: tiled and synthesized" src="{_b64_photo(p.read_bytes())}">']
+                     f'<p>Lossless: <a href="{html.escape(os.path.relpath(p, out))}">panel.png</a>.</p>',
+                     f'<img alt="{html.escape(name)}: tiled and synthesized" '
+                     f'src="{_b64_photo(p.read_bytes(), quality=60, scale=0.5)}">']
+    if sweeps:
+        body += ["<h2>Sweeps (make sweep)</h2>", "<ul>"]
+        body += [f'<li><a href="{html.escape(href)}">{html.escape(m)}</a>: {n} points; Pareto front (time '
+                 f'against test PSNR): {html.escape(front)}</li>' for m, n, front, href in sweeps]
+        body.append("</ul>")
     body.append("<ul>")
     body += [f'<li><a href="{html.escape(href)}">{html.escape(name)}</a></li>' for name, href in links]
     body.append("</ul>")

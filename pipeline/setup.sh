@@ -16,6 +16,17 @@ if ! ls /usr/lib/*-linux-gnu/libLLVM.so.19* /usr/lib/*-linux-gnu/libLLVM-19.so >
   fi
 fi
 
+# 1b. Chromium, in which the tests check the HTML reports (tests/test_bench_report.py).
+if ! command -v chromium >/dev/null && ! command -v chromium-browser >/dev/null; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    say "installing Debian's chromium (headless check of the HTML reports)"
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) \
+      || say "chromium could not be installed: the report check in the tests will fail"
+  else
+    say "chromium absent and not root: the report check in the tests will fail (install chromium)"
+  fi
+fi
+
 # 2. The virtual environment (torch's wheels are for CPython 3.11).
 PY=${PYTHON:-}
 if [ -z "$PY" ]; then

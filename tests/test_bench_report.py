@@ -123,3 +123,25 @@ def test_summary_lists_named_runs_side_by_side(tmp_path):
 
 def test_summary_table_of_no_results_is_empty():
     assert tables.summary_table([]).empty
+
+
+def test_reports_render_in_headless_chromium(smoke_build, tmp_path):
+    """The bench report and the summary load in a real browser (Debian's chromium, headless):
+    every section heading has a box, every image decodes, the pages stay under 300 KB."""
+    import shutil
+
+    from bench.browser import check_page
+    build = tmp_path / "build"
+    shutil.copytree(smoke_build, build, symlinks=True)
+    out = report.write_summary(build / "smoke")
+    page = build / "smoke" / "leather" / "bench" / "report.html"
+    res = check_page(page)
+    heads = [h for h, _ in res["headings"]]
+    for want in ("What the names mean", "Backends", "Against the data it was trained on",
+                 "Run time against error", "Training curve", "Per image"):
+        assert want in heads, (want, heads)
+    assert not res["broken"] and not res["hidden"] and len(res["images"]) >= 3
+    assert all(shown for _, shown in res["tables"]) and res["bytes"] < 300 * 1024
+    summ = check_page(out / "summary.html")
+    assert "Accuracy against the grid baselines" in [h for h, _ in summ["headings"]]
+    assert not summ["broken"] and not summ["hidden"] and summ["bytes"] < 300 * 1024
