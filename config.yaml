@@ -75,6 +75,8 @@ infer:
   backend: auto              # auto (cuda when a GPU is present, else emulator) | emulator | cuda
   dequant: fp32              # fp32 | half
   emulator: compiled         # compiled | numpy
+  packing: fp32              # the CUDA kernel's inputs: fp32 (exact) | fp16 (the paper's) | unorm16
+                             # (uv fp32, h2/d2 unorm16); the emulator is given the same decoded values
 
 bench:
   repeats: 5

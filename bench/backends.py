@@ -154,10 +154,11 @@ def _emulator_backend(export_dir: Path, dequant: str, name: str, impl: str) -> B
     return Backend(name, LABELS[name], predict, predict_net=predict_net)
 
 
-def _cuda_backend(export_dir: Path, dequant: str) -> Backend:
-    """The dp4a kernel through infer_cuda's host program. Its inputs are packed to fp16 (the
-    kernel's input format), so its quality includes that rounding. Its time is the program's own
-    CUDA-event median of one launch (inputs resident on the GPU), not the process round trip."""
+def _cuda_backend(export_dir: Path, dequant: str, packing: str = "fp32") -> Backend:
+    """The dp4a kernel through infer_cuda's host program, its inputs packed in `packing`
+    (infer.packing; fp32 gives the emulator's inputs exactly, fp16 and unorm16 round them, and
+    the quality includes that rounding). Its time is the program's own CUDA-event median of one
+    launch (inputs resident on the GPU), not the process round trip."""
     from infer_cuda import kernel
 
     if not kernel.gpu_available():
@@ -167,7 +168,7 @@ def _cuda_backend(export_dir: Path, dequant: str) -> Backend:
     em = emulator.load(export_dir, impl="numpy")  # only for the direction -> square mapping
 
     def predict_net(uv, h2, d2):
-        out, _ = kernel.run_kernel(export_dir, kernel.pack_inputs(uv, h2, d2), dequant=dequant,
+        out, _ = kernel.run_kernel(export_dir, kernel.pack_inputs(uv, h2, d2, packing), dequant=dequant,
                                    repeats=1, warmup=0)
         return np.asarray(out, dtype=np.float32)
 
@@ -176,7 +177,7 @@ def _cuda_backend(export_dir: Path, dequant: str) -> Backend:
         return predict_net(uv, h2, d2)
 
     def timed_net(uv, h2, d2, warmup: int, repeats: int) -> dict:
-        _, info = kernel.run_kernel(export_dir, kernel.pack_inputs(uv, h2, d2), dequant=dequant,
+        _, info = kernel.run_kernel(export_dir, kernel.pack_inputs(uv, h2, d2, packing), dequant=dequant,
                                     repeats=repeats, warmup=warmup,
                                     frames="1920x1080,3840x2160")
         median = float(info["input_kernel_ms_median"]) / 1e3
@@ -190,14 +191,14 @@ def _cuda_backend(export_dir: Path, dequant: str) -> Backend:
 
 
 def make_backends(train_dir: Path, export_dir: Path, impl: str = "compiled",
-                  dequant_cuda: str = "fp32") -> list[Backend]:
+                  dequant_cuda: str = "fp32", packing: str = "fp32") -> list[Backend]:
     """All backends in table order; the CUDA one carries a skip reason where no GPU is present."""
     return [
         model_backend(train_dir, "fp32", "fp32"),
         model_backend(train_dir, "fake_quant", "fake_quant"),
         _emulator_backend(export_dir, "fp32", "emulator_fp32", impl),
         _emulator_backend(export_dir, "half", "emulator_half", impl),
-        _cuda_backend(export_dir, dequant_cuda),
+        _cuda_backend(export_dir, dequant_cuda, packing),
     ]
 
 

@@ -22,30 +22,35 @@ from pipeline.io import write_json_atomic
 from pipeline.reference import network_inputs, texel_uv
 
 
-def compare(export: Path, packed: np.ndarray, repeats: int) -> dict:
+def compare(export: Path, six: tuple, repeats: int) -> dict:
+    """Kernel against the compiled emulator for each input packing, dequant variant and (format
+    2) with synthesis; six = (uv, h2, d2) float32, packed here in each packing."""
     out = {}
     has_tables = emu.load(export).model.synthesis is not None
-    for synth in (False, True) if has_tables else (False,):
-        em = emu.load(export, synthesis=synth)
-        for dq in emu.DEQUANTS:
-            rgb, info = kernel.run_kernel(export, packed, dequant=dq, repeats=repeats, warmup=1, synthesis=synth)
-            want = em.infer(*kernel.unpack_inputs(packed), dequant=dq)
-            diff = rgb.view(np.uint32) != want.view(np.uint32)
-            out[f"{dq}_synthesis" if synth else dq] = {
-                "values": int(diff.size), "differing_values": int(diff.sum()),
-                "max_abs_diff": float(np.max(np.abs(rgb - want))) if diff.any() else 0.0,
-                "kernel_ms_median": info.get("input_kernel_ms_median"), "device": info.get("device")}
+    for packing in kernel.PACKINGS:
+        packed = kernel.pack_inputs(*six, packing)
+        for synth in (False, True) if has_tables else (False,):
+            em = emu.load(export, synthesis=synth)
+            for dq in emu.DEQUANTS:
+                rgb, info = kernel.run_kernel(export, packed, dequant=dq, repeats=repeats, warmup=1, synthesis=synth)
+                want = em.infer(*kernel.unpack_inputs(packed), dequant=dq)
+                diff = rgb.view(np.uint32) != want.view(np.uint32)
+                out[f"{packing}_{dq}" + ("_synthesis" if synth else "")] = {
+                    "values": int(diff.size), "differing_values": int(diff.sum()),
+                    "max_abs_diff": float(np.max(np.abs(rgb - want))) if diff.any() else 0.0,
+                    "kernel_ms_median": info.get("input_kernel_ms_median"), "device": info.get("device")}
     return out
 
 
-def heldout_inputs(export: Path, k: int, resolution: int, seed: int) -> np.ndarray:
-    """Every texel of K held-out (view, light) pairs, packed as the kernel takes them."""
+def heldout_inputs(export: Path, k: int, resolution: int, seed: int) -> tuple:
+    """Every texel of K held-out (view, light) pairs as (uv, h2, d2) float32."""
     em = emu.load(export)
     pairs = heldout_pairs(k, seed, lift=em.lift, dtype=np.float32)
     h2, d2 = network_inputs(pairs.wo, pairs.wi, em.lift)
     uv = texel_uv(resolution)
     n = len(uv)
-    return kernel.pack_inputs(np.tile(uv, (k, 1)), np.repeat(h2, n, 0), np.repeat(d2, n, 0))
+    return (np.tile(uv, (k, 1)).astype(np.float32), np.repeat(h2, n, 0).astype(np.float32),
+            np.repeat(d2, n, 0).astype(np.float32))
 
 
 def main(argv=None) -> int:
@@ -70,15 +75,19 @@ def main(argv=None) -> int:
         res = {"exports": {}}
         for name, ex in exports.items():
             n = args.random
-            # uv over several tiles, square coordinates slightly outside [0,1] (clamped).
-            packed = kernel.pack_inputs(rng.uniform(-4, 4, (n, 2)), rng.uniform(-0.05, 1.05, (n, 2)),
-                                        rng.uniform(0, 1, (n, 2)))
+            # uv over several tiles, square coordinates slightly outside [0,1] (clamped), a few
+            # non-finite values and poles.
+            six = [rng.uniform(-4, 4, (n, 2)).astype(np.float32), rng.uniform(-0.05, 1.05, (n, 2)).astype(np.float32),
+                   rng.uniform(0, 1, (n, 2)).astype(np.float32)]
+            six[0][:3] = [[np.nan, 0.5], [np.inf, 1.0], [1e9, -3e8]]
+            six[1][3:6] = [[np.nan, 0.5], [0.5, 0.5], [-np.inf, 1.0]]
             res["exports"][name] = {
-                "random": compare(ex, packed, args.repeats),
+                "random": compare(ex, tuple(six), args.repeats),
                 "heldout": compare(ex, heldout_inputs(ex, args.heldout_pairs, emu.load(ex).model.plane_u.shape[1], 7),
                                    args.repeats),
             }
-        _, info = kernel.run_kernel(exports["synthetic_linear"], packed[:1024], repeats=args.repeats, warmup=3,
+        small = kernel.pack_inputs(*(a[:1024] for a in six))
+        _, info = kernel.run_kernel(exports["synthetic_linear"], small, repeats=args.repeats, warmup=3,
                                     frames="1920x1080,3840x2160")
         res["frames"] = info.get("frames")
         res["device"] = info.get("device")

@@ -179,7 +179,9 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
         "all backends in this run, wall time; ms_per_million is end to end from (uv, wo, wi), "
         "net_ms_per_million from the network inputs (uv, h2, d2) with the direction mapping done "
         "beforehand (the kernel's work; the Pareto plot uses it). onnxruntime is timed by make "
-        "benchmarks (build/benchmarks/infer.md).",
+        "benchmarks (build/benchmarks/infer.md). The CUDA kernel's inputs are packed as "
+        f"{results.get('config', {}).get('infer', {}).get('packing', 'fp32')} (infer.packing; fp32 is the "
+        "emulator's input exactly).",
         f"Machine: {_machine_line(results)}.",
         f"Infer stage predictions on disk ({Path(inf['path']).name}): PSNR "
         f"{number(inf['mean_psnr']):.3f} dB; identical bytes to {inf['compared_with']}: "

@@ -91,7 +91,7 @@ def run_benchmark(ctx: StageContext):
                          f"(synth.heldout_pairs=0); nothing to benchmark")
     uv, wo, wi = bk.heldout_samples(r, ds.heldout_wo, ds.heldout_wi)
     backends = bk.make_backends(ctx.dir("train"), ctx.dir("export"), impl=cfg.infer.emulator,
-                                dequant_cuda=cfg.infer.dequant)
+                                dequant_cuda=cfg.infer.dequant, packing=cfg.infer.packing)
     runnable = [x for x in backends if x.predict is not None]
     # The shipped model: the integer contract with fp32 dequantization (what infer writes).
     shipped = "emulator_fp32" if any(x.name == "emulator_fp32" for x in runnable) else runnable[0].name

@@ -3,8 +3,11 @@
 // pipeline/formats/export.py), the binary input
 // file and writes outputs and timing JSON atomically. Tested without a GPU via `qtp_infer --dry-run`.
 //
-// Input file  (written by infer_cuda/kernel.py::write_input):
-//   bytes 0-7 "QTPIN16\0", bytes 8-15 uint64 n, then n x 6 fp16 (u, v, h2x, h2y, d2x, d2y).
+// Input file  (written by infer_cuda/kernel.py::write_input): bytes 0-7 the packing's magic,
+// bytes 8-15 uint64 n, then n records (docs/contract.md, "Packed inputs"):
+//   "QTPIN32\0"  6 x float32 (u, v, h2x, h2y, d2x, d2y)            24 bytes
+//   "QTPIN16\0"  6 x binary16                                     12 bytes
+//   "QTPINU16"   u, v float32, then h2x, h2y, d2x, d2y uint16 unorm  16 bytes
 // Output file: bytes 0-7 "QTPOUT32", bytes 8-15 uint64 n, then n x 3 float32 (r, g, b).
 // (sha256 checks of the export are done by the Python loader that calls this program.)
 #pragma once
@@ -21,7 +24,12 @@
 
 namespace qtp_host {
 
-constexpr char kInputMagic[8] = {'Q', 'T', 'P', 'I', 'N', '1', '6', '\0'};
+// Packings: 0 fp32, 1 fp16, 2 unorm16 (the order of infer_cuda/kernel.py PACKINGS).
+constexpr char kInputMagic[3][8] = {{'Q', 'T', 'P', 'I', 'N', '3', '2', '\0'},
+                                    {'Q', 'T', 'P', 'I', 'N', '1', '6', '\0'},
+                                    {'Q', 'T', 'P', 'I', 'N', 'U', '1', '6'}};
+constexpr uint64_t kRecordBytes[3] = {24, 12, 16};
+constexpr const char* kPackingName[3] = {"fp32", "fp16", "unorm16"};
 constexpr char kOutputMagic[8] = {'Q', 'T', 'P', 'O', 'U', 'T', '3', '2'};
 
 struct Error : std::runtime_error {
@@ -198,18 +206,20 @@ inline HostModel load_export(const std::string& dir) {
     return m;
 }
 
-// fp16 inputs, 6 per sample.
-inline std::vector<uint16_t> read_input(const std::string& path, uint64_t& n) {
+// The packed records of an input file and their packing (0 fp32, 1 fp16, 2 unorm16).
+inline std::vector<uint8_t> read_input(const std::string& path, uint64_t& n, int& packing) {
     const std::vector<uint8_t> b = read_file(path);
-    if (b.size() < 16 || std::memcmp(b.data(), kInputMagic, 8) != 0)
-        throw Error(path + ": not a QTPIN16 input file (bad magic or shorter than 16 bytes)");
+    packing = -1;
+    for (int k = 0; k < 3 && b.size() >= 16; ++k)
+        if (std::memcmp(b.data(), kInputMagic[k], 8) == 0) packing = k;
+    if (packing < 0)
+        throw Error(path + ": not a qtp_infer input file (magic QTPIN32, QTPIN16 or QTPINU16; or shorter than 16 bytes)");
     std::memcpy(&n, b.data() + 8, 8);
-    if (n > (uint64_t(1) << 34) || b.size() != 16 + n * 12)
-        throw Error(path + ": " + std::to_string(b.size()) + " bytes for n = " + std::to_string(n) +
-                    " samples, expected " + std::to_string(16 + n * 12));
-    std::vector<uint16_t> h(n * 6);
-    std::memcpy(h.data(), b.data() + 16, n * 12);
-    return h;
+    const uint64_t rec = kRecordBytes[packing];
+    if (n > (uint64_t(1) << 34) || b.size() != 16 + n * rec)
+        throw Error(path + ": " + std::to_string(b.size()) + " bytes for n = " + std::to_string(n) + " " +
+                    kPackingName[packing] + " samples, expected " + std::to_string(16 + n * rec));
+    return std::vector<uint8_t>(b.begin() + 16, b.end());
 }
 
 inline void write_output(const std::string& path, const std::vector<float>& rgb) {

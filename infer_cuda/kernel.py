@@ -1,5 +1,6 @@
-"""Thin Python side of the CUDA host program (build/infer_cuda/qtp_infer): writes its fp16 input
-file, runs it, reads outputs and timings. No math here; formats are described in host_io.h."""
+"""Thin Python side of the CUDA host program (build/infer_cuda/qtp_infer): packs its inputs
+(fp32, fp16 or unorm16) and writes the input file, runs it, reads outputs and timings. Formats
+are described in host_io.h and docs/contract.md."""
 from __future__ import annotations
 
 import json
@@ -12,8 +13,8 @@ import numpy as np
 
 from pipeline.errors import UserError
 from pipeline.io import atomic_write
+from pipeline.reference import PACKINGS
 
-INPUT_MAGIC = b"QTPIN16\0"
 OUTPUT_MAGIC = b"QTPOUT32"
 
 
@@ -21,26 +22,77 @@ class KernelError(UserError, RuntimeError):
     """The CUDA host program is missing, failed, or gave malformed output."""
 
 
-def pack_inputs(uv, h2, d2) -> np.ndarray:
-    """[N,6] float16 (u, v, h2x, h2y, d2x, d2y): the kernel's packed inputs. The emulator must be
-    given the same values (unpack_inputs) for a byte comparison."""
+# Packed input formats of the kernel (docs/contract.md, "Packed inputs"); the emulator is given
+# exactly the values the kernel decodes (unpack_inputs), so the two compare byte for byte.
+#   fp32     6 x float32 per sample (u, v, h2x, h2y, d2x, d2y): exact
+#   fp16     6 x binary16, rounded to nearest even from float32 (the paper's packing)
+#   unorm16  u, v as float32 (uv wraps and synthesis reaches far outside [0, 1)), then h2x,
+#            h2y, d2x, d2y as uint16 q = rint(clamp(x, 0, 1) * 65535) (nearest even), decoded
+#            as float(q) / 65535 in float32; a non-finite square coordinate packs as the pole's
+#            0.5 (q = 32768)
+INPUT_MAGIC = {"fp32": b"QTPIN32\0", "fp16": b"QTPIN16\0", "unorm16": b"QTPINU16"}
+RECORD_BYTES = {"fp32": 24, "fp16": 12, "unorm16": 16}
+_UNORM16 = np.dtype([("uv", "<f4", (2,)), ("hd", "<u2", (4,))])
+
+
+def _check_packing(packing: str) -> None:
+    if packing not in PACKINGS:
+        raise ValueError(f"input packing {packing!r} is not one of {', '.join(PACKINGS)}")
+
+
+def pack_inputs(uv, h2, d2, packing: str = "fp32") -> np.ndarray:
+    """The kernel's packed inputs of N samples in `packing`: a [N,6] float32 or float16 array,
+    or a structured unorm16 array [N] (uv float32, four uint16)."""
+    _check_packing(packing)
     uv, h2, d2 = (np.asarray(a, dtype=np.float32).reshape(-1, 2) for a in (uv, h2, d2))
-    return np.concatenate([uv, h2, d2], axis=1).astype(np.float16)
+    six = np.concatenate([uv, h2, d2], axis=1)
+    if packing == "fp32":
+        return np.ascontiguousarray(six)
+    if packing == "fp16":
+        with np.errstate(over="ignore"):
+            return six.astype(np.float16)
+    hd = np.concatenate([h2, d2], axis=1)
+    hd = np.where(np.isfinite(hd), hd, np.float32(0.5))
+    q = np.rint(np.clip(hd, np.float32(0), np.float32(1)) * np.float32(65535)).astype(np.uint16)
+    out = np.empty(len(uv), _UNORM16)
+    out["uv"], out["hd"] = uv, q
+    return out
+
+
+def packing_of(packed: np.ndarray) -> str:
+    if packed.dtype == _UNORM16:
+        return "unorm16"
+    if packed.dtype == np.float16:
+        return "fp16"
+    if packed.dtype == np.float32:
+        return "fp32"
+    raise ValueError(f"packed inputs of dtype {packed.dtype} are not one of {', '.join(PACKINGS)}")
 
 
 def unpack_inputs(packed: np.ndarray):
-    f = np.asarray(packed, dtype=np.float16).astype(np.float32)
-    return f[:, 0:2], f[:, 2:4], f[:, 4:6]
+    """(uv, h2, d2) float32 [N,2]: the values the kernel decodes from `packed` (any packing)."""
+    packing = packing_of(packed)
+    if packing == "unorm16":
+        hd = packed["hd"].astype(np.float32) / np.float32(65535)
+        return np.ascontiguousarray(packed["uv"], np.float32), hd[:, 0:2].copy(), hd[:, 2:4].copy()
+    f = np.asarray(packed).astype(np.float32)
+    if packing == "fp16":   # the kernel's decode: every NaN is the quiet NaN 0x7fc00000
+        f[np.isnan(f)] = np.uint32(0x7FC00000).view(np.float32)
+    return f[:, 0:2].copy(), f[:, 2:4].copy(), f[:, 4:6].copy()
 
 
 def write_input(path, packed: np.ndarray) -> None:
-    packed = np.ascontiguousarray(packed, dtype="<f2")
-    if packed.ndim != 2 or packed.shape[1] != 6:
-        raise ValueError(f"{path}: kernel input must be [N,6] float16, got {packed.shape}")
+    """The input file of qtp_infer: 8-byte magic of the packing, uint64 n, n records."""
+    packing = packing_of(packed)
+    if packing != "unorm16" and (packed.ndim != 2 or packed.shape[1] != 6):
+        raise ValueError(f"{path}: kernel input must be [N,6], got {packed.shape}")
+    data = np.ascontiguousarray(packed)
+    if packing != "unorm16":
+        data = data.astype("<f4" if packing == "fp32" else "<f2")
     with atomic_write(path) as f:
-        f.write(INPUT_MAGIC)
-        f.write(np.uint64(packed.shape[0]).tobytes())
-        f.write(packed.tobytes())
+        f.write(INPUT_MAGIC[packing])
+        f.write(np.uint64(len(data)).tobytes())
+        f.write(data.tobytes())
 
 
 def read_output(path) -> np.ndarray:
@@ -76,8 +128,8 @@ def run_binary(args, timeout: float = 600) -> dict:
 
 def run_kernel(export_folder, packed: np.ndarray, dequant: str = "fp32", repeats: int = 5, warmup: int = 1,
                frames: str = "", synthesis: bool = False) -> tuple[np.ndarray, dict]:
-    """Kernel outputs [N,3] float32 for packed fp16 inputs, and the program's JSON (timings).
-    synthesis: U synthesized from the export's own tables (format 2)."""
+    """Kernel outputs [N,3] float32 for packed inputs (pack_inputs, any packing), and the
+    program's JSON (timings). synthesis: U synthesized from the export's own tables (format 2)."""
     with tempfile.TemporaryDirectory(prefix="qtp-kernel-") as tmp:
         inp, out = Path(tmp) / "in.qtpin", Path(tmp) / "out.qtpout"
         write_input(inp, packed)

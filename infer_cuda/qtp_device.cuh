@@ -41,6 +41,7 @@
 #pragma once
 
 #include <cstdint>
+#include <cstring>
 #include <cuda_fp16.h>
 
 namespace qtp {
@@ -70,6 +71,44 @@ struct Params {
     float deq[kLayers];
     int log1p;
 };
+
+// One packed input record -> the 6 float32 inputs (docs/contract.md, "Packed inputs"); the same
+// function decodes on the host (qtp_infer --decode-out) and on the GPU.
+// packing 0: 6 x float32; 1: 6 x binary16 (exact conversion); 2: u, v float32, then 4 x uint16
+// unorm decoded as float(q) / 65535 (one IEEE division).
+__host__ __device__ inline void decode_input(const unsigned char* rec, int packing, float in6[6]) {
+    if (packing == 0) {
+        const float* f = reinterpret_cast<const float*>(rec);
+        for (int k = 0; k < 6; ++k) in6[k] = f[k];
+    } else if (packing == 1) {
+        // Exact conversion; every NaN becomes the one quiet NaN 0x7fc00000 (host and device
+        // conversions keep different payloads otherwise).
+        const __half* h = reinterpret_cast<const __half*>(rec);
+        const uint16_t* bits = reinterpret_cast<const uint16_t*>(rec);
+        for (int k = 0; k < 6; ++k) {
+            if ((bits[k] & 0x7fffu) > 0x7c00u) {
+                const uint32_t qnan = 0x7fc00000u;
+                float f;
+                memcpy(&f, &qnan, 4);
+                in6[k] = f;
+            } else {
+                in6[k] = __half2float(h[k]);
+            }
+        }
+    } else {
+        const float* f = reinterpret_cast<const float*>(rec);
+        const uint16_t* q = reinterpret_cast<const uint16_t*>(rec + 8);
+        in6[0] = f[0];
+        in6[1] = f[1];
+        for (int k = 0; k < 4; ++k) {
+#ifdef __CUDA_ARCH__
+            in6[2 + k] = __fdiv_rn(static_cast<float>(q[k]), 65535.0f);
+#else
+            in6[2 + k] = static_cast<float>(q[k]) / 65535.0f;
+#endif
+        }
+    }
+}
 
 struct Synth {
     Plane g;              // Gaussianized U, U's shape

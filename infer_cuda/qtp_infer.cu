@@ -1,9 +1,12 @@
 // CUDA host program and kernel of quantized triple-plane inference: one thread per sample,
-// int8 weights in shared memory, fp16 6D inputs, fp32 or half dequantization (qtp_device.cuh).
+// int8 weights in shared memory, packed 6D inputs (fp32, fp16 or unorm16; the file's magic
+// says which), fp32 or half dequantization (qtp_device.cuh).
 //   qtp_infer --export DIR [--input IN.qtpin --output OUT.qtpout] [--dequant fp32|half]
 //             [--frames 1920x1080,3840x2160] [--repeats 20] [--warmup 3] [--timing-json T.json]
-//             [--synthesis] [--dry-run]
+//             [--synthesis] [--dry-run] [--decode-out D.f32]
 // --synthesis synthesizes U (format-2 exports, docs/synthesis.md); frames are then timed both ways.
+// --decode-out (with --dry-run) writes the decoded float32 inputs [n][6], decoded on the host by
+// the kernel's own decode_input, for a byte comparison with infer_cuda/kernel.py's unpack_inputs.
 // --dry-run loads and checks every file and prints a JSON summary without touching the GPU.
 #include <cuda_fp16.h>
 #include <cuda_runtime.h>
@@ -22,7 +25,7 @@ namespace {
 constexpr int kThreads = 128;
 
 template <int HID, bool HALF, bool SYNTH>
-__global__ void __launch_bounds__(kThreads) qtp_kernel(const __half2* __restrict__ in, long long n,
+__global__ void __launch_bounds__(kThreads) qtp_kernel(const unsigned char* __restrict__ in, int packing, long long n,
                                                        const int* __restrict__ weights, qtp::Plane pu,
                                                        qtp::Plane ph, qtp::Plane pd, qtp::Params prm,
                                                        qtp::Synth sy, float* __restrict__ out) {
@@ -32,14 +35,10 @@ __global__ void __launch_bounds__(kThreads) qtp_kernel(const __half2* __restrict
     __syncthreads();
     const long long i = static_cast<long long>(blockIdx.x) * blockDim.x + threadIdx.x;
     if (i >= n) return;
-    // 6 halves per sample = 3 half2 (uv, h2, d2), converted exactly to fp32.
+    // The packing is the same for every thread: a uniform branch.
     float in6[6];
-#pragma unroll
-    for (int k = 0; k < 3; ++k) {
-        const float2 v = __half22float2(in[3 * i + k]);
-        in6[2 * k] = v.x;
-        in6[2 * k + 1] = v.y;
-    }
+    const int rec = packing == 0 ? 24 : (packing == 1 ? 12 : 16);
+    qtp::decode_input(in + i * rec, packing, in6);
     const float3 rgb = qtp::infer_sample<HID, HALF, SYNTH>(in6, pu, ph, pd, w, prm, sy);
     out[3 * i] = rgb.x;
     out[3 * i + 1] = rgb.y;
@@ -54,7 +53,7 @@ void check(cudaError_t e, const char* what) {
 }
 
 struct Args {
-    std::string export_dir, input, output, dequant = "fp32", frames, timing_json;
+    std::string export_dir, input, output, dequant = "fp32", frames, timing_json, decode_out;
     int repeats = 20, warmup = 3;
     bool dry_run = false, synthesis = false;
 };
@@ -77,6 +76,7 @@ Args parse(int argc, char** argv) {
         else if (k == "--warmup") a.warmup = std::atoi(val().c_str());
         else if (k == "--dry-run") a.dry_run = true;
         else if (k == "--synthesis") a.synthesis = true;
+        else if (k == "--decode-out") a.decode_out = val();
         else throw qtp_host::Error("unknown option " + k);
     }
     if (a.export_dir.empty()) throw qtp_host::Error("--export DIR is required");
@@ -103,15 +103,31 @@ std::vector<std::pair<int, int>> parse_frames(const std::string& s) {
     return out;
 }
 
-// Deterministic uniform [0,1) fp16 inputs for timing frames (content does not change the work).
-std::vector<uint16_t> timing_inputs(long long n) {
-    std::vector<uint16_t> h(static_cast<size_t>(n) * 6);
+// Deterministic uniform [0,1) inputs for timing frames in a packing (content does not change
+// the work).
+std::vector<unsigned char> timing_inputs(long long n, int packing) {
+    std::vector<unsigned char> b(static_cast<size_t>(n) * qtp_host::kRecordBytes[packing]);
     uint32_t state = 12345u;
-    for (auto& v : h) {
+    auto next = [&state]() {
         state = state * 1664525u + 1013904223u;
-        v = __half_as_ushort(__float2half_rn(static_cast<float>(state >> 8) * (1.0f / 16777216.0f)));
+        return static_cast<float>(state >> 8) * (1.0f / 16777216.0f);
+    };
+    for (long long i = 0; i < n; ++i) {
+        unsigned char* rec = b.data() + i * qtp_host::kRecordBytes[packing];
+        for (int k = 0; k < 6; ++k) {
+            const float x = next();
+            if (packing == 0) std::memcpy(rec + 4 * k, &x, 4);
+            else if (packing == 1) {
+                const uint16_t h = __half_as_ushort(__float2half_rn(x));
+                std::memcpy(rec + 2 * k, &h, 2);
+            } else if (k < 2) std::memcpy(rec + 4 * k, &x, 4);
+            else {
+                const uint16_t q = static_cast<uint16_t>(x * 65535.0f + 0.5f);
+                std::memcpy(rec + 8 + 2 * (k - 2), &q, 2);
+            }
+        }
     }
-    return h;
+    return b;
 }
 
 struct Device {
@@ -163,21 +179,30 @@ Device upload(const qtp_host::HostModel& m) {
     return d;
 }
 
+struct Inputs {
+    const unsigned char* data;
+    int packing;
+};
+
 template <int HID, bool SYNTH>
-void launch_synth(const Device& d, bool half, const __half2* in, long long n, float* out) {
+void launch_synth(const Device& d, bool half, Inputs in, long long n, float* out) {
     const unsigned blocks = static_cast<unsigned>((n + kThreads - 1) / kThreads);
-    if (half) qtp_kernel<HID, true, SYNTH><<<blocks, kThreads>>>(in, n, d.weights, d.p[0], d.p[1], d.p[2], d.prm, d.sy, out);
-    else qtp_kernel<HID, false, SYNTH><<<blocks, kThreads>>>(in, n, d.weights, d.p[0], d.p[1], d.p[2], d.prm, d.sy, out);
+    if (half)
+        qtp_kernel<HID, true, SYNTH><<<blocks, kThreads>>>(in.data, in.packing, n, d.weights, d.p[0], d.p[1], d.p[2],
+                                                             d.prm, d.sy, out);
+    else
+        qtp_kernel<HID, false, SYNTH><<<blocks, kThreads>>>(in.data, in.packing, n, d.weights, d.p[0], d.p[1], d.p[2],
+                                                              d.prm, d.sy, out);
 }
 
 template <int HID>
-void launch_width(const Device& d, bool half, bool synth, const __half2* in, long long n, float* out) {
+void launch_width(const Device& d, bool half, bool synth, Inputs in, long long n, float* out) {
     if (synth) launch_synth<HID, true>(d, half, in, n, out);
     else launch_synth<HID, false>(d, half, in, n, out);
 }
 
 // One instantiation per hidden width the export format allows (host_io.h checks the width).
-void launch(const Device& d, bool half, bool synth, const __half2* in, long long n, float* out) {
+void launch(const Device& d, bool half, bool synth, Inputs in, long long n, float* out) {
     switch (d.hidden) {
         case 16: launch_width<16>(d, half, synth, in, n, out); break;
         case 32: launch_width<32>(d, half, synth, in, n, out); break;
@@ -187,7 +212,7 @@ void launch(const Device& d, bool half, bool synth, const __half2* in, long long
 }
 
 // Median over repeats of CUDA-event time of one launch, after warm-up launches.
-double time_kernel(const Device& d, bool half, bool synth, const __half2* in, long long n, float* out, int warmup,
+double time_kernel(const Device& d, bool half, bool synth, Inputs in, long long n, float* out, int warmup,
                    int repeats) {
     for (int i = 0; i < warmup; ++i) launch(d, half, synth, in, n, out);
     check(cudaDeviceSynchronize(), "warm-up");
@@ -219,8 +244,11 @@ int run(int argc, char** argv) {
         throw qtp_host::Error(a.export_dir + ": --synthesis needs a format-2 export (this one is format " +
                               std::to_string(m.version) + ")");
     uint64_t n_in = 0;
-    std::vector<uint16_t> input;
-    if (!a.input.empty()) input = qtp_host::read_input(a.input, n_in);
+    int packing = 0;
+    std::vector<uint8_t> input;
+    if (!a.input.empty()) input = qtp_host::read_input(a.input, n_in, packing);
+    if (!a.decode_out.empty() && (a.input.empty() || !a.dry_run))
+        throw qtp_host::Error("--decode-out goes with --dry-run and --input");
     const auto frames = parse_frames(a.frames);
 
     std::string json = "{\n  \"export\": " + qtp_host::json_string(a.export_dir) + ",\n  \"dequant\": \"" + a.dequant + "\",\n";
@@ -236,6 +264,7 @@ int run(int argc, char** argv) {
     json += "],\n  \"deq_bits\": [";
     for (int l = 0; l < 4; ++l) json += std::string(l ? ", " : "") + "\"" + qtp_host::hex32(m.deq_bits[l]) + "\"";
     json += "],\n  \"log1p\": " + std::to_string(m.log1p) + ",\n  \"n_input\": " + std::to_string(n_in) + ",\n";
+    if (n_in) json += "  \"packing\": \"" + std::string(qtp_host::kPackingName[packing]) + "\",\n";
     json += "  \"weights_bytes\": " + std::to_string(m.weights.size()) + ",\n";
     json += "  \"format_version\": " + std::to_string(m.version) + ",\n  \"synthesis\": " +
             std::string(a.synthesis ? "true" : "false") + ",\n";
@@ -243,6 +272,12 @@ int run(int argc, char** argv) {
         json += "  \"synthesis_tables\": {\"lut_size\": " + std::to_string(m.synth_lut_size) + ", \"offsets\": " +
                 std::to_string(m.synth_n) + ", \"tile_scale_bits\": \"" + qtp_host::hex32(m.synth_tile_scale_bits) + "\"},\n";
     if (a.dry_run) {
+        if (!a.decode_out.empty()) {
+            std::vector<float> dec(n_in * 6);
+            for (uint64_t i = 0; i < n_in; ++i)
+                qtp::decode_input(input.data() + i * qtp_host::kRecordBytes[packing], packing, dec.data() + 6 * i);
+            qtp_host::write_file_atomic(a.decode_out, dec.data(), dec.size() * 4);
+        }
         json += "  \"dry_run\": true\n}\n";
         std::fputs(json.c_str(), stdout);
         return 0;
@@ -259,12 +294,13 @@ int run(int argc, char** argv) {
     const bool half = a.dequant == "half";
 
     if (n_in) {
-        __half2* din = nullptr;
+        unsigned char* din = nullptr;
         float* dout = nullptr;
-        check(cudaMalloc(&din, n_in * 12), "cudaMalloc input");
+        check(cudaMalloc(&din, input.size()), "cudaMalloc input");
         check(cudaMalloc(&dout, n_in * 12), "cudaMalloc output");
-        check(cudaMemcpy(din, input.data(), n_in * 12, cudaMemcpyHostToDevice), "copy input");
-        const double ms = time_kernel(d, half, a.synthesis, din, static_cast<long long>(n_in), dout, a.warmup, a.repeats);
+        check(cudaMemcpy(din, input.data(), input.size(), cudaMemcpyHostToDevice), "copy input");
+        const double ms = time_kernel(d, half, a.synthesis, Inputs{din, packing}, static_cast<long long>(n_in), dout,
+                                      a.warmup, a.repeats);
         std::vector<float> rgb(n_in * 3);
         check(cudaMemcpy(rgb.data(), dout, n_in * 12, cudaMemcpyDeviceToHost), "copy output");
         qtp_host::write_output(a.output, rgb);
@@ -273,27 +309,33 @@ int run(int argc, char** argv) {
         cudaFree(dout);
     }
     json += "  \"frames\": [";
+    bool first = true;
     for (size_t f = 0; f < frames.size(); ++f) {
         const long long n = static_cast<long long>(frames[f].first) * frames[f].second;
-        const std::vector<uint16_t> h = timing_inputs(n);
-        __half2* din = nullptr;
-        float* dout = nullptr;
-        check(cudaMalloc(&din, n * 12), "cudaMalloc frame input");
-        check(cudaMalloc(&dout, n * 12), "cudaMalloc frame output");
-        check(cudaMemcpy(din, h.data(), n * 12, cudaMemcpyHostToDevice), "copy frame input");
-        const double t32 = time_kernel(d, false, false, din, n, dout, a.warmup, a.repeats);
-        const double t16 = time_kernel(d, true, false, din, n, dout, a.warmup, a.repeats);
-        json += std::string(f ? ", " : "") + "{\"width\": " + std::to_string(frames[f].first) + ", \"height\": " +
-                std::to_string(frames[f].second) + ", \"fp32_ms\": " + std::to_string(t32) + ", \"half_ms\": " +
-                std::to_string(t16);
-        if (d.has_synth) {
-            const double s32 = time_kernel(d, false, true, din, n, dout, a.warmup, a.repeats);
-            const double s16 = time_kernel(d, true, true, din, n, dout, a.warmup, a.repeats);
-            json += ", \"synth_fp32_ms\": " + std::to_string(s32) + ", \"synth_half_ms\": " + std::to_string(s16);
+        for (int pk = 0; pk < 3; ++pk) {
+            const std::vector<unsigned char> h = timing_inputs(n, pk);
+            unsigned char* din = nullptr;
+            float* dout = nullptr;
+            check(cudaMalloc(&din, h.size()), "cudaMalloc frame input");
+            check(cudaMalloc(&dout, n * 12), "cudaMalloc frame output");
+            check(cudaMemcpy(din, h.data(), h.size(), cudaMemcpyHostToDevice), "copy frame input");
+            const Inputs in{din, pk};
+            const double t32 = time_kernel(d, false, false, in, n, dout, a.warmup, a.repeats);
+            const double t16 = time_kernel(d, true, false, in, n, dout, a.warmup, a.repeats);
+            json += std::string(first ? "" : ", ") + "{\"width\": " + std::to_string(frames[f].first) +
+                    ", \"height\": " + std::to_string(frames[f].second) + ", \"packing\": \"" +
+                    qtp_host::kPackingName[pk] + "\", \"fp32_ms\": " + std::to_string(t32) + ", \"half_ms\": " +
+                    std::to_string(t16);
+            first = false;
+            if (d.has_synth) {
+                const double s32 = time_kernel(d, false, true, in, n, dout, a.warmup, a.repeats);
+                const double s16 = time_kernel(d, true, true, in, n, dout, a.warmup, a.repeats);
+                json += ", \"synth_fp32_ms\": " + std::to_string(s32) + ", \"synth_half_ms\": " + std::to_string(s16);
+            }
+            json += "}";
+            cudaFree(din);
+            cudaFree(dout);
         }
-        json += "}";
-        cudaFree(din);
-        cudaFree(dout);
     }
     json += "]\n}\n";
     if (!a.timing_json.empty()) qtp_host::write_file_atomic(a.timing_json, json.data(), json.size());

@@ -38,9 +38,9 @@ def choose_backend(requested: str) -> str:
 
 
 def predict_heldout(em: emu.Emulator, wo, wi, resolution: int, backend: str,
-                    dequant: str) -> tuple[np.ndarray, dict]:
+                    dequant: str, packing: str = "fp32") -> tuple[np.ndarray, dict]:
     """[K, R, R, 3] predictions. The emulator takes the fp32 6D inputs; the kernel takes them
-    rounded to fp16 (its packed format)."""
+    packed in `packing` (fp32: the same values)."""
     uv = texel_uv(resolution)
     h2, d2 = network_inputs(wo, wi, em.lift)                       # [K, 2] each
     k = len(wo)
@@ -49,10 +49,11 @@ def predict_heldout(em: emu.Emulator, wo, wi, resolution: int, backend: str,
     t0 = time.perf_counter()
     if backend == "cuda":
         n = uv.shape[0]
-        packed = kernel.pack_inputs(np.tile(uv, (k, 1)), np.repeat(h2, n, axis=0), np.repeat(d2, n, axis=0))
+        packed = kernel.pack_inputs(np.tile(uv, (k, 1)), np.repeat(h2, n, axis=0), np.repeat(d2, n, axis=0),
+                                    packing)
         rgb, kinfo = kernel.run_kernel(em.model.folder, packed, dequant=dequant)
         pred[:] = rgb.reshape(k, resolution, resolution, 3)
-        info.update(inputs="fp16", device=kinfo.get("device"), kernel_ms=kinfo.get("input_kernel_ms_median"))
+        info.update(inputs=packing, device=kinfo.get("device"), kernel_ms=kinfo.get("input_kernel_ms_median"))
     else:
         for j in progress(range(k), total=k, desc="infer held-out", unit="pair"):
             pred[j] = em.infer(uv, h2[j:j + 1], d2[j:j + 1], dequant).reshape(resolution, resolution, 3)
@@ -83,7 +84,8 @@ class InferStage(Stage):
         backend = choose_backend(icfg.backend)
         try:
             em = emu.load(ctx.dir("export"), impl=icfg.emulator)
-            pred, info = predict_heldout(em, ds.heldout_wo, ds.heldout_wi, ds.resolution, backend, icfg.dequant)
+            pred, info = predict_heldout(em, ds.heldout_wo, ds.heldout_wi, ds.resolution, backend, icfg.dequant,
+                                         icfg.packing)
         except (ExportError, ValueError, kernel.KernelError) as e:
             raise StageError(str(e)) from None
         except BuildError as e:

@@ -21,7 +21,7 @@ import yaml
 from .directions import LIFTS
 from .errors import EXIT_CONFIG, UserError
 from .formats.export import FORMAT_VERSIONS
-from .reference import CHANNELS, DEQUANTS, EMULATORS, HIDDEN_WIDTHS, OUTPUT_SPACES
+from .reference import CHANNELS, DEQUANTS, EMULATORS, HIDDEN_WIDTHS, OUTPUT_SPACES, PACKINGS
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIG = REPO_ROOT / "config.yaml"
@@ -99,6 +99,7 @@ class InferConfig:
     backend: str = spec(choices=BACKENDS)
     dequant: str = spec(choices=DEQUANTS)
     emulator: str = spec(choices=EMULATORS)
+    packing: str = spec(choices=PACKINGS)
 
 
 @dataclass(frozen=True)

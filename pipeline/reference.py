@@ -45,6 +45,7 @@ QMAX = 127                        # narrow signed int8 [-127, 127]
 OUTPUT_SPACES = ("linear", "log1p")
 DEQUANTS = ("fp32", "half")
 EMULATORS = ("compiled", "numpy")  # implementations of this contract on the CPU (infer_cuda)
+PACKINGS = ("fp32", "fp16", "unorm16")  # the kernel's packed inputs (infer_cuda/kernel.py)
 
 
 def layer_sizes(hidden: int, channels: int = CHANNELS) -> tuple[int, ...]:

@@ -118,7 +118,7 @@ def test_jsonable_roundtrip_and_pareto_front():
 
 
 def test_cuda_backend_reads_kernel_outputs_and_event_timing(monkeypatch, tmp_path):
-    # No GPU here: the host program is replaced by the emulator on the same fp16-packed inputs,
+    # No GPU here: the host program is replaced by the emulator on the same packed inputs,
     # which is what the kernel must return byte for byte (docs/contract.md).
     from bench import backends
     from infer_cuda import emulator, kernel

@@ -110,24 +110,61 @@ def test_dry_run_refuses_bad_files(binary, export, tmp_path, case, needle):
     assert r.returncode == 2 and needle in r.stderr, (r.returncode, r.stderr)
 
 
-def test_input_file_round_trip(tmp_path):
-    rng = np.random.default_rng(0)
-    uv, h2, d2 = (rng.uniform(0, 1, (10, 2)) for _ in range(3))
-    packed = kernel.pack_inputs(uv, h2, d2)
+def _edge_inputs(n=4000, seed=0):
+    rng = np.random.default_rng(seed)
+    uv = rng.uniform(-50, 50, (n, 2)).astype(np.float32)
+    h2, d2 = (rng.uniform(-0.1, 1.1, (n, 2)).astype(np.float32) for _ in range(2))
+    uv[:3] = [[np.nan, 0.25], [1e9, -np.inf], [0.999999, 0.0]]
+    h2[:4] = [[np.nan, 0.5], [0.5, 0.5], [np.inf, 1.0], [0.0, 1.0]]
+    d2[:2] = [[1.0 - 2 ** -24, 2 ** -17], [-0.0, 7e-6]]
+    return uv, h2, d2
+
+
+@pytest.mark.parametrize("packing", kernel.PACKINGS)
+def test_input_file_round_trip(tmp_path, packing):
+    uv, h2, d2 = _edge_inputs()
+    packed = kernel.pack_inputs(uv, h2, d2, packing)
     kernel.write_input(tmp_path / "x", packed)
     b = (tmp_path / "x").read_bytes()
-    assert b[:8] == b"QTPIN16\0" and int.from_bytes(b[8:16], "little") == 10 and len(b) == 16 + 120
+    assert b[:8] == kernel.INPUT_MAGIC[packing] and int.from_bytes(b[8:16], "little") == len(uv)
+    assert len(b) == 16 + kernel.RECORD_BYTES[packing] * len(uv)
     u2, h22, d22 = kernel.unpack_inputs(packed)
-    assert np.array_equal(u2, uv.astype(np.float16).astype(np.float32))
-    assert np.array_equal(d22, d2.astype(np.float16).astype(np.float32))
+    if packing == "fp32":
+        assert all(np.array_equal(a.view(np.uint32), b_.view(np.uint32)) for a, b_ in ((u2, uv), (h22, h2), (d22, d2)))
+    elif packing == "fp16":
+        assert np.array_equal(d22, d2.astype(np.float16).astype(np.float32))
+    else:
+        # uv exact; squares on the 1/65535 lattice, clamped, non-finite at the pole's 0.5.
+        assert np.array_equal(u2.view(np.uint32), uv.view(np.uint32))
+        fin = np.isfinite(h2)
+        assert np.max(np.abs(h22[fin] - np.clip(h2[fin], 0, 1))) <= 0.5 / 65535 + 1e-7
+        assert np.all(np.abs(h22[~fin] - 0.5) <= 1e-5) and h22.min() >= 0 and h22.max() <= 1
+
+
+@needs_nvcc
+@pytest.mark.parametrize("packing", kernel.PACKINGS)
+def test_kernel_decodes_packed_inputs_like_the_emulator(binary, export, tmp_path, packing):
+    """qtp_infer --dry-run --decode-out: the kernel's own decode_input, run on the host, gives
+    the bytes of kernel.unpack_inputs, which is what the emulator is given."""
+    packed = kernel.pack_inputs(*_edge_inputs(seed=1), packing)
+    kernel.write_input(tmp_path / "in.qtpin", packed)
+    r = _run(binary, "--export", export, "--input", tmp_path / "in.qtpin", "--output", tmp_path / "o",
+             "--dry-run", "--decode-out", tmp_path / "dec.f32")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["packing"] == packing
+    got = np.fromfile(tmp_path / "dec.f32", dtype="<f4").reshape(-1, 6)
+    want = np.concatenate(kernel.unpack_inputs(packed), axis=1)
+    assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
 
 
 @pytest.mark.skipif(not kernel.gpu_available(), reason="no NVIDIA GPU: the CPU suite checks the contract via the emulator")
 @pytest.mark.parametrize("dequant", emu.DEQUANTS)
-def test_kernel_equals_emulator(binary, export, dequant):
+@pytest.mark.parametrize("packing", kernel.PACKINGS)
+def test_kernel_equals_emulator(binary, export, dequant, packing):
     rng = np.random.default_rng(1)
     n = 1 << 20
-    packed = kernel.pack_inputs(rng.uniform(-3, 3, (n, 2)), rng.uniform(0, 1, (n, 2)), rng.uniform(0, 1, (n, 2)))
+    packed = kernel.pack_inputs(rng.uniform(-3, 3, (n, 2)), rng.uniform(0, 1, (n, 2)), rng.uniform(0, 1, (n, 2)),
+                                packing)
     rgb, _ = kernel.run_kernel(export, packed, dequant=dequant, repeats=1, warmup=0)
     ref = emu.load(export).infer(*kernel.unpack_inputs(packed), dequant=dequant)
     assert np.array_equal(rgb.view(np.uint32), ref.view(np.uint32))
