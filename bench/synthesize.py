@@ -268,8 +268,8 @@ def markdown(result: dict) -> str:
              f"{result['paper']['synthesis_ms']} ms).", "", tables.to_markdown(timing_table(result))]
     if k.get("available"):
         lines += ["CUDA kernel (CUDA events, median):", ""]
-        lines += [f"- {f['width']}×{f['height']}: {f['fp32_ms']:.4f} ms tiled, {f.get('synth_fp32_ms', float('nan')):.4f} "
-                  f"ms synthesized (fp32 dequant)" for f in k["frames"]]
+        lines += [f"- {f['width']}×{f['height']}, {f.get('packing', 'fp32')} inputs: {f['fp32_ms']:.4f} ms tiled, "
+                  f"{f.get('synth_fp32_ms', float('nan')):.4f} ms synthesized (fp32 dequant)" for f in k["frames"]]
     else:
         lines += [f"CUDA kernel: not timed ({k.get('reason')})."]
     return "\n".join(lines) + "\n"
