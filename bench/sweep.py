@@ -35,6 +35,7 @@ import pandas as pd
 
 from bench import plots, tables
 from bench.results import commit, jsonable, machine, number, versions
+from bench.timing import time_per_million
 from pipeline.config import REPO_ROOT, ConfigError, load_config, parse_override
 from pipeline.console import get_logger
 from pipeline.errors import UserError
@@ -150,14 +151,9 @@ def _net_inputs(root: Path, samples: int):
 
 
 def _time(fn, warmup: int, repeats: int) -> dict:
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return {"median_s": float(np.median(ts)), "min_s": min(ts), "max_s": max(ts)}
+    """bench.timing's measurement, with the fastest and slowest repeat."""
+    t = time_per_million(fn, 1, warmup, repeats)
+    return {"median_s": t["median_s"], "min_s": min(t["repeat_s"]), "max_s": max(t["repeat_s"])}
 
 
 def measure(point: str, overrides, root: Path, inputs, bc) -> dict:

@@ -5,26 +5,25 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 say() { printf '[setup] %s\n' "$*"; }
 
+# apt_package PKG WHY FALLBACK: install a Debian package with apt where we are root.
+apt_package() {
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    say "installing Debian's $1 ($2)"
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$1") \
+      || say "$1 could not be installed: $3"
+  else
+    say "$1 absent and not root: $3"
+  fi
+}
+
 # 1. LLVM 19 for Mitsuba's vectorized llvm variant (docs/setup.md); optional.
 if ! ls /usr/lib/*-linux-gnu/libLLVM.so.19* /usr/lib/*-linux-gnu/libLLVM-19.so >/dev/null 2>&1; then
-  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
-    say "installing Debian's libllvm19 for Mitsuba's llvm variant"
-    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libllvm19) \
-      || say "libllvm19 could not be installed: Mitsuba will use scalar_rgb (slower)"
-  else
-    say "libllvm19 absent and not root: Mitsuba will use scalar_rgb (slower)"
-  fi
+  apt_package libllvm19 "for Mitsuba's llvm variant" "Mitsuba will use scalar_rgb (slower)"
 fi
 
 # 1b. Chromium, in which the tests check the HTML reports (tests/test_bench_report.py).
 if ! command -v chromium >/dev/null && ! command -v chromium-browser >/dev/null; then
-  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
-    say "installing Debian's chromium (headless check of the HTML reports)"
-    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) \
-      || say "chromium could not be installed: the report check in the tests will fail"
-  else
-    say "chromium absent and not root: the report check in the tests will fail (install chromium)"
-  fi
+  apt_package chromium "headless check of the HTML reports" "the report check in the tests will fail"
 fi
 
 # 2. The virtual environment (torch's wheels are for CPython 3.11).
