@@ -1,6 +1,7 @@
 """GPU check, run by infer_cuda/gpu_check.sh on a machine with an NVIDIA GPU: kernel against the
 compiled emulator byte for byte on random inputs and on a held-out set (count of differing
-values), with U tiled and with U synthesized (docs/synthesis.md), and CUDA-event timings of
+values), from network inputs in each packing and from directions,
+with U tiled and with U synthesized (docs/synthesis.md), and CUDA-event timings of
 1920x1080 and 3840x2160 frames for both dequant variants, without and with synthesis.
 Writes one JSON (default build/benchmarks/gpu_check.json)."""
 from __future__ import annotations
@@ -15,7 +16,7 @@ import numpy as np
 
 from infer_cuda import emulator as emu
 from infer_cuda import kernel
-from bench.synthetic import random_export
+from bench.synthetic import random_export, special_direction_pairs
 from pipeline.config import REPO_ROOT
 from pipeline.directions import heldout_pairs
 from pipeline.io import write_json_atomic
@@ -39,6 +40,26 @@ def compare(export: Path, six: tuple, repeats: int) -> dict:
                     "values": int(diff.size), "differing_values": int(diff.sum()),
                     "max_abs_diff": float(np.max(np.abs(rgb - want))) if diff.any() else 0.0,
                     "kernel_ms_median": info.get("input_kernel_ms_median"), "device": info.get("device")}
+    return out
+
+
+def compare_directions(export: Path, uv: np.ndarray, wo: np.ndarray, wi: np.ndarray, repeats: int) -> dict:
+    """The dirs packing (the kernel maps the directions itself) against the compiled
+    emulator's evaluate, for each dequant variant and (format 2) with synthesis."""
+    out = {}
+    has_tables = emu.load(export).model.synthesis is not None
+    packed = kernel.pack_directions(uv, wo, wi)
+    for synth in (False, True) if has_tables else (False,):
+        em = emu.load(export, synthesis=synth)
+        for dq in emu.DEQUANTS:
+            rgb, info = kernel.run_kernel(export, packed, dequant=dq, repeats=repeats, warmup=1, synthesis=synth,
+                                          lift=em.lift)
+            want = em.evaluate(uv, wo, wi, dequant=dq)
+            diff = rgb.view(np.uint32) != want.view(np.uint32)
+            out[f"dirs_{dq}" + ("_synthesis" if synth else "")] = {
+                "values": int(diff.size), "differing_values": int(diff.sum()),
+                "max_abs_diff": float(np.max(np.abs(rgb - want))) if diff.any() else 0.0,
+                "kernel_ms_median": info.get("input_kernel_ms_median"), "device": info.get("device")}
     return out
 
 
@@ -81,14 +102,20 @@ def main(argv=None) -> int:
                    rng.uniform(0, 1, (n, 2)).astype(np.float32)]
             six[0][:3] = [[np.nan, 0.5], [np.inf, 1.0], [1e9, -3e8]]
             six[1][3:6] = [[np.nan, 0.5], [0.5, 0.5], [-np.inf, 1.0]]
+            # Directions of every length and sign, with the contract's edge cases first.
+            wo = rng.normal(size=(n, 3)).astype(np.float32)
+            wi = rng.normal(size=(n, 3)).astype(np.float32)
+            so, si = special_direction_pairs()
+            wo[:len(so)], wi[:len(si)] = so, si
             res["exports"][name] = {
                 "random": compare(ex, tuple(six), args.repeats),
+                "directions": compare_directions(ex, six[0], wo, wi, args.repeats),
                 "heldout": compare(ex, heldout_inputs(ex, args.heldout_pairs, emu.load(ex).model.plane_u.shape[1], 7),
                                    args.repeats),
             }
         small = kernel.pack_inputs(*(a[:1024] for a in six))
         _, info = kernel.run_kernel(exports["synthetic_linear"], small, repeats=args.repeats, warmup=3,
-                                    frames="1920x1080,3840x2160")
+                                    frames="1920x1080,3840x2160", lift=emu.load(exports["synthetic_linear"]).lift)
         res["frames"] = info.get("frames")
         res["device"] = info.get("device")
         res["sm"] = info.get("sm")

@@ -1,7 +1,10 @@
 """Seeded synthetic export folders (random planes and int8 weights with scales calibrated so that
 activations spread over the int8 range): fixtures for the infer tests and the benchmark when no
-trained export exists yet. Not a model of any material."""
+trained export exists yet. Not a model of any material. Also the direction pairs whose mapping
+the contract defines explicitly (special_direction_pairs), for the tests and gpu_check."""
 from __future__ import annotations
+
+import itertools
 
 from pathlib import Path
 
@@ -44,3 +47,27 @@ def random_export(folder, seed: int = 0, resolution: int = 32, hd_resolution: in
             "config_hash": f"synthetic-{seed}", "resolution": resolution, "synthetic": True}
     write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta, format_version)
     return Path(folder)
+
+
+# ------------------------------------------------------------------ directions the contract defines
+_F32_MAX = float(np.finfo(np.float32).max)
+
+SPECIAL = np.array([
+    [0, 0, 1], [0, 0, 0], [np.nan, 0, 1], [0, np.inf, 1], [-np.inf, 0, 0], [1, 0, 0], [-1, 0, 0],
+    [0, 1, 0], [0, -1, 1e-7], [1e-30, 0, 0], [1e-40, 1e-40, 0], [1e20, 0, 1], [_F32_MAX, 0, 0],
+    [1, 1, 0], [0.6, -0.8, 0], [0, 0, -1], [0.3, 0.4, -0.5], [1, 1, 1], [-1, 1, 1e-3],
+], dtype=np.float32)
+
+
+def special_direction_pairs():
+    """(wo, wi) [M, 3] float32: every pair of SPECIAL, then wi = wo, wi = -wo and mirrored
+    pairs (wo, wi symmetric about z: h exactly at the pole) of random directions."""
+    pairs = list(itertools.product(range(len(SPECIAL)), repeat=2))
+    wo = SPECIAL[[a for a, _ in pairs]]
+    wi = SPECIAL[[b for _, b in pairs]]
+    rng = np.random.default_rng(11)
+    r = rng.normal(size=(96, 3)).astype(np.float32)
+    r[:, 2] = np.abs(r[:, 2])
+    mirror = r * np.array([-1, -1, 1], np.float32)
+    return (np.concatenate([wo, r[:32], r[32:64], r[64:]]),
+            np.concatenate([wi, r[:32], -r[32:64], mirror[64:]]))

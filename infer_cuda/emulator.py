@@ -6,8 +6,10 @@ Input handling, for any batch size (the arrays broadcast over leading dims):
 - uv wraps for any finite value (u - floor(u)); h2/d2 are clamped to [0, 1];
 - a non-finite coordinate makes the 8 features of that plane 0 (non-finite features become 0),
   and so does a non-finite interpolated feature;
-- evaluate(uv, wo, wi) maps directions with pipeline.reference.network_inputs, which sends a zero
-  or non-finite direction to the pole: every input gives a defined, finite output.
+- evaluate(uv, wo, wi) maps directions by the contract's fixed fp32 sequence
+  (pipeline.reference.network_inputs; compiled: per block of 16 samples inside the C++ path, with
+  AVX2 where the CPU has it), which sends a zero or non-finite direction to the pole: every input
+  gives a defined, finite output.
 """
 from __future__ import annotations
 
@@ -67,6 +69,10 @@ def native_library():
         lib.qtp_features.restype = I32
         lib.qtp_run.argtypes = [P, P, P, P, P, I64, I32, P, I32, I32]
         lib.qtp_run.restype = I32
+        lib.qtp_run_dirs.argtypes = [P, P, P, P, I64, I32, I32, P, I32, I32]
+        lib.qtp_run_dirs.restype = I32
+        lib.qtp_dir_inputs.argtypes = [P, P, I64, I32, P, P, I32, I32]
+        lib.qtp_dir_inputs.restype = I32
         lib.qtp_isa_supported.argtypes = [I32]
         lib.qtp_isa_supported.restype = I32
         lib.qtp_isa_resolve.argtypes = [I32]
@@ -247,10 +253,51 @@ class Emulator:
         return out.reshape(shape + (3,))
 
     # -------------------------------------------------------------- directions
+    def _directions(self, uv, wo, wi):
+        uv = _as_points(uv, "uv")
+        wo, wi = (np.asarray(a, dtype=np.float32) for a in (wo, wi))
+        for a, name in ((wo, "wo"), (wi, "wi")):
+            if a.shape[-1:] != (3,):
+                raise ValueError(f"{name}: expected [...,3] directions, got shape {a.shape}")
+        shape = np.broadcast_shapes(uv.shape[:-1], wo.shape[:-1], wi.shape[:-1])
+        flat = (lambda a, k: np.ascontiguousarray(np.broadcast_to(a, shape + (k,)).reshape(-1, k)))
+        return shape, flat(uv, 2), flat(wo, 3), flat(wi, 3)
+
+    def network_inputs(self, wo, wi):
+        """(h2, d2) float32 [..., 2] of directions wo, wi [..., 3]: the contract's sequence
+        (pipeline.reference.network_inputs), computed by this implementation."""
+        if self.impl == "numpy":
+            return ref.network_inputs(wo, wi, self.lift)
+        _, _, wo_f, wi_f = self._directions(np.zeros(2, np.float32), wo, wi)
+        shape = np.broadcast_shapes(np.shape(wo)[:-1], np.shape(wi)[:-1])
+        h2 = np.empty((wo_f.shape[0], 2), np.float32)
+        d2 = np.empty_like(h2)
+        if wo_f.shape[0]:
+            used = self._lib.qtp_dir_inputs(_ptr(wo_f), _ptr(wi_f), wo_f.shape[0], ref.LIFT_CODES[self.lift],
+                                            _ptr(h2), _ptr(d2), self.threads, ISAS[self.isa])
+            if used < 0:
+                raise RuntimeError(f"qtp_dir_inputs: isa {self.isa!r} not supported here")
+        return h2.reshape(shape + (2,)), d2.reshape(shape + (2,))
+
     def evaluate(self, uv, wo, wi, dequant: str = "fp32") -> np.ndarray:
-        """RGB at texel coords uv [...,2] for view wo and light wi [...,3] (float32)."""
-        h2, d2 = ref.network_inputs(wo, wi, self.lift)
-        return self.infer(uv, h2, d2, dequant)
+        """RGB at texel coords uv [...,2] for view wo and light wi [...,3] (float32; normalized
+        here, zero or non-finite directions are the pole). The compiled path maps the directions
+        inside the C++ loop, so the batch is read once."""
+        self._check_dequant(dequant)
+        if self.impl == "numpy":
+            h2, d2 = ref.network_inputs(wo, wi, self.lift)
+            return self.infer(uv, h2, d2, dequant)
+        shape, uv, wo, wi = self._directions(uv, wo, wi)
+        out = np.empty((uv.shape[0], 3), np.float32)
+        if out.shape[0]:
+            used = self._lib.qtp_run_dirs(ctypes.byref(self._cmodel), _ptr(uv), _ptr(wo), _ptr(wi), out.shape[0],
+                                          ref.LIFT_CODES[self.lift], 1 if dequant == "half" else 0, _ptr(out),
+                                          self.threads, ISAS[self.isa])
+            if used == -2:
+                raise RuntimeError(f"qtp_run_dirs: hidden width {self.model.layer_sizes[1]} not compiled")
+            if used < 0:
+                raise RuntimeError(f"qtp_run_dirs: isa {self.isa!r} not supported here")
+        return out.reshape(shape + (3,))
 
 
 def load(export_folder, impl: str = "compiled", isa: str = "auto", threads: int | None = None,

@@ -8,6 +8,7 @@
 //   "QTPIN32\0"  6 x float32 (u, v, h2x, h2y, d2x, d2y)            24 bytes
 //   "QTPIN16\0"  6 x binary16                                     12 bytes
 //   "QTPINU16"   u, v float32, then h2x, h2y, d2x, d2y uint16 unorm  16 bytes
+//   "QTPINDIR"   u, v, wo (x, y, z), wi (x, y, z) float32            32 bytes
 // Output file: bytes 0-7 "QTPOUT32", bytes 8-15 uint64 n, then n x 3 float32 (r, g, b).
 // (sha256 checks of the export are done by the Python loader that calls this program.)
 #pragma once
@@ -24,12 +25,14 @@
 
 namespace qtp_host {
 
-// Packings: 0 fp32, 1 fp16, 2 unorm16 (the order of infer_cuda/kernel.py PACKINGS).
-constexpr char kInputMagic[3][8] = {{'Q', 'T', 'P', 'I', 'N', '3', '2', '\0'},
-                                    {'Q', 'T', 'P', 'I', 'N', '1', '6', '\0'},
-                                    {'Q', 'T', 'P', 'I', 'N', 'U', '1', '6'}};
-constexpr uint64_t kRecordBytes[3] = {24, 12, 16};
-constexpr const char* kPackingName[3] = {"fp32", "fp16", "unorm16"};
+// Packings: 0 fp32, 1 fp16, 2 unorm16, 3 dirs (the order of pipeline/reference.py PACKINGS).
+constexpr int kPackings = 4;
+constexpr char kInputMagic[kPackings][8] = {{'Q', 'T', 'P', 'I', 'N', '3', '2', '\0'},
+                                            {'Q', 'T', 'P', 'I', 'N', '1', '6', '\0'},
+                                            {'Q', 'T', 'P', 'I', 'N', 'U', '1', '6'},
+                                            {'Q', 'T', 'P', 'I', 'N', 'D', 'I', 'R'}};
+constexpr uint64_t kRecordBytes[kPackings] = {24, 12, 16, 32};
+constexpr const char* kPackingName[kPackings] = {"fp32", "fp16", "unorm16", "dirs"};
 constexpr char kOutputMagic[8] = {'Q', 'T', 'P', 'O', 'U', 'T', '3', '2'};
 
 struct Error : std::runtime_error {
@@ -210,10 +213,10 @@ inline HostModel load_export(const std::string& dir) {
 inline std::vector<uint8_t> read_input(const std::string& path, uint64_t& n, int& packing) {
     const std::vector<uint8_t> b = read_file(path);
     packing = -1;
-    for (int k = 0; k < 3 && b.size() >= 16; ++k)
+    for (int k = 0; k < kPackings && b.size() >= 16; ++k)
         if (std::memcmp(b.data(), kInputMagic[k], 8) == 0) packing = k;
     if (packing < 0)
-        throw Error(path + ": not a qtp_infer input file (magic QTPIN32, QTPIN16 or QTPINU16; or shorter than 16 bytes)");
+        throw Error(path + ": not a qtp_infer input file (magic QTPIN32, QTPIN16, QTPINU16 or QTPINDIR; or shorter than 16 bytes)");
     std::memcpy(&n, b.data() + 8, 8);
     const uint64_t rec = kRecordBytes[packing];
     if (n > (uint64_t(1) << 34) || b.size() != 16 + n * rec)

@@ -1,5 +1,5 @@
 """Thin Python side of the CUDA host program (build/infer_cuda/qtp_infer): packs its inputs
-(fp32, fp16 or unorm16) and writes the input file, runs it, reads outputs and timings. Formats
+(network inputs as fp32, fp16 or unorm16, or directions as fp32) and writes the input file, runs it, reads outputs and timings. Formats
 are described in host_io.h and docs/contract.md."""
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import numpy as np
 
 from pipeline.errors import UserError
 from pipeline.io import atomic_write
-from pipeline.reference import PACKINGS
+from pipeline.reference import LIFT_CODES, PACKINGS, network_inputs
 
 OUTPUT_MAGIC = b"QTPOUT32"
 
@@ -30,8 +30,12 @@ class KernelError(UserError, RuntimeError):
 #            h2y, d2x, d2y as uint16 q = rint(clamp(x, 0, 1) * 65535) (nearest even), decoded
 #            as float(q) / 65535 in float32; a non-finite square coordinate packs as the pole's
 #            0.5 (q = 32768)
-INPUT_MAGIC = {"fp32": b"QTPIN32\0", "fp16": b"QTPIN16\0", "unorm16": b"QTPINU16"}
-RECORD_BYTES = {"fp32": 24, "fp16": 12, "unorm16": 16}
+#   dirs     8 x float32 per sample (u, v, wo x y z, wi x y z): the kernel maps the directions
+#            itself by the contract's sequence (reference.network_inputs), with the export's lift
+DIRECTIONS = "dirs"
+KERNEL_PACKINGS = PACKINGS + (DIRECTIONS,)
+INPUT_MAGIC = {"fp32": b"QTPIN32\0", "fp16": b"QTPIN16\0", "unorm16": b"QTPINU16", DIRECTIONS: b"QTPINDIR"}
+RECORD_BYTES = {"fp32": 24, "fp16": 12, "unorm16": 16, DIRECTIONS: 32}
 _UNORM16 = np.dtype([("uv", "<f4", (2,)), ("hd", "<u2", (4,))])
 
 
@@ -59,19 +63,34 @@ def pack_inputs(uv, h2, d2, packing: str = "fp32") -> np.ndarray:
     return out
 
 
+def pack_directions(uv, wo, wi) -> np.ndarray:
+    """The dirs packing of N samples: [N, 8] float32 (u, v, wo, wi) as they are."""
+    uv = np.asarray(uv, dtype=np.float32).reshape(-1, 2)
+    wo, wi = (np.asarray(a, dtype=np.float32).reshape(-1, 3) for a in (wo, wi))
+    if not len(uv) == len(wo) == len(wi):
+        raise ValueError(f"pack_directions: {len(uv)} uv, {len(wo)} wo and {len(wi)} wi")
+    return np.ascontiguousarray(np.concatenate([uv, wo, wi], axis=1))
+
+
 def packing_of(packed: np.ndarray) -> str:
     if packed.dtype == _UNORM16:
         return "unorm16"
     if packed.dtype == np.float16:
         return "fp16"
     if packed.dtype == np.float32:
-        return "fp32"
-    raise ValueError(f"packed inputs of dtype {packed.dtype} are not one of {', '.join(PACKINGS)}")
+        return DIRECTIONS if packed.ndim == 2 and packed.shape[1] == 8 else "fp32"
+    raise ValueError(f"packed inputs of dtype {packed.dtype} are not one of {', '.join(KERNEL_PACKINGS)}")
 
 
-def unpack_inputs(packed: np.ndarray):
-    """(uv, h2, d2) float32 [N,2]: the values the kernel decodes from `packed` (any packing)."""
+def unpack_inputs(packed: np.ndarray, lift: str | None = None):
+    """(uv, h2, d2) float32 [N,2]: the values the kernel decodes from `packed` (any packing;
+    the dirs packing needs the export's lift)."""
     packing = packing_of(packed)
+    if packing == DIRECTIONS:
+        if lift not in LIFT_CODES:
+            raise ValueError(f"unpack_inputs: the dirs packing needs the lift, got {lift!r}")
+        h2, d2 = network_inputs(packed[:, 2:5], packed[:, 5:8], lift)
+        return np.ascontiguousarray(packed[:, 0:2]), h2, d2
     if packing == "unorm16":
         hd = packed["hd"].astype(np.float32) / np.float32(65535)
         return np.ascontiguousarray(packed["uv"], np.float32), hd[:, 0:2].copy(), hd[:, 2:4].copy()
@@ -84,11 +103,11 @@ def unpack_inputs(packed: np.ndarray):
 def write_input(path, packed: np.ndarray) -> None:
     """The input file of qtp_infer: 8-byte magic of the packing, uint64 n, n records."""
     packing = packing_of(packed)
-    if packing != "unorm16" and (packed.ndim != 2 or packed.shape[1] != 6):
-        raise ValueError(f"{path}: kernel input must be [N,6], got {packed.shape}")
+    if packing in ("fp32", "fp16") and (packed.ndim != 2 or packed.shape[1] != 6):
+        raise ValueError(f"{path}: kernel input must be [N,6] (or [N,8] directions), got {packed.shape}")
     data = np.ascontiguousarray(packed)
     if packing != "unorm16":
-        data = data.astype("<f4" if packing == "fp32" else "<f2")
+        data = data.astype("<f2" if packing == "fp16" else "<f4")
     with atomic_write(path) as f:
         f.write(INPUT_MAGIC[packing])
         f.write(np.uint64(len(data)).tobytes())
@@ -127,9 +146,10 @@ def run_binary(args, timeout: float = 600) -> dict:
 
 
 def run_kernel(export_folder, packed: np.ndarray, dequant: str = "fp32", repeats: int = 5, warmup: int = 1,
-               frames: str = "", synthesis: bool = False) -> tuple[np.ndarray, dict]:
-    """Kernel outputs [N,3] float32 for packed inputs (pack_inputs, any packing), and the
-    program's JSON (timings). synthesis: U synthesized from the export's own tables (format 2)."""
+               frames: str = "", synthesis: bool = False, lift: str | None = None) -> tuple[np.ndarray, dict]:
+    """Kernel outputs [N,3] float32 for packed inputs (pack_inputs or pack_directions), and the
+    program's JSON (timings). synthesis: U synthesized from the export's own tables (format 2).
+    lift: the export's, for the dirs packing (and its timing frames)."""
     with tempfile.TemporaryDirectory(prefix="qtp-kernel-") as tmp:
         inp, out = Path(tmp) / "in.qtpin", Path(tmp) / "out.qtpout"
         write_input(inp, packed)
@@ -139,5 +159,7 @@ def run_kernel(export_folder, packed: np.ndarray, dequant: str = "fp32", repeats
             args += ["--frames", frames]
         if synthesis:
             args.append("--synthesis")
+        if lift is not None:
+            args += ["--lift", lift]
         info = run_binary(args)
         return read_output(out), info

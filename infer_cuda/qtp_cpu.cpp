@@ -197,6 +197,68 @@ inline void features24(const QtpModel& m, const float* uv, const float* h2, cons
     fetch8(m.plane[2], m.rows[2], m.cols[2], d2[0], d2[1], false, f + 16);   // D(8)
 }
 
+// ---------------------------------------------------------------- directions -> (h2, d2)
+// reference.network_inputs, the same fixed fp32 sequence (docs/contract.md, "Directions").
+constexpr float kAtan4[8] = {-0.005061422009021044f, 0.027485523372888565f, -0.07070459425449371f,
+                             0.12242978811264038f, -0.17696498334407806f, 0.2539440989494324f,
+                             -0.4243670701980591f, 1.2732386589050293f};
+
+// (4/pi) atan(q), q in [-1, 1]: reference.qtp_atan4.
+inline float qtp_atan4(float q) {
+    const float s = q * q;
+    float p = kAtan4[0];
+    for (int k = 1; k < 8; ++k) p = p * s + kAtan4[k];
+    return p * q;
+}
+
+// reference.qtp_normalize: zero, overflowing or non-finite vectors become the pole.
+inline void normalize3(float& x, float& y, float& z) {
+    const float n2 = (x * x + y * y) + z * z;
+    if (finite(n2) && n2 > 0.0f) {
+        const float inv = 1.0f / std::sqrt(n2);
+        x = x * inv; y = y * inv; z = z * inv;
+    } else {
+        x = 0.0f; y = 0.0f; z = 1.0f;
+    }
+}
+
+inline float clamp01(float v) { return v < 0.0f ? 0.0f : (v > 1.0f ? 1.0f : v); }
+
+// reference.qtp_to_square: the inverse concentric map, lift 0 orthographic, 1 equal-area.
+inline void to_square(float x, float y, float z, int lift, float s[2]) {
+    if (lift) {
+        const float k = 1.0f / std::sqrt(1.0f + std::fabs(z));
+        x = x * k; y = y * k;
+    }
+    float rho = std::sqrt(x * x + y * y);
+    if (rho > 1.0f) { x = x / rho; y = y / rho; rho = 1.0f; }
+    const bool xmaj = std::fabs(x) > std::fabs(y);
+    const float major = xmaj ? x : y, minor = xmaj ? y : x;
+    const float t = qtp_atan4(minor / (major == 0.0f ? 1.0f : major));
+    const float r = major < 0.0f ? -rho : rho;
+    const float rt = r * t;
+    s[0] = clamp01(((xmaj ? r : rt) + 1.0f) * 0.5f);
+    s[1] = clamp01(((xmaj ? rt : r) + 1.0f) * 0.5f);
+}
+
+// (wo, wi) -> h2, d2 of one sample: reference.network_inputs.
+inline void dir_inputs(const float* wo, const float* wi, int lift, float h2[2], float d2[2]) {
+    float ox = wo[0], oy = wo[1], oz = wo[2], ix = wi[0], iy = wi[1], iz = wi[2];
+    normalize3(ox, oy, oz);
+    normalize3(ix, iy, iz);
+    float hx = ox + ix, hy = oy + iy, hz = oz + iz;
+    normalize3(hx, hy, hz);
+    const float rho = std::sqrt(hx * hx + hy * hy);
+    const bool pole = !(rho > 0.0f);
+    const float cp = pole ? 1.0f : hx / rho, sp = pole ? 0.0f : hy / rho;
+    const float x = ix * cp + iy * sp;
+    const float y = iy * cp - ix * sp;
+    const float dx = x * hz - iz * rho;
+    const float dz = x * rho + iz * hz;
+    to_square(hx, hy, hz, lift, h2);
+    to_square(dx, y, dz, lift, d2);
+}
+
 inline uint32_t pack_int8x4(int32_t a, int32_t b, int32_t c, int32_t d) {
     return (static_cast<uint32_t>(a) & 0xffu) | ((static_cast<uint32_t>(b) & 0xffu) << 8) |
            ((static_cast<uint32_t>(c) & 0xffu) << 16) | ((static_cast<uint32_t>(d) & 0xffu) << 24);
@@ -660,6 +722,84 @@ QTP_TARGET_AVX2 void quantize_words_avx2(const QtpModel& m, const float* f, uint
         for (int p = 0; p < 3; ++p)
             quantize8(_mm256_loadu_ps(f + s * kIn + 8 * p), all, inv, words[2 * p][s], words[2 * p + 1][s]);
 }
+
+// ---------------------------------------------------------------- AVX2 directions
+// dir_inputs of 8 samples, lane for lane the same operations (compares and blends for the branches).
+QTP_TARGET_AVX2 inline __m256 atan4_8(__m256 q) {
+    const __m256 s = _mm256_mul_ps(q, q);
+    __m256 p = _mm256_set1_ps(kAtan4[0]);
+    for (int k = 1; k < 8; ++k) p = _mm256_add_ps(_mm256_mul_ps(p, s), _mm256_set1_ps(kAtan4[k]));
+    return _mm256_mul_ps(p, q);
+}
+
+QTP_TARGET_AVX2 inline void normalize8(__m256& x, __m256& y, __m256& z) {
+    const __m256 n2 = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(x, x), _mm256_mul_ps(y, y)), _mm256_mul_ps(z, z));
+    const __m256 inf = _mm256_castsi256_ps(_mm256_set1_epi32(0x7f800000));
+    const __m256 one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps();
+    const __m256 good = _mm256_and_ps(_mm256_cmp_ps(n2, zero, _CMP_GT_OQ), _mm256_cmp_ps(n2, inf, _CMP_LT_OQ));
+    const __m256 inv = _mm256_div_ps(one, _mm256_sqrt_ps(_mm256_blendv_ps(one, n2, good)));
+    x = _mm256_and_ps(_mm256_mul_ps(x, inv), good);
+    y = _mm256_and_ps(_mm256_mul_ps(y, inv), good);
+    z = _mm256_blendv_ps(one, _mm256_mul_ps(z, inv), good);
+}
+
+QTP_TARGET_AVX2 inline void to_square8(__m256 x, __m256 y, __m256 z, int lift, __m256& s0, __m256& s1) {
+    const __m256 absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
+    const __m256 signbit = _mm256_castsi256_ps(_mm256_set1_epi32(static_cast<int>(0x80000000u)));
+    const __m256 one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps(), half = _mm256_set1_ps(0.5f);
+    if (lift) {
+        const __m256 k = _mm256_div_ps(one, _mm256_sqrt_ps(_mm256_add_ps(one, _mm256_and_ps(z, absmask))));
+        x = _mm256_mul_ps(x, k);
+        y = _mm256_mul_ps(y, k);
+    }
+    __m256 rho = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(x, x), _mm256_mul_ps(y, y)));
+    const __m256 out = _mm256_cmp_ps(rho, one, _CMP_GT_OQ);
+    const __m256 safe = _mm256_blendv_ps(one, rho, out);
+    x = _mm256_blendv_ps(x, _mm256_div_ps(x, safe), out);
+    y = _mm256_blendv_ps(y, _mm256_div_ps(y, safe), out);
+    rho = _mm256_blendv_ps(rho, one, out);
+    const __m256 xmaj = _mm256_cmp_ps(_mm256_and_ps(x, absmask), _mm256_and_ps(y, absmask), _CMP_GT_OQ);
+    const __m256 major = _mm256_blendv_ps(y, x, xmaj), minor = _mm256_blendv_ps(x, y, xmaj);
+    const __m256 den = _mm256_blendv_ps(major, one, _mm256_cmp_ps(major, zero, _CMP_EQ_OQ));
+    const __m256 t = atan4_8(_mm256_div_ps(minor, den));
+    const __m256 r = _mm256_blendv_ps(rho, _mm256_xor_ps(rho, signbit), _mm256_cmp_ps(major, zero, _CMP_LT_OQ));
+    const __m256 rt = _mm256_mul_ps(r, t);
+    const __m256 a0 = _mm256_blendv_ps(rt, r, xmaj), a1 = _mm256_blendv_ps(r, rt, xmaj);
+    s0 = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(_mm256_add_ps(a0, one), half), zero), one);
+    s1 = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(_mm256_add_ps(a1, one), half), zero), one);
+}
+
+// 8 samples of wo, wi [8][3] -> h2, d2 as 8 interleaved pairs each.
+QTP_TARGET_AVX2 void dir_inputs8(const float* wo, const float* wi, int lift, float* h2, float* d2) {
+    alignas(32) float a[6][8];
+    for (int j = 0; j < 8; ++j)
+        for (int k = 0; k < 3; ++k) { a[k][j] = wo[3 * j + k]; a[3 + k][j] = wi[3 * j + k]; }
+    __m256 ox = _mm256_load_ps(a[0]), oy = _mm256_load_ps(a[1]), oz = _mm256_load_ps(a[2]);
+    __m256 ix = _mm256_load_ps(a[3]), iy = _mm256_load_ps(a[4]), iz = _mm256_load_ps(a[5]);
+    normalize8(ox, oy, oz);
+    normalize8(ix, iy, iz);
+    __m256 hx = _mm256_add_ps(ox, ix), hy = _mm256_add_ps(oy, iy), hz = _mm256_add_ps(oz, iz);
+    normalize8(hx, hy, hz);
+    const __m256 one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps();
+    const __m256 rho = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(hx, hx), _mm256_mul_ps(hy, hy)));
+    const __m256 ok = _mm256_cmp_ps(rho, zero, _CMP_GT_OQ);
+    const __m256 safe = _mm256_blendv_ps(one, rho, ok);
+    const __m256 cp = _mm256_blendv_ps(one, _mm256_div_ps(hx, safe), ok);
+    const __m256 sp = _mm256_and_ps(_mm256_div_ps(hy, safe), ok);
+    const __m256 x = _mm256_add_ps(_mm256_mul_ps(ix, cp), _mm256_mul_ps(iy, sp));
+    const __m256 y = _mm256_sub_ps(_mm256_mul_ps(iy, cp), _mm256_mul_ps(ix, sp));
+    const __m256 dx = _mm256_sub_ps(_mm256_mul_ps(x, hz), _mm256_mul_ps(iz, rho));
+    const __m256 dz = _mm256_add_ps(_mm256_mul_ps(x, rho), _mm256_mul_ps(iz, hz));
+    __m256 s[4];
+    to_square8(hx, hy, hz, lift, s[0], s[1]);
+    to_square8(dx, y, dz, lift, s[2], s[3]);
+    alignas(32) float b[4][8];
+    for (int k = 0; k < 4; ++k) _mm256_store_ps(b[k], s[k]);
+    for (int j = 0; j < 8; ++j) {
+        h2[2 * j] = b[0][j]; h2[2 * j + 1] = b[1][j];
+        d2[2 * j] = b[2][j]; d2[2 * j + 1] = b[3][j];
+    }
+}
 #endif
 
 enum Isa { kAuto = 0, kScalar = 1, kAvx2 = 2, kVnni = 3 };
@@ -730,19 +870,65 @@ BlockFn block_fn(int isa, int hid) {
     }
 }
 
-// One worker: samples [begin, end). Either from 6D inputs (features == nullptr) or from features.
-void run_range(const Prepared& P, BlockFn fn, bool simd_features, const float* uv, const float* h2,
-               const float* d2, const float* features, int64_t begin, int64_t end, float* rgb) {
+// A batch's inputs: features [n][24], or uv [n][2] with either (h2, d2) [n][2] or directions
+// (wo, wi) [n][3], mapped per block by dir_inputs (lift 0 orthographic, 1 equal-area).
+struct Inputs {
+    const float *uv, *h2, *d2, *wo, *wi, *features;
+    int lift;
+};
+
+// The square coordinates of samples [b, b + n) of a direction batch into h2, d2 [kBlock][2]; a
+// short last block is padded with the pole (zero directions), never written out.
+void block_dirs(const Inputs& in, int64_t b, int n, bool simd, float* h2, float* d2) {
+#ifdef QTP_X86
+    if (simd) {
+        alignas(32) float pad[2][3 * kBlock];
+        const float* wo = in.wo + 3 * b;
+        const float* wi = in.wi + 3 * b;
+        if (n < kBlock) {
+            std::memset(pad, 0, sizeof(pad));
+            std::memcpy(pad[0], wo, sizeof(float) * 3 * n);
+            std::memcpy(pad[1], wi, sizeof(float) * 3 * n);
+            wo = pad[0];
+            wi = pad[1];
+        }
+        for (int h = 0; h < kBlock; h += 8)
+            dir_inputs8(wo + 3 * h, wi + 3 * h, in.lift, h2 + 2 * h, d2 + 2 * h);
+        return;
+    }
+#endif
+    (void)simd;
+    const float zero3[3] = {0.0f, 0.0f, 0.0f};
+    for (int s = 0; s < kBlock; ++s) {
+        const bool real = s < n;
+        dir_inputs(real ? in.wo + 3 * (b + s) : zero3, real ? in.wi + 3 * (b + s) : zero3, in.lift, h2 + 2 * s,
+                   d2 + 2 * s);
+    }
+}
+
+// One worker: samples [begin, end).
+void run_range(const Prepared& P, BlockFn fn, bool simd_features, const Inputs& in, int64_t begin, int64_t end,
+               float* rgb) {
     alignas(64) uint32_t words[kGroups0][kBlock];
+    alignas(32) float dir_h2[2 * kBlock], dir_d2[2 * kBlock];
     for (int64_t b = begin; b < end; b += kBlock) {
         const int n = static_cast<int>(end - b < kBlock ? end - b : kBlock);
+        // Per-sample pointers of this block: h2 and d2 from the batch, or mapped from directions
+        // (then indexed from the block's first sample).
+        const float* h2 = in.h2 ? in.h2 + 2 * b : nullptr;
+        const float* d2 = in.d2 ? in.d2 + 2 * b : nullptr;
+        if (in.wo) {
+            block_dirs(in, b, n, simd_features, dir_h2, dir_d2);
+            h2 = dir_h2;
+            d2 = dir_d2;
+        }
 #ifdef QTP_X86
         if (simd_features) {
             // A short last block is copied into zero padding (valid coordinates, never written out).
             alignas(32) float pad[3][2 * kBlock];
             alignas(32) float fpad[kBlock * kIn];
-            if (features) {
-                const float* src = features + b * kIn;
+            if (in.features) {
+                const float* src = in.features + b * kIn;
                 if (n < kBlock) {
                     std::memset(fpad, 0, sizeof(fpad));
                     std::memcpy(fpad, src, sizeof(float) * kIn * n);
@@ -750,9 +936,10 @@ void run_range(const Prepared& P, BlockFn fn, bool simd_features, const float* u
                 }
                 quantize_words_avx2(*P.m, src, words);
             } else {
-                const float* q[3] = {uv + 2 * b, h2 + 2 * b, d2 + 2 * b};
+                const float* q[3] = {in.uv + 2 * b, h2, d2};
                 if (n < kBlock) {
                     for (int k = 0; k < 3; ++k) {
+                        if (k > 0 && in.wo) continue;   // already a whole padded block
                         std::memset(pad[k], 0, sizeof(pad[k]));
                         std::memcpy(pad[k], q[k], sizeof(float) * 2 * n);
                         q[k] = pad[k];
@@ -768,8 +955,8 @@ void run_range(const Prepared& P, BlockFn fn, bool simd_features, const float* u
             float f[kIn];
             if (s < n) {
                 const int64_t i = b + s;
-                if (features) std::memcpy(f, features + i * kIn, sizeof(f));
-                else features24(*P.m, uv + 2 * i, h2 + 2 * i, d2 + 2 * i, f);
+                if (in.features) std::memcpy(f, in.features + i * kIn, sizeof(f));
+                else features24(*P.m, in.uv + 2 * i, h2 + 2 * s, d2 + 2 * s, f);
             } else {
                 std::memset(f, 0, sizeof(f));   // padding lanes, never written out
             }
@@ -796,6 +983,20 @@ void parallel(int64_t n, int nthreads, F&& body) {
     for (auto& th : pool) th.join();
 }
 
+// RGB [n][3] of a batch. Returns the ISA used,
+// -1 where the requested ISA is not supported by this CPU, -2 for a hidden width not compiled.
+int run(const QtpModel* m, const Inputs& in, int64_t n, int half, float* rgb, int nthreads, int isa) {
+    const int used = resolve_isa(isa);
+    if (used < 0) return -1;
+    const BlockFn fn = block_fn(used, m->hidden);
+    if (fn == nullptr) return -2;
+    Prepared P;
+    prepare(P, m, half);
+    const bool simd_features = used != kScalar;   // AVX2 feature words serve the AVX2 and VNNI paths
+    parallel(n, nthreads, [&](int64_t b, int64_t e) { run_range(P, fn, simd_features, in, b, e, rgb); });
+    return used;
+}
+
 }  // namespace
 
 extern "C" {
@@ -813,19 +1014,36 @@ int qtp_features(const QtpModel* m, const float* uv, const float* h2, const floa
     return 0;
 }
 
-// RGB [n][3] from 6D inputs (features == NULL) or from features [n][24]. Returns the ISA used,
-// -1 where the requested ISA is not supported by this CPU, -2 for a hidden width not compiled.
+// RGB [n][3] from 6D inputs (features == NULL) or from features [n][24] (see run).
 int qtp_run(const QtpModel* m, const float* uv, const float* h2, const float* d2, const float* features,
             int64_t n, int half, float* rgb, int nthreads, int isa) {
+    const Inputs in{uv, h2, d2, nullptr, nullptr, features, 0};
+    return run(m, in, n, half, rgb, nthreads, isa);
+}
+
+// RGB [n][3] from texel coordinates uv [n][2] and directions wo, wi [n][3] (Emulator.evaluate):
+// the directions are mapped per block of 16 samples, never stored.
+int qtp_run_dirs(const QtpModel* m, const float* uv, const float* wo, const float* wi, int64_t n, int lift,
+                 int half, float* rgb, int nthreads, int isa) {
+    const Inputs in{uv, nullptr, nullptr, wo, wi, nullptr, lift};
+    return run(m, in, n, half, rgb, nthreads, isa);
+}
+
+// The network inputs alone: h2, d2 [n][2] of directions wo, wi [n][3], by the scalar (isa 1) or
+// the AVX2 (isa 2 or 3) sequence. Returns the ISA used or -1.
+int qtp_dir_inputs(const float* wo, const float* wi, int64_t n, int lift, float* h2, float* d2, int nthreads,
+                   int isa) {
     const int used = resolve_isa(isa);
     if (used < 0) return -1;
-    const BlockFn fn = block_fn(used, m->hidden);
-    if (fn == nullptr) return -2;
-    Prepared P;
-    prepare(P, m, half);
-    const bool simd_features = used != kScalar;   // AVX2 feature words serve the AVX2 and VNNI paths
+    const Inputs in{nullptr, nullptr, nullptr, wo, wi, nullptr, lift};
     parallel(n, nthreads, [&](int64_t b, int64_t e) {
-        run_range(P, fn, simd_features, uv, h2, d2, features, b, e, rgb);
+        alignas(32) float bh[2 * kBlock], bd[2 * kBlock];
+        for (int64_t i = b; i < e; i += kBlock) {
+            const int k = static_cast<int>(e - i < kBlock ? e - i : kBlock);
+            block_dirs(in, i, k, used != kScalar, bh, bd);
+            std::memcpy(h2 + 2 * i, bh, sizeof(float) * 2 * k);
+            std::memcpy(d2 + 2 * i, bd, sizeof(float) * 2 * k);
+        }
     });
     return used;
 }

@@ -34,6 +34,8 @@
 //   - k*(-2.12194440e-4); p = 1.9875691500e-4, then p = p*r + c for c in (1.3981999507e-3,
 //   8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1); e = (p*(r*r) + r) + 1;
 //   return e * 2^k - 1. A fixed sequence, because expf differs in the last bit between libraries.
+// dir_inputs (directions -> h2, d2; the dirs packing): normalize wo, wi; h = normalize(wo + wi);
+//   d = wi in h's frame; inverse concentric map with a fixed atan polynomial (docs/contract.md).
 // synth_fetch (synthesis of U, docs/synthesis.md) replaces U's fetch when synthesis is on: two
 //   lattices of tiles, a hashed offset per tile, two fetches of the Gaussianized U, a blend
 //   normalized by the L2 norm of the sinpi weights, each channel's inverse LUT.
@@ -41,6 +43,7 @@
 #pragma once
 
 #include <cstdint>
+#include <cmath>
 #include <cstring>
 #include <cuda_fp16.h>
 
@@ -72,11 +75,99 @@ struct Params {
     int log1p;
 };
 
+// Directions -> (h2, d2) (reference.network_inputs, docs/contract.md "Directions"): one host and
+// device function, so that the host's decode (--decode-out) and the GPU's are the same sequence.
+// On the device every operation is an explicit IEEE round-to-nearest intrinsic; the host side is
+// plain float arithmetic compiled with -ffp-contract=off (sqrtf and / are correctly rounded).
+#ifdef __CUDA_ARCH__
+#define QTP_ADD(a, b) __fadd_rn(a, b)
+#define QTP_SUB(a, b) __fsub_rn(a, b)
+#define QTP_MUL(a, b) __fmul_rn(a, b)
+#define QTP_DIV(a, b) __fdiv_rn(a, b)
+#define QTP_SQRT(a) __fsqrt_rn(a)
+#else
+#define QTP_ADD(a, b) ((a) + (b))
+#define QTP_SUB(a, b) ((a) - (b))
+#define QTP_MUL(a, b) ((a) * (b))
+#define QTP_DIV(a, b) ((a) / (b))
+#define QTP_SQRT(a) sqrtf(a)
+#endif
+
+__host__ __device__ inline bool finite_bits(float f) {
+    uint32_t u;
+    memcpy(&u, &f, 4);
+    return (u & 0x7f800000u) != 0x7f800000u;
+}
+
+// (4/pi) atan(q) for q in [-1, 1]: reference.qtp_atan4 (P(1) = 1 exactly).
+__host__ __device__ inline float qtp_atan4(float q) {
+    const float c[8] = {-0.005061422009021044f, 0.027485523372888565f, -0.07070459425449371f, 0.12242978811264038f,
+                        -0.17696498334407806f, 0.2539440989494324f, -0.4243670701980591f, 1.2732386589050293f};
+    const float s = QTP_MUL(q, q);
+    float p = c[0];
+    for (int k = 1; k < 8; ++k) p = QTP_ADD(QTP_MUL(p, s), c[k]);
+    return QTP_MUL(p, q);
+}
+
+// reference.qtp_normalize: zero, overflowing or non-finite vectors become the pole (0, 0, 1).
+__host__ __device__ inline void qtp_normalize(float& x, float& y, float& z) {
+    const float n2 = QTP_ADD(QTP_ADD(QTP_MUL(x, x), QTP_MUL(y, y)), QTP_MUL(z, z));
+    if (finite_bits(n2) && n2 > 0.0f) {
+        const float inv = QTP_DIV(1.0f, QTP_SQRT(n2));
+        x = QTP_MUL(x, inv); y = QTP_MUL(y, inv); z = QTP_MUL(z, inv);
+    } else {
+        x = 0.0f; y = 0.0f; z = 1.0f;
+    }
+}
+
+__host__ __device__ inline float qtp_clamp01(float v) { return v < 0.0f ? 0.0f : (v > 1.0f ? 1.0f : v); }
+
+// reference.qtp_to_square: inverse concentric map, lift 0 orthographic, 1 equal-area.
+__host__ __device__ inline void qtp_to_square(float x, float y, float z, int lift, float& s0, float& s1) {
+    if (lift) {
+        const float k = QTP_DIV(1.0f, QTP_SQRT(QTP_ADD(1.0f, fabsf(z))));
+        x = QTP_MUL(x, k); y = QTP_MUL(y, k);
+    }
+    float rho = QTP_SQRT(QTP_ADD(QTP_MUL(x, x), QTP_MUL(y, y)));
+    if (rho > 1.0f) { x = QTP_DIV(x, rho); y = QTP_DIV(y, rho); rho = 1.0f; }
+    const bool xmaj = fabsf(x) > fabsf(y);
+    const float major = xmaj ? x : y, minor = xmaj ? y : x;
+    const float t = qtp_atan4(QTP_DIV(minor, major == 0.0f ? 1.0f : major));
+    const float r = major < 0.0f ? -rho : rho;
+    const float rt = QTP_MUL(r, t);
+    s0 = qtp_clamp01(QTP_MUL(QTP_ADD(xmaj ? r : rt, 1.0f), 0.5f));
+    s1 = qtp_clamp01(QTP_MUL(QTP_ADD(xmaj ? rt : r, 1.0f), 0.5f));
+}
+
+// (wo, wi) -> h2 = (in4[0], in4[1]), d2 = (in4[2], in4[3]): reference.network_inputs.
+__host__ __device__ inline void dir_inputs(const float wo[3], const float wi[3], int lift, float in4[4]) {
+    float ox = wo[0], oy = wo[1], oz = wo[2], ix = wi[0], iy = wi[1], iz = wi[2];
+    qtp_normalize(ox, oy, oz);
+    qtp_normalize(ix, iy, iz);
+    float hx = QTP_ADD(ox, ix), hy = QTP_ADD(oy, iy), hz = QTP_ADD(oz, iz);
+    qtp_normalize(hx, hy, hz);
+    const float rho = QTP_SQRT(QTP_ADD(QTP_MUL(hx, hx), QTP_MUL(hy, hy)));
+    const bool pole = !(rho > 0.0f);
+    const float cp = pole ? 1.0f : QTP_DIV(hx, rho), sp = pole ? 0.0f : QTP_DIV(hy, rho);
+    const float x = QTP_ADD(QTP_MUL(ix, cp), QTP_MUL(iy, sp));
+    const float y = QTP_SUB(QTP_MUL(iy, cp), QTP_MUL(ix, sp));
+    const float dx = QTP_SUB(QTP_MUL(x, hz), QTP_MUL(iz, rho));
+    const float dz = QTP_ADD(QTP_MUL(x, rho), QTP_MUL(iz, hz));
+    qtp_to_square(hx, hy, hz, lift, in4[0], in4[1]);
+    qtp_to_square(dx, y, dz, lift, in4[2], in4[3]);
+}
+
+// Bytes per packed record, by packing (0 fp32, 1 fp16, 2 unorm16, 3 dirs; host_io.h kRecordBytes).
+__host__ __device__ constexpr int record_bytes(int packing) {
+    return packing == 0 ? 24 : (packing == 1 ? 12 : (packing == 2 ? 16 : 32));
+}
+
 // One packed input record -> the 6 float32 inputs (docs/contract.md, "Packed inputs"); the same
 // function decodes on the host (qtp_infer --decode-out) and on the GPU.
 // packing 0: 6 x float32; 1: 6 x binary16 (exact conversion); 2: u, v float32, then 4 x uint16
-// unorm decoded as float(q) / 65535 (one IEEE division).
-__host__ __device__ inline void decode_input(const unsigned char* rec, int packing, float in6[6]) {
+// unorm decoded as float(q) / 65535 (one IEEE division); 3: u, v, wo (3), wi (3) float32, the
+// directions mapped by dir_inputs with the export's lift (0 orthographic, 1 equal-area).
+__host__ __device__ inline void decode_input(const unsigned char* rec, int packing, int lift, float in6[6]) {
     if (packing == 0) {
         const float* f = reinterpret_cast<const float*>(rec);
         for (int k = 0; k < 6; ++k) in6[k] = f[k];
@@ -95,18 +186,17 @@ __host__ __device__ inline void decode_input(const unsigned char* rec, int packi
                 in6[k] = __half2float(h[k]);
             }
         }
-    } else {
+    } else if (packing == 2) {
         const float* f = reinterpret_cast<const float*>(rec);
         const uint16_t* q = reinterpret_cast<const uint16_t*>(rec + 8);
         in6[0] = f[0];
         in6[1] = f[1];
-        for (int k = 0; k < 4; ++k) {
-#ifdef __CUDA_ARCH__
-            in6[2 + k] = __fdiv_rn(static_cast<float>(q[k]), 65535.0f);
-#else
-            in6[2 + k] = static_cast<float>(q[k]) / 65535.0f;
-#endif
-        }
+        for (int k = 0; k < 4; ++k) in6[2 + k] = QTP_DIV(static_cast<float>(q[k]), 65535.0f);
+    } else {
+        const float* f = reinterpret_cast<const float*>(rec);
+        in6[0] = f[0];
+        in6[1] = f[1];
+        dir_inputs(f + 2, f + 5, lift, in6 + 2);
     }
 }
 

@@ -1,9 +1,11 @@
 // CUDA host program and kernel of quantized triple-plane inference: one thread per sample,
-// int8 weights in shared memory, packed 6D inputs (fp32, fp16 or unorm16; the file's magic
-// says which), fp32 or half dequantization (qtp_device.cuh).
+// int8 weights in shared memory, packed inputs (fp32, fp16 or unorm16 network inputs, or fp32
+// directions; the file's magic says which), fp32 or half dequantization (qtp_device.cuh).
 //   qtp_infer --export DIR [--input IN.qtpin --output OUT.qtpout] [--dequant fp32|half]
 //             [--frames 1920x1080,3840x2160] [--repeats 20] [--warmup 3] [--timing-json T.json]
-//             [--synthesis] [--dry-run] [--decode-out D.f32]
+//             [--synthesis] [--dry-run] [--decode-out D.f32] [--lift orthographic|equal_area]
+// --lift is the export's (model.json) and is needed by the dirs packing, whose directions the
+// kernel maps to (h2, d2) itself (docs/contract.md, "Directions").
 // --synthesis synthesizes U (format-2 exports, docs/synthesis.md); frames are then timed both ways.
 // --decode-out (with --dry-run) writes the decoded float32 inputs [n][6], decoded on the host by
 // the kernel's own decode_input, for a byte comparison with infer_cuda/kernel.py's unpack_inputs.
@@ -25,7 +27,7 @@ namespace {
 constexpr int kThreads = 128;
 
 template <int HID, bool HALF, bool SYNTH>
-__global__ void __launch_bounds__(kThreads) qtp_kernel(const unsigned char* __restrict__ in, int packing, long long n,
+__global__ void __launch_bounds__(kThreads) qtp_kernel(const unsigned char* __restrict__ in, int packing, int lift, long long n,
                                                        const int* __restrict__ weights, qtp::Plane pu,
                                                        qtp::Plane ph, qtp::Plane pd, qtp::Params prm,
                                                        qtp::Synth sy, float* __restrict__ out) {
@@ -37,8 +39,7 @@ __global__ void __launch_bounds__(kThreads) qtp_kernel(const unsigned char* __re
     if (i >= n) return;
     // The packing is the same for every thread: a uniform branch.
     float in6[6];
-    const int rec = packing == 0 ? 24 : (packing == 1 ? 12 : 16);
-    qtp::decode_input(in + i * rec, packing, in6);
+    qtp::decode_input(in + i * qtp::record_bytes(packing), packing, lift, in6);
     const float3 rgb = qtp::infer_sample<HID, HALF, SYNTH>(in6, pu, ph, pd, w, prm, sy);
     out[3 * i] = rgb.x;
     out[3 * i + 1] = rgb.y;
@@ -53,7 +54,7 @@ void check(cudaError_t e, const char* what) {
 }
 
 struct Args {
-    std::string export_dir, input, output, dequant = "fp32", frames, timing_json, decode_out;
+    std::string export_dir, input, output, dequant = "fp32", frames, timing_json, decode_out, lift;
     int repeats = 20, warmup = 3;
     bool dry_run = false, synthesis = false;
 };
@@ -77,11 +78,14 @@ Args parse(int argc, char** argv) {
         else if (k == "--dry-run") a.dry_run = true;
         else if (k == "--synthesis") a.synthesis = true;
         else if (k == "--decode-out") a.decode_out = val();
+        else if (k == "--lift") a.lift = val();
         else throw qtp_host::Error("unknown option " + k);
     }
     if (a.export_dir.empty()) throw qtp_host::Error("--export DIR is required");
     if (a.dequant != "fp32" && a.dequant != "half") throw qtp_host::Error("--dequant must be fp32 or half, got " + a.dequant);
     if (a.input.empty() != a.output.empty()) throw qtp_host::Error("--input and --output go together");
+    if (!a.lift.empty() && a.lift != "orthographic" && a.lift != "equal_area")
+        throw qtp_host::Error("--lift must be orthographic or equal_area, got " + a.lift);
     if (a.repeats < 1 || a.warmup < 0) throw qtp_host::Error("--repeats must be >= 1 and --warmup >= 0");
     return a;
 }
@@ -103,17 +107,26 @@ std::vector<std::pair<int, int>> parse_frames(const std::string& s) {
     return out;
 }
 
-// Deterministic uniform [0,1) inputs for timing frames in a packing (content does not change
-// the work).
+// Deterministic inputs for timing frames in a packing (content does not change the work):
+// uniform [0,1) coordinates, or for dirs, uv in [0,1) and directions with z in [0, 1).
 std::vector<unsigned char> timing_inputs(long long n, int packing) {
-    std::vector<unsigned char> b(static_cast<size_t>(n) * qtp_host::kRecordBytes[packing]);
+    const uint64_t rec_bytes = qtp_host::kRecordBytes[packing];
+    std::vector<unsigned char> b(static_cast<size_t>(n) * rec_bytes);
     uint32_t state = 12345u;
     auto next = [&state]() {
         state = state * 1664525u + 1013904223u;
         return static_cast<float>(state >> 8) * (1.0f / 16777216.0f);
     };
     for (long long i = 0; i < n; ++i) {
-        unsigned char* rec = b.data() + i * qtp_host::kRecordBytes[packing];
+        unsigned char* rec = b.data() + i * rec_bytes;
+        if (packing == 3) {
+            for (int k = 0; k < 8; ++k) {
+                float x = next();
+                if (k >= 2 && (k - 2) % 3 != 2) x = 2.0f * x - 1.0f;   // x, y of wo and wi in [-1, 1)
+                std::memcpy(rec + 4 * k, &x, 4);
+            }
+            continue;
+        }
         for (int k = 0; k < 6; ++k) {
             const float x = next();
             if (packing == 0) std::memcpy(rec + 4 * k, &x, 4);
@@ -182,16 +195,17 @@ Device upload(const qtp_host::HostModel& m) {
 struct Inputs {
     const unsigned char* data;
     int packing;
+    int lift;
 };
 
 template <int HID, bool SYNTH>
 void launch_synth(const Device& d, bool half, Inputs in, long long n, float* out) {
     const unsigned blocks = static_cast<unsigned>((n + kThreads - 1) / kThreads);
     if (half)
-        qtp_kernel<HID, true, SYNTH><<<blocks, kThreads>>>(in.data, in.packing, n, d.weights, d.p[0], d.p[1], d.p[2],
+        qtp_kernel<HID, true, SYNTH><<<blocks, kThreads>>>(in.data, in.packing, in.lift, n, d.weights, d.p[0], d.p[1], d.p[2],
                                                              d.prm, d.sy, out);
     else
-        qtp_kernel<HID, false, SYNTH><<<blocks, kThreads>>>(in.data, in.packing, n, d.weights, d.p[0], d.p[1], d.p[2],
+        qtp_kernel<HID, false, SYNTH><<<blocks, kThreads>>>(in.data, in.packing, in.lift, n, d.weights, d.p[0], d.p[1], d.p[2],
                                                               d.prm, d.sy, out);
 }
 
@@ -249,6 +263,10 @@ int run(int argc, char** argv) {
     if (!a.input.empty()) input = qtp_host::read_input(a.input, n_in, packing);
     if (!a.decode_out.empty() && (a.input.empty() || !a.dry_run))
         throw qtp_host::Error("--decode-out goes with --dry-run and --input");
+    if (packing == 3 && n_in && a.lift.empty())
+        throw qtp_host::Error(a.input + ": the dirs packing needs --lift (the export's lift, model.json)");
+    // Timing frames of the dirs packing use the given lift, or orthographic.
+    const int lift = a.lift == "equal_area" ? 1 : 0;
     const auto frames = parse_frames(a.frames);
 
     std::string json = "{\n  \"export\": " + qtp_host::json_string(a.export_dir) + ",\n  \"dequant\": \"" + a.dequant + "\",\n";
@@ -275,7 +293,7 @@ int run(int argc, char** argv) {
         if (!a.decode_out.empty()) {
             std::vector<float> dec(n_in * 6);
             for (uint64_t i = 0; i < n_in; ++i)
-                qtp::decode_input(input.data() + i * qtp_host::kRecordBytes[packing], packing, dec.data() + 6 * i);
+                qtp::decode_input(input.data() + i * qtp_host::kRecordBytes[packing], packing, lift, dec.data() + 6 * i);
             qtp_host::write_file_atomic(a.decode_out, dec.data(), dec.size() * 4);
         }
         json += "  \"dry_run\": true\n}\n";
@@ -299,7 +317,7 @@ int run(int argc, char** argv) {
         check(cudaMalloc(&din, input.size()), "cudaMalloc input");
         check(cudaMalloc(&dout, n_in * 12), "cudaMalloc output");
         check(cudaMemcpy(din, input.data(), input.size(), cudaMemcpyHostToDevice), "copy input");
-        const double ms = time_kernel(d, half, a.synthesis, Inputs{din, packing}, static_cast<long long>(n_in), dout,
+        const double ms = time_kernel(d, half, a.synthesis, Inputs{din, packing, lift}, static_cast<long long>(n_in), dout,
                                       a.warmup, a.repeats);
         std::vector<float> rgb(n_in * 3);
         check(cudaMemcpy(rgb.data(), dout, n_in * 12, cudaMemcpyDeviceToHost), "copy output");
@@ -312,14 +330,14 @@ int run(int argc, char** argv) {
     bool first = true;
     for (size_t f = 0; f < frames.size(); ++f) {
         const long long n = static_cast<long long>(frames[f].first) * frames[f].second;
-        for (int pk = 0; pk < 3; ++pk) {
+        for (int pk = 0; pk < qtp_host::kPackings; ++pk) {
             const std::vector<unsigned char> h = timing_inputs(n, pk);
             unsigned char* din = nullptr;
             float* dout = nullptr;
             check(cudaMalloc(&din, h.size()), "cudaMalloc frame input");
             check(cudaMalloc(&dout, n * 12), "cudaMalloc frame output");
             check(cudaMemcpy(din, h.data(), h.size(), cudaMemcpyHostToDevice), "copy frame input");
-            const Inputs in{din, pk};
+            const Inputs in{din, pk, lift};
             const double t32 = time_kernel(d, false, false, in, n, dout, a.warmup, a.repeats);
             const double t16 = time_kernel(d, true, false, in, n, dout, a.warmup, a.repeats);
             json += std::string(first ? "" : ", ") + "{\"width\": " + std::to_string(frames[f].first) +

@@ -5,7 +5,8 @@ What lives here is a contract between stages, so no stage keeps its own copy:
   H in HIDDEN_WIDTHS) and the allowed output spaces and dequant variants;
 - texel_uv: the texel centres of a resolution-R image (docs/conventions.md);
 - network_inputs: directions (wo, wi) -> the concentric-square coordinates (h2, d2) of the
-  Rusinkiewicz half and difference vectors, in float32;
+  Rusinkiewicz half and difference vectors, as a fixed float32 sequence (qtp_normalize,
+  qtp_to_square, qtp_atan4) that the compiled path and the kernel follow too;
 - the integer inference contract (docs/contract.md), one numpy function per device helper of
   infer_cuda/qtp_device.cuh, with the same name and the same order of operations:
 
@@ -26,6 +27,10 @@ What lives here is a contract between stages, so no stage keeps its own copy:
   | qtp_sinpi             | qtp_sinpi             | qtp_sinpi                        |
   | synth_hash            | synth_hash            | synth_hash                       |
   | synth_fetch           | synth_fetch           | synth_fetch8                     |
+  | qtp_atan4             | qtp_atan4             | qtp_atan4, atan4_8               |
+  | qtp_normalize         | qtp_normalize         | normalize3, normalize8           |
+  | qtp_to_square         | qtp_to_square         | to_square, to_square8            |
+  | dir_inputs            | network_inputs        | dir_inputs, dir_inputs8          |
 
 Every function is vectorized over samples (axis 0) and works in float32/int32 exactly as the
 kernel does per sample; argument order of directions is always (wo, wi): view, then light.
@@ -34,7 +39,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.directions import half_diff, hemisphere_to_square
 
 CHANNELS = 8                      # per plane: two float4 layers (docs/formats.md)
 PLANES = ("h", "u", "d")          # feature order [H(8), U(8), D(8)]
@@ -66,12 +70,98 @@ def texel_uv(resolution: int) -> np.ndarray:
     return np.stack([uu.reshape(-1), vv.reshape(-1)], axis=1).astype(np.float32)
 
 
+# ------------------------------------------------------------------ directions -> network inputs
+# (4/π)·atan(q) = q·P(q²) for q in [-1, 1], coefficients of P high to low; fitted here (weighted
+# least squares towards minimax) with P(1) = 1 imposed, so that atan4(±1) = ±1 exactly in float32
+# and the two branches of the concentric map meet on the diagonals. Max error 1.7e-7 (in units of
+# π/4), monotone on every float32 in [0, 1].
+ATAN4_COEFFS = (-0.005061422009021044, 0.027485523372888565, -0.07070459425449371, 0.12242978811264038,
+                -0.17696498334407806, 0.2539440989494324, -0.4243670701980591, 1.2732386589050293)
+LIFT_CODES = {"orthographic": 0, "equal_area": 1}
+
+
+def qtp_atan4(q: np.ndarray) -> np.ndarray:
+    """(4/π)·atan(q) for q in [-1, 1] as a fixed fp32 sequence: s = q·q, p = c15; p = p·s + c
+    for c in (c13, ..., c1); return p·q."""
+    f32 = np.float32
+    q = np.asarray(q, np.float32)
+    s = q * q
+    p = np.full_like(q, f32(ATAN4_COEFFS[0]))
+    for c in ATAN4_COEFFS[1:]:
+        p = p * s + f32(c)
+    return p * q
+
+
+def qtp_normalize(x, y, z):
+    """Unit vector of (x, y, z) in fp32: n2 = (x·x + y·y) + z·z; inv = 1 / sqrt(n2); each
+    component times inv. Where n2 is 0, not finite (a component is not finite, or |w| ≳ 1.8e19
+    overflows) the result is the pole (0, 0, 1)."""
+    f32 = np.float32
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        n2 = (x * x + y * y) + z * z
+        good = is_finite(n2) & (n2 > f32(0))
+        inv = f32(1) / np.sqrt(np.where(good, n2, f32(1)))
+        return (np.where(good, x * inv, f32(0)), np.where(good, y * inv, f32(0)),
+                np.where(good, z * inv, f32(1)))
+
+
+def qtp_to_square(x, y, z, lift_code: int) -> np.ndarray:
+    """Inverse concentric map of a unit direction [..., 2] in fp32 (docs/contract.md):
+    equal-area: k = 1 / sqrt(1 + |z|), x = x·k, y = y·k; rho = sqrt(x·x + y·y); rho > 1: x = x/rho,
+    y = y/rho, rho = 1; major = |x| > |y| ? x : y, minor = the other; q = minor / (major == 0 ?
+    1 : major); t = atan4(q); r = major < 0 ? -rho : rho; x major: (a0, a1) = (r, r·t), else
+    (r·t, r); s = min(max((a + 1)·0.5, 0), 1)."""
+    f32 = np.float32
+    if lift_code == 1:
+        k = f32(1) / np.sqrt(f32(1) + np.abs(z))
+        x, y = x * k, y * k
+    rho = np.sqrt(x * x + y * y)
+    out = rho > f32(1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.where(out, x / np.where(out, rho, f32(1)), x)
+        y = np.where(out, y / np.where(out, rho, f32(1)), y)
+        rho = np.where(out, f32(1), rho)
+        xmaj = np.abs(x) > np.abs(y)
+        major = np.where(xmaj, x, y)
+        minor = np.where(xmaj, y, x)
+        t = qtp_atan4(minor / np.where(major == f32(0), f32(1), major))
+    r = np.where(major < f32(0), -rho, rho)
+    rt = r * t
+    a0 = np.where(xmaj, r, rt)
+    a1 = np.where(xmaj, rt, r)
+    s = np.empty(np.shape(x) + (2,), np.float32)
+    s[..., 0] = np.minimum(np.maximum((a0 + f32(1)) * f32(0.5), f32(0)), f32(1))
+    s[..., 1] = np.minimum(np.maximum((a1 + f32(1)) * f32(0.5), f32(0)), f32(1))
+    return s
+
+
 def network_inputs(wo, wi, lift: str):
     """(h2, d2) float32 [..., 2]: concentric-square coordinates of the Rusinkiewicz half and
-    difference vectors of view wo and light wi [..., 3], computed in float32."""
-    h, d = half_diff(np.asarray(wo, np.float32), np.asarray(wi, np.float32))
-    return (hemisphere_to_square(h, lift).astype(np.float32),
-            hemisphere_to_square(d, lift).astype(np.float32))
+    difference vectors of view wo and light wi [..., 3], as the fixed fp32 sequence of the
+    contract (docs/contract.md, "Directions"), which the compiled emulator and the kernel follow
+    too. wo and wi are normalized first; a zero or non-finite direction, and wo + wi = 0, give
+    the pole. pipeline.directions computes the same maps in any precision (to ~2e-7 here)."""
+    if lift not in LIFT_CODES:
+        raise ValueError(f"lift {lift!r} is not one of {', '.join(LIFT_CODES)}")
+    f32 = np.float32
+    wo, wi = np.broadcast_arrays(np.asarray(wo, np.float32), np.asarray(wi, np.float32))
+    if wo.shape[-1:] != (3,):
+        raise ValueError(f"network_inputs: directions must be [..., 3], got shape {wo.shape}")
+    ox, oy, oz = qtp_normalize(wo[..., 0], wo[..., 1], wo[..., 2])
+    ix, iy, iz = qtp_normalize(wi[..., 0], wi[..., 1], wi[..., 2])
+    hx, hy, hz = qtp_normalize(ox + ix, oy + iy, oz + iz)
+    rho = np.sqrt(hx * hx + hy * hy)
+    pole = ~(rho > f32(0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        safe = np.where(pole, f32(1), rho)
+        cp = np.where(pole, f32(1), hx / safe)
+        sp = np.where(pole, f32(0), hy / safe)
+    x = ix * cp + iy * sp
+    y = iy * cp - ix * sp
+    dx = x * hz - iz * rho
+    dz = x * rho + iz * hz
+    code = LIFT_CODES[lift]
+    return qtp_to_square(hx, hy, hz, code), qtp_to_square(dx, y, dz, code)
 
 
 # ------------------------------------------------------------------ the integer contract

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from infer_cuda import build, emulator as emu, kernel
-from bench.synthetic import random_export
+from bench.synthetic import random_export, special_direction_pairs
 
 
 @pytest.fixture(scope="module")
@@ -155,6 +155,62 @@ def test_kernel_decodes_packed_inputs_like_the_emulator(binary, export, tmp_path
     got = np.fromfile(tmp_path / "dec.f32", dtype="<f4").reshape(-1, 6)
     want = np.concatenate(kernel.unpack_inputs(packed), axis=1)
     assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
+
+
+def _edge_directions(seed: int = 0, n: int = 4099):
+    """uv, wo, wi [n] float32 with the defined edge cases first: zero, non-finite, overflowing
+    and subnormal vectors, wo = ±wi, mirrored pairs (h at the pole), grazing and below-horizon."""
+    rng = np.random.default_rng(seed)
+    uv = rng.uniform(-2, 2, (n, 2)).astype(np.float32)
+    wo = rng.normal(size=(n, 3)).astype(np.float32)
+    wi = rng.normal(size=(n, 3)).astype(np.float32)
+    so, si = special_direction_pairs()
+    wo[:len(so)], wi[:len(si)] = so, si
+    return uv, wo, wi
+
+
+@pytest.mark.parametrize("lift", ("orthographic", "equal_area"))
+def test_direction_input_file_round_trip(tmp_path, lift):
+    uv, wo, wi = _edge_directions()
+    packed = kernel.pack_directions(uv, wo, wi)
+    kernel.write_input(tmp_path / "x", packed)
+    b = (tmp_path / "x").read_bytes()
+    assert b[:8] == b"QTPINDIR" and len(b) == 16 + 32 * len(uv)
+    assert np.array_equal(np.frombuffer(b, "<f4", offset=16).reshape(-1, 8).view(np.uint32), packed.view(np.uint32))
+    u2, h2, d2 = kernel.unpack_inputs(packed, lift)
+    from pipeline.reference import network_inputs
+    want = network_inputs(wo, wi, lift)
+    assert np.array_equal(u2.view(np.uint32), uv.view(np.uint32))
+    assert np.array_equal(h2.view(np.uint32), want[0].view(np.uint32))
+    assert np.array_equal(d2.view(np.uint32), want[1].view(np.uint32))
+    with pytest.raises(ValueError, match="lift"):
+        kernel.unpack_inputs(packed)
+
+
+@needs_nvcc
+@pytest.mark.parametrize("lift", ("orthographic", "equal_area"))
+def test_kernel_maps_directions_like_the_emulator(binary, export, tmp_path, lift):
+    """The dirs packing: decode_input maps (wo, wi) on the host by the same function as on the
+    GPU; its (h2, d2) are the bytes of reference.network_inputs, edge cases included."""
+    packed = kernel.pack_directions(*_edge_directions(seed=3))
+    kernel.write_input(tmp_path / "in.qtpin", packed)
+    r = _run(binary, "--export", export, "--input", tmp_path / "in.qtpin", "--output", tmp_path / "o",
+             "--dry-run", "--decode-out", tmp_path / "dec.f32", "--lift", lift)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["packing"] == "dirs"
+    got = np.fromfile(tmp_path / "dec.f32", dtype="<f4").reshape(-1, 6)
+    want = np.concatenate(kernel.unpack_inputs(packed, lift), axis=1)
+    assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
+    r = _run(binary, "--export", export, "--input", tmp_path / "in.qtpin", "--output", tmp_path / "o", "--dry-run")
+    assert r.returncode == 2 and "needs --lift" in r.stderr
+
+
+@pytest.mark.skipif(not kernel.gpu_available(), reason="no NVIDIA GPU: the CPU suite checks the contract via the emulator")
+def test_kernel_from_directions_equals_emulator(binary, export):
+    uv, wo, wi = _edge_directions(seed=4, n=1 << 20)
+    em = emu.load(export)
+    rgb, _ = kernel.run_kernel(export, kernel.pack_directions(uv, wo, wi), repeats=1, warmup=0, lift=em.lift)
+    assert np.array_equal(rgb.view(np.uint32), em.evaluate(uv, wo, wi).view(np.uint32))
 
 
 @pytest.mark.skipif(not kernel.gpu_available(), reason="no NVIDIA GPU: the CPU suite checks the contract via the emulator")
