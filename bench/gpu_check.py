@@ -1,5 +1,5 @@
 """GPU check, run by infer_cuda/gpu_check.sh on a machine with an NVIDIA GPU: kernel against the
-compiled emulator byte for byte on random inputs and on a held-out set (count of differing
+compiled emulator byte for byte, both kernels (dp4a and tensor-core mma), on random inputs and on a held-out set (count of differing
 values), from network inputs in each packing and from directions,
 with U tiled and with U synthesized (docs/synthesis.md), and CUDA-event timings of
 1920x1080 and 3840x2160 frames for both dequant variants, without and with synthesis.
@@ -33,14 +33,19 @@ def compare(export: Path, six: tuple, repeats: int) -> dict:
         for synth in (False, True) if has_tables else (False,):
             em = emu.load(export, synthesis=synth)
             for dq in emu.DEQUANTS:
-                rgb, info = kernel.run_kernel(export, packed, dequant=dq, repeats=repeats, warmup=1, synthesis=synth)
                 want = em.infer(*kernel.unpack_inputs(packed), dequant=dq)
-                diff = rgb.view(np.uint32) != want.view(np.uint32)
-                out[f"{packing}_{dq}" + ("_synthesis" if synth else "")] = {
-                    "values": int(diff.size), "differing_values": int(diff.sum()),
-                    "max_abs_diff": float(np.max(np.abs(rgb - want))) if diff.any() else 0.0,
-                    "kernel_ms_median": info.get("input_kernel_ms_median"), "device": info.get("device")}
+                for kname in kernel.KERNELS:
+                    rgb, info = kernel.run_kernel(export, packed, dequant=dq, repeats=repeats, warmup=1,
+                                                  synthesis=synth, kernel=kname)
+                    out[f"{kname}_{packing}_{dq}" + ("_synthesis" if synth else "")] = _agreement(rgb, want, info)
     return out
+
+
+def _agreement(rgb: np.ndarray, want: np.ndarray, info: dict) -> dict:
+    diff = rgb.view(np.uint32) != want.view(np.uint32)
+    return {"values": int(diff.size), "differing_values": int(diff.sum()),
+            "max_abs_diff": float(np.max(np.abs(rgb - want))) if diff.any() else 0.0,
+            "kernel_ms_median": info.get("input_kernel_ms_median"), "device": info.get("device")}
 
 
 def compare_directions(export: Path, uv: np.ndarray, wo: np.ndarray, wi: np.ndarray, repeats: int) -> dict:
@@ -52,14 +57,11 @@ def compare_directions(export: Path, uv: np.ndarray, wo: np.ndarray, wi: np.ndar
     for synth in (False, True) if has_tables else (False,):
         em = emu.load(export, synthesis=synth)
         for dq in emu.DEQUANTS:
-            rgb, info = kernel.run_kernel(export, packed, dequant=dq, repeats=repeats, warmup=1, synthesis=synth,
-                                          lift=em.lift)
             want = em.evaluate(uv, wo, wi, dequant=dq)
-            diff = rgb.view(np.uint32) != want.view(np.uint32)
-            out[f"dirs_{dq}" + ("_synthesis" if synth else "")] = {
-                "values": int(diff.size), "differing_values": int(diff.sum()),
-                "max_abs_diff": float(np.max(np.abs(rgb - want))) if diff.any() else 0.0,
-                "kernel_ms_median": info.get("input_kernel_ms_median"), "device": info.get("device")}
+            for kname in kernel.KERNELS:
+                rgb, info = kernel.run_kernel(export, packed, dequant=dq, repeats=repeats, warmup=1,
+                                              synthesis=synth, lift=em.lift, kernel=kname)
+                out[f"{kname}_dirs_{dq}" + ("_synthesis" if synth else "")] = _agreement(rgb, want, info)
     return out
 
 

@@ -1,11 +1,13 @@
 """Inference speed of the same int8 network on one set of inputs, in one run: numpy emulator,
-compiled emulator (each ISA, fp32 and half dequant), onnxruntime (QCDQ graph), and the CUDA
+compiled emulator (each ISA, fp32 and half dequant), onnxruntime (an integer graph of
+MatMulInteger, and a QCDQ graph), and the CUDA
 kernel where a GPU is present. `python -m bench.infer_bench [--profile P] [--material M]` ->
 <build>/benchmarks/infer.json and infer.md, on the export of that profile and material (a random
 export of the same shape when none is trained). Smoke sizes are a check that it runs.
 
 "end_to_end" = 6D inputs (uv, h2, d2) -> RGB, the kernel's work per sample; "mlp" = 24 features
--> RGB (what onnxruntime runs); "evaluate" adds the numpy direction mapping (wi, wo -> h2, d2).
+-> RGB (what onnxruntime runs); "evaluate" starts from directions (uv, wo, wi), mapped to (h2, d2)
+inside the compiled path by the contract's fp32 sequence.
 """
 from __future__ import annotations
 
@@ -105,54 +107,72 @@ def run(export: Path | None, samples: int, numpy_samples: int, warmup: int, repe
         B[f"numpy_{dq}"] = {"end_to_end": e2e, "mlp": mlp}
         log.info(f"numpy reference {dq}: end to end {e2e['samples_per_s'] / 1e6:.2f} M samples/s")
 
-    # evaluate(): directions in, via pipeline.directions (numpy), then the compiled path.
-    pairs_wi = np.stack([np.sin(np.pi / 2 * h2[:, 0]) * np.cos(2 * np.pi * h2[:, 1]),
-                         np.sin(np.pi / 2 * h2[:, 0]) * np.sin(2 * np.pi * h2[:, 1]),
-                         np.cos(np.pi / 2 * h2[:, 0])], -1).astype(np.float32)
-    pairs_wo = pairs_wi[::-1].copy()
-    B["compiled_auto_fp32_evaluate"] = {"end_to_end": rate(
-        timed(lambda: compiled.evaluate(uv, pairs_wo, pairs_wi, "fp32"), warmup, repeats), samples),
-        "note": "includes numpy half_diff + hemisphere_to_square per sample"}
+    # evaluate(): directions in (random, every length), mapped inside the compiled path. Its
+    # network inputs are the ones the end-to-end row above is timed on, so the two rows do the
+    # same network work and their ratio is the cost of the mapping.
+    pairs_wo = rng.normal(size=(samples, 3)).astype(np.float32)
+    pairs_wi = rng.normal(size=(samples, 3)).astype(np.float32)
+    dh2, dd2 = compiled.network_inputs(pairs_wo, pairs_wi)
+    ev = rate(timed(lambda: compiled.evaluate(uv, pairs_wo, pairs_wi, "fp32"), warmup, repeats), samples)
+    net = rate(timed(lambda: compiled.infer(uv, dh2, dd2, "fp32"), warmup, repeats), samples)
+    ev["bit_diff_vs_infer"] = bit_diff(compiled.evaluate(uv, pairs_wo, pairs_wi, "fp32"),
+                                       compiled.infer(uv, dh2, dd2, "fp32"))
+    B["compiled_auto_fp32_evaluate"] = {
+        "end_to_end": ev, "network_inputs_same_pairs": net, "threads": compiled.threads,
+        "evaluate_time_over_network_inputs": net["samples_per_s"] / ev["samples_per_s"],
+        "note": "evaluate(uv, wo, wi): the direction mapping inside the compiled loop, then the network; "
+                "network_inputs_same_pairs: infer(uv, h2, d2) on those pairs' inputs, in the same run"}
+    log.info(f"compiled evaluate from directions: {ev['samples_per_s'] / 1e6:.1f} M samples/s, "
+             f"{B['compiled_auto_fp32_evaluate']['evaluate_time_over_network_inputs']:.2f}x the time from "
+             f"network inputs")
 
-    try:
-        sess = onnx_peer.session(compiled.model, threads=compiled.threads)
-        run_ort = lambda: sess.run(None, {"features": features})[0]
-        ort_out = run_ort()
-        o = rate(timed(run_ort, warmup, repeats), samples)
-        step = float(compiled.model.deq[-1])
-        r = compiled.mlp(features, "fp32")
-        o["equal_fraction_vs_emulator_fp32"] = float(np.mean(ort_out == r))
-        o["within_one_step_fraction"] = float(np.mean(np.abs(ort_out - r) <= step * 1.001)) \
-            if compiled.model.output_space == "linear" else None
-        B["onnxruntime_qcdq"] = {"mlp": o, "threads": compiled.threads,
-                                 "optimized_graph_ops": onnx_peer.optimized_op_types(
-                                     compiled.model, threads=compiled.threads)}
-        log.info(f"onnxruntime QCDQ: mlp {o['samples_per_s'] / 1e6:.1f} M samples/s "
-                 f"({o['samples_per_cpu_s'] / 1e6:.1f} M/CPU-s)")
-    except Exception as e:  # a missing or failing onnxruntime is reported, not fatal
-        B["onnxruntime_qcdq"] = {"error": f"{type(e).__name__}: {e}"}
+    for graph in onnx_peer.GRAPHS:
+        key = f"onnxruntime_{graph}"
+        try:
+            sess = onnx_peer.session(compiled.model, threads=compiled.threads, graph=graph)
+            run_ort = lambda: sess.run(None, {"features": features})[0]
+            ort_out = run_ort()
+            o = rate(timed(run_ort, warmup, repeats), samples)
+            step = float(compiled.model.deq[-1])
+            r = compiled.mlp(features, "fp32")
+            o["equal_fraction_vs_emulator_fp32"] = float(np.mean(ort_out == r))
+            o["within_one_step_fraction"] = float(np.mean(np.abs(ort_out - r) <= step * 1.001)) \
+                if compiled.model.output_space == "linear" else None
+            B[key] = {"mlp": o, "threads": compiled.threads,
+                      "optimized_graph_ops": onnx_peer.optimized_op_types(compiled.model, threads=compiled.threads,
+                                                                          graph=graph)}
+            log.info(f"onnxruntime {graph}: mlp {o['samples_per_s'] / 1e6:.1f} M samples/s "
+                     f"({o['samples_per_cpu_s'] / 1e6:.1f} M/CPU-s), "
+                     f"{o['equal_fraction_vs_emulator_fp32']:.4%} equal to the emulator")
+        except Exception as e:  # a missing or failing onnxruntime is reported, not fatal
+            B[key] = {"error": f"{type(e).__name__}: {e}"}
 
-    # Thread scaling of the compiled path: the same call at 1 and at 2 threads.
-    scaling = {}
-    for t in (1, 2):
-        et = emu.load(export, threads=t)
-        scaling[str(t)] = rate(timed(lambda: et.infer(uv, h2, d2, "fp32"), warmup, repeats), samples)
-    scaling["speedup_2_over_1"] = scaling["2"]["samples_per_s"] / scaling["1"]["samples_per_s"]
-    res["thread_scaling_end_to_end_fp32"] = scaling
-    log.info(f"compiled fp32 end to end: 1 thread {scaling['1']['samples_per_s'] / 1e6:.1f} M/s, "
-             f"2 threads {scaling['2']['samples_per_s'] / 1e6:.1f} M/s "
-             f"({scaling['speedup_2_over_1']:.2f}x)")
+    # Thread scaling of the compiled path: the same calls at 1 and at 2 threads.
+    for name, call in (("end_to_end_fp32", lambda et: et.infer(uv, h2, d2, "fp32")),
+                       ("evaluate_fp32", lambda et: et.evaluate(uv, pairs_wo, pairs_wi, "fp32"))):
+        scaling = {}
+        for t in (1, 2):
+            et = emu.load(export, threads=t)
+            scaling[str(t)] = rate(timed(lambda: call(et), warmup, repeats), samples)
+        scaling["speedup_2_over_1"] = scaling["2"]["samples_per_s"] / scaling["1"]["samples_per_s"]
+        res[f"thread_scaling_{name}"] = scaling
+        log.info(f"compiled {name}: 1 thread {scaling['1']['samples_per_s'] / 1e6:.1f} M/s, "
+                 f"2 threads {scaling['2']['samples_per_s'] / 1e6:.1f} M/s ({scaling['speedup_2_over_1']:.2f}x)")
 
     best = max((v["end_to_end"]["samples_per_s"], k) for k, v in B.items() if k.startswith("compiled_") and "evaluate" not in k)
     auto = B[f"compiled_{compiled.isa_used}_fp32"]
-    ort = B["onnxruntime_qcdq"].get("mlp", {}).get("samples_per_s")
+    ort = B["onnxruntime_integer"].get("mlp", {}).get("samples_per_s")
+    evaluate = B["compiled_auto_fp32_evaluate"]
     cores = min(compiled.threads, os.cpu_count() or 1)
     res["summary"] = {
         "auto_isa": compiled.isa_used,
         "compiled_end_to_end_samples_per_cpu_s": auto["end_to_end"]["samples_per_cpu_s"],
         # What the wall clock gives when nothing else runs: CPU-time rate times the cores used.
         "compiled_end_to_end_projected_idle_samples_per_s": auto["end_to_end"]["samples_per_cpu_s"] * cores,
-        "onnxruntime_mlp_samples_per_cpu_s": B["onnxruntime_qcdq"].get("mlp", {}).get("samples_per_cpu_s"),
+        "onnxruntime_integer_mlp_samples_per_cpu_s": B["onnxruntime_integer"].get("mlp", {}).get("samples_per_cpu_s"),
+        "onnxruntime_qcdq_mlp_samples_per_cpu_s": B["onnxruntime_qcdq"].get("mlp", {}).get("samples_per_cpu_s"),
+        "compiled_evaluate_samples_per_s": evaluate["end_to_end"]["samples_per_s"],
+        "evaluate_time_over_network_inputs": evaluate["evaluate_time_over_network_inputs"],
         "compiled_mlp_samples_per_cpu_s": auto["mlp"]["samples_per_cpu_s"],
         "compiled_end_to_end_samples_per_s": auto["end_to_end"]["samples_per_s"],
         "compiled_1080p_frame_s": FRAME_1080P / auto["end_to_end"]["samples_per_s"],
@@ -162,7 +182,8 @@ def run(export: Path | None, samples: int, numpy_samples: int, warmup: int, repe
         "best": best[1],
         "compiled_mlp_vs_onnxruntime": (auto["mlp"]["samples_per_s"] / ort) if ort else None,
         "compiled_mlp_vs_onnxruntime_cpu": (auto["mlp"]["samples_per_cpu_s"]
-                                            / B["onnxruntime_qcdq"]["mlp"]["samples_per_cpu_s"]) if ort else None,
+                                            / B["onnxruntime_integer"]["mlp"]["samples_per_cpu_s"]) if ort else None,
+        "onnxruntime_peer": "integer (MatMulInteger) graph",
         "compiled_end_to_end_vs_onnxruntime_mlp": (auto["end_to_end"]["samples_per_s"] / ort) if ort else None,
         "numpy_vs_compiled_bit_diffs": {dq: B[f"numpy_{dq}"]["end_to_end"]["bit_diff_vs_compiled"] for dq in emu.DEQUANTS},
     }
@@ -233,7 +254,9 @@ def _main(argv) -> int:
              f"end to end (wall, load {res['load_average_before'][0]:.1f}), "
              f"{s['compiled_end_to_end_samples_per_cpu_s'] / 1e6:.1f} M per CPU-second, "
              f"1080p frame {s['compiled_1080p_frame_s'] * 1e3:.1f} ms, "
-             f"vs onnxruntime x{(s['compiled_mlp_vs_onnxruntime'] or float('nan')):.1f}")
+             f"evaluate from directions {s['compiled_evaluate_samples_per_s'] / 1e6:.1f} M samples/s "
+             f"({s['evaluate_time_over_network_inputs']:.2f}x the time), "
+             f"vs onnxruntime's integer graph x{(s['compiled_mlp_vs_onnxruntime'] or float('nan')):.1f}")
     return 0
 
 
@@ -258,30 +281,33 @@ def markdown(res: dict) -> str:
     summary = pd.DataFrame([{
         "auto_isa": s["auto_isa"], "1080p_frame_ms": s["compiled_1080p_frame_s"] * 1e3,
         "end_to_end_M_per_s": s["compiled_end_to_end_samples_per_s"] / 1e6,
+        "evaluate_M_per_s": s["compiled_evaluate_samples_per_s"] / 1e6,
+        "evaluate_time_ratio": s["evaluate_time_over_network_inputs"],
         "projected_idle_M_per_s": s["compiled_end_to_end_projected_idle_samples_per_s"] / 1e6,
         "target_M_per_s": s["target_samples_per_s"] / 1e6,
-        "mlp_vs_onnxruntime": s["compiled_mlp_vs_onnxruntime"] or math.nan}])
-    sc = res.get("thread_scaling_end_to_end_fp32")
+        "mlp_vs_onnxruntime_integer": s["compiled_mlp_vs_onnxruntime"] or math.nan}])
     sections_extra = []
-    if sc:
-        sections_extra.append(("Thread scaling (compiled, fp32 dequant, end to end from network "
-                               "inputs)", pd.DataFrame([
-            {"threads": t, "median_M_samples_per_s": sc[t]["samples_per_s"] / 1e6,
-             "spread_ms": tables.spread([x * 1e3 for x in sc[t]["repeat_s"]]),
-             "M_samples_per_cpu_s": sc[t]["samples_per_cpu_s"] / 1e6} for t in ("1", "2")])))
-    ops = res["backends"].get("onnxruntime_qcdq", {}).get("optimized_graph_ops")
+    for name, title in (("end_to_end_fp32", "from network inputs"), ("evaluate_fp32", "from directions")):
+        sc = res.get(f"thread_scaling_{name}")
+        if sc:
+            sections_extra.append((f"Thread scaling (compiled, fp32 dequant, {title})", pd.DataFrame([
+                {"threads": t, "median_M_samples_per_s": sc[t]["samples_per_s"] / 1e6,
+                 "spread_ms": tables.spread([x * 1e3 for x in sc[t]["repeat_s"]]),
+                 "M_samples_per_cpu_s": sc[t]["samples_per_cpu_s"] / 1e6} for t in ("1", "2")])))
+    ops = {g: res["backends"].get(f"onnxruntime_{g}", {}).get("optimized_graph_ops") for g in onnx_peer.GRAPHS}
     gpu = res.get("gpu", {})
     notes = ["end_to_end: from network inputs (uv, h2, d2) to RGB, the kernel's work; mlp: 24 "
-             "features to RGB (what onnxruntime runs); evaluate: from directions (wo, wi), with "
-             "numpy's direction mapping. Wall time unless named CPU.",
+             "features to RGB (what onnxruntime runs); evaluate: from directions (wo, wi), mapped "
+             "inside the compiled path. Wall time unless named CPU.",
              f"Export: {res['export_source']} ({res['export']}).",
              f"Load average before: {', '.join(f'{x:.2f}' for x in res['load_average_before'])}.",
              "GPU: " + (gpu.get("note") or ("ran" if "error" not in gpu else gpu["error"]))]
-    if ops:
-        notes.append("onnxruntime's optimized graph (what ran): "
-                     + ", ".join(f"{k} ×{v}" for k, v in ops.items())
-                     + ". Float MatMul after DequantizeLinear means that layer ran in float, "
-                       "not as an integer kernel.")
+    for g, o in ops.items():
+        if o:
+            notes.append(f"onnxruntime's optimized {g} graph (what ran): "
+                         + ", ".join(f"{k} ×{v}" for k, v in o.items())
+                         + (". Float MatMul after DequantizeLinear means that layer ran in float, "
+                            "not as an integer kernel." if g == "qcdq" else "."))
     return tables.benchmark_markdown("Inference benchmark (make benchmarks)", res,
                                      [("Summary", summary), ("Backends", pd.DataFrame(rows)),
                                       *sections_extra], notes)

@@ -1,7 +1,14 @@
-"""The exported int8 network as a QCDQ ONNX graph (Clip, QuantizeLinear, DequantizeLinear, MatMul,
-Relu), built from the export folder with onnx.helper, for onnxruntime as a reference backend.
+"""The exported int8 network as ONNX graphs for onnxruntime, built from the export folder with
+onnx.helper, as reference backends. Two graphs (GRAPHS):
 
-Per layer l: x -> Clip(±127·s_in) -> QuantizeLinear(s_in, int8 0) -> DequantizeLinear ->
+"integer": the contract's arithmetic in integer ops. Clip(±127·s_in0) -> QuantizeLinear(s_in0)
+gives layer 1's int8 inputs; per layer l, MatMulInteger(q, W_l^T int8) -> int32 accumulator ->
+Relu (int32) -> Cast float -> Mul deq_l; hidden layers then QuantizeLinear(s_in_{l+1}) (y >= 0,
+so its saturation at 127 is the contract's clamp) into the next layer's int8; log1p models end
+with Exp - 1. The matrix products run as onnxruntime's integer GEMM (the optimized graph keeps
+MatMulInteger; bench lists the op types that ran).
+
+"qcdq": the same network as Q/DQ pairs around float MatMuls. Per layer l: x -> Clip(±127·s_in) -> QuantizeLinear(s_in, int8 0) -> DequantizeLinear ->
 MatMul(DequantizeLinear(W_l^T int8, s_w)) -> Relu; log1p models end with Exp - 1. The clip
 before the quantizer keeps the narrow range [-127, 127] without breaking the Q/DQ pair that
 onnxruntime fuses into integer kernels. QuantizeLinear divides by the scale (the contract
@@ -13,9 +20,59 @@ import numpy as np
 from pipeline.formats.export import ExportedModel
 
 
-def build_model(model: ExportedModel, opset: int = 17):
+GRAPHS = ("integer", "qcdq")
+
+
+def _finish(model: ExportedModel, nodes: list, inits: list, x: str, name: str):
     import onnx
     from onnx import TensorProto, helper, numpy_helper
+
+    if model.output_space == "log1p":
+        inits.append(numpy_helper.from_array(np.array(1.0, np.float32), "one"))
+        nodes += [helper.make_node("Exp", [x], ["ex"]), helper.make_node("Sub", ["ex", "one"], ["rgb"])]
+    else:
+        nodes.append(helper.make_node("Identity", [x], ["rgb"]))
+    graph = helper.make_graph(
+        nodes, name,
+        [helper.make_tensor_value_info("features", TensorProto.FLOAT, ["n", model.layer_sizes[0]])],
+        [helper.make_tensor_value_info("rgb", TensorProto.FLOAT, ["n", model.layer_sizes[-1]])],
+        initializer=inits)
+    m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)], producer_name="infer_cuda")
+    onnx.checker.check_model(m)
+    return m
+
+
+def build_integer(model: ExportedModel):
+    from onnx import TensorProto, helper, numpy_helper
+
+    s0 = np.float32(model.s_in[0])
+    inits = [numpy_helper.from_array(np.array(s0, np.float32), "s_in_0"),
+             numpy_helper.from_array(np.array(0, np.int8), "zp"),
+             numpy_helper.from_array(np.array(np.float32(-127) * s0, np.float32), "lo_0"),
+             numpy_helper.from_array(np.array(np.float32(127) * s0, np.float32), "hi_0")]
+    nodes = [helper.make_node("Clip", ["features", "lo_0", "hi_0"], ["xc_0"]),
+             helper.make_node("QuantizeLinear", ["xc_0", "s_in_0", "zp"], ["q_0"])]
+    last = len(model.weights) - 1
+    for l, w in enumerate(model.weights):
+        inits += [numpy_helper.from_array(np.ascontiguousarray(w.T.astype(np.int8)), f"w_{l}"),
+                  numpy_helper.from_array(np.array(np.float32(model.deq[l]), np.float32), f"deq_{l}")]
+        nodes += [helper.make_node("MatMulInteger", [f"q_{l}", f"w_{l}", "zp", "zp"], [f"acc_{l}"]),
+                  helper.make_node("Relu", [f"acc_{l}"], [f"r_{l}"]),
+                  helper.make_node("Cast", [f"r_{l}"], [f"f_{l}"], to=TensorProto.FLOAT),
+                  helper.make_node("Mul", [f"f_{l}", f"deq_{l}"], [f"y_{l}"])]
+        if l < last:
+            inits.append(numpy_helper.from_array(np.array(np.float32(model.s_in[l + 1]), np.float32), f"s_in_{l + 1}"))
+            nodes.append(helper.make_node("QuantizeLinear", [f"y_{l}", f"s_in_{l + 1}", "zp"], [f"q_{l + 1}"]))
+    return _finish(model, nodes, inits, f"y_{last}", "qtp_int8_mlp_integer")
+
+
+def build_model(model: ExportedModel, graph: str = "qcdq"):
+    """The ONNX model of `graph` (GRAPHS) for the export."""
+    if graph not in GRAPHS:
+        raise ValueError(f"onnx graph {graph!r} is not one of {', '.join(GRAPHS)}")
+    if graph == "integer":
+        return build_integer(model)
+    from onnx import helper, numpy_helper
 
     nodes, inits = [], []
     x = "features"
@@ -38,32 +95,20 @@ def build_model(model: ExportedModel, opset: int = 17):
             helper.make_node("Relu", [f"mm_{l}"], [f"a_{l}"]),
         ]
         x = f"a_{l}"
-    if model.output_space == "log1p":
-        inits.append(numpy_helper.from_array(np.array(1.0, np.float32), "one"))
-        nodes += [helper.make_node("Exp", [x], ["ex"]), helper.make_node("Sub", ["ex", "one"], ["rgb"])]
-    else:
-        nodes.append(helper.make_node("Identity", [x], ["rgb"]))
-    graph = helper.make_graph(
-        nodes, "qtp_int8_mlp",
-        [helper.make_tensor_value_info("features", TensorProto.FLOAT, ["n", model.layer_sizes[0]])],
-        [helper.make_tensor_value_info("rgb", TensorProto.FLOAT, ["n", model.layer_sizes[-1]])],
-        initializer=inits)
-    m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)], producer_name="infer_cuda")
-    onnx.checker.check_model(m)
-    return m
+    return _finish(model, nodes, inits, x, "qtp_int8_mlp")
 
 
-def session(model: ExportedModel, threads: int = 2):
+def session(model: ExportedModel, threads: int = 2, graph: str = "qcdq"):
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
     opts.inter_op_num_threads = 1
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    return ort.InferenceSession(build_model(model).SerializeToString(), opts, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(build_model(model, graph).SerializeToString(), opts, providers=["CPUExecutionProvider"])
 
 
-def optimized_op_types(model: ExportedModel, threads: int = 2) -> dict[str, int]:
+def optimized_op_types(model: ExportedModel, threads: int = 2, graph: str = "qcdq") -> dict[str, int]:
     """The op types (domain-qualified where not the default domain) of the graph onnxruntime
     actually runs after its optimizations, with their counts: whether the Q/DQ pairs became
     integer kernels or stayed DequantizeLinear -> float MatMul."""
@@ -80,7 +125,8 @@ def optimized_op_types(model: ExportedModel, threads: int = 2) -> dict[str, int]
         opts.inter_op_num_threads = 1
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.optimized_model_filepath = path
-        ort.InferenceSession(build_model(model).SerializeToString(), opts,
+        opts.log_severity_level = 3     # its note on hardware-specific saved graphs is expected here
+        ort.InferenceSession(build_model(model, graph).SerializeToString(), opts,
                              providers=["CPUExecutionProvider"])
         graph = onnx.load(path).graph
     counts: dict[str, int] = {}

@@ -27,7 +27,7 @@ def cuda_flags(archs=CUDA_ARCHS) -> tuple:
 CPU = NativeTarget("compiled emulator", OUT_DIR / "libqtp_cpu.so", (HERE / "qtp_cpu.cpp",),
                    (HERE / "qtp_cpu.cpp",))
 CUDA = NativeTarget("CUDA host program", OUT_DIR / "qtp_infer", (HERE / "qtp_infer.cu",),
-                    (HERE / "qtp_infer.cu", HERE / "qtp_device.cuh", HERE / "host_io.h"),
+                    (HERE / "qtp_infer.cu", HERE / "qtp_device.cuh", HERE / "qtp_mma.cuh", HERE / "host_io.h"),
                     flags=cuda_flags(), compiler="nvcc")
 CPU_SOURCES, CUDA_SOURCES = CPU.sources, CUDA.sources
 

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # For a machine with an NVIDIA GPU: build the CPU emulator and the CUDA program, then compare the
-# kernel with the emulator byte for byte (random + held-out inputs) and time 1920x1080 and
-# 3840x2160 frames for fp32 and half dequant. JSON on stdout and in build/benchmarks/gpu_check.json.
+# kernels (dp4a and tensor-core mma) with the emulator byte for byte (random and held-out network
+# inputs in each packing, and directions) and time 1920x1080 and 3840x2160 frames for both kernels,
+# every packing, fp32 and half dequant, tiled and synthesized U. JSON on stdout and in build/benchmarks/gpu_check.json.
 # Usage: infer_cuda/gpu_check.sh [--export DIR] [--random N] [--repeats R]
 set -euo pipefail
 cd "$(dirname "$0")/.."

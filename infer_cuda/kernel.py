@@ -16,6 +16,9 @@ from pipeline.io import atomic_write
 from pipeline.reference import LIFT_CODES, PACKINGS, network_inputs
 
 OUTPUT_MAGIC = b"QTPOUT32"
+# The two CUDA kernels of one contract: dp4a (any sm_61+, one sample per thread) and the tensor-core
+# one (mma.sync m16n8k32 s8, sm_80+, 32 samples per warp; infer_cuda/qtp_mma.cuh).
+KERNELS = ("dp4a", "mma")
 
 
 class KernelError(UserError, RuntimeError):
@@ -146,10 +149,13 @@ def run_binary(args, timeout: float = 600) -> dict:
 
 
 def run_kernel(export_folder, packed: np.ndarray, dequant: str = "fp32", repeats: int = 5, warmup: int = 1,
-               frames: str = "", synthesis: bool = False, lift: str | None = None) -> tuple[np.ndarray, dict]:
+               frames: str = "", synthesis: bool = False, lift: str | None = None,
+               kernel: str = "dp4a") -> tuple[np.ndarray, dict]:
     """Kernel outputs [N,3] float32 for packed inputs (pack_inputs or pack_directions), and the
     program's JSON (timings). synthesis: U synthesized from the export's own tables (format 2).
-    lift: the export's, for the dirs packing (and its timing frames)."""
+    lift: the export's, for the dirs packing (and its timing frames). kernel: one of KERNELS."""
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel {kernel!r} is not one of {', '.join(KERNELS)}")
     with tempfile.TemporaryDirectory(prefix="qtp-kernel-") as tmp:
         inp, out = Path(tmp) / "in.qtpin", Path(tmp) / "out.qtpout"
         write_input(inp, packed)
@@ -161,5 +167,6 @@ def run_kernel(export_folder, packed: np.ndarray, dequant: str = "fp32", repeats
             args.append("--synthesis")
         if lift is not None:
             args += ["--lift", lift]
+        args += ["--kernel", kernel]
         info = run_binary(args)
         return read_output(out), info

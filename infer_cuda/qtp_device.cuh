@@ -388,13 +388,12 @@ __device__ __forceinline__ void synth_fetch(const Synth& sy, float u, float v, f
     out[1] = make_float4(f[4], f[5], f[6], f[7]);
 }
 
-// The whole per-sample contract: 6D input (u, v, h2x, h2y, d2x, d2y) -> rgb; SYNTH: U synthesized.
-template <int HID, bool HALF, bool SYNTH>
-__device__ __forceinline__ float3 infer_sample(const float in6[6], const Plane& pu, const Plane& ph, const Plane& pd,
-                                               const int* __restrict__ w, const Params& prm, const Synth& sy) {
-    using N = Net<HID>;
+// Steps 1-2 of the contract: 6D input (u, v, h2x, h2y, d2x, d2y) -> layer 1's six input words
+// [H(8), U(8), D(8)]; SYNTH: U synthesized.
+template <bool SYNTH>
+__device__ __forceinline__ void feature_words(const float in6[6], const Plane& pu, const Plane& ph, const Plane& pd,
+                                              const Params& prm, const Synth& sy, uint32_t (&q0)[kIn / 4]) {
     float4 f[2];
-    uint32_t q0[kIn / 4];
     fetch_bilinear<false>(ph, in6[2], in6[3], f);
     q0[0] = quantize_pack(f[0], prm.inv_s_in[0]); q0[1] = quantize_pack(f[1], prm.inv_s_in[0]);
     if (SYNTH) synth_fetch(sy, in6[0], in6[1], f);
@@ -402,6 +401,21 @@ __device__ __forceinline__ float3 infer_sample(const float in6[6], const Plane& 
     q0[2] = quantize_pack(f[0], prm.inv_s_in[0]); q0[3] = quantize_pack(f[1], prm.inv_s_in[0]);
     fetch_bilinear<false>(pd, in6[4], in6[5], f);
     q0[4] = quantize_pack(f[0], prm.inv_s_in[0]); q0[5] = quantize_pack(f[1], prm.inv_s_in[0]);
+}
+
+// The output layer's dequantize and decode of one accumulator (step 5).
+__device__ __forceinline__ float output_value(int acc, const Params& prm) {
+    const float y = __fmul_rn(__int2float_rn(max(acc, 0)), prm.deq[kLayers - 1]);
+    return prm.log1p ? qtp_expm1(y) : y;
+}
+
+// The whole per-sample contract: 6D input (u, v, h2x, h2y, d2x, d2y) -> rgb; SYNTH: U synthesized.
+template <int HID, bool HALF, bool SYNTH>
+__device__ __forceinline__ float3 infer_sample(const float in6[6], const Plane& pu, const Plane& ph, const Plane& pd,
+                                               const int* __restrict__ w, const Params& prm, const Synth& sy) {
+    using N = Net<HID>;
+    uint32_t q0[kIn / 4];
+    feature_words<SYNTH>(in6, pu, ph, pd, prm, sy, q0);
 
     int acc[HID];
     uint32_t q[HID / 4];
@@ -413,13 +427,7 @@ __device__ __forceinline__ float3 infer_sample(const float in6[6], const Plane& 
     requantize_pack<HID, HALF>(acc, prm.deq[2], prm.inv_s_in[3], q);
     int out[kOut];
     layer_int8<HID, kOut>(w + N::kWordOffset3, q, out);
-    float rgb[kOut];
-#pragma unroll
-    for (int o = 0; o < kOut; ++o) {
-        rgb[o] = __fmul_rn(__int2float_rn(max(out[o], 0)), prm.deq[kLayers - 1]);
-        if (prm.log1p) rgb[o] = qtp_expm1(rgb[o]);
-    }
-    return make_float3(rgb[0], rgb[1], rgb[2]);
+    return make_float3(output_value(out[0], prm), output_value(out[1], prm), output_value(out[2], prm));
 }
 
 }  // namespace qtp

@@ -4,6 +4,8 @@
 //   qtp_infer --export DIR [--input IN.qtpin --output OUT.qtpout] [--dequant fp32|half]
 //             [--frames 1920x1080,3840x2160] [--repeats 20] [--warmup 3] [--timing-json T.json]
 //             [--synthesis] [--dry-run] [--decode-out D.f32] [--lift orthographic|equal_area]
+//             [--kernel dp4a|mma]
+// --kernel mma runs the tensor-core variant (qtp_mma.cuh, sm_80 and newer); frames time both.
 // --lift is the export's (model.json) and is needed by the dirs packing, whose directions the
 // kernel maps to (h2, d2) itself (docs/contract.md, "Directions").
 // --synthesis synthesizes U (format-2 exports, docs/synthesis.md); frames are then timed both ways.
@@ -21,6 +23,7 @@
 
 #include "host_io.h"
 #include "qtp_device.cuh"
+#include "qtp_mma.cuh"
 
 namespace {
 
@@ -46,6 +49,48 @@ __global__ void __launch_bounds__(kThreads) qtp_kernel(const unsigned char* __re
     out[3 * i + 2] = rgb.z;
 }
 
+// The same contract with the int8 layers on tensor cores (qtp_mma.cuh): 32 samples per warp.
+template <int HID, bool HALF, bool SYNTH>
+__global__ void __launch_bounds__(kThreads) qtp_kernel_mma(const unsigned char* __restrict__ in, int packing, int lift,
+                                                           long long n, const int* __restrict__ weights, qtp::Plane pu,
+                                                           qtp::Plane ph, qtp::Plane pd, qtp::Params prm,
+                                                           qtp::Synth sy, float* __restrict__ out) {
+    using M = qtp::MmaNet<HID>;
+    using N = qtp::Net<HID>;
+    constexpr int kWarps = kThreads / 32;
+    __shared__ uint32_t w[M::kWords];
+    __shared__ uint32_t act[kWarps][2][32 * M::kRow];
+    qtp::load_padded(weights + N::kWordOffset0, HID, qtp::kIn / 4, HID, M::kK0, w + M::kW0);
+    qtp::load_padded(weights + N::kWordOffset1, HID, HID / 4, HID, M::kKH, w + M::kW1);
+    qtp::load_padded(weights + N::kWordOffset2, HID, HID / 4, HID, M::kKH, w + M::kW2);
+    qtp::load_padded(weights + N::kWordOffset3, qtp::kOut, HID / 4, M::kOutPad, M::kKH, w + M::kW3);
+    const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31;
+    uint32_t* a = act[warp][0];
+    uint32_t* b = act[warp][1];
+    for (int k = lane; k < 32 * M::kRow; k += 32) a[k] = b[k] = 0u;   // padding columns: defined values
+    __syncthreads();
+    // Every lane of a warp takes part in the mma, so a lane past the end computes the features
+    // of a valid zero input and writes nothing.
+    const long long base = static_cast<long long>(blockIdx.x) * blockDim.x + 32 * warp;
+    const long long i = base + lane;
+    float in6[6] = {0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f};
+    if (i < n) qtp::decode_input(in + i * qtp::record_bytes(packing), packing, lift, in6);
+    uint32_t q0[qtp::kIn / 4];
+    qtp::feature_words<SYNTH>(in6, pu, ph, pd, prm, sy, q0);
+#pragma unroll
+    for (int g = 0; g < qtp::kIn / 4; ++g) a[lane * M::kRow + g] = q0[g];
+    __syncwarp();
+    unsigned char* const bytes_a = reinterpret_cast<unsigned char*>(a);
+    unsigned char* const bytes_b = reinterpret_cast<unsigned char*>(b);
+    qtp::mma_layer<M::kKT0, HID / 8, M::kRow, HALF, false>(a, w + M::kW0, prm.deq[0], prm.inv_s_in[1], bytes_b, prm,
+                                                            out, base, n);
+    qtp::mma_layer<M::kKTH, HID / 8, M::kRow, HALF, false>(b, w + M::kW1, prm.deq[1], prm.inv_s_in[2], bytes_a, prm,
+                                                            out, base, n);
+    qtp::mma_layer<M::kKTH, HID / 8, M::kRow, HALF, false>(a, w + M::kW2, prm.deq[2], prm.inv_s_in[3], bytes_b, prm,
+                                                            out, base, n);
+    qtp::mma_layer<M::kKTH, 1, M::kRow, HALF, true>(b, w + M::kW3, 0.0f, 0.0f, nullptr, prm, out, base, n);
+}
+
 void check(cudaError_t e, const char* what) {
     if (e != cudaSuccess) {
         std::fprintf(stderr, "error: %s: %s\n", what, cudaGetErrorString(e));
@@ -54,7 +99,7 @@ void check(cudaError_t e, const char* what) {
 }
 
 struct Args {
-    std::string export_dir, input, output, dequant = "fp32", frames, timing_json, decode_out, lift;
+    std::string export_dir, input, output, dequant = "fp32", frames, timing_json, decode_out, lift, kernel = "dp4a";
     int repeats = 20, warmup = 3;
     bool dry_run = false, synthesis = false;
 };
@@ -79,11 +124,13 @@ Args parse(int argc, char** argv) {
         else if (k == "--synthesis") a.synthesis = true;
         else if (k == "--decode-out") a.decode_out = val();
         else if (k == "--lift") a.lift = val();
+        else if (k == "--kernel") a.kernel = val();
         else throw qtp_host::Error("unknown option " + k);
     }
     if (a.export_dir.empty()) throw qtp_host::Error("--export DIR is required");
     if (a.dequant != "fp32" && a.dequant != "half") throw qtp_host::Error("--dequant must be fp32 or half, got " + a.dequant);
     if (a.input.empty() != a.output.empty()) throw qtp_host::Error("--input and --output go together");
+    if (a.kernel != "dp4a" && a.kernel != "mma") throw qtp_host::Error("--kernel must be dp4a or mma, got " + a.kernel);
     if (!a.lift.empty() && a.lift != "orthographic" && a.lift != "equal_area")
         throw qtp_host::Error("--lift must be orthographic or equal_area, got " + a.lift);
     if (a.repeats < 1 || a.warmup < 0) throw qtp_host::Error("--repeats must be >= 1 and --warmup >= 0");
@@ -199,36 +246,42 @@ struct Inputs {
 };
 
 template <int HID, bool SYNTH>
-void launch_synth(const Device& d, bool half, Inputs in, long long n, float* out) {
+void launch_synth(const Device& d, bool half, bool mma, Inputs in, long long n, float* out) {
     const unsigned blocks = static_cast<unsigned>((n + kThreads - 1) / kThreads);
-    if (half)
-        qtp_kernel<HID, true, SYNTH><<<blocks, kThreads>>>(in.data, in.packing, in.lift, n, d.weights, d.p[0], d.p[1], d.p[2],
-                                                             d.prm, d.sy, out);
-    else
-        qtp_kernel<HID, false, SYNTH><<<blocks, kThreads>>>(in.data, in.packing, in.lift, n, d.weights, d.p[0], d.p[1], d.p[2],
-                                                              d.prm, d.sy, out);
+#define QTP_LAUNCH(KERNEL, HALF) \
+    KERNEL<HID, HALF, SYNTH><<<blocks, kThreads>>>(in.data, in.packing, in.lift, n, d.weights, d.p[0], d.p[1], d.p[2], \
+                                                   d.prm, d.sy, out)
+    if (mma) {
+        if (half) QTP_LAUNCH(qtp_kernel_mma, true);
+        else QTP_LAUNCH(qtp_kernel_mma, false);
+    } else {
+        if (half) QTP_LAUNCH(qtp_kernel, true);
+        else QTP_LAUNCH(qtp_kernel, false);
+    }
+#undef QTP_LAUNCH
 }
 
 template <int HID>
-void launch_width(const Device& d, bool half, bool synth, Inputs in, long long n, float* out) {
-    if (synth) launch_synth<HID, true>(d, half, in, n, out);
-    else launch_synth<HID, false>(d, half, in, n, out);
+void launch_width(const Device& d, bool half, bool synth, bool mma, Inputs in, long long n, float* out) {
+    if (synth) launch_synth<HID, true>(d, half, mma, in, n, out);
+    else launch_synth<HID, false>(d, half, mma, in, n, out);
 }
 
 // One instantiation per hidden width the export format allows (host_io.h checks the width).
-void launch(const Device& d, bool half, bool synth, Inputs in, long long n, float* out) {
+// mma: the tensor-core kernel (sm_80 and newer; run() checks).
+void launch(const Device& d, bool half, bool synth, bool mma, Inputs in, long long n, float* out) {
     switch (d.hidden) {
-        case 16: launch_width<16>(d, half, synth, in, n, out); break;
-        case 32: launch_width<32>(d, half, synth, in, n, out); break;
-        case 64: launch_width<64>(d, half, synth, in, n, out); break;
+        case 16: launch_width<16>(d, half, synth, mma, in, n, out); break;
+        case 32: launch_width<32>(d, half, synth, mma, in, n, out); break;
+        case 64: launch_width<64>(d, half, synth, mma, in, n, out); break;
         default: std::fprintf(stderr, "error: hidden width %d not instantiated\n", d.hidden); std::exit(2);
     }
 }
 
 // Median over repeats of CUDA-event time of one launch, after warm-up launches.
-double time_kernel(const Device& d, bool half, bool synth, Inputs in, long long n, float* out, int warmup,
+double time_kernel(const Device& d, bool half, bool synth, bool mma, Inputs in, long long n, float* out, int warmup,
                    int repeats) {
-    for (int i = 0; i < warmup; ++i) launch(d, half, synth, in, n, out);
+    for (int i = 0; i < warmup; ++i) launch(d, half, synth, mma, in, n, out);
     check(cudaDeviceSynchronize(), "warm-up");
     cudaEvent_t a, b;
     check(cudaEventCreate(&a), "event");
@@ -236,7 +289,7 @@ double time_kernel(const Device& d, bool half, bool synth, Inputs in, long long 
     std::vector<double> ms;
     for (int i = 0; i < repeats; ++i) {
         check(cudaEventRecord(a), "record");
-        launch(d, half, synth, in, n, out);
+        launch(d, half, synth, mma, in, n, out);
         check(cudaEventRecord(b), "record");
         check(cudaEventSynchronize(b), "sync");
         float t = 0;
@@ -310,6 +363,12 @@ int run(int argc, char** argv) {
             ",\n  \"warmup\": " + std::to_string(a.warmup) + ",\n";
     const Device d = upload(m);
     const bool half = a.dequant == "half";
+    const bool tensor_cores = prop.major >= 8;   // mma.sync m16n8k32 s8: sm_80 and newer
+    if (a.kernel == "mma" && !tensor_cores)
+        throw qtp_host::Error(std::string("--kernel mma needs sm_80 or newer; this GPU is sm_") +
+                              std::to_string(prop.major) + std::to_string(prop.minor));
+    const bool mma = a.kernel == "mma";
+    json += "  \"kernel\": \"" + a.kernel + "\",\n";
 
     if (n_in) {
         unsigned char* din = nullptr;
@@ -317,8 +376,8 @@ int run(int argc, char** argv) {
         check(cudaMalloc(&din, input.size()), "cudaMalloc input");
         check(cudaMalloc(&dout, n_in * 12), "cudaMalloc output");
         check(cudaMemcpy(din, input.data(), input.size(), cudaMemcpyHostToDevice), "copy input");
-        const double ms = time_kernel(d, half, a.synthesis, Inputs{din, packing, lift}, static_cast<long long>(n_in), dout,
-                                      a.warmup, a.repeats);
+        const double ms = time_kernel(d, half, a.synthesis, mma, Inputs{din, packing, lift}, static_cast<long long>(n_in),
+                                      dout, a.warmup, a.repeats);
         std::vector<float> rgb(n_in * 3);
         check(cudaMemcpy(rgb.data(), dout, n_in * 12, cudaMemcpyDeviceToHost), "copy output");
         qtp_host::write_output(a.output, rgb);
@@ -338,19 +397,23 @@ int run(int argc, char** argv) {
             check(cudaMalloc(&dout, n * 12), "cudaMalloc frame output");
             check(cudaMemcpy(din, h.data(), h.size(), cudaMemcpyHostToDevice), "copy frame input");
             const Inputs in{din, pk, lift};
-            const double t32 = time_kernel(d, false, false, in, n, dout, a.warmup, a.repeats);
-            const double t16 = time_kernel(d, true, false, in, n, dout, a.warmup, a.repeats);
-            json += std::string(first ? "" : ", ") + "{\"width\": " + std::to_string(frames[f].first) +
-                    ", \"height\": " + std::to_string(frames[f].second) + ", \"packing\": \"" +
-                    qtp_host::kPackingName[pk] + "\", \"fp32_ms\": " + std::to_string(t32) + ", \"half_ms\": " +
-                    std::to_string(t16);
-            first = false;
-            if (d.has_synth) {
-                const double s32 = time_kernel(d, false, true, in, n, dout, a.warmup, a.repeats);
-                const double s16 = time_kernel(d, true, true, in, n, dout, a.warmup, a.repeats);
-                json += ", \"synth_fp32_ms\": " + std::to_string(s32) + ", \"synth_half_ms\": " + std::to_string(s16);
+            // Both kernels on the same inputs, side by side (the tensor-core one where the GPU has them).
+            for (int kk = 0; kk < (tensor_cores ? 2 : 1); ++kk) {
+                const bool km = kk == 1;
+                const double t32 = time_kernel(d, false, false, km, in, n, dout, a.warmup, a.repeats);
+                const double t16 = time_kernel(d, true, false, km, in, n, dout, a.warmup, a.repeats);
+                json += std::string(first ? "" : ", ") + "{\"width\": " + std::to_string(frames[f].first) +
+                        ", \"height\": " + std::to_string(frames[f].second) + ", \"kernel\": \"" +
+                        (km ? "mma" : "dp4a") + "\", \"packing\": \"" + qtp_host::kPackingName[pk] +
+                        "\", \"fp32_ms\": " + std::to_string(t32) + ", \"half_ms\": " + std::to_string(t16);
+                first = false;
+                if (d.has_synth) {
+                    const double s32 = time_kernel(d, false, true, km, in, n, dout, a.warmup, a.repeats);
+                    const double s16 = time_kernel(d, true, true, km, in, n, dout, a.warmup, a.repeats);
+                    json += ", \"synth_fp32_ms\": " + std::to_string(s32) + ", \"synth_half_ms\": " + std::to_string(s16);
+                }
+                json += "}";
             }
-            json += "}";
             cudaFree(din);
             cudaFree(dout);
         }

@@ -206,22 +206,37 @@ def test_kernel_maps_directions_like_the_emulator(binary, export, tmp_path, lift
 
 
 @pytest.mark.skipif(not kernel.gpu_available(), reason="no NVIDIA GPU: the CPU suite checks the contract via the emulator")
-def test_kernel_from_directions_equals_emulator(binary, export):
-    uv, wo, wi = _edge_directions(seed=4, n=1 << 20)
+@pytest.mark.parametrize("which", kernel.KERNELS)
+def test_kernel_from_directions_equals_emulator(binary, export, which):
+    uv, wo, wi = _edge_directions(seed=4, n=(1 << 20) + 5)    # not a whole number of warps
     em = emu.load(export)
-    rgb, _ = kernel.run_kernel(export, kernel.pack_directions(uv, wo, wi), repeats=1, warmup=0, lift=em.lift)
+    rgb, _ = kernel.run_kernel(export, kernel.pack_directions(uv, wo, wi), repeats=1, warmup=0, lift=em.lift,
+                               kernel=which)
     assert np.array_equal(rgb.view(np.uint32), em.evaluate(uv, wo, wi).view(np.uint32))
 
 
+@needs_nvcc
+def test_kernel_option(binary, export):
+    r = _run(binary, "--export", export, "--dry-run", "--kernel", "mma")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["dry_run"] is True
+    r = _run(binary, "--export", export, "--dry-run", "--kernel", "wmma")
+    assert r.returncode == 2 and "--kernel must be dp4a or mma" in r.stderr
+ in c3.
+    assert (f("a_row", 5, 0), f("a_kword", 5, 0)) == (1, 1) and (f("a_row", 5, 3), f("a_kword", 5, 3)) == (9, 5)
+    assert (f("b_col", 5), f("b_kword", 5, 1)) == (1, 5) and (f("c_row", 5, 3), f("c_col", 5, 3)) == (9, 3)
+
+
 @pytest.mark.skipif(not kernel.gpu_available(), reason="no NVIDIA GPU: the CPU suite checks the contract via the emulator")
+@pytest.mark.parametrize("which", kernel.KERNELS)
 @pytest.mark.parametrize("dequant", emu.DEQUANTS)
 @pytest.mark.parametrize("packing", kernel.PACKINGS)
-def test_kernel_equals_emulator(binary, export, dequant, packing):
+def test_kernel_equals_emulator(binary, export, dequant, packing, which):
     rng = np.random.default_rng(1)
     n = 1 << 20
     packed = kernel.pack_inputs(rng.uniform(-3, 3, (n, 2)), rng.uniform(0, 1, (n, 2)), rng.uniform(0, 1, (n, 2)),
                                 packing)
-    rgb, _ = kernel.run_kernel(export, packed, dequant=dequant, repeats=1, warmup=0)
+    rgb, _ = kernel.run_kernel(export, packed, dequant=dequant, repeats=1, warmup=0, kernel=which)
     ref = emu.load(export).infer(*kernel.unpack_inputs(packed), dequant=dequant)
     assert np.array_equal(rgb.view(np.uint32), ref.view(np.uint32))
 

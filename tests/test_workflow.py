@@ -105,6 +105,13 @@ def test_make_benchmarks_on_smoke(smoke_build):
     assert infer["export_source"] == "trained" and infer["material"] == "leather"
     ort = infer["backends"]["onnxruntime_qcdq"]
     assert "error" in ort or sum(ort["optimized_graph_ops"].values()) > 0
+    # The integer peer: every matrix product of the graph that ran is an integer op.
+    ops = infer["backends"]["onnxruntime_integer"]["optimized_graph_ops"]
+    assert ops.get("MatMulInteger", 0) + ops.get("com.microsoft.MatMulIntegerToFloat", 0) == 4
+    assert "MatMul" not in ops and "DequantizeLinear" not in ops
+    assert infer["backends"]["onnxruntime_integer"]["mlp"]["equal_fraction_vs_emulator_fp32"] > 0.99
+    ev = infer["backends"]["compiled_auto_fp32_evaluate"]
+    assert ev["end_to_end"]["bit_diff_vs_infer"] == 0 and ev["evaluate_time_over_network_inputs"] > 0
     sc = infer["thread_scaling_end_to_end_fp32"]
     assert sc["1"]["samples_per_s"] > 0 and sc["2"]["samples_per_s"] > 0
     assert json.loads((out / "train.json").read_text())["material"] == "leather"
