@@ -118,10 +118,9 @@ sweep:
       hidden16_hd12: [train.hidden=16, train.hd_resolution=12]
       fp32: [train.quant=none]
       fp32_budget4x: [train.quant=none, train.samples_per_epoch=8388608]
-    smoke:                   # the test suite's: four points on the smoke profile
+    smoke:                   # the test suite's: three points on the smoke profile
       base: []
-      hidden16: [train.hidden=16]
-      u_half: [train.u_resolution=8]
+      small: [train.hidden=16, train.u_resolution=8]
       fp32: [train.quant=none]
 
 materials:

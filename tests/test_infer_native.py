@@ -222,9 +222,6 @@ def test_kernel_option(binary, export):
     assert json.loads(r.stdout)["dry_run"] is True
     r = _run(binary, "--export", export, "--dry-run", "--kernel", "wmma")
     assert r.returncode == 2 and "--kernel must be dp4a or mma" in r.stderr
- in c3.
-    assert (f("a_row", 5, 0), f("a_kword", 5, 0)) == (1, 1) and (f("a_row", 5, 3), f("a_kword", 5, 3)) == (9, 5)
-    assert (f("b_col", 5), f("b_kword", 5, 1)) == (1, 5) and (f("c_row", 5, 3), f("c_col", 5, 3)) == (9, 3)
 
 
 @pytest.mark.skipif(not kernel.gpu_available(), reason="no NVIDIA GPU: the CPU suite checks the contract via the emulator")

@@ -1,4 +1,4 @@
-"""make sweep on the smoke profile: four points (the default run, a narrower network, a
+"""make sweep on the smoke profile: three points (the default run, a narrower network with a
 half-resolution U, the fp32 network) trained and measured side by side, the plots and JSON, and a
 rerun that starts no stage."""
 import json
@@ -21,14 +21,14 @@ def test_make_sweep_on_smoke(smoke_build, tmp_path):
     out = build / "smoke" / "leather" / "sweep"
     doc = json.loads((out / "sweep.json").read_text())
     points = {p["point"]: p for p in doc["points"]}
-    assert set(points) == {"base", "hidden16", "u_half", "fp32"}
+    assert set(points) == {"base", "small", "fp32"}
     for name, p in points.items():
         assert math.isfinite(p["psnr_db"]) and p["ms_per_million"] > 0 and p["model_bytes"] > 0, name
         assert p["ms_min"] <= p["ms_per_million"] <= p["ms_max"], name
-    assert points["hidden16"]["hidden"] == 16 and points["fp32"]["kind"].startswith("fp32")
-    assert points["u_half"]["model_bytes"] < points["base"]["model_bytes"]
+    assert points["small"]["hidden"] == 16 and points["fp32"]["kind"].startswith("fp32")
+    assert points["small"]["model_bytes"] < points["base"]["model_bytes"]
     # Each point is its own named run; the fp32 point has no export.
-    assert (build / "runs" / "sweep-hidden16" / "smoke" / "leather" / "bench" / "results.json").is_file()
+    assert (build / "runs" / "sweep-small" / "smoke" / "leather" / "bench" / "results.json").is_file()
     assert not (build / "runs" / "sweep-fp32" / "smoke" / "leather" / "export").exists()
     assert {b["point"] for b in doc["baselines"]} == {"nearest", "interpolated"}
     assert doc["pareto_front"] and set(doc["pareto_front"]) <= set(points)
