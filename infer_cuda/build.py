@@ -36,13 +36,17 @@ def build_cpu(force: bool = False) -> Path:
     return CPU.build(force)
 
 
-def build_cuda(force: bool = False, archs=CUDA_ARCHS, output: Path | None = None) -> Path:
+def build_cuda(force: bool = False, archs=CUDA_ARCHS, output: Path | None = None,
+               compile_check: bool = False) -> Path:
     """The host program for `archs` (default: all three, at build/infer_cuda/qtp_infer), or
-    for fewer archs at `output` (a compile check that costs a third per arch left out)."""
-    if tuple(archs) == CUDA_ARCHS and output is None:
+    for fewer archs at `output` (a compile check that costs a third per arch left out). With
+    compile_check, one instance of each kernel (width 32, half, synthesis: every branch of the
+    source compiled and warning-checked, nothing else); its --dry-run works for any export."""
+    if tuple(archs) == CUDA_ARCHS and output is None and not compile_check:
         return CUDA.build(force)
+    flags = cuda_flags(archs) + (("-DQTP_COMPILE_CHECK=1",) if compile_check else ())
     target = NativeTarget(CUDA.name, Path(output) if output else CUDA.output, CUDA.compiled,
-                          CUDA.sources, cuda_flags(archs), "nvcc")
+                          CUDA.sources, flags, "nvcc")
     return target.build(force)
 
 

@@ -251,6 +251,11 @@ void launch_synth(const Device& d, bool half, bool mma, Inputs in, long long n, 
 #define QTP_LAUNCH(KERNEL, HALF) \
     KERNEL<HID, HALF, SYNTH><<<blocks, kThreads>>>(in.data, in.packing, in.lift, n, d.weights, d.p[0], d.p[1], d.p[2], \
                                                    d.prm, d.sy, out)
+#ifdef QTP_COMPILE_CHECK
+    (void)half;
+    if (mma) QTP_LAUNCH(qtp_kernel_mma, true);
+    else QTP_LAUNCH(qtp_kernel, true);
+#else
     if (mma) {
         if (half) QTP_LAUNCH(qtp_kernel_mma, true);
         else QTP_LAUNCH(qtp_kernel_mma, false);
@@ -258,6 +263,7 @@ void launch_synth(const Device& d, bool half, bool mma, Inputs in, long long n, 
         if (half) QTP_LAUNCH(qtp_kernel, true);
         else QTP_LAUNCH(qtp_kernel, false);
     }
+#endif
 #undef QTP_LAUNCH
 }
 
@@ -270,12 +276,26 @@ void launch_width(const Device& d, bool half, bool synth, bool mma, Inputs in, l
 // One instantiation per hidden width the export format allows (host_io.h checks the width).
 // mma: the tensor-core kernel (sm_80 and newer; run() checks).
 void launch(const Device& d, bool half, bool synth, bool mma, Inputs in, long long n, float* out) {
+#ifdef QTP_COMPILE_CHECK
+    // The test suite's compile check (build_cuda(compile_check=True)): one instance of each kernel,
+    // width 32 with half dequant and synthesis, whose code holds every branch of the others (they
+    // differ by compile-time constants only), at a tenth of the compile time. make cuda builds all.
+    if (d.hidden == 32 && half && synth) {
+        if (mma) launch_synth<32, true>(d, true, true, in, n, out);
+        else launch_synth<32, true>(d, true, false, in, n, out);
+        return;
+    }
+    std::fprintf(stderr, "error: a compile-check build runs width 32, half, synthesis only (make cuda builds all)\n");
+    std::exit(2);
+#else
+
     switch (d.hidden) {
         case 16: launch_width<16>(d, half, synth, mma, in, n, out); break;
         case 32: launch_width<32>(d, half, synth, mma, in, n, out); break;
         case 64: launch_width<64>(d, half, synth, mma, in, n, out); break;
         default: std::fprintf(stderr, "error: hidden width %d not instantiated\n", d.hidden); std::exit(2);
     }
+#endif
 }
 
 // Median over repeats of CUDA-event time of one launch, after warm-up launches.

@@ -42,7 +42,7 @@ def pytest_collection_finish(session):
     folder = Path(tempfile.mkdtemp(prefix="qtp-cuda-check-"))
     out = folder / "qtp_infer"
     code = ("import sys; from infer_cuda.build import build_cuda; "
-            f"build_cuda(archs=('90',), output={str(out)!r})")
+            f"build_cuda(archs=('90',), output={str(out)!r}, compile_check=True)")
     log = open(folder / "nvcc.log", "w+")
     _CUDA_CHECK.update(output=out, log=log, folder=folder, proc=subprocess.Popen(
         [sys.executable, "-c", code], cwd=REPO, stdout=log, stderr=subprocess.STDOUT))

@@ -34,15 +34,18 @@ def binary(tmp_path_factory):
         pytest.skip("nvcc not installed")
     # A warning fails the build (BuildError): a current stamp means these exact sources and
     # flags compiled with empty compiler output. On a GPU machine, and wherever make cuda
-    # already built it, that is the three-arch program; without a GPU the suite compiles for
-    # sm_90 alone into a temporary folder (each arch costs about 25 s of nvcc here).
+    # already built it, that is the three-arch program; without a GPU the suite compiles one
+    # instance of each kernel for sm_90 (build_cuda(compile_check=True): every line of the
+    # source compiled and warning-checked) into a temporary folder; all widths and variants
+    # for three archs cost about 5 minutes of nvcc here.
     # conftest starts that compile with the session, so it overlaps the other tests.
     if kernel.gpu_available() or build.CUDA.is_current():
         return build.build_cuda()
     from conftest import background_cuda_build
     started = background_cuda_build()
     if started is None:
-        return build.build_cuda(archs=("90",), output=tmp_path_factory.mktemp("cuda") / "qtp_infer")
+        return build.build_cuda(archs=("90",), output=tmp_path_factory.mktemp("cuda") / "qtp_infer",
+                                compile_check=True)
     path, failure = started
     if failure is not None:
         pytest.fail(f"the CUDA sources do not compile cleanly for sm_90:\n{failure}")
