@@ -462,21 +462,36 @@ QTP_TARGET_AVX2 void mlp_block_avx2(const Prepared& P, const uint32_t in0[kGroup
         const int n_out = l == kLayers - 1 ? kOut : H;
         uint32_t (*dst)[kBlock] = bufs[l & 1];
         for (int half8 = 0; half8 < 2; ++half8) {
-            __m256i xe[kGroupsH > kGroups0 ? kGroupsH : kGroups0], xo[kGroupsH > kGroups0 ? kGroupsH : kGroups0];
-            for (int g = 0; g < groups; ++g)
-                split_avx2(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(src[g] + 8 * half8)), xe[g], xo[g]);
+            constexpr int kG = kGroupsH > kGroups0 ? kGroupsH : kGroups0;
+            __m256i xe[kG], xo[kG], xw[kG];
+            // Layer 1's inputs are signed: sign-extended byte pairs through vpmaddwd. The hidden
+            // layers' inputs are requantized ReLU outputs in [0, 127], so vpmaddubsw (unsigned
+            // times signed bytes, adjacent pairs summed to int16: at most 2·127·127 = 32258, never
+            // saturating) and vpmaddwd by ones give the dp4a word in two steps.
+            for (int g = 0; g < groups; ++g) {
+                xw[g] = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(src[g] + 8 * half8));
+                if (l == 0) split_avx2(xw[g], xe[g], xo[g]);
+            }
+            const __m256i ones16 = _mm256_set1_epi16(1);
             const __m256 deq = _mm256_set1_ps(m.deq[l]);
             const __m256 inv = _mm256_set1_ps(l < kLayers - 1 ? m.inv_s_in[l + 1] : 0.0f);
             __m256i word = zero;
             for (int o = 0; o < n_out; ++o) {
                 __m256i acc = zero;
                 const size_t base = woff + static_cast<size_t>(o) * groups;
-                for (int g = 0; g < groups; ++g) {
-                    int32_t we, wo;
-                    std::memcpy(&we, &P.w16e[2 * (base + g)], 4);
-                    std::memcpy(&wo, &P.w16o[2 * (base + g)], 4);
-                    acc = _mm256_add_epi32(acc, _mm256_madd_epi16(xe[g], _mm256_set1_epi32(we)));
-                    acc = _mm256_add_epi32(acc, _mm256_madd_epi16(xo[g], _mm256_set1_epi32(wo)));
+                if (l == 0) {
+                    for (int g = 0; g < groups; ++g) {
+                        int32_t we, wo;
+                        std::memcpy(&we, &P.w16e[2 * (base + g)], 4);
+                        std::memcpy(&wo, &P.w16o[2 * (base + g)], 4);
+                        acc = _mm256_add_epi32(acc, _mm256_madd_epi16(xe[g], _mm256_set1_epi32(we)));
+                        acc = _mm256_add_epi32(acc, _mm256_madd_epi16(xo[g], _mm256_set1_epi32(wo)));
+                    }
+                } else {
+                    for (int g = 0; g < groups; ++g) {
+                        const __m256i pairs = _mm256_maddubs_epi16(xw[g], _mm256_set1_epi32(P.w32[base + g]));
+                        acc = _mm256_add_epi32(acc, _mm256_madd_epi16(pairs, ones16));
+                    }
                 }
                 if (l == kLayers - 1) {
                     alignas(32) float y[8];
