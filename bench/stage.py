@@ -83,6 +83,9 @@ def run_benchmark(ctx: StageContext):
 
     cfg = ctx.cfg
     b = cfg.bench
+    # A missing or corrupt export file stops the stage here, before torch and the dataset load.
+    from pipeline.formats.export import load as load_export
+    load_export(ctx.dir("export"))
     ds = dataset.load(ctx.dir("synth"))
     ref = np.asarray(ds.heldout_images, dtype=np.float32)
     k, r = ref.shape[0], int(ds.resolution)
