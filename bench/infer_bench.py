@@ -56,6 +56,23 @@ def timed(fn, warmup: int, repeats: int) -> dict:
     return {"median_s": float(np.median(ts)), "repeat_s": ts, "median_cpu_s": float(np.median(cs))}
 
 
+def interleaved(fns, warmup: int, repeats: int) -> list[dict]:
+    """timed() for several calls whose repeats alternate, so that drift of the machine hits all
+    alike."""
+    for _ in range(warmup):
+        for fn in fns:
+            fn()
+    ts, cs = [[] for _ in fns], [[] for _ in fns]
+    for _ in range(repeats):
+        for j, fn in enumerate(fns):
+            c0, t0 = time.process_time(), time.perf_counter()
+            fn()
+            ts[j].append(time.perf_counter() - t0)
+            cs[j].append(time.process_time() - c0)
+    return [{"median_s": float(np.median(t)), "repeat_s": t, "median_cpu_s": float(np.median(c))}
+            for t, c in zip(ts, cs)]
+
+
 def rate(entry: dict, n: int) -> dict:
     entry["samples"] = n
     entry["samples_per_s"] = n / entry["median_s"]
@@ -107,14 +124,15 @@ def run(export: Path | None, samples: int, numpy_samples: int, warmup: int, repe
         B[f"numpy_{dq}"] = {"end_to_end": e2e, "mlp": mlp}
         log.info(f"numpy reference {dq}: end to end {e2e['samples_per_s'] / 1e6:.2f} M samples/s")
 
-    # evaluate(): directions in (random, every length), mapped inside the compiled path. Its
-    # network inputs are the ones the end-to-end row above is timed on, so the two rows do the
-    # same network work and their ratio is the cost of the mapping.
+    # evaluate(): directions in (random, every length), mapped inside the compiled path; beside
+    # it, infer on those pairs' own network inputs, the same network work, repeats interleaved:
+    # their ratio is the cost of the mapping.
     pairs_wo = rng.normal(size=(samples, 3)).astype(np.float32)
     pairs_wi = rng.normal(size=(samples, 3)).astype(np.float32)
     dh2, dd2 = compiled.network_inputs(pairs_wo, pairs_wi)
-    ev = rate(timed(lambda: compiled.evaluate(uv, pairs_wo, pairs_wi, "fp32"), warmup, repeats), samples)
-    net = rate(timed(lambda: compiled.infer(uv, dh2, dd2, "fp32"), warmup, repeats), samples)
+    ev, net = (rate(t, samples) for t in interleaved(
+        [lambda: compiled.evaluate(uv, pairs_wo, pairs_wi, "fp32"), lambda: compiled.infer(uv, dh2, dd2, "fp32")],
+        warmup, repeats))
     ev["bit_diff_vs_infer"] = bit_diff(compiled.evaluate(uv, pairs_wo, pairs_wi, "fp32"),
                                        compiled.infer(uv, dh2, dd2, "fp32"))
     B["compiled_auto_fp32_evaluate"] = {
