@@ -93,6 +93,20 @@ class UboBtf:
         """[L, 3] float64 unit vectors towards the light (the project's wi)."""
         return angles_to_directions(self.light_angles)
 
+    @property
+    def n_pairs(self) -> int:
+        return self.n_views * self.n_lights
+
+    def pair_directions(self) -> tuple[np.ndarray, np.ndarray]:
+        """(wo, wi) [V·L, 3] of every pair, pair k = view·L + light (the measured-source
+        interface shared with exr_folder.ExrFolderBtf)."""
+        v, l = np.divmod(np.arange(self.n_pairs), self.n_lights)
+        return self.view_directions()[v], self.light_directions()[l]
+
+    def pair_image(self, k: int) -> np.ndarray:
+        view, light = divmod(int(k), self.n_lights)
+        return self.image(view, light)
+
     def channel_values(self, view: int, light: int) -> np.ndarray:
         """[H, W, 3] float64: the three stored channels of one (view, light) pair, before the
         colour model."""
