@@ -16,12 +16,12 @@ import math
 import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 from bench.results import commit, jsonable, machine, output_json, sized, versions
+from bench.timing import interleaved
 from infer_cuda import emulator as emu
 from bench import onnx_peer
 from infer_cuda import kernel
@@ -45,32 +45,7 @@ def find_export(build: Path, profile: str, material: str) -> Path | None:
 def timed(fn, warmup: int, repeats: int) -> dict:
     """Wall time (median of repeats after warm-up) and CPU time of the process (all threads):
     on a shared machine the second says what the code costs, the first what a user waits."""
-    for _ in range(warmup):
-        fn()
-    ts, cs = [], []
-    for _ in range(repeats):
-        c0, t0 = time.process_time(), time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-        cs.append(time.process_time() - c0)
-    return {"median_s": float(np.median(ts)), "repeat_s": ts, "median_cpu_s": float(np.median(cs))}
-
-
-def interleaved(fns, warmup: int, repeats: int) -> list[dict]:
-    """timed() for several calls whose repeats alternate, so that drift of the machine hits all
-    alike."""
-    for _ in range(warmup):
-        for fn in fns:
-            fn()
-    ts, cs = [[] for _ in fns], [[] for _ in fns]
-    for _ in range(repeats):
-        for j, fn in enumerate(fns):
-            c0, t0 = time.process_time(), time.perf_counter()
-            fn()
-            ts[j].append(time.perf_counter() - t0)
-            cs[j].append(time.process_time() - c0)
-    return [{"median_s": float(np.median(t)), "repeat_s": t, "median_cpu_s": float(np.median(c))}
-            for t, c in zip(ts, cs)]
+    return interleaved([fn], warmup, repeats)[0]
 
 
 def rate(entry: dict, n: int) -> dict:

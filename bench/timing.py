@@ -1,4 +1,5 @@
-"""Run-time measurement: warm-up calls, then repeats, median time per million samples."""
+"""Run-time measurement: warm-up calls, then repeats, median time per million samples; several
+calls with their repeats interleaved."""
 from __future__ import annotations
 
 import time
@@ -31,3 +32,21 @@ def time_per_million(fn, n_samples: int, warmup: int, repeats: int) -> dict:
     median = float(np.median(times))
     return {"repeat_s": times, "median_s": median, "samples": int(n_samples),
             "s_per_million": median * 1e6 / int(n_samples)}
+
+
+def interleaved(fns, warmup: int, repeats: int) -> list[dict]:
+    """Warm-up calls of every fn, then `repeats` rounds calling each once, so that drift of the
+    machine hits all alike. Per fn: wall-time repeats and median, and the median CPU time of the
+    process (all threads)."""
+    for _ in range(int(warmup)):
+        for fn in fns:
+            fn()
+    ts, cs = [[] for _ in fns], [[] for _ in fns]
+    for _ in range(int(repeats)):
+        for j, fn in enumerate(fns):
+            c0, t0 = time.process_time(), time.perf_counter()
+            fn()
+            ts[j].append(time.perf_counter() - t0)
+            cs[j].append(time.process_time() - c0)
+    return [{"median_s": float(np.median(t)), "repeat_s": t, "median_cpu_s": float(np.median(c))}
+            for t, c in zip(ts, cs)]

@@ -232,12 +232,17 @@ class Emulator:
         if not n:
             return
         p = (lambda a: None if a is None else _ptr(a))
-        used = self._lib.qtp_run(ctypes.byref(self._cmodel), p(uv), p(h2), p(d2), p(f), n,
-                                 1 if dequant == "half" else 0, _ptr(out), self.threads, ISAS[self.isa])
+        self._check_used("qtp_run", self._lib.qtp_run(ctypes.byref(self._cmodel), p(uv), p(h2), p(d2), p(f), n,
+                                                       1 if dequant == "half" else 0, _ptr(out), self.threads,
+                                                       ISAS[self.isa]))
+
+    def _check_used(self, fn: str, used: int) -> None:
+        """The compiled entry points return the ISA used, -1 for an ISA this CPU lacks, -2 for a
+        hidden width not compiled."""
         if used == -2:
-            raise RuntimeError(f"qtp_run: hidden width {self.model.layer_sizes[1]} not compiled")
+            raise RuntimeError(f"{fn}: hidden width {self.model.layer_sizes[1]} not compiled")
         if used < 0:
-            raise RuntimeError(f"qtp_run: isa {self.isa!r} not supported here")
+            raise RuntimeError(f"{fn}: isa {self.isa!r} not supported here")
 
     def infer(self, uv, h2, d2, dequant: str = "fp32") -> np.ndarray:
         """6D inputs (uv, h2, d2) -> RGB, fused (the kernel's work per sample; the compiled path
@@ -268,15 +273,13 @@ class Emulator:
         (pipeline.reference.network_inputs), computed by this implementation."""
         if self.impl == "numpy":
             return ref.network_inputs(wo, wi, self.lift)
-        _, _, wo_f, wi_f = self._directions(np.zeros(2, np.float32), wo, wi)
-        shape = np.broadcast_shapes(np.shape(wo)[:-1], np.shape(wi)[:-1])
+        shape, _, wo_f, wi_f = self._directions(np.zeros(2, np.float32), wo, wi)   # uv () broadcasts
         h2 = np.empty((wo_f.shape[0], 2), np.float32)
         d2 = np.empty_like(h2)
         if wo_f.shape[0]:
-            used = self._lib.qtp_dir_inputs(_ptr(wo_f), _ptr(wi_f), wo_f.shape[0], ref.LIFT_CODES[self.lift],
-                                            _ptr(h2), _ptr(d2), self.threads, ISAS[self.isa])
-            if used < 0:
-                raise RuntimeError(f"qtp_dir_inputs: isa {self.isa!r} not supported here")
+            self._check_used("qtp_dir_inputs", self._lib.qtp_dir_inputs(
+                _ptr(wo_f), _ptr(wi_f), wo_f.shape[0], ref.LIFT_CODES[self.lift], _ptr(h2), _ptr(d2),
+                self.threads, ISAS[self.isa]))
         return h2.reshape(shape + (2,)), d2.reshape(shape + (2,))
 
     def evaluate(self, uv, wo, wi, dequant: str = "fp32") -> np.ndarray:
@@ -290,13 +293,9 @@ class Emulator:
         shape, uv, wo, wi = self._directions(uv, wo, wi)
         out = np.empty((uv.shape[0], 3), np.float32)
         if out.shape[0]:
-            used = self._lib.qtp_run_dirs(ctypes.byref(self._cmodel), _ptr(uv), _ptr(wo), _ptr(wi), out.shape[0],
-                                          ref.LIFT_CODES[self.lift], 1 if dequant == "half" else 0, _ptr(out),
-                                          self.threads, ISAS[self.isa])
-            if used == -2:
-                raise RuntimeError(f"qtp_run_dirs: hidden width {self.model.layer_sizes[1]} not compiled")
-            if used < 0:
-                raise RuntimeError(f"qtp_run_dirs: isa {self.isa!r} not supported here")
+            self._check_used("qtp_run_dirs", self._lib.qtp_run_dirs(
+                ctypes.byref(self._cmodel), _ptr(uv), _ptr(wo), _ptr(wi), out.shape[0], ref.LIFT_CODES[self.lift],
+                1 if dequant == "half" else 0, _ptr(out), self.threads, ISAS[self.isa]))
         return out.reshape(shape + (3,))
 
 

@@ -1,6 +1,6 @@
 """Thin Python side of the CUDA host program (build/infer_cuda/qtp_infer): packs its inputs
-(network inputs as fp32, fp16 or unorm16, or directions as fp32) and writes the input file, runs it, reads outputs and timings. Formats
-are described in host_io.h and docs/contract.md."""
+(network inputs as fp32, fp16 or unorm16, or directions as fp32), writes the input file, runs
+it, reads outputs and timings. Formats are described in host_io.h and docs/contract.md."""
 from __future__ import annotations
 
 import json

@@ -140,7 +140,8 @@ def network_inputs(wo, wi, lift: str):
     difference vectors of view wo and light wi [..., 3], as the fixed fp32 sequence of the
     contract (docs/contract.md, "Directions"), which the compiled emulator and the kernel follow
     too. wo and wi are normalized first; a zero or non-finite direction, and wo + wi = 0, give
-    the pole. pipeline.directions computes the same maps in any precision (to ~2e-7 here)."""
+    the pole. pipeline.directions computes the same maps in float64: they agree to 2e-6 for h2
+    and to 1e-5 for d2 away from the pole of h (tests/test_infer_directions.py)."""
     if lift not in LIFT_CODES:
         raise ValueError(f"lift {lift!r} is not one of {', '.join(LIFT_CODES)}")
     f32 = np.float32
