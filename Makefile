@@ -12,7 +12,7 @@ BUILD    := $(or $(BTF_BUILD),build)
 FORCED    = $(if $(and $(filter 1 yes true,$(FORCE)),$(filter $@ all,$(MAKECMDGOALS))),--force)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup names synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy clean
+.PHONY: help setup names import synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy clean
 
 # A stage's target fails with a message until its module exists.
 define stage
@@ -40,6 +40,12 @@ names: $(READY)
 
 synth: names ## render the BTF dataset of MATERIAL (EXR + manifest + packed cache)
 	$(call stage,synth)
+
+# The imported material is named by MATERIAL when given on the command line, else by the file.
+import: $(READY) ## import a measured BTF as a material: BTF=file.btf (UBO2014) or BTF=folder (EXRs + pairs.csv/json)
+	@if [ -z "$(BTF)" ]; then echo "make import needs BTF=path: a UBO2014 .btf file, or a folder of EXR images with pairs.csv or pairs.json (docs/measured.md)" >&2; exit 2; fi
+	$(PY) -m synth.import_btf "$(BTF)" $(if $(filter command line environment,$(origin MATERIAL)),--material $(MATERIAL)) \
+	  --profile $(PROFILE) --build-dir $(BUILD) $(if $(SET),$(foreach s,$(SET),--set $(s))) $(IMPORT_ARGS) $(FORCED)
 
 train: synth ## quantization-aware training of the triple-plane model
 	$(call stage,train)

@@ -230,7 +230,7 @@ def _main(argv) -> int:
     args = ap.parse_args(argv)
     sized(args, {"samples": (FRAME_1080P, 1 << 15), "numpy_samples": (1 << 18, 1 << 13),
                  "repeats": (7, 2)})
-    cfg = load_config(args.profile, args.material)
+    cfg = load_config(args.profile, args.material, build_dir=args.build_dir)
     build = build_root(args.build_dir)
     out = output_json(args, "infer")
     export = Path(args.export) if args.export else find_export(build, cfg.profile, cfg.material_name)

@@ -24,8 +24,14 @@ log = get_logger("bench.report")
 SUMMARY_DIR = "summary"
 PAPER_NOTE = (f"For context, the paper reports {plots.PAPER_QTP_PSNR_DB} dB mean PSNR for its "
               "quantized triple-plane model on measured UBO2014 materials at 800² texels, and "
-              "0.183 ms per 1920×1080 frame on an RTX 4090; the figures here are synthetic "
-              "materials at this profile's size, timed on this machine.")
+              "0.183 ms per 1920×1080 frame on an RTX 4090; the figures here are {what} "
+              "at this profile's size, timed on this machine.")
+
+
+def paper_note(results: dict | None = None) -> str:
+    measured = (results or {}).get("dataset", {}).get("source") == "measured"
+    return PAPER_NOTE.format(what="an imported measured BTF" if measured
+                             else "synthetic materials")
 _CSS = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
         "table{border-collapse:collapse;font-size:13px;margin:1em 0}"
         "th,td{border:1px solid #bbb;padding:3px 8px;text-align:right}"
@@ -130,7 +136,9 @@ def size_line(results: dict) -> str:
         return "Model size: not recorded."
     text = f"Model size: {model / 1e6:.2f} MB (int8 weights, fp32 planes and scales)"
     if grid:
-        text += (f" against {grid / 1e6:.0f} MB for the grid of rendered images in half floats: "
+        what = ("the measured training images" if results.get("dataset", {}).get("source")
+                == "measured" else "the grid of rendered images")
+        text += (f" against {grid / 1e6:.0f} MB for {what} in half floats: "
                  f"compression {grid / model:.0f}:1")
     return text + "."
 
@@ -188,10 +196,11 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
         f"{inf['identical_bytes']}.",
         "PSNR and SSIM on display values (clip to [0,1], sRGB, data range 1); FLIP is HDR-FLIP "
         f"on linear values, for the shipped model ({shipped}) only; means are over images.",
-        PAPER_NOTE,
+        paper_note(results),
     ]
     used = pairs_used(results)
-    legend = tables.legend_table([*bt["backend"], *(b["name"] for b in results.get("baselines", []))])
+    legend = tables.legend_table([*bt["backend"], *(b["name"] for b in results.get("baselines", []))],
+                                 results.get("dataset", {}).get("kind", "concentric"))
     base_note = ("The model beside non-neural baselines on the same test pairs; bytes: what each "
                  "keeps (the model's planes and weights, the baselines' whole half-float grid); "
                  "grid_psnr_db: the model on a sample of training pairs (the baselines reproduce "
@@ -356,7 +365,7 @@ def write_summary(profile_dir: Path) -> Path:
     acc = _runs_shown(tables.accuracy_table(results))
     tables.write_table(acc, out / "accuracy")
     md = [f"# {title}", "", f"Materials: {mats}.", f"Machine: {_machine_line(results[0])}.", "",
-          PAPER_NOTE, ""]
+          paper_note(), ""]
     run_rows = pd.DataFrame([{"run": r["run"], "material": r["material"],
                               "overrides": _run_overrides(r)} for r in results])
     if named:
@@ -452,7 +461,7 @@ def main(argv=None) -> int:
         ap = parser("python -m bench.report", "Summary report across all materials of a "
                     "profile, the default run and every named run side by side.")
         args = ap.parse_args(argv)
-        load_config(args.profile, args.material)     # an unknown profile or material stops here
+        load_config(args.profile, args.material, build_dir=args.build_dir)  # an unknown profile or material stops here
         try:
             out = write_summary(build_root(args.build_dir) / args.profile)
         except FileNotFoundError as e:

@@ -178,6 +178,9 @@ def run_benchmark(ctx: StageContext):
         "commit": commit(),
         "config": {"bench": cfg.section_dict("bench"), "infer": cfg.section_dict("infer")},
         "dataset_hash": ds.hash,
+        "dataset": {"kind": ds.grid_kind, "training_pairs": ds.n_pairs,
+                    "source": "measured" if ds.manifest.get("renderer", {}).get("name") == "import"
+                    else "rendered"},
         "heldout": {"pairs": k, "resolution": r, "wo": np.asarray(ds.heldout_wo).tolist(),
                     "wi": np.asarray(ds.heldout_wi).tolist()},
         "timing": {"samples": b.samples, "warmup": b.warmup, "repeats": b.repeats,

@@ -316,7 +316,7 @@ def main(argv=None) -> int:
                         help="section.key=value (sweep.points=large, sweep.workers=2, ...)")
         ap.add_argument("--build-dir", default=None)
         args = ap.parse_args(argv)
-        cfg = load_config(args.profile, args.material, args.overrides)
+        cfg = load_config(args.profile, args.material, args.overrides, build_dir=args.build_dir)
         if any(not o.strip().startswith("sweep.") for o in args.overrides):
             raise SweepError("bench.sweep: --set takes sweep.* keys only; put other overrides in the points")
         pts = points_of(cfg)

@@ -126,7 +126,7 @@ def _main(argv) -> int:
     ap.add_argument("--out", default=None, help="JSON path (default <build>/benchmarks/synth.json)")
     args = ap.parse_args(argv)
     sized(args, {"repeats": (3, 2)})
-    cfg = load_config(args.profile, args.material)
+    cfg = load_config(args.profile, args.material, build_dir=args.build_dir)
     flat_cfg = load_config(args.profile, args.flat_material)
     build = build_root(args.build_dir)
     out_json = output_json(args, "synth")

@@ -31,8 +31,18 @@ LEGEND = {
 }
 
 
-def legend_table(names) -> pd.DataFrame:
-    return pd.DataFrame([{"name": n, "what it is": LEGEND.get(n, "")} for n in names])
+# Where the training pairs are a list (a measured BTF) the baselines search it instead.
+LEGEND_PAIRS = {
+    "nearest": "no network: the training image whose (view, light) square points are nearest "
+               "(a search over the listed pairs; the dataset has no grid)",
+    "interpolated": "no network: the 16 nearest training images blended with inverse squared "
+                    "distance weights in (view, light) square coordinates (Shepard)",
+}
+
+
+def legend_table(names, grid_kind: str = "concentric") -> pd.DataFrame:
+    legend = {**LEGEND, **(LEGEND_PAIRS if grid_kind == "pairs" else {})}
+    return pd.DataFrame([{"name": n, "what it is": legend.get(n, "")} for n in names])
 
 
 def _spread_ms(timing: dict) -> tuple[float, float]:

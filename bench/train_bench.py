@@ -106,7 +106,7 @@ def _main(argv) -> int:
     sized(args, {"repeats": (3, 2), "epochs": (6, 1), "batches_per_epoch": (128, 4),
                  "profile_steps": (40, 0)})
     log = get_logger("train_bench")
-    cfg = load_config(args.profile, args.material)
+    cfg = load_config(args.profile, args.material, build_dir=args.build_dir)
     from pipeline.formats.dataset import load
     from pipeline.stage import build_root
 

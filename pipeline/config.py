@@ -11,6 +11,8 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
+import re
 import types
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +30,8 @@ DEFAULT_CONFIG = REPO_ROOT / "config.yaml"
 
 # Names the stages register, written here once so that config can validate them without
 # importing the stages (each registry asserts it holds exactly these).
-GENERATORS = ("leather", "fabric", "tiles", "metal", "flat", "image")   # synth/materials.py
+GENERATORS = ("leather", "fabric", "tiles", "metal", "flat", "image",  # synth/materials.py
+              "measured")      # imported, not rendered: synth/importer.py
 RENDERERS = ("mitsuba",)                                              # synth/render.py
 VARIANTS = ("auto", "llvm_ad_rgb", "scalar_rgb")                      # synth/mitsuba_env.py
 QUANTS = ("int8", "none")            # train: Brevitas QAT, or the same network in fp32
@@ -323,8 +326,48 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return parts, value
 
 
+# Materials that `python -m synth.import_btf` registered: <build>/materials/<name>.yaml, each
+# {name: entry} as under config.yaml's materials (generator "measured"). They live with the
+# outputs (make clean forgets them with their datasets); config.yaml's own names come first.
+IMPORTED_DIR = "materials"
+_NAME = re.compile(r"[a-z0-9][a-z0-9_-]{0,63}")
+
+
+def build_root(build_dir=None) -> Path:
+    """The output root: --build-dir, else $BTF_BUILD, else build/ in the repository."""
+    return Path(build_dir) if build_dir else Path(os.environ.get("BTF_BUILD") or REPO_ROOT / "build")
+
+
+def check_material_name(name: str) -> str:
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        raise ConfigError(f"material: {name!r} is not a usable material name; use lower-case "
+                          f"letters, digits, '_' and '-' (at most 64, starting with a letter or digit)")
+    return name
+
+
+def imported_materials(build_dir=None) -> dict:
+    """{name: entry} of the materials registered under <build>/materials/."""
+    folder = build_root(build_dir) / IMPORTED_DIR
+    out = {}
+    for path in sorted(folder.glob("*.yaml")) if folder.is_dir() else []:
+        try:
+            rec = yaml.safe_load(path.read_text(encoding="utf-8"))
+        except (OSError, yaml.YAMLError) as e:
+            raise ConfigError(f"{path}: not a readable material record ({e}); import the BTF "
+                              f"again or delete the file") from None
+        if not (isinstance(rec, Mapping) and list(rec) == [path.stem]
+                and isinstance(rec[path.stem], Mapping)):
+            raise ConfigError(f"{path}: expected one mapping {{{path.stem}: {{...}}}}; import the "
+                              f"BTF again or delete the file")
+        out[path.stem] = dict(rec[path.stem])
+    return out
+
+
 def load_config(profile: str = "default", material: str | None = None, overrides=(),
-                path=None) -> Config:
+                path=None, build_dir=None, imported: bool = True) -> Config:
+    """The settings of one material and profile: config.yaml (or `path`), the profile, the
+    material's own train keys, then `overrides`. Materials registered by an import under the
+    build root count too, unless imported=False."""
     path = Path(path) if path else DEFAULT_CONFIG
     try:
         raw = yaml.safe_load(path.read_text(encoding="utf-8"))
@@ -368,6 +411,8 @@ def load_config(profile: str = "default", material: str | None = None, overrides
         materials = _merge(materials, prof["materials"], f"profiles.{profile}.materials")
     if not materials:
         raise ConfigError("materials: at least one material must be defined")
+    for name, entry in (imported_materials(build_dir) if imported else {}).items():
+        materials.setdefault(name, entry)
 
     mat_name = material or raw.get("default_material")
     if mat_name not in materials:
@@ -434,9 +479,10 @@ def main(argv=None) -> int:
     ap.add_argument("--material", default=None)
     ap.add_argument("--profile", default="default")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--build-dir", default=None)
     args = ap.parse_args(argv)
     try:
-        load_config(args.profile, args.material or None, args.overrides)
+        load_config(args.profile, args.material or None, args.overrides, build_dir=args.build_dir)
     except ConfigError as e:
         print(f"config error: {e}", file=sys.stderr)
         return e.exit_code

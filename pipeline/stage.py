@@ -24,7 +24,7 @@ from pathlib import Path
 import yaml
 
 from . import codegraph
-from .config import REPO_ROOT, Config, ConfigError, load_config, section_hash
+from .config import REPO_ROOT, Config, ConfigError, build_root, load_config, section_hash
 from .errors import EXIT_INTERRUPTED, UserError
 from .console import get_logger
 from .io import TMP_PREFIX, read_json, sha256_file, write_json_atomic, write_text_atomic
@@ -328,11 +328,6 @@ RUN_RECORD = "run.json"
 _RUN_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 
 
-def build_root(build_dir=None) -> Path:
-    """The output root: --build-dir, else $BTF_BUILD, else build/ in the repository."""
-    return Path(build_dir) if build_dir else Path(os.environ.get("BTF_BUILD") or REPO_ROOT / "build")
-
-
 def check_run_name(run: str) -> str:
     if not _RUN_NAME.fullmatch(run):
         raise ConfigError(f"run: {run!r} is not a usable run name; use letters, digits, '.', '_' "
@@ -439,7 +434,8 @@ def stage_main(stage: Stage, argv=None, add_arguments=None, configure=None) -> i
     try:
         if configure:
             stage = configure(stage, args)
-        cfg = load_config(args.profile, args.material, args.overrides, args.config)
+        cfg = load_config(args.profile, args.material, args.overrides, args.config,
+                          build_dir=args.build_dir)
         ctx = make_context(stage, cfg, args.build_dir, args.force, args.run)
         if args.run:
             record_run(ctx.root, args.run, cfg, args.overrides)

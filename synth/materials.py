@@ -374,8 +374,27 @@ def _resample_periodic(img: np.ndarray, r: int) -> np.ndarray:
     return top * (1 - fy)[:, None, None] + bot * fy[:, None, None]
 
 
+class Measured:
+    """A measured (or externally rendered) BTF: imported by synth/importer.py, not rendered.
+    Its params are the importer's (IMPORT_PARAMS there); it has no maps."""
+
+    @property
+    def DEFAULTS(self):
+        from .importer import IMPORT_PARAMS
+        return IMPORT_PARAMS
+
+    def files(self, p: Mapping) -> list[Path]:
+        from .importer import source_files
+        return source_files(p)
+
+    def __call__(self, rng, r, p):
+        raise ConfigError("generator 'measured': a measured BTF is imported, it has no maps to "
+                          "render")
+
+
 REGISTRY: dict[str, Callable] = {"leather": Leather(), "fabric": Fabric(), "tiles": Tiles(),
-                                 "metal": Metal(), "flat": Flat(), "image": Image()}
+                                 "metal": Metal(), "flat": Flat(), "image": Image(),
+                                 "measured": Measured()}
 assert tuple(REGISTRY) == GENERATORS, "synth.materials must register exactly pipeline's GENERATORS"
 
 # Keys every generator accepts besides its own table.
@@ -391,7 +410,9 @@ def input_files(material) -> list[Path]:
 def _merged(material, gen) -> dict[str, Any]:
     where = f"materials.{material.name}.params"
     params = dict(material.params)
-    allowed = {**COMMON_PARAMS, **gen.DEFAULTS}
+    # A measured BTF has no BSDF: only the importer's own keys.
+    allowed = dict(gen.DEFAULTS) if material.generator == "measured" \
+        else {**COMMON_PARAMS, **gen.DEFAULTS}
     for k in params:
         if k not in allowed:
             raise ConfigError(f"{where}.{k}: unknown parameter of generator "

@@ -17,6 +17,7 @@ from pipeline.io import (TMP_PREFIX, canonical_json, sha256_bytes, sha256_file, 
 from pipeline.stage import Stage, StageContext, StageError
 
 from pipeline.formats import dataset as ds
+from .importer import import_dataset
 from .materials import generate, input_files
 from .render import REGISTRY as RENDERERS
 
@@ -209,7 +210,7 @@ def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
                      "versions": library_versions()},
         "inputs": {str(p): sha256_file(p) for p in inputs},
         "maps": {m: f"maps/{m}.exr" for m in map_files},
-        "grid": {"pairs": n ** 4, "index": "pair = io*n^2 + ii; direction index i*n + j <-> "
+        "grid": {"kind": "concentric", "pairs": n ** 4, "index": "pair = io*n^2 + ii; direction index i*n + j <-> "
                  "s = ((i+0.5)/n, (j+0.5)/n)",
                  "layout": "grid/view_{io:04d}.exr, rows [ii*R, (ii+1)*R) = pair io*n^2 + ii",
                  "directions": ds.directions_dict(dirs, squares), "files": grid_rels},
@@ -228,7 +229,8 @@ def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
 
 
 class SynthStage(Stage):
-    """Render a material's BTF dataset (grid + held-out pairs) with Mitsuba 3."""
+    """Render a material's BTF dataset (grid + held-out pairs) with Mitsuba 3, or import a
+    measured one (generator 'measured', synth/importer.py)."""
 
     name = "synth"
     sections = SECTIONS
@@ -238,7 +240,10 @@ class SynthStage(Stage):
 
     def run(self, ctx: StageContext) -> None:
         try:
-            render_dataset(ctx.cfg, ctx.out)
+            if ctx.cfg.material.generator == "measured":
+                import_dataset(ctx.cfg, ctx.out, self.code_key())
+            else:
+                render_dataset(ctx.cfg, ctx.out)
         except ds.DatasetError as e:
             raise StageError(str(e)) from None
 

@@ -48,8 +48,9 @@ def fake_dataset(n=2, r=8, k=4, seed=7) -> Dataset:
     h = heldout_pairs(k, seed, n=n, dtype=np.float32)
     v = heldout_pairs(k, seed + 1, n=n, dtype=np.float32)
     return Dataset(folder=Path("fake"), manifest={}, hash="fake-dataset", resolution=r, n_dirs=n,
-                   lift="orthographic", grid_images=_btf(g.wo, g.wi, r), grid_wo=g.wo,
-                   grid_wi=g.wi, heldout_images=_btf(h.wo, h.wi, r), heldout_wo=h.wo,
+                   lift="orthographic", grid_kind="concentric",
+                   grid_images=_btf(g.wo, g.wi, r), grid_wo=g.wo, grid_wi=g.wi,
+                   grid_so=g.so.astype(np.float64), grid_si=g.si.astype(np.float64), heldout_images=_btf(h.wo, h.wi, r), heldout_wo=h.wo,
                    heldout_wi=h.wi, validation_images=_btf(v.wo, v.wi, r), validation_wo=v.wo,
                    validation_wi=v.wi)
 

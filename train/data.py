@@ -6,7 +6,6 @@ import numpy as np
 import torch
 
 from pipeline.directions import square_to_hemisphere
-from pipeline.gridlookup import pair_weights
 from pipeline.reference import network_inputs, texel_uv
 
 from .fastpath import NATIVE, loss_map
@@ -31,8 +30,9 @@ INTERP_RUN = 8
 class TrainSamples:
     """Random (pair, texel) batches. A share `interp` of each batch sits at continuous
     directions, uniform on the view and light squares, with targets blended from the 16 grid
-    images around them (pipeline/gridlookup.py): the model sees every h and d, not only the
-    grid's 10⁴ points. The rest are exact grid pairs. Targets live in the loss's space
+    images around them (pipeline/gridlookup.py; on a dataset of listed pairs, the 16 nearest
+    pairs with Shepard weights): the model sees every h and d, not only the training pairs'
+    points. The rest are exact training pairs. Targets live in the loss's space
     (encode_target): each cached half value is mapped through one 65536-entry table, and the
     blend is taken there, so a highlight in one corner image counts as the loss sees it. Each
     grid pair's h and d square coordinates are computed once."""
@@ -45,7 +45,8 @@ class TrainSamples:
         if not 0.0 <= interp <= 1.0:
             raise ValueError(f"train.interp: {interp} is not in [0, 1]")
         self.n_pairs, self.resolution, self.n_texels = p, r, r * r
-        self.n_dirs, self.lift = int(dataset.n_dirs), dataset.lift
+        self.lift = dataset.lift
+        self.lookup = dataset.lookup()
         self.output_space, self.loss_space, self.interp = output_space, int(loss_space), float(interp)
         self.in_ram = imgs.nbytes <= RAM_LIMIT_BYTES
         # In RAM: one sequential read of the cache (a copy; the memmap is read-only), then
@@ -109,7 +110,7 @@ class TrainSamples:
             r = self.resolution
             row, col = start.index_select(0, which) // r, start.index_select(0, which) % r
             tex_i = row * r + (col + torch.arange(m) % INTERP_RUN) % r
-            idx, w = pair_weights(sq[:, :2], sq[:, 2:], self.n_dirs, "linear")
+            idx, w = self.lookup.weights(sq[:, :2], sq[:, 2:], "linear")
             wo = square_to_hemisphere(sq[:, :2], self.lift).astype(np.float32)
             wi = square_to_hemisphere(sq[:, 2:], self.lift).astype(np.float32)
             h2, d2 = network_inputs(wo, wi, self.lift)

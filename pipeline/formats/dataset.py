@@ -1,5 +1,10 @@
-"""The synthetic BTF dataset on disk: file layout, checksummed writes, packed float16 caches and
+"""The BTF dataset on disk: file layout, checksummed writes, packed float16 caches and
 `load(folder)` for the stages that read it.
+
+The training pairs ("grid" in the manifest) are of one of two kinds: "concentric", synth's
+n×n × n×n grid of concentric-square directions, or "pairs", an arbitrary list of (wo, wi)
+(a measured BTF imported by synth/importer.py, docs/measured.md). An imported dataset keeps
+its images in the caches alone (no EXRs): the manifest's sha256 of each cache is its check.
 
 Layout of build/<profile>/<material>/synth/ (R = resolution, n = n_dirs, K = held-out pairs):
 
@@ -33,7 +38,9 @@ from pipeline.io import (atomic_path, canonical_json, read_exr, read_json, sha25
                          sha256_file, write_exr, write_json_atomic)
 
 FORMAT = "btf-synth"
-VERSION = 2          # 2: the validation split
+VERSION = 3          # 2: the validation split; 3: grid.kind, "concentric" or "pairs"
+VERSIONS = (2, 3)    # what load() reads (2 is always concentric)
+GRID_KINDS = ("concentric", "pairs")
 MANIFEST = "manifest.json"
 JOURNAL = ".journal"
 CACHE_GRID = "cache_grid.f16.npy"
@@ -171,17 +178,22 @@ def directions_dict(vectors: np.ndarray, squares: np.ndarray) -> dict:
 
 @dataclass(frozen=True)
 class Dataset:
-    """A loaded dataset. Images are memory-mapped float16 [P, R, R, 3] ([pair, y, x, rgb])."""
+    """A loaded dataset. Images are memory-mapped float16 [P, R, R, 3] ([pair, y, x, rgb]).
+    The training ("grid") pairs are synth's concentric grid (n_dirs = n, P = n⁴) or, for kind
+    "pairs", an arbitrary list (n_dirs = 0)."""
 
     folder: Path
     manifest: dict
     hash: str                    # sha256 of manifest.json
     resolution: int
-    n_dirs: int
+    n_dirs: int                  # 0 for kind "pairs"
     lift: str
+    grid_kind: str               # "concentric" | "pairs"
     grid_images: np.ndarray
-    grid_wo: np.ndarray          # float32 [n⁴, 3]
+    grid_wo: np.ndarray          # float32 [P, 3]
     grid_wi: np.ndarray
+    grid_so: np.ndarray          # float64 [P, 2]: concentric-square points of grid_wo
+    grid_si: np.ndarray
     heldout_images: np.ndarray
     heldout_wo: np.ndarray       # float32 [K, 3]
     heldout_wi: np.ndarray
@@ -208,6 +220,15 @@ class Dataset:
     @property
     def n_pairs(self) -> int:
         return int(self.grid_images.shape[0])
+
+    def lookup(self):
+        """pipeline.gridlookup.PairLookup over the training pairs: the grid's weights, or a
+        nearest-pair search where there is no grid."""
+        from pipeline.gridlookup import PairLookup
+
+        if self.grid_kind == "concentric":
+            return PairLookup(self.n_dirs)
+        return PairLookup(0, self.grid_so, self.grid_si)
 
 
 def _mmap(path: Path, shape: list[int]) -> np.ndarray:
@@ -243,6 +264,16 @@ def _directions(value, where: Path, key: str) -> np.ndarray:
     return a
 
 
+def _squares(value, where: Path, key: str, count: int) -> np.ndarray:
+    try:
+        a = np.asarray(value, np.float64)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{where}: {key} is not a list of numbers") from None
+    _expect(a.shape == (count, 2) and np.all(np.isfinite(a)), where,
+            f"{key} must be finite [{count}, 2] square points, got shape {a.shape}")
+    return a
+
+
 def load(folder, verify: bool = False, verify_caches: bool | None = None) -> Dataset:
     """Open a dataset folder. Checks the manifest (types, sizes, directions), that every listed
     file is present with its recorded size and that each cache was packed from the listed EXRs;
@@ -261,20 +292,26 @@ def load(folder, verify: bool = False, verify_caches: bool | None = None) -> Dat
     except (ValueError, OSError) as e:
         raise DatasetError(f"{mpath}: not valid JSON ({e}); {rerun}") from None
     _expect(isinstance(man, dict), mpath, f"top level is not an object; {rerun}")
-    if man.get("format") != FORMAT or man.get("version") != VERSION:
+    if man.get("format") != FORMAT or man.get("version") not in VERSIONS:
         raise DatasetError(f"{mpath}: format {man.get('format')!r} version {man.get('version')!r}, "
-                           f"expected {FORMAT!r} version {VERSION}; {rerun}")
+                           f"expected {FORMAT!r} version {' or '.join(map(str, VERSIONS))}; {rerun}")
     try:
         r = _int(man["resolution"], mpath, "resolution", 1)
-        n = _int(man["n_dirs"], mpath, "n_dirs", 1)
         files, grid, caches_rec = man["files"], man["grid"], man["caches"]
         _expect(isinstance(files, dict) and isinstance(grid, dict) and isinstance(caches_rec, dict),
                 mpath, "files, grid and caches must be objects")
+        kind = grid.get("kind", "concentric") if man["version"] >= 3 else "concentric"
+        _expect(kind in GRID_KINDS, mpath, f"grid.kind {kind!r} is not one of "
+                f"{', '.join(GRID_KINDS)}")
+        n = _int(man["n_dirs"], mpath, "n_dirs", 1 if kind == "concentric" else 0)
+        _expect(kind == "concentric" or n == 0, mpath, f"n_dirs is {n}, must be 0 for grid.kind "
+                f"'pairs'")
         _expect(man.get("lift") in LIFTS, mpath, f"lift {man.get('lift')!r} is not one of {LIFTS}")
         offgrid = {name: man[name] for name in OFF_GRID_SPLITS}
         _expect(all(isinstance(v, dict) for v in offgrid.values()), mpath,
                 f"{', '.join(OFF_GRID_SPLITS)} must be objects")
-        dirs = _directions(grid["directions"]["vectors"], mpath, "grid.directions.vectors")
+        if kind == "concentric":
+            dirs = _directions(grid["directions"]["vectors"], mpath, "grid.directions.vectors")
         for rel, rec in files.items():
             _expect(isinstance(rec, dict) and isinstance(rec.get("sha256"), str), mpath,
                     f"files[{rel!r}] lacks its sha256")
@@ -307,9 +344,24 @@ def load(folder, verify: bool = False, verify_caches: bool | None = None) -> Dat
                 raise DatasetError(f"{folder / name}: sha256 does not match the manifest (corrupt); "
                                    f"{rerun}")
             caches[split] = _mmap(folder / name, shape)
-        if dirs.shape != (n * n, 3) or caches["grid"].shape[0] != n ** 4:
-            raise DatasetError(f"{mpath}: {dirs.shape[0]} grid directions and "
-                               f"{caches['grid'].shape[0]} cached pairs do not fit n_dirs = {n}")
+        if kind == "concentric":
+            if dirs.shape != (n * n, 3) or caches["grid"].shape[0] != n ** 4:
+                raise DatasetError(f"{mpath}: {dirs.shape[0]} grid directions and "
+                                   f"{caches['grid'].shape[0]} cached pairs do not fit n_dirs = {n}")
+            io, ii = np.divmod(np.arange(n ** 4), n * n)
+            grid_wo, grid_wi = dirs[io], dirs[ii]
+            sq = (np.asarray(grid["directions"]["squares"], np.float64).reshape(n * n, 2)
+                  if "squares" in grid["directions"] else None)
+        else:
+            grid_wo = _directions(grid["wo"], mpath, "grid.wo")
+            grid_wi = _directions(grid["wi"], mpath, "grid.wi")
+            if len(grid_wo) != caches["grid"].shape[0] or len(grid_wi) != len(grid_wo) \
+                    or len(grid_wo) == 0:
+                raise DatasetError(f"{mpath}: {len(grid_wo)} grid.wo and {len(grid_wi)} grid.wi "
+                                   f"directions, {caches['grid'].shape[0]} cached pairs (must be "
+                                   f"equal and non-zero)")
+            grid_so = _squares(grid["so"], mpath, "grid.so", len(grid_wo))
+            grid_si = _squares(grid["si"], mpath, "grid.si", len(grid_wo))
         split_fields = {}
         for name, rec in offgrid.items():
             wo = _directions(rec["wo"], mpath, f"{name}.wo") if rec["wo"] else np.zeros((0, 3))
@@ -325,8 +377,13 @@ def load(folder, verify: bool = False, verify_caches: bool | None = None) -> Dat
     except (KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
         raise DatasetError(f"{mpath}: missing or malformed entry ({type(e).__name__}: {e}); "
                            f"{rerun}") from None
-    io, ii = np.divmod(np.arange(n ** 4), n * n)
+    if kind == "concentric":
+        from pipeline.directions import grid_squares
+
+        sq = grid_squares(n) if sq is None else sq
+        io, ii = np.divmod(np.arange(n ** 4), n * n)
+        grid_so, grid_si = sq[io], sq[ii]
     return Dataset(folder=folder, manifest=man, hash=sha256_bytes(raw), resolution=r, n_dirs=n,
-                   lift=man["lift"], grid_images=caches["grid"],
-                   grid_wo=dirs[io].astype(np.float32), grid_wi=dirs[ii].astype(np.float32),
-                   **split_fields)
+                   lift=man["lift"], grid_kind=kind, grid_images=caches["grid"],
+                   grid_wo=grid_wo.astype(np.float32), grid_wi=grid_wi.astype(np.float32),
+                   grid_so=grid_so, grid_si=grid_si, **split_fields)

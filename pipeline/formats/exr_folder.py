@@ -57,6 +57,14 @@ class ExrFolderBtf:
     def pair_image(self, k: int) -> np.ndarray:
         return self.image(k)
 
+    def pair_images(self, ks) -> np.ndarray:
+        """[m, H, W, 3] float32 of pairs ks, one file each."""
+        ks = np.asarray(ks, np.int64).reshape(-1)
+        out = np.empty((len(ks), self.height, self.width, 3), np.float32)
+        for j, k in enumerate(ks):
+            out[j] = self.image(int(k))
+        return out
+
     def image(self, k: int) -> np.ndarray:
         """[H, W, 3] float32 linear RGB of pair k."""
         from pipeline.io import read_exr

@@ -107,6 +107,19 @@ class UboBtf:
         view, light = divmod(int(k), self.n_lights)
         return self.image(view, light)
 
+    def pair_images(self, ks) -> np.ndarray:
+        """[m, H, W, 3] float32 linear RGB of pairs ks (k = view·L + light), decoded together:
+        one matrix product per channel, U[ks] · (S·Vᵀ)ᵀ in float64 (what an importer streams
+        through; one pair at a time would read all of S·Vᵀ per image)."""
+        ks = np.asarray(ks, np.int64).reshape(-1)
+        if ks.size and (ks.min() < 0 or ks.max() >= self.n_pairs):
+            raise IndexError(f"{self.path}: pair index outside 0 … {self.n_pairs - 1}")
+        out = np.empty((len(ks), self.height * self.width, N_CHANNELS), np.float64)
+        for c, ch in enumerate(self.channels):
+            out[:, :, c] = np.asarray(ch.u[ks], np.float64) @ np.asarray(ch.svt, np.float64).T
+        rgb = decode_colour(out, self.colour_model).astype(np.float32)
+        return rgb.reshape(len(ks), self.height, self.width, N_CHANNELS)
+
     def channel_values(self, view: int, light: int) -> np.ndarray:
         """[H, W, 3] float64: the three stored channels of one (view, light) pair, before the
         colour model."""
