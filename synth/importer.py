@@ -156,7 +156,9 @@ class ImageMap:
     def __call__(self, images: np.ndarray) -> np.ndarray:
         img = np.asarray(images[:, self.y:self.y + self.size, self.x:self.x + self.size], np.float64)
         if self.resolution != self.size:
-            img = np.einsum("ry,myxc,sx->mrsc", self.a, img, self.a, optimize=True)
+            # A · image · Aᵀ per channel, as two matrix products (twice as fast as an einsum here).
+            img = np.matmul(np.matmul(self.a, img.transpose(0, 3, 1, 2)), self.a.T)
+            img = img.transpose(0, 2, 3, 1)
         return img
 
 
