@@ -268,6 +268,11 @@ def import_dataset(cfg, out: Path, code_key: str = "", after_chunk=None) -> dict
     splits = split_pairs(src.n_pairs, sc.heldout_pairs, sc.heldout_seed, sc.validation_pairs,
                          sc.validation_seed)
     chunk = max(1, CHUNK_BYTES // (src.height * src.width * 3 * 8))
+    if len(splits["grid"]) < len(splits["heldout"]) + len(splits["validation"]):
+        log.warning(f"{mat.name}: only {len(splits['grid'])} of the source's {src.n_pairs} pairs "
+                    f"are left to train on after {len(splits['heldout'])} test and "
+                    f"{len(splits['validation'])} validation pairs (synth.heldout_pairs, "
+                    f"synth.validation_pairs)")
     key = sha256_bytes(canonical_json({
         "version": IMPORT_VERSION, "code": code_key,
         "source": source_identity(src_files), "params": params,
