@@ -123,6 +123,15 @@ sweep:
       small: [train.hidden=16, train.u_resolution=8]
       fp32: [train.quant=none]
 
+pipeline:
+  executor: local            # local | ray: synth renders its grid views as Ray tasks, make all
+                             # MATERIALS="a b" runs whole pipelines as tasks (docs/cluster.md)
+
+ray:
+  address: ""                # "": start a local cluster for the run; "auto" or host:port: join one
+  num_cpus: 0                # CPUs of a local cluster; 0: this machine's
+  workers: 0                 # synth's renderer actors; 0: one per CPU of the cluster
+
 materials:
   # A material may set its own train keys (materials.<m>.train); none needs one today.
   leather:  {generator: leather, seed: 11, output_space: linear}

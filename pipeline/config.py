@@ -38,6 +38,7 @@ QUANTS = ("int8", "none")            # train: Brevitas QAT, or the same network 
 LOOPS = ("fused", "brevitas")        # train/trainer.py
 LOSSES = ("l1", "display")           # train/fastpath.py LOSS_SPACES
 BACKENDS = ("auto", "emulator", "cuda")                               # infer_cuda/stage.py
+EXECUTORS = ("local", "ray")         # pipeline/executor.py
 
 
 class ConfigError(UserError):
@@ -130,6 +131,18 @@ class SweepConfig:
 
 
 @dataclass(frozen=True)
+class PipelineConfig:
+    executor: str = spec(choices=EXECUTORS)
+
+
+@dataclass(frozen=True)
+class RayConfig:
+    address: str = spec()                 # "": start a local cluster for the run; else join it
+    num_cpus: int = spec(lo=0, hi=1 << 16)   # the local cluster's CPUs; 0: this machine's
+    workers: int = spec(lo=0, hi=1 << 16)    # synth's renderer actors; 0: one per cluster CPU
+
+
+@dataclass(frozen=True)
 class BenchConfig:
     repeats: int = spec(lo=1, hi=1000)
     warmup: int = spec(lo=0, hi=100)
@@ -151,7 +164,8 @@ class MaterialConfig:
 
 SECTIONS = {"synth": SynthConfig, "train": TrainConfig, "export": ExportConfig,
             "infer": InferConfig, "synthesis": SynthesisConfig,
-            "synthesize": SynthesizeConfig, "bench": BenchConfig, "sweep": SweepConfig}
+            "synthesize": SynthesizeConfig, "bench": BenchConfig, "sweep": SweepConfig,
+            "pipeline": PipelineConfig, "ray": RayConfig}
 
 
 @dataclass(frozen=True)
@@ -167,6 +181,8 @@ class Config:
     synthesize: SynthesizeConfig
     bench: BenchConfig
     sweep: SweepConfig
+    pipeline: PipelineConfig
+    ray: RayConfig
     materials: tuple[str, ...]
     source: str
 

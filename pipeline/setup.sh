@@ -52,6 +52,10 @@ fi
 say "installing requirements.txt"
 "${PIP[@]}" install -r requirements.txt
 
+# 4b. Ray, for the ray executor (optional: the local executor runs without it).
+say "installing requirements-ray.txt"
+"${PIP[@]}" install -r requirements-ray.txt || say "ray could not be installed: pipeline.executor ray will be unavailable"
+
 # 5. Native code: the emulator's compiled CPU path and the training kernels.
 say "building the compiled emulator and the training kernels"
 .venv/bin/python -m infer_cuda.build cpu

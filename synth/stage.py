@@ -104,8 +104,8 @@ def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
     splits = {"heldout": directions.heldout_pairs(sc.heldout_pairs, sc.heldout_seed, sc.lift, n=n),
               "validation": directions.heldout_pairs(sc.validation_pairs, sc.validation_seed,
                                                      sc.lift, n=n)}
-    renderer = RENDERERS[sc.renderer](
-        maps, s, tan_max=tan_max(dirs, *(d for p in splits.values() for d in (p.wo, p.wi))))
+    reach = tan_max(dirs, *(d for p in splits.values() for d in (p.wo, p.wi)))
+    renderer = RENDERERS[sc.renderer](maps, s, tan_max=reach)
 
     grid_rels = [ds.grid_file(io) for io in range(n * n)]
     split_rels = {name: [ds.split_file(name, k) for k in range(len(p.wo))]
@@ -150,6 +150,25 @@ def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
         return images
 
     t0 = time.perf_counter()
+    if cfg.pipeline.executor == "ray":
+        from .ray_render import render_remote
+
+        jobs, samples = [], []
+        for io in todo_grid:
+            jobs.append(([grid_rels[io]], dirs[io], dirs, True))
+            samples.append(n * n * per_image)
+        for name, pairs in splits.items():
+            todo, rels = todo_split[name], split_rels[name]
+            for c0 in range(0, len(todo), HELDOUT_CHUNK):
+                ks = todo[c0:c0 + HELDOUT_CHUNK]
+                jobs.append(([rels[k] for k in ks], pairs.wo[ks], pairs.wi[ks], False))
+                samples.append(len(ks) * per_image)
+        got, bad, over = render_remote(cfg, out, variant, key, reach, jobs, samples,
+                                       total, f"synth {cfg.material_name}")
+        checksums.update(got)
+        clamped[0] += bad
+        clamped[1] += over
+        todo_grid, todo_split = [], {name: [] for name in splits}
     # EXR compression runs on a writer thread while the next view renders (drjit and zlib both
     # release the GIL); at most two views wait, which bounds memory.
     pending: list = []
