@@ -3,8 +3,9 @@
 MATERIAL ?= leather
 PROFILE  ?= default
 PY       := .venv/bin/python
-ARGS     := --material $(MATERIAL) --profile $(PROFILE) $(if $(SET),$(foreach s,$(SET),--set $(s))) \
-            $(if $(RUN),--run $(RUN))
+# EXECUTOR=ray runs synth's renders (and MATERIALS' pipelines) on Ray (docs/cluster.md).
+SETS     := $(if $(SET),$(foreach s,$(SET),--set $(s))) $(if $(EXECUTOR),--set pipeline.executor=$(EXECUTOR))
+ARGS     := --material $(MATERIAL) --profile $(PROFILE) $(SETS) $(if $(RUN),--run $(RUN))
 READY    := .venv/.ready
 # Output root: BTF_BUILD=/elsewhere moves every output (and what make clean removes).
 BUILD    := $(or $(BTF_BUILD),build)
@@ -12,7 +13,7 @@ BUILD    := $(or $(BTF_BUILD),build)
 FORCED    = $(if $(and $(filter 1 yes true,$(FORCE)),$(filter $@ all,$(MAKECMDGOALS))),--force)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup names import synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy clean
+.PHONY: help setup names import ray-bench synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy clean
 
 # A stage's target fails with a message until its module exists.
 define stage
@@ -36,7 +37,7 @@ setup: ## create .venv, install pinned packages (and libllvm19 as root), build n
 # MATERIAL, PROFILE and SET are checked once before any target that uses them: an unknown name
 # stops make with one line (and a "did you mean").
 names: $(READY)
-	@$(PY) -m pipeline.config --material $(MATERIAL) --profile $(PROFILE) $(if $(SET),$(foreach s,$(SET),--set $(s)))
+	@$(PY) -m pipeline.config --material $(MATERIAL) --profile $(PROFILE) $(SETS)
 
 synth: names ## render the BTF dataset of MATERIAL (EXR + manifest + packed cache)
 	$(call stage,synth)
@@ -59,7 +60,13 @@ infer: export ## predict the held-out pairs with the emulator (or the CUDA kerne
 bench: infer ## PSNR/SSIM/FLIP and timings of every backend, tables, plots, report
 	$(call stage,bench)
 
-all: bench ## the whole pipeline for MATERIAL and PROFILE
+# MATERIALS="a b c": every material's whole pipeline, one after the other or as Ray tasks.
+ifneq ($(strip $(MATERIALS)),)
+all: $(READY)
+	$(PY) -m pipeline.fanout --materials "$(MATERIALS)" --profile $(PROFILE) --build-dir $(BUILD) $(SETS)
+else
+all: bench ## the whole pipeline for MATERIAL and PROFILE (MATERIALS="a b": several, EXECUTOR=ray: on Ray)
+endif
 
 report: names ## summary report across all materials run in PROFILE
 	$(call stage,bench.report)
@@ -85,6 +92,9 @@ benchmarks: synth ## renderer, training and inference benchmarks (JSON and Markd
 	$(PY) -m bench.synth_bench --profile $(PROFILE) --material $(MATERIAL) --build-dir $(BUILD)
 	$(PY) -m bench.train_bench --profile $(PROFILE) --material $(MATERIAL) --build-dir $(BUILD)
 	$(PY) -m bench.infer_bench --profile $(PROFILE) --material $(MATERIAL) --build-dir $(BUILD)
+
+ray-bench: $(READY) ## two material pipelines through Ray against one after the other (build/benchmarks/ray.json)
+	$(PY) -m bench.ray_bench --profile $(if $(filter command line,$(origin PROFILE)),$(PROFILE),smoke) --build-dir $(BUILD)
 
 sweep: names ## study of time, bytes and error over the model's shape and budget (sweep.points in config.yaml)
 	$(PY) -m bench.sweep --material $(MATERIAL) --profile $(PROFILE) --build-dir $(BUILD) $(if $(SET),$(foreach s,$(SET),--set $(s)))

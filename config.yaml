@@ -131,6 +131,7 @@ ray:
   address: ""                # "": start a local cluster for the run; "auto" or host:port: join one
   num_cpus: 0                # CPUs of a local cluster; 0: this machine's
   workers: 0                 # synth's renderer actors; 0: one per CPU of the cluster
+  cpus_per_material: 1       # CPUs a material's whole-pipeline task declares (make all MATERIALS=…)
 
 materials:
   # A material may set its own train keys (materials.<m>.train); none needs one today.

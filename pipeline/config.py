@@ -140,6 +140,7 @@ class RayConfig:
     address: str = spec()                 # "": start a local cluster for the run; else join it
     num_cpus: int = spec(lo=0, hi=1 << 16)   # the local cluster's CPUs; 0: this machine's
     workers: int = spec(lo=0, hi=1 << 16)    # synth's renderer actors; 0: one per cluster CPU
+    cpus_per_material: float = spec(lo=0.01, hi=1 << 16)   # what a material's pipeline task declares
 
 
 @dataclass(frozen=True)

@@ -89,3 +89,16 @@ def test_worker_killed_mid_render_is_retried(ray_cluster, tmp_path):
     assert killed, "no render task was caught running (renders too short to kill?)"
     render_dataset(load_config("smoke", "leather", sets), tmp_path / "local")
     _same(tmp_path / "local", tmp_path / "ray")
+
+
+def test_material_pipelines_as_ray_tasks(ray_cluster, tmp_path):
+    """make all MATERIALS=… on Ray: each material's stage CLIs run inside one task (here only
+    synth, to stay short); the datasets are those of the local, one-after-the-other run."""
+    from pipeline.fanout import fan_out
+
+    for ex in ("local", "ray"):
+        cfg = load_config("smoke", "leather", [*SMALL, f"pipeline.executor={ex}"])
+        res = fan_out(["leather", "flat"], "smoke", SMALL, tmp_path / ex, cfg, stages=("synth",))
+        assert [r["material"] for r in res] == ["leather", "flat"] and all(r["rc"] == 0 for r in res)
+    for m in ("leather", "flat"):
+        _same(tmp_path / "local" / "smoke" / m / "synth", tmp_path / "ray" / "smoke" / m / "synth")
