@@ -19,6 +19,7 @@ from pathlib import Path
 from bench.results import commit, jsonable, machine, versions
 from pipeline.config import REPO_ROOT, build_root, load_config
 from pipeline.console import get_logger
+from pipeline.executor import ray_module
 from pipeline.io import write_json_atomic, write_text_atomic
 
 log = get_logger("bench.ray")
@@ -65,7 +66,8 @@ def main(argv=None) -> int:
            "wall_s": runs, "median_s": med,
            "spread_s": {k: [min(v), max(v)] for k, v in runs.items()},
            "local_over_ray": med["local"] / med["ray"],
-           "machine": machine(), "versions": versions(), "commit": commit()}
+           "machine": machine(), "versions": {**versions(), "ray": ray_module().__version__},
+           "commit": commit()}
     write_json_atomic(out, jsonable(res))
     md = ["# Two material pipelines: Ray against one after the other", "",
           f"Profile {args.profile}, materials {', '.join(materials)}, {args.repeats} repeats "

@@ -225,13 +225,15 @@ def test_import_errors_are_one_line(tmp_path, capsys, case, expect):
 def test_make_import_then_make_all_reports_test_psnr(tmp_path):
     """The user's path: make import BTF=… MATERIAL=…, then make all MATERIAL=… on the smoke
     profile; the report shows the test (held-out) PSNR of the imported pairs."""
-    analytic_btf(tmp_path / "tiny.btf", n=10, w=16)
+    analytic_btf(tmp_path / "tiny.btf", n=10, w=8)
     env = {**os.environ, "BTF_BUILD": str(tmp_path / "build"), "CI": "true"}
     run = lambda *a: subprocess.run(["make", "-s", "-C", str(REPO_ROOT), *a], env=env,
                                     capture_output=True, text=True, timeout=600)
     r = run("import", f"BTF={tmp_path / 'tiny.btf'}", "MATERIAL=tinyubo", "PROFILE=smoke")
     assert r.returncode == 0, r.stdout + r.stderr
-    r = run("all", "MATERIAL=tinyubo", "PROFILE=smoke")
+    # Smaller timings than the smoke profile's (the figures are not what is checked here).
+    r = run("all", "MATERIAL=tinyubo", "PROFILE=smoke",
+            "SET=train.epochs=1 bench.repeats=1 bench.warmup=0 bench.samples=4096 bench.slow_samples=2048")
     assert r.returncode == 0, r.stdout + r.stderr
     assert "synth: up to date" in r.stdout + r.stderr      # the import is the synth stage
     report = (tmp_path / "build" / "smoke" / "tinyubo" / "bench" / "report.md").read_text()
