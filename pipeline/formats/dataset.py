@@ -283,7 +283,8 @@ def load(folder, verify: bool = False, verify_caches: bool | None = None) -> Dat
     folder = Path(folder)
     mpath = folder / MANIFEST
     verify_caches = verify if verify_caches is None else verify_caches
-    rerun = "rerun `python -m synth --force` to render the dataset again"
+    rerun = ("rerun `python -m synth --force` to render the dataset again (for an imported BTF: "
+             "`make import … FORCE=1`)")
     try:
         raw = mpath.read_bytes()
         man = json.loads(raw)
