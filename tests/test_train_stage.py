@@ -194,8 +194,9 @@ def test_tampered_export_refused(smoke, tmp_path):
 
 # ------------------------------------------------------------------ in-process, fake dataset
 def test_native_phase_deterministic_and_resumes_byte_identical(tmp_path):
-    """Past Brevitas's 300 statistics steps the fused loop runs the native MLP step: two runs
-    give the same bytes, and so does a run stopped at the statistics boundary and resumed."""
+    """Past Brevitas's 300 statistics steps the fused loop runs the native MLP step: a second
+    run, stopped after 3 epochs and resumed, gives the first run's bytes (which a
+    non-deterministic step or a bad resume would both break)."""
     from train.model import NATIVE
     if NATIVE.load() is None:
         pytest.skip("native training library unavailable")
@@ -205,9 +206,6 @@ def test_native_phase_deterministic_and_resumes_byte_identical(tmp_path):
     res = train(ds, tc, "linear")
     assert res.native and res.model.scales_learned()
     export_model(res.model, _meta(ds), tmp_path / "a")
-    res = train(ds, tc, "linear")
-    export_model(res.model, _meta(ds), tmp_path / "b")
-    assert _export_bytes(tmp_path / "a") == _export_bytes(tmp_path / "b")
     key = {"config": "k", "dataset": ds.hash}
     train(ds, tc, "linear", out=tmp_path / "run", resume_key=key, stop_after_epochs=3)
     res = train(ds, tc, "linear", out=tmp_path / "run", resume_key=key)
