@@ -36,7 +36,7 @@ from pipeline.config import REPO_ROOT, ConfigError, section_hash
 from pipeline.console import get_logger, progress
 from pipeline.errors import UserError
 from pipeline.formats import dataset as ds
-from pipeline.gridlookup import PairLookup
+from pipeline.gridlookup import PairLookup, blend_images
 from pipeline.io import canonical_json, read_json, sha256_bytes, sha256_file, write_json_atomic
 
 IMPORT_PARAMS = {"source": None, "crop": None, "resolution": 0, "resample": "none",
@@ -104,13 +104,14 @@ def open_source(path):
     return ubo2014.read(path)
 
 
-def source_files(params) -> list[Path]:
-    """The files an import reads (what makes the synth stage run again when they change)."""
+def source_files(params, src=None) -> list[Path]:
+    """The files an import reads (what makes the synth stage run again when they change);
+    `src`, the source already opened, spares reading a folder's listing again."""
     if not isinstance(params.get("source"), str) or not params["source"]:
         return []
     path = resolve(params["source"])
     if path.is_dir():
-        src = open_source(path)
+        src = src or open_source(path)
         return [src.listing, *(src.folder / f for f in src.files)]
     return [path]
 
@@ -255,7 +256,7 @@ def import_dataset(cfg, out: Path, code_key: str = "", after_chunk=None) -> dict
     params = import_params(mat)
     src_path = resolve(params["source"])
     src = open_source(src_path)
-    src_files = source_files(params)
+    src_files = source_files(params, src)
     wo, wi = (np.asarray(a, np.float64) for a in src.pair_directions())
     below = np.flatnonzero((wo[:, 2] <= 0) | (wi[:, 2] <= 0))
     if len(below):
@@ -312,11 +313,7 @@ def import_dataset(cfg, out: Path, code_key: str = "", after_chunk=None) -> dict
         idx, w = PairLookup(0, so_all[train], si_all[train]).weights(g.so, g.si, "linear")
 
         def blend(c0, c1):
-            acc = np.zeros((c1 - c0, r, r, 3), np.float64)
-            for j in range(idx.shape[1]):
-                for q in range(c0, c1):
-                    acc[q - c0] += w[q, j] * np.asarray(measured[idx[q, j]], np.float64)
-            return acc
+            return blend_images(measured, idx[c0:c1], w[c0:c1])
 
         caches[ds.CACHE_GRID] = fill_cache(out, ds.CACHE_GRID, n ** 4, r, key, blend,
                                            max(1, chunk // 4), "resample to the grid",
@@ -347,7 +344,7 @@ def import_dataset(cfg, out: Path, code_key: str = "", after_chunk=None) -> dict
     files = {name: {"sha256": rec["sha256"], "size": (out / name).stat().st_size}
              for name, rec in caches.items()}
     header = {k: getattr(src, k) for k in ("version", "cosine_flag", "colour_model", "fields")
-              if hasattr(src, k)}
+              if hasattr(src, k)}            # ints, None and a tuple of strings: JSON as they are
     manifest = {
         "format": ds.FORMAT, "version": ds.VERSION,
         "material": cfg.section_dict("material"), "synth": cfg.section_dict("synth"),
@@ -358,29 +355,18 @@ def import_dataset(cfg, out: Path, code_key: str = "", after_chunk=None) -> dict
         "texels": "pixel (x, y) <-> u = ((x+0.5)/R, (y+0.5)/R) on z = 0, row 0 is v smallest",
         "source": {"kind": type(src).__name__, "path": str(src_path), "pairs": src.n_pairs,
                    "width": src.width, "height": src.height, "crop": [imap.x, imap.y, imap.size],
-                   "header": jsonable(header), "files": len(src_files),
+                   "header": header, "files": len(src_files),
                    "first_file": source_identity(src_files[:1])[0],
                    "versions": {"python": platform.python_version(), "numpy": np.__version__}},
         "renderer": {"name": "import", "path": "measured"},
         "grid": grid,
-        **{name: {"pairs": int(len(splits[name])), "seed": seed,
-                  "source_pairs": splits[name].tolist(),
-                  "wo": wo[splits[name]].tolist(), "wi": wi[splits[name]].tolist(),
-                  "so": so_all[splits[name]].tolist(), "si": si_all[splits[name]].tolist(),
-                  "files": []}
-           for name, seed in (("heldout", sc.heldout_seed), ("validation", sc.validation_seed))},
+        **{name: ds.split_record(seed, wo[k], wi[k], so_all[k], si_all[k], [],
+                                 source_pairs=k.tolist())
+           for name, seed, k in (("heldout", sc.heldout_seed, splits["heldout"]),
+                                 ("validation", sc.validation_seed, splits["validation"]))},
         "caches": caches,
         "files": files,
     }
     write_json_atomic(out / ds.MANIFEST, manifest)
     return manifest
 
-
-def jsonable(v):
-    if isinstance(v, dict):
-        return {k: jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [jsonable(x) for x in v]
-    if isinstance(v, np.generic):
-        return v.item()
-    return v

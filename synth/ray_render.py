@@ -40,9 +40,6 @@ class Renderer:
                                                     tan_max=tan_max)
         self.out, self.key = out, key
 
-    def pid(self) -> int:
-        return os.getpid()
-
     def render(self, rels: list[str], wo: np.ndarray, wi: np.ndarray, view: bool):
         """Render one grid view (view=True: wo [3] against every wi) or pairs (wo, wi [m, 3]),
         write one EXR per rel; returns ({rel: sha256}, non-finite count, clamped count, pid)."""
@@ -80,7 +77,7 @@ def render_remote(cfg, out, variant: str, key: str, tan_max: float, jobs: list, 
                              tan_max, str(out), key) for _ in range(n)]
         log.info(f"ray: {len(jobs)} render tasks on {n} actors ({cluster_cpus(ray)} CPUs in the "
                  f"cluster)")
-        pending, queue, busy = {}, list(range(len(jobs))), {}
+        pending, queue = {}, list(range(len(jobs)))
         done = done_samples = 0
         t0 = time.perf_counter()
         with progress(total=total_samples, desc=desc, unit="sample", unit_scale=True) as bar:
@@ -88,7 +85,7 @@ def render_remote(cfg, out, variant: str, key: str, tan_max: float, jobs: list, 
                 j = queue.pop(0)
                 rels, wo, wi, view = jobs[j]
                 ref = pool[a].render.remote(rels, wo, wi, view)
-                pending[ref], busy[a] = (j, a), j
+                pending[ref] = (j, a)
 
             for a in range(n):
                 if queue:

@@ -229,16 +229,12 @@ def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
                      "versions": library_versions()},
         "inputs": {str(p): sha256_file(p) for p in inputs},
         "maps": {m: f"maps/{m}.exr" for m in map_files},
-        "grid": {"kind": "concentric", "pairs": n ** 4, "index": "pair = io*n^2 + ii; direction index i*n + j <-> "
-                 "s = ((i+0.5)/n, (j+0.5)/n)",
+        "grid": {"kind": "concentric", "pairs": n ** 4,
+                 "index": "pair = io*n^2 + ii; direction index i*n + j <-> s = ((i+0.5)/n, (j+0.5)/n)",
                  "layout": "grid/view_{io:04d}.exr, rows [ii*R, (ii+1)*R) = pair io*n^2 + ii",
                  "directions": ds.directions_dict(dirs, squares), "files": grid_rels},
-        **{name: {"pairs": len(split_rels[name]), "seed": seed,
-                  "wo": np.asarray(splits[name].wo, np.float64).tolist(),
-                  "wi": np.asarray(splits[name].wi, np.float64).tolist(),
-                  "so": np.asarray(splits[name].so, np.float64).tolist(),
-                  "si": np.asarray(splits[name].si, np.float64).tolist(),
-                  "layout": name + "/pair_{k:04d}.exr", "files": split_rels[name]}
+        **{name: ds.split_record(seed, *splits[name], split_rels[name],
+                                 layout=name + "/pair_{k:04d}.exr")
            for name, seed in (("heldout", sc.heldout_seed), ("validation", sc.validation_seed))},
         "caches": caches,
         "files": files,

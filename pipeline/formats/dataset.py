@@ -168,6 +168,14 @@ def build_cache(folder: Path, name: str, files: list[str], checksums: dict[str, 
     return rec
 
 
+def split_record(seed: int, wo, wi, so, si, files: list[str], **extra) -> dict:
+    """The manifest entry of an off-grid split: its pairs' directions and square points (float64
+    lists), the seed that drew them, its files (none for an imported dataset) and `extra`."""
+    as_list = lambda a: np.asarray(a, np.float64).tolist()
+    return {"pairs": len(wo), "seed": seed, **extra, "wo": as_list(wo), "wi": as_list(wi),
+            "so": as_list(so), "si": as_list(si), "files": files}
+
+
 def directions_dict(vectors: np.ndarray, squares: np.ndarray) -> dict:
     return {"vectors": np.asarray(vectors, np.float64).tolist(),
             "squares": np.asarray(squares, np.float64).tolist()}
