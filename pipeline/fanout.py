@@ -8,11 +8,16 @@ bench), each skipped when up to date as always; its output goes to
 kernel use it); inside it the stages run with the local executor. A driver killed midway is rerun
 with the same command: the stamps skip what finished and each stage resumes its own work.
 The summary (`make report`) reads every material's results afterwards.
+
+A stage process dies with the process that started it (Linux's parent-death signal), so a
+driver or Ray worker killed midway leaves no stage running on behind it to race the rerun.
 """
 from __future__ import annotations
 
 import argparse
+import ctypes
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -26,6 +31,14 @@ from .io import write_json_atomic
 STAGES = ("synth", "train", "train.export", "infer_cuda", "bench")
 LOG = "pipeline.log"
 log = get_logger("fanout")
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGKILL when the parent dies (prctl PR_SET_PDEATHSIG)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):    # not Linux: the child outlives a killed parent
+        pass
 
 
 def run_material(material: str, profile: str, overrides: list[str], build: str,
@@ -43,7 +56,9 @@ def run_material(material: str, profile: str, overrides: list[str], build: str,
                    "--build-dir", str(build), *sets]
             out.write(f"$ {' '.join(cmd)}\n")
             out.flush()
-            rc = subprocess.run(cmd, cwd=REPO_ROOT, env=env, stdout=out, stderr=subprocess.STDOUT).returncode
+            rc = subprocess.run(cmd, cwd=REPO_ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
+                                preexec_fn=_die_with_parent if sys.platform == "linux" else None
+                                ).returncode
             if rc:
                 return {"material": material, "rc": rc, "stage": stage, "log": str(root / LOG),
                         "seconds": time.perf_counter() - t0, "host": os.uname().nodename}
@@ -95,8 +110,16 @@ def main(argv=None) -> int:
     ap.add_argument("--profile", default="default")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--build-dir", default=None)
+    ap.add_argument("--stages", default=",".join(STAGES),
+                    help=f"comma-separated, in pipeline order (default: {','.join(STAGES)})")
     args = ap.parse_args(argv)
     try:
+        stages = tuple(s.strip() for s in args.stages.split(",") if s.strip())
+        bad = [s for s in stages if s not in STAGES]
+        if bad or not stages or list(stages) != sorted(stages, key=STAGES.index) \
+                or len(set(stages)) != len(stages):
+            raise ConfigError(f"--stages {args.stages!r}: name stages of {', '.join(STAGES)}, "
+                              f"each once, in that order")
         materials = args.materials.split()
         if not materials:
             raise ConfigError("MATERIALS: no material named")
@@ -106,10 +129,11 @@ def main(argv=None) -> int:
                 for m in materials]                 # every name and setting checked first
         build = build_root(args.build_dir).resolve()
         t0 = time.perf_counter()
-        results = fan_out(materials, args.profile, args.overrides, build, cfgs[0])
+        results = fan_out(materials, args.profile, args.overrides, build, cfgs[0], stages)
         wall = time.perf_counter() - t0
         write_json_atomic(build / args.profile / "fanout.json",
-                          {"executor": cfgs[0].pipeline.executor, "wall_s": wall,
+                          {"executor": cfgs[0].pipeline.executor, "stages": list(stages),
+                           "wall_s": wall,
                            "materials": results})
         failed = [r for r in results if r["rc"]]
         log.info(f"{len(results) - len(failed)} of {len(results)} pipelines done in {wall:.1f} s"

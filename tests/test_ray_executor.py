@@ -1,11 +1,16 @@
 """The ray executor (pipeline/executor.py, synth/ray_render.py) on a real local Ray cluster of two
 worker CPUs: a dataset rendered through Ray is byte-identical to the local render, and a worker
 killed (SIGKILL, from outside) in the middle of a render task is restarted, its task run again,
-and the dataset still completes with the same bytes."""
+and the dataset still completes with the same bytes; an export trained inside a Ray task has the
+bytes of the local one; and a fan-out driver killed midway leaves nothing running, and its rerun
+resumes and completes with the local bytes."""
 from __future__ import annotations
 
 import os
+import shutil
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -14,12 +19,20 @@ import pytest
 
 pytest.importorskip("ray")
 
+from conftest import REPO                                   # noqa: E402
 from pipeline.config import load_config                    # noqa: E402
+from pipeline.formats import dataset as ds                 # noqa: E402
 from pipeline.executor import ray_session                  # noqa: E402
 from synth.stage import render_dataset                     # noqa: E402
 
 SMALL = ["synth.n_dirs=2", "synth.resolution=16", "synth.samples_per_axis=1",
          "synth.heldout_pairs=4", "synth.validation_pairs=4"]
+# Renders long enough (a few seconds per material) to be caught midway: LONGER's tasks are
+# single views, DRIVER's whole datasets of 16 views.
+LONGER = ["synth.n_dirs=3", "synth.resolution=48", "synth.samples_per_axis=2",
+          "synth.heldout_pairs=2", "synth.validation_pairs=2"]
+DRIVER = ["synth.n_dirs=4", "synth.resolution=96", "synth.samples_per_axis=4",
+          "synth.heldout_pairs=2", "synth.validation_pairs=2"]
 
 
 @pytest.fixture(scope="module")
@@ -27,6 +40,14 @@ def ray_cluster():
     cfg = load_config("smoke", "leather", ["ray.num_cpus=2"])
     with ray_session(cfg) as ray:
         yield ray
+
+
+@pytest.fixture(scope="module")
+def longer_local(tmp_path_factory) -> Path:
+    """leather rendered locally with LONGER: the reference of the worker-kill test."""
+    out = tmp_path_factory.mktemp("longer_local")
+    render_dataset(load_config("smoke", "leather", LONGER), out)
+    return out
 
 
 def _files(folder: Path) -> dict[str, bytes]:
@@ -61,10 +82,8 @@ def _render_task_pids() -> list[int]:
     return out
 
 
-def test_worker_killed_mid_render_is_retried(ray_cluster, tmp_path):
-    sets = ["synth.n_dirs=3", "synth.resolution=48", "synth.samples_per_axis=2",
-            "synth.heldout_pairs=2", "synth.validation_pairs=2"]
-    remote = load_config("smoke", "leather", [*sets, "pipeline.executor=ray"])
+def test_worker_killed_mid_render_is_retried(ray_cluster, longer_local, tmp_path):
+    remote = load_config("smoke", "leather", [*LONGER, "pipeline.executor=ray"])
     killed, errors = [], []
 
     def render():
@@ -87,8 +106,7 @@ def test_worker_killed_mid_render_is_retried(ray_cluster, tmp_path):
     t.join(timeout=300)
     assert not errors, errors
     assert killed, "no render task was caught running (renders too short to kill?)"
-    render_dataset(load_config("smoke", "leather", sets), tmp_path / "local")
-    _same(tmp_path / "local", tmp_path / "ray")
+    _same(longer_local, tmp_path / "ray")
 
 
 def test_material_pipelines_as_ray_tasks(ray_cluster, tmp_path):
@@ -102,3 +120,80 @@ def test_material_pipelines_as_ray_tasks(ray_cluster, tmp_path):
         assert [r["material"] for r in res] == ["leather", "flat"] and all(r["rc"] == 0 for r in res)
     for m in ("leather", "flat"):
         _same(tmp_path / "local" / "smoke" / m / "synth", tmp_path / "ray" / "smoke" / m / "synth")
+
+
+def test_export_trained_in_a_ray_task_is_byte_identical(ray_cluster, smoke_build, tmp_path):
+    """The smoke fixture's dataset, trained and exported again inside a Ray task (fan-out of one
+    material): the export's files have the bytes of the fixture's local export."""
+    from pipeline.fanout import fan_out
+
+    build = tmp_path / "build"
+    shutil.copytree(smoke_build, build, symlinks=True)
+    root = build / "smoke" / "leather"
+    for stage in ("train", "export"):
+        shutil.rmtree(root / stage)
+    cfg = load_config("smoke", "leather", ["pipeline.executor=ray"])
+    res = fan_out(["leather"], "smoke", [], build, cfg, stages=("synth", "train", "train.export"))
+    assert res[0]["rc"] == 0, (root / "pipeline.log").read_text()[-3000:]
+    log = (root / "pipeline.log").read_text()
+    assert "synth: up to date (" in log, log[-2000:]     # the dataset was reused, not rendered again
+    from pipeline.stage import stage_files
+
+    local, ray = smoke_build / "smoke" / "leather" / "export", root / "export"
+    # The export's files; its stamp (paths, times) and resolved config are bookkeeping.
+    fa = {p.relative_to(local).as_posix(): p.read_bytes() for p in stage_files(local)}
+    fb = {p.relative_to(ray).as_posix(): p.read_bytes() for p in stage_files(ray)}
+    assert sorted(fa) == sorted(fb) and len(fa) >= 3
+    assert [k for k in fa if fa[k] != fb[k]] == []
+
+
+def _procs_naming(text: str) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit() and int(d.name) != os.getpid():
+            try:
+                if text.encode() in (d / "cmdline").read_bytes():
+                    out.append(int(d.name))
+            except OSError:
+                pass
+    return out
+
+
+def test_driver_killed_midway_rerun_resumes(tmp_path):
+    """`make all MATERIALS=…` on Ray (synth only, to stay short): the driver is SIGKILLed while
+    the tasks render. Its Ray workers and their stage processes go with it, so nothing writes on
+    behind it; the same command run again keeps every finished file, renders the rest and gives
+    the local bytes."""
+    build = tmp_path / "build"
+    cmd = [sys.executable, "-m", "pipeline.fanout", "--materials", "leather flat",
+           "--profile", "smoke", "--build-dir", str(build), "--stages", "synth",
+           *(a for o in [*DRIVER, "pipeline.executor=ray", "ray.num_cpus=2"] for a in ("--set", o))]
+    grids = [build / "smoke" / m / "synth" / "grid" for m in ("leather", "flat")]
+    driver = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and driver.poll() is None:
+        if grids[0].is_dir() and any(grids[0].glob("*.exr")):
+            break
+        time.sleep(0.05)
+    assert driver.poll() is None, "the fan-out finished before it could be killed"
+    driver.send_signal(signal.SIGKILL)
+    driver.wait()
+    deadline = time.time() + 60
+    while _procs_naming(str(build)) and time.time() < deadline:
+        time.sleep(0.2)
+    assert _procs_naming(str(build)) == [], "stage processes outlived the killed driver"
+    assert not (build / "smoke" / "leather" / "synth" / "manifest.json").exists()
+    # Files with their journal record are complete and must be kept (a file whose record the
+    # kill prevented is rendered again, by design).
+    kept = {p: p.stat().st_mtime_ns for g in grids if g.is_dir() for p in g.glob("*.exr")
+            if (g.parent / ds.JOURNAL / f"grid__{p.name}.json").is_file()}
+    assert kept
+    r = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    for p, mtime in kept.items():
+        assert p.stat().st_mtime_ns == mtime, f"{p} was rendered again"
+    logs = "".join((build / "smoke" / m / "pipeline.log").read_text() for m in ("leather", "flat"))
+    assert "resuming:" in logs, logs[-2000:]
+    render_dataset(load_config("smoke", "leather", DRIVER), tmp_path / "local")
+    _same(tmp_path / "local", build / "smoke" / "leather" / "synth")
