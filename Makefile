@@ -13,7 +13,7 @@ BUILD    := $(or $(BTF_BUILD),build)
 FORCED    = $(if $(and $(filter 1 yes true,$(FORCE)),$(filter $@ all,$(MAKECMDGOALS))),--force)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup names import ray-bench synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy clean
+.PHONY: help setup names import ray-bench renderers-bench synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy clean
 
 # A stage's target fails with a message until its module exists.
 define stage
@@ -28,7 +28,7 @@ help: ## list the targets
 	@echo "  FORCE=1 redoes the named stages from nothing; BTF_BUILD=dir moves every output (now $(BUILD))."
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/^([a-z-]+):.*## (.*)/  make \1\t\2/' | expand -t 22
 
-$(READY): requirements.txt requirements-ray.txt pipeline/setup.sh
+$(READY): requirements.txt requirements-ray.txt requirements-blender.txt pipeline/setup.sh
 	bash pipeline/setup.sh
 
 setup: ## create .venv, install pinned packages (and libllvm19 as root), build native code
@@ -92,6 +92,9 @@ benchmarks: synth ## renderer, training and inference benchmarks (JSON and Markd
 	$(PY) -m bench.synth_bench --profile $(PROFILE) --material $(MATERIAL) --build-dir $(BUILD)
 	$(PY) -m bench.train_bench --profile $(PROFILE) --material $(MATERIAL) --build-dir $(BUILD)
 	$(PY) -m bench.infer_bench --profile $(PROFILE) --material $(MATERIAL) --build-dir $(BUILD)
+
+renderers-bench: $(READY) ## Cycles against Mitsuba: agreement, the materials, time and quality (build/benchmarks/renderers.json)
+	$(PY) -m bench.renderers --profile $(PROFILE) --build-dir $(BUILD)
 
 ray-bench: $(READY) ## two material pipelines through Ray against one after the other (build/benchmarks/ray.json)
 	$(PY) -m bench.ray_bench --profile $(if $(filter command line,$(origin PROFILE)),$(PROFILE),smoke) --build-dir $(BUILD)

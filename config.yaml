@@ -4,8 +4,7 @@
 default_material: leather
 
 synth:
-  renderer: mitsuba          # mitsuba (ray-traced height field, or direct BSDF eval when flat)
-  variant: auto              # auto | llvm_ad_rgb | scalar_rgb (auto: llvm when LLVM 19 is usable)
+  renderer: mitsuba          # mitsuba | blender (Cycles; docs/blender.md). Each has its section below
   n_dirs: 10                 # n: n×n view and n×n light directions, n⁴ pairs
   resolution: 128            # R: texels per side of the tileable material
   samples_per_axis: 2        # s: s×s stratified rays per texel (4 samples)
@@ -15,6 +14,16 @@ synth:
   validation_seed: 8
   lift: orthographic         # orthographic | equal_area (docs/conventions.md)
   height_scale: 1.0          # multiplies each material's height amplitude
+
+mitsuba:                     # synth.renderer mitsuba: our rays over the height-field mesh, or
+                             # direct BSDF evaluation when flat (synth/render.py)
+  variant: auto              # auto | llvm_ad_rgb | scalar_rgb (auto: llvm when LLVM 19 is usable)
+
+blender:                     # synth.renderer blender: Cycles on the CPU through bpy, in its own
+                             # environment .venv-blender (synth/render_blender.py, docs/blender.md)
+  samples: 0                 # samples per pixel; 0: s² (synth.samples_per_axis squared, as Mitsuba)
+  threads: 0                 # Cycles' threads; 0: every core
+  python: ""                 # "": .venv-blender (made on first use); else a python with bpy 5.0
 
 train:
   # Every default below was chosen on validation pairs (display PSNR, default profile, the five

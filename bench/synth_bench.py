@@ -133,7 +133,7 @@ def _main(argv) -> int:
 
     from synth.mitsuba_env import select_variant
 
-    variant = select_variant(cfg.synth.variant)
+    variant = select_variant(cfg.mitsuba.variant)
     from synth.materials import generate
     from synth.render import MitsubaRenderer
     from synth.stage import library_versions, render_dataset, tan_max

@@ -32,7 +32,7 @@ DEFAULT_CONFIG = REPO_ROOT / "config.yaml"
 # importing the stages (each registry asserts it holds exactly these).
 GENERATORS = ("leather", "fabric", "tiles", "metal", "flat", "image",  # synth/materials.py
               "measured")      # imported, not rendered: synth/importer.py
-RENDERERS = ("mitsuba",)                                              # synth/render.py
+RENDERERS = ("mitsuba", "blender")                                    # synth/renderers.py
 VARIANTS = ("auto", "llvm_ad_rgb", "scalar_rgb")                      # synth/mitsuba_env.py
 QUANTS = ("int8", "none")            # train: Brevitas QAT, or the same network in fp32
 LOOPS = ("fused", "brevitas")        # train/trainer.py
@@ -54,8 +54,7 @@ def spec(*, choices=None, lo=None, hi=None):
 
 @dataclass(frozen=True)
 class SynthConfig:
-    renderer: str = spec(choices=RENDERERS)
-    variant: str = spec(choices=VARIANTS)
+    renderer: str = spec(choices=RENDERERS)     # its settings: the section of the same name
     n_dirs: int = spec(lo=1, hi=64)
     resolution: int = spec(lo=1, hi=8192)
     samples_per_axis: int = spec(lo=1, hi=16)
@@ -65,6 +64,18 @@ class SynthConfig:
     validation_seed: int = spec(lo=0)
     lift: str = spec(choices=LIFTS)
     height_scale: float = spec(lo=0.0, hi=100.0)
+
+
+@dataclass(frozen=True)
+class MitsubaConfig:
+    variant: str = spec(choices=VARIANTS)
+
+
+@dataclass(frozen=True)
+class BlenderConfig:
+    samples: int = spec(lo=0, hi=1 << 20)    # Cycles samples per pixel; 0: s² (synth's count)
+    threads: int = spec(lo=0, hi=1024)       # Cycles' render threads; 0: every core
+    python: str = spec()                     # "": .venv-blender; else an interpreter with bpy
 
 
 @dataclass(frozen=True)
@@ -163,7 +174,11 @@ class MaterialConfig:
     params: Mapping[str, Any] = field(default_factory=lambda: types.MappingProxyType({}))
 
 
-SECTIONS = {"synth": SynthConfig, "train": TrainConfig, "export": ExportConfig,
+# Keys that moved, with where they are now: a clear error instead of "unknown key".
+MOVED = {("synth", "variant"): "mitsuba.variant"}
+
+SECTIONS = {"synth": SynthConfig, "mitsuba": MitsubaConfig, "blender": BlenderConfig,
+            "train": TrainConfig, "export": ExportConfig,
             "infer": InferConfig, "synthesis": SynthesisConfig,
             "synthesize": SynthesizeConfig, "bench": BenchConfig, "sweep": SweepConfig,
             "pipeline": PipelineConfig, "ray": RayConfig}
@@ -175,6 +190,8 @@ class Config:
     material_name: str
     material: MaterialConfig
     synth: SynthConfig
+    mitsuba: MitsubaConfig
+    blender: BlenderConfig
     train: TrainConfig
     export: ExportConfig
     infer: InferConfig
@@ -468,6 +485,10 @@ def load_config(profile: str = "default", material: str | None = None, overrides
             target = target[p]
         target[parts[-1]] = value
 
+    for (section, key), now in MOVED.items():
+        if key in data[section]:
+            raise ConfigError(f"{section}.{key}: moved to {now} (each renderer's settings are in "
+                              f"its own section)")
     sections = {name: _build(cls, name, data[name]) for name, cls in SECTIONS.items()}
     mat = _build(MaterialConfig, f"materials.{mat_name}", mat_data, extra={"name": mat_name})
     cfg = Config(profile=profile, material_name=mat_name, material=mat,

@@ -56,6 +56,11 @@ say "installing requirements.txt"
 say "installing requirements-ray.txt"
 "${PIP[@]}" install -r requirements-ray.txt || say "ray could not be installed: pipeline.executor ray will be unavailable"
 
+# 4c. The Blender worker's own environment .venv-blender (bpy pins numpy<2; docs/blender.md).
+#     Optional: without it synth.renderer mitsuba works, and blender makes it on first use.
+say "creating or checking .venv-blender (requirements-blender.txt)"
+.venv/bin/python -m synth.blender_env || say ".venv-blender could not be made: synth.renderer blender will try again on first use"
+
 # 5. Native code: the emulator's compiled CPU path and the training kernels.
 say "building the compiled emulator and the training kernels"
 .venv/bin/python -m infer_cuda.build cpu

@@ -58,6 +58,11 @@ class Stage:
     def inputs(self, ctx: StageContext) -> list[Path]:
         return []
 
+    def key_sections(self, cfg) -> tuple[str, ...]:
+        """The config sections of the stage's key (its `sections` unless a setting selects
+        more, as synth's renderer does)."""
+        return self.sections
+
     def run(self, ctx: StageContext) -> None:
         raise NotImplementedError(f"stage {self.name!r} has no run()")
 
@@ -183,7 +188,7 @@ def stage_key(stage: Stage, ctx: StageContext, cache: dict | None = None) -> dic
         name = input_name(p, ctx.root)
         inputs[name] = {"sha256": _file_digest(name, p, cache), "size": st.st_size,
                         "mtime_ns": st.st_mtime_ns}
-    return {"stage": stage.name, "config": section_hash(ctx.cfg, stage.sections),
+    return {"stage": stage.name, "config": section_hash(ctx.cfg, stage.key_sections(ctx.cfg)),
             "inputs": inputs, "code": stage.code_key()}
 
 

@@ -15,7 +15,12 @@ import numpy as np
 
 from pipeline.config import GENERATORS, REPO_ROOT, ConfigError
 
-BSDF_MODELS = ("principled", "diffuse")
+BSDF_MODELS = ("principled", "diffuse", "conductor")
+# conductor: GGX microfacet metal with a complex IOR (eta + i k per RGB channel) and the roughness
+# map (alpha = roughness²); its default is gold. Both renderers have this model exactly
+# (Mitsuba's roughconductor, Cycles' Metallic BSDF with physical conductor Fresnel).
+GOLD_ETA = (0.143, 0.374, 1.442)
+GOLD_K = (3.983, 2.385, 1.603)
 # Scalar lobes of Mitsuba's principled BSDF that a material may set (all default to 0 there).
 PRINCIPLED_SCALARS = ("sheen", "sheen_tint", "clearcoat", "clearcoat_gloss", "spec_tint")
 MIN_ROUGHNESS = 0.05  # keeps GGX peaks (f·cos up to ~1/(pi·alpha²)) inside the half-float range
@@ -398,7 +403,8 @@ REGISTRY: dict[str, Callable] = {"leather": Leather(), "fabric": Fabric(), "tile
 assert tuple(REGISTRY) == GENERATORS, "synth.materials must register exactly pipeline's GENERATORS"
 
 # Keys every generator accepts besides its own table.
-COMMON_PARAMS = {"bsdf": "principled", **{k: None for k in PRINCIPLED_SCALARS}}
+COMMON_PARAMS = {"bsdf": "principled", **{k: None for k in PRINCIPLED_SCALARS},
+                 "eta": None, "k": None}
 
 
 def input_files(material) -> list[Path]:
@@ -435,6 +441,16 @@ def generate(material, resolution: int, height_scale: float = 1.0) -> Maps:
     for k in PRINCIPLED_SCALARS:
         if p[k] is not None:
             maps.scalars[k] = float(p[k])
+    if maps.bsdf == "conductor":
+        for k, default in (("eta", GOLD_ETA), ("k", GOLD_K)):
+            v = default if p[k] is None else p[k]
+            if not (isinstance(v, (list, tuple)) and len(v) == 3
+                    and all(isinstance(x, (int, float)) and not isinstance(x, bool) and x >= 0
+                            for x in v)):
+                raise ConfigError(f"{where}.{k}: expected three numbers >= 0 (RGB), got {v!r}")
+            maps.scalars[k] = tuple(float(x) for x in v)
+    elif p["eta"] is not None or p["k"] is not None:
+        raise ConfigError(f"{where}: eta and k are parameters of bsdf conductor, not {maps.bsdf!r}")
     if maps.height is not None:
         maps.height = maps.height * float(height_scale)
         if height_scale == 0:

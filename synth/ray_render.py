@@ -25,19 +25,19 @@ MAX_RESTARTS = 4           # per actor: a worker killed more often fails the ren
 class Renderer:
     """The body of a render actor: maps and renderer built once, in the worker."""
 
-    def __init__(self, material: dict, synth: dict, variant: str, tan_max: float, out: str,
+    def __init__(self, material: dict, synth: dict, options: dict, tan_max: float, out: str,
                  key: str):
         from pipeline.config import MaterialConfig
         from synth.materials import generate
-        from synth.mitsuba_env import select_variant
-        from synth.render import REGISTRY
+        from synth.renderers import renderer_class
 
-        select_variant(variant)
+        cls = renderer_class(synth["renderer"])
+        identity = cls.setup(options)            # the same library (variant) as the driver's
         params = types.MappingProxyType(dict(material.get("params") or {}))
         mat = MaterialConfig(**{**material, "params": params})
         maps = generate(mat, synth["resolution"], synth["height_scale"])
-        self.renderer = REGISTRY[synth["renderer"]](maps, synth["samples_per_axis"],
-                                                    tan_max=tan_max)
+        self.renderer = cls(maps, synth["samples_per_axis"], tan_max=tan_max, options=options,
+                            identity=identity)
         self.out, self.key = out, key
 
     def render(self, rels: list[str], wo: np.ndarray, wi: np.ndarray, view: bool):
@@ -60,7 +60,7 @@ class Renderer:
         return digests, bad, over, os.getpid(), time.perf_counter() - t0
 
 
-def render_remote(cfg, out, variant: str, key: str, tan_max: float, jobs: list, samples: list,
+def render_remote(cfg, out, identity: dict, key: str, tan_max: float, jobs: list, samples: list,
                   total_samples: int, desc: str) -> tuple[dict, int, int]:
     """Run `jobs` [(rels, wo, wi, view)] on a pool of render actors; `samples[j]` is job j's
     texel samples (for the bar). Returns ({rel: sha256}, non-finite, clamped)."""
@@ -73,7 +73,12 @@ def render_remote(cfg, out, variant: str, key: str, tan_max: float, jobs: list, 
         n = cfg.ray.workers or cluster_cpus(ray)
         n = max(1, min(n, len(jobs)))
         actor = ray.remote(num_cpus=1, max_restarts=MAX_RESTARTS, max_task_retries=MAX_RESTARTS)(Renderer)
-        pool = [actor.remote(cfg.section_dict("material"), cfg.section_dict("synth"), variant,
+        # Each actor loads the same library as the driver: Mitsuba's variant in use (not
+        # "auto", which could resolve otherwise on another node); Blender's python.
+        options = cfg.section_dict(cfg.synth.renderer)
+        if cfg.synth.renderer == "mitsuba":
+            options["variant"] = identity["variant"]
+        pool = [actor.remote(cfg.section_dict("material"), cfg.section_dict("synth"), options,
                              tan_max, str(out), key) for _ in range(n)]
         log.info(f"ray: {len(jobs)} render tasks on {n} actors ({cluster_cpus(ray)} CPUs in the "
                  f"cluster)")

@@ -15,7 +15,6 @@ import math
 
 import numpy as np
 
-from pipeline.config import RENDERERS
 from pipeline.console import get_logger
 
 from .materials import Maps, texel_centres
@@ -146,7 +145,15 @@ class MitsubaRenderer:
     path can evaluate one point per texel and still equal the box average of s×s traced rays.
     """
 
-    def __init__(self, maps: Maps, s: int, tan_max: float = 3.0, trace: bool | None = None):
+    @classmethod
+    def setup(cls, options: dict) -> dict:
+        """Load Mitsuba with mitsuba.variant; the identity is the variant in use."""
+        from .mitsuba_env import select_variant
+
+        return {"variant": select_variant(options.get("variant", "auto"))}
+
+    def __init__(self, maps: Maps, s: int, tan_max: float = 3.0, trace: bool | None = None,
+                 options: dict | None = None, identity: dict | None = None):
         import drjit as dr
         import mitsuba as mi
 
@@ -158,6 +165,7 @@ class MitsubaRenderer:
         self.bsdf = mi.load_dict(self._bsdf_dict())
         self.ctx = mi.BSDFContext()
         self.scene = None
+        self.triangles = 0
         if self.trace:
             height = maps.height if maps.height is not None \
                 else np.zeros((self.r, self.r), np.float32)
@@ -183,6 +191,11 @@ class MitsubaRenderer:
         m = self.maps
         if m.bsdf == "diffuse":
             return {"type": "diffuse", "reflectance": self._texture(m.base_color)}
+        if m.bsdf == "conductor":
+            return {"type": "roughconductor", "distribution": "ggx", "sample_visible": True,
+                    "alpha": self._texture(np.square(m.roughness)),
+                    "eta": {"type": "rgb", "value": list(m.scalars["eta"])},
+                    "k": {"type": "rgb", "value": list(m.scalars["k"])}}
         d = {"type": "principled", "base_color": self._texture(m.base_color),
              "roughness": self._texture(m.roughness), "metallic": self._texture(m.metallic),
              "specular": float(m.specular)}
@@ -210,6 +223,15 @@ class MitsubaRenderer:
 
     def samples_per_image(self) -> int:
         return self.r * self.r * self.s * self.s
+
+    def versions(self) -> dict:
+        import drjit
+        import mitsuba
+
+        return {"mitsuba": mitsuba.__version__, "drjit": drjit.__version__}
+
+    def close(self) -> None:
+        pass
 
     def render_view(self, wo: np.ndarray, wi: np.ndarray, on_batch=None) -> np.ndarray:
         """One view wo [3] under lights wi [L,3] -> float32 [L, R, R, 3]. The view's primary hits
@@ -380,6 +402,3 @@ def _flat_buffer(mi, a: np.ndarray, kind):
 def _to_numpy(dr, value, count: int) -> np.ndarray:
     return np.asarray(dr.ravel(value), dtype=np.float32).reshape(count, 3)
 
-
-REGISTRY = {"mitsuba": MitsubaRenderer}
-assert tuple(REGISTRY) == RENDERERS, "synth.render must register exactly pipeline.config.RENDERERS"

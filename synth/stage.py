@@ -19,23 +19,28 @@ from pipeline.stage import Stage, StageContext, StageError
 from pipeline.formats import dataset as ds
 from .importer import import_dataset
 from .materials import generate, input_files
-from .render import REGISTRY as RENDERERS
+from . import renderers
 
 SECTIONS = ("material", "synth")
 HELDOUT_CHUNK = 16   # held-out pairs per renderer call (one file each)
 log = get_logger("synth")
 
 
-def library_versions() -> dict:
-    import drjit
-    import mitsuba
+def library_versions(renderer=None) -> dict:
+    """Versions of what made the dataset: this process's libraries and the renderer's (Mitsuba's
+    when none is given)."""
     import OpenEXR
     import OpenImageIO
     import scipy
 
-    return {"python": platform.python_version(), "mitsuba": mitsuba.__version__,
-            "drjit": drjit.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
-            "OpenEXR": getattr(OpenEXR, "__version__", "unknown"),
+    if renderer is None:
+        import drjit
+        import mitsuba
+        own = {"mitsuba": mitsuba.__version__, "drjit": drjit.__version__}
+    else:
+        own = renderer.versions()
+    return {"python": platform.python_version(), **own, "numpy": np.__version__,
+            "scipy": scipy.__version__, "OpenEXR": getattr(OpenEXR, "__version__", "unknown"),
             "OpenImageIO": OpenImageIO.__version__}
 
 
@@ -45,11 +50,17 @@ def tan_max(*dir_sets) -> float:
     return float(np.max(np.sqrt(1 - z * z) / z)) if len(z) else 0.0
 
 
-def render_key(cfg, inputs: list[Path], variant: str) -> str:
-    """What decides an image's bytes: the config sections, the Mitsuba variant in use, synth's
-    code and the material's input files. A finished EXR recorded under another key is rendered
-    again."""
-    blob = {"config": section_hash(cfg, SECTIONS), "variant": variant,
+def key_sections(cfg) -> tuple[str, ...]:
+    """The config sections a render depends on: the material, synth and the renderer's own."""
+    return (*SECTIONS, cfg.synth.renderer)
+
+
+def render_key(cfg, inputs: list[Path], identity: dict) -> str:
+    """What decides an image's bytes: the config sections, the renderer's identity (Mitsuba's
+    variant in use; Blender's version and worker), synth's code and the material's input files.
+    A finished EXR recorded under another key is rendered again."""
+    ident = {k: v for k, v in identity.items() if k != "python"}   # where it runs is not what
+    blob = {"config": section_hash(cfg, key_sections(cfg)), "renderer": ident,
             "code": SynthStage().code_key(),
             "inputs": {str(p): sha256_file(p) for p in inputs}}
     return sha256_bytes(canonical_json(blob).encode())
@@ -82,12 +93,10 @@ def warn_collapsed(log, messages: list[str], show: int = 1) -> None:
             log.warning(f"{len(paths)} files: {reason} (first: {first})")
 
 
-def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
+def render_dataset(cfg, out: Path) -> dict:
     """Render (or finish rendering) the dataset of cfg into `out`; returns the manifest."""
-    from synth.mitsuba_env import select_variant
-
     sc = cfg.synth
-    variant = select_variant(variant or sc.variant)
+    identity = renderers.setup(cfg)
     r, n, s = sc.resolution, sc.n_dirs, sc.samples_per_axis
     # Temporary files of a killed run: never visible as results, removed before resuming.
     for tmp in sorted(out.rglob(TMP_PREFIX + "*")) if out.is_dir() else []:
@@ -95,7 +104,7 @@ def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
     maps = generate(cfg.material, r, sc.height_scale)
     map_files = write_maps(out, maps)
     inputs = input_files(cfg.material)
-    key = render_key(cfg, inputs, variant)
+    key = render_key(cfg, inputs, identity)
 
     squares = directions.grid_squares(n)
     dirs = directions.grid_directions(n, sc.lift)
@@ -105,7 +114,18 @@ def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
               "validation": directions.heldout_pairs(sc.validation_pairs, sc.validation_seed,
                                                      sc.lift, n=n)}
     reach = tan_max(dirs, *(d for p in splits.values() for d in (p.wo, p.wi)))
-    renderer = RENDERERS[sc.renderer](maps, s, tan_max=reach)
+    renderer = renderers.make(cfg, maps, reach, identity)
+    try:
+        return _render(cfg, out, maps, map_files, inputs, key, identity, renderer, squares, dirs,
+                       splits, reach)
+    finally:
+        renderer.close()
+
+
+def _render(cfg, out, maps, map_files, inputs, key, identity, renderer, squares, dirs, splits,
+            reach) -> dict:
+    sc = cfg.synth
+    r, n, s = sc.resolution, sc.n_dirs, sc.samples_per_axis
 
     grid_rels = [ds.grid_file(io) for io in range(n * n)]
     split_rels = {name: [ds.split_file(name, k) for k in range(len(p.wo))]
@@ -140,7 +160,7 @@ def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
     total = (len(todo_grid) * n * n + sum(map(len, todo_split.values()))) * per_image
     log.info(f"{cfg.material_name}: {n}^4 grid + {sc.heldout_pairs} test + {sc.validation_pairs} "
              f"validation pairs at {r}x{r}, {s}x{s} samples per texel, {renderer.path} path, "
-             f"variant {variant}")
+             f"{sc.renderer} {', '.join(f'{k} {v}' for k, v in identity.items() if k != 'python')}")
     clamped = [0, 0]
 
     def clean(images):
@@ -163,7 +183,7 @@ def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
                 ks = todo[c0:c0 + HELDOUT_CHUNK]
                 jobs.append(([rels[k] for k in ks], pairs.wo[ks], pairs.wi[ks], False))
                 samples.append(len(ks) * per_image)
-        got, bad, over = render_remote(cfg, out, variant, key, reach, jobs, samples,
+        got, bad, over = render_remote(cfg, out, identity, key, reach, jobs, samples,
                                        total, f"synth {cfg.material_name}")
         checksums.update(got)
         clamped[0] += bad
@@ -218,15 +238,16 @@ def render_dataset(cfg, out: Path, variant: str | None = None) -> dict:
     manifest = {
         "format": ds.FORMAT, "version": ds.VERSION,
         "material": cfg.section_dict("material"), "synth": cfg.section_dict("synth"),
-        "config_hash": section_hash(cfg, SECTIONS), "render_key": key,
+        "config_hash": section_hash(cfg, key_sections(cfg)), "render_key": key,
         "resolution": r, "n_dirs": n, "samples_per_axis": s, "lift": sc.lift,
         "value": "linear RGB BTF: radiance towards wo for unit irradiance from wi on a plane "
                  "perpendicular to wi (includes cos theta_i)",
         "texels": "pixel (x, y) <-> u = ((x+0.5)/R, (y+0.5)/R) on z = 0, row 0 is v smallest",
-        "renderer": {"name": sc.renderer, "variant": variant, "path": renderer.path,
-                     "bsdf": maps.bsdf, "samples_per_texel": s * s,
+        "renderer": {"name": sc.renderer, **{k: v for k, v in identity.items() if k != "python"},
+                     "settings": cfg.section_dict(sc.renderer), "path": renderer.path,
+                     "bsdf": maps.bsdf, "samples_per_texel": renderer.samples_per_image() // (r * r),
                      "triangles": getattr(renderer, "triangles", 0),
-                     "versions": library_versions()},
+                     "versions": library_versions(renderer)},
         "inputs": {str(p): sha256_file(p) for p in inputs},
         "maps": {m: f"maps/{m}.exr" for m in map_files},
         "grid": {"kind": "concentric", "pairs": n ** 4,
@@ -252,6 +273,13 @@ class SynthStage(Stage):
 
     def inputs(self, ctx: StageContext) -> list[Path]:
         return input_files(ctx.cfg.material)
+
+    def key_sections(self, cfg) -> tuple[str, ...]:
+        return SECTIONS if cfg.material.generator == "measured" else key_sections(cfg)
+
+    def code_files(self) -> list[Path]:
+        from .render_blender import WORKER     # run by the worker's python, not imported
+        return sorted({*super().code_files(), WORKER})
 
     def run(self, ctx: StageContext) -> None:
         try:

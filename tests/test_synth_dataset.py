@@ -216,7 +216,7 @@ def test_scalar_fallback_matches_llvm(tmp_path):
     for variant in ("scalar_rgb", "llvm_ad_rgb"):
         build = tmp_path / variant
         cmd = [sys.executable, "-m", "synth", "--profile", "smoke", "--material", "tiles",
-               "--build-dir", str(build), "--set", f"synth.variant={variant}"]
+               "--build-dir", str(build), "--set", f"mitsuba.variant={variant}"]
         for s in sets:
             cmd += ["--set", s]
         env = dict(os.environ, CI="true", PYTHONPATH=str(REPO_ROOT))
