@@ -105,8 +105,12 @@ sweep: names ## study of time, bytes and error over the model's shape and budget
 accuracy: names ## every material's pipeline, fp32 twin, baselines, diagnosis (build/benchmarks/accuracy.json)
 	$(PY) -m bench.accuracy --profile $(PROFILE)
 
-test: $(READY) ## run the test suite
-	$(PY) -m pytest -q tests
+# The suite's tests are mostly single-threaded subprocess pipelines: two pytest-xdist workers
+# keep both cores busy. A test file runs whole on one worker (its module fixtures, Ray clusters
+# and kill tests stay together); the smoke build is made once and shared (tests/conftest.py).
+TEST_WORKERS ?= 2
+test: $(READY) ## run the test suite (TEST_WORKERS=1: in one process)
+	$(PY) -m pytest -q $(if $(filter-out 0 1,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadfile) tests
 
 clean: ## remove build outputs (BTF_BUILD when set; keeps .venv)
 	rm -rf -- "$(BUILD)"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -26,47 +27,75 @@ def run_stage_cli(module: str, build_dir: Path, *args: str, material: str = "lea
 
 
 # The CUDA compile check takes over a minute of nvcc; when the session will run
-# tests/test_infer_native.py it starts right after collection, in its own process, so that it
-# runs beside the other tests on the second core (the test's fixture waits for it).
+# tests/test_infer_native.py it starts before the tests, in its own process, so that it runs
+# beside them (the test's fixture waits for it). Under pytest-xdist (`make test` runs two
+# workers) the controller starts it once and the workers find it through CUDA_CHECK_ENV.
+CUDA_CHECK_ENV = "QTP_TEST_CUDA_CHECK"
 _CUDA_CHECK: dict = {}
 
 
-def pytest_collection_finish(session):
+def _selects_native_tests(config) -> bool:
+    target = (REPO / "tests" / "test_infer_native.py").resolve()
+    for arg in config.args or ["."]:
+        path = (Path(config.invocation_params.dir) / str(arg).split("::")[0]).resolve()
+        if path == target or (path.is_dir() and target.is_relative_to(path)):
+            return True
+    return False
+
+
+def pytest_configure(config):
+    if hasattr(config, "workerinput") or os.environ.get(CUDA_CHECK_ENV):
+        return                     # an xdist worker, or a pytest run inside a test
     from infer_cuda import build, kernel
 
-    if not any(Path(str(item.fspath)).name == "test_infer_native.py" for item in session.items):
+    if "--collect-only" in sys.argv or not _selects_native_tests(config):
         return
     if build.nvcc_path() is None or kernel.gpu_available() or build.CUDA.is_current():
         return
     import tempfile
     folder = Path(tempfile.mkdtemp(prefix="qtp-cuda-check-"))
     out = folder / "qtp_infer"
-    code = ("import sys; from infer_cuda.build import build_cuda; "
-            f"build_cuda(archs=('90',), output={str(out)!r}, compile_check=True)")
-    log = open(folder / "nvcc.log", "w+")
-    _CUDA_CHECK.update(output=out, log=log, folder=folder, proc=subprocess.Popen(
+    # The exit code lands in folder/rc (written last, atomically): any process can wait for it.
+    code = ("import os, sys, traceback\n"
+            "from infer_cuda.build import build_cuda\n"
+            "rc = 0\n"
+            "try:\n"
+            f"    build_cuda(archs=('90',), output={str(out)!r}, compile_check=True)\n"
+            "except BaseException:\n"
+            "    traceback.print_exc(); rc = 1\n"
+            f"open({str(folder / 'rc.tmp')!r}, 'w').write(str(rc))\n"
+            f"os.replace({str(folder / 'rc.tmp')!r}, {str(folder / 'rc')!r})\n")
+    log = open(folder / "nvcc.log", "w")
+    _CUDA_CHECK.update(folder=folder, log=log, proc=subprocess.Popen(
         [sys.executable, "-c", code], cwd=REPO, stdout=log, stderr=subprocess.STDOUT))
+    os.environ[CUDA_CHECK_ENV] = str(folder)
 
 
 def background_cuda_build():
     """The sm_90 compile check started with the session: (path, None) once it built, (None,
     its output) if it failed, None where it was not started (no nvcc, a GPU, a current build)."""
-    if not _CUDA_CHECK:
+    folder = os.environ.get(CUDA_CHECK_ENV)
+    if not folder:
         return None
-    rc = _CUDA_CHECK["proc"].wait()
-    if rc != 0:
-        _CUDA_CHECK["log"].seek(0)
-        return None, _CUDA_CHECK["log"].read()
-    return _CUDA_CHECK["output"], None
+    folder = Path(folder)
+    deadline = time.time() + 1800
+    while not (folder / "rc").is_file():
+        if time.time() > deadline:
+            return None, "the background CUDA compile check did not finish in 30 minutes"
+        time.sleep(0.5)
+    if (folder / "rc").read_text().strip() != "0":
+        return None, (folder / "nvcc.log").read_text()
+    return folder / "qtp_infer", None
 
 
-def pytest_sessionfinish(session, exitstatus):
+def pytest_unconfigure(config):
     if _CUDA_CHECK:
         import shutil
         _CUDA_CHECK["proc"].kill()
         _CUDA_CHECK["proc"].wait()
         _CUDA_CHECK["log"].close()
         shutil.rmtree(_CUDA_CHECK["folder"], ignore_errors=True)
+        os.environ.pop(CUDA_CHECK_ENV, None)
 
 
 def _available(module: str) -> bool:
@@ -78,12 +107,40 @@ def _available(module: str) -> bool:
 def smoke_build(tmp_path_factory) -> Path:
     """Build folder holding a complete smoke run of the default material; the material's stage
     folders are under <build>/smoke/leather/."""
-    build = tmp_path_factory.mktemp("smoke_build")
-    for module in SMOKE_STAGES:
-        if not _available(module):
-            pytest.fail(f"stage module {module} is missing")
-        run_stage_cli(module, build)
-    return build
+    def make(build: Path) -> None:
+        for module in SMOKE_STAGES:
+            if not _available(module):
+                pytest.fail(f"stage module {module} is missing")
+            run_stage_cli(module, build)
+
+    return shared_build(tmp_path_factory, "smoke_build", make)
+
+
+def shared_build(tmp_path_factory, name: str, make) -> Path:
+    """A folder made once per test session by make(folder). Under pytest-xdist the workers
+    share it: the first one makes it under a lock in the session's common temporary folder,
+    the others wait and reuse it (tests only read it, or copy it first)."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        folder = tmp_path_factory.mktemp(name)
+        make(folder)
+        return folder
+    import fcntl
+    root = tmp_path_factory.getbasetemp().parent
+    folder, done = root / name, root / f"{name}.done"
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if done.is_file():
+            if done.read_text() != "ok":
+                pytest.fail(f"{name}: making it failed in another worker:\n{done.read_text()}")
+            return folder
+        try:
+            folder.mkdir()
+            make(folder)
+        except BaseException as e:
+            done.write_text(f"{type(e).__name__}: {e}"[-4000:])
+            raise
+        done.write_text("ok")
+    return folder
 
 
 @pytest.fixture(scope="session")
