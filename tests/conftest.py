@@ -98,6 +98,19 @@ def pytest_unconfigure(config):
         os.environ.pop(CUDA_CHECK_ENV, None)
 
 
+# Files that take over about 45 s, longest first (measured on this 2-core machine). They are
+# collected first, so that pytest-xdist hands them out first and the short files fill in at the
+# end, instead of one long file running alone on one worker while the other idles.
+SLOW_FILES = ("test_blender_render.py", "test_ray_executor.py", "test_workflow.py",
+              "test_bench_accuracy.py", "test_sweep.py", "test_train_stage.py",
+              "test_measured_import.py", "test_train_model.py", "test_synth_dataset.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: k for k, name in enumerate(SLOW_FILES)}
+    items.sort(key=lambda item: rank.get(Path(str(item.fspath)).name, len(SLOW_FILES)))
+
+
 def _available(module: str) -> bool:
     path = REPO / Path(*module.split("."))
     return (path / "__main__.py").is_file() or path.with_suffix(".py").is_file()

@@ -197,3 +197,12 @@ def test_driver_killed_midway_rerun_resumes(tmp_path):
     assert "resuming:" in logs, logs[-2000:]
     render_dataset(load_config("smoke", "leather", DRIVER), tmp_path / "local")
     _same(tmp_path / "local", build / "smoke" / "leather" / "synth")
+
+
+def test_blender_render_through_ray_is_byte_identical(ray_cluster, tmp_path):
+    """synth.renderer blender on Ray: each actor runs its own Cycles worker; same bytes."""
+    sets = [*SMALL, "synth.renderer=blender"]
+    render_dataset(load_config("smoke", "leather", sets), tmp_path / "local")
+    render_dataset(load_config("smoke", "leather", [*sets, "pipeline.executor=ray"]),
+                   tmp_path / "ray")
+    _same(tmp_path / "local", tmp_path / "ray")
