@@ -13,7 +13,7 @@ BUILD    := $(or $(BTF_BUILD),build)
 FORCED    = $(if $(and $(filter 1 yes true,$(FORCE)),$(filter $@ all,$(MAKECMDGOALS))),--force)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup names import ray-bench renderers-bench synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy clean
+.PHONY: help setup names import ray-bench renderers-bench render synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy clean
 
 # A stage's target fails with a message until its module exists.
 define stage
@@ -70,6 +70,9 @@ endif
 
 report: names ## summary report across all materials run in PROFILE
 	$(call stage,bench.report)
+
+render: export ## the neural material on a patch, untraced and shell-traced, against Mitsuba (docs/shell.md)
+	$(call stage,bench.render)
 
 synthesize: export ## U tiled and synthesized (identity, steep, synthesis.curve): images, statistics, cost
 	$(call stage,bench.synthesize)

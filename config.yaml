@@ -80,6 +80,19 @@ synthesize:
   size: 2048                 # samples per side of the patch
   periods: 8                 # exemplar periods across it
 
+render:
+  # make render: the neural material on a plane patch, untraced and shell-traced, against a
+  # Mitsuba reference of the same displaced patch (docs/shell.md)
+  width: 320                 # pixels
+  height: 240
+  fov: 40.0                  # horizontal field of view of the perspective camera, degrees
+  view_elevation: 15.0       # camera degrees above the patch plane (grazing)
+  view_azimuth: 35.0
+  light: [-0.35, 0.5, 0.6]   # direction towards the light
+  shadows: true              # shadow rays through the height field (traced render)
+  spp: 32                    # samples per pixel of the Mitsuba reference
+  repeats: 3                 # timing repeats of the cost figures
+
 infer:
   backend: auto              # auto (cuda when a GPU is present, else emulator) | emulator | cuda
   dequant: fp32              # fp32 | half
@@ -158,6 +171,7 @@ profiles:
     bench: {repeats: 3, samples: 65536, report_pairs: 2}
     synthesis: {n_offsets: 256, lut_size: 1024}
     synthesize: {size: 256, periods: 4}
+    render: {width: 200, height: 150, spp: 8, repeats: 1}
     sweep: {points: smoke, workers: 2}
   default: {}
   paper:

@@ -135,6 +135,19 @@ class SynthesizeConfig:
 
 
 @dataclass(frozen=True)
+class RenderConfig:
+    width: int = spec(lo=8, hi=8192)
+    height: int = spec(lo=8, hi=8192)
+    fov: float = spec(lo=1.0, hi=120.0)
+    view_elevation: float = spec(lo=1.0, hi=90.0)
+    view_azimuth: float = spec(lo=-360.0, hi=360.0)
+    light: tuple = spec()
+    shadows: bool = spec()
+    spp: int = spec(lo=1, hi=1 << 16)
+    repeats: int = spec(lo=1, hi=100)
+
+
+@dataclass(frozen=True)
 class SweepConfig:
     points: str = spec()
     workers: int = spec(lo=1, hi=256)
@@ -180,7 +193,7 @@ MOVED = {("synth", "variant"): "mitsuba.variant"}
 SECTIONS = {"synth": SynthConfig, "mitsuba": MitsubaConfig, "blender": BlenderConfig,
             "train": TrainConfig, "export": ExportConfig,
             "infer": InferConfig, "synthesis": SynthesisConfig,
-            "synthesize": SynthesizeConfig, "bench": BenchConfig, "sweep": SweepConfig,
+            "synthesize": SynthesizeConfig, "render": RenderConfig, "bench": BenchConfig, "sweep": SweepConfig,
             "pipeline": PipelineConfig, "ray": RayConfig}
 
 
@@ -197,6 +210,7 @@ class Config:
     infer: InferConfig
     synthesis: SynthesisConfig
     synthesize: SynthesizeConfig
+    render: RenderConfig
     bench: BenchConfig
     sweep: SweepConfig
     pipeline: PipelineConfig

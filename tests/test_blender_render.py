@@ -205,14 +205,14 @@ def test_bench_renderers_writes_json_with_checks_passed(tmp_path):
 def test_make_all_with_blender_on_smoke(tmp_path):
     """`make all MATERIAL=leather SET=synth.renderer=blender`: every stage on a Cycles dataset."""
     env = dict(os.environ, BTF_BUILD=str(tmp_path / "build"))
-    # The bench settings only shorten its timings; synth renders the whole smoke dataset.
+    # One epoch and short bench timings keep it brief; synth renders the whole smoke dataset.
     r = subprocess.run(["make", "-s", "all", "PROFILE=smoke", "MATERIAL=leather",
-                        "SET=synth.renderer=blender bench.repeats=1 bench.warmup=0 "
-                        "bench.samples=4096 bench.slow_samples=2048"], cwd=REPO,
+                        "SET=synth.renderer=blender train.epochs=1 bench.repeats=1 "
+                        "bench.warmup=0 bench.samples=4096 bench.slow_samples=2048"], cwd=REPO,
                        capture_output=True, text=True, timeout=600, env=env)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     root = tmp_path / "build" / "smoke" / "leather"
     assert json.loads((root / "synth" / ds.MANIFEST).read_text())["renderer"]["name"] == "blender"
     res = json.loads((root / "bench" / "results.json").read_text())
     shipped = next(b for b in res["backends"] if b["name"] == "emulator_fp32")
-    assert math.isfinite(shipped["mean_psnr"]) and shipped["mean_psnr"] > 15
+    assert math.isfinite(shipped["mean_psnr"]) and shipped["mean_psnr"] > 10

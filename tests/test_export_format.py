@@ -157,3 +157,36 @@ def test_writer_rejects_bad_arrays(tmp_path):
     with pytest.raises(ef.ExportError, match="plane_u"):
         ef.write_export(tmp_path / "x", w, s_in, s_w, *p, META)
     assert not (tmp_path / "x" / "model.json").exists()
+
+
+def test_height_field_round_trip_and_its_checks(tmp_path):
+    """The optional height field: stored as written, its coarse level the per-cell maximum
+    computed independently here, and a height or coarse file that disagrees is refused."""
+    w, s_in, s_w, planes = _arrays()
+    rng = np.random.default_rng(4)
+    height = rng.uniform(0.0, 0.02, (40, 40)).astype(np.float32)   # 2×2 coarse cells of 32
+    ef.write_export(tmp_path / "h", w, s_in, s_w, *planes, META, height=height)
+    m = ef.load(tmp_path / "h")
+    assert np.array_equal(m.height, height) and m.height_coarse.shape == (2, 2)
+    for i in range(2):
+        for j in range(2):
+            block = height[max(32 * i - 1, 0):32 * i + 33, max(32 * j - 1, 0):32 * j + 33]
+            assert m.height_coarse[i, j] == block.max()
+    hm = m.model_json["height"]
+    assert hm["rows"] == 40 and hm["coarse_cell"] == 32 and hm["h_max"] == float(height.max())
+    # Without a height the export has none, and its files are those of before.
+    ef.write_export(tmp_path / "flat", w, s_in, s_w, *planes, META)
+    assert ef.load(tmp_path / "flat").height is None
+    assert not (tmp_path / "flat" / "height.f32").exists()
+    # A coarse level that is not the maximum, rewritten with a consistent checksum: refused.
+    folder = tmp_path / "h"
+    bad = np.zeros((2, 2), "<f4").tobytes()
+    (folder / "height_coarse.f32").write_bytes(bad)
+    doc = json.loads((folder / "model.json").read_text())
+    import hashlib
+    doc["files"]["height_coarse.f32"]["sha256"] = hashlib.sha256(bad).hexdigest()
+    (folder / "model.json").write_text(json.dumps(doc))
+    with pytest.raises(ef.ExportError, match="height_coarse.f32: is not the coarse level"):
+        ef.load(folder)
+    with pytest.raises(ef.ExportError, match="height must be float"):
+        ef.write_export(tmp_path / "x", w, s_in, s_w, *planes, META, height=np.zeros((4, 5)))

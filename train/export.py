@@ -61,9 +61,10 @@ def _arrays(model) -> dict:
 
 
 def export_model(model: TriplePlaneModel, meta: dict, folder,
-                 format_version: int = FORMAT_VERSION, synthesis_cfg=None) -> None:
+                 format_version: int = FORMAT_VERSION, synthesis_cfg=None, height=None) -> None:
     """Write the export folder; format 2 with synthesis tables prepared from the trained U plane
-    and `synthesis_cfg` (pipeline.config.SynthesisConfig; None: write_export's defaults)."""
+    and `synthesis_cfg` (pipeline.config.SynthesisConfig; None: write_export's defaults), and
+    the material's height field when given (float [R, R], tile units)."""
     a = export_arrays(model)
     syn = None
     if format_version >= 2 and synthesis_cfg is not None:
@@ -71,7 +72,12 @@ def export_model(model: TriplePlaneModel, meta: dict, folder,
         c = synthesis_cfg
         syn = prepare(a["plane_u"], c.tile_scale, c.curve, c.seed, c.n_offsets, c.lut_size)
     write_export(folder, a["weights"], a["s_in"], a["s_w"], a["plane_u"], a["plane_h"],
-                 a["plane_d"], meta, format_version, syn)
+                 a["plane_d"], meta, format_version, syn, height=height)
+
+
+def height_map(ctx: StageContext) -> Path:
+    """The dataset's height map (synth writes it for a material with relief)."""
+    return ctx.dir("synth") / "maps" / "height.exr"
 
 
 class ExportStage(Stage):
@@ -82,7 +88,8 @@ class ExportStage(Stage):
     sections = SECTIONS
 
     def inputs(self, ctx: StageContext) -> list[Path]:
-        return [ctx.dir("train") / MODEL_FILE]
+        height = height_map(ctx)
+        return [ctx.dir("train") / MODEL_FILE, *([height] if height.is_file() else [])]
 
     def run(self, ctx: StageContext) -> None:
         from .model import load_model_file   # torch and Brevitas: only when the export runs
@@ -98,8 +105,17 @@ class ExportStage(Stage):
                 "config_hash": section_hash(ctx.cfg, SECTIONS + ("train",)),
                 "train_config_hash": tmeta["config_hash"],
                 "resolution": tmeta["resolution"], "material": tmeta.get("material")}
+        hpath = height_map(ctx)
+        height = None
+        if hpath.is_file():      # a rendered material with relief (measured ones have none)
+            from pipeline.io import read_exr
+            try:
+                height = read_exr(hpath)[..., 0]
+            except (OSError, ValueError) as e:
+                raise StageError(f"{hpath}: cannot read the height map ({e})") from None
         try:
-            export_model(model, meta, ctx.out, ctx.cfg.export.format_version, ctx.cfg.synthesis)
+            export_model(model, meta, ctx.out, ctx.cfg.export.format_version, ctx.cfg.synthesis,
+                         height=height)
             load(ctx.out)
         except ExportError as e:
             raise StageError(str(e)) from None

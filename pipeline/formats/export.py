@@ -30,6 +30,14 @@ quant_params.h  generated C/C++/CUDA header: sizes, and every scale as a #define
 synth_u.f32     (format 2) the Gaussianized U plane, U's shape and plane_u.f32's layout; wraps.
 synth_lut.f32   (format 2) float32 [C][L]: channel c's inverse look-up table, L = lut_size.
 synth_offsets.f32  (format 2) float32 [n][2]: patch offsets (x, y) in periods of U, n a power of 2.
+height.f32      (optional, any format) float32 [R][R]: the material's height field in tile units
+                (the patch is 1×1), texel (row y, col x) at u = ((x+0.5)/R, (y+0.5)/R), row 0 is v
+                smallest; the shell tracer (docs/shell.md) samples it bilinearly, clamped at edges.
+height_coarse.f32  (with height.f32) float32 [G][G], G = ceil(R/cell): per cell of cell×cell
+                texels the largest height its bilinear surface reads (pipeline/heightfield.py);
+                model.json height = {file, coarse_file, rows, cols, coarse_cell, coarse_rows,
+                coarse_cols, h_min, h_max (+ *_hex), units, layout, addressing}. The loader
+                recomputes the coarse level and refuses a file that differs.
 
 Readers and writers
 -------------------
@@ -68,6 +76,8 @@ PLANE_FILES = {p: f"plane_{p}.f32" for p in PLANE_NAMES}
 PLANE_ADDRESSING = {"u": "wrap", "h": "clamp", "d": "clamp"}
 EXPORT_FILES = (MODEL_JSON, WEIGHTS_FILE, *PLANE_FILES.values(), HEADER_FILE)   # every version's files
 SYNTH_FILES = {"plane_g": "synth_u.f32", "lut": "synth_lut.f32", "offsets": "synth_offsets.f32"}
+HEIGHT_FILES = {"height": "height.f32", "coarse": "height_coarse.f32"}
+HEIGHT_ADDRESSING = "bilinear between texel centres (i+0.5)/N, clamped to edge"
 INPUT_ORDER = ("h", "u", "d")  # features [H(8), U(8), D(8)] (docs/model.md)
 
 COSINE_CONVENTION = "includes_cos_theta_i"  # BTF value, unit irradiance (docs/conventions.md)
@@ -99,6 +109,8 @@ class ExportedModel:
     meta: dict
     model_json: dict = field(repr=False)
     synthesis: object = field(default=None, repr=False)   # pipeline.synthesis.Synthesis (format 2)
+    height: np.ndarray | None = field(default=None, repr=False)          # float32 [R, R] or None
+    height_coarse: np.ndarray | None = field(default=None, repr=False)   # float32 [G, G] or None
 
     @property
     def weights_bytes(self) -> bytes:
@@ -214,11 +226,12 @@ def _header_text(sizes, planes_shape: dict, inv_s_in, deq, s_in, s_w, output_spa
 
 
 def write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta: dict,
-                 format_version: int = FORMAT_VERSION, synthesis=None) -> None:
+                 format_version: int = FORMAT_VERSION, synthesis=None, height=None) -> None:
     """Write an export folder (every file atomic; model.json, which holds the checksums, last)
     in format `format_version` (one of FORMAT_VERSIONS). Format 2 adds the synthesis tables of
     `synthesis` (pipeline.synthesis.Synthesis, prepared from plane_u); None prepares them with
-    the identity curve, 2 tiles per period and seed 0. Format 1 takes no synthesis."""
+    the identity curve, 2 tiles per period and seed 0. Format 1 takes no synthesis. `height`
+    (float [R, R] in tile units, or None) adds height.f32 and its coarse level."""
     folder = Path(folder)
     if format_version not in FORMAT_VERSIONS:
         raise ExportError(f"write_export: format version {format_version!r} is not one this writer "
@@ -257,8 +270,20 @@ def write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta: di
             synthesis = syn.prepare(planes["u"], 2.0, syn.IDENTITY, 0)
         _check_synthesis(synthesis, shapes["u"], "write_export")
 
+    if height is not None:
+        from pipeline.heightfield import COARSE, coarse_max
+        height = np.asarray(height, np.float32)
+        if height.ndim != 2 or height.shape[0] != height.shape[1] or height.shape[0] < 1:
+            raise ExportError(f"write_export: height must be float [R, R], got {height.shape}")
+        if not np.all(np.isfinite(height)):
+            raise ExportError("write_export: height holds non-finite values")
+        coarse = coarse_max(height, COARSE)
+
     folder.mkdir(parents=True, exist_ok=True)
     blobs = {WEIGHTS_FILE: b"".join(w.tobytes() for w in ws)}
+    if height is not None:
+        blobs[HEIGHT_FILES["height"]] = np.ascontiguousarray(height, "<f4").tobytes()
+        blobs[HEIGHT_FILES["coarse"]] = np.ascontiguousarray(coarse, "<f4").tobytes()
     for p in PLANE_NAMES:
         blobs[PLANE_FILES[p]] = plane_to_file_layout(planes[p]).tobytes()
     if synthesis is not None:
@@ -309,6 +334,16 @@ def write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta: di
             "files": dict(SYNTH_FILES),
             "method": "dual square tiling, hash lowbias32 of (tile x, tile y, lattice), Gaussian-space "
                       "blend normalized by the L2 norm of the weights (docs/synthesis.md)"}
+    if height is not None:
+        lo, hi = np.float32(height.min()), np.float32(height.max())
+        model["height"] = {
+            "file": HEIGHT_FILES["height"], "coarse_file": HEIGHT_FILES["coarse"],
+            "rows": int(height.shape[0]), "cols": int(height.shape[1]),
+            "coarse_cell": COARSE, "coarse_rows": int(coarse.shape[0]),
+            "coarse_cols": int(coarse.shape[1]),
+            "h_min": float(lo), "h_min_hex": f32_hex(lo), "h_max": float(hi), "h_max_hex": f32_hex(hi),
+            "units": "tile units: the patch is 1x1", "layout": "[rows][cols] float32 little-endian, "
+            "row 0 is v smallest", "addressing": HEIGHT_ADDRESSING}
     try:
         canonical_json(model)
     except (TypeError, ValueError) as e:
@@ -415,6 +450,11 @@ def _load_checked(folder: Path, mpath: Path, model: dict, version: int) -> Expor
     expected = {WEIGHTS_FILE, HEADER_FILE, *PLANE_FILES.values()}
     if version >= 2:
         expected |= set(SYNTH_FILES.values())
+    hmeta = model.get("height")
+    if hmeta is not None:
+        if not isinstance(hmeta, dict):
+            _fail(mpath, "height must be an object")
+        expected |= set(HEIGHT_FILES.values())
     if set(files) != expected:
         _fail(mpath, f"files lists {sorted(files)}, expected {sorted(expected)}")
     raw = {}
@@ -470,6 +510,7 @@ def _load_checked(folder: Path, mpath: Path, model: dict, version: int) -> Expor
         _fail(mpath, f"planes give {n_feat} features, layer 0 takes {sizes[0]}")
 
     synthesis = _load_synthesis(folder, mpath, model, raw, planes["u"].shape) if version >= 2 else None
+    height, coarse = _load_height(folder, mpath, hmeta, raw) if hmeta is not None else (None, None)
 
     s_in, s_w = np.array(s_in, np.float32), np.array(s_w, np.float32)
     inv_s_in, deq = np.array(inv_s_in, np.float32), np.array(deq, np.float32)
@@ -484,7 +525,37 @@ def _load_checked(folder: Path, mpath: Path, model: dict, version: int) -> Expor
         s_in=s_in, s_w=s_w, inv_s_in=inv_s_in, deq=deq,
         plane_u=planes["u"], plane_h=planes["h"], plane_d=planes["d"],
         lift=lift, output_space=output_space, meta=dict(model.get("meta", {})), model_json=model,
-        synthesis=synthesis)
+        synthesis=synthesis, height=height, height_coarse=coarse)
+
+
+def _load_height(folder: Path, mpath: Path, hm: dict, raw: dict):
+    """height.f32 and height_coarse.f32, checked against model.json and each other."""
+    from pipeline.heightfield import coarse_max
+
+    r, k, cell = hm.get("rows"), hm.get("cols"), hm.get("coarse_cell")
+    if not all(_is_int(x) and 0 < x <= MAX_PLANE for x in (r, k, cell)) or r != k:
+        _fail(mpath, f"height rows/cols/coarse_cell {r!r}/{k!r}/{cell!r} must be integers in "
+                     f"[1, {MAX_PLANE}], rows = cols")
+    if hm.get("file") != HEIGHT_FILES["height"] or hm.get("coarse_file") != HEIGHT_FILES["coarse"] \
+            or hm.get("addressing") != HEIGHT_ADDRESSING:
+        _fail(mpath, f"height file/coarse_file/addressing {hm.get('file')!r}/"
+                     f"{hm.get('coarse_file')!r}/{hm.get('addressing')!r}, expected "
+                     f"{HEIGHT_FILES['height']!r}/{HEIGHT_FILES['coarse']!r}/{HEIGHT_ADDRESSING!r}")
+    data = raw[HEIGHT_FILES["height"]]
+    if len(data) != r * k * 4:
+        _fail(folder / HEIGHT_FILES["height"], f"{len(data)} bytes, model.json shape [{r},{k}] "
+                                               f"needs {r * k * 4}")
+    height = np.frombuffer(data, "<f4").reshape(r, k).astype(np.float32)
+    if not np.all(np.isfinite(height)):
+        _fail(folder / HEIGHT_FILES["height"], "holds non-finite values")
+    if hex_f32(hm.get("h_min_hex", "")) != height.min() or hex_f32(hm.get("h_max_hex", "")) != height.max():
+        _fail(mpath, "height h_min/h_max do not match height.f32")
+    coarse = coarse_max(height, cell)
+    got = raw[HEIGHT_FILES["coarse"]]
+    if got != np.ascontiguousarray(coarse, "<f4").tobytes():
+        _fail(folder / HEIGHT_FILES["coarse"], f"is not the coarse level of height.f32 (cells of "
+                                               f"{cell} texels, shape {list(coarse.shape)})")
+    return height, coarse
 
 
 def _load_synthesis(folder: Path, mpath: Path, model: dict, raw: dict, u_shape):

@@ -1,0 +1,280 @@
+"""`make render`: the neural material on a plane patch at a grazing view, without and with shell
+tracing of its height field, beside a Mitsuba reference of the same displaced geometry with the
+same material maps; difference images, silhouette agreement, PSNR and FLIP over the image and in
+a band around the silhouette, and the cost of tracing (docs/shell.md).
+
+Outputs in <build>/<profile>/<material>/render/:
+    flat.{exr,png}      the untraced render (BTF evaluated on the base plane)
+    traced.{exr,png}    shell tracing with shadow rays
+    mitsuba.{exr,png}   the reference: Mitsuba's `direct` integrator on the displaced patch
+    diff_flat.png, diff_traced.png   |render − reference| in display values, ×4
+    render.json, render.md
+"""
+from __future__ import annotations
+
+import io
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.results import commit, jsonable, machine, versions
+from infer_cuda import emulator as emu
+from infer_cuda import neural_render as nr
+from infer_cuda import shell
+from pipeline.console import get_logger
+from pipeline.formats import export as ef
+from pipeline.io import write_bytes_atomic, write_exr, write_json_atomic, write_text_atomic
+from pipeline.metrics import display, flip_hdr, psnr
+from pipeline.stage import Stage, StageContext, StageError, stage_files, stage_main
+
+RESULT = "render.json"
+BAND = 3               # pixels each side of a silhouette edge
+log = get_logger("render")
+
+
+def camera(rc) -> nr.Camera:
+    """A perspective camera `render.view_elevation` degrees above the patch plane, looking at its
+    centre from azimuth `render.view_azimuth`, framing it with some margin."""
+    el, az = math.radians(rc.view_elevation), math.radians(rc.view_azimuth)
+    dist = 0.75 / math.tan(math.radians(rc.fov) / 2)
+    c = np.array([0.5, 0.5, 0.0])
+    o = c + dist * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+    return nr.Camera("perspective", tuple(o), tuple(c), (0.0, 0.0, 1.0), rc.fov,
+                     pixels=(rc.width, rc.height))
+
+
+def patch_mesh(height: np.ndarray):
+    """The displaced patch as triangles: a vertex per texel corner (k/R, l/R) at the height the
+    tracer's bilinear surface has there (the mean of the texels around it, clamped at the
+    patch's edges), smooth normals, and the four sides down to z = 0. (positions, normals, uv,
+    faces)."""
+    r = height.shape[0]
+    hp = np.pad(np.asarray(height, np.float64), 1, mode="edge")
+    hc = 0.25 * (hp[:-1, :-1] + hp[1:, :-1] + hp[:-1, 1:] + hp[1:, 1:])       # [R+1, R+1]
+    k = np.arange(r + 1) / r
+    xs, ys = np.meshgrid(k, k, indexing="xy")
+    gy, gx = np.gradient(hc, 1.0 / r)
+    nrm = np.stack([-gx, -gy, np.ones_like(hc)], -1)
+    nrm /= np.linalg.norm(nrm, axis=-1, keepdims=True)
+    pos = [np.stack([xs, ys, hc], -1).reshape(-1, 3)]
+    nor = [nrm.reshape(-1, 3)]
+    n = r + 1
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, 1:], idx[1:, :-1]
+    faces = [np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)]
+    base = n * n
+    # Sides: the boundary corners (counter-clockwise seen from above) and their feet on z = 0,
+    # normals pointing outwards.
+    ring = np.concatenate([idx[0, :-1], idx[:-1, -1], idx[-1, :0:-1], idx[:0:-1, 0]])
+    top = pos[0][ring]
+    centre = np.array([0.5, 0.5])
+    for j in range(len(ring)):
+        p0, p1 = top[j], top[(j + 1) % len(ring)]
+        out = p1[:2] - p0[:2]
+        out = np.array([out[1], -out[0], 0.0])
+        if np.dot(out[:2], (p0[:2] + p1[:2]) / 2 - centre) < 0:
+            out = -out
+        out /= np.linalg.norm(out)
+        quad = np.array([p0, p1, [p1[0], p1[1], 0.0], [p0[0], p0[1], 0.0]])
+        pos.append(quad)
+        nor.append(np.repeat(out[None], 4, 0))
+        faces.append(np.array([[0, 2, 1], [0, 3, 2]]) + base)
+        base += 4
+    pos, nor = np.concatenate(pos), np.concatenate(nor)
+    return (pos.astype(np.float32), nor.astype(np.float32), pos[:, :2].astype(np.float32),
+            np.concatenate(faces).astype(np.uint32))
+
+
+def mitsuba_reference(maps, cam: nr.Camera, wi, spp: int, variant: str):
+    """(rgb [H, W, 3], alpha [H, W]) of the displaced patch in Mitsuba: its `direct` integrator,
+    a directional emitter of irradiance 1 along −wi, the perspective camera of `cam`, a box pixel
+    filter; the material's BSDF exactly as synth's renderer builds it."""
+    from synth.mitsuba_env import select_variant
+    from synth.render import MitsubaRenderer
+
+    select_variant(variant)
+    import mitsuba as mi
+
+    bsdf = MitsubaRenderer(maps, 1, tan_max=0.0, trace=False).bsdf
+    pos, nrm, uv, faces = patch_mesh(maps.height if maps.height is not None
+                                     else np.zeros((maps.resolution,) * 2, np.float32))
+    props = mi.Properties()
+    props["bsdf"] = bsdf
+    mesh = mi.Mesh("patch", len(pos), len(faces), props=props, has_vertex_normals=True,
+                   has_vertex_texcoords=True)
+    params = mi.traverse(mesh)
+    if mi.variant().startswith("scalar"):
+        import drjit as dr
+        fbuf, ubuf = dr.scalar.ArrayXf, dr.scalar.ArrayXu
+    else:
+        fbuf, ubuf = mi.Float, mi.UInt32
+    params["vertex_positions"] = fbuf(pos.ravel())
+    params["vertex_normals"] = fbuf(nrm.ravel())
+    params["vertex_texcoords"] = fbuf(uv.ravel())
+    params["faces"] = ubuf(faces.ravel())
+    params.update()
+    wi = np.asarray(wi, np.float64) / np.linalg.norm(wi)
+    w, h = cam.pixels
+    scene = mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": "direct", "emitter_samples": 1, "bsdf_samples": 0,
+                       "hide_emitters": True},
+        "sensor": {"type": "perspective", "fov": float(cam.fov), "fov_axis": "x",
+                   "near_clip": 1e-3, "far_clip": 1e3,
+                   "to_world": mi.ScalarTransform4f().look_at(origin=list(cam.origin),
+                                                              target=list(cam.target),
+                                                              up=list(cam.up)),
+                   "film": {"type": "hdrfilm", "width": int(w), "height": int(h),
+                            "pixel_format": "rgba", "rfilter": {"type": "box"}},
+                   "sampler": {"type": "independent", "sample_count": int(spp), "seed": 0}},
+        "emitter": {"type": "directional", "direction": [float(x) for x in -wi], "irradiance": 1.0},
+        "patch": mesh})
+    img = np.asarray(mi.render(scene, spp=int(spp)), np.float32)
+    return img[..., :3], img[..., 3]
+
+
+def _png(rgb_display: np.ndarray) -> bytes:
+    from PIL import Image
+
+    img = np.clip(np.rint(rgb_display * 255.0), 0, 255).astype(np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="PNG")          # row 0 is the image's top
+    return buf.getvalue()
+
+
+def compare(img: np.ndarray, mask: np.ndarray, ref: np.ndarray, ref_mask: np.ndarray,
+            band: np.ndarray) -> dict:
+    d_img, d_ref = display(img), display(ref)
+    out = {"iou": nr.iou(mask, ref_mask), "psnr_db": psnr(d_ref, d_img),
+           "flip": flip_hdr(ref, img)}
+    if band.any():
+        out["band_psnr_db"] = psnr(d_ref[band], d_img[band])
+        out["band_mask_agreement"] = float(np.mean(mask[band] == ref_mask[band]))
+    return out
+
+
+class RenderStage(Stage):
+    """The neural material on a plane patch: untraced, traced, and Mitsuba's reference."""
+
+    name = "render"
+    sections = ("material", "synth", "render")
+
+    def inputs(self, ctx: StageContext) -> list[Path]:
+        return stage_files(ctx.dir("export")) or [ctx.dir("export") / ef.MODEL_JSON]
+
+    def run(self, ctx: StageContext) -> None:
+        from synth.materials import generate
+
+        cfg, rc = ctx.cfg, ctx.cfg.render
+        try:
+            model = ef.load(ctx.dir("export"))
+        except ef.ExportError as e:
+            raise StageError(str(e)) from None
+        if cfg.material.generator == "measured":
+            raise StageError(f"render: {cfg.material_name} is a measured BTF; its geometry is "
+                             f"unknown, so there is no reference to render")
+        maps = generate(cfg.material, cfg.synth.resolution, cfg.synth.height_scale)
+        height = model.height
+        if maps.height is not None and (height is None or not np.array_equal(height, maps.height)):
+            raise StageError(f"{ctx.dir('export') / ef.MODEL_JSON}: its height field is not the "
+                             f"material's (export again: make export)")
+        em = emu.Emulator(model, "compiled")
+        evaluate = lambda uv, wo, wi: em.evaluate(uv, wo, wi, cfg.infer.dequant)   # noqa: E731
+        cam = camera(rc)
+        wi = np.asarray(rc.light, np.float64) / np.linalg.norm(rc.light)
+        ref, alpha = mitsuba_reference(maps, cam, wi, rc.spp, cfg.mitsuba.variant)
+        ref_mask = alpha > 0.5
+        renders = {"flat": nr.render(evaluate, height, cam, wi, trace=False)}
+        if height is not None:
+            renders["traced"] = nr.render(evaluate, height, cam, wi, trace=True, shadows=rc.shadows)
+        band = nr.silhouette_band(renders.get("traced", renders["flat"]).mask, ref_mask, BAND)
+        results = {name: compare(im.rgb, im.mask, ref, ref_mask, band)
+                   for name, im in renders.items()}
+        images = {**{k: v.rgb for k, v in renders.items()}, "mitsuba": ref}
+        for name, rgb in images.items():
+            write_exr(ctx.out / f"{name}.exr", rgb[::-1].copy(), half=False)   # EXR rows: v up
+            write_bytes_atomic(ctx.out / f"{name}.png", _png(display(rgb)))
+        for name in renders:
+            diff = np.clip(np.abs(display(images[name]) - display(ref)) * 4.0, 0.0, 1.0)
+            write_bytes_atomic(ctx.out / f"diff_{name}.png", _png(diff))
+        cost = tracing_cost(evaluate, height, cam, wi, rc) if height is not None else None
+        result = {
+            "material": cfg.material_name, "profile": cfg.profile,
+            "settings": {**cfg.section_dict("render"), "band_pixels": BAND,
+                         "camera": {"kind": cam.kind, "origin": list(cam.origin),
+                                    "target": list(cam.target), "fov": cam.fov},
+                         "dequant": cfg.infer.dequant, "h_max": float(height.max()) if height is not None else 0.0,
+                         "height_resolution": int(height.shape[0]) if height is not None else 0,
+                         "coarse_cell": shell.COARSE},
+            "reference": {"renderer": "mitsuba direct integrator, box filter", "spp": rc.spp,
+                          "coverage_pixels": int(ref_mask.sum())},
+            "against_reference": results, "cost": cost,
+            "note": "the dataset is rendered over a flat reference plane, so its BTF already holds "
+                    "the relief's parallax; evaluated at the traced hit it counts it twice "
+                    "(docs/shell.md)",
+            "machine": machine(), "versions": versions(), "commit": commit()}
+        write_json_atomic(ctx.out / RESULT, jsonable(result))
+        write_text_atomic(ctx.out / "render.md", markdown(result))
+        for name, r in results.items():
+            log.info(f"render: {name}: IoU {r['iou']:.4f}, PSNR {r['psnr_db']:.2f} dB (band "
+                     f"{r.get('band_psnr_db', float('nan')):.2f}), FLIP {r['flip']:.4f}")
+
+
+def tracing_cost(evaluate, height, cam, wi, rc) -> dict:
+    """Wall time per pixel of the traced render against the untraced one (median of
+    render.repeats, shadows as configured), and fine steps per primary ray with and without
+    the coarse level."""
+    def timed(fn):
+        runs = []
+        for _ in range(rc.repeats):
+            t0 = time.perf_counter()
+            fn()
+            runs.append(time.perf_counter() - t0)
+        return statistics.median(runs), runs
+
+    n = cam.pixels[0] * cam.pixels[1]
+    t_flat, r_flat = timed(lambda: nr.render(evaluate, height, cam, wi, trace=False))
+    t_tr, r_tr = timed(lambda: nr.render(evaluate, height, cam, wi, trace=True, shadows=rc.shadows))
+    two = nr.render(evaluate, height, cam, wi, trace=True, shadows=False, coarse=True)
+    one = nr.render(evaluate, height, cam, wi, trace=True, shadows=False, coarse=False)
+    hits = int(two.mask.sum())
+    return {"what": "numpy reference renderer, wall time, from camera rays to RGB",
+            "pixels": n, "flat_us_per_pixel": 1e6 * t_flat / n, "flat_runs_s": r_flat,
+            "traced_us_per_pixel": 1e6 * t_tr / n, "traced_runs_s": r_tr,
+            "traced_over_flat": t_tr / t_flat,
+            "fine_steps_per_ray": two.fine_steps / n, "fine_steps_per_ray_without_coarse": one.fine_steps / n,
+            "coarse_saving": one.fine_steps / max(two.fine_steps, 1),
+            "coarse_steps_per_ray": two.coarse_steps / n, "hit_pixels": hits,
+            "same_hits_with_and_without_coarse": float(np.mean(two.mask == one.mask))}
+
+
+def markdown(res: dict) -> str:
+    import pandas as pd
+
+    from bench import tables
+
+    rows = [{"render": k, **v} for k, v in res["against_reference"].items()]
+    parts = [f"# {res['material']}: the neural material on a patch (docs/shell.md)\n",
+             f"Camera {res['settings']['view_elevation']}° above the patch, light "
+             f"{res['settings']['light']}; reference: Mitsuba, {res['reference']['spp']} spp.\n",
+             "## Against the Mitsuba reference (band: pixels within "
+             f"{res['settings']['band_pixels']} of a silhouette)\n", tables.to_markdown(pd.DataFrame(rows)), ""]
+    if res["cost"]:
+        c = res["cost"]
+        parts += ["## Cost of tracing\n", tables.to_markdown(pd.DataFrame([{
+            "flat_us_per_pixel": c["flat_us_per_pixel"], "traced_us_per_pixel": c["traced_us_per_pixel"],
+            "traced_over_flat": c["traced_over_flat"], "fine_steps_per_ray": c["fine_steps_per_ray"],
+            "without_coarse": c["fine_steps_per_ray_without_coarse"],
+            "coarse_saving": c["coarse_saving"]}])), ""]
+    parts.append(f"Note: {res['note']}.\n")
+    return "\n".join(parts)
+
+
+STAGE = RenderStage()
+
+if __name__ == "__main__":
+    sys.exit(stage_main(STAGE))

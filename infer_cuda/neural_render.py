@@ -1,0 +1,151 @@
+"""A small renderer of the neural material on a base surface (docs/shell.md): a plane patch seen
+by a camera, lit by one directional light, with or without the two-level shell tracing of the
+height field (infer_cuda/shell.py), with or without shadow rays. Numpy reference.
+
+The scene: the base patch is the unit square [0, 1]² of the plane z = 0, the material's tile
+mapped onto it (u = x, v = y), and the shell is [0, 1]² × [0, h_max] with h_max the height
+field's maximum; world space is the patch's tangent space, so the base frame is the identity.
+- **Untraced.** The neural BTF is evaluated where the camera ray meets z = 0, inside the patch:
+  no parallax, and the silhouette is the flat square.
+- **Traced.** The ray is traced through the shell; a hit is shaded at its (u, v), a miss is
+  background (the silhouette of the displaced patch, its sides included).
+- **Shading.** The pixel is the BTF value f(wo, wi)·cos θi with unit irradiance from wi, so
+  radiance, with wo = −(ray direction), both in the base frame; 0 where wo or wi is below the
+  base plane. With shadow rays, a traced hit whose ray towards wi hits the height field again
+  is 0.
+
+Cameras (pixel (row i from the top, column j from the left), ray through the pixel's centre):
+- `perspective`: at `origin`, looking at `target`, `up` towards the image's top, horizontal
+  field of view `fov` degrees (Mitsuba's `perspective` sensor with the same look_at and fov).
+- `orthographic`: the same frame; the image spans `width` scene units horizontally.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import shell
+
+SHADOW_OFFSET = 1e-4       # shadow rays start this far along wi (tile units) above the hit
+
+
+@dataclass(frozen=True)
+class Camera:
+    kind: str                       # "perspective" | "orthographic"
+    origin: tuple
+    target: tuple
+    up: tuple = (0.0, 0.0, 1.0)
+    fov: float = 30.0               # perspective: horizontal field of view, degrees
+    width: float = 1.5              # orthographic: horizontal extent in scene units
+    pixels: tuple = (160, 120)      # (W, H)
+
+    def frame(self):
+        """(forward, left, up) unit vectors, as Mitsuba's look_at builds them."""
+        o, t, u = (np.asarray(v, np.float64) for v in (self.origin, self.target, self.up))
+        f = t - o
+        f /= np.linalg.norm(f)
+        left = np.cross(u, f)
+        left /= np.linalg.norm(left)
+        return f, left, np.cross(f, left)
+
+    def rays(self):
+        """origins, directions float64 [H·W, 3], row-major from the top-left pixel."""
+        w, h = self.pixels
+        f, left, up = self.frame()
+        sx = (np.arange(w) + 0.5) / w            # 0 at the image's left edge
+        sy = (np.arange(h) + 0.5) / h            # 0 at the top
+        gx, gy = np.meshgrid(1.0 - 2.0 * sx, 1.0 - 2.0 * sy, indexing="xy")   # +1: left, top
+        gx, gy = gx.reshape(-1, 1), gy.reshape(-1, 1)
+        aspect = w / h
+        o = np.asarray(self.origin, np.float64)
+        if self.kind == "perspective":
+            tx = math.tan(math.radians(self.fov) / 2)
+            d = f + left * (gx * tx) + up * (gy * tx / aspect)
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            return np.repeat(o[None], len(d), 0), d
+        if self.kind == "orthographic":
+            half = self.width / 2
+            org = o + left * (gx * half) + up * (gy * half / aspect)
+            return org, np.repeat(f[None], len(org), 0)
+        raise ValueError(f"camera kind {self.kind!r}: perspective or orthographic")
+
+
+@dataclass
+class Image:
+    rgb: np.ndarray          # float32 [H, W, 3], radiance
+    mask: np.ndarray         # bool [H, W], the surface covers the pixel's centre
+    uv: np.ndarray           # float64 [H, W, 2], where the BTF was evaluated (nan: none)
+    fine_steps: int          # height samples of the primary rays (traced; 0 untraced)
+    coarse_steps: int
+    shadow_fine_steps: int
+    seconds: dict            # wall seconds: {"trace", "shadow", "shade", "total"}
+
+
+def render(evaluate, height: np.ndarray | None, camera: Camera, wi, trace: bool = True,
+           shadows: bool = True, coarse: bool = True) -> Image:
+    """Render the patch. `evaluate(uv [N,2], wo [N,3], wi [N,3]) -> [N,3]` is the neural BTF (an
+    emulator's evaluate); `height` [R, R] in tile units (None or trace=False: the flat patch)."""
+    t0 = time.perf_counter()
+    w, h = camera.pixels
+    o, d = camera.rays()
+    wi = np.asarray(wi, np.float64).reshape(3)
+    wi = wi / np.linalg.norm(wi)
+    seconds = {"trace": 0.0, "shadow": 0.0, "shade": 0.0}
+    fine = coarse_n = shadow_fine = 0
+    traced = trace and height is not None
+    if traced:
+        h_max = float(np.max(height))
+        hits = shell.trace(height, h_max, o, d, coarse=coarse)
+        mask, pts = hits.hit, hits.uvz
+        fine, coarse_n = int(hits.fine_steps.sum()), int(hits.coarse_steps.sum())
+    else:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = -o[:, 2] / d[:, 2]
+        pts = o + d * t[:, None]
+        mask = (t > 0) & np.all((pts[:, :2] >= 0) & (pts[:, :2] <= 1), axis=1)
+    seconds["trace"] = time.perf_counter() - t0
+    wo = -d
+    lit = mask & (wo[:, 2] > 0) & (wi[2] > 0)
+    if traced and shadows and lit.any():
+        t1 = time.perf_counter()
+        start = pts[lit] + wi * SHADOW_OFFSET
+        sh = shell.trace(height, float(np.max(height)), start, np.repeat(wi[None], len(start), 0),
+                         coarse=coarse)
+        blocked = np.zeros(len(o), bool)
+        blocked[np.flatnonzero(lit)] = sh.hit
+        lit &= ~blocked
+        shadow_fine = int(sh.fine_steps.sum())
+        seconds["shadow"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    rgb = np.zeros((len(o), 3), np.float32)
+    uv = np.full((len(o), 2), np.nan)
+    uv[mask] = pts[mask, :2]
+    if lit.any():
+        n = int(lit.sum())
+        rgb[lit] = evaluate(np.clip(pts[lit, :2], 0.0, 1.0).astype(np.float32),
+                            wo[lit].astype(np.float32),
+                            np.repeat(wi[None], n, 0).astype(np.float32))
+    seconds["shade"] = time.perf_counter() - t2
+    seconds["total"] = time.perf_counter() - t0
+    return Image(rgb=rgb.reshape(h, w, 3), mask=mask.reshape(h, w), uv=uv.reshape(h, w, 2),
+                 fine_steps=fine, coarse_steps=coarse_n, shadow_fine_steps=shadow_fine,
+                 seconds=seconds)
+
+
+def silhouette_band(a: np.ndarray, b: np.ndarray, width: int = 3) -> np.ndarray:
+    """Pixels within `width` pixels of the boundary of either mask (bool [H, W])."""
+    from scipy import ndimage
+
+    out = np.zeros_like(a, bool)
+    for m in (a, b):
+        edge = m ^ ndimage.binary_erosion(m)
+        out |= ndimage.binary_dilation(edge, iterations=width)
+    return out
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 1.0

@@ -1,0 +1,56 @@
+"""The neural material on a patch (bench/render.py, infer_cuda/neural_render.py): the camera's
+rays are Mitsuba's, and `make render` on the smoke build writes the three renders whose traced
+silhouette matches the Mitsuba reference of the same displaced patch (IoU >= 0.98), with the
+traced render closer to it than the flat one around the silhouette."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+
+import numpy as np
+
+from conftest import REPO
+from infer_cuda import neural_render as nr
+
+
+def test_camera_rays_are_mitsubas():
+    from synth.mitsuba_env import select_variant
+    select_variant("auto")
+    import mitsuba as mi
+
+    cam = nr.Camera("perspective", (2.0, -1.0, 0.7), (0.5, 0.5, 0.0), (0.0, 0.0, 1.0), 35.0,
+                    pixels=(40, 30))
+    sensor = mi.load_dict({"type": "perspective", "fov": 35.0, "fov_axis": "x",
+                           "to_world": mi.ScalarTransform4f().look_at(
+                               origin=list(cam.origin), target=list(cam.target), up=list(cam.up)),
+                           "film": {"type": "hdrfilm", "width": 40, "height": 30}})
+    o, d = cam.rays()
+    for i, j in ((0, 0), (0, 39), (29, 0), (17, 23), (29, 39)):
+        pos = mi.Point2f((j + 0.5) / 40, (i + 0.5) / 30)
+        ray, _ = sensor.sample_ray(0.0, 0.5, pos, mi.Point2f(0.5, 0.5))
+        got = np.asarray(ray.d, np.float64).reshape(-1)[:3]
+        assert np.allclose(d[i * 40 + j], got, atol=1e-5), (i, j, d[i * 40 + j], got)
+        # Mitsuba starts the ray at its near clip plane: on the same line.
+        off = np.asarray(ray.o, np.float64).reshape(-1)[:3] - o[i * 40 + j]
+        assert np.linalg.norm(np.cross(off, d[i * 40 + j])) < 1e-5
+
+
+def test_make_render_on_smoke(smoke_build, tmp_path):
+    build = tmp_path / "build"
+    shutil.copytree(smoke_build, build, symlinks=True)
+    env = dict(os.environ, BTF_BUILD=str(build))
+    r = subprocess.run(["make", "-s", "render", "PROFILE=smoke", "MATERIAL=leather"], cwd=REPO,
+                       capture_output=True, text=True, timeout=600, env=env)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    assert "render: up to date" not in r.stderr
+    out = build / "smoke" / "leather" / "render"
+    res = json.loads((out / "render.json").read_text())
+    flat, traced = res["against_reference"]["flat"], res["against_reference"]["traced"]
+    assert traced["iou"] >= 0.98, traced
+    assert traced["band_psnr_db"] > flat["band_psnr_db"], (traced, flat)
+    assert res["cost"]["fine_steps_per_ray_without_coarse"] >= res["cost"]["fine_steps_per_ray"]
+    for name in ("flat", "traced", "mitsuba", "diff_flat", "diff_traced"):
+        assert (out / f"{name}.png").read_bytes()[:4] == b"\x89PNG", name
+    assert (out / "render.md").read_text().startswith("# leather")
