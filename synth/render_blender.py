@@ -60,6 +60,7 @@ class _Worker:
     """One worker process: requests on its stdin, answers on a pipe, its output in a log file."""
 
     def __init__(self, python: Path, threads: int):
+        self.python, self.threads = python, threads
         self.tmp = Path(tempfile.mkdtemp(prefix="qtp-blender-"))
         self.log_path = self.tmp / "blender.log"
         self._log = open(self.log_path, "wb")
@@ -159,8 +160,7 @@ class BlenderRenderer:
         self.trace = (not maps.flat) if trace is None else bool(trace)
         self.spp = int(options.get("samples") or 0) or self.s * self.s
         self.identity = identity
-        self.worker = _Worker(Path(identity["python"]), int(options.get("threads") or 0))
-        atexit.register(self.close)
+        self.worker = _checkout(Path(identity["python"]), int(options.get("threads") or 0))
         payload = {"base_color": maps.base_color, "roughness": maps.roughness,
                    "metallic": maps.metallic}
         if self.trace:
@@ -238,6 +238,31 @@ class BlenderRenderer:
                             np.asarray(wi, np.float64).reshape(-1, 3), on_batch)
 
     def close(self) -> None:
+        """Give the worker back for the next renderer of this process (its scene is rebuilt
+        from factory settings by the next scene request)."""
         w, self.worker = getattr(self, "worker", None), None
         if w is not None:
+            _IDLE.setdefault((str(w.python), w.threads), []).append(w)
+
+
+# Idle workers by (python, threads): starting one costs about a second (bpy's import), so a
+# process that builds many renderers (a benchmark, the tests) reuses them. They quit at exit.
+_IDLE: dict = {}
+
+
+def _checkout(python: Path, threads: int) -> "_Worker":
+    pool = _IDLE.get((str(python), threads), [])
+    while pool:
+        w = pool.pop()
+        if w.proc.poll() is None:
+            return w
+        w.close()
+    return _Worker(python, threads)
+
+
+@atexit.register
+def _close_idle() -> None:
+    for pool in _IDLE.values():
+        for w in pool:
             w.close()
+    _IDLE.clear()
