@@ -160,7 +160,8 @@ def _render(cfg, out, maps, map_files, inputs, key, identity, renderer, squares,
     total = (len(todo_grid) * n * n + sum(map(len, todo_split.values()))) * per_image
     log.info(f"{cfg.material_name}: {n}^4 grid + {sc.heldout_pairs} test + {sc.validation_pairs} "
              f"validation pairs at {r}x{r}, {s}x{s} samples per texel, {renderer.path} path, "
-             f"{sc.renderer} {', '.join(f'{k} {v}' for k, v in identity.items() if k != 'python')}")
+             f"renderer {sc.renderer} ("
+             f"{', '.join(f'{k} {v}' for k, v in identity.items() if k != 'python')})")
     clamped = [0, 0]
 
     def clean(images):
@@ -265,8 +266,8 @@ def _render(cfg, out, maps, map_files, inputs, key, identity, renderer, squares,
 
 
 class SynthStage(Stage):
-    """Render a material's BTF dataset (grid + held-out pairs) with Mitsuba 3, or import a
-    measured one (generator 'measured', synth/importer.py)."""
+    """Render a material's BTF dataset (grid + held-out pairs) with synth.renderer (Mitsuba 3,
+    or Blender's Cycles), or import a measured one (generator 'measured', synth/importer.py)."""
 
     name = "synth"
     sections = SECTIONS
