@@ -89,7 +89,10 @@ render:
   view_elevation: 15.0       # camera degrees above the patch plane (grazing)
   view_azimuth: 35.0
   light: [-0.35, 0.5, 0.6]   # direction towards the light
-  shadows: true              # shadow rays through the height field (traced render)
+  shadows: false             # shadow rays through the height field (traced render). Off: the
+                             # BTF already holds the relief's self-shadowing, and they count it
+                             # twice (leather, default profile, against Mitsuba: off 40.2 dB,
+                             # 29.1 in the band; on 36.6, 29.9; untraced 37.2, 26.3)
   spp: 32                    # samples per pixel of the Mitsuba reference
   repeats: 3                 # timing repeats of the cost figures
 

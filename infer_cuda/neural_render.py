@@ -29,7 +29,8 @@ import numpy as np
 
 from . import shell
 
-SHADOW_OFFSET = 1e-4       # shadow rays start this far along wi (tile units) above the hit
+SHADOW_OFFSET = 1e-4       # shadow rays start this far along wi (tile units) from the hit,
+SHADOW_LIFT = 0.04         # and this share of h_max higher (the secant's error is up to 3%)
 
 
 @dataclass(frozen=True)
@@ -111,7 +112,10 @@ def render(evaluate, height: np.ndarray | None, camera: Camera, wi, trace: bool 
     lit = mask & (wo[:, 2] > 0) & (wi[2] > 0)
     if traced and shadows and lit.any():
         t1 = time.perf_counter()
+        # The secant hit can lie up to a few percent of h_max below the surface (docs/shell.md):
+        # the shadow ray starts above that band, or it would find its own surface (acne).
         start = pts[lit] + wi * SHADOW_OFFSET
+        start[:, 2] += SHADOW_LIFT * float(np.max(height))
         sh = shell.trace(height, float(np.max(height)), start, np.repeat(wi[None], len(start), 0),
                          coarse=coarse)
         blocked = np.zeros(len(o), bool)
