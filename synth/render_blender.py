@@ -142,14 +142,14 @@ class BlenderRenderer:
         from .blender_env import python_for
 
         python = python_for(options.get("python", ""))
-        r = subprocess.run([str(python), "-c", "import bpy, numpy, sys; "
-                            "print(bpy.app.version_string, numpy.__version__)"],
-                           capture_output=True, text=True, env={**os.environ, "PYTHONNOUSERSITE": "1",
-                                                                "HOME": tempfile.gettempdir()})
-        if r.returncode != 0:
-            raise BlenderError(f"{python}: bpy does not import ({r.stderr.strip()[-600:]})")
-        blender, numpy = r.stdout.split()[-2:]
-        return {"blender": blender, "numpy": numpy, "worker": _worker_digest(),
+        # A worker started here tells the versions in its first answer, then waits, idle, for
+        # the renderer that the caller builds next (bpy is imported once).
+        try:
+            w = _checkout(python, int(options.get("threads") or 0))
+        except BlenderError as e:
+            raise BlenderError(f"{python}: {e}") from None
+        _checkin(w)
+        return {"blender": w.info["blender"], "numpy": w.info["numpy"], "worker": _worker_digest(),
                 "python": str(python)}
 
     def __init__(self, maps: Maps, s: int, tan_max: float = 3.0, trace: bool | None = None,
@@ -242,7 +242,7 @@ class BlenderRenderer:
         from factory settings by the next scene request)."""
         w, self.worker = getattr(self, "worker", None), None
         if w is not None:
-            _IDLE.setdefault((str(w.python), w.threads), []).append(w)
+            _checkin(w)
 
 
 # Idle workers by (python, threads): starting one costs about a second (bpy's import), so a
@@ -258,6 +258,10 @@ def _checkout(python: Path, threads: int) -> "_Worker":
             return w
         w.close()
     return _Worker(python, threads)
+
+
+def _checkin(w: "_Worker") -> None:
+    _IDLE.setdefault((str(w.python), w.threads), []).append(w)
 
 
 @atexit.register

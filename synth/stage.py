@@ -2,6 +2,7 @@
 resuming partial work, then pack the caches and write manifest.json (last)."""
 from __future__ import annotations
 
+import contextlib
 import platform
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -114,155 +115,145 @@ def render_dataset(cfg, out: Path) -> dict:
               "validation": directions.heldout_pairs(sc.validation_pairs, sc.validation_seed,
                                                      sc.lift, n=n)}
     reach = tan_max(dirs, *(d for p in splits.values() for d in (p.wo, p.wi)))
-    renderer = renderers.make(cfg, maps, reach, identity)
-    try:
-        return _render(cfg, out, maps, map_files, inputs, key, identity, renderer, squares, dirs,
-                       splits, reach)
-    finally:
-        renderer.close()
+    # The renderer is closed however the render ends (Blender's worker goes back to its pool).
+    with contextlib.closing(renderers.make(cfg, maps, reach, identity)) as renderer:
+        grid_rels = [ds.grid_file(io) for io in range(n * n)]
+        split_rels = {name: [ds.split_file(name, k) for k in range(len(p.wo))]
+                      for name, p in splits.items()}
+        expected = set(grid_rels) | {r for rels in split_rels.values() for r in rels} \
+            | {f"maps/{m}.exr" for m in map_files}
+        for sub in ("grid", *ds.OFF_GRID_SPLITS, "maps"):    # left over from a config with more files
+            for p in sorted((out / sub).glob("*.exr")) if (out / sub).is_dir() else []:
+                rel = f"{sub}/{p.name}"
+                if rel not in expected:
+                    p.unlink()
+                    ds.forget(out, rel)
+        checksums: dict[str, str] = {}
+        todo_grid = []
+        todo_split = {name: [] for name in splits}
+        stale: list[str] = []
+        for rels, todo in ((grid_rels, todo_grid), *((split_rels[k], todo_split[k]) for k in splits)):
+            for i, rel in enumerate(rels):
+                ok, info = ds.check_file(out, rel, key)
+                if ok:
+                    checksums[rel] = info
+                else:
+                    todo.append(i)
+                    if info != "missing":
+                        stale.append(info)
+        warn_collapsed(log, stale)
+        n_files = len(grid_rels) + sum(map(len, split_rels.values()))
+        done = n_files - len(todo_grid) - sum(map(len, todo_split.values()))
+        if done:
+            log.info(f"resuming: {done} of {n_files} files already complete")
+        per_image = renderer.samples_per_image()
+        total = (len(todo_grid) * n * n + sum(map(len, todo_split.values()))) * per_image
+        log.info(f"{cfg.material_name}: {n}^4 grid + {sc.heldout_pairs} test + {sc.validation_pairs} "
+                 f"validation pairs at {r}x{r}, {s}x{s} samples per texel, {renderer.path} path, "
+                 f"renderer {sc.renderer} ("
+                 f"{', '.join(f'{k} {v}' for k, v in identity.items() if k != 'python')})")
+        clamped = [0, 0]
 
+        def clean(images):
+            images, bad, over = ds.to_half_range(images)
+            clamped[0] += bad
+            clamped[1] += over
+            return images
 
-def _render(cfg, out, maps, map_files, inputs, key, identity, renderer, squares, dirs, splits,
-            reach) -> dict:
-    sc = cfg.synth
-    r, n, s = sc.resolution, sc.n_dirs, sc.samples_per_axis
+        t0 = time.perf_counter()
+        if cfg.pipeline.executor == "ray":
+            from .ray_render import render_remote
 
-    grid_rels = [ds.grid_file(io) for io in range(n * n)]
-    split_rels = {name: [ds.split_file(name, k) for k in range(len(p.wo))]
-                  for name, p in splits.items()}
-    expected = set(grid_rels) | {r for rels in split_rels.values() for r in rels} \
-        | {f"maps/{m}.exr" for m in map_files}
-    for sub in ("grid", *ds.OFF_GRID_SPLITS, "maps"):    # left over from a config with more files
-        for p in sorted((out / sub).glob("*.exr")) if (out / sub).is_dir() else []:
-            rel = f"{sub}/{p.name}"
-            if rel not in expected:
-                p.unlink()
-                ds.forget(out, rel)
-    checksums: dict[str, str] = {}
-    todo_grid = []
-    todo_split = {name: [] for name in splits}
-    stale: list[str] = []
-    for rels, todo in ((grid_rels, todo_grid), *((split_rels[k], todo_split[k]) for k in splits)):
-        for i, rel in enumerate(rels):
-            ok, info = ds.check_file(out, rel, key)
-            if ok:
-                checksums[rel] = info
-            else:
-                todo.append(i)
-                if info != "missing":
-                    stale.append(info)
-    warn_collapsed(log, stale)
-    n_files = len(grid_rels) + sum(map(len, split_rels.values()))
-    done = n_files - len(todo_grid) - sum(map(len, todo_split.values()))
-    if done:
-        log.info(f"resuming: {done} of {n_files} files already complete")
-    per_image = renderer.samples_per_image()
-    total = (len(todo_grid) * n * n + sum(map(len, todo_split.values()))) * per_image
-    log.info(f"{cfg.material_name}: {n}^4 grid + {sc.heldout_pairs} test + {sc.validation_pairs} "
-             f"validation pairs at {r}x{r}, {s}x{s} samples per texel, {renderer.path} path, "
-             f"renderer {sc.renderer} ("
-             f"{', '.join(f'{k} {v}' for k, v in identity.items() if k != 'python')})")
-    clamped = [0, 0]
+            jobs, samples = [], []
+            for io in todo_grid:
+                jobs.append(([grid_rels[io]], dirs[io], dirs, True))
+                samples.append(n * n * per_image)
+            for name, pairs in splits.items():
+                todo, rels = todo_split[name], split_rels[name]
+                for c0 in range(0, len(todo), HELDOUT_CHUNK):
+                    ks = todo[c0:c0 + HELDOUT_CHUNK]
+                    jobs.append(([rels[k] for k in ks], pairs.wo[ks], pairs.wi[ks], False))
+                    samples.append(len(ks) * per_image)
+            got, bad, over = render_remote(cfg, out, identity, key, reach, jobs, samples,
+                                           total, f"synth {cfg.material_name}")
+            checksums.update(got)
+            clamped[0] += bad
+            clamped[1] += over
+            todo_grid, todo_split = [], {name: [] for name in splits}
+        # EXR compression runs on a writer thread while the next view renders (drjit and zlib both
+        # release the GIL); at most two views wait, which bounds memory.
+        pending: list = []
 
-    def clean(images):
-        images, bad, over = ds.to_half_range(images)
-        clamped[0] += bad
-        clamped[1] += over
-        return images
+        def drain(keep: int):
+            while len(pending) > keep:
+                rel, fut = pending.pop(0)
+                checksums[rel] = fut.result()
 
-    t0 = time.perf_counter()
-    if cfg.pipeline.executor == "ray":
-        from .ray_render import render_remote
-
-        jobs, samples = [], []
-        for io in todo_grid:
-            jobs.append(([grid_rels[io]], dirs[io], dirs, True))
-            samples.append(n * n * per_image)
-        for name, pairs in splits.items():
-            todo, rels = todo_split[name], split_rels[name]
-            for c0 in range(0, len(todo), HELDOUT_CHUNK):
-                ks = todo[c0:c0 + HELDOUT_CHUNK]
-                jobs.append(([rels[k] for k in ks], pairs.wo[ks], pairs.wi[ks], False))
-                samples.append(len(ks) * per_image)
-        got, bad, over = render_remote(cfg, out, identity, key, reach, jobs, samples,
-                                       total, f"synth {cfg.material_name}")
-        checksums.update(got)
-        clamped[0] += bad
-        clamped[1] += over
-        todo_grid, todo_split = [], {name: [] for name in splits}
-    # EXR compression runs on a writer thread while the next view renders (drjit and zlib both
-    # release the GIL); at most two views wait, which bounds memory.
-    pending: list = []
-
-    def drain(keep: int):
-        while len(pending) > keep:
-            rel, fut = pending.pop(0)
-            checksums[rel] = fut.result()
-
-    with progress(total=total, desc=f"synth {cfg.material_name}", unit="sample",
-                  unit_scale=True) as bar, ThreadPoolExecutor(max_workers=1) as writer:
-        step = lambda k: bar.update(k * per_image)
-        for io in todo_grid:
-            images = clean(renderer.render_view(dirs[io], dirs, on_batch=step))
-            drain(1)
-            pending.append((grid_rels[io], writer.submit(ds.write_images, out, grid_rels[io],
-                                                          images, key)))
-        for name, pairs in splits.items():
-            todo, rels = todo_split[name], split_rels[name]
-            for c0 in range(0, len(todo), HELDOUT_CHUNK):
-                ks = todo[c0:c0 + HELDOUT_CHUNK]
-                images = clean(renderer.render_pairs(pairs.wo[ks], pairs.wi[ks], on_batch=step))
+        with progress(total=total, desc=f"synth {cfg.material_name}", unit="sample",
+                      unit_scale=True) as bar, ThreadPoolExecutor(max_workers=1) as writer:
+            step = lambda k: bar.update(k * per_image)
+            for io in todo_grid:
+                images = clean(renderer.render_view(dirs[io], dirs, on_batch=step))
                 drain(1)
-                for j, k in enumerate(ks):
-                    pending.append((rels[k], writer.submit(ds.write_images, out, rels[k],
-                                                           images[j:j + 1], key)))
-        drain(0)
-    seconds = time.perf_counter() - t0
-    if total:
-        log.info(f"rendered {total / 1e6:.1f} M texel samples in {seconds:.1f} s "
-                 f"({total / max(seconds, 1e-9) / 1e6:.2f} M samples/s)")
-    if clamped[0] or clamped[1]:
-        log.warning(f"{clamped[0]} non-finite samples set to 0, {clamped[1]} samples above "
-                    f"{ds.HALF_MAX:g} clamped to the float16 range")
+                pending.append((grid_rels[io], writer.submit(ds.write_images, out, grid_rels[io],
+                                                              images, key)))
+            for name, pairs in splits.items():
+                todo, rels = todo_split[name], split_rels[name]
+                for c0 in range(0, len(todo), HELDOUT_CHUNK):
+                    ks = todo[c0:c0 + HELDOUT_CHUNK]
+                    images = clean(renderer.render_pairs(pairs.wo[ks], pairs.wi[ks], on_batch=step))
+                    drain(1)
+                    for j, k in enumerate(ks):
+                        pending.append((rels[k], writer.submit(ds.write_images, out, rels[k],
+                                                               images[j:j + 1], key)))
+            drain(0)
+        seconds = time.perf_counter() - t0
+        if total:
+            log.info(f"rendered {total / 1e6:.1f} M texel samples in {seconds:.1f} s "
+                     f"({total / max(seconds, 1e-9) / 1e6:.2f} M samples/s)")
+        if clamped[0] or clamped[1]:
+            log.warning(f"{clamped[0]} non-finite samples set to 0, {clamped[1]} samples above "
+                        f"{ds.HALF_MAX:g} clamped to the float16 range")
 
-    caches = {ds.CACHE_GRID: ds.build_cache(out, ds.CACHE_GRID, grid_rels, checksums,
-                                            (n ** 4, r, r, 3), log)}
-    for name, rels in split_rels.items():
-        caches[ds.cache_file(name)] = ds.build_cache(out, ds.cache_file(name), rels, checksums,
-                                                     (len(rels), r, r, 3), log)
-    files = {}
-    for rel in ([f"maps/{m}.exr" for m in map_files] + grid_rels
-                + [r for rels in split_rels.values() for r in rels] + list(caches)):
-        p = out / rel
-        files[rel] = {"sha256": checksums.get(rel) or caches.get(rel, {}).get("sha256")
-                      or sha256_file(p), "size": p.stat().st_size}
-    manifest = {
-        "format": ds.FORMAT, "version": ds.VERSION,
-        "material": cfg.section_dict("material"), "synth": cfg.section_dict("synth"),
-        "config_hash": section_hash(cfg, key_sections(cfg)), "render_key": key,
-        "resolution": r, "n_dirs": n, "samples_per_axis": s, "lift": sc.lift,
-        "value": "linear RGB BTF: radiance towards wo for unit irradiance from wi on a plane "
-                 "perpendicular to wi (includes cos theta_i)",
-        "texels": "pixel (x, y) <-> u = ((x+0.5)/R, (y+0.5)/R) on z = 0, row 0 is v smallest",
-        "renderer": {"name": sc.renderer, **{k: v for k, v in identity.items() if k != "python"},
-                     "settings": cfg.section_dict(sc.renderer), "path": renderer.path,
-                     "bsdf": maps.bsdf, "samples_per_texel": renderer.samples_per_image() // (r * r),
-                     "triangles": getattr(renderer, "triangles", 0),
-                     "versions": library_versions(renderer)},
-        "inputs": {str(p): sha256_file(p) for p in inputs},
-        "maps": {m: f"maps/{m}.exr" for m in map_files},
-        "grid": {"kind": "concentric", "pairs": n ** 4,
-                 "index": "pair = io*n^2 + ii; direction index i*n + j <-> s = ((i+0.5)/n, (j+0.5)/n)",
-                 "layout": "grid/view_{io:04d}.exr, rows [ii*R, (ii+1)*R) = pair io*n^2 + ii",
-                 "directions": ds.directions_dict(dirs, squares), "files": grid_rels},
-        **{name: ds.split_record(seed, *splits[name], split_rels[name],
-                                 layout=name + "/pair_{k:04d}.exr")
-           for name, seed in (("heldout", sc.heldout_seed), ("validation", sc.validation_seed))},
-        "caches": caches,
-        "files": files,
-    }
-    write_json_atomic(out / ds.MANIFEST, manifest)
-    return manifest
+        caches = {ds.CACHE_GRID: ds.build_cache(out, ds.CACHE_GRID, grid_rels, checksums,
+                                                (n ** 4, r, r, 3), log)}
+        for name, rels in split_rels.items():
+            caches[ds.cache_file(name)] = ds.build_cache(out, ds.cache_file(name), rels, checksums,
+                                                         (len(rels), r, r, 3), log)
+        files = {}
+        for rel in ([f"maps/{m}.exr" for m in map_files] + grid_rels
+                    + [r for rels in split_rels.values() for r in rels] + list(caches)):
+            p = out / rel
+            files[rel] = {"sha256": checksums.get(rel) or caches.get(rel, {}).get("sha256")
+                          or sha256_file(p), "size": p.stat().st_size}
+        manifest = {
+            "format": ds.FORMAT, "version": ds.VERSION,
+            "material": cfg.section_dict("material"), "synth": cfg.section_dict("synth"),
+            "config_hash": section_hash(cfg, key_sections(cfg)), "render_key": key,
+            "resolution": r, "n_dirs": n, "samples_per_axis": s, "lift": sc.lift,
+            "value": "linear RGB BTF: radiance towards wo for unit irradiance from wi on a plane "
+                     "perpendicular to wi (includes cos theta_i)",
+            "texels": "pixel (x, y) <-> u = ((x+0.5)/R, (y+0.5)/R) on z = 0, row 0 is v smallest",
+            "renderer": {"name": sc.renderer, **{k: v for k, v in identity.items() if k != "python"},
+                         "settings": cfg.section_dict(sc.renderer), "path": renderer.path,
+                         "bsdf": maps.bsdf, "samples_per_texel": renderer.samples_per_image() // (r * r),
+                         "triangles": getattr(renderer, "triangles", 0),
+                         "versions": library_versions(renderer)},
+            "inputs": {str(p): sha256_file(p) for p in inputs},
+            "maps": {m: f"maps/{m}.exr" for m in map_files},
+            "grid": {"kind": "concentric", "pairs": n ** 4,
+                     "index": "pair = io*n^2 + ii; direction index i*n + j <-> "
+                              "s = ((i+0.5)/n, (j+0.5)/n)",
+                     "layout": "grid/view_{io:04d}.exr, rows [ii*R, (ii+1)*R) = pair io*n^2 + ii",
+                     "directions": ds.directions_dict(dirs, squares), "files": grid_rels},
+            **{name: ds.split_record(seed, *splits[name], split_rels[name],
+                                     layout=name + "/pair_{k:04d}.exr")
+               for name, seed in (("heldout", sc.heldout_seed), ("validation", sc.validation_seed))},
+            "caches": caches,
+            "files": files,
+        }
+        write_json_atomic(out / ds.MANIFEST, manifest)
+        return manifest
 
 
 class SynthStage(Stage):

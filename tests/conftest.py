@@ -48,7 +48,7 @@ def pytest_configure(config):
         return                     # an xdist worker, or a pytest run inside a test
     from infer_cuda import build, kernel
 
-    if "--collect-only" in sys.argv or not _selects_native_tests(config):
+    if config.option.collectonly or not _selects_native_tests(config):
         return
     if build.nvcc_path() is None or kernel.gpu_available() or build.CUDA.is_current():
         return
