@@ -14,6 +14,9 @@ synth:
   validation_seed: 8
   lift: orthographic         # orthographic | equal_area (docs/conventions.md)
   height_scale: 1.0          # multiplies each material's height amplitude
+  parallax: none             # none: a texel shows where its view ray hits the relief, as measured
+                             # BTFs do | corrected: the surface point above the texel, for a
+                             # shell-traced renderer (make render; docs/shell.md)
 
 mitsuba:                     # synth.renderer mitsuba: our rays over the height-field mesh, or
                              # direct BSDF evaluation when flat (synth/render.py)
@@ -93,6 +96,8 @@ render:
                              # BTF already holds the relief's self-shadowing, and they count it
                              # twice (leather, default profile, against Mitsuba: off 40.2 dB,
                              # 29.1 in the band; on 36.6, 29.9; untraced 37.2, 26.3)
+  tracer: compiled           # the shell tracer: compiled (infer_cuda/shell_trace.h on every core)
+                             # | numpy (the reference); the same bytes (docs/shell.md)
   spp: 32                    # samples per pixel of the Mitsuba reference
   repeats: 3                 # timing repeats of the cost figures
 

@@ -33,6 +33,8 @@ DEFAULT_CONFIG = REPO_ROOT / "config.yaml"
 GENERATORS = ("leather", "fabric", "tiles", "metal", "flat", "image",  # synth/materials.py
               "measured")      # imported, not rendered: synth/importer.py
 RENDERERS = ("mitsuba", "blender")                                    # synth/renderers.py
+PARALLAX = ("none", "corrected")                                      # synth/render.py
+TRACERS = ("compiled", "numpy")                                       # infer_cuda/shell.py
 VARIANTS = ("auto", "llvm_ad_rgb", "scalar_rgb")                      # synth/mitsuba_env.py
 QUANTS = ("int8", "none")            # train: Brevitas QAT, or the same network in fp32
 LOOPS = ("fused", "brevitas")        # train/trainer.py
@@ -64,6 +66,7 @@ class SynthConfig:
     validation_seed: int = spec(lo=0)
     lift: str = spec(choices=LIFTS)
     height_scale: float = spec(lo=0.0, hi=100.0)
+    parallax: str = spec(choices=PARALLAX)      # corrected: values at the surface point's uv
 
 
 @dataclass(frozen=True)
@@ -143,6 +146,7 @@ class RenderConfig:
     view_azimuth: float = spec(lo=-360.0, hi=360.0)
     light: tuple = spec()
     shadows: bool = spec()
+    tracer: str = spec(choices=TRACERS)
     spp: int = spec(lo=1, hi=1 << 16)
     repeats: int = spec(lo=1, hi=100)
 

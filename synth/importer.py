@@ -254,6 +254,10 @@ def import_dataset(cfg, out: Path, code_key: str = "", after_chunk=None) -> dict
     sc, mat = cfg.synth, cfg.material
     where = _where(mat)
     params = import_params(mat)
+    if sc.parallax != "none":
+        raise ConfigError(f"synth.parallax: {sc.parallax!r} applies to rendered materials; "
+                          f"{cfg.material_name} is measured, and its images are what the "
+                          f"instrument saw (set synth.parallax none)")
     src_path = resolve(params["source"])
     src = open_source(src_path)
     src_files = source_files(params, src)

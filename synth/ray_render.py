@@ -37,7 +37,7 @@ class Renderer:
         mat = MaterialConfig(**{**material, "params": params})
         maps = generate(mat, synth["resolution"], synth["height_scale"])
         self.renderer = cls(maps, synth["samples_per_axis"], tan_max=tan_max, options=options,
-                            identity=identity)
+                            identity=identity, parallax=synth["parallax"])
         self.out, self.key = out, key
 
     def render(self, rels: list[str], wo: np.ndarray, wi: np.ndarray, view: bool):

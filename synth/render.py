@@ -6,6 +6,10 @@ u = ((x·s + a + 0.5)/(R·s), (y·s + b + 0.5)/(R·s)) on the reference plane z 
     f(wo, wi)·cos θi  at the nearest hit of the ray from far along +wo towards (u, v, 0),
     (θi measured from the hit's shading normal), times 0 when the shadow ray from the hit
     towards wi is blocked or wi is below the hit triangle.
+With synth.parallax `corrected` the point shaded is instead the surface point above (u, v) (the
+hit of the vertical ray), seen from wo whether or not the relief hides it from wo: the value is
+stored at the uv of the surface point, which is what a shell tracer evaluates at its hit
+(docs/shell.md). Shadowing towards wi is kept.
 Mitsuba's `bsdf.eval(ctx, si, wo_local)` returns f·cos θ of its argument; we pass the light
 direction as that argument and the view as si.wi, so it is the BTF value with unit irradiance.
 """
@@ -15,6 +19,7 @@ import math
 
 import numpy as np
 
+from pipeline.config import PARALLAX
 from pipeline.console import get_logger
 
 from .materials import Maps, texel_centres
@@ -140,6 +145,7 @@ class MitsubaRenderer:
     | s        | samples per texel axis (s×s per texel)                                   |
     | tan_max  | largest tan θ of any direction to render (sizes the neighbouring tiles)  |
     | trace    | None: trace when the material has height; True/False forces a path       |
+    | parallax | none: shade where the view ray hits; corrected: the point above (u, v)   |
 
     Nearest filtering makes a texel's maps constant over its footprint, which is why the flat
     path can evaluate one point per texel and still equal the box average of s×s traced rays.
@@ -153,7 +159,8 @@ class MitsubaRenderer:
         return {"variant": select_variant(options.get("variant", "auto"))}
 
     def __init__(self, maps: Maps, s: int, tan_max: float = 3.0, trace: bool | None = None,
-                 options: dict | None = None, identity: dict | None = None):
+                 options: dict | None = None, identity: dict | None = None,
+                 parallax: str = "none"):
         import drjit as dr
         import mitsuba as mi
 
@@ -162,6 +169,11 @@ class MitsubaRenderer:
         self.scalar = self.variant.startswith("scalar")
         self.maps, self.r, self.s = maps, maps.resolution, int(s)
         self.trace = (not maps.flat) if trace is None else bool(trace)
+        if parallax not in PARALLAX:
+            raise ValueError(f"parallax must be one of {PARALLAX}, not {parallax!r}")
+        # Without relief both conventions shade the same points.
+        self.corrected = self.trace and parallax == "corrected"
+        self._vertical = None
         self.bsdf = mi.load_dict(self._bsdf_dict())
         self.ctx = mi.BSDFContext()
         self.scene = None
@@ -244,11 +256,12 @@ class MitsubaRenderer:
         out = np.empty((len(wi), self.r, self.r, 3), np.float32)
         if self.trace:
             n = self.points.shape[0]
-            si = self._primary(wo[None])
+            si = self._vertical_hits() if self.corrected else self._primary(wo[None])
             step = max(1, LANES // n)
             for b0 in range(0, len(wi), step):
                 lights = wi[b0:b0 + step]
-                fine = self._shade(si, n, lights, per_light=True)
+                fine = self._shade(si, n, lights, per_light=True,
+                                   views=wo[None] if self.corrected else None)
                 out[b0:b0 + len(lights)] = box_average(fine, self.r, self.s)
                 if on_batch:
                     on_batch(len(lights))
@@ -273,7 +286,10 @@ class MitsubaRenderer:
         step = max(1, LANES // n)
         for b0 in range(0, len(wo), step):
             views, lights = wo[b0:b0 + step], wi[b0:b0 + step]
-            if self.trace:
+            if self.trace and self.corrected:
+                fine = self._shade(self._vertical_hits(), n, lights, per_light=False, views=views)
+                out[b0:b0 + len(views)] = box_average(fine, self.r, self.s)
+            elif self.trace:
                 si = self._primary(views)
                 out[b0:b0 + len(views)] = box_average(self._shade(si, n, lights, per_light=False),
                                                       self.r, self.s)
@@ -315,13 +331,26 @@ class MitsubaRenderer:
                         f"(value 0)")
         return si
 
-    def _shade(self, si, n: int, lights: np.ndarray, per_light: bool) -> np.ndarray:
+    def _vertical_hits(self):
+        """The surface point above every sample point (hits of vertical rays), traced once."""
+        if self._vertical is None:
+            self._vertical = self._primary(np.array([[0.0, 0.0, 1.0]]))
+        return self._vertical
+
+    def _shade(self, si, n: int, lights: np.ndarray, per_light: bool,
+               views: np.ndarray | None = None) -> np.ndarray:
         """BSDF·cos at the hits times visibility. per_light: every hit of one view under every
-        light (lane = light·N + point); else hit block g under light g (lane = g·N + point)."""
+        light (lane = light·N + point); else hit block g under light g (lane = g·N + point).
+        views (parallax corrected): si holds one block of N hits, seen from views[0]
+        (per_light) or from views[g]; else each hit is seen along its own primary ray."""
         mi, dr = self.mi, self.dr
         count = n * len(lights)
         lane = dr.arange(mi.UInt32, count)
-        hit = dr.gather(mi.SurfaceInteraction3f, si, lane % n if per_light else lane)
+        shared = per_light or views is not None
+        hit = dr.gather(mi.SurfaceInteraction3f, si, lane % n if shared else lane)
+        if views is not None:
+            view_lane = dr.zeros(mi.UInt32, count) if per_light else lane // n
+            hit.wi = hit.to_local(dr.gather(mi.Vector3f, self._vec3(views), view_lane))
         wl = dr.gather(mi.Vector3f, self._vec3(lights), lane // n)
         lit = hit.is_valid() & (dr.dot(hit.n, wl) > 0)
         # Only lights low enough to be blocked by the height field get shadow rays.
@@ -365,12 +394,16 @@ class MitsubaRenderer:
             l = mi.Vector3f(*map(float, np.float32(wi[p])))
             if self.trace:
                 fine = np.zeros((len(self.points), 3), np.float32)
-                t = self.z_top / max(wo[p, 2], 1e-6)
+                w = np.array([0.0, 0.0, 1.0]) if self.corrected else wo[p]
+                down = mi.Vector3f(*map(float, np.float32(-w)))
+                t = self.z_top / max(w[2], 1e-6)
                 for k, (pu, pv) in enumerate(self.points):
-                    org = np.float32([pu + wo[p, 0] * t, pv + wo[p, 1] * t, self.z_top])
-                    si = self.scene.ray_intersect(mi.Ray3f(mi.Point3f(*map(float, org)), -o))
+                    org = np.float32([pu + w[0] * t, pv + w[1] * t, self.z_top])
+                    si = self.scene.ray_intersect(mi.Ray3f(mi.Point3f(*map(float, org)), down))
                     if not si.is_valid() or self.dr.dot(si.n, l) <= 0:
                         continue
+                    if self.corrected:
+                        si.wi = si.to_local(o)
                     if self.scene.ray_test(si.spawn_ray(l)):
                         continue
                     fine[k] = np.asarray(self.bsdf.eval(self.ctx, si, si.to_local(l)), np.float32)

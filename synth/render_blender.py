@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.config import ConfigError
 from pipeline.console import get_logger
 from pipeline.errors import UserError
 
@@ -153,11 +154,17 @@ class BlenderRenderer:
                 "python": str(python)}
 
     def __init__(self, maps: Maps, s: int, tan_max: float = 3.0, trace: bool | None = None,
-                 options: dict | None = None, identity: dict | None = None):
+                 options: dict | None = None, identity: dict | None = None,
+                 parallax: str = "none"):
         options = dict(options or {})
-        identity = identity or self.setup(options)
         self.maps, self.r, self.s = maps, maps.resolution, int(s)
         self.trace = (not maps.flat) if trace is None else bool(trace)
+        if parallax != "none" and self.trace:
+            # The sheared camera sends every pixel's ray along one direction; a ray per texel
+            # towards its own surface point is not a camera Cycles has.
+            raise ConfigError(f"synth.parallax: {parallax!r} needs synth.renderer mitsuba; "
+                              f"blender renders parallax 'none' only (docs/blender.md)")
+        identity = identity or self.setup(options)
         self.spp = int(options.get("samples") or 0) or self.s * self.s
         self.identity = identity
         self.worker = _checkout(Path(identity["python"]), int(options.get("threads") or 0))

@@ -51,4 +51,5 @@ def setup(cfg) -> dict:
 def make(cfg, maps, tan_max: float, identity: dict):
     name = cfg.synth.renderer
     return renderer_class(name)(maps, cfg.synth.samples_per_axis, tan_max=tan_max,
-                                options=cfg.section_dict(name), identity=identity)
+                                options=cfg.section_dict(name), identity=identity,
+                                parallax=cfg.synth.parallax)

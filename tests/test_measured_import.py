@@ -243,3 +243,13 @@ def test_make_import_then_make_all_reports_test_psnr(tmp_path):
     assert res["dataset"] == {"kind": "pairs", "training_pairs": 92, "source": "measured"}
     shipped = next(b for b in res["backends"] if b["name"] == "emulator_fp32")
     assert np.isfinite(shipped["mean_psnr"]) and shipped["mean_psnr"] > 5
+
+
+def test_parallax_correction_is_refused_for_a_measured_btf(tmp_path):
+    from pipeline.config import ConfigError
+
+    analytic_btf(tmp_path / "a.btf")
+    cfg = _cfg(tmp_path / "b", tmp_path / "a.btf", sets=["synth.parallax=corrected"])
+    with pytest.raises(ConfigError, match=r"synth.parallax: 'corrected' applies to rendered"):
+        importer.import_dataset(cfg, tmp_path / "ds")
+    assert not (tmp_path / "ds").exists()

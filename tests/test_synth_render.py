@@ -156,3 +156,47 @@ def test_shadow_ray_skip_is_exact(name):
         assert (full[~skipped] == 0).any()      # the traced lights do cast shadows
     differ = np.abs(fast - full) > 1e-6 * np.abs(full)
     assert differ.mean() < 1e-3
+
+
+def test_parallax_corrected_raised_plane_is_unshifted():
+    """A plane raised to z = c: without correction texel u shows the maps at u + c·tan θo along
+    the view's azimuth (a whole number of texels here), corrected it shows the maps at u itself.
+    Both against the flat path's direct evaluation of the same maps."""
+    r = 16
+    _, maps = material("flat", r=r)
+    flat = MitsubaRenderer(maps, 1, trace=False)
+    maps.height = np.full((r, r), 2.0 / r, np.float32)     # two texels up
+    wo = np.array([[1.0, 0.0, 1.0], [0.0, -1.0, 1.0]]) / np.sqrt(2)   # tan θo = 1
+    wi = np.array([[0.2, 0.3, 0.93], [-0.4, 0.1, 0.9]])
+    wi /= np.linalg.norm(wi, axis=1, keepdims=True)
+    expect = flat.render_pairs(wo, wi)
+    corrected = MitsubaRenderer(maps, 1, tan_max=2, parallax="corrected")
+    plain = MitsubaRenderer(maps, 1, tan_max=2, parallax="none")
+    assert corrected.path == plain.path == "traced"
+    assert rel_err(corrected.render_pairs(wo, wi), expect, 1e-30).max() < 1e-5
+    got = plain.render_pairs(wo, wi)
+    # Image rows are v, columns u: view 0 looks along +x (shift +2 columns), view 1 along −y.
+    assert rel_err(got[0], np.roll(expect[0], -2, axis=1), 1e-30).max() < 1e-5
+    assert rel_err(got[1], np.roll(expect[1], 2, axis=0), 1e-30).max() < 1e-5
+    assert rel_err(got[0], expect[0], 1e-30).max() > 0.01
+    # One view under many lights takes the other code path: the same values.
+    view = corrected.render_view(wo[0], wi)
+    assert rel_err(view[0], expect[0], 1e-30).max() < 1e-5
+
+
+def test_parallax_corrected_equals_plain_at_the_normal_view():
+    _, maps = material("tiles", r=32)
+    d = directions.grid_directions(3)
+    up = np.array([0.0, 0.0, 1.0])
+    a = MitsubaRenderer(maps, 2, parallax="none").render_view(up, d)
+    b = MitsubaRenderer(maps, 2, parallax="corrected").render_view(up, d)
+    assert np.array_equal(a, b)
+
+
+def test_blender_refuses_the_corrected_convention_before_starting():
+    from pipeline.config import ConfigError
+    from synth.render_blender import BlenderRenderer
+
+    _, maps = material("tiles", r=8)
+    with pytest.raises(ConfigError, match="synth.parallax: 'corrected' needs synth.renderer mitsuba"):
+        BlenderRenderer(maps, 1, parallax="corrected", identity={"python": "/nonexistent"})
