@@ -76,6 +76,36 @@ def heldout_inputs(export: Path, k: int, resolution: int, seed: int) -> tuple:
             np.repeat(d2, n, 0).astype(np.float32))
 
 
+def shell_check(repeats: int) -> dict:
+    """The CUDA shell tracer (shell_trace.cu) against the compiled CPU tracer, byte for byte on
+    every output, and its kernel time, for a grazing 1920x1080 perspective camera over a random
+    height field of 256² texels (docs/shell.md)."""
+    from infer_cuda import build, shell
+    from infer_cuda.neural_render import Camera
+
+    rng = np.random.default_rng(3)
+    y, x = (np.mgrid[0:256, 0:256] + 0.5) / 256
+    h = sum(rng.normal() * np.sin(2 * np.pi * (kx * x + ky * y) + rng.uniform(0, 6.3))
+            for kx, ky in rng.integers(1, 9, (12, 2)))
+    h = ((h - h.min()) / (h.max() - h.min()) * 0.05).astype(np.float32)
+    cam = Camera("perspective", (1.8, 1.2, 0.35), (0.5, 0.5, 0.0), fov=40.0, pixels=(1920, 1080))
+    o, d = cam.rays()
+    program = build.build_shell_cuda()
+    out = {}
+    for coarse in (True, False):
+        want = shell.trace(h, float(h.max()), o, d, coarse=coarse, backend="compiled")
+        got, timing = shell.run_cuda(program, h, float(h.max()), o, d, coarse=coarse,
+                                     repeats=repeats)
+        differ = ~((want.hit == got.hit) & (want.t.view(np.uint64) == got.t.view(np.uint64))
+                   & np.all(want.uvz.view(np.uint64) == got.uvz.view(np.uint64), axis=1)
+                   & (want.fine_steps == got.fine_steps) & (want.coarse_steps == got.coarse_steps))
+        out["two_level" if coarse else "fine_only"] = {
+            **timing, "differing_rays": int(differ.sum()), "hit_share": float(want.hit.mean()),
+            "fine_steps_per_ray": float(want.fine_steps.mean())}
+    out["differing_rays"] = sum(v["differing_rays"] for v in out.values())
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.gpu_check", description=__doc__)
     ap.add_argument("--export", default=None, help="export folder (default: a seeded synthetic one)")
@@ -121,8 +151,10 @@ def main(argv=None) -> int:
         res["frames"] = info.get("frames")
         res["device"] = info.get("device")
         res["sm"] = info.get("sm")
+        res["shell_tracer"] = shell_check(args.repeats)
         res["total_differing_values"] = sum(r["differing_values"] for e in res["exports"].values()
-                                            for v in e.values() for r in v.values())
+                                            for v in e.values() for r in v.values()) \
+            + res["shell_tracer"]["differing_rays"]
     write_json_atomic(args.out, res)
     print(json.dumps(res, indent=2))
     return 0 if res["total_differing_values"] == 0 else 1

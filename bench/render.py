@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import io
 import math
+import os
 import statistics
 import sys
 import time
@@ -32,6 +33,13 @@ from pipeline.metrics import display, flip_hdr, psnr
 from pipeline.stage import Stage, StageContext, StageError, stage_files, stage_main
 
 RESULT = "render.json"
+PARALLAX_NOTES = {
+    "none": "the dataset is rendered over a flat reference plane (synth.parallax none), so its "
+            "BTF already holds the relief's parallax; evaluated at the traced hit it counts it "
+            "twice (docs/shell.md)",
+    "corrected": "the dataset is parallax corrected (synth.parallax corrected): its values sit at "
+                 "the uv of the surface point, so the traced render counts parallax once and the "
+                 "untraced one has none (docs/shell.md)"}
 BAND = 3               # pixels each side of a silhouette edge
 log = get_logger("render")
 
@@ -190,7 +198,8 @@ class RenderStage(Stage):
         ref_mask = alpha > 0.5
         renders = {"flat": nr.render(evaluate, height, cam, wi, trace=False)}
         if height is not None:
-            renders["traced"] = nr.render(evaluate, height, cam, wi, trace=True, shadows=rc.shadows)
+            renders["traced"] = nr.render(evaluate, height, cam, wi, trace=True, shadows=rc.shadows,
+                                          tracer=rc.tracer)
         band = nr.silhouette_band(renders.get("traced", renders["flat"]).mask, ref_mask, BAND)
         results = {name: compare(im.rgb, im.mask, ref, ref_mask, band)
                    for name, im in renders.items()}
@@ -213,9 +222,8 @@ class RenderStage(Stage):
             "reference": {"renderer": "mitsuba direct integrator, box filter", "spp": rc.spp,
                           "coverage_pixels": int(ref_mask.sum())},
             "against_reference": results, "cost": cost,
-            "note": "the dataset is rendered over a flat reference plane, so its BTF already holds "
-                    "the relief's parallax; evaluated at the traced hit it counts it twice "
-                    "(docs/shell.md)",
+            "parallax": cfg.synth.parallax,
+            "note": PARALLAX_NOTES[cfg.synth.parallax],
             "machine": machine(), "versions": versions(), "commit": commit()}
         write_json_atomic(ctx.out / RESULT, jsonable(result))
         write_text_atomic(ctx.out / "render.md", markdown(result))
@@ -238,11 +246,24 @@ def tracing_cost(evaluate, height, cam, wi, rc) -> dict:
 
     n = cam.pixels[0] * cam.pixels[1]
     t_flat, r_flat = timed(lambda: nr.render(evaluate, height, cam, wi, trace=False))
-    t_tr, r_tr = timed(lambda: nr.render(evaluate, height, cam, wi, trace=True, shadows=rc.shadows))
+    t_tr, r_tr = timed(lambda: nr.render(evaluate, height, cam, wi, trace=True, shadows=rc.shadows,
+                                         tracer=rc.tracer))
     two = nr.render(evaluate, height, cam, wi, trace=True, shadows=False, coarse=True)
     one = nr.render(evaluate, height, cam, wi, trace=True, shadows=False, coarse=False)
     hits = int(two.mask.sum())
-    return {"what": "numpy reference renderer, wall time, from camera rays to RGB",
+    # The tracer alone on the camera rays: the numpy reference against the compiled path.
+    o, d = cam.rays()
+    h_max = float(np.max(height))
+    paths = {b: shell.trace(height, h_max, o, d, backend=b) for b in shell.BACKENDS}
+    identical = all(_same_hits(paths["numpy"], p) for p in paths.values())
+    t_np, r_np = timed(lambda: shell.trace(height, h_max, o, d, backend="numpy"))
+    t_c, r_c = timed(lambda: shell.trace(height, h_max, o, d, backend="compiled"))
+    return {"what": "renderer with the configured tracer (render.tracer), wall time, from camera "
+                    "rays to RGB; tracer_*: the primary rays' trace alone",
+            "tracer": rc.tracer, "tracer_paths_identical": identical,
+            "tracer_numpy_us_per_ray": 1e6 * t_np / n, "tracer_numpy_runs_s": r_np,
+            "tracer_compiled_us_per_ray": 1e6 * t_c / n, "tracer_compiled_runs_s": r_c,
+            "compiled_speedup": t_np / t_c, "threads": os.cpu_count(),
             "pixels": n, "flat_us_per_pixel": 1e6 * t_flat / n, "flat_runs_s": r_flat,
             "traced_us_per_pixel": 1e6 * t_tr / n, "traced_runs_s": r_tr,
             "traced_over_flat": t_tr / t_flat,
@@ -250,6 +271,12 @@ def tracing_cost(evaluate, height, cam, wi, rc) -> dict:
             "coarse_saving": one.fine_steps / max(two.fine_steps, 1),
             "coarse_steps_per_ray": two.coarse_steps / n, "hit_pixels": hits,
             "same_hits_with_and_without_coarse": float(np.mean(two.mask == one.mask))}
+
+
+def _same_hits(a, b) -> bool:
+    """Byte equality of two shell.Hits (NaN payloads included)."""
+    return all(np.asarray(getattr(a, k)).tobytes() == np.asarray(getattr(b, k)).tobytes()
+               for k in ("hit", "t", "uvz", "coarse_steps", "fine_steps"))
 
 
 def markdown(res: dict) -> str:
@@ -269,7 +296,10 @@ def markdown(res: dict) -> str:
             "flat_us_per_pixel": c["flat_us_per_pixel"], "traced_us_per_pixel": c["traced_us_per_pixel"],
             "traced_over_flat": c["traced_over_flat"], "fine_steps_per_ray": c["fine_steps_per_ray"],
             "without_coarse": c["fine_steps_per_ray_without_coarse"],
-            "coarse_saving": c["coarse_saving"]}])), ""]
+            "coarse_saving": c["coarse_saving"]}])), "",
+            f"Tracer alone on the camera rays: numpy {c['tracer_numpy_us_per_ray']:.3f} µs per "
+            f"ray, compiled {c['tracer_compiled_us_per_ray']:.3f} ({c['compiled_speedup']:.1f}×, "
+            f"{c['threads']} threads); identical bytes: {c['tracer_paths_identical']}.\n"]
     parts.append(f"Note: {res['note']}.\n")
     return "\n".join(parts)
 

@@ -1,6 +1,7 @@
-"""The native parts of infer_cuda: `python -m infer_cuda.build cpu` (the compiled emulator, a
-shared library loaded through ctypes) and `python -m infer_cuda.build cuda` (the nvcc host
-program for sm_80, sm_89, sm_90). Outputs go to build/infer_cuda/, written atomically
+"""The native parts of infer_cuda: `python -m infer_cuda.build cpu` (the compiled emulator and
+the compiled shell tracer, shared libraries loaded through ctypes) and `python -m
+infer_cuda.build cuda` (the nvcc host programs of the inference kernels and of the shell tracer
+for sm_80, sm_89, sm_90). Outputs go to build/infer_cuda/, written atomically
 (pipeline/native.py)."""
 from __future__ import annotations
 
@@ -26,6 +27,11 @@ def cuda_flags(archs=CUDA_ARCHS) -> tuple:
 
 CPU = NativeTarget("compiled emulator", OUT_DIR / "libqtp_cpu.so", (HERE / "qtp_cpu.cpp",),
                    (HERE / "qtp_cpu.cpp",))
+SHELL_CPU = NativeTarget("compiled shell tracer", OUT_DIR / "libqtp_shell.so",
+                         (HERE / "shell_cpu.cpp",), (HERE / "shell_cpu.cpp", HERE / "shell_trace.h"))
+SHELL_CUDA = NativeTarget("CUDA shell tracer", OUT_DIR / "qtp_shell", (HERE / "shell_trace.cu",),
+                          (HERE / "shell_trace.cu", HERE / "shell_trace.h"),
+                          flags=cuda_flags(), compiler="nvcc")
 CUDA = NativeTarget("CUDA host program", OUT_DIR / "qtp_infer", (HERE / "qtp_infer.cu",),
                     (HERE / "qtp_infer.cu", HERE / "qtp_device.cuh", HERE / "qtp_mma.cuh", HERE / "host_io.h"),
                     flags=cuda_flags(), compiler="nvcc")
@@ -34,6 +40,15 @@ CPU_SOURCES, CUDA_SOURCES = CPU.sources, CUDA.sources
 
 def build_cpu(force: bool = False) -> Path:
     return CPU.build(force)
+
+
+def build_shell_cuda(force: bool = False, archs=CUDA_ARCHS, output: Path | None = None) -> Path:
+    """The CUDA shell tracer for `archs` (default: all three, at build/infer_cuda/qtp_shell)."""
+    if tuple(archs) == CUDA_ARCHS and output is None:
+        return SHELL_CUDA.build(force)
+    return NativeTarget(SHELL_CUDA.name, Path(output) if output else SHELL_CUDA.output,
+                        SHELL_CUDA.compiled, SHELL_CUDA.sources, cuda_flags(archs),
+                        "nvcc").build(force)
 
 
 def build_cuda(force: bool = False, archs=CUDA_ARCHS, output: Path | None = None,
@@ -52,7 +67,8 @@ def build_cuda(force: bool = False, archs=CUDA_ARCHS, output: Path | None = None
 
 def main(argv=None) -> int:
     return build_cli("python -m infer_cuda.build", __doc__,
-                     {"cpu": (CPU,), "cuda": (CUDA,), "all": (CPU, CUDA)}, argv)
+                     {"cpu": (CPU, SHELL_CPU), "cuda": (CUDA, SHELL_CUDA),
+                      "all": (CPU, SHELL_CPU, CUDA, SHELL_CUDA)}, argv)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """A small renderer of the neural material on a base surface (docs/shell.md): a plane patch seen
 by a camera, lit by one directional light, with or without the two-level shell tracing of the
-height field (infer_cuda/shell.py), with or without shadow rays. Numpy reference.
+height field (infer_cuda/shell.py), with or without shadow rays. The shading is numpy around the
+emulator; the tracer is numpy or compiled (shell.BACKENDS, the same bytes).
 
 The scene: the base patch is the unit square [0, 1]² of the plane z = 0, the material's tile
 mapped onto it (u = x, v = y), and the shell is [0, 1]² × [0, h_max] with h_max the height
@@ -86,9 +87,10 @@ class Image:
 
 
 def render(evaluate, height: np.ndarray | None, camera: Camera, wi, trace: bool = True,
-           shadows: bool = True, coarse: bool = True) -> Image:
+           shadows: bool = True, coarse: bool = True, tracer: str = "numpy") -> Image:
     """Render the patch. `evaluate(uv [N,2], wo [N,3], wi [N,3]) -> [N,3]` is the neural BTF (an
-    emulator's evaluate); `height` [R, R] in tile units (None or trace=False: the flat patch)."""
+    emulator's evaluate); `height` [R, R] in tile units (None or trace=False: the flat patch).
+    tracer: the shell tracer's backend (shell.BACKENDS), numpy or compiled: the same bytes."""
     t0 = time.perf_counter()
     w, h = camera.pixels
     o, d = camera.rays()
@@ -99,7 +101,7 @@ def render(evaluate, height: np.ndarray | None, camera: Camera, wi, trace: bool 
     traced = trace and height is not None
     if traced:
         h_max = float(np.max(height))
-        hits = shell.trace(height, h_max, o, d, coarse=coarse)
+        hits = shell.trace(height, h_max, o, d, coarse=coarse, backend=tracer)
         mask, pts = hits.hit, hits.uvz
         fine, coarse_n = int(hits.fine_steps.sum()), int(hits.coarse_steps.sum())
     else:
@@ -117,7 +119,7 @@ def render(evaluate, height: np.ndarray | None, camera: Camera, wi, trace: bool 
         start = pts[lit] + wi * SHADOW_OFFSET
         start[:, 2] += SHADOW_LIFT * float(np.max(height))
         sh = shell.trace(height, float(np.max(height)), start, np.repeat(wi[None], len(start), 0),
-                         coarse=coarse)
+                         coarse=coarse, backend=tracer)
         blocked = np.zeros(len(o), bool)
         blocked[np.flatnonzero(lit)] = sh.hit
         lit &= ~blocked

@@ -20,13 +20,25 @@ height texels (texel (x, y) at u = ((x+0.5)/R, (y+0.5)/R), clamped at the patch'
 `trace` returns the hits, their ray parameter and (u, v, z), and per ray the coarse cells
 visited and the fine steps taken (`coarse=False` marches every cell finely: the count without
 the coarse level).
+
+Three paths run this algorithm with the same float64 operations in the same order, and give the
+same bytes: this module's numpy code (backend "numpy", the reference), shell_trace.h compiled
+for the CPU (backend "compiled", shell_cpu.cpp through ctypes, threaded) and the same header in
+a CUDA kernel (shell_trace.cu, `run_cuda`). A change to one is a change to all three.
 """
 from __future__ import annotations
 
+import ctypes
+import os
+import struct
+import subprocess
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
+from pipeline.config import TRACERS
 from pipeline.heightfield import COARSE, coarse_max  # noqa: F401  (part of this module's API)
 
 
@@ -73,9 +85,17 @@ def shell_interval(origin, direction, h_max: float):
     return enter, leave, enter < leave
 
 
+BACKENDS = TRACERS              # render.tracer
+
+
 def trace(height: np.ndarray, h_max: float, origin, direction, coarse: bool = True,
-          cell: int = COARSE) -> Hits:
-    """Trace rays (origin, direction [N, 3], tangent space) against the height field."""
+          cell: int = COARSE, backend: str = "numpy", threads: int = 0) -> Hits:
+    """Trace rays (origin, direction [N, 3], tangent space) against the height field.
+    backend: "numpy" (reference) or "compiled" (threads: 0 = every core); same bytes."""
+    if backend == "compiled":
+        return _trace_compiled(height, h_max, origin, direction, coarse, cell, threads)
+    if backend != "numpy":
+        raise ValueError(f"shell tracer backend {backend!r}: one of {BACKENDS}")
     h = np.asarray(height, np.float32)
     r = h.shape[0]
     o = np.asarray(origin, np.float64).reshape(-1, 3)
@@ -174,3 +194,105 @@ def trace(height: np.ndarray, h_max: float, origin, direction, coarse: bool = Tr
     uvz = np.full((n, 3), np.nan)
     uvz[hit] = o[hit] + d[hit] * t_hit[hit, None]
     return Hits(hit, t_hit, uvz, coarse_steps, fine_steps)
+
+
+def _levels(height, coarse: bool, cell: int):
+    """(height f32 [R,R], cmax f32 [g,g], cell width in uv, fine-step cap) as trace uses them."""
+    h = np.ascontiguousarray(height, np.float32)
+    r = h.shape[0]
+    if coarse:
+        return h, np.ascontiguousarray(coarse_max(h, cell), np.float32), cell / r, cell
+    return h, np.full((1, 1), np.inf, np.float32), 1.0, 1 << 30
+
+
+_LIB = None
+
+
+def _lib():
+    global _LIB
+    if _LIB is None:
+        from .build import SHELL_CPU
+
+        lib = ctypes.CDLL(str(SHELL_CPU.build()))
+        p = ctypes.c_void_p
+        lib.qtp_shell_trace.argtypes = [p, ctypes.c_int64, p, ctypes.c_int64, ctypes.c_double,
+                                        ctypes.c_int64, ctypes.c_int64, ctypes.c_double, p, p,
+                                        ctypes.c_int64, ctypes.c_int, p, p, p, p, p]
+        lib.qtp_shell_trace.restype = ctypes.c_int
+        _LIB = lib
+    return _LIB
+
+
+def _empty_hits(n: int) -> Hits:
+    return Hits(np.zeros(n, np.int32), np.empty(n), np.empty((n, 3)), np.empty(n, np.int64),
+                np.empty(n, np.int64))
+
+
+def _trace_compiled(height, h_max, origin, direction, coarse, cell, threads) -> Hits:
+    h, cmax, cw, cap = _levels(height, coarse, cell)
+    o = np.ascontiguousarray(np.asarray(origin, np.float64).reshape(-1, 3))
+    d = np.ascontiguousarray(np.asarray(direction, np.float64).reshape(-1, 3))
+    n = len(o)
+    out = _empty_hits(n)
+    threads = int(threads) or (os.cpu_count() or 1)
+    rc = _lib().qtp_shell_trace(h.ctypes.data, h.shape[0], cmax.ctypes.data, cmax.shape[0], cw,
+                                cap, int(cell), float(h_max), o.ctypes.data, d.ctypes.data, n,
+                                max(1, min(threads, 256)), out.hit.ctypes.data, out.t.ctypes.data,
+                                out.uvz.ctypes.data, out.coarse_steps.ctypes.data,
+                                out.fine_steps.ctypes.data)
+    if rc:
+        raise ValueError(f"compiled shell tracer refused its arguments (code {rc})")
+    out.hit = out.hit.astype(bool)
+    return out
+
+
+# -- the CUDA kernel (shell_trace.cu), through its host program and files ------------------------
+MAGIC_IN, MAGIC_OUT = b"QTPSHIN1", b"QTPSHOT1"
+
+
+def write_cuda_input(path: Path, height, h_max: float, origin, direction, coarse: bool = True,
+                     cell: int = COARSE) -> None:
+    """The host program's input: magic, r, g, n (int64), cw, h_max (f64), cap, cell (int64),
+    height f32 [r,r], cmax f32 [g,g], origins and directions f64 [n,3], little-endian."""
+    h, cmax, cw, cap = _levels(height, coarse, cell)
+    o = np.ascontiguousarray(np.asarray(origin, "<f8").reshape(-1, 3))
+    d = np.ascontiguousarray(np.asarray(direction, "<f8").reshape(-1, 3))
+    with open(path, "wb") as f:
+        f.write(MAGIC_IN + struct.pack("<qqqddqq", h.shape[0], cmax.shape[0], len(o), cw,
+                                       float(h_max), cap, int(cell)))
+        for a in (h.astype("<f4"), cmax.astype("<f4"), o, d):
+            f.write(a.tobytes())
+
+
+def read_cuda_output(path: Path, n: int) -> Hits:
+    """The host program's output: magic, n, then hit i32 [n], t f64 [n], uvz f64 [n,3],
+    coarse and fine steps i64 [n]."""
+    b = Path(path).read_bytes()
+    if b[:8] != MAGIC_OUT or struct.unpack_from("<q", b, 8)[0] != n:
+        raise ValueError(f"{path}: not a shell tracer output for {n} rays")
+    off = 16
+    parts = []
+    for dt, shape in (("<i4", (n,)), ("<f8", (n,)), ("<f8", (n, 3)), ("<i8", (n,)), ("<i8", (n,))):
+        size = int(np.prod(shape)) * np.dtype(dt).itemsize
+        parts.append(np.frombuffer(b, dt, int(np.prod(shape)), off).reshape(shape).copy())
+        off += size
+    return Hits(parts[0].astype(bool), parts[1], parts[2], parts[3], parts[4])
+
+
+def run_cuda(program: Path, height, h_max: float, origin, direction, coarse: bool = True,
+             cell: int = COARSE, repeats: int = 0, host: bool = False) -> tuple[Hits, dict]:
+    """Trace on the GPU with the host program (build.build_shell_cuda); (hits, timing): with
+    repeats > 0 the program also times the kernel (median ms of `repeats` launches). host: the
+    program runs the same code on the CPU (no GPU needed, no timing)."""
+    o = np.asarray(origin, np.float64).reshape(-1, 3)
+    with tempfile.TemporaryDirectory(prefix="qtp-shell-") as tmp:
+        src, dst = Path(tmp) / "in.bin", Path(tmp) / "out.bin"
+        write_cuda_input(src, height, h_max, origin, direction, coarse, cell)
+        proc = subprocess.run([str(program), str(src), str(dst), str(int(repeats)),
+                               *(["--host"] if host else [])], capture_output=True, text=True)
+        if proc.returncode:
+            raise RuntimeError(f"{program}: exit {proc.returncode}: {proc.stderr.strip()[-500:]}")
+        import json
+
+        timing = json.loads(proc.stdout.strip().splitlines()[-1]) if proc.stdout.strip() else {}
+        return read_cuda_output(dst, len(o)), timing

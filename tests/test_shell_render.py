@@ -51,6 +51,9 @@ def test_make_render_on_smoke(smoke_build, tmp_path):
     assert traced["iou"] >= 0.98, traced
     assert traced["band_psnr_db"] > flat["band_psnr_db"], (traced, flat)
     assert res["cost"]["fine_steps_per_ray_without_coarse"] >= res["cost"]["fine_steps_per_ray"]
+    # The render used the compiled tracer (the default), whose hits are the numpy reference's.
+    assert res["settings"]["tracer"] == "compiled" and res["cost"]["tracer_paths_identical"]
+    assert res["parallax"] == "none" and "counts it twice" in res["note"]
     for name in ("flat", "traced", "mitsuba", "diff_flat", "diff_traced"):
         assert (out / f"{name}.png").read_bytes()[:4] == b"\x89PNG", name
     assert (out / "render.md").read_text().startswith("# leather")

@@ -131,3 +131,65 @@ def test_rays_that_miss_the_shell_and_flat_zero_height():
     res = shell.trace(h, 0.1, o, d)
     assert res.hit.tolist() == [True, False, True]
     assert np.allclose(res.uvz[0], [0.5, 0.5, 0.0]) and np.allclose(res.uvz[2], [0.35, 0.35, 0.0])
+
+
+def _same_bytes(a, b):
+    return {k: np.asarray(getattr(a, k)).tobytes() == np.asarray(getattr(b, k)).tobytes()
+            for k in ("hit", "t", "uvz", "coarse_steps", "fine_steps")}
+
+
+@pytest.mark.parametrize("coarse,cell,threads", [(True, 32, 2), (True, 8, 1), (False, 32, 2)])
+def test_compiled_tracer_has_the_numpy_bytes(coarse, cell, threads):
+    """shell_trace.h compiled for the CPU (shell_cpu.cpp): every output of every ray, bit for
+    bit, on both height fields, rays from every side and a few degenerate ones."""
+    o, d = _rays(3000, seed=7)
+    # Vertical, axis-parallel and horizontal rays, and one through a coarse cell's corner.
+    o = np.concatenate([o, [[0.3, 0.4, 1.0], [-0.5, 0.25, 0.05], [0.5, 0.5, 0.05],
+                            [0.25, 0.25, 1.0]]])
+    d = np.concatenate([d, [[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0],
+                            [0.5, 0.5, -1.0]]])
+    for h in (_height(), _bumps()):
+        ref = shell.trace(h, H_MAX, o, d, coarse=coarse, cell=cell)
+        got = shell.trace(h, H_MAX, o, d, coarse=coarse, cell=cell, backend="compiled",
+                          threads=threads)
+        assert all(_same_bytes(ref, got).values()), _same_bytes(ref, got)
+        assert 0.2 < ref.hit.mean() < 0.99
+
+
+@pytest.fixture(scope="module")
+def shell_program(tmp_path_factory):
+    from infer_cuda import build, kernel
+
+    if build.nvcc_path() is None:
+        pytest.skip("nvcc not installed")
+    if kernel.gpu_available():
+        return build.build_shell_cuda()
+    # One arch is enough to compile and warning-check every line (5 s of nvcc).
+    return build.build_shell_cuda(archs=("90",), output=tmp_path_factory.mktemp("shell") / "qtp_shell")
+
+
+def test_cuda_shell_program_has_the_numpy_bytes(shell_program, tmp_path):
+    """The nvcc build of shell_trace.cu: its host mode (the same header on this CPU) always, and
+    the kernel itself where a GPU is present; bytes against the numpy reference, through the
+    program's input and output files."""
+    import subprocess
+
+    from infer_cuda import kernel
+
+    h = _bumps()
+    o, d = _rays(2000, seed=8)
+    ref = shell.trace(h, H_MAX, o, d)
+    src, dst = tmp_path / "in.bin", tmp_path / "out.bin"
+    shell.write_cuda_input(src, h, H_MAX, o, d)
+    run = subprocess.run([str(shell_program), str(src), str(dst), "--host"], capture_output=True,
+                         text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    assert all(_same_bytes(ref, shell.read_cuda_output(dst, len(o))).values())
+    if kernel.gpu_available():
+        got, timing = shell.run_cuda(shell_program, h, H_MAX, o, d, repeats=3)
+        assert all(_same_bytes(ref, got).values()) and timing["rays"] == len(o)
+    # A truncated input is refused with its name.
+    src.write_bytes(src.read_bytes()[:100])
+    bad = subprocess.run([str(shell_program), str(src), str(dst), "--host"], capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 1 and str(src) in bad.stderr and "truncated" in bad.stderr

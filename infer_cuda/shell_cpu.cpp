@@ -1,0 +1,43 @@
+// Compiled CPU path of the shell tracer (docs/shell.md): shell_trace.h's trace_one over a batch of
+// rays on `threads` threads. Built by `python -m infer_cuda.build shell` with -ffp-contract=off
+// and called through ctypes from infer_cuda/shell.py (trace(..., backend="compiled")).
+#include <cstdint>
+#include <thread>
+#include <vector>
+
+#include "shell_trace.h"
+
+extern "C" {
+
+// origin, direction: [n][3] float64. Outputs: hit [n] int32, t [n], uvz [n][3] float64, coarse
+// and fine step counts [n] int64. cmax [g][g] (g = 1 and one +inf cell: no coarse level).
+int qtp_shell_trace(const float* height, int64_t r, const float* cmax, int64_t g, double cw,
+                    int64_t cap, int64_t cell, double h_max, const double* origin,
+                    const double* direction, int64_t n, int threads, int32_t* hit, double* t,
+                    double* uvz, int64_t* coarse_steps, int64_t* fine_steps) {
+    if (r < 1 || g < 1 || n < 0 || threads < 1) return 1;
+    const qtp_shell::Field f{height, r, cmax, g, cw, cap, cell, h_max};
+    auto run = [&](int64_t lo, int64_t hi) {
+        for (int64_t i = lo; i < hi; ++i) {
+            const qtp_shell::Hit h = qtp_shell::trace_one(f, origin + 3 * i, direction + 3 * i);
+            hit[i] = h.hit;
+            t[i] = h.t;
+            for (int a = 0; a < 3; ++a) uvz[3 * i + a] = h.uvz[a];
+            coarse_steps[i] = h.coarse_steps;
+            fine_steps[i] = h.fine_steps;
+        }
+    };
+    // Interleaved chunks: grazing rays take many more steps than steep ones, and they cluster.
+    const int64_t chunk = 256;
+    std::vector<std::thread> pool;
+    for (int w = 1; w < threads; ++w)
+        pool.emplace_back([&, w] {
+            for (int64_t lo = w * chunk; lo < n; lo += threads * chunk)
+                run(lo, lo + chunk < n ? lo + chunk : n);
+        });
+    for (int64_t lo = 0; lo < n; lo += threads * chunk) run(lo, lo + chunk < n ? lo + chunk : n);
+    for (auto& p : pool) p.join();
+    return 0;
+}
+
+}  // extern "C"

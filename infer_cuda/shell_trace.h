@@ -1,0 +1,168 @@
+// Two-level height-field shell tracing, one ray at a time (docs/shell.md): the compiled CPU path
+// (shell_cpu.cpp) and the CUDA kernel (shell_trace.cu) both include this file, so they run the
+// same float64 operations in the same order as the numpy reference infer_cuda/shell.py::trace,
+// which is what makes the three agree byte for byte. Build with no FMA contraction
+// (-ffp-contract=off; nvcc -fmad=false): every line below is one IEEE-754 operation, rounded to
+// nearest even. Keep this file and shell.py in step: a change to one is a change to both.
+#pragma once
+
+#include <cmath>
+#include <cstdint>
+
+#ifdef __CUDACC__
+#define QTP_HD __host__ __device__ inline
+#else
+#define QTP_HD inline
+#endif
+
+namespace qtp_shell {
+
+struct Field {
+    const float* height;  // [r][r], tile units, row y (v) then column x (u)
+    int64_t r;
+    const float* cmax;    // [g][g] coarse maxima (pipeline/heightfield.py); one +inf cell without
+    int64_t g;            // the coarse level
+    double cw;            // coarse cell width in uv (1.0 without the coarse level)
+    int64_t cap;          // fine steps per cell at most
+    int64_t cell;         // texels per coarse cell (the step count of a ray with no footprint)
+    double h_max;
+};
+
+struct Hit {
+    int32_t hit;
+    double t;             // +inf for a miss
+    double uvz[3];        // NaN for a miss
+    int64_t coarse_steps;
+    int64_t fine_steps;
+};
+
+// numpy's minimum, maximum and clip, signed zeros included (of two equal values minimum and
+// maximum return the second; clip returns x itself unless it is strictly outside).
+QTP_HD double dmin(double a, double b) { return a < b ? a : b; }
+QTP_HD double dmax(double a, double b) { return a > b ? a : b; }
+QTP_HD double clampd(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
+
+// shell.py::bilinear for one point.
+QTP_HD double bilinear(const Field& f, double u, double v) {
+    const int64_t r = f.r;
+    const double x = clampd(u * (double)r - 0.5, 0.0, (double)r - 1.0);
+    const double y = clampd(v * (double)r - 0.5, 0.0, (double)r - 1.0);
+    int64_t x0 = 0, y0 = 0;
+    if (r > 1) {
+        x0 = (int64_t)floor(x);
+        y0 = (int64_t)floor(y);
+        if (x0 > r - 2) x0 = r - 2;
+        if (y0 > r - 2) y0 = r - 2;
+    }
+    const double fx = x - (double)x0, fy = y - (double)y0;
+    const int64_t x1 = x0 + 1 < r - 1 ? x0 + 1 : r - 1, y1 = y0 + 1 < r - 1 ? y0 + 1 : r - 1;
+    const float* h = f.height;
+    const double top = (double)h[y0 * r + x0] * (1.0 - fx) + (double)h[y0 * r + x1] * fx;
+    const double bot = (double)h[y1 * r + x0] * (1.0 - fx) + (double)h[y1 * r + x1] * fx;
+    return top * (1.0 - fy) + bot * fy;
+}
+
+// shell.py::shell_interval for one ray: false when the ray misses the box.
+QTP_HD bool shell_interval(const double o[3], const double d[3], double h_max, double* enter,
+                           double* leave) {
+    const double lo[3] = {0.0, 0.0, 0.0}, hi[3] = {1.0, 1.0, h_max};
+    double t0m = -INFINITY, t1m = INFINITY;
+    for (int a = 0; a < 3; ++a) {
+        double t0, t1;
+        if (d[a] == 0.0) {  // parallel to the slab: inside it for all t or for none
+            const bool in = o[a] >= lo[a] && o[a] <= hi[a];
+            t0 = in ? -INFINITY : INFINITY;
+            t1 = in ? INFINITY : -INFINITY;
+        } else {
+            const double inv = 1.0 / d[a];
+            const double ta = (lo[a] - o[a]) * inv, tb = (hi[a] - o[a]) * inv;
+            t0 = dmin(ta, tb);
+            t1 = dmax(ta, tb);
+        }
+        t0m = dmax(t0m, t0);
+        t1m = dmin(t1m, t1);
+    }
+    *enter = dmax(t0m, 0.0);
+    *leave = t1m;
+    return *enter < *leave;
+}
+
+// Height of the ray above the surface at t (shell.py::trace's `below`).
+QTP_HD double above(const Field& f, const double o[3], const double d[3], double t) {
+    const double qx = o[0] + d[0] * t, qy = o[1] + d[1] * t, qz = o[2] + d[2] * t;
+    return qz - bilinear(f, qx, qy);
+}
+
+QTP_HD Hit trace_one(const Field& f, const double o[3], const double d[3]) {
+    Hit out;
+    out.hit = 0;
+    out.t = INFINITY;
+    out.uvz[0] = out.uvz[1] = out.uvz[2] = NAN;
+    out.coarse_steps = 0;
+    out.fine_steps = 0;
+    double t_in, t_out;
+    if (!shell_interval(o, d, f.h_max, &t_in, &t_out)) return out;
+    const int64_t g = f.g;
+    const double cw = f.cw;
+    const bool has_foot = d[0] != 0.0 || d[1] != 0.0;
+    const double dt_texel = has_foot ? (1.0 / (double)f.r) / dmax(fabs(d[0]), fabs(d[1]))
+                                     : INFINITY;
+    const double px = o[0] + d[0] * t_in, py = o[1] + d[1] * t_in;
+    int64_t cx = (int64_t)clampd(floor(px / cw), 0.0, (double)(g - 1));
+    int64_t cy = (int64_t)clampd(floor(py / cw), 0.0, (double)(g - 1));
+    const int64_t step_x = d[0] >= 0.0 ? 1 : -1, step_y = d[1] >= 0.0 ? 1 : -1;
+    const double next_x = d[0] > 0.0 ? (double)(cx + 1) * cw : (double)cx * cw;
+    const double next_y = d[1] > 0.0 ? (double)(cy + 1) * cw : (double)cy * cw;
+    double tmax_x = d[0] != 0.0 ? (next_x - o[0]) / d[0] : INFINITY;
+    double tmax_y = d[1] != 0.0 ? (next_y - o[1]) / d[1] : INFINITY;
+    const double tdel_x = d[0] != 0.0 ? cw / fabs(d[0]) : INFINITY;
+    const double tdel_y = d[1] != 0.0 ? cw / fabs(d[1]) : INFINITY;
+    double ta = t_in;
+    for (;;) {
+        double tb = dmin(dmin(tmax_x, tmax_y), t_out);
+        out.coarse_steps += 1;
+        const double za = o[2] + d[2] * ta, zb = o[2] + d[2] * tb;
+        if (dmin(za, zb) <= (double)f.cmax[cy * g + cx]) {
+            const double a = ta, b = tb;
+            double steps_f = dt_texel < INFINITY ? ceil((b - a) / dt_texel) : (double)f.cell;
+            steps_f = clampd(steps_f, 1.0, (double)f.cap);
+            const int64_t steps = (int64_t)steps_f;
+            const double dt = (b - a) / (double)steps;
+            double t_prev = a;
+            double f_prev = above(f, o, d, t_prev);
+            out.fine_steps += 1;
+            bool found = f_prev <= 0.0;  // entered below the surface: a side wall
+            double t_found = found ? t_prev : INFINITY;
+            for (int64_t k = 1; !found && k <= steps; ++k) {
+                const double t_k = a + dt * (double)k;
+                const double f_k = above(f, o, d, t_k);
+                out.fine_steps += 1;
+                if (f_k <= 0.0) {  // secant between the last step above and the first below
+                    t_found = t_prev + (t_k - t_prev) * f_prev / (f_prev - f_k);
+                    found = true;
+                }
+                t_prev = t_k;
+                f_prev = f_k;
+            }
+            if (found) {
+                out.hit = 1;
+                out.t = t_found;
+                for (int a3 = 0; a3 < 3; ++a3) out.uvz[a3] = o[a3] + d[a3] * t_found;
+                return out;
+            }
+        }
+        tb = dmin(dmin(tmax_x, tmax_y), t_out);
+        if (tb >= t_out) return out;
+        if (tmax_x <= tmax_y) {
+            cx += step_x;
+            tmax_x = tmax_x + tdel_x;
+        } else {
+            cy += step_y;
+            tmax_y = tmax_y + tdel_y;
+        }
+        ta = tb;
+        if (cx < 0 || cx >= g || cy < 0 || cy >= g) return out;
+    }
+}
+
+}  // namespace qtp_shell
