@@ -92,6 +92,7 @@ render:
   view_elevation: 15.0       # camera degrees above the patch plane (grazing)
   view_azimuth: 35.0
   light: [-0.35, 0.5, 0.6]   # direction towards the light
+  cylinder_light: [-0.4, -0.6, 0.7]   # the cylinder scene's (axis x, camera on the −y side)
   shadows: false             # shadow rays through the height field (traced render). Off: the
                              # BTF already holds the relief's self-shadowing, and they count it
                              # twice (leather, default profile, against Mitsuba: off 40.2 dB,

@@ -79,7 +79,8 @@ def heldout_inputs(export: Path, k: int, resolution: int, seed: int) -> tuple:
 def shell_check(repeats: int) -> dict:
     """The CUDA shell tracer (shell_trace.cu) against the compiled CPU tracer, byte for byte on
     every output, and its kernel time, for a grazing 1920x1080 perspective camera over a random
-    height field of 256² texels (docs/shell.md)."""
+    height field of 256² texels on the plane patch, and a camera across the cylinder
+    (docs/shell.md); with and without the coarse level."""
     from infer_cuda import build, shell
     from infer_cuda.neural_render import Camera
 
@@ -96,14 +97,30 @@ def shell_check(repeats: int) -> dict:
         want = shell.trace(h, float(h.max()), o, d, coarse=coarse, backend="compiled")
         got, timing = shell.run_cuda(program, h, float(h.max()), o, d, coarse=coarse,
                                      repeats=repeats)
-        differ = ~((want.hit == got.hit) & (want.t.view(np.uint64) == got.t.view(np.uint64))
-                   & np.all(want.uvz.view(np.uint64) == got.uvz.view(np.uint64), axis=1)
-                   & (want.fine_steps == got.fine_steps) & (want.coarse_steps == got.coarse_steps))
+        differ = ~_same_rays(want, got)
         out["two_level" if coarse else "fine_only"] = {
             **timing, "differing_rays": int(differ.sum()), "hit_share": float(want.hit.mean()),
             "fine_steps_per_ray": float(want.fine_steps.mean())}
+    # The cylinder scene: a camera across its axis, the same height field.
+    cyl = shell.Cylinder()
+    cam = Camera("perspective", (0.5, -2.0, 0.6), (0.5, 0.0, 0.0), fov=40.0, pixels=(1920, 1080))
+    o, d = cam.rays()
+    for coarse in (True, False):
+        want = shell.trace_cylinder(h, float(h.max()), o, d, cyl, coarse=coarse, backend="compiled")
+        got, timing = shell.run_cuda(program, h, float(h.max()), o, d, coarse=coarse,
+                                     repeats=repeats, tiles_around=cyl.tiles_around)
+        out["cylinder_two_level" if coarse else "cylinder_fine_only"] = {
+            **timing, "differing_rays": int((~_same_rays(want, got)).sum()),
+            "hit_share": float(want.hit.mean()), "fine_steps_per_ray": float(want.fine_steps.mean())}
     out["differing_rays"] = sum(v["differing_rays"] for v in out.values())
     return out
+
+
+def _same_rays(a, b) -> np.ndarray:
+    """Per ray: every output of shell.Hits a and b has the same bits."""
+    return ((a.hit == b.hit) & (a.t.view(np.uint64) == b.t.view(np.uint64))
+            & np.all(a.uvz.view(np.uint64) == b.uvz.view(np.uint64), axis=1)
+            & (a.fine_steps == b.fine_steps) & (a.coarse_steps == b.coarse_steps))
 
 
 def main(argv=None) -> int:

@@ -5,9 +5,11 @@ a band around the silhouette, and the cost of tracing (docs/shell.md).
 
 Outputs in <build>/<profile>/<material>/render/:
     flat.{exr,png}      the untraced render (BTF evaluated on the base plane)
-    traced.{exr,png}    shell tracing with shadow rays
+    traced.{exr,png}    shell tracing (shadow rays as render.shadows)
     mitsuba.{exr,png}   the reference: Mitsuba's `direct` integrator on the displaced patch
     diff_flat.png, diff_traced.png   |render − reference| in display values, ×4
+    cylinder_{flat,traced,mitsuba}.{exr,png}, cylinder_diff_{flat,traced}.png
+                        the same on a cylinder (shell.Cylinder), where the silhouettes are
     render.json, render.md
 """
 from __future__ import annotations
@@ -55,6 +57,17 @@ def camera(rc) -> nr.Camera:
                      pixels=(rc.width, rc.height))
 
 
+def cylinder_camera(rc) -> nr.Camera:
+    """A perspective camera `render.view_elevation` degrees above the horizontal, looking across
+    the cylinder's axis at its middle, framing it with some margin."""
+    el = math.radians(rc.view_elevation)
+    dist = 0.8 / math.tan(math.radians(rc.fov) / 2)
+    c = np.array([0.5, 0.0, 0.0])
+    o = c + dist * np.array([0.0, -math.cos(el), math.sin(el)])
+    return nr.Camera("perspective", tuple(o), tuple(c), (0.0, 0.0, 1.0), rc.fov,
+                     pixels=(rc.width, rc.height))
+
+
 def patch_mesh(height: np.ndarray):
     """The displaced patch as triangles: a vertex per texel corner (k/R, l/R) at the height the
     tracer's bilinear surface has there (the mean of the texels around it, clamped at the
@@ -97,10 +110,55 @@ def patch_mesh(height: np.ndarray):
             np.concatenate(faces).astype(np.uint32))
 
 
-def mitsuba_reference(maps, cam: nr.Camera, wi, spp: int, variant: str):
-    """(rgb [H, W, 3], alpha [H, W]) of the displaced patch in Mitsuba: its `direct` integrator,
-    a directional emitter of irradiance 1 along −wi, the perspective camera of `cam`, a box pixel
-    filter; the material's BSDF exactly as synth's renderer builds it."""
+def cylinder_mesh(height: np.ndarray, cyl: shell.Cylinder):
+    """The displaced cylinder as triangles: a vertex per texel corner (u = j/R along the axis,
+    v = i/R around it, k tiles around), at radius R0 + the tracer's bilinear height there (the
+    mean of the texels around the corner, clamped in u, periodic in v), smooth normals from the
+    mesh, texture coordinates (u, v) with v running past 1 (the maps repeat). Open ends.
+    (positions, normals, uv, faces)."""
+    r, k = height.shape[0], cyl.tiles_around
+    h = np.asarray(height, np.float64)
+    hv = np.concatenate([h[-1:], h], 0)                         # row −1 (periodic) on top
+    hp = np.pad(hv, ((0, 0), (1, 1)), mode="edge")
+    hc = 0.25 * (hp[:-1, :-1] + hp[1:, :-1] + hp[:-1, 1:] + hp[1:, 1:])   # [R, R+1]: rows i
+    hc = np.tile(hc, (k, 1))                                    # [kR, R+1] around the cylinder
+    vi = np.arange(k * r) / r                                   # v of each row of corners
+    u = np.arange(r + 1) / r
+    phi = -2.0 * math.pi * vi / k
+    rad = cyl.radius + hc
+    pos = np.stack([np.broadcast_to(u, rad.shape), rad * np.cos(phi)[:, None],
+                    rad * np.sin(phi)[:, None]], -1)            # [kR, R+1, 3]
+    uv = np.stack(np.broadcast_arrays(u[None, :], vi[:, None]), -1)
+    rows, cols = k * r, r + 1
+    idx = np.arange(rows * cols).reshape(rows, cols)
+    nxt = np.roll(idx, -1, axis=0)                              # the next row around (wraps)
+    a, b, c, d = idx[:, :-1], idx[:, 1:], nxt[:, 1:], nxt[:, :-1]
+    # Seam: the last row's neighbours are row 0's vertices, whose v is 0 rather than k; the seam
+    # gets its own copy of row 0 with v = k so the texture does not run backwards across it.
+    seam = np.arange(cols) + rows * cols
+    d[-1], c[-1] = seam[:-1], seam[1:]
+    pos = np.concatenate([pos.reshape(-1, 3), pos[0]])
+    uv = np.concatenate([uv.reshape(-1, 2), np.stack([u, np.full_like(u, float(k))], -1)])
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3),       # outward normals
+                            np.stack([a, c, d], -1).reshape(-1, 3)])
+    # Smooth normals: area-weighted face normals summed at the vertices (seam copies shared).
+    tri = pos[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    nrm = np.zeros_like(pos)
+    for j in range(3):
+        np.add.at(nrm, faces[:, j], fn)
+    nrm[:cols] += nrm[rows * cols:]
+    nrm[rows * cols:] = nrm[:cols]
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    return (pos.astype(np.float32), nrm.astype(np.float32), uv.astype(np.float32),
+            faces.astype(np.uint32))
+
+
+def mitsuba_reference(maps, cam: nr.Camera, wi, spp: int, variant: str, mesh=None):
+    """(rgb [H, W, 3], alpha [H, W]) of the displaced patch (or `mesh`, as patch_mesh returns
+    it) in Mitsuba: its `direct` integrator, a directional emitter of irradiance 1 along −wi,
+    the perspective camera of `cam`, a box pixel filter; the material's BSDF exactly as synth's
+    renderer builds it."""
     from synth.mitsuba_env import select_variant
     from synth.render import MitsubaRenderer
 
@@ -108,8 +166,8 @@ def mitsuba_reference(maps, cam: nr.Camera, wi, spp: int, variant: str):
     import mitsuba as mi
 
     bsdf = MitsubaRenderer(maps, 1, tan_max=0.0, trace=False).bsdf
-    pos, nrm, uv, faces = patch_mesh(maps.height if maps.height is not None
-                                     else np.zeros((maps.resolution,) * 2, np.float32))
+    pos, nrm, uv, faces = mesh if mesh is not None else patch_mesh(
+        maps.height if maps.height is not None else np.zeros((maps.resolution,) * 2, np.float32))
     props = mi.Properties()
     props["bsdf"] = bsdf
     mesh = mi.Mesh("patch", len(pos), len(faces), props=props, has_vertex_normals=True,
@@ -194,6 +252,7 @@ class RenderStage(Stage):
         evaluate = lambda uv, wo, wi: em.evaluate(uv, wo, wi, cfg.infer.dequant)   # noqa: E731
         cam = camera(rc)
         wi = np.asarray(rc.light, np.float64) / np.linalg.norm(rc.light)
+        wc = np.asarray(rc.cylinder_light, np.float64) / np.linalg.norm(rc.cylinder_light)
         ref, alpha = mitsuba_reference(maps, cam, wi, rc.spp, cfg.mitsuba.variant)
         ref_mask = alpha > 0.5
         renders = {"flat": nr.render(evaluate, height, cam, wi, trace=False)}
@@ -211,6 +270,7 @@ class RenderStage(Stage):
             diff = np.clip(np.abs(display(images[name]) - display(ref)) * 4.0, 0.0, 1.0)
             write_bytes_atomic(ctx.out / f"diff_{name}.png", _png(diff))
         cost = tracing_cost(evaluate, height, cam, wi, rc) if height is not None else None
+        cylinder = self.cylinder(ctx, maps, height, evaluate, rc, wc)
         result = {
             "material": cfg.material_name, "profile": cfg.profile,
             "settings": {**cfg.section_dict("render"), "band_pixels": BAND,
@@ -221,7 +281,7 @@ class RenderStage(Stage):
                          "coarse_cell": shell.COARSE},
             "reference": {"renderer": "mitsuba direct integrator, box filter", "spp": rc.spp,
                           "coverage_pixels": int(ref_mask.sum())},
-            "against_reference": results, "cost": cost,
+            "against_reference": results, "cost": cost, "cylinder": cylinder,
             "parallax": cfg.synth.parallax,
             "note": PARALLAX_NOTES[cfg.synth.parallax],
             "machine": machine(), "versions": versions(), "commit": commit()}
@@ -230,6 +290,46 @@ class RenderStage(Stage):
         for name, r in results.items():
             log.info(f"render: {name}: IoU {r['iou']:.4f}, PSNR {r['psnr_db']:.2f} dB (band "
                      f"{r.get('band_psnr_db', float('nan')):.2f}), FLIP {r['flip']:.4f}")
+
+
+    def cylinder(self, ctx, maps, height, evaluate, rc, wi) -> dict:
+        """The silhouette scene: the material on a cylinder (shell.Cylinder) untraced and traced,
+        against Mitsuba's displaced cylinder mesh; writes cylinder_*.{exr,png}."""
+        cyl = shell.Cylinder()
+        cam = cylinder_camera(rc)
+        hf = height if height is not None else np.zeros((maps.resolution,) * 2, np.float32)
+        ref, alpha = mitsuba_reference(maps, cam, wi, rc.spp, ctx.cfg.mitsuba.variant,
+                                       mesh=cylinder_mesh(hf, cyl))
+        ref_mask = alpha > 0.5
+        renders = {"flat": nr.render_cylinder(evaluate, height, cam, wi, trace=False, cyl=cyl)}
+        if height is not None:
+            renders["traced"] = nr.render_cylinder(evaluate, height, cam, wi, trace=True, cyl=cyl,
+                                                   tracer=rc.tracer)
+        band = nr.silhouette_band(renders.get("traced", renders["flat"]).mask, ref_mask, BAND)
+        out = {name: compare(im.rgb, im.mask, ref, ref_mask, band) for name, im in renders.items()}
+        for name, rgb in {**{k: v.rgb for k, v in renders.items()}, "mitsuba": ref}.items():
+            write_exr(ctx.out / f"cylinder_{name}.exr", rgb[::-1].copy(), half=False)
+            write_bytes_atomic(ctx.out / f"cylinder_{name}.png", _png(display(rgb)))
+        for name, im in renders.items():
+            diff = np.clip(np.abs(display(im.rgb) - display(ref)) * 4.0, 0.0, 1.0)
+            write_bytes_atomic(ctx.out / f"cylinder_diff_{name}.png", _png(diff))
+        if "traced" in renders:
+            one = nr.render_cylinder(evaluate, height, cam, wi, trace=True, cyl=cyl, coarse=False,
+                                     tracer=rc.tracer)
+            two = renders["traced"]
+            n = cam.pixels[0] * cam.pixels[1]
+            out["cost"] = {"fine_steps_per_ray": two.fine_steps / n,
+                           "fine_steps_per_ray_without_coarse": one.fine_steps / n,
+                           "coarse_saving": one.fine_steps / max(two.fine_steps, 1),
+                           "same_hits_with_and_without_coarse": float(np.mean(two.mask == one.mask))}
+        out["scene"] = {"tiles_around": cyl.tiles_around, "radius": cyl.radius,
+                        "camera": {"origin": list(cam.origin), "target": list(cam.target)},
+                        "coverage_pixels": int(ref_mask.sum())}
+        for name in renders:
+            r = out[name]
+            log.info(f"render: cylinder {name}: IoU {r['iou']:.4f}, PSNR {r['psnr_db']:.2f} dB "
+                     f"(band {r.get('band_psnr_db', float('nan')):.2f})")
+        return out
 
 
 def tracing_cost(evaluate, height, cam, wi, rc) -> dict:
@@ -300,6 +400,14 @@ def markdown(res: dict) -> str:
             f"Tracer alone on the camera rays: numpy {c['tracer_numpy_us_per_ray']:.3f} µs per "
             f"ray, compiled {c['tracer_compiled_us_per_ray']:.3f} ({c['compiled_speedup']:.1f}×, "
             f"{c['threads']} threads); identical bytes: {c['tracer_paths_identical']}.\n"]
+    if res.get("cylinder"):
+        cyl = res["cylinder"]
+        rows = [{"render": k, **v} for k, v in cyl.items() if k in ("flat", "traced")]
+        parts += ["## The cylinder (silhouettes)\n", tables.to_markdown(pd.DataFrame(rows)), ""]
+        if "cost" in cyl:
+            parts.append(f"Fine steps per ray {cyl['cost']['fine_steps_per_ray']:.2f} with the "
+                         f"coarse level, {cyl['cost']['fine_steps_per_ray_without_coarse']:.2f} "
+                         f"without (saving {cyl['cost']['coarse_saving']:.2f}×).\n")
     parts.append(f"Note: {res['note']}.\n")
     return "\n".join(parts)
 

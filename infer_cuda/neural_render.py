@@ -4,7 +4,7 @@ height field (infer_cuda/shell.py), with or without shadow rays. The shading is 
 emulator; the tracer is numpy or compiled (shell.BACKENDS, the same bytes).
 
 The scene: the base patch is the unit square [0, 1]² of the plane z = 0, the material's tile
-mapped onto it (u = x, v = y), and the shell is [0, 1]² × [0, h_max] with h_max the height
+mapped onto it (u = x, v = y), and the shell is [0, 1]² × [h_min, h_max] with h_max the height
 field's maximum; world space is the patch's tangent space, so the base frame is the identity.
 - **Untraced.** The neural BTF is evaluated where the camera ray meets z = 0, inside the patch:
   no parallax, and the silhouette is the flat square.
@@ -139,6 +139,57 @@ def render(evaluate, height: np.ndarray | None, camera: Camera, wi, trace: bool 
     return Image(rgb=rgb.reshape(h, w, 3), mask=mask.reshape(h, w), uv=uv.reshape(h, w, 2),
                  fine_steps=fine, coarse_steps=coarse_n, shadow_fine_steps=shadow_fine,
                  seconds=seconds)
+
+
+def render_cylinder(evaluate, height: np.ndarray | None, camera: Camera, wi, trace: bool = True,
+                    cyl: shell.Cylinder = shell.Cylinder(), coarse: bool = True,
+                    tracer: str = "numpy") -> Image:
+    """The material on a cylinder (shell.Cylinder: radius k/2π about the x axis, 0 <= x <= 1,
+    k tiles around): untraced, the BTF evaluated where the ray meets the base cylinder (a smooth
+    silhouette); traced, at the relief's hit (shell.trace_cylinder). Directions go to the BTF in
+    the base surface's frame at the point. No shadow rays."""
+    t0 = time.perf_counter()
+    w, h = camera.pixels
+    o, d = camera.rays()
+    wi = np.asarray(wi, np.float64).reshape(3)
+    wi = wi / np.linalg.norm(wi)
+    seconds = {"trace": 0.0, "shadow": 0.0, "shade": 0.0}
+    fine = coarse_n = 0
+    if trace and height is not None:
+        hits = shell.trace_cylinder(height, float(np.max(height)), o, d, cyl, coarse=coarse,
+                                    backend=tracer)
+        mask = hits.hit
+        pts = o + d * np.where(mask, hits.t, 0.0)[:, None]
+        uv = hits.uvz[:, :2]
+        fine, coarse_n = int(hits.fine_steps.sum()), int(hits.coarse_steps.sum())
+    else:
+        r0 = cyl.radius
+        a = d[:, 1] ** 2 + d[:, 2] ** 2
+        b = o[:, 1] * d[:, 1] + o[:, 2] * d[:, 2]
+        c = o[:, 1] ** 2 + o[:, 2] ** 2 - r0 * r0
+        disc = b * b - a * c
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (-b - np.sqrt(np.maximum(disc, 0.0))) / a
+        pts = o + d * np.where(np.isfinite(t), t, 0.0)[:, None]
+        mask = (a > 0) & (disc > 0) & (t > 0) & (pts[:, 0] >= 0) & (pts[:, 0] <= 1)
+        uv = np.where(mask[:, None], cyl.uv(pts), np.nan)
+    seconds["trace"] = time.perf_counter() - t0
+    t2 = time.perf_counter()
+    rgb = np.zeros((len(o), 3), np.float32)
+    if mask.any():
+        frame = cyl.frame(pts[mask])                     # rows x, y, n of the base frame
+        wo_l = np.einsum("nij,nj->ni", frame, -d[mask])
+        wi_l = np.einsum("nij,j->ni", frame, wi)
+        lit = (wo_l[:, 2] > 0) & (wi_l[:, 2] > 0)
+        sel = np.flatnonzero(mask)[lit]
+        if len(sel):
+            rgb[sel] = evaluate(np.clip(uv[sel], 0.0, 1.0).astype(np.float32),
+                                wo_l[lit].astype(np.float32), wi_l[lit].astype(np.float32))
+    seconds["shade"] = time.perf_counter() - t2
+    seconds["total"] = time.perf_counter() - t0
+    uv_img = np.where(mask[:, None], uv, np.nan)
+    return Image(rgb=rgb.reshape(h, w, 3), mask=mask.reshape(h, w), uv=uv_img.reshape(h, w, 2),
+                 fine_steps=fine, coarse_steps=coarse_n, shadow_fine_steps=0, seconds=seconds)
 
 
 def silhouette_band(a: np.ndarray, b: np.ndarray, width: int = 3) -> np.ndarray:

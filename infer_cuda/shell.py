@@ -1,7 +1,8 @@
 """Two-level height-field shell tracing (the seed's supplemental §1.6), numpy reference.
 
 The material's height field sits in a shell over a base patch: in the patch's tangent space a
-point is (u, v, z) with (u, v) in [0, 1]² and z in [0, h_max] above the base. A ray (origin,
+point is (u, v, z) with (u, v) in [0, 1]² and z in [h_min, h_max] (h_min = min(0, the lowest
+height): the base, or below it where the relief dips under the base). A ray (origin,
 direction) in that space enters and leaves the shell box at its top, bottom or sides; between
 the two it is traced against the surface z = height(u, v), the bilinear interpolation of the
 height texels (texel (x, y) at u = ((x+0.5)/R, (y+0.5)/R), clamped at the patch's edges).
@@ -66,10 +67,15 @@ class Hits:
     fine_steps: np.ndarray   # int64 [N], height samples taken by the fine level
 
 
-def shell_interval(origin, direction, h_max: float):
-    """(t_enter, t_exit, inside) of the rays against the box [0, 1]² × [0, h_max] (slabs)."""
+def shell_bottom(height) -> float:
+    """The shell's bottom: 0 (the base), or the lowest height where the relief dips below it."""
+    return min(0.0, float(np.min(height)))
+
+
+def shell_interval(origin, direction, h_max: float, h_min: float = 0.0):
+    """(t_enter, t_exit, inside) of the rays against the box [0, 1]² × [h_min, h_max] (slabs)."""
     o, d = np.asarray(origin, np.float64), np.asarray(direction, np.float64)
-    lo, hi = np.array([0.0, 0.0, 0.0]), np.array([1.0, 1.0, float(h_max)])
+    lo, hi = np.array([0.0, 0.0, float(h_min)]), np.array([1.0, 1.0, float(h_max)])
     with np.errstate(divide="ignore", invalid="ignore"):
         inv = 1.0 / d
         ta, tb = (lo - o) * inv, (hi - o) * inv
@@ -105,7 +111,7 @@ def trace(height: np.ndarray, h_max: float, origin, direction, coarse: bool = Tr
     g = cmax.shape[0]
     cw = cell / r if coarse else 1.0                 # coarse cell width in uv
     cap = cell if coarse else 1 << 30                # fine steps in one cell at most
-    t_in, t_out, alive = shell_interval(o, d, h_max)
+    t_in, t_out, alive = shell_interval(o, d, h_max, shell_bottom(h))
     hit = np.zeros(n, bool)
     t_hit = np.full(n, np.inf)
     coarse_steps = np.zeros(n, np.int64)
@@ -196,12 +202,14 @@ def trace(height: np.ndarray, h_max: float, origin, direction, coarse: bool = Tr
     return Hits(hit, t_hit, uvz, coarse_steps, fine_steps)
 
 
-def _levels(height, coarse: bool, cell: int):
-    """(height f32 [R,R], cmax f32 [g,g], cell width in uv, fine-step cap) as trace uses them."""
+def _levels(height, coarse: bool, cell: int, tiles_around: int = 0):
+    """(height f32 [R,R], cmax f32 [g,g], cell width in uv, fine-step cap) as trace (or, with
+    tiles_around, trace_cylinder) uses them."""
     h = np.ascontiguousarray(height, np.float32)
     r = h.shape[0]
     if coarse:
-        return h, np.ascontiguousarray(coarse_max(h, cell), np.float32), cell / r, cell
+        bound = coarse_max_periodic_v(h, cell) if tiles_around else coarse_max(h, cell)
+        return h, np.ascontiguousarray(bound, np.float32), cell / r, cell
     return h, np.full((1, 1), np.inf, np.float32), 1.0, 1 << 30
 
 
@@ -216,7 +224,8 @@ def _lib():
         lib = ctypes.CDLL(str(SHELL_CPU.build()))
         p = ctypes.c_void_p
         lib.qtp_shell_trace.argtypes = [p, ctypes.c_int64, p, ctypes.c_int64, ctypes.c_double,
-                                        ctypes.c_int64, ctypes.c_int64, ctypes.c_double, p, p,
+                                        ctypes.c_int64, ctypes.c_int64, ctypes.c_double,
+                                        ctypes.c_double, ctypes.c_int64, p, p,
                                         ctypes.c_int64, ctypes.c_int, p, p, p, p, p]
         lib.qtp_shell_trace.restype = ctypes.c_int
         _LIB = lib
@@ -228,15 +237,17 @@ def _empty_hits(n: int) -> Hits:
                 np.empty(n, np.int64))
 
 
-def _trace_compiled(height, h_max, origin, direction, coarse, cell, threads) -> Hits:
-    h, cmax, cw, cap = _levels(height, coarse, cell)
+def _trace_compiled(height, h_max, origin, direction, coarse, cell, threads,
+                    tiles_around: int = 0) -> Hits:
+    h, cmax, cw, cap = _levels(height, coarse, cell, tiles_around)
     o = np.ascontiguousarray(np.asarray(origin, np.float64).reshape(-1, 3))
     d = np.ascontiguousarray(np.asarray(direction, np.float64).reshape(-1, 3))
     n = len(o)
     out = _empty_hits(n)
     threads = int(threads) or (os.cpu_count() or 1)
     rc = _lib().qtp_shell_trace(h.ctypes.data, h.shape[0], cmax.ctypes.data, cmax.shape[0], cw,
-                                cap, int(cell), float(h_max), o.ctypes.data, d.ctypes.data, n,
+                                cap, int(cell), float(h_max), shell_bottom(h), int(tiles_around),
+                                o.ctypes.data, d.ctypes.data, n,
                                 max(1, min(threads, 256)), out.hit.ctypes.data, out.t.ctypes.data,
                                 out.uvz.ctypes.data, out.coarse_steps.ctypes.data,
                                 out.fine_steps.ctypes.data)
@@ -251,15 +262,17 @@ MAGIC_IN, MAGIC_OUT = b"QTPSHIN1", b"QTPSHOT1"
 
 
 def write_cuda_input(path: Path, height, h_max: float, origin, direction, coarse: bool = True,
-                     cell: int = COARSE) -> None:
-    """The host program's input: magic, r, g, n (int64), cw, h_max (f64), cap, cell (int64),
-    height f32 [r,r], cmax f32 [g,g], origins and directions f64 [n,3], little-endian."""
-    h, cmax, cw, cap = _levels(height, coarse, cell)
+                     cell: int = COARSE, tiles_around: int = 0) -> None:
+    """The host program's input: magic, r, g, n (int64), cw, h_max, h_min (f64), cap, cell,
+    tiles_around (int64; 0: the plane patch, k: the cylinder), height f32 [r,r], cmax f32 [g,g],
+    origins and directions f64 [n,3], little-endian."""
+    h, cmax, cw, cap = _levels(height, coarse, cell, tiles_around)
     o = np.ascontiguousarray(np.asarray(origin, "<f8").reshape(-1, 3))
     d = np.ascontiguousarray(np.asarray(direction, "<f8").reshape(-1, 3))
     with open(path, "wb") as f:
-        f.write(MAGIC_IN + struct.pack("<qqqddqq", h.shape[0], cmax.shape[0], len(o), cw,
-                                       float(h_max), cap, int(cell)))
+        f.write(MAGIC_IN + struct.pack("<qqqdddqqq", h.shape[0], cmax.shape[0], len(o), cw,
+                                       float(h_max), shell_bottom(h), cap, int(cell),
+                                       int(tiles_around)))
         for a in (h.astype("<f4"), cmax.astype("<f4"), o, d):
             f.write(a.tobytes())
 
@@ -280,14 +293,15 @@ def read_cuda_output(path: Path, n: int) -> Hits:
 
 
 def run_cuda(program: Path, height, h_max: float, origin, direction, coarse: bool = True,
-             cell: int = COARSE, repeats: int = 0, host: bool = False) -> tuple[Hits, dict]:
+             cell: int = COARSE, repeats: int = 0, host: bool = False,
+             tiles_around: int = 0) -> tuple[Hits, dict]:
     """Trace on the GPU with the host program (build.build_shell_cuda); (hits, timing): with
     repeats > 0 the program also times the kernel (median ms of `repeats` launches). host: the
     program runs the same code on the CPU (no GPU needed, no timing)."""
     o = np.asarray(origin, np.float64).reshape(-1, 3)
     with tempfile.TemporaryDirectory(prefix="qtp-shell-") as tmp:
         src, dst = Path(tmp) / "in.bin", Path(tmp) / "out.bin"
-        write_cuda_input(src, height, h_max, origin, direction, coarse, cell)
+        write_cuda_input(src, height, h_max, origin, direction, coarse, cell, tiles_around)
         proc = subprocess.run([str(program), str(src), str(dst), str(int(repeats)),
                                *(["--host"] if host else [])], capture_output=True, text=True)
         if proc.returncode:
@@ -296,3 +310,227 @@ def run_cuda(program: Path, height, h_max: float, origin, direction, coarse: boo
 
         timing = json.loads(proc.stdout.strip().splitlines()[-1]) if proc.stdout.strip() else {}
         return read_cuda_output(dst, len(o)), timing
+
+
+# -- a cylinder as the base surface ----------------------------------------------------------
+# The base surface is the cylinder of radius R0 = k/(2π) about the x axis, 0 <= x <= 1, so that
+# k tiles of the material go around it and one along it with square texels. A point at angle
+# φ = atan2(z, y) has uv (x, −k·φ/(2π)) (v taken mod 1 for the maps); its frame is
+# (x̂, (0, sin φ, −cos φ), n = (0, cos φ, sin φ)), right-handed with the normal outwards.
+# The relief displaces it along n by height(u, v) (bilinear, clamped in u, periodic in v): the
+# shell is R0 <= r <= R0 + h_max. atan2 is computed by `atan2`, made of + − × ÷ alone, so that
+# compiled and CUDA paths can repeat it to the bit.
+
+# atan on [0, tan(π/12)]: the odd Taylor series to x^23 (error below 1e-14 there).
+_ATAN_COEF = tuple((-1.0) ** k / (2 * k + 1) for k in range(12))
+_TAN_PI_12 = 0.2679491924311227
+_SQRT3 = 1.7320508075688772
+_PI = 3.141592653589793
+
+
+def atan2(z, y):
+    """atan2 of arrays in float64 from + − × ÷ alone (within 1e-14 of numpy's)."""
+    z, y = np.asarray(z, np.float64), np.asarray(y, np.float64)
+    ay, az = np.abs(y), np.abs(z)
+    swap = az > ay
+    num, den = np.where(swap, ay, az), np.where(swap, az, ay)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0)
+    big = x > _TAN_PI_12
+    xr = np.where(big, (x * _SQRT3 - 1.0) / (x + _SQRT3), x)
+    x2 = xr * xr
+    p = np.full_like(xr, _ATAN_COEF[-1])
+    for c in _ATAN_COEF[-2::-1]:
+        p = p * x2 + c
+    a = np.where(big, _PI / 6.0, 0.0) + xr * p
+    a = np.where(swap, _PI / 2.0 - a, a)
+    a = np.where(y < 0, _PI - a, a)
+    return np.where(z < 0, -a, a)
+
+
+@dataclass(frozen=True)
+class Cylinder:
+    tiles_around: int = 2
+
+    @property
+    def radius(self) -> float:
+        return self.tiles_around / (2.0 * _PI)
+
+    def uv(self, p: np.ndarray) -> np.ndarray:
+        """(u, v) of points [N, 3] (v in [0, 1))."""
+        v = -(float(self.tiles_around) / (2.0 * _PI)) * atan2(p[:, 2], p[:, 1])
+        return np.stack([p[:, 0], v - np.floor(v)], 1)
+
+    def frame(self, p: np.ndarray) -> np.ndarray:
+        """[N, 3, 3] rows: the base frame's x, y and normal at the points' angles."""
+        r = np.sqrt(p[:, 1] * p[:, 1] + p[:, 2] * p[:, 2])
+        c, s = p[:, 1] / r, p[:, 2] / r
+        zero, one = np.zeros_like(c), np.ones_like(c)
+        return np.stack([np.stack([one, zero, zero], 1), np.stack([zero, s, -c], 1),
+                         np.stack([zero, c, s], 1)], 1)
+
+
+def coarse_max_periodic_v(height: np.ndarray, cell: int) -> np.ndarray:
+    """[G, G]: per coarse cell (rows: v, columns: u) the largest height its bilinear surface
+    reads, rows periodic, columns clamped; then the largest over the cell and its 8 neighbours
+    (a coarse step of the cylinder tracer reaches at most one cell further in each axis)."""
+    h = np.asarray(height, np.float32)
+    r = h.shape[0]
+    g = -(-r // cell)
+    own = np.empty((g, g), np.float32)
+    for i in range(g):
+        rows = np.arange(cell * i - 1, min(cell * (i + 1), r) + 1) % r
+        for j in range(g):
+            x0, x1 = max(cell * j - 1, 0), min(cell * (j + 1) + 1, r)
+            own[i, j] = h[rows][:, x0:x1].max()
+    out = np.full((g, g), -np.inf, np.float32)
+    for di in (-1, 0, 1):
+        rolled = np.roll(own, di, axis=0)
+        for dj in (-1, 0, 1):
+            lo, hi = max(dj, 0), g + min(dj, 0)
+            shifted = np.full((g, g), -np.inf, np.float32)
+            shifted[:, lo:hi] = rolled[:, lo - dj:hi - dj]
+            out = np.maximum(out, shifted)
+    return np.maximum(out, own)
+
+
+def _bilinear_periodic_v(h: np.ndarray, u, v):
+    """Height at (u, v): bilinear between texel centres, clamped in u, periodic in v."""
+    r = h.shape[0]
+    x = np.clip(u * r - 0.5, 0.0, r - 1.0)
+    x0 = np.minimum(np.floor(x).astype(np.int64), r - 2) if r > 1 else np.zeros_like(x, np.int64)
+    fx = x - x0
+    x1 = np.minimum(x0 + 1, r - 1)
+    y = v * r - 0.5
+    yf = np.floor(y)
+    fy = y - yf
+    y0 = yf.astype(np.int64) % r
+    y1 = (y0 + 1) % r
+    hd = np.asarray(h, np.float64)
+    top = hd[y0, x0] * (1 - fx) + hd[y0, x1] * fx
+    bot = hd[y1, x0] * (1 - fx) + hd[y1, x1] * fx
+    return top * (1 - fy) + bot * fy
+
+
+def trace_cylinder(height: np.ndarray, h_max: float, origin, direction, cyl: Cylinder = Cylinder(),
+                   coarse: bool = True, cell: int = COARSE, backend: str = "numpy",
+                   threads: int = 0) -> Hits:
+    """Trace rays (world space) against the relief on the cylinder: uvz of a hit is (u, v,
+    height above the base). Two levels: coarse steps of one cell width along the ray, skipped
+    when the ray's lowest radius over the step is above R0 + the cell's bound; in the others
+    fine steps of one texel (at most `cell`), the crossing refined by a secant. coarse=False:
+    fine steps over the whole path. backend: as trace's (the same bytes)."""
+    if backend == "compiled":
+        return _trace_compiled(height, h_max, origin, direction, coarse, cell, threads,
+                               cyl.tiles_around)
+    if backend != "numpy":
+        raise ValueError(f"shell tracer backend {backend!r}: one of {BACKENDS}")
+    h = np.asarray(height, np.float32)
+    r = h.shape[0]
+    o = np.asarray(origin, np.float64).reshape(-1, 3)
+    d = np.asarray(direction, np.float64).reshape(-1, 3)
+    n = len(o)
+    r0 = cyl.radius
+    r1 = r0 + float(h_max)
+    r_bottom = r0 + shell_bottom(h)
+    cw = cell / r if coarse else 1.0
+    g = -(-r // cell) if coarse else 1
+    bound = coarse_max_periodic_v(h, cell) if coarse else np.full((1, 1), np.inf, np.float32)
+    cap = cell if coarse else 1 << 30
+    # The shell: inside the outer cylinder, between the end planes x = 0 and x = 1, before the
+    # shell's inner cylinder (a ray that reaches it has crossed the relief by then).
+    a2 = d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
+    b2 = o[:, 1] * d[:, 1] + o[:, 2] * d[:, 2]
+    c_out = o[:, 1] * o[:, 1] + o[:, 2] * o[:, 2] - r1 * r1
+    c_in = o[:, 1] * o[:, 1] + o[:, 2] * o[:, 2] - r_bottom * r_bottom
+    disc_out = b2 * b2 - a2 * c_out
+    disc_in = b2 * b2 - a2 * c_in
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sq_out = np.sqrt(np.maximum(disc_out, 0.0))
+        sq_in = np.sqrt(np.maximum(disc_in, 0.0))
+        t_enter = (-b2 - sq_out) / a2
+        t_leave = (-b2 + sq_out) / a2
+        t_base = (-b2 - sq_in) / a2
+        inv = 1.0 / d[:, 0]
+        tx0, tx1 = (0.0 - o[:, 0]) * inv, (1.0 - o[:, 0]) * inv
+    tx_lo = np.where(d[:, 0] == 0, np.where((o[:, 0] >= 0) & (o[:, 0] <= 1), -np.inf, np.inf),
+                     np.minimum(tx0, tx1))
+    tx_hi = np.where(d[:, 0] == 0, np.where((o[:, 0] >= 0) & (o[:, 0] <= 1), np.inf, -np.inf),
+                     np.maximum(tx0, tx1))
+    ok = (a2 > 0) & (disc_out > 0)
+    t_in = np.maximum(np.maximum(t_enter, tx_lo), 0.0)
+    t_out = np.minimum(t_leave, tx_hi)
+    t_out = np.where((a2 > 0) & (disc_in > 0) & (t_base > t_in), np.minimum(t_out, t_base), t_out)
+    alive = ok & (t_in < t_out)
+    length = np.sqrt(d[:, 0] * d[:, 0] + a2)
+    dt_fine = (1.0 / r) / np.where(length > 0, length, 1.0)
+    dt_coarse = cw / np.where(length > 0, length, 1.0)
+    hit = np.zeros(n, bool)
+    t_hit = np.full(n, np.inf)
+    coarse_steps = np.zeros(n, np.int64)
+    fine_steps = np.zeros(n, np.int64)
+    ta = np.where(alive, t_in, 0.0)
+    k_over = float(cyl.tiles_around) / (2.0 * _PI)
+
+    def uv_at(idx, t):
+        p = o[idx] + d[idx] * t[:, None]
+        v = -k_over * atan2(p[:, 2], p[:, 1])
+        return p, p[:, 0], v - np.floor(v)
+
+    def above(idx, t):
+        p, u, v = uv_at(idx, t)
+        rad = np.sqrt(p[:, 1] * p[:, 1] + p[:, 2] * p[:, 2])
+        return (rad - r0) - _bilinear_periodic_v(h, u, v)
+
+    while alive.any():
+        idx = np.flatnonzero(alive)
+        a = ta[idx]
+        b = np.minimum(a + dt_coarse[idx], t_out[idx])
+        coarse_steps[idx] += 1
+        # Lowest radius over [a, b]: r² is convex in t, its minimum at t* clamped to [a, b].
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ts = np.clip(-b2[idx] / a2[idx], a, b)
+        q = o[idx] + d[idx] * ts[:, None]
+        r_low = np.sqrt(q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2])
+        _, u_a, v_a = uv_at(idx, a)
+        cu = np.clip(np.floor(u_a / cw), 0, g - 1).astype(np.int64)
+        cv = np.clip(np.floor(v_a / cw), 0, g - 1).astype(np.int64)
+        cand = (r_low - r0) <= bound[cv, cu]
+        ci = idx[cand]
+        if len(ci):
+            a_c, b_c = a[cand], b[cand]
+            steps = np.clip(np.ceil((b_c - a_c) / dt_fine[ci]), 1, cap).astype(np.int64)
+            dt = (b_c - a_c) / steps
+            t_prev = a_c.copy()
+            f_prev = above(ci, t_prev)
+            fine_steps[ci] += 1
+            found = f_prev <= 0                      # entered below the surface: an end face
+            t_found = np.where(found, t_prev, np.inf)
+            for k in range(1, int(steps.max()) + 1):
+                go = ~found & (k <= steps)
+                if not go.any():
+                    break
+                t_k = a_c + dt * k
+                f_k = np.full(len(ci), np.inf)
+                f_k[go] = above(ci[go], t_k[go])
+                fine_steps[ci[go]] += 1
+                cross = go & (f_k <= 0)
+                t_sec = t_prev + (t_k - t_prev) * f_prev / np.where(cross, f_prev - f_k, 1.0)
+                t_found = np.where(cross, t_sec, t_found)
+                found |= cross
+                t_prev = np.where(go, t_k, t_prev)
+                f_prev = np.where(go, f_k, f_prev)
+            hit[ci[found]] = True
+            t_hit[ci[found]] = t_found[found]
+            alive[ci[found]] = False
+        idx = np.flatnonzero(alive)
+        b_all = np.minimum(ta[idx] + dt_coarse[idx], t_out[idx])
+        done = b_all >= t_out[idx]
+        alive[idx[done]] = False
+        ta[idx] = b_all
+    uvz = np.full((n, 3), np.nan)
+    if hit.any():
+        p, u, v = uv_at(np.flatnonzero(hit), t_hit[hit])
+        rad = np.sqrt(p[:, 1] * p[:, 1] + p[:, 2] * p[:, 2])
+        uvz[hit] = np.stack([u, v, rad - r0], 1)
+    return Hits(hit, t_hit, uvz, coarse_steps, fine_steps)

@@ -11,15 +11,21 @@ extern "C" {
 
 // origin, direction: [n][3] float64. Outputs: hit [n] int32, t [n], uvz [n][3] float64, coarse
 // and fine step counts [n] int64. cmax [g][g] (g = 1 and one +inf cell: no coarse level).
+// tiles_around 0: the plane patch (trace_one); k > 0: the cylinder with k tiles around
+// (trace_cylinder_one; cmax is then its periodic, dilated bound).
 int qtp_shell_trace(const float* height, int64_t r, const float* cmax, int64_t g, double cw,
-                    int64_t cap, int64_t cell, double h_max, const double* origin,
-                    const double* direction, int64_t n, int threads, int32_t* hit, double* t,
-                    double* uvz, int64_t* coarse_steps, int64_t* fine_steps) {
-    if (r < 1 || g < 1 || n < 0 || threads < 1) return 1;
-    const qtp_shell::Field f{height, r, cmax, g, cw, cap, cell, h_max};
+                    int64_t cap, int64_t cell, double h_max, double h_min, int64_t tiles_around,
+                    const double* origin, const double* direction, int64_t n, int threads,
+                    int32_t* hit, double* t, double* uvz, int64_t* coarse_steps,
+                    int64_t* fine_steps) {
+    if (r < 1 || g < 1 || n < 0 || threads < 1 || tiles_around < 0) return 1;
+    const qtp_shell::Field f{height, r, cmax, g, cw, cap, cell, h_max, h_min};
     auto run = [&](int64_t lo, int64_t hi) {
         for (int64_t i = lo; i < hi; ++i) {
-            const qtp_shell::Hit h = qtp_shell::trace_one(f, origin + 3 * i, direction + 3 * i);
+            const qtp_shell::Hit h =
+                tiles_around ? qtp_shell::trace_cylinder_one(f, origin + 3 * i, direction + 3 * i,
+                                                             tiles_around)
+                             : qtp_shell::trace_one(f, origin + 3 * i, direction + 3 * i);
             hit[i] = h.hit;
             t[i] = h.t;
             for (int a = 0; a < 3; ++a) uvz[3 * i + a] = h.uvz[a];

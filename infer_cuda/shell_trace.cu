@@ -1,6 +1,6 @@
 // CUDA path of the shell tracer (docs/shell.md): one thread per ray runs shell_trace.h's
-// trace_one, the code the compiled CPU path runs, in float64 with -fmad=false, so its bytes equal
-// the numpy reference's (infer_cuda/shell.py).
+// trace_one (plane patch) or trace_cylinder_one, the code the compiled CPU path runs, in float64
+// with -fmad=false, so its bytes equal the numpy reference's (infer_cuda/shell.py).
 //
 //   qtp_shell IN OUT [REPEATS] [--host]
 //
@@ -33,8 +33,8 @@ void check(cudaError_t e, const char* what) {
 }
 
 struct Input {
-    int64_t r = 0, g = 0, n = 0, cap = 0, cell = 0;
-    double cw = 0, h_max = 0;
+    int64_t r = 0, g = 0, n = 0, cap = 0, cell = 0, tiles_around = 0;
+    double cw = 0, h_max = 0, h_min = 0;
     std::vector<float> height, cmax;
     std::vector<double> origin, direction;
 };
@@ -56,10 +56,12 @@ Input read_input(const char* path) {
     read_exact(f, &in.n, 1, path);
     read_exact(f, &in.cw, 1, path);
     read_exact(f, &in.h_max, 1, path);
+    read_exact(f, &in.h_min, 1, path);
     read_exact(f, &in.cap, 1, path);
     read_exact(f, &in.cell, 1, path);
+    read_exact(f, &in.tiles_around, 1, path);
     if (in.r < 1 || in.r > (1 << 15) || in.g < 1 || in.g > in.r + 1 || in.n < 0 ||
-        in.n > (int64_t(1) << 31))
+        in.n > (int64_t(1) << 31) || in.tiles_around < 0 || in.tiles_around > 1024)
         fail(path, "sizes out of range");
     in.height.resize(size_t(in.r * in.r));
     in.cmax.resize(size_t(in.g * in.g));
@@ -91,12 +93,18 @@ QTP_HD void store(const qtp_shell::Hit& h, int64_t i, int32_t* hit, double* t, d
     fine[i] = h.fine_steps;
 }
 
-__global__ void trace_kernel(qtp_shell::Field f, const double* origin, const double* direction,
-                             int64_t n, int32_t* hit, double* t, double* uvz, int64_t* coarse,
-                             int64_t* fine) {
+QTP_HD qtp_shell::Hit trace_any(const qtp_shell::Field& f, const double* o, const double* d,
+                                int64_t tiles_around) {
+    return tiles_around ? qtp_shell::trace_cylinder_one(f, o, d, tiles_around)
+                        : qtp_shell::trace_one(f, o, d);
+}
+
+__global__ void trace_kernel(qtp_shell::Field f, int64_t tiles_around, const double* origin,
+                             const double* direction, int64_t n, int32_t* hit, double* t,
+                             double* uvz, int64_t* coarse, int64_t* fine) {
     const int64_t i = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
     if (i >= n) return;
-    store(qtp_shell::trace_one(f, origin + 3 * i, direction + 3 * i), i, hit, t, uvz, coarse,
+    store(trace_any(f, origin + 3 * i, direction + 3 * i, tiles_around), i, hit, t, uvz, coarse,
           fine);
 }
 
@@ -153,12 +161,12 @@ int main(int argc, char** argv) {
     const int repeats = pos.size() == 3 ? std::atoi(pos[2]) : 0;
     Input in = read_input(pos[0]);
     Output out(in.n);
-    qtp_shell::Field f{nullptr, in.r, nullptr, in.g, in.cw, in.cap, in.cell, in.h_max};
+    qtp_shell::Field f{nullptr, in.r, nullptr, in.g, in.cw, in.cap, in.cell, in.h_max, in.h_min};
     if (host) {
         f.height = in.height.data();
         f.cmax = in.cmax.data();
         for (int64_t i = 0; i < in.n; ++i)
-            store(qtp_shell::trace_one(f, &in.origin[3 * i], &in.direction[3 * i]), i,
+            store(trace_any(f, &in.origin[3 * i], &in.direction[3 * i], in.tiles_around), i,
                   out.hit.data(), out.t.data(), out.uvz.data(), out.coarse.data(),
                   out.fine.data());
         write_output(pos[1], out, in.n);
@@ -181,7 +189,8 @@ int main(int argc, char** argv) {
     const unsigned grid = unsigned((in.n + block - 1) / block);
     auto launch = [&] {
         if (in.n)
-            trace_kernel<<<grid, block>>>(f, d_o, d_d, in.n, d_hit, d_t, d_uvz, d_coarse, d_fine);
+            trace_kernel<<<grid, block>>>(f, in.tiles_around, d_o, d_d, in.n, d_hit, d_t, d_uvz,
+                                          d_coarse, d_fine);
         check(cudaGetLastError(), "kernel launch");
     };
     launch();

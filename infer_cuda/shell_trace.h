@@ -26,6 +26,7 @@ struct Field {
     int64_t cap;          // fine steps per cell at most
     int64_t cell;         // texels per coarse cell (the step count of a ray with no footprint)
     double h_max;
+    double h_min;         // the shell's bottom: min(0, lowest height)
 };
 
 struct Hit {
@@ -63,9 +64,9 @@ QTP_HD double bilinear(const Field& f, double u, double v) {
 }
 
 // shell.py::shell_interval for one ray: false when the ray misses the box.
-QTP_HD bool shell_interval(const double o[3], const double d[3], double h_max, double* enter,
-                           double* leave) {
-    const double lo[3] = {0.0, 0.0, 0.0}, hi[3] = {1.0, 1.0, h_max};
+QTP_HD bool shell_interval(const double o[3], const double d[3], double h_max, double h_min,
+                           double* enter, double* leave) {
+    const double lo[3] = {0.0, 0.0, h_min}, hi[3] = {1.0, 1.0, h_max};
     double t0m = -INFINITY, t1m = INFINITY;
     for (int a = 0; a < 3; ++a) {
         double t0, t1;
@@ -101,7 +102,7 @@ QTP_HD Hit trace_one(const Field& f, const double o[3], const double d[3]) {
     out.coarse_steps = 0;
     out.fine_steps = 0;
     double t_in, t_out;
-    if (!shell_interval(o, d, f.h_max, &t_in, &t_out)) return out;
+    if (!shell_interval(o, d, f.h_max, f.h_min, &t_in, &t_out)) return out;
     const int64_t g = f.g;
     const double cw = f.cw;
     const bool has_foot = d[0] != 0.0 || d[1] != 0.0;
@@ -162,6 +163,167 @@ QTP_HD Hit trace_one(const Field& f, const double o[3], const double d[3]) {
         }
         ta = tb;
         if (cx < 0 || cx >= g || cy < 0 || cy >= g) return out;
+    }
+}
+
+// -- the cylinder (shell.py: Cylinder, atan2, trace_cylinder) --------------------------------
+
+constexpr double kPi = 3.141592653589793;
+constexpr double kTanPi12 = 0.2679491924311227;
+constexpr double kSqrt3 = 1.7320508075688772;
+
+// shell.py::atan2: the odd series of atan to x^23 after reduction to [0, tan(π/12)].
+QTP_HD double atan2_series(double z, double y) {
+    const double coef[12] = {1.0 / 1.0,  -1.0 / 3.0,  1.0 / 5.0,  -1.0 / 7.0,
+                             1.0 / 9.0,  -1.0 / 11.0, 1.0 / 13.0, -1.0 / 15.0,
+                             1.0 / 17.0, -1.0 / 19.0, 1.0 / 21.0, -1.0 / 23.0};
+    const double ay = fabs(y), az = fabs(z);
+    const bool swap = az > ay;
+    const double num = swap ? ay : az, den = swap ? az : ay;
+    const double x = den > 0.0 ? num / den : 0.0;
+    const bool big = x > kTanPi12;
+    const double xr = big ? (x * kSqrt3 - 1.0) / (x + kSqrt3) : x;
+    const double x2 = xr * xr;
+    double p = coef[11];
+    for (int k = 10; k >= 0; --k) p = p * x2 + coef[k];
+    double a = (big ? kPi / 6.0 : 0.0) + xr * p;
+    if (swap) a = kPi / 2.0 - a;
+    if (y < 0.0) a = kPi - a;
+    return z < 0.0 ? -a : a;
+}
+
+// shell.py::_bilinear_periodic_v: clamped in u, periodic in v.
+QTP_HD double bilinear_periodic_v(const Field& f, double u, double v) {
+    const int64_t r = f.r;
+    const double x = clampd(u * (double)r - 0.5, 0.0, (double)r - 1.0);
+    int64_t x0 = 0;
+    if (r > 1) {
+        x0 = (int64_t)floor(x);
+        if (x0 > r - 2) x0 = r - 2;
+    }
+    const double fx = x - (double)x0;
+    const int64_t x1 = x0 + 1 < r - 1 ? x0 + 1 : r - 1;
+    const double y = v * (double)r - 0.5;
+    const double yf = floor(y);
+    const double fy = y - yf;
+    int64_t y0 = ((int64_t)yf) % r;
+    if (y0 < 0) y0 += r;
+    const int64_t y1 = (y0 + 1) % r;
+    const float* h = f.height;
+    const double top = (double)h[y0 * r + x0] * (1.0 - fx) + (double)h[y0 * r + x1] * fx;
+    const double bot = (double)h[y1 * r + x0] * (1.0 - fx) + (double)h[y1 * r + x1] * fx;
+    return top * (1.0 - fy) + bot * fy;
+}
+
+struct CylinderPoint {
+    double p[3], u, v;
+};
+
+QTP_HD CylinderPoint cylinder_at(const double o[3], const double d[3], double t, double k_over) {
+    CylinderPoint c;
+    for (int a = 0; a < 3; ++a) c.p[a] = o[a] + d[a] * t;
+    const double v = (-k_over) * atan2_series(c.p[2], c.p[1]);
+    c.u = c.p[0];
+    c.v = v - floor(v);
+    return c;
+}
+
+QTP_HD double cylinder_above(const Field& f, const double o[3], const double d[3], double t,
+                             double k_over, double r0) {
+    const CylinderPoint c = cylinder_at(o, d, t, k_over);
+    const double rad = sqrt(c.p[1] * c.p[1] + c.p[2] * c.p[2]);
+    return (rad - r0) - bilinear_periodic_v(f, c.u, c.v);
+}
+
+// shell.py::trace_cylinder for one ray. f.cmax holds the periodic, dilated bound
+// (coarse_max_periodic_v); r0 = k/(2π).
+QTP_HD Hit trace_cylinder_one(const Field& f, const double o[3], const double d[3], int64_t k) {
+    Hit out;
+    out.hit = 0;
+    out.t = INFINITY;
+    out.uvz[0] = out.uvz[1] = out.uvz[2] = NAN;
+    out.coarse_steps = 0;
+    out.fine_steps = 0;
+    const double r0 = (double)k / (2.0 * kPi);
+    const double k_over = (double)k / (2.0 * kPi);
+    const double r1 = r0 + f.h_max;
+    const double r_bottom = r0 + f.h_min;
+    const double a2 = d[1] * d[1] + d[2] * d[2];
+    const double b2 = o[1] * d[1] + o[2] * d[2];
+    const double c_out = o[1] * o[1] + o[2] * o[2] - r1 * r1;
+    const double c_in = o[1] * o[1] + o[2] * o[2] - r_bottom * r_bottom;
+    const double disc_out = b2 * b2 - a2 * c_out;
+    const double disc_in = b2 * b2 - a2 * c_in;
+    const double sq_out = sqrt(dmax(disc_out, 0.0));
+    const double sq_in = sqrt(dmax(disc_in, 0.0));
+    const double t_enter = (-b2 - sq_out) / a2;
+    const double t_leave = (-b2 + sq_out) / a2;
+    const double t_base = (-b2 - sq_in) / a2;
+    double tx_lo, tx_hi;
+    if (d[0] == 0.0) {
+        const bool in = o[0] >= 0.0 && o[0] <= 1.0;
+        tx_lo = in ? -INFINITY : INFINITY;
+        tx_hi = in ? INFINITY : -INFINITY;
+    } else {
+        const double inv = 1.0 / d[0];
+        const double tx0 = (0.0 - o[0]) * inv, tx1 = (1.0 - o[0]) * inv;
+        tx_lo = dmin(tx0, tx1);
+        tx_hi = dmax(tx0, tx1);
+    }
+    if (!(a2 > 0.0 && disc_out > 0.0)) return out;
+    const double t_in = dmax(dmax(t_enter, tx_lo), 0.0);
+    double t_out = dmin(t_leave, tx_hi);
+    if (disc_in > 0.0 && t_base > t_in) t_out = dmin(t_out, t_base);
+    if (!(t_in < t_out)) return out;
+    const double length = sqrt(d[0] * d[0] + a2);
+    const double dt_fine = (1.0 / (double)f.r) / (length > 0.0 ? length : 1.0);
+    const double dt_coarse = f.cw / (length > 0.0 ? length : 1.0);
+    const int64_t g = f.g;
+    double ta = t_in;
+    for (;;) {
+        const double a = ta;
+        const double b = dmin(a + dt_coarse, t_out);
+        out.coarse_steps += 1;
+        const double ts = clampd((-b2) / a2, a, b);
+        const double qy = o[1] + d[1] * ts, qz = o[2] + d[2] * ts;
+        const double r_low = sqrt(qy * qy + qz * qz);
+        const CylinderPoint ca = cylinder_at(o, d, a, k_over);
+        const int64_t cu = (int64_t)clampd(floor(ca.u / f.cw), 0.0, (double)(g - 1));
+        const int64_t cv = (int64_t)clampd(floor(ca.v / f.cw), 0.0, (double)(g - 1));
+        if ((r_low - r0) <= (double)f.cmax[cv * g + cu]) {
+            const double steps_f = clampd(ceil((b - a) / dt_fine), 1.0, (double)f.cap);
+            const int64_t steps = (int64_t)steps_f;
+            const double dt = (b - a) / (double)steps;
+            double t_prev = a;
+            double f_prev = cylinder_above(f, o, d, t_prev, k_over, r0);
+            out.fine_steps += 1;
+            bool found = f_prev <= 0.0;  // entered below the surface: an end face
+            double t_found = found ? t_prev : INFINITY;
+            for (int64_t s = 1; !found && s <= steps; ++s) {
+                const double t_k = a + dt * (double)s;
+                const double f_k = cylinder_above(f, o, d, t_k, k_over, r0);
+                out.fine_steps += 1;
+                if (f_k <= 0.0) {
+                    t_found = t_prev + (t_k - t_prev) * f_prev / (f_prev - f_k);
+                    found = true;
+                }
+                t_prev = t_k;
+                f_prev = f_k;
+            }
+            if (found) {
+                const CylinderPoint c = cylinder_at(o, d, t_found, k_over);
+                const double rad = sqrt(c.p[1] * c.p[1] + c.p[2] * c.p[2]);
+                out.hit = 1;
+                out.t = t_found;
+                out.uvz[0] = c.u;
+                out.uvz[1] = c.v;
+                out.uvz[2] = rad - r0;
+                return out;
+            }
+        }
+        const double b_all = dmin(ta + dt_coarse, t_out);
+        if (b_all >= t_out) return out;
+        ta = b_all;
     }
 }
 

@@ -145,6 +145,7 @@ class RenderConfig:
     view_elevation: float = spec(lo=1.0, hi=90.0)
     view_azimuth: float = spec(lo=-360.0, hi=360.0)
     light: tuple = spec()
+    cylinder_light: tuple = spec()
     shadows: bool = spec()
     tracer: str = spec(choices=TRACERS)
     spp: int = spec(lo=1, hi=1 << 16)

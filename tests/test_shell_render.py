@@ -54,6 +54,11 @@ def test_make_render_on_smoke(smoke_build, tmp_path):
     # The render used the compiled tracer (the default), whose hits are the numpy reference's.
     assert res["settings"]["tracer"] == "compiled" and res["cost"]["tracer_paths_identical"]
     assert res["parallax"] == "none" and "counts it twice" in res["note"]
+    # The cylinder: the traced silhouette is the displaced mesh's, and better in its band.
+    cyl = res["cylinder"]
+    assert cyl["traced"]["iou"] >= 0.98 and cyl["traced"]["iou"] > cyl["flat"]["iou"], cyl
+    assert cyl["traced"]["band_psnr_db"] > cyl["flat"]["band_psnr_db"], cyl
     for name in ("flat", "traced", "mitsuba", "diff_flat", "diff_traced"):
-        assert (out / f"{name}.png").read_bytes()[:4] == b"\x89PNG", name
+        for scene in ("", "cylinder_"):
+            assert (out / f"{scene}{name}.png").read_bytes()[:4] == b"\x89PNG", scene + name
     assert (out / "render.md").read_text().startswith("# leather")

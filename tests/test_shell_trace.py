@@ -124,6 +124,83 @@ def test_coarse_level_saves_fine_steps():
     assert one.fine_steps.sum() > 1.5 * two.fine_steps.sum(), (one.fine_steps.sum(), two.fine_steps.sum())
 
 
+CYL = shell.Cylinder(2)
+
+
+def _brute_cylinder(h, o, d):
+    """The first crossing of r = R0 + surface(u, v) on the cylinder, marched like _brute with
+    numpy's arctan2 and scipy's periodic bilinear interpolation in v: (u, v) per ray, nan where
+    none; a ray whose first sample inside the shell is below hits there (an end face)."""
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    t = np.arange(0.0, 3.5, (1.0 / R) / 16)          # the rays start within 2.5 of the surface
+    r0, k = CYL.radius, CYL.tiles_around
+
+    def f(p):
+        rad = np.hypot(p[..., 1], p[..., 2])
+        v = -k * np.arctan2(p[..., 2], p[..., 1]) / (2 * np.pi)
+        v = v - np.floor(v)
+        x = np.clip(np.clip(p[..., 0], 0, 1) * R - 0.5, 0, R - 1)
+        s = map_coordinates(h.astype(np.float64), [v * R - 0.5, x], order=1, mode="grid-wrap")
+        return rad - r0 - s, rad, v
+
+    p = o[:, None, :] + t[None, :, None] * d[:, None, :]
+    g, rad, v = f(p)
+    inside = (p[..., 0] >= 0) & (p[..., 0] <= 1) & (rad <= r0 + H_MAX)
+    below = inside & (g <= 0)
+    out = np.full((len(o), 2), np.nan)
+    rows = np.flatnonzero(below.any(axis=1))
+    k_ = np.argmax(below, axis=1)[rows]
+    side = (k_ == 0) | ~inside[rows, np.maximum(k_ - 1, 0)]
+    out[rows[side]] = np.stack([p[rows[side], k_[side], 0], v[rows[side], k_[side]]], 1)
+    r, kk = rows[~side], k_[~side]
+    a, b = t[kk - 1], t[kk]
+    for _ in range(50):
+        m = 0.5 * (a + b)
+        under = f(o[r] + m[:, None] * d[r])[0] <= 0
+        b, a = np.where(under, m, b), np.where(under, a, m)
+    q = o[r] + b[:, None] * d[r]
+    out[r] = np.stack([q[:, 0], f(q)[2]], 1)
+    return out
+
+
+def _cylinder_rays(n, seed=1):
+    """Rays from all around the cylinder towards points near its surface, its ends included."""
+    rng = np.random.default_rng(seed)
+    phi = rng.uniform(0, 2 * np.pi, n)
+    rad = CYL.radius + rng.uniform(-0.02, H_MAX, n)
+    target = np.stack([rng.uniform(-0.05, 1.05, n), rad * np.cos(phi), rad * np.sin(phi)], 1)
+    away = rng.normal(size=(n, 3))
+    o = target + away / np.linalg.norm(away, axis=1, keepdims=True) * rng.uniform(0.3, 2.5, (n, 1))
+    return o, target - o
+
+
+def test_atan2_from_arithmetic_matches_numpy():
+    rng = np.random.default_rng(0)
+    y, z = rng.normal(size=(2, 200_000))
+    y[:4], z[:4] = [1.0, -1.0, 0.0, 0.0], [0.0, 0.0, 1.0, -1.0]
+    assert np.abs(shell.atan2(z, y) - np.arctan2(z, y)).max() < 1e-14
+
+
+def test_cylinder_tracer_matches_brute_force_march():
+    """Measured: the same 1326 of 1500 rays hit, every hit within one texel (bounds: 99.8% and
+    99.9%). Without the coarse level: the same hits."""
+    h = _height()
+    o, d = _cylinder_rays(1500)
+    res = shell.trace_cylinder(h, H_MAX, o, d, CYL)
+    ref = np.concatenate([_brute_cylinder(h, o[i:i + 250], d[i:i + 250])
+                          for i in range(0, len(o), 250)])
+    ref_hit = ~np.isnan(ref[:, 0])
+    assert 0.5 < ref_hit.mean() < 0.98
+    assert np.mean(res.hit == ref_hit) >= 0.998, np.flatnonzero(res.hit != ref_hit)[:10]
+    both = res.hit & ref_hit
+    dv = np.abs(res.uvz[both, 1] - ref[both, 1])
+    err = np.maximum(np.abs(res.uvz[both, 0] - ref[both, 0]), np.minimum(dv, 1 - dv))
+    assert np.mean(err <= 1.0 / R) >= 0.999, np.sort(err)[-5:]
+    one = shell.trace_cylinder(h, H_MAX, o, d, CYL, coarse=False)
+    assert np.mean(one.hit == res.hit) >= 0.999
+    assert one.fine_steps.sum() >= res.fine_steps.sum()
+
+
 def test_rays_that_miss_the_shell_and_flat_zero_height():
     h = np.zeros((R, R), np.float32)
     o = np.array([[0.5, 0.5, 1.0], [2.0, 2.0, 1.0], [0.2, 0.3, 0.5]])
@@ -148,12 +225,18 @@ def test_compiled_tracer_has_the_numpy_bytes(coarse, cell, threads):
                             [0.25, 0.25, 1.0]]])
     d = np.concatenate([d, [[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0],
                             [0.5, 0.5, -1.0]]])
-    for h in (_height(), _bumps()):
+    for h in (_height(), _bumps(), _height() - 0.3 * H_MAX):     # the last dips below the base
         ref = shell.trace(h, H_MAX, o, d, coarse=coarse, cell=cell)
         got = shell.trace(h, H_MAX, o, d, coarse=coarse, cell=cell, backend="compiled",
                           threads=threads)
         assert all(_same_bytes(ref, got).values()), _same_bytes(ref, got)
         assert 0.2 < ref.hit.mean() < 0.99
+    oc, dc = _cylinder_rays(1500, seed=threads)
+    for h in (_height(), _bumps()):
+        ref = shell.trace_cylinder(h, H_MAX, oc, dc, CYL, coarse=coarse, cell=cell)
+        got = shell.trace_cylinder(h, H_MAX, oc, dc, CYL, coarse=coarse, cell=cell,
+                                   backend="compiled", threads=threads)
+        assert all(_same_bytes(ref, got).values()), _same_bytes(ref, got)
 
 
 @pytest.fixture(scope="module")
@@ -185,9 +268,16 @@ def test_cuda_shell_program_has_the_numpy_bytes(shell_program, tmp_path):
                          text=True, timeout=60)
     assert run.returncode == 0, run.stderr
     assert all(_same_bytes(ref, shell.read_cuda_output(dst, len(o))).values())
+    oc, dc = _cylinder_rays(1000, seed=9)
+    ref_c = shell.trace_cylinder(h, H_MAX, oc, dc, CYL)
+    got_c, _ = shell.run_cuda(shell_program, h, H_MAX, oc, dc, host=True,
+                              tiles_around=CYL.tiles_around)
+    assert all(_same_bytes(ref_c, got_c).values())
     if kernel.gpu_available():
         got, timing = shell.run_cuda(shell_program, h, H_MAX, o, d, repeats=3)
         assert all(_same_bytes(ref, got).values()) and timing["rays"] == len(o)
+        got_c, _ = shell.run_cuda(shell_program, h, H_MAX, oc, dc, tiles_around=CYL.tiles_around)
+        assert all(_same_bytes(ref_c, got_c).values())
     # A truncated input is refused with its name.
     src.write_bytes(src.read_bytes()[:100])
     bad = subprocess.run([str(shell_program), str(src), str(dst), "--host"], capture_output=True,
