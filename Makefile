@@ -71,7 +71,7 @@ endif
 report: names ## summary report across all materials run in PROFILE
 	$(call stage,bench.report)
 
-render: export ## the neural material on a patch, untraced and shell-traced, against Mitsuba (docs/shell.md)
+render: export ## the neural material on a patch and a cylinder, untraced and shell-traced, against Mitsuba (docs/shell.md)
 	$(call stage,bench.render)
 
 synthesize: export ## U tiled and synthesized (identity, steep, synthesis.curve): images, statistics, cost

@@ -10,6 +10,7 @@ Outputs in <build>/<profile>/<material>/render/:
     diff_flat.png, diff_traced.png   |render − reference| in display values, ×4
     cylinder_{flat,traced,mitsuba}.{exr,png}, cylinder_diff_{flat,traced}.png
                         the same on a cylinder (shell.Cylinder), where the silhouettes are
+    panel.png           all of them: a row per scene (make report shows it)
     render.json, render.md
 """
 from __future__ import annotations
@@ -271,6 +272,7 @@ class RenderStage(Stage):
             write_bytes_atomic(ctx.out / f"diff_{name}.png", _png(diff))
         cost = tracing_cost(evaluate, height, cam, wi, rc) if height is not None else None
         cylinder = self.cylinder(ctx, maps, height, evaluate, rc, wc)
+        write_bytes_atomic(ctx.out / "panel.png", panel(ctx.out))
         result = {
             "material": cfg.material_name, "profile": cfg.profile,
             "settings": {**cfg.section_dict("render"), "band_pixels": BAND,
@@ -330,6 +332,29 @@ class RenderStage(Stage):
             log.info(f"render: cylinder {name}: IoU {r['iou']:.4f}, PSNR {r['psnr_db']:.2f} dB "
                      f"(band {r.get('band_psnr_db', float('nan')):.2f})")
         return out
+
+
+PANEL_ROWS = (("", "patch"), ("cylinder_", "cylinder"))
+PANEL_COLUMNS = ("flat", "traced", "mitsuba", "diff_flat", "diff_traced")
+
+
+def panel(folder: Path) -> bytes:
+    """One PNG of the renders for the report: a row per scene (patch, cylinder), columns
+    untraced | traced | Mitsuba | |untraced − Mitsuba|·4 | |traced − Mitsuba|·4 (a missing
+    image, such as traced for a material without relief, stays black)."""
+    from PIL import Image
+
+    tiles = {(i, j): Path(folder) / f"{prefix}{col}.png" for i, (prefix, _) in enumerate(PANEL_ROWS)
+             for j, col in enumerate(PANEL_COLUMNS)}
+    first = next(p for p in tiles.values() if p.is_file())
+    w, h = Image.open(first).size
+    out = Image.new("RGB", (w * len(PANEL_COLUMNS), h * len(PANEL_ROWS)))
+    for (i, j), p in tiles.items():
+        if p.is_file():
+            out.paste(Image.open(p).convert("RGB"), (j * w, i * h))
+    buf = io.BytesIO()
+    out.save(buf, format="PNG")
+    return buf.getvalue()
 
 
 def tracing_cost(evaluate, height, cam, wi, rc) -> dict:

@@ -341,6 +341,37 @@ def synthesis_rows(results: list[dict]) -> tuple[pd.DataFrame, list[tuple[str, P
     return pd.DataFrame(rows), panels
 
 
+def render_rows(results: list[dict]) -> tuple[pd.DataFrame, list[tuple[str, Path]]]:
+    """make render's figures of every material that has them (render/render.json): per scene
+    and render, IoU with the Mitsuba reference, PSNR over the image and in the silhouette band,
+    FLIP; and the panels (render/panel.png)."""
+    rows, panels = [], []
+    for r in results:
+        folder = Path(r["_root"]) / "render"
+        p = folder / "render.json"
+        if not p.is_file():
+            continue
+        try:
+            res = read_json(p)
+            scenes = {"patch": res["against_reference"],
+                      "cylinder": {k: v for k, v in (res.get("cylinder") or {}).items()
+                                   if k in ("flat", "traced")}}
+            for scene, renders in scenes.items():
+                for name, v in renders.items():
+                    rows.append({"run": r["run"], "material": r["material"], "scene": scene,
+                                 "render": "untraced" if name == "flat" else name,
+                                 "iou": v["iou"], "psnr_db": v["psnr_db"],
+                                 "band_psnr_db": v.get("band_psnr_db"), "flip": v["flip"],
+                                 "parallax": res.get("parallax", "none")})
+        except (ValueError, KeyError, TypeError) as e:
+            log.warning(f"{p}: skipped ({e})")
+            continue
+        if (folder / "panel.png").is_file():
+            panels.append((f"{r['run']}/{r['material']}" if r["run"] != DEFAULT_RUN else r["material"],
+                           folder / "panel.png"))
+    return pd.DataFrame(rows), panels
+
+
 def write_summary(profile_dir: Path) -> Path:
     """build/<profile>/summary/: summary.csv/.md/.html and a Pareto plot of every material of
     the default run and of every named run (build/runs/<run>/<profile>/), side by side."""
@@ -399,6 +430,17 @@ def write_summary(profile_dir: Path) -> Path:
     if not synth.empty:
         md += ["## Synthesis of U (make synthesize)", "", synth_note, "", tables.to_markdown(synth)]
         md += [f"![{name}: synthesis]({os.path.relpath(p, out)})" for name, p in panels] + [""]
+    renders, render_panels = render_rows(results)
+    renders = _runs_shown(renders)
+    render_note = ("The neural material on a plane patch at a grazing view and on a cylinder, "
+                   "without and with shell tracing of its height field, against Mitsuba's render "
+                   "of the displaced geometry (make render; docs/shell.md): IoU of the hit masks, "
+                   "display PSNR over the image and within 3 pixels of a silhouette, FLIP. "
+                   "Panels: a row per scene, untraced | traced | Mitsuba | the two differences ×4. "
+                   "parallax: the dataset's synth.parallax.")
+    if not renders.empty:
+        md += ["## Shell tracing (make render)", "", render_note, "", tables.to_markdown(renders)]
+        md += [f"![{name}: renders]({os.path.relpath(p, out)})" for name, p in render_panels] + [""]
     sweeps = []
     for m in dict.fromkeys(r["material"] for r in results):
         sj = profile_dir / m / "sweep" / "sweep.json"
@@ -440,6 +482,14 @@ def write_summary(profile_dir: Path) -> Path:
             body += [f"<h3>{html.escape(name)}</h3>",
                      f'<p>Lossless: <a href="{html.escape(os.path.relpath(p, out))}">panel.png</a>.</p>',
                      f'<img alt="{html.escape(name)}: tiled and synthesized" '
+                     f'src="{_b64_photo(p.read_bytes(), quality=60, scale=0.5)}">']
+    if not renders.empty:
+        body += ["<h2>Shell tracing (make render)</h2>", f"<p>{html.escape(render_note)}</p>",
+                 _html_table(renders)]
+        for name, p in render_panels:
+            body += [f"<h3>{html.escape(name)}</h3>",
+                     f'<p>Lossless: <a href="{html.escape(os.path.relpath(p, out))}">panel.png</a>.</p>',
+                     f'<img alt="{html.escape(name)}: untraced, traced and Mitsuba" '
                      f'src="{_b64_photo(p.read_bytes(), quality=60, scale=0.5)}">']
     if sweeps:
         body += ["<h2>Sweeps (make sweep)</h2>", "<ul>"]

@@ -62,3 +62,14 @@ def test_make_render_on_smoke(smoke_build, tmp_path):
         for scene in ("", "cylinder_"):
             assert (out / f"{scene}{name}.png").read_bytes()[:4] == b"\x89PNG", scene + name
     assert (out / "render.md").read_text().startswith("# leather")
+    # The report shows the renders: a table per scene and render, and the panel of images.
+    from PIL import Image
+
+    w, h = Image.open(out / "flat.png").size
+    assert Image.open(out / "panel.png").size == (5 * w, 2 * h)
+    r = subprocess.run(["make", "-s", "report", "PROFILE=smoke"], cwd=REPO, capture_output=True,
+                       text=True, timeout=600, env=env)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    summary = (build / "smoke" / "summary" / "summary.md").read_text()
+    section = summary.split("## Shell tracing (make render)")[1]
+    assert "cylinder" in section and "traced" in section and "leather/render/panel.png" in section
