@@ -14,9 +14,12 @@ synth:
   validation_seed: 8
   lift: orthographic         # orthographic | equal_area (docs/conventions.md)
   height_scale: 1.0          # multiplies each material's height amplitude
-  parallax: none             # none: a texel shows where its view ray hits the relief, as measured
+  parallax: auto             # none: a texel shows where its view ray hits the relief, as measured
                              # BTFs do | corrected: the surface point above the texel, for a
-                             # shell-traced renderer (make render; docs/shell.md)
+                             # shell-traced renderer (make render; docs/shell.md) | auto:
+                             # corrected with mitsuba, none with blender (which cannot) and for
+                             # measured BTFs. corrected against none, validation PSNR (60
+                             # epochs): leather 37.6 -> 40.2, fabric 35.3 -> 42.5, tiles 22.3 -> 30.0
 
 mitsuba:                     # synth.renderer mitsuba: our rays over the height-field mesh, or
                              # direct BSDF evaluation when flat (synth/render.py)

@@ -249,6 +249,9 @@ class RenderStage(Stage):
         if maps.height is not None and (height is None or not np.array_equal(height, maps.height)):
             raise StageError(f"{ctx.dir('export') / ef.MODEL_JSON}: its height field is not the "
                              f"material's (export again: make export)")
+        from synth.renderers import effective_parallax
+
+        parallax = effective_parallax(cfg.synth.renderer, cfg.synth.parallax)
         em = emu.Emulator(model, "compiled")
         evaluate = lambda uv, wo, wi: em.evaluate(uv, wo, wi, cfg.infer.dequant)   # noqa: E731
         cam = camera(rc)
@@ -284,8 +287,8 @@ class RenderStage(Stage):
             "reference": {"renderer": "mitsuba direct integrator, box filter", "spp": rc.spp,
                           "coverage_pixels": int(ref_mask.sum())},
             "against_reference": results, "cost": cost, "cylinder": cylinder,
-            "parallax": cfg.synth.parallax,
-            "note": PARALLAX_NOTES[cfg.synth.parallax],
+            "parallax": parallax,
+            "note": PARALLAX_NOTES[parallax],
             "machine": machine(), "versions": versions(), "commit": commit()}
         write_json_atomic(ctx.out / RESULT, jsonable(result))
         write_text_atomic(ctx.out / "render.md", markdown(result))

@@ -33,7 +33,7 @@ DEFAULT_CONFIG = REPO_ROOT / "config.yaml"
 GENERATORS = ("leather", "fabric", "tiles", "metal", "flat", "image",  # synth/materials.py
               "measured")      # imported, not rendered: synth/importer.py
 RENDERERS = ("mitsuba", "blender")                                    # synth/renderers.py
-PARALLAX = ("none", "corrected")                                      # synth/render.py
+PARALLAX = ("auto", "none", "corrected")                              # synth/renderers.py
 TRACERS = ("compiled", "numpy")                                       # infer_cuda/shell.py
 VARIANTS = ("auto", "llvm_ad_rgb", "scalar_rgb")                      # synth/mitsuba_env.py
 QUANTS = ("int8", "none")            # train: Brevitas QAT, or the same network in fp32

@@ -254,7 +254,7 @@ def import_dataset(cfg, out: Path, code_key: str = "", after_chunk=None) -> dict
     sc, mat = cfg.synth, cfg.material
     where = _where(mat)
     params = import_params(mat)
-    if sc.parallax != "none":
+    if sc.parallax == "corrected":
         raise ConfigError(f"synth.parallax: {sc.parallax!r} applies to rendered materials; "
                           f"{cfg.material_name} is measured, and its images are what the "
                           f"instrument saw (set synth.parallax none)")

@@ -29,7 +29,7 @@ class Renderer:
                  key: str):
         from pipeline.config import MaterialConfig
         from synth.materials import generate
-        from synth.renderers import renderer_class
+        from synth.renderers import effective_parallax, renderer_class
 
         cls = renderer_class(synth["renderer"])
         identity = cls.setup(options)            # the same library (variant) as the driver's
@@ -37,7 +37,8 @@ class Renderer:
         mat = MaterialConfig(**{**material, "params": params})
         maps = generate(mat, synth["resolution"], synth["height_scale"])
         self.renderer = cls(maps, synth["samples_per_axis"], tan_max=tan_max, options=options,
-                            identity=identity, parallax=synth["parallax"])
+                            identity=identity,
+                            parallax=effective_parallax(synth["renderer"], synth["parallax"]))
         self.out, self.key = out, key
 
     def render(self, rels: list[str], wo: np.ndarray, wi: np.ndarray, view: bool):

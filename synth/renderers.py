@@ -48,8 +48,18 @@ def setup(cfg) -> dict:
     return renderer_class(name).setup(cfg.section_dict(name))
 
 
+# What synth.parallax `auto` means for each renderer: corrected where the renderer can aim a
+# ray at each texel's own surface point (docs/conventions.md).
+AUTO_PARALLAX = {"mitsuba": "corrected", "blender": "none"}
+
+
+def effective_parallax(renderer: str, parallax: str) -> str:
+    """synth.parallax as the renderer `renderer` applies it (`auto` resolved)."""
+    return AUTO_PARALLAX[renderer] if parallax == "auto" else parallax
+
+
 def make(cfg, maps, tan_max: float, identity: dict):
     name = cfg.synth.renderer
     return renderer_class(name)(maps, cfg.synth.samples_per_axis, tan_max=tan_max,
                                 options=cfg.section_dict(name), identity=identity,
-                                parallax=cfg.synth.parallax)
+                                parallax=effective_parallax(name, cfg.synth.parallax))

@@ -149,8 +149,10 @@ def render_dataset(cfg, out: Path) -> dict:
         per_image = renderer.samples_per_image()
         total = (len(todo_grid) * n * n + sum(map(len, todo_split.values()))) * per_image
         log.info(f"{cfg.material_name}: {n}^4 grid + {sc.heldout_pairs} test + {sc.validation_pairs} "
-                 f"validation pairs at {r}x{r}, {s}x{s} samples per texel, {renderer.path} path, "
-                 f"renderer {sc.renderer} ("
+                 f"validation pairs at {r}x{r}, {s}x{s} samples per texel, {renderer.path} path"
+                 + (f" (parallax {renderers.effective_parallax(sc.renderer, sc.parallax)})"
+                    if renderer.path == "traced" else "")
+                 + f", renderer {sc.renderer} ("
                  f"{', '.join(f'{k} {v}' for k, v in identity.items() if k != 'python')})")
         clamped = [0, 0]
 
@@ -231,6 +233,8 @@ def render_dataset(cfg, out: Path) -> dict:
             "material": cfg.section_dict("material"), "synth": cfg.section_dict("synth"),
             "config_hash": section_hash(cfg, key_sections(cfg)), "render_key": key,
             "resolution": r, "n_dirs": n, "samples_per_axis": s, "lift": sc.lift,
+            "parallax": renderers.effective_parallax(sc.renderer, sc.parallax)
+            if renderer.path == "traced" else "none (no relief)",
             "value": "linear RGB BTF: radiance towards wo for unit irradiance from wi on a plane "
                      "perpendicular to wi (includes cos theta_i)",
             "texels": "pixel (x, y) <-> u = ((x+0.5)/R, (y+0.5)/R) on z = 0, row 0 is v smallest",

@@ -53,7 +53,8 @@ def test_make_render_on_smoke(smoke_build, tmp_path):
     assert res["cost"]["fine_steps_per_ray_without_coarse"] >= res["cost"]["fine_steps_per_ray"]
     # The render used the compiled tracer (the default), whose hits are the numpy reference's.
     assert res["settings"]["tracer"] == "compiled" and res["cost"]["tracer_paths_identical"]
-    assert res["parallax"] == "none" and "counts it twice" in res["note"]
+    # synth.parallax auto with Mitsuba: the dataset is corrected, parallax counted once.
+    assert res["parallax"] == "corrected" and "counts parallax once" in res["note"]
     # The cylinder: the traced silhouette is the displaced mesh's, and better in its band.
     cyl = res["cylinder"]
     assert cyl["traced"]["iou"] >= 0.98 and cyl["traced"]["iou"] > cyl["flat"]["iou"], cyl

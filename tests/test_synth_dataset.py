@@ -47,6 +47,7 @@ def test_layout_manifest_and_exr_format(clean_run):
     assert man["resolution"] == r and man["n_dirs"] == n and man["lift"] == "orthographic"
     assert man["config_hash"] and man["renderer"]["versions"]["mitsuba"]
     assert man["renderer"]["path"] == "traced"
+    assert man["parallax"] == "corrected"              # synth.parallax auto with Mitsuba
     vec = np.array(man["grid"]["directions"]["vectors"])
     sq = np.array(man["grid"]["directions"]["squares"])
     np.testing.assert_array_equal(vec, directions.grid_directions(n))

@@ -193,6 +193,15 @@ def test_parallax_corrected_equals_plain_at_the_normal_view():
     assert np.array_equal(a, b)
 
 
+def test_parallax_auto_is_corrected_where_the_renderer_can():
+    from synth.renderers import effective_parallax
+
+    assert effective_parallax("mitsuba", "auto") == "corrected"
+    assert effective_parallax("blender", "auto") == "none"
+    assert effective_parallax("mitsuba", "none") == "none"
+    assert effective_parallax("blender", "corrected") == "corrected"   # refused by the renderer
+
+
 def test_blender_refuses_the_corrected_convention_before_starting():
     from pipeline.config import ConfigError
     from synth.render_blender import BlenderRenderer
