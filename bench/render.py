@@ -309,7 +309,7 @@ class RenderStage(Stage):
         renders = {"flat": nr.render_cylinder(evaluate, height, cam, wi, trace=False, cyl=cyl)}
         if height is not None:
             renders["traced"] = nr.render_cylinder(evaluate, height, cam, wi, trace=True, cyl=cyl,
-                                                   tracer=rc.tracer)
+                                                   tracer=rc.tracer, shadows=rc.shadows)
         band = nr.silhouette_band(renders.get("traced", renders["flat"]).mask, ref_mask, BAND)
         out = {name: compare(im.rgb, im.mask, ref, ref_mask, band) for name, im in renders.items()}
         for name, rgb in {**{k: v.rgb for k, v in renders.items()}, "mitsuba": ref}.items():

@@ -143,11 +143,12 @@ def render(evaluate, height: np.ndarray | None, camera: Camera, wi, trace: bool 
 
 def render_cylinder(evaluate, height: np.ndarray | None, camera: Camera, wi, trace: bool = True,
                     cyl: shell.Cylinder = shell.Cylinder(), coarse: bool = True,
-                    tracer: str = "numpy") -> Image:
+                    tracer: str = "numpy", shadows: bool = False) -> Image:
     """The material on a cylinder (shell.Cylinder: radius k/2π about the x axis, 0 <= x <= 1,
     k tiles around): untraced, the BTF evaluated where the ray meets the base cylinder (a smooth
     silhouette); traced, at the relief's hit (shell.trace_cylinder). Directions go to the BTF in
-    the base surface's frame at the point. No shadow rays."""
+    the base surface's frame at the point. Shadow rays (traced only) start as the patch's do,
+    lifted along the base normal, and are blocked by the relief or by the cylinder itself."""
     t0 = time.perf_counter()
     w, h = camera.pixels
     o, d = camera.rays()
@@ -174,22 +175,34 @@ def render_cylinder(evaluate, height: np.ndarray | None, camera: Camera, wi, tra
         mask = (a > 0) & (disc > 0) & (t > 0) & (pts[:, 0] >= 0) & (pts[:, 0] <= 1)
         uv = np.where(mask[:, None], cyl.uv(pts), np.nan)
     seconds["trace"] = time.perf_counter() - t0
-    t2 = time.perf_counter()
+    shadow_fine = 0
     rgb = np.zeros((len(o), 3), np.float32)
     if mask.any():
         frame = cyl.frame(pts[mask])                     # rows x, y, n of the base frame
         wo_l = np.einsum("nij,nj->ni", frame, -d[mask])
         wi_l = np.einsum("nij,j->ni", frame, wi)
         lit = (wo_l[:, 2] > 0) & (wi_l[:, 2] > 0)
+        if shadows and trace and height is not None and lit.any():
+            t1 = time.perf_counter()
+            h_max = float(np.max(height))
+            start = (pts[mask][lit] + wi * SHADOW_OFFSET
+                     + frame[lit, 2] * (SHADOW_LIFT * h_max))
+            sh = shell.trace_cylinder(height, h_max, start, np.repeat(wi[None], len(start), 0),
+                                      cyl, coarse=coarse, backend=tracer)
+            lit[np.flatnonzero(lit)[sh.hit]] = False
+            shadow_fine = int(sh.fine_steps.sum())
+            seconds["shadow"] = time.perf_counter() - t1
+        t2 = time.perf_counter()
         sel = np.flatnonzero(mask)[lit]
         if len(sel):
             rgb[sel] = evaluate(np.clip(uv[sel], 0.0, 1.0).astype(np.float32),
                                 wo_l[lit].astype(np.float32), wi_l[lit].astype(np.float32))
-    seconds["shade"] = time.perf_counter() - t2
+        seconds["shade"] = time.perf_counter() - t2
     seconds["total"] = time.perf_counter() - t0
     uv_img = np.where(mask[:, None], uv, np.nan)
     return Image(rgb=rgb.reshape(h, w, 3), mask=mask.reshape(h, w), uv=uv_img.reshape(h, w, 2),
-                 fine_steps=fine, coarse_steps=coarse_n, shadow_fine_steps=0, seconds=seconds)
+                 fine_steps=fine, coarse_steps=coarse_n, shadow_fine_steps=shadow_fine,
+                 seconds=seconds)
 
 
 def silhouette_band(a: np.ndarray, b: np.ndarray, width: int = 3) -> np.ndarray:

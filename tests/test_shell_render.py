@@ -37,6 +37,36 @@ def test_camera_rays_are_mitsubas():
         assert np.linalg.norm(np.cross(off, d[i * 40 + j])) < 1e-5
 
 
+def test_cylinder_shadow_rays_and_shading_frame():
+    """On the cylinder with no relief a lit point (wi above its base frame) is never shadowed: a
+    convex surface cannot block it. With tall bumps some are. The BTF receives the directions in
+    the base frame: cos θi of a lit point is the light against the outward normal."""
+    from infer_cuda import shell
+
+    r = 32
+    y, x = (np.mgrid[0:r, 0:r] + 0.5) / r
+    bumps = (0.05 * (np.sin(8 * np.pi * x) * np.sin(8 * np.pi * y) > 0.5)).astype(np.float32)
+    cam = nr.Camera("perspective", (0.5, -2.0, 0.6), (0.5, 0.0, 0.0), fov=40.0, pixels=(80, 60))
+    wi = np.array([-0.3, -0.5, 0.8]) / np.linalg.norm([-0.3, -0.5, 0.8])
+    cos_i = lambda uv, wo, wl: np.repeat(wl[:, 2:3], 3, 1)              # noqa: E731
+    flat = np.full((r, r), 0.0, np.float32)
+    a = nr.render_cylinder(cos_i, flat, cam, wi, shadows=False, tracer="compiled")
+    b = nr.render_cylinder(cos_i, flat, cam, wi, shadows=True, tracer="compiled")
+    assert a.mask.sum() > 1000 and np.array_equal(a.rgb, b.rgb)
+    o, d = cam.rays()
+    hit = a.mask.reshape(-1)
+    p = o[hit] + d[hit] * shell.trace_cylinder(flat, 0.0, o, d).t[hit, None]
+    n = p * np.array([0.0, 1.0, 1.0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    want = np.maximum(n @ wi, 0.0)
+    got = a.rgb.reshape(-1, 3)[hit, 0]
+    assert np.abs(got - want).max() < 1e-5
+    c = nr.render_cylinder(cos_i, bumps, cam, wi, shadows=False, tracer="compiled")
+    e = nr.render_cylinder(cos_i, bumps, cam, wi, shadows=True, tracer="compiled")
+    lit_c, lit_e = (c.rgb[..., 0] > 0).sum(), (e.rgb[..., 0] > 0).sum()
+    assert lit_e < 0.97 * lit_c and np.all(e.rgb <= c.rgb) and e.shadow_fine_steps > 0
+
+
 def test_make_render_on_smoke(smoke_build, tmp_path):
     build = tmp_path / "build"
     shutil.copytree(smoke_build, build, symlinks=True)
