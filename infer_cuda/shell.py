@@ -102,6 +102,11 @@ def trace(height: np.ndarray, h_max: float, origin, direction, coarse: bool = Tr
         return _trace_compiled(height, h_max, origin, direction, coarse, cell, threads)
     if backend != "numpy":
         raise ValueError(f"shell tracer backend {backend!r}: one of {BACKENDS}")
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):   # non-finite rays miss
+        return _trace_numpy(height, h_max, origin, direction, coarse, cell)
+
+
+def _trace_numpy(height, h_max, origin, direction, coarse, cell) -> Hits:
     h = np.asarray(height, np.float32)
     r = h.shape[0]
     o = np.asarray(origin, np.float64).reshape(-1, 3)
@@ -425,6 +430,11 @@ def trace_cylinder(height: np.ndarray, h_max: float, origin, direction, cyl: Cyl
                                cyl.tiles_around)
     if backend != "numpy":
         raise ValueError(f"shell tracer backend {backend!r}: one of {BACKENDS}")
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):   # non-finite rays miss
+        return _trace_cylinder_numpy(height, h_max, origin, direction, cyl, coarse, cell)
+
+
+def _trace_cylinder_numpy(height, h_max, origin, direction, cyl, coarse, cell) -> Hits:
     h = np.asarray(height, np.float32)
     r = h.shape[0]
     o = np.asarray(origin, np.float64).reshape(-1, 3)
@@ -461,8 +471,8 @@ def trace_cylinder(height: np.ndarray, h_max: float, origin, direction, cyl: Cyl
     t_in = np.maximum(np.maximum(t_enter, tx_lo), 0.0)
     t_out = np.minimum(t_leave, tx_hi)
     t_out = np.where((a2 > 0) & (disc_in > 0) & (t_base > t_in), np.minimum(t_out, t_base), t_out)
-    alive = ok & (t_in < t_out)
     length = np.sqrt(d[:, 0] * d[:, 0] + a2)
+    alive = ok & (t_in < t_out) & (length > 0) & (length < np.inf)
     dt_fine = (1.0 / r) / np.where(length > 0, length, 1.0)
     dt_coarse = cw / np.where(length > 0, length, 1.0)
     hit = np.zeros(n, bool)
@@ -525,7 +535,7 @@ def trace_cylinder(height: np.ndarray, h_max: float, origin, direction, cyl: Cyl
             alive[ci[found]] = False
         idx = np.flatnonzero(alive)
         b_all = np.minimum(ta[idx] + dt_coarse[idx], t_out[idx])
-        done = b_all >= t_out[idx]
+        done = (b_all >= t_out[idx]) | (b_all <= ta[idx])    # the last: a step too small for t
         alive[idx[done]] = False
         ta[idx] = b_all
     uvz = np.full((n, 3), np.nan)

@@ -274,8 +274,8 @@ QTP_HD Hit trace_cylinder_one(const Field& f, const double o[3], const double d[
     const double t_in = dmax(dmax(t_enter, tx_lo), 0.0);
     double t_out = dmin(t_leave, tx_hi);
     if (disc_in > 0.0 && t_base > t_in) t_out = dmin(t_out, t_base);
-    if (!(t_in < t_out)) return out;
     const double length = sqrt(d[0] * d[0] + a2);
+    if (!(t_in < t_out) || !(length > 0.0) || !(length < INFINITY)) return out;
     const double dt_fine = (1.0 / (double)f.r) / (length > 0.0 ? length : 1.0);
     const double dt_coarse = f.cw / (length > 0.0 ? length : 1.0);
     const int64_t g = f.g;
@@ -322,7 +322,7 @@ QTP_HD Hit trace_cylinder_one(const Field& f, const double o[3], const double d[
             }
         }
         const double b_all = dmin(ta + dt_coarse, t_out);
-        if (b_all >= t_out) return out;
+        if (b_all >= t_out || b_all <= ta) return out;  // the last: a step too small for t
         ta = b_all;
     }
 }

@@ -283,3 +283,16 @@ def test_cuda_shell_program_has_the_numpy_bytes(shell_program, tmp_path):
     bad = subprocess.run([str(shell_program), str(src), str(dst), "--host"], capture_output=True,
                          text=True, timeout=60)
     assert bad.returncode == 1 and str(src) in bad.stderr and "truncated" in bad.stderr
+
+
+def test_degenerate_rays_end_on_every_path():
+    """Non-finite, zero and huge inputs: no path loops forever, and all give the same bytes."""
+    h = _height()
+    o = np.array([[np.nan, 0.1, 1.0], [0.5, np.inf, 0.3], [0.5, -2.0, 0.1], [0.5, -1e18, 0.0],
+                  [0.4, 0.0, 0.0], [0.5, 0.5, 0.5]])
+    d = np.array([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0], [np.inf, 1.0, 0.0], [0.0, 1.0, 0.0],
+                  [0.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    for fn in (lambda **k: shell.trace(h, H_MAX, o, d, **k),
+               lambda **k: shell.trace_cylinder(h, H_MAX, o, d, CYL, **k)):
+        ref, got = fn(), fn(backend="compiled")
+        assert all(_same_bytes(ref, got).values()), _same_bytes(ref, got)
