@@ -85,10 +85,10 @@ smoke: ## every stage for real on the tiny 2x2x2x2 profile
 	  echo "make smoke runs PROFILE=smoke; for PROFILE=$(PROFILE) run make all PROFILE=$(PROFILE)" >&2; exit 2; fi
 	$(MAKE) all PROFILE=smoke MATERIAL=$(MATERIAL)
 
-cuda: $(READY) ## build the dp4a CUDA kernel and host program with nvcc (sm_80, sm_89, sm_90)
+cuda: $(READY) ## build the CUDA kernels, their host program and the shell tracer with nvcc (sm_80, sm_89, sm_90)
 	$(PY) -m infer_cuda.build cuda
 
-gpu-check: $(READY) ## on a machine with an NVIDIA GPU: kernel vs emulator bytes, frame timings
+gpu-check: $(READY) ## on a machine with an NVIDIA GPU: kernel vs emulator and shell tracer bytes, timings
 	bash infer_cuda/gpu_check.sh
 
 benchmarks: synth ## renderer, training and inference benchmarks (JSON and Markdown tables in build/benchmarks/)
