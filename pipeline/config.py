@@ -473,19 +473,21 @@ def load_config(profile: str = "default", material: str | None = None, overrides
                           f"{did_you_mean(mat_name, materials)}; choose one of "
                           f"{', '.join(materials)}")
     mat_data = dict(materials[mat_name] or {})
-    # A material may tune its own training (materials.<m>.train: any train key); it applies after
-    # the profile and before --set.
-    mat_train = mat_data.pop("train", None)
-    if mat_train is not None:
-        where = f"materials.{mat_name}.train"
-        if not isinstance(mat_train, Mapping):
-            raise ConfigError(f"{where}: expected a mapping of train keys")
-        allowed = [f.name for f in dataclasses.fields(TrainConfig)]
-        bad = sorted(set(mat_train) - set(allowed))
+    # A material may set its own synth and train keys (materials.<m>.synth, materials.<m>.train);
+    # they apply after the profile and before --set.
+    for section, cls in (("synth", SynthConfig), ("train", TrainConfig)):
+        own = mat_data.pop(section, None)
+        if own is None:
+            continue
+        where = f"materials.{mat_name}.{section}"
+        if not isinstance(own, Mapping):
+            raise ConfigError(f"{where}: expected a mapping of {section} keys")
+        allowed = [f.name for f in dataclasses.fields(cls)]
+        bad = sorted(set(own) - set(allowed))
         if bad:
             raise ConfigError(f"{where}.{bad[0]}: unknown key{did_you_mean(bad[0], allowed)}; "
                               f"allowed keys: {', '.join(allowed)}")
-        data["train"] = _merge(data["train"], mat_train, where)
+        data[section] = _merge(data[section], own, where)
 
     for text in overrides:
         parts, value = parse_override(text)

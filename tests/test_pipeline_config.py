@@ -68,6 +68,22 @@ def test_material_train_keys(tmp_path):
         load_config("smoke", "flat", (), p)
 
 
+def test_material_synth_keys(tmp_path):
+    p = _write(tmp_path, "")
+    text = p.read_text()
+    line = next(ln for ln in text.splitlines() if ln.strip().startswith("leather:"))
+    mine = line.replace("output_space: linear", "output_space: linear, synth: {parallax: none}")
+    assert mine != line
+    p.write_text(text.replace(line, mine))
+    assert load_config("smoke", "leather", (), p).synth.parallax == "none"
+    assert load_config("smoke", "leather", ["synth.parallax=corrected"], p).synth.parallax == "corrected"
+    assert load_config("smoke", "fabric", (), p).synth.parallax == "auto"
+    p.write_text(text.replace(line, line.replace("output_space: linear",
+                                                 "output_space: linear, synth: {paralax: none}")))
+    with pytest.raises(ConfigError, match=r"materials\.leather\.synth\.paralax.*did you mean 'parallax'"):
+        load_config("smoke", "leather", (), p)
+
+
 def test_unknown_material_and_profile():
     with pytest.raises(ConfigError, match="material: 'wood'.*leather"):
         load_config("smoke", "wood")
