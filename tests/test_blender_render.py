@@ -133,7 +133,9 @@ def test_smoke_dataset_loads_and_follows_mitsuba(blender_smoke, tmp_path):
     man = d.manifest
     assert man["renderer"]["name"] == "blender" and man["renderer"]["blender"].startswith("5.")
     assert man["renderer"]["path"] == "traced" and man["renderer"]["triangles"] > 0
-    render_dataset(load_config("smoke", "leather", []), tmp_path / "mitsuba")
+    assert man["parallax"] == "none"            # synth.parallax auto: Cycles cannot correct
+    # Mitsuba in the same convention (its auto would correct the parallax).
+    render_dataset(load_config("smoke", "leather", ["synth.parallax=none"]), tmp_path / "mitsuba")
     m = ds.load(tmp_path / "mitsuba", verify=True)
     a = np.asarray(d.grid_images, np.float64)
     b = np.asarray(m.grid_images, np.float64)
