@@ -20,7 +20,7 @@ synth:
                              # corrected with mitsuba, none with blender (which cannot) and for
                              # measured BTFs. corrected against none, validation PSNR (60
                              # epochs, 64 pairs): leather 37.6 -> 40.2, fabric 35.3 -> 42.5,
-                             # tiles 22.3 -> 29.1; metal 49.4 -> 48.1, so metal keeps none
+                             # tiles 22.3 -> 29.1; metal 49.0 -> 48.1, so metal keeps none
 
 mitsuba:                     # synth.renderer mitsuba: our rays over the height-field mesh, or
                              # direct BSDF evaluation when flat (synth/render.py)
@@ -174,7 +174,7 @@ materials:
   fabric:   {generator: fabric,  seed: 12, output_space: linear}
   tiles:    {generator: tiles,   seed: 13, output_space: linear}
   # metal: its dimples are half a texel deep, and on validation pairs the corrected dataset is
-  # worse (48.1 against 49.4 dB uncorrected, 60 epochs): it keeps parallax none.
+  # worse (48.1 against 49.0 dB uncorrected, 60 epochs): it keeps parallax none.
   metal:    {generator: metal,   seed: 14, output_space: log1p, synth: {parallax: none}}
   flat:     {generator: flat,    seed: 15, output_space: linear}
 
