@@ -398,7 +398,30 @@ def tracing_cost(evaluate, height, cam, wi, rc) -> dict:
             "fine_steps_per_ray": two.fine_steps / n, "fine_steps_per_ray_without_coarse": one.fine_steps / n,
             "coarse_saving": one.fine_steps / max(two.fine_steps, 1),
             "coarse_steps_per_ray": two.coarse_steps / n, "hit_pixels": hits,
+            "deep_relief": deep_relief_saving(cam),
             "same_hits_with_and_without_coarse": float(np.mean(two.mask == one.mask))}
+
+
+def deep_relief_saving(cam) -> dict:
+    """Fine steps per camera ray with and without the coarse level on a relief where skipping
+    empty space can pay, unlike the shipped materials' thin shells: low ground with tall round
+    bumps (8 bumps, 0.25 tile units tall, 128² texels), the same camera, the compiled tracer."""
+    r = 128
+    rng = np.random.default_rng(5)
+    y, x = (np.mgrid[0:r, 0:r] + 0.5) / r
+    h = np.zeros((r, r))
+    for cx, cy in rng.uniform(0.1, 0.9, (8, 2)):
+        h = np.maximum(h, np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * 0.05 ** 2)))
+    h = (0.25 * h).astype(np.float32)
+    o, d = cam.rays()
+    two = shell.trace(h, float(h.max()), o, d, coarse=True, backend="compiled")
+    one = shell.trace(h, float(h.max()), o, d, coarse=False, backend="compiled")
+    return {"what": "8 gaussian bumps 0.25 high (32 texels) on flat ground, 128² texels, the "
+                    "render's camera; compiled tracer",
+            "fine_steps_per_ray": float(two.fine_steps.mean()),
+            "fine_steps_per_ray_without_coarse": float(one.fine_steps.mean()),
+            "coarse_saving": float(one.fine_steps.sum() / max(two.fine_steps.sum(), 1)),
+            "same_hits": float(np.mean(two.hit == one.hit))}
 
 
 def _same_hits(a, b) -> bool:
@@ -427,7 +450,11 @@ def markdown(res: dict) -> str:
             "coarse_saving": c["coarse_saving"]}])), "",
             f"Tracer alone on the camera rays: numpy {c['tracer_numpy_us_per_ray']:.3f} µs per "
             f"ray, compiled {c['tracer_compiled_us_per_ray']:.3f} ({c['compiled_speedup']:.1f}×, "
-            f"{c['threads']} threads); identical bytes: {c['tracer_paths_identical']}.\n"]
+            f"{c['threads']} threads); identical bytes: {c['tracer_paths_identical']}.\n",
+            f"On deep relief ({c['deep_relief']['what']}) the coarse level saves "
+            f"{c['deep_relief']['coarse_saving']:.2f}× fine steps "
+            f"({c['deep_relief']['fine_steps_per_ray']:.2f} against "
+            f"{c['deep_relief']['fine_steps_per_ray_without_coarse']:.2f} per ray).\n"]
     if res.get("cylinder"):
         cyl = res["cylinder"]
         rows = [{"render": k, **v} for k, v in cyl.items() if k in ("flat", "traced")]

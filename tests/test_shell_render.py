@@ -81,6 +81,8 @@ def test_make_render_on_smoke(smoke_build, tmp_path):
     assert traced["iou"] >= 0.98, traced
     assert traced["band_psnr_db"] > flat["band_psnr_db"], (traced, flat)
     assert res["cost"]["fine_steps_per_ray_without_coarse"] >= res["cost"]["fine_steps_per_ray"]
+    # Where the relief is deep the coarse level pays (measured 1.33× at the default camera).
+    assert res["cost"]["deep_relief"]["coarse_saving"] > 1.15, res["cost"]["deep_relief"]
     # The render used the compiled tracer (the default), whose hits are the numpy reference's.
     assert res["settings"]["tracer"] == "compiled" and res["cost"]["tracer_paths_identical"]
     # synth.parallax auto with Mitsuba: the dataset is corrected, parallax counted once.
