@@ -19,11 +19,11 @@ import math
 
 import numpy as np
 
-from pipeline.config import PARALLAX
 from pipeline.console import get_logger
 
 from .materials import Maps, texel_centres
 
+CONVENTIONS = ("none", "corrected")   # what a renderer is given for synth.parallax
 LANES = 1 << 20        # rays per vectorized call: amortizes launches, bounded memory
 MAX_MARGIN = 4.0       # neighbouring tiles (tile units) kept around the centre tile at most
 TOP_CLEARANCE = 1e-3   # primary rays start this far (tile units) above the highest point
@@ -169,8 +169,9 @@ class MitsubaRenderer:
         self.scalar = self.variant.startswith("scalar")
         self.maps, self.r, self.s = maps, maps.resolution, int(s)
         self.trace = (not maps.flat) if trace is None else bool(trace)
-        if parallax not in PARALLAX:
-            raise ValueError(f"parallax must be one of {PARALLAX}, not {parallax!r}")
+        if parallax not in CONVENTIONS:
+            raise ValueError(f"parallax must be one of {CONVENTIONS} (auto is resolved by "
+                             f"synth.renderers.effective_parallax), not {parallax!r}")
         # Without relief both conventions shade the same points.
         self.corrected = self.trace and parallax == "corrected"
         self._vertical = None

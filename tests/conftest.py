@@ -103,7 +103,8 @@ def pytest_unconfigure(config):
 # end, instead of one long file running alone on one worker while the other idles.
 SLOW_FILES = ("test_blender_render.py", "test_ray_executor.py", "test_workflow.py",
               "test_bench_accuracy.py", "test_sweep.py", "test_train_stage.py",
-              "test_measured_import.py", "test_train_model.py", "test_synth_dataset.py")
+              "test_measured_import.py", "test_train_model.py", "test_synth_dataset.py",
+              "test_shell_render.py", "test_shell_trace.py")
 
 
 def pytest_collection_modifyitems(session, config, items):

@@ -100,9 +100,8 @@ def test_make_render_on_smoke(smoke_build, tmp_path):
 
     w, h = Image.open(out / "flat.png").size
     assert Image.open(out / "panel.png").size == (5 * w, 2 * h)
-    r = subprocess.run(["make", "-s", "report", "PROFILE=smoke"], cwd=REPO, capture_output=True,
-                       text=True, timeout=600, env=env)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
-    summary = (build / "smoke" / "summary" / "summary.md").read_text()
+    from bench import report                       # what make report runs (in process: faster)
+
+    summary = (report.write_summary(build / "smoke") / "summary.md").read_text()
     section = summary.split("## Shell tracing (make render)")[1]
     assert "cylinder" in section and "traced" in section and "leather/render/panel.png" in section
