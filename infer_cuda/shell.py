@@ -67,6 +67,35 @@ class Hits:
     fine_steps: np.ndarray   # int64 [N], height samples taken by the fine level
 
 
+def _fine_march(ci, a, b, steps, above, fine_steps):
+    """The fine level of both tracers for rays ci over [a, b] in `steps` equal steps: the first
+    step whose height above the surface (`above(idx, t)`) is <= 0, refined by a secant from the
+    last step above (a ray that starts below hits at a). Counts the samples in fine_steps.
+    Returns (found, t_found) per ray of ci."""
+    dt = (b - a) / steps
+    t_prev = a.copy()
+    f_prev = above(ci, t_prev)
+    fine_steps[ci] += 1
+    found = f_prev <= 0                      # entered below the surface: a side or end face
+    t_found = np.where(found, t_prev, np.inf)
+    for k in range(1, int(steps.max()) + 1):
+        go = ~found & (k <= steps)
+        if not go.any():
+            break
+        t_k = a + dt * k
+        f_k = np.full(len(ci), np.inf)
+        f_k[go] = above(ci[go], t_k[go])
+        fine_steps[ci[go]] += 1
+        cross = go & (f_k <= 0)
+        # Secant between the last step above (f_prev > 0) and the first below.
+        t_sec = t_prev + (t_k - t_prev) * f_prev / np.where(cross, f_prev - f_k, 1.0)
+        t_found = np.where(cross, t_sec, t_found)
+        found |= cross
+        t_prev = np.where(go, t_k, t_prev)
+        f_prev = np.where(go, f_k, f_prev)
+    return found, t_found
+
+
 def shell_bottom(height) -> float:
     """The shell's bottom: 0 (the base), or the lowest height where the relief dips below it."""
     return min(0.0, float(np.min(height)))
@@ -142,7 +171,7 @@ def _trace_numpy(height, h_max, origin, direction, coarse, cell) -> Hits:
         tdel_y = np.where(d[:, 1] != 0, cw / np.abs(d[:, 1]), np.inf)
     ta = t_in.copy()
 
-    def below(t, idx):
+    def below(idx, t):
         q = o[idx] + d[idx] * t[:, None]
         return q[:, 2] - bilinear(h, q[:, 0], q[:, 1])
 
@@ -159,27 +188,7 @@ def _trace_numpy(height, h_max, origin, direction, coarse, cell) -> Hits:
             with np.errstate(invalid="ignore"):
                 steps = np.ceil(np.where(np.isfinite(dt_texel[ci]), (b - a) / dt_texel[ci], cell))
             steps = np.clip(steps, 1, cap).astype(np.int64)
-            dt = (b - a) / steps
-            t_prev = a.copy()
-            f_prev = below(t_prev, ci)
-            fine_steps[ci] += 1
-            found = f_prev <= 0                      # entered below the surface: a side wall
-            t_found = np.where(found, t_prev, np.inf)
-            for k in range(1, int(steps.max()) + 1):
-                go = ~found & (k <= steps)
-                if not go.any():
-                    break
-                t_k = a + dt * k
-                f_k = np.full(len(ci), np.inf)
-                f_k[go] = below(t_k[go], ci[go])
-                fine_steps[ci[go]] += 1
-                cross = go & (f_k <= 0)
-                # Secant between the last step above (f_prev > 0) and the first below.
-                t_sec = t_prev + (t_k - t_prev) * f_prev / np.where(cross, f_prev - f_k, 1.0)
-                t_found = np.where(cross, t_sec, t_found)
-                found |= cross
-                t_prev = np.where(go, t_k, t_prev)
-                f_prev = np.where(go, f_k, f_prev)
+            found, t_found = _fine_march(ci, a, b, steps, below, fine_steps)
             hit[ci[found]] = True
             t_hit[ci[found]] = t_found[found]
             alive[ci[found]] = False
@@ -510,26 +519,7 @@ def _trace_cylinder_numpy(height, h_max, origin, direction, cyl, coarse, cell) -
         if len(ci):
             a_c, b_c = a[cand], b[cand]
             steps = np.clip(np.ceil((b_c - a_c) / dt_fine[ci]), 1, cap).astype(np.int64)
-            dt = (b_c - a_c) / steps
-            t_prev = a_c.copy()
-            f_prev = above(ci, t_prev)
-            fine_steps[ci] += 1
-            found = f_prev <= 0                      # entered below the surface: an end face
-            t_found = np.where(found, t_prev, np.inf)
-            for k in range(1, int(steps.max()) + 1):
-                go = ~found & (k <= steps)
-                if not go.any():
-                    break
-                t_k = a_c + dt * k
-                f_k = np.full(len(ci), np.inf)
-                f_k[go] = above(ci[go], t_k[go])
-                fine_steps[ci[go]] += 1
-                cross = go & (f_k <= 0)
-                t_sec = t_prev + (t_k - t_prev) * f_prev / np.where(cross, f_prev - f_k, 1.0)
-                t_found = np.where(cross, t_sec, t_found)
-                found |= cross
-                t_prev = np.where(go, t_k, t_prev)
-                f_prev = np.where(go, f_k, f_prev)
+            found, t_found = _fine_march(ci, a_c, b_c, steps, above, fine_steps)
             hit[ci[found]] = True
             t_hit[ci[found]] = t_found[found]
             alive[ci[found]] = False
