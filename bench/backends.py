@@ -69,7 +69,7 @@ class TrainedModel:
 
     @torch.no_grad()
     def mlp_space(self, features: np.ndarray, mode: str = "fake_quant", chunk: int = 1 << 16) -> np.ndarray:
-        """Network output in training space (log1p or linear) for [N,24] features."""
+        """Network output in training space (linear, log1p or sqrt) for [N,24] features."""
         if mode not in ("fake_quant", "fp32"):
             raise ValueError(f"predict mode {mode!r} is not one of fake_quant, fp32")
         m = self.brevitas_model

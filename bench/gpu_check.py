@@ -141,6 +141,8 @@ def main(argv=None) -> int:
         exports["synthetic_linear"] = random_export(Path(tmp) / "lin", seed=1, resolution=128, hd_resolution=50)
         exports["synthetic_log1p"] = random_export(Path(tmp) / "log", seed=2, resolution=128, hd_resolution=50,
                                                    output_space="log1p")
+        exports["synthetic_sqrt"] = random_export(Path(tmp) / "sqrt", seed=3, resolution=128, hd_resolution=50,
+                                                  output_space="sqrt")
         rng = np.random.default_rng(0)
         res = {"exports": {}}
         for name, ex in exports.items():

@@ -5,11 +5,11 @@ onnx.helper, as reference backends. Two graphs (GRAPHS):
 gives layer 1's int8 inputs; per layer l, MatMulInteger(q, W_l^T int8) -> int32 accumulator ->
 Relu (int32) -> Cast float -> Mul deq_l; hidden layers then QuantizeLinear(s_in_{l+1}) (y >= 0,
 so its saturation at 127 is the contract's clamp) into the next layer's int8; log1p models end
-with Exp - 1. The matrix products run as onnxruntime's integer GEMM (the optimized graph keeps
-MatMulInteger; bench lists the op types that ran).
+with Exp - 1, sqrt models with Mul(y, y). The matrix products run as onnxruntime's integer GEMM
+(the optimized graph keeps MatMulInteger; bench lists the op types that ran).
 
 "qcdq": the same network as Q/DQ pairs around float MatMuls. Per layer l: x -> Clip(±127·s_in) -> QuantizeLinear(s_in, int8 0) -> DequantizeLinear ->
-MatMul(DequantizeLinear(W_l^T int8, s_w)) -> Relu; log1p models end with Exp - 1. The clip
+MatMul(DequantizeLinear(W_l^T int8, s_w)) -> Relu; the output space's decode as above. The clip
 before the quantizer keeps the narrow range [-127, 127] without breaking the Q/DQ pair that
 onnxruntime fuses into integer kernels. QuantizeLinear divides by the scale (the contract
 multiplies by inv_s), so rare ties round differently; bench reports the agreement."""
@@ -30,6 +30,8 @@ def _finish(model: ExportedModel, nodes: list, inits: list, x: str, name: str):
     if model.output_space == "log1p":
         inits.append(numpy_helper.from_array(np.array(1.0, np.float32), "one"))
         nodes += [helper.make_node("Exp", [x], ["ex"]), helper.make_node("Sub", ["ex", "one"], ["rgb"])]
+    elif model.output_space == "sqrt":
+        nodes.append(helper.make_node("Mul", [x, x], ["rgb"]))
     else:
         nodes.append(helper.make_node("Identity", [x], ["rgb"]))
     graph = helper.make_graph(

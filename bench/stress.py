@@ -330,6 +330,8 @@ def case_mismatch(em, fq_predict, uv, wo, wi):
     step = float(em.model.deq[-1])
     if em.output_space == "log1p":
         a, b = np.log1p(np.maximum(emu.astype(np.float64), -0.999999)), np.log1p(np.maximum(fq, -0.999999))
+    elif em.output_space == "sqrt":
+        a, b = (np.sqrt(np.maximum(x.astype(np.float64), 0.0)) for x in (emu, fq))
     else:
         a, b = emu.astype(np.float64), fq.astype(np.float64)
     with np.errstate(invalid="ignore"):

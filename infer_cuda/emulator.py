@@ -21,7 +21,7 @@ import numpy as np
 
 from pipeline import reference as ref
 from pipeline.formats.export import ExportedModel, load as load_export, plane_to_file_layout
-from pipeline.reference import DEQUANTS, EMULATORS as IMPLS
+from pipeline.reference import DEQUANTS, EMULATORS as IMPLS, OUT_SPACE_CODES
 ISAS = {"auto": 0, "scalar": 1, "avx2": 2, "avx512_vnni": 3}
 ISA_NAMES = {v: k for k, v in ISAS.items()}
 
@@ -49,7 +49,7 @@ class _QtpModel(ctypes.Structure):
     """Mirrors struct QtpModel in qtp_cpu.cpp."""
     _fields_ = [("plane", ctypes.c_void_p * 3), ("rows", ctypes.c_int32 * 3), ("cols", ctypes.c_int32 * 3),
                 ("weights", ctypes.c_void_p), ("inv_s_in", ctypes.c_float * 4), ("deq", ctypes.c_float * 4),
-                ("log1p", ctypes.c_int32), ("hidden", ctypes.c_int32),
+                ("out_space", ctypes.c_int32), ("hidden", ctypes.c_int32),
                 ("synth_g", ctypes.c_void_p), ("synth_lut", ctypes.c_void_p), ("synth_off", ctypes.c_void_p),
                 ("synth_lut_size", ctypes.c_int32), ("synth_mask", ctypes.c_int32),
                 ("synth_tile_scale", ctypes.c_float)]
@@ -144,7 +144,7 @@ class Emulator:
             for l in range(4):
                 m.inv_s_in[l] = float(model.inv_s_in[l])
                 m.deq[l] = float(model.deq[l])
-            m.log1p = 1 if model.output_space == "log1p" else 0
+            m.out_space = OUT_SPACE_CODES[model.output_space]
             m.hidden = model.layer_sizes[1]
             if self.synthesis is not None:
                 syn = self.synthesis
@@ -214,7 +214,7 @@ class Emulator:
                 "half_subnormal": sub, "acc_bound": ref.acc_bound(max(m.layer_sizes[:-1]))}
 
     def mlp(self, features, dequant: str = "fp32") -> np.ndarray:
-        """[..., 24] features -> [..., 3] float32 RGB (decoded from log1p where the model says)."""
+        """[..., 24] features -> [..., 3] float32 RGB (decoded from log1p or sqrt where the model says)."""
         self._check_dequant(dequant)
         f = np.asarray(features, dtype=np.float32)
         if f.shape[-1:] != (self.model.layer_sizes[0],):

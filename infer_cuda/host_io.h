@@ -112,7 +112,7 @@ struct HostModel {
     float deq[4] = {0, 0, 0, 0};
     uint32_t inv_s_in_bits[4] = {0, 0, 0, 0};
     uint32_t deq_bits[4] = {0, 0, 0, 0};
-    int log1p = 0;
+    int out_space = 0;  // QTP_OUTPUT_SPACE: 0 linear, 1 log1p, 2 sqrt
     int version = 1;
     // Format 2: synthesis of U (docs/synthesis.md).
     HostPlane synth_g;              // Gaussianized U, U's shape
@@ -157,7 +157,15 @@ inline HostModel load_export(const std::string& dir) {
         if (!(m.inv_s_in[l] > 0.0f && m.inv_s_in[l] < 3.4e38f) || !(m.deq[l] > 0.0f && m.deq[l] < 3.4e38f))
             throw Error(hpath + ": layer " + std::to_string(l) + " scale is not finite and positive");
     }
-    m.log1p = static_cast<int>(need(d, "QTP_OUTPUT_LOG1P", hpath));
+    // QTP_OUTPUT_SPACE (0 linear, 1 log1p, 2 sqrt); exports before it have QTP_OUTPUT_LOG1P only,
+    // and a sqrt export leaves that one out, so that an older reader refuses it.
+    if (d.count("QTP_OUTPUT_SPACE")) {
+        const uint64_t space = d.at("QTP_OUTPUT_SPACE");
+        if (space > 2) throw Error(hpath + ": QTP_OUTPUT_SPACE " + std::to_string(space) + " is not 0, 1 or 2");
+        m.out_space = static_cast<int>(space);
+    } else {
+        m.out_space = need(d, "QTP_OUTPUT_LOG1P", hpath) ? 1 : 0;
+    }
 
     const std::string wpath = dir + "/weights.i8";
     const std::vector<uint8_t> w = read_file(wpath);

@@ -36,7 +36,7 @@ struct QtpModel {
     const int8_t* weights;  // 24H + 2H² + 3H bytes, w_l[o][i] at off_l + o*IN_l + i
     float inv_s_in[kLayers];
     float deq[kLayers];
-    int32_t log1p;
+    int32_t out_space;      // 0 linear, 1 log1p (decode qtp_expm1), 2 sqrt (decode y*y)
     int32_t hidden;         // H: 16, 32 or 64
     // Synthesis of U (docs/synthesis.md); synth_g == NULL: U is tiled.
     const float* synth_g;   // Gaussianized U, U's rows and cols, file layout
@@ -304,7 +304,10 @@ inline float qtp_expm1(float y) {
     return e * scale - 1.0f;
 }
 
-inline float decode(float y, int log1p) { return log1p ? qtp_expm1(y) : y; }
+// The output space's decode (step 5): linear y, log1p qtp_expm1(y), sqrt y*y.
+inline float decode(float y, int out_space) {
+    return out_space == 1 ? qtp_expm1(y) : (out_space == 2 ? y * y : y);
+}
 
 // ---------------------------------------------------------------- portable scalar block
 template <int H>
@@ -325,7 +328,7 @@ void mlp_block_scalar(const Prepared& P, const uint32_t in0[kGroups0][kBlock], i
                 const int32_t a = acc > 0 ? acc : 0;
                 float y = static_cast<float>(a) * m.deq[l];
                 if (l == kLayers - 1) {
-                    rgb[s * 3 + o] = decode(y, m.log1p);
+                    rgb[s * 3 + o] = decode(y, m.out_space);
                 } else {
                     if (P.half) y = half_round(y);
                     next[o] = quantize(y, m.inv_s_in[l + 1]);
@@ -423,7 +426,8 @@ QTP_TARGET_VNNI void mlp_block_vnni(const Prepared& P, const uint32_t in0[kGroup
         __m512i acc = zero;
         for (int g = 0; g < kGroupsH; ++g) acc = _mm512_dpbusd_epi32(acc, xin[g], _mm512_set1_epi32(w[g]));
         __m512 y = _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_max_epi32(acc, zero)), deq3);
-        if (m.log1p) y = expm1_vnni(y);
+        if (m.out_space == 1) y = expm1_vnni(y);
+        else if (m.out_space == 2) y = _mm512_mul_ps(y, y);
         _mm512_store_ps(out[o], y);
     }
     for (int s = 0; s < n; ++s)
@@ -497,7 +501,7 @@ QTP_TARGET_AVX2 void mlp_block_avx2(const Prepared& P, const uint32_t in0[kGroup
                     alignas(32) float y[8];
                     _mm256_store_ps(y, _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_max_epi32(acc, zero)), deq));
                     for (int s = 0; s < 8 && 8 * half8 + s < n; ++s)
-                        rgb[(8 * half8 + s) * 3 + o] = decode(y[s], m.log1p);
+                        rgb[(8 * half8 + s) * 3 + o] = decode(y[s], m.out_space);
                 } else {
                     word = _mm256_or_si256(word, _mm256_slli_epi32(requant_avx2(acc, deq, inv, P.half), 8 * (o & 3)));
                     if ((o & 3) == 3) {

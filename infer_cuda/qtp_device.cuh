@@ -29,7 +29,7 @@
 // quantize(y, inv_s) = int(rint(clamp(y * inv_s, -127, 127)))           (rint: nearest even)
 // layer l: acc[o] = sum_i q[i] * w[o][i] in int32 (dp4a over words of 4 int8); a = max(acc, 0)
 //   hidden: y = float(a) * deq_l;  half variant: y = float(half_rn(y));  q' = quantize(y, inv_s_{l+1})
-//   last:   rgb = float(a) * deq_last;  log1p models: rgb = qtp_expm1(rgb)
+//   last:   rgb = float(a) * deq_last;  log1p models: rgb = qtp_expm1(rgb); sqrt: rgb = rgb * rgb
 // qtp_expm1(y): y = min(max(y, -87), 88); k = rint(y * 1.44269504); r = (y - k*0.693359375)
 //   - k*(-2.12194440e-4); p = 1.9875691500e-4, then p = p*r + c for c in (1.3981999507e-3,
 //   8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1); e = (p*(r*r) + r) + 1;
@@ -72,7 +72,7 @@ struct Plane {
 struct Params {
     float inv_s_in[kLayers];
     float deq[kLayers];
-    int log1p;
+    int out_space;  // 0 linear, 1 log1p, 2 sqrt
 };
 
 // Directions -> (h2, d2) (reference.network_inputs, docs/contract.md "Directions"): one host and
@@ -406,7 +406,7 @@ __device__ __forceinline__ void feature_words(const float in6[6], const Plane& p
 // The output layer's dequantize and decode of one accumulator (step 5).
 __device__ __forceinline__ float output_value(int acc, const Params& prm) {
     const float y = __fmul_rn(__int2float_rn(max(acc, 0)), prm.deq[kLayers - 1]);
-    return prm.log1p ? qtp_expm1(y) : y;
+    return prm.out_space == 1 ? qtp_expm1(y) : (prm.out_space == 2 ? __fmul_rn(y, y) : y);
 }
 
 // The whole per-sample contract: 6D input (u, v, h2x, h2y, d2x, d2y) -> rgb; SYNTH: U synthesized.

@@ -225,7 +225,7 @@ Device upload(const qtp_host::HostModel& m) {
         d.prm.inv_s_in[l] = m.inv_s_in[l];
         d.prm.deq[l] = m.deq[l];
     }
-    d.prm.log1p = m.log1p;
+    d.prm.out_space = m.out_space;
     if (m.version >= 2) {
         d.has_synth = true;
         d.sy.g = qtp::Plane{to_device<float4>(m.synth_g.data.data(), m.synth_g.data.size() * 4, "copy synth plane"),
@@ -354,7 +354,7 @@ int run(int argc, char** argv) {
     for (int l = 0; l < 4; ++l) json += std::string(l ? ", " : "") + "\"" + qtp_host::hex32(m.inv_s_in_bits[l]) + "\"";
     json += "],\n  \"deq_bits\": [";
     for (int l = 0; l < 4; ++l) json += std::string(l ? ", " : "") + "\"" + qtp_host::hex32(m.deq_bits[l]) + "\"";
-    json += "],\n  \"log1p\": " + std::to_string(m.log1p) + ",\n  \"n_input\": " + std::to_string(n_in) + ",\n";
+    json += "],\n  \"out_space\": " + std::to_string(m.out_space) + ",\n  \"n_input\": " + std::to_string(n_in) + ",\n";
     if (n_in) json += "  \"packing\": \"" + std::string(qtp_host::kPackingName[packing]) + "\",\n";
     json += "  \"weights_bytes\": " + std::to_string(m.weights.size()) + ",\n";
     json += "  \"format_version\": " + std::to_string(m.version) + ",\n  \"synthesis\": " +

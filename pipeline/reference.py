@@ -46,7 +46,9 @@ WRAPS = {"h": False, "u": True, "d": False}
 HIDDEN_WIDTHS = (16, 32, 64)      # what the native and CUDA kernels are instantiated for
 N_LAYERS = 4
 QMAX = 127                        # narrow signed int8 [-127, 127]
-OUTPUT_SPACES = ("linear", "log1p")
+OUTPUT_SPACES = ("linear", "log1p", "sqrt")
+# The native code's number for each (QTP_OUTPUT_SPACE in quant_params.h, out_space in the kernels).
+OUT_SPACE_CODES = {"linear": 0, "log1p": 1, "sqrt": 2}
 DEQUANTS = ("fp32", "half")
 EMULATORS = ("compiled", "numpy")  # implementations of this contract on the CPU (infer_cuda)
 PACKINGS = ("fp32", "fp16", "unorm16")  # the kernel's packed inputs (infer_cuda/kernel.py)
@@ -381,11 +383,14 @@ def qtp_expm1(y: np.ndarray) -> np.ndarray:
 
 
 def decode(y: np.ndarray, output_space: str) -> np.ndarray:
-    """Network output -> linear RGB float32: qtp_expm1(y) for log1p models, y for linear."""
+    """Network output -> linear RGB float32: qtp_expm1(y) for log1p models, y·y (one fp32
+    multiply, exact everywhere) for sqrt models, y for linear."""
     if output_space not in OUTPUT_SPACES:
         raise ValueError(f"output space {output_space!r} is not one of {', '.join(OUTPUT_SPACES)}")
     y = np.asarray(y, np.float32)
-    return qtp_expm1(y) if output_space == "log1p" else y
+    if output_space == "log1p":
+        return qtp_expm1(y)
+    return y * y if output_space == "sqrt" else y
 
 
 def mlp_from_features(model, f: np.ndarray, dequant: str = "fp32") -> np.ndarray:

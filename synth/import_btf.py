@@ -61,7 +61,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cosine", choices=COSINES, default="as_stored",
                     help="multiply: the source excludes cos θi, multiply it in")
     ap.add_argument("--output-space", choices=OUTPUT_SPACES, default="linear",
-                    help="the model's output space (log1p for high dynamic range)")
+                    help="the model's output space (docs/model.md)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config key (e.g. synth.heldout_pairs=32)")
     ap.add_argument("--build-dir", default=None, help="output root (default: $BTF_BUILD, else build/)")

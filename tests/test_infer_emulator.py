@@ -222,3 +222,32 @@ def test_every_hidden_width_compiled_equals_numpy(tmp_path, hidden):
             em_c = emu.load(ex, isa=isa)
             assert same_bytes(want, em_c.infer(uv, h2, d2, dq)) == 0, (isa, dq)
             assert same_bytes(want, em_c.mlp(f, dq)) == 0, (isa, dq)
+
+
+def test_sqrt_output_space_decodes_by_squaring(tmp_path):
+    """A sqrt model's output is y·y (one fp32 multiply): numpy, every compiled ISA and both
+    dequant variants give the same bytes, equal to the linear network's output squared."""
+    ex = random_export(tmp_path / "sq", seed=5, resolution=16, hd_resolution=8, output_space="sqrt")
+    header = (ex / "quant_params.h").read_text()
+    # Its own define, and none an older reader would take for linear.
+    assert "#define QTP_OUTPUT_SPACE 2" in header and "QTP_OUTPUT_LOG1P" not in header
+    rng = np.random.default_rng(3)
+    f = rng.normal(0, 0.7, (50_001, 24)).astype(np.float32)
+    # The same seed without the decode: the same weights and scales.
+    lin = emu.load(random_export(tmp_path / "lin", seed=5, resolution=16, hd_resolution=8), impl="numpy")
+    numpy_em = emu.load(ex, impl="numpy")
+    for dequant in emu.DEQUANTS:
+        want = numpy_em.mlp(f, dequant)
+        y = lin.mlp(f, dequant)
+        assert np.mean(y > 0) > 0.2 and same_bytes(want, y * y) == 0
+        for isa in emu.supported_isas():
+            assert same_bytes(want, emu.load(ex, impl="compiled", isa=isa).mlp(f, dequant)) == 0, isa
+    # The decode itself: y·y in float32, against float64 squares rounded once.
+    yv = np.linspace(0, 200, 100_003, dtype=np.float32)
+    assert same_bytes(reference.decode(yv, "sqrt"), (yv.astype(np.float64) ** 2).astype(np.float32)) == 0
+    # onnxruntime's integer graph ends with the same Mul: the emulator's bytes (ties aside).
+    from bench import onnx_peer
+    sess = onnx_peer.session(numpy_em.model, threads=1, graph="integer")
+    got = sess.run(["rgb"], {"features": f[:20_000]})[0]
+    want = numpy_em.mlp(f[:20_000], "fp32")
+    assert np.mean(np.all(got.view(np.uint32) == want.view(np.uint32), axis=1)) > 0.99

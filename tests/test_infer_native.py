@@ -77,6 +77,20 @@ def test_dry_run_reads_export_and_input(binary, export, tmp_path):
     assert info["deq_bits"] == [e["deq_hex"] for e in model["layers"]]
     assert info["planes"] == {"u": [16, 16], "h": [8, 8], "d": [8, 8]} and info["n_input"] == 7
     assert info["weights_bytes"] == 2912 and not (tmp_path / "o").exists()
+    assert info["out_space"] == 0
+
+
+@needs_nvcc
+@pytest.mark.parametrize("space", ["log1p", "sqrt"])
+def test_dry_run_reads_output_space(binary, tmp_path, space):
+    """QTP_OUTPUT_SPACE (a sqrt export) and the older QTP_OUTPUT_LOG1P (linear and log1p) both
+    reach the kernel's parameters."""
+    ex = random_export(tmp_path / "exp", seed=4, resolution=16, hd_resolution=8, output_space=space)
+    kernel.write_input(tmp_path / "in.qtpin", kernel.pack_inputs(np.zeros((3, 2)), np.zeros((3, 2)),
+                                                                 np.zeros((3, 2))))
+    r = _run(binary, "--export", ex, "--input", tmp_path / "in.qtpin", "--output", tmp_path / "o", "--dry-run")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["out_space"] == {"log1p": 1, "sqrt": 2}[space]
 
 
 @needs_nvcc

@@ -392,11 +392,11 @@ def test_native_sampler_non_finite_coordinate_gives_zero():
     assert all(float(p.grad.sum()) == pytest.approx(8.0) for p in planes)
 
 
-@pytest.mark.parametrize("loss_space", [1, 2])
+@pytest.mark.parametrize("loss_space", [1, 2, 3])
 def test_native_display_loss_matches_torch(loss_space):
     """train.loss=display: the native step's map of the prediction (train_cpu.cpp loss_map)
-    against autograd through fastpath.loss_map on the torch node, for a linear (1) and a log1p
-    (2) model; values span the sRGB toe, the curve and the log tail above 1."""
+    against autograd through fastpath.loss_map on the torch node, for a linear (1), a log1p
+    (2) and a sqrt (3) model; values span the sRGB toe, the curve and the log tail above 1."""
     if NATIVE.load() is None:
         pytest.skip("native training library unavailable")
     from train.fastpath import loss_map

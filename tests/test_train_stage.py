@@ -269,11 +269,11 @@ def test_log1p_output_space_and_fp32_quant_none():
         export_model(res.model, _meta(ds), Path("/nonexistent/never"))
 
 
-@pytest.mark.parametrize("hidden", [16, 64])
-def test_hidden_width_end_to_end(tmp_path, hidden):
-    """train.hidden other than 32 goes through the native training step, the export, both
-    emulators (same bytes) and agrees with Brevitas's fake quantization; config refuses a
-    width no kernel is instantiated for."""
+@pytest.mark.parametrize("hidden,space", [(16, "linear"), (64, "sqrt")])
+def test_hidden_width_end_to_end(tmp_path, hidden, space):
+    """train.hidden other than 32 (and the sqrt output space) goes through the native training
+    step, the export, both emulators (same bytes) and agrees with Brevitas's fake quantization;
+    config refuses a width no kernel is instantiated for."""
     from infer_cuda import emulator
     from pipeline.config import ConfigError
     from pipeline.reference import layer_sizes
@@ -281,9 +281,10 @@ def test_hidden_width_end_to_end(tmp_path, hidden):
     ds = fake_dataset()
     tc = small_config(epochs=2, restart_first=2, batch_size=256, samples_per_epoch=256 * 40,
                       hidden=hidden)
-    res = train(ds, tc, "linear")
+    res = train(ds, tc, space)
     assert res.native
-    export_model(res.model, _meta(ds), tmp_path / "e")
+    meta = {**_meta(ds), "output_space": space}
+    export_model(res.model, meta, tmp_path / "e")
     em_c, em_n = emulator.load(tmp_path / "e"), emulator.load(tmp_path / "e", impl="numpy")
     assert em_c.model.layer_sizes == layer_sizes(hidden)
     g = np.random.default_rng(2)
@@ -291,7 +292,7 @@ def test_hidden_width_end_to_end(tmp_path, hidden):
     h = heldout_pairs(5000, 4, dtype=np.float32)
     a, b = em_c.evaluate(uv, h.wo, h.wi), em_n.evaluate(uv, h.wo, h.wi)
     assert np.array_equal(a.view(np.uint32), b.view(np.uint32))
-    save_trained(tmp_path / "t" / "model.pt", res.model, _meta(ds))
+    save_trained(tmp_path / "t" / "model.pt", res.model, meta)
     fq = load_trained(tmp_path / "t").predict(uv, h.wo, h.wi)
     assert (np.abs(fq - a) <= 1e-6 + 1e-5 * np.abs(a)).mean() > 0.99
     with pytest.raises(ConfigError, match="train.hidden.*16, 32, 64"):

@@ -18,7 +18,12 @@ RAM_LIMIT_BYTES = 6 << 30
 def encode_target(linear: torch.Tensor, output_space: str, loss_space: int = 0) -> torch.Tensor:
     """A linear target in the space the L1 loss is taken in: the model's output space (linear or
     log1p), then the loss's map (fastpath.loss_map; loss_space 0 maps nothing)."""
-    y = torch.log1p(linear.clamp_min(0)) if output_space == "log1p" else linear
+    if output_space == "log1p":
+        y = torch.log1p(linear.clamp_min(0))
+    elif output_space == "sqrt":
+        y = torch.sqrt(linear.clamp_min(0))
+    else:
+        y = linear
     return loss_map(y, loss_space)
 
 

@@ -406,11 +406,11 @@ NATIVE_SIZES = frozenset(layer_sizes(h) for h in HIDDEN_WIDTHS)
 # the model's output space, linear or log1p); 'display' maps a linear value x to the sRGB
 # transfer of x for x <= 1 and continues it by 1 + (1.055/2.4)·ln(x) above (equal value and
 # slope at 1): the display PSNR's own curve where it can see, and a gentle pull on highlights it
-# clips. A log1p model's output is decoded (expm1) first. The native step computes the same map
-# (train_cpu.cpp loss_map); the index below is its loss_space argument.
+# clips. A log1p model's output is decoded (expm1) first, a sqrt model's squared. The native
+# step computes the same map (train_cpu.cpp loss_map); the index below is its loss_space argument.
 # --------------------------------------------------------------------------------------------
-LOSS_SPACES = {("l1", "linear"): 0, ("l1", "log1p"): 0,
-               ("display", "linear"): 1, ("display", "log1p"): 2}
+LOSS_SPACES = {("l1", "linear"): 0, ("l1", "log1p"): 0, ("l1", "sqrt"): 0,
+               ("display", "linear"): 1, ("display", "log1p"): 2, ("display", "sqrt"): 3}
 _SLOPE1 = 1.055 / 2.4
 
 
@@ -427,7 +427,9 @@ def loss_map(y: torch.Tensor, loss_space: int) -> torch.Tensor:
     """Network outputs (or encoded targets) y -> the space the L1 is taken in."""
     if loss_space == 0:
         return y
-    return display_map(torch.expm1(y) if loss_space == 2 else y)
+    if loss_space == 2:
+        return display_map(torch.expm1(y))
+    return display_map(y * y if loss_space == 3 else y)
 
 
 def native_mlp_l1_raw(f: torch.Tensor, target: torch.Tensor, scales, weights, loss_space: int = 0):

@@ -365,14 +365,18 @@ QTP_INLINE void forward_pair(const float* xa, const float* xb, bool relu, float 
 // gradient inside, the scale's path), compared with them in tests/test_train_model.py.
 // Blocks go in order and every sum has a fixed order: the result depends on the inputs only.
 // The loss's map of a prediction p >= 0 (train.loss, fastpath.LOSS_MAPS): 0 = p itself (L1 in
-// the output space); 1 = display(p), 2 = display(expm1(p)) for a log1p model, where display(x)
-// is the sRGB transfer for x <= 1 continued by 1 + (1.055/2.4)·ln(x) above (same value and slope
-// at 1, so a highlight still pulls a prediction up, gently). *t = map, *dt = its derivative.
+// the output space); 1 = display(p), 2 = display(expm1(p)) for a log1p model, 3 = display(p·p)
+// for a sqrt model, where display(x) is the sRGB transfer for x <= 1 continued by
+// 1 + (1.055/2.4)·ln(x) above (same value and slope at 1, so a highlight still pulls a
+// prediction up, gently). *t = map, *dt = its derivative.
 QTP_INLINE void loss_map(float p, int space, float* t, float* dt) {
     float x = p, dx = 1.0f;
     if (space == 2) {
         x = std::expm1(p);
         dx = x + 1.0f;
+    } else if (space == 3) {
+        x = p * p;
+        dx = 2.0f * p;
     }
     if (x <= 0.0031308f) {
         *t = 12.92f * x;
@@ -549,7 +553,7 @@ int32_t qtp_train_mlp_l1_step(const float* features, const float* target, int64_
                               const float* w, const float* s, double* loss_sum,
                               float* grad_features, float* grad_w, double* grad_s,
                               int32_t hidden, int32_t loss_space, int32_t threads) {
-    if (loss_space < 0 || loss_space > 2) return -2;
+    if (loss_space < 0 || loss_space > 3) return -2;
     StepFn fn = hidden == 16 ? mlp_l1_step_16 : hidden == 32 ? mlp_l1_step_32
               : hidden == 64 ? mlp_l1_step_64 : nullptr;
     if (fn == nullptr) return -1;

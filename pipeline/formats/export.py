@@ -63,7 +63,7 @@ import numpy as np
 
 from pipeline.directions import LIFTS
 from pipeline.errors import UserError
-from pipeline.reference import OUTPUT_SPACES
+from pipeline.reference import OUT_SPACE_CODES, OUTPUT_SPACES
 from pipeline.io import atomic_write, canonical_json, sha256_bytes, sha256_file, write_json_atomic
 
 FORMAT_VERSION = 2                 # what write_export writes unless told otherwise
@@ -199,7 +199,12 @@ def _header_text(sizes, planes_shape: dict, inv_s_in, deq, s_in, s_w, output_spa
         P = p.upper()
         lines += ["#define QTP_PLANE_%s_CHANNELS %d" % (P, c), "#define QTP_PLANE_%s_ROWS %d" % (P, r),
                   "#define QTP_PLANE_%s_COLS %d" % (P, k)]
-    lines.append("#define QTP_OUTPUT_LOG1P %d" % (1 if output_space == "log1p" else 0))
+    if output_space == "sqrt":
+        # A newer space gets its own define and no QTP_OUTPUT_LOG1P, so that a reader that only
+        # knows linear and log1p refuses the file instead of reading it as linear.
+        lines.append("#define QTP_OUTPUT_SPACE %d" % OUT_SPACE_CODES[output_space])
+    else:
+        lines.append("#define QTP_OUTPUT_LOG1P %d" % (1 if output_space == "log1p" else 0))
     if synthesis is not None:
         lines += ["#define QTP_SYNTH_LUT_SIZE %d" % synthesis.lut.shape[1],
                   "#define QTP_SYNTH_OFFSETS %d" % synthesis.offsets.shape[0],
