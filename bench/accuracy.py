@@ -68,6 +68,32 @@ def _pair_kinds(wo: np.ndarray, wi: np.ndarray) -> dict[str, np.ndarray]:
     return kinds
 
 
+def _coverage(so: np.ndarray, si: np.ndarray, grid_so: np.ndarray,
+              grid_si: np.ndarray) -> dict[str, np.ndarray]:
+    """Test pairs whose view and light both lie within the training directions' outer ring in
+    square coordinates (on the n×n grid every coordinate in [0.5/n, 1 - 0.5/n], where the grid
+    interpolates), and those where one of them lies beyond it, towards grazing: there the grid
+    only extrapolates (orthographic lift, n = 10: θ above 64°)."""
+    def inside(s, grid):
+        lo, hi = grid.min(axis=0) - 1e-9, grid.max(axis=0) + 1e-9
+        return np.all((s >= lo) & (s <= hi), axis=-1)
+
+    within = inside(so, grid_so) & inside(si, grid_si)
+    return {"within the grid's outer ring": within, "beyond it (extrapolated)": ~within}
+
+
+def _rows(masks: dict, model_psnr: np.ndarray, base: dict) -> dict:
+    """Mean PSNR of the model and each baseline over each mask's pairs."""
+    out = {}
+    for name, mask in masks.items():
+        row = {"pairs": int(mask.sum())}
+        if mask.any():
+            row["model_psnr_db"] = float(model_psnr[mask].mean())
+            row.update({f"{k}_psnr_db": float(v[mask].mean()) for k, v in base.items()})
+        out[name] = row
+    return out
+
+
 def _unreached(coords: np.ndarray, n: int) -> float:
     """Share of an n×n clamped plane's texels outside every bilinear footprint of coords."""
     s = np.clip(np.asarray(coords, np.float64), 0, 1) * n - 0.5
@@ -96,13 +122,8 @@ def diagnose(root: Path, results: dict) -> dict:
     pred = em.evaluate(uv, wo, wi).reshape(ref.shape)
     model_psnr = np.array([psnr(display(a), display(b)) for a, b in zip(ref, pred)])
     base = {b["name"]: np.array(b["psnr"], np.float64) for b in results.get("baselines", [])}
-    by_kind = {}
-    for name, mask in _pair_kinds(ds.heldout_wo, ds.heldout_wi).items():
-        row = {"pairs": int(mask.sum())}
-        if mask.any():
-            row["model_psnr_db"] = float(model_psnr[mask].mean())
-            row.update({f"{k}_psnr_db": float(v[mask].mean()) for k, v in base.items()})
-        by_kind[name] = row
+    by_kind = _rows(_pair_kinds(ds.heldout_wo, ds.heldout_wi), model_psnr, base)
+    by_coverage = _rows(_coverage(*ds.squares("heldout"), ds.grid_so, ds.grid_si), model_psnr, base)
     worst = [int(i) for i in np.argsort(model_psnr)[:5]]
 
     n_hd = em.model.plane_h.shape[1]
@@ -123,6 +144,7 @@ def diagnose(root: Path, results: dict) -> dict:
     dark = display(ref).mean(-1) < DARK
     return {
         "by_pair_kind": by_kind,
+        "by_grid_coverage": by_coverage,
         "worst_pairs": [{"pair": i, "psnr_db": float(model_psnr[i]),
                          "wo": ds.heldout_wo[i].tolist(), "wi": ds.heldout_wi[i].tolist()}
                         for i in worst],
@@ -205,6 +227,9 @@ def markdown(doc: dict) -> str:
     kinds = pd.DataFrame([{"material": m, "kind": kind, **row}
                           for m, r in doc["materials"].items()
                           for kind, row in r["diagnosis"]["by_pair_kind"].items()])
+    cover = pd.DataFrame([{"material": m, "pairs_of": kind, **row}
+                          for m, r in doc["materials"].items()
+                          for kind, row in r["diagnosis"].get("by_grid_coverage", {}).items()])
     diag = pd.DataFrame([{"material": m,
                           "h_unreached": r["diagnosis"]["hd_reach_by_grid_pairs"]["h_unreached_share"],
                           "d_unreached": r["diagnosis"]["hd_reach_by_grid_pairs"]["d_unreached_share"],
@@ -221,6 +246,8 @@ def markdown(doc: dict) -> str:
         "non-neural baselines on the same test pairs and the fp32 network of the same budget.", "",
         tables.to_markdown(df.round(3)), "## Checks", "", tables.to_markdown(ck.round(3)),
         "## Diagnosis: PSNR by kind of test pair", "", tables.to_markdown(kinds.round(2)),
+        "## Diagnosis: PSNR of test pairs within the grid's outer ring and beyond it", "",
+        tables.to_markdown(cover.round(2)) if len(cover) else "(not measured)", "",
         "## Diagnosis: reach, clipping, budget, where the error sits", "",
         tables.to_markdown(diag.round(4)), ""])
 

@@ -29,6 +29,7 @@ def test_accuracy_command_on_smoke(smoke_build, tmp_path):
     assert len(d["int8_clip_share_per_layer"]) == 4
     assert 0 <= d["error_share"]["dark_reference_texels"] <= 1
     assert d["budget"]["samples"] > 0 and d["budget"]["passes"] > 0
+    assert sum(v["pairs"] for v in d["by_grid_coverage"].values()) == 4
     assert {"mean_test_psnr", "leather: grid - test"} <= set(doc["checks"])
     assert all(isinstance(c["ok"], bool) for c in doc["checks"].values())
     md = (build / "benchmarks" / "accuracy.md").read_text()
@@ -42,3 +43,16 @@ def test_unreached_share_by_hand():
     # A point on a texel centre still names two texels per axis (the second with weight 0).
     assert _unreached(np.array([[0.125, 0.125]]), 4) == 12 / 16
     assert _unreached(np.random.default_rng(0).random((5000, 2)), 4) == 0.0
+
+
+def test_grid_coverage_by_hand():
+    """On the 10×10 grid the outer ring is at 0.05 and 0.95: a test pair with one coordinate at
+    0.97 lies beyond it, one at 0.95 exactly and one inside do not."""
+    from bench.accuracy import _coverage
+    from pipeline.directions import grid_squares
+    g = grid_squares(10)
+    so = np.array([[0.5, 0.5], [0.95, 0.05], [0.5, 0.5], [0.3, 0.97]])
+    si = np.array([[0.2, 0.8], [0.5, 0.5], [0.02, 0.5], [0.5, 0.5]])
+    c = _coverage(so, si, g, g)
+    assert c["within the grid's outer ring"].tolist() == [True, True, False, False]
+    assert (c["beyond it (extrapolated)"] == ~c["within the grid's outer ring"]).all()
