@@ -170,13 +170,17 @@ ray:
 
 materials:
   # A material may set its own synth and train keys (materials.<m>.synth, .train).
+  # output_space (docs/model.md): linear | log1p | sqrt, each material's chosen on validation
+  # pairs (int8, 60 epochs, 64 pairs). sqrt against the earlier space: metal 48.95 -> 55.62
+  # (log1p before), flat 40.84 -> 42.20, fabric 42.45 -> 42.61; leather 40.17 -> 40.03 and
+  # tiles 29.08 -> 29.08 (29.077), so those two keep linear.
   leather:  {generator: leather, seed: 11, output_space: linear}
-  fabric:   {generator: fabric,  seed: 12, output_space: linear}
+  fabric:   {generator: fabric,  seed: 12, output_space: sqrt}
   tiles:    {generator: tiles,   seed: 13, output_space: linear}
   # metal: its dimples are half a texel deep, and on validation pairs the corrected dataset is
   # worse (48.1 against 49.0 dB uncorrected, 60 epochs): it keeps parallax none.
-  metal:    {generator: metal,   seed: 14, output_space: log1p, synth: {parallax: none}}
-  flat:     {generator: flat,    seed: 15, output_space: linear}
+  metal:    {generator: metal,   seed: 14, output_space: sqrt, synth: {parallax: none}}
+  flat:     {generator: flat,    seed: 15, output_space: sqrt}
 
 profiles:
   smoke:

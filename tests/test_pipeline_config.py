@@ -20,7 +20,7 @@ def test_profiles_and_overrides():
     assert paper.synth.resolution == 800 and paper.train.epochs == 300
     c = load_config("smoke", "metal", ["train.epochs=7", "material.seed=99", "train.lr_max=1e-3"])
     assert c.train.epochs == 7 and c.material.seed == 99 and c.train.lr_max == pytest.approx(1e-3)
-    assert c.material.output_space == "log1p"
+    assert c.material.output_space == "sqrt"
     with pytest.raises(Exception):
         c.train.epochs = 3  # frozen
 
