@@ -56,9 +56,9 @@ def test_bad_values_name_the_key(overrides, key):
 
 def test_material_train_keys(tmp_path):
     p = _write(tmp_path, "")
-    text = p.read_text().replace("flat:     {generator: flat,    seed: 15, output_space: linear}",
-                                 "flat:     {generator: flat,    seed: 15, output_space: linear, "
-                                 "train: {plane_init: 0.5}}")
+    flat = "flat:     {generator: flat,    seed: 15, output_space: sqrt}"
+    assert flat in p.read_text()
+    text = p.read_text().replace(flat, flat[:-1] + ", train: {plane_init: 0.5}}")
     p.write_text(text)
     assert load_config("smoke", "flat", (), p).train.plane_init == 0.5
     assert load_config("smoke", "flat", ["train.plane_init=0.2"], p).train.plane_init == 0.2
