@@ -26,7 +26,7 @@ def cuda_flags(archs=CUDA_ARCHS) -> tuple:
 
 
 CPU = NativeTarget("compiled emulator", OUT_DIR / "libqtp_cpu.so", (HERE / "qtp_cpu.cpp",),
-                   (HERE / "qtp_cpu.cpp",))
+                   (HERE / "qtp_cpu.cpp", HERE / "qtp_simd.h"))
 SHELL_CPU = NativeTarget("compiled shell tracer", OUT_DIR / "libqtp_shell.so",
                          (HERE / "shell_cpu.cpp",), (HERE / "shell_cpu.cpp", HERE / "shell_trace.h"))
 SHELL_CUDA = NativeTarget("CUDA shell tracer", OUT_DIR / "qtp_shell", (HERE / "shell_trace.cu",),

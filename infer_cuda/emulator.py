@@ -22,7 +22,7 @@ import numpy as np
 from pipeline import reference as ref
 from pipeline.formats.export import ExportedModel, load as load_export, plane_to_file_layout
 from pipeline.reference import DEQUANTS, EMULATORS as IMPLS, OUT_SPACE_CODES
-ISAS = {"auto": 0, "scalar": 1, "avx2": 2, "avx512_vnni": 3}
+ISAS = {"auto": 0, "scalar": 1, "avx2": 2, "avx512_vnni": 3, "avx_vnni": 4}
 ISA_NAMES = {v: k for k, v in ISAS.items()}
 
 
@@ -35,6 +35,17 @@ def _threads() -> int:
     """Cores this process may run on (the compiled path splits a batch over them)."""
     n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return max(1, min(n, 64))
+
+
+def _out_array(out, shape: tuple) -> np.ndarray:
+    """A fresh [*shape, 3] float32 result, or the caller's `out` once checked."""
+    if out is None:
+        return np.empty(shape + (3,), np.float32)
+    if not isinstance(out, np.ndarray) or out.dtype != np.float32 or out.shape != shape + (3,) \
+            or not out.flags.c_contiguous or not out.flags.writeable:
+        raise ValueError(f"out: expected a writeable C-contiguous float32 array of shape {shape + (3,)}, got "
+                         f"{getattr(out, 'dtype', type(out).__name__)} {getattr(out, 'shape', '')}")
+    return out
 
 
 def _as_points(x, name: str) -> np.ndarray:
@@ -52,7 +63,29 @@ class _QtpModel(ctypes.Structure):
                 ("out_space", ctypes.c_int32), ("hidden", ctypes.c_int32),
                 ("synth_g", ctypes.c_void_p), ("synth_lut", ctypes.c_void_p), ("synth_off", ctypes.c_void_p),
                 ("synth_lut_size", ctypes.c_int32), ("synth_mask", ctypes.c_int32),
-                ("synth_tile_scale", ctypes.c_float)]
+                ("synth_tile_scale", ctypes.c_float), ("plane8", ctypes.c_void_p * 3), ("synth_g8", ctypes.c_void_p),
+                ("flags", ctypes.c_int32)]
+
+
+# QtpModel.flags bit 0: every table value is finite with |v| <= 2^100, so an interpolated
+# feature cannot be non-finite and the SIMD path skips that check (qtp_simd.h quant_row).
+FLAG_FINITE_TABLES = 1
+_FINITE_BOUND = np.float32(2.0 ** 100)
+
+
+def _simd_layout(plane: np.ndarray) -> np.ndarray:
+    """[C=8, rows, cols] -> [rows, cols, 8] float32, 32-byte aligned: the SIMD path loads a
+    texel's 8 channels at once (qtp_simd.h bilerp)."""
+    c, r, k = plane.shape
+    buf = np.empty(c * r * k + 8, np.float32)
+    start = (-buf.ctypes.data % 32) // 4
+    out = buf[start:start + c * r * k].reshape(r, k, c)
+    out[...] = np.transpose(plane, (1, 2, 0))
+    return out
+
+
+def _finite_bounded(*arrays) -> bool:
+    return all(bool(np.all(np.abs(a) <= _FINITE_BOUND)) for a in arrays)   # NaN compares False
 
 
 _LIB = None
@@ -77,6 +110,8 @@ def native_library():
         lib.qtp_isa_supported.restype = I32
         lib.qtp_isa_resolve.argtypes = [I32]
         lib.qtp_isa_resolve.restype = I32
+        lib.qtp_dot_bench.argtypes = [I32, I32, I32, I64, I32, ctypes.POINTER(ctypes.c_double)]
+        lib.qtp_dot_bench.restype = I32
         _LIB = lib
     return _LIB
 
@@ -133,8 +168,11 @@ class Emulator:
             if isa != "auto" and not lib.qtp_isa_supported(ISAS[isa]):
                 raise ValueError(f"emulator isa={isa!r} is not supported by this CPU (have {supported_isas()})")
             self._lib = lib
-            # File layout [2][rows][cols][4], kept alive for the C side.
-            self._planes = [plane_to_file_layout(p) for p in (model.plane_u, model.plane_h, model.plane_d)]
+            # File layout [2][rows][cols][4] (the scalar path) and [rows][cols][8] (the SIMD
+            # path), kept alive for the C side.
+            planes = (model.plane_u, model.plane_h, model.plane_d)
+            self._planes = [plane_to_file_layout(p) for p in planes]
+            self._planes8 = [_simd_layout(p) for p in planes]
             self._weights = np.frombuffer(model.weights_bytes, dtype=np.int8).copy()
             m = _QtpModel()
             for k, p in enumerate(self._planes):
@@ -144,16 +182,21 @@ class Emulator:
             for l in range(4):
                 m.inv_s_in[l] = float(model.inv_s_in[l])
                 m.deq[l] = float(model.deq[l])
+            for k, p in enumerate(self._planes8):
+                m.plane8[k] = p.ctypes.data
             m.out_space = OUT_SPACE_CODES[model.output_space]
             m.hidden = model.layer_sizes[1]
+            tables = list(planes)
             if self.synthesis is not None:
                 syn = self.synthesis
                 self._synth = (plane_to_file_layout(syn.plane_g), np.ascontiguousarray(syn.lut, np.float32),
-                               np.ascontiguousarray(syn.offsets, np.float32))
-                m.synth_g, m.synth_lut, m.synth_off = (a.ctypes.data for a in self._synth)
+                               np.ascontiguousarray(syn.offsets, np.float32), _simd_layout(syn.plane_g))
+                m.synth_g, m.synth_lut, m.synth_off, m.synth_g8 = (a.ctypes.data for a in self._synth)
+                tables += [syn.plane_g, syn.lut]
                 m.synth_lut_size = syn.lut.shape[1]
                 m.synth_mask = syn.offsets.shape[0] - 1
                 m.synth_tile_scale = float(syn.tile_scale)
+            m.flags = FLAG_FINITE_TABLES if _finite_bounded(*tables) else 0
             self._cmodel = m
 
     @property
@@ -213,19 +256,25 @@ class Emulator:
         return {"q": qs, "acc": accs, "y": ys, "rgb": rgb, "half_overflow": over, "half_underflow": under,
                 "half_subnormal": sub, "acc_bound": ref.acc_bound(max(m.layer_sizes[:-1]))}
 
-    def mlp(self, features, dequant: str = "fp32") -> np.ndarray:
-        """[..., 24] features -> [..., 3] float32 RGB (decoded from log1p or sqrt where the model says)."""
+    def mlp(self, features, dequant: str = "fp32", out: np.ndarray | None = None) -> np.ndarray:
+        """[..., 24] features -> [..., 3] float32 RGB (decoded from log1p or sqrt where the model
+        says). `out` (compiled path): a C-contiguous float32 array of the result's shape to write
+        into, so that repeated calls (a renderer's frames) allocate nothing."""
         self._check_dequant(dequant)
         f = np.asarray(features, dtype=np.float32)
         if f.shape[-1:] != (self.model.layer_sizes[0],):
             raise ValueError(f"mlp: expected [..., {self.model.layer_sizes[0]}] features, got {f.shape}")
         shape = f.shape[:-1]
         if self.impl == "numpy":
-            return ref.mlp_from_features(self.model, f.reshape(-1, f.shape[-1]), dequant).reshape(shape + (3,))
+            rgb = ref.mlp_from_features(self.model, f.reshape(-1, f.shape[-1]), dequant).reshape(shape + (3,))
+            if out is None:
+                return rgb
+            _out_array(out, shape)[...] = rgb
+            return out
         f = np.ascontiguousarray(f.reshape(-1, f.shape[-1]))
-        out = np.empty((f.shape[0], 3), np.float32)
-        self._run(None, None, None, f, out, dequant)
-        return out.reshape(shape + (3,))
+        out = _out_array(out, shape)
+        self._run(None, None, None, f, out.reshape(-1, 3), dequant)
+        return out
 
     def _run(self, uv, h2, d2, f, out, dequant):
         n = out.shape[0]
@@ -244,18 +293,18 @@ class Emulator:
         if used < 0:
             raise RuntimeError(f"{fn}: isa {self.isa!r} not supported here")
 
-    def infer(self, uv, h2, d2, dequant: str = "fp32") -> np.ndarray:
+    def infer(self, uv, h2, d2, dequant: str = "fp32", out: np.ndarray | None = None) -> np.ndarray:
         """6D inputs (uv, h2, d2) -> RGB, fused (the kernel's work per sample; the compiled path
-        never materializes the features)."""
+        never materializes the features). `out`: as in mlp."""
         self._check_dequant(dequant)
         if self.impl == "numpy":
-            return self.mlp(self.features(uv, h2, d2), dequant)
+            return self.mlp(self.features(uv, h2, d2), dequant, out=out)
         uv, h2, d2 = (_as_points(a, n) for a, n in ((uv, "uv"), (h2, "h2"), (d2, "d2")))
         shape = np.broadcast_shapes(uv.shape, h2.shape, d2.shape)[:-1]
         uv, h2, d2 = (np.ascontiguousarray(np.broadcast_to(a, shape + (2,)).reshape(-1, 2)) for a in (uv, h2, d2))
-        out = np.empty((uv.shape[0], 3), np.float32)
-        self._run(uv, h2, d2, None, out, dequant)
-        return out.reshape(shape + (3,))
+        out = _out_array(out, shape)
+        self._run(uv, h2, d2, None, out.reshape(-1, 3), dequant)
+        return out
 
     # -------------------------------------------------------------- directions
     def _directions(self, uv, wo, wi):
@@ -282,21 +331,21 @@ class Emulator:
                 self.threads, ISAS[self.isa]))
         return h2.reshape(shape + (2,)), d2.reshape(shape + (2,))
 
-    def evaluate(self, uv, wo, wi, dequant: str = "fp32") -> np.ndarray:
+    def evaluate(self, uv, wo, wi, dequant: str = "fp32", out: np.ndarray | None = None) -> np.ndarray:
         """RGB at texel coords uv [...,2] for view wo and light wi [...,3] (float32; normalized
         here, zero or non-finite directions are the pole). The compiled path maps the directions
-        inside the C++ loop, so the batch is read once."""
+        inside the C++ loop, so the batch is read once. `out`: as in mlp."""
         self._check_dequant(dequant)
         if self.impl == "numpy":
             h2, d2 = ref.network_inputs(wo, wi, self.lift)
-            return self.infer(uv, h2, d2, dequant)
+            return self.infer(uv, h2, d2, dequant, out=out)
         shape, uv, wo, wi = self._directions(uv, wo, wi)
-        out = np.empty((uv.shape[0], 3), np.float32)
-        if out.shape[0]:
+        out = _out_array(out, shape)
+        if uv.shape[0]:
             self._check_used("qtp_run_dirs", self._lib.qtp_run_dirs(
-                ctypes.byref(self._cmodel), _ptr(uv), _ptr(wo), _ptr(wi), out.shape[0], ref.LIFT_CODES[self.lift],
+                ctypes.byref(self._cmodel), _ptr(uv), _ptr(wo), _ptr(wi), uv.shape[0], ref.LIFT_CODES[self.lift],
                 1 if dequant == "half" else 0, _ptr(out), self.threads, ISAS[self.isa]))
-        return out.reshape(shape + (3,))
+        return out
 
 
 def load(export_folder, impl: str = "compiled", isa: str = "auto", threads: int | None = None,

@@ -137,7 +137,8 @@ def test_expm1_decode_accuracy():
 @pytest.mark.parametrize("dequant", emu.DEQUANTS)
 def test_compiled_equals_numpy_on_random_features(export, dequant):
     # 10^6 vectors for the linear model; the log1p decode adds only the output step, 2*10^5.
-    n = N_RANDOM if "linear" in str(export) else N_RANDOM // 5
+    # 2·10⁵ with saturating values here; tests/test_infer_fast.py runs 10⁶ of every width and space.
+    n = N_RANDOM // 5
     rng = np.random.default_rng(11)
     f = rng.normal(0, 0.7, (n, 24)).astype(np.float32)
     f[::97, 3] = 1e6        # saturating values

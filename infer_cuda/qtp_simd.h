@@ -1,0 +1,707 @@
+// The fused 256-bit path of the compiled emulator: directions -> network inputs -> plane fetches
+// -> int8 MLP -> RGB, 16 samples a block, with the bytes of the scalar path (docs/contract.md).
+//
+// This file is included by qtp_cpu.cpp once per instruction set, inside its own namespace and
+// under `#pragma GCC target`, with QTP_DOT naming how an int8 dot product of four is done:
+//   0  AVX2: vpmaddubsw (u8 x s8, adjacent pairs to int16) + vpmaddwd by ones + vpaddd;
+//      layer 1 (signed inputs) vpmaddwd on int16 pairs + vpaddd;
+//   1  AVX-VNNI (VEX): vpdpbusd, layer 1 vpdpwssd;
+//   2  AVX-512 VNNI with VL: the same two instructions on ymm registers.
+// No include guard: it is meant to be included several times.
+//
+// Layout. Samples sit in lanes: a block is two groups of 8 samples, and every weight broadcast
+// serves both groups (two independent accumulators per output, four outputs at a time, so eight
+// accumulator chains hide the multiply latency).
+// - Layer 1 reads 12 vectors per group, lane s holding two int16 features of sample s: pair k is
+//   features (2k, 2k+1) of [H(8), U(8), D(8)]. The planes are fetched one sample at a time (8
+//   channels in a ymm: float4 of layer 0 | float4 of layer 1), quantized there, and 8 samples'
+//   rows are turned into the 4 pair vectors of that plane by vpackssdw and three shuffle stages.
+// - Hidden layers read H/4 words per group, lane s holding 4 uint8 activations of sample s (the
+//   dp4a word of outputs 4j..4j+3). Requantization works on four outputs at once: float, scale,
+//   clamp to 127, round (MXCSR round-to-nearest-even, set by the caller), vpackssdw + vpackuswb
+//   (the unsigned saturation is the ReLU: a negative accumulator gives a negative t, which
+//   rounds to <= 0 and saturates to 0, as relu-then-requantize does) and one vpshufb that
+//   transposes the 4x4 bytes of each 128-bit lane into per-sample words.
+
+using Vf = __m256;
+using Vi = __m256i;
+
+// ---------------------------------------------------------------- small helpers
+inline Vf finite_mask(Vf v) {
+    const Vf absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
+    const Vf inf = _mm256_castsi256_ps(_mm256_set1_epi32(0x7f800000));
+    return _mm256_cmp_ps(_mm256_and_ps(v, absmask), inf, _CMP_LT_OQ);
+}
+
+// 8 interleaved (s0, s1) pairs -> s0 of the 8 samples, s1 of the 8 samples.
+inline void deinterleave2(const float* s, Vf& s0, Vf& s1) {
+    const Vf a = _mm256_loadu_ps(s), b = _mm256_loadu_ps(s + 8);
+    const Vi order = _mm256_setr_epi32(0, 1, 4, 5, 2, 3, 6, 7);
+    s0 = _mm256_permutevar8x32_ps(_mm256_shuffle_ps(a, b, _MM_SHUFFLE(2, 0, 2, 0)), order);
+    s1 = _mm256_permutevar8x32_ps(_mm256_shuffle_ps(a, b, _MM_SHUFFLE(3, 1, 3, 1)), order);
+}
+
+// 8 vectors [8][3] -> x, y, z of the 8 samples (three loads, nine permutes, six blends).
+inline void deinterleave3(const float* p, Vf& x, Vf& y, Vf& z) {
+    const Vf a = _mm256_loadu_ps(p), b = _mm256_loadu_ps(p + 8), c = _mm256_loadu_ps(p + 16);
+    // a = x0 y0 z0 x1 y1 z1 x2 y2 | b = z2 x3 y3 z3 x4 y4 z4 x5 | c = y5 z5 x6 y6 z6 x7 y7 z7
+    const Vi ix = _mm256_setr_epi32(0, 3, 6, 1, 4, 7, 2, 5);
+    const Vi iy = _mm256_setr_epi32(1, 4, 7, 2, 5, 0, 3, 6);
+    const Vi iz = _mm256_setr_epi32(2, 5, 0, 3, 6, 1, 4, 7);
+    x = _mm256_blend_ps(_mm256_blend_ps(_mm256_permutevar8x32_ps(a, ix), _mm256_permutevar8x32_ps(b, ix), 0x38),
+                        _mm256_permutevar8x32_ps(c, ix), 0xC0);
+    y = _mm256_blend_ps(_mm256_blend_ps(_mm256_permutevar8x32_ps(a, iy), _mm256_permutevar8x32_ps(b, iy), 0x18),
+                        _mm256_permutevar8x32_ps(c, iy), 0xE0);
+    z = _mm256_blend_ps(_mm256_blend_ps(_mm256_permutevar8x32_ps(a, iz), _mm256_permutevar8x32_ps(b, iz), 0x1C),
+                        _mm256_permutevar8x32_ps(c, iz), 0xE0);
+}
+
+// r, g, b of 8 samples -> 24 interleaved floats at out (three permutes, six blends).
+inline void store_rgb(float* out, Vf r, Vf g, Vf b) {
+    const Vf pr = _mm256_permutevar8x32_ps(r, _mm256_setr_epi32(0, 3, 6, 1, 4, 7, 2, 5));
+    const Vf pg = _mm256_permutevar8x32_ps(g, _mm256_setr_epi32(5, 0, 3, 6, 1, 4, 7, 2));
+    const Vf pb = _mm256_permutevar8x32_ps(b, _mm256_setr_epi32(2, 5, 0, 3, 6, 1, 4, 7));
+    // out0 = r0 g0 b0 r1 g1 b1 r2 g2: r at 0,3,6; g at 1,4,7; b at 2,5.
+    _mm256_storeu_ps(out, _mm256_blend_ps(_mm256_blend_ps(pr, pg, 0x92), pb, 0x24));
+    // out1 = b2 r3 g3 b3 r4 g4 b4 r5: r at 1,4,7; g at 2,5; b at 0,3,6.
+    _mm256_storeu_ps(out + 8, _mm256_blend_ps(_mm256_blend_ps(pr, pg, 0x24), pb, 0x49));
+    // out2 = g5 b5 r6 g6 b6 r7 g7 b7: r at 2,5; g at 0,3,6; b at 1,4,7.
+    _mm256_storeu_ps(out + 16, _mm256_blend_ps(_mm256_blend_ps(pr, pg, 0x49), pb, 0x92));
+}
+
+// ---------------------------------------------------------------- directions (dir_inputs)
+inline Vf atan4_v(Vf q) {
+    const Vf s = _mm256_mul_ps(q, q);
+    Vf p = _mm256_set1_ps(kAtan4[0]);
+    for (int k = 1; k < 8; ++k) p = _mm256_add_ps(_mm256_mul_ps(p, s), _mm256_set1_ps(kAtan4[k]));
+    return _mm256_mul_ps(p, q);
+}
+
+inline void normalize_v(Vf& x, Vf& y, Vf& z) {
+    const Vf n2 = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(x, x), _mm256_mul_ps(y, y)), _mm256_mul_ps(z, z));
+    const Vf inf = _mm256_castsi256_ps(_mm256_set1_epi32(0x7f800000));
+    const Vf one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps();
+    const Vf good = _mm256_and_ps(_mm256_cmp_ps(n2, zero, _CMP_GT_OQ), _mm256_cmp_ps(n2, inf, _CMP_LT_OQ));
+    const Vf inv = _mm256_div_ps(one, _mm256_sqrt_ps(_mm256_blendv_ps(one, n2, good)));
+    x = _mm256_and_ps(_mm256_mul_ps(x, inv), good);
+    y = _mm256_and_ps(_mm256_mul_ps(y, inv), good);
+    z = _mm256_blendv_ps(one, _mm256_mul_ps(z, inv), good);
+}
+
+inline void to_square_v(Vf x, Vf y, Vf z, int lift, Vf& s0, Vf& s1) {
+    const Vf absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
+    const Vf signbit = _mm256_castsi256_ps(_mm256_set1_epi32(static_cast<int>(0x80000000u)));
+    const Vf one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps(), half = _mm256_set1_ps(0.5f);
+    if (lift) {
+        const Vf k = _mm256_div_ps(one, _mm256_sqrt_ps(_mm256_add_ps(one, _mm256_and_ps(z, absmask))));
+        x = _mm256_mul_ps(x, k);
+        y = _mm256_mul_ps(y, k);
+    }
+    Vf rho = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(x, x), _mm256_mul_ps(y, y)));
+    const Vf out = _mm256_cmp_ps(rho, one, _CMP_GT_OQ);
+    if (_mm256_movemask_ps(out)) {   // rare (rounding past the disk's edge): the divisions only then
+        const Vf safe = _mm256_blendv_ps(one, rho, out);
+        x = _mm256_blendv_ps(x, _mm256_div_ps(x, safe), out);
+        y = _mm256_blendv_ps(y, _mm256_div_ps(y, safe), out);
+        rho = _mm256_blendv_ps(rho, one, out);
+    }
+    const Vf xmaj = _mm256_cmp_ps(_mm256_and_ps(x, absmask), _mm256_and_ps(y, absmask), _CMP_GT_OQ);
+    const Vf major = _mm256_blendv_ps(y, x, xmaj), minor = _mm256_blendv_ps(x, y, xmaj);
+    const Vf den = _mm256_blendv_ps(major, one, _mm256_cmp_ps(major, zero, _CMP_EQ_OQ));
+    const Vf t = atan4_v(_mm256_div_ps(minor, den));
+    const Vf r = _mm256_blendv_ps(rho, _mm256_xor_ps(rho, signbit), _mm256_cmp_ps(major, zero, _CMP_LT_OQ));
+    const Vf rt = _mm256_mul_ps(r, t);
+    const Vf a0 = _mm256_blendv_ps(rt, r, xmaj), a1 = _mm256_blendv_ps(r, rt, xmaj);
+    s0 = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(_mm256_add_ps(a0, one), half), zero), one);
+    s1 = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(_mm256_add_ps(a1, one), half), zero), one);
+}
+
+// dir_inputs of 8 samples, lane for lane the scalar operations: wo, wi [8][3] -> square
+// coordinates of h (h0, h1) and of d (d0, d1).
+inline void dirs_v(const float* wo, const float* wi, int lift, Vf& h0, Vf& h1, Vf& d0, Vf& d1) {
+    Vf ox, oy, oz, ix, iy, iz;
+    deinterleave3(wo, ox, oy, oz);
+    deinterleave3(wi, ix, iy, iz);
+    normalize_v(ox, oy, oz);
+    normalize_v(ix, iy, iz);
+    Vf hx = _mm256_add_ps(ox, ix), hy = _mm256_add_ps(oy, iy), hz = _mm256_add_ps(oz, iz);
+    normalize_v(hx, hy, hz);
+    const Vf one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps();
+    const Vf rho = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(hx, hx), _mm256_mul_ps(hy, hy)));
+    const Vf ok = _mm256_cmp_ps(rho, zero, _CMP_GT_OQ);
+    const Vf safe = _mm256_blendv_ps(one, rho, ok);
+    const Vf cp = _mm256_blendv_ps(one, _mm256_div_ps(hx, safe), ok);
+    const Vf sp = _mm256_and_ps(_mm256_div_ps(hy, safe), ok);
+    const Vf x = _mm256_add_ps(_mm256_mul_ps(ix, cp), _mm256_mul_ps(iy, sp));
+    const Vf y = _mm256_sub_ps(_mm256_mul_ps(iy, cp), _mm256_mul_ps(ix, sp));
+    const Vf dx = _mm256_sub_ps(_mm256_mul_ps(x, hz), _mm256_mul_ps(iz, rho));
+    const Vf dz = _mm256_add_ps(_mm256_mul_ps(x, rho), _mm256_mul_ps(iz, hz));
+    to_square_v(hx, hy, hz, lift, h0, h1);
+    to_square_v(dx, y, dz, lift, d0, d1);
+}
+
+// ---------------------------------------------------------------- plane fetches (fetch8)
+struct Taps {
+    alignas(32) int32_t off[4][8];   // float offsets of texels (y0,x0) (y0,x1) (y1,x0) (y1,x1), 8 floats each
+    alignas(32) float w[4][8];       // ux, tx, uy, ty
+};
+
+// fetch8's coordinate steps for 8 samples; returns the lanes whose coordinates were finite.
+inline Vf taps_v(Vf s0, Vf s1, int rows, int cols, bool wrap, Taps& c) {
+    const Vf zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f);
+    const Vf valid = _mm256_and_ps(finite_mask(s0), finite_mask(s1));
+    s0 = _mm256_and_ps(s0, valid);
+    s1 = _mm256_and_ps(s1, valid);
+    if (wrap) {
+        s0 = _mm256_sub_ps(s0, _mm256_floor_ps(s0));
+        s1 = _mm256_sub_ps(s1, _mm256_floor_ps(s1));
+    } else {
+        s0 = _mm256_min_ps(_mm256_max_ps(s0, zero), one);
+        s1 = _mm256_min_ps(_mm256_max_ps(s1, zero), one);
+    }
+    const Vf half = _mm256_set1_ps(0.5f);
+    const Vf x = _mm256_sub_ps(_mm256_mul_ps(s0, _mm256_set1_ps(static_cast<float>(cols))), half);
+    const Vf y = _mm256_sub_ps(_mm256_mul_ps(s1, _mm256_set1_ps(static_cast<float>(rows))), half);
+    const Vf xf = _mm256_floor_ps(x), yf = _mm256_floor_ps(y);
+    const Vf tx = _mm256_sub_ps(x, xf), ty = _mm256_sub_ps(y, yf);
+    _mm256_store_ps(c.w[0], _mm256_sub_ps(one, tx));
+    _mm256_store_ps(c.w[1], tx);
+    _mm256_store_ps(c.w[2], _mm256_sub_ps(one, ty));
+    _mm256_store_ps(c.w[3], ty);
+    const Vi ix = _mm256_cvttps_epi32(xf), iy = _mm256_cvttps_epi32(yf);
+    const Vi one_i = _mm256_set1_epi32(1), zero_i = _mm256_setzero_si256();
+    const Vi colsv = _mm256_set1_epi32(cols), rowsv = _mm256_set1_epi32(rows);
+    Vi x0, x1, y0, y1;
+    const Vi ix1 = _mm256_add_epi32(ix, one_i), iy1 = _mm256_add_epi32(iy, one_i);
+    if (wrap) {
+        x0 = _mm256_blendv_epi8(ix, _mm256_sub_epi32(colsv, one_i), _mm256_cmpgt_epi32(zero_i, ix));
+        x1 = _mm256_and_si256(_mm256_cmpgt_epi32(colsv, ix1), ix1);        // ix+1 >= cols -> 0
+        y0 = _mm256_blendv_epi8(iy, _mm256_sub_epi32(rowsv, one_i), _mm256_cmpgt_epi32(zero_i, iy));
+        y1 = _mm256_and_si256(_mm256_cmpgt_epi32(rowsv, iy1), iy1);
+    } else {
+        x0 = _mm256_max_epi32(ix, zero_i);
+        x1 = _mm256_min_epi32(ix1, _mm256_sub_epi32(colsv, one_i));
+        y0 = _mm256_max_epi32(iy, zero_i);
+        y1 = _mm256_min_epi32(iy1, _mm256_sub_epi32(rowsv, one_i));
+    }
+    const Vi r0 = _mm256_mullo_epi32(y0, colsv), r1 = _mm256_mullo_epi32(y1, colsv);
+    _mm256_store_si256(reinterpret_cast<Vi*>(c.off[0]), _mm256_slli_epi32(_mm256_add_epi32(r0, x0), 3));
+    _mm256_store_si256(reinterpret_cast<Vi*>(c.off[1]), _mm256_slli_epi32(_mm256_add_epi32(r0, x1), 3));
+    _mm256_store_si256(reinterpret_cast<Vi*>(c.off[2]), _mm256_slli_epi32(_mm256_add_epi32(r1, x0), 3));
+    _mm256_store_si256(reinterpret_cast<Vi*>(c.off[3]), _mm256_slli_epi32(_mm256_add_epi32(r1, x1), 3));
+    return valid;
+}
+
+// Sample j's 8 channels from a plane in the SIMD layout [rows][cols][8] (one 32-byte load a
+// texel), fetch8's lerps in its order.
+inline Vf bilerp(const float* P, const Taps& c, int j) {
+    const Vf ux = _mm256_broadcast_ss(&c.w[0][j]), tx = _mm256_broadcast_ss(&c.w[1][j]);
+    const Vf uy = _mm256_broadcast_ss(&c.w[2][j]), ty = _mm256_broadcast_ss(&c.w[3][j]);
+    const Vf top = _mm256_add_ps(_mm256_mul_ps(_mm256_loadu_ps(P + c.off[0][j]), ux),
+                                 _mm256_mul_ps(_mm256_loadu_ps(P + c.off[1][j]), tx));
+    const Vf bot = _mm256_add_ps(_mm256_mul_ps(_mm256_loadu_ps(P + c.off[2][j]), ux),
+                                 _mm256_mul_ps(_mm256_loadu_ps(P + c.off[3][j]), tx));
+    return _mm256_add_ps(_mm256_mul_ps(top, uy), _mm256_mul_ps(bot, ty));
+}
+
+// One row of 8 features: non-finite -> 0 (FINITE: the model's tables are known finite and
+// bounded, so every interpolated feature is finite and the check is skipped), then
+// q = clamp(rint(f * inv), -127, 127) as int32.
+template <bool FINITE>
+inline Vi quant_row(Vf f, Vf inv) {
+    if (!FINITE) f = _mm256_and_ps(f, finite_mask(f));
+    const Vf t = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(f, inv), _mm256_set1_ps(-127.0f)), _mm256_set1_ps(127.0f));
+    return _mm256_cvtps_epi32(t);
+}
+
+// Rows packed two by two (P[m] = packs(row 2m, row 2m+1): dwords are int16 channel pairs of one
+// sample) -> the plane's 4 pair vectors, lanes = samples 0..7, masked by keep (lanes whose
+// coordinates were not finite get zero features).
+inline void pairs_of_rows(const Vi P[4], Vi keep, Vi* X) {
+    // P[m] = [2m:k0 2m:k1 2m+1:k0 2m+1:k1 | 2m:k2 2m:k3 2m+1:k2 2m+1:k3], k = channel pair.
+    const Vi l01 = _mm256_unpacklo_epi32(P[0], P[1]), h01 = _mm256_unpackhi_epi32(P[0], P[1]);
+    const Vi l23 = _mm256_unpacklo_epi32(P[2], P[3]), h23 = _mm256_unpackhi_epi32(P[2], P[3]);
+    const Vi a = _mm256_unpacklo_epi32(l01, h01), b = _mm256_unpackhi_epi32(l01, h01);  // 0-3: k0|k2, k1|k3
+    const Vi c = _mm256_unpacklo_epi32(l23, h23), d = _mm256_unpackhi_epi32(l23, h23);  // 4-7
+    X[0] = _mm256_and_si256(_mm256_permute2x128_si256(a, c, 0x20), keep);
+    X[1] = _mm256_and_si256(_mm256_permute2x128_si256(b, d, 0x20), keep);
+    X[2] = _mm256_and_si256(_mm256_permute2x128_si256(a, c, 0x31), keep);
+    X[3] = _mm256_and_si256(_mm256_permute2x128_si256(b, d, 0x31), keep);
+}
+
+// The rows of a tiled or clamped plane at 8 samples (their taps computed) -> its 4 pair vectors.
+template <bool FINITE>
+inline void plane_pairs(const float* plane8, const Taps& c, Vf valid, Vf inv, Vi* X) {
+    Vi P[4];
+    for (int m = 0; m < 4; ++m)
+        P[m] = _mm256_packs_epi32(quant_row<FINITE>(bilerp(plane8, c, 2 * m), inv),
+                                  quant_row<FINITE>(bilerp(plane8, c, 2 * m + 1), inv));
+    pairs_of_rows(P, _mm256_castps_si256(valid), X);
+}
+
+// Rows already given as floats (the mlp entry point): features f + 24 s + 8 p of sample s.
+inline void feature_pairs(const float* f, int p, Vf inv, Vi* X) {
+    Vi P[4];
+    for (int m = 0; m < 4; ++m)
+        P[m] = _mm256_packs_epi32(quant_row<false>(_mm256_loadu_ps(f + (2 * m) * kIn + 8 * p), inv),
+                                  quant_row<false>(_mm256_loadu_ps(f + (2 * m + 1) * kIn + 8 * p), inv));
+    pairs_of_rows(P, _mm256_set1_epi32(-1), X);
+}
+
+// ---------------------------------------------------------------- synthesized U (synth_fetch8)
+inline Vf sinpi_v(Vf x) {
+    const Vf r = _mm256_min_ps(_mm256_sub_ps(_mm256_set1_ps(1.0f), x), x);
+    const Vf s = _mm256_mul_ps(r, r);
+    Vf p = _mm256_set1_ps(-7.37043097615242e-3f);
+    p = _mm256_add_ps(_mm256_mul_ps(p, s), _mm256_set1_ps(8.214588463306427e-2f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, s), _mm256_set1_ps(-0.5992645025253296f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, s), _mm256_set1_ps(2.550163984298706f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, s), _mm256_set1_ps(-5.167712688446045f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, s), _mm256_set1_ps(3.1415927410125732f));
+    return _mm256_mul_ps(p, r);
+}
+
+inline Vi hash_v(Vi ix, Vi iy, uint32_t lattice) {
+    Vi h = _mm256_add_epi32(
+        _mm256_add_epi32(_mm256_mullo_epi32(ix, _mm256_set1_epi32(static_cast<int>(0x9E3779B1u))),
+                         _mm256_mullo_epi32(iy, _mm256_set1_epi32(static_cast<int>(0x85EBCA77u)))),
+        _mm256_set1_epi32(static_cast<int>(lattice * 0xC2B2AE3Du)));
+    h = _mm256_xor_si256(h, _mm256_srli_epi32(h, 16));
+    h = _mm256_mullo_epi32(h, _mm256_set1_epi32(static_cast<int>(0x7FEB352Du)));
+    h = _mm256_xor_si256(h, _mm256_srli_epi32(h, 15));
+    h = _mm256_mullo_epi32(h, _mm256_set1_epi32(static_cast<int>(0x846CA68Bu)));
+    return _mm256_xor_si256(h, _mm256_srli_epi32(h, 16));
+}
+
+// U's synthesized features of 8 samples at (u, v), in two parts so that a block can set up both
+// groups' lattices before it fetches: lanes are samples for the tiling, the hash and the
+// weights (synth_setup), channels for the blend and the look-up (synth_pairs).
+struct SynthSetup {
+    Taps c[2];                  // the two lattices' taps into the Gaussianized U
+    alignas(32) float wa[8], wb[8], winv[8];
+    Vf valid;
+};
+
+inline void synth_setup(const QtpModel& m, Vf u, Vf v, SynthSetup& S) {
+    const Vf valid = _mm256_and_ps(finite_mask(u), finite_mask(v));
+    u = _mm256_and_ps(u, valid);
+    v = _mm256_and_ps(v, valid);
+    const Vf lim = _mm256_set1_ps(16777216.0f), nlim = _mm256_set1_ps(-16777216.0f);
+    const Vf scale = _mm256_set1_ps(m.synth_tile_scale), half = _mm256_set1_ps(0.5f);
+    const Vf t0 = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(u, scale), nlim), lim);
+    const Vf t1 = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(v, scale), nlim), lim);
+    const Vf fu = _mm256_sub_ps(u, _mm256_floor_ps(u)), fv = _mm256_sub_ps(v, _mm256_floor_ps(v));
+    const Vi mask = _mm256_set1_epi32(m.synth_mask);
+    Vf w[2];
+    for (int k = 0; k < 2; ++k) {
+        const Vf a0 = k ? _mm256_add_ps(t0, half) : t0, a1 = k ? _mm256_add_ps(t1, half) : t1;
+        const Vf c0 = _mm256_floor_ps(a0), c1 = _mm256_floor_ps(a1);
+        w[k] = _mm256_mul_ps(sinpi_v(_mm256_sub_ps(a0, c0)), sinpi_v(_mm256_sub_ps(a1, c1)));
+        const Vi j = _mm256_and_si256(hash_v(_mm256_cvttps_epi32(c0), _mm256_cvttps_epi32(c1), k), mask);
+        const Vi j2 = _mm256_slli_epi32(j, 1);
+        const Vf ox = _mm256_i32gather_ps(m.synth_off, j2, 4);
+        const Vf oy = _mm256_i32gather_ps(m.synth_off, _mm256_add_epi32(j2, _mm256_set1_epi32(1)), 4);
+        taps_v(_mm256_add_ps(fu, ox), _mm256_add_ps(fv, oy), m.rows[0], m.cols[0], true, S.c[k]);
+    }
+    const Vf n2 = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(w[0], w[0]), _mm256_mul_ps(w[1], w[1])),
+                                _mm256_set1_ps(1e-4f));
+    _mm256_store_ps(S.wa, w[0]);
+    _mm256_store_ps(S.wb, w[1]);
+    _mm256_store_ps(S.winv, _mm256_div_ps(_mm256_set1_ps(1.0f), _mm256_sqrt_ps(n2)));
+    S.valid = valid;
+}
+
+template <bool FINITE>
+inline void synth_pairs(const QtpModel& m, const SynthSetup& S, Vf inv_q, Vi* X) {
+    const float* G = m.synth_g8;
+    const int n = m.synth_lut_size;
+    const Vf zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f), half = _mm256_set1_ps(0.5f);
+    const Vf nf = _mm256_set1_ps(static_cast<float>(n)), last = _mm256_set1_ps(static_cast<float>(n - 1));
+    const Vi lasti = _mm256_set1_epi32(n - 1);
+    const Vi chan = _mm256_mullo_epi32(_mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7), _mm256_set1_epi32(n));
+    Vi rows[2];
+    Vi P[4];
+    for (int j = 0; j < 8; ++j) {
+        const Vf ga = bilerp(G, S.c[0], j), gb = bilerp(G, S.c[1], j);
+        Vf z = _mm256_add_ps(_mm256_mul_ps(_mm256_add_ps(_mm256_mul_ps(_mm256_broadcast_ss(&S.wa[j]), _mm256_sub_ps(ga, half)),
+                                                         _mm256_mul_ps(_mm256_broadcast_ss(&S.wb[j]), _mm256_sub_ps(gb, half))),
+                                           _mm256_broadcast_ss(&S.winv[j])), half);
+        z = _mm256_min_ps(_mm256_max_ps(z, zero), one);
+        const Vf x = _mm256_min_ps(_mm256_max_ps(_mm256_sub_ps(_mm256_mul_ps(z, nf), half), zero), last);
+        const Vf xf = _mm256_floor_ps(x);
+        const Vf t = _mm256_sub_ps(x, xf);
+        const Vi i0 = _mm256_cvttps_epi32(xf);
+        const Vi i1 = _mm256_min_epi32(_mm256_add_epi32(i0, _mm256_set1_epi32(1)), lasti);
+        const Vf l0 = _mm256_i32gather_ps(m.synth_lut, _mm256_add_epi32(i0, chan), 4);
+        const Vf l1 = _mm256_i32gather_ps(m.synth_lut, _mm256_add_epi32(i1, chan), 4);
+        const Vf f = _mm256_add_ps(_mm256_mul_ps(l0, _mm256_sub_ps(one, t)), _mm256_mul_ps(l1, t));
+        rows[j & 1] = quant_row<FINITE>(f, inv_q);
+        if (j & 1) P[j >> 1] = _mm256_packs_epi32(rows[0], rows[1]);
+    }
+    pairs_of_rows(P, _mm256_castps_si256(S.valid), X);
+}
+
+// ---------------------------------------------------------------- the int8 MLP
+// One int8 dot product of four per lane, accumulated: acc + sum_k x_k * w_k, x unsigned (hidden
+// activations in [0, 127]), w signed. Exact in int32 on every path.
+inline Vi dot4(Vi acc, Vi x, Vi w) {
+#if QTP_DOT == 0
+    // |pair| <= 2 * 127 * 127 = 32258: vpmaddubsw never saturates here.
+    return _mm256_add_epi32(acc, _mm256_madd_epi16(_mm256_maddubs_epi16(x, w), _mm256_set1_epi16(1)));
+#elif QTP_DOT == 1
+    return _mm256_dpbusd_avx_epi32(acc, x, w);
+#else
+    return _mm256_dpbusd_epi32(acc, x, w);
+#endif
+}
+
+// An empty asm that takes v in a register: it keeps each accumulator one serial chain in the
+// order written (GCC otherwise reassociates the integer sums into trees whose partial sums it
+// spills to the stack).
+inline void pin(Vi& v) { asm("" : "+x"(v)); }
+
+// Layer 1: int16 pairs, both signed.
+inline Vi dot2(Vi acc, Vi x, Vi w) {
+#if QTP_DOT == 0
+    return _mm256_add_epi32(acc, _mm256_madd_epi16(x, w));
+#elif QTP_DOT == 1
+    return _mm256_dpwssd_avx_epi32(acc, x, w);
+#else
+    return _mm256_dpwssd_epi32(acc, x, w);
+#endif
+}
+
+// Four accumulators of one group (outputs 4j..4j+3) -> the group's activation word vector.
+template <bool HALF>
+inline Vi requant4(const Vi acc[4], Vf deq, Vf inv) {
+    Vi q[4];
+    for (int k = 0; k < 4; ++k) {
+        Vf y = _mm256_mul_ps(_mm256_cvtepi32_ps(acc[k]), deq);
+        if (HALF) y = _mm256_cvtph_ps(_mm256_cvtps_ph(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
+        q[k] = _mm256_cvtps_epi32(_mm256_min_ps(_mm256_mul_ps(y, inv), _mm256_set1_ps(127.0f)));
+    }
+    // packus: [o0 s0-3, o1 s0-3, o2 s0-3, o3 s0-3 | the same for s4-7]; the shuffle makes
+    // dword s = (o0, o1, o2, o3) of sample s.
+    const Vi b = _mm256_packus_epi16(_mm256_packs_epi32(q[0], q[1]), _mm256_packs_epi32(q[2], q[3]));
+    const Vi t = _mm256_setr_epi8(0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15,
+                                  0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15);
+    return _mm256_shuffle_epi8(b, t);
+}
+
+// A layer of H outputs over IN words per group (x[g][w]): layer 1 (PAIRS, int16) or hidden.
+template <int H, int IN, bool PAIRS, bool HALF>
+inline void layer(const int32_t* W, const Vi (*x)[16], Vi (*y)[16], float deq_s, float inv_s) {
+    const Vf deq = _mm256_set1_ps(deq_s), inv = _mm256_set1_ps(inv_s);
+    for (int o4 = 0; o4 < H / 4; ++o4) {
+        Vi a[4], b[4];
+        for (int k = 0; k < 4; ++k) a[k] = b[k] = _mm256_setzero_si256();
+        const int32_t* w = W + 4 * o4 * IN;
+#pragma GCC unroll 16
+        for (int g = 0; g < IN; ++g) {
+            const Vi xa = _mm256_load_si256(&x[0][g]), xb = _mm256_load_si256(&x[1][g]);
+            for (int k = 0; k < 4; ++k) {
+                const Vi wk = _mm256_set1_epi32(w[k * IN + g]);
+                if (PAIRS) { a[k] = dot2(a[k], xa, wk); b[k] = dot2(b[k], xb, wk); }
+                else { a[k] = dot4(a[k], xa, wk); b[k] = dot4(b[k], xb, wk); }
+                pin(a[k]);
+                pin(b[k]);
+            }
+        }
+        _mm256_store_si256(&y[0][o4], requant4<HALF>(a, deq, inv));
+        _mm256_store_si256(&y[1][o4], requant4<HALF>(b, deq, inv));
+    }
+}
+
+inline Vf expm1_v(Vf y) {
+    y = _mm256_min_ps(_mm256_max_ps(y, _mm256_set1_ps(-87.0f)), _mm256_set1_ps(88.0f));
+    const Vf k = _mm256_round_ps(_mm256_mul_ps(y, _mm256_set1_ps(1.44269504f)), _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    Vf r = _mm256_sub_ps(y, _mm256_mul_ps(k, _mm256_set1_ps(0.693359375f)));
+    r = _mm256_sub_ps(r, _mm256_mul_ps(k, _mm256_set1_ps(-2.12194440e-4f)));
+    Vf p = _mm256_set1_ps(1.9875691500e-4f);
+    p = _mm256_add_ps(_mm256_mul_ps(p, r), _mm256_set1_ps(1.3981999507e-3f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, r), _mm256_set1_ps(8.3334519073e-3f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, r), _mm256_set1_ps(4.1665795894e-2f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, r), _mm256_set1_ps(1.6666665459e-1f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, r), _mm256_set1_ps(5.0000001201e-1f));
+    const Vf e = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(p, _mm256_mul_ps(r, r)), r), _mm256_set1_ps(1.0f));
+    const Vi ki = _mm256_cvttps_epi32(k);   // k is integral already
+    const Vf scale = _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_add_epi32(ki, _mm256_set1_epi32(127)), 23));
+    return _mm256_sub_ps(_mm256_mul_ps(e, scale), _mm256_set1_ps(1.0f));
+}
+
+template <int OUT_SPACE>
+inline Vf decode_v(Vf y) {
+    if (OUT_SPACE == 1) return expm1_v(y);
+    if (OUT_SPACE == 2) return _mm256_mul_ps(y, y);
+    return y;
+}
+
+// The output layer: 3 outputs of both groups, decoded, stored as RGB of 16 samples.
+template <int IN, int OUT_SPACE>
+inline void output_layer(const int32_t* W, const Vi (*x)[16], float deq_s, float* rgb) {
+    Vi a[3], b[3];
+    for (int k = 0; k < 3; ++k) a[k] = b[k] = _mm256_setzero_si256();
+#pragma GCC unroll 16
+    for (int g = 0; g < IN; ++g) {
+        const Vi xa = _mm256_load_si256(&x[0][g]), xb = _mm256_load_si256(&x[1][g]);
+        for (int k = 0; k < 3; ++k) {
+            const Vi wk = _mm256_set1_epi32(W[k * IN + g]);
+            a[k] = dot4(a[k], xa, wk);
+            b[k] = dot4(b[k], xb, wk);
+            pin(a[k]);
+            pin(b[k]);
+        }
+    }
+    const Vf deq = _mm256_set1_ps(deq_s);
+    const Vi zero = _mm256_setzero_si256();
+    Vf ra[3], rb[3];
+    for (int k = 0; k < 3; ++k) {
+        ra[k] = decode_v<OUT_SPACE>(_mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_max_epi32(a[k], zero)), deq));
+        rb[k] = decode_v<OUT_SPACE>(_mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_max_epi32(b[k], zero)), deq));
+    }
+    store_rgb(rgb, ra[0], ra[1], ra[2]);
+    store_rgb(rgb + 24, rb[0], rb[1], rb[2]);
+}
+
+// ---------------------------------------------------------------- one block of 16 samples
+// Where a block's inputs come from: features [16][24], or uv, h2, d2 [16][2] (pointing at the
+// block's first sample, whole blocks: the caller pads).
+struct BlockIn {
+    const float *uv, *h2, *d2, *features;
+};
+
+template <int H, bool HALF, int OUT_SPACE, bool FINITE>
+void block16(const FastModel& F, const BlockIn& in, float* rgb) {
+    const QtpModel& m = *F.m;
+    alignas(32) Vi x1[2][16], ya[2][16], yb[2][16];
+    const Vf inv0 = _mm256_set1_ps(m.inv_s_in[0]);
+    if (in.features) {
+        for (int grp = 0; grp < 2; ++grp)
+            for (int p = 0; p < 3; ++p) feature_pairs(in.features + 8 * grp * kIn, p, inv0, x1[grp] + 4 * p);
+    } else {
+        // Every plane's taps for both groups first, then the fetches: the loads of six
+        // independent (plane, group) fetches are in flight together instead of one after the
+        // other behind their address arithmetic.
+        Taps t[2][3];
+        Vf valid[2][3];
+        SynthSetup syn[2];
+        for (int grp = 0; grp < 2; ++grp) {
+            const int s = 8 * grp;
+            Vf h0, h1, d0, d1;
+            deinterleave2(in.h2 + 2 * s, h0, h1);
+            deinterleave2(in.d2 + 2 * s, d0, d1);
+            valid[grp][0] = taps_v(h0, h1, m.rows[1], m.cols[1], false, t[grp][0]);
+            valid[grp][2] = taps_v(d0, d1, m.rows[2], m.cols[2], false, t[grp][2]);
+            Vf u0, u1;
+            deinterleave2(in.uv + 2 * s, u0, u1);
+            if (m.synth_g) synth_setup(m, u0, u1, syn[grp]);
+            else valid[grp][1] = taps_v(u0, u1, m.rows[0], m.cols[0], true, t[grp][1]);
+        }
+        for (int grp = 0; grp < 2; ++grp) {
+            Vi* X = x1[grp];
+            plane_pairs<FINITE>(m.plane8[1], t[grp][0], valid[grp][0], inv0, X);
+            if (m.synth_g) {
+                synth_pairs<FINITE>(m, syn[grp], inv0, X + 4);
+            } else {
+                plane_pairs<FINITE>(m.plane8[0], t[grp][1], valid[grp][1], inv0, X + 4);
+            }
+            plane_pairs<FINITE>(m.plane8[2], t[grp][2], valid[grp][2], inv0, X + 8);
+        }
+    }
+    layer<H, kIn / 2, true, HALF>(F.w1, x1, ya, m.deq[0], m.inv_s_in[1]);
+    layer<H, H / 4, false, HALF>(F.wl[1], ya, yb, m.deq[1], m.inv_s_in[2]);
+    layer<H, H / 4, false, HALF>(F.wl[2], yb, ya, m.deq[2], m.inv_s_in[3]);
+    output_layer<H / 4, OUT_SPACE>(F.wl[3], ya, m.deq[3], rgb);
+}
+
+// The network inputs alone (qtp_dir_inputs, and the first pass of a direction batch): h2, d2
+// of 16 directions.
+inline void dir_block(const float* wo, const float* wi, int lift, float* h2, float* d2) {
+    for (int s = 0; s < kBlock; s += 8) {
+        Vf h0, h1, d0, d1;
+        dirs_v(wo + 3 * s, wi + 3 * s, lift, h0, h1, d0, d1);
+        const Vf hl = _mm256_unpacklo_ps(h0, h1), hh = _mm256_unpackhi_ps(h0, h1);
+        const Vf dl = _mm256_unpacklo_ps(d0, d1), dh = _mm256_unpackhi_ps(d0, d1);
+        _mm256_storeu_ps(h2 + 2 * s, _mm256_permute2f128_ps(hl, hh, 0x20));
+        _mm256_storeu_ps(h2 + 2 * s + 8, _mm256_permute2f128_ps(hl, hh, 0x31));
+        _mm256_storeu_ps(d2 + 2 * s, _mm256_permute2f128_ps(dl, dh, 0x20));
+        _mm256_storeu_ps(d2 + 2 * s + 8, _mm256_permute2f128_ps(dl, dh, 0x31));
+    }
+}
+
+// Samples [b, e) of a batch, kSpan at a time. Directions are mapped for a whole span first
+// (into h2, d2 on the stack): the mapping is a long chain of divisions and square roots, and
+// the plane fetches that depend on it would otherwise wait for it block after block; over a
+// span the chains are independent and overlap. A short last block goes through zero-padded
+// copies (zero directions are the pole).
+constexpr int kSpan = 128;
+
+template <int H, bool HALF, int OUT_SPACE, bool FINITE>
+void range(const FastModel& F, const BatchIn& in, int64_t b, int64_t e, float* rgb) {
+    alignas(32) float span_h2[2 * kSpan], span_d2[2 * kSpan];
+    for (int64_t s0 = b; s0 < e; s0 += kSpan) {
+        const int64_t s1 = s0 + kSpan < e ? s0 + kSpan : e;
+        if (in.wo) {
+            for (int64_t i = s0; i < s1; i += kBlock) {
+                const int n = static_cast<int>(s1 - i < kBlock ? s1 - i : kBlock);
+                const float* wo = in.wo + 3 * i;
+                const float* wi = in.wi + 3 * i;
+                alignas(32) float pad[2][3 * kBlock];
+                if (n < kBlock) {
+                    std::memset(pad, 0, sizeof(pad));
+                    std::memcpy(pad[0], wo, sizeof(float) * 3 * n);
+                    std::memcpy(pad[1], wi, sizeof(float) * 3 * n);
+                    wo = pad[0];
+                    wi = pad[1];
+                }
+                dir_block(wo, wi, F.lift, span_h2 + 2 * (i - s0), span_d2 + 2 * (i - s0));
+            }
+        }
+        for (int64_t i = s0; i < s1; i += kBlock) {
+            const int n = static_cast<int>(s1 - i < kBlock ? s1 - i : kBlock);
+            auto at = [&](const float* p, int k) { return p ? p + static_cast<int64_t>(k) * i : nullptr; };
+            BlockIn bi{at(in.uv, 2), at(in.h2, 2), at(in.d2, 2), at(in.features, kIn)};
+            if (in.wo) {   // whole padded blocks already
+                bi.h2 = span_h2 + 2 * (i - s0);
+                bi.d2 = span_d2 + 2 * (i - s0);
+            }
+            if (n == kBlock) {
+                block16<H, HALF, OUT_SPACE, FINITE>(F, bi, rgb + 3 * i);
+                continue;
+            }
+            alignas(32) float pad[3][2 * kBlock];
+            alignas(32) float fpad[kIn * kBlock];
+            alignas(32) float out[3 * kBlock];
+            std::memset(pad, 0, sizeof(pad));
+            std::memset(fpad, 0, sizeof(fpad));
+            auto copy = [&](const float*& p, int k, float* dst) {
+                if (!p) return;
+                std::memcpy(dst, p, sizeof(float) * k * n);
+                p = dst;
+            };
+            copy(bi.uv, 2, pad[0]);
+            if (!in.wo) {
+                copy(bi.h2, 2, pad[1]);
+                copy(bi.d2, 2, pad[2]);
+            }
+            copy(bi.features, kIn, fpad);
+            block16<H, HALF, OUT_SPACE, FINITE>(F, bi, out);
+            std::memcpy(rgb + 3 * i, out, sizeof(float) * 3 * n);
+        }
+    }
+}
+
+template <int H, bool HALF, int OUT_SPACE>
+RangeFn range_fn_finite(bool finite) {
+    return finite ? range<H, HALF, OUT_SPACE, true> : range<H, HALF, OUT_SPACE, false>;
+}
+
+template <int H, bool HALF>
+RangeFn range_fn_space(int out_space, bool finite) {
+    if (out_space == 1) return range_fn_finite<H, HALF, 1>(finite);
+    if (out_space == 2) return range_fn_finite<H, HALF, 2>(finite);
+    return range_fn_finite<H, HALF, 0>(finite);
+}
+
+template <int H>
+RangeFn range_fn_width(int half, int out_space, bool finite) {
+    return half ? range_fn_space<H, true>(out_space, finite) : range_fn_space<H, false>(out_space, finite);
+}
+
+// The specialized range function: width, dequant, output space and whether the finite check
+// can be skipped are compile-time constants in it.
+RangeFn range_fn(int hidden, int half, int out_space, bool finite) {
+    switch (hidden) {
+        case 16: return range_fn_width<16>(half, out_space, finite);
+        case 32: return range_fn_width<32>(half, out_space, finite);
+        case 64: return range_fn_width<64>(half, out_space, finite);
+        default: return nullptr;
+    }
+}
+
+
+// ---------------------------------------------------------------- the roofline's micro-benchmark
+// `iters` rounds of the dot steps the kernel issues, on register operands: KIND 0 the hidden
+// layers' step (dot4: 32 int8 MACs per 256-bit step), KIND 1 layer 1's (dot2: 16 MACs).
+// Independent: 6 accumulators whose products do not depend on them (the step's throughput, the
+// roofline); dependent: one accumulator that is also the next step's activation operand (the
+// step's latency). AVX2's loops are written in assembly so that the compiler can neither share
+// the products between chains nor spill the accumulators; the VNNI forms are one instruction
+// and go through their intrinsics.
+template <int KIND>
+inline int64_t dot_steps(int64_t iters, bool dependent) {
+    Vi x = _mm256_set1_epi32(0x01020304), w = _mm256_set1_epi32(0x05060708);
+    Vi a0 = _mm256_set1_epi32(1), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0;
+#if QTP_DOT == 0
+    const Vi ones = _mm256_set1_epi16(1);
+    if (dependent) {
+        for (int64_t i = 0; i < iters; ++i) {
+            if (KIND == 0)
+                asm volatile("vpmaddubsw %[w], %[a], %%ymm8\n\tvpmaddwd %[o], %%ymm8, %%ymm8\n\tvpaddd %%ymm8, %[a], %[a]"
+                             : [a] "+x"(a0) : [w] "x"(w), [o] "x"(ones) : "xmm8");
+            else
+                asm volatile("vpmaddwd %[w], %[a], %%ymm8\n\tvpaddd %%ymm8, %[a], %[a]" : [a] "+x"(a0) : [w] "x"(w) : "xmm8");
+        }
+    } else if (KIND == 0) {
+        // Six chains, each with its own temporary, grouped by instruction: the schedule that
+        // reached the highest rate here (interleaving the three instructions per chain, or
+        // sharing temporaries, measured up to 25% slower).
+        for (int64_t i = 0; i < iters; ++i)
+            asm volatile(
+                "vpmaddubsw %[w], %[x], %%ymm8\n\tvpmaddubsw %[w], %[x], %%ymm9\n\tvpmaddubsw %[w], %[x], %%ymm10\n\t"
+                "vpmaddubsw %[w], %[x], %%ymm11\n\tvpmaddubsw %[w], %[x], %%ymm12\n\tvpmaddubsw %[w], %[x], %%ymm13\n\t"
+                "vpmaddwd %[o], %%ymm8, %%ymm8\n\tvpmaddwd %[o], %%ymm9, %%ymm9\n\tvpmaddwd %[o], %%ymm10, %%ymm10\n\t"
+                "vpmaddwd %[o], %%ymm11, %%ymm11\n\tvpmaddwd %[o], %%ymm12, %%ymm12\n\tvpmaddwd %[o], %%ymm13, %%ymm13\n\t"
+                "vpaddd %%ymm8, %[a0], %[a0]\n\tvpaddd %%ymm9, %[a1], %[a1]\n\tvpaddd %%ymm10, %[a2], %[a2]\n\t"
+                "vpaddd %%ymm11, %[a3], %[a3]\n\tvpaddd %%ymm12, %[a4], %[a4]\n\tvpaddd %%ymm13, %[a5], %[a5]"
+                : [a0] "+x"(a0), [a1] "+x"(a1), [a2] "+x"(a2), [a3] "+x"(a3), [a4] "+x"(a4), [a5] "+x"(a5)
+                : [x] "x"(x), [w] "x"(w), [o] "x"(ones)
+                : "xmm8", "xmm9", "xmm10", "xmm11", "xmm12", "xmm13");
+    } else {
+        for (int64_t i = 0; i < iters; ++i)
+            asm volatile(
+                "vpmaddwd %[w], %[x], %%ymm8\n\tvpmaddwd %[w], %[x], %%ymm9\n\tvpmaddwd %[w], %[x], %%ymm10\n\t"
+                "vpmaddwd %[w], %[x], %%ymm11\n\tvpmaddwd %[w], %[x], %%ymm12\n\tvpmaddwd %[w], %[x], %%ymm13\n\t"
+                "vpaddd %%ymm8, %[a0], %[a0]\n\tvpaddd %%ymm9, %[a1], %[a1]\n\tvpaddd %%ymm10, %[a2], %[a2]\n\t"
+                "vpaddd %%ymm11, %[a3], %[a3]\n\tvpaddd %%ymm12, %[a4], %[a4]\n\tvpaddd %%ymm13, %[a5], %[a5]"
+                : [a0] "+x"(a0), [a1] "+x"(a1), [a2] "+x"(a2), [a3] "+x"(a3), [a4] "+x"(a4), [a5] "+x"(a5)
+                : [x] "x"(x), [w] "x"(w)
+                : "xmm8", "xmm9", "xmm10", "xmm11", "xmm12", "xmm13");
+    }
+#else
+    for (int64_t i = 0; i < iters; ++i) {
+        if (dependent) {
+            a0 = KIND == 0 ? dot4(a0, a0, w) : dot2(a0, a0, w);
+            pin(a0);
+            continue;
+        }
+        a0 = KIND == 0 ? dot4(a0, x, w) : dot2(a0, x, w);
+        a1 = KIND == 0 ? dot4(a1, x, w) : dot2(a1, x, w);
+        a2 = KIND == 0 ? dot4(a2, x, w) : dot2(a2, x, w);
+        a3 = KIND == 0 ? dot4(a3, x, w) : dot2(a3, x, w);
+        a4 = KIND == 0 ? dot4(a4, x, w) : dot2(a4, x, w);
+        a5 = KIND == 0 ? dot4(a5, x, w) : dot2(a5, x, w);
+        asm("" : "+x"(a0), "+x"(a1), "+x"(a2), "+x"(a3), "+x"(a4), "+x"(a5), "+x"(x));
+    }
+#endif
+    const Vi s = _mm256_xor_si256(_mm256_xor_si256(_mm256_xor_si256(a0, a1), _mm256_xor_si256(a2, a3)),
+                                  _mm256_xor_si256(a4, a5));
+    return _mm256_extract_epi32(s, 0);
+}
+
+// A dependent chain of vpaddd (one cycle of latency on every x86 core): the clock the other
+// figures run at. iters * 4 additions.
+inline int64_t add_chain(int64_t iters) {
+    Vi a = _mm256_set1_epi32(1);
+    const Vi b = _mm256_set1_epi32(3);
+    for (int64_t i = 0; i < iters; ++i)
+        asm volatile("vpaddd %[b], %[a], %[a]\n\tvpaddd %[b], %[a], %[a]\n\tvpaddd %[b], %[a], %[a]\n\t"
+                     "vpaddd %[b], %[a], %[a]" : [a] "+x"(a) : [b] "x"(b));
+    return _mm256_extract_epi32(a, 0);
+}
+
+// Steps done: iters (dependent) or 6 * iters; kind 2: the clock's add chain (4 * iters).
+inline int64_t dot_bench(int kind, bool dependent, int64_t iters) {
+    if (kind == 2) return add_chain(iters);
+    return kind == 0 ? dot_steps<0>(iters, dependent) : dot_steps<1>(iters, dependent);
+}
