@@ -20,12 +20,14 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import roofline
 from bench.results import commit, jsonable, machine, output_json, sized, versions
 from bench.timing import interleaved
 from infer_cuda import emulator as emu
 from bench import onnx_peer
 from infer_cuda import kernel
 from bench.synthetic import random_export
+from pipeline.reference import layer_sizes as ref_layer_sizes
 from pipeline.config import load_config
 from pipeline.console import get_logger
 from pipeline.io import write_json_atomic, write_text_atomic
@@ -58,6 +60,124 @@ def rate(entry: dict, n: int) -> dict:
 def bit_diff(a, b) -> int:
     return int(np.count_nonzero(np.ascontiguousarray(a, np.float32).view(np.uint32)
                                 != np.ascontiguousarray(b, np.float32).view(np.uint32)))
+
+
+def scene_frame(w: int, h: int, tiles: float = 8.0, light=(-0.35, 0.5, 0.6)):
+    """What a renderer asks of the material in one frame: the plane z = 0 under a perspective
+    camera 30° above it, the material tiled `tiles` times across the visible patch, one
+    directional light. uv [N, 2] (coherent, raster order), wo towards the camera per pixel,
+    wi constant; float32."""
+    el = math.radians(30.0)
+    o = np.array([0.0, -math.cos(el), math.sin(el)]) * 2.0
+    f = -o / np.linalg.norm(o)
+    left = np.cross([0.0, 0.0, 1.0], f)
+    left /= np.linalg.norm(left)
+    up = np.cross(f, left)
+    tx = math.tan(math.radians(40.0) / 2)
+    gx, gy = np.meshgrid(1 - 2 * (np.arange(w) + 0.5) / w, 1 - 2 * (np.arange(h) + 0.5) / h)
+    d = f + left * (gx.reshape(-1, 1) * tx) + up * (gy.reshape(-1, 1) * tx * h / w)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    t = -o[2] / np.minimum(d[:, 2], -1e-6)
+    p = o + d * t[:, None]
+    uv = (p[:, :2] * tiles / 2.0).astype(np.float32)
+    wi = np.broadcast_to(np.asarray(light, np.float64) / np.linalg.norm(light), d.shape)
+    return uv, np.ascontiguousarray(-d, np.float32), np.ascontiguousarray(wi, np.float32)
+
+
+def fast_path(export: Path, n: int, warmup: int, repeats: int, seed: int = 0, threads=(1, 2)) -> dict:
+    """The compiled emulator against this machine's roofline (bench/roofline.py): evaluate from
+    directions on a frame of random inputs and on a rendered plane (coherent uv, one light), for
+    widths 16, 32 (the export's, or a random one of its shape) and 64, on 1 and on all threads;
+    from directions against from network inputs; synthesized U against tiled. Wall time,
+    median of `repeats` interleaved, the output array preallocated (what a renderer reusing its
+    buffers sees; a fresh array adds its page faults)."""
+    m = roofline.measure()
+    res = {"roofline": m, "roofline_samples_per_s": roofline.summary(m), "frames": {}}
+    side = int(math.sqrt(n / (16 / 9)))
+    w, h = (1920, 1080) if n >= FRAME_1080P else (int(side * 16 / 9), side)
+    rng = np.random.default_rng(seed)
+    k = w * h
+    frames = {
+        "random": (rng.uniform(0, 1, (k, 2)).astype(np.float32), rng.normal(size=(k, 3)).astype(np.float32),
+                   rng.normal(size=(k, 3)).astype(np.float32)),
+        "scene": scene_frame(w, h)}
+    res["frame_pixels"] = [w, h]
+    out = np.empty((k, 3), np.float32)
+    base = emu.load(export)
+    hidden = base.model.layer_sizes[1]
+    tmp = tempfile.TemporaryDirectory(prefix="infer-fast-")
+    exports = {}
+    for width in (16, 32, 64):
+        exports[width] = export if width == hidden else random_export(
+            Path(tmp.name) / f"w{width}", seed=seed, resolution=base.model.plane_u.shape[1],
+            hd_resolution=base.model.plane_h.shape[1], sizes=ref_layer_sizes(width))
+    rows = []
+    for width, ex in exports.items():
+        for t in threads:
+            em = emu.load(ex, threads=t)
+            peak = roofline.peak(m, width, t if t > 1 else 1) if t in (1, m["threads"]) else None
+            calls = {name: (lambda f=f: em.evaluate(*f, out=out)) for name, f in frames.items()}
+            timed_ = interleaved(list(calls.values()), warmup, repeats)
+            for (name, _), e in zip(calls.items(), timed_):
+                rate(e, k)
+                e["roofline_samples_per_s"] = peak
+                e["fraction_of_roofline"] = e["samples_per_s"] / peak if peak else None
+                rows.append({"width": width, "threads": t, "frame": name, **e})
+                log.info(f"fast path: width {width}, {t} thread(s), {name} frame: {e['samples_per_s'] / 1e6:.1f} M "
+                         f"samples/s from directions, {100 * (e['fraction_of_roofline'] or 0):.0f}% of the roofline "
+                         f"({(peak or 0) / 1e6:.1f} M/s)")
+    res["evaluate"] = rows
+    # From directions against from network inputs, and synthesized U against tiled, at all threads.
+    em = emu.load(export)
+    syn = {}
+    for name, (uv, wo, wi) in frames.items():
+        h2, d2 = em.network_inputs(wo, wi)
+        fns = [lambda: em.evaluate(uv, wo, wi, out=out), lambda: em.infer(uv, h2, d2, out=out)]
+        ratios = {}
+        if em.model.synthesis is not None:
+            es = emu.load(export, synthesis=True)
+            fns.append(lambda: es.evaluate(uv, wo, wi, out=out))
+        t_ = [rate(e, k) for e in interleaved(fns, warmup, repeats)]
+        ratios["evaluate_over_network_inputs"] = t_[0]["median_s"] / t_[1]["median_s"]
+        if len(t_) > 2:
+            ratios["synthesized_over_tiled"] = t_[2]["median_s"] / t_[0]["median_s"]
+            ratios["synthesized"] = t_[2]
+        ratios["evaluate"], ratios["network_inputs"] = t_[0], t_[1]
+        syn[name] = ratios
+        log.info(f"fast path: {name} frame: from directions {ratios['evaluate_over_network_inputs']:.2f}x the time "
+                 f"from network inputs" + (f", synthesized U {ratios['synthesized_over_tiled']:.2f}x tiled"
+                                            if "synthesized_over_tiled" in ratios else ""))
+    res["ratios"] = syn
+    res["threads"] = em.threads
+    tmp.cleanup()
+    return res
+
+
+def traced_frame(export: Path, w: int, h: int, repeats: int) -> dict | None:
+    """Wall time of a traced w x h render of the patch (bench/render.py's camera and light,
+    compiled shell tracer, no shadow rays): the neural renderer end to end, and its parts."""
+    from bench.render import camera
+    from infer_cuda import neural_render as nr
+    from pipeline.config import load_config
+
+    em = emu.load(export)
+    height = em.model.height
+    if height is None:
+        return None
+    rc = load_config("default").render
+    cam = camera(rc)
+    cam = nr.Camera(cam.kind, cam.origin, cam.target, cam.up, cam.fov, pixels=(w, h))
+    wi = np.asarray(rc.light, np.float64) / np.linalg.norm(rc.light)
+    evaluate = lambda uv, wo, wi_: em.evaluate(uv, wo, wi_)   # noqa: E731
+    runs = []
+    for _ in range(max(1, repeats)):
+        im = nr.render(evaluate, height, cam, wi, trace=True, shadows=False, tracer="compiled")
+        runs.append(im.seconds)
+    med = {key: float(np.median([r[key] for r in runs])) for key in runs[0]}
+    return {"pixels": [w, h], "hit_pixels": int(im.mask.sum()), "seconds_median": med,
+            "runs": runs, "threads": em.threads,
+            "note": "nr.render: camera rays (numpy), compiled shell tracer, then the emulator's evaluate on the hits "
+                    "and numpy around it; wall seconds"}
 
 
 def run(export: Path | None, samples: int, numpy_samples: int, warmup: int, repeats: int, seed: int = 0) -> dict:
@@ -196,6 +316,8 @@ def run(export: Path | None, samples: int, numpy_samples: int, warmup: int, repe
     else:
         res["gpu"] = {"available": False, "note": "no NVIDIA GPU on this machine: kernel not run (it compiles; "
                                                   "see infer_cuda/gpu_check.sh)"}
+    res["fast_path"] = fast_path(export, samples, warmup, repeats, seed)
+    res["traced_frame"] = traced_frame(export, *res["fast_path"]["frame_pixels"], max(1, repeats // 2))
     res["load_average_after"] = list(os.getloadavg())
     res["machine"] = machine()
     res["versions"] = versions()
@@ -287,6 +409,31 @@ def markdown(res: dict) -> str:
                 {"threads": t, "median_M_samples_per_s": sc[t]["samples_per_s"] / 1e6,
                  "spread_ms": tables.spread([x * 1e3 for x in sc[t]["repeat_s"]]),
                  "M_samples_per_cpu_s": sc[t]["samples_per_cpu_s"] / 1e6} for t in ("1", "2")])))
+    fp = res.get("fast_path")
+    if fp:
+        rl = fp["roofline"]
+        sections_extra.append(("Roofline: the kernel's dot-product instructions (bench/roofline.py)", pd.DataFrame([
+            {"instruction": {"step": "hidden layers' int8 step (32 MACs)", "pair": "layer 1's int16 step (16 MACs)"}[k],
+             "G per s, 1 thread": e["independent_per_s_1"] / 1e9,
+             f"G per s per thread, {rl['threads']} threads": e[f"independent_per_s_{rl['threads']}"] / 1e9,
+             "cycles each (1 thread)": e["cycles_per_op_independent_1"], "latency cycles": e["latency_cycles"]}
+            for k, e in rl["instructions"].items()])))
+        sections_extra.append(("Compiled emulator against the roofline: evaluate(uv, wo, wi) from directions, "
+                               f"{fp['frame_pixels'][0]}x{fp['frame_pixels'][1]} frame", pd.DataFrame([
+            {"width": r["width"], "threads": r["threads"], "frame": r["frame"],
+             "M samples/s (median)": r["samples_per_s"] / 1e6,
+             "spread ms": tables.spread([x * 1e3 for x in r["repeat_s"]]),
+             "roofline M samples/s": (r["roofline_samples_per_s"] or math.nan) / 1e6,
+             "fraction of roofline": r["fraction_of_roofline"] if r["fraction_of_roofline"] is not None else math.nan}
+            for r in fp["evaluate"]])))
+        sections_extra.append(("Ratios of wall time (all threads, interleaved)", pd.DataFrame([
+            {"frame": name, "from directions / from network inputs": v["evaluate_over_network_inputs"],
+             "synthesized U / tiled U": v.get("synthesized_over_tiled", math.nan)}
+            for name, v in fp["ratios"].items()])))
+    tf = res.get("traced_frame")
+    if tf:
+        sections_extra.append((f"Traced render, {tf['pixels'][0]}x{tf['pixels'][1]} (neural_render, compiled tracer)",
+                                pd.DataFrame([{"part": k, "ms (median)": v * 1e3} for k, v in tf["seconds_median"].items()])))
     ops = {g: res["backends"].get(f"onnxruntime_{g}", {}).get("optimized_graph_ops") for g in onnx_peer.GRAPHS}
     gpu = res.get("gpu", {})
     notes = ["end_to_end: from network inputs (uv, h2, d2) to RGB, the kernel's work; mlp: 24 "
@@ -294,6 +441,10 @@ def markdown(res: dict) -> str:
              "inside the compiled path. Wall time unless named CPU.",
              f"Export: {res['export_source']} ({res['export']}).",
              f"Load average before: {', '.join(f'{x:.2f}' for x in res['load_average_before'])}.",
+             "Roofline: the samples per second the int8 network would reach if its dot-product instructions ran "
+             "at the rate this machine's micro-benchmark measured and nothing else cost anything "
+             "(docs/benchmarks.md); a fraction is a measured rate over it. The scene frame is a tiled plane "
+             "under a perspective camera (coherent uv, one light), the random frame uniform inputs.",
              "GPU: " + (gpu.get("note") or ("ran" if "error" not in gpu else gpu["error"]))]
     for g, o in ops.items():
         if o:

@@ -1,0 +1,91 @@
+"""The roofline of the compiled emulator on this machine: how many samples per second the int8
+network could reach if the dot-product instructions it issues ran at their measured peak and
+nothing else cost anything.
+
+The micro-benchmark (qtp_dot_bench in infer_cuda/qtp_cpu.cpp) runs the kernel's own instruction
+sequences on register operands, on 1 thread and on all threads at once:
+- "step": the hidden and output layers' dot product of four, 8 lanes (AVX2: vpmaddubsw +
+  vpmaddwd + vpaddd; VNNI: vpdpbusd), 32 int8 multiply-adds;
+- "pair": layer 1's dot product of two int16, 8 lanes (vpmaddwd + vpaddd; VNNI: vpdpwssd), 16;
+each as 6 independent chains (its throughput: the roofline) and as one dependent chain (its
+latency), beside a dependent vpaddd chain whose one-cycle latency gives the clock.
+
+A sample of a 24-H-H-H-3 network issues 1.5 H pair operations (H outputs x 12 int16 pairs, per 8
+lanes) and H²/16 + 3H/32 steps, so the roofline per thread is 1 / (pairs / pair rate + steps /
+step rate), and on T threads T times that at the per-thread rates measured with T threads
+running. A figure's fraction of it is its samples per second over the roofline's.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+
+from infer_cuda import emulator as emu
+
+KINDS = {"step": 0, "pair": 1, "clock": 2}
+
+
+def _threads() -> int:
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, n)
+
+
+def _rate(lib, isa: int, kind: int, dependent: bool, iters: int, threads: int, repeats: int) -> float:
+    """Best of `repeats`: operations per second per thread."""
+    best = 0.0
+    ops = iters * (4 if kind == 2 else (1 if dependent else 6))
+    for _ in range(repeats):
+        s = ctypes.c_double(0.0)
+        used = lib.qtp_dot_bench(isa, kind, int(dependent), iters, threads, ctypes.byref(s))
+        if used < 0:
+            raise RuntimeError(f"qtp_dot_bench: isa {emu.ISA_NAMES.get(isa, isa)} not available here")
+        best = max(best, ops / max(s.value, 1e-12))
+    return best
+
+
+def measure(isa: str = "auto", iters: int = 20_000_000, repeats: int = 5, threads: int | None = None) -> dict:
+    """The micro-benchmark's rates on 1 thread and on `threads` (default: the cores this process
+    may use) at once, per thread; and the clock (from the add chain, 1 thread)."""
+    lib = emu.native_library()
+    code = lib.qtp_isa_resolve(emu.ISAS[isa])
+    if code < 0 or emu.ISA_NAMES[code] == "scalar":
+        raise RuntimeError(f"roofline: isa {isa!r} resolves to {emu.ISA_NAMES.get(code, code)}, which has no "
+                           f"SIMD dot product to measure")
+    threads = threads or _threads()
+    out = {"isa": emu.ISA_NAMES[code], "threads": threads, "iters": iters, "repeats": repeats, "instructions": {}}
+    for name in ("step", "pair"):
+        k = KINDS[name]
+        e = {"dependent_per_s_1": _rate(lib, code, k, True, iters // 4, 1, repeats),
+             "independent_per_s_1": _rate(lib, code, k, False, iters // 6, 1, repeats)}
+        e[f"independent_per_s_{threads}"] = _rate(lib, code, k, False, iters // 6, threads, repeats)
+        out["instructions"][name] = e
+    clock = _rate(lib, code, KINDS["clock"], True, iters // 4, 1, repeats)
+    out["clock_hz"] = clock
+    for name, e in out["instructions"].items():
+        e["cycles_per_op_independent_1"] = clock / e["independent_per_s_1"]
+        e["latency_cycles"] = clock / e["dependent_per_s_1"]
+    out["note"] = ("rates are operations per second per thread, best of the repeats; an operation covers 8 lanes: "
+                   "a step is 32 int8 multiply-adds, a pair 16; clock_hz from a dependent vpaddd chain")
+    return out
+
+
+def ops_per_sample(hidden: int) -> dict:
+    """The pair operations and steps one sample of a 24-H-H-H-3 network issues (per 8 lanes),
+    and its multiply-adds."""
+    return {"pair": 1.5 * hidden, "step": hidden * hidden / 16 + 3 * hidden / 32,
+            "macs": 24 * hidden + 2 * hidden * hidden + 3 * hidden}
+
+
+def peak(m: dict, hidden: int, threads: int = 1) -> float:
+    """The roofline in samples per second for width `hidden` on 1 or m['threads'] threads."""
+    key = "independent_per_s_1" if threads == 1 else f"independent_per_s_{threads}"
+    ops = ops_per_sample(hidden)
+    ins = m["instructions"]
+    per_sample_s = ops["pair"] / ins["pair"][key] + ops["step"] / ins["step"][key]
+    return threads / per_sample_s
+
+
+def summary(m: dict, widths=(16, 32, 64)) -> dict:
+    """Peak samples per second per width, on 1 thread and on all of them."""
+    return {str(h): {"1": peak(m, h, 1), str(m["threads"]): peak(m, h, m["threads"]),
+                     "macs_per_sample": ops_per_sample(h)["macs"]} for h in widths}
