@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import re
 import types
@@ -336,6 +337,7 @@ def _build(cls, path: str, data, extra: Mapping | None = None):
         if name in ("params", "sets"):
             if not isinstance(value, Mapping):
                 raise ConfigError(f"{key}: expected a mapping, got {value!r}")
+            _check_finite_leaves(key, value)
             kwargs[name] = _freeze(value)
             continue
         if f.type == "tuple":
@@ -347,11 +349,29 @@ def _build(cls, path: str, data, extra: Mapping | None = None):
             raise ConfigError(f"{key}: {value!r} is not allowed; choose one of "
                               f"{', '.join(map(str, meta['choices']))}")
         lo, hi = meta.get("lo"), meta.get("hi")
+        if isinstance(value, float) and value != value:   # NaN compares False with every bound
+            raise ConfigError(f"{key}: nan is not a number; give a finite value"
+                              + (f" in [{lo}, {hi}]" if lo is not None and hi is not None else ""))
         if (lo is not None and value < lo) or (hi is not None and value > hi):
             rng = f"[{lo if lo is not None else '-inf'}, {hi if hi is not None else 'inf'}]"
             raise ConfigError(f"{key}: {value!r} is out of range; allowed {rng}")
         kwargs[name] = value
     return cls(**kwargs)
+
+
+def _check_finite_leaves(path: str, value) -> None:
+    """Every number in a free-form mapping (material.params) is finite: a NaN or infinite
+    parameter would render a dataset of non-finite samples."""
+    if isinstance(value, Mapping):
+        for k, v in value.items():
+            _check_finite_leaves(f"{path}.{k}", v)
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            _check_finite_leaves(f"{path}[{i}]", v)
+    elif isinstance(value, float) and not math.isfinite(value):
+        raise ConfigError(f"{path}: {value!r} is not a finite number")
+    elif isinstance(value, str) and value.strip().lower().lstrip("+-.") in ("nan", "inf", "infinity"):
+        raise ConfigError(f"{path}: {value!r} is not a finite number")
 
 
 def _merge(base: dict, over: Mapping, path: str) -> dict:

@@ -48,6 +48,12 @@ def _write(tmp_path, text):
     (["nosuch.key=1"], "nosuch"),                            # unknown section
     (["material.output_space=srgb"], "materials.leather.output_space"),
     (["train.lr_min=0.1", "train.lr_max=0.01"], "train.lr_min"),
+    (["train.lr_max=nan"], "train.lr_max"),                  # NaN passes every comparison
+    (["train.lr_min=.nan"], "train.lr_min"),
+    (["synth.height_scale=nan"], "synth.height_scale"),
+    (["material.params.specular=inf"], "materials.leather.params.specular"),   # a string 'inf'
+    (["material.params.specular=.inf"], "materials.leather.params.specular"),  # YAML's float
+    (["material.params.roughness=-.nan"], "materials.leather.params.roughness"),
 ])
 def test_bad_values_name_the_key(overrides, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
@@ -102,6 +108,8 @@ def test_unknown_key_in_file(tmp_path):
     (["--set", "synth.n_dirs=1000"], "synth.n_dirs"),
     (["--material", "wood"], "material"),
     (["--set", "train.bogus=1"], "train.bogus"),
+    (["--set", "train.lr_max=nan"], "train.lr_max"),
+    (["--set", "material.params.specular=inf"], "params.specular"),
 ])
 def test_cli_exit_code_2(tmp_path, args, key):
     # pipeline's own demo stage exercises the shared CLI without depending on the other stages.
