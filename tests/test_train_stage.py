@@ -338,3 +338,38 @@ def test_interpolated_targets_native_torch_and_grid_points(tmp_path):
         raise ValueError("bad batch")
     with pytest.raises(ValueError, match="bad batch"):
         list(prefetched(boom, 3))
+
+
+def _flip_byte(path, at: float = 0.6):
+    raw = bytearray(path.read_bytes())
+    raw[int(len(raw) * at)] ^= 0x40      # inside the tensor data, past the header
+    path.write_bytes(bytes(raw))
+
+
+def test_damaged_checkpoint_is_never_resumed(tmp_path):
+    """A byte flipped in checkpoint.pt (the fault a review planted: it was resumed silently and
+    a weight became 15.75): the checksum finds it, training resumes from the checkpoint before
+    it and ends with the uninterrupted run's bytes; both damaged: epoch 0. A damaged model.pt
+    is refused by its loader with one message naming the file."""
+    ds = fake_dataset()
+    tc = small_config()
+    full = train(ds, tc, "linear")
+    export_model(full.model, _meta(ds), tmp_path / "full")
+    key = {"config": "k", "dataset": ds.hash}
+    run = tmp_path / "run"
+    train(ds, tc, "linear", out=run, resume_key=key, stop_after_epochs=2)
+    assert (run / "checkpoint.pt").is_file() and (run / "checkpoint.prev.pt").is_file()
+    assert (run / "checkpoint.pt").read_bytes().startswith(b"QTP-CHECKED-TORCH 1\n")
+    _flip_byte(run / "checkpoint.pt")
+    res = train(ds, tc, "linear", out=run, resume_key=key)
+    assert res.resumed_from == 1
+    export_model(res.model, _meta(ds), tmp_path / "resumed")
+    assert _export_bytes(tmp_path / "resumed") == _export_bytes(tmp_path / "full")
+    train(ds, tc, "linear", out=tmp_path / "run2", resume_key=key, stop_after_epochs=2)
+    for name in ("checkpoint.pt", "checkpoint.prev.pt"):
+        _flip_byte(tmp_path / "run2" / name)
+    assert train(ds, tc, "linear", out=tmp_path / "run2", resume_key=key).resumed_from == 0
+    save_trained(tmp_path / "model.pt", full.model, _meta(ds))
+    _flip_byte(tmp_path / "model.pt")
+    with pytest.raises(ValueError, match="model.pt: checksum mismatch"):
+        load_model_file(tmp_path / "model.pt")

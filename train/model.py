@@ -2,6 +2,7 @@
 24→32→32→32→3 bias-free ReLU MLP with Brevitas int8 QAT (or the same network in plain fp32)."""
 from __future__ import annotations
 
+import hashlib
 import io
 import math
 from pathlib import Path
@@ -361,12 +362,36 @@ def restore_quantizer_state(model: TriplePlaneModel, state: list) -> None:
             sc.value.copy_(st["value"])
 
 
+# Checkpoints and model.pt start with this line and the sha256 (hex) of the torch.save bytes
+# after it: a byte flipped anywhere in the file is found before the file is used.
+CHECKED_MAGIC = b"QTP-CHECKED-TORCH 1\n"
+
+
+class DamagedFile(ValueError):
+    """A checked torch file whose bytes no longer match their checksum."""
+
+
 def save_torch_atomic(path: Path, payload: dict) -> None:
-    """torch.save into a temporary file, then rename (checkpoints and model.pt)."""
+    """torch.save into a temporary file behind a checksum header, then rename (checkpoints
+    and model.pt)."""
     buf = io.BytesIO()
     torch.save(payload, buf)
+    data = buf.getvalue()
     with atomic_write(path, "wb") as f:
-        f.write(buf.getvalue())
+        f.write(CHECKED_MAGIC + hashlib.sha256(data).hexdigest().encode() + b"\n" + data)
+
+
+def load_torch_checked(path) -> object:
+    """What save_torch_atomic wrote, once its checksum matches (DamagedFile otherwise). A file
+    from before the header (plain torch.save) is read as it is."""
+    raw = Path(path).read_bytes()
+    data = raw
+    if raw.startswith(CHECKED_MAGIC):
+        head = len(CHECKED_MAGIC)
+        digest, sep, data = raw[head:head + 64], raw[head + 64:head + 65], raw[head + 65:]
+        if sep != b"\n" or hashlib.sha256(data).hexdigest().encode() != digest:
+            raise DamagedFile(f"{path}: checksum mismatch, the file was damaged after it was written")
+    return torch.load(io.BytesIO(data), map_location="cpu", weights_only=False)
 
 
 def save_trained(path, model: TriplePlaneModel, meta: dict) -> None:
@@ -386,7 +411,9 @@ def load_model_file(path) -> tuple[TriplePlaneModel, dict]:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: trained model missing (run `python -m train`)")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
+        payload = load_torch_checked(path)
+    except DamagedFile as e:
+        raise ValueError(f"{e}; train again (make train FORCE=1)") from None
     except Exception as e:
         raise ValueError(f"{path}: unreadable model file ({type(e).__name__}: {e})") from None
     if not isinstance(payload, dict) or payload.get("format") != MODEL_FORMAT or \

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 import queue
 import threading
 import time
@@ -23,12 +24,12 @@ from pipeline.reference import decode
 
 from .data import EvalSet, TrainSamples
 from .fastpath import LOSS_SPACES
-from .model import (FUSED, NATIVE, TriplePlaneModel, quantizer_state, restore_quantizer_state,
-                    save_torch_atomic)
+from .model import (FUSED, NATIVE, DamagedFile, TriplePlaneModel, load_torch_checked, quantizer_state,
+                    restore_quantizer_state, save_torch_atomic)
 
 from .files import LOG_FILE  # noqa: E402
 LOG_COLUMNS = ("epoch", "samples", "wall_s", "loss", "lr", "val_psnr", "bad_steps")
-from .files import CHECKPOINT  # noqa: E402
+from .files import CHECKPOINT, CHECKPOINT_PREV  # noqa: E402
 CHECKPOINT_FORMAT = "qtp-train-checkpoint"
 
 
@@ -174,10 +175,19 @@ def eval_psnr(model: TriplePlaneModel, held: EvalSet, output_space: str,
 
 
 def _load_checkpoint(path: Path, resume_key: dict, log):
+    """The newest checkpoint that is intact and of this run; a damaged one (checksum) falls
+    back to the one before it (CHECKPOINT_PREV), then to epoch 0, with one line each."""
     if not path.is_file():
         return None
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
+        ck = load_torch_checked(path)
+    except DamagedFile as e:
+        prev = path.with_name(CHECKPOINT_PREV)
+        if prev.is_file() and path.name != CHECKPOINT_PREV:
+            log.warning(f"{e}; resuming from the one before it, {prev.name}")
+            return _load_checkpoint(prev, resume_key, log)
+        log.warning(f"{e}; starting from epoch 0")
+        return None
     except Exception as e:  # truncated or foreign file: start over, say so
         log.warning(f"{path}: unreadable checkpoint ({type(e).__name__}: {e}); starting from epoch 0")
         return None
@@ -292,6 +302,8 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
                  + (f", validation PSNR {psnr:.2f} dB" if psnr is not None else ""))
         if out is not None:
             write_log_csv(Path(out) / LOG_FILE, res.log)
+            if ck_path.is_file():   # kept: resumed from if the new one is ever found damaged
+                os.replace(ck_path, ck_path.with_name(CHECKPOINT_PREV))
             save_torch_atomic(ck_path, {
                 "format": CHECKPOINT_FORMAT, "resume_key": resume_key, "epoch": epoch + 1,
                 "model": model.state_dict(), "quantizers": quantizer_state(model),
