@@ -16,7 +16,9 @@ import hashlib
 import os
 import re
 import shutil
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -414,14 +416,48 @@ def interrupted(name: str, where: Path | None = None) -> int:
     return EXIT_INTERRUPTED
 
 
+_INTERRUPT = {"pending": False}
+
+
+def _on_sigint(signum, frame):
+    # Ctrl-C raises KeyboardInterrupt where the program is, and, should that land in a bare
+    # `except:` (Brevitas' __init__ wraps a torch call in one, so an interrupt during its import
+    # was swallowed and the stage ran to the end), raises it again every half second until it
+    # gets through.
+    _INTERRUPT["pending"] = True
+    signal.setitimer(signal.ITIMER_REAL, 0.5, 0.5)
+    raise KeyboardInterrupt
+
+
+def _on_alarm(signum, frame):
+    if _INTERRUPT["pending"]:
+        raise KeyboardInterrupt
+
+
+def catch_interrupts() -> None:
+    """Install the Ctrl-C handling of the CLIs (before any heavy import). Main thread only."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, _on_sigint)
+        signal.signal(signal.SIGALRM, _on_alarm)
+
+
+def _interrupt_seen() -> None:
+    """The interrupt got through: no more re-raising while the CLI reports it."""
+    if _INTERRUPT["pending"]:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        _INTERRUPT["pending"] = False
+
+
 def cli_main(name: str, main, argv=None) -> int:
     """Run a non-stage command main(argv) -> int with the stages' handling of user errors and
     Ctrl-C (benchmarks, reports, the build CLIs)."""
+    catch_interrupts()
     try:
         return int(main(argv) or 0)
     except UserError as e:
         return report_user_error(e, name)
     except KeyboardInterrupt:
+        _interrupt_seen()
         return interrupted(name)
 
 
@@ -431,6 +467,7 @@ def stage_main(stage: Stage, argv=None, add_arguments=None, configure=None) -> i
     from the parsed arguments with configure(stage, args) -> Stage. A UserError anywhere below
     (config, dataset, export, build, training) prints one line and exits with its code; Ctrl-C
     prints what was kept and exits 130."""
+    catch_interrupts()
     ap = parser(cli_name(stage), (type(stage).__doc__ or "").strip())
     if add_arguments:
         add_arguments(ap)
@@ -448,5 +485,6 @@ def stage_main(stage: Stage, argv=None, add_arguments=None, configure=None) -> i
     except UserError as e:
         return report_user_error(e, stage.name)
     except KeyboardInterrupt:
+        _interrupt_seen()
         return interrupted(stage.name, ctx.out if ctx else None)
     return 0

@@ -1,7 +1,9 @@
 """A tiny stage that exercises the runner end to end (used by tests and as an example).
 
 It reads the `bench` section, copies an optional input file and writes a summary; with
-BTF_DEMO_SLEEP set it sleeps half-way so a test can kill it mid-run.
+BTF_DEMO_SLEEP set it sleeps half-way so a test can kill it mid-run; with BTF_DEMO_SWALLOW the
+first part of that sleep sits in a bare `except:`, as a library's import can (Brevitas' does),
+so a Ctrl-C there is swallowed once.
 """
 from __future__ import annotations
 
@@ -34,6 +36,11 @@ class DemoStage(Stage):
         delay = float(os.environ.get("BTF_DEMO_SLEEP", "0"))
         if delay:
             (ctx.root / "demo_started").write_text(str(n))
+            if os.environ.get("BTF_DEMO_SWALLOW"):
+                try:
+                    time.sleep(delay / 2)
+                except:  # noqa: E722 -- the point: what a bare except in a library does
+                    pass
             time.sleep(delay)
         data = [Path(p).read_text() for p in self.inputs(ctx)]
         write_json_atomic(ctx.out / "summary.json", {"repeats": ctx.cfg.bench.repeats, "inputs": data})

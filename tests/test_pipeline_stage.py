@@ -192,3 +192,26 @@ def test_a_moved_build_folder_stays_up_to_date(tmp_path):
     moved = tmp_path / "b" / "smoke" / "leather" / "extra.txt"
     r = demo(tmp_path / "b", env={"BTF_DEMO_INPUT": str(moved)})
     assert "up to date" in r.stderr and runs(tmp_path / "b") == 1
+
+
+def test_ctrl_c_swallowed_by_a_bare_except_still_stops(tmp_path):
+    """A Ctrl-C that lands in a library's bare `except:` (Brevitas' import has one; bench ran to
+    the end and exited 0) is raised again until it gets through: exit 130 within seconds, one
+    line, no traceback, no stamp."""
+    root = tmp_path / "smoke" / "leather"
+    env = dict(os.environ, BTF_DEMO_SLEEP="20", BTF_DEMO_SWALLOW="1")
+    p = subprocess.Popen([sys.executable, "-m", "tests.demo_stage", "--profile", "smoke",
+                          "--build-dir", str(tmp_path)], cwd=REPO, env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not (root / "demo_started").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    assert (root / "demo_started").exists(), "the demo stage did not start"
+    time.sleep(0.3)
+    t0 = time.time()
+    p.send_signal(signal.SIGINT)
+    err = p.communicate(timeout=15)[1]
+    assert p.returncode == 130, err
+    assert time.time() - t0 < 5
+    assert "Traceback" not in err and "interrupted" in err
+    assert not (root / "demo" / ".stamp.json").exists()
