@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
 import hashlib
 import os
 import re
@@ -27,7 +28,7 @@ import yaml
 
 from . import codegraph
 from .config import REPO_ROOT, Config, ConfigError, build_root, load_config, section_hash
-from .errors import EXIT_INTERRUPTED, UserError
+from .errors import EXIT_INTERRUPTED, EXIT_USER, UserError
 from .console import get_logger
 from .io import TMP_PREFIX, read_json, sha256_file, write_json_atomic, write_text_atomic
 
@@ -408,6 +409,23 @@ def report_user_error(e: UserError, name: str) -> int:
     return e.exit_code
 
 
+# Write failures a user can act on (a full disk, a read-only or foreign folder): one line.
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM}
+
+
+def report_os_error(e: OSError, name: str) -> int:
+    """One line for a failed write: the path, the system's reason and what to do. Nothing
+    written so far is lost: outputs are atomic, a rerun resumes."""
+    if e.errno in (errno.ENOSPC, errno.EDQUOT):
+        todo = "free some disk space (or move the outputs with BTF_BUILD=/elsewhere)"
+    else:
+        todo = "make the folder writable, or move the outputs with BTF_BUILD=/elsewhere"
+    where = f" {e.filename}" if e.filename else ""
+    get_logger(name).error(f"error: cannot write{where}: {e.strerror or e}; {todo}, then run the same "
+                           f"command again to resume")
+    return EXIT_USER
+
+
 def interrupted(name: str, where: Path | None = None) -> int:
     """One line for Ctrl-C: what was kept and how to go on; exit code 130."""
     kept = f"complete outputs in {where} are kept; " if where else ""
@@ -456,6 +474,10 @@ def cli_main(name: str, main, argv=None) -> int:
         return int(main(argv) or 0)
     except UserError as e:
         return report_user_error(e, name)
+    except OSError as e:
+        if e.errno not in _WRITE_ERRNOS:
+            raise
+        return report_os_error(e, name)
     except KeyboardInterrupt:
         _interrupt_seen()
         return interrupted(name)
@@ -484,6 +506,10 @@ def stage_main(stage: Stage, argv=None, add_arguments=None, configure=None) -> i
         run_stage(stage, ctx)
     except UserError as e:
         return report_user_error(e, stage.name)
+    except OSError as e:
+        if e.errno not in _WRITE_ERRNOS:
+            raise
+        return report_os_error(e, stage.name)
     except KeyboardInterrupt:
         _interrupt_seen()
         return interrupted(stage.name, ctx.out if ctx else None)

@@ -2,6 +2,7 @@
 --force; --force works from nothing and swaps the outputs in at the end; a stage killed mid-way
 leaves no stamp and runs again, a forced run killed mid-way leaves the previous outputs; named
 runs keep apart."""
+import errno
 import os
 import signal
 import subprocess
@@ -10,6 +11,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+from pipeline.stage import stage_main
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -215,3 +218,28 @@ def test_ctrl_c_swallowed_by_a_bare_except_still_stops(tmp_path):
     assert time.time() - t0 < 5
     assert "Traceback" not in err and "interrupted" in err
     assert not (root / "demo" / ".stamp.json").exists()
+
+
+@pytest.mark.parametrize("code, advice", [(errno.ENOSPC, "free some disk space"),
+                                          (errno.EROFS, "make the folder writable")])
+def test_failed_write_is_one_line(tmp_path, monkeypatch, capfd, code, advice):
+    """A full disk or a read-only folder while a stage writes (the review saw tracebacks from
+    config.resolved.yaml and save_torch_atomic): one line naming the file and what to do, exit 1,
+    no stamp; the next run, with space again, completes."""
+    from pipeline import io as pio
+    from tests.demo_stage import STAGE
+
+    def fail(fd):
+        raise OSError(code, os.strerror(code))
+
+    monkeypatch.setattr(pio.os, "fsync", fail)
+    rc = stage_main(STAGE, ["--profile", "smoke", "--build-dir", str(tmp_path)])
+    err = capfd.readouterr().err.strip()
+    assert rc == 1
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert os.strerror(code) in err and advice in err and str(tmp_path) in err
+    out = tmp_path / "smoke" / "leather" / "demo"
+    assert not (out / ".stamp.json").exists()
+    monkeypatch.undo()
+    assert stage_main(STAGE, ["--profile", "smoke", "--build-dir", str(tmp_path)]) == 0
+    assert (out / "summary.json").is_file() and (out / ".stamp.json").is_file()
