@@ -11,8 +11,10 @@ again (and each stage resumes its own partial work).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import errno
+import fcntl
 import hashlib
 import os
 import re
@@ -276,14 +278,54 @@ def is_up_to_date(stage: Stage, ctx: StageContext) -> bool:
     return _same_key(old.get("key", {}), key) and _changed_output(ctx.out, old.get("outputs", {})) is None
 
 
+LOCK_FILE = ".lock"
+_HELD_LOCKS: set = set()     # material folders whose lock this process holds (re-entry)
+
+
+@contextlib.contextmanager
+def material_lock(root: Path, what: str, log):
+    """One stage at a time per material folder, across processes: a second run waits here,
+    with one line, until the first one's stage is done, then finds its work up to date instead
+    of interleaving with it. flock: released when the holder exits, however it ends."""
+    root = Path(root)
+    key = str(root.resolve())
+    if key in _HELD_LOCKS:
+        yield
+        return
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / LOCK_FILE, "a+") as f:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "?"
+            log.info(f"{what}: another run (pid {holder}) is working in {root}; waiting for it")
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        f.seek(0)
+        f.truncate()
+        f.write(str(os.getpid()))
+        f.flush()
+        _HELD_LOCKS.add(key)
+        try:
+            yield
+        finally:
+            _HELD_LOCKS.discard(key)
+
+
 def run_stage(stage: Stage, ctx: StageContext) -> bool:
-    """Run `stage` unless it is up to date; returns True when it ran.
+    """Run `stage` unless it is up to date; returns True when it ran. Holds the material
+    folder's lock (material_lock) meanwhile.
 
     With ctx.force the stage works from nothing in a staging folder beside its outputs (no
     resumed files, no checkpoint) and the complete result replaces the previous outputs only at
     the end; a forced run that is killed leaves the previous outputs and their stamp as they
     were."""
     log = get_logger(stage.name)
+    with material_lock(ctx.root, stage.name, log):
+        return _run_stage(stage, ctx, log)
+
+
+def _run_stage(stage: Stage, ctx: StageContext, log) -> bool:
     _recover(ctx.out, log)
     if ctx.force:
         staging = _staging(ctx.out, "force")

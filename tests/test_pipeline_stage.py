@@ -111,14 +111,14 @@ def test_force_starts_from_nothing_and_swaps_at_the_end(tmp_path):
     assert runs(tmp_path) == 2 and (out / "run_number.txt").read_text() == "2"
     assert not (out / "leftover.txt").exists()                   # nothing carried over
     assert (out / ".stamp.json").read_bytes() != stamp           # a new stamp (new mtimes)
-    assert sorted(p.name for p in root.iterdir()) == ["demo", "demo_runs.txt"]
+    assert sorted(p.name for p in root.iterdir() if p.name != ".lock") == ["demo", "demo_runs.txt"]
     # Killed mid-way through a forced run: the previous outputs and their stamp stay usable.
     before = {p.name: p.read_bytes() for p in out.iterdir()}
     _kill_mid_run(tmp_path, "--force")
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     r = demo(tmp_path)
     assert "up to date" in r.stderr and runs(tmp_path) == 3      # the killed run counted once
-    assert sorted(p.name for p in root.iterdir()) == ["demo", "demo_runs.txt", "demo_started"]
+    assert sorted(p.name for p in root.iterdir() if p.name != ".lock") == ["demo", "demo_runs.txt", "demo_started"]
 
 
 def test_swap_interrupted_between_renames_is_undone(tmp_path):
@@ -130,7 +130,7 @@ def test_swap_interrupted_between_renames_is_undone(tmp_path):
     (root / ".tmp-demo.force").mkdir()
     r = demo(tmp_path)
     assert "restored the previous outputs" in r.stderr and "up to date" in r.stderr
-    assert sorted(p.name for p in root.iterdir()) == ["demo", "demo_runs.txt"]
+    assert sorted(p.name for p in root.iterdir() if p.name != ".lock") == ["demo", "demo_runs.txt"]
 
 
 def test_named_runs_keep_apart(tmp_path):
@@ -243,3 +243,22 @@ def test_failed_write_is_one_line(tmp_path, monkeypatch, capfd, code, advice):
     monkeypatch.undo()
     assert stage_main(STAGE, ["--profile", "smoke", "--build-dir", str(tmp_path)]) == 0
     assert (out / "summary.json").is_file() and (out / ".stamp.json").is_file()
+
+
+def test_two_runs_on_one_folder_do_not_interleave(tmp_path):
+    """Two runs of a stage on one material folder (the review's two concurrent make all both
+    did all the work): the second waits with one line while the first holds the folder's lock,
+    then finds the stage up to date."""
+    root = tmp_path / "smoke" / "leather"
+    env = dict(os.environ, BTF_DEMO_SLEEP="3")
+    cmd = [sys.executable, "-m", "tests.demo_stage", "--profile", "smoke", "--build-dir", str(tmp_path)]
+    a = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not (root / "demo_started").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    b = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    a_err = a.communicate(timeout=60)[1]
+    assert a.returncode == 0 and b.returncode == 0, (a_err, b.stderr)
+    assert f"pid {a.pid}" in b.stderr and "waiting for it" in b.stderr
+    assert "up to date" in b.stderr
+    assert (root / "demo_runs.txt").read_text() == "1"
