@@ -13,7 +13,7 @@ BUILD    := $(or $(BTF_BUILD),build)
 FORCED    = $(if $(and $(filter 1 yes true,$(FORCE)),$(filter $@ all,$(MAKECMDGOALS))),--force)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup names import ray-bench renderers-bench render synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy clean
+.PHONY: help setup names import ray-bench renderers-bench render synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy verify clean
 
 # A stage's target fails with a message until its module exists.
 define stage
@@ -114,6 +114,9 @@ accuracy: names ## every material's pipeline, fp32 twin, baselines, diagnosis (b
 TEST_WORKERS ?= 2
 test: $(READY) ## run the test suite (TEST_WORKERS=1: in one process)
 	$(PY) -m pytest -q $(if $(filter-out 0 1,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadfile) tests
+
+verify: names ## hash every output of MATERIAL's stages again against their stamps (bit rot)
+	$(PY) -m pipeline.verify --material $(MATERIAL) --profile $(PROFILE) --build-dir $(BUILD) $(if $(RUN),--run $(RUN))
 
 clean: ## remove build outputs (BTF_BUILD when set; keeps .venv)
 	rm -rf -- "$(BUILD)"

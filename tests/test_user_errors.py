@@ -94,3 +94,21 @@ def test_ctrl_c_says_what_was_kept(tmp_path):
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert "interrupted" in err and "resume" in err and str(out) in err
     assert not (out / ".stamp.json").exists()
+
+
+def test_verify_finds_bit_rot_that_keeps_size_and_mtime(copy_build):
+    """A byte flipped in the grid cache with its mtime restored is 'up to date' everywhere (size
+    and mtime are trusted); `python -m pipeline.verify` (make verify) hashes it again and names
+    it, exit 1; the intact build verifies, exit 0."""
+    r = cli("pipeline.verify", copy_build)
+    assert r.returncode == 0, r.stderr
+    assert "synth" in r.stderr and "match their stamp" in r.stderr
+    cache = copy_build / "smoke" / "leather" / "synth" / "cache_grid.f16.npy"
+    st = cache.stat()
+    raw = bytearray(cache.read_bytes())
+    raw[len(raw) // 2] ^= 0x01
+    cache.write_bytes(bytes(raw))
+    os.utime(cache, ns=(st.st_atime_ns, st.st_mtime_ns))
+    r = cli("pipeline.verify", copy_build)
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert "changed: cache_grid.f16.npy" in r.stderr and "make synth FORCE=1" in r.stderr
