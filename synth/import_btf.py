@@ -22,7 +22,7 @@ from pipeline.config import (IMPORTED_DIR, OUTPUT_SPACES, ConfigError, build_roo
                              check_material_name, load_config)
 from pipeline.console import get_logger
 from pipeline.errors import UserError
-from pipeline.io import write_text_atomic
+from pipeline.io import write_bytes_atomic, write_text_atomic
 from pipeline.stage import interrupted, make_context, report_user_error, run_stage
 
 from .importer import COSINES, RESAMPLES, import_params, open_source
@@ -68,6 +68,7 @@ def main(argv=None) -> int:
     ap.add_argument("--force", action="store_true", help="import again from nothing")
     args = ap.parse_args(argv)
     ctx = None
+    undo = None      # puts back what the registration replaced, should the import fail
     try:
         source = Path(args.source).expanduser().resolve()
         name = check_material_name(args.material or default_name(source))
@@ -85,17 +86,24 @@ def main(argv=None) -> int:
         import_params(SimpleNamespace(name=name, params=entry["params"]))
         open_source(source)
         build = build_root(args.build_dir)
+        reg = build / IMPORTED_DIR / f"{name}.yaml"
+        before = reg.read_bytes() if reg.is_file() else None
+        undo = (lambda: write_bytes_atomic(reg, before)) if before is not None else (lambda: reg.unlink(missing_ok=True))
         path = register(build, name, entry)
         log.info(f"material {name}: registered in {path}")
         cfg = load_config(args.profile, name, args.overrides, build_dir=args.build_dir)
         ctx = make_context(STAGE, cfg, args.build_dir, args.force)
         run_stage(STAGE, ctx)
+        undo = None
         log.info(f"{name}: dataset in {ctx.out}; next: make all MATERIAL={name}"
                  + (f" PROFILE={args.profile}" if args.profile != "default" else ""))
     except UserError as e:
         return report_user_error(e, "import")
     except KeyboardInterrupt:
         return interrupted("import", ctx.out if ctx else None)
+    finally:
+        if undo is not None:     # a failed or interrupted import leaves no material registered
+            undo()
     return 0
 
 

@@ -220,6 +220,9 @@ def test_import_errors_are_one_line(tmp_path, capsys, case, expect):
     err = capsys.readouterr().err
     assert code != 0 and "Traceback" not in err
     assert __import__("re").search(expect, err), err
+    # A failed import leaves no material registered (too_many failed after registering it).
+    from pipeline.config import IMPORTED_DIR
+    assert not list((tmp_path / "b" / IMPORTED_DIR).glob("*.yaml"))
 
 
 def test_make_import_then_make_all_reports_test_psnr(tmp_path):
