@@ -407,6 +407,45 @@ COMMON_PARAMS = {"bsdf": "principled", **{k: None for k in PRINCIPLED_SCALARS},
                  "eta": None, "k": None}
 
 
+# The range of every numeric parameter, checked when the material is read (a value outside it
+# used to be clipped or to overflow silently: roughness 2 rendered as 1, roughness 0 and 1e-6
+# alike as MIN_ROUGHNESS, amplitude 1e30 a height of 1e30). Heights are in tile units; colour
+# triples are linear RGB in [0, 1]; counts are integers (docs/formats.md, Materials).
+PARAM_RANGES = {
+    "roughness": (MIN_ROUGHNESS, 1.0), "specular": (0.0, 1.0), "metallic": (0.0, 1.0),
+    "sheen": (0.0, 1.0), "sheen_tint": (0.0, 1.0), "clearcoat": (0.0, 1.0),
+    "clearcoat_gloss": (0.0, 1.0), "spec_tint": (0.0, 1.0),
+    "amplitude": (0.0, 0.25), "depth": (0.0, 0.25), "crease": (0.0, 1.0), "grout": (0.0, 0.5),
+    "bevel": (0.0, 0.5), "coverage": (0.0, 1.0),
+    "cells": (1, 64), "threads": (1, 64), "tiles": (1, 64), "dimples": (1, 64), "scale": (1, 64),
+    "color": (0.0, 1.0), "warp_color": (0.0, 1.0), "weft_color": (0.0, 1.0), "grout_color": (0.0, 1.0),
+    "paint": (0.0, 1.0), "inlay": (0.0, 1.0), "eta": (0.01, 100.0), "k": (0.0, 100.0),
+}
+_INTEGER_PARAMS = ("cells", "threads", "tiles", "dimples", "scale")
+
+
+def _check_ranges(where: str, params: dict) -> None:
+    """Numbers (and number triples) of known parameters inside PARAM_RANGES; an image path
+    (the image generator's maps) is the generator's to check."""
+    for key, value in params.items():
+        if key not in PARAM_RANGES or value is None or isinstance(value, bool):
+            continue
+        if isinstance(value, str):   # a number given on the command line ("1e30"), or an image path
+            try:
+                value = float(value)
+            except ValueError:
+                continue
+        lo, hi = PARAM_RANGES[key]
+        values = list(value) if isinstance(value, (list, tuple)) else [value]
+        for v in values:
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ConfigError(f"{where}.{key}: expected a number, got {v!r}")
+            if key in _INTEGER_PARAMS and float(v) != int(v):
+                raise ConfigError(f"{where}.{key}: expected a whole number, got {v!r}")
+            if not lo <= v <= hi:
+                raise ConfigError(f"{where}.{key}: {v!r} is out of range; allowed [{lo}, {hi}]")
+
+
 def input_files(material) -> list[Path]:
     """Image files a material reads (they decide the synth stage's staleness)."""
     gen = REGISTRY[material.generator]
@@ -423,6 +462,8 @@ def _merged(material, gen) -> dict[str, Any]:
         if k not in allowed:
             raise ConfigError(f"{where}.{k}: unknown parameter of generator "
                               f"{material.generator!r}; allowed: {', '.join(allowed)}")
+    if material.generator != "measured":
+        _check_ranges(where, params)
     return {**allowed, **params}
 
 

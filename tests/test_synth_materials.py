@@ -75,6 +75,26 @@ def test_height_scale_and_parameters():
         M.generate(mat("flat", bsdf="phong"), 16)
 
 
+@pytest.mark.parametrize("gen, params, key", [
+    ("leather", {"roughness": 2}, "roughness"),            # was clipped to 1 silently
+    ("leather", {"roughness": 0}, "roughness"),            # was the same as 1e-6
+    ("leather", {"amplitude": "1e30"}, "amplitude"),       # --set gives a string; a 1e30 height
+    ("fabric", {"threads": 2.5}, "threads"),
+    ("tiles", {"color": [0.5, 1.5, 0.2]}, "color"),
+    ("metal", {"eta": [0.2, -1, 0.3]}, "eta"),
+    ("flat", {"specular": "abc"}, None),                    # not a number: the generator's error
+])
+def test_parameter_ranges(gen, params, key):
+    """Every numeric parameter is inside its documented range (docs/formats.md) before anything
+    renders; the message names the key and the range."""
+    name = f"materials.test_{gen}.params"
+    with pytest.raises(ConfigError, match=(rf"{name}\.{key}: .*(out of range|whole number)" if key else name)):
+        M.generate(mat(gen, **params), 16)
+    # The defaults and the range's own ends are accepted.
+    M.generate(mat(gen, roughness=M.MIN_ROUGHNESS), 16)
+    M.generate(mat(gen, roughness=1.0), 16)
+
+
 def _write(path, pixels, fmt):
     import OpenImageIO as oiio
 
