@@ -52,6 +52,8 @@ class Renderer:
         images = (self.renderer.render_view(wo, wi) if view
                   else self.renderer.render_pairs(wo, wi))
         images, bad, over = ds.to_half_range(images)
+        if bad:   # not written: the driver stops synth with one line (synth/stage.py)
+            return {}, bad, over, os.getpid(), time.perf_counter() - t0
         out = Path(self.out)
         if view:
             digests = {rels[0]: ds.write_images(out, rels[0], images, self.key)}

@@ -79,6 +79,26 @@ def write_maps(folder: Path, maps) -> dict[str, np.ndarray]:
     return out
 
 
+def first_nonfinite(images):
+    """(image, row, column, channel) of the first non-finite sample of images [L, R, R, 3], or None."""
+    finite = np.isfinite(images)
+    if finite.all():
+        return None
+    return tuple(int(i) for i in np.argwhere(~finite)[0])
+
+
+def nonfinite_error(cfg, names, images, at) -> StageError:
+    """A rendered sample that is NaN or inf stops synth (it used to become 0 with one warning,
+    a dataset of zeros for specular=inf): which file and pair, which texel, and what to check."""
+    j, y, x, c = at
+    rel, wo, wi = names(j)
+    n = int(np.count_nonzero(~np.isfinite(images)))
+    fmt = lambda v: "(" + ", ".join(f"{float(t):.4f}" for t in v) + ")"   # noqa: E731
+    return StageError(f"synth: {rel}: the renderer gave {images[j, y, x, c]} at texel (x {x}, y {y}) channel "
+                      f"{'RGB'[c]} for wo {fmt(wo)}, wi {fmt(wi)} ({n} non-finite samples in this batch); "
+                      f"nothing was written for it. Check materials.{cfg.material_name}.params")
+
+
 def warn_collapsed(log, messages: list[str], show: int = 1) -> None:
     """One warning per reason instead of one per file: "164 files: rendered under another
     config, ...; rendering them again (first: grid/view_0000.exr)"."""
@@ -156,7 +176,10 @@ def render_dataset(cfg, out: Path) -> dict:
                  f"{', '.join(f'{k} {v}' for k, v in identity.items() if k != 'python')})")
         clamped = [0, 0]
 
-        def clean(images):
+        def clean(images, names):
+            bad_at = first_nonfinite(images)
+            if bad_at is not None:
+                raise nonfinite_error(cfg, names, images, bad_at)
             images, bad, over = ds.to_half_range(images)
             clamped[0] += bad
             clamped[1] += over
@@ -178,6 +201,11 @@ def render_dataset(cfg, out: Path) -> dict:
                     samples.append(len(ks) * per_image)
             got, bad, over = render_remote(cfg, out, identity, key, reach, jobs, samples,
                                            total, f"synth {cfg.material_name}")
+            if bad:
+                raise StageError(f"synth: {bad} rendered samples are not finite (NaN or inf); nothing "
+                                 f"was written for them. Check the material's parameters "
+                                 f"(materials.{cfg.material_name}.params), or render locally "
+                                 f"(pipeline.executor=local) to see the pair and texel")
             checksums.update(got)
             clamped[0] += bad
             clamped[1] += over
@@ -195,7 +223,8 @@ def render_dataset(cfg, out: Path) -> dict:
                       unit_scale=True) as bar, ThreadPoolExecutor(max_workers=1) as writer:
             step = lambda k: bar.update(k * per_image)
             for io in todo_grid:
-                images = clean(renderer.render_view(dirs[io], dirs, on_batch=step))
+                images = clean(renderer.render_view(dirs[io], dirs, on_batch=step),
+                               lambda j, io=io: (f"{grid_rels[io]} (grid view {io}, light {j})", dirs[io], dirs[j]))
                 drain(1)
                 pending.append((grid_rels[io], writer.submit(ds.write_images, out, grid_rels[io],
                                                               images, key)))
@@ -203,7 +232,8 @@ def render_dataset(cfg, out: Path) -> dict:
                 todo, rels = todo_split[name], split_rels[name]
                 for c0 in range(0, len(todo), HELDOUT_CHUNK):
                     ks = todo[c0:c0 + HELDOUT_CHUNK]
-                    images = clean(renderer.render_pairs(pairs.wo[ks], pairs.wi[ks], on_batch=step))
+                    images = clean(renderer.render_pairs(pairs.wo[ks], pairs.wi[ks], on_batch=step),
+                                   lambda j, ks=ks, rels=rels, pairs=pairs: (rels[ks[j]], pairs.wo[ks[j]], pairs.wi[ks[j]]))
                     drain(1)
                     for j, k in enumerate(ks):
                         pending.append((rels[k], writer.submit(ds.write_images, out, rels[k],

@@ -279,3 +279,35 @@ def test_smaller_config_drops_stale_files(tmp_path):
                                                  ds.CACHE_VALIDATION})
     assert len(list((out / ds.JOURNAL).glob("*.json"))) == 4 + 3 + 2
     ds.load(out, verify=True)
+
+
+def test_nonfinite_render_stops_synth_naming_the_pair(tmp_path, monkeypatch):
+    """A renderer that returns NaN (what specular=inf made: a dataset of zeros, one warning,
+    exit 0) stops synth with the file, the pair's directions and the texel; nothing is written
+    for that pair, and a clean renderer afterwards completes the dataset."""
+    from pipeline.stage import StageError
+    from synth import renderers
+
+    real = renderers.make
+
+    def poisoned(*a, **k):
+        r = real(*a, **k)
+        pairs = r.render_pairs
+
+        def render_pairs(wo, wi, **kw):
+            images = np.array(pairs(wo, wi, **kw))
+            images[0, 5, 3, 1] = np.nan
+            return images
+        r.render_pairs = render_pairs
+        return r
+
+    monkeypatch.setattr(renderers, "make", poisoned)
+    cfg = cfg_of()
+    out = tmp_path / "synth"
+    with pytest.raises(StageError, match=r"(heldout|validation)/pair_\d+\.exr: the renderer gave nan at texel \(x 3, y 5\) "
+                                         r"channel G for wo \(.*\), wi \(.*\)"):
+        render_dataset(cfg, out)
+    assert not (out / ds.MANIFEST).exists()
+    monkeypatch.setattr(renderers, "make", real)
+    render_dataset(cfg, out)
+    assert ds.load(out, verify=True) is not None
