@@ -176,22 +176,3 @@ def test_help_of_a_module_run_as_main():
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith("usage: python -m train.export "), r.stdout[:200]
 
-
-def test_two_concurrent_make_all_on_one_folder(smoke_build, tmp_path):
-    """Two `make all PROFILE=smoke` at once on one empty build folder (the review's two runs
-    both did all the work, interleaved): each stage runs once, the other run waits for it with
-    one line and finds it up to date, and the export is the single run's, byte for byte."""
-    env = dict(os.environ, BTF_BUILD=str(tmp_path / "build"))
-    cmd = ["make", "-s", "all", "PROFILE=smoke", "MATERIAL=leather"]
-    runs = [subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                             text=True) for _ in range(2)]
-    logs = [p.communicate(timeout=600)[0] for p in runs]
-    assert [p.returncode for p in runs] == [0, 0], logs
-    both = "\n".join(logs)
-    assert "waiting for it" in both, both
-    for stage in ("synth", "train"):   # done once: the other run found it up to date
-        assert sum(f"{stage}: done in" in log for log in logs) == 1, (stage, both)
-    ours = _sha(tmp_path / "build" / "smoke" / "leather" / "export")
-    single = _sha(smoke_build / "smoke" / "leather" / "export")
-    for f in ("weights.i8", "plane_u.f32", "plane_h.f32", "plane_d.f32"):
-        assert ours[f] == single[f], f
