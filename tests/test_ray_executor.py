@@ -28,10 +28,12 @@ from synth.stage import render_dataset                     # noqa: E402
 SMALL = ["synth.n_dirs=2", "synth.resolution=16", "synth.samples_per_axis=1",
          "synth.heldout_pairs=4", "synth.validation_pairs=4"]
 # Renders long enough (a few seconds per material) to be caught midway: LONGER's tasks are
-# single views, DRIVER's whole datasets of 16 views.
+# single views, DRIVER's whole datasets of 16 views. DRIVER's leather renders for about 7 s on a
+# 2-core EPYC; at 80 texels it took 1.4 s, and a killed driver's stage process (which dies only
+# once Ray tears its worker down) sometimes finished the dataset first.
 LONGER = ["synth.n_dirs=3", "synth.resolution=48", "synth.samples_per_axis=2",
           "synth.heldout_pairs=2", "synth.validation_pairs=2"]
-DRIVER = ["synth.n_dirs=4", "synth.resolution=80", "synth.samples_per_axis=4",
+DRIVER = ["synth.n_dirs=4", "synth.resolution=176", "synth.samples_per_axis=4",
           "synth.heldout_pairs=2", "synth.validation_pairs=2"]
 
 
