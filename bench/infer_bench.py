@@ -92,7 +92,7 @@ def fast_path(export: Path, n: int, warmup: int, repeats: int, seed: int = 0, th
     median of `repeats` interleaved, the output array preallocated (what a renderer reusing its
     buffers sees; a fresh array adds its page faults)."""
     m = roofline.measure()
-    res = {"roofline": m, "roofline_samples_per_s": roofline.summary(m), "frames": {}}
+    res = {"roofline": m, "roofline_samples_per_s": roofline.summary(m)}
     side = int(math.sqrt(n / (16 / 9)))
     w, h = (1920, 1080) if n >= FRAME_1080P else (int(side * 16 / 9), side)
     rng = np.random.default_rng(seed)
@@ -115,7 +115,7 @@ def fast_path(export: Path, n: int, warmup: int, repeats: int, seed: int = 0, th
     for width, ex in exports.items():
         for t in threads:
             em = emu.load(ex, threads=t)
-            peak = roofline.peak(m, width, t if t > 1 else 1) if t in (1, m["threads"]) else None
+            peak = roofline.peak(m, width, t) if t in (1, m["threads"]) else None
             calls = {name: (lambda f=f: em.evaluate(*f, out=out)) for name, f in frames.items()}
             timed_ = interleaved(list(calls.values()), warmup, repeats)
             for (name, _), e in zip(calls.items(), timed_):
@@ -128,7 +128,7 @@ def fast_path(export: Path, n: int, warmup: int, repeats: int, seed: int = 0, th
                          f"({(peak or 0) / 1e6:.1f} M/s)")
     res["evaluate"] = rows
     # From directions against from network inputs, and synthesized U against tiled, at all threads.
-    em = emu.load(export)
+    em = base
     syn = {}
     for name, (uv, wo, wi) in frames.items():
         h2, d2 = em.network_inputs(wo, wi)
@@ -168,10 +168,9 @@ def traced_frame(export: Path, w: int, h: int, repeats: int) -> dict | None:
     cam = camera(rc)
     cam = nr.Camera(cam.kind, cam.origin, cam.target, cam.up, cam.fov, pixels=(w, h))
     wi = np.asarray(rc.light, np.float64) / np.linalg.norm(rc.light)
-    evaluate = lambda uv, wo, wi_: em.evaluate(uv, wo, wi_)   # noqa: E731
     runs = []
     for _ in range(max(1, repeats)):
-        im = nr.render(evaluate, height, cam, wi, trace=True, shadows=False, tracer="compiled")
+        im = nr.render(em.evaluate, height, cam, wi, trace=True, shadows=False, tracer="compiled")
         runs.append(im.seconds)
     med = {key: float(np.median([r[key] for r in runs])) for key in runs[0]}
     return {"pixels": [w, h], "hit_pixels": int(im.mask.sum()), "seconds_median": med,

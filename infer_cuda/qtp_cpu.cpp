@@ -478,7 +478,6 @@ struct Inputs {
 // Scalar path: samples [begin, end), 16 a block.
 void run_range_scalar(const Prepared& P, BlockFn fn, const Inputs& in, int64_t begin, int64_t end, float* rgb) {
     alignas(64) uint32_t words[kGroups0][kBlock];
-    const float zero3[3] = {0.0f, 0.0f, 0.0f};
     for (int64_t b = begin; b < end; b += kBlock) {
         const int n = static_cast<int>(end - b < kBlock ? end - b : kBlock);
         for (int s = 0; s < kBlock; ++s) {
@@ -496,7 +495,6 @@ void run_range_scalar(const Prepared& P, BlockFn fn, const Inputs& in, int64_t b
                 }
             } else {
                 std::memset(f, 0, sizeof(f));   // padding lanes, never written out
-                (void)zero3;
             }
             quantize_features(f, P.m->inv_s_in[0], words, s);
         }
@@ -674,18 +672,9 @@ int qtp_dir_inputs(const float* wo, const float* wi, int64_t n, int lift, float*
             const int k = static_cast<int>(e - i < kBlock ? e - i : kBlock);
 #ifdef QTP_X86
             if (used != kScalar) {
-                alignas(32) float pad[2][3 * kBlock], bh[2 * kBlock], bd[2 * kBlock];
-                const float* wo_b = wo + 3 * i;
-                const float* wi_b = wi + 3 * i;
-                if (k < kBlock) {
-                    std::memset(pad, 0, sizeof(pad));
-                    std::memcpy(pad[0], wo_b, sizeof(float) * 3 * k);
-                    std::memcpy(pad[1], wi_b, sizeof(float) * 3 * k);
-                    wo_b = pad[0];
-                    wi_b = pad[1];
-                }
+                alignas(32) float bh[2 * kBlock], bd[2 * kBlock];
                 // Each ISA's copy computes the same lanes; AVX2's serves all three.
-                simd_avx2::dir_block(wo_b, wi_b, lift, bh, bd);
+                simd_avx2::dir_block_n(wo + 3 * i, wi + 3 * i, k, lift, bh, bd);
                 std::memcpy(h2 + 2 * i, bh, sizeof(float) * 2 * k);
                 std::memcpy(d2 + 2 * i, bd, sizeof(float) * 2 * k);
                 continue;

@@ -529,6 +529,20 @@ inline void dir_block(const float* wo, const float* wi, int lift, float* h2, flo
     }
 }
 
+// The same for n <= 16 directions: a short block goes through a zero-padded copy (zero
+// directions are the pole); h2, d2 get all 16 samples' coordinates.
+inline void dir_block_n(const float* wo, const float* wi, int n, int lift, float* h2, float* d2) {
+    alignas(32) float pad[2][3 * kBlock];
+    if (n < kBlock) {
+        std::memset(pad, 0, sizeof(pad));
+        std::memcpy(pad[0], wo, sizeof(float) * 3 * n);
+        std::memcpy(pad[1], wi, sizeof(float) * 3 * n);
+        wo = pad[0];
+        wi = pad[1];
+    }
+    dir_block(wo, wi, lift, h2, d2);
+}
+
 // Samples [b, e) of a batch, kSpan at a time. Directions are mapped for a whole span first
 // (into h2, d2 on the stack): the mapping is a long chain of divisions and square roots, and
 // the plane fetches that depend on it would otherwise wait for it block after block; over a
@@ -544,17 +558,7 @@ void range(const FastModel& F, const BatchIn& in, int64_t b, int64_t e, float* r
         if (in.wo) {
             for (int64_t i = s0; i < s1; i += kBlock) {
                 const int n = static_cast<int>(s1 - i < kBlock ? s1 - i : kBlock);
-                const float* wo = in.wo + 3 * i;
-                const float* wi = in.wi + 3 * i;
-                alignas(32) float pad[2][3 * kBlock];
-                if (n < kBlock) {
-                    std::memset(pad, 0, sizeof(pad));
-                    std::memcpy(pad[0], wo, sizeof(float) * 3 * n);
-                    std::memcpy(pad[1], wi, sizeof(float) * 3 * n);
-                    wo = pad[0];
-                    wi = pad[1];
-                }
-                dir_block(wo, wi, F.lift, span_h2 + 2 * (i - s0), span_d2 + 2 * (i - s0));
+                dir_block_n(in.wo + 3 * i, in.wi + 3 * i, n, F.lift, span_h2 + 2 * (i - s0), span_d2 + 2 * (i - s0));
             }
         }
         for (int64_t i = s0; i < s1; i += kBlock) {
