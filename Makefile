@@ -13,7 +13,7 @@ BUILD    := $(or $(BTF_BUILD),build)
 FORCED    = $(if $(and $(filter 1 yes true,$(FORCE)),$(filter $@ all,$(MAKECMDGOALS))),--force)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup names import ray-bench renderers-bench render synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy verify clean
+.PHONY: help setup names import ray-bench renderers-bench render synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy mirror verify clean
 
 # A stage's target fails with a message until its module exists.
 define stage
@@ -107,6 +107,9 @@ sweep: names ## study of time, bytes and error over the model's shape and budget
 
 accuracy: names ## every material's pipeline, fp32 twin, baselines, diagnosis (build/benchmarks/accuracy.json)
 	$(PY) -m bench.accuracy --profile $(PROFILE)
+
+mirror: names ## near-mirror diagnosis: the lobe's width against the grid's spacing (bench/mirror.md)
+	$(PY) -m bench.mirror --material $(MATERIAL) --profile $(PROFILE) --build-dir $(BUILD)
 
 # The suite's tests are mostly single-threaded subprocess pipelines: two pytest-xdist workers
 # keep both cores busy. A test file runs whole on one worker (its module fixtures, Ray clusters

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.stage import RING_PARTS
 from pipeline.config import REPO_ROOT, load_config
 from pipeline.console import get_logger
 
@@ -38,12 +39,18 @@ STAGES = ("synth", "train", "train.export", "infer_cuda", "bench")
 GRAZING_Z = 0.3          # cos θ below which a view or light counts as grazing (θ > 72.5°)
 SPECULAR_DEG = 15.0      # θ_h below which a pair is near the specular peak of the macro surface
 DARK = 0.1               # display value below which a reference texel counts as dark
-TARGETS = {"mean_test_psnr_db": 37.0, "within_nearest_db": 2.0, "nearest_exempt_above_db": 50.0,
-           "exempt_min_db": 47.0, "tiles_min_db": 28.0, "max_grid_gap_db": 1.5,
-           "max_fp32_gap_db": 0.3}
-# What the issue measured before this work (default profile, test pairs): no material may fall
-# below its figure.
-BEFORE = {"leather": 30.07, "fabric": 28.36, "tiles": 20.70, "metal": 44.04, "flat": 26.70}
+TARGETS = {"mean_test_psnr_db": 43.0, "within_gap_share": 0.5, "beyond_below_interp_db": 0.5,
+           "worst_pair_min_db": 20.0, "max_fp32_gap_db": 0.3}
+# What issue 29 measured before this work (fresh clone of 92c21eb, default profile, test pairs):
+# the model's mean over all pairs, within the ring and beyond it, and the interpolated grid's
+# within the ring. No material may fall below its "all" figure, and the gap to the
+# interpolated grid within the ring must be at most half of this one (a material above the
+# interpolated grid must stay above it).
+BEFORE = {"leather": {"all": 39.37, "within": 42.88, "within_interpolated": 47.95},
+          "fabric": {"all": 41.76, "within": 46.06, "within_interpolated": 57.14},
+          "tiles": {"all": 28.95, "within": 31.01, "within_interpolated": 33.75},
+          "metal": {"all": 55.18, "within": 52.72, "within_interpolated": 56.93},
+          "flat": {"all": 42.11, "within": 44.26, "within_interpolated": 43.32}}
 
 
 def _run(module: str, material: str, profile: str, build: Path, sets=()) -> float:
@@ -66,20 +73,6 @@ def _pair_kinds(wo: np.ndarray, wi: np.ndarray) -> dict[str, np.ndarray]:
              "near specular": theta_h < SPECULAR_DEG}
     kinds["other"] = ~(kinds["grazing view"] | kinds["grazing light"] | kinds["near specular"])
     return kinds
-
-
-def _coverage(so: np.ndarray, si: np.ndarray, grid_so: np.ndarray,
-              grid_si: np.ndarray) -> dict[str, np.ndarray]:
-    """Test pairs whose view and light both lie within the training directions' outer ring in
-    square coordinates (on the n×n grid every coordinate in [0.5/n, 1 - 0.5/n], where the grid
-    interpolates), and those where one of them lies beyond it, towards grazing: there the grid
-    only extrapolates (orthographic lift, n = 10: θ above 64°)."""
-    def inside(s, grid):
-        lo, hi = grid.min(axis=0) - 1e-9, grid.max(axis=0) + 1e-9
-        return np.all((s >= lo) & (s <= hi), axis=-1)
-
-    within = inside(so, grid_so) & inside(si, grid_si)
-    return {"within the grid's outer ring": within, "beyond it (extrapolated)": ~within}
 
 
 def _rows(masks: dict, model_psnr: np.ndarray, base: dict) -> dict:
@@ -123,7 +116,6 @@ def diagnose(root: Path, results: dict) -> dict:
     model_psnr = np.array([psnr(display(a), display(b)) for a, b in zip(ref, pred)])
     base = {b["name"]: np.array(b["psnr"], np.float64) for b in results.get("baselines", [])}
     by_kind = _rows(_pair_kinds(ds.heldout_wo, ds.heldout_wi), model_psnr, base)
-    by_coverage = _rows(_coverage(*ds.squares("heldout"), ds.grid_so, ds.grid_si), model_psnr, base)
     worst = [int(i) for i in np.argsort(model_psnr)[:5]]
 
     n_hd = em.model.plane_h.shape[1]
@@ -144,7 +136,6 @@ def diagnose(root: Path, results: dict) -> dict:
     dark = display(ref).mean(-1) < DARK
     return {
         "by_pair_kind": by_kind,
-        "by_grid_coverage": by_coverage,
         "worst_pairs": [{"pair": i, "psnr_db": float(model_psnr[i]),
                          "wo": ds.heldout_wo[i].tolist(), "wi": ds.heldout_wi[i].tolist()}
                         for i in worst],
@@ -182,35 +173,64 @@ def fp32_psnr(profile: str, material: str, build: Path, fp32_build: Path) -> dic
 
 
 def checks(rows: dict) -> dict:
-    """The issue's targets, each with the measured value."""
+    """Issue 29's targets on the test pairs, each with the measured value."""
     t = TARGETS
     out = {}
+
+    def add(name, value, target, ok):
+        out[name] = {"value": float(value), "target": target, "ok": bool(ok)}
+
     tests = [r["test_psnr_db"] for r in rows.values()]
-    out["mean_test_psnr"] = {"value": float(np.mean(tests)), "target": f">= {t['mean_test_psnr_db']}",
-                             "ok": bool(np.mean(tests) >= t["mean_test_psnr_db"])}
+    add("mean over materials, all test pairs", np.mean(tests), f">= {t['mean_test_psnr_db']}",
+        np.mean(tests) >= t["mean_test_psnr_db"])
     for m, r in rows.items():
-        near = r["nearest_psnr_db"]
-        if near > t["nearest_exempt_above_db"]:
-            out[f"{m}: test"] = {"value": r["test_psnr_db"], "target": f">= {t['exempt_min_db']}",
-                                 "ok": r["test_psnr_db"] >= t["exempt_min_db"]}
-        else:
-            out[f"{m}: test vs nearest"] = {"value": r["test_psnr_db"] - near,
-                                            "target": f">= -{t['within_nearest_db']}",
-                                            "ok": r["test_psnr_db"] - near >= -t["within_nearest_db"]}
-        out[f"{m}: grid - test"] = {"value": r["grid_psnr_db"] - r["test_psnr_db"],
-                                    "target": f"<= {t['max_grid_gap_db']}",
-                                    "ok": r["grid_psnr_db"] - r["test_psnr_db"] <= t["max_grid_gap_db"]}
+        ring = r["ring_split"]
+        w, bz = ring["within"], ring["beyond"]
+        before = BEFORE.get(m)
+        if w["pairs"] and before:
+            gap0 = before["within_interpolated"] - before["within"]
+            gap = w["interpolated"]["mean"] - w["model"]["mean"]
+            if gap0 > 0:
+                lim = t["within_gap_share"] * gap0
+                add(f"{m}: within, interpolated - model", gap, f"<= {lim:.2f}", gap <= lim)
+            else:
+                add(f"{m}: within, interpolated - model", gap, "<= 0 (above it before)", gap <= 0)
+        if bz["pairs"]:
+            d = bz["model"]["mean"] - bz["interpolated"]["mean"]
+            add(f"{m}: beyond, model - interpolated", d, f">= -{t['beyond_below_interp_db']}",
+                d >= -t["beyond_below_interp_db"])
+        if before:
+            add(f"{m}: all, not below before", r["test_psnr_db"], f">= {before['all']}",
+                r["test_psnr_db"] >= before["all"])
+        worst = ring["all"]["model"]["worst"]
+        add(f"{m}: worst pair", worst, f">= {t['worst_pair_min_db']}", worst >= t["worst_pair_min_db"])
         if "fp32_test_psnr_db" in r:
             gap = r["fp32_test_psnr_db"] - r["test_psnr_db"]
-            out[f"{m}: fp32 - int8"] = {"value": gap, "target": f"<= {t['max_fp32_gap_db']}",
-                                        "ok": gap <= t["max_fp32_gap_db"]}
-        if m in BEFORE:
-            out[f"{m}: not below before"] = {"value": r["test_psnr_db"], "target": f">= {BEFORE[m]}",
-                                             "ok": r["test_psnr_db"] >= BEFORE[m]}
-    if "tiles" in rows:
-        out["tiles"] = {"value": rows["tiles"]["test_psnr_db"], "target": f">= {t['tiles_min_db']}",
-                        "ok": rows["tiles"]["test_psnr_db"] >= t["tiles_min_db"]}
+            add(f"{m}: fp32 - int8", gap, f"<= {t['max_fp32_gap_db']}", gap <= t["max_fp32_gap_db"])
     return out
+
+
+def headline(rows: dict) -> "pd.DataFrame":
+    """Per material and part of the test pairs (within the ring, beyond it, all): mean, 10th
+    percentile and worst display PSNR of the model, the nearest and the interpolated grid."""
+    import pandas as pd
+
+    out = []
+    for m, r in rows.items():
+        for part in RING_PARTS:
+            row = r["ring_split"][part]
+            if not row["pairs"]:
+                continue
+            rec = {"material": m, "pairs_of": part, "pairs": row["pairs"]}
+            for method in ("model", "nearest", "interpolated"):
+                v = row.get(method)
+                if v is None:
+                    continue
+                rec[f"{method}_mean"] = v["mean"]
+                rec[f"{method}_p10"] = v["p10"]
+                rec[f"{method}_worst"] = v["worst"]
+            out.append(rec)
+    return pd.DataFrame(out)
 
 
 def markdown(doc: dict) -> str:
@@ -227,9 +247,7 @@ def markdown(doc: dict) -> str:
     kinds = pd.DataFrame([{"material": m, "kind": kind, **row}
                           for m, r in doc["materials"].items()
                           for kind, row in r["diagnosis"]["by_pair_kind"].items()])
-    cover = pd.DataFrame([{"material": m, "pairs_of": kind, **row}
-                          for m, r in doc["materials"].items()
-                          for kind, row in r["diagnosis"].get("by_grid_coverage", {}).items()])
+    head = headline(doc["materials"])
     diag = pd.DataFrame([{"material": m,
                           "h_unreached": r["diagnosis"]["hd_reach_by_grid_pairs"]["h_unreached_share"],
                           "d_unreached": r["diagnosis"]["hd_reach_by_grid_pairs"]["d_unreached_share"],
@@ -244,10 +262,14 @@ def markdown(doc: dict) -> str:
         "Display PSNR (dB, clip, sRGB, mean over images) of the shipped int8 model (integer "
         "emulator) on the test pairs, beside validation, a sample of training pairs (grid), the "
         "non-neural baselines on the same test pairs and the fp32 network of the same budget.", "",
-        tables.to_markdown(df.round(3)), "## Checks", "", tables.to_markdown(ck.round(3)),
+        "## Test pairs within the grid's outer ring and beyond it", "",
+        "within: view and light both inside the grid's outer ring of directions (the grid "
+        "interpolates); beyond: one of them outside it, towards grazing (the grid extrapolates). "
+        "Mean, 10th percentile and worst pair of the model, the nearest and the interpolated grid.",
+        "", tables.to_markdown(head.round(2)) if len(head) else "(not measured)", "",
+        "## All test pairs", "", tables.to_markdown(df.round(3)), "## Checks", "",
+        tables.to_markdown(ck.round(3)),
         "## Diagnosis: PSNR by kind of test pair", "", tables.to_markdown(kinds.round(2)),
-        "## Diagnosis: PSNR of test pairs within the grid's outer ring and beyond it", "",
-        tables.to_markdown(cover.round(2)) if len(cover) else "(not measured)", "",
         "## Diagnosis: reach, clipping, budget, where the error sits", "",
         tables.to_markdown(diag.round(4)), ""])
 
@@ -281,11 +303,12 @@ def main(argv=None) -> int:
         row = {"test_psnr_db": test, "validation_psnr_db": sp.get("validation"),
                "grid_psnr_db": sp["grid"], "nearest_psnr_db": base["nearest"],
                "interpolated_psnr_db": base["interpolated"],
-               "before_psnr_db": BEFORE.get(m, math.nan)}
+               "before_psnr_db": BEFORE.get(m, {}).get("all", math.nan)}
         if not args.no_fp32:
             f = fp32_psnr(args.profile, m, build, build / "accuracy_fp32")
             row["fp32_test_psnr_db"] = f["test_psnr_db"]
             seconds["train_fp32"] = f["stage_seconds_incl_skip"]
+        row["ring_split"] = results["ring_split"]
         row["diagnosis"] = diagnose(root, results)
         row["stage_seconds_incl_skips"] = seconds
         rows[m] = row

@@ -168,7 +168,10 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
     bt = tables.backend_table(results)
     pt = tables.per_image_table(results)
     bl = tables.baseline_table(results)
+    ring = tables.ring_table(results)
     tables.write_table(bt, out / "backends")
+    if not ring.empty:
+        tables.write_table(ring, out / "ring_split")
     tables.write_table(bl, out / "baselines")
     tables.write_table(pt, out / "per_image")
     figs = material_figures(results, images)
@@ -207,7 +210,14 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
                  "them exactly).")
     per_image = (f"{len(pt)} rows (every backend and test pair, with its directions) in "
                  f"[per_image.csv](per_image.csv).")
-    md = [head, "", *[f"- {f}" for f in facts], "", "## Which pairs each figure uses", "",
+    ring_note = ("Display PSNR on the test pairs whose view and light both lie within the grid's "
+                 "outer ring of directions (where the grid interpolates) and on those beyond it "
+                 "(towards grazing, where it extrapolates): the shipped model beside the "
+                 "baselines on the same pairs; p10 is the 10th percentile over pairs, worst_pair "
+                 "the test pair's index (per_image.csv).")
+    ring_md = ["## Within the grid's outer ring and beyond it", "", ring_note, "",
+               tables.to_markdown(ring)] if not ring.empty else []
+    md = [head, "", *[f"- {f}" for f in facts], "", *ring_md, "## Which pairs each figure uses", "",
           *[f"- {u}" for u in used], "", "## What the names mean", "", tables.to_markdown(legend),
           "## Backends", "", tables.to_markdown(bt.drop(columns=["label"])),
           "## Against the data it was trained on", "", base_note, "", tables.to_markdown(bl),
@@ -222,7 +232,11 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
     shipped_rows = pt[pt["backend"] == shipped] if not pt.empty else pt
     body = [f"<h1>{html.escape(head[2:])}</h1>", "<ul>"]
     body += [f"<li>{html.escape(f)}</li>" for f in facts]
-    body += ["</ul>", "<h2>Which pairs each figure uses</h2>", "<ul>"]
+    body += ["</ul>"]
+    if not ring.empty:
+        body += ["<h2>Within the grid's outer ring and beyond it</h2>",
+                 f"<p>{html.escape(ring_note)}</p>", _html_table(ring)]
+    body += ["<h2>Which pairs each figure uses</h2>", "<ul>"]
     body += [f"<li>{html.escape(u)}</li>" for u in used]
     body += ["</ul>", "<h2>What the names mean</h2>", _html_table(legend),
              "<h2>Backends</h2>", _html_table(bt.drop(columns=["label"])),

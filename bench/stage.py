@@ -167,6 +167,18 @@ def run_benchmark(ctx: StageContext):
     base = baseline_entries(ds, ref)
     splits = split_psnr(ds, next(x for x in runnable if x.name == shipped), preds[shipped], ref)
     curve = read_training_log(ctx.dir("train") / LOG_FILE)
+    ring = ring_split(ring_masks(*ds.squares("heldout"), ds.grid_so, ds.grid_si),
+                      {"model": entries[shipped]["psnr"], **{x["name"]: x["psnr"] for x in base}})
+    # The same split of the validation pairs, for the model alone: what choices cite.
+    ring_val = (ring_split(ring_masks(*ds.squares("validation"), ds.grid_so, ds.grid_si),
+                           {"model": splits["validation_per_pair"]})
+                if "validation_per_pair" in splits else {})
+    for part in RING_PARTS:
+        r_ = ring[part]
+        if r_["pairs"]:
+            log.info(f"test pairs {part} ({r_['pairs']}): model {r_['model']['mean']:.2f} dB (worst "
+                     f"{r_['model']['worst']:.2f}), interpolated {r_['interpolated']['mean']:.2f} "
+                     f"(worst {r_['interpolated']['worst']:.2f})")
     results = {
         "version": RESULTS_VERSION,
         "material": cfg.material_name,
@@ -190,6 +202,8 @@ def run_benchmark(ctx: StageContext):
         "baselines": base,
         "model_bytes": export_bytes(ctx.dir("export")),
         "splits": {"backend": shipped, **splits},
+        "ring_split": ring,
+        "ring_split_validation": ring_val,
         "infer_predictions": infer,
         "training_curve": [{"epoch": x.get("epoch"), "wall_s": x.get("wall_s"),
                             "val_psnr": x.get("val_psnr")} for x in curve],
@@ -216,18 +230,63 @@ def baseline_entries(ds, ref: np.ndarray) -> list[dict]:
     return out
 
 
+RING_PARTS = ("all", "within", "beyond")
+
+
+def ring_masks(so, si, grid_so, grid_si) -> dict[str, np.ndarray]:
+    """Pairs whose view and light both lie within the training directions' outer ring in
+    square coordinates ('within': on the n×n grid every coordinate in [0.5/n, 1 - 0.5/n], where
+    the grid interpolates), those where one of them lies beyond it, towards grazing ('beyond':
+    there the grid only extrapolates; orthographic lift, n = 10: θ above 64°), and 'all'."""
+    def inside(s, grid):
+        lo, hi = np.min(grid, axis=0) - 1e-9, np.max(grid, axis=0) + 1e-9
+        return np.all((np.asarray(s) >= lo) & (np.asarray(s) <= hi), axis=-1)
+
+    within = inside(so, grid_so) & inside(si, grid_si)
+    return {"all": np.ones(len(within), bool), "within": within, "beyond": ~within}
+
+
+def psnr_summary(psnr) -> dict:
+    """Mean, 10th percentile and worst of per-pair PSNRs, with the worst pair's index into
+    the array given (NaN and -1 when empty)."""
+    v = np.asarray(psnr, np.float64)
+    if v.size == 0:
+        return {"mean": math.nan, "p10": math.nan, "worst": math.nan, "worst_pair": -1}
+    return {"mean": float(v.mean()), "p10": float(np.percentile(v, 10)), "worst": float(v.min()),
+            "worst_pair": int(np.argmin(v))}
+
+
+def ring_split(masks: dict, per_pair: dict[str, list]) -> dict:
+    """{part: {"pairs": n, method: psnr_summary}} over ring_masks' parts; worst_pair is the
+    index among all pairs."""
+    out = {}
+    for part, m in masks.items():
+        idx = np.flatnonzero(m)
+        row = {"pairs": int(idx.size)}
+        for name, values in per_pair.items():
+            summ = psnr_summary(np.asarray(values, np.float64)[idx])
+            if summ["worst_pair"] >= 0:
+                summ["worst_pair"] = int(idx[summ["worst_pair"]])
+            row[name] = summ
+        out[part] = row
+    return out
+
+
 def split_psnr(ds, backend, test_pred: np.ndarray, test_ref: np.ndarray) -> dict:
     """Display PSNR of the shipped model on the test pairs, the validation pairs and as many
     training pairs (a fixed sample): the gap between grid and off-grid pairs."""
     from bench import backends as bk
     from pipeline.metrics import display, psnr
 
-    def mean_psnr(images, wo, wi, pred=None):
+    def pair_psnr(images, wo, wi, pred=None):
         images = np.asarray(images, np.float32)
         if pred is None:
             uv, w_o, w_i = bk.heldout_samples(ds.resolution, wo, wi)
             pred = bk.predict_chunked(backend, uv, w_o, w_i).reshape(images.shape)
-        return float(np.mean([psnr(display(a), display(b)) for a, b in zip(images, pred)]))
+        return [psnr(display(a), display(b)) for a, b in zip(images, pred)]
+
+    def mean_psnr(*args):
+        return float(np.mean(pair_psnr(*args)))
 
     k = len(test_ref)
     rng = np.random.default_rng(GRID_SAMPLE_SEED)
@@ -237,7 +296,9 @@ def split_psnr(ds, backend, test_pred: np.ndarray, test_ref: np.ndarray) -> dict
            "grid_pairs": int(len(pick))}
     v_images, v_wo, v_wi = ds.split("validation")
     if len(v_wo):
-        out.update(validation=mean_psnr(v_images, v_wo, v_wi), validation_pairs=int(len(v_wo)))
+        per = pair_psnr(v_images, v_wo, v_wi)
+        out.update(validation=float(np.mean(per)), validation_pairs=int(len(v_wo)),
+                   validation_per_pair=[float(x) for x in per])
     out["grid_minus_test_db"] = out["grid"] - out["test"]
     return out
 

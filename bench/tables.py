@@ -105,6 +105,26 @@ def baseline_table(results: dict) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+RING_LABELS = {"within": "within the grid's outer ring", "beyond": "beyond it (extrapolated)",
+               "all": "all test pairs"}
+
+
+def ring_table(results: dict) -> pd.DataFrame:
+    """The headline: display PSNR of the shipped model and of each baseline on the test pairs
+    within the grid's outer ring, beyond it and all of them (mean, 10th percentile, worst pair
+    and its index), from results.json's ring_split."""
+    rows = []
+    for part, row in results.get("ring_split", {}).items():
+        for method, v in row.items():
+            if method == "pairs":
+                continue
+            rows.append({"pairs_of": RING_LABELS.get(part, part), "pairs": row["pairs"],
+                         "method": method, "mean_psnr_db": number(v["mean"]),
+                         "p10_psnr_db": number(v["p10"]), "worst_psnr_db": number(v["worst"]),
+                         "worst_pair": v["worst_pair"]})
+    return pd.DataFrame(rows)
+
+
 def per_image_table(results: dict) -> pd.DataFrame:
     """One row per backend and held-out pair with its directions and metrics."""
     rows = []
@@ -144,7 +164,17 @@ def accuracy_table(all_results: list[dict]) -> pd.DataFrame:
         base = {b["name"]: number(b["mean_psnr"]) for b in r.get("baselines", [])}
         model = next((b for b in r["backends"] if b["name"] == sp.get("backend")), None)
         test = number(model["mean_psnr"]) if model else math.nan
+        ring = r.get("ring_split", {})
+
+        def part(name, method="model", key="mean"):
+            return number(ring.get(name, {}).get(method, {}).get(key, math.nan))
+
         rows.append({"run": r.get("run", DEFAULT_RUN), "material": r["material"], "test_psnr_db": test,
+                     "within_psnr_db": part("within"),
+                     "within_interpolated_db": part("within", "interpolated"),
+                     "beyond_psnr_db": part("beyond"),
+                     "beyond_interpolated_db": part("beyond", "interpolated"),
+                     "worst_psnr_db": part("all", key="worst"),
                      "validation_psnr_db": number(sp.get("validation")),
                      "grid_psnr_db": number(sp.get("grid")),
                      "nearest_psnr_db": base.get("nearest", math.nan),
@@ -159,7 +189,9 @@ DECIMALS = {"psnr_db": 2, "ssim": 4, "flip": 4, "ms_per_million": 1, "net_ms_per
             "net_ms_min": 1, "net_ms_max": 1, "net_speedup_vs_fake_quant": 2,
             "net_speedup_vs_fp32": 2, "compression": 0, "validation_psnr_db": 2, "grid_psnr_db": 2,
             "test_psnr_db": 2, "nearest_psnr_db": 2, "interpolated_psnr_db": 2,
-            "test_minus_nearest_db": 2, "grid_minus_test_db": 2}
+            "test_minus_nearest_db": 2, "grid_minus_test_db": 2, "mean_psnr_db": 2,
+            "p10_psnr_db": 2, "worst_psnr_db": 2, "within_psnr_db": 2, "within_interpolated_db": 2,
+            "beyond_psnr_db": 2, "beyond_interpolated_db": 2}
 
 
 def rounded(df: pd.DataFrame) -> pd.DataFrame:

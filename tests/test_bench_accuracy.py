@@ -29,11 +29,41 @@ def test_accuracy_command_on_smoke(smoke_build, tmp_path):
     assert len(d["int8_clip_share_per_layer"]) == 4
     assert 0 <= d["error_share"]["dark_reference_texels"] <= 1
     assert d["budget"]["samples"] > 0 and d["budget"]["passes"] > 0
-    assert sum(v["pairs"] for v in d["by_grid_coverage"].values()) == 4
-    assert {"mean_test_psnr", "leather: grid - test"} <= set(doc["checks"])
+    ring = row["ring_split"]
+    assert ring["within"]["pairs"] + ring["beyond"]["pairs"] == ring["all"]["pairs"] == 4
+    for method in ("model", "nearest", "interpolated"):
+        a = ring["all"][method]
+        assert a["worst"] <= a["p10"] <= a["mean"], method
+    assert {"mean over materials, all test pairs", "leather: worst pair",
+            "leather: fp32 - int8"} <= set(doc["checks"])
     assert all(isinstance(c["ok"], bool) for c in doc["checks"].values())
     md = (build / "benchmarks" / "accuracy.md").read_text()
     assert "| leather" in md and "grazing view" in md     # the kind of pair names its row
+    assert md.index("outer ring") < md.index("## All test pairs")   # the split is the headline
+
+
+def test_mirror_command_on_smoke(smoke_build, tmp_path):
+    """`make mirror` on the smoke build: the sweep rendered by the dataset's renderer (its
+    re-render of the test pair equals the dataset's image), the grid's mirror pair found (the
+    dataset's own image at its cell's centre), the report written."""
+    build = tmp_path / "build"
+    shutil.copytree(smoke_build, build, symlinks=True)
+    r = subprocess.run([sys.executable, "-m", "bench.mirror", "--profile", "smoke",
+                        "--material", "leather", "--build-dir", str(build)],
+                       cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = build / "smoke" / "leather" / "bench"
+    doc = json.loads((out / "mirror.json").read_text())
+    assert doc["rerender_psnr_db"] > 60                      # the same renderer, the same image
+    mp = doc["grid"]["mirror_pair"]
+    assert mp["theta_h_deg"] < 1e-6                           # an exact mirror pair of the grid
+    assert abs(mp["centre_mean"] - mp["dataset_mean"]) <= 1e-3 * max(mp["dataset_mean"], 1e-3)
+    assert doc["sweep"][0]["offset_deg"] == 0.0 and len(doc["sweep"]) >= 4
+    assert (out / "mirror.png").stat().st_size > 1000 and "lobe" in (out / "mirror.md").read_text()
+    bad = subprocess.run([sys.executable, "-m", "bench.mirror", "--profile", "smoke",
+                          "--material", "leather", "--build-dir", str(build), "--pair", "99"],
+                         cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert bad.returncode != 0 and "--pair 99" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_unreached_share_by_hand():
@@ -48,11 +78,46 @@ def test_unreached_share_by_hand():
 def test_grid_coverage_by_hand():
     """On the 10×10 grid the outer ring is at 0.05 and 0.95: a test pair with one coordinate at
     0.97 lies beyond it, one at 0.95 exactly and one inside do not."""
-    from bench.accuracy import _coverage
+    from bench.stage import ring_masks
     from pipeline.directions import grid_squares
     g = grid_squares(10)
     so = np.array([[0.5, 0.5], [0.95, 0.05], [0.5, 0.5], [0.3, 0.97]])
     si = np.array([[0.2, 0.8], [0.5, 0.5], [0.02, 0.5], [0.5, 0.5]])
-    c = _coverage(so, si, g, g)
-    assert c["within the grid's outer ring"].tolist() == [True, True, False, False]
-    assert (c["beyond it (extrapolated)"] == ~c["within the grid's outer ring"]).all()
+    c = ring_masks(so, si, g, g)
+    assert c["within"].tolist() == [True, True, False, False]
+    assert (c["beyond"] == ~c["within"]).all() and c["all"].all()
+
+
+def test_ring_split_by_hand():
+    """Mean, 10th percentile (numpy's linear rule) and worst per part, the worst pair's index
+    among all pairs."""
+    from bench.stage import ring_split
+    masks = {"all": np.ones(4, bool), "within": np.array([True, False, True, False]),
+             "beyond": np.array([False, True, False, True])}
+    out = ring_split(masks, {"model": [30.0, 10.0, 40.0, 20.0]})
+    assert out["within"]["pairs"] == 2
+    assert out["within"]["model"] == {"mean": 35.0, "p10": 31.0, "worst": 30.0, "worst_pair": 0}
+    assert out["beyond"]["model"]["worst_pair"] == 1 and out["beyond"]["model"]["mean"] == 15.0
+    assert out["all"]["model"]["p10"] == 13.0
+
+
+def test_mirror_sweep_geometry():
+    """The sweep's lights put the half-vector at each offset from the normal, in the test
+    pair's half-vector's azimuth; the half width interpolates between samples."""
+    from bench import mirror
+    wo = np.array([0.3, -0.2, 0.0])
+    wo[2] = np.sqrt(1 - wo[0] ** 2 - wo[1] ** 2)
+    wi = np.array([-0.25, 0.3, 0.0])
+    wi[2] = np.sqrt(1 - wi[0] ** 2 - wi[1] ** 2)
+    offsets = [0.0, 1.0, 2.5, 6.0]
+    lights = mirror.sweep_lights(wo, wi, offsets)
+    np.testing.assert_allclose(np.linalg.norm(lights, axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(mirror.half_angle_deg(np.broadcast_to(wo, lights.shape), lights),
+                               offsets, atol=1e-9)
+    np.testing.assert_allclose(lights[0], [-wo[0], -wo[1], wo[2]], atol=1e-12)
+    h_test, h_1 = wo + wi, wo + lights[1]
+    assert np.isclose(np.arctan2(h_test[1], h_test[0]), np.arctan2(h_1[1], h_1[0]))
+    # excess over the last: 9, 6, 3, 0; half of 9 (4.5) is halfway from 6 to 3: at 1.75°
+    w = mirror.lobe_half_width([0.0, 1.0, 2.5, 6.0], [10.0, 7.0, 4.0, 1.0])
+    assert np.isclose(w, 1.75)
+    assert np.isnan(mirror.lobe_half_width([0, 1], [1.0, 2.0]))
