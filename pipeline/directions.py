@@ -12,6 +12,11 @@ from typing import NamedTuple
 import numpy as np
 
 LIFTS = ("orthographic", "equal_area")
+# Where the n grid points of each square axis lie (synth.grid_placement): "centred" at the
+# centres of n equal cells, (i + 0.5)/n; "edge" evenly from EDGE_MARGIN to 1 − EDGE_MARGIN,
+# reaching the square's edge (θ up to about 78° with the orthographic lift at n = 10).
+GRID_PLACEMENTS = ("centred", "edge")
+EDGE_MARGIN = 0.01
 _QUARTER_PI = np.pi / 4.0
 
 
@@ -127,23 +132,37 @@ class Pairs(NamedTuple):
     si: np.ndarray  # [P,2] square coordinates of wi
 
 
-def grid_squares(n: int, dtype=np.float64) -> np.ndarray:
-    """n*n square points s = ((i+0.5)/n, (j+0.5)/n), index i*n + j."""
+def grid_axis(n: int, placement: str = "centred") -> tuple[float, float]:
+    """(first point, spacing) of the grid's points along one square axis: point i is at
+    first + i·spacing (GRID_PLACEMENTS)."""
     if int(n) != n or n < 1:
         raise ValueError(f"grid n must be a positive integer, got {n!r}")
-    c = (np.arange(n, dtype=np.float64) + 0.5) / n
+    if placement == "centred":
+        return 0.5 / n, 1.0 / n
+    if placement == "edge":
+        return (EDGE_MARGIN, (1.0 - 2.0 * EDGE_MARGIN) / (n - 1)) if n > 1 else (0.5, 1.0)
+    raise ValueError(f"grid placement {placement!r} is not one of {', '.join(GRID_PLACEMENTS)}")
+
+
+def grid_squares(n: int, dtype=np.float64, placement: str = "centred") -> np.ndarray:
+    """n*n square points s = (c_i, c_j), index i*n + j, with c_i = first + i·spacing
+    (grid_axis; centred: (i+0.5)/n)."""
+    first, step = grid_axis(n, placement)
+    c = first + np.arange(n, dtype=np.float64) * step
     s = np.stack(np.meshgrid(c, c, indexing="ij"), axis=-1).reshape(n * n, 2)
     return s.astype(dtype)
 
 
-def grid_directions(n: int, lift: str = "orthographic", dtype=np.float64) -> np.ndarray:
+def grid_directions(n: int, lift: str = "orthographic", dtype=np.float64,
+                    placement: str = "centred") -> np.ndarray:
     """The dataset's n*n hemisphere directions, index i*n + j."""
-    return square_to_hemisphere(grid_squares(n, np.float64), lift).astype(dtype)
+    return square_to_hemisphere(grid_squares(n, np.float64, placement), lift).astype(dtype)
 
 
-def grid_pairs(n: int, lift: str = "orthographic", dtype=np.float64) -> Pairs:
+def grid_pairs(n: int, lift: str = "orthographic", dtype=np.float64,
+               placement: str = "centred") -> Pairs:
     """All n^4 (wo, wi) grid pairs; pair index = io*n^2 + ii."""
-    sq = grid_squares(n, np.float64)
+    sq = grid_squares(n, np.float64, placement)
     dirs = square_to_hemisphere(sq, lift)
     io, ii = np.divmod(np.arange(n ** 4), n * n)
     return Pairs(dirs[io].astype(dtype), dirs[ii].astype(dtype),
@@ -151,7 +170,7 @@ def grid_pairs(n: int, lift: str = "orthographic", dtype=np.float64) -> Pairs:
 
 
 def heldout_pairs(k: int, seed: int, lift: str = "orthographic", dtype=np.float64,
-                  n: int | None = None) -> Pairs:
+                  n: int | None = None, placement: str = "centred") -> Pairs:
     """K pairs with wo and wi uniform on the concentric square from a seeded generator. With the
     grid size n given, a pair whose two directions both fall on grid points (within 1e-6) is
     redrawn, so the split never repeats a training pair."""
@@ -161,7 +180,7 @@ def heldout_pairs(k: int, seed: int, lift: str = "orthographic", dtype=np.float6
     so = rng.random((k, 2))
     si = rng.random((k, 2))
     if n is not None and k:
-        grid = grid_squares(n)
+        grid = grid_squares(n, placement=placement)
 
         def on_grid(s):
             return np.min(np.abs(s[:, None, :] - grid[None]).max(-1), axis=1) < 1e-6
@@ -173,6 +192,40 @@ def heldout_pairs(k: int, seed: int, lift: str = "orthographic", dtype=np.float6
             bad = on_grid(so) & on_grid(si)
     wo = square_to_hemisphere(so, lift)
     wi = square_to_hemisphere(si, lift)
+    return Pairs(wo.astype(dtype), wi.astype(dtype), so.astype(dtype), si.astype(dtype))
+
+
+MIRROR_MIN_Z = 0.02   # a near-mirror pair's light must be above the horizon by this much
+
+
+def mirror_pairs(k: int, seed: int, max_deg: float, lift: str = "orthographic",
+                 dtype=np.float64) -> Pairs:
+    """K pairs near the mirror configuration: the view uniform on the concentric square (as the
+    test pairs), the half-vector at an angle uniform in [0, max_deg] from the normal and a
+    uniform azimuth, the light the view reflected about it. A light less than MIRROR_MIN_Z above
+    the horizon is drawn again (with its view)."""
+    if int(k) != k or k < 0:
+        raise ValueError(f"mirror pair count must be a non-negative integer, got {k!r}")
+    if not 0.0 <= float(max_deg) < 90.0:
+        raise ValueError(f"mirror pairs: max_deg must be in [0, 90), got {max_deg!r}")
+    rng = np.random.default_rng(int(seed))
+    so = np.empty((int(k), 2))
+    wo = np.empty((int(k), 3))
+    wi = np.empty((int(k), 3))
+    todo = np.arange(int(k))
+    while todo.size:
+        m = todo.size
+        s = rng.random((m, 2))
+        t = np.radians(rng.random(m) * float(max_deg))
+        phi = rng.random(m) * 2.0 * np.pi
+        h = np.stack([np.sin(t) * np.cos(phi), np.sin(t) * np.sin(phi), np.cos(t)], -1)
+        v = square_to_hemisphere(s, lift)
+        light = 2.0 * np.sum(v * h, -1, keepdims=True) * h - v
+        ok = light[:, 2] >= MIRROR_MIN_Z
+        so[todo[ok]], wo[todo[ok]], wi[todo[ok]] = s[ok], v[ok], light[ok]
+        todo = todo[~ok]
+    wi /= np.linalg.norm(wi, axis=1, keepdims=True)
+    si = hemisphere_to_square(wi, lift)
     return Pairs(wo.astype(dtype), wi.astype(dtype), so.astype(dtype), si.astype(dtype))
 
 

@@ -1,9 +1,10 @@
 """Non-neural lookups of a grid BTF at continuous directions: the nearest grid image, and
 multilinear interpolation of the grid in concentric-square coordinates (docs/benchmarks.md baselines).
 
-The dataset's n×n direction grid sits at square points s = ((i+0.5)/n, (j+0.5)/n) (direction
-index i·n + j, pipeline.directions.grid_squares). Along one square axis a coordinate s has the
-grid position p = s·n − 0.5: 'nearest' takes index clamp(rint(p), 0, n−1), 'linear' blends
+The dataset's n×n direction grid sits at square points (c_i, c_j), c_i = a + i·δ (direction
+index i·n + j, pipeline.directions.grid_squares; centred placement: a = 0.5/n, δ = 1/n, so
+c_i = (i+0.5)/n). Along one square axis a coordinate s has the grid position p = (s − a)/δ
+(centred: s·n − 0.5): 'nearest' takes index clamp(rint(p), 0, n−1), 'linear' blends
 i0 = clamp(floor(p), 0, n−1) and i1 = min(i0 + 1, n−1) with weight t = clamp(p − i0, 0, 1) on i1
 (outside the outermost grid points the edge value is held). A (view, light) pair then reads
 K⁴ grid pairs (1 or 16) with pair index io·n² + ii and the product of its four axis weights.
@@ -24,9 +25,14 @@ MODES = ("nearest", "linear")
 SHEPARD_K = 16      # listed pairs blended by a 'linear' lookup off the grid (as many as a grid blend)
 
 
-def _axis(s: np.ndarray, n: int, mode: str):
+def _axis(s: np.ndarray, n: int, mode: str, placement: str = "centred"):
     """Per square coordinate: (indices [..., K], weights [..., K]) on one axis."""
-    p = np.asarray(s, np.float64) * n - 0.5
+    if placement == "centred":      # the historical expression, bit for bit
+        p = np.asarray(s, np.float64) * n - 0.5
+    else:
+        from pipeline.directions import grid_axis
+        first, step = grid_axis(n, placement)
+        p = (np.asarray(s, np.float64) - first) / step
     if mode == "nearest":
         i = np.clip(np.rint(p), 0, n - 1).astype(np.int64)
         return i[..., None], np.ones(i.shape + (1,), np.float64)
@@ -36,25 +42,25 @@ def _axis(s: np.ndarray, n: int, mode: str):
     return np.stack([i0, i1], -1), np.stack([1.0 - t, t], -1)
 
 
-def direction_weights(s, n: int, mode: str):
+def direction_weights(s, n: int, mode: str, placement: str = "centred"):
     """Square points s [..., 2] -> (direction indices i·n + j [..., K²], weights [..., K²])."""
     if mode not in MODES:
         raise ValueError(f"grid lookup mode {mode!r} is not one of {', '.join(MODES)}")
     s = np.asarray(s, np.float64)
     if s.shape[-1:] != (2,):
         raise ValueError(f"direction_weights: expected [..., 2] square points, got {s.shape}")
-    ii, wi = _axis(s[..., 0], n, mode)
-    ij, wj = _axis(s[..., 1], n, mode)
+    ii, wi = _axis(s[..., 0], n, mode, placement)
+    ij, wj = _axis(s[..., 1], n, mode, placement)
     idx = ii[..., :, None] * n + ij[..., None, :]
     w = wi[..., :, None] * wj[..., None, :]
     return idx.reshape(idx.shape[:-2] + (-1,)), w.reshape(w.shape[:-2] + (-1,))
 
 
-def pair_weights(so, si, n: int, mode: str):
+def pair_weights(so, si, n: int, mode: str, placement: str = "centred"):
     """View and light square points [..., 2] -> (grid pair indices io·n² + ii [..., K⁴],
     weights [..., K⁴] float64, summing to 1)."""
-    io, wo = direction_weights(so, n, mode)
-    ii, wi = direction_weights(si, n, mode)
+    io, wo = direction_weights(so, n, mode, placement)
+    ii, wi = direction_weights(si, n, mode, placement)
     idx = io[..., :, None] * (n * n) + ii[..., None, :]
     w = wo[..., :, None] * wi[..., None, :]
     return idx.reshape(idx.shape[:-2] + (-1,)), w.reshape(w.shape[:-2] + (-1,))
@@ -65,8 +71,9 @@ class PairLookup:
     multilinear weights when n_dirs is given, else a nearest-pair search over the listed pairs'
     square points (so, si) [P, 2] each."""
 
-    def __init__(self, n_dirs: int = 0, so=None, si=None):
+    def __init__(self, n_dirs: int = 0, so=None, si=None, placement: str = "centred"):
         self.n_dirs = int(n_dirs)
+        self.placement = placement
         if self.n_dirs:
             self.n_pairs, self._tree = self.n_dirs ** 4, None
             return
@@ -88,7 +95,7 @@ class PairLookup:
         so = np.asarray(so, np.float64).reshape(-1, 2)
         si = np.asarray(si, np.float64).reshape(-1, 2)
         if self.is_grid:
-            return pair_weights(so, si, self.n_dirs, mode)
+            return pair_weights(so, si, self.n_dirs, mode, self.placement)
         if mode not in MODES:
             raise ValueError(f"pair lookup mode {mode!r} is not one of {', '.join(MODES)}")
         q = np.concatenate([so, si], axis=1)
@@ -115,10 +122,12 @@ def blend_images(images: np.ndarray, idx: np.ndarray, w: np.ndarray) -> np.ndarr
     return out.astype(np.float32)
 
 
-def lookup_images(grid_images: np.ndarray, so, si, n: int, mode: str) -> np.ndarray:
+def lookup_images(grid_images: np.ndarray, so, si, n: int, mode: str,
+                  placement: str = "centred") -> np.ndarray:
     """Whole images of the grid BTF [n⁴, R, R, 3] at the pairs (so, si) [K, 2]: float32
     [K, R, R, 3], accumulated in float64 in the order of pair_weights."""
-    idx, w = pair_weights(np.asarray(so).reshape(-1, 2), np.asarray(si).reshape(-1, 2), n, mode)
+    idx, w = pair_weights(np.asarray(so).reshape(-1, 2), np.asarray(si).reshape(-1, 2), n, mode,
+                          placement)
     if grid_images.shape[0] != n ** 4:
         raise ValueError(f"lookup_images: {grid_images.shape[0]} grid images, expected {n ** 4}")
     return blend_images(grid_images, idx, w)

@@ -313,7 +313,7 @@ def import_dataset(cfg, out: Path, code_key: str = "", after_chunk=None) -> dict
         fill_cache(out, SCRATCH, len(train), r, key, produce(train), chunk,
                              "import training pairs", after_chunk)
         measured = np.load(out / SCRATCH, mmap_mode="r")
-        g = directions.grid_pairs(n, sc.lift)
+        g = directions.grid_pairs(n, sc.lift, placement=sc.grid_placement)
         idx, w = PairLookup(0, so_all[train], si_all[train]).weights(g.so, g.si, "linear")
 
         def blend(c0, c1):
@@ -325,10 +325,12 @@ def import_dataset(cfg, out: Path, code_key: str = "", after_chunk=None) -> dict
         del measured
         (out / SCRATCH).unlink(missing_ok=True)
         (out / (SCRATCH + ".json")).unlink(missing_ok=True)
-        grid = {"kind": "concentric", "pairs": n ** 4,
-                "index": "pair = io*n^2 + ii; direction index i*n + j <-> s = ((i+0.5)/n, (j+0.5)/n)",
-                "directions": ds.directions_dict(directions.grid_directions(n, sc.lift),
-                                                 directions.grid_squares(n)),
+        grid = {"kind": "concentric", "pairs": n ** 4, "placement": sc.grid_placement,
+                "index": "pair = io*n^2 + ii; direction index i*n + j <-> "
+                         "s = (a + i*step, a + j*step), grid.placement",
+                "directions": ds.directions_dict(
+                    directions.grid_directions(n, sc.lift, placement=sc.grid_placement),
+                    directions.grid_squares(n, placement=sc.grid_placement)),
                 "files": [], "resampled_from": {"pairs": train.tolist(), "method":
                                                 "Shepard blend of the 16 nearest measured "
                                                 "training pairs in square coordinates"}}

@@ -41,9 +41,12 @@ class Renderer:
                             parallax=effective_parallax(synth["renderer"], synth["parallax"]))
         self.out, self.key = out, key
 
-    def render(self, rels: list[str], wo: np.ndarray, wi: np.ndarray, view: bool):
+    def render(self, rels: list[str], wo: np.ndarray, wi: np.ndarray, view: bool,
+               key: str | None = None):
         """Render one grid view (view=True: wo [3] against every wi) or pairs (wo, wi [m, 3]),
-        write one EXR per rel; returns ({rel: sha256}, non-finite count, clamped count, pid)."""
+        write one EXR per rel under `key` (default: the dataset's); returns ({rel: sha256},
+        non-finite count, clamped count, pid)."""
+        key = key or self.key
         from pathlib import Path
 
         from pipeline.formats import dataset as ds
@@ -56,16 +59,16 @@ class Renderer:
             return {}, bad, over, os.getpid(), time.perf_counter() - t0
         out = Path(self.out)
         if view:
-            digests = {rels[0]: ds.write_images(out, rels[0], images, self.key)}
+            digests = {rels[0]: ds.write_images(out, rels[0], images, key)}
         else:
-            digests = {rel: ds.write_images(out, rel, images[j:j + 1], self.key)
+            digests = {rel: ds.write_images(out, rel, images[j:j + 1], key)
                        for j, rel in enumerate(rels)}
         return digests, bad, over, os.getpid(), time.perf_counter() - t0
 
 
 def render_remote(cfg, out, identity: dict, key: str, tan_max: float, jobs: list, samples: list,
                   total_samples: int, desc: str) -> tuple[dict, int, int]:
-    """Run `jobs` [(rels, wo, wi, view)] on a pool of render actors; `samples[j]` is job j's
+    """Run `jobs` [(rels, wo, wi, view[, key])] on a pool of render actors; `samples[j]` is job j's
     texel samples (for the bar). Returns ({rel: sha256}, non-finite, clamped)."""
     from pipeline.executor import ray_session
 
@@ -91,8 +94,8 @@ def render_remote(cfg, out, identity: dict, key: str, tan_max: float, jobs: list
         with progress(total=total_samples, desc=desc, unit="sample", unit_scale=True) as bar:
             def submit(a):
                 j = queue.pop(0)
-                rels, wo, wi, view = jobs[j]
-                ref = pool[a].render.remote(rels, wo, wi, view)
+                rels, wo, wi, view, *key = jobs[j]
+                ref = pool[a].render.remote(rels, wo, wi, view, *key)
                 pending[ref] = (j, a)
 
             for a in range(n):

@@ -56,15 +56,32 @@ def key_sections(cfg) -> tuple[str, ...]:
     return (*SECTIONS, cfg.synth.renderer)
 
 
+# The near-mirror split's own settings: they decide its images only, so changing them renders
+# that split again and keeps the grid and the off-grid splits.
+MIRROR_KEYS = ("mirror_pairs", "mirror_deg", "mirror_seed")
+
+
 def render_key(cfg, inputs: list[Path], identity: dict) -> str:
-    """What decides an image's bytes: the config sections, the renderer's identity (Mitsuba's
-    variant in use; Blender's version and worker), synth's code and the material's input files.
-    A finished EXR recorded under another key is rendered again."""
+    """What decides an image's bytes: the config sections (synth's mirror settings aside, see
+    split_key), the renderer's identity (Mitsuba's variant in use; Blender's version and
+    worker), synth's code and the material's input files. A finished EXR recorded under
+    another key is rendered again."""
     ident = {k: v for k, v in identity.items() if k != "python"}   # where it runs is not what
-    blob = {"config": section_hash(cfg, key_sections(cfg)), "renderer": ident,
+    sections = {n: cfg.section_dict(n) for n in sorted(key_sections(cfg))}
+    sections["synth"] = {k: v for k, v in sections["synth"].items() if k not in MIRROR_KEYS}
+    blob = {"config": sha256_bytes(canonical_json(sections).encode()), "renderer": ident,
             "code": SynthStage().code_key(),
             "inputs": {str(p): sha256_file(p) for p in inputs}}
     return sha256_bytes(canonical_json(blob).encode())
+
+
+def split_key(key: str, cfg, name: str) -> str:
+    """The render key of one split's files: the dataset's, and for the mirror split its
+    settings too."""
+    if name != "mirror":
+        return key
+    mirror = {k: cfg.section_dict("synth")[k] for k in MIRROR_KEYS}
+    return sha256_bytes(canonical_json({"render_key": key, "mirror": mirror}).encode())
 
 
 def write_maps(folder: Path, maps) -> dict[str, np.ndarray]:
@@ -127,13 +144,20 @@ def render_dataset(cfg, out: Path) -> dict:
     inputs = input_files(cfg.material)
     key = render_key(cfg, inputs, identity)
 
-    squares = directions.grid_squares(n)
-    dirs = directions.grid_directions(n, sc.lift)
+    squares = directions.grid_squares(n, placement=sc.grid_placement)
+    dirs = directions.grid_directions(n, sc.lift, placement=sc.grid_placement)
     # Off-grid splits: held-out test pairs (reported only) and validation pairs (every choice
     # made during or about training), each from its own seed.
-    splits = {"heldout": directions.heldout_pairs(sc.heldout_pairs, sc.heldout_seed, sc.lift, n=n),
+    splits = {"heldout": directions.heldout_pairs(sc.heldout_pairs, sc.heldout_seed, sc.lift, n=n,
+                                                  placement=sc.grid_placement),
               "validation": directions.heldout_pairs(sc.validation_pairs, sc.validation_seed,
-                                                     sc.lift, n=n)}
+                                                     sc.lift, n=n, placement=sc.grid_placement)}
+    # Training pairs near the mirror configuration, beside the grid (docs/formats.md): where a
+    # specular lobe narrower than the grid's spacing lies, which the grid only samples at its
+    # exact mirror pairs (make mirror measures it).
+    if sc.mirror_pairs:
+        splits["mirror"] = directions.mirror_pairs(sc.mirror_pairs, sc.mirror_seed, sc.mirror_deg,
+                                                   sc.lift)
     reach = tan_max(dirs, *(d for p in splits.values() for d in (p.wo, p.wi)))
     # The renderer is closed however the render ends (Blender's worker goes back to its pool).
     with contextlib.closing(renderers.make(cfg, maps, reach, identity)) as renderer:
@@ -142,19 +166,25 @@ def render_dataset(cfg, out: Path) -> dict:
                       for name, p in splits.items()}
         expected = set(grid_rels) | {r for rels in split_rels.values() for r in rels} \
             | {f"maps/{m}.exr" for m in map_files}
-        for sub in ("grid", *ds.OFF_GRID_SPLITS, "maps"):    # left over from a config with more files
+        for sub in ("grid", *ds.OFF_GRID_SPLITS, *ds.TRAIN_SPLITS, "maps"):    # left over from a config with more files
             for p in sorted((out / sub).glob("*.exr")) if (out / sub).is_dir() else []:
                 rel = f"{sub}/{p.name}"
                 if rel not in expected:
                     p.unlink()
                     ds.forget(out, rel)
+        for name in ds.TRAIN_SPLITS:              # an optional split no longer configured
+            if name not in splits:
+                for stale in (out / ds.cache_file(name), out / (ds.cache_file(name) + ".json")):
+                    stale.unlink(missing_ok=True)
         checksums: dict[str, str] = {}
         todo_grid = []
         todo_split = {name: [] for name in splits}
         stale: list[str] = []
-        for rels, todo in ((grid_rels, todo_grid), *((split_rels[k], todo_split[k]) for k in splits)):
+        keys = {"grid": key, **{name: split_key(key, cfg, name) for name in splits}}
+        for name, rels, todo in (("grid", grid_rels, todo_grid),
+                                 *((k, split_rels[k], todo_split[k]) for k in splits)):
             for i, rel in enumerate(rels):
-                ok, info = ds.check_file(out, rel, key)
+                ok, info = ds.check_file(out, rel, keys[name])
                 if ok:
                     checksums[rel] = info
                 else:
@@ -169,7 +199,8 @@ def render_dataset(cfg, out: Path) -> dict:
         per_image = renderer.samples_per_image()
         total = (len(todo_grid) * n * n + sum(map(len, todo_split.values()))) * per_image
         log.info(f"{cfg.material_name}: {n}^4 grid + {sc.heldout_pairs} test + {sc.validation_pairs} "
-                 f"validation pairs at {r}x{r}, {s}x{s} samples per texel, {renderer.path} path"
+                 f"validation" + (f" + {sc.mirror_pairs} near-mirror" if sc.mirror_pairs else "")
+                 + f" pairs at {r}x{r}, {s}x{s} samples per texel, {renderer.path} path"
                  + (f" (parallax {renderers.effective_parallax(sc.renderer, sc.parallax)})"
                     if renderer.path == "traced" else "")
                  + f", renderer {sc.renderer} ("
@@ -197,7 +228,8 @@ def render_dataset(cfg, out: Path) -> dict:
                 todo, rels = todo_split[name], split_rels[name]
                 for c0 in range(0, len(todo), HELDOUT_CHUNK):
                     ks = todo[c0:c0 + HELDOUT_CHUNK]
-                    jobs.append(([rels[k] for k in ks], pairs.wo[ks], pairs.wi[ks], False))
+                    jobs.append(([rels[k] for k in ks], pairs.wo[ks], pairs.wi[ks], False,
+                                 keys[name]))
                     samples.append(len(ks) * per_image)
             got, bad, over = render_remote(cfg, out, identity, key, reach, jobs, samples,
                                            total, f"synth {cfg.material_name}")
@@ -237,7 +269,7 @@ def render_dataset(cfg, out: Path) -> dict:
                     drain(1)
                     for j, k in enumerate(ks):
                         pending.append((rels[k], writer.submit(ds.write_images, out, rels[k],
-                                                               images[j:j + 1], key)))
+                                                               images[j:j + 1], keys[name])))
             drain(0)
         seconds = time.perf_counter() - t0
         if total:
@@ -275,14 +307,18 @@ def render_dataset(cfg, out: Path) -> dict:
                          "versions": library_versions(renderer)},
             "inputs": {str(p): sha256_file(p) for p in inputs},
             "maps": {m: f"maps/{m}.exr" for m in map_files},
-            "grid": {"kind": "concentric", "pairs": n ** 4,
+            "grid": {"kind": "concentric", "pairs": n ** 4, "placement": sc.grid_placement,
                      "index": "pair = io*n^2 + ii; direction index i*n + j <-> "
-                              "s = ((i+0.5)/n, (j+0.5)/n)",
+                              "s = (a + i*step, a + j*step), grid.placement (centred: "
+                              "a = 0.5/n, step = 1/n; edge: a = 0.01, step = 0.98/(n-1))",
                      "layout": "grid/view_{io:04d}.exr, rows [ii*R, (ii+1)*R) = pair io*n^2 + ii",
                      "directions": ds.directions_dict(dirs, squares), "files": grid_rels},
             **{name: ds.split_record(seed, *splits[name], split_rels[name],
                                      layout=name + "/pair_{k:04d}.exr")
                for name, seed in (("heldout", sc.heldout_seed), ("validation", sc.validation_seed))},
+            **({"mirror": ds.split_record(sc.mirror_seed, *splits["mirror"], split_rels["mirror"],
+                                          layout="mirror/pair_{k:04d}.exr", max_deg=sc.mirror_deg)}
+               if "mirror" in splits else {}),
             "caches": caches,
             "files": files,
         }

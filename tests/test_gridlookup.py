@@ -60,3 +60,26 @@ def test_nearest_picks_the_closest_square_point():
 def test_bad_mode_is_refused():
     with pytest.raises(ValueError, match="nearest, linear"):
         pair_weights(np.zeros((1, 2)), np.zeros((1, 2)), 2, "cubic")
+
+
+def test_edge_placement_lookup():
+    """synth.grid_placement edge: points evenly from 0.01 to 0.99; a lookup at a grid point
+    takes that pair alone, halfway between two points blends them half and half, and beyond
+    the outermost point the edge value is held."""
+    from pipeline.directions import EDGE_MARGIN, grid_axis, grid_squares
+    from pipeline.gridlookup import direction_weights, pair_weights
+    n = 10
+    sq = grid_squares(n, placement="edge")
+    assert sq[0].tolist() == [EDGE_MARGIN, EDGE_MARGIN] and np.allclose(sq[-1], 1 - EDGE_MARGIN)
+    first, step = grid_axis(n, "edge")
+    assert np.isclose(first + (n - 1) * step, 1 - EDGE_MARGIN)
+    idx, w = pair_weights(sq[[23]], sq[[71]], n, "linear", "edge")
+    assert np.isclose(w[0][idx[0] == 23 * n * n + 71].sum(), 1.0)
+    mid = np.array([[first + 2.5 * step, first + 4 * step]])
+    i, wd = direction_weights(mid, n, "linear", "edge")
+    got = {int(a): float(b) for a, b in zip(i[0], wd[0]) if b > 1e-12}
+    assert got.keys() == {24, 34} and np.allclose(list(got.values()), 0.5)
+    i, wd = direction_weights(np.array([[0.001, 0.999]]), n, "nearest", "edge")
+    assert i[0].tolist() == [9]
+    with pytest.raises(ValueError, match="placement"):
+        grid_axis(n, "random")

@@ -20,7 +20,7 @@ from pipeline.formats import dataset as ds
 from synth.stage import render_dataset
 
 SMALL = ["synth.n_dirs=2", "synth.resolution=8", "synth.samples_per_axis=2",
-         "synth.heldout_pairs=3", "synth.validation_pairs=2"]
+         "synth.heldout_pairs=3", "synth.validation_pairs=2", "synth.mirror_pairs=0"]
 
 
 def cfg_of(material="leather", sets=SMALL):
@@ -279,6 +279,30 @@ def test_smaller_config_drops_stale_files(tmp_path):
                                                  ds.CACHE_VALIDATION})
     assert len(list((out / ds.JOURNAL).glob("*.json"))) == 4 + 3 + 2
     ds.load(out, verify=True)
+
+
+def test_mirror_split_renders_alone_when_its_settings_change(tmp_path):
+    """The near-mirror split: rendered beside the grid, loaded with its directions; a change of
+    its settings renders it again and keeps every other file's bytes; at 0 pairs it is gone."""
+    out = tmp_path / "synth"
+    sets = SMALL[:-1]
+    man = render_dataset(cfg_of("leather", [*sets, "synth.mirror_pairs=3"]), out)
+    assert man["mirror"]["pairs"] == 3 and man["mirror"]["max_deg"] == 15.0
+    d = ds.load(out, verify=True)
+    assert d.mirror_images.shape == (3, 8, 8, 3) and d.mirror_deg == 15.0
+    h = d.mirror_wo.astype(np.float64) + d.mirror_wi
+    assert np.degrees(np.arccos(h[:, 2] / np.linalg.norm(h, axis=1))).max() <= 15.0 + 1e-4
+    others = {k: v for k, v in files_of(out).items() if not k.startswith(("mirror", ".journal",
+              "cache_mirror", "manifest"))}
+    man = render_dataset(cfg_of("leather", [*sets, "synth.mirror_pairs=5", "synth.mirror_deg=4"]), out)
+    again = {k: v for k, v in files_of(out).items() if k in others}
+    assert again == others                     # grid, test and validation untouched
+    d = ds.load(out, verify=True)
+    assert d.mirror_images.shape[0] == 5 and d.mirror_deg == 4.0
+    render_dataset(cfg_of("leather", [*sets, "synth.mirror_pairs=0"]), out)
+    d = ds.load(out, verify=True)
+    assert d.mirror_images.shape[0] == 0 and not list(out.glob("mirror/*.exr"))
+    assert not (out / ds.cache_file("mirror")).exists()
 
 
 def test_nonfinite_render_stops_synth_naming_the_pair(tmp_path, monkeypatch):

@@ -340,6 +340,61 @@ def test_interpolated_targets_native_torch_and_grid_points(tmp_path):
         list(prefetched(boom, 3))
 
 
+def test_mirror_pairs_in_batches():
+    """train.mirror_share: that share of a batch sits at the mirror split's pairs, with their
+    cached values as targets; no continuous pair lies within the split's angle of the mirror;
+    without the share the batches are the grid-only ones, byte for byte."""
+    from pipeline.directions import mirror_pairs
+    from pipeline.reference import network_inputs
+    from train.data import TrainSamples, encode_target
+
+    ds = fake_dataset(n=3, r=8)
+    mp = mirror_pairs(6, 3, 8.0, dtype=np.float32)
+    dm = dataclasses.replace(ds, mirror_images=_btf(mp.wo, mp.wi, 8), mirror_wo=mp.wo,
+                             mirror_wi=mp.wi, mirror_deg=8.0)
+    s = TrainSamples(dm, "linear", 0, 0.5, mirror_share=0.25)
+    uv, hs, dd, y = s.batch(torch.Generator().manual_seed(5), 4000)
+    mh, md = network_inputs(mp.wo, mp.wi, "orthographic")
+    g, k = 4000 - 2000 - 1000, 1000
+    at = np.asarray(hs[g:g + k])
+    which = np.argmin(np.abs(at[:, None, :] - mh[None]).sum(-1), axis=1)
+    np.testing.assert_array_equal(at, mh[which])
+    np.testing.assert_array_equal(np.asarray(dd[g:g + k]), md[which])
+    texel = np.rint(np.asarray(uv[g:g + k]) * 8 - 0.5).astype(int)
+    lin = np.asarray(dm.mirror_images, np.float32)[which, texel[:, 1], texel[:, 0]]
+    torch.testing.assert_close(y[g:g + k], encode_target(torch.from_numpy(lin), "linear", 0))
+    # The continuous pairs (the last 2000 samples): none blended from an exact mirror pair of
+    # the grid (on the 3×3 grid: the 9 pairs of a view and its point reflection).
+    from pipeline.gridlookup import pair_weights
+    sq = s._continuous(torch.Generator().manual_seed(1), 5000)
+    idx, w = pair_weights(sq[:, :2], sq[:, 2:], 3, "linear")
+    io, ii = np.divmod(idx, 9)
+    mirror_of = 8 - np.arange(9)                     # (i, j) -> (2 - i, 2 - j)
+    assert not ((ii == mirror_of[io]) & (w > 1e-9)).any()
+    assert s.alias.sum() == 9
+    plain = TrainSamples(ds, "linear", 0, 0.5).batch(torch.Generator().manual_seed(5), 4000)
+    off = TrainSamples(dm, "linear", 0, 0.5, mirror_share=0.0).batch(
+        torch.Generator().manual_seed(5), 4000)
+    assert all(torch.equal(a, b) for a, b in zip(plain, off))
+
+
+def test_mirror_pair_directions():
+    """Every mirror pair's half-vector within max_deg of the normal, the light the view's
+    reflection about it and above MIRROR_MIN_Z; the square points match the directions."""
+    from pipeline.directions import MIRROR_MIN_Z, mirror_pairs, square_to_hemisphere
+    p = mirror_pairs(3000, 9, 8.0)
+    h = p.wo + p.wi
+    h /= np.linalg.norm(h, axis=1, keepdims=True)
+    th = np.degrees(np.arccos(np.clip(h[:, 2], -1, 1)))
+    assert th.max() <= 8.0 + 1e-9 and th.min() < 0.1
+    assert np.histogram(th, bins=4, range=(0, 8))[0].min() > 600       # uniform in the angle
+    assert p.wi[:, 2].min() >= MIRROR_MIN_Z
+    np.testing.assert_allclose(np.sum(p.wo * h, 1), np.sum(p.wi * h, 1), atol=1e-12)
+    np.testing.assert_allclose(square_to_hemisphere(p.si), p.wi, atol=1e-12)
+    np.testing.assert_allclose(square_to_hemisphere(p.so), p.wo, atol=1e-12)
+    assert np.array_equal(mirror_pairs(3000, 9, 8.0).wi, p.wi)
+
+
 def _flip_byte(path, at: float = 0.6):
     raw = bytearray(path.read_bytes())
     raw[int(len(raw) * at)] ^= 0x40      # inside the tensor data, past the header

@@ -30,6 +30,10 @@ def encode_target(linear: torch.Tensor, output_space: str, loss_space: int = 0) 
 # Interpolated targets: each continuous (view, light) pair of a batch serves this many
 # neighbouring texels of one row (a batch of 16384 at interp 0.5: 1024 pairs).
 INTERP_RUN = 8
+# A grid pair whose half-vector lies this close to the normal is an exact mirror pair (on the
+# 10×10 grid the next pairs are 4° or more off): with mirror pairs in the dataset, no
+# continuous target is blended from one.
+MIRROR_ALIAS_DEG = 1.0
 
 
 class TrainSamples:
@@ -42,7 +46,8 @@ class TrainSamples:
     blend is taken there, so a highlight in one corner image counts as the loss sees it. Each
     grid pair's h and d square coordinates are computed once."""
 
-    def __init__(self, dataset, output_space: str, loss_space: int = 0, interp: float = 0.0):
+    def __init__(self, dataset, output_space: str, loss_space: int = 0, interp: float = 0.0,
+                 mirror_share: float = 0.0):
         imgs = dataset.grid_images
         p, r = int(imgs.shape[0]), int(imgs.shape[1])
         if imgs.shape[1:] != (r, r, 3):
@@ -66,6 +71,24 @@ class TrainSamples:
         hs, ds = network_inputs(dataset.grid_wo, dataset.grid_wi, dataset.lift)
         self.hs, self.ds = torch.from_numpy(hs), torch.from_numpy(ds)
         self.uv = torch.from_numpy(texel_uv(r))
+        # Near-mirror pairs (the dataset's optional mirror split): a share of each batch at
+        # their exact images, and no continuous pair whose blend reads one of the grid's exact
+        # mirror pairs (half-vector within MIRROR_ALIAS_DEG of the normal): their images hold
+        # a narrow lobe's peak, which the blend would spread over directions the lobe does not
+        # reach (make mirror, docs/model.md).
+        mirror = getattr(dataset, "mirror_images", None)
+        self.n_mirror = int(mirror.shape[0]) if mirror is not None and mirror_share > 0 else 0
+        self.mirror_share = float(mirror_share) if self.n_mirror else 0.0
+        if self.n_mirror:
+            if mirror.shape[1:] != (r, r, 3):
+                raise ValueError(f"{dataset.folder}: mirror cache shape {mirror.shape}, "
+                                 f"expected [M,{r},{r},3]")
+            self.mirror_bits = np.array(mirror, dtype=np.float16, copy=True).reshape(-1, 3).view(np.uint16)
+            mh, md = network_inputs(dataset.mirror_wo, dataset.mirror_wi, dataset.lift)
+            self.mirror_hs, self.mirror_ds = torch.from_numpy(mh), torch.from_numpy(md)
+            h = np.asarray(dataset.grid_wo, np.float64) + np.asarray(dataset.grid_wi, np.float64)
+            cos_h = h[:, 2] / np.maximum(np.linalg.norm(h, axis=1), 1e-300)
+            self.alias = cos_h > np.cos(np.radians(MIRROR_ALIAS_DEG))
 
     def _grid_targets(self, flat: torch.Tensor) -> torch.Tensor:
         """[m, 3] targets (loss space) of cache rows `flat`."""
@@ -73,9 +96,13 @@ class TrainSamples:
         return self.table.index_select(0, torch.from_numpy(rows.astype(np.int64)).view(-1)).view(-1, 3)
 
     def _blend(self, pairs: np.ndarray, weights: np.ndarray, which: torch.Tensor,
-               texel: torch.Tensor) -> torch.Tensor:
+               texel: torch.Tensor, bits: np.ndarray | None = None) -> torch.Tensor:
         """[m, 3] float32: sample i is sum_k weights[j, k] · target(pairs[j, k], texel[i]) with
-        j = which[i], summed in k order (natively when the library is built)."""
+        j = which[i], summed in k order (natively when the library is built); pairs index the
+        grid cache, or `bits` (the mirror split's) when given."""
+        if bits is not None:
+            rows = bits[(torch.from_numpy(np.asarray(pairs[:, 0])) * self.n_texels + texel).numpy()]
+            return self.table.index_select(0, torch.from_numpy(rows.astype(np.int64)).view(-1)).view(-1, 3)
         lib = NATIVE.load()
         m, k = len(which), pairs.shape[1]
         if lib is not None:
@@ -95,21 +122,45 @@ class TrainSamples:
             out = out + vals[:, j] * w_all[:, j, None]
         return out
 
+    def _continuous(self, gen: torch.Generator, count: int) -> np.ndarray:
+        """[count, 4] float64 (so, si) uniform on the two squares; with mirror pairs, those
+        whose blend reads an exact mirror pair of the grid (weight above 1e-9) are drawn
+        again."""
+        sq = torch.rand((count, 4), generator=gen, dtype=torch.float64).numpy()
+        if not self.n_mirror or not self.alias.any():
+            return sq
+        todo = np.arange(count)
+        while True:
+            idx, w = self.lookup.weights(sq[todo, :2], sq[todo, 2:], "linear")
+            bad = todo[(self.alias[idx] & (w > 1e-9)).any(axis=1)]
+            if not bad.size:
+                return sq
+            sq[bad] = torch.rand((bad.size, 4), generator=gen, dtype=torch.float64).numpy()
+            todo = bad
+
     def batch(self, gen: torch.Generator, size: int):
         m = int(round(self.interp * size))
-        g = size - m
+        k = int(round(self.mirror_share * size)) if self.n_mirror else 0
+        g = size - m - k
         pair = torch.randint(self.n_pairs, (g,), generator=gen)
         texel = torch.randint(self.n_texels, (g,), generator=gen)
         # An exact sample is a blend of one grid pair with weight 1.
         y = self._blend(pair.numpy()[:, None], np.ones((g, 1), np.float32), torch.arange(g), texel)
         uv, hs, ds = (self.uv.index_select(0, texel), self.hs.index_select(0, pair),
                       self.ds.index_select(0, pair))
+        if k:
+            mp = torch.randint(self.n_mirror, (k,), generator=gen)
+            mt = torch.randint(self.n_texels, (k,), generator=gen)
+            y = torch.cat([y, self._blend(mp.numpy()[:, None], None, None, mt, self.mirror_bits)])
+            uv = torch.cat([uv, self.uv.index_select(0, mt)])
+            hs = torch.cat([hs, self.mirror_hs.index_select(0, mp)])
+            ds = torch.cat([ds, self.mirror_ds.index_select(0, mp)])
         if m:
             # Each continuous pair serves a run of INTERP_RUN neighbouring texels of one row:
             # their 16 grid values share cache lines, where scattered texels would cost a
             # memory round trip each.
             n_dir = -(-m // INTERP_RUN)
-            sq = torch.rand((n_dir, 4), generator=gen, dtype=torch.float64).numpy()
+            sq = self._continuous(gen, n_dir)
             start = torch.randint(self.n_texels, (n_dir,), generator=gen)
             which = torch.arange(m) // INTERP_RUN
             r = self.resolution

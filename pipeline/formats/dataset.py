@@ -13,10 +13,12 @@ Layout of build/<profile>/<material>/synth/ (R = resolution, n = n_dirs, K = hel
 | grid/view_{io:04d}.exr        | half RGB, zip, [n²·R, R]: row ii·R + y of pair io·n² + ii         |
 | heldout/pair_{k:04d}.exr      | half RGB, zip, [R, R]: held-out test pair k (reported only)      |
 | validation/pair_{k:04d}.exr   | half RGB, zip, [R, R]: validation pair k (training decisions)    |
+| mirror/pair_{k:04d}.exr       | half RGB, zip, [R, R]: near-mirror training pair k (optional)    |
 | maps/{name}.exr               | float RGB material maps (grey maps repeated in R, G, B)          |
 | cache_grid.f16.npy            | float16 [n⁴, R, R, 3], cache[p, y, x] = grid pair p              |
 | cache_heldout.f16.npy         | float16 [K, R, R, 3]                                             |
 | cache_validation.f16.npy      | float16 [V, R, R, 3]                                             |
+| cache_mirror.f16.npy          | float16 [M, R, R, 3] (with the mirror split)                     |
 | manifest.json                 | directions, resolution, versions, config hash, sha256 per file  |
 | .journal/*.json               | sha256 and render key of each finished EXR (resume)              |
 
@@ -27,7 +29,7 @@ digest); the EXRs are the source of truth, the cache is their exact float16 copy
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +49,9 @@ CACHE_GRID = "cache_grid.f16.npy"
 # Off-grid splits, each rendered from its own seed: "heldout" holds the test pairs (only ever
 # reported), "validation" the pairs every choice during or about training is made on.
 OFF_GRID_SPLITS = ("heldout", "validation")
+# Optional training splits beside the grid: "mirror" holds pairs near the mirror configuration
+# (synth.mirror_pairs), where the grid's spacing cannot resolve a narrow specular lobe.
+TRAIN_SPLITS = ("mirror",)
 
 
 def cache_file(split: str) -> str:
@@ -208,6 +213,11 @@ class Dataset:
     validation_images: np.ndarray
     validation_wo: np.ndarray    # float32 [V, 3]
     validation_wi: np.ndarray
+    mirror_images: np.ndarray = field(default_factory=lambda: np.zeros((0, 1, 1, 3), np.float16))
+    mirror_wo: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))  # [M, 3]
+    mirror_wi: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    mirror_deg: float = 0.0      # the half-vector angle the mirror pairs were drawn within
+    grid_placement: str = "centred"   # pipeline.directions.GRID_PLACEMENTS (concentric grids)
 
     def squares(self, name: str):
         """(so, si) float64 [K, 2]: concentric-square points of an off-grid split's view and light
@@ -235,7 +245,7 @@ class Dataset:
         from pipeline.gridlookup import PairLookup
 
         if self.grid_kind == "concentric":
-            return PairLookup(self.n_dirs)
+            return PairLookup(self.n_dirs, placement=self.grid_placement)
         return PairLookup(0, self.grid_so, self.grid_si)
 
 
@@ -317,8 +327,13 @@ def load(folder, verify: bool = False, verify_caches: bool | None = None) -> Dat
                 f"'pairs'")
         _expect(man.get("lift") in LIFTS, mpath, f"lift {man.get('lift')!r} is not one of {LIFTS}")
         offgrid = {name: man[name] for name in OFF_GRID_SPLITS}
+        offgrid.update({name: man[name] for name in TRAIN_SPLITS if name in man})
         _expect(all(isinstance(v, dict) for v in offgrid.values()), mpath,
-                f"{', '.join(OFF_GRID_SPLITS)} must be objects")
+                f"{', '.join(offgrid)} must be objects")
+        placement = grid.get("placement", "centred")
+        from pipeline.directions import GRID_PLACEMENTS
+        _expect(placement in GRID_PLACEMENTS, mpath, f"grid.placement {placement!r} is not one "
+                f"of {', '.join(GRID_PLACEMENTS)}")
         if kind == "concentric":
             dirs = _directions(grid["directions"]["vectors"], mpath, "grid.directions.vectors")
         for rel, rec in files.items():
@@ -381,6 +396,11 @@ def load(folder, verify: bool = False, verify_caches: bool | None = None) -> Dat
             split_fields.update({f"{name}_images": caches[name],
                                  f"{name}_wo": wo.astype(np.float32),
                                  f"{name}_wi": wi.astype(np.float32)})
+        if "mirror" in offgrid:
+            deg = offgrid["mirror"].get("max_deg")
+            _expect(isinstance(deg, (int, float)) and 0 <= deg < 90, mpath,
+                    f"mirror.max_deg {deg!r} is not an angle in [0, 90)")
+            split_fields["mirror_deg"] = float(deg)
     except DatasetError:
         raise
     except (KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
@@ -389,10 +409,10 @@ def load(folder, verify: bool = False, verify_caches: bool | None = None) -> Dat
     if kind == "concentric":
         from pipeline.directions import grid_squares
 
-        sq = grid_squares(n) if sq is None else sq
+        sq = grid_squares(n, placement=placement) if sq is None else sq
         io, ii = np.divmod(np.arange(n ** 4), n * n)
         grid_so, grid_si = sq[io], sq[ii]
     return Dataset(folder=folder, manifest=man, hash=sha256_bytes(raw), resolution=r, n_dirs=n,
                    lift=man["lift"], grid_kind=kind, grid_images=caches["grid"],
                    grid_wo=grid_wo.astype(np.float32), grid_wi=grid_wi.astype(np.float32),
-                   grid_so=grid_so, grid_si=grid_si, **split_fields)
+                   grid_so=grid_so, grid_si=grid_si, grid_placement=placement, **split_fields)
