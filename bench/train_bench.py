@@ -24,6 +24,34 @@ LOOPS = ("brevitas", "fused", "fp32")
 PHASES = ("batch", "forward", "backward", "finite_check", "optimizer")
 
 
+def mlp_macs_per_sample(hidden: int, inputs: int = 24, outputs: int = 3) -> int:
+    """Multiply-adds of one forward pass of the MLP [inputs] -> H -> H -> H -> outputs."""
+    return inputs * hidden + 2 * hidden * hidden + hidden * outputs
+
+
+def gemm_rate(repeats: int = 5) -> dict:
+    """This machine's fp32 GEMM rate on one thread (torch.mm, the library's best kernel), at a
+    large square size and at the training step's shapes (a [16384, 32] x [32, 32] product):
+    GFLOP/s of the median of `repeats`, 2 FLOP per multiply-add."""
+    import torch
+
+    torch.set_num_threads(1)
+    out = {}
+    for name, (m, k, n) in {"square_1024": (1024, 1024, 1024), "step_16384x32x32": (16384, 32, 32)}.items():
+        a, b = torch.randn(m, k), torch.randn(k, n)
+        reps = max(1, int(2e9 // (2 * m * k * n)))
+        torch.mm(a, b)
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for _ in range(reps):
+                torch.mm(a, b)
+            ts.append((time.perf_counter() - t0) / reps)
+        out[name] = {"gflop_s": 2 * m * k * n / statistics.median(ts) / 1e9,
+                     "spread_gflop_s": [2 * m * k * n / max(ts) / 1e9, 2 * m * k * n / min(ts) / 1e9]}
+    return out
+
+
 def _profile_steps(ds, tc, output_space: str, loop: str, steps: int, warm: int) -> dict:
     """Median milliseconds per training step and phase, for `steps` steps after `warm`
     untimed ones (warm >= 300 puts an int8 model past Brevitas's statistics phase). The same
@@ -42,7 +70,7 @@ def _profile_steps(ds, tc, output_space: str, loop: str, steps: int, warm: int) 
     torch.set_num_threads(1)
     NATIVE.threads = int(tc.threads)
     loss_space = LOSS_SPACES[(tc.loss, output_space)]
-    samples = TrainSamples(ds, output_space, loss_space, tc.interp)
+    samples = TrainSamples(ds, output_space, loss_space, tc.interp, tc.mirror_share)
     model, opt = setup_training(ds, tc, mode)
     params = [p for g in opt.param_groups for p in g["params"]]
     gen = torch.Generator().manual_seed(tc.seed)
@@ -143,8 +171,27 @@ def _main(argv) -> int:
                                  ("fused", "fused", 300), ("fp32", "fp32", 10)):
             profile[name] = _profile_steps(ds, tc, out_space, loop, args.profile_steps, warm)
             log.info(f"profile {name}: " + ", ".join(f"{k} {v:.2f}" for k, v in profile[name].items()) + " ms/step")
+    # The native step against this machine's fp32 GEMM rate: useful FLOP of the MLP's forward
+    # and backward (3 passes of its multiply-adds: forward, gradient of the inputs, gradient
+    # of the weights) per sample, at the fused loop's median 'forward' phase (the native call)
+    # and at its whole step.
+    gemm = gemm_rate()
+    roof = {}
+    if "fused" in profile:
+        flop = 2 * 3 * mlp_macs_per_sample(tc.hidden) * b
+        step_gflop = {"native_mlp_call": flop / (profile["fused"]["forward"] * 1e-3) / 1e9,
+                      "whole_step": flop / (profile["fused"]["total"] * 1e-3) / 1e9}
+        roof = {"flop_per_step": flop, "gemm": gemm, "step_gflop_s": step_gflop,
+                "fraction_of_square_gemm": {k: v / gemm["square_1024"]["gflop_s"]
+                                            for k, v in step_gflop.items()},
+                "native_threads": tc.threads,
+                "note": "one thread for torch.mm; the native step runs train.threads threads"}
+        log.info(f"native MLP call {step_gflop['native_mlp_call']:.1f} GFLOP/s, whole step "
+                 f"{step_gflop['whole_step']:.1f}, against torch.mm at "
+                 f"{gemm['square_1024']['gflop_s']:.1f} GFLOP/s (1024³, one thread)")
     result = {
         "benchmark": "train", "material": cfg.material_name, "profile": cfg.profile,
+        "gemm_roofline": roof,
         "dataset": str(folder), "dataset_hash": ds.hash, "resolution": ds.resolution,
         "settings": {"batch_size": b, "epochs": args.epochs,
                      "batches_per_epoch": args.batches_per_epoch, "threads": tc.threads,
@@ -202,6 +249,19 @@ def markdown(result: dict) -> str:
     if result["step_profile_ms"]:
         prof = pd.DataFrame([{"loop": k, **v} for k, v in result["step_profile_ms"].items()])
         sections.append(("Milliseconds per step and phase (median)", prof))
+    roof = result.get("gemm_roofline") or {}
+    if roof:
+        g = roof["gemm"]
+        rows = [{"what": "torch.mm 1024x1024x1024, one thread", "gflop_s": g["square_1024"]["gflop_s"],
+                 "fraction_of_gemm": 1.0},
+                {"what": "torch.mm 16384x32 by 32x32 (the step's shape), one thread",
+                 "gflop_s": g["step_16384x32x32"]["gflop_s"],
+                 "fraction_of_gemm": g["step_16384x32x32"]["gflop_s"] / g["square_1024"]["gflop_s"]}]
+        rows += [{"what": f"fused loop, {k.replace('_', ' ')} ({roof['native_threads']} native thread(s))",
+                  "gflop_s": v, "fraction_of_gemm": roof["fraction_of_square_gemm"][k]}
+                 for k, v in roof["step_gflop_s"].items()]
+        sections.append(("The step against this machine's fp32 GEMM (useful FLOP: forward and "
+                         "both backward products of the MLP)", pd.DataFrame(rows)))
     s = result["settings"]
     notes = [f"{result['material']}, batch {s['batch_size']}, {s['epochs']} epochs x "
              f"{s['batches_per_epoch']} batches per run, {s['repeats']} repeats, "

@@ -21,7 +21,7 @@ from typing import Any, Mapping
 
 import yaml
 
-from .directions import LIFTS
+from .directions import GRID_PLACEMENTS, LIFTS
 from .errors import EXIT_CONFIG, UserError
 from .formats.export import FORMAT_VERSIONS
 from .reference import CHANNELS, DEQUANTS, EMULATORS, HIDDEN_WIDTHS, OUTPUT_SPACES, PACKINGS
@@ -39,7 +39,7 @@ TRACERS = ("compiled", "numpy")                                       # infer_cu
 VARIANTS = ("auto", "llvm_ad_rgb", "scalar_rgb")                      # synth/mitsuba_env.py
 QUANTS = ("int8", "none")            # train: Brevitas QAT, or the same network in fp32
 LOOPS = ("fused", "brevitas")        # train/trainer.py
-LOSSES = ("l1", "display")           # train/fastpath.py LOSS_SPACES
+LOSSES = ("l1", "display", "display_l2")           # train/fastpath.py LOSS_SPACES
 BACKENDS = ("auto", "emulator", "cuda")                               # infer_cuda/stage.py
 EXECUTORS = ("local", "ray")         # pipeline/executor.py
 
@@ -65,6 +65,10 @@ class SynthConfig:
     heldout_seed: int = spec(lo=0)
     validation_pairs: int = spec(lo=0, hi=1_000_000)
     validation_seed: int = spec(lo=0)
+    grid_placement: str = spec(choices=GRID_PLACEMENTS)
+    mirror_pairs: int = spec(lo=0, hi=1_000_000)
+    mirror_deg: float = spec(lo=0.0, hi=60.0)
+    mirror_seed: int = spec(lo=0)
     lift: str = spec(choices=LIFTS)
     height_scale: float = spec(lo=0.0, hi=100.0)
     parallax: str = spec(choices=PARALLAX)      # corrected: values at the surface point's uv
@@ -101,6 +105,9 @@ class TrainConfig:
     restart_first: int = spec(lo=1)
     restart_mult: int = spec(lo=1, hi=16)
     weight_decay: float = spec(lo=0.0, hi=10.0)
+    mirror_share: float = spec(lo=0.0, hi=1.0)
+    plane_lr: float = spec(lo=0.0, hi=1000.0)
+    plane_decay: float = spec(lo=0.0, hi=10.0)
     seed: int = spec(lo=0)
     eval_every: int = spec(lo=1)
     eval_pairs: int = spec(lo=1)

@@ -392,11 +392,12 @@ def test_native_sampler_non_finite_coordinate_gives_zero():
     assert all(float(p.grad.sum()) == pytest.approx(8.0) for p in planes)
 
 
-@pytest.mark.parametrize("loss_space", [1, 2, 3])
+@pytest.mark.parametrize("loss_space", [1, 2, 3, 5, 7])
 def test_native_display_loss_matches_torch(loss_space):
     """train.loss=display: the native step's map of the prediction (train_cpu.cpp loss_map)
     against autograd through fastpath.loss_map on the torch node, for a linear (1), a log1p
-    (2) and a sqrt (3) model; values span the sRGB toe, the curve and the log tail above 1."""
+    (2) and a sqrt (3) model; values span the sRGB toe, the curve and the log tail above 1.
+    display_l2 (5, 7): the squared error after the same map."""
     if NATIVE.load() is None:
         pytest.skip("native training library unavailable")
     from train.fastpath import loss_map
@@ -417,7 +418,8 @@ def test_native_display_loss_matches_torch(loss_space):
         loss.backward()
         return float(loss.detach()), [t.grad.clone() for t in leaves]
 
-    lt, gt = grads(lambda: (loss_map(quant_mlp(f, s, w), loss_space) - y).abs().mean())
+    from train.fastpath import loss_of
+    lt, gt = grads(lambda: loss_of(loss_map(quant_mlp(f, s, w), loss_space) - y, loss_space))
     ln, gn = grads(lambda: quant_mlp_l1(f, y, s, w, loss_space))
     assert abs(lt - ln) <= 1e-5 * abs(lt)
     for x, z in zip(gt, gn):

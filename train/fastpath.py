@@ -409,8 +409,13 @@ NATIVE_SIZES = frozenset(layer_sizes(h) for h in HIDDEN_WIDTHS)
 # clips. A log1p model's output is decoded (expm1) first, a sqrt model's squared. The native
 # step computes the same map (train_cpu.cpp loss_map); the index below is its loss_space argument.
 # --------------------------------------------------------------------------------------------
+# 'display_l2' is the same map with the squared error (bit SQUARED of the index): the mean
+# squared error after the display map, the display PSNR's own measure where it sees.
+SQUARED = 4
 LOSS_SPACES = {("l1", "linear"): 0, ("l1", "log1p"): 0, ("l1", "sqrt"): 0,
-               ("display", "linear"): 1, ("display", "log1p"): 2, ("display", "sqrt"): 3}
+               ("display", "linear"): 1, ("display", "log1p"): 2, ("display", "sqrt"): 3,
+               ("display_l2", "linear"): 1 | SQUARED, ("display_l2", "log1p"): 2 | SQUARED,
+               ("display_l2", "sqrt"): 3 | SQUARED}
 _SLOPE1 = 1.055 / 2.4
 
 
@@ -424,12 +429,18 @@ def display_map(x: torch.Tensor) -> torch.Tensor:
 
 
 def loss_map(y: torch.Tensor, loss_space: int) -> torch.Tensor:
-    """Network outputs (or encoded targets) y -> the space the L1 is taken in."""
+    """Network outputs (or encoded targets) y -> the space the loss is taken in."""
+    loss_space = int(loss_space) & 3
     if loss_space == 0:
         return y
     if loss_space == 2:
         return display_map(torch.expm1(y))
     return display_map(y * y if loss_space == 3 else y)
+
+
+def loss_of(d: torch.Tensor, loss_space: int) -> torch.Tensor:
+    """The loss of differences d in the loss's space: mean |d|, or mean d² (SQUARED)."""
+    return (d * d).mean() if int(loss_space) & SQUARED else d.abs().mean()
 
 
 def native_mlp_l1_raw(f: torch.Tensor, target: torch.Tensor, scales, weights, loss_space: int = 0):

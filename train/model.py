@@ -19,7 +19,7 @@ from pipeline.io import atomic_write
 from pipeline.reference import layer_sizes
 
 from .fastpath import (FUSED, NATIVE, QMAX, FastAbsPercentile, Precomputed,  # noqa: F401
-                       fake_quant, loss_map, native_layer_forward, native_mlp_available,
+                       fake_quant, loss_map, loss_of, native_layer_forward, native_mlp_available,
                        native_mlp_l1_raw, propagate_row, quant_mlp, quant_mlp_l1, sample_planes)
 
 
@@ -211,7 +211,8 @@ class TriplePlaneModel(nn.Module):
                     return self._statistics_phase_l1(f, target, weights, loss_space)
                 scales = [act_scale(ident, f) for ident in self.idents]
                 return quant_mlp_l1(f, target, scales, weights, loss_space)
-        return (loss_map(self.forward(uv, hs, ds, mode, sampler), loss_space) - target).abs().mean()
+        return loss_of(loss_map(self.forward(uv, hs, ds, mode, sampler), loss_space) - target,
+                       loss_space)
 
     def _fast_stats_on(self) -> bool:
         return all(isinstance(act_tensor_quant(i).scaling_impl.stats.stats_impl, FastAbsPercentile)

@@ -352,14 +352,16 @@ QTP_INLINE void forward_pair(const float* xa, const float* xb, bool relu, float 
 }
 
 // One training step's MLP part, loss L = mean |map(relu(x_4)) - target| over count*3 values
-// (map: loss_map above; target already mapped by the caller):
+// (map: loss_map below, loss_space & 3; target already mapped by the caller), or the mean of
+// its square when loss_space & 4 (train.loss display_l2):
 //   x_0 = features [count][24]; for l = 0..3: xq_l = fq(x_l, s[l]) (fq of relu for l > 0),
 //   x_{l+1} = xq_l . W_l^T; pred = relu(x_4).
 // W_l are the Brevitas-quantized weights, row-major [out][in], packed one after the other
 // (24*H + H*H + H*H + H*3 floats); s[l] the activation scales.
 // Outputs: the sum of |map(pred) - target| (double), grad_features [count][24] = dL/dx_0,
 // grad_w (same packing as w) = dL/dW_l, grad_s[l] = dL/ds[l]. The loss gradient is
-// sign(map(pred) - target)·map'(pred) / (3 count) (sign(0) = 0), through relu as [x_4 > 0]:
+// sign(map(pred) - target)·map'(pred) / (3 count) (sign(0) = 0; squared: 2·(map(pred) -
+// target) in place of the sign), through relu as [x_4 > 0]:
 // the gradients
 // autograd computes through Brevitas's modules (round straight-through, the clamp passing
 // gradient inside, the scale's path), compared with them in tests/test_train_model.py.
@@ -450,16 +452,19 @@ QTP_INLINE void mlp_l1_step(const float* features, const float* target, int64_t 
             }
         }
         double block_loss = 0.0;
+        const int map = loss_space & 3;
+        const bool squared = (loss_space & 4) != 0;
         for (int r = 0; r < n; ++r) {
             const float* t = target + (base + r) * kOut;
             for (int o = 0; o < kOut; ++o) {
                 const float p = a4[r][o] < 0.0f ? 0.0f : a4[r][o];
                 float m = p, dm = 1.0f;
-                if (loss_space) loss_map(p, loss_space, &m, &dm);
+                if (map) loss_map(p, map, &m, &dm);
                 const float d = m - t[o];
-                block_loss += std::fabs(d);
-                const float sign = d > 0.0f ? 1.0f : (d < 0.0f ? -1.0f : 0.0f);
-                g4[r][o] = a4[r][o] > 0.0f ? sign * dm * inv_n : 0.0f;
+                // L1: sign(d); squared (loss_space bit 2): 2d.
+                const float g = squared ? 2.0f * d : (d > 0.0f ? 1.0f : (d < 0.0f ? -1.0f : 0.0f));
+                block_loss += squared ? static_cast<double>(d) * d : std::fabs(d);
+                g4[r][o] = a4[r][o] > 0.0f ? g * dm * inv_n : 0.0f;
             }
         }
         loss += block_loss;
@@ -553,7 +558,7 @@ int32_t qtp_train_mlp_l1_step(const float* features, const float* target, int64_
                               const float* w, const float* s, double* loss_sum,
                               float* grad_features, float* grad_w, double* grad_s,
                               int32_t hidden, int32_t loss_space, int32_t threads) {
-    if (loss_space < 0 || loss_space > 3) return -2;
+    if (loss_space < 0 || loss_space > 7) return -2;
     StepFn fn = hidden == 16 ? mlp_l1_step_16 : hidden == 32 ? mlp_l1_step_32
               : hidden == 64 ? mlp_l1_step_64 : nullptr;
     if (fn == nullptr) return -1;

@@ -56,12 +56,18 @@ def build_optimizer(model: TriplePlaneModel, tc) -> torch.optim.Optimizer:
     """AdamW; weight decay on planes and MLP weights, none on the quantizers' scale parameters
     (decaying them would shrink the learned scales, and during the statistics phase it would
     scale the initial value that Brevitas multiplies the statistics into)."""
-    decay, no_decay = [], []
+    decay, no_decay, planes = [], [], []
     for name, p in model.named_parameters():
-        (no_decay if ("act_quant" in name or "scaling_impl" in name) else decay).append(p)
-    groups = [{"params": decay, "weight_decay": tc.weight_decay}]
+        if name.startswith("plane_"):
+            planes.append(p)
+        else:
+            (no_decay if ("act_quant" in name or "scaling_impl" in name) else decay).append(p)
+    # lr_scale: each group's multiple of the schedule's learning rate (train.plane_lr for the
+    # planes, whose features each see a small share of the batch's samples).
+    groups = [{"params": decay, "weight_decay": tc.weight_decay, "lr_scale": 1.0},
+              {"params": planes, "weight_decay": tc.plane_decay, "lr_scale": float(tc.plane_lr)}]
     if no_decay:
-        groups.append({"params": no_decay, "weight_decay": 0.0})
+        groups.append({"params": no_decay, "weight_decay": 0.0, "lr_scale": 1.0})
     try:   # the fused CPU kernel (one pass per parameter): half the time of the foreach one here
         return torch.optim.AdamW(groups, lr=tc.lr_max, betas=(0.9, 0.999), eps=1e-8, fused=True)
     except (RuntimeError, TypeError, ValueError):
@@ -227,7 +233,7 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
         raise TrainingError(f"train.loop: {loop!r} is not one of {', '.join(LOOPS)}")
     mode = "fp32" if tc.quant == "none" else loop
     loss_space = LOSS_SPACES[(tc.loss, output_space)]
-    samples = TrainSamples(dataset, output_space, loss_space, tc.interp)
+    samples = TrainSamples(dataset, output_space, loss_space, tc.interp, tc.mirror_share)
     held = EvalSet(dataset, "validation", tc.eval_pairs)
     steps = max(1, math.ceil(tc.samples_per_epoch / tc.batch_size))
     resume_key = dict(resume_key or {})
@@ -256,7 +262,7 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
         for step in bar:
             lr = lr_at(epoch + step / steps, tc.lr_max, tc.lr_min, tc.restart_first, tc.restart_mult)
             for g in opt.param_groups:
-                g["lr"] = lr
+                g["lr"] = lr * g.get("lr_scale", 1.0)
             uv, hs, ds, target = next(batches)
             qstate = quantizer_state(model)
             loss = model.l1_loss(uv, hs, ds, target, mode=mode, loss_space=loss_space)
