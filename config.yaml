@@ -6,12 +6,25 @@ default_material: leather
 synth:
   renderer: mitsuba          # mitsuba | blender (Cycles; docs/blender.md). Each has its section below
   n_dirs: 10                 # n: n×n view and n×n light directions, n⁴ pairs
+  grid_placement: centred    # centred: square points (i+0.5)/n per axis | edge: evenly from
+                             # 0.01 to 0.99, reaching the square's edge (docs/conventions.md).
+                             # edge on leather (64 validation pairs, train.mirror_share=0,
+                             # lr 5e-4): 40.31 -> 36.75 dB; on the centred grid's ring, within
+                             # 43.81 -> 39.01 and beyond 32.01 -> 31.39; training loss doubles
   resolution: 128            # R: texels per side of the tileable material
   samples_per_axis: 2        # s: s×s stratified rays per texel (4 samples)
   heldout_pairs: 64          # K off-grid (view, light) test pairs: only ever reported
   heldout_seed: 7
   validation_pairs: 64       # V off-grid pairs for every choice during or about training
   validation_seed: 8
+  mirror_pairs: 1024         # M training pairs near the mirror configuration, beside the grid
+                             # (docs/formats.md; 0: none): the view uniform, the half-vector
+  mirror_deg: 15.0           # uniform within this angle of the normal (degrees). tiles, 64
+                             # validation pairs (lr 5e-4): none 29.37 dB, worst pair 11.62 ->
+                             # 29.94, worst 14.09 (pair 26, θh 5.2°: 16.8 -> 37.0; pair 21,
+                             # grazing, θh 12.4°: 12.8 -> 20.4). 512 within 8° (and no
+                             # continuous pair within 8°): 29.27, pair 21 at 7.5
+  mirror_seed: 9
   lift: orthographic         # orthographic | equal_area (docs/conventions.md)
   height_scale: 1.0          # multiplies each material's height amplitude
   parallax: auto             # none: a texel shows where its view ray hits the relief, as measured
@@ -36,8 +49,10 @@ train:
   # Every default below was chosen on validation pairs (display PSNR, default profile, the five
   # materials; the test pairs were not looked at). Figures are validation PSNR in dB.
   quant: int8                # int8 (Brevitas QAT) | none (same network in fp32)
-  loss: display              # display | l1. display: L1 after the sRGB-shaped map (docs/model.md);
-                             # at 20 epochs flat 27.3 -> 33.0, leather 31.1 -> 31.6, tiles 20.7 -> 21.1
+  loss: display              # display | l1 | display_l2. display: L1 after the sRGB-shaped map
+                             # (docs/model.md); at 20 epochs flat 27.3 -> 33.0, leather 31.1 ->
+                             # 31.6, tiles 20.7 -> 21.1. display_l2 (its squared error) on
+                             # leather, 64 pairs, lr 2e-3: 39.50 against 41.06
   interp: 0.5                # share of each batch at continuous directions, targets blended from
                              # the grid in the loss's space. 0 -> 0.5: leather 31.6 -> 34.8 (20
                              # epochs); at 60 epochs 0.5 beats 0.75 and 1.0 on flat (40.9, 40.5, 40.4)
@@ -54,11 +69,20 @@ train:
   epochs: 60                 # ends at the second warm restart. leather 34.8 (20), 37.1 (40), 37.9 (60)
   samples_per_epoch: 2097152 # 128 batches; 60 epochs = 126M samples, 0.77 passes over the texel-pairs
   batch_size: 16384
-  lr_max: 5.0e-4
-  lr_min: 5.0e-5
+  lr_max: 8.0e-3             # the schedule's peak and floor. 64 validation pairs (all, within
+  lr_min: 8.0e-4             # the ring): leather (train.mirror_share=0) 5e-4 40.31, 43.81; 1e-3
+                             # 40.76, 44.44; 2e-3 41.06, 44.78; 4e-3 41.83, 45.89; 8e-3 42.18,
+                             # 46.32. tiles 5e-4 29.94, 31.91; 4e-3 31.18, 33.43; 8e-3 31.85,
+                             # 34.23. Still rising at 8e-3: the best is not bracketed yet
   restart_first: 20          # epochs to the first restart; period doubles after
   restart_mult: 2
   weight_decay: 0.01
+  mirror_share: 0.05         # share of each batch at the mirror pairs' exact images (with them,
+                             # no continuous target is blended from an exact mirror pair)
+  plane_lr: 1.0              # the planes' learning rate, a multiple of the schedule's. leather,
+                             # lr 5e-4, train.log's 16 validation pairs: 10 -> 38.06 against
+                             # 38.93 at 60 epochs; 0.3 -> 36.19 against 37.33 at epoch 30
+  plane_decay: 0.01          # the planes' weight decay (AdamW's, decoupled)
   seed: 0
   eval_every: 10             # epochs between validation PSNR evaluations (log.csv)
   eval_pairs: 16             # validation pairs used for that evaluation
@@ -172,9 +196,11 @@ materials:
   # A material may set its own synth and train keys (materials.<m>.synth, .train).
   # output_space (docs/model.md): linear | log1p | sqrt, each material's chosen on validation
   # pairs (int8, 60 epochs, 64 pairs, make accuracy). sqrt against the earlier space: metal
-  # 48.95 -> 55.62 (log1p before), flat 40.84 -> 42.20, fabric 42.45 -> 42.61. Leather and tiles
-  # show no difference (train's log.csv, 16 pairs: leather 38.76 -> 38.89, tiles 29.971 ->
-  # 29.971), so they keep linear.
+  # 48.95 -> 55.62 (log1p before), flat 40.84 -> 42.20, fabric 42.45 -> 42.61. Leather and
+  # tiles keep linear: at today's defaults, 64 validation pairs (`make all MATERIAL=leather
+  # RUN=sqrt SET=material.output_space=sqrt`, bench/results.json splits.validation against the
+  # default run's), leather linear 42.20 against sqrt 42.23 (within the ring 46.28, 46.36),
+  # tiles linear 31.85 against sqrt 31.01 (34.23, 33.20).
   leather:  {generator: leather, seed: 11, output_space: linear}
   fabric:   {generator: fabric,  seed: 12, output_space: sqrt}
   tiles:    {generator: tiles,   seed: 13, output_space: linear}
@@ -185,7 +211,8 @@ materials:
 
 profiles:
   smoke:
-    synth: {n_dirs: 2, resolution: 16, samples_per_axis: 1, heldout_pairs: 4, validation_pairs: 4}
+    synth: {n_dirs: 2, resolution: 16, samples_per_axis: 1, heldout_pairs: 4, validation_pairs: 4,
+            mirror_pairs: 4}
     train: {epochs: 2, samples_per_epoch: 65536, batch_size: 4096, eval_every: 1, eval_pairs: 4,
             restart_first: 2, hd_resolution: 8}
     bench: {repeats: 3, samples: 65536, report_pairs: 2}
