@@ -272,6 +272,10 @@ def render_dataset(cfg, out: Path) -> dict:
                                                                images[j:j + 1], keys[name])))
             drain(0)
         seconds = time.perf_counter() - t0
+        # Every writer has finished: a temporary file left now is a killed render worker's
+        # partial write (its task was retried and wrote the file whole).
+        for tmp in sorted(out.rglob(TMP_PREFIX + "*")):
+            tmp.unlink(missing_ok=True)
         if total:
             log.info(f"rendered {total / 1e6:.1f} M texel samples in {seconds:.1f} s "
                      f"({total / max(seconds, 1e-9) / 1e6:.2f} M samples/s)")
