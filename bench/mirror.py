@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.config import REPO_ROOT, load_config
+from pipeline.directions import reflect
 from pipeline.console import get_logger
 
 log = get_logger("bench.mirror")
@@ -53,11 +54,6 @@ def diff_angle_deg(wo: np.ndarray, wi: np.ndarray) -> np.ndarray:
     h = np.asarray(wo, np.float64) + np.asarray(wi, np.float64)
     h /= np.linalg.norm(h, axis=-1, keepdims=True)
     return np.degrees(np.arccos(np.clip(np.sum(h * np.asarray(wi, np.float64), -1), -1.0, 1.0)))
-
-
-def reflect(wo: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """The light that makes h the half-vector of (wo, light): wo reflected about h."""
-    return 2.0 * np.sum(wo * h, -1, keepdims=True) * h - wo
 
 
 def sweep_lights(wo: np.ndarray, wi: np.ndarray, offsets_deg) -> np.ndarray:

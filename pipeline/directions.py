@@ -198,6 +198,12 @@ def heldout_pairs(k: int, seed: int, lift: str = "orthographic", dtype=np.float6
 MIRROR_MIN_Z = 0.02   # a near-mirror pair's light must be above the horizon by this much
 
 
+def reflect(w, h) -> np.ndarray:
+    """w reflected about the unit vector h: the light whose half-vector with view w is h."""
+    w, h = np.asarray(w, np.float64), np.asarray(h, np.float64)
+    return 2.0 * np.sum(w * h, -1, keepdims=True) * h - w
+
+
 def mirror_pairs(k: int, seed: int, max_deg: float, lift: str = "orthographic",
                  dtype=np.float64) -> Pairs:
     """K pairs near the mirror configuration: the view uniform on the concentric square (as the
@@ -220,7 +226,7 @@ def mirror_pairs(k: int, seed: int, max_deg: float, lift: str = "orthographic",
         phi = rng.random(m) * 2.0 * np.pi
         h = np.stack([np.sin(t) * np.cos(phi), np.sin(t) * np.sin(phi), np.cos(t)], -1)
         v = square_to_hemisphere(s, lift)
-        light = 2.0 * np.sum(v * h, -1, keepdims=True) * h - v
+        light = reflect(v, h)
         ok = light[:, 2] >= MIRROR_MIN_Z
         so[todo[ok]], wo[todo[ok]], wi[todo[ok]] = s[ok], v[ok], light[ok]
         todo = todo[~ok]

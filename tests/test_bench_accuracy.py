@@ -12,12 +12,19 @@ import numpy as np
 from conftest import REPO
 
 
-def test_accuracy_command_on_smoke(smoke_build, tmp_path):
+def _on_smoke_copy(smoke_build, tmp_path, module: str, *args: str):
+    """(build, CompletedProcess) of `python -m module --profile smoke --build-dir <a copy of
+    the smoke build> args`."""
     build = tmp_path / "build"
-    shutil.copytree(smoke_build, build, symlinks=True)
-    r = subprocess.run([sys.executable, "-m", "bench.accuracy", "--profile", "smoke",
-                        "--materials", "leather", "--build-dir", str(build)],
-                       cwd=REPO, capture_output=True, text=True, timeout=900)
+    if not build.exists():
+        shutil.copytree(smoke_build, build, symlinks=True)
+    r = subprocess.run([sys.executable, "-m", module, "--profile", "smoke", "--build-dir",
+                        str(build), *args], cwd=REPO, capture_output=True, text=True, timeout=900)
+    return build, r
+
+
+def test_accuracy_command_on_smoke(smoke_build, tmp_path):
+    build, r = _on_smoke_copy(smoke_build, tmp_path, "bench.accuracy", "--materials", "leather")
     assert r.returncode == 0, r.stderr[-2000:]
     doc = json.loads((build / "benchmarks" / "accuracy.json").read_text())
     row = doc["materials"]["leather"]
@@ -46,11 +53,7 @@ def test_mirror_command_on_smoke(smoke_build, tmp_path):
     """`make mirror` on the smoke build: the sweep rendered by the dataset's renderer (its
     re-render of the test pair equals the dataset's image), the grid's mirror pair found (the
     dataset's own image at its cell's centre), the report written."""
-    build = tmp_path / "build"
-    shutil.copytree(smoke_build, build, symlinks=True)
-    r = subprocess.run([sys.executable, "-m", "bench.mirror", "--profile", "smoke",
-                        "--material", "leather", "--build-dir", str(build)],
-                       cwd=REPO, capture_output=True, text=True, timeout=600)
+    build, r = _on_smoke_copy(smoke_build, tmp_path, "bench.mirror", "--material", "leather")
     assert r.returncode == 0, r.stderr[-2000:]
     out = build / "smoke" / "leather" / "bench"
     doc = json.loads((out / "mirror.json").read_text())
@@ -60,9 +63,8 @@ def test_mirror_command_on_smoke(smoke_build, tmp_path):
     assert abs(mp["centre_mean"] - mp["dataset_mean"]) <= 1e-3 * max(mp["dataset_mean"], 1e-3)
     assert doc["sweep"][0]["offset_deg"] == 0.0 and len(doc["sweep"]) >= 4
     assert (out / "mirror.png").stat().st_size > 1000 and "lobe" in (out / "mirror.md").read_text()
-    bad = subprocess.run([sys.executable, "-m", "bench.mirror", "--profile", "smoke",
-                          "--material", "leather", "--build-dir", str(build), "--pair", "99"],
-                         cwd=REPO, capture_output=True, text=True, timeout=600)
+    _, bad = _on_smoke_copy(smoke_build, tmp_path, "bench.mirror", "--material", "leather",
+                            "--pair", "99")
     assert bad.returncode != 0 and "--pair 99" in bad.stderr and "Traceback" not in bad.stderr
 
 

@@ -90,19 +90,15 @@ class TrainSamples:
             cos_h = h[:, 2] / np.maximum(np.linalg.norm(h, axis=1), 1e-300)
             self.alias = cos_h > np.cos(np.radians(MIRROR_ALIAS_DEG))
 
-    def _grid_targets(self, flat: torch.Tensor) -> torch.Tensor:
-        """[m, 3] targets (loss space) of cache rows `flat`."""
-        rows = self.bits[flat.numpy()]
+    def _grid_targets(self, flat: torch.Tensor, bits: np.ndarray | None = None) -> torch.Tensor:
+        """[m, 3] targets (loss space) of cache rows `flat` (of the grid's cache, or of `bits`)."""
+        rows = (self.bits if bits is None else bits)[flat.numpy()]
         return self.table.index_select(0, torch.from_numpy(rows.astype(np.int64)).view(-1)).view(-1, 3)
 
     def _blend(self, pairs: np.ndarray, weights: np.ndarray, which: torch.Tensor,
-               texel: torch.Tensor, bits: np.ndarray | None = None) -> torch.Tensor:
+               texel: torch.Tensor) -> torch.Tensor:
         """[m, 3] float32: sample i is sum_k weights[j, k] · target(pairs[j, k], texel[i]) with
-        j = which[i], summed in k order (natively when the library is built); pairs index the
-        grid cache, or `bits` (the mirror split's) when given."""
-        if bits is not None:
-            rows = bits[(torch.from_numpy(np.asarray(pairs[:, 0])) * self.n_texels + texel).numpy()]
-            return self.table.index_select(0, torch.from_numpy(rows.astype(np.int64)).view(-1)).view(-1, 3)
+        j = which[i], summed in k order (natively when the library is built)."""
         lib = NATIVE.load()
         m, k = len(which), pairs.shape[1]
         if lib is not None:
@@ -151,7 +147,7 @@ class TrainSamples:
         if k:
             mp = torch.randint(self.n_mirror, (k,), generator=gen)
             mt = torch.randint(self.n_texels, (k,), generator=gen)
-            y = torch.cat([y, self._blend(mp.numpy()[:, None], None, None, mt, self.mirror_bits)])
+            y = torch.cat([y, self._grid_targets(mp * self.n_texels + mt, self.mirror_bits)])
             uv = torch.cat([uv, self.uv.index_select(0, mt)])
             hs = torch.cat([hs, self.mirror_hs.index_select(0, mp)])
             ds = torch.cat([ds, self.mirror_ds.index_select(0, mp)])
