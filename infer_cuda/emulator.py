@@ -64,7 +64,7 @@ class _QtpModel(ctypes.Structure):
                 ("synth_g", ctypes.c_void_p), ("synth_lut", ctypes.c_void_p), ("synth_off", ctypes.c_void_p),
                 ("synth_lut_size", ctypes.c_int32), ("synth_mask", ctypes.c_int32),
                 ("synth_tile_scale", ctypes.c_float), ("plane8", ctypes.c_void_p * 3), ("synth_g8", ctypes.c_void_p),
-                ("flags", ctypes.c_int32)]
+                ("flags", ctypes.c_int32), ("synth_lut1", ctypes.c_void_p)]
 
 
 # QtpModel.flags bit 0: every table value is finite with |v| <= 2^100, so an interpolated
@@ -191,7 +191,9 @@ class Emulator:
                 syn = self.synthesis
                 self._synth = (plane_to_file_layout(syn.plane_g), np.ascontiguousarray(syn.lut, np.float32),
                                np.ascontiguousarray(syn.offsets, np.float32), _simd_layout(syn.plane_g))
-                m.synth_g, m.synth_lut, m.synth_off, m.synth_g8 = (a.ctypes.data for a in self._synth)
+                lut = self._synth[1]
+                self._synth += (np.ascontiguousarray(np.concatenate([lut, lut[:, -1:]], 1)),)
+                m.synth_g, m.synth_lut, m.synth_off, m.synth_g8, m.synth_lut1 = (a.ctypes.data for a in self._synth)
                 tables += [syn.plane_g, syn.lut]
                 m.synth_lut_size = syn.lut.shape[1]
                 m.synth_mask = syn.offsets.shape[0] - 1

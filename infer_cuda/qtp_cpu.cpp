@@ -61,6 +61,9 @@ struct QtpModel {
     // Bit 0: every plane (and synthesis table) value is finite with |v| <= 2^100, so no
     // interpolated feature can be non-finite (qtp_simd.h skips that check).
     int32_t flags;
+    // The SIMD path's inverse look-up tables, each row padded with its last entry again
+    // ([8][synth_lut_size + 1]), so that the two entries a lerp reads are adjacent.
+    const float* synth_lut1;
 };
 
 }  // extern "C"

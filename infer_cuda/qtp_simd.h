@@ -249,6 +249,28 @@ inline void feature_pairs(const float* f, int p, Vf inv, Vi* X) {
 }
 
 // ---------------------------------------------------------------- synthesized U (synth_fetch8)
+// Eight pairs of adjacent floats, pair k at T + (lane k of iv) (one unaligned 64-bit load each),
+// split into the first and the second float of each pair, in lane order. Eight scalar loads
+// instead of two 8-element gathers, which on Zen 3 cost several times more for the same floats.
+inline void load_pairs8(const float* T, Vi iv, Vf& first, Vf& second) {
+    const __m128i lo = _mm256_castsi256_si128(iv), hi = _mm256_extracti128_si256(iv, 1);
+    const int64_t q[4] = {_mm_cvtsi128_si64(lo), _mm_extract_epi64(lo, 1), _mm_cvtsi128_si64(hi),
+                          _mm_extract_epi64(hi, 1)};
+    __m128 p[4];
+    for (int k = 0; k < 4; ++k) {
+        const float* a = T + static_cast<int32_t>(q[k]);
+        const float* b = T + (q[k] >> 32);
+        p[k] = _mm_loadh_pi(_mm_castsi128_ps(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(a))),
+                            reinterpret_cast<const __m64*>(b));
+    }
+    // p = pairs (0, 1), (2, 3), (4, 5), (6, 7); x = [0 1 | 4 5], y = [2 3 | 6 7]: the even floats
+    // of x and y, lane by lane, are the first floats of pairs 0-3 | 4-7, the odd floats the second.
+    const Vf x = _mm256_insertf128_ps(_mm256_castps128_ps256(p[0]), p[2], 1);
+    const Vf y = _mm256_insertf128_ps(_mm256_castps128_ps256(p[1]), p[3], 1);
+    first = _mm256_shuffle_ps(x, y, _MM_SHUFFLE(2, 0, 2, 0));
+    second = _mm256_shuffle_ps(x, y, _MM_SHUFFLE(3, 1, 3, 1));
+}
+
 inline Vf sinpi_v(Vf x) {
     const Vf r = _mm256_min_ps(_mm256_sub_ps(_mm256_set1_ps(1.0f), x), x);
     const Vf s = _mm256_mul_ps(r, r);
@@ -279,6 +301,8 @@ inline Vi hash_v(Vi ix, Vi iy, uint32_t lattice) {
 struct SynthSetup {
     Taps c[2];                  // the two lattices' taps into the Gaussianized U
     alignas(32) float wa[8], wb[8], winv[8];
+    alignas(32) int32_t idx[8][8];  // synth_index: per sample, each channel's pair index
+    alignas(32) float t[8][8];      // and lerp weight
     Vf valid;
 };
 
@@ -298,9 +322,8 @@ inline void synth_setup(const QtpModel& m, Vf u, Vf v, SynthSetup& S) {
         const Vf c0 = _mm256_floor_ps(a0), c1 = _mm256_floor_ps(a1);
         w[k] = _mm256_mul_ps(sinpi_v(_mm256_sub_ps(a0, c0)), sinpi_v(_mm256_sub_ps(a1, c1)));
         const Vi j = _mm256_and_si256(hash_v(_mm256_cvttps_epi32(c0), _mm256_cvttps_epi32(c1), k), mask);
-        const Vi j2 = _mm256_slli_epi32(j, 1);
-        const Vf ox = _mm256_i32gather_ps(m.synth_off, j2, 4);
-        const Vf oy = _mm256_i32gather_ps(m.synth_off, _mm256_add_epi32(j2, _mm256_set1_epi32(1)), 4);
+        Vf ox, oy;
+        load_pairs8(m.synth_off, _mm256_slli_epi32(j, 1), ox, oy);
         taps_v(_mm256_add_ps(fu, ox), _mm256_add_ps(fv, oy), m.rows[0], m.cols[0], true, S.c[k]);
     }
     const Vf n2 = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(w[0], w[0]), _mm256_mul_ps(w[1], w[1])),
@@ -311,16 +334,16 @@ inline void synth_setup(const QtpModel& m, Vf u, Vf v, SynthSetup& S) {
     S.valid = valid;
 }
 
-template <bool FINITE>
-inline void synth_pairs(const QtpModel& m, const SynthSetup& S, Vf inv_q, Vi* X) {
+// First half of U's look-up for 8 samples: the blend of the two lattices and the position in
+// the inverse LUTs (pair index and lerp weight per channel), kept in S. A block runs this for
+// both its groups before any look-up, so that the 16 samples' chains (texel loads, blend, index)
+// overlap and the look-ups' loads are then all independent of each other.
+inline void synth_index(const QtpModel& m, SynthSetup& S) {
     const float* G = m.synth_g8;
     const int n = m.synth_lut_size;
     const Vf zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f), half = _mm256_set1_ps(0.5f);
     const Vf nf = _mm256_set1_ps(static_cast<float>(n)), last = _mm256_set1_ps(static_cast<float>(n - 1));
-    const Vi lasti = _mm256_set1_epi32(n - 1);
-    const Vi chan = _mm256_mullo_epi32(_mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7), _mm256_set1_epi32(n));
-    Vi rows[2];
-    Vi P[4];
+    const Vi chan = _mm256_mullo_epi32(_mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7), _mm256_set1_epi32(n + 1));
     for (int j = 0; j < 8; ++j) {
         const Vf ga = bilerp(G, S.c[0], j), gb = bilerp(G, S.c[1], j);
         Vf z = _mm256_add_ps(_mm256_mul_ps(_mm256_add_ps(_mm256_mul_ps(_mm256_broadcast_ss(&S.wa[j]), _mm256_sub_ps(ga, half)),
@@ -329,11 +352,23 @@ inline void synth_pairs(const QtpModel& m, const SynthSetup& S, Vf inv_q, Vi* X)
         z = _mm256_min_ps(_mm256_max_ps(z, zero), one);
         const Vf x = _mm256_min_ps(_mm256_max_ps(_mm256_sub_ps(_mm256_mul_ps(z, nf), half), zero), last);
         const Vf xf = _mm256_floor_ps(x);
-        const Vf t = _mm256_sub_ps(x, xf);
-        const Vi i0 = _mm256_cvttps_epi32(xf);
-        const Vi i1 = _mm256_min_epi32(_mm256_add_epi32(i0, _mm256_set1_epi32(1)), lasti);
-        const Vf l0 = _mm256_i32gather_ps(m.synth_lut, _mm256_add_epi32(i0, chan), 4);
-        const Vf l1 = _mm256_i32gather_ps(m.synth_lut, _mm256_add_epi32(i1, chan), 4);
+        _mm256_store_ps(S.t[j], _mm256_sub_ps(x, xf));
+        _mm256_store_si256(reinterpret_cast<Vi*>(S.idx[j]), _mm256_add_epi32(_mm256_cvttps_epi32(xf), chan));
+    }
+}
+
+// Second half: the look-ups and lerps of synth_index's positions, quantized, as U's 4 pair vectors.
+template <bool FINITE>
+inline void synth_pairs(const QtpModel& m, const SynthSetup& S, Vf inv_q, Vi* X) {
+    const Vf one = _mm256_set1_ps(1.0f);
+    Vi rows[2];
+    Vi P[4];
+    for (int j = 0; j < 8; ++j) {
+        // Channel c's row of the padded table is lut[c] and lut[c][n - 1] again, so the two
+        // entries a lerp reads, i and min(i + 1, n - 1), are adjacent: one 64-bit load.
+        Vf l0, l1;
+        load_pairs8(m.synth_lut1, _mm256_load_si256(reinterpret_cast<const Vi*>(S.idx[j])), l0, l1);
+        const Vf t = _mm256_load_ps(S.t[j]);
         const Vf f = _mm256_add_ps(_mm256_mul_ps(l0, _mm256_sub_ps(one, t)), _mm256_mul_ps(l1, t));
         rows[j & 1] = quant_row<FINITE>(f, inv_q);
         if (j & 1) P[j >> 1] = _mm256_packs_epi32(rows[0], rows[1]);
@@ -497,6 +532,8 @@ void block16(const FastModel& F, const BlockIn& in, float* rgb) {
             if (m.synth_g) synth_setup(m, u0, u1, syn[grp]);
             else valid[grp][1] = taps_v(u0, u1, m.rows[0], m.cols[0], true, t[grp][1]);
         }
+        if (m.synth_g)
+            for (int grp = 0; grp < 2; ++grp) synth_index(m, syn[grp]);
         for (int grp = 0; grp < 2; ++grp) {
             Vi* X = x1[grp];
             plane_pairs<FINITE>(m.plane8[1], t[grp][0], valid[grp][0], inv0, X);
