@@ -671,12 +671,18 @@ int qtp_dir_inputs(const float* wo, const float* wi, int64_t n, int lift, float*
     const int used = resolve_isa(isa);
     if (used < 0) return -1;
     parallel(n, nthreads, [&](int64_t b, int64_t e) {
-        for (int64_t i = b; i < e; i += kBlock) {
+        int64_t i = b;
+#ifdef QTP_X86
+        // Each ISA's copy computes the same lanes; AVX2's serves all three. 32 directions at a
+        // time straight into h2, d2; a short tail through dir_block_n's padded copy.
+        if (used != kScalar)
+            for (; i + 32 <= e; i += 32) simd_avx2::dirs_n<4>(wo + 3 * i, wi + 3 * i, lift, h2 + 2 * i, d2 + 2 * i);
+#endif
+        for (; i < e; i += kBlock) {
             const int k = static_cast<int>(e - i < kBlock ? e - i : kBlock);
 #ifdef QTP_X86
             if (used != kScalar) {
                 alignas(32) float bh[2 * kBlock], bd[2 * kBlock];
-                // Each ISA's copy computes the same lanes; AVX2's serves all three.
                 simd_avx2::dir_block_n(wo + 3 * i, wi + 3 * i, k, lift, bh, bd);
                 std::memcpy(h2 + 2 * i, bh, sizeof(float) * 2 * k);
                 std::memcpy(d2 + 2 * i, bd, sizeof(float) * 2 * k);

@@ -41,19 +41,19 @@ inline void deinterleave2(const float* s, Vf& s0, Vf& s1) {
     s1 = _mm256_permutevar8x32_ps(_mm256_shuffle_ps(a, b, _MM_SHUFFLE(3, 1, 3, 1)), order);
 }
 
-// 8 vectors [8][3] -> x, y, z of the 8 samples (three loads, nine permutes, six blends).
+// 8 vectors [8][3] -> x, y, z of the 8 samples: three 128-bit loads with three inserted ones
+// put points 0-3 in the low and 4-7 in the high halves alike, then five in-lane shuffles.
 inline void deinterleave3(const float* p, Vf& x, Vf& y, Vf& z) {
-    const Vf a = _mm256_loadu_ps(p), b = _mm256_loadu_ps(p + 8), c = _mm256_loadu_ps(p + 16);
-    // a = x0 y0 z0 x1 y1 z1 x2 y2 | b = z2 x3 y3 z3 x4 y4 z4 x5 | c = y5 z5 x6 y6 z6 x7 y7 z7
-    const Vi ix = _mm256_setr_epi32(0, 3, 6, 1, 4, 7, 2, 5);
-    const Vi iy = _mm256_setr_epi32(1, 4, 7, 2, 5, 0, 3, 6);
-    const Vi iz = _mm256_setr_epi32(2, 5, 0, 3, 6, 1, 4, 7);
-    x = _mm256_blend_ps(_mm256_blend_ps(_mm256_permutevar8x32_ps(a, ix), _mm256_permutevar8x32_ps(b, ix), 0x38),
-                        _mm256_permutevar8x32_ps(c, ix), 0xC0);
-    y = _mm256_blend_ps(_mm256_blend_ps(_mm256_permutevar8x32_ps(a, iy), _mm256_permutevar8x32_ps(b, iy), 0x18),
-                        _mm256_permutevar8x32_ps(c, iy), 0xE0);
-    z = _mm256_blend_ps(_mm256_blend_ps(_mm256_permutevar8x32_ps(a, iz), _mm256_permutevar8x32_ps(b, iz), 0x1C),
-                        _mm256_permutevar8x32_ps(c, iz), 0xE0);
+    auto pair = [p](int lo) {
+        return _mm256_insertf128_ps(_mm256_castps128_ps256(_mm_loadu_ps(p + lo)), _mm_loadu_ps(p + lo + 12), 1);
+    };
+    // Per half: m0 = x0 y0 z0 x1, m1 = y1 z1 x2 y2, m2 = z2 x3 y3 z3 (points 0-3 of the half).
+    const Vf m0 = pair(0), m1 = pair(4), m2 = pair(8);
+    const Vf xy = _mm256_shuffle_ps(m1, m2, _MM_SHUFFLE(2, 1, 3, 2));   // x2 y2 x3 y3
+    const Vf yz = _mm256_shuffle_ps(m0, m1, _MM_SHUFFLE(1, 0, 2, 1));   // y0 z0 y1 z1
+    x = _mm256_shuffle_ps(m0, xy, _MM_SHUFFLE(2, 0, 3, 0));             // x0 x1 x2 x3
+    y = _mm256_shuffle_ps(yz, xy, _MM_SHUFFLE(3, 1, 2, 0));             // y0 y1 y2 y3
+    z = _mm256_shuffle_ps(yz, m2, _MM_SHUFFLE(3, 0, 3, 1));             // z0 z1 z2 z3
 }
 
 // r, g, b of 8 samples -> 24 interleaved floats at out (three permutes, six blends).
@@ -77,67 +77,102 @@ inline Vf atan4_v(Vf q) {
     return _mm256_mul_ps(p, q);
 }
 
-inline void normalize_v(Vf& x, Vf& y, Vf& z) {
-    const Vf n2 = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(x, x), _mm256_mul_ps(y, y)), _mm256_mul_ps(z, z));
+// The direction mapping is one long chain of dependent divisions, square roots and the atan
+// polynomial per 8 samples, too long for the out-of-order window to overlap two of them. So
+// every step below is written for N groups of 8 samples side by side (x[k], k < N): N
+// independent chains in flight, each lane's operations those of the scalar path.
+template <int N>
+inline void normalize_n(Vf* x, Vf* y, Vf* z) {
     const Vf inf = _mm256_castsi256_ps(_mm256_set1_epi32(0x7f800000));
     const Vf one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps();
-    const Vf good = _mm256_and_ps(_mm256_cmp_ps(n2, zero, _CMP_GT_OQ), _mm256_cmp_ps(n2, inf, _CMP_LT_OQ));
-    const Vf inv = _mm256_div_ps(one, _mm256_sqrt_ps(_mm256_blendv_ps(one, n2, good)));
-    x = _mm256_and_ps(_mm256_mul_ps(x, inv), good);
-    y = _mm256_and_ps(_mm256_mul_ps(y, inv), good);
-    z = _mm256_blendv_ps(one, _mm256_mul_ps(z, inv), good);
+    for (int k = 0; k < N; ++k) {
+        const Vf n2 = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(x[k], x[k]), _mm256_mul_ps(y[k], y[k])),
+                                    _mm256_mul_ps(z[k], z[k]));
+        const Vf good = _mm256_and_ps(_mm256_cmp_ps(n2, zero, _CMP_GT_OQ), _mm256_cmp_ps(n2, inf, _CMP_LT_OQ));
+        const Vf inv = _mm256_div_ps(one, _mm256_sqrt_ps(_mm256_blendv_ps(one, n2, good)));
+        x[k] = _mm256_and_ps(_mm256_mul_ps(x[k], inv), good);
+        y[k] = _mm256_and_ps(_mm256_mul_ps(y[k], inv), good);
+        z[k] = _mm256_blendv_ps(one, _mm256_mul_ps(z[k], inv), good);
+    }
 }
 
-inline void to_square_v(Vf x, Vf y, Vf z, int lift, Vf& s0, Vf& s1) {
+template <int N>
+inline void to_square_n(Vf* x, Vf* y, const Vf* z, int lift, Vf* s0, Vf* s1) {
     const Vf absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
     const Vf signbit = _mm256_castsi256_ps(_mm256_set1_epi32(static_cast<int>(0x80000000u)));
     const Vf one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps(), half = _mm256_set1_ps(0.5f);
-    if (lift) {
-        const Vf k = _mm256_div_ps(one, _mm256_sqrt_ps(_mm256_add_ps(one, _mm256_and_ps(z, absmask))));
-        x = _mm256_mul_ps(x, k);
-        y = _mm256_mul_ps(y, k);
+    Vf rho[N], major[N], minor[N], xmaj[N], t[N];
+    for (int k = 0; k < N; ++k) {
+        if (lift) {
+            const Vf kk = _mm256_div_ps(one, _mm256_sqrt_ps(_mm256_add_ps(one, _mm256_and_ps(z[k], absmask))));
+            x[k] = _mm256_mul_ps(x[k], kk);
+            y[k] = _mm256_mul_ps(y[k], kk);
+        }
+        rho[k] = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(x[k], x[k]), _mm256_mul_ps(y[k], y[k])));
+        const Vf out = _mm256_cmp_ps(rho[k], one, _CMP_GT_OQ);
+        if (_mm256_movemask_ps(out)) {   // rare (rounding past the disk's edge): the divisions only then
+            const Vf safe = _mm256_blendv_ps(one, rho[k], out);
+            x[k] = _mm256_blendv_ps(x[k], _mm256_div_ps(x[k], safe), out);
+            y[k] = _mm256_blendv_ps(y[k], _mm256_div_ps(y[k], safe), out);
+            rho[k] = _mm256_blendv_ps(rho[k], one, out);
+        }
+        xmaj[k] = _mm256_cmp_ps(_mm256_and_ps(x[k], absmask), _mm256_and_ps(y[k], absmask), _CMP_GT_OQ);
+        major[k] = _mm256_blendv_ps(y[k], x[k], xmaj[k]);
+        minor[k] = _mm256_blendv_ps(x[k], y[k], xmaj[k]);
+        const Vf den = _mm256_blendv_ps(major[k], one, _mm256_cmp_ps(major[k], zero, _CMP_EQ_OQ));
+        t[k] = _mm256_div_ps(minor[k], den);
     }
-    Vf rho = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(x, x), _mm256_mul_ps(y, y)));
-    const Vf out = _mm256_cmp_ps(rho, one, _CMP_GT_OQ);
-    if (_mm256_movemask_ps(out)) {   // rare (rounding past the disk's edge): the divisions only then
-        const Vf safe = _mm256_blendv_ps(one, rho, out);
-        x = _mm256_blendv_ps(x, _mm256_div_ps(x, safe), out);
-        y = _mm256_blendv_ps(y, _mm256_div_ps(y, safe), out);
-        rho = _mm256_blendv_ps(rho, one, out);
+    for (int k = 0; k < N; ++k) t[k] = atan4_v(t[k]);
+    for (int k = 0; k < N; ++k) {
+        const Vf r = _mm256_blendv_ps(rho[k], _mm256_xor_ps(rho[k], signbit), _mm256_cmp_ps(major[k], zero, _CMP_LT_OQ));
+        const Vf rt = _mm256_mul_ps(r, t[k]);
+        const Vf a0 = _mm256_blendv_ps(rt, r, xmaj[k]), a1 = _mm256_blendv_ps(r, rt, xmaj[k]);
+        s0[k] = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(_mm256_add_ps(a0, one), half), zero), one);
+        s1[k] = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(_mm256_add_ps(a1, one), half), zero), one);
     }
-    const Vf xmaj = _mm256_cmp_ps(_mm256_and_ps(x, absmask), _mm256_and_ps(y, absmask), _CMP_GT_OQ);
-    const Vf major = _mm256_blendv_ps(y, x, xmaj), minor = _mm256_blendv_ps(x, y, xmaj);
-    const Vf den = _mm256_blendv_ps(major, one, _mm256_cmp_ps(major, zero, _CMP_EQ_OQ));
-    const Vf t = atan4_v(_mm256_div_ps(minor, den));
-    const Vf r = _mm256_blendv_ps(rho, _mm256_xor_ps(rho, signbit), _mm256_cmp_ps(major, zero, _CMP_LT_OQ));
-    const Vf rt = _mm256_mul_ps(r, t);
-    const Vf a0 = _mm256_blendv_ps(rt, r, xmaj), a1 = _mm256_blendv_ps(r, rt, xmaj);
-    s0 = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(_mm256_add_ps(a0, one), half), zero), one);
-    s1 = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(_mm256_add_ps(a1, one), half), zero), one);
 }
 
-// dir_inputs of 8 samples, lane for lane the scalar operations: wo, wi [8][3] -> square
-// coordinates of h (h0, h1) and of d (d0, d1).
-inline void dirs_v(const float* wo, const float* wi, int lift, Vf& h0, Vf& h1, Vf& d0, Vf& d1) {
-    Vf ox, oy, oz, ix, iy, iz;
-    deinterleave3(wo, ox, oy, oz);
-    deinterleave3(wi, ix, iy, iz);
-    normalize_v(ox, oy, oz);
-    normalize_v(ix, iy, iz);
-    Vf hx = _mm256_add_ps(ox, ix), hy = _mm256_add_ps(oy, iy), hz = _mm256_add_ps(oz, iz);
-    normalize_v(hx, hy, hz);
+// dir_inputs of N x 8 samples (group k's wo, wi [8][3] at 24 k), lane for lane the scalar
+// operations, written as h2, d2 [8 N][2].
+template <int N>
+inline void dirs_n(const float* wo, const float* wi, int lift, float* h2, float* d2) {
+    Vf ox[N], oy[N], oz[N], ix[N], iy[N], iz[N], hx[N], hy[N], hz[N];
+    for (int k = 0; k < N; ++k) {
+        deinterleave3(wo + 24 * k, ox[k], oy[k], oz[k]);
+        deinterleave3(wi + 24 * k, ix[k], iy[k], iz[k]);
+    }
+    normalize_n<N>(ox, oy, oz);
+    normalize_n<N>(ix, iy, iz);
+    for (int k = 0; k < N; ++k) {
+        hx[k] = _mm256_add_ps(ox[k], ix[k]);
+        hy[k] = _mm256_add_ps(oy[k], iy[k]);
+        hz[k] = _mm256_add_ps(oz[k], iz[k]);
+    }
+    normalize_n<N>(hx, hy, hz);
     const Vf one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps();
-    const Vf rho = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(hx, hx), _mm256_mul_ps(hy, hy)));
-    const Vf ok = _mm256_cmp_ps(rho, zero, _CMP_GT_OQ);
-    const Vf safe = _mm256_blendv_ps(one, rho, ok);
-    const Vf cp = _mm256_blendv_ps(one, _mm256_div_ps(hx, safe), ok);
-    const Vf sp = _mm256_and_ps(_mm256_div_ps(hy, safe), ok);
-    const Vf x = _mm256_add_ps(_mm256_mul_ps(ix, cp), _mm256_mul_ps(iy, sp));
-    const Vf y = _mm256_sub_ps(_mm256_mul_ps(iy, cp), _mm256_mul_ps(ix, sp));
-    const Vf dx = _mm256_sub_ps(_mm256_mul_ps(x, hz), _mm256_mul_ps(iz, rho));
-    const Vf dz = _mm256_add_ps(_mm256_mul_ps(x, rho), _mm256_mul_ps(iz, hz));
-    to_square_v(hx, hy, hz, lift, h0, h1);
-    to_square_v(dx, y, dz, lift, d0, d1);
+    Vf dx[N], dy[N], dz[N];
+    for (int k = 0; k < N; ++k) {
+        const Vf rho = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(hx[k], hx[k]), _mm256_mul_ps(hy[k], hy[k])));
+        const Vf ok = _mm256_cmp_ps(rho, zero, _CMP_GT_OQ);
+        const Vf safe = _mm256_blendv_ps(one, rho, ok);
+        const Vf cp = _mm256_blendv_ps(one, _mm256_div_ps(hx[k], safe), ok);
+        const Vf sp = _mm256_and_ps(_mm256_div_ps(hy[k], safe), ok);
+        const Vf x = _mm256_add_ps(_mm256_mul_ps(ix[k], cp), _mm256_mul_ps(iy[k], sp));
+        dy[k] = _mm256_sub_ps(_mm256_mul_ps(iy[k], cp), _mm256_mul_ps(ix[k], sp));
+        dx[k] = _mm256_sub_ps(_mm256_mul_ps(x, hz[k]), _mm256_mul_ps(iz[k], rho));
+        dz[k] = _mm256_add_ps(_mm256_mul_ps(x, rho), _mm256_mul_ps(iz[k], hz[k]));
+    }
+    Vf h0[N], h1[N], d0[N], d1[N];
+    to_square_n<N>(hx, hy, hz, lift, h0, h1);
+    to_square_n<N>(dx, dy, dz, lift, d0, d1);
+    for (int k = 0; k < N; ++k) {
+        const Vf hl = _mm256_unpacklo_ps(h0[k], h1[k]), hh = _mm256_unpackhi_ps(h0[k], h1[k]);
+        const Vf dl = _mm256_unpacklo_ps(d0[k], d1[k]), dh = _mm256_unpackhi_ps(d0[k], d1[k]);
+        _mm256_storeu_ps(h2 + 16 * k, _mm256_permute2f128_ps(hl, hh, 0x20));
+        _mm256_storeu_ps(h2 + 16 * k + 8, _mm256_permute2f128_ps(hl, hh, 0x31));
+        _mm256_storeu_ps(d2 + 16 * k, _mm256_permute2f128_ps(dl, dh, 0x20));
+        _mm256_storeu_ps(d2 + 16 * k + 8, _mm256_permute2f128_ps(dl, dh, 0x31));
+    }
 }
 
 // ---------------------------------------------------------------- plane fetches (fetch8)
@@ -551,23 +586,8 @@ void block16(const FastModel& F, const BlockIn& in, float* rgb) {
     output_layer<H / 4, OUT_SPACE>(F.wl[3], ya, m.deq[3], rgb);
 }
 
-// The network inputs alone (qtp_dir_inputs, and the first pass of a direction batch): h2, d2
-// of 16 directions.
-inline void dir_block(const float* wo, const float* wi, int lift, float* h2, float* d2) {
-    for (int s = 0; s < kBlock; s += 8) {
-        Vf h0, h1, d0, d1;
-        dirs_v(wo + 3 * s, wi + 3 * s, lift, h0, h1, d0, d1);
-        const Vf hl = _mm256_unpacklo_ps(h0, h1), hh = _mm256_unpackhi_ps(h0, h1);
-        const Vf dl = _mm256_unpacklo_ps(d0, d1), dh = _mm256_unpackhi_ps(d0, d1);
-        _mm256_storeu_ps(h2 + 2 * s, _mm256_permute2f128_ps(hl, hh, 0x20));
-        _mm256_storeu_ps(h2 + 2 * s + 8, _mm256_permute2f128_ps(hl, hh, 0x31));
-        _mm256_storeu_ps(d2 + 2 * s, _mm256_permute2f128_ps(dl, dh, 0x20));
-        _mm256_storeu_ps(d2 + 2 * s + 8, _mm256_permute2f128_ps(dl, dh, 0x31));
-    }
-}
-
-// The same for n <= 16 directions: a short block goes through a zero-padded copy (zero
-// directions are the pole); h2, d2 get all 16 samples' coordinates.
+// The network inputs alone (qtp_dir_inputs' tail), h2, d2 of all 16 samples of n <= 16
+// directions: a short block goes through a zero-padded copy (zero directions are the pole).
 inline void dir_block_n(const float* wo, const float* wi, int n, int lift, float* h2, float* d2) {
     alignas(32) float pad[2][3 * kBlock];
     if (n < kBlock) {
@@ -577,14 +597,14 @@ inline void dir_block_n(const float* wo, const float* wi, int n, int lift, float
         wo = pad[0];
         wi = pad[1];
     }
-    dir_block(wo, wi, lift, h2, d2);
+    dirs_n<2>(wo, wi, lift, h2, d2);
 }
 
 // Samples [b, e) of a batch, kSpan at a time. Directions are mapped for a whole span first
-// (into h2, d2 on the stack): the mapping is a long chain of divisions and square roots, and
-// the plane fetches that depend on it would otherwise wait for it block after block; over a
-// span the chains are independent and overlap. A short last block goes through zero-padded
-// copies (zero directions are the pole).
+// (into h2, d2 on the stack), 32 at a time (dirs_n<4>: four independent chains of divisions,
+// square roots and polynomials, which one at a time would leave the divider and the window
+// idle); the plane fetches of the span's blocks then find their coordinates ready. A short
+// last block goes through zero-padded copies (zero directions are the pole).
 constexpr int kSpan = 128;
 
 template <int H, bool HALF, int OUT_SPACE, bool FINITE>
@@ -593,7 +613,10 @@ void range(const FastModel& F, const BatchIn& in, int64_t b, int64_t e, float* r
     for (int64_t s0 = b; s0 < e; s0 += kSpan) {
         const int64_t s1 = s0 + kSpan < e ? s0 + kSpan : e;
         if (in.wo) {
-            for (int64_t i = s0; i < s1; i += kBlock) {
+            int64_t i = s0;
+            for (; i + 32 <= s1; i += 32)
+                dirs_n<4>(in.wo + 3 * i, in.wi + 3 * i, F.lift, span_h2 + 2 * (i - s0), span_d2 + 2 * (i - s0));
+            for (; i < s1; i += kBlock) {
                 const int n = static_cast<int>(s1 - i < kBlock ? s1 - i : kBlock);
                 dir_block_n(in.wo + 3 * i, in.wi + 3 * i, n, F.lift, span_h2 + 2 * (i - s0), span_d2 + 2 * (i - s0));
             }
@@ -602,7 +625,7 @@ void range(const FastModel& F, const BatchIn& in, int64_t b, int64_t e, float* r
             const int n = static_cast<int>(s1 - i < kBlock ? s1 - i : kBlock);
             auto at = [&](const float* p, int k) { return p ? p + static_cast<int64_t>(k) * i : nullptr; };
             BlockIn bi{at(in.uv, 2), at(in.h2, 2), at(in.d2, 2), at(in.features, kIn)};
-            if (in.wo) {   // whole padded blocks already
+            if (in.wo) {
                 bi.h2 = span_h2 + 2 * (i - s0);
                 bi.d2 = span_d2 + 2 * (i - s0);
             }
