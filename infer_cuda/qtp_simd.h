@@ -538,6 +538,7 @@ inline void output_layer(const int32_t* W, const Vi (*x)[16], float deq_s, float
 // block's first sample, whole blocks: the caller pads).
 struct BlockIn {
     const float *uv, *h2, *d2, *features;
+    const Vi* upairs;   // synthesized U: both groups' 4 pair vectors, computed already (or null)
 };
 
 template <int H, bool HALF, int OUT_SPACE, bool FINITE>
@@ -554,7 +555,7 @@ void block16(const FastModel& F, const BlockIn& in, float* rgb) {
         // other behind their address arithmetic.
         Taps t[2][3];
         Vf valid[2][3];
-        SynthSetup syn[2];
+        const bool synth = in.upairs != nullptr;
         for (int grp = 0; grp < 2; ++grp) {
             const int s = 8 * grp;
             Vf h0, h1, d0, d1;
@@ -562,18 +563,17 @@ void block16(const FastModel& F, const BlockIn& in, float* rgb) {
             deinterleave2(in.d2 + 2 * s, d0, d1);
             valid[grp][0] = taps_v(h0, h1, m.rows[1], m.cols[1], false, t[grp][0]);
             valid[grp][2] = taps_v(d0, d1, m.rows[2], m.cols[2], false, t[grp][2]);
-            Vf u0, u1;
-            deinterleave2(in.uv + 2 * s, u0, u1);
-            if (m.synth_g) synth_setup(m, u0, u1, syn[grp]);
-            else valid[grp][1] = taps_v(u0, u1, m.rows[0], m.cols[0], true, t[grp][1]);
+            if (!synth) {
+                Vf u0, u1;
+                deinterleave2(in.uv + 2 * s, u0, u1);
+                valid[grp][1] = taps_v(u0, u1, m.rows[0], m.cols[0], true, t[grp][1]);
+            }
         }
-        if (m.synth_g)
-            for (int grp = 0; grp < 2; ++grp) synth_index(m, syn[grp]);
         for (int grp = 0; grp < 2; ++grp) {
             Vi* X = x1[grp];
             plane_pairs<FINITE>(m.plane8[1], t[grp][0], valid[grp][0], inv0, X);
-            if (m.synth_g) {
-                synth_pairs<FINITE>(m, syn[grp], inv0, X + 4);
+            if (synth) {
+                for (int k = 0; k < 4; ++k) X[4 + k] = _mm256_load_si256(in.upairs + 4 * grp + k);
             } else {
                 plane_pairs<FINITE>(m.plane8[0], t[grp][1], valid[grp][1], inv0, X + 4);
             }
@@ -600,6 +600,26 @@ inline void dir_block_n(const float* wo, const float* wi, int n, int lift, float
     dirs_n<2>(wo, wi, lift, h2, d2);
 }
 
+// Synthesized U's pair vectors of `groups` groups of 8 samples (uv [8 groups][2], whole groups),
+// two groups at a time in stages (both groups' taps, then both groups' blends and LUT
+// positions, then the look-ups): run for a whole span before its blocks' MLPs, the span's
+// look-ups, which miss the L1 and often the L2 (the Gaussianized plane and the LUTs together
+// exceed it), are in flight together instead of one block's at a time behind its MLP.
+template <bool FINITE>
+inline void synth_span(const QtpModel& m, const float* uv, int groups, Vi (*X)[4]) {
+    const Vf inv0 = _mm256_set1_ps(m.inv_s_in[0]);
+    for (int g = 0; g < groups; g += 2) {
+        SynthSetup S[2];
+        for (int k = 0; k < 2; ++k) {
+            Vf u0, u1;
+            deinterleave2(uv + 16 * (g + k), u0, u1);
+            synth_setup(m, u0, u1, S[k]);
+        }
+        for (int k = 0; k < 2; ++k) synth_index(m, S[k]);
+        for (int k = 0; k < 2; ++k) synth_pairs<FINITE>(m, S[k], inv0, X[g + k]);
+    }
+}
+
 // Samples [b, e) of a batch, kSpan at a time. Directions are mapped for a whole span first
 // (into h2, d2 on the stack), 32 at a time (dirs_n<4>: four independent chains of divisions,
 // square roots and polynomials, which one at a time would leave the divider and the window
@@ -610,6 +630,9 @@ constexpr int kSpan = 128;
 template <int H, bool HALF, int OUT_SPACE, bool FINITE>
 void range(const FastModel& F, const BatchIn& in, int64_t b, int64_t e, float* rgb) {
     alignas(32) float span_h2[2 * kSpan], span_d2[2 * kSpan];
+    alignas(32) Vi span_u[kSpan / 8][4];
+    alignas(32) float uv_pad[2 * kBlock];
+    const bool synth = F.m->synth_g != nullptr && !in.features;
     for (int64_t s0 = b; s0 < e; s0 += kSpan) {
         const int64_t s1 = s0 + kSpan < e ? s0 + kSpan : e;
         if (in.wo) {
@@ -621,14 +644,25 @@ void range(const FastModel& F, const BatchIn& in, int64_t b, int64_t e, float* r
                 dir_block_n(in.wo + 3 * i, in.wi + 3 * i, n, F.lift, span_h2 + 2 * (i - s0), span_d2 + 2 * (i - s0));
             }
         }
+        if (synth) {
+            const int64_t whole = s0 + (s1 - s0) / kBlock * kBlock;
+            const int g = static_cast<int>(whole - s0) / 8;
+            synth_span<FINITE>(*F.m, in.uv + 2 * s0, g, span_u);
+            if (whole < s1) {   // a short last block: zero-padded uv
+                std::memset(uv_pad, 0, sizeof(uv_pad));
+                std::memcpy(uv_pad, in.uv + 2 * whole, sizeof(float) * 2 * (s1 - whole));
+                synth_span<FINITE>(*F.m, uv_pad, 2, span_u + g);
+            }
+        }
         for (int64_t i = s0; i < s1; i += kBlock) {
             const int n = static_cast<int>(s1 - i < kBlock ? s1 - i : kBlock);
             auto at = [&](const float* p, int k) { return p ? p + static_cast<int64_t>(k) * i : nullptr; };
-            BlockIn bi{at(in.uv, 2), at(in.h2, 2), at(in.d2, 2), at(in.features, kIn)};
+            BlockIn bi{at(in.uv, 2), at(in.h2, 2), at(in.d2, 2), at(in.features, kIn), nullptr};
             if (in.wo) {
                 bi.h2 = span_h2 + 2 * (i - s0);
                 bi.d2 = span_d2 + 2 * (i - s0);
             }
+            if (synth) bi.upairs = span_u[(i - s0) / 8];
             if (n == kBlock) {
                 block16<H, HALF, OUT_SPACE, FINITE>(F, bi, rgb + 3 * i);
                 continue;
