@@ -73,7 +73,8 @@ train:
   lr_min: 8.0e-4             # the ring): leather (train.mirror_share=0) 5e-4 40.31, 43.81; 1e-3
                              # 40.76, 44.44; 2e-3 41.06, 44.78; 4e-3 41.83, 45.89; 8e-3 42.18,
                              # 46.32. tiles 5e-4 29.94, 31.91; 4e-3 31.18, 33.43; 8e-3 31.85,
-                             # 34.23. Still rising at 8e-3: the best is not bracketed yet
+                             # 34.23; 1.6e-2 (floor 1.6e-3): leather 41.87, 45.96, tiles 30.60,
+                             # 32.66. Bracketed: 8e-3 is the best measured on both
   restart_first: 20          # epochs to the first restart; period doubles after
   restart_mult: 2
   weight_decay: 0.01
