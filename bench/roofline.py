@@ -7,8 +7,10 @@ sequences on register operands, on 1 thread and on all threads at once:
 - "step": the hidden and output layers' dot product of four, 8 lanes (AVX2: vpmaddubsw +
   vpmaddwd + vpaddd; VNNI: vpdpbusd), 32 int8 multiply-adds;
 - "pair": layer 1's dot product of two int16, 8 lanes (vpmaddwd + vpaddd; VNNI: vpdpwssd), 16;
-each as 6 independent chains (its throughput: the roofline) and as one dependent chain (its
-latency), beside a dependent vpaddd chain whose one-cycle latency gives the clock.
+each as independent chains (its throughput: the roofline) and as one dependent chain (its
+latency), beside a dependent vpaddd chain whose one-cycle latency gives the clock. AVX2 runs 6
+chains (its accumulator chain is one vpaddd, 1 cycle); a VNNI instruction accumulates in place,
+a chain of its own latency (5 cycles on a Xeon with two such instructions a cycle), so it runs 12.
 
 A sample of a 24-H-H-H-3 network issues 1.5 H pair operations (H outputs x 12 int16 pairs, per 8
 lanes) and H²/16 + 3H/32 steps, so the roofline per thread is 1 / (pairs / pair rate + steps /
@@ -33,7 +35,7 @@ def _threads() -> int:
 def _rate(lib, isa: int, kind: int, dependent: bool, iters: int, threads: int, repeats: int) -> float:
     """Best of `repeats`: operations per second per thread."""
     best = 0.0
-    ops = iters * (4 if kind == 2 else (1 if dependent else 6))
+    ops = iters * (4 if kind == 2 else (1 if dependent else lib.qtp_dot_chains(isa)))
     for _ in range(repeats):
         s = ctypes.c_double(0.0)
         used = lib.qtp_dot_bench(isa, kind, int(dependent), iters, threads, ctypes.byref(s))
@@ -52,12 +54,14 @@ def measure(isa: str = "auto", iters: int = 20_000_000, repeats: int = 5, thread
         raise RuntimeError(f"roofline: isa {isa!r} resolves to {emu.ISA_NAMES.get(code, code)}, which has no "
                            f"SIMD dot product to measure")
     threads = threads or _threads()
-    out = {"isa": emu.ISA_NAMES[code], "threads": threads, "iters": iters, "repeats": repeats, "instructions": {}}
+    chains = lib.qtp_dot_chains(code)
+    out = {"isa": emu.ISA_NAMES[code], "threads": threads, "iters": iters, "repeats": repeats,
+           "independent_chains": chains, "instructions": {}}
     for name in ("step", "pair"):
         k = KINDS[name]
         e = {"dependent_per_s_1": _rate(lib, code, k, True, iters // 4, 1, repeats),
-             "independent_per_s_1": _rate(lib, code, k, False, iters // 6, 1, repeats)}
-        e[f"independent_per_s_{threads}"] = _rate(lib, code, k, False, iters // 6, threads, repeats)
+             "independent_per_s_1": _rate(lib, code, k, False, iters // chains, 1, repeats)}
+        e[f"independent_per_s_{threads}"] = _rate(lib, code, k, False, iters // chains, threads, repeats)
         out["instructions"][name] = e
     clock = _rate(lib, code, KINDS["clock"], True, iters // 4, 1, repeats)
     out["clock_hz"] = clock

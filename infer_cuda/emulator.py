@@ -112,6 +112,8 @@ def native_library():
         lib.qtp_isa_resolve.restype = I32
         lib.qtp_dot_bench.argtypes = [I32, I32, I32, I64, I32, ctypes.POINTER(ctypes.c_double)]
         lib.qtp_dot_bench.restype = I32
+        lib.qtp_dot_chains.argtypes = [I32]
+        lib.qtp_dot_chains.restype = I32
         _LIB = lib
     return _LIB
 

@@ -640,6 +640,18 @@ int qtp_isa_supported(int isa) { return isa_ok(isa) ? 1 : 0; }
 
 int qtp_isa_resolve(int isa) { return resolve_isa(isa); }
 
+// The independent chains of qtp_dot_bench's throughput loop for an ISA (0 if it has none).
+int qtp_dot_chains(int isa) {
+    const int used = resolve_isa(isa);
+#ifdef QTP_X86
+    if (used == kAvx2) return simd_avx2::kDotChains;
+    if (used == kAvxVnni) return simd_avxvnni::kDotChains;
+    if (used == kVnni) return simd_vnni::kDotChains;
+#endif
+    (void)used;
+    return 0;
+}
+
 // 24 features per sample [H(8), U(8), D(8)] into out[n][24].
 int qtp_features(const QtpModel* m, const float* uv, const float* h2, const float* d2, int64_t n,
                  float* out, int nthreads) {
@@ -699,8 +711,8 @@ int qtp_dir_inputs(const float* wo, const float* wi, int64_t n, int lift, float*
 // The roofline's micro-benchmark (qtp_simd.h dot_bench) on `nthreads` threads at once, each
 // running `iters` rounds of dot step `kind` (0: the hidden layers' int8 step, 1: layer 1's
 // int16 step, 2: a dependent vpaddd chain, 4 * iters additions, that measures the clock) with
-// the ISA's instructions, as one dependent chain (dependent = 1: iters steps) or 6 independent
-// ones (6 * iters steps). Writes the wall seconds of the slowest thread;
+// the ISA's instructions, as one dependent chain (dependent = 1: iters steps) or
+// qtp_dot_chains(isa) independent ones (that many times iters steps). Writes the wall seconds of the slowest thread;
 // returns the ISA used, -1 if unsupported or scalar.
 int qtp_dot_bench(int isa, int kind, int dependent, int64_t iters, int nthreads, double* seconds) {
     const int used = resolve_isa(isa);

@@ -458,27 +458,41 @@ inline Vi requant4(const Vi acc[4], Vf deq, Vf inv) {
     return _mm256_shuffle_epi8(b, t);
 }
 
-// A layer of H outputs over IN words per group (x[g][w]): layer 1 (PAIRS, int16) or hidden.
-template <int H, int IN, bool PAIRS, bool HALF>
+// Groups of 8 samples whose MLPs run together, every weight broadcast serving all of them: two
+// where 16 vector registers must hold the 4 x G accumulator chains and the G activation
+// words; with AVX-512's 32 registers, four from width QTP_GROUPS4_MIN on (the 16 chains keep
+// two VNNI instructions a cycle busy through their 5-cycle latency, and halve the broadcasts
+// per product and the layer boundaries per sample; at width 16, whose layers are a few
+// products long, the wider step measured slower).
+#ifndef QTP_GROUPS4_MIN
+#define QTP_GROUPS4_MIN 32
+#endif
+template <int H>
+constexpr int groups_for() { return QTP_DOT == 2 && H >= QTP_GROUPS4_MIN ? 4 : 2; }
+
+// A layer of H outputs over IN words per group (x[grp][w]), for G groups: layer 1 (PAIRS,
+// int16) or hidden.
+template <int H, int IN, bool PAIRS, bool HALF, int G>
 inline void layer(const int32_t* W, const Vi (*x)[16], Vi (*y)[16], float deq_s, float inv_s) {
     const Vf deq = _mm256_set1_ps(deq_s), inv = _mm256_set1_ps(inv_s);
     for (int o4 = 0; o4 < H / 4; ++o4) {
-        Vi a[4], b[4];
-        for (int k = 0; k < 4; ++k) a[k] = b[k] = _mm256_setzero_si256();
+        Vi a[G][4];
+        for (int grp = 0; grp < G; ++grp)
+            for (int k = 0; k < 4; ++k) a[grp][k] = _mm256_setzero_si256();
         const int32_t* w = W + 4 * o4 * IN;
 #pragma GCC unroll 16
         for (int g = 0; g < IN; ++g) {
-            const Vi xa = _mm256_load_si256(&x[0][g]), xb = _mm256_load_si256(&x[1][g]);
+            Vi xs[G];
+            for (int grp = 0; grp < G; ++grp) xs[grp] = _mm256_load_si256(&x[grp][g]);
             for (int k = 0; k < 4; ++k) {
                 const Vi wk = _mm256_set1_epi32(w[k * IN + g]);
-                if (PAIRS) { a[k] = dot2(a[k], xa, wk); b[k] = dot2(b[k], xb, wk); }
-                else { a[k] = dot4(a[k], xa, wk); b[k] = dot4(b[k], xb, wk); }
-                pin(a[k]);
-                pin(b[k]);
+                for (int grp = 0; grp < G; ++grp) {
+                    a[grp][k] = PAIRS ? dot2(a[grp][k], xs[grp], wk) : dot4(a[grp][k], xs[grp], wk);
+                    pin(a[grp][k]);
+                }
             }
         }
-        _mm256_store_si256(&y[0][o4], requant4<HALF>(a, deq, inv));
-        _mm256_store_si256(&y[1][o4], requant4<HALF>(b, deq, inv));
+        for (int grp = 0; grp < G; ++grp) _mm256_store_si256(&y[grp][o4], requant4<HALF>(a[grp], deq, inv));
     }
 }
 
@@ -506,31 +520,32 @@ inline Vf decode_v(Vf y) {
     return y;
 }
 
-// The output layer: 3 outputs of both groups, decoded, stored as RGB of 16 samples.
-template <int IN, int OUT_SPACE>
+// The output layer: 3 outputs of G groups, decoded, stored as RGB of 8 G samples.
+template <int IN, int OUT_SPACE, int G>
 inline void output_layer(const int32_t* W, const Vi (*x)[16], float deq_s, float* rgb) {
-    Vi a[3], b[3];
-    for (int k = 0; k < 3; ++k) a[k] = b[k] = _mm256_setzero_si256();
+    Vi a[G][3];
+    for (int grp = 0; grp < G; ++grp)
+        for (int k = 0; k < 3; ++k) a[grp][k] = _mm256_setzero_si256();
 #pragma GCC unroll 16
     for (int g = 0; g < IN; ++g) {
-        const Vi xa = _mm256_load_si256(&x[0][g]), xb = _mm256_load_si256(&x[1][g]);
+        Vi xs[G];
+        for (int grp = 0; grp < G; ++grp) xs[grp] = _mm256_load_si256(&x[grp][g]);
         for (int k = 0; k < 3; ++k) {
             const Vi wk = _mm256_set1_epi32(W[k * IN + g]);
-            a[k] = dot4(a[k], xa, wk);
-            b[k] = dot4(b[k], xb, wk);
-            pin(a[k]);
-            pin(b[k]);
+            for (int grp = 0; grp < G; ++grp) {
+                a[grp][k] = dot4(a[grp][k], xs[grp], wk);
+                pin(a[grp][k]);
+            }
         }
     }
     const Vf deq = _mm256_set1_ps(deq_s);
     const Vi zero = _mm256_setzero_si256();
-    Vf ra[3], rb[3];
-    for (int k = 0; k < 3; ++k) {
-        ra[k] = decode_v<OUT_SPACE>(_mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_max_epi32(a[k], zero)), deq));
-        rb[k] = decode_v<OUT_SPACE>(_mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_max_epi32(b[k], zero)), deq));
+    for (int grp = 0; grp < G; ++grp) {
+        Vf r[3];
+        for (int k = 0; k < 3; ++k)
+            r[k] = decode_v<OUT_SPACE>(_mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_max_epi32(a[grp][k], zero)), deq));
+        store_rgb(rgb + 24 * grp, r[0], r[1], r[2]);
     }
-    store_rgb(rgb, ra[0], ra[1], ra[2]);
-    store_rgb(rgb + 24, rb[0], rb[1], rb[2]);
 }
 
 // ---------------------------------------------------------------- one block of 16 samples
@@ -541,10 +556,10 @@ struct BlockIn {
     const Vi* upairs;   // synthesized U: both groups' 4 pair vectors, computed already (or null)
 };
 
-template <int H, bool HALF, int OUT_SPACE, bool FINITE>
-void block16(const FastModel& F, const BlockIn& in, float* rgb) {
+// Layer 1's inputs of a block of 16 samples (two groups): x1[0], x1[1].
+template <bool FINITE>
+void fetch16(const FastModel& F, const BlockIn& in, Vi (*x1)[16]) {
     const QtpModel& m = *F.m;
-    alignas(32) Vi x1[2][16], ya[2][16], yb[2][16];
     const Vf inv0 = _mm256_set1_ps(m.inv_s_in[0]);
     if (in.features) {
         for (int grp = 0; grp < 2; ++grp)
@@ -580,10 +595,17 @@ void block16(const FastModel& F, const BlockIn& in, float* rgb) {
             plane_pairs<FINITE>(m.plane8[2], t[grp][2], valid[grp][2], inv0, X + 8);
         }
     }
-    layer<H, kIn / 2, true, HALF>(F.w1, x1, ya, m.deq[0], m.inv_s_in[1]);
-    layer<H, H / 4, false, HALF>(F.wl[1], ya, yb, m.deq[1], m.inv_s_in[2]);
-    layer<H, H / 4, false, HALF>(F.wl[2], yb, ya, m.deq[2], m.inv_s_in[3]);
-    output_layer<H / 4, OUT_SPACE>(F.wl[3], ya, m.deq[3], rgb);
+}
+
+// The MLP of G groups (layer 1's inputs x1[grp]) -> RGB of their 8 G samples.
+template <int H, bool HALF, int OUT_SPACE, int G>
+void mlp_step(const FastModel& F, const Vi (*x1)[16], float* rgb) {
+    const QtpModel& m = *F.m;
+    alignas(32) Vi ya[G][16], yb[G][16];
+    layer<H, kIn / 2, true, HALF, G>(F.w1, x1, ya, m.deq[0], m.inv_s_in[1]);
+    layer<H, H / 4, false, HALF, G>(F.wl[1], ya, yb, m.deq[1], m.inv_s_in[2]);
+    layer<H, H / 4, false, HALF, G>(F.wl[2], yb, ya, m.deq[2], m.inv_s_in[3]);
+    output_layer<H / 4, OUT_SPACE, G>(F.wl[3], ya, m.deq[3], rgb);
 }
 
 // The network inputs alone (qtp_dir_inputs' tail), h2, d2 of all 16 samples of n <= 16
@@ -629,62 +651,73 @@ constexpr int kSpan = 128;
 
 template <int H, bool HALF, int OUT_SPACE, bool FINITE>
 void range(const FastModel& F, const BatchIn& in, int64_t b, int64_t e, float* rgb) {
+    constexpr int G = groups_for<H>(), kStep = 8 * G;   // samples per MLP step
+    static_assert(kSpan % kStep == 0 && kStep % kBlock == 0, "a span is whole MLP steps of whole blocks");
     alignas(32) float span_h2[2 * kSpan], span_d2[2 * kSpan];
     alignas(32) Vi span_u[kSpan / 8][4];
     alignas(32) float uv_pad[2 * kBlock];
     const bool synth = F.m->synth_g != nullptr && !in.features;
     for (int64_t s0 = b; s0 < e; s0 += kSpan) {
         const int64_t s1 = s0 + kSpan < e ? s0 + kSpan : e;
+        // Whole MLP steps: a short last one is zero-padded (zero directions are the pole).
+        const int64_t r1 = s0 + (s1 - s0 + kStep - 1) / kStep * kStep;
+        auto short_n = [s1](int64_t i) { return static_cast<int>(s1 - i < 0 ? 0 : (s1 - i < kBlock ? s1 - i : kBlock)); };
         if (in.wo) {
             int64_t i = s0;
             for (; i + 32 <= s1; i += 32)
                 dirs_n<4>(in.wo + 3 * i, in.wi + 3 * i, F.lift, span_h2 + 2 * (i - s0), span_d2 + 2 * (i - s0));
-            for (; i < s1; i += kBlock) {
-                const int n = static_cast<int>(s1 - i < kBlock ? s1 - i : kBlock);
-                dir_block_n(in.wo + 3 * i, in.wi + 3 * i, n, F.lift, span_h2 + 2 * (i - s0), span_d2 + 2 * (i - s0));
-            }
+            for (; i < r1; i += kBlock)
+                dir_block_n(in.wo + 3 * i, in.wi + 3 * i, short_n(i), F.lift, span_h2 + 2 * (i - s0),
+                            span_d2 + 2 * (i - s0));
         }
         if (synth) {
             const int64_t whole = s0 + (s1 - s0) / kBlock * kBlock;
             const int g = static_cast<int>(whole - s0) / 8;
             synth_span<FINITE>(*F.m, in.uv + 2 * s0, g, span_u);
-            if (whole < s1) {   // a short last block: zero-padded uv
+            for (int64_t i = whole; i < r1; i += kBlock) {   // the short or absent blocks: zero-padded uv
                 std::memset(uv_pad, 0, sizeof(uv_pad));
-                std::memcpy(uv_pad, in.uv + 2 * whole, sizeof(float) * 2 * (s1 - whole));
-                synth_span<FINITE>(*F.m, uv_pad, 2, span_u + g);
+                std::memcpy(uv_pad, in.uv + 2 * i, sizeof(float) * 2 * short_n(i));
+                synth_span<FINITE>(*F.m, uv_pad, 2, span_u + (i - s0) / 8);
             }
         }
-        for (int64_t i = s0; i < s1; i += kBlock) {
-            const int n = static_cast<int>(s1 - i < kBlock ? s1 - i : kBlock);
-            auto at = [&](const float* p, int k) { return p ? p + static_cast<int64_t>(k) * i : nullptr; };
-            BlockIn bi{at(in.uv, 2), at(in.h2, 2), at(in.d2, 2), at(in.features, kIn), nullptr};
-            if (in.wo) {
-                bi.h2 = span_h2 + 2 * (i - s0);
-                bi.d2 = span_d2 + 2 * (i - s0);
+        for (int64_t i = s0; i < r1; i += kStep) {
+            const int n = static_cast<int>(s1 - i < kStep ? s1 - i : kStep);
+            alignas(32) float pad[3][2 * kStep];
+            alignas(32) float fpad[kIn * kStep];
+            alignas(32) float out[3 * kStep];
+            const float *uv = in.uv ? in.uv + 2 * i : nullptr, *h2 = in.h2 ? in.h2 + 2 * i : nullptr;
+            const float *d2 = in.d2 ? in.d2 + 2 * i : nullptr;
+            const float* ft = in.features ? in.features + static_cast<int64_t>(kIn) * i : nullptr;
+            if (n < kStep) {   // a short last step: its inputs through zero-padded copies
+                std::memset(pad, 0, sizeof(pad));
+                std::memset(fpad, 0, sizeof(fpad));
+                auto copy = [&](const float*& p, int k, float* dst) {
+                    if (!p) return;
+                    std::memcpy(dst, p, sizeof(float) * k * n);
+                    p = dst;
+                };
+                copy(uv, 2, pad[0]);
+                copy(h2, 2, pad[1]);
+                copy(d2, 2, pad[2]);
+                copy(ft, kIn, fpad);
             }
-            if (synth) bi.upairs = span_u[(i - s0) / 8];
-            if (n == kBlock) {
-                block16<H, HALF, OUT_SPACE, FINITE>(F, bi, rgb + 3 * i);
-                continue;
+            alignas(32) Vi x1[G][16];
+            for (int k = 0; k < kStep; k += kBlock) {
+                BlockIn bi{uv ? uv + 2 * k : nullptr, h2 ? h2 + 2 * k : nullptr, d2 ? d2 + 2 * k : nullptr,
+                           ft ? ft + kIn * k : nullptr, nullptr};
+                if (in.wo) {   // whole padded blocks already
+                    bi.h2 = span_h2 + 2 * (i + k - s0);
+                    bi.d2 = span_d2 + 2 * (i + k - s0);
+                }
+                if (synth) bi.upairs = span_u[(i + k - s0) / 8];
+                fetch16<FINITE>(F, bi, x1 + k / 8);
             }
-            alignas(32) float pad[3][2 * kBlock];
-            alignas(32) float fpad[kIn * kBlock];
-            alignas(32) float out[3 * kBlock];
-            std::memset(pad, 0, sizeof(pad));
-            std::memset(fpad, 0, sizeof(fpad));
-            auto copy = [&](const float*& p, int k, float* dst) {
-                if (!p) return;
-                std::memcpy(dst, p, sizeof(float) * k * n);
-                p = dst;
-            };
-            copy(bi.uv, 2, pad[0]);
-            if (!in.wo) {
-                copy(bi.h2, 2, pad[1]);
-                copy(bi.d2, 2, pad[2]);
+            if (n == kStep) {
+                mlp_step<H, HALF, OUT_SPACE, G>(F, x1, rgb + 3 * i);
+            } else {
+                mlp_step<H, HALF, OUT_SPACE, G>(F, x1, out);
+                std::memcpy(rgb + 3 * i, out, sizeof(float) * 3 * n);
             }
-            copy(bi.features, kIn, fpad);
-            block16<H, HALF, OUT_SPACE, FINITE>(F, bi, out);
-            std::memcpy(rgb + 3 * i, out, sizeof(float) * 3 * n);
         }
     }
 }
@@ -719,10 +752,18 @@ RangeFn range_fn(int hidden, int half, int out_space, bool finite) {
 
 
 // ---------------------------------------------------------------- the roofline's micro-benchmark
+// Independent chains of the throughput loop: AVX2's accumulator chain is one vpaddd (1 cycle),
+// so 6 keep its multiplies busy; a VNNI instruction is a chain of its own latency.
+#if QTP_DOT == 0
+constexpr int kDotChains = 6;
+#else
+constexpr int kDotChains = 12;
+#endif
+
 // `iters` rounds of the dot steps the kernel issues, on register operands: KIND 0 the hidden
 // layers' step (dot4: 32 int8 MACs per 256-bit step), KIND 1 layer 1's (dot2: 16 MACs).
-// Independent: 6 accumulators whose products do not depend on them (the step's throughput, the
-// roofline); dependent: one accumulator that is also the next step's activation operand (the
+// Independent: kDotChains accumulators whose products do not depend on them (the step's
+// throughput, the roofline); dependent: one accumulator that is also the next step's activation operand (the
 // step's latency). AVX2's loops are written in assembly so that the compiler can neither share
 // the products between chains nor spill the accumulators; the VNNI forms are one instruction
 // and go through their intrinsics.
@@ -767,19 +808,27 @@ inline int64_t dot_steps(int64_t iters, bool dependent) {
                 : "xmm8", "xmm9", "xmm10", "xmm11", "xmm12", "xmm13");
     }
 #else
-    for (int64_t i = 0; i < iters; ++i) {
-        if (dependent) {
+    // One instruction that accumulates in place, so each chain is bound by its latency (5
+    // cycles here): 12 chains, enough for two such instructions a cycle.
+    if (dependent) {
+        for (int64_t i = 0; i < iters; ++i) {
             a0 = KIND == 0 ? dot4(a0, a0, w) : dot2(a0, a0, w);
             pin(a0);
-            continue;
         }
-        a0 = KIND == 0 ? dot4(a0, x, w) : dot2(a0, x, w);
-        a1 = KIND == 0 ? dot4(a1, x, w) : dot2(a1, x, w);
-        a2 = KIND == 0 ? dot4(a2, x, w) : dot2(a2, x, w);
-        a3 = KIND == 0 ? dot4(a3, x, w) : dot2(a3, x, w);
-        a4 = KIND == 0 ? dot4(a4, x, w) : dot2(a4, x, w);
-        a5 = KIND == 0 ? dot4(a5, x, w) : dot2(a5, x, w);
-        asm("" : "+x"(a0), "+x"(a1), "+x"(a2), "+x"(a3), "+x"(a4), "+x"(a5), "+x"(x));
+    } else {
+        // Twelve named accumulators (an array would live on the stack).
+        Vi c6 = a0, c7 = a0, c8 = a0, c9 = a0, c10 = a0, c11 = a0;
+        static_assert(kDotChains == 12, "the loop below runs 12 chains");
+        for (int64_t i = 0; i < iters; ++i) {
+#define QTP_STEP(c) c = KIND == 0 ? dot4(c, x, w) : dot2(c, x, w)
+            QTP_STEP(a0); QTP_STEP(a1); QTP_STEP(a2); QTP_STEP(a3); QTP_STEP(a4); QTP_STEP(a5);
+            QTP_STEP(c6); QTP_STEP(c7); QTP_STEP(c8); QTP_STEP(c9); QTP_STEP(c10); QTP_STEP(c11);
+#undef QTP_STEP
+            asm("" : "+x"(a0), "+x"(a1), "+x"(a2), "+x"(a3), "+x"(a4), "+x"(a5), "+x"(c6), "+x"(c7),
+                "+x"(c8), "+x"(c9), "+x"(c10), "+x"(c11), "+x"(x));
+        }
+        a0 = _mm256_xor_si256(_mm256_xor_si256(_mm256_xor_si256(a0, c6), _mm256_xor_si256(c7, c8)),
+                              _mm256_xor_si256(_mm256_xor_si256(c9, c10), c11));
     }
 #endif
     const Vi s = _mm256_xor_si256(_mm256_xor_si256(_mm256_xor_si256(a0, a1), _mm256_xor_si256(a2, a3)),
@@ -798,7 +847,7 @@ inline int64_t add_chain(int64_t iters) {
     return _mm256_extract_epi32(a, 0);
 }
 
-// Steps done: iters (dependent) or 6 * iters; kind 2: the clock's add chain (4 * iters).
+// Steps done: iters (dependent) or kDotChains * iters; kind 2: the clock's add chain (4 * iters).
 inline int64_t dot_bench(int kind, bool dependent, int64_t iters) {
     if (kind == 2) return add_chain(iters);
     return kind == 0 ? dot_steps<0>(iters, dependent) : dot_steps<1>(iters, dependent);

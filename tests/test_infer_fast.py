@@ -1,9 +1,9 @@
 """The fused SIMD path of the compiled emulator (infer_cuda/qtp_simd.h) and its thread pool: the
 numpy reference's bytes from directions, for every ISA this CPU has, every hidden width, both
 dequant variants and every output space, on 10⁶ samples with poles, grazing and non-finite
-directions and uv far outside [0, 1); batch sizes around the 16-sample block and the 128-sample
-span; tables that are not finite (the checked path); a caller's rounding mode; two Python threads
-at once; a forked child."""
+directions and uv far outside [0, 1); batch sizes around the 16-sample block, the 32-sample
+MLP step and the 128-sample span; tables that are not finite (the checked path); a caller's
+rounding mode; two Python threads at once; a forked child."""
 from __future__ import annotations
 
 import ctypes
@@ -94,9 +94,10 @@ def small_export(tmp_path_factory):
     return random_export(tmp_path_factory.mktemp("fast") / "e", seed=3, resolution=32, hd_resolution=12)
 
 
-@pytest.mark.parametrize("n", [1, 15, 16, 17, 127, 128, 129, 1000, 4097, 65_537, 70_001])
+@pytest.mark.parametrize("n", [1, 15, 16, 17, 31, 32, 33, 127, 128, 129, 1000, 4097, 65_537, 70_001])
 def test_batch_sizes(small_export, n):
-    """Sizes around the block (16) and the direction span (128), and odd sizes that split
+    """Sizes around the block (16), the MLP step (16, or 32 with AVX-512's four groups) and the
+    direction span (128), and odd sizes that split
     into pool chunks of different lengths, on 1 and 2 threads; synthesized U too."""
     uv, wo, wi = _inputs(max(n, 256), n)
     uv, wo, wi = uv[:n], wo[:n], wi[:n]
