@@ -37,6 +37,32 @@ def test_camera_rays_are_mitsubas():
         assert np.linalg.norm(np.cross(off, d[i * 40 + j])) < 1e-5
 
 
+def test_camera_rays_are_the_per_pixel_formula():
+    """Camera.rays sums the column's and the row's terms by broadcasting: the same bytes as the
+    formula written per pixel over the full grid (f + left·gx·tan + up·gy·tan/aspect,
+    normalized; orthographic: the origin offset the same way), for both kinds."""
+    import math
+
+    for kind in ("perspective", "orthographic"):
+        cam = nr.Camera(kind, (1.8, 1.2, 0.35), (0.5, 0.5, 0.0), fov=40.0, pixels=(37, 23))
+        o, d = cam.rays()
+        f, left, up = cam.frame()
+        w, h = cam.pixels
+        gx, gy = np.meshgrid(1.0 - 2.0 * (np.arange(w) + 0.5) / w, 1.0 - 2.0 * (np.arange(h) + 0.5) / h)
+        gx, gy = gx.reshape(-1, 1), gy.reshape(-1, 1)
+        if kind == "perspective":
+            t = math.tan(math.radians(cam.fov) / 2)
+            want = f + left * (gx * t) + up * (gy * t / (w / h))
+            want /= np.linalg.norm(want, axis=1, keepdims=True)
+            assert np.array_equal(d.view(np.uint64), want.view(np.uint64))
+            assert np.array_equal(o, np.repeat(np.asarray(cam.origin, np.float64)[None], w * h, 0))
+        else:
+            half = cam.width / 2
+            want = np.asarray(cam.origin, np.float64) + left * (gx * half) + up * (gy * half / (w / h))
+            assert np.array_equal(o.view(np.uint64), want.view(np.uint64))
+            assert np.array_equal(d, np.repeat(f[None], w * h, 0))
+
+
 def test_cylinder_shadow_rays_and_shading_frame():
     """On the cylinder with no relief a lit point (wi above its base frame) is never shadowed: a
     convex surface cannot block it. With tall bumps some are. The BTF receives the directions in
