@@ -427,8 +427,9 @@ inline Vi dot4(Vi acc, Vi x, Vi w) {
 
 // An empty asm that takes v in a register: it keeps each accumulator one serial chain in the
 // order written (GCC otherwise reassociates the integer sums into trees whose partial sums it
-// spills to the stack).
-inline void pin(Vi& v) { asm("" : "+x"(v)); }
+// spills to the stack). "v", not "x": with AVX-512 any of the 32 vector registers ("x" is only
+// the first 16, and GCC then moves the accumulators into them, a move per product).
+inline void pin(Vi& v) { asm("" : "+v"(v)); }
 
 // Layer 1: int16 pairs, both signed.
 inline Vi dot2(Vi acc, Vi x, Vi w) {
@@ -824,8 +825,8 @@ inline int64_t dot_steps(int64_t iters, bool dependent) {
             QTP_STEP(a0); QTP_STEP(a1); QTP_STEP(a2); QTP_STEP(a3); QTP_STEP(a4); QTP_STEP(a5);
             QTP_STEP(c6); QTP_STEP(c7); QTP_STEP(c8); QTP_STEP(c9); QTP_STEP(c10); QTP_STEP(c11);
 #undef QTP_STEP
-            asm("" : "+x"(a0), "+x"(a1), "+x"(a2), "+x"(a3), "+x"(a4), "+x"(a5), "+x"(c6), "+x"(c7),
-                "+x"(c8), "+x"(c9), "+x"(c10), "+x"(c11), "+x"(x));
+            asm("" : "+v"(a0), "+v"(a1), "+v"(a2), "+v"(a3), "+v"(a4), "+v"(a5), "+v"(c6), "+v"(c7),
+                "+v"(c8), "+v"(c9), "+v"(c10), "+v"(c11), "+v"(x));
         }
         a0 = _mm256_xor_si256(_mm256_xor_si256(_mm256_xor_si256(a0, c6), _mm256_xor_si256(c7, c8)),
                               _mm256_xor_si256(_mm256_xor_si256(c9, c10), c11));
