@@ -370,9 +370,9 @@ inline void synth_setup(const QtpModel& m, Vf u, Vf v, SynthSetup& S) {
 }
 
 // First half of U's look-up for 8 samples: the blend of the two lattices and the position in
-// the inverse LUTs (pair index and lerp weight per channel), kept in S. A block runs this for
-// both its groups before any look-up, so that the 16 samples' chains (texel loads, blend, index)
-// overlap and the look-ups' loads are then all independent of each other.
+// the inverse LUTs (pair index and lerp weight per channel), kept in S. synth_span runs this for
+// two groups before either's look-ups, so that the 16 samples' chains (texel loads, blend,
+// index) overlap and the look-ups' loads are then all independent of each other.
 inline void synth_index(const QtpModel& m, SynthSetup& S) {
     const float* G = m.synth_g8;
     const int n = m.synth_lut_size;
@@ -461,15 +461,12 @@ inline Vi requant4(const Vi acc[4], Vf deq, Vf inv) {
 
 // Groups of 8 samples whose MLPs run together, every weight broadcast serving all of them: two
 // where 16 vector registers must hold the 4 x G accumulator chains and the G activation
-// words; with AVX-512's 32 registers, four from width QTP_GROUPS4_MIN on (the 16 chains keep
+// words; with AVX-512's 32 registers, four from width 32 on (the 16 chains keep
 // two VNNI instructions a cycle busy through their 5-cycle latency, and halve the broadcasts
 // per product and the layer boundaries per sample; at width 16, whose layers are a few
 // products long, the wider step measured slower).
-#ifndef QTP_GROUPS4_MIN
-#define QTP_GROUPS4_MIN 32
-#endif
 template <int H>
-constexpr int groups_for() { return QTP_DOT == 2 && H >= QTP_GROUPS4_MIN ? 4 : 2; }
+constexpr int groups_for() { return QTP_DOT == 2 && H >= 32 ? 4 : 2; }
 
 // A layer of H outputs over IN words per group (x[grp][w]), for G groups: layer 1 (PAIRS,
 // int16) or hidden.
@@ -764,8 +761,8 @@ constexpr int kDotChains = 12;
 // `iters` rounds of the dot steps the kernel issues, on register operands: KIND 0 the hidden
 // layers' step (dot4: 32 int8 MACs per 256-bit step), KIND 1 layer 1's (dot2: 16 MACs).
 // Independent: kDotChains accumulators whose products do not depend on them (the step's
-// throughput, the roofline); dependent: one accumulator that is also the next step's activation operand (the
-// step's latency). AVX2's loops are written in assembly so that the compiler can neither share
+// throughput, the roofline); dependent: one accumulator that is also the next step's
+// activation operand (the step's latency). AVX2's loops are written in assembly so that the compiler can neither share
 // the products between chains nor spill the accumulators; the VNNI forms are one instruction
 // and go through their intrinsics.
 template <int KIND>
