@@ -130,6 +130,11 @@ render:
                              # | numpy (the reference); the same bytes (docs/shell.md)
   spp: 32                    # samples per pixel of the Mitsuba reference
   repeats: 3                 # timing repeats of the cost figures
+  periods: 8                 # the large surface: exemplar periods along each side of the patch
+  synthesis: on              # on: the large surface also synthesized (U and height, with the
+                             # export's synthesis tables and the synthesis section's settings)
+                             # beside the tiled one | off: tiled only (docs/synthesis.md)
+  surface_elevation: 35.0    # the large surface's camera, degrees above it (repetition shows)
 
 infer:
   backend: auto              # auto (cuda when a GPU is present, else emulator) | emulator | cuda

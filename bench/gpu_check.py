@@ -79,7 +79,8 @@ def heldout_inputs(export: Path, k: int, resolution: int, seed: int) -> tuple:
 def shell_check(repeats: int) -> dict:
     """The CUDA shell tracer (shell_trace.cu) against the compiled CPU tracer, byte for byte on
     every output, and its kernel time, for a grazing 1920x1080 perspective camera over a random
-    height field of 256² texels on the plane patch, and a camera across the cylinder
+    height field of 256² texels on the plane patch, the same camera over 8 periods of it tiled
+    and synthesized (shell.Surface, docs/synthesis.md), and a camera across the cylinder
     (docs/shell.md); with and without the coarse level."""
     from infer_cuda import build, shell
     from infer_cuda.neural_render import Camera
@@ -101,6 +102,22 @@ def shell_check(repeats: int) -> dict:
         out["two_level" if coarse else "fine_only"] = {
             **timing, "differing_rays": int(differ.sum()), "hit_share": float(want.hit.mean()),
             "fine_steps_per_ray": float(want.fine_steps.mean())}
+    # A large surface of 8 periods (the relief scaled by 1/8), tiled and synthesized.
+    from pipeline import synthesis as syn
+
+    u = np.stack([h * (k + 1) + 0.01 * rng.standard_normal(h.shape) for k in range(8)]).astype(np.float32)
+    tables = syn.prepare(u, 2.0, syn.IDENTITY, 0)
+    h8 = (h / 8).astype(np.float32)
+    hs = syn.synthesize_height(h8, tables)
+    for name, surf in (("tiled_8", shell.Surface(8)), ("synthesized_8", shell.Surface(8, hs))):
+        for coarse in (True, False):
+            want = shell.trace(h8, float(h8.max()), o, d, coarse=coarse, backend="compiled",
+                               surface=surf)
+            got, timing = shell.run_cuda(program, h8, float(h8.max()), o, d, coarse=coarse,
+                                         repeats=repeats, surface=surf)
+            out[f"{name}_{'two_level' if coarse else 'fine_only'}"] = {
+                **timing, "differing_rays": int((~_same_rays(want, got)).sum()),
+                "hit_share": float(want.hit.mean()), "fine_steps_per_ray": float(want.fine_steps.mean())}
     # The cylinder scene: a camera across its axis, the same height field.
     cyl = shell.Cylinder()
     cam = Camera("perspective", (0.5, -2.0, 0.6), (0.5, 0.0, 0.0), fov=40.0, pixels=(1920, 1080))

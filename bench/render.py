@@ -10,6 +10,10 @@ Outputs in <build>/<profile>/<material>/render/:
     diff_flat.png, diff_traced.png   |render − reference| in display values, ×4
     cylinder_{flat,traced,mitsuba}.{exr,png}, cylinder_diff_{flat,traced}.png
                         the same on a cylinder (shell.Cylinder), where the silhouettes are
+    surface_{tiled,synthesized}_{flat,traced}.{exr,png}, surface_{tiled,synthesized}_mitsuba.*
+                        a large surface of render.periods exemplar periods, the material tiled
+                        and (render.synthesis) synthesized, U and height alike, untraced and
+                        traced, each beside Mitsuba's displaced mesh of the same relief
     panel.png           all of them: a row per scene (make report shows it)
     render.json, render.md
 """
@@ -69,14 +73,19 @@ def cylinder_camera(rc) -> nr.Camera:
                      pixels=(rc.width, rc.height))
 
 
-def patch_mesh(height: np.ndarray):
+def patch_mesh(height: np.ndarray, corners: np.ndarray | None = None, uv_scale: float = 1.0):
     """The displaced patch as triangles: a vertex per texel corner (k/R, l/R) at the height the
     tracer's bilinear surface has there (the mean of the texels around it, clamped at the
     patch's edges), smooth normals, and the four sides down to z = 0. (positions, normals, uv,
-    faces)."""
-    r = height.shape[0]
-    hp = np.pad(np.asarray(height, np.float64), 1, mode="edge")
-    hc = 0.25 * (hp[:-1, :-1] + hp[1:, :-1] + hp[:-1, 1:] + hp[1:, 1:])       # [R+1, R+1]
+    faces). `corners` [R+1, R+1]: the heights at the corners instead (a surface of several
+    periods: shell.surface_height there); uv_scale: texture coordinates are position·uv_scale."""
+    if corners is not None:
+        hc = np.asarray(corners, np.float64)
+        r = hc.shape[0] - 1
+    else:
+        r = height.shape[0]
+        hp = np.pad(np.asarray(height, np.float64), 1, mode="edge")
+        hc = 0.25 * (hp[:-1, :-1] + hp[1:, :-1] + hp[:-1, 1:] + hp[1:, 1:])   # [R+1, R+1]
     k = np.arange(r + 1) / r
     xs, ys = np.meshgrid(k, k, indexing="xy")
     gy, gx = np.gradient(hc, 1.0 / r)
@@ -107,7 +116,7 @@ def patch_mesh(height: np.ndarray):
         faces.append(np.array([[0, 2, 1], [0, 3, 2]]) + base)
         base += 4
     pos, nor = np.concatenate(pos), np.concatenate(nor)
-    return (pos.astype(np.float32), nor.astype(np.float32), pos[:, :2].astype(np.float32),
+    return (pos.astype(np.float32), nor.astype(np.float32), (pos[:, :2] * uv_scale).astype(np.float32),
             np.concatenate(faces).astype(np.uint32))
 
 
@@ -228,7 +237,7 @@ class RenderStage(Stage):
     """The neural material on a plane patch: untraced, traced, and Mitsuba's reference."""
 
     name = "render"
-    sections = ("material", "synth", "render")
+    sections = ("material", "synth", "synthesis", "render")
 
     def inputs(self, ctx: StageContext) -> list[Path]:
         return stage_files(ctx.dir("export")) or [ctx.dir("export") / ef.MODEL_JSON]
@@ -275,6 +284,7 @@ class RenderStage(Stage):
             write_bytes_atomic(ctx.out / f"diff_{name}.png", _png(diff))
         cost = tracing_cost(evaluate, height, cam, wi, rc) if height is not None else None
         cylinder = self.cylinder(ctx, maps, height, evaluate, rc, wc)
+        surface = self.surface(ctx, maps, model, rc, wi) if height is not None else None
         write_bytes_atomic(ctx.out / "panel.png", panel(ctx.out))
         result = {
             "material": cfg.material_name, "profile": cfg.profile,
@@ -287,6 +297,7 @@ class RenderStage(Stage):
             "reference": {"renderer": "mitsuba direct integrator, box filter", "spp": rc.spp,
                           "coverage_pixels": int(ref_mask.sum())},
             "against_reference": results, "cost": cost, "cylinder": cylinder,
+            "surface": surface,
             "parallax": parallax,
             "note": PARALLAX_NOTES[parallax],
             "machine": machine(), "versions": versions(), "commit": commit()}
@@ -337,21 +348,107 @@ class RenderStage(Stage):
         return out
 
 
+    def surface(self, ctx, maps, model, rc, wi) -> dict:
+        """The large surface: render.periods exemplar periods across the patch, the material
+        tiled and (render.synthesis, format 2) synthesized, U with the emulator and the height
+        with the same lattices, offsets and weights (shell.Surface), untraced and traced. The
+        relief is scaled by 1/periods with the texels, so it keeps its proportions. Each is
+        compared with Mitsuba's mesh of the same relief: silhouette IoU always; PSNR only for
+        the tiled one, since Mitsuba's maps are tiled (the shading of the synthesized surface
+        has no reference here). Writes surface_*.{exr,png}."""
+        from pipeline import synthesis as psyn
+
+        import dataclasses
+
+        cfg, per = ctx.cfg, int(rc.periods)
+        cam = camera(dataclasses.replace(rc, view_elevation=rc.surface_elevation))
+        scale = np.float32(1.0 / per)
+        height = (model.height * scale).astype(np.float32)
+        variants = {"tiled": (shell.Surface(per), emu.Emulator(model, "compiled"))}
+        note = None
+        if rc.synthesis and model.synthesis is not None:
+            c = cfg.synthesis
+            tables = model.synthesis.with_curve(model.plane_u, c.curve, c.seed, c.tile_scale)
+            hs = model.height_synthesis(tables)
+            hs = psyn.HeightSynthesis(hs.plane_g, (hs.lut * scale).astype(np.float32), hs.offsets,
+                                      hs.tile_scale)
+            variants["synthesized"] = (shell.Surface(per, hs),
+                                       emu.Emulator(model, "compiled", synthesis=tables))
+        elif rc.synthesis:
+            note = (f"{ctx.dir('export')}: export format {model.format_version} holds no synthesis "
+                    f"tables; only the tiled surface is rendered (export again for both)")
+            log.warning(f"render: {note}")
+        out = {"periods": per, "texels_across": per * int(model.height.shape[0]),
+               "synthesis_settings": cfg.section_dict("synthesis") if "synthesized" in variants else None,
+               "camera": {"elevation": rc.surface_elevation, "origin": list(cam.origin),
+                          "target": list(cam.target), "fov": cam.fov},
+               "note": note}
+        r = per * model.height.shape[0]
+        k = np.arange(r + 1) / r
+        cu, cv = np.meshgrid(k, k, indexing="xy")
+        for name, (surf, em) in variants.items():
+            evaluate = lambda uv, wo, wi_, em=em: em.evaluate(uv, wo, wi_, cfg.infer.dequant)  # noqa: E731
+            corners = shell.surface_height(height, surf, cu.ravel(), cv.ravel()).reshape(cu.shape)
+            mesh = patch_mesh(height, corners=corners, uv_scale=float(per))
+            t0 = time.perf_counter()
+            ref, alpha = mitsuba_reference(maps, cam, wi, rc.spp, cfg.mitsuba.variant, mesh=mesh)
+            t_ref = time.perf_counter() - t0
+            ref_mask = alpha > 0.5
+            renders = {"flat": nr.render(evaluate, height, cam, wi, trace=False, surface=surf),
+                       "traced": nr.render(evaluate, height, cam, wi, trace=True,
+                                           shadows=rc.shadows, tracer=rc.tracer, surface=surf)}
+            band = nr.silhouette_band(renders["traced"].mask, ref_mask, BAND)
+            res = {}
+            for kind, im in renders.items():
+                m = compare(im.rgb, im.mask, ref, ref_mask, band)
+                if name != "tiled":                 # no shading reference: the mask only
+                    m = {key: m[key] for key in ("iou", "band_mask_agreement") if key in m}
+                n = cam.pixels[0] * cam.pixels[1]
+                m["seconds"] = im.seconds["total"]
+                if kind == "traced":
+                    m["fine_steps_per_ray"] = im.fine_steps / n
+                res[kind] = m
+            one = nr.render(evaluate, height, cam, wi, trace=True, shadows=False, coarse=False,
+                            tracer=rc.tracer, surface=surf)
+            res["traced"]["fine_steps_per_ray_without_coarse"] = one.fine_steps / n
+            res["traced"]["same_hits_with_and_without_coarse"] = float(
+                np.mean(one.mask == renders["traced"].mask))
+            res["mitsuba_seconds"] = t_ref
+            res["mesh_triangles"] = int(len(mesh[3]))
+            out[name] = res
+            images = {f"surface_{name}_{kind}": im.rgb for kind, im in renders.items()}
+            images[f"surface_{name}_mitsuba"] = ref
+            for fname, rgb in images.items():
+                write_exr(ctx.out / f"{fname}.exr", rgb[::-1].copy(), half=False)
+                write_bytes_atomic(ctx.out / f"{fname}.png", _png(display(rgb)))
+            log.info(f"render: surface {name} ({per} periods): IoU untraced "
+                     f"{res['flat']['iou']:.4f}, traced {res['traced']['iou']:.4f}")
+        return out
+
+
 PANEL_ROWS = (("", "patch"), ("cylinder_", "cylinder"))
 PANEL_COLUMNS = ("flat", "traced", "mitsuba", "diff_flat", "diff_traced")
+# The large surface's row: tiled and synthesized, untraced and traced, and Mitsuba's tiled relief.
+SURFACE_ROW = ("surface_tiled_flat", "surface_tiled_traced", "surface_synthesized_flat",
+               "surface_synthesized_traced", "surface_tiled_mitsuba")
 
 
 def panel(folder: Path) -> bytes:
     """One PNG of the renders for the report: a row per scene (patch, cylinder), columns
     untraced | traced | Mitsuba | |untraced − Mitsuba|·4 | |traced − Mitsuba|·4 (a missing
-    image, such as traced for a material without relief, stays black)."""
+    image, such as traced for a material without relief, stays black); then the large surface:
+    tiled untraced | tiled traced | synthesized untraced | synthesized traced | Mitsuba (tiled)."""
     from PIL import Image
 
     tiles = {(i, j): Path(folder) / f"{prefix}{col}.png" for i, (prefix, _) in enumerate(PANEL_ROWS)
              for j, col in enumerate(PANEL_COLUMNS)}
+    if (Path(folder) / f"{SURFACE_ROW[0]}.png").is_file():
+        tiles.update({(len(PANEL_ROWS), j): Path(folder) / f"{name}.png"
+                      for j, name in enumerate(SURFACE_ROW)})
     first = next(p for p in tiles.values() if p.is_file())
     w, h = Image.open(first).size
-    out = Image.new("RGB", (w * len(PANEL_COLUMNS), h * len(PANEL_ROWS)))
+    rows = 1 + max(i for i, _ in tiles)
+    out = Image.new("RGB", (w * len(PANEL_COLUMNS), h * rows))
     for (i, j), p in tiles.items():
         if p.is_file():
             out.paste(Image.open(p).convert("RGB"), (j * w, i * h))
@@ -463,6 +560,17 @@ def markdown(res: dict) -> str:
             parts.append(f"Fine steps per ray {cyl['cost']['fine_steps_per_ray']:.2f} with the "
                          f"coarse level, {cyl['cost']['fine_steps_per_ray_without_coarse']:.2f} "
                          f"without (saving {cyl['cost']['coarse_saving']:.2f}×).\n")
+    if res.get("surface"):
+        srf = res["surface"]
+        rows = [{"surface": name, "render": kind, **{k: v for k, v in srf[name][kind].items()}}
+                for name in ("tiled", "synthesized") if name in srf for kind in ("flat", "traced")]
+        parts += [f"## A large surface: {srf['periods']} exemplar periods across "
+                  f"({srf['texels_across']} texels), tiled and synthesized\n",
+                  "Against Mitsuba's mesh of the same relief. The synthesized surface is compared "
+                  "by its silhouette only: Mitsuba's maps are tiled.\n",
+                  tables.to_markdown(pd.DataFrame(rows)), ""]
+        if srf.get("note"):
+            parts.append(f"Note: {srf['note']}.\n")
     parts.append(f"Note: {res['note']}.\n")
     return "\n".join(parts)
 

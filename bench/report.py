@@ -357,8 +357,9 @@ def synthesis_rows(results: list[dict]) -> tuple[pd.DataFrame, list[tuple[str, P
 
 def render_rows(results: list[dict]) -> tuple[pd.DataFrame, list[tuple[str, Path]]]:
     """make render's figures of every material that has them (render/render.json): per scene
-    and render, IoU with the Mitsuba reference, PSNR over the image and in the silhouette band,
-    FLIP; and the panels (render/panel.png)."""
+    (patch, cylinder, the large surface tiled and synthesized) and render, IoU with the Mitsuba
+    reference, PSNR over the image and in the silhouette band, FLIP (none for the synthesized
+    surface, whose maps Mitsuba does not have); and the panels (render/panel.png)."""
     rows, panels = [], []
     for r in results:
         folder = Path(r["_root"]) / "render"
@@ -370,12 +371,18 @@ def render_rows(results: list[dict]) -> tuple[pd.DataFrame, list[tuple[str, Path
             scenes = {"patch": res["against_reference"],
                       "cylinder": {k: v for k, v in (res.get("cylinder") or {}).items()
                                    if k in ("flat", "traced")}}
+            srf = res.get("surface") or {}
+            for variant in ("tiled", "synthesized"):      # the large surface (render.periods)
+                if variant in srf:
+                    scenes[f"{srf['periods']} periods, {variant}"] = {
+                        k: srf[variant][k] for k in ("flat", "traced")}
             for scene, renders in scenes.items():
                 for name, v in renders.items():
+                    # The synthesized surface has no shading reference: IoU only.
                     rows.append({"run": r["run"], "material": r["material"], "scene": scene,
                                  "render": "untraced" if name == "flat" else name,
-                                 "iou": v["iou"], "psnr_db": v["psnr_db"],
-                                 "band_psnr_db": v.get("band_psnr_db"), "flip": v["flip"],
+                                 "iou": v["iou"], "psnr_db": v.get("psnr_db"),
+                                 "band_psnr_db": v.get("band_psnr_db"), "flip": v.get("flip"),
                                  "parallax": res.get("parallax", "none")})
         except (ValueError, KeyError, TypeError) as e:
             log.warning(f"{p}: skipped ({e})")

@@ -4,7 +4,8 @@ height field (infer_cuda/shell.py), with or without shadow rays. The shading is 
 emulator; the tracer is numpy or compiled (shell.BACKENDS, the same bytes).
 
 The scene: the base patch is the unit square [0, 1]² of the plane z = 0, the material's tile
-mapped onto it (u = x, v = y), and the shell is [0, 1]² × [h_min, h_max] with h_max the height
+mapped onto it (u = x, v = y), or `periods` periods of it, tiled or synthesized (shell.Surface),
+and the shell is [0, 1]² × [h_min, h_max] with h_max the height
 field's maximum; world space is the patch's tangent space, so the base frame is the identity.
 - **Untraced.** The neural BTF is evaluated where the camera ray meets z = 0, inside the patch:
   no parallax, and the silhouette is the flat square.
@@ -89,10 +90,14 @@ class Image:
 
 
 def render(evaluate, height: np.ndarray | None, camera: Camera, wi, trace: bool = True,
-           shadows: bool = True, coarse: bool = True, tracer: str = "numpy") -> Image:
+           shadows: bool = True, coarse: bool = True, tracer: str = "numpy",
+           surface: shell.Surface = shell.PLAIN) -> Image:
     """Render the patch. `evaluate(uv [N,2], wo [N,3], wi [N,3]) -> [N,3]` is the neural BTF (an
-    emulator's evaluate); `height` [R, R] in tile units (None or trace=False: the flat patch).
-    tracer: the shell tracer's backend (shell.BACKENDS), numpy or compiled: the same bytes."""
+    emulator's evaluate; for a synthesized surface, one that synthesizes U); `height` [R, R] in
+    tile units (None or trace=False: the flat patch). tracer: the shell tracer's backend
+    (shell.BACKENDS), numpy or compiled: the same bytes. `surface` (shell.Surface): the patch
+    shows that many exemplar periods, tiled or synthesized; the BTF is evaluated at
+    surface.material_uv of the point, the float32 uv at which the tracer fetched its height."""
     t0 = time.perf_counter()
     w, h = camera.pixels
     o, d = camera.rays()
@@ -103,7 +108,7 @@ def render(evaluate, height: np.ndarray | None, camera: Camera, wi, trace: bool 
     traced = trace and height is not None
     if traced:
         h_max = float(np.max(height))
-        hits = shell.trace(height, h_max, o, d, coarse=coarse, backend=tracer)
+        hits = shell.trace(height, h_max, o, d, coarse=coarse, backend=tracer, surface=surface)
         mask, pts = hits.hit, hits.uvz
         fine, coarse_n = int(hits.fine_steps.sum()), int(hits.coarse_steps.sum())
     else:
@@ -121,7 +126,7 @@ def render(evaluate, height: np.ndarray | None, camera: Camera, wi, trace: bool 
         start = pts[lit] + wi * SHADOW_OFFSET
         start[:, 2] += SHADOW_LIFT * float(np.max(height))
         sh = shell.trace(height, float(np.max(height)), start, np.repeat(wi[None], len(start), 0),
-                         coarse=coarse, backend=tracer)
+                         coarse=coarse, backend=tracer, surface=surface)
         blocked = np.zeros(len(o), bool)
         blocked[np.flatnonzero(lit)] = sh.hit
         lit &= ~blocked
@@ -132,8 +137,9 @@ def render(evaluate, height: np.ndarray | None, camera: Camera, wi, trace: bool 
     uv = np.where(mask[:, None], pts[:, :2], np.nan)
     sel = np.flatnonzero(lit)   # integer indices: a gather and a scatter, not two boolean passes
     if len(sel):
-        rgb[sel] = evaluate(np.clip(pts[sel, :2], 0.0, 1.0).astype(np.float32),
-                            wo[sel].astype(np.float32),
+        q = np.clip(pts[sel, :2], 0.0, 1.0)
+        muv = q.astype(np.float32) if surface.mode == 0 else surface.material_uv(q[:, 0], q[:, 1])
+        rgb[sel] = evaluate(muv, wo[sel].astype(np.float32),
                             np.repeat(wi.astype(np.float32)[None], len(sel), 0))
     seconds["shade"] = time.perf_counter() - t2
     seconds["total"] = time.perf_counter() - t0

@@ -22,6 +22,12 @@ height texels (texel (x, y) at u = ((x+0.5)/R, (y+0.5)/R), clamped at the patch'
 visited and the fine steps taken (`coarse=False` marches every cell finely: the count without
 the coarse level).
 
+A `Surface` lets the patch show more of the material: `periods` exemplar periods along each
+side, the height tiled (it wraps) or synthesized with U's lattices, offsets and weights
+(pipeline.synthesis.HeightSynthesis), so that the relief traced is the one U's shading shows.
+Those heights are float32, computed as U's fetch is (pipeline.reference), and the coarse level
+holds bounds of them that are proven, not sampled (`surface_bound`).
+
 Three paths run this algorithm with the same float64 operations in the same order, and give the
 same bytes: this module's numpy code (backend "numpy", the reference), shell_trace.h compiled
 for the CPU (backend "compiled", shell_cpu.cpp through ctypes, threaded) and the same header in
@@ -56,6 +62,129 @@ def bilinear(height: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     top = h[y0, x0] * (1 - fx) + h[y0, x1] * fx
     bot = h[y1, x0] * (1 - fx) + h[y1, x1] * fx
     return top * (1 - fy) + bot * fy
+
+
+@dataclass(frozen=True)
+class Surface:
+    """How the patch [0, 1]² shows the material: `periods` exemplar periods along each side;
+    the height tiled (synthesis None) or synthesized (a pipeline.synthesis.HeightSynthesis).
+    Surface() is one period clamped at the edges, the tracer's original patch (mode 0)."""
+    periods: int = 1
+    synthesis: object = None
+
+    def __post_init__(self):
+        if not (isinstance(self.periods, (int, np.integer)) and 1 <= int(self.periods) <= 4096):
+            raise ValueError(f"surface periods {self.periods!r}: an integer in [1, 4096]")
+
+    @property
+    def mode(self) -> int:
+        """0: one period, clamped; 1: tiled, wrapping; 2: synthesized (shell_trace.h's Field)."""
+        if self.synthesis is not None:
+            return 2
+        return 0 if self.periods == 1 else 1
+
+    def material_uv(self, u, v) -> np.ndarray:
+        """Patch (u, v) -> float32 [N, 2] in exemplar periods, as the tracer and U's fetch take
+        them: float32(u·periods) (the product in float64, then rounded once)."""
+        p = float(self.periods)
+        return np.stack([(np.asarray(u, np.float64) * p).astype(np.float32),
+                         (np.asarray(v, np.float64) * p).astype(np.float32)], 1)
+
+
+PLAIN = Surface()
+
+
+def surface_height(height: np.ndarray, surface: Surface, u, v) -> np.ndarray:
+    """The patch's height at (u, v) in [0, 1]² (float64): mode 0 `bilinear`; else the float32
+    fetch of U's contract at surface.material_uv, tiled (wrapping) or synthesized."""
+    if surface.mode == 0:
+        return bilinear(height, u, v)
+    from pipeline.reference import fetch_bilinear
+    uv = surface.material_uv(u, v)
+    if surface.mode == 1:
+        return fetch_bilinear(np.asarray(height, np.float32)[None], uv, True)[:, 0].astype(np.float64)
+    return surface.synthesis(uv).astype(np.float64)
+
+
+def _window_max(a: np.ndarray, w: int) -> np.ndarray:
+    """M[y, x] = the largest a over rows y … y+w−1 and columns x … x+w−1, wrapping ([R, R])."""
+    r = a.shape[0]
+    w = min(int(w), r)
+    m = np.asarray(a, np.float32)
+    for axis in (0, 1):
+        ext = np.concatenate([m, np.take(m, np.arange(w - 1), axis=axis)], axis=axis)
+        out = np.take(ext, np.arange(r), axis=axis)
+        for k in range(1, w):
+            out = np.maximum(out, np.take(ext, np.arange(k, k + r), axis=axis))
+        m = out
+    return m
+
+
+def _round_up(bound: np.ndarray, height: np.ndarray) -> np.ndarray:
+    """A bound in float64 -> float32, raised by 10⁻⁶ of the field's magnitude: the float32
+    fetch and look-up round a few times, each within half an ulp of |height|."""
+    scale = max(float(np.max(np.abs(height))), 1e-30)
+    return np.nextafter(np.asarray(bound + 1e-6 * scale, np.float32), np.float32(np.inf))
+
+
+def surface_bound(height: np.ndarray, surface: Surface, cell: int = COARSE) -> np.ndarray:
+    """[G, G] float32, G = ceil(periods·R / cell): per coarse cell of the patch an upper bound of
+    every height the fine level can sample in it (the cell and one texel around it, for the
+    rounding of the march's points).
+
+    Tiled: the largest texel the wrapped bilinear fetch can read there. Synthesized: per lattice
+    k and per tile of it that meets the cell, G_k = the largest Gaussianized height the fetch can
+    read at that tile's offset, less 0.5; the blend's weights a = w0/n, b = w1/n (n² = w0² + w1²
+    + 10⁻⁴) are ≥ 0 with a² + b² < 1, so by Cauchy–Schwarz a·g0' + b·g1' ≤ √(G0₊² + G1₊²),
+    and z ≤ 0.5 + √(G0₊² + G1₊²) (the blend can exceed both lattices' maxima, by up to √2,
+    where a = b); the LUT is non-decreasing, so the height is at most its entry above that z."""
+    mode = surface.mode
+    h = np.asarray(height, np.float32)
+    if mode == 0:
+        return coarse_max(h, cell)
+    r = h.shape[0]
+    n = surface.periods * r
+    g = -(-n // cell)
+    starts = np.arange(g) * cell
+    if mode == 1:
+        m = _window_max(h, cell + 4)
+        idx = (starts - 2) % r
+        return _round_up(m[np.ix_(idx, idx)].astype(np.float64), h)
+    from pipeline.reference import synth_hash
+    syn = surface.synthesis
+    s = float(syn.tile_scale)
+    gmax = _window_max(syn.plane_g, cell + 8).astype(np.float64)
+    offsets = np.asarray(syn.offsets, np.float64)
+    mask = len(offsets) - 1
+    lo = (starts - 1) / r                      # the cell, one texel wider, in periods
+    hi = (starts + cell + 1) / r
+    zsq = np.zeros((g, g))
+    for k in (0, 1):
+        shift = 0.5 * k
+        t_lo, t_hi = np.floor(lo * s + shift), np.floor(hi * s + shift)
+        nt = int((t_hi - t_lo).max()) + 1
+        tiles = t_lo[:, None] + np.arange(nt)[None, :]             # [g, nt] tile indices
+        valid = tiles <= t_hi[:, None]
+        ilo = np.maximum(lo[:, None], (tiles - shift) / s)          # the cell's part in the tile
+        best = np.full((g, g), -np.inf)
+        for a in range(nt):                    # tiles along v (rows)
+            for b in range(nt):                # tiles along u (columns)
+                ok = valid[:, a][:, None] & valid[:, b][None, :]
+                cy = np.broadcast_to(tiles[:, a][:, None], (g, g))
+                cx = np.broadcast_to(tiles[:, b][None, :], (g, g))
+                j = (synth_hash(np.clip(cx, -2**31, 2**31 - 1).astype(np.int64),
+                                np.clip(cy, -2**31, 2**31 - 1).astype(np.int64), k)
+                     & np.uint32(mask)).astype(np.int64)
+                xs = np.floor((ilo[:, b][None, :] + offsets[j, 0]) * r - 0.5) - 1
+                ys = np.floor((ilo[:, a][:, None] + offsets[j, 1]) * r - 0.5) - 1
+                val = gmax[ys.astype(np.int64) % r, xs.astype(np.int64) % r] - 0.5
+                best = np.where(ok, np.maximum(best, val), best)
+        zsq += np.maximum(best, 0.0) ** 2
+    z = np.minimum(0.5 + np.sqrt(zsq), 1.0)
+    lut = np.asarray(syn.lut, np.float64)
+    nl = len(lut)
+    i = np.minimum(np.floor(np.clip(z * nl - 0.5, 0, nl - 1)).astype(np.int64) + 2, nl - 1)
+    return _round_up(lut[i], h)
 
 
 @dataclass
@@ -124,24 +253,27 @@ BACKENDS = TRACERS              # render.tracer
 
 
 def trace(height: np.ndarray, h_max: float, origin, direction, coarse: bool = True,
-          cell: int = COARSE, backend: str = "numpy", threads: int = 0) -> Hits:
-    """Trace rays (origin, direction [N, 3], tangent space) against the height field.
-    backend: "numpy" (reference) or "compiled" (threads: 0 = every core); same bytes."""
+          cell: int = COARSE, backend: str = "numpy", threads: int = 0,
+          surface: Surface = PLAIN) -> Hits:
+    """Trace rays (origin, direction [N, 3], tangent space) against the height field, shown
+    across the patch as `surface` says. backend: "numpy" (reference) or "compiled" (threads:
+    0 = every core); same bytes."""
     if backend == "compiled":
-        return _trace_compiled(height, h_max, origin, direction, coarse, cell, threads)
+        return _trace_compiled(height, h_max, origin, direction, coarse, cell, threads,
+                               surface=surface)
     if backend != "numpy":
         raise ValueError(f"shell tracer backend {backend!r}: one of {BACKENDS}")
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):   # non-finite rays miss
-        return _trace_numpy(height, h_max, origin, direction, coarse, cell)
+        return _trace_numpy(height, h_max, origin, direction, coarse, cell, surface)
 
 
-def _trace_numpy(height, h_max, origin, direction, coarse, cell) -> Hits:
+def _trace_numpy(height, h_max, origin, direction, coarse, cell, surface=PLAIN) -> Hits:
     h = np.asarray(height, np.float32)
-    r = h.shape[0]
+    r = h.shape[0] * surface.periods                 # texels across the patch
     o = np.asarray(origin, np.float64).reshape(-1, 3)
     d = np.asarray(direction, np.float64).reshape(-1, 3)
     n = len(o)
-    cmax = coarse_max(h, cell) if coarse else np.full((1, 1), np.inf, np.float32)
+    cmax = surface_bound(h, surface, cell) if coarse else np.full((1, 1), np.inf, np.float32)
     g = cmax.shape[0]
     cw = cell / r if coarse else 1.0                 # coarse cell width in uv
     cap = cell if coarse else 1 << 30                # fine steps in one cell at most
@@ -173,7 +305,7 @@ def _trace_numpy(height, h_max, origin, direction, coarse, cell) -> Hits:
 
     def below(idx, t):
         q = o[idx] + d[idx] * t[:, None]
-        return q[:, 2] - bilinear(h, q[:, 0], q[:, 1])
+        return q[:, 2] - surface_height(h, surface, q[:, 0], q[:, 1])
 
     while alive.any():
         idx = np.flatnonzero(alive)
@@ -216,13 +348,13 @@ def _trace_numpy(height, h_max, origin, direction, coarse, cell) -> Hits:
     return Hits(hit, t_hit, uvz, coarse_steps, fine_steps)
 
 
-def _levels(height, coarse: bool, cell: int, tiles_around: int = 0):
+def _levels(height, coarse: bool, cell: int, tiles_around: int = 0, surface: Surface = PLAIN):
     """(height f32 [R,R], cmax f32 [g,g], cell width in uv, fine-step cap) as trace (or, with
     tiles_around, trace_cylinder) uses them."""
     h = np.ascontiguousarray(height, np.float32)
-    r = h.shape[0]
+    r = h.shape[0] * surface.periods
     if coarse:
-        bound = coarse_max_periodic_v(h, cell) if tiles_around else coarse_max(h, cell)
+        bound = coarse_max_periodic_v(h, cell) if tiles_around else surface_bound(h, surface, cell)
         return h, np.ascontiguousarray(bound, np.float32), cell / r, cell
     return h, np.full((1, 1), np.inf, np.float32), 1.0, 1 << 30
 
@@ -237,10 +369,11 @@ def _lib():
 
         lib = ctypes.CDLL(str(SHELL_CPU.build()))
         p = ctypes.c_void_p
-        lib.qtp_shell_trace.argtypes = [p, ctypes.c_int64, p, ctypes.c_int64, ctypes.c_double,
-                                        ctypes.c_int64, ctypes.c_int64, ctypes.c_double,
-                                        ctypes.c_double, ctypes.c_int64, p, p,
-                                        ctypes.c_int64, ctypes.c_int, p, p, p, p, p]
+        i64 = ctypes.c_int64
+        lib.qtp_shell_trace.argtypes = [p, i64, p, i64, ctypes.c_double, i64, i64,
+                                        ctypes.c_double, ctypes.c_double, i64,
+                                        i64, i64, p, p, i64, p, i64, ctypes.c_float,
+                                        p, p, i64, ctypes.c_int, p, p, p, p, p]
         lib.qtp_shell_trace.restype = ctypes.c_int
         _LIB = lib
     return _LIB
@@ -251,9 +384,20 @@ def _empty_hits(n: int) -> Hits:
                 np.empty(n, np.int64))
 
 
+def _synth_tables(surface: Surface):
+    """(g, lut, offsets, tile scale) of a synthesized surface as contiguous float32 (or Nones)."""
+    if surface.mode != 2:
+        return None, None, None, 0.0
+    syn = surface.synthesis
+    return (np.ascontiguousarray(syn.plane_g, np.float32), np.ascontiguousarray(syn.lut, np.float32),
+            np.ascontiguousarray(syn.offsets, np.float32), float(np.float32(syn.tile_scale)))
+
+
 def _trace_compiled(height, h_max, origin, direction, coarse, cell, threads,
-                    tiles_around: int = 0) -> Hits:
-    h, cmax, cw, cap = _levels(height, coarse, cell, tiles_around)
+                    tiles_around: int = 0, surface: Surface = PLAIN) -> Hits:
+    h, cmax, cw, cap = _levels(height, coarse, cell, tiles_around, surface)
+    sg, sl, so, ts = _synth_tables(surface)
+    ptr = (lambda a: None if a is None else a.ctypes.data)
     o = np.ascontiguousarray(np.asarray(origin, np.float64).reshape(-1, 3))
     d = np.ascontiguousarray(np.asarray(direction, np.float64).reshape(-1, 3))
     n = len(o)
@@ -261,7 +405,9 @@ def _trace_compiled(height, h_max, origin, direction, coarse, cell, threads,
     threads = int(threads) or (os.cpu_count() or 1)
     rc = _lib().qtp_shell_trace(h.ctypes.data, h.shape[0], cmax.ctypes.data, cmax.shape[0], cw,
                                 cap, int(cell), float(h_max), shell_bottom(h), int(tiles_around),
-                                o.ctypes.data, d.ctypes.data, n,
+                                int(surface.periods), surface.mode, ptr(sg), ptr(sl),
+                                0 if sl is None else len(sl), ptr(so),
+                                0 if so is None else len(so), ts, o.ctypes.data, d.ctypes.data, n,
                                 max(1, min(threads, 256)), out.hit.ctypes.data, out.t.ctypes.data,
                                 out.uvz.ctypes.data, out.coarse_steps.ctypes.data,
                                 out.fine_steps.ctypes.data)
@@ -272,22 +418,28 @@ def _trace_compiled(height, h_max, origin, direction, coarse, cell, threads,
 
 
 # -- the CUDA kernel (shell_trace.cu), through its host program and files ------------------------
-MAGIC_IN, MAGIC_OUT = b"QTPSHIN1", b"QTPSHOT1"
+MAGIC_IN, MAGIC_OUT = b"QTPSHIN2", b"QTPSHOT1"
 
 
 def write_cuda_input(path: Path, height, h_max: float, origin, direction, coarse: bool = True,
-                     cell: int = COARSE, tiles_around: int = 0) -> None:
+                     cell: int = COARSE, tiles_around: int = 0, surface: Surface = PLAIN) -> None:
     """The host program's input: magic, r, g, n (int64), cw, h_max, h_min (f64), cap, cell,
-    tiles_around (int64; 0: the plane patch, k: the cylinder), height f32 [r,r], cmax f32 [g,g],
-    origins and directions f64 [n,3], little-endian."""
-    h, cmax, cw, cap = _levels(height, coarse, cell, tiles_around)
+    tiles_around (int64; 0: the plane patch, k: the cylinder), periods, mode, lut_size,
+    n_offsets (int64), tile_scale (f64 holding the f32), height f32 [r,r], cmax f32 [g,g], then
+    for mode 2 the Gaussianized height f32 [r,r], its LUT f32 [lut_size] and the offsets
+    f32 [n_offsets,2], then origins and directions f64 [n,3], little-endian."""
+    h, cmax, cw, cap = _levels(height, coarse, cell, tiles_around, surface)
+    sg, sl, so, ts = _synth_tables(surface)
     o = np.ascontiguousarray(np.asarray(origin, "<f8").reshape(-1, 3))
     d = np.ascontiguousarray(np.asarray(direction, "<f8").reshape(-1, 3))
+    tables = [] if sg is None else [sg.astype("<f4"), sl.astype("<f4"), so.astype("<f4")]
     with open(path, "wb") as f:
-        f.write(MAGIC_IN + struct.pack("<qqqdddqqq", h.shape[0], cmax.shape[0], len(o), cw,
+        f.write(MAGIC_IN + struct.pack("<qqqdddqqqqqqqd", h.shape[0], cmax.shape[0], len(o), cw,
                                        float(h_max), shell_bottom(h), cap, int(cell),
-                                       int(tiles_around)))
-        for a in (h.astype("<f4"), cmax.astype("<f4"), o, d):
+                                       int(tiles_around), int(surface.periods), surface.mode,
+                                       0 if sl is None else len(sl), 0 if so is None else len(so),
+                                       ts))
+        for a in (h.astype("<f4"), cmax.astype("<f4"), *tables, o, d):
             f.write(a.tobytes())
 
 
@@ -308,14 +460,15 @@ def read_cuda_output(path: Path, n: int) -> Hits:
 
 def run_cuda(program: Path, height, h_max: float, origin, direction, coarse: bool = True,
              cell: int = COARSE, repeats: int = 0, host: bool = False,
-             tiles_around: int = 0) -> tuple[Hits, dict]:
+             tiles_around: int = 0, surface: Surface = PLAIN) -> tuple[Hits, dict]:
     """Trace on the GPU with the host program (build.build_shell_cuda); (hits, timing): with
     repeats > 0 the program also times the kernel (median ms of `repeats` launches). host: the
     program runs the same code on the CPU (no GPU needed, no timing)."""
     o = np.asarray(origin, np.float64).reshape(-1, 3)
     with tempfile.TemporaryDirectory(prefix="qtp-shell-") as tmp:
         src, dst = Path(tmp) / "in.bin", Path(tmp) / "out.bin"
-        write_cuda_input(src, height, h_max, origin, direction, coarse, cell, tiles_around)
+        write_cuda_input(src, height, h_max, origin, direction, coarse, cell, tiles_around,
+                         surface)
         proc = subprocess.run([str(program), str(src), str(dst), str(int(repeats)),
                                *(["--host"] if host else [])], capture_output=True, text=True)
         if proc.returncode:

@@ -12,14 +12,24 @@ extern "C" {
 // origin, direction: [n][3] float64. Outputs: hit [n] int32, t [n], uvz [n][3] float64, coarse
 // and fine step counts [n] int64. cmax [g][g] (g = 1 and one +inf cell: no coarse level).
 // tiles_around 0: the plane patch (trace_one); k > 0: the cylinder with k tiles around
-// (trace_cylinder_one; cmax is then its periodic, dilated bound).
+// (trace_cylinder_one; cmax is then its periodic, dilated bound). periods, mode and the synth_*
+// tables: the patch's surface (shell_trace.h's Field; the cylinder takes periods 1, mode 0).
 int qtp_shell_trace(const float* height, int64_t r, const float* cmax, int64_t g, double cw,
                     int64_t cap, int64_t cell, double h_max, double h_min, int64_t tiles_around,
+                    int64_t periods, int64_t mode, const float* synth_g, const float* synth_lut,
+                    int64_t lut_size, const float* offsets, int64_t n_offsets, float tile_scale,
                     const double* origin, const double* direction, int64_t n, int threads,
                     int32_t* hit, double* t, double* uvz, int64_t* coarse_steps,
                     int64_t* fine_steps) {
-    if (r < 1 || g < 1 || n < 0 || threads < 1 || tiles_around < 0) return 1;
-    const qtp_shell::Field f{height, r, cmax, g, cw, cap, cell, h_max, h_min};
+    if (r < 1 || g < 1 || n < 0 || threads < 1 || tiles_around < 0 || periods < 1 || mode < 0 ||
+        mode > 2 || (mode == 0 && periods != 1) || (tiles_around && mode != 0))
+        return 1;
+    if (mode == 2 && (!synth_g || !synth_lut || lut_size < 1 || !offsets || n_offsets < 1 ||
+                      (n_offsets & (n_offsets - 1))))
+        return 1;
+    const qtp_shell::Field f{height, r,       cmax,     g,        cw,      cap,       cell,
+                             h_max,  h_min,   periods,  mode,     synth_g, synth_lut, lut_size,
+                             offsets, n_offsets, tile_scale};
     auto run = [&](int64_t lo, int64_t hi) {
         for (int64_t i = lo; i < hi; ++i) {
             const qtp_shell::Hit h =

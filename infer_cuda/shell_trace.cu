@@ -34,8 +34,9 @@ void check(cudaError_t e, const char* what) {
 
 struct Input {
     int64_t r = 0, g = 0, n = 0, cap = 0, cell = 0, tiles_around = 0;
-    double cw = 0, h_max = 0, h_min = 0;
-    std::vector<float> height, cmax;
+    int64_t periods = 1, mode = 0, lut_size = 0, n_offsets = 0;
+    double cw = 0, h_max = 0, h_min = 0, tile_scale = 0;
+    std::vector<float> height, cmax, synth_g, synth_lut, offsets;
     std::vector<double> origin, direction;
 };
 
@@ -49,7 +50,7 @@ Input read_input(const char* path) {
     if (!f) fail(path, "cannot open");
     char magic[8];
     read_exact(f, magic, 8, path);
-    if (std::memcmp(magic, "QTPSHIN1", 8) != 0) fail(path, "not a shell tracer input");
+    if (std::memcmp(magic, "QTPSHIN2", 8) != 0) fail(path, "not a shell tracer input");
     Input in;
     read_exact(f, &in.r, 1, path);
     read_exact(f, &in.g, 1, path);
@@ -60,15 +61,32 @@ Input read_input(const char* path) {
     read_exact(f, &in.cap, 1, path);
     read_exact(f, &in.cell, 1, path);
     read_exact(f, &in.tiles_around, 1, path);
-    if (in.r < 1 || in.r > (1 << 15) || in.g < 1 || in.g > in.r + 1 || in.n < 0 ||
-        in.n > (int64_t(1) << 31) || in.tiles_around < 0 || in.tiles_around > 1024)
+    read_exact(f, &in.periods, 1, path);
+    read_exact(f, &in.mode, 1, path);
+    read_exact(f, &in.lut_size, 1, path);
+    read_exact(f, &in.n_offsets, 1, path);
+    read_exact(f, &in.tile_scale, 1, path);
+    const bool synth = in.mode == 2;
+    if (in.r < 1 || in.r > (1 << 15) || in.periods < 1 || in.periods > 4096 || in.g < 1 ||
+        in.g > in.r * in.periods + 1 || in.n < 0 || in.n > (int64_t(1) << 31) ||
+        in.tiles_around < 0 || in.tiles_around > 1024 || in.mode < 0 || in.mode > 2 ||
+        (in.mode == 0 && in.periods != 1) || (in.tiles_around && in.mode != 0) ||
+        (synth && (in.lut_size < 1 || in.lut_size > (1 << 20) || in.n_offsets < 1 ||
+                   in.n_offsets > (1 << 20) || (in.n_offsets & (in.n_offsets - 1)))) ||
+        (!synth && (in.lut_size != 0 || in.n_offsets != 0)))
         fail(path, "sizes out of range");
     in.height.resize(size_t(in.r * in.r));
     in.cmax.resize(size_t(in.g * in.g));
+    in.synth_g.resize(synth ? size_t(in.r * in.r) : 0);
+    in.synth_lut.resize(size_t(in.lut_size));
+    in.offsets.resize(size_t(2 * in.n_offsets));
     in.origin.resize(size_t(3 * in.n));
     in.direction.resize(size_t(3 * in.n));
     read_exact(f, in.height.data(), in.height.size(), path);
     read_exact(f, in.cmax.data(), in.cmax.size(), path);
+    read_exact(f, in.synth_g.data(), in.synth_g.size(), path);
+    read_exact(f, in.synth_lut.data(), in.synth_lut.size(), path);
+    read_exact(f, in.offsets.data(), in.offsets.size(), path);
     read_exact(f, in.origin.data(), in.origin.size(), path);
     read_exact(f, in.direction.data(), in.direction.size(), path);
     if (std::fgetc(f) != EOF) fail(path, "extra bytes after the rays");
@@ -161,10 +179,19 @@ int main(int argc, char** argv) {
     const int repeats = pos.size() == 3 ? std::atoi(pos[2]) : 0;
     Input in = read_input(pos[0]);
     Output out(in.n);
-    qtp_shell::Field f{nullptr, in.r, nullptr, in.g, in.cw, in.cap, in.cell, in.h_max, in.h_min};
+    qtp_shell::Field f{nullptr,    in.r,       nullptr,  in.g,    in.cw,
+                       in.cap,     in.cell,    in.h_max, in.h_min, in.periods,
+                       in.mode,    nullptr,    nullptr,  in.lut_size, nullptr,
+                       in.n_offsets, (float)in.tile_scale};
+    const bool synth = in.mode == 2;
     if (host) {
         f.height = in.height.data();
         f.cmax = in.cmax.data();
+        if (synth) {
+            f.synth_g = in.synth_g.data();
+            f.synth_lut = in.synth_lut.data();
+            f.offsets = in.offsets.data();
+        }
         for (int64_t i = 0; i < in.n; ++i)
             store(trace_any(f, &in.origin[3 * i], &in.direction[3 * i], in.tiles_around), i,
                   out.hit.data(), out.t.data(), out.uvz.data(), out.coarse.data(),
@@ -176,6 +203,9 @@ int main(int argc, char** argv) {
     check(cudaGetDeviceCount(&devices), "no CUDA device");
     float* d_height = upload(in.height);
     float* d_cmax = upload(in.cmax);
+    float* d_synth_g = upload(in.synth_g);
+    float* d_synth_lut = upload(in.synth_lut);
+    float* d_offsets = upload(in.offsets);
     double* d_o = upload(in.origin);
     double* d_d = upload(in.direction);
     int32_t* d_hit = device_zeros<int32_t>(size_t(in.n));
@@ -185,6 +215,11 @@ int main(int argc, char** argv) {
     int64_t* d_fine = device_zeros<int64_t>(size_t(in.n));
     f.height = d_height;
     f.cmax = d_cmax;
+    if (synth) {
+        f.synth_g = d_synth_g;
+        f.synth_lut = d_synth_lut;
+        f.offsets = d_offsets;
+    }
     const int block = 128;
     const unsigned grid = unsigned((in.n + block - 1) / block);
     auto launch = [&] {
@@ -222,7 +257,8 @@ int main(int argc, char** argv) {
         cudaEventDestroy(a);
         cudaEventDestroy(b);
     }
-    for (void* p : {(void*)d_height, (void*)d_cmax, (void*)d_o, (void*)d_d, (void*)d_hit,
+    for (void* p : {(void*)d_height, (void*)d_cmax, (void*)d_synth_g, (void*)d_synth_lut,
+                    (void*)d_offsets, (void*)d_o, (void*)d_d, (void*)d_hit,
                     (void*)d_t, (void*)d_uvz, (void*)d_coarse, (void*)d_fine})
         cudaFree(p);
     return 0;

@@ -8,6 +8,7 @@
 
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 
 #ifdef __CUDACC__
 #define QTP_HD __host__ __device__ inline
@@ -27,6 +28,17 @@ struct Field {
     int64_t cell;         // texels per coarse cell (the step count of a ray with no footprint)
     double h_max;
     double h_min;         // the shell's bottom: min(0, lowest height)
+    // How the patch [0, 1]² shows the material (shell.py::Surface): mode 0, one period clamped at
+    // the edges (the fields below unused); 1, `periods` periods, tiled (the height wraps); 2,
+    // `periods` periods, synthesized with U's lattices and offsets (docs/synthesis.md).
+    int64_t periods;
+    int64_t mode;
+    const float* synth_g;    // [r][r] Gaussianized height (mode 2)
+    const float* synth_lut;  // [lut_size] its inverse look-up table
+    int64_t lut_size;
+    const float* offsets;    // [n_offsets][2] U's patch offsets
+    int64_t n_offsets;       // a power of two
+    float tile_scale;        // tiles per exemplar period
 };
 
 struct Hit {
@@ -63,6 +75,97 @@ QTP_HD double bilinear(const Field& f, double u, double v) {
     return top * (1.0 - fy) + bot * fy;
 }
 
+// -- the height of a surface of several periods, float32 as U's fetch (pipeline/reference.py) --
+
+QTP_HD bool finite32(float x) {
+    uint32_t b;
+    memcpy(&b, &x, 4);
+    return (b & 0x7F800000u) != 0x7F800000u;
+}
+
+// reference.fetch_bilinear with wrap, for one channel [rows][cols].
+QTP_HD float fetch_wrap1(const float* p, int64_t rows, int64_t cols, float s0, float s1) {
+    const bool valid = finite32(s0) && finite32(s1);
+    if (!valid) s0 = s1 = 0.0f;
+    s0 = s0 - floorf(s0);
+    s1 = s1 - floorf(s1);
+    const float x = s0 * (float)cols - 0.5f, y = s1 * (float)rows - 0.5f;
+    const float xf = floorf(x), yf = floorf(y);
+    const float tx = x - xf, ty = y - yf;
+    const float ux = 1.0f - tx, uy = 1.0f - ty;
+    const int64_t ix = (int64_t)xf, iy = (int64_t)yf;
+    const int64_t x0 = ix < 0 ? cols - 1 : ix, x1 = ix + 1 >= cols ? 0 : ix + 1;
+    const int64_t y0 = iy < 0 ? rows - 1 : iy, y1 = iy + 1 >= rows ? 0 : iy + 1;
+    const float top = p[y0 * cols + x0] * ux + p[y0 * cols + x1] * tx;
+    const float bot = p[y1 * cols + x0] * ux + p[y1 * cols + x1] * tx;
+    const float out = top * uy + bot * ty;
+    return (valid && finite32(out)) ? out : 0.0f;
+}
+
+// reference.qtp_sinpi.
+QTP_HD float sinpi32(float x) {
+    const float one_minus = 1.0f - x;
+    const float r = one_minus < x ? one_minus : x;
+    const float s = r * r;
+    float p = -7.37043097615242e-3f;
+    p = p * s + 8.214588463306427e-2f;
+    p = p * s + -0.5992645025253296f;
+    p = p * s + 2.550163984298706f;
+    p = p * s + -5.167712688446045f;
+    p = p * s + 3.1415927410125732f;
+    return p * r;
+}
+
+// reference.synth_hash.
+QTP_HD uint32_t synth_hash(int32_t ix, int32_t iy, uint32_t lattice) {
+    uint32_t h = (uint32_t)ix * 0x9E3779B1u + (uint32_t)iy * 0x85EBCA77u + lattice * 0xC2B2AE3Du;
+    h ^= h >> 16;
+    h *= 0x7FEB352Du;
+    h ^= h >> 15;
+    h *= 0x846CA68Bu;
+    h ^= h >> 16;
+    return h;
+}
+
+// reference.synth_fetch for one channel: the synthesized height at (u, v) in periods.
+QTP_HD float synth_height(const Field& f, float u, float v) {
+    const bool valid = finite32(u) && finite32(v);
+    if (!valid) u = v = 0.0f;
+    const float lim = 16777216.0f;
+    float t0 = u * f.tile_scale, t1 = v * f.tile_scale;
+    t0 = t0 < -lim ? -lim : (t0 > lim ? lim : t0);
+    t1 = t1 < -lim ? -lim : (t1 > lim ? lim : t1);
+    const float fu = u - floorf(u), fv = v - floorf(v);
+    float w[2], g[2];
+    for (int k = 0; k < 2; ++k) {
+        const float a0 = k ? t0 + 0.5f : t0, a1 = k ? t1 + 0.5f : t1;
+        const float c0 = floorf(a0), c1 = floorf(a1);
+        w[k] = sinpi32(a0 - c0) * sinpi32(a1 - c1);
+        const uint32_t j = synth_hash((int32_t)c0, (int32_t)c1, (uint32_t)k) &
+                           (uint32_t)(f.n_offsets - 1);
+        g[k] = fetch_wrap1(f.synth_g, f.r, f.r, fu + f.offsets[2 * j], fv + f.offsets[2 * j + 1]);
+    }
+    const float inv = 1.0f / sqrtf((w[0] * w[0] + w[1] * w[1]) + 1e-4f);
+    float z = (w[0] * (g[0] - 0.5f) + w[1] * (g[1] - 0.5f)) * inv + 0.5f;
+    z = z < 0.0f ? 0.0f : (z > 1.0f ? 1.0f : z);
+    const int64_t n = f.lut_size;
+    float x = z * (float)n - 0.5f;
+    x = x < 0.0f ? 0.0f : (x > (float)(n - 1) ? (float)(n - 1) : x);
+    const float xf = floorf(x);
+    const float t = x - xf;
+    const int64_t i0 = (int64_t)xf, i1 = i0 + 1 > n - 1 ? n - 1 : i0 + 1;
+    const float out = f.synth_lut[i0] * (1.0f - t) + f.synth_lut[i1] * t;
+    return (valid && finite32(out)) ? out : 0.0f;
+}
+
+// shell.py::surface_height: the patch's height at (u, v) in [0, 1]².
+QTP_HD double surface_height(const Field& f, double u, double v) {
+    if (f.mode == 0) return bilinear(f, u, v);
+    const float mu = (float)(u * (double)f.periods), mv = (float)(v * (double)f.periods);
+    if (f.mode == 1) return (double)fetch_wrap1(f.height, f.r, f.r, mu, mv);
+    return (double)synth_height(f, mu, mv);
+}
+
 // shell.py::shell_interval for one ray: false when the ray misses the box.
 QTP_HD bool shell_interval(const double o[3], const double d[3], double h_max, double h_min,
                            double* enter, double* leave) {
@@ -91,7 +194,7 @@ QTP_HD bool shell_interval(const double o[3], const double d[3], double h_max, d
 // Height of the ray above the surface at t (shell.py::trace's `below`).
 QTP_HD double above(const Field& f, const double o[3], const double d[3], double t) {
     const double qx = o[0] + d[0] * t, qy = o[1] + d[1] * t, qz = o[2] + d[2] * t;
-    return qz - bilinear(f, qx, qy);
+    return qz - surface_height(f, qx, qy);
 }
 
 QTP_HD Hit trace_one(const Field& f, const double o[3], const double d[3]) {
@@ -106,8 +209,8 @@ QTP_HD Hit trace_one(const Field& f, const double o[3], const double d[3]) {
     const int64_t g = f.g;
     const double cw = f.cw;
     const bool has_foot = d[0] != 0.0 || d[1] != 0.0;
-    const double dt_texel = has_foot ? (1.0 / (double)f.r) / dmax(fabs(d[0]), fabs(d[1]))
-                                     : INFINITY;
+    const double texel = 1.0 / (double)(f.r * f.periods);  // one texel of the patch, in uv
+    const double dt_texel = has_foot ? texel / dmax(fabs(d[0]), fabs(d[1])) : INFINITY;
     const double px = o[0] + d[0] * t_in, py = o[1] + d[1] * t_in;
     int64_t cx = (int64_t)clampd(floor(px / cw), 0.0, (double)(g - 1));
     int64_t cy = (int64_t)clampd(floor(py / cw), 0.0, (double)(g - 1));

@@ -158,6 +158,9 @@ class RenderConfig:
     tracer: str = spec(choices=TRACERS)
     spp: int = spec(lo=1, hi=1 << 16)
     repeats: int = spec(lo=1, hi=100)
+    periods: int = spec(lo=1, hi=64)
+    synthesis: bool = spec()
+    surface_elevation: float = spec(lo=1.0, hi=90.0)
 
 
 @dataclass(frozen=True)

@@ -199,3 +199,39 @@ def prepare(plane_u: np.ndarray, tile_scale: float, points, seed: int, n_offsets
     g, lut = gaussianize(plane_u, lut_size)
     return Synthesis(g, lut, offset_table(np.asarray(plane_u), pts, seed, n_offsets),
                      check_tile_scale(tile_scale), pts, int(seed))
+
+
+@dataclass(frozen=True)
+class HeightSynthesis:
+    """The height field synthesized with U (docs/synthesis.md, "The height field"): its own
+    Gaussianized field [R, R] and inverse LUT [L], U's offsets [n, 2] and tile scale, so that a
+    point fetches its height from the same two patches, with the same weights, as its U."""
+    plane_g: np.ndarray
+    lut: np.ndarray
+    offsets: np.ndarray
+    tile_scale: np.float32
+
+    def __call__(self, uv) -> np.ndarray:
+        """Synthesized heights at uv [N, 2] (in exemplar periods) -> float32 [N]: the contract's
+        synthesis (pipeline.reference.synth_fetch) on one channel."""
+        from pipeline.reference import synth_fetch
+        return synth_fetch(self.plane_g[None], self.lut[None], self.offsets, self.tile_scale,
+                           uv)[:, 0]
+
+
+def height_tables(height: np.ndarray, lut_size: int = LUT_SIZE) -> tuple[np.ndarray, np.ndarray]:
+    """(Gaussianized height [R, R] float32, inverse LUT [lut_size] float32) of a height field."""
+    g, lut = gaussianize(np.asarray(height, np.float32)[None], lut_size)
+    return g[0], lut[0]
+
+
+def synthesize_height(height: np.ndarray, syn: Synthesis, tables=None) -> HeightSynthesis:
+    """The height field's synthesis with U's offsets and tile scale (`syn`); `tables`: its
+    (Gaussianized height, LUT) when already prepared (an export's), else height_tables."""
+    g, lut = tables if tables is not None else height_tables(height, syn.lut.shape[1])
+    g, lut = np.ascontiguousarray(g, np.float32), np.ascontiguousarray(lut, np.float32)
+    if g.shape != np.shape(height) or lut.ndim != 1:
+        raise SynthesisError(f"height synthesis tables of shapes {g.shape}, {lut.shape} for a "
+                             f"height field of shape {np.shape(height)}")
+    return HeightSynthesis(g, lut, np.ascontiguousarray(syn.offsets, np.float32),
+                           np.float32(syn.tile_scale))

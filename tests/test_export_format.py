@@ -190,3 +190,53 @@ def test_height_field_round_trip_and_its_checks(tmp_path):
         ef.load(folder)
     with pytest.raises(ef.ExportError, match="height must be float"):
         ef.write_export(tmp_path / "x", w, s_in, s_w, *planes, META, height=np.zeros((4, 5)))
+
+
+def test_height_synthesis_tables_round_trip_and_their_checks(tmp_path):
+    """Format 2 with a height field stores the height's own Gaussianized field and LUT: its
+    ranks are the height's (checked here by sorting), the LUT spans the height's range, the
+    synthesized height uses U's offsets, and a table that disagrees with height.f32 is refused.
+    An export without the tables (written before them) loads with the same tables computed."""
+    import hashlib
+
+    from pipeline import synthesis as syn
+
+    w, s_in, s_w, planes = _arrays()
+    rng = np.random.default_rng(5)
+    height = rng.gamma(2.0, 0.004, (40, 40)).astype(np.float32)
+    ef.write_export(tmp_path / "h", w, s_in, s_w, *planes, META, height=height)
+    m = ef.load(tmp_path / "h")
+    g, lut = m.height_synth
+    assert g.shape == height.shape and lut.shape == (m.synthesis.lut.shape[1],)
+    assert np.array_equal(np.argsort(g, axis=None, kind="stable"),
+                          np.argsort(height, axis=None, kind="stable"))
+    assert np.all(np.diff(lut) >= 0) and height.min() <= lut[0] and lut[-1] <= height.max()
+    hs = m.height_synthesis()
+    assert np.array_equal(hs.offsets, m.synthesis.offsets) and hs.tile_scale == m.synthesis.tile_scale
+    z = hs(rng.uniform(-3, 3, (5000, 2)).astype(np.float32))
+    assert z.min() >= height.min() and z.max() <= height.max()
+    # Without the tables (an older export), the loader computes the same ones.
+    folder = tmp_path / "h"
+    doc = json.loads((folder / "model.json").read_text())
+    old = json.loads(json.dumps(doc))
+    for k in ("synth_file", "synth_lut_file", "synth_lut_size"):
+        del old["height"][k]
+    for name in ef.HEIGHT_SYNTH_FILES.values():
+        del old["files"][name]
+    (folder / "model.json").write_text(json.dumps(old))
+    m_old = ef.load(folder)
+    assert all(np.array_equal(a, b) for a, b in zip(m_old.height_synth, m.height_synth))
+    # A table that is not height.f32's, with a consistent checksum: refused, naming the file.
+    bad = np.ascontiguousarray(g[::-1], "<f4").tobytes()
+    (folder / "height_synth.f32").write_bytes(bad)
+    doc["files"]["height_synth.f32"]["sha256"] = hashlib.sha256(bad).hexdigest()
+    (folder / "model.json").write_text(json.dumps(doc))
+    with pytest.raises(ef.ExportError, match="height_synth.f32: is not the synthesis table"):
+        ef.load(folder)
+    # Format 1 has no synthesis, so no height tables.
+    ef.write_export(tmp_path / "v1", w, s_in, s_w, *planes, META, format_version=1, height=height)
+    m1 = ef.load(tmp_path / "v1")
+    assert m1.height_synth is None and not (tmp_path / "v1" / "height_synth.f32").exists()
+    with pytest.raises(ef.ExportError, match="no synthesis"):
+        m1.height_synthesis()
+    assert isinstance(syn.synthesize_height(height, m.synthesis), syn.HeightSynthesis)

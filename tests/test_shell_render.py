@@ -121,11 +121,21 @@ def test_make_render_on_smoke(smoke_build, tmp_path):
         for scene in ("", "cylinder_"):
             assert (out / f"{scene}{name}.png").read_bytes()[:4] == b"\x89PNG", scene + name
     assert (out / "render.md").read_text().startswith("# leather")
+    # The large surface (render.periods), tiled and synthesized (render.synthesis on), untraced
+    # and traced: the traced silhouettes are Mitsuba's meshes' of the same reliefs.
+    srf = res["surface"]
+    assert srf["periods"] >= 8 and srf["synthesis_settings"] is not None, srf
+    for name in ("tiled", "synthesized"):
+        assert srf[name]["traced"]["iou"] >= 0.98, (name, srf[name])
+        for kind in ("flat", "traced", "mitsuba"):
+            assert (out / f"surface_{name}_{kind}.png").read_bytes()[:4] == b"\x89PNG"
+    assert "psnr_db" in srf["tiled"]["traced"] and "psnr_db" not in srf["synthesized"]["traced"]
+    assert "A large surface" in (out / "render.md").read_text()
     # The report shows the renders: a table per scene and render, and the panel of images.
     from PIL import Image
 
     w, h = Image.open(out / "flat.png").size
-    assert Image.open(out / "panel.png").size == (5 * w, 2 * h)
+    assert Image.open(out / "panel.png").size == (5 * w, 3 * h)
     from bench import report                       # what make report runs (in process: faster)
 
     summary = (report.write_summary(build / "smoke") / "summary.md").read_text()

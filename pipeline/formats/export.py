@@ -38,6 +38,12 @@ height_coarse.f32  (with height.f32) float32 [G][G], G = ceil(R/cell): per cell 
                 model.json height = {file, coarse_file, rows, cols, coarse_cell, coarse_rows,
                 coarse_cols, h_min, h_max (+ *_hex), units, layout, addressing}. The loader
                 recomputes the coarse level and refuses a file that differs.
+height_synth.f32, height_synth_lut.f32  (format 2 with height.f32) float32 [R][R] and [L]: the
+                height's own Gaussianized field and inverse LUT (pipeline.synthesis.height_tables),
+                for the height synthesized with U's offsets (docs/synthesis.md); model.json height
+                adds synth_file, synth_lut_file, synth_lut_size. The loader recomputes them and
+                refuses files that differ. Exports written before them load; their tables are
+                then computed from height.f32 (the same arrays).
 
 Readers and writers
 -------------------
@@ -77,6 +83,7 @@ PLANE_ADDRESSING = {"u": "wrap", "h": "clamp", "d": "clamp"}
 EXPORT_FILES = (MODEL_JSON, WEIGHTS_FILE, *PLANE_FILES.values(), HEADER_FILE)   # every version's files
 SYNTH_FILES = {"plane_g": "synth_u.f32", "lut": "synth_lut.f32", "offsets": "synth_offsets.f32"}
 HEIGHT_FILES = {"height": "height.f32", "coarse": "height_coarse.f32"}
+HEIGHT_SYNTH_FILES = {"synth_file": "height_synth.f32", "synth_lut_file": "height_synth_lut.f32"}
 HEIGHT_ADDRESSING = "bilinear between texel centres (i+0.5)/N, clamped to edge"
 INPUT_ORDER = ("h", "u", "d")  # features [H(8), U(8), D(8)] (docs/model.md)
 
@@ -111,6 +118,17 @@ class ExportedModel:
     synthesis: object = field(default=None, repr=False)   # pipeline.synthesis.Synthesis (format 2)
     height: np.ndarray | None = field(default=None, repr=False)          # float32 [R, R] or None
     height_coarse: np.ndarray | None = field(default=None, repr=False)   # float32 [G, G] or None
+    height_synth: tuple | None = field(default=None, repr=False)   # (g [R, R], lut [L]) float32
+
+    def height_synthesis(self, synthesis=None):
+        """The height synthesized with U (pipeline.synthesis.HeightSynthesis): the export's
+        height tables with `synthesis`'s offsets and tile scale (None: the export's own)."""
+        from pipeline.synthesis import synthesize_height
+        syn = synthesis if synthesis is not None else self.synthesis
+        if self.height is None or syn is None:
+            raise ExportError(f"{self.folder}: the export holds no height field or no synthesis "
+                              f"tables (format {self.format_version}); run the export again")
+        return synthesize_height(self.height, syn, self.height_synth)
 
     @property
     def weights_bytes(self) -> bytes:
@@ -283,12 +301,18 @@ def write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta: di
         if not np.all(np.isfinite(height)):
             raise ExportError("write_export: height holds non-finite values")
         coarse = coarse_max(height, COARSE)
+        if synthesis is not None:
+            from pipeline.synthesis import height_tables
+            height_g, height_lut = height_tables(height, synthesis.lut.shape[1])
 
     folder.mkdir(parents=True, exist_ok=True)
     blobs = {WEIGHTS_FILE: b"".join(w.tobytes() for w in ws)}
     if height is not None:
         blobs[HEIGHT_FILES["height"]] = np.ascontiguousarray(height, "<f4").tobytes()
         blobs[HEIGHT_FILES["coarse"]] = np.ascontiguousarray(coarse, "<f4").tobytes()
+        if synthesis is not None:
+            blobs[HEIGHT_SYNTH_FILES["synth_file"]] = np.ascontiguousarray(height_g, "<f4").tobytes()
+            blobs[HEIGHT_SYNTH_FILES["synth_lut_file"]] = np.ascontiguousarray(height_lut, "<f4").tobytes()
     for p in PLANE_NAMES:
         blobs[PLANE_FILES[p]] = plane_to_file_layout(planes[p]).tobytes()
     if synthesis is not None:
@@ -349,6 +373,8 @@ def write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta: di
             "h_min": float(lo), "h_min_hex": f32_hex(lo), "h_max": float(hi), "h_max_hex": f32_hex(hi),
             "units": "tile units: the patch is 1x1", "layout": "[rows][cols] float32 little-endian, "
             "row 0 is v smallest", "addressing": HEIGHT_ADDRESSING}
+        if synthesis is not None:
+            model["height"].update(HEIGHT_SYNTH_FILES, synth_lut_size=int(height_lut.shape[0]))
     try:
         canonical_json(model)
     except (TypeError, ValueError) as e:
@@ -460,6 +486,8 @@ def _load_checked(folder: Path, mpath: Path, model: dict, version: int) -> Expor
         if not isinstance(hmeta, dict):
             _fail(mpath, "height must be an object")
         expected |= set(HEIGHT_FILES.values())
+        if "synth_file" in hmeta:
+            expected |= set(HEIGHT_SYNTH_FILES.values())
     if set(files) != expected:
         _fail(mpath, f"files lists {sorted(files)}, expected {sorted(expected)}")
     raw = {}
@@ -516,6 +544,9 @@ def _load_checked(folder: Path, mpath: Path, model: dict, version: int) -> Expor
 
     synthesis = _load_synthesis(folder, mpath, model, raw, planes["u"].shape) if version >= 2 else None
     height, coarse = _load_height(folder, mpath, hmeta, raw) if hmeta is not None else (None, None)
+    height_synth = None
+    if height is not None and synthesis is not None:
+        height_synth = _load_height_synth(folder, mpath, hmeta, raw, height, synthesis)
 
     s_in, s_w = np.array(s_in, np.float32), np.array(s_w, np.float32)
     inv_s_in, deq = np.array(inv_s_in, np.float32), np.array(deq, np.float32)
@@ -530,7 +561,28 @@ def _load_checked(folder: Path, mpath: Path, model: dict, version: int) -> Expor
         s_in=s_in, s_w=s_w, inv_s_in=inv_s_in, deq=deq,
         plane_u=planes["u"], plane_h=planes["h"], plane_d=planes["d"],
         lift=lift, output_space=output_space, meta=dict(model.get("meta", {})), model_json=model,
-        synthesis=synthesis, height=height, height_coarse=coarse)
+        synthesis=synthesis, height=height, height_coarse=coarse, height_synth=height_synth)
+
+
+def _load_height_synth(folder: Path, mpath: Path, hm: dict, raw: dict, height, synthesis):
+    """height_synth.f32 and its LUT, recomputed from height.f32 and checked byte for byte (an
+    export written before them: the computed tables)."""
+    from pipeline.synthesis import height_tables
+    if "synth_file" not in hm:
+        return height_tables(height, synthesis.lut.shape[1])
+    n = hm.get("synth_lut_size")
+    if any(hm.get(k) != v for k, v in HEIGHT_SYNTH_FILES.items()) or not _is_int(n) or n < 1:
+        _fail(mpath, f"height synth_file/synth_lut_file/synth_lut_size {hm.get('synth_file')!r}/"
+                     f"{hm.get('synth_lut_file')!r}/{n!r}, expected "
+                     f"{HEIGHT_SYNTH_FILES['synth_file']!r}/{HEIGHT_SYNTH_FILES['synth_lut_file']!r}"
+                     f"/a positive integer")
+    g, lut = height_tables(height, n)
+    for key, arr in (("synth_file", g), ("synth_lut_file", lut)):
+        name = HEIGHT_SYNTH_FILES[key]
+        if raw[name] != np.ascontiguousarray(arr, "<f4").tobytes():
+            _fail(folder / name, "is not the synthesis table of height.f32 (pipeline.synthesis."
+                                 "height_tables); run the export again")
+    return g, lut
 
 
 def _load_height(folder: Path, mpath: Path, hm: dict, raw: dict):
