@@ -375,6 +375,8 @@ def _lib():
                                         i64, i64, p, p, i64, p, i64, ctypes.c_float,
                                         p, p, i64, ctypes.c_int, p, p, p, p, p]
         lib.qtp_shell_trace.restype = ctypes.c_int
+        lib.qtp_shell_synth_height.argtypes = [p, i64, p, i64, p, i64, ctypes.c_float, p, i64, p]
+        lib.qtp_shell_synth_height.restype = ctypes.c_int
         _LIB = lib
     return _LIB
 
@@ -414,6 +416,20 @@ def _trace_compiled(height, h_max, origin, direction, coarse, cell, threads,
     if rc:
         raise ValueError(f"compiled shell tracer refused its arguments (code {rc})")
     out.hit = out.hit.astype(bool)
+    return out
+
+
+def synth_height_compiled(synthesis, uv) -> np.ndarray:
+    """shell_trace.h's synthesized height at uv [N, 2] (float32, in periods) -> float32 [N]: the
+    function the compiled and CUDA tracers evaluate, for checking it against the reference."""
+    g, lut, off, ts = _synth_tables(Surface(1, synthesis))
+    uv = np.ascontiguousarray(np.asarray(uv, np.float32).reshape(-1, 2))
+    out = np.empty(len(uv), np.float32)
+    rc = _lib().qtp_shell_synth_height(g.ctypes.data, g.shape[0], lut.ctypes.data, len(lut),
+                                       off.ctypes.data, len(off), ts, uv.ctypes.data, len(uv),
+                                       out.ctypes.data)
+    if rc:
+        raise ValueError(f"compiled synthesized height refused its arguments (code {rc})")
     return out
 
 

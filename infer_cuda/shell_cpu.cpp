@@ -57,3 +57,28 @@ int qtp_shell_trace(const float* height, int64_t r, const float* cmax, int64_t g
 }
 
 }  // extern "C"
+
+extern "C" {
+
+// shell_trace.h's synth_height at n points uv [n][2] (float32, in exemplar periods) -> out [n]:
+// the synthesized height exactly as the tracer evaluates it (tested against
+// pipeline.reference.synth_fetch on arbitrary uv, non-finite ones included).
+int qtp_shell_synth_height(const float* synth_g, int64_t r, const float* synth_lut,
+                           int64_t lut_size, const float* offsets, int64_t n_offsets,
+                           float tile_scale, const float* uv, int64_t n, float* out) {
+    if (r < 1 || lut_size < 1 || n_offsets < 1 || (n_offsets & (n_offsets - 1)) || n < 0) return 1;
+    qtp_shell::Field f{};
+    f.r = r;
+    f.periods = 1;
+    f.mode = 2;
+    f.synth_g = synth_g;
+    f.synth_lut = synth_lut;
+    f.lut_size = lut_size;
+    f.offsets = offsets;
+    f.n_offsets = n_offsets;
+    f.tile_scale = tile_scale;
+    for (int64_t i = 0; i < n; ++i) out[i] = qtp_shell::synth_height(f, uv[2 * i], uv[2 * i + 1]);
+    return 0;
+}
+
+}  // extern "C"

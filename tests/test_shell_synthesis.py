@@ -195,3 +195,23 @@ def test_synthesized_relief_and_shading_agree_on_a_planted_pattern():
     # 0.9·H_MAX over a few texels) the hit can sit below the height there. Measured: 99% of
     # hits within 2.4% of H_MAX, all within 15%.
     assert np.quantile(err, 0.99) < 0.03 and err.max() < 0.3, (np.quantile(err, 0.99), err.max())
+
+
+def test_synthesized_height_bytes_on_any_uv():
+    """The compiled synthesized height (shell_trace.h, what the tracers evaluate) against the
+    contract's reference on 10⁶ random uv: within and far outside [0, 1), huge, negative zero
+    and non-finite (those give 0)."""
+    h, u = _field(10)
+    hs = _surfaces(h, u, tile_scale=3.0)["synthesized"].synthesis
+    rng = np.random.default_rng(11)
+    n = 1_000_000
+    uv = np.concatenate([rng.uniform(-2, 3, (n // 2, 2)),
+                         rng.uniform(-1e7, 1e7, (n // 4, 2)),
+                         rng.standard_normal((n // 4, 2)) * 1e30]).astype(np.float32)
+    special = np.array([np.nan, np.inf, -np.inf, -0.0, 0.0, 1.0, 2.0**24, -2.0**24, 3e38], np.float32)
+    uv[:81] = np.stack(np.meshgrid(special, special), -1).reshape(-1, 2)
+    with np.errstate(over="ignore"):         # 3e38 × the tile scale: inf, then clamped
+        want = hs(uv)
+    got = shell.synth_height_compiled(hs, uv)
+    assert got.tobytes() == want.tobytes(), np.flatnonzero(got.view(np.uint32) != want.view(np.uint32))[:10]
+    assert np.all(want[~np.all(np.isfinite(uv), axis=1)] == 0)
