@@ -98,7 +98,10 @@ export:
 synthesis:
   # Structure-preserving synthesis of U at render time (docs/synthesis.md). Inference tiles U
   # unless asked to synthesize (make synthesize, --synthesis); the export stores these settings.
-  tile_scale: 2.0            # tiles per exemplar period along u and v (a tile is half the exemplar)
+  tile_scale: 4.0            # tiles per exemplar period along u and v (a tile is a quarter of it).
+                             # Chosen on validation seeds (make synthesize, docs/synthesis.md): on the
+                             # stochastic materials (leather, metal) 4 matches the procedural surface
+                             # best; regular ones (fabric, tiles) are best tiled at any scale
   curve: [[0, 0], [0.6, 0.15], [0.9, 0.5], [1, 1]]   # Bézier T on the normalized ACF: identity is
                              # [[0,0],[1/3,1/3],[2/3,2/3],[1,1]]; lower inner points keep more structure
   seed: 0                    # draws the offset table

@@ -284,7 +284,7 @@ class RenderStage(Stage):
             write_bytes_atomic(ctx.out / f"diff_{name}.png", _png(diff))
         cost = tracing_cost(evaluate, height, cam, wi, rc) if height is not None else None
         cylinder = self.cylinder(ctx, maps, height, evaluate, rc, wc)
-        surface = self.surface(ctx, maps, model, rc, wi) if height is not None else None
+        surface = self.surface(ctx, maps, model, rc) if height is not None else None
         write_bytes_atomic(ctx.out / "panel.png", panel(ctx.out))
         result = {
             "material": cfg.material_name, "profile": cfg.profile,
@@ -348,7 +348,7 @@ class RenderStage(Stage):
         return out
 
 
-    def surface(self, ctx, maps, model, rc, wi) -> dict:
+    def surface(self, ctx, maps, model, rc) -> dict:
         """The large surface: render.periods exemplar periods across the patch, the material
         tiled and (render.synthesis, format 2) synthesized, U with the emulator and the height
         with the same lattices, offsets and weights (shell.Surface), untraced and traced. The
@@ -362,6 +362,10 @@ class RenderStage(Stage):
 
         cfg, per = ctx.cfg, int(rc.periods)
         cam = camera(dataclasses.replace(rc, view_elevation=rc.surface_elevation))
+        # Lit from the mirror direction of the view at the surface's centre, so that a glossy
+        # material shows its highlight (at render.light a polished metal is black from here).
+        view = np.asarray(cam.origin) - np.asarray(cam.target)
+        wi = np.array([-view[0], -view[1], view[2]]) / np.linalg.norm(view)
         scale = np.float32(1.0 / per)
         height = (model.height * scale).astype(np.float32)
         variants = {"tiled": (shell.Surface(per), emu.Emulator(model, "compiled"))}
@@ -382,6 +386,7 @@ class RenderStage(Stage):
                "synthesis_settings": cfg.section_dict("synthesis") if "synthesized" in variants else None,
                "camera": {"elevation": rc.surface_elevation, "origin": list(cam.origin),
                           "target": list(cam.target), "fov": cam.fov},
+               "light": list(wi), "light_rule": "the view direction mirrored about the normal",
                "note": note}
         r = per * model.height.shape[0]
         k = np.arange(r + 1) / r

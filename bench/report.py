@@ -342,10 +342,19 @@ def synthesis_rows(results: list[dict]) -> tuple[pd.DataFrame, list[tuple[str, P
             t = res["timing"]
             order = {"tiled": 0, "identity": 1, "steep": 2, "curve": 3}
             for name, st in sorted(res["statistics"].items(), key=lambda kv: order.get(kv[0], 9)):
+                proc = ((res.get("procedural") or {}).get("variants") or {}).get(name) or {}
                 rows.append({"run": r["run"], "material": r["material"], "variant": name,
-                             "w1_max_share": st["w1_max"], "acf_rmse": st["acf_rmse"],
-                             "repetition_u": st["repetition_u"], "repetition_image": st["repetition_image"],
+                             "w1_max_share": st["w1_max"],
+                             "acf_rmse_all": st.get("acf_rmse_all", st["acf_rmse"]),
+                             "repetition_score_u": st.get("repetition_score_u", st["repetition_u"]),
+                             "repetition_score_image": st.get("repetition_score_image", st["repetition_image"]),
+                             "render_acf_rmse_vs_procedural": proc.get("acf_rmse"),
                              "cost_vs_tiled": {"tiled": 1.0, "identity": t["ratio_median"]}.get(name)})
+            chosen = (res.get("choice") or {}).get("chosen")
+            if chosen:
+                rows.append({"run": r["run"], "material": r["material"],
+                             "variant": f"chosen on validation seeds: {chosen['curve']}"
+                                        + (f", tile scale {chosen['tile_scale']}" if chosen["tile_scale"] else "")})
         except (ValueError, KeyError, TypeError) as e:
             log.warning(f"{p}: skipped ({e})")
             continue
@@ -443,11 +452,16 @@ def write_summary(profile_dir: Path) -> Path:
     synth, panels = synthesis_rows(results)
     synth = _runs_shown(synth)
     synth_note = ("U tiled and synthesized at one (view, light) pair over a patch of several exemplar "
-                  "periods (make synthesize; its synthesis.md has the settings): w1_max_share, the largest per-channel Wasserstein-1 distance of U's values "
-                  "to the exemplar's, as a share of the channel's range; repetition, the autocovariance at "
-                  "one exemplar period (tiling: 1); cost_vs_tiled, the compiled emulator's median time "
-                  "against tiling (timed for the identity curve; the others do the same work). Panels: tiled | "
-                  "identity curve | steep curve | synthesis.curve.")
+                  "periods (make synthesize; its synthesis.md has the settings): w1_max_share, the largest "
+                  "per-channel Wasserstein-1 distance of U's values to the exemplar's, as a share of the "
+                  "channel's range; acf_rmse_all, the autocovariance error against the exemplar's over all "
+                  "of U's channels; repetition_score, the peak normalized autocorrelation at the non-zero "
+                  "whole-period lags (tiling: 1), on U and on the image; render_acf_rmse_vs_procedural, the "
+                  "image's autocovariance against a render of the procedural material generated over the "
+                  "whole surface; cost_vs_tiled, the compiled emulator's median time against tiling (timed "
+                  "for the identity curve; the others do the same work); the last row per material, the "
+                  "curve and tile scale that validation seeds choose. Panels: tiled | identity curve | "
+                  "steep curve | synthesis.curve | the procedural surface (Mitsuba).")
     if not synth.empty:
         md += ["## Synthesis of U (make synthesize)", "", synth_note, "", tables.to_markdown(synth)]
         md += [f"![{name}: synthesis]({os.path.relpath(p, out)})" for name, p in panels] + [""]

@@ -11,11 +11,19 @@ Outputs in build/<profile>/<material>/synthesize/:
 Statistics, on U's 8 features over the patch (what synthesis changes) and on the image:
   w1_max, w1_mean       per-channel Wasserstein-1 distance between the exemplar's texel values
                         and the patch's, as a share of the channel's range (histogram kept: small)
-  acf_rmse              RMS difference between the exemplar's autocovariance (channel 0, lags
-                        within a quarter period, normalized by the variance) and the patch's
-  repetition            the patch's normalized autocovariance at a lag of one exemplar period,
-                        mean over u and v (tiling: 1; no repetition: near 0), on U channel 0
-                        and on the image's luminance
+  acf_rmse_per_channel  per channel, RMS difference between the exemplar's autocovariance (lags
+                        within a quarter period, normalized by the variance) and the patch's;
+                        acf_rmse_all their RMS over the channels, acf_rmse channel 0's
+  repetition_score_*    the peak, over the non-zero lags that are whole exemplar periods, of the
+                        patch's normalized autocorrelation (its normalized cross-correlation
+                        with itself shifted by that lag), averaged over U's channels (_u) or on
+                        the image's luminance (_image): tiling 1, no repetition near 0
+  repetition_u, _image  the same at a lag of one period only, mean over u and v, channel 0
+The rendered result (`procedural`, procedural materials only): the material generated over the
+whole surface (synth.materials.generate(periods=…), never repeating at the period) and rendered
+at (wo, wi) by synth's renderer, against each variant's patch at the same samples: the luminance
+histogram's W1 distance (share of the reference's range) and the RMS difference of the luminance
+autocovariances within a quarter period.
 Timing: the compiled emulator from network inputs (uv, h2, d2), tiled and synthesized, on the
 same patch samples: median, fastest and slowest of bench.repeats, and their ratio; the CUDA
 kernel's frame times with and without synthesis where a GPU is present.
@@ -73,27 +81,71 @@ def w1_share(exemplar: np.ndarray, values: np.ndarray, n_q: int = 4096) -> float
     return w1 / span if span > 0 else 0.0
 
 
+def acf_errors(a_out: np.ndarray, a_ex: np.ndarray, spp: float, rows: int, cols: int) -> np.ndarray:
+    """Differences between a patch's normalized ACF and the exemplar's at the exemplar's texel
+    lags within a quarter period (the patch's lag is the same distance in periods, rounded to
+    its samples)."""
+    size = a_out.shape[0]
+    q = max(1, min(rows, cols) // 4)
+    d = np.arange(-q, q + 1)
+    dy, dx = np.meshgrid(d, d, indexing="ij")
+    oy = np.rint(dy * spp / rows).astype(int) % size
+    ox = np.rint(dx * spp / cols).astype(int) % size
+    return (a_out[oy, ox] - a_ex[dy % rows, dx % cols]).ravel()
+
+
+def repetition_score(acfs: list, periods: int) -> float:
+    """The peak over the non-zero lags that are whole exemplar periods, (m, n)·period with
+    0 <= m, n < periods, of the normalized autocorrelation (the patch's normalized cross-
+    correlation with itself shifted by that lag), averaged over the given channels' ACFs: 1 for
+    a tiled patch, near 0 for one that does not repeat."""
+    if periods < 2:
+        return float("nan")
+    a = np.mean(np.stack(acfs), axis=0)
+    size = a.shape[0]
+    lags = np.rint(np.arange(periods) * size / periods).astype(int) % size
+    vals = a[np.ix_(lags, lags)].copy()
+    vals[0, 0] = -np.inf
+    return float(vals.max())
+
+
+def luminance(rgb: np.ndarray) -> np.ndarray:
+    return np.asarray(rgb, np.float64) @ np.array([0.2126, 0.7152, 0.0722])
+
+
 def statistics(plane_u: np.ndarray, feats_u: np.ndarray, rgb: np.ndarray, size: int, periods: int) -> dict:
     """Quality of one variant: feats_u [size², 8] U features, rgb [size, size, 3] (module doc)."""
     c, rows, cols = plane_u.shape
     w1 = [w1_share(plane_u[k].reshape(-1), feats_u[:, k]) for k in range(c)]
     spp = size / periods                          # patch samples per exemplar period
-    f0 = feats_u[:, 0].reshape(size, size)
-    a_out = _norm_acf(f0)
-    a_ex = _norm_acf(plane_u[0])
-    q = max(1, min(rows, cols) // 4)
-    errs = []
-    for dy in range(-q, q + 1):
-        for dx in range(-q, q + 1):
-            oy, ox = int(round(dy * spp / rows)) % size, int(round(dx * spp / cols)) % size
-            errs.append(a_out[oy, ox] - a_ex[dy % rows, dx % cols])
+    a_out = [_norm_acf(feats_u[:, k].reshape(size, size)) for k in range(c)]
+    a_ex = [_norm_acf(plane_u[k]) for k in range(c)]
+    per_channel = [float(np.sqrt(np.mean(np.square(acf_errors(a_out[k], a_ex[k], spp, rows, cols)))))
+                   for k in range(c)]
     lag = int(round(spp))
-    lum = rgb @ np.array([0.2126, 0.7152, 0.0722])
-    a_lum = _norm_acf(lum)
+    a_lum = _norm_acf(luminance(rgb))
     rep = lambda a: float(0.5 * (a[0, lag % size] + a[lag % size, 0])) if periods > 1 else float("nan")
     return {"w1_max": max(w1), "w1_mean": float(np.mean(w1)), "w1_per_channel": w1,
-            "acf_rmse": float(np.sqrt(np.mean(np.square(errs)))), "repetition_u": rep(a_out),
-            "repetition_image": rep(a_lum)}
+            "acf_rmse": per_channel[0], "acf_rmse_per_channel": per_channel,
+            "acf_rmse_all": float(np.sqrt(np.mean(np.square(per_channel)))),
+            "repetition_u": rep(a_out[0]), "repetition_image": rep(a_lum),
+            "repetition_score_u": repetition_score(a_out, periods),
+            "repetition_score_image": repetition_score([a_lum], periods)}
+
+
+def against_procedural(rgb: np.ndarray, ref: np.ndarray, periods: int, r: int) -> dict:
+    """A patch of `periods` periods at r samples per period (rgb [P·r, P·r, 3]) against the
+    Mitsuba render of the procedural material generated over the whole surface (ref, the same
+    grid): the Wasserstein-1 distance of their luminance histograms as a share of the
+    reference's range, and the RMS difference of their normalized luminance autocovariances at
+    lags within a quarter period."""
+    lo, lr = luminance(rgb), luminance(ref)
+    a, b = _norm_acf(lo), _norm_acf(lr)
+    q = max(1, r // 4)
+    d = np.arange(-q, q + 1) % lo.shape[0]
+    diff = a[np.ix_(d, d)] - b[np.ix_(d, d)]
+    return {"w1_share": w1_share(lr.reshape(-1), lo.reshape(-1)),
+            "acf_rmse": float(np.sqrt(np.mean(np.square(diff))))}
 
 
 def _png(rgb_display: np.ndarray) -> bytes:
@@ -153,11 +205,111 @@ def kernel_timing(export_dir: Path, repeats: int) -> dict:
     return {"available": True, "device": info.get("device"), "frames": frames}
 
 
+def procedural_reference(cfg, periods: int, wo: np.ndarray, wi: np.ndarray):
+    """(rgb [P·R, P·R, 3] float32, info) of the procedural material generated over the whole
+    surface of `periods` exemplar periods (synth.materials.generate(periods=…): it never repeats
+    at the period), rendered at (wo, wi) by synth's renderer (cfg.synth.renderer) exactly as the
+    dataset's images are, at synth.resolution texels per period; (None, reason) for a material
+    that is not procedural."""
+    import time
+
+    from synth import renderers
+    from synth.materials import PER_TILE_COUNTS, generate
+
+    if cfg.material.generator not in PER_TILE_COUNTS:
+        return None, {"available": False,
+                      "reason": f"generator {cfg.material.generator!r} is not procedural"}
+    t0 = time.perf_counter()
+    maps = generate(cfg.material, cfg.synth.resolution, cfg.synth.height_scale, periods=periods)
+    identity = renderers.setup(cfg)
+    tan = lambda w: float(np.hypot(w[0], w[1]) / max(w[2], 1e-6))    # noqa: E731
+    r = renderers.make(cfg, maps, max(tan(wo), tan(wi)), identity)
+    try:
+        rgb = r.render_pairs(np.asarray(wo, np.float64)[None], np.asarray(wi, np.float64)[None])[0]
+    finally:
+        r.close()
+    return rgb, {"available": True, "renderer": cfg.synth.renderer, "identity": identity,
+                 "texels": int(maps.resolution), "periods": periods,
+                 "samples_per_texel": int(cfg.synth.samples_per_axis) ** 2,
+                 "seconds": time.perf_counter() - t0}
+
+
+# The choice of curve and tile scale (`selection`): made on validation seeds of the offset draw
+# (the reported variants use synthesis.seed), never on the reported figures.
+CHOICE_SCALES = (1.0, 2.0, 4.0)
+CHOICE_SEEDS = (1, 2)              # added to synthesis.seed
+REPETITION_MARGIN = 0.1            # a candidate may repeat this much more than the reference
+
+
+def selection(model, cfg, h2, d2, ref=None) -> dict:
+    """Tiling and every synthesized candidate (curve identity, steep or synthesis.curve) ×
+    (tile scale in CHOICE_SCALES), each synthesized one on the validation seeds, averaged:
+    U's features over a patch of synthesize.periods periods at synthesis.resolution samples per
+    period, and, with `ref` (the procedural render of the whole surface), the rendered patch's
+    luminance against it. The choice, with a reference: among the candidates whose image
+    repetition score exceeds the reference's own by less than REPETITION_MARGIN (a surface that
+    does not repeat must not be made to), the lowest luminance autocovariance error against it;
+    without one: among those with repetition_score_u < REPETITION_MARGIN, the lowest
+    autocovariance error of U against the exemplar's."""
+    sc, base = cfg.synthesize, model.synthesis
+    r = cfg.synth.resolution if ref is not None else max(16, sc.size // (2 * sc.periods))
+    size = sc.periods * r
+    uv = patch_uv(size, sc.periods)
+    h2v = np.ascontiguousarray(np.broadcast_to(h2[:1], uv.shape))
+    d2v = np.ascontiguousarray(np.broadcast_to(d2[:1], uv.shape))
+    c, rows_u, cols_u = model.plane_u.shape
+    a_ex = [_norm_acf(model.plane_u[k]) for k in range(c)]
+    ref_rep = repetition_score([_norm_acf(luminance(ref))], sc.periods) if ref is not None else None
+
+    def measure(tabs) -> dict:
+        em = emu.Emulator(model, "compiled", synthesis=tabs)
+        feats = em.features(uv, h2v, d2v)[:, 8:16]
+        a_out = [_norm_acf(feats[:, k].reshape(size, size)) for k in range(c)]
+        acf = [np.sqrt(np.mean(np.square(acf_errors(a_out[k], a_ex[k], r, rows_u, cols_u))))
+               for k in range(c)]
+        out = {"acf_rmse_all": float(np.sqrt(np.mean(np.square(acf)))),
+               "repetition_score_u": repetition_score(a_out, sc.periods),
+               "w1_max": max(w1_share(model.plane_u[k].reshape(-1), feats[:, k]) for k in range(c))}
+        if ref is not None:
+            rgb = em.infer(uv, h2v, d2v, cfg.infer.dequant).reshape(size, size, 3)
+            vs = against_procedural(rgb, ref, sc.periods, r)
+            out.update(render_acf_rmse_vs_procedural=vs["acf_rmse"],
+                       render_w1_vs_procedural=vs["w1_share"],
+                       repetition_score_image=repetition_score([_norm_acf(luminance(rgb))], sc.periods))
+        return out
+
+    rows = [{"curve": "tiled", "tile_scale": None, **measure(None)}]
+    curves = {"identity": syn.IDENTITY, "steep": syn.STEEP, "curve": cfg.synthesis.curve}
+    for cname, pts in curves.items():
+        for scale in CHOICE_SCALES:
+            per_seed = [measure(base.with_curve(model.plane_u, pts, seed=cfg.synthesis.seed + ds,
+                                                tile_scale=scale)) for ds in CHOICE_SEEDS]
+            rows.append({"curve": cname, "tile_scale": scale,
+                         **{k: float(np.mean([q[k] for q in per_seed])) for k in per_seed[0]}})
+    if ref is not None:
+        ok = [q for q in rows if q["repetition_score_image"] < ref_rep + REPETITION_MARGIN] or rows
+        best = min(ok, key=lambda q: (q["render_acf_rmse_vs_procedural"], q["w1_max"]))
+        rule = (f"repetition_score_image < the reference's ({ref_rep:.3f}) + {REPETITION_MARGIN}, "
+                f"then the lowest render_acf_rmse_vs_procedural")
+    else:
+        ok = [q for q in rows if q["repetition_score_u"] < REPETITION_MARGIN] or rows
+        best = min(ok, key=lambda q: (q["acf_rmse_all"], q["w1_max"]))
+        rule = f"repetition_score_u < {REPETITION_MARGIN}, then the lowest acf_rmse_all"
+    configured = {"curve": "curve", "tile_scale": float(cfg.synthesis.tile_scale)}
+    return {"what": f"{size}² samples over {sc.periods}×{sc.periods} periods; synthesized "
+                    f"candidates averaged over offsets drawn with seeds synthesis.seed + "
+                    f"{list(CHOICE_SEEDS)} (validation; the variants above use synthesis.seed)",
+            "rule": rule, "reference_repetition_score_image": ref_rep,
+            "candidates": rows, "chosen": {"curve": best["curve"], "tile_scale": best["tile_scale"]},
+            "configured": configured,
+            "configured_is_chosen": best["curve"] == "curve" and best["tile_scale"] == configured["tile_scale"]}
+
+
 class SynthesizeStage(Stage):
     """A large patch tiled and synthesized three ways; images, statistics and timings."""
 
     name = "synthesize"
-    sections = ("synthesis", "synthesize", "bench")
+    sections = ("material", "synth", "synthesis", "synthesize", "bench")
 
     def inputs(self, ctx: StageContext) -> list[Path]:
         return stage_files(ctx.dir("export")) or [ctx.dir("export") / ef.MODEL_JSON]
@@ -196,7 +348,32 @@ class SynthesizeStage(Stage):
             write_bytes_atomic(ctx.out / f"{name}.png", _png(disp))
             log.info(f"synthesize: {name}: W1 max {stats[name]['w1_max']:.4f} of range, repetition "
                      f"{stats[name]['repetition_u']:.3f}")
+        # The rendered result against the procedural material generated over the whole surface.
+        res_r = cfg.synth.resolution
+        ref, proc = procedural_reference(cfg, sc.periods, wo[0].astype(np.float64), wi[0].astype(np.float64))
+        if ref is not None:
+            uv_r = patch_uv(sc.periods * res_r, sc.periods)
+            h2r = np.ascontiguousarray(np.broadcast_to(h2[:1], uv_r.shape))
+            d2r = np.ascontiguousarray(np.broadcast_to(d2[:1], uv_r.shape))
+            n_side = sc.periods * res_r
+            proc["variants"] = {}
+            for name in VARIANTS:
+                em = emu.Emulator(model, "compiled", synthesis=tabs[name])
+                rgb_r = em.infer(uv_r, h2r, d2r, cfg.infer.dequant).reshape(n_side, n_side, 3)
+                proc["variants"][name] = against_procedural(rgb_r, ref, sc.periods, res_r)
+            lum = _norm_acf(luminance(ref))
+            proc["repetition_score_image"] = repetition_score([lum], sc.periods)
+            write_exr(ctx.out / "procedural.exr", ref)
+            write_bytes_atomic(ctx.out / "procedural.png", _png(display(ref)))
+            shown["procedural"] = display(ref)
+            labels["procedural"] = "procedural, generated over the surface (Mitsuba)"
+            for name, v in proc["variants"].items():
+                log.info(f"synthesize: {name} against the procedural surface: luminance W1 "
+                         f"{v['w1_share']:.4f} of range, ACF RMSE {v['acf_rmse']:.4f}")
         write_bytes_atomic(ctx.out / "panel.png", panel_png(shown, labels))
+        choice = selection(model, cfg, h2, d2, ref)
+        log.info(f"synthesize: on validation seeds the figures choose curve {choice['chosen']['curve']}, "
+                 f"tile scale {choice['chosen']['tile_scale']}")
 
         n = min(int(bc.samples), uv.shape[0])
         timing = {}
@@ -216,7 +393,7 @@ class SynthesizeStage(Stage):
                          "tile_scale": float(cfg.synthesis.tile_scale), "seed": cfg.synthesis.seed,
                          "curves": {k: [list(p) for p in v.curve] for k, v in tabs.items() if v is not None},
                          "dequant": cfg.infer.dequant},
-            "statistics": stats, "timing": {"what": "compiled emulator from network inputs (uv, h2, d2), "
+            "statistics": stats, "procedural": proc, "choice": choice, "timing": {"what": "compiled emulator from network inputs (uv, h2, d2), "
                                                     "wall time", "samples": n, **timing},
             "kernel": kernel_timing(ctx.dir("export"), bc.repeats), "paper": PAPER,
             "machine": machine(), "versions": versions(), "commit": commit(),
@@ -232,10 +409,15 @@ def stats_table(result: dict):
     import pandas as pd
 
     rows = []
+    proc = (result.get("procedural") or {}).get("variants") or {}
     for name, s in result["statistics"].items():
-        rows.append({"variant": name, "w1_max_share": s["w1_max"], "w1_mean_share": s["w1_mean"],
-                     "acf_rmse": s["acf_rmse"], "repetition_u": s["repetition_u"],
-                     "repetition_image": s["repetition_image"]})
+        row = {"variant": name, "w1_max_share": s["w1_max"], "acf_rmse_all": s["acf_rmse_all"],
+               "acf_rmse_ch0": s["acf_rmse"], "repetition_score_u": s["repetition_score_u"],
+               "repetition_score_image": s["repetition_score_image"]}
+        if name in proc:
+            row["render_w1_vs_procedural"] = proc[name]["w1_share"]
+            row["render_acf_rmse_vs_procedural"] = proc[name]["acf_rmse"]
+        rows.append(row)
     return pd.DataFrame(rows)
 
 
@@ -249,6 +431,27 @@ def timing_table(result: dict):
     return pd.DataFrame(rows)
 
 
+def procedural_lines(result: dict) -> list:
+    p = result.get("procedural") or {}
+    if not p.get("available"):
+        return [f"No procedural reference: {p.get('reason', 'not computed')}.", ""]
+    return [f"Procedural reference: {p['renderer']}, {p['texels']}² texels over {p['periods']}×"
+            f"{p['periods']} periods, {p['samples_per_texel']} samples per texel; its own "
+            f"repetition score {p['repetition_score_image']:.3f} ({p['seconds']:.1f} s).", ""]
+
+
+def choice_lines(result: dict) -> list:
+    import pandas as pd
+
+    c = result.get("choice")
+    if not c:
+        return []
+    return ["## Choosing the curve and the tile scale (validation seeds)", "",
+            f"{c['what']}; rule: {c['rule']}. Chosen: curve {c['chosen']['curve']}, tile scale "
+            f"{c['chosen']['tile_scale']} (configured: synthesis.curve, {c['configured']['tile_scale']}).",
+            "", tables.to_markdown(pd.DataFrame(c["candidates"])), ""]
+
+
 def markdown(result: dict) -> str:
     s, t = result["settings"], result["timing"]
     k = result["kernel"]
@@ -257,10 +460,15 @@ def markdown(result: dict) -> str:
              f"view {s['wo']}, light {s['wi']}; {s['tile_scale']} tiles per period, seed {s['seed']}.",
              "- Curves (control points): " + "; ".join(f"{n} {c}" for n, c in s["curves"].items()) + ".",
              "- w1_*: Wasserstein-1 distance of U's feature values, patch against exemplar, as a share of "
-             "each channel's range; acf_rmse: autocovariance error of U channel 0 within a quarter period; "
-             "repetition: normalized autocovariance at one exemplar period (tiling gives 1).", "",
-             "![tiled | identity | steep | curve](panel.png)", "", "## Quality", "",
-             tables.to_markdown(stats_table(result)), "## Cost", "",
+             "each channel's range; acf_rmse_all: autocovariance error against the exemplar's within a "
+             "quarter period, RMS over U's channels (ch0: channel 0 alone); repetition_score: peak "
+             "normalized autocorrelation at the non-zero whole-period lags, over U's channels and on "
+             "the image (tiling gives 1); render_*_vs_procedural: the patch's luminance against a "
+             "render of the procedural material generated over the whole surface (histogram W1 "
+             "share, autocovariance RMSE).", "",
+             "![tiled | identity | steep | curve | procedural](panel.png)", "", "## Quality", "",
+             tables.to_markdown(stats_table(result)), *procedural_lines(result), *choice_lines(result),
+             "## Cost", "",
              f"{t['what']}; {t['samples']} samples, median of the repeats with the fastest and slowest. "
              f"Synthesis costs {t['ratio_median']:.3f}× tiling (range {t['ratio_range'][0]:.3f}–"
              f"{t['ratio_range'][1]:.3f}); the paper reports {result['paper']['ratio']}× on an "

@@ -7,6 +7,8 @@ from feature points with periodic distances, so the maps tile seamlessly at any 
 """
 from __future__ import annotations
 
+import contextvars
+
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -75,16 +77,29 @@ def texel_centres(r: int) -> np.ndarray:
     return (np.arange(r, dtype=np.float64) + 0.5) / r
 
 
+# The surface a generator fills spans this many exemplar periods along each side (generate's
+# `periods`): counts per tile are multiplied by it and noise keeps its band per period.
+_PERIODS = contextvars.ContextVar("periods", default=1)
+
+
 def fourier_noise(rng: np.random.Generator, r: int, kmax: int, beta: float = 1.0) -> np.ndarray:
     """Zero-mean, unit-variance periodic noise: a sum of cosines with integer frequency vectors
     0 < |k| <= kmax, amplitude |k|^-beta, random phase. The coefficients depend on the seed only,
-    not on R, so the pattern is the same at every resolution. Returns float64 [R, R] ([y, x])."""
-    k = np.arange(-kmax, kmax + 1)
+    not on R, so the pattern is the same at every resolution. Returns float64 [R, R] ([y, x]).
+    Over a surface of P periods (generate's `periods`), the frequencies are those with
+    1 <= |k|/P <= kmax per period, every integer vector over the surface: the same band, with
+    no repetition at the period."""
+    big = _PERIODS.get()
+    k = np.arange(-kmax * big, kmax * big + 1)
     kx, ky = np.meshgrid(k, k, indexing="xy")           # [ky, kx]
     amp = rng.random(kx.shape) * 0.5 + 0.75
     phase = rng.random(kx.shape) * 2 * np.pi
     norm = np.hypot(kx, ky)
-    keep = (norm > 0) & (norm <= kmax)
+    if big > 1:
+        norm = norm / big
+        keep = (norm >= 1) & (norm <= kmax)
+    else:
+        keep = (norm > 0) & (norm <= kmax)
     a = np.where(keep, amp * np.where(keep, norm, 1.0) ** -beta, 0.0)
     coef = a * np.exp(1j * phase)                        # [ky, kx]
     x = texel_centres(r)
@@ -467,17 +482,40 @@ def _merged(material, gen) -> dict[str, Any]:
     return {**allowed, **params}
 
 
-def generate(material, resolution: int, height_scale: float = 1.0) -> Maps:
-    """Maps of a MaterialConfig at R = resolution; heights are multiplied by height_scale."""
+# Per generator, the parameters that count features per tile (scaled by generate's `periods`).
+PER_TILE_COUNTS = {"leather": ("cells",), "fabric": ("threads",), "tiles": ("tiles",),
+                   "metal": ("dimples",), "flat": ()}
+
+
+def generate(material, resolution: int, height_scale: float = 1.0, periods: int = 1) -> Maps:
+    """Maps of a MaterialConfig at R = resolution; heights are multiplied by height_scale.
+
+    periods > 1: the same procedural material over a surface of periods × periods exemplar
+    periods, generated as a whole (never repeating at the period): R texels per period (the
+    maps are periods·R square), every per-tile count multiplied by periods, the noise's band per
+    period kept, heights divided by periods (the surface is one unit wide, so the relief keeps
+    its proportions), a different draw of the same process. Only procedural generators have it."""
     where = f"materials.{material.name}.params"
     gen = REGISTRY[material.generator]
+    periods = int(periods)
+    if periods > 1 and material.generator not in PER_TILE_COUNTS:
+        raise ConfigError(f"materials.{material.name}: generator {material.generator!r} is not "
+                          f"procedural; it has no surface larger than its exemplar")
     p = _merged(material, gen)
+    if periods > 1:
+        p = dict(p)
+        for key in PER_TILE_COUNTS[material.generator]:
+            p[key] = int(p[key]) * periods
+        height_scale = float(height_scale) / periods
     rng = np.random.default_rng(int(material.seed))
+    token = _PERIODS.set(max(periods, 1))
     try:
-        maps = gen(rng, int(resolution), p)
+        maps = gen(rng, int(resolution) * max(periods, 1), p)
     except (TypeError, ValueError, KeyError) as e:
         raise ConfigError(f"{where}: bad parameter for generator "
                           f"{material.generator!r} ({e})") from None
+    finally:
+        _PERIODS.reset(token)
     maps.bsdf = p["bsdf"]
     for k in PRINCIPLED_SCALARS:
         if p[k] is not None:

@@ -225,6 +225,40 @@ def test_export_2_round_trip_and_corruption(exports, tmp_path):
         load_export(bad)
 
 
+def img_ok(path) -> bool:
+    from pipeline.io import read_exr
+    img = read_exr(path)
+    return img.ndim == 3 and bool(np.all(np.isfinite(img))) and float(img.max()) > 0
+
+
+def test_repetition_score_and_procedural_comparison():
+    """The repetition score is 1 for a tiled patch, near 0 for white noise and for a procedural
+    material generated over the whole surface (synth.materials.generate(periods=…)), whose
+    exemplar (periods 1) keeps its bytes; against_procedural gives 0 for the image itself."""
+    from bench import synthesize as bs
+    from synth.materials import generate
+
+    rng = np.random.default_rng(0)
+    tile = rng.random((32, 32))
+    tiled = np.tile(tile, (4, 4))
+    assert bs.repetition_score([bs._norm_acf(tiled)], 4) > 0.999
+    assert abs(bs.repetition_score([bs._norm_acf(rng.random((128, 128)))], 4)) < 0.1
+    cfg = load_config("default", material="leather")
+    one = generate(cfg.material, 32, cfg.synth.height_scale)
+    again = generate(cfg.material, 32, cfg.synth.height_scale, periods=1)
+    assert one.height.tobytes() == again.height.tobytes()
+    big = generate(cfg.material, 32, cfg.synth.height_scale, periods=4)
+    assert big.resolution == 128 and abs(big.height.max() * 4 - one.height.max()) < 0.2 * one.height.max()
+    assert bs.repetition_score([bs._norm_acf(big.height)], 4) < 0.3
+    assert bs.repetition_score([bs._norm_acf(np.tile(one.height, (4, 4)))], 4) > 0.999
+    rgb = np.repeat(big.base_color[..., :1], 3, 2)
+    same = bs.against_procedural(rgb, rgb, 4, 32)
+    assert same["w1_share"] == 0 and same["acf_rmse"] == 0
+    import dataclasses
+    with pytest.raises(ConfigError, match="not procedural"):
+        generate(dataclasses.replace(cfg.material, generator="image"), 8, periods=2)
+
+
 def test_make_synthesize_on_smoke(smoke_build):
     """make synthesize PROFILE=smoke: the trained export's patch four ways, as EXR and PNG, the
     panel, statistics that tell tiled from synthesized, the cost, and a section in make report."""
@@ -247,6 +281,16 @@ def test_make_synthesize_on_smoke(smoke_build):
     res = json.loads((out / "synthesis.json").read_text())
     st = res["statistics"]
     assert st["tiled"]["repetition_u"] >= 0.99 and st["identity"]["repetition_u"] <= 0.3
+    # Structure: every channel's autocovariance error, the repetition score over whole-period
+    # lags (tiling: 1), and the rendered patches against the procedural material generated
+    # over the whole surface (Mitsuba), whose own repetition score is low.
+    assert len(st["curve"]["acf_rmse_per_channel"]) == 8
+    assert st["tiled"]["repetition_score_u"] >= 0.99 and st["tiled"]["repetition_score_image"] >= 0.99
+    assert st["curve"]["repetition_score_u"] < 0.5 and st["curve"]["repetition_score_image"] < 0.5
+    proc = res["procedural"]
+    assert proc["available"] and proc["texels"] == cfg.synthesize.periods * cfg.synth.resolution
+    assert proc["repetition_score_image"] < 0.5 and set(proc["variants"]) == set(st)
+    assert img_ok(out / "procedural.exr")
     assert res["settings"]["curves"]["curve"] == [list(p) for p in cfg.synthesis.curve]
     assert res["timing"]["ratio_median"] > 0 and res["timing"]["tiled"]["isa"] in emu.ISAS
     assert "## Quality" in (out / "synthesis.md").read_text()
