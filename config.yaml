@@ -126,9 +126,10 @@ render:
   light: [-0.35, 0.5, 0.6]   # direction towards the light
   cylinder_light: [-0.4, -0.6, 0.7]   # the cylinder scene's (axis x, camera on the −y side)
   shadows: false             # shadow rays through the height field (traced render). Off: the
-                             # BTF already holds the relief's self-shadowing, and they count it
-                             # twice (leather, default profile, against Mitsuba: off 40.2 dB,
-                             # 29.1 in the band; on 36.6, 29.9; untraced 37.2, 26.3)
+                             # BTF already holds the relief's self-shadowing, and they would count
+                             # it twice where the relief shadows itself (leather at render.light
+                             # does not: on and off both 40.6 dB against Mitsuba; the 36.6 dB
+                             # measured with them before was shadow acne, fixed 2026-12-18)
   tracer: compiled           # the shell tracer: compiled (infer_cuda/shell_trace.h on every core)
                              # | numpy (the reference); the same bytes (docs/shell.md)
   spp: 32                    # samples per pixel of the Mitsuba reference

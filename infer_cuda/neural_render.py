@@ -32,7 +32,7 @@ import numpy as np
 from . import shell
 
 SHADOW_OFFSET = 1e-4       # shadow rays start this far along wi (tile units) from the hit,
-SHADOW_LIFT = 0.04         # and this share of h_max higher (the secant's error is up to 3%)
+SHADOW_LIFT = 0.04         # and this share of h_max above the surface there (the patch)
 
 
 @dataclass(frozen=True)
@@ -123,8 +123,13 @@ def render(evaluate, height: np.ndarray | None, camera: Camera, wi, trace: bool 
         t1 = time.perf_counter()
         # The secant hit can lie up to a few percent of h_max below the surface (docs/shell.md):
         # the shadow ray starts above that band, or it would find its own surface (acne).
+        # Measured from the surface at the start's (u, v), not from the hit: on a grazing view a
+        # secant hit can lie further below the surface than the lift (leather's creases), and
+        # such rays were blocked by their own surface: streaks of shadow acne along the rows.
         start = pts[lit] + wi * SHADOW_OFFSET
-        start[:, 2] += SHADOW_LIFT * float(np.max(height))
+        q = np.clip(start[:, :2], 0.0, 1.0)
+        start[:, 2] = (np.maximum(start[:, 2], shell.surface_height(height, surface, q[:, 0], q[:, 1]))
+                       + SHADOW_LIFT * float(np.max(height)))
         sh = shell.trace(height, float(np.max(height)), start, np.repeat(wi[None], len(start), 0),
                          coarse=coarse, backend=tracer, surface=surface)
         blocked = np.zeros(len(o), bool)

@@ -93,6 +93,37 @@ def test_cylinder_shadow_rays_and_shading_frame():
     assert lit_e < 0.97 * lit_c and np.all(e.rgb <= c.rgb) and e.shadow_fine_steps > 0
 
 
+def test_patch_shadow_rays_have_no_acne():
+    """A relief whose slopes stay below 20° cannot shadow itself from a light 45° high, so no lit
+    pixel of a grazing traced view may go dark with shadow rays on (a start measured from the
+    secant hit rather than from the surface gave 5.5% acne on leather, in streaks along rows);
+    from a light 4° high some must, on a tiled and on a synthesized surface alike."""
+    from scipy import ndimage
+
+    from infer_cuda import shell
+    from pipeline import synthesis as syn
+
+    rng = np.random.default_rng(3)
+    r = 64
+    h = ndimage.gaussian_filter(rng.standard_normal((r, r)), 3.0, mode="wrap")
+    h = (h - h.min()) / np.ptp(h)
+    slope = np.hypot(*np.gradient(h, 1.0 / r)).max()
+    h = (h * 0.3 / slope).astype(np.float32)                 # steepest slope 0.3: 16.7°
+    u = np.exp(ndimage.gaussian_filter(rng.standard_normal((8, r, r)), (0, 2, 2), mode="wrap"))
+    h2 = (h * np.float32(0.5)).astype(np.float32)              # two periods: half the relief
+    hs = syn.synthesize_height(h2, syn.prepare(u.astype(np.float32), 2.0, syn.IDENTITY, 0))
+    cam = nr.Camera("perspective", (0.5, -1.6, 0.45), (0.5, 0.5, 0.0), fov=40.0, pixels=(160, 120))
+    one = lambda uv, wo, wl: np.ones((len(uv), 3), np.float32)            # noqa: E731
+    for surf, hf in ((shell.PLAIN, h), (shell.Surface(2, hs), h2)):
+        high = np.array([0.3, 0.6, 0.9]) / np.linalg.norm([0.3, 0.6, 0.9])     # 46° high
+        a = nr.render(one, hf, cam, high, shadows=False, tracer="compiled", surface=surf)
+        b = nr.render(one, hf, cam, high, shadows=True, tracer="compiled", surface=surf)
+        assert a.mask.sum() > 2000 and np.array_equal(a.rgb, b.rgb), (surf.mode, (a.rgb != b.rgb).sum())
+        low = np.array([0.2, 1.0, 0.07]) / np.linalg.norm([0.2, 1.0, 0.07])     # 4° high
+        c = nr.render(one, hf, cam, low, shadows=True, tracer="compiled", surface=surf)
+        assert (c.rgb[..., 0] == 0)[c.mask].mean() > 0.05
+
+
 def test_make_render_on_smoke(smoke_build, tmp_path):
     build = tmp_path / "build"
     shutil.copytree(smoke_build, build, symlinks=True)
