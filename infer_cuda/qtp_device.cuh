@@ -209,132 +209,187 @@ struct Synth {
     float tile_scale;
 };
 
-__device__ __forceinline__ bool is_finite(float f) {
-    return (__float_as_uint(f) & 0x7f800000u) != 0x7f800000u;
+// The per-sample contract below runs on the GPU and, compiled for the host, in the program's
+// --host mode (docs/contract.md): every operation is a macro that is the explicit IEEE
+// round-to-nearest intrinsic on the device and the same operation in plain host code (compiled
+// with -ffp-contract=off); __dp4a is defined on the host by its PTX semantics (four signed byte
+// products added to the accumulator, wrapping), __ldg is a plain load.
+#define QTP_DEV __host__ __device__ __forceinline__
+#ifdef __CUDA_ARCH__
+#define QTP_UNROLL _Pragma("unroll")
+#else
+#define QTP_UNROLL
+#endif
+#ifdef __CUDA_ARCH__
+#define QTP_F2I_RN(x) __float2int_rn(x)
+#define QTP_I2F_RN(i) __int2float_rn(i)
+#define QTP_LDG(p) __ldg(p)
+#define QTP_DP4A(a, b, c) __dp4a(a, b, c)
+#else
+#define QTP_F2I_RN(x) static_cast<int>(nearbyintf(x))
+#define QTP_I2F_RN(i) static_cast<float>(i)
+#define QTP_LDG(p) (*(p))
+#define QTP_DP4A(a, b, c) qtp_host_dp4a(a, b, c)
+inline int qtp_host_dp4a(int a, int b, int c) {
+    uint32_t acc = static_cast<uint32_t>(c);
+    for (int k = 0; k < 4; ++k) {
+        const int x = static_cast<int8_t>(static_cast<uint32_t>(a) >> (8 * k));
+        const int y = static_cast<int8_t>(static_cast<uint32_t>(b) >> (8 * k));
+        acc += static_cast<uint32_t>(x * y);
+    }
+    return static_cast<int>(acc);
+}
+#endif
+
+QTP_DEV uint32_t qtp_float_as_uint(float f) {
+#ifdef __CUDA_ARCH__
+    return __float_as_uint(f);
+#else
+    uint32_t u;
+    std::memcpy(&u, &f, 4);
+    return u;
+#endif
 }
 
-__device__ __forceinline__ float4 lerp4(float4 a, float wa, float4 b, float wb) {
-    return make_float4(__fadd_rn(__fmul_rn(a.x, wa), __fmul_rn(b.x, wb)),
-                       __fadd_rn(__fmul_rn(a.y, wa), __fmul_rn(b.y, wb)),
-                       __fadd_rn(__fmul_rn(a.z, wa), __fmul_rn(b.z, wb)),
-                       __fadd_rn(__fmul_rn(a.w, wa), __fmul_rn(b.w, wb)));
+QTP_DEV float qtp_uint_as_float(uint32_t u) {
+#ifdef __CUDA_ARCH__
+    return __uint_as_float(u);
+#else
+    float f;
+    std::memcpy(&f, &u, 4);
+    return f;
+#endif
 }
 
-__device__ __forceinline__ float4 keep_finite(float4 f, bool valid) {
+QTP_DEV int qtp_imax(int a, int b) { return a > b ? a : b; }
+QTP_DEV int qtp_imin(int a, int b) { return a < b ? a : b; }
+
+QTP_DEV bool is_finite(float f) {
+    return (qtp_float_as_uint(f) & 0x7f800000u) != 0x7f800000u;
+}
+
+QTP_DEV float4 lerp4(float4 a, float wa, float4 b, float wb) {
+    return make_float4(QTP_ADD(QTP_MUL(a.x, wa), QTP_MUL(b.x, wb)),
+                       QTP_ADD(QTP_MUL(a.y, wa), QTP_MUL(b.y, wb)),
+                       QTP_ADD(QTP_MUL(a.z, wa), QTP_MUL(b.z, wb)),
+                       QTP_ADD(QTP_MUL(a.w, wa), QTP_MUL(b.w, wb)));
+}
+
+QTP_DEV float4 keep_finite(float4 f, bool valid) {
     return make_float4(valid && is_finite(f.x) ? f.x : 0.0f, valid && is_finite(f.y) ? f.y : 0.0f,
                        valid && is_finite(f.z) ? f.z : 0.0f, valid && is_finite(f.w) ? f.w : 0.0f);
 }
 
 // Steps 1-7 above; out[0] = channels 0-3, out[1] = channels 4-7.
 template <bool WRAP>
-__device__ __forceinline__ void fetch_bilinear(const Plane& p, float s0, float s1, float4 out[2]) {
+QTP_DEV void fetch_bilinear(const Plane& p, float s0, float s1, float4 out[2]) {
     const bool valid = is_finite(s0) && is_finite(s1);
     if (!valid) { s0 = 0.0f; s1 = 0.0f; }
     if (WRAP) {
-        s0 = __fsub_rn(s0, floorf(s0));
-        s1 = __fsub_rn(s1, floorf(s1));
+        s0 = QTP_SUB(s0, floorf(s0));
+        s1 = QTP_SUB(s1, floorf(s1));
     } else {
         s0 = fminf(fmaxf(s0, 0.0f), 1.0f);
         s1 = fminf(fmaxf(s1, 0.0f), 1.0f);
     }
-    const float x = __fsub_rn(__fmul_rn(s0, static_cast<float>(p.cols)), 0.5f);
-    const float y = __fsub_rn(__fmul_rn(s1, static_cast<float>(p.rows)), 0.5f);
+    const float x = QTP_SUB(QTP_MUL(s0, static_cast<float>(p.cols)), 0.5f);
+    const float y = QTP_SUB(QTP_MUL(s1, static_cast<float>(p.rows)), 0.5f);
     const float xf = floorf(x), yf = floorf(y);
-    const float tx = __fsub_rn(x, xf), ty = __fsub_rn(y, yf);
-    const float ux = __fsub_rn(1.0f, tx), uy = __fsub_rn(1.0f, ty);
+    const float tx = QTP_SUB(x, xf), ty = QTP_SUB(y, yf);
+    const float ux = QTP_SUB(1.0f, tx), uy = QTP_SUB(1.0f, ty);
     const int ix = static_cast<int>(xf), iy = static_cast<int>(yf);
     int x0, x1, y0, y1;
     if (WRAP) {
         x0 = ix < 0 ? p.cols - 1 : ix; x1 = ix + 1 >= p.cols ? 0 : ix + 1;
         y0 = iy < 0 ? p.rows - 1 : iy; y1 = iy + 1 >= p.rows ? 0 : iy + 1;
     } else {
-        x0 = max(ix, 0); x1 = min(ix + 1, p.cols - 1);
-        y0 = max(iy, 0); y1 = min(iy + 1, p.rows - 1);
+        x0 = qtp_imax(ix, 0); x1 = qtp_imin(ix + 1, p.cols - 1);
+        y0 = qtp_imax(iy, 0); y1 = qtp_imin(iy + 1, p.rows - 1);
     }
     const int layer = p.rows * p.cols;
-#pragma unroll
+QTP_UNROLL
     for (int L = 0; L < 2; ++L) {
         const float4* d = p.data + L * layer;
-        const float4 v00 = __ldg(d + y0 * p.cols + x0), v01 = __ldg(d + y0 * p.cols + x1);
-        const float4 v10 = __ldg(d + y1 * p.cols + x0), v11 = __ldg(d + y1 * p.cols + x1);
+        const float4 v00 = QTP_LDG(d + y0 * p.cols + x0), v01 = QTP_LDG(d + y0 * p.cols + x1);
+        const float4 v10 = QTP_LDG(d + y1 * p.cols + x0), v11 = QTP_LDG(d + y1 * p.cols + x1);
         const float4 top = lerp4(v00, ux, v01, tx);
         const float4 bot = lerp4(v10, ux, v11, tx);
         out[L] = keep_finite(lerp4(top, uy, bot, ty), valid);
     }
 }
 
-__device__ __forceinline__ int quantize(float y, float inv_s) {
-    const float t = fminf(fmaxf(__fmul_rn(y, inv_s), -127.0f), 127.0f);
-    return __float2int_rn(t);
+QTP_DEV int quantize(float y, float inv_s) {
+    const float t = fminf(fmaxf(QTP_MUL(y, inv_s), -127.0f), 127.0f);
+    return QTP_F2I_RN(t);
 }
 
-__device__ __forceinline__ uint32_t pack_int8x4(int a, int b, int c, int d) {
+QTP_DEV uint32_t pack_int8x4(int a, int b, int c, int d) {
     return (static_cast<uint32_t>(a) & 0xffu) | ((static_cast<uint32_t>(b) & 0xffu) << 8) |
            ((static_cast<uint32_t>(c) & 0xffu) << 16) | ((static_cast<uint32_t>(d) & 0xffu) << 24);
 }
 
-__device__ __forceinline__ uint32_t quantize_pack(float4 f, float inv_s) {
+QTP_DEV uint32_t quantize_pack(float4 f, float inv_s) {
     return pack_int8x4(quantize(f.x, inv_s), quantize(f.y, inv_s), quantize(f.z, inv_s), quantize(f.w, inv_s));
 }
 
 // relu, dequantize (fp32 or through half), requantize.
 template <bool HALF>
-__device__ __forceinline__ int requantize(int acc, float deq, float inv_s) {
-    float y = __fmul_rn(__int2float_rn(max(acc, 0)), deq);
+QTP_DEV int requantize(int acc, float deq, float inv_s) {
+    float y = QTP_MUL(QTP_I2F_RN(qtp_imax(acc, 0)), deq);
     if (HALF) y = __half2float(__float2half_rn(y));
     return quantize(y, inv_s);
 }
 
 // acc[o] = sum_g dp4a(in[g], w[o*IN/4 + g]); w in shared memory, words as in weights.i8.
 template <int IN, int OUT>
-__device__ __forceinline__ void layer_int8(const int* __restrict__ w, const uint32_t (&in)[IN / 4], int (&acc)[OUT]) {
-#pragma unroll
+QTP_DEV void layer_int8(const int* __restrict__ w, const uint32_t (&in)[IN / 4], int (&acc)[OUT]) {
+QTP_UNROLL
     for (int o = 0; o < OUT; ++o) {
         int a = 0;
-#pragma unroll
-        for (int g = 0; g < IN / 4; ++g) a = __dp4a(static_cast<int>(in[g]), w[o * (IN / 4) + g], a);
+QTP_UNROLL
+        for (int g = 0; g < IN / 4; ++g) a = QTP_DP4A(static_cast<int>(in[g]), w[o * (IN / 4) + g], a);
         acc[o] = a;
     }
 }
 
 template <int OUT, bool HALF>
-__device__ __forceinline__ void requantize_pack(const int (&acc)[OUT], float deq, float inv_s, uint32_t (&out)[OUT / 4]) {
-#pragma unroll
+QTP_DEV void requantize_pack(const int (&acc)[OUT], float deq, float inv_s, uint32_t (&out)[OUT / 4]) {
+QTP_UNROLL
     for (int o4 = 0; o4 < OUT / 4; ++o4)
         out[o4] = pack_int8x4(requantize<HALF>(acc[4 * o4], deq, inv_s), requantize<HALF>(acc[4 * o4 + 1], deq, inv_s),
                               requantize<HALF>(acc[4 * o4 + 2], deq, inv_s), requantize<HALF>(acc[4 * o4 + 3], deq, inv_s));
 }
 
-__device__ __forceinline__ float qtp_expm1(float y) {
+QTP_DEV float qtp_expm1(float y) {
     y = fminf(fmaxf(y, -87.0f), 88.0f);
-    const float k = rintf(__fmul_rn(y, 1.44269504f));
-    float r = __fsub_rn(y, __fmul_rn(k, 0.693359375f));
-    r = __fsub_rn(r, __fmul_rn(k, -2.12194440e-4f));
+    const float k = rintf(QTP_MUL(y, 1.44269504f));
+    float r = QTP_SUB(y, QTP_MUL(k, 0.693359375f));
+    r = QTP_SUB(r, QTP_MUL(k, -2.12194440e-4f));
     float p = 1.9875691500e-4f;
-    p = __fadd_rn(__fmul_rn(p, r), 1.3981999507e-3f);
-    p = __fadd_rn(__fmul_rn(p, r), 8.3334519073e-3f);
-    p = __fadd_rn(__fmul_rn(p, r), 4.1665795894e-2f);
-    p = __fadd_rn(__fmul_rn(p, r), 1.6666665459e-1f);
-    p = __fadd_rn(__fmul_rn(p, r), 5.0000001201e-1f);
-    const float e = __fadd_rn(__fadd_rn(__fmul_rn(p, __fmul_rn(r, r)), r), 1.0f);
-    const float scale = __uint_as_float(static_cast<uint32_t>(static_cast<int>(k) + 127) << 23);
-    return __fsub_rn(__fmul_rn(e, scale), 1.0f);
+    p = QTP_ADD(QTP_MUL(p, r), 1.3981999507e-3f);
+    p = QTP_ADD(QTP_MUL(p, r), 8.3334519073e-3f);
+    p = QTP_ADD(QTP_MUL(p, r), 4.1665795894e-2f);
+    p = QTP_ADD(QTP_MUL(p, r), 1.6666665459e-1f);
+    p = QTP_ADD(QTP_MUL(p, r), 5.0000001201e-1f);
+    const float e = QTP_ADD(QTP_ADD(QTP_MUL(p, QTP_MUL(r, r)), r), 1.0f);
+    const float scale = qtp_uint_as_float(static_cast<uint32_t>(static_cast<int>(k) + 127) << 23);
+    return QTP_SUB(QTP_MUL(e, scale), 1.0f);
 }
 
 // sin(pi x), x in [0, 1]: reference.qtp_sinpi's sequence.
-__device__ __forceinline__ float qtp_sinpi(float x) {
-    const float r = fminf(__fsub_rn(1.0f, x), x);
-    const float s = __fmul_rn(r, r);
+QTP_DEV float qtp_sinpi(float x) {
+    const float r = fminf(QTP_SUB(1.0f, x), x);
+    const float s = QTP_MUL(r, r);
     float p = -7.37043097615242e-3f;
-    p = __fadd_rn(__fmul_rn(p, s), 8.214588463306427e-2f);
-    p = __fadd_rn(__fmul_rn(p, s), -0.5992645025253296f);
-    p = __fadd_rn(__fmul_rn(p, s), 2.550163984298706f);
-    p = __fadd_rn(__fmul_rn(p, s), -5.167712688446045f);
-    p = __fadd_rn(__fmul_rn(p, s), 3.1415927410125732f);
-    return __fmul_rn(p, r);
+    p = QTP_ADD(QTP_MUL(p, s), 8.214588463306427e-2f);
+    p = QTP_ADD(QTP_MUL(p, s), -0.5992645025253296f);
+    p = QTP_ADD(QTP_MUL(p, s), 2.550163984298706f);
+    p = QTP_ADD(QTP_MUL(p, s), -5.167712688446045f);
+    p = QTP_ADD(QTP_MUL(p, s), 3.1415927410125732f);
+    return QTP_MUL(p, r);
 }
 
-__device__ __forceinline__ uint32_t synth_hash(int ix, int iy, uint32_t lattice) {
+QTP_DEV uint32_t synth_hash(int ix, int iy, uint32_t lattice) {
     uint32_t h = static_cast<uint32_t>(ix) * 0x9E3779B1u + static_cast<uint32_t>(iy) * 0x85EBCA77u +
                  lattice * 0xC2B2AE3Du;
     h ^= h >> 16;
@@ -345,43 +400,43 @@ __device__ __forceinline__ uint32_t synth_hash(int ix, int iy, uint32_t lattice)
     return h;
 }
 
-__device__ __forceinline__ float clampf(float x, float lo, float hi) { return fminf(fmaxf(x, lo), hi); }
+QTP_DEV float clampf(float x, float lo, float hi) { return fminf(fmaxf(x, lo), hi); }
 
 // U's synthesized features at (u, v) (reference.synth_fetch); out as fetch_bilinear's.
-__device__ __forceinline__ void synth_fetch(const Synth& sy, float u, float v, float4 out[2]) {
+QTP_DEV void synth_fetch(const Synth& sy, float u, float v, float4 out[2]) {
     const bool valid = is_finite(u) && is_finite(v);
     if (!valid) { u = 0.0f; v = 0.0f; }
-    const float t0 = clampf(__fmul_rn(u, sy.tile_scale), -16777216.0f, 16777216.0f);
-    const float t1 = clampf(__fmul_rn(v, sy.tile_scale), -16777216.0f, 16777216.0f);
-    const float fu = __fsub_rn(u, floorf(u)), fv = __fsub_rn(v, floorf(v));
+    const float t0 = clampf(QTP_MUL(u, sy.tile_scale), -16777216.0f, 16777216.0f);
+    const float t1 = clampf(QTP_MUL(v, sy.tile_scale), -16777216.0f, 16777216.0f);
+    const float fu = QTP_SUB(u, floorf(u)), fv = QTP_SUB(v, floorf(v));
     float w[2];
     float4 g[2][2];
-#pragma unroll
+QTP_UNROLL
     for (int k = 0; k < 2; ++k) {
-        const float a0 = k ? __fadd_rn(t0, 0.5f) : t0, a1 = k ? __fadd_rn(t1, 0.5f) : t1;
+        const float a0 = k ? QTP_ADD(t0, 0.5f) : t0, a1 = k ? QTP_ADD(t1, 0.5f) : t1;
         const float c0 = floorf(a0), c1 = floorf(a1);
-        w[k] = __fmul_rn(qtp_sinpi(__fsub_rn(a0, c0)), qtp_sinpi(__fsub_rn(a1, c1)));
+        w[k] = QTP_MUL(qtp_sinpi(QTP_SUB(a0, c0)), qtp_sinpi(QTP_SUB(a1, c1)));
         const uint32_t j = synth_hash(static_cast<int>(c0), static_cast<int>(c1), k) & sy.mask;
-        const float2 o = __ldg(sy.off + j);
-        fetch_bilinear<true>(sy.g, __fadd_rn(fu, o.x), __fadd_rn(fv, o.y), g[k]);
+        const float2 o = QTP_LDG(sy.off + j);
+        fetch_bilinear<true>(sy.g, QTP_ADD(fu, o.x), QTP_ADD(fv, o.y), g[k]);
     }
-    const float n2 = __fadd_rn(__fadd_rn(__fmul_rn(w[0], w[0]), __fmul_rn(w[1], w[1])), 1e-4f);
-    const float inv = __fdiv_rn(1.0f, __fsqrt_rn(n2));
+    const float n2 = QTP_ADD(QTP_ADD(QTP_MUL(w[0], w[0]), QTP_MUL(w[1], w[1])), 1e-4f);
+    const float inv = QTP_DIV(1.0f, QTP_SQRT(n2));
     const int n = sy.lut_size;
     float f[8];
-#pragma unroll
+QTP_UNROLL
     for (int c = 0; c < 8; ++c) {
         const float ga = c < 4 ? (&g[0][0].x)[c] : (&g[0][1].x)[c - 4];
         const float gb = c < 4 ? (&g[1][0].x)[c] : (&g[1][1].x)[c - 4];
-        float z = __fadd_rn(__fmul_rn(__fadd_rn(__fmul_rn(w[0], __fsub_rn(ga, 0.5f)), __fmul_rn(w[1], __fsub_rn(gb, 0.5f))),
+        float z = QTP_ADD(QTP_MUL(QTP_ADD(QTP_MUL(w[0], QTP_SUB(ga, 0.5f)), QTP_MUL(w[1], QTP_SUB(gb, 0.5f))),
                                       inv), 0.5f);
         z = clampf(z, 0.0f, 1.0f);
-        const float x = clampf(__fsub_rn(__fmul_rn(z, static_cast<float>(n)), 0.5f), 0.0f, static_cast<float>(n - 1));
+        const float x = clampf(QTP_SUB(QTP_MUL(z, static_cast<float>(n)), 0.5f), 0.0f, static_cast<float>(n - 1));
         const float xf = floorf(x);
-        const float t = __fsub_rn(x, xf);
-        const int i0 = static_cast<int>(xf), i1 = min(i0 + 1, n - 1);
+        const float t = QTP_SUB(x, xf);
+        const int i0 = static_cast<int>(xf), i1 = qtp_imin(i0 + 1, n - 1);
         const float* lut = sy.lut + c * n;
-        const float val = __fadd_rn(__fmul_rn(__ldg(lut + i0), __fsub_rn(1.0f, t)), __fmul_rn(__ldg(lut + i1), t));
+        const float val = QTP_ADD(QTP_MUL(QTP_LDG(lut + i0), QTP_SUB(1.0f, t)), QTP_MUL(QTP_LDG(lut + i1), t));
         f[c] = valid && is_finite(val) ? val : 0.0f;
     }
     out[0] = make_float4(f[0], f[1], f[2], f[3]);
@@ -391,7 +446,7 @@ __device__ __forceinline__ void synth_fetch(const Synth& sy, float u, float v, f
 // Steps 1-2 of the contract: 6D input (u, v, h2x, h2y, d2x, d2y) -> layer 1's six input words
 // [H(8), U(8), D(8)]; SYNTH: U synthesized.
 template <bool SYNTH>
-__device__ __forceinline__ void feature_words(const float in6[6], const Plane& pu, const Plane& ph, const Plane& pd,
+QTP_DEV void feature_words(const float in6[6], const Plane& pu, const Plane& ph, const Plane& pd,
                                               const Params& prm, const Synth& sy, uint32_t (&q0)[kIn / 4]) {
     float4 f[2];
     fetch_bilinear<false>(ph, in6[2], in6[3], f);
@@ -404,14 +459,14 @@ __device__ __forceinline__ void feature_words(const float in6[6], const Plane& p
 }
 
 // The output layer's dequantize and decode of one accumulator (step 5).
-__device__ __forceinline__ float output_value(int acc, const Params& prm) {
-    const float y = __fmul_rn(__int2float_rn(max(acc, 0)), prm.deq[kLayers - 1]);
-    return prm.out_space == 1 ? qtp_expm1(y) : (prm.out_space == 2 ? __fmul_rn(y, y) : y);
+QTP_DEV float output_value(int acc, const Params& prm) {
+    const float y = QTP_MUL(QTP_I2F_RN(qtp_imax(acc, 0)), prm.deq[kLayers - 1]);
+    return prm.out_space == 1 ? qtp_expm1(y) : (prm.out_space == 2 ? QTP_MUL(y, y) : y);
 }
 
 // The whole per-sample contract: 6D input (u, v, h2x, h2y, d2x, d2y) -> rgb; SYNTH: U synthesized.
 template <int HID, bool HALF, bool SYNTH>
-__device__ __forceinline__ float3 infer_sample(const float in6[6], const Plane& pu, const Plane& ph, const Plane& pd,
+QTP_DEV float3 infer_sample(const float in6[6], const Plane& pu, const Plane& ph, const Plane& pd,
                                                const int* __restrict__ w, const Params& prm, const Synth& sy) {
     using N = Net<HID>;
     uint32_t q0[kIn / 4];

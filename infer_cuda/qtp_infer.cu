@@ -12,6 +12,10 @@
 // --decode-out (with --dry-run) writes the decoded float32 inputs [n][6], decoded on the host by
 // the kernel's own decode_input, for a byte comparison with infer_cuda/kernel.py's unpack_inputs.
 // --dry-run loads and checks every file and prints a JSON summary without touching the GPU.
+// --host (with --input/--output, --kernel dp4a) runs the dp4a kernel's per-sample code,
+// qtp::infer_sample compiled for the host with host __dp4a and intrinsics (qtp_device.cuh), on
+// this machine's CPU, sample by sample: the kernel's arithmetic checked byte for byte against the
+// emulator where no GPU is. Every width, dequant and synthesis variant is instantiated for it.
 #include <cuda_fp16.h>
 #include <cuda_runtime.h>
 
@@ -101,7 +105,7 @@ void check(cudaError_t e, const char* what) {
 struct Args {
     std::string export_dir, input, output, dequant = "fp32", frames, timing_json, decode_out, lift, kernel = "dp4a";
     int repeats = 20, warmup = 3;
-    bool dry_run = false, synthesis = false;
+    bool dry_run = false, synthesis = false, host = false;
 };
 
 Args parse(int argc, char** argv) {
@@ -125,6 +129,7 @@ Args parse(int argc, char** argv) {
         else if (k == "--decode-out") a.decode_out = val();
         else if (k == "--lift") a.lift = val();
         else if (k == "--kernel") a.kernel = val();
+        else if (k == "--host") a.host = true;
         else throw qtp_host::Error("unknown option " + k);
     }
     if (a.export_dir.empty()) throw qtp_host::Error("--export DIR is required");
@@ -324,6 +329,71 @@ double time_kernel(const Device& d, bool half, bool synth, bool mma, Inputs in, 
     return k % 2 ? ms[k / 2] : 0.5 * (ms[k / 2 - 1] + ms[k / 2]);
 }
 
+// --host: the dp4a kernel's per-sample code on the CPU, one sample after another.
+struct HostCtx {
+    std::vector<int> words;
+    qtp::Plane p[3];
+    qtp::Params prm;
+    qtp::Synth sy{};
+};
+
+HostCtx host_context(const qtp_host::HostModel& m) {
+    HostCtx c;
+    c.words.resize(m.weights.size() / 4);
+    std::memcpy(c.words.data(), m.weights.data(), m.weights.size());   // little-endian: bytes == words
+    for (int k = 0; k < 3; ++k)
+        c.p[k] = qtp::Plane{reinterpret_cast<const float4*>(m.plane[k].data.data()), m.plane[k].rows, m.plane[k].cols};
+    for (int l = 0; l < 4; ++l) {
+        c.prm.inv_s_in[l] = m.inv_s_in[l];
+        c.prm.deq[l] = m.deq[l];
+    }
+    c.prm.out_space = m.out_space;
+    if (m.version >= 2) {
+        c.sy.g = qtp::Plane{reinterpret_cast<const float4*>(m.synth_g.data.data()), m.synth_g.rows, m.synth_g.cols};
+        c.sy.lut = m.synth_lut.data();
+        c.sy.off = reinterpret_cast<const float2*>(m.synth_off.data());
+        c.sy.lut_size = m.synth_lut_size;
+        c.sy.mask = static_cast<unsigned>(m.synth_n - 1);
+        c.sy.tile_scale = m.synth_tile_scale;
+    }
+    return c;
+}
+
+template <int HID, bool HALF, bool SYNTH>
+void host_samples(const HostCtx& c, const uint8_t* in, int packing, int lift, uint64_t n, float* out) {
+    for (uint64_t i = 0; i < n; ++i) {
+        float in6[6];
+        qtp::decode_input(in + i * qtp::record_bytes(packing), packing, lift, in6);
+        const float3 rgb = qtp::infer_sample<HID, HALF, SYNTH>(in6, c.p[0], c.p[1], c.p[2], c.words.data(), c.prm, c.sy);
+        out[3 * i] = rgb.x;
+        out[3 * i + 1] = rgb.y;
+        out[3 * i + 2] = rgb.z;
+    }
+}
+
+template <int HID>
+void host_width(const HostCtx& c, bool half, bool synth, const uint8_t* in, int packing, int lift, uint64_t n,
+                float* out) {
+    if (half) {
+        if (synth) host_samples<HID, true, true>(c, in, packing, lift, n, out);
+        else host_samples<HID, true, false>(c, in, packing, lift, n, out);
+    } else {
+        if (synth) host_samples<HID, false, true>(c, in, packing, lift, n, out);
+        else host_samples<HID, false, false>(c, in, packing, lift, n, out);
+    }
+}
+
+void host_run(const qtp_host::HostModel& m, bool half, bool synth, const uint8_t* in, int packing, int lift,
+              uint64_t n, float* out) {
+    const HostCtx c = host_context(m);
+    switch (m.sizes[1]) {
+        case 16: host_width<16>(c, half, synth, in, packing, lift, n, out); break;
+        case 32: host_width<32>(c, half, synth, in, packing, lift, n, out); break;
+        case 64: host_width<64>(c, half, synth, in, packing, lift, n, out); break;
+        default: throw qtp_host::Error("hidden width " + std::to_string(m.sizes[1]) + " not instantiated");
+    }
+}
+
 int run(int argc, char** argv) {
     const Args a = parse(argc, argv);
     const qtp_host::HostModel m = qtp_host::load_export(a.export_dir);
@@ -374,6 +444,17 @@ int run(int argc, char** argv) {
         return 0;
     }
 
+    if (a.host) {
+        if (a.kernel != "dp4a")
+            throw qtp_host::Error("--host runs the dp4a kernel's per-sample code; the mma kernel has no host model");
+        if (!n_in) throw qtp_host::Error("--host needs --input and --output");
+        std::vector<float> rgb(n_in * 3);
+        host_run(m, a.dequant == "half", a.synthesis, input.data(), packing, lift, n_in, rgb.data());
+        qtp_host::write_output(a.output, rgb);
+        json += "  \"host\": true, \"kernel\": \"dp4a\"\n}\n";
+        std::fputs(json.c_str(), stdout);
+        return 0;
+    }
     cudaDeviceProp prop;
     int dev = 0;
     check(cudaGetDevice(&dev), "cudaGetDevice");

@@ -284,3 +284,43 @@ def test_gpu_check_says_no_gpu(tmp_path, capsys):
     from bench import gpu_check
     assert gpu_check.main(["--out", str(tmp_path / "g.json")]) == 3
     assert "no NVIDIA GPU" in capsys.readouterr().err and not (tmp_path / "g.json").exists()
+
+
+@needs_nvcc
+@pytest.mark.parametrize("hidden", (16, 32, 64))
+def test_host_compiled_kernel_path_equals_emulator(binary, tmp_path, hidden):
+    """qtp_infer --host: the dp4a kernel's per-sample code (qtp::infer_sample: feature fetch,
+    quantize, the dp4a layers with a host __dp4a of PTX semantics, requantize, decode, the
+    synthesis fetch) compiled for the CPU gives the emulator's bytes for every output space,
+    packing, dequant and synthesis on or off, non-finite and far-off inputs included; and from
+    directions. 2¹⁴ random samples a case, the edge cases first (the host loop is scalar)."""
+    from pipeline.reference import layer_sizes
+
+    n = 1 << 14
+    uv, h2, d2 = _edge_inputs(n, seed=hidden)
+    for space in ("linear", "log1p", "sqrt"):
+        exp = random_export(tmp_path / space, seed=hidden, resolution=16, hd_resolution=8,
+                            output_space=space, sizes=layer_sizes(hidden))
+        ems = {False: emu.load(exp), True: emu.load(exp, synthesis=True)}
+        cases = [(p, kernel.pack_inputs(uv, h2, d2, p)) for p in kernel.PACKINGS]
+        dirs = _edge_directions(seed=hidden, n=n)
+        cases.append(("dirs", kernel.pack_directions(*dirs)))
+        for packing, packed in cases:
+            kernel.write_input(tmp_path / "in.qtpin", packed)
+            for dequant in emu.DEQUANTS:
+                for synth in (False, True):
+                    args = ["--export", exp, "--input", tmp_path / "in.qtpin", "--output",
+                            tmp_path / "out.qtpout", "--dequant", dequant, "--host"]
+                    args += ["--synthesis"] * synth + ["--lift", ems[False].lift] * (packing == "dirs")
+                    r = _run(binary, *args)
+                    assert r.returncode == 0, r.stderr
+                    got = kernel.read_output(tmp_path / "out.qtpout")
+                    if packing == "dirs":
+                        want = ems[synth].evaluate(*dirs, dequant=dequant)
+                    else:
+                        want = ems[synth].infer(*kernel.unpack_inputs(packed), dequant=dequant)
+                    same = got.view(np.uint32) == want.view(np.uint32)
+                    assert same.all(), (space, packing, dequant, synth, np.flatnonzero(~same.all(1))[:5])
+    r = _run(binary, "--export", exp, "--input", tmp_path / "in.qtpin", "--output", tmp_path / "o",
+             "--host", "--kernel", "mma", "--lift", "orthographic")
+    assert r.returncode == 2 and "no host model" in r.stderr
