@@ -52,14 +52,16 @@ def build_shell_cuda(force: bool = False, archs=CUDA_ARCHS, output: Path | None 
 
 
 def build_cuda(force: bool = False, archs=CUDA_ARCHS, output: Path | None = None,
-               compile_check: bool = False) -> Path:
+               compile_check: bool = False, defines=()) -> Path:
     """The host program for `archs` (default: all three, at build/infer_cuda/qtp_infer), or
     for fewer archs at `output` (a compile check that costs a third per arch left out). With
     compile_check, one instance of each kernel (width 32, half, synthesis: every branch of the
-    source compiled and warning-checked, nothing else); its --dry-run works for any export."""
-    if tuple(archs) == CUDA_ARCHS and output is None and not compile_check:
+    source compiled and warning-checked, nothing else); its --dry-run and --host work for any
+    export (the host paths hold every width). defines: extra -D macros (a test build)."""
+    if tuple(archs) == CUDA_ARCHS and output is None and not compile_check and not defines:
         return CUDA.build(force)
-    flags = cuda_flags(archs) + (("-DQTP_COMPILE_CHECK=1",) if compile_check else ())
+    flags = (cuda_flags(archs) + (("-DQTP_COMPILE_CHECK=1",) if compile_check else ())
+             + tuple(f"-D{d}" for d in defines))
     target = NativeTarget(CUDA.name, Path(output) if output else CUDA.output, CUDA.compiled,
                           CUDA.sources, flags, "nvcc")
     return target.build(force)

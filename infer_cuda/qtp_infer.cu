@@ -12,10 +12,12 @@
 // --decode-out (with --dry-run) writes the decoded float32 inputs [n][6], decoded on the host by
 // the kernel's own decode_input, for a byte comparison with infer_cuda/kernel.py's unpack_inputs.
 // --dry-run loads and checks every file and prints a JSON summary without touching the GPU.
-// --host (with --input/--output, --kernel dp4a) runs the dp4a kernel's per-sample code,
-// qtp::infer_sample compiled for the host with host __dp4a and intrinsics (qtp_device.cuh), on
-// this machine's CPU, sample by sample: the kernel's arithmetic checked byte for byte against the
-// emulator where no GPU is. Every width, dequant and synthesis variant is instantiated for it.
+// --host (with --input/--output) runs the kernel's code on this machine's CPU: dp4a, its
+// per-sample qtp::infer_sample compiled for the host with host __dp4a and intrinsics
+// (qtp_device.cuh), sample by sample; mma, a warp of 32 samples at a time, each lane's features
+// and stores by the kernel's functions and the warp's mma.sync by a host model written from the
+// PTX ISA's fragment table (qtp_mma.cuh). The kernels' arithmetic is checked byte for byte against
+// the emulator where no GPU is. Every width, dequant and synthesis variant is instantiated for it.
 #include <cuda_fp16.h>
 #include <cuda_runtime.h>
 
@@ -371,25 +373,69 @@ void host_samples(const HostCtx& c, const uint8_t* in, int packing, int lift, ui
     }
 }
 
-template <int HID>
-void host_width(const HostCtx& c, bool half, bool synth, const uint8_t* in, int packing, int lift, uint64_t n,
-                float* out) {
-    if (half) {
-        if (synth) host_samples<HID, true, true>(c, in, packing, lift, n, out);
-        else host_samples<HID, true, false>(c, in, packing, lift, n, out);
-    } else {
-        if (synth) host_samples<HID, false, true>(c, in, packing, lift, n, out);
-        else host_samples<HID, false, false>(c, in, packing, lift, n, out);
+// The mma kernel on the host, a warp of 32 samples at a time: each lane's features and stores as
+// the kernel's (the same functions), the warp's mma by the host model of the PTX ISA's layout.
+template <int HID, bool HALF, bool SYNTH>
+void host_mma_samples(const HostCtx& c, const uint8_t* in, int packing, int lift, uint64_t n, float* out) {
+    using M = qtp::MmaNet<HID>;
+    using N = qtp::Net<HID>;
+    std::vector<uint32_t> w(M::kWords);
+    const int* words = c.words.data();
+    qtp::load_padded_host(words + N::kWordOffset0, HID, qtp::kIn / 4, HID, M::kK0, w.data() + M::kW0);
+    qtp::load_padded_host(words + N::kWordOffset1, HID, HID / 4, HID, M::kKH, w.data() + M::kW1);
+    qtp::load_padded_host(words + N::kWordOffset2, HID, HID / 4, HID, M::kKH, w.data() + M::kW2);
+    qtp::load_padded_host(words + N::kWordOffset3, qtp::kOut, HID / 4, M::kOutPad, M::kKH, w.data() + M::kW3);
+    std::vector<uint32_t> a(32 * M::kRow), b(32 * M::kRow);
+    const long long nn = static_cast<long long>(n);
+    const qtp::Params& prm = c.prm;
+    for (long long base = 0; base < nn; base += 32) {
+        std::fill(a.begin(), a.end(), 0u);
+        std::fill(b.begin(), b.end(), 0u);
+        for (int lane = 0; lane < 32; ++lane) {
+            float in6[6] = {0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f};
+            if (base + lane < nn) qtp::decode_input(in + (base + lane) * qtp::record_bytes(packing), packing, lift, in6);
+            uint32_t q0[qtp::kIn / 4];
+            qtp::feature_words<SYNTH>(in6, c.p[0], c.p[1], c.p[2], prm, c.sy, q0);
+            for (int g = 0; g < qtp::kIn / 4; ++g) a[lane * M::kRow + g] = q0[g];
+        }
+        unsigned char* ba = reinterpret_cast<unsigned char*>(a.data());
+        unsigned char* bb = reinterpret_cast<unsigned char*>(b.data());
+        qtp::mma_layer_host<M::kKT0, HID / 8, M::kRow, HALF, false>(a.data(), w.data() + M::kW0, prm.deq[0],
+                                                                     prm.inv_s_in[1], bb, prm, out, base, nn);
+        qtp::mma_layer_host<M::kKTH, HID / 8, M::kRow, HALF, false>(b.data(), w.data() + M::kW1, prm.deq[1],
+                                                                     prm.inv_s_in[2], ba, prm, out, base, nn);
+        qtp::mma_layer_host<M::kKTH, HID / 8, M::kRow, HALF, false>(a.data(), w.data() + M::kW2, prm.deq[2],
+                                                                     prm.inv_s_in[3], bb, prm, out, base, nn);
+        qtp::mma_layer_host<M::kKTH, 1, M::kRow, HALF, true>(b.data(), w.data() + M::kW3, 0.0f, 0.0f, nullptr, prm,
+                                                              out, base, nn);
     }
 }
 
-void host_run(const qtp_host::HostModel& m, bool half, bool synth, const uint8_t* in, int packing, int lift,
-              uint64_t n, float* out) {
+template <int HID, bool HALF, bool SYNTH>
+void host_kernel(const HostCtx& c, bool mma, const uint8_t* in, int packing, int lift, uint64_t n, float* out) {
+    if (mma) host_mma_samples<HID, HALF, SYNTH>(c, in, packing, lift, n, out);
+    else host_samples<HID, HALF, SYNTH>(c, in, packing, lift, n, out);
+}
+
+template <int HID>
+void host_width(const HostCtx& c, bool half, bool synth, bool mma, const uint8_t* in, int packing, int lift,
+                uint64_t n, float* out) {
+    if (half) {
+        if (synth) host_kernel<HID, true, true>(c, mma, in, packing, lift, n, out);
+        else host_kernel<HID, true, false>(c, mma, in, packing, lift, n, out);
+    } else {
+        if (synth) host_kernel<HID, false, true>(c, mma, in, packing, lift, n, out);
+        else host_kernel<HID, false, false>(c, mma, in, packing, lift, n, out);
+    }
+}
+
+void host_run(const qtp_host::HostModel& m, bool half, bool synth, bool mma, const uint8_t* in, int packing,
+              int lift, uint64_t n, float* out) {
     const HostCtx c = host_context(m);
     switch (m.sizes[1]) {
-        case 16: host_width<16>(c, half, synth, in, packing, lift, n, out); break;
-        case 32: host_width<32>(c, half, synth, in, packing, lift, n, out); break;
-        case 64: host_width<64>(c, half, synth, in, packing, lift, n, out); break;
+        case 16: host_width<16>(c, half, synth, mma, in, packing, lift, n, out); break;
+        case 32: host_width<32>(c, half, synth, mma, in, packing, lift, n, out); break;
+        case 64: host_width<64>(c, half, synth, mma, in, packing, lift, n, out); break;
         default: throw qtp_host::Error("hidden width " + std::to_string(m.sizes[1]) + " not instantiated");
     }
 }
@@ -445,13 +491,11 @@ int run(int argc, char** argv) {
     }
 
     if (a.host) {
-        if (a.kernel != "dp4a")
-            throw qtp_host::Error("--host runs the dp4a kernel's per-sample code; the mma kernel has no host model");
         if (!n_in) throw qtp_host::Error("--host needs --input and --output");
         std::vector<float> rgb(n_in * 3);
-        host_run(m, a.dequant == "half", a.synthesis, input.data(), packing, lift, n_in, rgb.data());
+        host_run(m, a.dequant == "half", a.synthesis, a.kernel == "mma", input.data(), packing, lift, n_in, rgb.data());
         qtp_host::write_output(a.output, rgb);
-        json += "  \"host\": true, \"kernel\": \"dp4a\"\n}\n";
+        json += "  \"host\": true, \"kernel\": \"" + a.kernel + "\"\n}\n";
         std::fputs(json.c_str(), stdout);
         return 0;
     }

@@ -31,8 +31,15 @@ __host__ __device__ constexpr int frag_a_row(int lane, int r) { return (lane >> 
 __host__ __device__ constexpr int frag_a_kword(int lane, int r) { return (lane & 3) + ((r & 2) ? 4 : 0); }
 __host__ __device__ constexpr int frag_b_col(int lane) { return lane >> 2; }
 __host__ __device__ constexpr int frag_b_kword(int lane, int r) { return (lane & 3) + (r ? 4 : 0); }
+#ifndef QTP_FRAG_SWAP_TEST
 __host__ __device__ constexpr int frag_c_row(int lane, int r) { return (lane >> 2) + ((r & 2) ? 8 : 0); }
 __host__ __device__ constexpr int frag_c_col(int lane, int r) { return 2 * (lane & 3) + (r & 1); }
+#else
+// The test suite's deliberately wrong layout (c1 and c2 swapped): the static_asserts below still
+// hold, and only the host model's bytes can tell.
+__host__ __device__ constexpr int frag_c_row(int lane, int r) { return (lane >> 2) + ((r & 1) ? 8 : 0); }
+__host__ __device__ constexpr int frag_c_col(int lane, int r) { return 2 * (lane & 3) + ((r & 2) ? 1 : 0); }
+#endif
 
 // Checked when this header compiles (make cuda, and the test suite's compile check): over the 32
 // lanes the registers cover each tile exactly once, and a few entries of the PTX table.
@@ -92,6 +99,31 @@ __device__ __forceinline__ void load_padded(const int* __restrict__ w, int out, 
     }
 }
 
+// The per-lane pieces of a layer, shared by the kernel (mma_layer) and the host model
+// (mma_layer_host): lane's A word r of tile (mt, kt), its B word r of tile (nt, kt), and the
+// store of its accumulator r of tile (mt, nt).
+template <int ROW>
+QTP_DEV uint32_t mma_a_word(const uint32_t* act_in, int lane, int mt, int kt, int r) {
+    return act_in[(16 * mt + frag_a_row(lane, r)) * ROW + 8 * kt + frag_a_kword(lane, r)];
+}
+
+template <int KT>
+QTP_DEV uint32_t mma_b_word(const uint32_t* W, int lane, int nt, int kt, int r) {
+    return W[(8 * nt + frag_b_col(lane)) * (8 * KT) + 8 * kt + frag_b_kword(lane, r)];
+}
+
+template <int ROW, bool HALF, bool LAST>
+QTP_DEV void mma_store(int acc, int lane, int mt, int nt, int r, float deq, float inv_s, unsigned char* act_out,
+                       const Params& prm, float* __restrict__ out, long long base, long long n) {
+    const int sample = 16 * mt + frag_c_row(lane, r), o = 8 * nt + frag_c_col(lane, r);
+    if (LAST) {
+        if (o < kOut && base + sample < n) out[3 * (base + sample) + o] = output_value(acc, prm);
+    } else {
+        // requantize gives [0, 127]: its byte is the int8 of the next layer's input.
+        act_out[sample * ROW * 4 + o] = static_cast<unsigned char>(requantize<HALF>(acc, deq, inv_s));
+    }
+}
+
 // One layer for the warp's 32 samples: act_in rows [32][kRow] words -> act_out rows (hidden: int8
 // of the requantized outputs) or rgb (last layer). KT: K tiles; NT: N tiles.
 template <int KT, int NT, int ROW, bool HALF, bool LAST>
@@ -105,28 +137,80 @@ __device__ __forceinline__ void mma_layer(const uint32_t* act_in, const uint32_t
 #pragma unroll
         for (int kt = 0; kt < KT; ++kt)
 #pragma unroll
-            for (int r = 0; r < 4; ++r)
-                a[kt][r] = act_in[(16 * mt + frag_a_row(lane, r)) * ROW + 8 * kt + frag_a_kword(lane, r)];
+            for (int r = 0; r < 4; ++r) a[kt][r] = mma_a_word<ROW>(act_in, lane, mt, kt, r);
 #pragma unroll
         for (int nt = 0; nt < NT; ++nt) {
             int c[4] = {0, 0, 0, 0};
-            const uint32_t* wn = W + (8 * nt + frag_b_col(lane)) * (8 * KT);
 #pragma unroll
             for (int kt = 0; kt < KT; ++kt)
-                mma_s8(c, a[kt], wn[8 * kt + frag_b_kword(lane, 0)], wn[8 * kt + frag_b_kword(lane, 1)]);
+                mma_s8(c, a[kt], mma_b_word<KT>(W, lane, nt, kt, 0), mma_b_word<KT>(W, lane, nt, kt, 1));
 #pragma unroll
-            for (int r = 0; r < 4; ++r) {
-                const int sample = 16 * mt + frag_c_row(lane, r), o = 8 * nt + frag_c_col(lane, r);
-                if (LAST) {
-                    if (o < kOut && base + sample < n) out[3 * (base + sample) + o] = output_value(c[r], prm);
-                } else {
-                    // requantize gives [0, 127]: its byte is the int8 of the next layer's input.
-                    act_out[sample * ROW * 4 + o] = static_cast<unsigned char>(requantize<HALF>(c[r], deq, inv_s));
-                }
-            }
+            for (int r = 0; r < 4; ++r)
+                mma_store<ROW, HALF, LAST>(c[r], lane, mt, nt, r, deq, inv_s, act_out, prm, out, base, n);
         }
     }
     __syncwarp();
+}
+
+// -- the host model (qtp_infer --host --kernel mma); host functions only ------------------------------------------
+// mma.sync.aligned.m16n8k32.row.col.s32.s8.s8.s32 for a whole warp, written from the PTX ISA's
+// table for .s8 (matrix fragments of mma.m16n8k32), not from frag_* above, so that a layout
+// wrong there gives wrong bytes here. g = lane >> 2, q = lane & 3; byte j of a word is k + j.
+//   A: a0 row g, k 4q; a1 row g+8, k 4q; a2 row g, k 16+4q; a3 row g+8, k 16+4q.
+//   B: b0 k 4q, column g; b1 k 16+4q, column g.
+//   C: c0 (g, 2q), c1 (g, 2q+1), c2 (g+8, 2q), c3 (g+8, 2q+1).
+inline void mma_s8_warp_model(int (&c)[32][4], const uint32_t (&a)[32][4], const uint32_t (&b)[32][2]) {
+    int A[16][32], B[32][8];
+    for (int lane = 0; lane < 32; ++lane) {
+        const int g = lane >> 2, q = lane & 3;
+        const int a_row[4] = {g, g + 8, g, g + 8}, a_k[4] = {4 * q, 4 * q, 16 + 4 * q, 16 + 4 * q};
+        for (int r = 0; r < 4; ++r)
+            for (int j = 0; j < 4; ++j) A[a_row[r]][a_k[r] + j] = static_cast<int8_t>(a[lane][r] >> (8 * j));
+        const int b_k[2] = {4 * q, 16 + 4 * q};
+        for (int r = 0; r < 2; ++r)
+            for (int j = 0; j < 4; ++j) B[b_k[r] + j][g] = static_cast<int8_t>(b[lane][r] >> (8 * j));
+    }
+    for (int lane = 0; lane < 32; ++lane) {
+        const int g = lane >> 2, q = lane & 3;
+        const int c_row[4] = {g, g, g + 8, g + 8}, c_col[4] = {2 * q, 2 * q + 1, 2 * q, 2 * q + 1};
+        for (int r = 0; r < 4; ++r) {
+            int sum = c[lane][r];
+            for (int k = 0; k < 32; ++k) sum += A[c_row[r]][k] * B[k][c_col[r]];
+            c[lane][r] = sum;
+        }
+    }
+}
+
+// mma_layer for a warp on the host: every lane's fragments, the warp's mma, every lane's stores.
+template <int KT, int NT, int ROW, bool HALF, bool LAST>
+void mma_layer_host(const uint32_t* act_in, const uint32_t* W, float deq, float inv_s, unsigned char* act_out,
+                    const Params& prm, float* out, long long base, long long n) {
+    for (int mt = 0; mt < 2; ++mt) {
+        uint32_t a[KT][32][4];
+        for (int kt = 0; kt < KT; ++kt)
+            for (int lane = 0; lane < 32; ++lane)
+                for (int r = 0; r < 4; ++r) a[kt][lane][r] = mma_a_word<ROW>(act_in, lane, mt, kt, r);
+        for (int nt = 0; nt < NT; ++nt) {
+            int c[32][4] = {};
+            for (int kt = 0; kt < KT; ++kt) {
+                uint32_t b[32][2];
+                for (int lane = 0; lane < 32; ++lane)
+                    for (int r = 0; r < 2; ++r) b[lane][r] = mma_b_word<KT>(W, lane, nt, kt, r);
+                mma_s8_warp_model(c, a[kt], b);
+            }
+            for (int lane = 0; lane < 32; ++lane)
+                for (int r = 0; r < 4; ++r)
+                    mma_store<ROW, HALF, LAST>(c[lane][r], lane, mt, nt, r, deq, inv_s, act_out, prm, out, base, n);
+        }
+    }
+}
+
+// load_padded on the host.
+inline void load_padded_host(const int* w, int out, int in_words, int n_pad, int k_pad, uint32_t* dst) {
+    for (int i = 0; i < n_pad * k_pad; ++i) {
+        const int o = i / k_pad, g = i % k_pad;
+        dst[i] = (o < out && g < in_words) ? static_cast<uint32_t>(w[o * in_words + g]) : 0u;
+    }
 }
 
 }  // namespace qtp

@@ -286,31 +286,26 @@ def test_gpu_check_says_no_gpu(tmp_path, capsys):
     assert "no NVIDIA GPU" in capsys.readouterr().err and not (tmp_path / "g.json").exists()
 
 
-@needs_nvcc
-@pytest.mark.parametrize("hidden", (16, 32, 64))
-def test_host_compiled_kernel_path_equals_emulator(binary, tmp_path, hidden):
-    """qtp_infer --host: the dp4a kernel's per-sample code (qtp::infer_sample: feature fetch,
-    quantize, the dp4a layers with a host __dp4a of PTX semantics, requantize, decode, the
-    synthesis fetch) compiled for the CPU gives the emulator's bytes for every output space,
-    packing, dequant and synthesis on or off, non-finite and far-off inputs included; and from
-    directions. 2¹⁴ random samples a case, the edge cases first (the host loop is scalar)."""
+def _host_cases(binary, tmp_path, hidden, which, n=1 << 14, spaces=("linear", "log1p", "sqrt")):
+    """Every output space, packing (and directions), dequant and synthesis on/off through
+    `qtp_infer --host --kernel which`: the cases whose bytes differ from the emulator's."""
     from pipeline.reference import layer_sizes
 
-    n = 1 << 14
     uv, h2, d2 = _edge_inputs(n, seed=hidden)
-    for space in ("linear", "log1p", "sqrt"):
+    dirs = _edge_directions(seed=hidden, n=n)
+    bad = []
+    for space in spaces:
         exp = random_export(tmp_path / space, seed=hidden, resolution=16, hd_resolution=8,
                             output_space=space, sizes=layer_sizes(hidden))
         ems = {False: emu.load(exp), True: emu.load(exp, synthesis=True)}
         cases = [(p, kernel.pack_inputs(uv, h2, d2, p)) for p in kernel.PACKINGS]
-        dirs = _edge_directions(seed=hidden, n=n)
         cases.append(("dirs", kernel.pack_directions(*dirs)))
         for packing, packed in cases:
             kernel.write_input(tmp_path / "in.qtpin", packed)
             for dequant in emu.DEQUANTS:
                 for synth in (False, True):
                     args = ["--export", exp, "--input", tmp_path / "in.qtpin", "--output",
-                            tmp_path / "out.qtpout", "--dequant", dequant, "--host"]
+                            tmp_path / "out.qtpout", "--dequant", dequant, "--host", "--kernel", which]
                     args += ["--synthesis"] * synth + ["--lift", ems[False].lift] * (packing == "dirs")
                     r = _run(binary, *args)
                     assert r.returncode == 0, r.stderr
@@ -319,8 +314,32 @@ def test_host_compiled_kernel_path_equals_emulator(binary, tmp_path, hidden):
                         want = ems[synth].evaluate(*dirs, dequant=dequant)
                     else:
                         want = ems[synth].infer(*kernel.unpack_inputs(packed), dequant=dequant)
-                    same = got.view(np.uint32) == want.view(np.uint32)
-                    assert same.all(), (space, packing, dequant, synth, np.flatnonzero(~same.all(1))[:5])
-    r = _run(binary, "--export", exp, "--input", tmp_path / "in.qtpin", "--output", tmp_path / "o",
-             "--host", "--kernel", "mma", "--lift", "orthographic")
-    assert r.returncode == 2 and "no host model" in r.stderr
+                    if not np.array_equal(got.view(np.uint32), want.view(np.uint32)):
+                        bad.append((space, packing, dequant, synth))
+    return bad
+
+
+@needs_nvcc
+@pytest.mark.parametrize("which", kernel.KERNELS)
+@pytest.mark.parametrize("hidden", (16, 32, 64))
+def test_host_compiled_kernel_path_equals_emulator(binary, tmp_path, hidden, which):
+    """qtp_infer --host: the kernels' code compiled for the CPU gives the emulator's bytes for
+    every output space, packing, dequant and synthesis on or off, non-finite and far-off inputs
+    included, and from directions; 2¹⁴ samples a case (not a whole number of warps: the edge
+    cases first). dp4a: its per-sample qtp::infer_sample (feature fetch, quantize, the layers with
+    a host __dp4a of PTX semantics, requantize, decode, the synthesis fetch). mma: a warp at a
+    time, the lanes' fragments gathered and stored by the kernel's functions, the warp's mma.sync
+    by a host model written from the PTX ISA's fragment table."""
+    assert _host_cases(binary, tmp_path, hidden, which, n=(1 << 14) + 5) == []
+
+
+@needs_nvcc
+def test_a_wrong_fragment_layout_fails_on_the_cpu(tmp_path):
+    """A test build whose C fragment swaps c1 and c2 (QTP_FRAG_SWAP_TEST: rows and columns of
+    the accumulator exchanged, which the header's static_asserts do not see) must give the wrong
+    bytes through the mma host model, and the dp4a path, which has no fragments, the right ones."""
+    swapped = build.build_cuda(archs=("90",), output=tmp_path / "swap" / "qtp_infer", compile_check=True,
+                               defines=("QTP_FRAG_SWAP_TEST=1",))
+    wrong = _host_cases(swapped, tmp_path, 32, "mma", n=600, spaces=("linear",))
+    assert len(wrong) == 16, wrong                          # every case of the mma path
+    assert _host_cases(swapped, tmp_path, 32, "dp4a", n=600, spaces=("linear",)) == []
