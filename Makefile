@@ -13,7 +13,7 @@ BUILD    := $(or $(BTF_BUILD),build)
 FORCED    = $(if $(and $(filter 1 yes true,$(FORCE)),$(filter $@ all,$(MAKECMDGOALS))),--force)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup names import ray-bench renderers-bench render synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy mirror verify clean
+.PHONY: help setup names import ray-bench renderers-bench render synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy mirror verify clean gpu-check-dry
 
 # A stage's target fails with a message until its module exists.
 define stage
@@ -90,6 +90,9 @@ cuda: $(READY) ## build the CUDA kernels, their host program and the shell trace
 
 gpu-check: $(READY) ## on a machine with an NVIDIA GPU: kernel vs emulator and shell tracer bytes, timings
 	bash infer_cuda/gpu_check.sh
+
+gpu-check-dry: $(READY) ## no GPU: gpu_check.sh's comparisons through the CUDA programs' --host mode (the kernels' code on the CPU)
+	bash infer_cuda/gpu_check.sh --host --out $(BUILD)/benchmarks/gpu_check_host.json
 
 benchmarks: synth ## renderer, training and inference benchmarks (JSON and Markdown tables in build/benchmarks/)
 	$(PY) -m bench.synth_bench --profile $(PROFILE) --material $(MATERIAL) --build-dir $(BUILD)

@@ -3,7 +3,13 @@ compiled emulator byte for byte, both kernels (dp4a and tensor-core mma), on ran
 values), from network inputs in each packing and from directions,
 with U tiled and with U synthesized (docs/synthesis.md), and CUDA-event timings of
 1920x1080 and 3840x2160 frames for both dequant variants, without and with synthesis.
-Writes one JSON (default build/benchmarks/gpu_check.json)."""
+Writes one JSON (default build/benchmarks/gpu_check.json), after each part, so that a check cut
+short still leaves the comparisons made so far; the timings come after every comparison.
+
+The CUDA programs are built for the GPU found (nvidia-smi's compute capability) and nothing
+else, into build/infer_cuda/*_sm<cc>. `--host` (make gpu-check-dry) runs the same comparisons
+where no GPU is, through the programs' --host mode (the kernels' code on the CPU) of an sm_90
+compile-check build, with fewer samples and no timings: it tests this script itself."""
 from __future__ import annotations
 
 import argparse
@@ -23,6 +29,9 @@ from pipeline.io import write_json_atomic
 from pipeline.reference import network_inputs, texel_uv
 
 
+RUN = {"host": False, "exe": None, "shell_exe": None}   # set by main: the programs and the mode
+
+
 def compare(export: Path, six: tuple, repeats: int) -> dict:
     """Kernel against the compiled emulator for each input packing, dequant variant and (format
     2) with synthesis; six = (uv, h2, d2) float32, packed here in each packing."""
@@ -36,7 +45,8 @@ def compare(export: Path, six: tuple, repeats: int) -> dict:
                 want = em.infer(*kernel.unpack_inputs(packed), dequant=dq)
                 for kname in kernel.KERNELS:
                     rgb, info = kernel.run_kernel(export, packed, dequant=dq, repeats=repeats, warmup=1,
-                                                  synthesis=synth, kernel=kname)
+                                                  synthesis=synth, kernel=kname, host=RUN["host"],
+                                                  exe=RUN["exe"])
                     out[f"{kname}_{packing}_{dq}" + ("_synthesis" if synth else "")] = _agreement(rgb, want, info)
     return out
 
@@ -60,7 +70,8 @@ def compare_directions(export: Path, uv: np.ndarray, wo: np.ndarray, wi: np.ndar
             want = em.evaluate(uv, wo, wi, dequant=dq)
             for kname in kernel.KERNELS:
                 rgb, info = kernel.run_kernel(export, packed, dequant=dq, repeats=repeats, warmup=1,
-                                              synthesis=synth, lift=em.lift, kernel=kname)
+                                              synthesis=synth, lift=em.lift, kernel=kname,
+                                              host=RUN["host"], exe=RUN["exe"])
                 out[f"{kname}_dirs_{dq}" + ("_synthesis" if synth else "")] = _agreement(rgb, want, info)
     return out
 
@@ -90,14 +101,17 @@ def shell_check(repeats: int) -> dict:
     h = sum(rng.normal() * np.sin(2 * np.pi * (kx * x + ky * y) + rng.uniform(0, 6.3))
             for kx, ky in rng.integers(1, 9, (12, 2)))
     h = ((h - h.min()) / (h.max() - h.min()) * 0.05).astype(np.float32)
-    cam = Camera("perspective", (1.8, 1.2, 0.35), (0.5, 0.5, 0.0), fov=40.0, pixels=(1920, 1080))
+    pixels = (320, 180) if RUN["host"] else (1920, 1080)
+    cam = Camera("perspective", (1.8, 1.2, 0.35), (0.5, 0.5, 0.0), fov=40.0, pixels=pixels)
     o, d = cam.rays()
-    program = build.build_shell_cuda()
+    program = RUN["shell_exe"] or build.build_shell_cuda()
+    host = RUN["host"]
+    repeats = 0 if host else repeats
     out = {}
     for coarse in (True, False):
         want = shell.trace(h, float(h.max()), o, d, coarse=coarse, backend="compiled")
         got, timing = shell.run_cuda(program, h, float(h.max()), o, d, coarse=coarse,
-                                     repeats=repeats)
+                                     repeats=repeats, host=host)
         differ = ~_same_rays(want, got)
         out["two_level" if coarse else "fine_only"] = {
             **timing, "differing_rays": int(differ.sum()), "hit_share": float(want.hit.mean()),
@@ -114,18 +128,18 @@ def shell_check(repeats: int) -> dict:
             want = shell.trace(h8, float(h8.max()), o, d, coarse=coarse, backend="compiled",
                                surface=surf)
             got, timing = shell.run_cuda(program, h8, float(h8.max()), o, d, coarse=coarse,
-                                         repeats=repeats, surface=surf)
+                                         repeats=repeats, surface=surf, host=host)
             out[f"{name}_{'two_level' if coarse else 'fine_only'}"] = {
                 **timing, "differing_rays": int((~_same_rays(want, got)).sum()),
                 "hit_share": float(want.hit.mean()), "fine_steps_per_ray": float(want.fine_steps.mean())}
     # The cylinder scene: a camera across its axis, the same height field.
     cyl = shell.Cylinder()
-    cam = Camera("perspective", (0.5, -2.0, 0.6), (0.5, 0.0, 0.0), fov=40.0, pixels=(1920, 1080))
+    cam = Camera("perspective", (0.5, -2.0, 0.6), (0.5, 0.0, 0.0), fov=40.0, pixels=pixels)
     o, d = cam.rays()
     for coarse in (True, False):
         want = shell.trace_cylinder(h, float(h.max()), o, d, cyl, coarse=coarse, backend="compiled")
         got, timing = shell.run_cuda(program, h, float(h.max()), o, d, coarse=coarse,
-                                     repeats=repeats, tiles_around=cyl.tiles_around)
+                                     repeats=repeats, tiles_around=cyl.tiles_around, host=host)
         out["cylinder_two_level" if coarse else "cylinder_fine_only"] = {
             **timing, "differing_rays": int((~_same_rays(want, got)).sum()),
             "hit_share": float(want.hit.mean()), "fine_steps_per_ray": float(want.fine_steps.mean())}
@@ -140,30 +154,76 @@ def _same_rays(a, b) -> np.ndarray:
             & (a.fine_steps == b.fine_steps) & (a.coarse_steps == b.coarse_steps))
 
 
+def compute_capability() -> str | None:
+    """The first GPU's compute capability as nvcc's arch digits ("90"), from nvidia-smi."""
+    import shutil
+    import subprocess
+
+    smi = shutil.which("nvidia-smi")
+    if not smi:
+        return None
+    r = subprocess.run([smi, "--query-gpu=compute_cap", "--format=csv,noheader"], capture_output=True,
+                       text=True, timeout=30)
+    cap = r.stdout.strip().splitlines()[0].strip() if r.returncode == 0 and r.stdout.strip() else ""
+    return cap.replace(".", "") if cap.replace(".", "").isdigit() else None
+
+
+def build_programs(host: bool, folder: Path) -> dict:
+    """The two CUDA programs for this check: for the GPU's own arch only, or (host) an sm_90
+    compile-check build; with the build's wall time."""
+    import time
+
+    from infer_cuda import build
+
+    t0 = time.perf_counter()
+    if host:
+        exe = build.build_cuda(archs=("90",), output=folder / "qtp_infer", compile_check=True)
+        shell_exe = build.build_shell_cuda(archs=("90",), output=folder / "qtp_shell")
+        arch = "90 (compile check, --host)"
+    else:
+        cc = compute_capability() or "90"
+        out = REPO_ROOT / "build" / "infer_cuda"
+        exe = build.build_cuda(archs=(cc,), output=out / f"qtp_infer_sm{cc}")
+        shell_exe = build.build_shell_cuda(archs=(cc,), output=out / f"qtp_shell_sm{cc}")
+        arch = cc
+    return {"exe": exe, "shell_exe": shell_exe, "arch": arch, "build_s": time.perf_counter() - t0}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.gpu_check", description=__doc__)
     ap.add_argument("--export", default=None, help="export folder (default: a seeded synthetic one)")
-    ap.add_argument("--random", type=int, default=1 << 22, help="random 6D inputs compared")
-    ap.add_argument("--heldout-pairs", type=int, default=16)
+    ap.add_argument("--random", type=int, default=None,
+                    help="random 6D inputs compared (default 2^22; 4096 with --host)")
+    ap.add_argument("--heldout-pairs", type=int, default=None, help="default 16; 1 with --host")
     ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--host", action="store_true",
+                    help="no GPU: run the kernels' code on the CPU (qtp_infer --host), no timings")
     ap.add_argument("--out", default=str(REPO_ROOT / "build" / "benchmarks" / "gpu_check.json"))
     args = ap.parse_args(argv)
-    if not kernel.gpu_available():
-        print("gpu_check: no NVIDIA GPU visible (nvidia-smi -L); nothing to check here", file=sys.stderr)
+    if not args.host and not kernel.gpu_available():
+        print("gpu_check: no NVIDIA GPU visible (nvidia-smi -L); nothing to check here "
+              "(--host runs the comparisons on the CPU)", file=sys.stderr)
         return 3
+    n_random = args.random if args.random is not None else (4096 if args.host else 1 << 22)
+    n_heldout = args.heldout_pairs if args.heldout_pairs is not None else (1 if args.host else 16)
+    res_plane = 32 if args.host else 128
     with tempfile.TemporaryDirectory(prefix="gpu-check-") as tmp:
+        progs = build_programs(args.host, Path(tmp))
+        RUN.update(host=args.host, exe=progs["exe"], shell_exe=progs["shell_exe"])
+        res = {"mode": "host (the kernels' code on the CPU)" if args.host else "gpu",
+               "arch": progs["arch"], "build_s": progs["build_s"], "exports": {}}
+        write_json_atomic(args.out, res)
         exports = {}
         if args.export:
             exports["given"] = Path(args.export)
-        exports["synthetic_linear"] = random_export(Path(tmp) / "lin", seed=1, resolution=128, hd_resolution=50)
-        exports["synthetic_log1p"] = random_export(Path(tmp) / "log", seed=2, resolution=128, hd_resolution=50,
+        exports["synthetic_linear"] = random_export(Path(tmp) / "lin", seed=1, resolution=res_plane, hd_resolution=50)
+        exports["synthetic_log1p"] = random_export(Path(tmp) / "log", seed=2, resolution=res_plane, hd_resolution=50,
                                                    output_space="log1p")
-        exports["synthetic_sqrt"] = random_export(Path(tmp) / "sqrt", seed=3, resolution=128, hd_resolution=50,
+        exports["synthetic_sqrt"] = random_export(Path(tmp) / "sqrt", seed=3, resolution=res_plane, hd_resolution=50,
                                                   output_space="sqrt")
         rng = np.random.default_rng(0)
-        res = {"exports": {}}
         for name, ex in exports.items():
-            n = args.random
+            n = n_random
             # uv over several tiles, square coordinates slightly outside [0,1] (clamped), a few
             # non-finite values and poles.
             six = [rng.uniform(-4, 4, (n, 2)).astype(np.float32), rng.uniform(-0.05, 1.05, (n, 2)).astype(np.float32),
@@ -174,24 +234,29 @@ def main(argv=None) -> int:
             wo = rng.normal(size=(n, 3)).astype(np.float32)
             wi = rng.normal(size=(n, 3)).astype(np.float32)
             so, si = special_direction_pairs()
-            wo[:len(so)], wi[:len(si)] = so, si
+            k = min(len(so), n)
+            wo[:k], wi[:k] = so[:k], si[:k]
             res["exports"][name] = {
                 "random": compare(ex, tuple(six), args.repeats),
                 "directions": compare_directions(ex, six[0], wo, wi, args.repeats),
-                "heldout": compare(ex, heldout_inputs(ex, args.heldout_pairs, emu.load(ex).model.plane_u.shape[1], 7),
+                "heldout": compare(ex, heldout_inputs(ex, n_heldout, emu.load(ex).model.plane_u.shape[1], 7),
                                    args.repeats),
             }
-        small = kernel.pack_inputs(*(a[:1024] for a in six))
-        _, info = kernel.run_kernel(exports["synthetic_linear"], small, repeats=args.repeats, warmup=3,
-                                    frames="1920x1080,3840x2160", lift=emu.load(exports["synthetic_linear"]).lift)
-        res["frames"] = info.get("frames")
-        res["device"] = info.get("device")
-        res["sm"] = info.get("sm")
+            write_json_atomic(args.out, res)
         res["shell_tracer"] = shell_check(args.repeats)
         res["total_differing_values"] = sum(r["differing_values"] for e in res["exports"].values()
                                             for v in e.values() for r in v.values()) \
             + res["shell_tracer"]["differing_rays"]
-    write_json_atomic(args.out, res)
+        write_json_atomic(args.out, res)
+        if not args.host:                       # the timings, after every comparison
+            small = kernel.pack_inputs(*(a[:1024] for a in six))
+            _, info = kernel.run_kernel(exports["synthetic_linear"], small, repeats=args.repeats, warmup=3,
+                                        frames="1920x1080,3840x2160", lift=emu.load(exports["synthetic_linear"]).lift,
+                                        exe=RUN["exe"])
+            res["frames"] = info.get("frames")
+            res["device"] = info.get("device")
+            res["sm"] = info.get("sm")
+            write_json_atomic(args.out, res)
     print(json.dumps(res, indent=2))
     return 0 if res["total_differing_values"] == 0 else 1
 

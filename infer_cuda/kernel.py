@@ -139,9 +139,11 @@ def gpu_available() -> bool:
     return r.returncode == 0 and "GPU" in r.stdout
 
 
-def run_binary(args, timeout: float = 600) -> dict:
-    from infer_cuda.build import build_cuda
-    exe = build_cuda()
+def run_binary(args, timeout: float = 600, exe=None) -> dict:
+    """Run the host program (`exe`, default the three-arch build) with args; its JSON."""
+    if exe is None:
+        from infer_cuda.build import build_cuda
+        exe = build_cuda()
     r = subprocess.run([str(exe), *map(str, args)], capture_output=True, text=True, timeout=timeout)
     if r.returncode != 0:
         raise KernelError(f"{exe} {' '.join(map(str, args))}: exit {r.returncode}: {r.stderr.strip()}")
@@ -150,10 +152,12 @@ def run_binary(args, timeout: float = 600) -> dict:
 
 def run_kernel(export_folder, packed: np.ndarray, dequant: str = "fp32", repeats: int = 5, warmup: int = 1,
                frames: str = "", synthesis: bool = False, lift: str | None = None,
-               kernel: str = "dp4a") -> tuple[np.ndarray, dict]:
+               kernel: str = "dp4a", host: bool = False, exe=None) -> tuple[np.ndarray, dict]:
     """Kernel outputs [N,3] float32 for packed inputs (pack_inputs or pack_directions), and the
     program's JSON (timings). synthesis: U synthesized from the export's own tables (format 2).
-    lift: the export's, for the dirs packing (and its timing frames). kernel: one of KERNELS."""
+    lift: the export's, for the dirs packing (and its timing frames). kernel: one of KERNELS.
+    host: the kernel's code on this CPU (qtp_infer --host: no GPU, no timings, no frames).
+    exe: the host program to run (default: the three-arch build)."""
     if kernel not in KERNELS:
         raise ValueError(f"kernel {kernel!r} is not one of {', '.join(KERNELS)}")
     with tempfile.TemporaryDirectory(prefix="qtp-kernel-") as tmp:
@@ -168,5 +172,7 @@ def run_kernel(export_folder, packed: np.ndarray, dequant: str = "fp32", repeats
         if lift is not None:
             args += ["--lift", lift]
         args += ["--kernel", kernel]
-        info = run_binary(args)
+        if host:
+            args.append("--host")
+        info = run_binary(args, exe=exe)
         return read_output(out), info
