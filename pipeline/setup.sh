@@ -52,6 +52,11 @@ fi
 say "installing requirements.txt"
 "${PIP[@]}" install -r requirements.txt
 
+# 4a. The project itself, editable (no dependencies: they are pinned above), so that a script
+#     run with .venv/bin/python imports neural_btf and the stages from any folder (docs/api.md).
+say "installing the project into .venv (editable)"
+"${PIP[@]}" install --no-deps --no-build-isolation -e .
+
 # 4b. Ray, for the ray executor (optional: the local executor runs without it).
 say "installing requirements-ray.txt"
 "${PIP[@]}" install -r requirements-ray.txt || say "ray could not be installed: pipeline.executor ray will be unavailable"
