@@ -55,7 +55,8 @@ say "installing requirements.txt"
 # 4a. The project itself, editable (no dependencies: they are pinned above), so that a script
 #     run with .venv/bin/python imports neural_btf and the stages from any folder (docs/api.md).
 say "installing the project into .venv (editable)"
-"${PIP[@]}" install --no-deps --no-build-isolation -e .
+# (setuptools warns that an editable install is one; PYTHONWARNINGS keeps that out of the log.)
+PYTHONWARNINGS=ignore "${PIP[@]}" install --no-deps --no-build-isolation -e .
 
 # 4b. Ray, for the ray executor (optional: the local executor runs without it).
 say "installing requirements-ray.txt"
