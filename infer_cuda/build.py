@@ -26,11 +26,12 @@ def cuda_flags(archs=CUDA_ARCHS) -> tuple:
 
 
 CPU = NativeTarget("compiled emulator", OUT_DIR / "libqtp_cpu.so", (HERE / "qtp_cpu.cpp",),
-                   (HERE / "qtp_cpu.cpp", HERE / "qtp_simd.h"))
+                   (HERE / "qtp_cpu.cpp", HERE / "qtp_simd.h", HERE / "qtp_synth_scalar.h"))
 SHELL_CPU = NativeTarget("compiled shell tracer", OUT_DIR / "libqtp_shell.so",
-                         (HERE / "shell_cpu.cpp",), (HERE / "shell_cpu.cpp", HERE / "shell_trace.h"))
+                         (HERE / "shell_cpu.cpp",),
+                         (HERE / "shell_cpu.cpp", HERE / "shell_trace.h", HERE / "qtp_synth_scalar.h"))
 SHELL_CUDA = NativeTarget("CUDA shell tracer", OUT_DIR / "qtp_shell", (HERE / "shell_trace.cu",),
-                          (HERE / "shell_trace.cu", HERE / "shell_trace.h"),
+                          (HERE / "shell_trace.cu", HERE / "shell_trace.h", HERE / "qtp_synth_scalar.h"),
                           flags=cuda_flags(), compiler="nvcc")
 CUDA = NativeTarget("CUDA host program", OUT_DIR / "qtp_infer", (HERE / "qtp_infer.cu",),
                     (HERE / "qtp_infer.cu", HERE / "qtp_device.cuh", HERE / "qtp_mma.cuh", HERE / "host_io.h"),

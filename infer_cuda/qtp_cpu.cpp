@@ -17,6 +17,8 @@
 
 #include <unistd.h>
 
+#include "qtp_synth_scalar.h"
+
 #if defined(__x86_64__) || defined(__i386__)
 // GCC 12's _mm512_undefined_ps() is written `__m512 __Y = __Y;`, which its own -Wuninitialized
 // flags once inlined; the value is never read (all lanes are written), so silence just that.
@@ -148,31 +150,7 @@ inline void fetch8(const float* plane, int rows, int cols, float s0, float s1, b
     }
 }
 
-// sin(pi x) for x in [0, 1], the fixed sequence of reference.qtp_sinpi.
-inline float qtp_sinpi(float x) {
-    const float one_minus = 1.0f - x;
-    const float r = one_minus < x ? one_minus : x;
-    const float s = r * r;
-    float p = -7.37043097615242e-3f;
-    p = p * s + 8.214588463306427e-2f;
-    p = p * s + -0.5992645025253296f;
-    p = p * s + 2.550163984298706f;
-    p = p * s + -5.167712688446045f;
-    p = p * s + 3.1415927410125732f;
-    return p * r;
-}
-
-inline uint32_t synth_hash(int32_t ix, int32_t iy, uint32_t lattice) {
-    uint32_t h = static_cast<uint32_t>(ix) * 0x9E3779B1u + static_cast<uint32_t>(iy) * 0x85EBCA77u +
-                 lattice * 0xC2B2AE3Du;
-    h ^= h >> 16;
-    h *= 0x7FEB352Du;
-    h ^= h >> 15;
-    h *= 0x846CA68Bu;
-    h ^= h >> 16;
-    return h;
-}
-
+// sin(pi x) and the tile hash are qtp_synth_scalar.h's, shared with the shell tracer.
 // U's 8 synthesized features at (u, v): reference.synth_fetch, the same order of operations.
 inline void synth_fetch8(const QtpModel& m, float u, float v, float out[8]) {
     const bool valid = finite(u) && finite(v);
@@ -186,8 +164,8 @@ inline void synth_fetch8(const QtpModel& m, float u, float v, float out[8]) {
     for (int k = 0; k < 2; ++k) {
         const float a0 = k ? t0 + 0.5f : t0, a1 = k ? t1 + 0.5f : t1;
         const float c0 = std::floor(a0), c1 = std::floor(a1);
-        w[k] = qtp_sinpi(a0 - c0) * qtp_sinpi(a1 - c1);
-        const uint32_t j = synth_hash(static_cast<int32_t>(c0), static_cast<int32_t>(c1), k) &
+        w[k] = qtp_synth::sinpi(a0 - c0) * qtp_synth::sinpi(a1 - c1);
+        const uint32_t j = qtp_synth::hash(static_cast<int32_t>(c0), static_cast<int32_t>(c1), k) &
                            static_cast<uint32_t>(m.synth_mask);
         fetch8(m.synth_g, m.rows[0], m.cols[0], fu + m.synth_off[2 * j], fv + m.synth_off[2 * j + 1], true,
                g[k]);

@@ -10,6 +10,8 @@
 #include <cstdint>
 #include <cstring>
 
+#include "qtp_synth_scalar.h"
+
 #ifdef __CUDACC__
 #define QTP_HD __host__ __device__ inline
 #else
@@ -102,31 +104,6 @@ QTP_HD float fetch_wrap1(const float* p, int64_t rows, int64_t cols, float s0, f
     return (valid && finite32(out)) ? out : 0.0f;
 }
 
-// reference.qtp_sinpi.
-QTP_HD float sinpi32(float x) {
-    const float one_minus = 1.0f - x;
-    const float r = one_minus < x ? one_minus : x;
-    const float s = r * r;
-    float p = -7.37043097615242e-3f;
-    p = p * s + 8.214588463306427e-2f;
-    p = p * s + -0.5992645025253296f;
-    p = p * s + 2.550163984298706f;
-    p = p * s + -5.167712688446045f;
-    p = p * s + 3.1415927410125732f;
-    return p * r;
-}
-
-// reference.synth_hash.
-QTP_HD uint32_t synth_hash(int32_t ix, int32_t iy, uint32_t lattice) {
-    uint32_t h = (uint32_t)ix * 0x9E3779B1u + (uint32_t)iy * 0x85EBCA77u + lattice * 0xC2B2AE3Du;
-    h ^= h >> 16;
-    h *= 0x7FEB352Du;
-    h ^= h >> 15;
-    h *= 0x846CA68Bu;
-    h ^= h >> 16;
-    return h;
-}
-
 // reference.synth_fetch for one channel: the synthesized height at (u, v) in periods.
 QTP_HD float synth_height(const Field& f, float u, float v) {
     const bool valid = finite32(u) && finite32(v);
@@ -140,8 +117,8 @@ QTP_HD float synth_height(const Field& f, float u, float v) {
     for (int k = 0; k < 2; ++k) {
         const float a0 = k ? t0 + 0.5f : t0, a1 = k ? t1 + 0.5f : t1;
         const float c0 = floorf(a0), c1 = floorf(a1);
-        w[k] = sinpi32(a0 - c0) * sinpi32(a1 - c1);
-        const uint32_t j = synth_hash((int32_t)c0, (int32_t)c1, (uint32_t)k) &
+        w[k] = qtp_synth::sinpi(a0 - c0) * qtp_synth::sinpi(a1 - c1);
+        const uint32_t j = qtp_synth::hash((int32_t)c0, (int32_t)c1, (uint32_t)k) &
                            (uint32_t)(f.n_offsets - 1);
         g[k] = fetch_wrap1(f.synth_g, f.r, f.r, fu + f.offsets[2 * j], fv + f.offsets[2 * j + 1]);
     }
