@@ -403,12 +403,12 @@ class RenderStage(Stage):
                        "traced": nr.render(evaluate, height, cam, wi, trace=True,
                                            shadows=rc.shadows, tracer=rc.tracer, surface=surf)}
             band = nr.silhouette_band(renders["traced"].mask, ref_mask, BAND)
+            n = cam.pixels[0] * cam.pixels[1]
             res = {}
             for kind, im in renders.items():
                 m = compare(im.rgb, im.mask, ref, ref_mask, band)
                 if name != "tiled":                 # no shading reference: the mask only
                     m = {key: m[key] for key in ("iou", "band_mask_agreement") if key in m}
-                n = cam.pixels[0] * cam.pixels[1]
                 m["seconds"] = im.seconds["total"]
                 if kind == "traced":
                     m["fine_steps_per_ray"] = im.fine_steps / n
@@ -567,7 +567,7 @@ def markdown(res: dict) -> str:
                          f"without (saving {cyl['cost']['coarse_saving']:.2f}×).\n")
     if res.get("surface"):
         srf = res["surface"]
-        rows = [{"surface": name, "render": kind, **{k: v for k, v in srf[name][kind].items()}}
+        rows = [{"surface": name, "render": kind, **srf[name][kind]}
                 for name in ("tiled", "synthesized") if name in srf for kind in ("flat", "traced")]
         parts += [f"## A large surface: {srf['periods']} exemplar periods across "
                   f"({srf['texels_across']} texels), tiled and synthesized\n",

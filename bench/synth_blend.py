@@ -27,7 +27,7 @@ from bench.results import commit, jsonable, machine, versions
 from infer_cuda import emulator as emu
 from pipeline import reference as ref
 from pipeline import synthesis as syn
-from pipeline.config import load_config
+from pipeline.config import build_root, load_config
 from pipeline.formats import export as ef
 from pipeline.io import write_json_atomic, write_text_atomic
 from pipeline.reference import network_inputs
@@ -70,23 +70,12 @@ def triangle_fetch(tabs: syn.Synthesis, uv: np.ndarray) -> np.ndarray:
     return (lut[ch, i0] * (1 - tt) + lut[ch, i1] * tt).astype(np.float32)
 
 
-def measure(model, em_tiled, feats_u, uv, h2, d2, size, periods, r, ref_img, dequant) -> dict:
-    c, rows, cols = model.plane_u.shape
-    a_out = [bs._norm_acf(feats_u[:, k].reshape(size, size)) for k in range(c)]
-    a_ex = [bs._norm_acf(model.plane_u[k]) for k in range(c)]
-    acf = [np.sqrt(np.mean(np.square(bs.acf_errors(a_out[k], a_ex[k], r, rows, cols))))
-           for k in range(c)]
-    out = {"acf_rmse_all": float(np.sqrt(np.mean(np.square(acf)))),
-           "repetition_score_u": bs.repetition_score(a_out, periods),
-           "w1_max": max(bs.w1_share(model.plane_u[k].reshape(-1), feats_u[:, k]) for k in range(c))}
-    if ref_img is not None:
-        f = em_tiled.features(uv, h2, d2)
-        f[:, 8:16] = feats_u
-        rgb = em_tiled.mlp(f, dequant).reshape(size, size, 3)
-        vs = bs.against_procedural(rgb, ref_img, periods, r)
-        out.update(render_acf_rmse_vs_procedural=vs["acf_rmse"], render_w1_vs_procedural=vs["w1_share"],
-                   repetition_score_image=bs.repetition_score([bs._norm_acf(bs.luminance(rgb))], periods))
-    return out
+def measure(model, em_tiled, a_ex, feats_u, uv, h2, d2, size, periods, r, ref_img, dequant) -> dict:
+    """make synthesize's candidate figures, the render made from these U features."""
+    f = em_tiled.features(uv, h2, d2)
+    f[:, 8:16] = feats_u
+    rgb = em_tiled.mlp(f, dequant).reshape(size, size, 3)
+    return bs.candidate_figures(model.plane_u, a_ex, feats_u, rgb, ref_img, size, periods, r)
 
 
 def main(argv=None) -> int:
@@ -95,11 +84,7 @@ def main(argv=None) -> int:
     ap.add_argument("--profile", default="default")
     args = ap.parse_args(argv)
     cfg = load_config(args.profile, material=args.material)
-    from pipeline.stage import StageContext  # noqa: F401  (the build layout)
-    import os
-    from pathlib import Path
-    root = Path(os.environ.get("BTF_BUILD", Path(__file__).resolve().parents[1] / "build"))
-    folder = root / args.profile / args.material
+    folder = build_root() / args.profile / args.material
     model = ef.load(folder / "export")
     sc = cfg.synthesize
     r = cfg.synth.resolution
@@ -113,6 +98,7 @@ def main(argv=None) -> int:
     ref_img, info = bs.procedural_reference(cfg, sc.periods, wo[0].astype(np.float64),
                                             wi[0].astype(np.float64))
     em = emu.Emulator(model, "compiled")
+    a_ex = [bs._norm_acf(ch) for ch in model.plane_u]
     rows = []
     for scale in bs.CHOICE_SCALES:
         for blend in ("two lattices", "triangle grid"):
@@ -124,7 +110,7 @@ def main(argv=None) -> int:
                     fu = emu.Emulator(model, "compiled", synthesis=tabs).features(uv, h2, d2)[:, 8:16]
                 else:
                     fu = triangle_fetch(tabs, uv)
-                per_seed.append(measure(model, em, fu, uv, h2, d2, size, sc.periods, r, ref_img,
+                per_seed.append(measure(model, em, a_ex, fu, uv, h2, d2, size, sc.periods, r, ref_img,
                                         cfg.infer.dequant))
             rows.append({"blend": blend, "tile_scale": scale, "fetches_per_sample": 2 if blend == "two lattices" else 3,
                          **{k: float(np.mean([q[k] for q in per_seed])) for k in per_seed[0]}})

@@ -241,6 +241,24 @@ CHOICE_SEEDS = (1, 2)              # added to synthesis.seed
 REPETITION_MARGIN = 0.1            # a candidate may repeat this much more than the reference
 
 
+def candidate_figures(plane_u, a_ex, feats_u, rgb, ref, size: int, periods: int, r: int) -> dict:
+    """The figures a candidate is chosen on: U's features [size², C] against the exemplar
+    (plane_u, its channels' ACFs a_ex): W1, autocovariance error over all channels, repetition
+    score; with the rendered patch rgb [size, size, 3] and the procedural reference, the render
+    against it and the render's repetition score."""
+    c, rows, cols = plane_u.shape
+    a_out = [_norm_acf(feats_u[:, k].reshape(size, size)) for k in range(c)]
+    acf = [np.sqrt(np.mean(np.square(acf_errors(a_out[k], a_ex[k], r, rows, cols)))) for k in range(c)]
+    out = {"acf_rmse_all": float(np.sqrt(np.mean(np.square(acf)))),
+           "repetition_score_u": repetition_score(a_out, periods),
+           "w1_max": max(w1_share(plane_u[k].reshape(-1), feats_u[:, k]) for k in range(c))}
+    if ref is not None:
+        vs = against_procedural(rgb, ref, periods, r)
+        out.update(render_acf_rmse_vs_procedural=vs["acf_rmse"], render_w1_vs_procedural=vs["w1_share"],
+                   repetition_score_image=repetition_score([_norm_acf(luminance(rgb))], periods))
+    return out
+
+
 def selection(model, cfg, h2, d2, ref=None) -> dict:
     """Tiling and every synthesized candidate (curve identity, steep or synthesis.curve) ×
     (tile scale in CHOICE_SCALES), each synthesized one on the validation seeds, averaged:
@@ -257,26 +275,14 @@ def selection(model, cfg, h2, d2, ref=None) -> dict:
     uv = patch_uv(size, sc.periods)
     h2v = np.ascontiguousarray(np.broadcast_to(h2[:1], uv.shape))
     d2v = np.ascontiguousarray(np.broadcast_to(d2[:1], uv.shape))
-    c, rows_u, cols_u = model.plane_u.shape
-    a_ex = [_norm_acf(model.plane_u[k]) for k in range(c)]
+    a_ex = [_norm_acf(ch) for ch in model.plane_u]
     ref_rep = repetition_score([_norm_acf(luminance(ref))], sc.periods) if ref is not None else None
 
     def measure(tabs) -> dict:
         em = emu.Emulator(model, "compiled", synthesis=tabs)
         feats = em.features(uv, h2v, d2v)[:, 8:16]
-        a_out = [_norm_acf(feats[:, k].reshape(size, size)) for k in range(c)]
-        acf = [np.sqrt(np.mean(np.square(acf_errors(a_out[k], a_ex[k], r, rows_u, cols_u))))
-               for k in range(c)]
-        out = {"acf_rmse_all": float(np.sqrt(np.mean(np.square(acf)))),
-               "repetition_score_u": repetition_score(a_out, sc.periods),
-               "w1_max": max(w1_share(model.plane_u[k].reshape(-1), feats[:, k]) for k in range(c))}
-        if ref is not None:
-            rgb = em.infer(uv, h2v, d2v, cfg.infer.dequant).reshape(size, size, 3)
-            vs = against_procedural(rgb, ref, sc.periods, r)
-            out.update(render_acf_rmse_vs_procedural=vs["acf_rmse"],
-                       render_w1_vs_procedural=vs["w1_share"],
-                       repetition_score_image=repetition_score([_norm_acf(luminance(rgb))], sc.periods))
-        return out
+        rgb = em.infer(uv, h2v, d2v, cfg.infer.dequant).reshape(size, size, 3) if ref is not None else None
+        return candidate_figures(model.plane_u, a_ex, feats, rgb, ref, size, sc.periods, r)
 
     rows = [{"curve": "tiled", "tile_scale": None, **measure(None)}]
     curves = {"identity": syn.IDENTITY, "steep": syn.STEEP, "curve": cfg.synthesis.curve}

@@ -34,7 +34,8 @@ SHELL_CUDA = NativeTarget("CUDA shell tracer", OUT_DIR / "qtp_shell", (HERE / "s
                           (HERE / "shell_trace.cu", HERE / "shell_trace.h", HERE / "qtp_synth_scalar.h"),
                           flags=cuda_flags(), compiler="nvcc")
 CUDA = NativeTarget("CUDA host program", OUT_DIR / "qtp_infer", (HERE / "qtp_infer.cu",),
-                    (HERE / "qtp_infer.cu", HERE / "qtp_device.cuh", HERE / "qtp_mma.cuh", HERE / "host_io.h"),
+                    (HERE / "qtp_infer.cu", HERE / "qtp_device.cuh", HERE / "qtp_mma.cuh", HERE / "host_io.h",
+                     HERE / "qtp_synth_scalar.h"),
                     flags=cuda_flags(), compiler="nvcc")
 CPU_SOURCES, CUDA_SOURCES = CPU.sources, CUDA.sources
 

@@ -47,6 +47,8 @@
 #include <cstring>
 #include <cuda_fp16.h>
 
+#include "qtp_synth_scalar.h"
+
 namespace qtp {
 
 constexpr int kIn = 24, kOut = 3, kLayers = 4;
@@ -389,16 +391,6 @@ QTP_DEV float qtp_sinpi(float x) {
     return QTP_MUL(p, r);
 }
 
-QTP_DEV uint32_t synth_hash(int ix, int iy, uint32_t lattice) {
-    uint32_t h = static_cast<uint32_t>(ix) * 0x9E3779B1u + static_cast<uint32_t>(iy) * 0x85EBCA77u +
-                 lattice * 0xC2B2AE3Du;
-    h ^= h >> 16;
-    h *= 0x7FEB352Du;
-    h ^= h >> 15;
-    h *= 0x846CA68Bu;
-    h ^= h >> 16;
-    return h;
-}
 
 QTP_DEV float clampf(float x, float lo, float hi) { return fminf(fmaxf(x, lo), hi); }
 
@@ -416,7 +408,7 @@ QTP_UNROLL
         const float a0 = k ? QTP_ADD(t0, 0.5f) : t0, a1 = k ? QTP_ADD(t1, 0.5f) : t1;
         const float c0 = floorf(a0), c1 = floorf(a1);
         w[k] = QTP_MUL(qtp_sinpi(QTP_SUB(a0, c0)), qtp_sinpi(QTP_SUB(a1, c1)));
-        const uint32_t j = synth_hash(static_cast<int>(c0), static_cast<int>(c1), k) & sy.mask;
+        const uint32_t j = qtp_synth::hash(static_cast<int>(c0), static_cast<int>(c1), k) & sy.mask;
         const float2 o = QTP_LDG(sy.off + j);
         fetch_bilinear<true>(sy.g, QTP_ADD(fu, o.x), QTP_ADD(fv, o.y), g[k]);
     }

@@ -1,9 +1,9 @@
 // The two scalar pieces of U's synthesis that are plain float and integer code on every path
 // (docs/synthesis.md, steps 4): sin(pi x) as reference.qtp_sinpi's fixed sequence, and
 // reference.synth_hash. The compiled emulator (qtp_cpu.cpp) and the shell tracer (shell_trace.h,
-// on the CPU and in CUDA) include them; build with no FMA contraction (-ffp-contract=off; nvcc
-// -fmad=false). The CUDA inference kernel spells the same sequence with explicit intrinsics
-// (qtp_device.cuh). A change here is a change to pipeline/reference.py.
+// on the CPU and in CUDA) include both, the CUDA inference kernel (qtp_device.cuh) the hash; build
+// with no FMA contraction (-ffp-contract=off; nvcc -fmad=false). The kernel spells sin(pi x) with
+// explicit intrinsics instead. A change here is a change to pipeline/reference.py.
 #pragma once
 
 #include <cstdint>
