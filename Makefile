@@ -13,7 +13,7 @@ BUILD    := $(or $(BTF_BUILD),build)
 FORCED    = $(if $(and $(filter 1 yes true,$(FORCE)),$(filter $@ all,$(MAKECMDGOALS))),--force)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup names import ray-bench renderers-bench render synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy mirror verify clean gpu-check-dry
+.PHONY: help setup names import ray-bench renderers-bench render scene synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy mirror verify clean gpu-check-dry
 
 # A stage's target fails with a message until its module exists.
 define stage
@@ -73,6 +73,9 @@ report: names ## summary report across all materials run in PROFILE
 
 render: export ## the neural material on a patch and a cylinder, untraced and shell-traced, against Mitsuba (docs/shell.md)
 	$(call stage,bench.render)
+
+scene: export ## the material in a Mitsuba scene (neural_btf plugin) against the procedural material (docs/mitsuba.md)
+	$(call stage,bench.scene)
 
 synthesize: export ## U tiled and synthesized (identity, steep, synthesis.curve): images, statistics, cost
 	$(call stage,bench.synthesize)

@@ -402,6 +402,41 @@ def render_rows(results: list[dict]) -> tuple[pd.DataFrame, list[tuple[str, Path
     return pd.DataFrame(rows), panels
 
 
+def scene_rows(results: list[dict]) -> tuple[pd.DataFrame, list[tuple[str, Path]]]:
+    """make scene's figures of every material that has them (scene/scene.json): the neural
+    render against the procedural reference on the material's pixels (point values, texel-
+    filtered, and with the lights beyond the grid's ring cut from both), the model's test PSNR,
+    the neural frame's time and the plugin's share; and the panels (scene/panel.png)."""
+    rows, panels = [], []
+    for r in results:
+        folder = Path(r["_root"]) / "scene"
+        p = folder / "scene.json"
+        if not p.is_file():
+            continue
+        try:
+            res = read_json(p)
+            ag, t = res["against"], res["times"]["neural"]
+            cut = ag.get("lights_within_ring", {}).get("material", {})
+            row = {"run": r["run"], "material": r["material"],
+                   "psnr_db": ag["reference"]["material"]["psnr_db"],
+                   "flip": ag["reference"]["material"]["flip"],
+                   "mean_ratio": ag["reference"]["material"]["mean_ratio"],
+                   "psnr_texel_db": ag["reference_texel"]["material"]["psnr_db"],
+                   "psnr_lights_within_ring_db": cut.get("psnr_db"),
+                   "test_psnr_db": res["model_test_psnr_db"]["mean_db"],
+                   "frame_s": t["median_s"], "plugin_share": t["bsdf_share"]}
+            digits = {"flip": 4, "mean_ratio": 3, "frame_s": 2, "plugin_share": 2}
+            rows.append({k: (round(v, digits.get(k, 2)) if isinstance(v, float) else v)
+                         for k, v in row.items()})
+        except (ValueError, KeyError, TypeError) as e:
+            log.warning(f"{p}: skipped ({e})")
+            continue
+        if (folder / "panel.png").is_file():
+            panels.append((f"{r['run']}/{r['material']}" if r["run"] != DEFAULT_RUN else r["material"],
+                           folder / "panel.png"))
+    return pd.DataFrame(rows), panels
+
+
 def write_summary(profile_dir: Path) -> Path:
     """build/<profile>/summary/: summary.csv/.md/.html and a Pareto plot of every material of
     the default run and of every named run (build/runs/<run>/<profile>/), side by side."""
@@ -476,6 +511,18 @@ def write_summary(profile_dir: Path) -> Path:
     if not renders.empty:
         md += ["## Shell tracing (make render)", "", render_note, "", tables.to_markdown(renders)]
         md += [f"![{name}: renders]({os.path.relpath(p, out)})" for name, p in render_panels] + [""]
+    scenes, scene_panels = scene_rows(results)
+    scenes = _runs_shown(scenes)
+    scene_note = ("The material in a Mitsuba scene through the neural_btf plugin against the "
+                  "procedural material itself at equal samples per pixel and one seed (make scene; "
+                  "docs/mitsuba.md): display PSNR and FLIP on the material's pixels, the mean "
+                  "ratio neural / reference, the same against the texel-filtered reference and "
+                  "with the lights beyond the grid's ring cut from both, the model's test PSNR, "
+                  "the neural frame's wall time and the plugin's share. Panels: reference | "
+                  "neural | error ×4 | FLIP | neural with U synthesized.")
+    if not scenes.empty:
+        md += ["## In a Mitsuba scene (make scene)", "", scene_note, "", tables.to_markdown(scenes)]
+        md += [f"![{name}: scene]({os.path.relpath(p, out)})" for name, p in scene_panels] + [""]
     sweeps = []
     for m in dict.fromkeys(r["material"] for r in results):
         sj = profile_dir / m / "sweep" / "sweep.json"
@@ -525,6 +572,14 @@ def write_summary(profile_dir: Path) -> Path:
             body += [f"<h3>{html.escape(name)}</h3>",
                      f'<p>Lossless: <a href="{html.escape(os.path.relpath(p, out))}">panel.png</a>.</p>',
                      f'<img alt="{html.escape(name)}: untraced, traced and Mitsuba" '
+                     f'src="{_b64_photo(p.read_bytes(), quality=60, scale=0.5)}">']
+    if not scenes.empty:
+        body += ["<h2>In a Mitsuba scene (make scene)</h2>", f"<p>{html.escape(scene_note)}</p>",
+                 _html_table(scenes)]
+        for name, p in scene_panels:
+            body += [f"<h3>{html.escape(name)}</h3>",
+                     f'<p>Lossless: <a href="{html.escape(os.path.relpath(p, out))}">panel.png</a>.</p>',
+                     f'<img alt="{html.escape(name)}: reference, neural, error, FLIP" '
                      f'src="{_b64_photo(p.read_bytes(), quality=60, scale=0.5)}">']
     if sweeps:
         body += ["<h2>Sweeps (make sweep)</h2>", "<ul>"]
