@@ -104,7 +104,7 @@ def pytest_unconfigure(config):
 SLOW_FILES = ("test_blender_render.py", "test_ray_executor.py", "test_workflow.py",
               "test_bench_accuracy.py", "test_sweep.py", "test_train_stage.py",
               "test_measured_import.py", "test_train_model.py", "test_synth_dataset.py",
-              "test_shell_render.py", "test_shell_trace.py")
+              "test_shell_render.py", "test_shell_trace.py", "test_mitsuba_plugin.py")
 
 
 def pytest_collection_modifyitems(session, config, items):
