@@ -57,6 +57,14 @@ train:
                              # the grid in the loss's space. 0 -> 0.5: leather 31.6 -> 34.8 (20
                              # epochs); at 60 epochs 0.5 beats 0.75 and 1.0 on flat (40.9, 40.5, 40.4)
                              # and 0.75 on fabric (35.3, 34.9)
+  interp_cosine: true        # continuous targets blend value / cos θi and apply their own cos θi
+                             # (docs/model.md): beyond the grid's ring they fall towards the
+                             # horizon instead of holding the ring's value. 64 validation pairs,
+                             # all / within / beyond the ring (make bench RUN=x SET=train.
+                             # interp_cosine=false|true, results.json ring_split_validation):
+                             # leather 41.94/46.07/32.18 -> 43.56/47.09/35.18, fabric 43.99/48.62/
+                             # 33.01 -> 47.68/51.47/38.71, tiles 31.48/33.83/25.90 -> 31.99/33.77/
+                             # 27.78, metal 59.75/58.95/61.63 -> 61.66/60.66/64.04
   loop: fused                # fused (train/fastpath.py: native fetch and MLP step, Brevitas's scales) | brevitas (Brevitas modules, grid_sample)
   channels: 8                # per feature plane
   u_resolution: 0            # U plane, N×N; 0: the dataset's resolution (synth.resolution)

@@ -92,6 +92,7 @@ class TrainConfig:
     loop: str = spec(choices=LOOPS)
     loss: str = spec(choices=LOSSES)
     interp: float = spec(lo=0.0, hi=1.0)
+    interp_cosine: bool = spec()
     channels: int = spec(choices=(CHANNELS,))
     hd_resolution: int = spec(lo=2, hi=4096)
     u_resolution: int = spec(lo=0, hi=8192)

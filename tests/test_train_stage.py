@@ -340,6 +340,45 @@ def test_interpolated_targets_native_torch_and_grid_points(tmp_path):
         list(prefetched(boom, 3))
 
 
+@pytest.mark.parametrize("output_space, loss_space", [("linear", 1), ("sqrt", 3), ("log1p", 0)])
+def test_interp_cosine_targets(output_space, loss_space, monkeypatch):
+    """train.interp_cosine: exact samples are untouched; a continuous target on grid points is
+    the blend itself (ratio 1); a light held at the outer ring's edge (all of its grid lights on
+    the ring, so one cosine) gives the blend's linear value times cos θi / cos θ_ring; a light
+    on the horizon gives 0."""
+    from pipeline.directions import square_to_hemisphere
+    from train.data import TrainSamples, decode_target
+
+    ds = fake_dataset(n=3, r=8)
+    c = (np.arange(3) + 0.5) / 3
+    lights = np.array([[c[1], c[2]], [0.03, c[1]], [0.0, 0.0], [c[0], 0.05]])
+    views = np.array([[c[2], c[0]], [c[1], c[1]], [0.4, 0.6], [0.7, 0.2]])
+    sq = np.concatenate([views, lights], 1)
+    off = TrainSamples(ds, output_space, loss_space, 1.0)
+    on = TrainSamples(ds, output_space, loss_space, 1.0, interp_cosine=True)
+    for s in (off, on):
+        monkeypatch.setattr(s, "_continuous", lambda gen, count: np.resize(sq, (count, 4)))
+    *_, ya = off.batch(torch.Generator().manual_seed(2), 32)
+    *_, yb = on.batch(torch.Generator().manual_seed(2), 32)     # 4 directions × 8 texels
+    which = np.arange(32) // 8
+    la, lb = decode_target(ya, output_space, loss_space), decode_target(yb, output_space,
+                                                                        loss_space)
+    wi = square_to_hemisphere(lights, "orthographic")
+    cos_ring = square_to_hemisphere(np.array([[c[0], c[1]]]), "orthographic")[0, 2]
+    torch.testing.assert_close(lb[which == 0], la[which == 0], rtol=2e-6, atol=1e-7)
+    for k in (1, 3):                       # beyond the ring: held edge lights, one cosine
+        want = la[which == k] * float(wi[k, 2] / cos_ring)
+        torch.testing.assert_close(lb[which == k], want, rtol=2e-5, atol=1e-7)
+        assert float(wi[k, 2]) < float(cos_ring)
+    assert float(lb[which == 2].abs().max()) < 1e-6 < float(la[which == 2].min())
+    # Exact samples: a batch without continuous ones is byte for byte the same.
+    a0, b0 = TrainSamples(ds, output_space, loss_space, 0.0), TrainSamples(
+        ds, output_space, loss_space, 0.0, interp_cosine=True)
+    xa, xb = a0.batch(torch.Generator().manual_seed(4), 64), b0.batch(
+        torch.Generator().manual_seed(4), 64)
+    assert all(torch.equal(x, y) for x, y in zip(xa, xb))
+
+
 def test_mirror_pairs_in_batches():
     """train.mirror_share: that share of a batch sits at the mirror split's pairs, with their
     cached values as targets; no continuous pair lies within the split's angle of the mirror;

@@ -27,6 +27,24 @@ def encode_target(linear: torch.Tensor, output_space: str, loss_space: int = 0) 
     return loss_map(y, loss_space)
 
 
+def decode_target(y: torch.Tensor, output_space: str, loss_space: int = 0) -> torch.Tensor:
+    """The inverse of encode_target: a target in the loss's space -> its linear value (>= 0)."""
+    from .fastpath import _SLOPE1
+
+    ls = int(loss_space) & 3
+    if ls:      # the display map of the linear value, whatever the output space
+        y = y.clamp_min(0.0)
+        lo = y / 12.92
+        mid = ((y.clamp(0.04045, 1.0) + 0.055) / 1.055) ** 2.4
+        hi = torch.exp((y.clamp_min(1.0) - 1.0) / _SLOPE1)
+        return torch.where(y <= 0.04045, lo, torch.where(y <= 1.0, mid, hi))
+    if output_space == "log1p":
+        return torch.expm1(y.clamp_min(0.0))
+    if output_space == "sqrt":
+        return y.clamp_min(0.0) ** 2
+    return y.clamp_min(0.0)
+
+
 # Interpolated targets: each continuous (view, light) pair of a batch serves this many
 # neighbouring texels of one row (a batch of 16384 at interp 0.5: 1024 pairs).
 INTERP_RUN = 8
@@ -47,7 +65,7 @@ class TrainSamples:
     grid pair's h and d square coordinates are computed once."""
 
     def __init__(self, dataset, output_space: str, loss_space: int = 0, interp: float = 0.0,
-                 mirror_share: float = 0.0):
+                 mirror_share: float = 0.0, interp_cosine: bool = False):
         imgs = dataset.grid_images
         p, r = int(imgs.shape[0]), int(imgs.shape[1])
         if imgs.shape[1:] != (r, r, 3):
@@ -71,6 +89,16 @@ class TrainSamples:
         hs, ds = network_inputs(dataset.grid_wo, dataset.grid_wi, dataset.lift)
         self.hs, self.ds = torch.from_numpy(hs), torch.from_numpy(ds)
         self.uv = torch.from_numpy(texel_uv(r))
+        # interp_cosine: a continuous target's linear value is multiplied by cos θi(target)
+        # over the blend of its grid pairs' cos θi (with the blend's own weights). The BTF
+        # value includes cos θi, so the target interpolates value / cos θi and applies its own
+        # cosine: beyond the grid's outer ring, where the blend holds the edge pairs, it falls
+        # with cos θi towards the horizon instead of keeping the ring's value (make scene
+        # measured the network 3× too bright at lights 75-89° from holding it). Within the
+        # ring the ratio is within a few per cent of 1.
+        self.interp_cosine = bool(interp_cosine)
+        if self.interp_cosine:
+            self.grid_cos_i = np.maximum(np.asarray(dataset.grid_wi, np.float64)[:, 2], 1e-6)
         # Near-mirror pairs (the dataset's optional mirror split): a share of each batch at
         # their exact images, and no continuous pair whose blend reads one of the grid's exact
         # mirror pairs (half-vector within MIRROR_ALIAS_DEG of the normal): their images hold
@@ -166,7 +194,14 @@ class TrainSamples:
             wo = square_to_hemisphere(sq[:, :2], self.lift).astype(np.float32)
             wi = square_to_hemisphere(sq[:, 2:], self.lift).astype(np.float32)
             h2, d2 = network_inputs(wo, wi, self.lift)
-            y = torch.cat([y, self._blend(idx, w, which, tex_i)])
+            yc = self._blend(idx, w, which, tex_i)
+            if self.interp_cosine:
+                ratio = np.maximum(wi[:, 2].astype(np.float64), 0.0) / np.sum(
+                    w * self.grid_cos_i[idx], axis=1)
+                f = torch.from_numpy(ratio.astype(np.float32)).index_select(0, which)[:, None]
+                lin = decode_target(yc, self.output_space, self.loss_space)
+                yc = encode_target(lin * f, self.output_space, self.loss_space)
+            y = torch.cat([y, yc])
             uv = torch.cat([uv, self.uv.index_select(0, tex_i)])
             hs = torch.cat([hs, torch.from_numpy(h2).index_select(0, which)])
             ds = torch.cat([ds, torch.from_numpy(d2).index_select(0, which)])
