@@ -62,6 +62,10 @@ OBJECTS = ("floor", "sphere", "cloth")
 # The point-wise check beside the images: the BTFs' means over elevation bands of view and light.
 BANDS_DEG = ((0, 30), (30, 50), (50, 64), (64, 75), (75, 89))
 BAND_SAMPLES = 20000
+# ... and by the half-vector's angle from the normal: where a glossy lobe's peak is (the grid's
+# near-mirror pairs, docs/benchmarks.md), with the difference vector uniform over the pairs
+# whose view and light are both above the surface.
+HALF_BANDS_DEG = ((0, 2), (2, 5), (5, 10), (10, 20), (20, 90))
 
 
 # -- the scene ----------------------------------------------------------------------------------
@@ -277,6 +281,7 @@ class SceneStage(Stage):
         write_bytes_atomic(ctx.out / "panel.png", panel(ctx.out))
         test = model_test_psnr(material, ctx.dir("synth"))
         bands = band_means(material, maps, parallax)
+        lobes = half_vector_errors(material, maps, parallax)
         result = {
             "material": cfg.material_name, "profile": cfg.profile,
             "settings": {"width": w, "height": h, "spp": spp, "seed": SEED,
@@ -289,7 +294,8 @@ class SceneStage(Stage):
             "against": against, "times": times,
             "plugin_seconds_per_million_lanes": 1e6 * times["neural"]["bsdf_share"]
             * times["neural"]["median_s"] / max(1, times["neural"]["bsdf_lanes"]),
-            "model_test_psnr_db": test, "band_means": bands, "grid_ring_deg": ring,
+            "model_test_psnr_db": test, "band_means": bands, "half_vector_errors": lobes,
+            "grid_ring_deg": ring,
             "gap_to_test_psnr_db": test["mean_db"] - against["reference"]["material"]["psnr_db"],
             "note": ("neural and reference share the sampler seed and cosine-weighted sampling, so "
                      "they trace the same paths; no render shows silhouettes (the relief is in the "
@@ -385,6 +391,42 @@ def band_means(material, maps, parallax: str) -> list[dict]:
     return out
 
 
+def half_vector_errors(material, maps, parallax: str) -> list[dict]:
+    """Point-wise, per band of the half-vector's angle from the normal (HALF_BANDS_DEG, uniform
+    in solid angle), difference vectors uniform on the sphere and kept where view and light are
+    both above the surface, random uv: the reference's mean, the mean ratio neural / reference
+    and the relative mean absolute error mean |neural − reference| / mean reference."""
+    from pipeline.directions import half_diff_inverse
+    from synth import reference_btf
+    from synth.render import MitsubaRenderer
+
+    rng = np.random.default_rng(8)
+    ren = MitsubaRenderer(maps, 1, tan_max=3.0, parallax=parallax)
+    out = []
+    for lo, hi in HALF_BANDS_DEG:
+        wo, wi = np.zeros((0, 3)), np.zeros((0, 3))
+        while len(wo) < BAND_SAMPLES:
+            n = 2 * BAND_SAMPLES
+            c = rng.uniform(math.cos(math.radians(hi)), math.cos(math.radians(lo)), n)
+            phi = rng.uniform(0, 2 * math.pi, n)
+            h = np.stack([np.sqrt(1 - c * c) * np.cos(phi), np.sqrt(1 - c * c) * np.sin(phi), c], -1)
+            d = rng.normal(size=(n, 3))
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            o, i = half_diff_inverse(h, d)
+            keep = (o[:, 2] > 1e-3) & (i[:, 2] > 1e-3)
+            wo, wi = np.concatenate([wo, o[keep]]), np.concatenate([wi, i[keep]])
+        wo = wo[:BAND_SAMPLES].astype(np.float32)
+        wi = wi[:BAND_SAMPLES].astype(np.float32)
+        uv = rng.uniform(0, 1, (BAND_SAMPLES, 2)).astype(np.float32)
+        ref = reference_btf.evaluate(ren, uv, wo, wi)
+        neu = material.eval(uv, wo, wi)
+        m = max(float(ref.mean()), 1e-30)
+        out.append({"half_deg": [lo, hi], "reference_mean": float(ref.mean()),
+                    "ratio": float(neu.mean()) / m,
+                    "relative_abs_error": float(np.abs(neu - ref).mean()) / m})
+    return out
+
+
 # -- pictures and tables ------------------------------------------------------------------------
 PANEL = ("reference", "neural", "error", "flip", "neural_synthesized")
 
@@ -462,6 +504,14 @@ def markdown(res: dict) -> str:
         "Random uv, directions uniform in solid angle within each band; the grid's outer ring is "
         "at 64° (centred placement).", "",
         tables.to_markdown(grid.round(3).reset_index().rename(columns={"view_deg": ""})), "",
+        "## The BTFs point-wise by the half-vector's angle from the normal", "",
+        "Random uv, difference vectors uniform (view and light above the surface): where the "
+        "glossy lobes' peaks are.", "",
+        tables.to_markdown(pd.DataFrame([{"half-vector": f"{r['half_deg'][0]}-{r['half_deg'][1]}°",
+                                          "reference mean": r["reference_mean"],
+                                          "mean ratio": r["ratio"],
+                                          "relative mean abs error": r["relative_abs_error"]}
+                                         for r in res.get("half_vector_errors", [])]).round(3)), "",
         f"Note: {res['note']}.", ""])
 
 

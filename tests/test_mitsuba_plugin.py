@@ -122,7 +122,9 @@ def test_make_scene_on_the_smoke_build(smoke_build, tmp_path):
     m = res["against"]["reference"]["material"]
     assert 15.0 < m["psnr_db"] < 60.0 and 0.0 < m["flip"] < 1.0
     assert math.isfinite(res["model_test_psnr_db"]["mean_db"])
-    assert len(res["band_means"]) == 25
+    assert len(res["band_means"]) == 25 and len(res["half_vector_errors"]) == 5
+    assert all(r["reference_mean"] > 0 and math.isfinite(r["ratio"])
+               for r in res["half_vector_errors"])
     assert res["machine"]["cpu_count"] and res["versions"]
     # A second run is skipped: its inputs and code did not change.
     r = run_stage_cli("bench.scene", build)
