@@ -19,7 +19,8 @@ uv are multiplied by `tile_scale`: the material's period is 1/tile_scale in the 
 The vectorized variants hand each method a whole wavefront; the plugin evaluates it with one
 call of the compiled emulator. drjit must then run in evaluated mode (symbolic loops and calls
 off: `register()` sets the flags), because a symbolic variable has no values to hand over.
-`sample` draws cosine-weighted directions (the measured alternatives are in docs/mitsuba.md).
+`sample` draws cosine-weighted directions (a lobe fitted to the model is not built:
+docs/mitsuba.md, "Sampling").
 """
 from __future__ import annotations
 
