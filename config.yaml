@@ -64,7 +64,8 @@ train:
                              # interp_cosine=false|true, results.json ring_split_validation):
                              # leather 41.94/46.07/32.18 -> 43.56/47.09/35.18, fabric 43.99/48.62/
                              # 33.01 -> 47.68/51.47/38.71, tiles 31.48/33.83/25.90 -> 31.99/33.77/
-                             # 27.78, metal 59.75/58.95/61.63 -> 61.66/60.66/64.04
+                             # 27.78, metal 59.75/58.95/61.63 -> 61.66/60.66/64.04, flat 42.35/
+                             # 45.26/35.47 -> 46.88/47.64/45.07
   loop: fused                # fused (train/fastpath.py: native fetch and MLP step, Brevitas's scales) | brevitas (Brevitas modules, grid_sample)
   channels: 8                # per feature plane
   u_resolution: 0            # U plane, N×N; 0: the dataset's resolution (synth.resolution)
