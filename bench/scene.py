@@ -210,9 +210,14 @@ class SceneStage(Stage):
 
         import neural_btf.mitsuba as nbm
         from synth import reference_btf
+        from synth.render import MitsubaRenderer
 
         nbm.register()
         parallax = effective_parallax(cfg.synth.renderer, cfg.synth.parallax)
+        try:
+            ds = dsf.load(ctx.dir("synth"))
+        except dsf.DatasetError as e:
+            raise StageError(str(e)) from None
         s = int(cfg.synth.samples_per_axis)
         w, h, spp = int(rc.width), int(rc.height), int(rc.spp)
         scales = tile_scales()
@@ -225,10 +230,18 @@ class SceneStage(Stage):
                         "light_cutoff_deg": cutoff}
                     for k, (su, sv) in scales.items()}
 
+        # One tile scene of the material's relief serves every reference BSDF and the
+        # point-wise checks.
+        tile = MitsubaRenderer(maps, 1, tan_max=3.0, parallax=parallax)
+
         def reference(filtered: int, cutoff: float = 90.0):
-            return {k: reference_btf.create(maps, parallax, scales[k], filtered=filtered,
+            return {k: reference_btf.create(tile, scales[k], filtered=filtered,
                                             light_cutoff_deg=cutoff)
                     for k in OBJECTS}
+
+        def image(bsdfs, seed: int = SEED) -> np.ndarray:
+            return np.asarray(mi.render(mi.load_dict(scene_dict(mi, bsdfs, w, h, spp)),
+                                        spp=spp, seed=seed), np.float32)
 
         renders, times = {}, {}
 
@@ -257,12 +270,10 @@ class SceneStage(Stage):
 
         # The diagnostic: both BTFs without the lights beyond the grid's outer ring, where the
         # network extrapolates (docs/conventions.md); the images are not kept.
-        ring = ring_deg(ctx.dir("synth"))
+        ring = ring_deg(ds)
         cut = {}
         if ring is not None:
-            for name, bsdfs in (("reference", reference(0, ring)), ("neural", neural(False, ring))):
-                cut[name] = np.asarray(mi.render(mi.load_dict(scene_dict(mi, bsdfs, w, h, spp)),
-                                                 spp=spp, seed=SEED), np.float32)
+            cut = {"reference": image(reference(0, ring)), "neural": image(neural(False, ring))}
         ref = renders["reference"]
         against = {}
         for ref_name in ("reference", "reference_texel"):
@@ -279,9 +290,9 @@ class SceneStage(Stage):
         write_bytes_atomic(ctx.out / "error.png", _png(diff))
         write_bytes_atomic(ctx.out / "flip.png", _png(_magma(flip_map(ref, renders["neural"]))))
         write_bytes_atomic(ctx.out / "panel.png", panel(ctx.out))
-        test = model_test_psnr(material, ctx.dir("synth"))
-        bands = band_means(material, maps, parallax)
-        lobes = half_vector_errors(material, maps, parallax)
+        test = model_test_psnr(material, ds)
+        bands = band_means(material, tile)
+        lobes = half_vector_errors(material, tile)
         result = {
             "material": cfg.material_name, "profile": cfg.profile,
             "settings": {"width": w, "height": h, "spp": spp, "seed": SEED,
@@ -333,24 +344,20 @@ def compare(ref: np.ndarray, img: np.ndarray, masks: dict, material_px: np.ndarr
     return out
 
 
-def ring_deg(synth_dir: Path) -> float | None:
-    """The polar angle of the grid's outermost light directions (None: not a concentric grid)."""
-    ds = dsf.load(synth_dir)
+def ring_deg(ds) -> float | None:
+    """The polar angle of the dataset's grid's outermost light directions (None: not a
+    concentric grid)."""
     if ds.grid_kind != "concentric":
         return None
     z = np.clip(np.asarray(ds.grid_wi[:, 2], np.float64), -1.0, 1.0)
     return float(np.degrees(np.arccos(z.min())))
 
 
-def model_test_psnr(material, synth_dir: Path) -> dict:
+def model_test_psnr(material, ds) -> dict:
     """The model's display PSNR on the dataset's test pairs (the emulator, as bench measures it):
     mean, median and worst over pairs."""
     from pipeline.reference import texel_uv
 
-    try:
-        ds = dsf.load(synth_dir)
-    except dsf.DatasetError as e:
-        raise StageError(str(e)) from None
     images, wo, wi = ds.split("heldout")
     uv = texel_uv(ds.resolution)
     values = []
@@ -362,15 +369,14 @@ def model_test_psnr(material, synth_dir: Path) -> dict:
             "worst_db": float(v.min())}
 
 
-def band_means(material, maps, parallax: str) -> list[dict]:
+def band_means(material, tile) -> list[dict]:
     """Point-wise: the neural and reference BTFs' means over random uv and directions uniform
     in solid angle within each (view band, light band) of BANDS_DEG: where the scene's light
-    and view directions go beyond the grid, a bias in the model shows as a ratio off 1."""
+    and view directions go beyond the grid, a bias in the model shows as a ratio off 1. tile:
+    the material's synth.render.MitsubaRenderer."""
     from synth import reference_btf
-    from synth.render import MitsubaRenderer
 
     rng = np.random.default_rng(7)
-    ren = MitsubaRenderer(maps, 1, tan_max=3.0, parallax=parallax)
 
     def directions(lo, hi, n):
         c = rng.uniform(math.cos(math.radians(hi)), math.cos(math.radians(lo)), n)
@@ -383,7 +389,7 @@ def band_means(material, maps, parallax: str) -> list[dict]:
         for lb in BANDS_DEG:
             uv = rng.uniform(0, 1, (BAND_SAMPLES, 2)).astype(np.float32)
             wo, wi = directions(*vb, BAND_SAMPLES), directions(*lb, BAND_SAMPLES)
-            ref = reference_btf.evaluate(ren, uv, wo, wi)
+            ref = reference_btf.evaluate(tile, uv, wo, wi)
             neu = material.eval(uv, wo, wi)
             out.append({"view_deg": list(vb), "light_deg": list(lb),
                         "reference_mean": float(ref.mean()), "neural_mean": float(neu.mean()),
@@ -391,17 +397,15 @@ def band_means(material, maps, parallax: str) -> list[dict]:
     return out
 
 
-def half_vector_errors(material, maps, parallax: str) -> list[dict]:
+def half_vector_errors(material, tile) -> list[dict]:
     """Point-wise, per band of the half-vector's angle from the normal (HALF_BANDS_DEG, uniform
     in solid angle), difference vectors uniform on the sphere and kept where view and light are
     both above the surface, random uv: the reference's mean, the mean ratio neural / reference
     and the relative mean absolute error mean |neural − reference| / mean reference."""
     from pipeline.directions import half_diff_inverse
     from synth import reference_btf
-    from synth.render import MitsubaRenderer
 
     rng = np.random.default_rng(8)
-    ren = MitsubaRenderer(maps, 1, tan_max=3.0, parallax=parallax)
     out = []
     for lo, hi in HALF_BANDS_DEG:
         wo, wi = np.zeros((0, 3)), np.zeros((0, 3))
@@ -418,7 +422,7 @@ def half_vector_errors(material, maps, parallax: str) -> list[dict]:
         wo = wo[:BAND_SAMPLES].astype(np.float32)
         wi = wi[:BAND_SAMPLES].astype(np.float32)
         uv = rng.uniform(0, 1, (BAND_SAMPLES, 2)).astype(np.float32)
-        ref = reference_btf.evaluate(ren, uv, wo, wi)
+        ref = reference_btf.evaluate(tile, uv, wo, wi)
         neu = material.eval(uv, wo, wi)
         m = max(float(ref.mean()), 1e-30)
         out.append({"half_deg": [lo, hi], "reference_mean": float(ref.mean()),

@@ -25,14 +25,16 @@ import numpy as np
 from synth.render import MitsubaRenderer, needs_shadow_rays
 
 
-def create(maps, parallax: str, tile_scale=(1.0, 1.0), tan_max: float = 3.0,
-           filtered: int = 0, light_cutoff_deg: float = 90.0):
-    """A mi.BSDF instance (for a scene dict) of the material `maps` (synth.materials.Maps) with
-    the dataset's parallax convention; tile_scale (u, v): periods per unit of the shape's uv.
-    filtered = s > 0: the dataset's BTF as the network sees it: the texel values (means of s×s
-    point values, as synth renders them) interpolated bilinearly between texel centres, as the
-    planes are fetched; 0: the point values. light_cutoff_deg < 90: 0 for lights farther from
-    the normal (a diagnostic, as the neural_btf parameter of that name)."""
+def create(renderer: MitsubaRenderer, tile_scale=(1.0, 1.0), filtered: int = 0,
+           light_cutoff_deg: float = 90.0):
+    """A mi.BSDF instance (for a scene dict) of the material that `renderer` holds: a
+    synth.render.MitsubaRenderer of its maps with the dataset's parallax convention (s = 1; its
+    height-field scene is traced per call, and one renderer serves any number of BSDFs).
+    tile_scale (u, v): periods per unit of the shape's uv. filtered = s > 0: the dataset's BTF
+    as the network sees it: the texel values (means of s×s point values, as synth renders them)
+    interpolated bilinearly between texel centres, as the planes are fetched; 0: the point
+    values. light_cutoff_deg < 90: 0 for lights farther from the normal (a diagnostic, as the
+    neural_btf parameter of that name)."""
     import drjit as dr
     import mitsuba as mi
 
@@ -42,7 +44,6 @@ def create(maps, parallax: str, tile_scale=(1.0, 1.0), tan_max: float = 3.0,
         raise RuntimeError("the reference BTF needs a vectorized Mitsuba variant (llvm_ad_rgb)")
     _set_evaluated_mode(dr)
     base = cosine_bsdf_base(mi, dr)
-    renderer = MitsubaRenderer(maps, 1, tan_max=tan_max, parallax=parallax)
     scale = np.float32(tile_scale)
 
     class ReferenceBTF(base):
@@ -53,7 +54,7 @@ def create(maps, parallax: str, tile_scale=(1.0, 1.0), tan_max: float = 3.0,
             return evaluate(renderer, uv, view, light)
 
         def to_string(self):
-            return f"ReferenceBTF[{renderer.path}, parallax {parallax}]"
+            return f"ReferenceBTF[{renderer.path}, corrected={renderer.corrected}]"
 
     bsdf = ReferenceBTF(mi.Properties())
     if light_cutoff_deg < 90.0:

@@ -14,6 +14,15 @@ REPO = Path(__file__).resolve().parent.parent
 SMOKE_STAGES = ("synth", "train", "train.export", "infer_cuda", "bench")
 
 
+def python_block(doc: str) -> str:
+    """The one ```python block of docs/<doc> (a test runs it as written)."""
+    import re
+
+    blocks = re.findall(r"```python\n(.*?)```", (REPO / "docs" / doc).read_text(), re.S)
+    assert len(blocks) == 1, f"docs/{doc}: {len(blocks)} python blocks, expected one"
+    return blocks[0]
+
+
 def run_stage_cli(module: str, build_dir: Path, *args: str, material: str = "leather",
                   profile: str = "smoke", timeout: float = 600, check: bool = True):
     """Run `python -m <module>` like make does; returns the CompletedProcess."""

@@ -4,26 +4,18 @@ the Material gives the emulator's bytes, tiled and synthesized, and the tracer's
 from __future__ import annotations
 
 import os
-import re
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 
-from conftest import REPO
-
-
-def _quick_start() -> str:
-    text = (REPO / "docs" / "api.md").read_text()
-    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
-    assert len(blocks) == 1
-    return blocks[0]
+from conftest import python_block
 
 
 def test_quick_start_runs_as_written(smoke_build, tmp_path):
     export = smoke_build / "smoke" / "leather" / "export"
-    (tmp_path / "quickstart.py").write_text(_quick_start())
+    (tmp_path / "quickstart.py").write_text(python_block("api.md"))
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     r = subprocess.run([sys.executable, "quickstart.py", str(export)], cwd=tmp_path, env=env,
                        capture_output=True, text=True, timeout=300)

@@ -18,7 +18,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import REPO, run_stage_cli
+from conftest import REPO, python_block, run_stage_cli
 from pipeline import metrics
 
 PAIR = 1           # smoke grid pair 1: view and light differ (pair 0 has wo = wi)
@@ -136,16 +136,8 @@ def test_make_scene_on_the_smoke_build(smoke_build, tmp_path):
     assert "../leather/scene/panel.png" in summary
 
 
-def _doc_block() -> str:
-    import re
-    text = (REPO / "docs" / "mitsuba.md").read_text()
-    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
-    assert len(blocks) == 1
-    return blocks[0]
-
-
 def test_docs_example_runs_as_written(smoke_root, tmp_path):
-    (tmp_path / "example.py").write_text(_doc_block())
+    (tmp_path / "example.py").write_text(python_block("mitsuba.md"))
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     r = subprocess.run([sys.executable, "example.py", str(smoke_root / "export")], cwd=tmp_path,
                        env=env, capture_output=True, text=True, timeout=600)
