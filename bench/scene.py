@@ -13,6 +13,8 @@ Renders (equal samples per pixel, render.spp, and the same sampler seed):
                     interpolated bilinearly like the planes (what the network was trained on)
     neural          the neural_btf plugin (the compiled emulator), U tiled
     neural_synthesized   the same with U synthesized (no reference: the procedural maps tile)
+and, not kept, the reference at the next seed (the noise the shared seed takes out) and both
+BTFs with the lights beyond the grid's ring cut (a diagnostic).
 Both BSDFs sample cosine-weighted directions, so with one seed both renders trace the same paths:
 their difference is the BTF's, not the Monte Carlo noise's (except where one BTF varies more
 within a pixel than the other: the point reference does, which is why the texel one is there).
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 import io
 import math
+import resource
 import statistics
 import sys
 import time
@@ -283,6 +286,10 @@ class SceneStage(Stage):
         if cut:
             against["lights_within_ring"] = compare(cut["reference"], cut["neural"], masks,
                                                     material_px)
+        # The Monte Carlo noise without the shared seed: the reference against itself at the
+        # next seed (the images are not kept).
+        against["reference_other_seed"] = compare(ref, image(reference(0), SEED + 1), masks,
+                                                  material_px)
         for name, rgb in renders.items():
             write_exr(ctx.out / f"{name}.exr", rgb, half=False)
             write_bytes_atomic(ctx.out / f"{name}.png", _png(display(rgb)))
@@ -307,6 +314,7 @@ class SceneStage(Stage):
             * times["neural"]["median_s"] / max(1, times["neural"]["bsdf_lanes"]),
             "model_test_psnr_db": test, "band_means": bands, "half_vector_errors": lobes,
             "grid_ring_deg": ring,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             "gap_to_test_psnr_db": test["mean_db"] - against["reference"]["material"]["psnr_db"],
             "note": ("neural and reference share the sampler seed and cosine-weighted sampling, so "
                      "they trace the same paths; no render shows silhouettes (the relief is in the "
@@ -475,7 +483,9 @@ def markdown(res: dict) -> str:
     for ref_name, label in (("reference", "procedural, point values"),
                             ("reference_texel", "procedural, texel-filtered (the training data)"),
                             ("lights_within_ring", "point values; lights beyond the grid's ring "
-                                                   "cut from both (a diagnostic)")):
+                                                   "cut from both (a diagnostic)"),
+                            ("reference_other_seed", "the point reference at the next seed, "
+                                                     "against itself (the noise)")):
         for part, v in res["against"].get(ref_name, {}).items():
             rows.append({"reference": label, "pixels": part, "PSNR dB": v["psnr_db"],
                          "FLIP": v["flip"], "mean ratio": v.get("mean_ratio", math.nan),
@@ -503,7 +513,8 @@ def markdown(res: dict) -> str:
         "## Wall time per frame", "",
         tables.to_markdown(pd.DataFrame(times).round(3)), "",
         f"The plugin: {res['plugin_seconds_per_million_lanes']:.3f} s per million evaluations "
-        "(conversion to numpy, the compiled emulator, the return arrays).", "",
+        "(conversion to numpy, the compiled emulator, the return arrays). The stage's process "
+        f"peaked at {res['peak_rss_mb']:.0f} MB.", "",
         "## The BTFs point-wise: mean neural / mean reference by elevation band", "",
         "Random uv, directions uniform in solid angle within each band; the grid's outer ring is "
         "at 64° (centred placement).", "",

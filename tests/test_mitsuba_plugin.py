@@ -121,6 +121,8 @@ def test_make_scene_on_the_smoke_build(smoke_build, tmp_path):
     assert all(res["pixels"][k] > 100 for k in ("floor", "sphere", "cloth")), res["pixels"]
     m = res["against"]["reference"]["material"]
     assert 15.0 < m["psnr_db"] < 60.0 and 0.0 < m["flip"] < 1.0
+    noise = res["against"]["reference_other_seed"]["material"]["psnr_db"]
+    assert math.isfinite(noise) and res["peak_rss_mb"] > 100
     assert math.isfinite(res["model_test_psnr_db"]["mean_db"])
     assert len(res["band_means"]) == 25 and len(res["half_vector_errors"]) == 5
     assert all(r["reference_mean"] > 0 and math.isfinite(r["ratio"])
