@@ -354,12 +354,106 @@ def _run_stage(stage: Stage, ctx: StageContext, log) -> bool:
             log.info(f"{stage.name}: up to date ({ctx.out}), skipped; --force reruns")
             return False
         log.info(f"{stage.name}: output {ctx.out / changed} missing or changed, rerunning")
+    twin = _find_twin(stage, ctx, key)
+    if twin is not None:
+        _link_twin(twin, ctx, key)
+        log.info(f"{stage.name}: the same inputs, settings and code as {twin}; linked its "
+                 f"outputs instead of running -> {ctx.out}")
+        return False
     ctx.out.mkdir(parents=True, exist_ok=True)
     if stamp_path.exists():
         stamp_path.unlink()
+    _unshare(ctx.out)
     elapsed = _execute(stage, ctx, key)
     log.info(f"{stage.name}: done in {elapsed:.1f} s -> {ctx.out}")
     return True
+
+
+# --------------------------------------------------------------------------------------------
+# Outputs shared by content: a stage whose key (inputs, settings, code) equals that of the same
+# stage of the same profile and material in another run (the default run or a named one) takes
+# that run's outputs as hard links instead of computing them again, so an experiment on
+# training settings never renders a dataset. Every writer replaces a file by renaming a new one
+# over it, which leaves the other run's link as it was; a stage that runs again in a folder with
+# shared files first removes those files (_unshare), so that nothing it resumes or appends to
+# in place writes through a link into another run's outputs.
+# --------------------------------------------------------------------------------------------
+LINKED_FROM = "linked_from"
+
+
+def sibling_roots(root: Path) -> list[Path]:
+    """The folders of the same profile and material in the other runs of the build folder:
+    the default run's first, then the named runs' in name order."""
+    root = Path(root)
+    material, profile = root.name, root.parent.name
+    named = len(root.parents) > 3 and root.parents[2].name == RUNS_DIR
+    build = root.parents[3] if named else root.parents[1]
+    found = [build / profile / material]
+    runs = build / RUNS_DIR
+    if runs.is_dir():
+        found += sorted(r / profile / material for r in runs.iterdir() if r.is_dir())
+    here = os.path.abspath(root)
+    return [c for c in found if os.path.abspath(c) != here and c.is_dir()]
+
+
+def _find_twin(stage: Stage, ctx: StageContext, key: dict) -> Path | None:
+    """Another run's folder of this stage whose stamp has this key and whose outputs still
+    hold what that stamp recorded; None if there is none."""
+    for root in sibling_roots(ctx.root):
+        out = root / stage.name
+        try:
+            stamp = read_json(out / STAMP)
+        except (FileNotFoundError, ValueError, OSError):
+            continue
+        if (isinstance(stamp, dict) and _same_key(stamp.get("key", {}), key)
+                and isinstance(stamp.get("outputs"), dict) and stamp["outputs"]
+                and _changed_output(out, stamp["outputs"]) is None):
+            return out
+    return None
+
+
+def _link_twin(twin: Path, ctx: StageContext, key: dict) -> None:
+    """Make ctx.out hold hard links to twin's recorded outputs (copies where the file system
+    refuses a link), with this run's resolved config and a stamp that says where they came
+    from; built beside ctx.out and swapped in whole."""
+    stamp = read_json(twin / STAMP)
+    staging = _staging(ctx.out, "link")
+    if staging.exists():
+        shutil.rmtree(staging)
+    staging.mkdir(parents=True)
+    try:
+        for rel in stamp["outputs"]:
+            src, dst = twin / rel, staging / rel
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                os.link(src, dst)
+            except OSError:
+                shutil.copy2(src, dst)
+        outputs = dict(stamp["outputs"])
+        if RESOLVED_CONFIG in outputs:     # this run's own settings, not the twin's
+            cfg_path = staging / RESOLVED_CONFIG
+            cfg_path.unlink()
+            write_text_atomic(cfg_path, yaml.safe_dump(ctx.cfg.to_dict(), sort_keys=True))
+            st = cfg_path.stat()
+            outputs[RESOLVED_CONFIG] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns,
+                                        "sha256": sha256_file(cfg_path)}
+        write_json_atomic(staging / STAMP, {**stamp, "key": key, "outputs": outputs,
+                                            LINKED_FROM: str(twin)})
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    _swap_in(staging, ctx.out)
+
+
+def _unshare(out: Path) -> None:
+    """Give each file of `out` that has another link (an output taken from another run) a
+    private copy of its own, renamed over the link: whatever the stage resumes from or writes
+    in place is then this run's alone, and the other run's file is as it was."""
+    for p in sorted(Path(out).rglob("*")):
+        if p.is_file() and not p.is_symlink() and p.stat().st_nlink > 1:
+            tmp = p.with_name(f"{TMP_PREFIX}{p.name}.unshare")
+            shutil.copy2(p, tmp)
+            os.replace(tmp, p)
 
 
 def _execute(stage: Stage, ctx: StageContext, key: dict) -> float:

@@ -161,6 +161,31 @@ def test_named_runs_keep_apart(tmp_path):
     assert r.returncode == 2 and "not a usable run name" in r.stderr
 
 
+def test_a_run_with_the_same_key_links_another_runs_outputs(tmp_path):
+    """A named run whose stage has the default run's key (inputs, settings, code) takes the
+    default's outputs as hard links and says from where; when its settings change it runs, and
+    its rerun (which writes run_number.txt in place, over a private copy of the link) leaves the
+    default's files as they were; a third run links from the named one."""
+    default = tmp_path / "smoke" / "leather"
+    x = tmp_path / "runs" / "x" / "smoke" / "leather"
+    y = tmp_path / "runs" / "y" / "smoke" / "leather"
+    demo(tmp_path)
+    before = {p.name: p.read_bytes() for p in (default / "demo").iterdir()}
+    r = demo(tmp_path, "--run", "x", "--set", "train.epochs=3")       # another section only
+    assert "linked its outputs" in r.stderr and str(default / "demo") in r.stderr
+    assert not (x / "demo_runs.txt").exists()                          # nothing ran
+    for name in ("summary.json", "run_number.txt"):
+        assert os.stat(x / "demo" / name).st_ino == os.stat(default / "demo" / name).st_ino
+    assert "up to date" in demo(tmp_path, "--run", "x", "--set", "train.epochs=3").stderr
+    demo(tmp_path, "--run", "x", "--set", "bench.repeats=7")           # its own section: runs
+    assert runs(tmp_path, x) == 1
+    assert {p.name: p.read_bytes() for p in (default / "demo").iterdir()} == before
+    assert os.stat(x / "demo" / "run_number.txt").st_nlink == 1
+    r = demo(tmp_path, "--run", "y", "--set", "bench.repeats=7")
+    assert "linked its outputs" in r.stderr and str(x / "demo") in r.stderr
+    assert not (y / "demo_runs.txt").exists()
+
+
 def test_atomic_write_keeps_old_file_on_error(tmp_path):
     from pipeline.io import atomic_write
     target = tmp_path / "f.bin"

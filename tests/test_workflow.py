@@ -65,6 +65,24 @@ def test_force_redoes_every_stage_from_nothing(smoke_copy):
     assert not [p.name for p in root.iterdir() if p.name.startswith(".tmp-")]
 
 
+def test_a_training_experiment_renders_nothing(smoke_build, tmp_path):
+    """`make all RUN=x SET='train.epochs=3'` after the default run: synth (the real renderer's
+    stage) finds the default run's dataset by its key and links it, saying from where; training
+    then runs in the named run on those files."""
+    build = tmp_path / "build"
+    shutil.copytree(smoke_build / "smoke", build / "smoke", symlinks=True)
+    default = build / "smoke" / "leather" / "synth"
+    run = build / "runs" / "x" / "smoke" / "leather"
+    r = run_stage_cli("synth", build, "--run", "x", "--set", "train.epochs=3")
+    assert f"as {default}; linked its outputs" in r.stderr and "render" not in r.stderr.lower()
+    files = [p for p in default.rglob("*") if p.is_file() and p.name != ".stamp.json"
+             and p.name != "config.resolved.yaml"]
+    assert files and all(os.stat(run / "synth" / p.relative_to(default)).st_ino == p.stat().st_ino
+                         for p in files)
+    r = run_stage_cli("train", build, "--run", "x", "--set", "train.epochs=3")
+    assert json.loads((run / "train" / "train.json").read_text())["epochs"] == 3
+
+
 def test_log_lines_never_share_a_line_with_a_progress_bar(smoke_copy):
     """The bench stage logs one line per backend while its progress bar is open; with bars
     forced on, each log line must start its own line (tqdm clears the bar and draws it again
