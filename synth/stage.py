@@ -12,7 +12,7 @@ import numpy as np
 
 from pipeline import directions
 from pipeline.config import section_hash
-from pipeline.console import get_logger, progress
+from pipeline.console import get_logger, progress, si_text
 from pipeline.io import (TMP_PREFIX, canonical_json, sha256_bytes, sha256_file, write_exr,
                          write_json_atomic)
 from pipeline.stage import Stage, StageContext, StageError
@@ -277,8 +277,8 @@ def render_dataset(cfg, out: Path) -> dict:
         for tmp in sorted(out.rglob(TMP_PREFIX + "*")):
             tmp.unlink(missing_ok=True)
         if total:
-            log.info(f"rendered {total / 1e6:.1f} M texel samples in {seconds:.1f} s "
-                     f"({total / max(seconds, 1e-9) / 1e6:.2f} M samples/s)")
+            log.info(f"rendered {si_text(total)} texel samples in {seconds:.1f} s "
+                     f"({si_text(total / max(seconds, 1e-9))} samples/s)")
         if clamped[0] or clamped[1]:
             log.warning(f"{clamped[0]} non-finite samples set to 0, {clamped[1]} samples above "
                         f"{ds.HALF_MAX:g} clamped to the float16 range")

@@ -83,6 +83,44 @@ def test_a_training_experiment_renders_nothing(smoke_build, tmp_path):
     assert json.loads((run / "train" / "train.json").read_text())["epochs"] == 3
 
 
+def test_progress_without_a_terminal_prints_lines(capfd):
+    """Piped (no terminal, not CI) progress is a line every EVERY_S after a first one at
+    FIRST_LINE_S, with done/total, percentage, rate and time left; a loop that printed none
+    prints its count and time when it ends."""
+    from pipeline.console import EVERY_S, FIRST_LINE_S, LineProgress
+
+    now = [0.0]
+    bar = LineProgress(total=1000, desc="synth leather", unit="sample", clock=lambda: now[0])
+    for t in (0.5, FIRST_LINE_S, FIRST_LINE_S + 1, FIRST_LINE_S + EVERY_S):
+        now[0] = t
+        bar.update(100)
+    bar.close()
+    lines = [x for x in capfd.readouterr().err.splitlines() if x]
+    assert lines == [
+        f"[btf.synth] synth leather: 200/1k samples (20%), {200 / FIRST_LINE_S:.3g} samples/s, "
+        f"{round(800 / (200 / FIRST_LINE_S))}s left",
+        f"[btf.synth] synth leather: 400/1k samples (40%), "
+        f"{400 / (FIRST_LINE_S + EVERY_S):.3g} samples/s, "
+        f"{round(600 / (400 / (FIRST_LINE_S + EVERY_S)))}s left"]
+    quick = LineProgress(range(3), desc="bench quality", unit="backend", clock=lambda: 0.0)
+    assert list(quick) == [0, 1, 2]
+    quick.close()
+    assert capfd.readouterr().err.strip() == "[btf.bench] bench quality: 3 backends in 0.0 s"
+
+
+def test_a_piped_smoke_run_prints_progress_lines(smoke_copy):
+    """make all PROFILE=smoke | cat: synth and train print progress lines although stderr is a
+    pipe (CI unset, as a user's shell)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("CI", "BTF_PROGRESS")}
+    for module, want in (("synth", "[btf.synth] synth leather: "), ("train", "[btf.train] train: ")):
+        r = subprocess.run([sys.executable, "-m", module, "--material", "leather", "--profile",
+                            "smoke", "--build-dir", str(smoke_copy), "--force"], cwd=REPO,
+                           capture_output=True, text=True, timeout=300, env=env)
+        assert r.returncode == 0, r.stderr
+        assert any(x.startswith(want) and (" samples" in x or " steps" in x)
+                   for x in r.stderr.splitlines()), r.stderr
+
+
 def test_log_lines_never_share_a_line_with_a_progress_bar(smoke_copy):
     """The bench stage logs one line per backend while its progress bar is open; with bars
     forced on, each log line must start its own line (tqdm clears the bar and draws it again

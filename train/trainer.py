@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from pipeline.config import LOOPS
-from pipeline.console import get_logger, progress
+from pipeline.console import duration_text, get_logger, progress
 from pipeline.errors import UserError
 from pipeline.io import atomic_write
 from pipeline.metrics import display, psnr
@@ -253,14 +253,17 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
         log.info(f"resuming from {ck_path} after epoch {start_epoch}")
     end_epoch = tc.epochs if stop_after_epochs is None else min(tc.epochs, stop_after_epochs)
     model.train()
+    # One bar for the whole run (its time left covers every epoch), the epoch in its postfix.
+    bar = progress(total=tc.epochs * steps, initial=start_epoch * steps, desc="train",
+                   unit="step", name="train")
+    t_run = time.perf_counter()
     for epoch in range(start_epoch, end_epoch):
         gen = torch.Generator().manual_seed(epoch_seed(tc.seed, epoch))
         t0 = time.perf_counter()
         loss_sum, loss_n = 0.0, 0
         lr = tc.lr_max
-        bar = progress(range(steps), total=steps, desc=f"epoch {epoch + 1}/{tc.epochs}", unit="step")
         batches = prefetched(lambda: samples.batch(gen, tc.batch_size), steps)
-        for step in bar:
+        for step in _counted(range(steps), bar):
             lr = lr_at(epoch + step / steps, tc.lr_max, tc.lr_min, tc.restart_first, tc.restart_mult)
             for g in opt.param_groups:
                 g["lr"] = lr * g.get("lr_scale", 1.0)
@@ -291,9 +294,9 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
             res.samples += tc.batch_size
             if step % 8 == 0:
                 el = time.perf_counter() - t0
-                bar.set_postfix_str(f"loss {loss_sum / max(loss_n, 1):.4g} "
+                bar.set_postfix_str(f"epoch {epoch + 1}/{tc.epochs}, loss "
+                                    f"{loss_sum / max(loss_n, 1):.4g}, "
                                     f"{(step + 1) * tc.batch_size / max(el, 1e-9) / 1e3:.0f} k samples/s")
-        bar.close()
         wall += time.perf_counter() - t0
         last = epoch + 1 == tc.epochs or epoch + 1 == end_epoch
         psnr = None
@@ -304,9 +307,11 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
                "lr": lr,  # of the epoch's last step
                "val_psnr": None if psnr is None else round(psnr, 4), "bad_steps": res.bad_steps}
         res.log.append(row)
+        left = (end_epoch - epoch - 1) * (time.perf_counter() - t_run) / (epoch + 1 - start_epoch)
         log.info(f"epoch {epoch + 1}/{tc.epochs}: loss {row['loss']:.5g}, "
                  f"{steps * tc.batch_size / max(time.perf_counter() - t0, 1e-9) / 1e3:.0f} k samples/s"
-                 + (f", validation PSNR {psnr:.2f} dB" if psnr is not None else ""))
+                 + (f", validation PSNR {psnr:.2f} dB" if psnr is not None else "")
+                 + (f", about {duration_text(left)} left" if epoch + 1 < end_epoch and left >= 1 else ""))
         if out is not None:
             write_log_csv(Path(out) / LOG_FILE, res.log)
             if ck_path.is_file():   # kept: resumed from if the new one is ever found damaged
@@ -318,6 +323,14 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
                 "samples": res.samples, "bad_steps": res.bad_steps, "bad_run": bad_run})
         if time_budget_s is not None and wall >= time_budget_s:
             break
+    bar.close()
     res.wall_s = wall
     res.optimizer = opt
     return res
+
+
+def _counted(steps, bar):
+    """The steps, each counted on the bar once it is done (a skipped step too)."""
+    for step in steps:
+        yield step
+        bar.update(1)
