@@ -141,6 +141,7 @@ def diagnose(root: Path, results: dict) -> dict:
                         for i in worst],
         "hd_reach_by_grid_pairs": reach,
         "int8_clip_share_per_layer": clipping,
+        "quantizer_cost_validation": quantizer_costs(root),
         "budget": {"samples": int(train["samples"]), "texel_pairs": texel_pairs,
                    "passes": int(train["samples"]) / texel_pairs,
                    "train_wall_s": train["train_wall_s"]},
@@ -149,6 +150,58 @@ def diagnose(root: Path, results: dict) -> dict:
                         "dark_reference_texels": float(err[dark].sum() / total),
                         "dark_texel_share": float(dark.mean())},
     }
+
+
+def quantizer_costs(root: Path) -> dict:
+    """What each int8 quantizer of the trained network costs, on the validation pairs: display
+    PSNR of the same trained weights with every quantizer off (fp32), with all on (the int8
+    network, as Brevitas's fake quantization rounds it), and with one at a time on: layer l's
+    input activations (act_l) or its weights (weight_l); and all on but the output layer's input
+    (the last hidden layer's activations). Activations round half to even and clamp to
+    [-127, 127] times their learned scale; weights are Brevitas's own integers times their scale."""
+    import torch
+
+    from bench.backends import heldout_samples, load_trained
+    from pipeline import reference as ref
+    from pipeline.formats import dataset
+    from pipeline.metrics import display, psnr
+
+    ds = dataset.load(root / "synth")
+    images, wo, wi = ds.split("validation")
+    if not len(wo):
+        return {}
+    images = np.asarray(images, np.float32)
+    tm = load_trained(root / "train")
+    m = tm.brevitas_model
+    if m.quant != "int8":
+        return {}
+    s_in, s_w = m.quant_scales()
+    w_fp = [lin.weight.detach().float() for lin in m.linears]
+    w_q = [torch.from_numpy(q.astype(np.float32)) * float(s) for q, s in zip(m.int_weights(), s_w)]
+    uv, w_o, w_i = heldout_samples(ds.resolution, wo, wi)
+    n = len(uv)
+    hs, dd = ref.network_inputs(np.broadcast_to(w_o, (n, 3)), np.broadcast_to(w_i, (n, 3)), tm.lift)
+    feats = torch.from_numpy(tm.features(uv, hs, dd))
+    layers = len(w_fp)
+
+    @torch.no_grad()
+    def mean_psnr(q_act, q_w) -> float:
+        x = feats
+        for l in range(layers):
+            if q_act[l]:
+                x = torch.clamp(torch.round(x / float(s_in[l])), -127, 127) * float(s_in[l])
+            x = torch.relu(x @ (w_q[l] if q_w[l] else w_fp[l]).T)
+        y = np.asarray(ref.decode(x.numpy(), tm.output_space), np.float32).reshape(images.shape)
+        return float(np.mean([psnr(display(a), display(b)) for a, b in zip(images, y)]))
+
+    off, on = [False] * layers, [True] * layers
+    one = lambda l: [i == l for i in range(layers)]
+    out = {"pairs": int(len(wo)), "fp32": mean_psnr(off, off), "int8": mean_psnr(on, on),
+           "int8_but_output_input": mean_psnr(on[:-1] + [False], on)}
+    for l in range(layers):
+        out[f"act_{l}"] = mean_psnr(one(l), off)
+        out[f"weight_{l}"] = mean_psnr(off, one(l))
+    return out
 
 
 def fp32_psnr(profile: str, material: str, build: Path, fp32_build: Path) -> dict:
@@ -257,6 +310,15 @@ def markdown(doc: dict) -> str:
                           "err_share_dark": r["diagnosis"]["error_share"]["dark_reference_texels"],
                           "dark_texels": r["diagnosis"]["error_share"]["dark_texel_share"]}
                          for m, r in doc["materials"].items()])
+    qc = []
+    for m, r in doc["materials"].items():
+        c = r["diagnosis"].get("quantizer_cost_validation") or {}
+        if c:
+            rec = {"material": m, "fp32": c["fp32"], "int8": c["int8"]}
+            rec.update({k: c["fp32"] - c[k] for k in c if k.startswith(("act_", "weight_"))})
+            rec["int8, output input in fp32"] = c["int8_but_output_input"]
+            qc.append(rec)
+    qc = pd.DataFrame(qc)
     return "\n".join([
         f"# Accuracy between the grid directions ({doc['profile']} profile)", "",
         "Display PSNR (dB, clip, sRGB, mean over images) of the shipped int8 model (integer "
@@ -271,7 +333,13 @@ def markdown(doc: dict) -> str:
         tables.to_markdown(ck.round(3)),
         "## Diagnosis: PSNR by kind of test pair", "", tables.to_markdown(kinds.round(2)),
         "## Diagnosis: reach, clipping, budget, where the error sits", "",
-        tables.to_markdown(diag.round(4)), ""])
+        tables.to_markdown(diag.round(4)), "",
+        "## Diagnosis: what each int8 quantizer costs (validation pairs)", "",
+        "Display PSNR (dB) of the same trained weights in fp32 (every quantizer off) and as the "
+        "int8 network; then the loss (dB, fp32 minus) with one quantizer on alone: act_l is "
+        "layer l's input activations, weight_l its weights; last, the int8 network with the "
+        "output layer's input (the last hidden activations) left in fp32.", "",
+        tables.to_markdown(qc.round(2)) if len(qc) else "(not measured)", ""])
 
 
 def main(argv=None) -> int:

@@ -36,6 +36,11 @@ def test_accuracy_command_on_smoke(smoke_build, tmp_path):
     assert len(d["int8_clip_share_per_layer"]) == 4
     assert 0 <= d["error_share"]["dark_reference_texels"] <= 1
     assert d["budget"]["samples"] > 0 and d["budget"]["passes"] > 0
+    # Every quantizer's cost; with all of them on, the torch rounding is the shipped int8
+    # network, which the bench measured on the same validation pairs through the emulator.
+    qc = d["quantizer_cost_validation"]
+    assert {f"{k}_{l}" for k in ("act", "weight") for l in range(4)} <= set(qc)
+    assert qc["pairs"] == 4 and abs(qc["int8"] - row["validation_psnr_db"]) < 0.05
     ring = row["ring_split"]
     assert ring["within"]["pairs"] + ring["beyond"]["pairs"] == ring["all"]["pairs"] == 4
     for method in ("model", "nearest", "interpolated"):
@@ -47,6 +52,7 @@ def test_accuracy_command_on_smoke(smoke_build, tmp_path):
     md = (build / "benchmarks" / "accuracy.md").read_text()
     assert "| leather" in md and "grazing view" in md     # the kind of pair names its row
     assert md.index("outer ring") < md.index("## All test pairs")   # the split is the headline
+    assert "what each int8 quantizer costs" in md
 
 
 def test_mirror_command_on_smoke(smoke_build, tmp_path):
