@@ -36,7 +36,8 @@ _CSS = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 
         "table{border-collapse:collapse;font-size:13px;margin:1em 0}"
         "th,td{border:1px solid #bbb;padding:3px 8px;text-align:right}"
         "th{background:#eee}td:first-child,th:first-child{text-align:left}"
-        "img{max-width:100%;border:1px solid #ddd}code{background:#f4f4f4}")
+        "img{max-width:100%;border:1px solid #ddd}code{background:#f4f4f4}"
+        ".banner{background:#fff3cd;border:1px solid #e0b000;padding:.6em 1em}")
 
 
 def pick_pairs(psnr: list, n: int) -> list[int]:
@@ -128,18 +129,36 @@ def material_figures(results: dict, images: dict | None) -> dict[str, bytes]:
     return figs
 
 
+SMOKE_BANNER = ("Smoke profile: timings are not measurements. A 2×2×2×2 dataset at 16² texels "
+                "and seconds of training check that every stage runs; their timings and sizes "
+                "say nothing about the method (run the default profile for figures).")
+
+
+def smoke_banner(profile: str) -> str | None:
+    return SMOKE_BANNER if profile == "smoke" else None
+
+
+def bytes_text(n: float) -> str:
+    """983 MB, 20.5 kB, 512 B: three significant digits in the unit that shows them."""
+    for div, unit in ((1e9, "GB"), (1e6, "MB"), (1e3, "kB")):
+        if n >= div:
+            return f"{n / div:.3g} {unit}"
+    return f"{int(n)} B"
+
+
 def size_line(results: dict) -> str:
     """The export's bytes against the half-float grid it was trained from."""
     model = results.get("model_bytes")
     grid = next((b["bytes"] for b in results.get("baselines", []) if b.get("bytes")), None)
     if not model:
         return "Model size: not recorded."
-    text = f"Model size: {model / 1e6:.2f} MB (int8 weights, fp32 planes and scales)"
+    text = f"Model size: {bytes_text(model)} (int8 weights, fp32 planes and scales)"
     if grid:
         what = ("the measured training images" if results.get("dataset", {}).get("source")
                 == "measured" else "the grid of rendered images")
-        text += (f" against {grid / 1e6:.0f} MB for {what} in half floats: "
-                 f"compression {grid / model:.0f}:1")
+        # The ratio of the exact byte counts, never of the rounded sizes shown.
+        text += (f" against {bytes_text(grid)} for {what} in half floats: "
+                 f"compression {grid / model:.3g}:1")
     return text + "."
 
 
@@ -217,7 +236,8 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
                  "the test pair's index (per_image.csv).")
     ring_md = ["## Within the grid's outer ring and beyond it", "", ring_note, "",
                tables.to_markdown(ring)] if not ring.empty else []
-    md = [head, "", *[f"- {f}" for f in facts], "", *ring_md, "## Which pairs each figure uses", "",
+    banner = smoke_banner(results.get("profile", ""))
+    md = [head, "", *([f"> **{banner}**", ""] if banner else []), *[f"- {f}" for f in facts], "", *ring_md, "## Which pairs each figure uses", "",
           *[f"- {u}" for u in used], "", "## What the names mean", "", tables.to_markdown(legend),
           "## Backends", "", tables.to_markdown(bt.drop(columns=["label"])),
           "## Against the data it was trained on", "", base_note, "", tables.to_markdown(bl),
@@ -230,7 +250,10 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
     write_text_atomic(out / "report.md", "\n".join(md))
 
     shipped_rows = pt[pt["backend"] == shipped] if not pt.empty else pt
-    body = [f"<h1>{html.escape(head[2:])}</h1>", "<ul>"]
+    body = [f"<h1>{html.escape(head[2:])}</h1>"]
+    if banner:
+        body += [f'<p class="banner"><strong>{html.escape(banner)}</strong></p>']
+    body += ["<ul>"]
     body += [f"<li>{html.escape(f)}</li>" for f in facts]
     body += ["</ul>"]
     if not ring.empty:
@@ -460,8 +483,9 @@ def write_summary(profile_dir: Path) -> Path:
     mats = ", ".join(dict.fromkeys(r["material"] for r in results))
     acc = _runs_shown(tables.accuracy_table(results))
     tables.write_table(acc, out / "accuracy")
-    md = [f"# {title}", "", f"Materials: {mats}.", f"Machine: {_machine_line(results[0])}.", "",
-          paper_note(), ""]
+    banner = smoke_banner(profile)
+    md = [f"# {title}", "", *([f"> **{banner}**", ""] if banner else []), f"Materials: {mats}.",
+          f"Machine: {_machine_line(results[0])}.", "", paper_note(), ""]
     run_rows = pd.DataFrame([{"run": r["run"], "material": r["material"],
                               "overrides": _run_overrides(r)} for r in results])
     if named:
@@ -541,7 +565,10 @@ def write_summary(profile_dir: Path) -> Path:
               os.path.relpath(Path(r["_root"]) / "bench" / "report.html", out)) for r in results]
     md += [f"- [{name}]({href})" for name, href in links]
     write_text_atomic(out / "summary.md", "\n".join(md) + "\n")
-    body = [f"<h1>{html.escape(title)}</h1>", f"<p>Machine: {html.escape(_machine_line(results[0]))}</p>"]
+    body = [f"<h1>{html.escape(title)}</h1>"]
+    if banner:
+        body += [f'<p class="banner"><strong>{html.escape(banner)}</strong></p>']
+    body += [f"<p>Machine: {html.escape(_machine_line(results[0]))}</p>"]
     if named:
         body += ["<h2>Runs and their overrides</h2>", _html_table(run_rows)]
     body += ["<h2>Accuracy against the grid baselines</h2>", _html_table(acc),

@@ -50,6 +50,23 @@ def test_material_report_files_tables_and_embedded_pngs(tmp_path):
     assert "<details>" in page and 'href="per_image.csv"' in page
 
 
+def test_smoke_reports_say_their_timings_are_not_measurements(tmp_path):
+    """A smoke profile's report and summary open with the banner; a default one's do not.
+    Sizes print in a unit that shows them and the compression ratio is of the exact bytes."""
+    results, images = synthetic_results()
+    for profile, banner in (("smoke", True), ("default", False)):
+        out = tmp_path / profile
+        res = jsonable({**results, "profile": profile})
+        report.write_material_report(out, res, images)
+        md, page = (out / "report.md").read_text(), (out / "report.html").read_text()
+        assert ("timings are not measurements" in md) == banner
+        assert ('class="banner"' in page) == banner
+    assert [report.bytes_text(n) for n in (512, 20480, 983_040_000, 2.5e9)] == \
+        ["512 B", "20.5 kB", "983 MB", "2.5 GB"]
+    line = report.size_line({"model_bytes": 20480, "baselines": [{"bytes": 40961}]})
+    assert "20.5 kB" in line and "41 kB" in line and "compression 2:1" in line
+
+
 def test_pair_labels_name_the_rank_and_angles():
     results, _ = synthetic_results()
     k = results["heldout"]["pairs"]
