@@ -161,7 +161,7 @@ bench:
   warmup: 1
   samples: 1000000           # samples per timing repeat
   slow_samples: 32768        # of those, for the torch simulations (fp32, fake_quant): 20-100x slower
-  report_pairs: 3            # test pairs shown as reference | prediction | error: worst, median, best
+  report_pairs: 3            # the worst test pairs in the report's panel (then the median and the best)
   stress_glossy: 1           # 1: make stress trains the glossy material twice (linear, log1p; smoke size)
   # make stress fails when more of a layer's int8 inputs than this clip at ±127 (default profile,
   # measured: at most 0.6% in any layer of the five materials).

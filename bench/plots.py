@@ -127,27 +127,56 @@ def training_curve_png(curve: list[dict], title: str) -> bytes:
     return png_bytes(fig)
 
 
-def pairs_png(refs, preds, labels: list[str], pred_name: str) -> bytes:
-    """One row per pair: reference | prediction (display transform) | FLIP error heat map."""
-    n = len(refs)
-    fig, axes = plt.subplots(max(n, 1), 3, figsize=(9, 3.4 * max(n, 1)), squeeze=False)
+def pairs_png(refs, methods: list, labels: list[str], flips=None) -> bytes:
+    """One row per pair: reference | each method's prediction (display transform), titled with
+    its PSNR on that pair | the first method's (the model's) FLIP error with its colour bar
+    (titled with the pair's mean FLIP where flips gives it).
+    methods: [(name, [image per pair], [PSNR per pair])], the model first."""
+    n, cols = len(refs), len(methods) + 2
+    fig, axes = plt.subplots(max(n, 1), cols, figsize=(2.6 * cols, 2.9 * max(n, 1)),
+                             squeeze=False)
     for row in range(n):
-        ref, pred = np.asarray(refs[row]), np.asarray(preds[row])
-        err = flip_map(ref, pred)
-        panels = ((display(ref), "reference", None), (display(pred), pred_name, None),
-                  (err, "FLIP error", "magma"))
-        for col, (img, name, cmap) in enumerate(panels):
+        ref = np.asarray(refs[row])
+        model_name, model_pred, _ = methods[0]
+        panels = [(display(ref), f"reference\n{labels[row]}", None)]
+        panels += [(display(np.asarray(pred[row])), f"{name}\n{psnr[row]:.2f} dB", None)
+                   for name, pred, psnr in methods]
+        mean = f" (mean {flips[row]:.3f})" if flips is not None else ""
+        panels.append((flip_map(ref, np.asarray(model_pred[row])), f"FLIP error of the model{mean}",
+                       "magma"))
+        for col, (img, title, cmap) in enumerate(panels):
             ax = axes[row][col]
             # origin='lower': image row 0 is v smallest (docs/conventions.md), so v grows upwards.
             if cmap:
                 im = ax.imshow(img, cmap=cmap, vmin=0.0, vmax=1.0, interpolation="nearest",
                                origin="lower")
-                fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+                bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+                bar.set_label("FLIP (0 same, 1 most different)", fontsize=7)
+                bar.ax.tick_params(labelsize=7)
             else:
                 ax.imshow(np.clip(img, 0, 1), interpolation="nearest", origin="lower")
-            ax.set_title(f"{name}\n{labels[row]}" if col == 0 else name, fontsize=8)
+            ax.set_title(title, fontsize=7)
             ax.set_xticks([])
             ax.set_yticks([])
+    fig.tight_layout()
+    return png_bytes(fig)
+
+
+def pair_psnr_png(series: list, title: str) -> bytes:
+    """The distribution of per-pair display PSNR of each method: for every method the share of
+    test pairs at or below each PSNR (an empirical CDF; further right is better, and the left
+    tail is the catastrophic pairs). series: [(name, [PSNR per pair])]."""
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for name, values in series:
+        v = np.sort(np.asarray([x for x in values if np.isfinite(x)], np.float64))
+        if len(v):
+            ax.step(v, np.arange(1, len(v) + 1) / len(v), where="post", label=name)
+    ax.set_xlabel("display PSNR of a test pair (dB)")
+    ax.set_ylabel("share of test pairs at or below")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    ax.set_title(title, fontsize=10)
     fig.tight_layout()
     return png_bytes(fig)
 

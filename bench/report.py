@@ -40,16 +40,27 @@ _CSS = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 
         ".banner{background:#fff3cd;border:1px solid #e0b000;padding:.6em 1em}")
 
 
+PANEL_TITLE = "Test pairs: reference | model | nearest | interpolated | FLIP error"
+PANEL_NOTE = ("The bench.report_pairs worst test pairs of the shipped model, its median and its "
+              "best pair, worst first. Each row: the reference, the model and both grid "
+              "baselines (display transform; each titled with its PSNR on that pair), and the "
+              "model's HDR-FLIP error map (0 same, 1 most different; its title gives the pair's mean). "
+              "The first title names the pair, its rank and the view and light directions.")
+DIST_TITLE = "Per-pair PSNR: model and baselines"
+DIST_NOTE = ("For each method, the share of test pairs at or below each display PSNR: a curve "
+             "further right is better everywhere; its left end is the worst pairs, which a mean "
+             "hides.")
+
+
 def pick_pairs(psnr: list, n: int) -> list[int]:
-    """n held-out pairs spread over the PSNR ranking, worst first (NaN counts as worst)."""
+    """The n worst test pairs, then the median and the best (NaN counts as worst), each once,
+    worst first: the panel shows where the model fails and what it does typically."""
     if n <= 0 or not psnr:
         return []
     key = [(-math.inf if math.isnan(number(p)) else number(p), i) for i, p in enumerate(psnr)]
     order = [i for _, i in sorted(key)]
-    if n >= len(order):
-        return order
-    pos = np.linspace(0, len(order) - 1, n).round().astype(int)
-    return [order[p] for p in dict.fromkeys(pos.tolist())]
+    picks = order[:n] + [order[(len(order) - 1) // 2], order[-1]]
+    return list(dict.fromkeys(picks))
 
 
 def rank_label(rank: int, count: int) -> str:
@@ -71,15 +82,16 @@ def angles(w) -> str:
     return f"θ {theta:.0f}° φ {phi:.0f}°"
 
 
-def pair_labels(results: dict, psnr: list, flip: list, idx: list[int]) -> list[str]:
-    """Panel labels: the pair's place in the PSNR ranking, its view and light angles, PSNR and FLIP."""
+def pair_labels(results: dict, psnr: list, flip: list | None, idx: list[int]) -> list[str]:
+    """Panel labels: the pair's place in the PSNR ranking, its PSNR and FLIP (unless flip is
+    None: the panel's other columns show them), and its view and light angles."""
     order = sorted(range(len(psnr)), key=lambda i: (-math.inf if math.isnan(number(psnr[i]))
                                                     else number(psnr[i]), i))
     rank = {i: r for r, i in enumerate(order)}
     wo, wi = results["heldout"]["wo"], results["heldout"]["wi"]
-    return [f"pair {i} ({rank_label(rank[i], len(order))}): {number(psnr[i]):.2f} dB, "
-            f"FLIP {number(flip[i]):.3f}\nview {angles(wo[i])}, light {angles(wi[i])}"
-            for i in idx]
+    return [f"pair {i} ({rank_label(rank[i], len(order))})"
+            + (f": {number(psnr[i]):.2f} dB, FLIP {number(flip[i]):.3f}" if flip is not None else "")
+            + f"\nview {angles(wo[i])}, light {angles(wi[i])}" for i in idx]
 
 
 def _b64(png: bytes) -> str:
@@ -121,11 +133,19 @@ def material_figures(results: dict, images: dict | None) -> dict[str, bytes]:
     if images is not None:
         shown = next(b for b in results["backends"] if b["name"] == images["pred_name"])
         idx = pick_pairs(shown["psnr"], results["config"]["bench"]["report_pairs"])
+        base = {b["name"]: b for b in results.get("baselines", [])}
+        methods = [(f"model ({images['pred_name']})", images["pred"], shown["psnr"])]
+        methods += [(name, pred, base[name]["psnr"])
+                    for name, pred in (images.get("baselines") or {}).items() if name in base]
         if idx:
-            labels = pair_labels(results, shown["psnr"], shown["flip"], idx)
-            figs["pairs.png"] = plots.pairs_png([images["ref"][i] for i in idx],
-                                                [images["pred"][i] for i in idx], labels,
-                                                images["pred_name"])
+            labels = pair_labels(results, shown["psnr"], None, idx)
+            figs["pairs.png"] = plots.pairs_png(
+                [images["ref"][i] for i in idx],
+                [(name, [pred[i] for i in idx], [number(ps[i]) for i in idx])
+                 for name, pred, ps in methods], labels, [number(shown["flip"][i]) for i in idx])
+        figs["pair_psnr.png"] = plots.pair_psnr_png(
+            [(name, [number(x) for x in ps]) for name, _, ps in methods],
+            f"{results['material']} ({results['profile']}): display PSNR per test pair")
     return figs
 
 
@@ -178,7 +198,8 @@ def pairs_used(results: dict) -> list[str]:
             "Training curve: validation PSNR during training"
             + (f" on the first {ev} validation pairs" if ev else "")
             + " (fewer pairs than the table: it is a trend, not the reported figure).",
-            "Image panel: the shipped model's test pairs spread over its PSNR ranking, worst first."]
+            "Image panel and per-pair PSNR plot: every test pair of the model and both "
+            "baselines; the panel shows the model's worst pairs, its median and its best."]
 
 
 def write_material_report(out: Path, results: dict, images: dict | None) -> None:
@@ -244,8 +265,9 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
           "## Run time against error", "", "![Pareto plot](pareto.png)", "", "## Training curve",
           "", "![training curve](training_curve.png)", ""]
     if "pairs.png" in figs:
-        md += ["## Test pairs: reference | prediction | FLIP error", "",
-               "![held-out pairs](pairs.png)", ""]
+        md += [f"## {PANEL_TITLE}", "", PANEL_NOTE, "", "![held-out pairs](pairs.png)", ""]
+    if "pair_psnr.png" in figs:
+        md += [f"## {DIST_TITLE}", "", DIST_NOTE, "", "![per-pair PSNR](pair_psnr.png)", ""]
     md += ["## Per image", "", per_image, ""]
     write_text_atomic(out / "report.md", "\n".join(md))
 
@@ -269,9 +291,12 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
              "<h2>Training curve</h2>",
              f'<img alt="training curve" src="{_b64(figs["training_curve.png"])}">']
     if "pairs.png" in figs:
-        body += ["<h2>Test pairs: reference | prediction | FLIP error</h2>",
+        body += [f"<h2>{html.escape(PANEL_TITLE)}</h2>", f"<p>{html.escape(PANEL_NOTE)}</p>",
                  '<p>Lossless: <a href="pairs.png">pairs.png</a>.</p>',
                  f'<img alt="held-out pairs" src="{_b64_photo(figs["pairs.png"])}">']
+    if "pair_psnr.png" in figs:
+        body += [f"<h2>{html.escape(DIST_TITLE)}</h2>", f"<p>{html.escape(DIST_NOTE)}</p>",
+                 f'<img alt="per-pair PSNR" src="{_b64(figs["pair_psnr.png"])}">']
     body += ["<h2>Per image</h2>",
              f'<p>{len(pt)} rows, every backend and test pair: <a href="per_image.csv">'
              f'per_image.csv</a>.</p>',

@@ -164,7 +164,8 @@ def run_benchmark(ctx: StageContext):
                          "timing": {}})
 
     infer = check_infer_predictions(ctx, ref, preds, entries)
-    base = baseline_entries(ds, ref)
+    base_preds: dict = {}
+    base = baseline_entries(ds, ref, base_preds)
     splits = split_psnr(ds, next(x for x in runnable if x.name == shipped), preds[shipped], ref)
     curve = read_training_log(ctx.dir("train") / LOG_FILE)
     ring = ring_split(ring_masks(*ds.squares("heldout"), ds.grid_so, ds.grid_si),
@@ -208,12 +209,13 @@ def run_benchmark(ctx: StageContext):
         "training_curve": [{"epoch": x.get("epoch"), "wall_s": x.get("wall_s"),
                             "val_psnr": x.get("val_psnr")} for x in curve],
     }
-    images = {"ref": ref, "pred": preds[shipped], "pred_name": shipped}
+    images = {"ref": ref, "pred": preds[shipped], "pred_name": shipped, "baselines": base_preds}
     return results, images
 
 
-def baseline_entries(ds, ref: np.ndarray) -> list[dict]:
-    """The non-neural baselines on the test pairs: metrics, bytes they keep, lookup time."""
+def baseline_entries(ds, ref: np.ndarray, preds: dict | None = None) -> list[dict]:
+    """The non-neural baselines on the test pairs: metrics, bytes they keep, lookup time (and
+    each one's predicted images in `preds`, by name, for the report's panel)."""
     from bench import baselines
     from pipeline.metrics import batch_metrics
 
@@ -221,6 +223,8 @@ def baseline_entries(ds, ref: np.ndarray) -> list[dict]:
     out = []
     for name, (label, _) in baselines.BASELINES.items():
         pred, seconds = baselines.predict(ds, so, si, name)
+        if preds is not None:
+            preds[name] = pred
         m = batch_metrics(ref, pred, flip=False)
         out.append({"name": name, "label": label, **m, "bytes": baselines.grid_bytes(ds),
                     "lookup": {"seconds": seconds, "samples": int(pred[..., 0].size),

@@ -53,6 +53,13 @@ def _spread_ms(timing: dict) -> tuple[float, float]:
     return min(reps) * 1e9 / n, max(reps) * 1e9 / n
 
 
+def _speckles(entry: dict, what: str = "texels"):
+    """speckle_texels (or speckle_pairs) of a backend's or baseline's metrics; NaN in results
+    written before speckles were counted."""
+    v = entry.get(f"speckle_{what}")
+    return math.nan if v is None else int(v)
+
+
 def backend_table(results: dict) -> pd.DataFrame:
     """backend, label, mean PSNR/SSIM/FLIP, ms per million samples end to end (from uv, wo, wi)
     and from the network inputs (uv, h2, d2), the latter's speed-up against the fake-quant
@@ -74,6 +81,7 @@ def backend_table(results: dict) -> pd.DataFrame:
             "psnr_db": number(b["mean_psnr"]) if ok else math.nan,
             "ssim": number(b["mean_ssim"]) if ok else math.nan,
             "flip": number(b["mean_flip"]) if ok else math.nan,
+            "speckle_texels": _speckles(b) if ok else math.nan,
             "ms_per_million": t * 1e3,
             "net_ms_per_million": t_net * 1e3,
             "net_ms_min": lo,
@@ -94,12 +102,14 @@ def baseline_table(results: dict) -> pd.DataFrame:
     if model is not None:
         rows.append({"method": f"model ({model['name']})", "psnr_db": number(model["mean_psnr"]),
                      "ssim": number(model["mean_ssim"]), "flip": number(model["mean_flip"]),
+                     "speckle_texels": _speckles(model), "speckle_pairs": _speckles(model, "pairs"),
                      "bytes": results.get("model_bytes"),
                      "validation_psnr_db": number(sp.get("validation")),
                      "grid_psnr_db": number(sp.get("grid"))})
     for b in results.get("baselines", []):
         rows.append({"method": b["name"], "psnr_db": number(b["mean_psnr"]),
                      "ssim": number(b["mean_ssim"]), "flip": number(b["mean_flip"]),
+                     "speckle_texels": _speckles(b), "speckle_pairs": _speckles(b, "pairs"),
                      "bytes": b["bytes"], "validation_psnr_db": math.nan,
                      "grid_psnr_db": math.inf})
     return pd.DataFrame(rows)

@@ -129,6 +129,35 @@ def image_metrics(ref_linear: np.ndarray, test_linear: np.ndarray, flip: bool = 
             "flip": flip_hdr(ref_linear, test_linear) if flip else math.nan}
 
 
+# Speckles (docs/benchmarks.md): isolated texels that the prediction paints and the reference
+# does not have. A texel stands out of its neighbourhood by m when, in some channel of the
+# display value, it is above the largest of its 8 neighbours by m or below the smallest by m (the
+# texture wraps); a line or an edge does not stand out (its texels have neighbours like them).
+# A speckle stands out by more than SPECKLE_DELTA in the prediction and by at most SPECKLE_CALM
+# in the reference.
+SPECKLE_DELTA = 0.08
+SPECKLE_CALM = 0.03
+
+
+def stand_out(img_display: np.ndarray) -> np.ndarray:
+    """[H,W]: by how much each texel of an [H,W,3] image stands out of its 8 neighbours (above
+    their maximum or below their minimum, the largest over channels; 0 if it is within them)."""
+    from scipy.ndimage import maximum_filter, minimum_filter
+
+    ring = np.ones((3, 3, 1), bool)
+    ring[1, 1, 0] = False
+    x = np.asarray(img_display, np.float32)
+    hi = maximum_filter(x, footprint=ring, mode="wrap")
+    lo = minimum_filter(x, footprint=ring, mode="wrap")
+    return np.maximum(np.maximum(x - hi, lo - x), 0).max(axis=-1)
+
+
+def speckle_mask(ref_linear: np.ndarray, test_linear: np.ndarray) -> np.ndarray:
+    """[H,W] bool: the speckle texels of test against ref (linear RGB [H,W,3])."""
+    return ((stand_out(display(np.asarray(test_linear, np.float32))) > SPECKLE_DELTA)
+            & (stand_out(display(np.asarray(ref_linear, np.float32))) <= SPECKLE_CALM))
+
+
 def batch_metrics(ref: np.ndarray, pred: np.ndarray, flip: bool = True) -> dict:
     """Per-image and mean metrics of [K,H,W,3] references and predictions. The mean is over
     images of the per-image values (an inf PSNR makes the mean inf; a NaN FLIP of a black
@@ -148,6 +177,9 @@ def batch_metrics(ref: np.ndarray, pred: np.ndarray, flip: bool = True) -> dict:
     out["flip_skipped"] = len(out["flip"]) - len(flips) if flip else 0
     out["flip_computed"] = bool(flip)
     out["nonfinite_pred"] = int(np.size(pred) - np.count_nonzero(np.isfinite(pred)))
+    out["speckles"] = [int(speckle_mask(ref[k], pred[k]).sum()) for k in range(ref.shape[0])]
+    out["speckle_texels"] = int(sum(out["speckles"]))
+    out["speckle_pairs"] = int(sum(1 for c in out["speckles"] if c))
     return out
 
 

@@ -27,6 +27,12 @@ def synthetic_results(k: int = 3, r: int = 16, seed: int = 0):
                                 "s_per_million": float(np.median(t)) * 1e6 / 65536},
                      "timing_network": {"repeat_s": t[:1], "median_s": t[0], "samples": 65536,
                                         "s_per_million": t[0] * 1e6 / 65536}})
+    base, base_preds = [], {}
+    for j, name in enumerate(("nearest", "interpolated")):
+        pred = np.clip(ref + rng.normal(0, 0.02 / (j + 1), ref.shape), 0, None).astype(np.float32)
+        base_preds[name] = pred
+        base.append({"name": name, "label": name, **batch_metrics(ref, pred, flip=False),
+                     "bytes": 3 * 2 * r * r * 16})
     results = {
         "version": 1, "material": "leather", "profile": "smoke", "output_space": "linear",
         "created_utc": "2026-01-01T00:00:00Z",
@@ -40,6 +46,7 @@ def synthetic_results(k: int = 3, r: int = 16, seed: int = 0):
                     "wi": [[0.6, 0.0, 0.8]] * k},
         "timing": {"samples": 65536, "warmup": 1, "repeats": 3},
         "backends": rows,
+        "baselines": base,
         "infer_predictions": {"path": "infer/pred_heldout.f32.npy",
                               "mean_psnr": rows[2]["mean_psnr"], "compared_with": "emulator_fp32",
                               "identical_bytes": True},
@@ -47,5 +54,6 @@ def synthetic_results(k: int = 3, r: int = 16, seed: int = 0):
                            {"epoch": 2.0, "wall_s": 3.0, "val_psnr": None},
                            {"epoch": 3.0, "wall_s": 4.5, "val_psnr": 24.5}],
     }
-    images = {"ref": ref, "pred": preds["emulator_fp32"], "pred_name": "emulator_fp32"}
+    images = {"ref": ref, "pred": preds["emulator_fp32"], "pred_name": "emulator_fp32",
+              "baselines": base_preds}
     return results, images

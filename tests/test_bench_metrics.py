@@ -87,6 +87,37 @@ def test_batch_metrics_means_and_counts():
         metrics.batch_metrics(ref, pred[:2])
 
 
+def test_ten_planted_speckles_are_found_exactly():
+    """A smooth textured reference (a wrapped gradient) and a prediction equal to it but for
+    10 isolated texels brightened by 0.3 in display value: exactly 10 speckles, on the right
+    texels. A spike the reference has too, a texel changed by less than the threshold and a
+    bright line are not counted."""
+    from pipeline.metrics import batch_metrics, display, speckle_mask, srgb_decode
+
+    rng = np.random.default_rng(5)
+    h = w = 32
+    y, x = np.mgrid[0:h, 0:w]
+    base = 0.4 + 0.2 * np.sin(2 * np.pi * x / w)[..., None] * np.array([1.0, 0.8, 0.6])
+    ref = srgb_decode(np.broadcast_to(base, (h, w, 3)).copy()).astype(np.float32)
+    pred = ref.copy()
+    cells = rng.choice(h * w // 16, size=10, replace=False)      # one texel per 4×4 cell
+    planted = [(4 * (c // (w // 4)) + 1, 4 * (c % (w // 4)) + 2) for c in cells]
+    for r, c in planted:
+        pred[r, c] = srgb_decode(np.clip(display(pred[r, c]) + 0.3, 0, 1))
+    mask = speckle_mask(ref, pred)
+    assert mask.sum() == 10 and all(mask[r, c] for r, c in planted)
+    both = ref.copy()
+    both[5, 5] = srgb_decode(np.clip(display(both[5, 5]) + 0.3, 0, 1))   # the reference's own
+    faint = both.copy()
+    faint[20, 20] = srgb_decode(np.clip(display(faint[20, 20]) + 0.05, 0, 1))
+    assert speckle_mask(both, both).sum() == 0 and speckle_mask(both, faint).sum() == 0
+    line = ref.copy()                                   # a bright line is not isolated texels
+    line[10, :] = srgb_decode(np.clip(display(line[10, :]) + 0.3, 0, 1))
+    assert speckle_mask(ref, line).sum() == 0
+    m = batch_metrics(np.stack([ref, ref]), np.stack([pred, ref]), flip=False)
+    assert m["speckles"] == [10, 0] and m["speckle_texels"] == 10 and m["speckle_pairs"] == 1
+
+
 def test_time_per_million_median_after_warmup():
     calls = []
     clock = iter([0.0, 2.0, 10.0, 11.0, 20.0, 26.0])  # repeats of 2, 1 and 6 s

@@ -32,7 +32,7 @@ def test_material_report_files_tables_and_embedded_pngs(tmp_path):
     assert len(pd.read_csv(tmp_path / "per_image.csv")) == 4 * 3
     page = (tmp_path / "report.html").read_text()
     imgs = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', page)
-    assert len(imgs) == 2                                   # Pareto plot, training curve
+    assert len(imgs) == 3                  # Pareto plot, training curve, per-pair PSNR
     assert all(base64.b64decode(s)[:8] == b"\x89PNG\r\n\x1a\n" for s in imgs)
     photos = re.findall(r'src="data:image/jpeg;base64,([A-Za-z0-9+/=]+)"', page)
     assert len(photos) == 1 and base64.b64decode(photos[0])[:3] == b"\xff\xd8\xff"  # pairs
@@ -86,12 +86,17 @@ def test_figures_are_deterministic():
     series = [{"name": "a", "ms_per_million": 10.0, "flip": 0.1, "psnr_db": 30.0},
               {"name": "b", "ms_per_million": 200.0, "flip": 0.05, "psnr_db": 33.0}]
     assert plots.pareto_png(series, "t") == plots.pareto_png(series, "t")
-    args = ([images["ref"][0]], [images["pred"][0]], ["pair 0"], "emulator_fp32")
+    args = ([images["ref"][0]], [("model", [images["pred"][0]], [30.0]),
+                                 ("nearest", [images["baselines"]["nearest"][0]], [29.0])],
+            ["pair 0"])
     assert plots.pairs_png(*args) == plots.pairs_png(*args)
+    dist = [("model", [30.0, 20.0, float("inf")]), ("nearest", [25.0, 26.0, 27.0])]
+    assert plots.pair_psnr_png(dist, "t") == plots.pair_psnr_png(dist, "t")
 
 
-def test_pick_pairs_spreads_over_ranking():
-    assert report.pick_pairs([30.0, 10.0, 20.0, float("nan"), 40.0], 3) == [3, 2, 4]
+def test_pick_pairs_worst_then_median_and_best():
+    assert report.pick_pairs([30.0, 10.0, 20.0, float("nan"), 40.0], 3) == [3, 1, 2, 4]
+    assert report.pick_pairs([30.0, 10.0, 20.0, float("nan"), 40.0, 35.0, 50.0], 2) == [3, 1, 0, 6]
     assert report.pick_pairs([1.0, 2.0], 5) == [0, 1]
     assert report.pick_pairs([1.0], 0) == []
 
