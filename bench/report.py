@@ -166,6 +166,11 @@ def bytes_text(n: float) -> str:
     return f"{int(n)} B"
 
 
+def _ratio(r: float) -> str:
+    """1,733 or 2.5: whole numbers with thousands separators from 100 on, else 2 digits."""
+    return f"{r:,.0f}" if r >= 100 else f"{r:.2g}"
+
+
 def size_line(results: dict) -> str:
     """The export's bytes against the half-float grid it was trained from."""
     model = results.get("model_bytes")
@@ -178,7 +183,7 @@ def size_line(results: dict) -> str:
                 == "measured" else "the grid of rendered images")
         # The ratio of the exact byte counts, never of the rounded sizes shown.
         text += (f" against {bytes_text(grid)} for {what} in half floats: "
-                 f"compression {grid / model:.3g}:1")
+                 f"compression {_ratio(grid / model)}:1")
     return text + "."
 
 
@@ -293,7 +298,7 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
     if "pairs.png" in figs:
         body += [f"<h2>{html.escape(PANEL_TITLE)}</h2>", f"<p>{html.escape(PANEL_NOTE)}</p>",
                  '<p>Lossless: <a href="pairs.png">pairs.png</a>.</p>',
-                 f'<img alt="held-out pairs" src="{_b64_photo(figs["pairs.png"])}">']
+                 f'<img alt="held-out pairs" src="{_b64_photo(figs["pairs.png"], quality=70, scale=0.7)}">']
     if "pair_psnr.png" in figs:
         body += [f"<h2>{html.escape(DIST_TITLE)}</h2>", f"<p>{html.escape(DIST_NOTE)}</p>",
                  f'<img alt="per-pair PSNR" src="{_b64(figs["pair_psnr.png"])}">']

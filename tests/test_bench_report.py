@@ -65,6 +65,8 @@ def test_smoke_reports_say_their_timings_are_not_measurements(tmp_path):
         ["512 B", "20.5 kB", "983 MB", "2.5 GB"]
     line = report.size_line({"model_bytes": 20480, "baselines": [{"bytes": 40961}]})
     assert "20.5 kB" in line and "41 kB" in line and "compression 2:1" in line
+    line = report.size_line({"model_bytes": 567200, "baselines": [{"bytes": 983040000}]})
+    assert "567 kB" in line and "983 MB" in line and "compression 1,733:1" in line
 
 
 def test_pair_labels_name_the_rank_and_angles():
