@@ -4,8 +4,8 @@ MATERIAL ?= leather
 PROFILE  ?= default
 PY       := .venv/bin/python
 # EXECUTOR=ray runs synth's renders (and MATERIALS' pipelines) on Ray (docs/cluster.md).
-SETS     := $(if $(SET),$(foreach s,$(SET),--set $(s))) $(if $(EXECUTOR),--set pipeline.executor=$(EXECUTOR))
-ARGS     := --material $(MATERIAL) --profile $(PROFILE) $(SETS) $(if $(RUN),--run $(RUN))
+SETS     := $(strip $(if $(SET),$(foreach s,$(SET),--set $(s))) $(if $(EXECUTOR),--set pipeline.executor=$(EXECUTOR)))
+ARGS     := $(strip --material $(MATERIAL) --profile $(PROFILE) $(SETS) $(if $(RUN),--run $(RUN)))
 READY    := .venv/.ready
 # Output root: BTF_BUILD=/elsewhere moves every output (and what make clean removes).
 BUILD    := $(or $(BTF_BUILD),build)
@@ -19,7 +19,7 @@ FORCED    = $(if $(and $(filter 1 yes true,$(FORCE)),$(filter $@ all,$(MAKECMDGO
 define stage
 	@if [ ! -f $(1)/__main__.py ] && [ ! -f $(subst .,/,$(1)).py ]; then \
 	  echo "make: stage '$(1)' is not implemented yet ($(1) missing)"; exit 1; fi
-	$(PY) -m $(1) $(ARGS) $(FORCED) $(2)
+	$(strip $(PY) -m $(1) $(ARGS) $(FORCED) $(2))
 endef
 
 help: ## list the targets
@@ -37,7 +37,7 @@ setup: ## create .venv, install pinned packages (and libllvm19 as root), build n
 # MATERIAL, PROFILE and SET are checked once before any target that uses them: an unknown name
 # stops make with one line (and a "did you mean").
 names: $(READY)
-	@$(PY) -m pipeline.config --material $(MATERIAL) --profile $(PROFILE) $(SETS)
+	@$(strip $(PY) -m pipeline.config --material $(MATERIAL) --profile $(PROFILE) $(SETS))
 
 synth: names ## render the BTF dataset of MATERIAL (EXR + manifest + packed cache)
 	$(call stage,synth)
@@ -83,10 +83,10 @@ synthesize: export ## U tiled and synthesized (identity, steep, synthesis.curve)
 stress: export ## numerical stability suite (exits non-zero on a failed case)
 	$(call stage,bench.stress)
 
-smoke: ## every stage for real on the tiny 2x2x2x2 profile
+smoke: ## every stage for real on the tiny 2x2x2x2 profile: the pipeline, synthesize, render, stress, scene, report
 	@if [ "$(origin PROFILE)" = "command line" ] && [ "$(PROFILE)" != smoke ]; then \
 	  echo "make smoke runs PROFILE=smoke; for PROFILE=$(PROFILE) run make all PROFILE=$(PROFILE)" >&2; exit 2; fi
-	$(MAKE) all PROFILE=smoke MATERIAL=$(MATERIAL)
+	$(MAKE) all synthesize render stress scene report PROFILE=smoke MATERIAL=$(MATERIAL)
 
 cuda: $(READY) ## build the CUDA kernels, their host program and the shell tracer with nvcc (sm_80, sm_89, sm_90)
 	$(PY) -m infer_cuda.build cuda
@@ -109,7 +109,7 @@ ray-bench: $(READY) ## two material pipelines through Ray against one after the 
 	$(PY) -m bench.ray_bench --profile $(if $(filter command line,$(origin PROFILE)),$(PROFILE),smoke) --build-dir $(BUILD)
 
 sweep: names ## study of time, bytes and error over the model's shape and budget (sweep.points in config.yaml)
-	$(PY) -m bench.sweep --material $(MATERIAL) --profile $(PROFILE) --build-dir $(BUILD) $(if $(SET),$(foreach s,$(SET),--set $(s)))
+	$(strip $(PY) -m bench.sweep --material $(MATERIAL) --profile $(PROFILE) --build-dir $(BUILD) $(if $(SET),$(foreach s,$(SET),--set $(s))))
 
 accuracy: names ## every material's pipeline, fp32 twin, baselines, diagnosis (build/benchmarks/accuracy.json)
 	$(PY) -m bench.accuracy --profile $(PROFILE)
@@ -122,10 +122,10 @@ mirror: names ## near-mirror diagnosis: the lobe's width against the grid's spac
 # and kill tests stay together); the smoke build is made once and shared (tests/conftest.py).
 TEST_WORKERS ?= 2
 test: $(READY) ## run the test suite (TEST_WORKERS=1: in one process)
-	$(PY) -m pytest -q $(if $(filter-out 0 1,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadfile) tests
+	$(strip $(PY) -m pytest -q $(if $(filter-out 0 1,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadfile) tests)
 
 verify: names ## hash every output of MATERIAL's stages again against their stamps (bit rot)
-	$(PY) -m pipeline.verify --material $(MATERIAL) --profile $(PROFILE) --build-dir $(BUILD) $(if $(RUN),--run $(RUN))
+	$(strip $(PY) -m pipeline.verify --material $(MATERIAL) --profile $(PROFILE) --build-dir $(BUILD) $(if $(RUN),--run $(RUN)))
 
 clean: ## remove build outputs (BTF_BUILD when set; keeps .venv)
 	rm -rf -- "$(BUILD)"

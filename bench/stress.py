@@ -26,7 +26,7 @@ from pipeline.reference import acc_bound, network_inputs
 from pipeline.stage import (Stage, StageContext, StageError, recorded_input_digest, stage_files,
                             stage_main)
 
-log = get_logger("bench.stress")
+log = get_logger("stress")
 
 MAX_REAL_SAMPLES = 1 << 18  # enough for rates of 1e-5; keeps mlp_trace's intermediates < 1 GB
 # Thresholds of the cases (why each value):

@@ -48,7 +48,7 @@ from pipeline.metrics import display
 from pipeline.reference import network_inputs
 from pipeline.stage import Stage, StageContext, StageError, stage_files, stage_main
 
-log = get_logger("bench.synthesize")
+log = get_logger("synthesize")
 
 VARIANTS = ("tiled", "identity", "steep", "curve")
 PAPER = {"no_synthesis_ms": 0.183, "synthesis_ms": 0.263, "frame": "1920x1080", "gpu": "RTX 4090",

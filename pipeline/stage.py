@@ -562,8 +562,15 @@ def report_os_error(e: OSError, name: str) -> int:
     return EXIT_USER
 
 
-def interrupted(name: str, where: Path | None = None) -> int:
-    """One line for Ctrl-C: what was kept and how to go on; exit code 130."""
+def interrupted(name: str, where: Path | None = None, forced: bool = False) -> int:
+    """One line for Ctrl-C: what was kept and how to go on; exit code 130. A forced run works
+    in a staging folder that is dropped, so it has nothing to resume: the previous outputs are
+    as they were."""
+    if forced:
+        kept = f"the previous outputs in {where} are as they were; " if where else ""
+        get_logger(name).error(f"{name}: interrupted. {kept}the forced run starts from nothing "
+                               f"again when run again")
+        return EXIT_INTERRUPTED
     kept = f"complete outputs in {where} are kept; " if where else ""
     get_logger(name).error(f"{name}: interrupted. {kept}run the same command again to resume "
                            f"(--force starts over)")
@@ -648,5 +655,5 @@ def stage_main(stage: Stage, argv=None, add_arguments=None, configure=None) -> i
         return report_os_error(e, stage.name)
     except KeyboardInterrupt:
         _interrupt_seen()
-        return interrupted(stage.name, ctx.out if ctx else None)
+        return interrupted(stage.name, ctx.out if ctx else None, bool(ctx and ctx.force))
     return 0

@@ -245,6 +245,27 @@ def test_ctrl_c_swallowed_by_a_bare_except_still_stops(tmp_path):
     assert not (root / "demo" / ".stamp.json").exists()
 
 
+def test_ctrl_c_of_a_forced_run_says_the_previous_outputs_stay(tmp_path):
+    """Ctrl-C during --force: a forced run has nothing to resume (its staging folder is
+    dropped), so the line says the previous outputs are as they were, not 'resume'."""
+    root = tmp_path / "smoke" / "leather"
+    demo(tmp_path)
+    before = (root / "demo" / "run_number.txt").read_text()
+    env = dict(os.environ, BTF_DEMO_SLEEP="20")
+    p = subprocess.Popen([sys.executable, "-m", "tests.demo_stage", "--profile", "smoke",
+                          "--build-dir", str(tmp_path), "--force"], cwd=REPO, env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not (root / "demo_started").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    assert (root / "demo_started").exists(), "the demo stage did not start"
+    p.send_signal(signal.SIGINT)
+    err = p.communicate(timeout=15)[1]
+    assert p.returncode == 130, err
+    assert "previous outputs" in err and "as they were" in err and "resume" not in err, err
+    assert (root / "demo" / "run_number.txt").read_text() == before
+
+
 @pytest.mark.parametrize("code, advice", [(errno.ENOSPC, "free some disk space"),
                                           (errno.EROFS, "make the folder writable")])
 def test_failed_write_is_one_line(tmp_path, monkeypatch, capfd, code, advice):
