@@ -27,12 +27,31 @@ window.addEventListener("load", () => {
   const out = {
     headings: Array.from(document.querySelectorAll("h1, h2, h3")).map(h => [h.textContent.trim(), box(h)]),
     tables: Array.from(document.querySelectorAll("table")).map(t => [t.rows.length, box(t)]),
+    wide: Array.from(document.querySelectorAll("table"))
+      .filter(t => t.getBoundingClientRect().right > document.documentElement.clientWidth + 1)
+      .map(t => t.rows.length ? t.rows[0].textContent.trim().slice(0, 80) : ""),
+    cells: Array.from(document.querySelectorAll("td")).map(c => c.textContent.trim()),
     images: imgs.map(i => [i.alt, i.complete && i.naturalWidth > 0 && i.naturalHeight > 0, box(i)]),
   };
   document.body.setAttribute("data-page-check", JSON.stringify(out));
 });
 </script>
 """
+
+
+WIDTH = 1280          # the window's width in pixels: no table may be wider
+
+
+def significant_digits(cell: str) -> int:
+    """Significant digits of a table cell that is a number (0 for any other text): 0.9437 -> 4,
+    11220 -> 4, 42.41 -> 4, 1e+03 -> 1."""
+    m = re.fullmatch(r"[-+−]?(\d+)(?:\.(\d+))?(?:e[-+]?\d+)?", cell.replace(",", ""))
+    if not m:
+        return 0
+    whole, frac = m.group(1).lstrip("0"), m.group(2) or ""
+    if whole:
+        return len(whole + frac) if frac else len(whole.rstrip("0"))
+    return len(frac.lstrip("0"))
 
 
 class BrowserError(UserError):
@@ -48,9 +67,11 @@ def browser_path() -> str | None:
 
 
 def check_page(page, timeout: float = 120) -> dict:
-    """Load `page` in headless Chromium: {"headings": [[text, rendered]], "tables": [[rows,
-    rendered]], "images": [[alt, decoded, rendered]], "bytes": size of the page, "broken": alts
-    of images that did not decode, "hidden": headings with an empty box}."""
+    """Load `page` in headless Chromium at WIDTH pixels: {"headings": [[text, rendered]],
+    "tables": [[rows, rendered]], "images": [[alt, decoded, rendered]], "bytes": size of the
+    page, "broken": alts of images that did not decode, "hidden": headings with an empty box,
+    "wide": tables wider than the window (their first row), "uncaptioned": images without alt
+    text, "long_numbers": table cells showing a number of more than 4 significant digits}."""
     page = Path(page)
     exe = browser_path()
     if exe is None:
@@ -67,6 +88,7 @@ def check_page(page, timeout: float = 120) -> dict:
                 (Path(tmp) / rel).parent.mkdir(parents=True, exist_ok=True)
                 shutil.copy(src, Path(tmp) / rel)
         cmd = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+               f"--window-size={WIDTH},1024",
                "--allow-file-access-from-files", f"--user-data-dir={tmp}/profile",
                "--virtual-time-budget=15000", "--dump-dom", copy.as_uri()]
         try:
@@ -80,6 +102,8 @@ def check_page(page, timeout: float = 120) -> dict:
     out["bytes"] = page.stat().st_size
     out["broken"] = [alt for alt, ok, _ in out["images"] if not ok]
     out["hidden"] = [t for t, shown in out["headings"] if not shown]
+    out["uncaptioned"] = [i for i, (alt, _, _) in enumerate(out["images"]) if not alt.strip()]
+    out["long_numbers"] = [c for c in out.pop("cells") if significant_digits(c) > 4]
     return out
 
 

@@ -4,6 +4,7 @@ profile that have results."""
 from __future__ import annotations
 
 import base64
+import hashlib
 import html
 import io
 import math
@@ -158,14 +159,6 @@ def smoke_banner(profile: str) -> str | None:
     return SMOKE_BANNER if profile == "smoke" else None
 
 
-def bytes_text(n: float) -> str:
-    """983 MB, 20.5 kB, 512 B: three significant digits in the unit that shows them."""
-    for div, unit in ((1e9, "GB"), (1e6, "MB"), (1e3, "kB")):
-        if n >= div:
-            return f"{n / div:.3g} {unit}"
-    return f"{int(n)} B"
-
-
 def _ratio(r: float) -> str:
     """1,733 or 2.5: whole numbers with thousands separators from 100 on, else 2 digits."""
     return f"{r:,.0f}" if r >= 100 else f"{r:.2g}"
@@ -177,12 +170,12 @@ def size_line(results: dict) -> str:
     grid = next((b["bytes"] for b in results.get("baselines", []) if b.get("bytes")), None)
     if not model:
         return "Model size: not recorded."
-    text = f"Model size: {bytes_text(model)} (int8 weights, fp32 planes and scales)"
+    text = f"Model size: {tables.bytes_text(model)} (int8 weights, fp32 planes and scales)"
     if grid:
         what = ("the measured training images" if results.get("dataset", {}).get("source")
                 == "measured" else "the grid of rendered images")
         # The ratio of the exact byte counts, never of the rounded sizes shown.
-        text += (f" against {bytes_text(grid)} for {what} in half floats: "
+        text += (f" against {tables.bytes_text(grid)} for {what} in half floats: "
                  f"compression {_ratio(grid / model)}:1")
     return text + "."
 
@@ -263,8 +256,11 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
     ring_md = ["## Within the grid's outer ring and beyond it", "", ring_note, "",
                tables.to_markdown(ring)] if not ring.empty else []
     banner = smoke_banner(results.get("profile", ""))
+    columns = tables.column_legend([ring, bt, bl])
     md = [head, "", *([f"> **{banner}**", ""] if banner else []), *[f"- {f}" for f in facts], "", *ring_md, "## Which pairs each figure uses", "",
           *[f"- {u}" for u in used], "", "## What the names mean", "", tables.to_markdown(legend),
+          "Columns of the tables and their keys in the CSV files and results.json:", "",
+          tables.to_markdown(columns),
           "## Backends", "", tables.to_markdown(bt.drop(columns=["label"])),
           "## Against the data it was trained on", "", base_note, "", tables.to_markdown(bl),
           "## Run time against error", "", "![Pareto plot](pareto.png)", "", "## Training curve",
@@ -289,6 +285,8 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
     body += ["<h2>Which pairs each figure uses</h2>", "<ul>"]
     body += [f"<li>{html.escape(u)}</li>" for u in used]
     body += ["</ul>", "<h2>What the names mean</h2>", _html_table(legend),
+             "<p>Columns of the tables and their keys in the CSV files and results.json:</p>",
+             _html_table(columns),
              "<h2>Backends</h2>", _html_table(bt.drop(columns=["label"])),
              "<h2>Against the data it was trained on</h2>", f"<p>{html.escape(base_note)}</p>",
              _html_table(bl),
@@ -311,8 +309,19 @@ def write_material_report(out: Path, results: dict, images: dict | None) -> None
 
 
 def _html_table(df: pd.DataFrame) -> str:
-    return tables.rounded(df).to_html(index=False, float_format=lambda x: f"{x:.10g}", na_rep="–",
-                                      border=0)
+    """The table as tables.display_frame shows it; text columns (a cell that is not a number)
+    are left-aligned, numbers right-aligned."""
+    shown = tables.display_frame(df)
+    shown = shown.astype(object).where(shown.notna(), "–")
+    text = [i for i, c in enumerate(shown.columns)
+            if any(isinstance(v, str) and v != "–" and not v.endswith("B") for v in shown[c].tolist())]
+    page = shown.to_html(index=False, float_format=lambda x: f"{x:.10g}", na_rep="–", border=0)
+    if not text:
+        return page
+    css = "".join(f"td:nth-child({i + 1}),th:nth-child({i + 1}){{text-align:left}}" for i in text)
+    cls = "t" + hashlib.sha1("|".join(map(str, shown.columns)).encode()).hexdigest()[:8]
+    scoped = css.replace("td:", f".{cls} td:").replace(",th:", f",.{cls} th:")
+    return f"<style>{scoped}</style>" + page.replace('class="dataframe"', f'class="dataframe {cls}"', 1)
 
 
 def _page(title: str, body: list[str]) -> str:

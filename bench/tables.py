@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pandas as pd
 
 from bench.results import number
@@ -204,14 +205,80 @@ DECIMALS = {"psnr_db": 2, "ssim": 4, "flip": 4, "ms_per_million": 1, "net_ms_per
             "beyond_psnr_db": 2, "beyond_interpolated_db": 2}
 
 
+# Column headers of the Markdown and HTML tables: a name in words with its unit. The CSV files
+# and results.json keep the keys (the reports' "columns" legend pairs each header with its key).
+HEADERS = {
+    "psnr_db": "PSNR (dB)", "ssim": "SSIM", "flip": "FLIP",
+    "speckle_texels": "speckle texels", "speckle_pairs": "pairs with speckles",
+    "ms_per_million": "ms per 10⁶ samples, end to end",
+    "net_ms_per_million": "ms per 10⁶ samples, network inputs",
+    "net_ms_min": "fastest repeat (ms)", "net_ms_max": "slowest repeat (ms)",
+    "net_speedup_vs_fake_quant": "× faster than fake-quant", "net_speedup_vs_fp32": "× faster than fp32 torch",
+    "bytes": "size", "validation_psnr_db": "validation PSNR (dB)",
+    "grid_psnr_db": "training-pair PSNR (dB)", "test_psnr_db": "test PSNR (dB)",
+    "nearest_psnr_db": "nearest PSNR (dB)", "interpolated_psnr_db": "interpolated PSNR (dB)",
+    "test_minus_nearest_db": "test − nearest (dB)", "grid_minus_test_db": "training − test (dB)",
+    "mean_psnr_db": "mean PSNR (dB)", "p10_psnr_db": "10th percentile PSNR (dB)",
+    "worst_psnr_db": "worst pair PSNR (dB)", "worst_pair": "worst pair (index)",
+    "pairs_of": "test pairs", "within_psnr_db": "within the ring (dB)",
+    "within_interpolated_db": "interpolated, within (dB)", "beyond_psnr_db": "beyond the ring (dB)",
+    "beyond_interpolated_db": "interpolated, beyond (dB)",
+}
+# Columns that hold byte counts: shown as 983 MB, 567 kB.
+BYTE_COLUMNS = ("bytes", "model_bytes", "grid_bytes")
+SIGNIFICANT = 4
+
+
 def rounded(df: pd.DataFrame) -> pd.DataFrame:
     return df.round({k: v for k, v in DECIMALS.items() if k in df.columns})
 
 
+def bytes_text(n: float) -> str:
+    """983 MB, 20.5 kB, 512 B: three significant digits in the unit that shows them."""
+    for div, unit in ((1e9, "GB"), (1e6, "MB"), (1e3, "kB")):
+        if n >= div:
+            return f"{n / div:.3g} {unit}"
+    return f"{int(n)} B"
+
+
+def _cell(v, column: str):
+    """A table cell as shown: bytes in a unit, numbers to at most SIGNIFICANT digits (and the
+    column's DECIMALS), missing as None."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+        return v
+    if column in BYTE_COLUMNS and math.isfinite(float(v)):
+        return bytes_text(float(v))
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    v = float(v)
+    if not math.isfinite(v) or v == 0:
+        return v
+    digits = SIGNIFICANT - 1 - math.floor(math.log10(abs(v)))
+    digits = min(digits, DECIMALS.get(column, digits))
+    r = round(v, digits)
+    return int(r) if digits <= 0 else r
+
+
+def display_frame(df: pd.DataFrame) -> pd.DataFrame:
+    """The table as the reports show it: rounded cells (_cell) and HEADERS for the keys."""
+    shown = pd.DataFrame({c: [_cell(v, c) for v in df[c].tolist()] for c in df.columns},
+                         dtype=object)
+    return shown.rename(columns=HEADERS)
+
+
+def column_legend(frames) -> pd.DataFrame:
+    """header | key: for each renamed column of the tables given (the reports' legend)."""
+    keys = list(dict.fromkeys(c for df in frames for c in df.columns if c in HEADERS))
+    return pd.DataFrame([{"column": HEADERS[k], "key in the CSV and results.json": k}
+                         for k in keys])
+
+
 def to_markdown(df: pd.DataFrame) -> str:
-    """Missing values (a skipped backend, FLIP not computed) show as an em dash, not "nan"."""
-    shown = rounded(df).astype(object)
-    shown = shown.where(shown.notna(), None)
+    """Missing values (a skipped backend, FLIP not computed) show as an em dash, not "nan";
+    headers in words (HEADERS), numbers to 4 significant digits, bytes in a unit."""
+    shown = display_frame(df)
     return shown.to_markdown(index=False, floatfmt=".10g", missingval="—") + "\n"
 
 

@@ -46,7 +46,10 @@ def test_material_report_files_tables_and_embedded_pngs(tmp_path):
     assert (ok["net_ms_min"] <= ok["net_ms_per_million"]).all()
     assert (ok["net_ms_per_million"] <= ok["net_ms_max"]).all()
     assert ok.set_index("backend").loc["fp32", "net_speedup_vs_fp32"] == pytest.approx(1.0)
-    assert "[per_image.csv](per_image.csv)" in md and "| pair" not in md
+    assert "[per_image.csv](per_image.csv)" in md and not re.search(r"\|\s+pair\s+\|", md)
+    # Headers in words with units; the legend pairs each with its key; numbers stay short.
+    assert "| PSNR (dB)" in md and "| psnr_db" in md and "| size" in md
+    assert not re.search(r"\d\.\d{5,}", md)
     assert "<details>" in page and 'href="per_image.csv"' in page
 
 
@@ -61,7 +64,7 @@ def test_smoke_reports_say_their_timings_are_not_measurements(tmp_path):
         md, page = (out / "report.md").read_text(), (out / "report.html").read_text()
         assert ("timings are not measurements" in md) == banner
         assert ('class="banner"' in page) == banner
-    assert [report.bytes_text(n) for n in (512, 20480, 983_040_000, 2.5e9)] == \
+    assert [tables.bytes_text(n) for n in (512, 20480, 983_040_000, 2.5e9)] == \
         ["512 B", "20.5 kB", "983 MB", "2.5 GB"]
     line = report.size_line({"model_bytes": 20480, "baselines": [{"bytes": 40961}]})
     assert "20.5 kB" in line and "41 kB" in line and "compression 2:1" in line
@@ -151,7 +154,9 @@ def test_summary_table_of_no_results_is_empty():
 
 def test_reports_render_in_headless_chromium(smoke_build, tmp_path):
     """The bench report and the summary load in a real browser (Debian's chromium, headless):
-    every section heading has a box, every image decodes, the pages stay under 300 KB."""
+    every section heading has a box, every image decodes and has a caption, no table is wider
+    than 1280 px or shows a number of more than 4 significant digits, the pages stay under
+    300 KB."""
     import shutil
 
     from bench.browser import check_page
@@ -169,3 +174,8 @@ def test_reports_render_in_headless_chromium(smoke_build, tmp_path):
     summ = check_page(out / "summary.html")
     assert "Accuracy against the grid baselines" in [h for h, _ in summ["headings"]]
     assert not summ["broken"] and not summ["hidden"] and summ["bytes"] < 300 * 1024
+    # At 1280 px no table runs off the page, every image has a caption (its alt text) and no
+    # table cell shows a number of more than 4 significant digits.
+    for r in (res, summ):
+        assert not r["wide"] and not r["uncaptioned"] and not r["long_numbers"], \
+            (r["wide"], r["uncaptioned"], r["long_numbers"][:10])
