@@ -13,7 +13,7 @@ BUILD    := $(or $(BTF_BUILD),build)
 FORCED    = $(if $(and $(filter 1 yes true,$(FORCE)),$(filter $@ all,$(MAKECMDGOALS))),--force)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup names import ray-bench renderers-bench render scene synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy mirror verify clean gpu-check-dry
+.PHONY: help setup names import ray-bench renderers-bench render scene synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy readme-tables mirror verify clean gpu-check-dry
 
 # A stage's target fails with a message until its module exists.
 define stage
@@ -113,6 +113,9 @@ sweep: names ## study of time, bytes and error over the model's shape and budget
 
 accuracy: names ## every material's pipeline, fp32 twin, baselines, diagnosis (build/benchmarks/accuracy.json)
 	$(PY) -m bench.accuracy --profile $(PROFILE)
+
+readme-tables: $(READY) ## write the README's accuracy table from build/benchmarks/accuracy.json (after make accuracy)
+	$(PY) -m bench.readme_tables --build-dir $(BUILD)
 
 mirror: names ## near-mirror diagnosis: the lobe's width against the grid's spacing (bench/mirror.md)
 	$(PY) -m bench.mirror --material $(MATERIAL) --profile $(PROFILE) --build-dir $(BUILD)

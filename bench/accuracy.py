@@ -294,7 +294,8 @@ def markdown(doc: dict) -> str:
     rows = [{"material": m, **{k: v for k, v in r.items() if not isinstance(v, dict)}}
             for m, r in doc["materials"].items()]
     df = pd.DataFrame(rows)
-    mean = {"material": "mean", **{c: df[c].mean() for c in df.columns if c != "material"}}
+    mean = {"material": "mean", **{c: df[c].mean() for c in df.columns
+                                   if c != "material" and pd.api.types.is_numeric_dtype(df[c])}}
     df = pd.concat([df, pd.DataFrame([mean])], ignore_index=True)
     ck = pd.DataFrame([{"check": k, **v} for k, v in doc["checks"].items()])
     kinds = pd.DataFrame([{"material": m, "kind": kind, **row}
@@ -371,7 +372,8 @@ def main(argv=None) -> int:
         row = {"test_psnr_db": test, "validation_psnr_db": sp.get("validation"),
                "grid_psnr_db": sp["grid"], "nearest_psnr_db": base["nearest"],
                "interpolated_psnr_db": base["interpolated"],
-               "before_psnr_db": BEFORE.get(m, {}).get("all", math.nan)}
+               "before_psnr_db": BEFORE.get(m, {}).get("all", math.nan),
+               "output_space": results.get("output_space", "")}
         if not args.no_fp32:
             f = fp32_psnr(args.profile, m, build, build / "accuracy_fp32")
             row["fp32_test_psnr_db"] = f["test_psnr_db"]
@@ -386,6 +388,7 @@ def main(argv=None) -> int:
                  + (f", fp32 {row['fp32_test_psnr_db']:.2f}" if "fp32_test_psnr_db" in row else "")
                  + ")")
     doc = {"profile": args.profile, "materials": rows, "checks": checks(rows),
+           "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
            "targets": TARGETS, "machine": machine(), "versions": versions(), **commit()}
     out = Path(args.out) if args.out else build / "benchmarks" / "accuracy.json"
     write_json_atomic(out, jsonable(doc))

@@ -53,6 +53,20 @@ def test_accuracy_command_on_smoke(smoke_build, tmp_path):
     assert "| leather" in md and "grazing view" in md     # the kind of pair names its row
     assert md.index("outer ring") < md.index("## All test pairs")   # the split is the headline
     assert "what each int8 quantizer costs" in md
+    # The README's table is generated from this JSON; --check says when they disagree.
+    from bench.readme_tables import BEGIN, END
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# t\n\n{BEGIN}\nold\n{END}\n\nafter\n")
+    gen = [sys.executable, "-m", "bench.readme_tables", "--accuracy",
+           str(build / "benchmarks" / "accuracy.json"), "--readme", str(readme)]
+    assert subprocess.run(gen + ["--check"], cwd=REPO, capture_output=True).returncode == 1
+    r = subprocess.run(gen, cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    text = readme.read_text()
+    line = next(x for x in text.splitlines() if x.startswith("| leather |"))
+    assert f"{row['test_psnr_db']:.2f}" in line and f"{row['fp32_test_psnr_db']:.2f}" in line
+    assert str(doc["commit"])[:7] in text and text.endswith("\n\nafter\n") and "old" not in text
+    assert subprocess.run(gen + ["--check"], cwd=REPO, capture_output=True).returncode == 0
 
 
 def test_mirror_command_on_smoke(smoke_build, tmp_path):
