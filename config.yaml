@@ -24,6 +24,10 @@ synth:
                              # 29.94, worst 14.09 (pair 26, θh 5.2°: 16.8 -> 37.0; pair 21,
                              # grazing, θh 12.4°: 12.8 -> 20.4). 512 within 8° (and no
                              # continuous pair within 8°): 29.27, pair 21 at 7.5
+                             # Again at today's defaults (tiles, 64 validation pairs, all / within
+                             # / beyond, worst; make bench RUN=x, ring_split_validation): 15° 31.99
+                             # / 33.77 / 27.78, worst 20.8; 8° (synth.mirror_deg=8) 31.31 / 32.74 /
+                             # 27.91, worst 18.1
   mirror_seed: 9
   lift: orthographic         # orthographic | equal_area (docs/conventions.md)
   height_scale: 1.0          # multiplies each material's height amplitude
@@ -71,11 +75,17 @@ train:
   u_resolution: 0            # U plane, N×N; 0: the dataset's resolution (synth.resolution)
   hd_resolution: 25          # H and D planes, N×N. 50 -> 25 at 20 epochs: flat 37.3 -> 38.2, leather
                              # 34.8 -> 35.1, fabric 31.8 -> 32.2, tiles 22.1 -> 22.3, metal 47.5 -> 47.4
+                             # Again at today's defaults (64 validation pairs, all / within /
+                             # beyond): 50 on fabric 47.55 / 51.44 / 38.34 against 47.68 / 51.47 /
+                             # 38.71, on tiles 31.43 / 32.82 / 28.14 against 31.99 / 33.77 / 27.78
   plane_init: 0.01           # std of the planes' random initial features (0.1 traps ~10% of layer-1
                              # inputs in clipping; metal, once kept at 0.1: 46.6 there, 48.3 at 0.01)
   hidden: 32                 # 16 | 32 | 64 (the widths the kernels are built for). 64 on tiles: no
                              # gain (22.2 at epoch 30 either way)
   epochs: 60                 # ends at the second warm restart. leather 34.8 (20), 37.1 (40), 37.9 (60)
+                             # Twice the budget at today's defaults (epochs=120 restart_first=40,
+                             # fabric, 64 validation pairs): 47.66 / 51.41 / 38.78 against 47.68 /
+                             # 51.47 / 38.71: fabric's gap to the interpolated grid is not the budget
   samples_per_epoch: 2097152 # 128 batches; 60 epochs = 126M samples, 0.77 passes over the texel-pairs
   batch_size: 16384
   lr_max: 8.0e-3             # the schedule's peak and floor. 64 validation pairs (all, within
@@ -89,9 +99,13 @@ train:
   weight_decay: 0.01
   mirror_share: 0.05         # share of each batch at the mirror pairs' exact images (with them,
                              # no continuous target is blended from an exact mirror pair)
+                             # 0.1 on tiles (64 validation pairs): 31.28 / 33.11 / 26.96, worst
+                             # 18.1, against 31.99 / 33.77 / 27.78, worst 20.8
   plane_lr: 1.0              # the planes' learning rate, a multiple of the schedule's. leather,
                              # lr 5e-4, train.log's 16 validation pairs: 10 -> 38.06 against
                              # 38.93 at 60 epochs; 0.3 -> 36.19 against 37.33 at epoch 30
+                             # 3 at today's defaults, fabric: 46.74 / 50.28 / 38.34 against 47.68 /
+                             # 51.47 / 38.71
   plane_decay: 0.01          # the planes' weight decay (AdamW's, decoupled)
   seed: 0
   eval_every: 10             # epochs between validation PSNR evaluations (log.csv)
