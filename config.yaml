@@ -235,7 +235,13 @@ materials:
   # default run's), leather linear 42.20 against sqrt 42.23 (within the ring 46.28, 46.36),
   # tiles linear 31.85 against sqrt 31.01 (34.23, 33.20).
   leather:  {generator: leather, seed: 11, output_space: linear}
-  fabric:   {generator: fabric,  seed: 12, output_space: sqrt}
+  # fabric: width 64 on 64 validation pairs (all / within / beyond the ring; make bench
+  # RUN=h64 SET=train.hidden=64, ring_split_validation): 49.30 / 53.89 / 38.41 against 47.68 /
+  # 51.47 / 38.71 at width 32. Its weave interpolates almost perfectly between grid directions
+  # (57 dB within the ring), and neither H and D at 50, twice the budget nor plane_lr 3 moved
+  # width 32 (train's comments): the network's width does. The cost is inference time (the
+  # widths side by side: make sweep MATERIAL=fabric).
+  fabric:   {generator: fabric,  seed: 12, output_space: sqrt, train: {hidden: 64}}
   tiles:    {generator: tiles,   seed: 13, output_space: linear}
   # metal: its dimples are half a texel deep, and on validation pairs the corrected dataset is
   # worse (48.1 against 49.0 dB uncorrected, 60 epochs): it keeps parallax none.
