@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import io
 import math
+import textwrap
+from pathlib import Path
 
 import matplotlib
 
@@ -179,6 +181,40 @@ def pair_psnr_png(series: list, title: str) -> bytes:
     ax.set_title(title, fontsize=10)
     fig.tight_layout()
     return png_bytes(fig)
+
+
+def labelled_grid(rows: list, note: str = "") -> bytes:
+    """One PNG of images in rows, each under its own caption, with a note below: rows is
+    [[(caption, path or None), ...], ...] (a missing image stays black under its caption). The
+    images are pasted at their own size (no resampling); captions and note in DejaVu Sans, the
+    font matplotlib ships."""
+    from PIL import Image, ImageDraw, ImageFont
+    from matplotlib import font_manager
+
+    font = ImageFont.truetype(font_manager.findfont("DejaVu Sans"), 13)
+    first = next(Path(p) for row in rows for _, p in row if p is not None and Path(p).is_file())
+    w, h = Image.open(first).size
+    band, pad = 20, 4
+    cols = max(len(r) for r in rows)
+    note_lines = textwrap.wrap(note, width=max(40, cols * w // 7)) if note else []
+    height = len(rows) * (band + h + pad) + (len(note_lines) * 16 + 6 if note_lines else 0)
+    out = Image.new("RGB", (cols * w, height), "white")
+    draw = ImageDraw.Draw(out)
+    for i, row in enumerate(rows):
+        y = i * (band + h + pad)
+        for j, (caption, path) in enumerate(row):
+            draw.text((j * w + 3, y + 3), caption, fill="black", font=font)
+            tile = Image.new("RGB", (w, h), "black")
+            if path is not None and Path(path).is_file():
+                tile = Image.open(path).convert("RGB")
+            out.paste(tile, (j * w, y + band))
+    y = len(rows) * (band + h + pad) + 2
+    for line in note_lines:
+        draw.text((3, y), line, fill="black", font=font)
+        y += 16
+    buf = io.BytesIO()
+    out.save(buf, format="PNG")
+    return buf.getvalue()
 
 
 def write_png(path, data: bytes) -> None:

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import plots
 from bench.results import commit, jsonable, machine, versions
 from infer_cuda import emulator as emu
 from infer_cuda import neural_render as nr
@@ -438,28 +439,29 @@ SURFACE_ROW = ("surface_tiled_flat", "surface_tiled_traced", "surface_synthesize
                "surface_synthesized_traced", "surface_tiled_mitsuba")
 
 
-def panel(folder: Path) -> bytes:
-    """One PNG of the renders for the report: a row per scene (patch, cylinder), columns
-    untraced | traced | Mitsuba | |untraced − Mitsuba|·4 | |traced − Mitsuba|·4 (a missing
-    image, such as traced for a material without relief, stays black); then the large surface:
-    tiled untraced | tiled traced | synthesized untraced | synthesized traced | Mitsuba (tiled)."""
-    from PIL import Image
+PANEL_CAPTIONS = ("untraced", "traced (shell)", "Mitsuba", "|untraced − Mitsuba| ×4",
+                  "|traced − Mitsuba| ×4")
+SURFACE_CAPTIONS = ("tiled, untraced", "tiled, traced", "synthesized, untraced",
+                    "synthesized, traced", "Mitsuba (tiled relief)")
+PANEL_NOTE = ("Each image under its caption: the neural material without shell tracing, with "
+              "it, and Mitsuba's render of the displaced geometry; the differences are of "
+              "display values (clip, sRGB) ×4, so white is a difference of 0.25 or more. Black "
+              "with a caption: not rendered (no relief to trace). Last row: the large surface.")
 
-    tiles = {(i, j): Path(folder) / f"{prefix}{col}.png" for i, (prefix, _) in enumerate(PANEL_ROWS)
-             for j, col in enumerate(PANEL_COLUMNS)}
-    if (Path(folder) / f"{SURFACE_ROW[0]}.png").is_file():
-        tiles.update({(len(PANEL_ROWS), j): Path(folder) / f"{name}.png"
-                      for j, name in enumerate(SURFACE_ROW)})
-    first = next(p for p in tiles.values() if p.is_file())
-    w, h = Image.open(first).size
-    rows = 1 + max(i for i, _ in tiles)
-    out = Image.new("RGB", (w * len(PANEL_COLUMNS), h * rows))
-    for (i, j), p in tiles.items():
-        if p.is_file():
-            out.paste(Image.open(p).convert("RGB"), (j * w, i * h))
-    buf = io.BytesIO()
-    out.save(buf, format="PNG")
-    return buf.getvalue()
+
+def panel(folder: Path) -> bytes:
+    """One PNG of the renders for the report, each image captioned: a row per scene (patch,
+    cylinder), columns untraced | traced | Mitsuba | |untraced − Mitsuba|·4 |
+    |traced − Mitsuba|·4 (a missing image, such as traced for a material without relief, stays
+    black); then the large surface: tiled untraced | tiled traced | synthesized untraced |
+    synthesized traced | Mitsuba (tiled)."""
+    folder = Path(folder)
+    rows = [[(f"{scene}: {cap}", folder / f"{prefix}{col}.png")
+             for col, cap in zip(PANEL_COLUMNS, PANEL_CAPTIONS)] for prefix, scene in PANEL_ROWS]
+    if (folder / f"{SURFACE_ROW[0]}.png").is_file():
+        rows.append([(f"surface: {cap}", folder / f"{name}.png")
+                     for name, cap in zip(SURFACE_ROW, SURFACE_CAPTIONS)])
+    return plots.labelled_grid(rows, PANEL_NOTE)
 
 
 def tracing_cost(evaluate, height, cam, wi, rc) -> dict:

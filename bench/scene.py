@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench import tables
+from bench import plots, tables
 from bench.results import commit, jsonable, machine, versions
 from pipeline.console import get_logger
 from pipeline.formats import dataset as dsf
@@ -443,21 +443,20 @@ def half_vector_errors(material, tile) -> list[dict]:
 PANEL = ("reference", "neural", "error", "flip", "neural_synthesized")
 
 
+PANEL_CAPTIONS = ("reference (procedural)", "neural, tiled", "|neural − reference| ×4",
+                  "FLIP (magma: 0 black, 1 pale yellow)", "neural, U synthesized")
+PANEL_NOTE = ("The scene rendered with the procedural material (the reference) and with the "
+              "neural BTF at the same samples per pixel and seed; the difference is of display "
+              "values ×4 (white: 0.25 or more), FLIP is HDR-FLIP per pixel. Black with a caption: "
+              "not rendered.")
+
+
 def panel(folder: Path) -> bytes:
     """reference | neural | |neural − reference|·4 | FLIP | neural, U synthesized (black where
-    missing), one PNG for the report."""
-    from PIL import Image
-
-    paths = [Path(folder) / f"{name}.png" for name in PANEL]
-    first = next(p for p in paths if p.is_file())
-    w, h = Image.open(first).size
-    out = Image.new("RGB", (w * len(paths), h))
-    for j, p in enumerate(paths):
-        if p.is_file():
-            out.paste(Image.open(p).convert("RGB"), (j * w, 0))
-    buf = io.BytesIO()
-    out.save(buf, format="PNG")
-    return buf.getvalue()
+    missing), each captioned, one PNG for the report."""
+    folder = Path(folder)
+    return plots.labelled_grid([[(cap, folder / f"{name}.png")
+                                 for name, cap in zip(PANEL, PANEL_CAPTIONS)]], PANEL_NOTE)
 
 
 def _png(rgb_display: np.ndarray) -> bytes:

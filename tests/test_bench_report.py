@@ -99,6 +99,32 @@ def test_figures_are_deterministic():
     assert plots.pair_psnr_png(dist, "t") == plots.pair_psnr_png(dist, "t")
 
 
+def test_labelled_grid_captions_every_image(tmp_path):
+    """The render and scene panels: each image pasted at its own size under a caption band
+    with text in it, a missing image black, the note below; the same bytes twice."""
+    import io
+
+    from PIL import Image
+
+    from bench import plots
+    colours = ("red", "green", "blue")
+    for c in colours:
+        Image.new("RGB", (40, 30), c).save(tmp_path / f"{c}.png")
+    rows = [[("red one", tmp_path / "red.png"), ("green", tmp_path / "green.png")],
+            [("blue", tmp_path / "blue.png"), ("absent", tmp_path / "none.png")]]
+    png = plots.labelled_grid(rows, "a note under the images")
+    assert png == plots.labelled_grid(rows, "a note under the images")
+    im = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    assert im.shape[1] == 80 and im.shape[0] > 2 * (30 + 20)
+    band = im[:20, :40]
+    assert (band < 128).any() and (band == 255).any()            # caption text on white
+    assert (im[20:50, :40] == [255, 0, 0]).all()                  # the image itself, unscaled
+    assert (im[20:50, 40:80] == [0, 128, 0]).all()
+    row2 = 20 + 30 + 4
+    assert (im[row2 + 20:row2 + 50, 40:80] == 0).all()            # missing: black
+    assert (im[2 * row2:, :] < 128).any()                          # the note
+
+
 def test_pick_pairs_worst_then_median_and_best():
     assert report.pick_pairs([30.0, 10.0, 20.0, float("nan"), 40.0], 3) == [3, 1, 2, 4]
     assert report.pick_pairs([30.0, 10.0, 20.0, float("nan"), 40.0, 35.0, 50.0], 2) == [3, 1, 0, 6]

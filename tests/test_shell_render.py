@@ -166,7 +166,8 @@ def test_make_render_on_smoke(smoke_build, tmp_path):
     from PIL import Image
 
     w, h = Image.open(out / "flat.png").size
-    assert Image.open(out / "panel.png").size == (5 * w, 3 * h)
+    pw, ph = Image.open(out / "panel.png").size
+    assert pw == 5 * w and ph > 3 * h                    # three rows of images and their captions
     from bench import report                       # what make report runs (in process: faster)
 
     summary = (report.write_summary(build / "smoke") / "summary.md").read_text()
