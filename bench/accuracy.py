@@ -153,12 +153,14 @@ def diagnose(root: Path, results: dict) -> dict:
 
 
 def quantizer_costs(root: Path) -> dict:
-    """What each int8 quantizer of the trained network costs, on the validation pairs: display
-    PSNR of the same trained weights with every quantizer off (fp32), with all on (the int8
-    network, as Brevitas's fake quantization rounds it), and with one at a time on: layer l's
-    input activations (act_l) or its weights (weight_l); and all on but the output layer's input
-    (the last hidden layer's activations). Activations round half to even and clamp to
-    [-127, 127] times their learned scale; weights are Brevitas's own integers times their scale."""
+    """What each int8 quantizer's rounding costs the trained network, on the validation pairs.
+    A quantizer clamps (to ±127 steps) and rounds; a QAT network may rely on the clamp (a unit
+    that saturates on purpose), so the reference is the same weights with every clamp kept and
+    nothing rounded ("unrounded"). Beside it: "int8" (everything rounded, as Brevitas's fake
+    quantization does it), one rounding at a time (act_l: layer l's input activations; weight_l:
+    its weights), "int8_but_output_input" (everything but the output layer's input, the last
+    hidden activations, rounded), and "fp32" (no clamp, nothing rounded: the bench's fp32
+    backend). Activations round half to even; weights are Brevitas's own integers."""
     import torch
 
     from bench.backends import heldout_samples, load_trained
@@ -185,19 +187,23 @@ def quantizer_costs(root: Path) -> dict:
     layers = len(w_fp)
 
     @torch.no_grad()
-    def mean_psnr(q_act, q_w) -> float:
+    def mean_psnr(round_act, q_w, clamp: bool = True) -> float:
         x = feats
         for l in range(layers):
-            if q_act[l]:
-                x = torch.clamp(torch.round(x / float(s_in[l])), -127, 127) * float(s_in[l])
+            s = float(s_in[l])
+            if round_act[l]:
+                x = torch.round(x / s) * s
+            if clamp:
+                x = torch.clamp(x, -127 * s, 127 * s)
             x = torch.relu(x @ (w_q[l] if q_w[l] else w_fp[l]).T)
         y = np.asarray(ref.decode(x.numpy(), tm.output_space), np.float32).reshape(images.shape)
         return float(np.mean([psnr(display(a), display(b)) for a, b in zip(images, y)]))
 
     off, on = [False] * layers, [True] * layers
-    one = lambda l: [i == l for i in range(layers)]
-    out = {"pairs": int(len(wo)), "fp32": mean_psnr(off, off), "int8": mean_psnr(on, on),
-           "int8_but_output_input": mean_psnr(on[:-1] + [False], on)}
+    one = lambda l: [i == l for i in range(layers)]   # noqa: E731
+    out = {"pairs": int(len(wo)), "unrounded": mean_psnr(off, off), "int8": mean_psnr(on, on),
+           "int8_but_output_input": mean_psnr(on[:-1] + [False], on),
+           "fp32": mean_psnr(off, off, clamp=False)}
     for l in range(layers):
         out[f"act_{l}"] = mean_psnr(one(l), off)
         out[f"weight_{l}"] = mean_psnr(off, one(l))
@@ -315,9 +321,10 @@ def markdown(doc: dict) -> str:
     for m, r in doc["materials"].items():
         c = r["diagnosis"].get("quantizer_cost_validation") or {}
         if c:
-            rec = {"material": m, "fp32": c["fp32"], "int8": c["int8"]}
-            rec.update({k: c["fp32"] - c[k] for k in c if k.startswith(("act_", "weight_"))})
-            rec["int8, output input in fp32"] = c["int8_but_output_input"]
+            rec = {"material": m, "fp32 (no clamp)": c["fp32"], "unrounded": c["unrounded"],
+                   "int8": c["int8"]}
+            rec.update({k: c["unrounded"] - c[k] for k in c if k.startswith(("act_", "weight_"))})
+            rec["int8, output input unrounded"] = c["int8_but_output_input"]
             qc.append(rec)
     qc = pd.DataFrame(qc)
     return "\n".join([
@@ -336,10 +343,13 @@ def markdown(doc: dict) -> str:
         "## Diagnosis: reach, clipping, budget, where the error sits", "",
         tables.to_markdown(diag.round(4)), "",
         "## Diagnosis: what each int8 quantizer costs (validation pairs)", "",
-        "Display PSNR (dB) of the same trained weights in fp32 (every quantizer off) and as the "
-        "int8 network; then the loss (dB, fp32 minus) with one quantizer on alone: act_l is "
-        "layer l's input activations, weight_l its weights; last, the int8 network with the "
-        "output layer's input (the last hidden activations) left in fp32.", "",
+        "Display PSNR (dB) of the same trained weights: in fp32 without the quantizers' clamps "
+        "(the bench's fp32 backend), with every activation clamped to its int8 range but "
+        "nothing rounded (unrounded, the reference: a QAT network may saturate units on "
+        "purpose), and as the int8 network; then what one rounding alone costs (dB, unrounded "
+        "minus): act_l is layer l's input activations, weight_l its weights; last, the int8 "
+        "network with the output layer's input (the last hidden activations) clamped but not "
+        "rounded.", "",
         tables.to_markdown(qc.round(2)) if len(qc) else "(not measured)", ""])
 
 

@@ -39,7 +39,7 @@ def test_accuracy_command_on_smoke(smoke_build, tmp_path):
     # Every quantizer's cost; with all of them on, the torch rounding is the shipped int8
     # network, which the bench measured on the same validation pairs through the emulator.
     qc = d["quantizer_cost_validation"]
-    assert {f"{k}_{l}" for k in ("act", "weight") for l in range(4)} <= set(qc)
+    assert {f"{k}_{l}" for k in ("act", "weight") for l in range(4)} | {"unrounded", "fp32"} <= set(qc)
     assert qc["pairs"] == 4 and abs(qc["int8"] - row["validation_psnr_db"]) < 0.05
     ring = row["ring_split"]
     assert ring["within"]["pairs"] + ring["beyond"]["pairs"] == ring["all"]["pairs"] == 4
