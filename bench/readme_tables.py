@@ -25,7 +25,7 @@ BEGIN, END = "<!-- accuracy-table:begin -->", "<!-- accuracy-table:end -->"
 COLUMNS = ("material", "output", "model, all", "nearest, all", "interpolated, all",
            "model, within", "interpolated, within", "model, beyond", "interpolated, beyond",
            "worst pair: model / nearest / interpolated", "fp32 network, all",
-           "int8 − fp32 (same weights, validation)")
+           "int8 − unrounded (same weights, validation)")
 
 
 def _f(x, digits: int = 2) -> str:
@@ -48,7 +48,7 @@ def accuracy_rows(doc: dict) -> list[list[str]]:
         for c, v in zip(COLUMNS[2:9], values):
             cols[c].append(v)
         worst = " / ".join(_f(part(a, k, "worst"), 1) for k in ("model", "nearest", "interpolated"))
-        gap = qc["int8"] - qc["fp32"] if qc else None
+        gap = qc["int8"] - qc["unrounded"] if qc and "unrounded" in qc else None
         rows.append([m, r.get("output_space", ""), *(_f(v) for v in values), worst,
                      _f(r.get("fp32_test_psnr_db")), _f(gap)])
     if rows:
