@@ -375,8 +375,8 @@ def _run_stage(stage: Stage, ctx: StageContext, log) -> bool:
 # that run's outputs as hard links instead of computing them again, so an experiment on
 # training settings never renders a dataset. Every writer replaces a file by renaming a new one
 # over it, which leaves the other run's link as it was; a stage that runs again in a folder with
-# shared files first removes those files (_unshare), so that nothing it resumes or appends to
-# in place writes through a link into another run's outputs.
+# shared files first gives each of them a private copy (_unshare), so that nothing it resumes
+# or appends to in place writes through a link into another run's outputs.
 # --------------------------------------------------------------------------------------------
 LINKED_FROM = "linked_from"
 
