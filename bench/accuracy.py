@@ -159,8 +159,8 @@ def quantizer_costs(root: Path) -> dict:
     nothing rounded ("unrounded"). Beside it: "int8" (everything rounded, as Brevitas's fake
     quantization does it), one rounding at a time (act_l: layer l's input activations; weight_l:
     its weights), "int8_but_output_input" (everything but the output layer's input, the last
-    hidden activations, rounded), and "fp32" (no clamp, nothing rounded: the bench's fp32
-    backend). Activations round half to even; weights are Brevitas's own integers."""
+    hidden activations, rounded), and "fp32" (no clamp, nothing rounded). "unrounded" is the
+    bench's fp32 backend (TriplePlaneModel.mlp's fp32 mode). Activations round half to even; weights are Brevitas's own integers."""
     import torch
 
     from bench.backends import heldout_samples, load_trained
@@ -343,9 +343,9 @@ def markdown(doc: dict) -> str:
         "## Diagnosis: reach, clipping, budget, where the error sits", "",
         tables.to_markdown(diag.round(4)), "",
         "## Diagnosis: what each int8 quantizer costs (validation pairs)", "",
-        "Display PSNR (dB) of the same trained weights: in fp32 without the quantizers' clamps "
-        "(the bench's fp32 backend), with every activation clamped to its int8 range but "
-        "nothing rounded (unrounded, the reference: a QAT network may saturate units on "
+        "Display PSNR (dB) of the same trained weights: in fp32 without the quantizers' clamps, "
+        "with every activation clamped to its int8 range but nothing rounded (unrounded, the "
+        "reference and the bench's fp32 backend: a QAT network may saturate units on "
         "purpose), and as the int8 network; then what one rounding alone costs (dB, unrounded "
         "minus): act_l is layer l's input activations, weight_l its weights; last, the int8 "
         "network with the output layer's input (the last hidden activations) clamped but not "

@@ -84,7 +84,7 @@ class TrainedModel:
     def predict(self, uv, wo, wi, mode: str = "fake_quant") -> np.ndarray:
         """Linear RGB float32 [N,3] at texel coords uv [N,2] for view wo and light wi [N,3].
         mode 'fake_quant': Brevitas int8 fake quantization; 'fp32': the same trained weights
-        with the quantizers disabled."""
+        with the quantizers' rounding disabled (their clamps kept: TriplePlaneModel.mlp)."""
         uv = np.asarray(uv, np.float32).reshape(-1, 2)
         wo = np.broadcast_to(np.asarray(wo, np.float32), (len(uv), 3))
         wi = np.broadcast_to(np.asarray(wi, np.float32), (len(uv), 3))

@@ -15,9 +15,10 @@ DEFAULT_RUN = "default"           # the run name of build/<profile>/<material> (
 
 # What each backend and baseline is, in plain words (the reports' legend).
 LEGEND = {
-    "fp32": "the trained int8 model's weights and planes with its quantizers bypassed, in float "
-            "torch: what quantization costs this model (not a separately trained fp32 network; "
-            "make accuracy trains that one)",
+    "fp32": "the trained int8 model's weights and planes with its quantizers bypassed (nothing "
+            "rounded; each layer's input keeps its quantizer's clamp, which the network may rely "
+            "on), in float torch: what rounding costs this model (not a separately trained fp32 "
+            "network; make accuracy trains that one)",
     "fake_quant": "the Brevitas fake-quantized model, the one training optimizes: int8 simulated "
                   "in float torch",
     "emulator_fp32": "the integer contract (int8 weights and activations, int32 accumulators) "

@@ -206,6 +206,27 @@ def test_fp32_mode_bypasses_quantizers():
         assert torch.equal(m(uv, hs, ds, mode="fp32", sampler="grid"), n(uv, hs, ds))
 
 
+def test_fp32_mode_keeps_the_learned_clamps():
+    """Once the scales are learned (eval), mode fp32 rounds nothing but clamps each layer's
+    input to ±127 of its scale, as the quantizer does: the same as that chain by hand, and not
+    the unclamped network where a feature lies beyond the clamp."""
+    m = TriplePlaneModel(16, 8, quant="int8", seed=1)
+    m.eval()
+    s_in, _ = m.quant_scales()
+    f = torch.rand(200, 24) * 2 - 1
+    f[:20] *= 400 * float(s_in[0])                  # beyond layer 1's clamp
+    with torch.no_grad():
+        x = f
+        for s, lin in zip(s_in, m.linears):
+            x = torch.relu(torch.clamp(x, -127 * float(s), 127 * float(s)) @ lin.weight.T)
+        got = m.mlp(f, mode="fp32")
+        plain = f
+        for lin in m.linears:
+            plain = torch.relu(plain @ lin.weight.T)
+    torch.testing.assert_close(got, x, rtol=1e-6, atol=1e-7)
+    assert not torch.allclose(got[:20], plain[:20])
+
+
 def test_lr_schedule_restarts():
     f = lambda t: lr_at(t, 5e-4, 5e-5, 20, 2)   # noqa: E731
     assert f(0) == pytest.approx(5e-4)

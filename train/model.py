@@ -158,10 +158,17 @@ class TriplePlaneModel(nn.Module):
     def mlp(self, f: torch.Tensor, mode: str = "brevitas") -> torch.Tensor:
         """mode: 'brevitas' (Brevitas modules as they are), 'fused' (Brevitas scales, fused
         fake-quant op; one autograd node for the whole MLP once the scales are learned),
-        'fp32' (same weights, quantizers bypassed)."""
+        'fp32' (same weights, nothing rounded: once the activation scales are learned each
+        layer's input keeps its quantizer's clamp to ±127 steps, which a QAT network may rely
+        on, a unit saturating on purpose; before that, and for quant='none', no clamp)."""
         x = f
         if self.quant == "none" or mode == "fp32":
-            for lin in self.linears:
+            clamp = self.quant == "int8" and self.scales_learned()
+            scales = [act_scale(ident, f) for ident in self.idents] if clamp else None
+            for l, lin in enumerate(self.linears):
+                if clamp:
+                    lim = 127.0 * scales[l].reshape(())
+                    x = torch.clamp(x, -lim, lim)
                 x = torch.relu(F.linear(x, lin.weight))
             return x
         if mode == "brevitas":
