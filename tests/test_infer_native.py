@@ -3,6 +3,7 @@ program's file handling (its --dry-run needs no GPU), and kernel == emulator whe
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 
 import numpy as np
@@ -319,18 +320,23 @@ def _host_cases(binary, tmp_path, hidden, which, n=1 << 14, spaces=("linear", "l
     return bad
 
 
+# Samples a case in the suite (not a whole number of warps); BTF_HOST_SAMPLES=1000000 runs the
+# same comparison at issue 33's 10⁶ a case (about 20 minutes on the 2-core machine).
+HOST_SAMPLES = int(os.environ.get("BTF_HOST_SAMPLES", (1 << 14) + 5))
+
+
 @needs_nvcc
 @pytest.mark.parametrize("which", kernel.KERNELS)
 @pytest.mark.parametrize("hidden", (16, 32, 64))
 def test_host_compiled_kernel_path_equals_emulator(binary, tmp_path, hidden, which):
     """qtp_infer --host: the kernels' code compiled for the CPU gives the emulator's bytes for
     every output space, packing, dequant and synthesis on or off, non-finite and far-off inputs
-    included, and from directions; 2¹⁴ samples a case (not a whole number of warps: the edge
-    cases first). dp4a: its per-sample qtp::infer_sample (feature fetch, quantize, the layers with
+    included, and from directions; 2¹⁴ + 5 samples a case (not a whole number of warps: the edge
+    cases first; BTF_HOST_SAMPLES sets another count). dp4a: its per-sample qtp::infer_sample (feature fetch, quantize, the layers with
     a host __dp4a of PTX semantics, requantize, decode, the synthesis fetch). mma: a warp at a
     time, the lanes' fragments gathered and stored by the kernel's functions, the warp's mma.sync
     by a host model written from the PTX ISA's fragment table."""
-    assert _host_cases(binary, tmp_path, hidden, which, n=(1 << 14) + 5) == []
+    assert _host_cases(binary, tmp_path, hidden, which, n=HOST_SAMPLES) == []
 
 
 @needs_nvcc
