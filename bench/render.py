@@ -165,6 +165,28 @@ def cylinder_mesh(height: np.ndarray, cyl: shell.Cylinder):
             faces.astype(np.uint32))
 
 
+def mitsuba_mesh(mi, name: str, pos, nrm, uv, faces, bsdf=None):
+    """A mi.Mesh of the triangle arrays (positions, normals, uv [V,·], faces [F,3]) in the
+    active variant's buffers, with `bsdf` (a mi.BSDF or a dict for mi.load_dict) where given."""
+    props = mi.Properties()
+    if bsdf is not None:
+        props["bsdf"] = mi.load_dict(bsdf) if isinstance(bsdf, dict) else bsdf
+    mesh = mi.Mesh(name, len(pos), len(faces), props=props, has_vertex_normals=True,
+                   has_vertex_texcoords=True)
+    params = mi.traverse(mesh)
+    if mi.variant().startswith("scalar"):
+        import drjit as dr
+        fbuf, ubuf = dr.scalar.ArrayXf, dr.scalar.ArrayXu
+    else:
+        fbuf, ubuf = mi.Float, mi.UInt32
+    params["vertex_positions"] = fbuf(np.asarray(pos).ravel())
+    params["vertex_normals"] = fbuf(np.asarray(nrm).ravel())
+    params["vertex_texcoords"] = fbuf(np.asarray(uv).ravel())
+    params["faces"] = ubuf(np.asarray(faces).ravel())
+    params.update()
+    return mesh
+
+
 def mitsuba_reference(maps, cam: nr.Camera, wi, spp: int, variant: str, mesh=None):
     """(rgb [H, W, 3], alpha [H, W]) of the displaced patch (or `mesh`, as patch_mesh returns
     it) in Mitsuba: its `direct` integrator, a directional emitter of irradiance 1 along −wi,
@@ -179,21 +201,7 @@ def mitsuba_reference(maps, cam: nr.Camera, wi, spp: int, variant: str, mesh=Non
     bsdf = MitsubaRenderer(maps, 1, tan_max=0.0, trace=False).bsdf
     pos, nrm, uv, faces = mesh if mesh is not None else patch_mesh(
         maps.height if maps.height is not None else np.zeros((maps.resolution,) * 2, np.float32))
-    props = mi.Properties()
-    props["bsdf"] = bsdf
-    mesh = mi.Mesh("patch", len(pos), len(faces), props=props, has_vertex_normals=True,
-                   has_vertex_texcoords=True)
-    params = mi.traverse(mesh)
-    if mi.variant().startswith("scalar"):
-        import drjit as dr
-        fbuf, ubuf = dr.scalar.ArrayXf, dr.scalar.ArrayXu
-    else:
-        fbuf, ubuf = mi.Float, mi.UInt32
-    params["vertex_positions"] = fbuf(pos.ravel())
-    params["vertex_normals"] = fbuf(nrm.ravel())
-    params["vertex_texcoords"] = fbuf(uv.ravel())
-    params["faces"] = ubuf(faces.ravel())
-    params.update()
+    mesh = mitsuba_mesh(mi, "patch", pos, nrm, uv, faces, bsdf)
     wi = np.asarray(wi, np.float64) / np.linalg.norm(wi)
     w, h = cam.pixels
     scene = mi.load_dict({

@@ -390,33 +390,19 @@ def stress_table(results: list[dict]) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def synthesis_rows(results: list[dict]) -> tuple[pd.DataFrame, list[tuple[str, Path]]]:
-    """make synthesize's statistics and cost of every material that has them
-    (synthesize/synthesis.json), and the panels (tiled | identity | steep | curve)."""
+def _stage_rows(results: list[dict], stage: str, json_name: str, rows_of):
+    """Rows and panels of a per-material command's JSON (<root>/<stage>/<json_name>) for every
+    run and material that has it: rows_of(result, doc) gives its rows; a file that does not
+    read or lacks a key is skipped with a warning; <stage>/panel.png, where there is one, is its
+    panel, named by material (run/material for a named run)."""
     rows, panels = [], []
     for r in results:
-        folder = Path(r["_root"]) / "synthesize"
-        p = folder / "synthesis.json"
+        folder = Path(r["_root"]) / stage
+        p = folder / json_name
         if not p.is_file():
             continue
         try:
-            res = read_json(p)
-            t = res["timing"]
-            order = {"tiled": 0, "identity": 1, "steep": 2, "curve": 3}
-            for name, st in sorted(res["statistics"].items(), key=lambda kv: order.get(kv[0], 9)):
-                proc = ((res.get("procedural") or {}).get("variants") or {}).get(name) or {}
-                rows.append({"run": r["run"], "material": r["material"], "variant": name,
-                             "w1_max_share": st["w1_max"],
-                             "acf_rmse_all": st.get("acf_rmse_all", st["acf_rmse"]),
-                             "repetition_score_u": st.get("repetition_score_u", st["repetition_u"]),
-                             "repetition_score_image": st.get("repetition_score_image", st["repetition_image"]),
-                             "render_acf_rmse_vs_procedural": proc.get("acf_rmse"),
-                             "cost_vs_tiled": {"tiled": 1.0, "identity": t["ratio_median"]}.get(name)})
-            chosen = (res.get("choice") or {}).get("chosen")
-            if chosen:
-                rows.append({"run": r["run"], "material": r["material"],
-                             "variant": f"chosen on validation seeds: {chosen['curve']}"
-                                        + (f", tile scale {chosen['tile_scale']}" if chosen["tile_scale"] else "")})
+            rows += rows_of(r, read_json(p))
         except (ValueError, KeyError, TypeError) as e:
             log.warning(f"{p}: skipped ({e})")
             continue
@@ -424,6 +410,32 @@ def synthesis_rows(results: list[dict]) -> tuple[pd.DataFrame, list[tuple[str, P
             panels.append((f"{r['run']}/{r['material']}" if r["run"] != DEFAULT_RUN else r["material"],
                            folder / "panel.png"))
     return pd.DataFrame(rows), panels
+
+
+def synthesis_rows(results: list[dict]) -> tuple[pd.DataFrame, list[tuple[str, Path]]]:
+    """make synthesize's statistics and cost of every material that has them
+    (synthesize/synthesis.json), and the panels (tiled | identity | steep | curve)."""
+    order = {"tiled": 0, "identity": 1, "steep": 2, "curve": 3}
+
+    def rows_of(r, res):
+        rows, t = [], res["timing"]
+        for name, st in sorted(res["statistics"].items(), key=lambda kv: order.get(kv[0], 9)):
+            proc = ((res.get("procedural") or {}).get("variants") or {}).get(name) or {}
+            rows.append({"run": r["run"], "material": r["material"], "variant": name,
+                         "w1_max_share": st["w1_max"],
+                         "acf_rmse_all": st.get("acf_rmse_all", st["acf_rmse"]),
+                         "repetition_score_u": st.get("repetition_score_u", st["repetition_u"]),
+                         "repetition_score_image": st.get("repetition_score_image", st["repetition_image"]),
+                         "render_acf_rmse_vs_procedural": proc.get("acf_rmse"),
+                         "cost_vs_tiled": {"tiled": 1.0, "identity": t["ratio_median"]}.get(name)})
+        chosen = (res.get("choice") or {}).get("chosen")
+        if chosen:
+            rows.append({"run": r["run"], "material": r["material"],
+                         "variant": f"chosen on validation seeds: {chosen['curve']}"
+                                    + (f", tile scale {chosen['tile_scale']}" if chosen["tile_scale"] else "")})
+        return rows
+
+    return _stage_rows(results, "synthesize", "synthesis.json", rows_of)
 
 
 def render_rows(results: list[dict]) -> tuple[pd.DataFrame, list[tuple[str, Path]]]:
@@ -431,37 +443,24 @@ def render_rows(results: list[dict]) -> tuple[pd.DataFrame, list[tuple[str, Path
     (patch, cylinder, the large surface tiled and synthesized) and render, IoU with the Mitsuba
     reference, PSNR over the image and in the silhouette band, FLIP (none for the synthesized
     surface, whose maps Mitsuba does not have); and the panels (render/panel.png)."""
-    rows, panels = [], []
-    for r in results:
-        folder = Path(r["_root"]) / "render"
-        p = folder / "render.json"
-        if not p.is_file():
-            continue
-        try:
-            res = read_json(p)
-            scenes = {"patch": res["against_reference"],
-                      "cylinder": {k: v for k, v in (res.get("cylinder") or {}).items()
-                                   if k in ("flat", "traced")}}
-            srf = res.get("surface") or {}
-            for variant in ("tiled", "synthesized"):      # the large surface (render.periods)
-                if variant in srf:
-                    scenes[f"{srf['periods']} periods, {variant}"] = {
-                        k: srf[variant][k] for k in ("flat", "traced")}
-            for scene, renders in scenes.items():
-                for name, v in renders.items():
-                    # The synthesized surface has no shading reference: IoU only.
-                    rows.append({"run": r["run"], "material": r["material"], "scene": scene,
-                                 "render": "untraced" if name == "flat" else name,
-                                 "iou": v["iou"], "psnr_db": v.get("psnr_db"),
-                                 "band_psnr_db": v.get("band_psnr_db"), "flip": v.get("flip"),
-                                 "parallax": res.get("parallax", "none")})
-        except (ValueError, KeyError, TypeError) as e:
-            log.warning(f"{p}: skipped ({e})")
-            continue
-        if (folder / "panel.png").is_file():
-            panels.append((f"{r['run']}/{r['material']}" if r["run"] != DEFAULT_RUN else r["material"],
-                           folder / "panel.png"))
-    return pd.DataFrame(rows), panels
+    def rows_of(r, res):
+        scenes = {"patch": res["against_reference"],
+                  "cylinder": {k: v for k, v in (res.get("cylinder") or {}).items()
+                               if k in ("flat", "traced")}}
+        srf = res.get("surface") or {}
+        for variant in ("tiled", "synthesized"):      # the large surface (render.periods)
+            if variant in srf:
+                scenes[f"{srf['periods']} periods, {variant}"] = {
+                    k: srf[variant][k] for k in ("flat", "traced")}
+        # The synthesized surface has no shading reference: IoU only.
+        return [{"run": r["run"], "material": r["material"], "scene": scene,
+                 "render": "untraced" if name == "flat" else name,
+                 "iou": v["iou"], "psnr_db": v.get("psnr_db"),
+                 "band_psnr_db": v.get("band_psnr_db"), "flip": v.get("flip"),
+                 "parallax": res.get("parallax", "none")}
+                for scene, renders in scenes.items() for name, v in renders.items()]
+
+    return _stage_rows(results, "render", "render.json", rows_of)
 
 
 def scene_rows(results: list[dict]) -> tuple[pd.DataFrame, list[tuple[str, Path]]]:
@@ -469,34 +468,23 @@ def scene_rows(results: list[dict]) -> tuple[pd.DataFrame, list[tuple[str, Path]
     render against the procedural reference on the material's pixels (point values, texel-
     filtered, and with the lights beyond the grid's ring cut from both), the model's test PSNR,
     the neural frame's time and the plugin's share; and the panels (scene/panel.png)."""
-    rows, panels = [], []
-    for r in results:
-        folder = Path(r["_root"]) / "scene"
-        p = folder / "scene.json"
-        if not p.is_file():
-            continue
-        try:
-            res = read_json(p)
-            ag, t = res["against"], res["times"]["neural"]
-            cut = ag.get("lights_within_ring", {}).get("material", {})
-            row = {"run": r["run"], "material": r["material"],
-                   "psnr_db": ag["reference"]["material"]["psnr_db"],
-                   "flip": ag["reference"]["material"]["flip"],
-                   "mean_ratio": ag["reference"]["material"]["mean_ratio"],
-                   "psnr_texel_db": ag["reference_texel"]["material"]["psnr_db"],
-                   "psnr_lights_within_ring_db": cut.get("psnr_db"),
-                   "test_psnr_db": res["model_test_psnr_db"]["mean_db"],
-                   "frame_s": t["median_s"], "plugin_share": t["bsdf_share"]}
-            digits = {"flip": 4, "mean_ratio": 3, "frame_s": 2, "plugin_share": 2}
-            rows.append({k: (round(v, digits.get(k, 2)) if isinstance(v, float) else v)
-                         for k, v in row.items()})
-        except (ValueError, KeyError, TypeError) as e:
-            log.warning(f"{p}: skipped ({e})")
-            continue
-        if (folder / "panel.png").is_file():
-            panels.append((f"{r['run']}/{r['material']}" if r["run"] != DEFAULT_RUN else r["material"],
-                           folder / "panel.png"))
-    return pd.DataFrame(rows), panels
+    digits = {"flip": 4, "mean_ratio": 3, "frame_s": 2, "plugin_share": 2}
+
+    def rows_of(r, res):
+        ag, t = res["against"], res["times"]["neural"]
+        cut = ag.get("lights_within_ring", {}).get("material", {})
+        row = {"run": r["run"], "material": r["material"],
+               "psnr_db": ag["reference"]["material"]["psnr_db"],
+               "flip": ag["reference"]["material"]["flip"],
+               "mean_ratio": ag["reference"]["material"]["mean_ratio"],
+               "psnr_texel_db": ag["reference_texel"]["material"]["psnr_db"],
+               "psnr_lights_within_ring_db": cut.get("psnr_db"),
+               "test_psnr_db": res["model_test_psnr_db"]["mean_db"],
+               "frame_s": t["median_s"], "plugin_share": t["bsdf_share"]}
+        return [{k: (round(v, digits.get(k, 2)) if isinstance(v, float) else v)
+                 for k, v in row.items()}]
+
+    return _stage_rows(results, "scene", "scene.json", rows_of)
 
 
 def write_summary(profile_dir: Path) -> Path:

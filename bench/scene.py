@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from bench import plots, tables
+from bench.render import mitsuba_mesh
 from bench.results import commit, jsonable, machine, versions
 from pipeline.console import get_logger
 from pipeline.formats import dataset as dsf
@@ -129,18 +130,7 @@ def scene_dict(mi, bsdfs: dict, width: int, height: int, spp: int, seed: int = S
                integrator: dict | None = None) -> dict:
     """The scene with bsdfs[object] (a dict or a mi.BSDF) on each of OBJECTS."""
     T = mi.ScalarTransform4f
-    pos, nrm, uv, faces = cloth_arrays()
-    props = mi.Properties()
-    props["bsdf"] = bsdfs["cloth"] if not isinstance(bsdfs["cloth"], dict) \
-        else mi.load_dict(bsdfs["cloth"])
-    mesh = mi.Mesh("cloth", len(pos), len(faces), props=props, has_vertex_normals=True,
-                   has_vertex_texcoords=True)
-    params = mi.traverse(mesh)
-    params["vertex_positions"] = mi.Float(pos.ravel())
-    params["vertex_normals"] = mi.Float(nrm.ravel())
-    params["vertex_texcoords"] = mi.Float(uv.ravel())
-    params["faces"] = mi.UInt32(faces.ravel())
-    params.update()
+    mesh = mitsuba_mesh(mi, "cloth", *cloth_arrays(), bsdfs["cloth"])
     return {
         "type": "scene",
         "integrator": integrator or {"type": "path", "max_depth": MAX_DEPTH,

@@ -50,6 +50,7 @@ class MitsubaReference:
     def __init__(self, renderer, tan_max: float):
         import mitsuba as mi
 
+        from bench.render import mitsuba_mesh
         from synth.render import height_field_mesh, needed_margin
 
         self.mi, self.rd = mi, renderer
@@ -57,15 +58,7 @@ class MitsubaReference:
         height = m.height if m.height is not None \
             else np.zeros((renderer.r, renderer.r), np.float32)
         pos, nrm, uv, faces = height_field_mesh(height, min(needed_margin(height, tan_max), 4.0))
-        mesh = mi.Mesh("height_field", pos.shape[0], faces.shape[0], has_vertex_normals=True,
-                       has_vertex_texcoords=True)
-        p = mi.traverse(mesh)
-        p["vertex_positions"] = mi.Float(pos.ravel())
-        p["vertex_normals"] = mi.Float(nrm.ravel())
-        p["vertex_texcoords"] = mi.Float(uv.ravel())
-        p["faces"] = mi.UInt32(faces.ravel())
-        p.update()
-        mesh.set_bsdf(renderer.bsdf)
+        mesh = mitsuba_mesh(mi, "height_field", pos, nrm, uv, faces, renderer.bsdf)
         self.z_top = float(height.max()) + 1e-3
         r, spp = renderer.r, renderer.s ** 2
         self.spp = spp
