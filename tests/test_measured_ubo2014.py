@@ -61,15 +61,122 @@ def test_round_trip(tmp_path, scalar, rotations, version):
                 assert np.max(np.abs(got[..., c] - want)) <= EPS[scalar] * scale
 
 
-def test_log_yuv_colour_model(tmp_path):
-    spec = _random_spec(seed=3, colour_model=11)
+# Forward colour transforms from their standard definitions, not from the reader: analog YUV
+# (BT.470 / BT.601 luma weights, U and V scaled to ±0.436 and ±0.615) and YCoCg.
+RGB_TO_YUV = np.array([[0.299, 0.587, 0.114], [-0.14713, -0.28886, 0.436],
+                       [0.615, -0.51499, -0.10001]])
+RGB_TO_YCOCG = np.array([[0.25, 0.5, 0.25], [0.5, 0.0, -0.5], [-0.25, 0.5, -0.25]])
+EPS_DRR = 1e-5
+
+
+def _encode(model: int, rgb: np.ndarray, mean=None, transform=None) -> np.ndarray:
+    """Stored channels that colour model `model` turns back into rgb [..., 3]."""
+    yuv = rgb @ RGB_TO_YUV.T
+    if model == 0:
+        return rgb
+    if model == 1:
+        return yuv
+    if model == 3:                    # decoded as c·T + mean
+        return (rgb - mean) @ np.linalg.inv(transform)
+    if model == 4:
+        return rgb @ RGB_TO_YCOCG.T
+    if model == 12:
+        return np.log(rgb + EPS_DRR)
+    c = yuv.copy()
+    c[..., 0] = np.log(yuv[..., 0] + EPS_DRR)
+    if model == 10:
+        c[..., 1:] = np.sign(yuv[..., 1:]) * np.log(np.abs(yuv[..., 1:]) / EPS_DRR)
+    elif model == 11:
+        c[..., 1:] = yuv[..., 1:] / (yuv[..., :1] + EPS_DRR)
+    return c
+
+
+def _exact_spec(channels: np.ndarray, **kw) -> BtfSpec:
+    """A double-precision file whose stored channels are exactly channels [V·L, W·H, 3]: U the
+    channels themselves, S·Vᵀ the identity (k = W·H)."""
+    n = int(round(np.sqrt(channels.shape[0])))
+    return BtfSpec(view_angles=_angles(n, 20), light_angles=_angles(n, 21), width=3, height=2,
+                   u=[channels[:, :, c] for c in range(3)],
+                   svt=[np.eye(channels.shape[1])] * 3, scalar=8, **kw)
+
+
+@pytest.mark.parametrize("model", sorted(ubo2014.COLOUR_MODELS))
+def test_colour_models_give_back_the_rgb_they_encode(tmp_path, model):
+    """Every colour model of btflib's undecorrelate.m that the reader decodes: RGB encoded by
+    the model's standard forward transform comes back. YUV's published inverse (1.13983, …) is
+    rounded to 5 digits, so its models agree to 2·10⁻⁵, not to double rounding; a 1 % error in
+    any coefficient is 10× that."""
+    rng = np.random.default_rng(model)
+    rgb = rng.uniform(0.02, 1.5, (4, 6, 3))          # above 1: no model clamps (btflib does not)
+    rgb[0, 0] = [0.9, 0.02, 0.5]                      # U and V of both signs
+    mean = transform = None
+    if model == 3:
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        transform, mean = q * [1.0, 0.5, 0.25], np.array([0.2, 0.3, 0.1])
+    spec = _exact_spec(_encode(model, rgb, mean, transform), colour_model=model,
+                       **({"mean": tuple(mean), "transform": transform} if model == 3 else {}))
     b = ubo2014.read(_write(tmp_path, spec))
-    c = b.channel_values(1, 2)
-    y = np.exp(c[..., 0]) - 1e-5
-    u, v = c[..., 1] * y + 1e-5, c[..., 2] * y + 1e-5
-    want = np.clip(np.stack([y + 1.13983 * v, y - 0.39465 * u - 0.5806 * v, y + 2.03211 * u], -1), 0, 1)
-    assert np.allclose(b.image(1, 2), want, atol=1e-6)
-    assert b.image(1, 2).dtype == np.float32
+    tol = 3e-5 if model in (1, 9, 10, 11) else 1e-6
+    got = np.stack([b.image(v, l) for v in range(2) for l in range(2)]).reshape(4, 6, 3)
+    assert np.max(np.abs(got - rgb)) < tol, (model, np.max(np.abs(got - rgb)))
+    assert b.image(1, 1).dtype == np.float32 and b.colour_name == ubo2014.COLOUR_MODELS[model]
+
+
+def test_a_transform_that_swaps_red_and_blue_is_undone(tmp_path):
+    """Colour model 3 with a transform that swaps R and B: the stored (B, G, R) imports as (R, G, B)."""
+    rgb = np.random.default_rng(5).uniform(0, 1, (4, 6, 3))
+    swap = np.eye(3)[[2, 1, 0]]
+    spec = _exact_spec(rgb[..., ::-1].copy(), colour_model=3, transform=swap)
+    b = ubo2014.read(_write(tmp_path, spec))
+    assert np.allclose(b.image(0, 1), rgb[1].reshape(2, 3, 3), atol=1e-7)
+    assert b.unused_colour_fields() == []
+
+
+def test_colour_fields_that_the_model_does_not_use_are_named(tmp_path):
+    spec = _exact_spec(np.ones((4, 6, 3)), colour_model=11, mean=(0.5, 0.0, 0.0))
+    b = ubo2014.read(_write(tmp_path, spec))
+    assert b.unused_colour_fields() == ["colour mean (0.5, 0, 0)"]
+
+
+@pytest.mark.parametrize("model, why", [(2, "CIE Lab"), (5, "spectral"), (6, "spectral, linear"),
+                                        (7, "unknown"), (-1, "unknown")])
+def test_colour_models_that_cannot_be_decoded_are_refused(tmp_path, model, why):
+    spec = _exact_spec(np.ones((4, 6, 3)), colour_model=model)
+    with pytest.raises(ubo2014.BtfFormatError) as e:
+        ubo2014.read(_write(tmp_path, spec))
+    msg = str(e.value)
+    assert "colour model" in msg and f"{model} " in msg and why in msg and "\n" not in msg, msg
+
+
+@pytest.mark.parametrize("names", [("R", "G", "B", "IR"), ("Y",), ("450", "550")])
+def test_a_channel_count_other_than_three_is_refused(tmp_path, names):
+    spec = _random_spec(seed=1, channel_names=names)
+    with pytest.raises(ubo2014.BtfFormatError) as e:
+        ubo2014.read(_write(tmp_path, spec))
+    assert f"channel count: {len(names)} channels ({', '.join(names)})" in str(e.value), str(e.value)
+
+
+@pytest.mark.parametrize("scalar", [2, 8])
+def test_the_transposed_factorization_reads_as_the_other(tmp_path, scalar):
+    """btflib reads a DFMF file whose U holds the texels and S·Vᵀ the pairs; its images are those
+    of the same product stored the usual way."""
+    spec = _random_spec(seed=7, n=3, w=4, h=5, k=3, scalar=scalar)
+    a = ubo2014.read(_write(tmp_path, spec, "a.btf"))
+    spec.transposed = True
+    b = ubo2014.read(_write(tmp_path, spec, "b.btf"))
+    assert b.transposed and not a.transposed
+    for v, l in [(0, 0), (2, 1), (1, 2)]:
+        assert np.array_equal(a.image(v, l), b.image(v, l))
+    assert np.array_equal(a.pair_images([0, 4, 8]), b.pair_images([0, 4, 8]))
+
+
+def test_header_fields_are_kept(tmp_path):
+    spec = _random_spec(seed=2, version=2, cosine_flag=0, rgb_scale=(1.5, 1.0, 0.5))
+    b = ubo2014.read(_write(tmp_path, spec))
+    assert b.cosine_flag == 0 and not b.cosine_included
+    assert b.rgb_scale.tolist() == [1.5, 1.0, 0.5]
+    v1 = ubo2014.read(_write(tmp_path, _random_spec(seed=2, version=1), "v1.btf"))
+    assert v1.cosine_flag is None and not v1.cosine_included       # btflib: absent means 0
 
 
 def test_analytic_btf_and_direction_conventions(tmp_path):

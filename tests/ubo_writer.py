@@ -25,15 +25,20 @@ class BtfSpec:
     xml: str = "<btf/>"
     texts: tuple = ("measurement", "material", "device")
     light_counts: list | None = field(default=None)   # per view; default all L
+    cosine_flag: int = 1                    # version > 1
+    rgb_scale: tuple = (1.0, 1.0, 1.0)
+    mean: tuple = (0.0, 0.0, 0.0)
+    transform: np.ndarray | None = None     # [3, 3], written row by row; None: the identity
+    transposed: bool = False                # store U [texels, k] and S·Vᵀ [pairs, k]
 
 
 def header_bytes(spec: BtfSpec) -> bytes:
     body = struct.pack("<I", spec.version)
     for t in spec.texts:
         body += t.encode("latin-1").ljust(80, b"\0")
-    body += struct.pack("<f3f", 0.25, 1.0, 1.0, 1.0)
+    body += struct.pack("<f3f", 0.25, *spec.rgb_scale)
     if spec.version > 1:
-        body += struct.pack("<I", 1)
+        body += struct.pack("<I", spec.cosine_flag)
     if spec.version > 2:
         x = spec.xml.encode()
         body += struct.pack("<I", len(x)) + x
@@ -57,9 +62,12 @@ def btf_bytes(spec: BtfSpec) -> bytes:
     out += struct.pack("<II", spec.width, spec.height)
     if spec.rotations is not None:
         out += struct.pack("<I", len(spec.rotations)) + np.asarray(spec.rotations, "<f4").tobytes()
-    out += struct.pack("<II", 3, spec.colour_model)
-    out += np.zeros(3, "<f4").tobytes() + np.eye(3, dtype="<f4").ravel().tobytes()
+    out += struct.pack("<Ii", 3, spec.colour_model)
+    t = np.eye(3) if spec.transform is None else np.asarray(spec.transform)
+    out += np.asarray(spec.mean, "<f4").tobytes() + np.asarray(t, "<f4").ravel().tobytes()
     for u, svt in zip(spec.u, spec.svt):
+        if spec.transposed:
+            u, svt = svt, u
         k = u.shape[1]
         out += struct.pack("<B", spec.scalar) + struct.pack("<III", k, u.shape[0], svt.shape[0])
         out += np.linalg.norm(svt, axis=0).astype(dt).tobytes()

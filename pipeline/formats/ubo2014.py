@@ -12,14 +12,20 @@ File layout, all numbers little-endian:
 |             | u32 channel count, then per channel u32 length + name. size = header bytes |
 | directions  | u32 views; per view f32 θ, f32 φ, u32 lights, lights × (f32 θ, f32 φ)      |
 | geometry    | u32 width, u32 height; with "R": u32 count, count × f32[3][3] rotations    |
-| colour      | u32 components, u32 model (0 RGB, 11 log-YUV), f32[3] mean, f32[9] transform|
+| colour      | u32 components, i32 model (COLOUR_MODELS), f32[3] mean, f32[3][3] transform |
 | channel × 3 | u8 scalar size (2 half, 4 float, 8 double), u32 k, u32 rows, u32 columns,  |
 |             | k singular values, U [rows][k], S·Vᵀ [columns][k]                           |
 
 rows = views × lights (UBO2014 measures as many views as lights), columns = width × height; the
-channel value of (view, light, texel y·W + x) is Σₖ U[view·L + light][k] · SVᵀ[y·W + x][k]. The
-file ends exactly after the last channel. A direction (θ, φ) is (cos φ sin θ, sin φ sin θ, cos θ)
-in the sample's frame, +z its normal: views are the project's wo, lights its wi.
+channel value of (view, light, texel y·W + x) is Σₖ U[view·L + light][k] · SVᵀ[y·W + x][k]. A
+file may also store the transposed factorization (rows = width × height, columns = pairs), as
+the dataset's own library (btflib, University of Bonn) reads it. The file ends exactly after the
+last channel. A direction (θ, φ) is (cos φ sin θ, sin φ sin θ, cos θ) in the sample's frame, +z
+its normal, +x along the image's columns and +y along its rows (docs/conventions.md): views are
+the project's wo, lights its wi.
+
+The stored channels become linear RGB by the colour model's rule (decode_colour), the rules of
+btflib's undecorrelate.m; docs/measured.md says where each of the header's fields is used.
 """
 from __future__ import annotations
 
@@ -34,9 +40,20 @@ from pipeline.errors import UserError
 MAGIC = b"!DFMF08FC"
 HEADER_FIXED = 264             # u32 size, u32 version, 3 × char[80], f32 ppmm, f32[3] rgb
 SCALARS = {2: "<f2", 4: "<f4", 8: "<f8"}
-COLOUR_MODELS = {0: "rgb", 11: "log_yuv"}
+# The colour models of btflib's undecorrelate.m that map three channels to linear RGB, and those
+# it names but that this reader refuses (with the reason in the message).
+COLOUR_MODELS = {0: "RGB", 1: "YUV", 3: "PCA (mean and transform)", 4: "YCoCg",
+                 9: "log Y, U, V", 10: "log Y, log U, log V", 11: "log Y, U/Y, V/Y",
+                 12: "log RGB"}
+REFUSED_MODELS = {2: "CIE Lab (btflib converts it to sRGB-encoded values through an ICC "
+                     "transform, not to linear RGB)",
+                  5: "spectral", 6: "spectral, linear"}
+DRR_EPS = 1e-5                 # btflib's offset of the logarithmic models (drr_eps)
+YUV_TO_RGB = np.array([[1.0, 0.0, 1.13983], [1.0, -0.39465, -0.5806], [1.0, 2.03211, 0.0]])
+YCOCG_TO_RGB = np.array([[1.0, 1.0, -1.0], [1.0, 0.0, 1.0], [1.0, -1.0, -1.0]])
 N_CHANNELS = 3
 MAX_COUNT = 1 << 20            # views, lights, k, rotations: far above any real file
+TEXEL_CACHE = 2 << 30          # bytes of float64 texel factors kept between decodes
 
 
 class BtfFormatError(UserError, ValueError):
@@ -71,11 +88,48 @@ class UboBtf:
     width: int
     height: int
     rotations: np.ndarray | None          # [count, 3, 3] float32
-    components: int
+    components: int                       # the file's component count (each channel has its k)
     colour_model: int
-    mean: np.ndarray                      # f32[3]
-    transform: np.ndarray                 # f32[9]
+    mean: np.ndarray                      # f32[3], used by colour model 3
+    transform: np.ndarray                 # f32[3, 3] as stored, row-major; used by model 3
     channels: list[Channel] = field(repr=False)
+    transposed: bool = False              # U holds the texels and S·Vᵀ the pairs
+    _texels64: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def _factors(self, c: int) -> tuple[np.ndarray, np.ndarray]:
+        """(pair factor [pairs, k] as stored, texel factor [texels, k] float64) of channel c.
+        The texel factor is converted once and kept while all three fit in TEXEL_CACHE bytes
+        (an importer decodes it once per chunk otherwise: 160,000 × k values at 400²)."""
+        ch = self.channels[c]
+        pairs, texels = (ch.svt, ch.u) if self.transposed else (ch.u, ch.svt)
+        if c in self._texels64:
+            return pairs, self._texels64[c]
+        t = np.asarray(texels, np.float64)
+        if 3 * t.nbytes <= TEXEL_CACHE:
+            self._texels64[c] = t
+        return pairs, t
+
+    @property
+    def colour_name(self) -> str:
+        return COLOUR_MODELS[self.colour_model]
+
+    @property
+    def cosine_included(self) -> bool:
+        """Whether the values include cos θi: the header's cosine flag (version > 1); a version-1
+        header has none, and btflib reads that as 0 (not included)."""
+        return bool(self.cosine_flag)
+
+    def unused_colour_fields(self) -> list[str]:
+        """The colour mean and transform when they hold something other than 0 and the identity
+        but the colour model does not use them (only model 3 does, as in btflib)."""
+        if self.colour_model == 3:
+            return []
+        out = []
+        if np.any(self.mean != 0):
+            out.append(f"colour mean {_vec(self.mean)}")
+        if not np.array_equal(self.transform, np.eye(3, dtype=np.float32)):
+            out.append(f"colour transform {_vec(self.transform.ravel())}")
+        return out
 
     @property
     def n_views(self) -> int:
@@ -115,10 +169,15 @@ class UboBtf:
         if ks.size and (ks.min() < 0 or ks.max() >= self.n_pairs):
             raise IndexError(f"{self.path}: pair index outside 0 … {self.n_pairs - 1}")
         out = np.empty((len(ks), self.height * self.width, N_CHANNELS), np.float64)
-        for c, ch in enumerate(self.channels):
-            out[:, :, c] = np.asarray(ch.u[ks], np.float64) @ np.asarray(ch.svt, np.float64).T
-        rgb = decode_colour(out, self.colour_model).astype(np.float32)
+        for c in range(N_CHANNELS):
+            pairs, texels = self._factors(c)
+            out[:, :, c] = np.asarray(pairs[ks], np.float64) @ texels.T
+        rgb = self.decode(out).astype(np.float32)
         return rgb.reshape(len(ks), self.height, self.width, N_CHANNELS)
+
+    def decode(self, channels: np.ndarray) -> np.ndarray:
+        """Stored channels [..., 3] -> linear RGB float64, by this file's colour model."""
+        return decode_colour(channels, self.colour_model, self.mean, self.transform)
 
     def channel_values(self, view: int, light: int) -> np.ndarray:
         """[H, W, 3] float64: the three stored channels of one (view, light) pair, before the
@@ -128,13 +187,14 @@ class UboBtf:
                              f"{self.n_views} × {self.n_lights}")
         row = view * self.n_lights + light
         out = np.empty((self.height * self.width, N_CHANNELS), np.float64)
-        for c, ch in enumerate(self.channels):
-            out[:, c] = np.asarray(ch.svt, np.float64) @ np.asarray(ch.u[row], np.float64)
+        for c in range(N_CHANNELS):
+            pairs, texels = self._factors(c)
+            out[:, c] = texels @ np.asarray(pairs[row], np.float64)
         return out.reshape(self.height, self.width, N_CHANNELS)
 
     def image(self, view: int, light: int) -> np.ndarray:
         """[H, W, 3] float32 linear RGB of one (view, light) pair (row y, column x)."""
-        return decode_colour(self.channel_values(view, light), self.colour_model).astype(np.float32)
+        return self.decode(self.channel_values(view, light)).astype(np.float32)
 
 
 def angles_to_directions(angles) -> np.ndarray:
@@ -143,20 +203,47 @@ def angles_to_directions(angles) -> np.ndarray:
     return np.stack([np.cos(p) * np.sin(t), np.sin(p) * np.sin(t), np.cos(t)], axis=-1)
 
 
-def decode_colour(c: np.ndarray, model: int) -> np.ndarray:
-    """Stored channels [..., 3] -> RGB: model 0 as they are; model 11 (log-YUV) Y = exp(c0) −
-    1e-5, U = c1·Y + 1e-5, V = c2·Y + 1e-5, R = Y + 1.13983 V, G = Y − 0.39465 U − 0.5806 V,
-    B = Y + 2.03211 U, clamped to [0, 1]."""
+def _vec(a) -> str:
+    return "(" + ", ".join(f"{float(x):.6g}" for x in np.ravel(a)) + ")"
+
+
+def decode_colour(c: np.ndarray, model: int, mean=None, transform=None) -> np.ndarray:
+    """Stored channels [..., 3] -> linear RGB (float64), by the rules of btflib's
+    undecorrelate.m, with ε = 10⁻⁵ and M the YUV -> RGB matrix (R = Y + 1.13983 V,
+    G = Y − 0.39465 U − 0.5806 V, B = Y + 2.03211 U):
+
+    - 0 RGB: as stored;                   1 YUV: M·c;       4 YCoCg: R = Y + Co − Cg, G = Y + Cg,
+      B = Y − Co − Cg;
+    - 3 PCA: rgb = c·T + mean, T the stored 3×3 (row-major), c a row vector;
+    - 9: Y = exp(c0) − ε, then M;         10: Y as 9, U = sign(c1)·ε·exp(|c1|), V likewise, then M;
+    - 11: Y = exp(c0) − ε, U = c1·(Y + ε), V = c2·(Y + ε), then M;
+    - 12: exp(c) − ε per channel.
+
+    No value is clamped (btflib clamps none; the importer clamps below 0)."""
     c = np.asarray(c, np.float64)
+    if model not in COLOUR_MODELS:
+        why = REFUSED_MODELS.get(model, "unknown")
+        raise ValueError(f"colour model {model} ({why}) cannot be decoded to linear RGB")
     if model == 0:
         return c
-    if model != 11:
-        raise ValueError(f"colour model {model} is not one of {sorted(COLOUR_MODELS)}")
-    y = np.exp(c[..., 0]) - 1e-5
-    u = c[..., 1] * y + 1e-5
-    v = c[..., 2] * y + 1e-5
-    rgb = np.stack([y + 1.13983 * v, y - 0.39465 * u - 0.5806 * v, y + 2.03211 * u], axis=-1)
-    return np.clip(rgb, 0.0, 1.0)
+    if model == 3:
+        t = np.asarray(transform, np.float64).reshape(3, 3)
+        return c @ t + np.asarray(mean, np.float64).reshape(3)
+    if model == 4:
+        return c @ YCOCG_TO_RGB.T
+    if model == 12:
+        return np.exp(c) - DRR_EPS
+    if model == 1:
+        return c @ YUV_TO_RGB.T
+    yuv = np.empty_like(c)
+    yuv[..., 0] = np.exp(c[..., 0]) - DRR_EPS
+    if model == 9:
+        yuv[..., 1:] = c[..., 1:]
+    elif model == 10:
+        yuv[..., 1:] = np.sign(c[..., 1:]) * np.exp(np.abs(c[..., 1:]) + np.log(DRR_EPS))
+    else:                                                       # 11
+        yuv[..., 1:] = c[..., 1:] * (yuv[..., :1] + DRR_EPS)
+    return yuv @ YUV_TO_RGB.T
 
 
 class _Cursor:
@@ -182,7 +269,7 @@ class _Cursor:
         return int(self.take(4, what).view("<u4")[0])
 
     def f32(self, n: int, what: str) -> np.ndarray:
-        return self.take(4 * n, what).view("<f4").astype(np.float32)
+        return np.array(self.take(4 * n, what).view("<f4"), np.float32)
 
     def count(self, what: str, limit: int = MAX_COUNT, minimum: int = 1) -> int:
         at = self.pos
@@ -232,9 +319,14 @@ def read(path) -> UboBtf:
         n = c.count("XML length", limit=1 << 26, minimum=0)
         xml = c.text(n, "XML")
     if version > 3:
+        at = c.pos
         k = c.count("channel count", limit=64)
         names = [c.text(c.count(f"channel {i} name length", limit=4096, minimum=0), f"channel {i} name")
                  for i in range(k)]
+        if k != N_CHANNELS:
+            c.fail("channel count", f"{k} channels ({', '.join(names)}): only 3-channel (RGB) "
+                   f"BTFs can be imported; a multispectral BTF needs its spectra turned into RGB "
+                   f"first", at)
     if size != c.pos - start:
         c.fail("header size", f"says {size} bytes, the header has {c.pos - start}", start)
 
@@ -258,16 +350,24 @@ def read(path) -> UboBtf:
         n_rot = c.count("rotation count", minimum=0)
         rotations = c.f32(9 * n_rot, "rotations").reshape(n_rot, 3, 3)
 
-    components = c.u32("colour components")
+    components = c.u32("components")
     at = c.pos
-    model = c.u32("colour model")
+    model = int(c.take(4, "colour model").view("<i4")[0])
     if model not in COLOUR_MODELS:
-        c.fail("colour model", f"{model} is unknown (known: 0 RGB, 11 log-YUV)", at)
+        known = ", ".join(f"{k} {v.split(' (')[0]}" for k, v in COLOUR_MODELS.items())
+        why = (f"{model} ({REFUSED_MODELS[model]}) is not supported" if model in REFUSED_MODELS
+               else f"{model} is unknown")
+        c.fail("colour model", f"{why} (supported: {known})", at)
     mean = c.f32(3, "colour mean")
-    transform = c.f32(9, "colour transform")
+    transform = c.f32(9, "colour transform").reshape(3, 3)
+    bad = [n for n, a in (("colour mean", mean), ("colour transform", transform))
+           if not np.all(np.isfinite(a))]
+    if bad:
+        c.fail(bad[0], "holds a value that is not finite", c.pos - 48)
 
     channels = []
     rows_want, cols_want = n_views * len(lights), width * height
+    transposed = None
     for ch in range(N_CHANNELS):
         at = c.pos
         scalar = c.u8(f"channel {ch} scalar size")
@@ -279,12 +379,20 @@ def read(path) -> UboBtf:
         rows = c.u32(f"channel {ch} rows")
         if n_views != len(lights):
             c.fail("view count", f"{n_views} views and {len(lights)} lights: UBO2014 has as many of each", at)
-        if rows != rows_want:
-            c.fail(f"channel {ch} rows", f"{rows}, expected lights² = {rows_want}", at)
+        flipped = rows == cols_want and rows != rows_want
+        if rows != rows_want and not flipped:
+            c.fail(f"channel {ch} rows", f"{rows}, expected lights² = {rows_want} (or width × "
+                   f"height = {cols_want} for the transposed factorization)", at)
+        if transposed is not None and flipped != transposed:
+            c.fail(f"channel {ch} rows", f"{rows}: channel 0 is stored "
+                   f"{'transposed' if transposed else 'with the pairs as rows'}", at)
+        transposed = flipped
         at = c.pos
         cols = c.u32(f"channel {ch} columns")
-        if cols != cols_want:
-            c.fail(f"channel {ch} columns", f"{cols}, expected width × height = {cols_want}", at)
+        want = rows_want if flipped else cols_want
+        if cols != want:
+            c.fail(f"channel {ch} columns", f"{cols}, expected "
+                   f"{'lights²' if flipped else 'width × height'} = {want}", at)
         s = c.matrix(dt, (k,), f"channel {ch} singular values")
         u = c.matrix(dt, (rows, k), f"channel {ch} U")
         svt = c.matrix(dt, (cols, k), f"channel {ch} S·Vᵀ")
@@ -292,4 +400,5 @@ def read(path) -> UboBtf:
     if c.pos != len(data):
         c.fail("end of file", f"{len(data) - c.pos} extra bytes after the last channel")
     return UboBtf(path, rotations_present, version, size, fields, ppmm, rgb, cosine, xml, names, views,
-                  lights, width, height, rotations, components, model, mean, transform, channels)
+                  lights, width, height, rotations, components, model, mean, transform, channels,
+                  bool(transposed))
