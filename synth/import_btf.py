@@ -25,7 +25,7 @@ from pipeline.errors import UserError
 from pipeline.io import write_bytes_atomic, write_text_atomic
 from pipeline.stage import interrupted, make_context, report_user_error, run_stage
 
-from .importer import COSINES, RESAMPLES, import_params, open_source
+from .importer import COSINES, RESAMPLES, RGB_SCALES, import_params, open_source
 from .stage import STAGE
 
 log = get_logger("import")
@@ -58,8 +58,12 @@ def main(argv=None) -> int:
     ap.add_argument("--resample", choices=RESAMPLES, default="none",
                     help="grid: train on the concentric synth.n_dirs grid resampled from the "
                          "measured training pairs; none: on the measured pairs")
-    ap.add_argument("--cosine", choices=COSINES, default="as_stored",
-                    help="multiply: the source excludes cos θi, multiply it in")
+    ap.add_argument("--cosine", choices=COSINES, default="file",
+                    help="file: as the .btf header's cosine flag says (a folder: as_stored); "
+                         "multiply: the source excludes cos θi, multiply it in")
+    ap.add_argument("--rgb-scale", choices=RGB_SCALES, default="ignore",
+                    help="apply: multiply the values by the .btf header's RGB scale (btflib "
+                         "does not; ignore records it)")
     ap.add_argument("--output-space", choices=OUTPUT_SPACES, default="linear",
                     help="the model's output space (docs/model.md)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -81,7 +85,7 @@ def main(argv=None) -> int:
         entry = {"generator": "measured", "seed": 0, "output_space": args.output_space,
                  "params": {"source": str(source), "crop": list(args.crop) if args.crop else None,
                             "resolution": args.resolution, "resample": args.resample,
-                            "cosine": args.cosine}}
+                            "cosine": args.cosine, "rgb_scale": args.rgb_scale}}
         # Check the options and the source before registering anything.
         import_params(SimpleNamespace(name=name, params=entry["params"]))
         open_source(source)

@@ -21,7 +21,10 @@ Material params (materials.<name>.params, or the flags of `python -m synth.impor
 | crop       | null      | [x, y, size]: the square of the source image used (pixels)          |
 | resolution | 0         | R of the dataset; 0 keeps the (cropped) source's size. Area resampling |
 | resample   | none      | none: train on the measured pairs; grid: on the synth.n_dirs grid   |
-| cosine     | as_stored | as_stored, or multiply: values times cos θi (data that exclude it)  |
+| cosine     | file      | file: what the .btf header's cosine flag says (a folder: as_stored); |
+|            |           | as_stored; multiply: values times cos θi (data that exclude it)     |
+| rgb_scale  | ignore    | ignore: the .btf header's RGB scale is recorded, not applied (as     |
+|            |           | btflib decodes); apply: values times it, per channel                |
 """
 from __future__ import annotations
 
@@ -40,10 +43,11 @@ from pipeline.gridlookup import PairLookup, blend_images
 from pipeline.io import canonical_json, read_json, sha256_bytes, sha256_file, write_json_atomic
 
 IMPORT_PARAMS = {"source": None, "crop": None, "resolution": 0, "resample": "none",
-                 "cosine": "as_stored"}
+                 "cosine": "file", "rgb_scale": "ignore"}
 RESAMPLES = ("none", "grid")
-COSINES = ("as_stored", "multiply")
-IMPORT_VERSION = 1                 # changes what a finished chunk holds: part of the import key
+COSINES = ("file", "as_stored", "multiply")
+RGB_SCALES = ("ignore", "apply")
+IMPORT_VERSION = 2                 # changes what a finished chunk holds: part of the import key
 CHUNK_BYTES = 128 << 20            # float32 source images decoded at once (before resampling)
 SCRATCH = "import_train.f16.npy"   # the measured training pairs, when they are resampled to a grid
 log = get_logger("synth")
@@ -81,7 +85,7 @@ def import_params(material) -> dict:
                               and all(isinstance(v, int) and not isinstance(v, bool) for v in c)
                               and c[0] >= 0 and c[1] >= 0 and c[2] >= 1):
         raise ConfigError(f"{where}.crop: {c!r} is not [x, y, size] with x, y >= 0, size >= 1")
-    for key, allowed in (("resample", RESAMPLES), ("cosine", COSINES)):
+    for key, allowed in (("resample", RESAMPLES), ("cosine", COSINES), ("rgb_scale", RGB_SCALES)):
         if p[key] not in allowed:
             raise ConfigError(f"{where}.{key}: {p[key]!r} is not one of {', '.join(allowed)}")
     return p
@@ -118,6 +122,48 @@ def source_files(params, src=None) -> list[Path]:
 
 def source_identity(paths: list[Path]) -> list:
     return [[str(p), p.stat().st_size, p.stat().st_mtime_ns] for p in paths]
+
+
+def header_rules(src, params: dict, path: Path, where: str):
+    """What the source's header asks of the values (docs/measured.md): (multiply by cos θi?,
+    per-channel scale or None). The cosine flag decides the first unless params.cosine says
+    otherwise, which is warned about where it contradicts the file; the RGB scale is applied
+    only with params.rgb_scale apply (btflib, the dataset's own library, never applies it)."""
+    included = getattr(src, "cosine_included", None)        # None: a folder says nothing
+    mode = params["cosine"]
+    if mode == "file":
+        multiply = included is False
+        if included is not None:
+            log.info(f"{path}: the header's cosine flag is {src.cosine_flag}: the values "
+                     + ("include cos θi, kept as stored" if included else
+                        "exclude cos θi, multiplied by it (the project's values include it)"))
+    else:
+        multiply = mode == "multiply"
+        if included is not None and multiply == included:
+            log.warning(f"{path}: {where}.cosine is {mode!r} but the header's cosine flag "
+                        f"({src.cosine_flag}) says the values "
+                        f"{'already include' if included else 'exclude'} cos θi: "
+                        + ("they get it twice" if multiply else "they are imported without it")
+                        + " (cosine: file follows the header)")
+    scale = None
+    rgb = getattr(src, "rgb_scale", None)
+    if rgb is not None:
+        rgb = np.asarray(rgb, np.float64)
+        if not np.all(np.isfinite(rgb)) or np.any(rgb <= 0):
+            if params["rgb_scale"] == "apply":
+                raise MeasuredSourceError(f"{path}: header: RGB scale {rgb.tolist()}: cannot be "
+                                          f"applied (not positive and finite)")
+        elif params["rgb_scale"] == "apply":
+            scale = rgb.astype(np.float32)
+        elif np.any(rgb != 1):
+            log.warning(f"{path}: the header's RGB scale is {rgb.tolist()}; it is recorded and "
+                        f"not applied, as btflib decodes the file ({where}.rgb_scale: apply, or "
+                        f"--rgb-scale apply, multiplies it in)")
+    for f in getattr(src, "unused_colour_fields", lambda: [])():
+        log.warning(f"{path}: the header's {f} is not used by colour model {src.colour_model} "
+                    f"({src.colour_name}); only model 3 (PCA) uses the mean and transform, as "
+                    f"in btflib")
+    return multiply, scale
 
 
 # ---------------------------------------------------------------------------------------------
@@ -209,30 +255,39 @@ def fill_cache(out: Path, name: str, count: int, r: int, key: str, produce, chun
     if isinstance(jrec, dict) and jrec.get("key") == key and part.is_file() \
             and part.stat().st_size == jrec.get("size"):
         start = int(jrec.get("done", 0))
-        cache = np.lib.format.open_memmap(part, mode="r+")
-        if cache.shape != shape or cache.dtype != np.float16:
-            del cache
+        if _npy_layout(part) != (shape, np.dtype(np.float16)):
             start = 0
     if start == 0:
         part.unlink(missing_ok=True)
-        cache = np.lib.format.open_memmap(part, mode="w+", dtype=np.float16, shape=shape)
+        # The header and a file of the full size (sparse until written); chunks are then written
+        # with plain writes, not through a memory map, so the import's resident memory stays
+        # that of one chunk however large the cache (a map's written pages count as resident).
+        header_only = np.lib.format.open_memmap(part, mode="w+", dtype=np.float16, shape=shape)
+        del header_only
     size = part.stat().st_size
+    offset = _npy_data_offset(part)
+    row = int(np.prod(shape[1:])) * 2
     if start:
         log.info(f"{path}: resuming at pair {start} of {count}")
     clamped = [0, 0]
-    with progress(total=count, initial=start, desc=desc, unit="pair") as bar:
+    with open(part, "r+b") as f, progress(total=count, initial=start, desc=desc, unit="pair") as bar:
         for c0 in range(start, count, chunk):
             c1 = min(count, c0 + chunk)
             images, bad, over = ds.to_half_range(produce(c0, c1))
             clamped[0] += bad
             clamped[1] += over
-            cache[c0:c1] = images.astype(np.float16)
-            cache.flush()
+            f.seek(offset + c0 * row)
+            f.write(np.ascontiguousarray(images, np.float16).tobytes())
+            f.flush()
+            os.fsync(f.fileno())
+            # The written pages are on disk: the kernel may drop them from its cache.
+            if hasattr(os, "posix_fadvise"):
+                os.posix_fadvise(f.fileno(), offset + c0 * row, (c1 - c0) * row,
+                                 os.POSIX_FADV_DONTNEED)
             write_json_atomic(_journal(out, name), {"key": key, "done": c1, "size": size})
             bar.update(c1 - c0)
             if after_chunk:
                 after_chunk(c1)
-    del cache
     if clamped[0] or clamped[1]:
         log.warning(f"{path}: {clamped[0]} non-finite samples set to 0, {clamped[1]} samples "
                     f"above {ds.HALF_MAX:g} clamped to the float16 range")
@@ -242,6 +297,26 @@ def fill_cache(out: Path, name: str, count: int, r: int, key: str, produce, chun
     write_json_atomic(out / (name + ".json"), rec)
     _journal(out, name).unlink(missing_ok=True)
     return rec
+
+
+def _npy_data_offset(path: Path) -> int:
+    with open(path, "rb") as f:
+        version = np.lib.format.read_magic(f)
+        (np.lib.format.read_array_header_1_0 if version == (1, 0)
+         else np.lib.format.read_array_header_2_0)(f)
+        return f.tell()
+
+
+def _npy_layout(path: Path):
+    """(shape, dtype) of a .npy file's header, or None when it cannot be read."""
+    try:
+        with open(path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            shape, fortran, dtype = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                     else np.lib.format.read_array_header_2_0)(f)
+    except (OSError, ValueError):
+        return None
+    return (tuple(shape), np.dtype(dtype)) if not fortran else None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -267,6 +342,7 @@ def import_dataset(cfg, out: Path, code_key: str = "", after_chunk=None) -> dict
         k = int(below[0])
         raise MeasuredSourceError(f"{src_path}: pair {k} has a direction at or below the horizon "
                            f"(wo z = {wo[k, 2]:.4g}, wi z = {wi[k, 2]:.4g}; +z is the normal)")
+    multiply, scale = header_rules(src, params, src_path, where)
     imap = ImageMap(src.height, src.width, params, where, src_path)
     out.mkdir(parents=True, exist_ok=True)
     r = imap.resolution
@@ -282,13 +358,16 @@ def import_dataset(cfg, out: Path, code_key: str = "", after_chunk=None) -> dict
         "version": IMPORT_VERSION, "code": code_key,
         "source": source_identity(src_files), "params": params,
         "splits": {k: sha256_bytes(v.astype("<i8").tobytes()) for k, v in splits.items()},
-        "n_dirs": sc.n_dirs if params["resample"] == "grid" else None, "lift": sc.lift}).encode())
+        "n_dirs": sc.n_dirs if params["resample"] == "grid" else None, "lift": sc.lift,
+        "multiply": multiply, "scale": None if scale is None else scale.tolist()}).encode())
 
     def produce(indices):
         def f(c0, c1):
             ks = indices[c0:c1]
             img = imap(src.pair_images(ks))
-            if params["cosine"] == "multiply":
+            if scale is not None:
+                img = img * scale
+            if multiply:
                 img = img * np.clip(wi[ks, 2], 0.0, 1.0)[:, None, None, None]
             return img
         return f
@@ -349,15 +428,19 @@ def import_dataset(cfg, out: Path, code_key: str = "", after_chunk=None) -> dict
                 p.unlink()
     files = {name: {"sha256": rec["sha256"], "size": (out / name).stat().st_size}
              for name, rec in caches.items()}
-    header = {k: getattr(src, k) for k in ("version", "cosine_flag", "colour_model", "fields")
-              if hasattr(src, k)}            # ints, None and a tuple of strings: JSON as they are
+    header = {k: getattr(src, k) for k in ("version", "cosine_flag", "colour_model", "fields",
+                                           "transposed") if hasattr(src, k)}
+    for k in ("rgb_scale", "mean", "transform"):
+        if hasattr(src, k):
+            header[k] = np.asarray(getattr(src, k), np.float64).tolist()
     manifest = {
         "format": ds.FORMAT, "version": ds.VERSION,
         "material": cfg.section_dict("material"), "synth": cfg.section_dict("synth"),
         "config_hash": section_hash(cfg, ("material", "synth")), "import_key": key,
         "resolution": r, "n_dirs": n_dirs, "lift": sc.lift,
         "value": "linear RGB BTF values as the source stores them"
-                 + (", times cos theta_i" if params["cosine"] == "multiply" else ""),
+                 + (", times the header's RGB scale" if scale is not None else "")
+                 + (", times cos theta_i" if multiply else ""),
         "texels": "pixel (x, y) <-> u = ((x+0.5)/R, (y+0.5)/R) on z = 0, row 0 is v smallest",
         "source": {"kind": type(src).__name__, "path": str(src_path), "pairs": src.n_pairs,
                    "width": src.width, "height": src.height, "crop": [imap.x, imap.y, imap.size],

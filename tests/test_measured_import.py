@@ -35,9 +35,11 @@ def _closed_form(albedo, gloss, wo, wi):
     return (albedo[None] * wi[:, None, 2:3] / np.pi + gloss[None, :, None] * h[:, None, 2:3] ** 20)
 
 
-def analytic_btf(path, n=8, w=8, seed=3):
+def analytic_btf(path, n=8, w=8, seed=3, cosine_flag=1, rgb_scale=(1.0, 1.0, 1.0)):
     """A UBO2014 file (float scalars, RGB, rank 2) of the analytic BTF over n views × n lights
-    (views and lights drawn separately); returns (albedo, gloss)."""
+    (views and lights drawn separately); returns (albedo, gloss). With cosine_flag 0 the file
+    stores the values without cos θi (the diffuse term albedo/π, the lobe over cos θi) and
+    says so; rgb_scale goes into the header."""
     rng = np.random.default_rng(seed)
     ang = lambda s: np.stack([np.random.default_rng(s).uniform(0.05, 1.3, n),
                               np.random.default_rng(s + 1).uniform(-np.pi, np.pi, n)], 1).astype(np.float32)
@@ -47,9 +49,12 @@ def analytic_btf(path, n=8, w=8, seed=3):
     vv, ll = np.divmod(np.arange(n * n), n)
     h = wo[vv] + wi[ll]
     h /= np.linalg.norm(h, axis=1, keepdims=True)
+    cos = wi[ll, 2] if cosine_flag else np.ones(n * n)
+    lobe = h[:, 2] ** 20 / (1.0 if cosine_flag else wi[ll, 2])
     spec = BtfSpec(view_angles=views, light_angles=lights, width=w, height=w,
-                   u=[np.stack([wi[ll, 2] / np.pi, h[:, 2] ** 20], 1)] * 3,
-                   svt=[np.stack([albedo[:, c], gloss], 1) for c in range(3)], scalar=4)
+                   u=[np.stack([cos / np.pi, lobe], 1)] * 3,
+                   svt=[np.stack([albedo[:, c], gloss], 1) for c in range(3)], scalar=4,
+                   cosine_flag=cosine_flag, rgb_scale=rgb_scale)
     path.write_bytes(btf_bytes(spec))
     return albedo, gloss
 
@@ -81,6 +86,42 @@ def test_analytic_ubo_file_imports_in_the_project_convention(tmp_path):
     from pipeline.directions import hemisphere_to_square
     so, si = d.squares("heldout")
     assert np.allclose(so, hemisphere_to_square(np.asarray(d.heldout_wo, np.float64)), atol=1e-6)
+
+
+@pytest.mark.parametrize("flag, cosine, rgb_scale, factor, warns", [
+    (1, "file", "ignore", 1.0, []),
+    (0, "file", "ignore", 1.0, []),                       # multiplied in, as the flag says
+    (0, "as_stored", "ignore", "no cos", ["cosine flag (0) says the values exclude"]),
+    (1, "multiply", "ignore", "cos twice", ["already include cos θi: they get it twice"]),
+    (1, "file", "apply", "scale", []),
+    (1, "file", "ignore-scaled", 1.0, ["RGB scale is [2.0, 1.0, 0.5]; it is recorded and not applied"]),
+])
+def test_header_cosine_flag_and_rgb_scale(tmp_path, caplog, flag, cosine, rgb_scale, factor, warns):
+    """The cosine flag decides whether cos θi is multiplied in (the project's values include it),
+    a setting that contradicts it is warned about, and the RGB scale is applied only on request."""
+    scaled = rgb_scale != "ignore"
+    scale = (2.0, 1.0, 0.5) if scaled else (1.0, 1.0, 1.0)
+    albedo, gloss = analytic_btf(tmp_path / "a.btf", cosine_flag=flag, rgb_scale=scale)
+    cfg = _cfg(tmp_path / "b", tmp_path / "a.btf", cosine=cosine,
+               rgb_scale="apply" if rgb_scale == "apply" else "ignore")
+    with caplog.at_level("INFO"):
+        man = importer.import_dataset(cfg, tmp_path / "ds")
+    d = ds.load(tmp_path / "ds", verify=True)
+    images, wo, wi = d.split("heldout")
+    wo, wi = np.asarray(wo, np.float64), np.asarray(wi, np.float64)
+    want = _closed_form(albedo, gloss, wo, wi)
+    if factor == "no cos":
+        want = want / wi[:, None, 2:3]
+    elif factor == "cos twice":
+        want = want * wi[:, None, 2:3]
+    elif factor == "scale":
+        want = want * np.array(scale)
+    got = np.asarray(images, np.float64).reshape(want.shape)
+    assert np.allclose(got, want, rtol=HALF_RTOL, atol=1e-5)
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warned) == len(warns) and all(w in m for w, m in zip(warns, warned)), warned
+    assert man["source"]["header"]["cosine_flag"] == flag
+    assert man["source"]["header"]["rgb_scale"] == list(scale)
 
 
 def test_import_resumes_after_a_kill_to_the_same_bytes(tmp_path, monkeypatch):
@@ -256,3 +297,48 @@ def test_parallax_correction_is_refused_for_a_measured_btf(tmp_path):
     with pytest.raises(ConfigError, match=r"synth.parallax: 'corrected' applies to rendered"):
         importer.import_dataset(cfg, tmp_path / "ds")
     assert not (tmp_path / "ds").exists()
+
+
+def test_a_cast_shadow_falls_away_from_the_light(tmp_path):
+    """The texel frame of a measured BTF (docs/conventions.md): a block standing on a plane,
+    written as btflib reads a file (texel (x, y) is column x and row y, and a direction's
+    (cos φ sin θ, sin φ sin θ, cos θ) is in the frame of x and y). After the import, every image's
+    shadow lies on the side of the block away from its light, in the dataset's own texel frame
+    and directions. A row flip, a transpose or φ → −φ anywhere in the reader or the importer
+    would put some shadow on the lit side (the lights come from four quadrants)."""
+    n, size = 4, 24
+    views = np.stack([np.full(n, 0.3), np.linspace(0, 5, n)], 1).astype(np.float32)
+    lights = np.stack([np.full(n, np.radians(60)), np.radians([20, 110, 200, 290])], 1).astype(np.float32)
+    wi = _to_dir(lights)
+    yy, xx = np.mgrid[0:size, 0:size] + 0.5                 # row y, column x
+    block = (np.abs(xx - 12) < 3) & (np.abs(yy - 12) < 3)   # 6 × 6 texels, 4 texels high
+    images = []
+    for v in range(n):
+        for l in range(n):
+            d = wi[l, :2] / wi[l, 2]                          # horizontal run per unit of height
+            lit = np.ones((size, size), bool)
+            for t in np.linspace(0.05, 4.0, 80):               # march towards the light
+                px, py = xx + d[0] * t, yy + d[1] * t
+                inside = (np.abs(px - 12) < 3) & (np.abs(py - 12) < 3)
+                lit &= ~inside
+            images.append(np.where(block, 0.9, np.where(lit, 0.6, 0.1)) * wi[l, 2])
+    channels = np.stack(images).reshape(n * n, size * size)  # [pairs, texels], row-major texels
+    spec = BtfSpec(view_angles=views, light_angles=lights, width=size, height=size,
+                   u=[np.eye(n * n)] * 3, svt=[channels.T] * 3, scalar=4)
+    (tmp_path / "block.btf").write_bytes(btf_bytes(spec))
+    cfg = _cfg(tmp_path / "b", tmp_path / "block.btf", sets=["synth.heldout_pairs=4",
+                                                              "synth.validation_pairs=4"])
+    importer.import_dataset(cfg, tmp_path / "ds")
+    d = ds.load(tmp_path / "ds", verify=True)
+    checked = 0
+    for images_, wo_, wi_ in (d.split("heldout"), d.split("validation"),
+                              (d.grid_images, d.grid_wo, d.grid_wi)):
+        for img, w in zip(np.asarray(images_, np.float64), np.asarray(wi_, np.float64)):
+            grey = img[..., 0] / w[2]
+            shadow = grey < 0.3
+            assert shadow.sum() > 10
+            ys, xs = np.nonzero(shadow)
+            offset = np.array([xs.mean() + 0.5 - 12, ys.mean() + 0.5 - 12])   # from the block
+            assert offset @ w[:2] < -0.5 * np.linalg.norm(offset) * np.linalg.norm(w[:2]), (w, offset)
+            checked += 1
+    assert checked == n * n
