@@ -126,3 +126,73 @@ def test_image_checks(tmp_path):
     write_exr(tmp_path / "img_1.exr", bad, half=False)
     with pytest.raises(exr_folder.ListingError, match="img_1.exr: 1 non-finite values"):
         b.pair_image(1)
+
+
+def _raw_exr(path, channels: dict, **header):
+    """An EXR with exactly these float32 channels and header attributes (OpenEXR directly)."""
+    import OpenEXR
+
+    hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage, **header}
+    with OpenEXR.File(hdr, {k: np.ascontiguousarray(v, np.float32) for k, v in channels.items()}) as f:
+        f.write(str(path))
+
+
+# Published RGB -> linear Rec. 709 matrices, independent of the conversion under test:
+# ITU-R BT.2087 (BT.2020 to BT.709, both D65), and ACES2065-1 (AP0, ACES white) to linear sRGB
+# with Bradford adaptation as colour-science and the ACES documents give it.
+BT2020_TO_709 = np.array([[1.6605, -0.5876, -0.0728], [-0.1246, 1.1329, -0.0083],
+                          [-0.0182, -0.1006, 1.1187]])
+AP0_TO_709 = np.array([[2.52169, -1.13413, -0.38756], [-0.27648, 1.37272, -0.09624],
+                       [-0.01538, -0.15298, 1.16835]])
+BT2020 = (0.708, 0.292, 0.170, 0.797, 0.131, 0.046, 0.3127, 0.3290)
+AP0 = (0.7347, 0.2653, 0.0, 1.0, 0.0001, -0.0770, 0.32168, 0.33767)
+
+
+@pytest.mark.parametrize("chroma, matrix", [(None, np.eye(3)), (exr_folder.REC709, np.eye(3)),
+                                            (BT2020, BT2020_TO_709), (AP0, AP0_TO_709)])
+def test_chromaticities_are_converted_to_rec709(tmp_path, chroma, matrix):
+    rgb = np.random.default_rng(2).uniform(0.05, 1.0, (4, 6, 3))
+    extra = {} if chroma is None else {"chromaticities": tuple(float(c) for c in chroma)}
+    _raw_exr(tmp_path / "a.exr", {"R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2]}, **extra)
+    got = exr_folder.read_image(tmp_path / "a.exr")
+    assert np.allclose(got, rgb.astype(np.float32) @ matrix.T, atol=2e-4 * 3), \
+        np.abs(got - rgb @ matrix.T).max()
+
+
+@pytest.mark.parametrize("names, expect", [
+    (("R", "G", "B", "A"), None),
+    (("diffuse.R", "diffuse.G", "diffuse.B"), None),
+    (("Y",), "grey"),
+    (("R", "G", "B", "Z"), "channel 'Z': not a colour channel"),
+    (("Y", "RY", "BY"), "channel 'BY': not a colour channel"),
+    (("R", "G"), "R, G and B are needed"),
+    (("a.R", "a.G", "a.B", "b.R", "b.G", "b.B"), "several layers (a, b)"),
+])
+def test_channel_names_are_read_or_refused(tmp_path, names, expect):
+    plane = np.random.default_rng(3).uniform(0, 1, (4, 6))
+    chans = {n: plane * (1 + k) for k, n in enumerate(names)}
+    if "A" in chans:
+        chans["A"] = np.ones((4, 6))
+    _raw_exr(tmp_path / "a.exr", chans)
+    if expect in (None, "grey"):
+        got = exr_folder.read_image(tmp_path / "a.exr")
+        if expect == "grey":
+            assert np.array_equal(got, np.repeat(plane[..., None].astype(np.float32), 3, -1))
+        else:
+            base = sorted(names)[0].rpartition(".")[0]
+            pre = base + "." if base else ""
+            want = np.stack([chans[pre + c] for c in "RGB"], -1).astype(np.float32)
+            assert np.array_equal(got, want)
+        return
+    with pytest.raises(exr_folder.ListingError) as e:
+        exr_folder.read_image(tmp_path / "a.exr")
+    assert expect in str(e.value) and "a.exr" in str(e.value), str(e.value)
+
+
+def test_alpha_below_one_is_refused(tmp_path):
+    plane = np.ones((4, 6))
+    alpha = plane.copy()
+    alpha[1, 2] = alpha[3, 3] = 0.5
+    _raw_exr(tmp_path / "a.exr", {"R": plane, "G": plane, "B": plane, "A": alpha})
+    with pytest.raises(exr_folder.ListingError, match=r"a.exr: channel 'A': 2 pixels have an alpha other than 1"):
+        exr_folder.read_image(tmp_path / "a.exr")

@@ -13,6 +13,12 @@ CSV: a header row with `file` and the columns of one form. JSON: {"pairs": [{"fi
 [x, y, z], "wi": [x, y, z]} or {"file": ..., "view": [θ, φ], "light": [θ, φ]}, ...]}. wo points
 to the viewer, wi to the light, +z is the normal; both must lie above the horizon (z > 0).
 Images are linear RGB, all of one size; row 0 is the project's smallest v.
+
+Each image's header is honoured or refused (read_image): channels R, G, B (or one layer's
+`name.R`, `name.G`, `name.B`, or a single `Y` for grey), an alpha `A` that must be 1 everywhere
+(EXR colour is premultiplied by it), full-resolution channels only, and the `chromaticities`
+attribute: primaries other than Rec. 709 / sRGB (the project's linear RGB) are converted through
+CIE XYZ, with a Bradford adaptation when the white point is not D65.
 """
 from __future__ import annotations
 
@@ -26,6 +32,11 @@ import numpy as np
 from pipeline.errors import UserError
 
 LISTINGS = ("pairs.csv", "pairs.json")
+# Rec. 709 / sRGB primaries and D65 white (x, y): the project's linear RGB, and OpenEXR's default
+# when a file has no chromaticities attribute.
+REC709 = (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290)
+BRADFORD = np.array([[0.8951, 0.2664, -0.1614], [-0.7502, 1.7135, 0.0367],
+                     [0.0389, -0.0685, 1.0296]])
 VECTOR_COLUMNS = ("wo_x", "wo_y", "wo_z", "wi_x", "wi_y", "wi_z")
 ANGLE_COLUMNS = ("view_theta", "view_phi", "light_theta", "light_phi")
 
@@ -66,14 +77,9 @@ class ExrFolderBtf:
         return out
 
     def image(self, k: int) -> np.ndarray:
-        """[H, W, 3] float32 linear RGB of pair k."""
-        from pipeline.io import read_exr
-
+        """[H, W, 3] float32 linear RGB (Rec. 709 primaries) of pair k."""
         path = self.folder / self.files[k]
-        try:
-            img = read_exr(path)
-        except (OSError, ValueError) as e:
-            raise ListingError(str(e)) from None
+        img = read_image(path)
         if img.shape != (self.height, self.width, 3):
             raise ListingError(f"{path}: image of {img.shape[1]}×{img.shape[0]}, the folder's first is "
                                f"{self.width}×{self.height}")
@@ -192,10 +198,105 @@ def read(folder, listing=None) -> ExrFolderBtf:
         wo.append(o)
         wi.append(i)
     out = ExrFolderBtf(folder, listing, files, np.array(wo), np.array(wi), 0, 0)
-    from pipeline.io import read_exr
-    try:
-        first = read_exr(folder / files[0])
-    except (OSError, ValueError) as e:
-        raise ListingError(str(e)) from None
+    first = read_image(folder / files[0])
     out.height, out.width = first.shape[:2]
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# One image and its header
+
+def _xyz_matrix(c) -> np.ndarray:
+    """RGB -> XYZ of primaries and white c = (rx, ry, gx, gy, bx, by, wx, wy) (white Y = 1)."""
+    c = np.asarray(c, np.float64)
+    xyz = lambda x, y: np.array([x / y, 1.0, (1.0 - x - y) / y])
+    prim = np.stack([xyz(c[0], c[1]), xyz(c[2], c[3]), xyz(c[4], c[5])], axis=1)
+    return prim * np.linalg.solve(prim, xyz(c[6], c[7]))
+
+
+def rgb_conversion(chroma) -> np.ndarray | None:
+    """The 3×3 matrix M with rec709 = M · rgb for an image of chromaticities `chroma`; None when
+    they are Rec. 709 with D65 (to the precision of a float32 attribute)."""
+    chroma = np.asarray(chroma, np.float64)
+    if np.allclose(chroma, REC709, atol=5e-4):
+        return None
+    m = _xyz_matrix(chroma)
+    w_src = m @ np.ones(3)
+    target = _xyz_matrix(REC709)
+    w_dst = target @ np.ones(3)
+    if not np.allclose(w_src, w_dst, atol=1e-4):
+        cone = (BRADFORD @ w_dst) / (BRADFORD @ w_src)
+        m = np.linalg.solve(BRADFORD, cone[:, None] * BRADFORD) @ m
+    return np.linalg.solve(target, m)
+
+
+def _colour_channels(names: list[str], path: Path) -> tuple[list[str], str | None]:
+    """(the three channel names read as R, G, B, the alpha's name or None); refuses the rest."""
+    names = sorted(names)
+    layers = {}
+    for n in names:
+        layer, _, base = n.rpartition(".")
+        layers.setdefault(layer, {})[base] = n
+    if len(layers) > 1:
+        raise ListingError(f"{path}: channels {', '.join(names)}: several layers "
+                           f"({', '.join(sorted(k or '(none)' for k in layers))}); a measured "
+                           f"image has one RGB layer")
+    (layer, chans), = layers.items()
+    extra = sorted(set(chans) - {"R", "G", "B", "A", "Y"})
+    if extra or ("Y" in chans and set(chans) & {"R", "G", "B"}):
+        bad = extra or ["Y"]
+        raise ListingError(f"{path}: channel {chans.get(bad[0], bad[0])!r}: not a colour channel "
+                           f"this importer reads (R, G, B and an alpha A, or Y alone for grey); "
+                           f"the file has {', '.join(names)}")
+    if "Y" in chans:
+        rgb = [chans["Y"]] * 3
+    elif {"R", "G", "B"} <= set(chans):
+        rgb = [chans["R"], chans["G"], chans["B"]]
+    else:
+        raise ListingError(f"{path}: channels {', '.join(names)}: R, G and B are needed "
+                           f"(or Y alone for grey)")
+    return rgb, chans.get("A")
+
+
+def read_image(path) -> np.ndarray:
+    """[H, W, 3] float32 linear RGB with Rec. 709 primaries of one EXR of a measured folder, its
+    header honoured or refused (module doc); ListingError names the file and the attribute."""
+    import OpenEXR
+
+    path = Path(path)
+    if not path.is_file():
+        raise ListingError(f"{path}: EXR file not found")
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            # (the header's values are gone once the file is closed: copy what is used)
+            header = f.header()
+            chroma = header.get("chromaticities")
+            chroma = None if chroma is None else tuple(chroma)
+            sampling = [(c.name, c.xSampling, c.ySampling) for c in header.get("channels", [])]
+            planes = {n: np.asarray(c.pixels, np.float32) for n, c in f.channels().items()}
+    except Exception as e:  # OpenEXR raises plain exceptions for truncated/corrupt files
+        raise ListingError(f"{path}: cannot read EXR ({e})") from None
+    for name, xs, ys in sampling:
+        if xs != 1 or ys != 1:
+            raise ListingError(f"{path}: channel {name!r}: subsampled ({xs}×{ys}); only "
+                               f"full-resolution channels can be read")
+    rgb, alpha = _colour_channels(list(planes), path)
+    img = np.stack([planes[n] for n in rgb], axis=-1)
+    if alpha is not None:
+        a = planes[alpha]
+        below = int(np.count_nonzero(a != 1.0))
+        if below:
+            raise ListingError(f"{path}: channel {alpha!r}: {below} pixels have an alpha other "
+                               f"than 1; EXR colour is premultiplied by alpha, so such pixels are "
+                               f"not the sample's values (crop to where it is 1, or drop the "
+                               f"channel)")
+    if chroma is not None:
+        chroma = np.asarray(chroma, np.float64).reshape(-1)
+        if chroma.size != 8 or not np.all(np.isfinite(chroma)) or np.any(chroma[1:6:2] == 0) \
+                or chroma[7] <= 0:
+            raise ListingError(f"{path}: attribute 'chromaticities': {chroma.tolist()} are not "
+                               f"8 finite values with every y ≠ 0 and the white's y > 0")
+        m = rgb_conversion(chroma)
+        if m is not None:
+            img = (img.astype(np.float64) @ m.T).astype(np.float32)
+    return img
