@@ -28,7 +28,7 @@ help: ## list the targets
 	@echo "  FORCE=1 redoes the named stages from nothing; BTF_BUILD=dir moves every output (now $(BUILD))."
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/^([a-z-]+):.*## (.*)/  make \1\t\2/' | expand -t 22
 
-$(READY): requirements.txt requirements-ray.txt requirements-blender.txt pipeline/setup.sh pyproject.toml
+$(READY): requirements.txt requirements-ray.txt requirements-blender.txt requirements-btfx.txt pipeline/setup.sh pyproject.toml
 	bash pipeline/setup.sh
 
 setup: ## create .venv, install pinned packages (and libllvm19 as root), build native code

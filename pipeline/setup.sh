@@ -67,6 +67,23 @@ say "installing requirements-ray.txt"
 say "creating or checking .venv-blender (requirements-blender.txt)"
 .venv/bin/python -m synth.blender_env || say ".venv-blender could not be made: synth.renderer blender will try again on first use"
 
+# 4d. btf-extractor in .venv-btfx (requirements-btfx.txt): an independent reader of UBO2014
+#     files that the suite's cross-check runs (tests/test_ubo2014_crosscheck.py).
+if ! cmp -s requirements-btfx.txt .venv-btfx/.ready 2>/dev/null; then
+  say "creating .venv-btfx (requirements-btfx.txt)"
+  rm -rf .venv-btfx
+  if "$PY" -m venv .venv-btfx \
+     && .venv-btfx/bin/python -m pip --disable-pip-version-check -q install \
+          $(sed -n '/^--no-build-isolation/q;/^[A-Za-z]/p' requirements-btfx.txt) \
+     && .venv-btfx/bin/python -m pip --disable-pip-version-check -q install --no-build-isolation \
+          $(sed -n '/^--no-build-isolation/,$p' requirements-btfx.txt | grep -E '^[A-Za-z]') \
+     && .venv-btfx/bin/python -c "import btf_extractor"; then
+    cp requirements-btfx.txt .venv-btfx/.ready
+  else
+    say ".venv-btfx could not be made: the UBO2014 cross-check in the tests will fail"
+  fi
+fi
+
 # 5. Native code: the emulator's compiled CPU path and the training kernels.
 say "building the compiled emulator and the training kernels"
 .venv/bin/python -m infer_cuda.build cpu
