@@ -13,7 +13,7 @@ BUILD    := $(or $(BTF_BUILD),build)
 FORCED    = $(if $(and $(filter 1 yes true,$(FORCE)),$(filter $@ all,$(MAKECMDGOALS))),--force)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup names import ray-bench renderers-bench render scene synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy readme-tables mirror verify clean gpu-check-dry
+.PHONY: help setup names import import-bench ray-bench renderers-bench render scene synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy readme-tables mirror verify clean gpu-check-dry
 
 # A stage's target fails with a message until its module exists.
 define stage
@@ -104,6 +104,9 @@ benchmarks: synth ## renderer, training and inference benchmarks (JSON and Markd
 
 renderers-bench: $(READY) ## Cycles against Mitsuba: agreement, the materials, time and quality (build/benchmarks/renderers.json)
 	$(PY) -m bench.renderers --profile $(PROFILE) --build-dir $(BUILD)
+
+import-bench: $(READY) ## a UBO2014-size .btf (151×151 pairs, 400²) through make import: time, memory, disk, kill -9 and resume (build/benchmarks/import.json; about 25 min, 22 GB of scratch)
+	$(PY) -m bench.import_bench --build-dir $(BUILD) $(if $(RANK),--rank $(RANK))
 
 ray-bench: $(READY) ## two material pipelines through Ray against one after the other (build/benchmarks/ray.json)
 	$(PY) -m bench.ray_bench --profile $(if $(filter command line,$(origin PROFILE)),$(PROFILE),smoke) --build-dir $(BUILD)

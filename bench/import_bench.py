@@ -19,7 +19,7 @@ Two imports of the same file, one after the other, into a scratch build folder:
 The dataset of each run is deleted after it is measured (22 GB at 400²), and the source too.
 Writes <build>/benchmarks/import.json and import.md.
 
-    python -m bench.import_bench [--rank 64] [--resolution 0] [--scratch DIR] [--build-dir DIR]
+    python -m bench.import_bench [--rank 128] [--resolution 0] [--scratch DIR] [--build-dir DIR]
 """
 from __future__ import annotations
 
@@ -168,7 +168,7 @@ def run_import(cmd: list[str], dataset: Path, kill_at: int | None = None) -> dic
             if kill_at is not None and not killed and _journal_done(dataset) >= kill_at:
                 os.kill(proc.pid, signal.SIGKILL)
                 killed = True
-            time.sleep(0.2)
+            time.sleep(0.02 if kill_at is not None and not killed else 0.2)
         proc.returncode = os.waitstatus_to_exitcode(status)
         watch.close()
     wall = time.perf_counter() - t0
@@ -194,7 +194,7 @@ def cache_digests(dataset: Path) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.import_bench", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--rank", type=int, default=64, help="components per channel of the source")
+    ap.add_argument("--rank", type=int, default=128, help="components per channel of the source")
     ap.add_argument("--size", type=int, default=SIZE, help="texels per side of the source")
     ap.add_argument("--resolution", type=int, default=0, help="the import's --resolution")
     ap.add_argument("--scratch", default=None, help="folder for the source and the datasets "
