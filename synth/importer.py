@@ -277,7 +277,7 @@ def fill_cache(out: Path, name: str, count: int, r: int, key: str, produce, chun
             clamped[0] += bad
             clamped[1] += over
             f.seek(offset + c0 * row)
-            f.write(np.ascontiguousarray(images, np.float16).tobytes())
+            f.write(memoryview(np.ascontiguousarray(images, np.float16)).cast("B"))
             f.flush()
             os.fsync(f.fileno())
             # The written pages are on disk: the kernel may drop them from its cache.

@@ -86,12 +86,14 @@ def _journal_path(folder: Path, rel: str) -> Path:
 def to_half_range(images: np.ndarray) -> tuple[np.ndarray, int, int]:
     """Non-finite samples become 0 and samples above the float16 range are clamped; returns the
     cleaned float32 images and how many of each were changed (the caller reports them)."""
-    images = np.asarray(images, np.float32)
-    bad = ~np.isfinite(images)
-    out = np.where(bad, np.float32(0), images)
-    over = out > HALF_MAX
-    out = np.clip(out, 0.0, HALF_MAX).astype(np.float32)
-    return out, int(bad.sum()), int(over.sum())
+    out = np.array(images, np.float32)                  # a copy, changed in place below
+    finite = np.isfinite(out)
+    bad = out.size - int(np.count_nonzero(finite))
+    if bad:
+        out[~finite] = 0.0
+    over = int(np.count_nonzero(out > HALF_MAX))
+    np.clip(out, 0.0, HALF_MAX, out=out)
+    return out, bad, over
 
 
 def write_images(folder: Path, rel: str, images: np.ndarray, key: str) -> str:

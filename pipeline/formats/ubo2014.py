@@ -168,11 +168,16 @@ class UboBtf:
         ks = np.asarray(ks, np.int64).reshape(-1)
         if ks.size and (ks.min() < 0 or ks.max() >= self.n_pairs):
             raise IndexError(f"{self.path}: pair index outside 0 … {self.n_pairs - 1}")
-        out = np.empty((len(ks), self.height * self.width, N_CHANNELS), np.float64)
+        planes = np.empty((N_CHANNELS, len(ks), self.height * self.width), np.float64)
         for c in range(N_CHANNELS):
             pairs, texels = self._factors(c)
-            out[:, :, c] = np.asarray(pairs[ks], np.float64) @ texels.T
-        rgb = self.decode(out).astype(np.float32)
+            np.matmul(np.asarray(pairs[ks], np.float64), texels.T, out=planes[c])
+        if self.colour_model == 0:           # as stored: one interleaving copy to float32
+            rgb = np.empty((len(ks), self.height * self.width, N_CHANNELS), np.float32)
+            for c in range(N_CHANNELS):
+                rgb[:, :, c] = planes[c]
+        else:
+            rgb = self.decode(np.moveaxis(planes, 0, -1)).astype(np.float32)
         return rgb.reshape(len(ks), self.height, self.width, N_CHANNELS)
 
     def decode(self, channels: np.ndarray) -> np.ndarray:
