@@ -29,6 +29,15 @@ synth:
                              # / 33.77 / 27.78, worst 20.8; 8° (synth.mirror_deg=8) 31.31 / 32.74 /
                              # 27.91, worst 18.1
   mirror_seed: 9
+  edge_pairs: 3072           # E training pairs beyond the grid's outer ring (docs/formats.md; 0:
+                             # none), drawn as the test pairs are and kept when the view or the
+                             # light lies beyond it (θ > 64° here), where the grid extrapolates.
+                             # Fabric, 64 validation pairs, all / within / beyond, worst (with
+                             # train.edge_share 0.15 and train.interp_within_ring): none 49.30 /
+                             # 53.89 / 38.41, worst 19.8; 3072 50.88 / 53.09 / 45.65, worst 23.2;
+                             # 1024 at share 0.05 (continuous pairs everywhere) 49.09 / 53.58 /
+                             # 38.44, worst 18.2
+  edge_seed: 10
   lift: orthographic         # orthographic | equal_area (docs/conventions.md)
   height_scale: 1.0          # multiplies each material's height amplitude
   parallax: auto             # none: a texel shows where its view ray hits the relief, as measured
@@ -97,6 +106,12 @@ train:
   restart_first: 20          # epochs to the first restart; period doubles after
   restart_mult: 2
   weight_decay: 0.01
+  edge_share: 0.15           # share of each batch at the edge pairs' exact images
+  interp_within_ring: true   # continuous pairs (train.interp) within the grid's outer ring only,
+                             # where the grid interpolates; beyond it the edge pairs teach. Fabric,
+                             # 3072 edge pairs at 0.15, validation: false 48.41 / 51.14 / 41.96
+                             # (the extrapolated targets fight the edge pairs), true 50.88 /
+                             # 53.09 / 45.65
   mirror_share: 0.05         # share of each batch at the mirror pairs' exact images (with them,
                              # no continuous target is blended from an exact mirror pair)
                              # 0.1 on tiles (64 validation pairs): 31.28 / 33.11 / 26.96, worst
@@ -251,7 +266,7 @@ materials:
 profiles:
   smoke:
     synth: {n_dirs: 2, resolution: 16, samples_per_axis: 1, heldout_pairs: 4, validation_pairs: 4,
-            mirror_pairs: 4}
+            mirror_pairs: 4, edge_pairs: 4}
     train: {epochs: 2, samples_per_epoch: 65536, batch_size: 4096, eval_every: 1, eval_pairs: 4,
             restart_first: 2, hd_resolution: 8}
     bench: {repeats: 3, samples: 65536, report_pairs: 2}

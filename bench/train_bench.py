@@ -70,7 +70,8 @@ def _profile_steps(ds, tc, output_space: str, loop: str, steps: int, warm: int) 
     torch.set_num_threads(1)
     NATIVE.threads = int(tc.threads)
     loss_space = LOSS_SPACES[(tc.loss, output_space)]
-    samples = TrainSamples(ds, output_space, loss_space, tc.interp, tc.mirror_share)
+    samples = TrainSamples(ds, output_space, loss_space, tc.interp, tc.mirror_share,
+                           tc.interp_cosine, tc.edge_share, tc.interp_within_ring)
     model, opt = setup_training(ds, tc, mode)
     params = [p for g in opt.param_groups for p in g["params"]]
     gen = torch.Generator().manual_seed(tc.seed)

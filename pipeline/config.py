@@ -69,6 +69,8 @@ class SynthConfig:
     mirror_pairs: int = spec(lo=0, hi=1_000_000)
     mirror_deg: float = spec(lo=0.0, hi=60.0)
     mirror_seed: int = spec(lo=0)
+    edge_pairs: int = spec(lo=0, hi=1_000_000)
+    edge_seed: int = spec(lo=0)
     lift: str = spec(choices=LIFTS)
     height_scale: float = spec(lo=0.0, hi=100.0)
     parallax: str = spec(choices=PARALLAX)      # corrected: values at the surface point's uv
@@ -107,6 +109,8 @@ class TrainConfig:
     restart_mult: int = spec(lo=1, hi=16)
     weight_decay: float = spec(lo=0.0, hi=10.0)
     mirror_share: float = spec(lo=0.0, hi=1.0)
+    edge_share: float = spec(lo=0.0, hi=1.0)
+    interp_within_ring: bool = spec()
     plane_lr: float = spec(lo=0.0, hi=1000.0)
     plane_decay: float = spec(lo=0.0, hi=10.0)
     seed: int = spec(lo=0)

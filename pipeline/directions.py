@@ -195,6 +195,38 @@ def heldout_pairs(k: int, seed: int, lift: str = "orthographic", dtype=np.float6
     return Pairs(wo.astype(dtype), wi.astype(dtype), so.astype(dtype), si.astype(dtype))
 
 
+def ring_bounds(n: int, placement: str = "centred") -> tuple[float, float]:
+    """[lo, hi] of the grid's points along a square axis: its outer ring. A direction with a
+    square coordinate outside it lies beyond the ring, where the grid only extrapolates
+    (centred, n = 10: [0.05, 0.95]; with the orthographic lift, θ above 64°)."""
+    first, step = grid_axis(n, placement)
+    return first, first + (n - 1) * step
+
+
+def edge_pairs(k: int, seed: int, n: int, lift: str = "orthographic", placement: str = "centred",
+               dtype=np.float64) -> Pairs:
+    """K pairs drawn as the test pairs are, uniform on the view and light squares, and kept when
+    the view or the light lies beyond the n×n grid's outer ring (ring_bounds): the pairs the
+    grid cannot interpolate, which are a third of all pairs on the default grid."""
+    if int(k) != k or k < 0:
+        raise ValueError(f"edge pair count must be a non-negative integer, got {k!r}")
+    lo, hi = ring_bounds(n, placement)
+    if lo <= 0.0 and hi >= 1.0:
+        raise ValueError(f"edge pairs: the {n}×{n} grid ({placement}) reaches the square's edge; "
+                         f"no pair lies beyond its ring")
+    rng = np.random.default_rng(int(seed))
+    kept, got = [], 0
+    while got < k:
+        s = rng.random((max(64, 4 * (int(k) - got)), 4))
+        s = s[((s < lo) | (s > hi)).any(axis=1)]
+        kept.append(s)
+        got += len(s)
+    s = np.concatenate(kept)[:int(k)] if k else np.zeros((0, 4))
+    so, si = s[:, :2], s[:, 2:]
+    wo, wi = square_to_hemisphere(so, lift), square_to_hemisphere(si, lift)
+    return Pairs(wo.astype(dtype), wi.astype(dtype), so.astype(dtype), si.astype(dtype))
+
+
 MIRROR_MIN_Z = 0.02   # a near-mirror pair's light must be above the horizon by this much
 
 

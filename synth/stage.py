@@ -56,9 +56,11 @@ def key_sections(cfg) -> tuple[str, ...]:
     return (*SECTIONS, cfg.synth.renderer)
 
 
-# The near-mirror split's own settings: they decide its images only, so changing them renders
-# that split again and keeps the grid and the off-grid splits.
+# The near-mirror and edge splits' own settings: they decide their images only, so changing them
+# renders that split again and keeps the grid and the off-grid splits.
 MIRROR_KEYS = ("mirror_pairs", "mirror_deg", "mirror_seed")
+EDGE_KEYS = ("edge_pairs", "edge_seed")
+SPLIT_KEYS = {"mirror": MIRROR_KEYS, "edge": EDGE_KEYS}
 
 
 def render_key(cfg, inputs: list[Path], identity: dict) -> str:
@@ -68,7 +70,8 @@ def render_key(cfg, inputs: list[Path], identity: dict) -> str:
     another key is rendered again."""
     ident = {k: v for k, v in identity.items() if k != "python"}   # where it runs is not what
     sections = {n: cfg.section_dict(n) for n in sorted(key_sections(cfg))}
-    sections["synth"] = {k: v for k, v in sections["synth"].items() if k not in MIRROR_KEYS}
+    own = {k for keys in SPLIT_KEYS.values() for k in keys}
+    sections["synth"] = {k: v for k, v in sections["synth"].items() if k not in own}
     blob = {"config": sha256_bytes(canonical_json(sections).encode()), "renderer": ident,
             "code": SynthStage().code_key(),
             "inputs": {str(p): sha256_file(p) for p in inputs}}
@@ -76,12 +79,12 @@ def render_key(cfg, inputs: list[Path], identity: dict) -> str:
 
 
 def split_key(key: str, cfg, name: str) -> str:
-    """The render key of one split's files: the dataset's, and for the mirror split its
-    settings too."""
-    if name != "mirror":
+    """The render key of one split's files: the dataset's, and for the mirror and edge splits
+    their settings too."""
+    if name not in SPLIT_KEYS:
         return key
-    mirror = {k: cfg.section_dict("synth")[k] for k in MIRROR_KEYS}
-    return sha256_bytes(canonical_json({"render_key": key, "mirror": mirror}).encode())
+    own = {k: cfg.section_dict("synth")[k] for k in SPLIT_KEYS[name]}
+    return sha256_bytes(canonical_json({"render_key": key, name: own}).encode())
 
 
 def write_maps(folder: Path, maps) -> dict[str, np.ndarray]:
@@ -158,6 +161,11 @@ def render_dataset(cfg, out: Path) -> dict:
     if sc.mirror_pairs:
         splits["mirror"] = directions.mirror_pairs(sc.mirror_pairs, sc.mirror_seed, sc.mirror_deg,
                                                    sc.lift)
+    # Training pairs beyond the grid's outer ring (docs/formats.md), drawn as the test pairs
+    # are: the grid only extrapolates there (a third of all pairs on the 10×10 grid).
+    if sc.edge_pairs:
+        splits["edge"] = directions.edge_pairs(sc.edge_pairs, sc.edge_seed, n, sc.lift,
+                                               sc.grid_placement)
     reach = tan_max(dirs, *(d for p in splits.values() for d in (p.wo, p.wi)))
     # The renderer is closed however the render ends (Blender's worker goes back to its pool).
     with contextlib.closing(renderers.make(cfg, maps, reach, identity)) as renderer:
@@ -200,6 +208,7 @@ def render_dataset(cfg, out: Path) -> dict:
         total = (len(todo_grid) * n * n + sum(map(len, todo_split.values()))) * per_image
         log.info(f"{cfg.material_name}: {n}^4 grid + {sc.heldout_pairs} test + {sc.validation_pairs} "
                  f"validation" + (f" + {sc.mirror_pairs} near-mirror" if sc.mirror_pairs else "")
+                 + (f" + {sc.edge_pairs} beyond-the-ring" if sc.edge_pairs else "")
                  + f" pairs at {r}x{r}, {s}x{s} samples per texel, {renderer.path} path"
                  + (f" (parallax {renderers.effective_parallax(sc.renderer, sc.parallax)})"
                     if renderer.path == "traced" else "")
@@ -323,6 +332,9 @@ def render_dataset(cfg, out: Path) -> dict:
             **({"mirror": ds.split_record(sc.mirror_seed, *splits["mirror"], split_rels["mirror"],
                                           layout="mirror/pair_{k:04d}.exr", max_deg=sc.mirror_deg)}
                if "mirror" in splits else {}),
+            **({"edge": ds.split_record(sc.edge_seed, *splits["edge"], split_rels["edge"],
+                                        layout="edge/pair_{k:04d}.exr")}
+               if "edge" in splits else {}),
             "caches": caches,
             "files": files,
         }

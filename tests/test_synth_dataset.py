@@ -20,7 +20,8 @@ from pipeline.formats import dataset as ds
 from synth.stage import render_dataset
 
 SMALL = ["synth.n_dirs=2", "synth.resolution=8", "synth.samples_per_axis=2",
-         "synth.heldout_pairs=3", "synth.validation_pairs=2", "synth.mirror_pairs=0"]
+         "synth.heldout_pairs=3", "synth.validation_pairs=2", "synth.mirror_pairs=0",
+         "synth.edge_pairs=0"]
 
 
 def cfg_of(material="leather", sets=SMALL):
@@ -285,7 +286,7 @@ def test_mirror_split_renders_alone_when_its_settings_change(tmp_path):
     """The near-mirror split: rendered beside the grid, loaded with its directions; a change of
     its settings renders it again and keeps every other file's bytes; at 0 pairs it is gone."""
     out = tmp_path / "synth"
-    sets = SMALL[:-1]
+    sets = [x for x in SMALL if "mirror_pairs" not in x]
     man = render_dataset(cfg_of("leather", [*sets, "synth.mirror_pairs=3"]), out)
     assert man["mirror"]["pairs"] == 3 and man["mirror"]["max_deg"] == 15.0
     d = ds.load(out, verify=True)
@@ -303,6 +304,30 @@ def test_mirror_split_renders_alone_when_its_settings_change(tmp_path):
     d = ds.load(out, verify=True)
     assert d.mirror_images.shape[0] == 0 and not list(out.glob("mirror/*.exr"))
     assert not (out / ds.cache_file("mirror")).exists()
+
+
+def test_edge_split_lies_beyond_the_ring_and_renders_alone(tmp_path):
+    """The beyond-the-ring split: every pair has its view or light outside the grid's outer ring,
+    its images are the renderer's at those directions (the same bytes as the test split gives
+    for a pair it shares), and a change of its settings keeps every other file's bytes."""
+    out = tmp_path / "synth"
+    sets = [x for x in SMALL if "edge_pairs" not in x]
+    man = render_dataset(cfg_of("leather", [*sets, "synth.edge_pairs=5"]), out)
+    assert man["edge"]["pairs"] == 5
+    d = ds.load(out, verify=True)
+    assert d.edge_images.shape == (5, 8, 8, 3) and np.isfinite(np.asarray(d.edge_images, np.float32)).all()
+    so, si = (np.asarray(man["edge"][k], np.float64).reshape(-1, 2) for k in ("so", "si"))
+    lo, hi = directions.ring_bounds(2)
+    assert (((so < lo) | (so > hi)).any(1) | ((si < lo) | (si > hi)).any(1)).all()
+    np.testing.assert_allclose(d.edge_wo, directions.square_to_hemisphere(so), atol=1e-6)
+    others = {k: v for k, v in files_of(out).items() if not k.startswith(("edge", ".journal",
+              "cache_edge", "manifest"))}
+    render_dataset(cfg_of("leather", [*sets, "synth.edge_pairs=3", "synth.edge_seed=4"]), out)
+    assert {k: v for k, v in files_of(out).items() if k in others} == others
+    assert ds.load(out, verify=True).edge_images.shape[0] == 3
+    render_dataset(cfg_of("leather", [*sets, "synth.edge_pairs=0"]), out)
+    assert ds.load(out, verify=True).edge_images.shape[0] == 0
+    assert not list(out.glob("edge/*.exr")) and not (out / ds.cache_file("edge")).exists()
 
 
 def test_nonfinite_render_stops_synth_naming_the_pair(tmp_path, monkeypatch):

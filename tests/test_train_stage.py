@@ -417,6 +417,52 @@ def test_mirror_pairs_in_batches():
     assert all(torch.equal(a, b) for a, b in zip(plain, off))
 
 
+def test_edge_pairs_and_continuous_pairs_within_the_ring():
+    """Edge pairs: drawn as the test pairs are and kept when the view or light lies beyond the
+    grid's outer ring, seeded. In batches a share edge_share sits at their exact images, and with
+    interp_within_ring every continuous pair lies within the ring (the grid's extreme square
+    coordinates); without the share and the flag the batches are the plain ones, byte for byte."""
+    from pipeline.directions import edge_pairs, heldout_pairs, ring_bounds, square_to_hemisphere
+    from pipeline.reference import network_inputs
+    from train.data import TrainSamples, encode_target
+
+    p = edge_pairs(4000, 3, n=10)
+    lo, hi = ring_bounds(10)
+    assert (lo, hi) == pytest.approx((0.05, 0.95), abs=1e-12)
+    s4 = np.concatenate([p.so, p.si], 1)
+    assert ((s4 < lo) | (s4 > hi)).any(1).all()
+    np.testing.assert_allclose(square_to_hemisphere(p.so), p.wo, atol=1e-12)
+    assert np.array_equal(edge_pairs(4000, 3, n=10).so, p.so)
+    # The same share of the test distribution's beyond pairs at each coordinate (no corner bias).
+    t = heldout_pairs(200000, 1)
+    t4 = np.concatenate([t.so, t.si], 1)
+    beyond = t4[((t4 < lo) | (t4 > hi)).any(1)]
+    np.testing.assert_allclose(np.mean(s4 < lo, 0), np.mean(beyond < lo, 0), atol=0.03)
+
+    ds = fake_dataset(n=3, r=8)
+    ep = edge_pairs(6, 5, n=3, dtype=np.float32)
+    de = dataclasses.replace(ds, edge_images=_btf(ep.wo, ep.wi, 8), edge_wo=ep.wo, edge_wi=ep.wi)
+    s = TrainSamples(de, "linear", 0, 0.5, edge_share=0.25, interp_within_ring=True)
+    uv, hs, dd, y = s.batch(torch.Generator().manual_seed(5), 4000)
+    eh, ed = network_inputs(ep.wo, ep.wi, "orthographic")
+    g, k = 4000 - 2000 - 1000, 1000
+    at = np.asarray(hs[g:g + k])
+    which = np.argmin(np.abs(at[:, None, :] - eh[None]).sum(-1), axis=1)
+    np.testing.assert_array_equal(at, eh[which])
+    np.testing.assert_array_equal(np.asarray(dd[g:g + k]), ed[which])
+    texel = np.rint(np.asarray(uv[g:g + k]) * 8 - 0.5).astype(int)
+    lin = np.asarray(de.edge_images, np.float32)[which, texel[:, 1], texel[:, 0]]
+    torch.testing.assert_close(y[g:g + k], encode_target(torch.from_numpy(lin), "linear", 0))
+    sq = s._continuous(torch.Generator().manual_seed(1), 5000)
+    lo3, hi3 = ring_bounds(3)
+    assert sq.min() >= lo3 - 1e-12 and sq.max() <= hi3 + 1e-12 and sq.max() > hi3 - 0.01
+    plain = TrainSamples(ds, "linear", 0, 0.5).batch(torch.Generator().manual_seed(5), 4000)
+    off = TrainSamples(de, "linear", 0, 0.5, edge_share=0.0).batch(torch.Generator().manual_seed(5), 4000)
+    assert all(torch.equal(a, b) for a, b in zip(plain, off))
+    with pytest.raises(ValueError, match="above 1"):
+        TrainSamples(de, "linear", 0, 0.9, edge_share=0.2)
+
+
 def test_mirror_pair_directions():
     """Every mirror pair's half-vector within max_deg of the normal, the light the view's
     reflection about it and above MIRROR_MIN_Z; the square points match the directions."""

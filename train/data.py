@@ -52,6 +52,7 @@ INTERP_RUN = 8
 # 10×10 grid the next pairs are 4° or more off): with mirror pairs in the dataset, no
 # continuous target is blended from one.
 MIRROR_ALIAS_DEG = 1.0
+MAX_REDRAWS = 8            # rounds in a row that drawing again removes under 5% of the pairs
 
 
 class TrainSamples:
@@ -65,7 +66,8 @@ class TrainSamples:
     grid pair's h and d square coordinates are computed once."""
 
     def __init__(self, dataset, output_space: str, loss_space: int = 0, interp: float = 0.0,
-                 mirror_share: float = 0.0, interp_cosine: bool = False):
+                 mirror_share: float = 0.0, interp_cosine: bool = False, edge_share: float = 0.0,
+                 interp_within_ring: bool = False):
         imgs = dataset.grid_images
         p, r = int(imgs.shape[0]), int(imgs.shape[1])
         if imgs.shape[1:] != (r, r, 3):
@@ -117,6 +119,32 @@ class TrainSamples:
             h = np.asarray(dataset.grid_wo, np.float64) + np.asarray(dataset.grid_wi, np.float64)
             cos_h = h[:, 2] / np.maximum(np.linalg.norm(h, axis=1), 1e-300)
             self.alias = cos_h > np.cos(np.radians(MIRROR_ALIAS_DEG))
+        # Pairs beyond the grid's outer ring (the dataset's optional edge split): a share of
+        # each batch at their exact images. With interp_within_ring, the continuous pairs are
+        # drawn within the ring only (on a concentric grid): beyond it their targets would be
+        # the grid extrapolated, which the edge pairs' images replace. Fabric, 64 validation
+        # pairs, all / within / beyond: 49.30 / 53.89 / 38.41 without; 3072 edge pairs at 0.15
+        # with continuous pairs everywhere 48.41 / 51.14 / 41.96; within the ring only
+        # 50.88 / 53.09 / 45.65 (config.yaml).
+        edge = getattr(dataset, "edge_images", None)
+        self.n_edge = int(edge.shape[0]) if edge is not None and edge_share > 0 else 0
+        self.edge_share = float(edge_share) if self.n_edge else 0.0
+        if self.n_edge:
+            if edge.shape[1:] != (r, r, 3):
+                raise ValueError(f"{dataset.folder}: edge cache shape {edge.shape}, "
+                                 f"expected [E,{r},{r},3]")
+            self.edge_bits = np.array(edge, dtype=np.float16, copy=True).reshape(-1, 3).view(np.uint16)
+            eh, ed = network_inputs(dataset.edge_wo, dataset.edge_wi, dataset.lift)
+            self.edge_hs, self.edge_ds = torch.from_numpy(eh), torch.from_numpy(ed)
+        if self.interp + self.mirror_share + self.edge_share > 1.0:
+            raise ValueError(f"train.interp + mirror_share + edge_share = "
+                             f"{self.interp + self.mirror_share + self.edge_share:g} is above 1")
+        # [lo, hi] of the continuous pairs' four square coordinates (view x, y, light x, y).
+        self.square_lo, self.square_hi = np.zeros(4), np.ones(4)
+        if interp_within_ring and getattr(dataset, "grid_kind", "concentric") == "concentric":
+            so, si = np.asarray(dataset.grid_so), np.asarray(dataset.grid_si)
+            self.square_lo = np.concatenate([so.min(0), si.min(0)])
+            self.square_hi = np.concatenate([so.max(0), si.max(0)])
 
     def _grid_targets(self, flat: torch.Tensor, bits: np.ndarray | None = None) -> torch.Tensor:
         """[m, 3] targets (loss space) of cache rows `flat` (of the grid's cache, or of `bits`)."""
@@ -147,25 +175,34 @@ class TrainSamples:
         return out
 
     def _continuous(self, gen: torch.Generator, count: int) -> np.ndarray:
-        """[count, 4] float64 (so, si) uniform on the two squares; with mirror pairs, those
+        """[count, 4] float64 (so, si) uniform on the two squares (within the grid's outer ring
+        with interp_within_ring); with mirror pairs, those
         whose blend reads an exact mirror pair of the grid (weight above 1e-9) are drawn
         again."""
-        sq = torch.rand((count, 4), generator=gen, dtype=torch.float64).numpy()
+        span = self.square_hi - self.square_lo
+        draw = lambda m: self.square_lo + span * torch.rand((m, 4), generator=gen,
+                                                            dtype=torch.float64).numpy()
+        sq = draw(count)
         if not self.n_mirror or not self.alias.any():
             return sq
-        todo = np.arange(count)
-        while True:
+        todo, stuck = np.arange(count), 0
+        while stuck < MAX_REDRAWS:
             idx, w = self.lookup.weights(sq[todo, :2], sq[todo, 2:], "linear")
             bad = todo[(self.alias[idx] & (w > 1e-9)).any(axis=1)]
             if not bad.size:
                 return sq
-            sq[bad] = torch.rand((bad.size, 4), generator=gen, dtype=torch.float64).numpy()
+            sq[bad] = draw(bad.size)
+            stuck = stuck + 1 if bad.size >= 0.95 * todo.size else 0
             todo = bad
+        # Where (nearly) every pair's blend reads a mirror pair (a tiny grid, all within one
+        # cell), the draws are kept once drawing again stops helping, not drawn for ever.
+        return sq
 
     def batch(self, gen: torch.Generator, size: int):
         m = int(round(self.interp * size))
         k = int(round(self.mirror_share * size)) if self.n_mirror else 0
-        g = size - m - k
+        e = int(round(self.edge_share * size)) if self.n_edge else 0
+        g = size - m - k - e
         pair = torch.randint(self.n_pairs, (g,), generator=gen)
         texel = torch.randint(self.n_texels, (g,), generator=gen)
         # An exact sample is a blend of one grid pair with weight 1.
@@ -179,6 +216,13 @@ class TrainSamples:
             uv = torch.cat([uv, self.uv.index_select(0, mt)])
             hs = torch.cat([hs, self.mirror_hs.index_select(0, mp)])
             ds = torch.cat([ds, self.mirror_ds.index_select(0, mp)])
+        if e:
+            ep = torch.randint(self.n_edge, (e,), generator=gen)
+            et = torch.randint(self.n_texels, (e,), generator=gen)
+            y = torch.cat([y, self._grid_targets(ep * self.n_texels + et, self.edge_bits)])
+            uv = torch.cat([uv, self.uv.index_select(0, et)])
+            hs = torch.cat([hs, self.edge_hs.index_select(0, ep)])
+            ds = torch.cat([ds, self.edge_ds.index_select(0, ep)])
         if m:
             # Each continuous pair serves a run of INTERP_RUN neighbouring texels of one row:
             # their 16 grid values share cache lines, where scattered texels would cost a

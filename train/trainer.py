@@ -234,7 +234,7 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
     mode = "fp32" if tc.quant == "none" else loop
     loss_space = LOSS_SPACES[(tc.loss, output_space)]
     samples = TrainSamples(dataset, output_space, loss_space, tc.interp, tc.mirror_share,
-                           tc.interp_cosine)
+                           tc.interp_cosine, tc.edge_share, tc.interp_within_ring)
     held = EvalSet(dataset, "validation", tc.eval_pairs)
     steps = max(1, math.ceil(tc.samples_per_epoch / tc.batch_size))
     resume_key = dict(resume_key or {})

@@ -14,11 +14,13 @@ Layout of build/<profile>/<material>/synth/ (R = resolution, n = n_dirs, K = hel
 | heldout/pair_{k:04d}.exr      | half RGB, zip, [R, R]: held-out test pair k (reported only)      |
 | validation/pair_{k:04d}.exr   | half RGB, zip, [R, R]: validation pair k (training decisions)    |
 | mirror/pair_{k:04d}.exr       | half RGB, zip, [R, R]: near-mirror training pair k (optional)    |
+| edge/pair_{k:04d}.exr         | half RGB, zip, [R, R]: beyond-the-ring training pair k (optional)|
 | maps/{name}.exr               | float RGB material maps (grey maps repeated in R, G, B)          |
 | cache_grid.f16.npy            | float16 [n⁴, R, R, 3], cache[p, y, x] = grid pair p              |
 | cache_heldout.f16.npy         | float16 [K, R, R, 3]                                             |
 | cache_validation.f16.npy      | float16 [V, R, R, 3]                                             |
 | cache_mirror.f16.npy          | float16 [M, R, R, 3] (with the mirror split)                     |
+| cache_edge.f16.npy            | float16 [E, R, R, 3] (with the edge split)                       |
 | manifest.json                 | directions, resolution, versions, config hash, sha256 per file  |
 | .journal/*.json               | sha256 and render key of each finished EXR (resume)              |
 
@@ -50,8 +52,9 @@ CACHE_GRID = "cache_grid.f16.npy"
 # reported), "validation" the pairs every choice during or about training is made on.
 OFF_GRID_SPLITS = ("heldout", "validation")
 # Optional training splits beside the grid: "mirror" holds pairs near the mirror configuration
-# (synth.mirror_pairs), where the grid's spacing cannot resolve a narrow specular lobe.
-TRAIN_SPLITS = ("mirror",)
+# (synth.mirror_pairs), where the grid's spacing cannot resolve a narrow specular lobe; "edge"
+# pairs beyond the grid's outer ring (synth.edge_pairs), where the grid only extrapolates.
+TRAIN_SPLITS = ("mirror", "edge")
 
 
 def cache_file(split: str) -> str:
@@ -219,6 +222,9 @@ class Dataset:
     mirror_wo: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))  # [M, 3]
     mirror_wi: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
     mirror_deg: float = 0.0      # the half-vector angle the mirror pairs were drawn within
+    edge_images: np.ndarray = field(default_factory=lambda: np.zeros((0, 1, 1, 3), np.float16))
+    edge_wo: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))    # [E, 3]
+    edge_wi: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
     grid_placement: str = "centred"   # pipeline.directions.GRID_PLACEMENTS (concentric grids)
 
     def squares(self, name: str):
