@@ -52,8 +52,9 @@ def test_plugin_renders_the_grid_pair(variant, smoke_root, tmp_path):
     # Texel centres (no jitter): the emulator's values, to float rounding of the camera's uv.
     np.testing.assert_allclose(a["render_centres"], a["emulator_centres"], rtol=1e-5, atol=1e-7)
     assert a["render_centres"].max() > 0
-    # The dataset's image for that pair (the model's own fit of it bounds this).
-    assert _psnr(a["dataset"], a["render_centres"]) >= 35.0
+    # The dataset's image for that pair (the model's own fit of it bounds this: 33.8 dB on
+    # smoke, 2 epochs with 15% of each batch at the edge pairs; 35.7 before them).
+    assert _psnr(a["dataset"], a["render_centres"]) >= 32.0
     # The convention: wo is the view, wi the light. Swapped, the values are far off.
     assert _psnr(a["swapped_centres"], a["render_centres"]) < 60.0
     # Jittered: the footprint's mean within the noise of SPP samples; the swap stays farther.
