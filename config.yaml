@@ -33,10 +33,14 @@ synth:
                              # none), drawn as the test pairs are and kept when the view or the
                              # light lies beyond it (θ > 64° here), where the grid extrapolates.
                              # Fabric, 64 validation pairs, all / within / beyond, worst (with
-                             # train.edge_share 0.15 and train.interp_within_ring): none 49.30 /
-                             # 53.89 / 38.41, worst 19.8; 3072 50.88 / 53.09 / 45.65, worst 23.2;
-                             # 1024 at share 0.05 (continuous pairs everywhere) 49.09 / 53.58 /
-                             # 38.44, worst 18.2
+                             # train.edge_share 0.15 and train.interp_within_ring), in a first
+                             # experiment: none 49.30 / 53.89 / 38.41, worst 19.8; 3072 50.88 /
+                             # 53.09 / 45.65, worst 23.2; 1024 at share 0.05 (continuous pairs
+                             # everywhere) 49.09 / 53.58 / 38.44, worst 18.2. make accuracy with
+                             # them, validation all / beyond (without -> with): leather 43.56 /
+                             # 35.18 -> 44.95 / 38.64, fabric 49.30 / 38.41 -> 51.60 / 46.39,
+                             # tiles 31.99 / 27.78 -> 33.34 / 31.00, flat 46.88 / 45.07 -> 46.96
+                             # / 46.75; metal lost (its entry)
   edge_seed: 10
   lift: orthographic         # orthographic | equal_area (docs/conventions.md)
   height_scale: 1.0          # multiplies each material's height amplitude
@@ -259,8 +263,13 @@ materials:
   fabric:   {generator: fabric,  seed: 12, output_space: sqrt, train: {hidden: 64}}
   tiles:    {generator: tiles,   seed: 13, output_space: linear}
   # metal: its dimples are half a texel deep, and on validation pairs the corrected dataset is
-  # worse (48.1 against 49.0 dB uncorrected, 60 epochs): it keeps parallax none.
-  metal:    {generator: metal,   seed: 14, output_space: sqrt, synth: {parallax: none}}
+  # worse (48.1 against 49.0 dB uncorrected, 60 epochs): it keeps parallax none. It trains
+  # without the edge pairs: with them its validation pairs (all / within / beyond, worst) went
+  # 61.66 / 60.66 / 64.04, 25.4 -> 60.72 / 59.10 / 64.57, 22.6 (the other materials gained
+  # 0.1-2.3 dB, config's synth.edge_pairs).
+  metal:    {generator: metal,   seed: 14, output_space: sqrt,
+             synth: {parallax: none, edge_pairs: 0},
+             train: {edge_share: 0.0, interp_within_ring: false}}
   flat:     {generator: flat,    seed: 15, output_space: sqrt}
 
 profiles:
