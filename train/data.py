@@ -106,16 +106,9 @@ class TrainSamples:
         # mirror pairs (half-vector within MIRROR_ALIAS_DEG of the normal): their images hold
         # a narrow lobe's peak, which the blend would spread over directions the lobe does not
         # reach (make mirror, docs/model.md).
-        mirror = getattr(dataset, "mirror_images", None)
-        self.n_mirror = int(mirror.shape[0]) if mirror is not None and mirror_share > 0 else 0
-        self.mirror_share = float(mirror_share) if self.n_mirror else 0.0
+        self.n_mirror, self.mirror_share, self._mirror = self._exact_split(dataset, "mirror",
+                                                                          mirror_share)
         if self.n_mirror:
-            if mirror.shape[1:] != (r, r, 3):
-                raise ValueError(f"{dataset.folder}: mirror cache shape {mirror.shape}, "
-                                 f"expected [M,{r},{r},3]")
-            self.mirror_bits = np.array(mirror, dtype=np.float16, copy=True).reshape(-1, 3).view(np.uint16)
-            mh, md = network_inputs(dataset.mirror_wo, dataset.mirror_wi, dataset.lift)
-            self.mirror_hs, self.mirror_ds = torch.from_numpy(mh), torch.from_numpy(md)
             h = np.asarray(dataset.grid_wo, np.float64) + np.asarray(dataset.grid_wi, np.float64)
             cos_h = h[:, 2] / np.maximum(np.linalg.norm(h, axis=1), 1e-300)
             self.alias = cos_h > np.cos(np.radians(MIRROR_ALIAS_DEG))
@@ -126,16 +119,7 @@ class TrainSamples:
         # pairs, all / within / beyond: 49.30 / 53.89 / 38.41 without; 3072 edge pairs at 0.15
         # with continuous pairs everywhere 48.41 / 51.14 / 41.96; within the ring only
         # 50.88 / 53.09 / 45.65 (config.yaml).
-        edge = getattr(dataset, "edge_images", None)
-        self.n_edge = int(edge.shape[0]) if edge is not None and edge_share > 0 else 0
-        self.edge_share = float(edge_share) if self.n_edge else 0.0
-        if self.n_edge:
-            if edge.shape[1:] != (r, r, 3):
-                raise ValueError(f"{dataset.folder}: edge cache shape {edge.shape}, "
-                                 f"expected [E,{r},{r},3]")
-            self.edge_bits = np.array(edge, dtype=np.float16, copy=True).reshape(-1, 3).view(np.uint16)
-            eh, ed = network_inputs(dataset.edge_wo, dataset.edge_wi, dataset.lift)
-            self.edge_hs, self.edge_ds = torch.from_numpy(eh), torch.from_numpy(ed)
+        self.n_edge, self.edge_share, self._edge = self._exact_split(dataset, "edge", edge_share)
         if self.interp + self.mirror_share + self.edge_share > 1.0:
             raise ValueError(f"train.interp + mirror_share + edge_share = "
                              f"{self.interp + self.mirror_share + self.edge_share:g} is above 1")
@@ -145,6 +129,30 @@ class TrainSamples:
             so, si = np.asarray(dataset.grid_so), np.asarray(dataset.grid_si)
             self.square_lo = np.concatenate([so.min(0), si.min(0)])
             self.square_hi = np.concatenate([so.max(0), si.max(0)])
+
+    def _exact_split(self, dataset, name: str, share: float):
+        """(pairs, share, (half bits [pairs·R·R, 3], hs, ds)) of an optional training split of
+        the dataset beside the grid, whose images are sampled exactly; (0, 0.0, None) when the
+        dataset has none or the share is 0."""
+        images = getattr(dataset, f"{name}_images", None)
+        n = int(images.shape[0]) if images is not None and share > 0 else 0
+        if not n:
+            return 0, 0.0, None
+        r = self.resolution
+        if images.shape[1:] != (r, r, 3):
+            raise ValueError(f"{dataset.folder}: {name} cache shape {images.shape}, "
+                             f"expected [pairs,{r},{r},3]")
+        bits = np.array(images, dtype=np.float16, copy=True).reshape(-1, 3).view(np.uint16)
+        h, d = network_inputs(getattr(dataset, f"{name}_wo"), getattr(dataset, f"{name}_wi"),
+                              dataset.lift)
+        return n, float(share), (bits, torch.from_numpy(h), torch.from_numpy(d))
+
+    def _exact(self, gen, count: int, n: int, bits, hs, ds):
+        """`count` samples at random pairs (of n) and texels of an exact split: (y, uv, hs, ds)."""
+        p = torch.randint(n, (count,), generator=gen)
+        t = torch.randint(self.n_texels, (count,), generator=gen)
+        return (self._grid_targets(p * self.n_texels + t, bits), self.uv.index_select(0, t),
+                hs.index_select(0, p), ds.index_select(0, p))
 
     def _grid_targets(self, flat: torch.Tensor, bits: np.ndarray | None = None) -> torch.Tensor:
         """[m, 3] targets (loss space) of cache rows `flat` (of the grid's cache, or of `bits`)."""
@@ -209,20 +217,10 @@ class TrainSamples:
         y = self._blend(pair.numpy()[:, None], np.ones((g, 1), np.float32), torch.arange(g), texel)
         uv, hs, ds = (self.uv.index_select(0, texel), self.hs.index_select(0, pair),
                       self.ds.index_select(0, pair))
-        if k:
-            mp = torch.randint(self.n_mirror, (k,), generator=gen)
-            mt = torch.randint(self.n_texels, (k,), generator=gen)
-            y = torch.cat([y, self._grid_targets(mp * self.n_texels + mt, self.mirror_bits)])
-            uv = torch.cat([uv, self.uv.index_select(0, mt)])
-            hs = torch.cat([hs, self.mirror_hs.index_select(0, mp)])
-            ds = torch.cat([ds, self.mirror_ds.index_select(0, mp)])
-        if e:
-            ep = torch.randint(self.n_edge, (e,), generator=gen)
-            et = torch.randint(self.n_texels, (e,), generator=gen)
-            y = torch.cat([y, self._grid_targets(ep * self.n_texels + et, self.edge_bits)])
-            uv = torch.cat([uv, self.uv.index_select(0, et)])
-            hs = torch.cat([hs, self.edge_hs.index_select(0, ep)])
-            ds = torch.cat([ds, self.edge_ds.index_select(0, ep)])
+        for count, n, split in ((k, self.n_mirror, self._mirror), (e, self.n_edge, self._edge)):
+            if count:
+                parts = self._exact(gen, count, n, *split)
+                y, uv, hs, ds = (torch.cat([a, b]) for a, b in zip((y, uv, hs, ds), parts))
         if m:
             # Each continuous pair serves a run of INTERP_RUN neighbouring texels of one row:
             # their 16 grid values share cache lines, where scattered texels would cost a
