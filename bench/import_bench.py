@@ -68,10 +68,9 @@ def write_source(path: Path, rank: int, size: int = SIZE, n: int = N_DIRS) -> in
     rng = np.random.default_rng(0)
     views = lights = _directions(n)
     wi_z = np.cos(lights[:, 0].astype(np.float64))
-    wo_z = np.cos(views[:, 0].astype(np.float64))
     # Direction basis: cos θi, then products of low-order cosines of the four angles.
     v, l = np.divmod(np.arange(n * n), n)
-    feats = [np.repeat(wo_z, n) * 0 + np.tile(wi_z, n)]
+    feats = [np.tile(wi_z, n)]
     for k in range(1, rank):
         a, b = rng.uniform(0.5, 3.0, 2)
         feats.append(0.1 / k * np.tile(wi_z, n) * np.cos(a * views[v, 1] + b * lights[l, 1])
@@ -159,25 +158,22 @@ def run_import(cmd: list[str], dataset: Path, kill_at: int | None = None) -> dic
         watch = Watch(proc.pid)
         killed = False
         while True:
-            try:
-                _, status, usage = os.wait4(proc.pid, os.WNOHANG)
-            except ChildProcessError:
-                break
-            if _ != 0:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:                                 # it has ended
                 break
             if kill_at is not None and not killed and _journal_done(dataset) >= kill_at:
                 os.kill(proc.pid, signal.SIGKILL)
                 killed = True
             time.sleep(0.02 if kill_at is not None and not killed else 0.2)
-        proc.returncode = os.waitstatus_to_exitcode(status)
+        returncode = os.waitstatus_to_exitcode(status)
         watch.close()
     wall = time.perf_counter() - t0
     text = log_path.read_text(errors="replace")
-    if not killed and proc.returncode:
-        raise SystemExit(f"import_bench: the import failed ({proc.returncode}):\n{text[-3000:]}")
+    if not killed and returncode:
+        raise SystemExit(f"import_bench: the import failed ({returncode}):\n{text[-3000:]}")
     return {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime,
             "max_rss_bytes": usage.ru_maxrss * 1024, "peak_rss_sampled_bytes": watch.peak_rss,
-            "peak_anon_bytes": watch.peak_anon, "killed": killed, "returncode": proc.returncode,
+            "peak_anon_bytes": watch.peak_anon, "killed": killed, "returncode": returncode,
             "resumed": "resuming at pair" in text, "log_tail": text[-1500:]}
 
 
