@@ -12,10 +12,12 @@ latency), beside a dependent vpaddd chain whose one-cycle latency gives the cloc
 chains (its accumulator chain is one vpaddd, 1 cycle); a VNNI instruction accumulates in place,
 a chain of its own latency (5 cycles on a Xeon with two such instructions a cycle), so it runs 12.
 
-A sample of a 24-H-H-H-3 network issues 1.5 H pair operations (H outputs x 12 int16 pairs, per 8
-lanes) and H²/16 + 3H/32 steps, so the roofline per thread is 1 / (pairs / pair rate + steps /
-step rate), and on T threads T times that at the per-thread rates measured with T threads
-running. A figure's fraction of it is its samples per second over the roofline's.
+On AVX2 a sample of a 24-H-H-H-3 network issues 1.5 H pair operations (layer 1: H outputs x 12
+int16 pairs, per 8 lanes) and H²/16 + 3H/32 steps; with VNNI layer 1 runs on unsigned bytes
+(qtp_simd.h's pairs_to_quads), 0.75 H steps and no pairs. The roofline per thread is
+1 / (pairs / pair rate + steps / step rate), and on T threads T times that at the per-thread
+rates measured with T threads running. A figure's fraction of it is its samples per second over
+the roofline's.
 """
 from __future__ import annotations
 
@@ -73,17 +75,19 @@ def measure(isa: str = "auto", iters: int = 20_000_000, repeats: int = 5, thread
     return out
 
 
-def ops_per_sample(hidden: int) -> dict:
-    """The pair operations and steps one sample of a 24-H-H-H-3 network issues (per 8 lanes),
-    and its multiply-adds."""
-    return {"pair": 1.5 * hidden, "step": hidden * hidden / 16 + 3 * hidden / 32,
-            "macs": 24 * hidden + 2 * hidden * hidden + 3 * hidden}
+def ops_per_sample(hidden: int, isa: str = "avx2") -> dict:
+    """The pair operations and steps one sample of a 24-H-H-H-3 network issues (per 8 lanes)
+    on `isa`, and its multiply-adds. AVX2 runs layer 1 as int16 pairs (24 H / 16 of them); the
+    VNNI paths as steps on unsigned bytes (24 H / 32)."""
+    pairs = 24 * hidden / 16 if isa == "avx2" else 0.0
+    steps = (0 if isa == "avx2" else 24 * hidden / 32) + hidden * hidden / 16 + 3 * hidden / 32
+    return {"pair": pairs, "step": steps, "macs": 24 * hidden + 2 * hidden * hidden + 3 * hidden}
 
 
 def peak(m: dict, hidden: int, threads: int = 1) -> float:
     """The roofline in samples per second for width `hidden` on 1 or m['threads'] threads."""
     key = "independent_per_s_1" if threads == 1 else f"independent_per_s_{threads}"
-    ops = ops_per_sample(hidden)
+    ops = ops_per_sample(hidden, m["isa"])
     ins = m["instructions"]
     per_sample_s = ops["pair"] / ins["pair"][key] + ops["step"] / ins["step"][key]
     return threads / per_sample_s
@@ -92,4 +96,6 @@ def peak(m: dict, hidden: int, threads: int = 1) -> float:
 def summary(m: dict, widths=(16, 32, 64)) -> dict:
     """Peak samples per second per width, on 1 thread and on all of them."""
     return {str(h): {"1": peak(m, h, 1), str(m["threads"]): peak(m, h, m["threads"]),
-                     "macs_per_sample": ops_per_sample(h)["macs"]} for h in widths}
+                     **{f"{k}s_per_sample": v for k, v in ops_per_sample(h, m["isa"]).items()
+                        if k != "macs"},
+                     "macs_per_sample": ops_per_sample(h, m["isa"])["macs"]} for h in widths}

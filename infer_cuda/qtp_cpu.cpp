@@ -279,6 +279,7 @@ struct Prepared {
     int32_t w32[kMaxWords];                   // weights as dp4a words
     const int32_t* wl[kLayers];               // per layer: word (o*IN/4 + g)
     int32_t w1[kMaxHid * kIn / 2];            // SIMD layer 1: int16 pairs (w[o][2k], w[o][2k+1])
+    int32_t b1[kMaxHid];                      // VNNI layer 1: -128 * sum_k w[o][k] (see qtp_simd.h)
     int half;
 };
 
@@ -341,8 +342,9 @@ void mlp_block_scalar(const Prepared& P, const uint32_t in0[kGroups0][kBlock], i
 struct FastModel {
     const QtpModel* m;
     int lift;
-    const int32_t* w1;          // layer 1: [H][12] int16 pairs
-    const int32_t* wl[kLayers]; // dp4a words per layer (wl[0] unused)
+    const int32_t* w1;          // layer 1: [H][12] int16 pairs (AVX2)
+    const int32_t* wl[kLayers]; // dp4a words per layer (wl[0]: layer 1's, for VNNI)
+    const int32_t* b1;          // VNNI layer 1's accumulator start: -128 * sum of each row
 };
 struct BatchIn {
     const float *uv, *h2, *d2, *wo, *wi, *features;
@@ -419,6 +421,11 @@ void prepare(Prepared& P, const QtpModel* m, int half) {
             }
         off += static_cast<size_t>(outs[l]) * ins[l];
         woff += static_cast<size_t>(outs[l]) * (ins[l] / 4);
+    }
+    for (int o = 0; o < hid; ++o) {
+        int32_t sum = 0;
+        for (int k = 0; k < kIn; ++k) sum += m->weights[o * kIn + k];
+        P.b1[o] = -128 * sum;
     }
     for (int o = 0; o < hid; ++o)
         for (int k = 0; k < kIn / 2; ++k) {
@@ -588,6 +595,23 @@ void parallel(int64_t n, int nthreads, F&& body) {
     };
     pool().parallel(n, nthreads, call, &body);
 }
+// The SIMD path's fast requantization (qtp_simd.h requant4<HALF, true>) rounds before it
+// clamps to 127, which equals clamping first whenever rint(t) fits an int32. That holds when
+// every hidden layer's largest t = (|acc| bound * deq, half-rounded in the half variant) * inv
+// is finite and below 2^30 (t is monotone in acc); a model whose scales break it takes the
+// checked path (FINITE false), whose requantization clamps first.
+bool requant_bounded(const QtpModel& m, int half) {
+    int64_t in = kIn;
+    for (int l = 0; l < 3; ++l) {
+        float y = static_cast<float>(in * 127 * 127) * m.deq[l];
+        if (half) y = half_round(y);
+        const float t = y * m.inv_s_in[l + 1];
+        if (!(std::fabs(t) < 1073741824.0f)) return false;
+        in = m.hidden;
+    }
+    return true;
+}
+
 
 // RGB [n][3] of a batch. Returns the ISA used,
 // -1 where the requested ISA is not supported by this CPU, -2 for a hidden width not compiled.
@@ -602,9 +626,10 @@ int run(const QtpModel* m, const Inputs& in, int64_t n, int half, float* rgb, in
         parallel(n, nthreads, [&](int64_t b, int64_t e) { run_range_scalar(P, fn, in, b, e, rgb); });
         return used;
     }
-    const RangeFn fn = simd_range_fn(used, m->hidden, half, m->out_space, (m->flags & 1) != 0);
+    const RangeFn fn = simd_range_fn(used, m->hidden, half, m->out_space,
+                                     (m->flags & 1) != 0 && requant_bounded(*m, half));
     if (fn == nullptr) return -2;
-    const FastModel F{m, in.lift, P.w1, {P.wl[0], P.wl[1], P.wl[2], P.wl[3]}};
+    const FastModel F{m, in.lift, P.w1, {P.wl[0], P.wl[1], P.wl[2], P.wl[3]}, P.b1};
     const BatchIn bin{in.uv, in.h2, in.d2, in.wo, in.wi, in.features};
     parallel(n, nthreads, [&](int64_t b, int64_t e) { fn(F, bin, b, e, rgb); });
     return used;

@@ -16,12 +16,14 @@
 //   features (2k, 2k+1) of [H(8), U(8), D(8)]. The planes are fetched one sample at a time (8
 //   channels in a ymm: float4 of layer 0 | float4 of layer 1), quantized there, and 8 samples'
 //   rows are turned into the 4 pair vectors of that plane by vpackssdw and three shuffle stages.
+//   AVX2 runs layer 1 on those pairs (vpmaddwd); the VNNI paths turn them into 6 words of
+//   unsigned bytes q + 128 and run vpdpbusd from a corrected accumulator (pairs_to_quads).
 // - Hidden layers read H/4 words per group, lane s holding 4 uint8 activations of sample s (the
 //   dp4a word of outputs 4j..4j+3). Requantization works on four outputs at once: float, scale,
-//   clamp to 127, round (MXCSR round-to-nearest-even, set by the caller), vpackssdw + vpackuswb
-//   (the unsigned saturation is the ReLU: a negative accumulator gives a negative t, which
-//   rounds to <= 0 and saturates to 0, as relu-then-requantize does) and one vpshufb that
-//   transposes the 4x4 bytes of each 128-bit lane into per-sample words.
+//   round (MXCSR round-to-nearest-even, set by the caller), vpackssdw + vpackuswb (the unsigned
+//   saturation is the ReLU: a negative accumulator gives a negative t, which rounds to <= 0 and
+//   saturates to 0, as relu-then-requantize does), the clamp to 127 (requant4) and one vpshufb
+//   that transposes the 4x4 bytes of each 128-bit lane into per-sample words.
 
 using Vf = __m256;
 using Vi = __m256i;
@@ -443,17 +445,23 @@ inline Vi dot2(Vi acc, Vi x, Vi w) {
 }
 
 // Four accumulators of one group (outputs 4j..4j+3) -> the group's activation word vector.
-template <bool HALF>
+// BOUNDED (the loader's requant_bounded: every |t| < 2^30, so rint(t) fits an int32): round
+// first and clamp to 127 once, on the packed bytes (one vpminub for 32 values instead of a
+// vminps per 8); rint is monotone, so min(rint(t), 127) = rint(min(t, 127)). Otherwise clamp
+// each t before rounding, where a t past 2^31 would round to the integer indefinite.
+template <bool HALF, bool BOUNDED>
 inline Vi requant4(const Vi acc[4], Vf deq, Vf inv) {
     Vi q[4];
     for (int k = 0; k < 4; ++k) {
         Vf y = _mm256_mul_ps(_mm256_cvtepi32_ps(acc[k]), deq);
         if (HALF) y = _mm256_cvtph_ps(_mm256_cvtps_ph(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
-        q[k] = _mm256_cvtps_epi32(_mm256_min_ps(_mm256_mul_ps(y, inv), _mm256_set1_ps(127.0f)));
+        const Vf t = _mm256_mul_ps(y, inv);
+        q[k] = _mm256_cvtps_epi32(BOUNDED ? t : _mm256_min_ps(t, _mm256_set1_ps(127.0f)));
     }
     // packus: [o0 s0-3, o1 s0-3, o2 s0-3, o3 s0-3 | the same for s4-7]; the shuffle makes
     // dword s = (o0, o1, o2, o3) of sample s.
-    const Vi b = _mm256_packus_epi16(_mm256_packs_epi32(q[0], q[1]), _mm256_packs_epi32(q[2], q[3]));
+    Vi b = _mm256_packus_epi16(_mm256_packs_epi32(q[0], q[1]), _mm256_packs_epi32(q[2], q[3]));
+    if (BOUNDED) b = _mm256_min_epu8(b, _mm256_set1_epi8(127));
     const Vi t = _mm256_setr_epi8(0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15,
                                   0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15);
     return _mm256_shuffle_epi8(b, t);
@@ -470,13 +478,15 @@ constexpr int groups_for() { return QTP_DOT == 2 && H >= 32 ? 4 : 2; }
 
 // A layer of H outputs over IN words per group (x[grp][w]), for G groups: layer 1 (PAIRS,
 // int16) or hidden.
-template <int H, int IN, bool PAIRS, bool HALF, int G>
-inline void layer(const int32_t* W, const Vi (*x)[16], Vi (*y)[16], float deq_s, float inv_s) {
+// bias: each output's accumulator start (VNNI layer 1's offset correction), or null for 0.
+template <int H, int IN, bool PAIRS, bool HALF, bool BOUNDED, int G>
+inline void layer(const int32_t* W, const Vi (*x)[16], Vi (*y)[16], float deq_s, float inv_s,
+                  const int32_t* bias = nullptr) {
     const Vf deq = _mm256_set1_ps(deq_s), inv = _mm256_set1_ps(inv_s);
     for (int o4 = 0; o4 < H / 4; ++o4) {
         Vi a[G][4];
         for (int grp = 0; grp < G; ++grp)
-            for (int k = 0; k < 4; ++k) a[grp][k] = _mm256_setzero_si256();
+            for (int k = 0; k < 4; ++k) a[grp][k] = bias ? _mm256_set1_epi32(bias[4 * o4 + k]) : _mm256_setzero_si256();
         const int32_t* w = W + 4 * o4 * IN;
 #pragma GCC unroll 16
         for (int g = 0; g < IN; ++g) {
@@ -490,7 +500,7 @@ inline void layer(const int32_t* W, const Vi (*x)[16], Vi (*y)[16], float deq_s,
                 }
             }
         }
-        for (int grp = 0; grp < G; ++grp) _mm256_store_si256(&y[grp][o4], requant4<HALF>(a[grp], deq, inv));
+        for (int grp = 0; grp < G; ++grp) _mm256_store_si256(&y[grp][o4], requant4<HALF, BOUNDED>(a[grp], deq, inv));
     }
 }
 
@@ -595,14 +605,42 @@ void fetch16(const FastModel& F, const BlockIn& in, Vi (*x1)[16]) {
     }
 }
 
-// The MLP of G groups (layer 1's inputs x1[grp]) -> RGB of their 8 G samples.
-template <int H, bool HALF, int OUT_SPACE, int G>
-void mlp_step(const FastModel& F, const Vi (*x1)[16], float* rgb) {
+#if QTP_DOT != 0
+// VNNI's layer 1 on unsigned bytes. vpdpbusd multiplies unsigned by signed bytes and sums the
+// four products into int32 without an intermediate saturation, so the signed features q in
+// [-127, 127] go in as u = q + 128 in [1, 255] and each accumulator starts at -128 * sum_k w_k:
+// sum_k u_k w_k - 128 sum_k w_k = sum_k q_k w_k, exactly (|each sum| < 2^31). Half the
+// instructions of the int16 pairs (vpdpwssd: two products each). AVX2 has no such form:
+// vpmaddubsw saturates its pair sums at int16, which 2 * 255 * 127 passes.
+// The 12 pair vectors of a group (lane s: features 2k, 2k+1 of sample s as int16) -> its 6
+// words (lane s: features 4j..4j+3 of sample s as unsigned bytes), in place.
+inline void pairs_to_quads(Vi* X) {
+    const Vi off = _mm256_set1_epi16(128);
+    // packus per 128-bit lane: samples 0-3 of pair 2j (2 bytes each), then of pair 2j + 1; the
+    // shuffle interleaves them into one dword per sample.
+    const Vi t = _mm256_setr_epi8(0, 1, 8, 9, 2, 3, 10, 11, 4, 5, 12, 13, 6, 7, 14, 15,
+                                  0, 1, 8, 9, 2, 3, 10, 11, 4, 5, 12, 13, 6, 7, 14, 15);
+    for (int j = 0; j < kIn / 4; ++j) {
+        const Vi b = _mm256_packus_epi16(_mm256_add_epi16(X[2 * j], off), _mm256_add_epi16(X[2 * j + 1], off));
+        X[j] = _mm256_shuffle_epi8(b, t);
+    }
+}
+#endif
+
+// The MLP of G groups (layer 1's inputs x1[grp], as pair vectors; VNNI turns them into words
+// in place) -> RGB of their 8 G samples.
+template <int H, bool HALF, int OUT_SPACE, bool BOUNDED, int G>
+void mlp_step(const FastModel& F, Vi (*x1)[16], float* rgb) {
     const QtpModel& m = *F.m;
     alignas(32) Vi ya[G][16], yb[G][16];
-    layer<H, kIn / 2, true, HALF, G>(F.w1, x1, ya, m.deq[0], m.inv_s_in[1]);
-    layer<H, H / 4, false, HALF, G>(F.wl[1], ya, yb, m.deq[1], m.inv_s_in[2]);
-    layer<H, H / 4, false, HALF, G>(F.wl[2], yb, ya, m.deq[2], m.inv_s_in[3]);
+#if QTP_DOT == 0
+    layer<H, kIn / 2, true, HALF, BOUNDED, G>(F.w1, x1, ya, m.deq[0], m.inv_s_in[1]);
+#else
+    for (int grp = 0; grp < G; ++grp) pairs_to_quads(x1[grp]);
+    layer<H, kIn / 4, false, HALF, BOUNDED, G>(F.wl[0], x1, ya, m.deq[0], m.inv_s_in[1], F.b1);
+#endif
+    layer<H, H / 4, false, HALF, BOUNDED, G>(F.wl[1], ya, yb, m.deq[1], m.inv_s_in[2]);
+    layer<H, H / 4, false, HALF, BOUNDED, G>(F.wl[2], yb, ya, m.deq[2], m.inv_s_in[3]);
     output_layer<H / 4, OUT_SPACE, G>(F.wl[3], ya, m.deq[3], rgb);
 }
 
@@ -711,9 +749,9 @@ void range(const FastModel& F, const BatchIn& in, int64_t b, int64_t e, float* r
                 fetch16<FINITE>(F, bi, x1 + k / 8);
             }
             if (n == kStep) {
-                mlp_step<H, HALF, OUT_SPACE, G>(F, x1, rgb + 3 * i);
+                mlp_step<H, HALF, OUT_SPACE, FINITE, G>(F, x1, rgb + 3 * i);
             } else {
-                mlp_step<H, HALF, OUT_SPACE, G>(F, x1, out);
+                mlp_step<H, HALF, OUT_SPACE, FINITE, G>(F, x1, out);
                 std::memcpy(rgb + 3 * i, out, sizeof(float) * 3 * n);
             }
         }
@@ -737,8 +775,10 @@ RangeFn range_fn_width(int half, int out_space, bool finite) {
     return half ? range_fn_space<H, true>(out_space, finite) : range_fn_space<H, false>(out_space, finite);
 }
 
-// The specialized range function: width, dequant, output space and whether the finite check
-// can be skipped are compile-time constants in it.
+// The specialized range function: width, dequant, output space and whether the model is tame
+// (FINITE: every table finite and bounded, so the features' finite check is skipped, and every
+// requantized value within int32, so the clamp to 127 comes after the packs; qtp_cpu.cpp's
+// flags and requant_bounded) are compile-time constants in it.
 RangeFn range_fn(int hidden, int half, int out_space, bool finite) {
     switch (hidden) {
         case 16: return range_fn_width<16>(half, out_space, finite);

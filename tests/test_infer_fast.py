@@ -145,6 +145,25 @@ def test_tables_not_finite_take_the_checked_path(small_export):
     assert emu.load(small_export)._cmodel.flags & emu.FLAG_FINITE_TABLES
 
 
+@pytest.mark.parametrize("dq", emu.DEQUANTS)
+def test_requantization_past_int32_takes_the_checked_path(small_export, dq):
+    """Scales under which a hidden layer's t = acc * deq * inv reaches past 2^31 (where rint
+    gives the integer indefinite, and a clamp after the packs would be wrong): the loader's
+    bound sends them to the path that clamps before rounding, and the bytes equal the
+    reference's. Most activations saturate at 127 there, so this is the clamp's own test."""
+    model = load_export(small_export)
+    inv = model.inv_s_in.copy()
+    inv[2] = np.float32(1e30)          # layer 2's input: every positive accumulator clamps
+    model = dataclasses.replace(model, inv_s_in=inv)
+    uv, wo, wi = _inputs(20_000, 5)
+    h2, d2 = ref.network_inputs(wo, wi, model.lift)
+    want = emu.Emulator(model, impl="numpy").infer(uv, h2, d2, dq)
+    assert np.isfinite(want).all() and (want > 0).any()
+    for isa in emu.supported_isas():
+        got = emu.Emulator(model, impl="compiled", isa=isa).infer(uv, h2, d2, dq)
+        assert _differ(want, got) == 0, (isa, dq)
+
+
 def test_callers_rounding_mode_does_not_change_bytes(small_export):
     """The contract needs round-to-nearest-even: a caller that set another rounding mode (here
     upward, through the C library) gets the same bytes; its mode is restored afterwards."""
@@ -227,3 +246,15 @@ def test_dot_micro_benchmark_runs():
     for kind in ("step", "pair"):
         e = r["instructions"][kind]
         assert e["independent_per_s_1"] > e["dependent_per_s_1"] > 0
+
+
+@pytest.mark.parametrize("isa", ["avx2", "avx_vnni", "avx512_vnni"])
+@pytest.mark.parametrize("hidden", ref.HIDDEN_WIDTHS)
+def test_roofline_counts_every_multiply_add_once(isa, hidden):
+    """The roofline's instruction count of a sample covers the network's multiply-adds exactly
+    (a pair is 16 on 8 lanes, a step 32), with layer 1 as the ISA's kernel runs it: int16 pairs
+    on AVX2, unsigned-byte steps with VNNI."""
+    from bench import roofline
+    ops = roofline.ops_per_sample(hidden, isa)
+    assert ops["pair"] * 16 + ops["step"] * 32 == ops["macs"] == 24 * hidden + 2 * hidden ** 2 + 3 * hidden
+    assert (ops["pair"] > 0) == (isa == "avx2")
