@@ -26,6 +26,7 @@ from bench.synthetic import random_export, special_direction_pairs
 from pipeline.config import REPO_ROOT
 from pipeline.directions import heldout_pairs
 from pipeline.io import write_json_atomic
+from pipeline import reference as ref
 from pipeline.reference import network_inputs, texel_uv
 
 
@@ -198,8 +199,17 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--host", action="store_true",
                     help="no GPU: run the kernels' code on the CPU (qtp_infer --host), no timings")
+    ap.add_argument("--widths", default="32",
+                    help="hidden widths of the synthetic exports, comma-separated (16, 32, 64; "
+                         "default 32): each in the three output spaces")
     ap.add_argument("--out", default=str(REPO_ROOT / "build" / "benchmarks" / "gpu_check.json"))
     args = ap.parse_args(argv)
+    try:
+        widths = [int(w) for w in args.widths.split(",") if w.strip()]
+    except ValueError:
+        widths = []
+    if not widths or any(w not in ref.HIDDEN_WIDTHS for w in widths):
+        ap.error(f"--widths {args.widths!r}: a comma-separated list of {', '.join(map(str, ref.HIDDEN_WIDTHS))}")
     if not args.host and not kernel.gpu_available():
         print("gpu_check: no NVIDIA GPU visible (nvidia-smi -L); nothing to check here "
               "(--host runs the comparisons on the CPU)", file=sys.stderr)
@@ -216,11 +226,12 @@ def main(argv=None) -> int:
         exports = {}
         if args.export:
             exports["given"] = Path(args.export)
-        exports["synthetic_linear"] = random_export(Path(tmp) / "lin", seed=1, resolution=res_plane, hd_resolution=50)
-        exports["synthetic_log1p"] = random_export(Path(tmp) / "log", seed=2, resolution=res_plane, hd_resolution=50,
-                                                   output_space="log1p")
-        exports["synthetic_sqrt"] = random_export(Path(tmp) / "sqrt", seed=3, resolution=res_plane, hd_resolution=50,
-                                                  output_space="sqrt")
+        for width in widths:            # width 32 keeps its names (and seeds) of before
+            tag = "" if width == 32 else f"_w{width}"
+            for seed, space in enumerate(("linear", "log1p", "sqrt"), start=1):
+                exports[f"synthetic_{space}{tag}"] = random_export(
+                    Path(tmp) / f"{space}{tag}", seed=seed + (width != 32) * width, resolution=res_plane,
+                    hd_resolution=50, output_space=space, sizes=ref.layer_sizes(width))
         rng = np.random.default_rng(0)
         for name, ex in exports.items():
             n = n_random
@@ -250,8 +261,9 @@ def main(argv=None) -> int:
         write_json_atomic(args.out, res)
         if not args.host:                       # the timings, after every comparison
             small = kernel.pack_inputs(*(a[:1024] for a in six))
-            _, info = kernel.run_kernel(exports["synthetic_linear"], small, repeats=args.repeats, warmup=3,
-                                        frames="1920x1080,3840x2160", lift=emu.load(exports["synthetic_linear"]).lift,
+            timed = next(k for k in exports if k.startswith("synthetic_linear"))
+            _, info = kernel.run_kernel(exports[timed], small, repeats=args.repeats, warmup=3,
+                                        frames="1920x1080,3840x2160", lift=emu.load(exports[timed]).lift,
                                         exe=RUN["exe"])
             res["frames"] = info.get("frames")
             res["device"] = info.get("device")
