@@ -258,3 +258,24 @@ def test_roofline_counts_every_multiply_add_once(isa, hidden):
     ops = roofline.ops_per_sample(hidden, isa)
     assert ops["pair"] * 16 + ops["step"] * 32 == ops["macs"] == 24 * hidden + 2 * hidden ** 2 + 3 * hidden
     assert (ops["pair"] > 0) == (isa == "avx2")
+
+
+def test_kernel_ab_against_a_commit(tmp_path):
+    """bench.kernel_ab builds the compiled emulator of a commit from its own sources and times
+    it beside this tree's, side by side: against HEAD both give the same bytes, every case has
+    both medians; a name that is no commit is one clear line."""
+    import json
+    import subprocess
+    import sys
+
+    from conftest import REPO
+    cmd = [sys.executable, "-m", "bench.kernel_ab", "--rounds", "2", "--repeats", "1", "--widths", "16",
+           "--threads", "1", "--pixels", "4099", "--build-dir", str(tmp_path)]
+    r = subprocess.run(cmd + ["--against", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    doc = json.loads((tmp_path / "benchmarks" / "kernel_ab.json").read_text())
+    (row,) = doc["rows"]
+    assert row["same_bytes"] and row["baseline"]["calls"] == row["this"]["calls"] == 2
+    assert row["speedup"] > 0 and doc["against_commit"] and "| 16 | 1 |" in (tmp_path / "benchmarks" / "kernel_ab.md").read_text()
+    bad = subprocess.run(cmd + ["--against", "no-such-commit"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "no-such-commit: not a commit" in bad.stderr and "Traceback" not in bad.stderr

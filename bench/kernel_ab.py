@@ -1,0 +1,231 @@
+"""The compiled emulator of this tree against the one of an earlier commit, side by side in one
+run (`python -m bench.kernel_ab --against COMMIT`, `make kernel-ab AGAINST=COMMIT`).
+
+The earlier library is built from that commit's sources (`git show`, the same compiler flags)
+into a temporary folder. Each round starts one worker process per library, in alternating
+order; a worker loads its library in place of this tree's, then times `evaluate(uv, wo, wi)`
+from directions on one 1920x1080 frame of random inputs, for every width and thread count
+(`repeats` calls each, wall time, output preallocated), and hashes its output bytes. The
+report gives, per width and thread count, each library's median over all its calls, the
+fastest and slowest call, and the ratio of the medians; the output hashes of the two libraries
+must agree (the contract's bytes; a library whose model struct differs from this tree's would
+also show here).
+
+Writes build/benchmarks/kernel_ab.{json,md} with the machine, versions and both commits. The
+exports are random ones of the trained export's plane shapes (or of the defaults), one per
+width, the same in every worker.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.results import commit, jsonable, machine, versions
+from pipeline.config import REPO_ROOT, build_root
+from pipeline.console import get_logger
+from pipeline.errors import UserError
+
+log = get_logger("bench.kernel_ab")
+
+
+def build_library(rev: str, out_dir: Path) -> Path:
+    """The compiled emulator of commit `rev`, built from its own sources with this tree's flags."""
+    from infer_cuda.build import CPU
+    from pipeline.native import NativeTarget
+
+    src = out_dir / "src"
+    files = []
+    for path in CPU.sources:
+        rel = Path(path).resolve().relative_to(REPO_ROOT)
+        r = subprocess.run(["git", "-C", str(REPO_ROOT), "show", f"{rev}:{rel.as_posix()}"],
+                           capture_output=True)
+        if r.returncode != 0:
+            raise UserError(f"--against {rev}: no {rel} at that commit "
+                            f"({r.stderr.decode(errors='replace').strip()})")
+        dst = src / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.write_bytes(r.stdout)
+        files.append(dst)
+    compiled = tuple(src / Path(p).resolve().relative_to(REPO_ROOT) for p in CPU.compiled)
+    return NativeTarget(f"compiled emulator at {rev}", out_dir / "libqtp_cpu.so", compiled,
+                        tuple(files)).build(force=True)
+
+
+def _exports(folder: Path, widths, like: Path | None) -> dict[int, Path]:
+    from bench.synthetic import random_export
+    from pipeline.reference import layer_sizes
+
+    res, hd = 128, 50
+    if like is not None and (like / "model.json").is_file():
+        from infer_cuda import emulator as emu
+        m = emu.load(like).model
+        res, hd = m.plane_u.shape[1], m.plane_h.shape[1]
+    return {w: random_export(folder / f"w{w}", seed=w, resolution=res, hd_resolution=hd,
+                             sizes=layer_sizes(w)) for w in widths}
+
+
+def worker(lib: str, exports: dict, threads, repeats: int, pixels: int) -> dict:
+    """In a process of its own: this library in place of the tree's, every (width, threads)
+    timed `repeats` times on the same frame."""
+    import infer_cuda.build as build
+
+    class _Given:
+        def build(self, force=False):
+            return Path(lib)
+
+    build.CPU = _Given()
+    from infer_cuda import emulator as emu
+
+    rng = np.random.default_rng(0)
+    uv = rng.uniform(0, 1, (pixels, 2)).astype(np.float32)
+    wo = rng.normal(size=(pixels, 3)).astype(np.float32)
+    wi = rng.normal(size=(pixels, 3)).astype(np.float32)
+    out = np.empty((pixels, 3), np.float32)
+    rows = []
+    for width, ex in exports.items():
+        for t in threads:
+            em = emu.load(Path(ex), threads=t)
+            em.evaluate(uv, wo, wi, out=out)                   # warm-up, not counted
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                em.evaluate(uv, wo, wi, out=out)
+                times.append(time.perf_counter() - t0)
+            rows.append({"width": int(width), "threads": t, "seconds": times, "isa": em.isa_used,
+                         "sha256": hashlib.sha256(out.tobytes()).hexdigest()})
+    return {"rows": rows}
+
+
+def _run_worker(lib: Path, exports: dict, threads, repeats: int, pixels: int) -> dict:
+    spec = json.dumps({"lib": str(lib), "exports": {str(k): str(v) for k, v in exports.items()},
+                       "threads": list(threads), "repeats": repeats, "pixels": pixels})
+    r = subprocess.run([sys.executable, "-m", "bench.kernel_ab", "--worker", spec], cwd=REPO_ROOT,
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        raise UserError(f"bench.kernel_ab: the worker for {lib} failed:\n{r.stderr[-2000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def summarize(samples: dict, pixels: int) -> list[dict]:
+    """samples[(name, width, threads)] = (seconds, hashes) -> a row per (width, threads)."""
+    keys = sorted({(w, t) for _, w, t in samples})
+    rows = []
+    for w, t in keys:
+        row = {"width": w, "threads": t}
+        for name in ("baseline", "this"):
+            secs, hashes, isa = samples[(name, w, t)]
+            med = float(np.median(secs))
+            row[name] = {"median_s": med, "min_s": min(secs), "max_s": max(secs), "calls": len(secs),
+                         "samples_per_s": pixels / med, "isa": isa, "sha256": sorted(set(hashes))}
+        row["speedup"] = row["baseline"]["median_s"] / row["this"]["median_s"]
+        row["same_bytes"] = row["baseline"]["sha256"] == row["this"]["sha256"] and len(row["this"]["sha256"]) == 1
+        rows.append(row)
+    return rows
+
+
+def markdown(doc: dict) -> str:
+    m = doc["machine"]
+    lines = ["# The compiled emulator against an earlier commit (bench.kernel_ab)", "",
+             f"Machine: {m.get('cpu')}, {m.get('cpu_count')} cores. This tree: "
+             f"{str(doc['commit']['commit'])[:12]}{' (uncommitted changes)' if doc['commit']['dirty'] else ''}; "
+             f"baseline: {doc['against']} ({str(doc['against_commit'])[:12]}). {doc['rounds']} rounds, "
+             f"each a worker per library in alternating order, {doc['repeats']} calls per round after a "
+             f"warm-up: evaluate(uv, wo, wi) from directions on a {doc['pixels']:,}-sample frame of random "
+             "inputs, wall time, output preallocated.", "",
+             "| width | threads | ISA | baseline M samples/s (ms per frame, fastest–slowest) | this tree | "
+             "speedup (ratio of medians) | same bytes |", "|---|---|---|---|---|---|---|"]
+    for r in doc["rows"]:
+        def cell(e):
+            return (f"{e['samples_per_s'] / 1e6:.3g} ({e['median_s'] * 1e3:.3g}, "
+                    f"{e['min_s'] * 1e3:.3g}–{e['max_s'] * 1e3:.3g})")
+        lines.append(f"| {r['width']} | {r['threads']} | {r['this']['isa']} | {cell(r['baseline'])} | "
+                     f"{cell(r['this'])} | {r['speedup']:.3f}× | {'yes' if r['same_bytes'] else 'NO'} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.kernel_ab", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--against", help="the earlier commit (or any git revision)")
+    ap.add_argument("--widths", default="16,32,64")
+    ap.add_argument("--threads", default="1,2")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5, help="timed calls per round and case")
+    ap.add_argument("--pixels", type=int, default=1920 * 1080)
+    ap.add_argument("--build-dir", default=None)
+    ap.add_argument("--worker", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        spec = json.loads(args.worker)
+        res = worker(spec["lib"], spec["exports"], spec["threads"], spec["repeats"], spec["pixels"])
+        print(json.dumps(res))
+        return 0
+    if not args.against:
+        raise UserError("bench.kernel_ab: --against COMMIT is needed (the library to compare with)")
+    try:
+        widths = [int(w) for w in args.widths.split(",")]
+        threads = [int(t) for t in args.threads.split(",")]
+    except ValueError:
+        raise UserError(f"--widths {args.widths!r} / --threads {args.threads!r}: comma-separated integers") from None
+    from pipeline.reference import HIDDEN_WIDTHS
+    if any(w not in HIDDEN_WIDTHS for w in widths) or any(t < 1 for t in threads):
+        raise UserError(f"--widths: each one of {HIDDEN_WIDTHS}; --threads: each at least 1")
+    if args.rounds < 1 or args.repeats < 1 or args.pixels < 1:
+        raise UserError("--rounds, --repeats and --pixels must be at least 1")
+    r = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "--verify", f"{args.against}^{{commit}}"],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        raise UserError(f"--against {args.against}: not a commit of this repository")
+    against_commit = r.stdout.strip()
+    build = build_root(args.build_dir)
+    from infer_cuda.build import CPU
+    this_lib = CPU.build()
+    with tempfile.TemporaryDirectory(prefix="kernel-ab-") as tmp:
+        tmp = Path(tmp)
+        log.info(f"building the compiled emulator of {args.against} ({against_commit[:12]})")
+        base_lib = build_library(against_commit, tmp / "baseline")
+        exports = _exports(tmp / "exports", widths, build / "default" / "leather" / "export")
+        samples: dict = {}
+        for k in range(args.rounds):
+            order = (("baseline", base_lib), ("this", this_lib))
+            for name, lib in (order if k % 2 == 0 else order[::-1]):
+                res = _run_worker(lib, exports, threads, args.repeats, args.pixels)
+                for row in res["rows"]:
+                    key = (name, row["width"], row["threads"])
+                    secs, hashes, _ = samples.get(key, ([], [], None))
+                    samples[key] = (secs + row["seconds"], hashes + [row["sha256"]], row["isa"])
+            log.info(f"round {k + 1}/{args.rounds} done")
+    rows = summarize(samples, args.pixels)
+    doc = {"against": args.against, "against_commit": against_commit, "commit": commit(),
+           "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "rounds": args.rounds,
+           "repeats": args.repeats, "pixels": args.pixels, "rows": rows, "machine": machine(),
+           "versions": versions(),
+           "what": "evaluate(uv, wo, wi) from directions, random frame, wall time per call"}
+    from pipeline.io import write_json_atomic, write_text_atomic
+    out = build / "benchmarks"
+    write_json_atomic(out / "kernel_ab.json", jsonable(doc))
+    write_text_atomic(out / "kernel_ab.md", markdown(doc))
+    for row in rows:
+        log.info(f"width {row['width']}, {row['threads']} thread(s): {row['speedup']:.3f}x "
+                 f"({row['baseline']['samples_per_s'] / 1e6:.3g} -> {row['this']['samples_per_s'] / 1e6:.3g} "
+                 f"M samples/s), same bytes: {row['same_bytes']}")
+    if not all(r["same_bytes"] for r in rows):
+        log.error("the two libraries gave different bytes: not the same contract (or not the same model struct)")
+        return 1
+    log.info(f"-> {out / 'kernel_ab.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    from pipeline.stage import cli_main
+
+    sys.exit(cli_main("bench.kernel_ab", main))
