@@ -13,7 +13,7 @@ BUILD    := $(or $(BTF_BUILD),build)
 FORCED    = $(if $(and $(filter 1 yes true,$(FORCE)),$(filter $@ all,$(MAKECMDGOALS))),--force)
 
 .DEFAULT_GOAL := help
-.PHONY: help setup names import import-bench ray-bench renderers-bench render scene synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy readme-tables mirror verify clean gpu-check-dry
+.PHONY: help setup names import import-bench ray-bench renderers-bench render scene synth train export infer bench report synthesize stress all smoke test cuda gpu-check benchmarks sweep accuracy kernel-ab readme-tables mirror verify clean gpu-check-dry
 
 # A stage's target fails with a message until its module exists.
 define stage
@@ -117,7 +117,11 @@ sweep: names ## study of time, bytes and error over the model's shape and budget
 accuracy: names ## every material's pipeline, fp32 twin, baselines, diagnosis (build/benchmarks/accuracy.json)
 	$(PY) -m bench.accuracy --profile $(PROFILE)
 
-readme-tables: $(READY) ## write the README's accuracy table from build/benchmarks/accuracy.json (after make accuracy)
+kernel-ab: $(READY) ## the compiled emulator against an earlier commit's, side by side (AGAINST=commit; build/benchmarks/kernel_ab.json)
+	@if [ -z "$(AGAINST)" ]; then echo "make kernel-ab needs AGAINST=<commit>, e.g. make kernel-ab AGAINST=HEAD~1" >&2; exit 2; fi
+	$(PY) -m bench.kernel_ab --against $(AGAINST) --build-dir $(BUILD)
+
+readme-tables: $(READY) ## write the README's accuracy, inference and sweep tables from the JSON of make accuracy, benchmarks, sweep
 	$(PY) -m bench.readme_tables --build-dir $(BUILD)
 
 mirror: names ## near-mirror diagnosis: the lobe's width against the grid's spacing (bench/mirror.md)

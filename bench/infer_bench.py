@@ -16,6 +16,7 @@ import math
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -169,9 +170,12 @@ def traced_frame(export: Path, w: int, h: int, repeats: int) -> dict | None:
     cam = nr.Camera(cam.kind, cam.origin, cam.target, cam.up, cam.fov, pixels=(w, h))
     wi = np.asarray(rc.light, np.float64) / np.linalg.norm(rc.light)
     runs = []
-    for _ in range(max(1, repeats)):
+    # One render first, not counted: the first frame's fresh arrays fault their pages in
+    # (measured 0.7 s against 0.1 s for the shading of the next ones).
+    for k in range(max(1, repeats) + 1):
         im = nr.render(em.evaluate, height, cam, wi, trace=True, shadows=False, tracer="compiled")
-        runs.append(im.seconds)
+        if k:
+            runs.append(im.seconds)
     med = {key: float(np.median([r[key] for r in runs])) for key in runs[0]}
     return {"pixels": [w, h], "hit_pixels": int(im.mask.sum()), "seconds_median": med,
             "runs": runs, "threads": em.threads,
@@ -316,7 +320,7 @@ def run(export: Path | None, samples: int, numpy_samples: int, warmup: int, repe
         res["gpu"] = {"available": False, "note": "no NVIDIA GPU on this machine: kernel not run (it compiles; "
                                                   "see infer_cuda/gpu_check.sh)"}
     res["fast_path"] = fast_path(export, samples, warmup, repeats, seed)
-    res["traced_frame"] = traced_frame(export, *res["fast_path"]["frame_pixels"], max(1, repeats // 2))
+    res["traced_frame"] = traced_frame(export, *res["fast_path"]["frame_pixels"], repeats)
     res["load_average_after"] = list(os.getloadavg())
     res["machine"] = machine()
     res["versions"] = versions()
@@ -325,7 +329,7 @@ def run(export: Path | None, samples: int, numpy_samples: int, warmup: int, repe
         res["versions"]["onnxruntime"] = onnxruntime.__version__
     except ImportError:
         pass
-    res.update(commit())
+    res.update(commit(), created_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     if tmp is not None:
         tmp.cleanup()
     return res

@@ -360,7 +360,8 @@ def main(argv=None) -> int:
                "timing": {"what": "compiled emulator (int8 points) or torch (fp32 point) from network inputs "
                                   "(uv, h2, d2), wall time", "samples": len(inputs[1]),
                           "repeats": cfg.bench.repeats, "warmup": cfg.bench.warmup},
-               "runs": done, "machine": machine(), "versions": versions(), "commit": commit()}
+               "runs": done, "machine": machine(), "versions": versions(), "commit": commit(),
+               "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
         series = [{"name": r["point"], "ms_per_million": r["ms_per_million"], "flip": number(r.get("flip", math.nan)),
                    "psnr_db": r["psnr_db"]} for r in rows]
         # The baselines on the same axes: their look-up time (numpy, whole images) and PSNR.

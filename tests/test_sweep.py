@@ -35,6 +35,16 @@ def test_make_sweep_on_smoke(smoke_build, tmp_path):
     for png in ("time_psnr.png", "bytes_psnr.png", "training_psnr.png"):
         assert (out / png).read_bytes()[:4] == b"\x89PNG", png
     assert "## Points" in (out / "sweep.md").read_text()
+    # The README's sweep table is made from this JSON: a row per point and baseline, each point
+    # against the base point, and the date and commit it was measured at.
+    from bench.readme_tables import sweep_block
+    block = sweep_block(doc, path=out / "sweep.json")
+    assert doc["created_utc"][:10] in block and str(doc["commit"]["commit"])[:7] in block
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in block.splitlines() if line.startswith("| ")}
+    assert {"base", "small", "fp32", "nearest", "interpolated"} <= set(rows)
+    small = points["small"]
+    assert f"{small['psnr_db'] - points['base']['psnr_db']:+.2f}" in rows["small"]
+    assert f"{small['ms_per_million'] / points['base']['ms_per_million']:.2f}×" in rows["small"]
     # A rerun finds every point done: no stage process starts.
     logs = {p: (out / "logs" / f"{p}.log").read_text() for p in points}
     t0 = time.perf_counter()

@@ -171,6 +171,16 @@ def test_make_benchmarks_on_smoke(smoke_build):
     sc = infer["thread_scaling_end_to_end_fp32"]
     assert sc["1"]["samples_per_s"] > 0 and sc["2"]["samples_per_s"] > 0
     assert json.loads((out / "train.json").read_text())["material"] == "leather"
+    # The README's inference block, made from this JSON: every width and thread count against
+    # its roofline, the ratios, and where and when it was measured.
+    from bench.readme_tables import inference_block
+    block = inference_block(infer, path=out / "infer.json")
+    assert infer["created_utc"][:10] in block and str(infer["commit"])[:7] in block
+    for r in infer["fast_path"]["evaluate"]:
+        assert f"| {r['width']} | {r['threads']} | {r['frame']} |" in block
+        if r["fraction_of_roofline"] is not None:
+            assert f"{r['fraction_of_roofline'] * 100:.0f}%" in block
+    assert "from directions / from network inputs" in block and "synthesized U / tiled U" in block
 
 
 def _make(*args, env=None):
