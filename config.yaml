@@ -263,13 +263,16 @@ materials:
   fabric:   {generator: fabric,  seed: 12, output_space: sqrt, train: {hidden: 64}}
   tiles:    {generator: tiles,   seed: 13, output_space: linear}
   # metal: its dimples are half a texel deep, and on validation pairs the corrected dataset is
-  # worse (48.1 against 49.0 dB uncorrected, 60 epochs): it keeps parallax none. It trains
-  # without the edge pairs: with them its validation pairs (all / within / beyond, worst) went
-  # 61.66 / 60.66 / 64.04, 25.4 -> 60.72 / 59.10 / 64.57, 22.6 (the other materials gained
-  # 0.1-2.3 dB, config's synth.edge_pairs).
+  # worse (48.1 against 49.0 dB uncorrected, 60 epochs): it keeps parallax none. Its batches
+  # hold the edge pairs at a share of 0.05, with continuous pairs drawn over the whole square
+  # (interp_within_ring false). Validation pairs, all / within / beyond the ring, worst
+  # (make all MATERIAL=metal RUN=... SET='synth.edge_pairs=3072 train.edge_share=...'):
+  # no edge pairs 61.66 / 60.66 / 64.04, 25.4; share 0.05 63.12 / 61.93 / 65.92, 25.2;
+  # 0.05 within the ring only 60.73 / 59.12 / 64.53, 21.7; 0.15 57.72 / 56.70 / 60.13, 21.7;
+  # 0.15 within the ring only (the other materials' setting) 60.72 / 59.10 / 64.57, 22.6.
   metal:    {generator: metal,   seed: 14, output_space: sqrt,
-             synth: {parallax: none, edge_pairs: 0},
-             train: {edge_share: 0.0, interp_within_ring: false}}
+             synth: {parallax: none},
+             train: {edge_share: 0.05, interp_within_ring: false}}
   flat:     {generator: flat,    seed: 15, output_space: sqrt}
 
 profiles:
