@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import math
 import subprocess
 import sys
 import tempfile
@@ -116,7 +115,8 @@ def _run_worker(lib: Path, exports: dict, threads, repeats: int, pixels: int) ->
 
 
 def summarize(samples: dict, pixels: int) -> list[dict]:
-    """samples[(name, width, threads)] = (seconds, hashes) -> a row per (width, threads)."""
+    """samples[(name, width, threads)] = (seconds, output hashes, ISA) -> a row per (width,
+    threads)."""
     keys = sorted({(w, t) for _, w, t in samples})
     rows = []
     for w, t in keys:

@@ -95,7 +95,10 @@ def peak(m: dict, hidden: int, threads: int = 1) -> float:
 
 def summary(m: dict, widths=(16, 32, 64)) -> dict:
     """Peak samples per second per width, on 1 thread and on all of them."""
-    return {str(h): {"1": peak(m, h, 1), str(m["threads"]): peak(m, h, m["threads"]),
-                     **{f"{k}s_per_sample": v for k, v in ops_per_sample(h, m["isa"]).items()
-                        if k != "macs"},
-                     "macs_per_sample": ops_per_sample(h, m["isa"])["macs"]} for h in widths}
+    out = {}
+    for h in widths:
+        ops = ops_per_sample(h, m["isa"])
+        out[str(h)] = {"1": peak(m, h, 1), str(m["threads"]): peak(m, h, m["threads"]),
+                       "pairs_per_sample": ops["pair"], "steps_per_sample": ops["step"],
+                       "macs_per_sample": ops["macs"]}
+    return out
