@@ -95,6 +95,15 @@ train:
                              # inputs in clipping; metal, once kept at 0.1: 46.6 there, 48.3 at 0.01)
   hidden: 32                 # 16 | 32 | 64 (the widths the kernels are built for). 64 on tiles: no
                              # gain (22.2 at epoch 30 either way)
+  output_input_bits: 12      # bits of the output layer's input (8 to 12; every other layer input
+                             # is int8; docs/contract.md): the last hidden layer's activations,
+                             # 2047 steps instead of 127. 64 validation pairs, all / within /
+                             # beyond the ring, 8 -> 12 bits (make all MATERIAL=m RUN=b12
+                             # SET=train.output_input_bits=12, ring_split_validation; 2-core AMD
+                             # EPYC): metal 63.48/62.16/66.60 -> 64.62/63.05/68.32, flat 46.46/
+                             # 46.36/46.70 -> 49.71/49.52/50.18, tiles 32.16/33.36/29.32 ->
+                             # 32.83/34.05/29.94, leather 44.24/46.78/38.24 -> 44.25/46.63/38.61;
+                             # fabric keeps 8 (its entry below)
   epochs: 60                 # ends at the second warm restart. leather 34.8 (20), 37.1 (40), 37.9 (60)
                              # Twice the budget at today's defaults (epochs=120 restart_first=40,
                              # fabric, 64 validation pairs): 47.66 / 51.41 / 38.78 against 47.68 /
@@ -135,7 +144,8 @@ train:
                              # is already made on the second core
 
 export:
-  format_version: 2          # 2 adds the U plane's synthesis tables (docs/synthesis.md); 1 still loads
+  format_version: 3          # 2 adds the U plane's synthesis tables (docs/synthesis.md), 3 each layer
+                             # input's bits (a wide output-layer input needs it); 1 and 2 still load
 
 synthesis:
   # Structure-preserving synthesis of U at render time (docs/synthesis.md). Inference tiles U
@@ -259,8 +269,11 @@ materials:
   # 51.47 / 38.71 at width 32. Its weave interpolates almost perfectly between grid directions
   # (57 dB within the ring), and neither H and D at 50, twice the budget nor plane_lr 3 moved
   # width 32 (train's comments): the network's width does. The cost is inference time (the
-  # widths side by side: make sweep MATERIAL=fabric).
-  fabric:   {generator: fabric,  seed: 12, output_space: sqrt, train: {hidden: 64}}
+  # widths side by side: make sweep MATERIAL=fabric). Its output layer's input stays int8:
+  # 12 bits gave 49.70 / 51.69 / 45.00 against 51.27 / 53.35 / 46.35 (train.seed 0, the
+  # default), and with train.seed=1 50.56 / 52.97 / 44.88 against 50.45 / 52.79 / 44.90: within
+  # the two seeds' spread, and the default seed's run is what ships.
+  fabric:   {generator: fabric,  seed: 12, output_space: sqrt, train: {hidden: 64, output_input_bits: 8}}
   tiles:    {generator: tiles,   seed: 13, output_space: linear}
   # metal: its dimples are half a texel deep, and on validation pairs the corrected dataset is
   # worse (48.1 against 49.0 dB uncorrected, 60 epochs): it keeps parallax none. Its batches

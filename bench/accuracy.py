@@ -126,7 +126,7 @@ def diagnose(root: Path, results: dict) -> dict:
     sample = slice(None, None, max(1, uv.shape[0] // (1 << 18)))
     h2t, d2t = network_inputs(wo[sample], wi[sample], em.lift)
     trace = em.mlp_trace(em.features(uv[sample], h2t, d2t))
-    clipping = [float(np.mean(np.abs(q.astype(np.int16)) == 127)) for q in trace["q"]]
+    clipping = [float(np.mean(np.abs(q.astype(np.int32)) == qm)) for q, qm in zip(trace["q"], trace["qmax"])]
 
     train = read_json(root / "train" / "train.json")
     texel_pairs = int(ds.grid_images.shape[0]) * ds.resolution ** 2
@@ -153,8 +153,8 @@ def diagnose(root: Path, results: dict) -> dict:
 
 
 def quantizer_costs(root: Path) -> dict:
-    """What each int8 quantizer's rounding costs the trained network, on the validation pairs.
-    A quantizer clamps (to ±127 steps) and rounds; a QAT network may rely on the clamp (a unit
+    """What each quantizer's rounding costs the trained network, on the validation pairs.
+    A quantizer clamps (to ±127 steps; the output layer's input to ±qmax of its bits) and rounds; a QAT network may rely on the clamp (a unit
     that saturates on purpose), so the reference is the same weights with every clamp kept and
     nothing rounded ("unrounded"). Beside it: "int8" (everything rounded, as Brevitas's fake
     quantization does it), one rounding at a time (act_l: layer l's input activations; weight_l:
@@ -192,9 +192,9 @@ def quantizer_costs(root: Path) -> dict:
         for l in range(layers):
             s = float(s_in[l])
             if round_act[l]:
-                x = torch.round(x / s) * s
+                x = torch.round(x / s) * s   # then clamped: the same as clamping the integer
             if clamp:
-                x = torch.clamp(x, -127 * s, 127 * s)
+                x = torch.clamp(x, -m.qmaxes[l] * s, m.qmaxes[l] * s)
             x = torch.relu(x @ (w_q[l] if q_w[l] else w_fp[l]).T)
         y = np.asarray(ref.decode(x.numpy(), tm.output_space), np.float32).reshape(images.shape)
         return float(np.mean([psnr(display(a), display(b)) for a, b in zip(images, y)]))

@@ -202,6 +202,9 @@ def main(argv=None) -> int:
     ap.add_argument("--widths", default="32",
                     help="hidden widths of the synthetic exports, comma-separated (16, 32, 64; "
                          "default 32): each in the three output spaces")
+    ap.add_argument("--output-input-bits", default="8,12",
+                    help="bits of the output layer's input of the synthetic exports, comma-separated "
+                         "(8 to 12; default 8,12: int8 and the widest): each for every width and space")
     ap.add_argument("--out", default=str(REPO_ROOT / "build" / "benchmarks" / "gpu_check.json"))
     args = ap.parse_args(argv)
     try:
@@ -210,6 +213,13 @@ def main(argv=None) -> int:
         widths = []
     if not widths or any(w not in ref.HIDDEN_WIDTHS for w in widths):
         ap.error(f"--widths {args.widths!r}: a comma-separated list of {', '.join(map(str, ref.HIDDEN_WIDTHS))}")
+    try:
+        bits_list = [int(b) for b in args.output_input_bits.split(",") if b.strip()]
+    except ValueError:
+        bits_list = []
+    if not bits_list or any(b not in ref.OUTPUT_INPUT_BITS for b in bits_list):
+        ap.error(f"--output-input-bits {args.output_input_bits!r}: a comma-separated list of "
+                 f"{', '.join(map(str, ref.OUTPUT_INPUT_BITS))}")
     if not args.host and not kernel.gpu_available():
         print("gpu_check: no NVIDIA GPU visible (nvidia-smi -L); nothing to check here "
               "(--host runs the comparisons on the CPU)", file=sys.stderr)
@@ -226,12 +236,14 @@ def main(argv=None) -> int:
         exports = {}
         if args.export:
             exports["given"] = Path(args.export)
-        for width in widths:            # width 32 keeps its names (and seeds) of before
-            tag = "" if width == 32 else f"_w{width}"
-            for seed, space in enumerate(("linear", "log1p", "sqrt"), start=1):
-                exports[f"synthetic_{space}{tag}"] = random_export(
-                    Path(tmp) / f"{space}{tag}", seed=seed + (width != 32) * width, resolution=res_plane,
-                    hd_resolution=50, output_space=space, sizes=ref.layer_sizes(width))
+        for width in widths:            # width 32, int8 keeps its names (and seeds) of before
+            for bits in bits_list:
+                tag = ("" if width == 32 else f"_w{width}") + ("" if bits == ref.INPUT_BITS else f"_b{bits}")
+                for seed, space in enumerate(("linear", "log1p", "sqrt"), start=1):
+                    exports[f"synthetic_{space}{tag}"] = random_export(
+                        Path(tmp) / f"{space}{tag}", seed=seed + (width != 32) * width + 100 * (bits - 8),
+                        resolution=res_plane, hd_resolution=50, output_space=space,
+                        sizes=ref.layer_sizes(width), output_input_bits=bits)
         rng = np.random.default_rng(0)
         for name, ex in exports.items():
             n = n_random

@@ -28,7 +28,7 @@ from infer_cuda import emulator as emu
 from bench import onnx_peer
 from infer_cuda import kernel
 from bench.synthetic import random_export
-from pipeline.reference import layer_sizes as ref_layer_sizes
+from pipeline.reference import layer_sizes as ref_layer_sizes, output_input_bits as ref_output_input_bits
 from pipeline.config import load_config
 from pipeline.console import get_logger
 from pipeline.io import write_json_atomic, write_text_atomic
@@ -111,19 +111,21 @@ def fast_path(export: Path, n: int, warmup: int, repeats: int, seed: int = 0, th
     for width in (16, 32, 64):
         exports[width] = export if width == hidden else random_export(
             Path(tmp.name) / f"w{width}", seed=seed, resolution=base.model.plane_u.shape[1],
-            hd_resolution=base.model.plane_h.shape[1], sizes=ref_layer_sizes(width))
+            hd_resolution=base.model.plane_h.shape[1], sizes=ref_layer_sizes(width),
+            output_input_bits=ref_output_input_bits(base.model))   # the same network shape but width
     rows = []
     for width, ex in exports.items():
         for t in threads:
             em = emu.load(ex, threads=t)
-            peak = roofline.peak(m, width, t) if t in (1, m["threads"]) else None
+            bits = ref_output_input_bits(em.model)
+            peak = roofline.peak(m, width, t, bits) if t in (1, m["threads"]) else None
             calls = {name: (lambda f=f: em.evaluate(*f, out=out)) for name, f in frames.items()}
             timed_ = interleaved(list(calls.values()), warmup, repeats)
             for (name, _), e in zip(calls.items(), timed_):
                 rate(e, k)
                 e["roofline_samples_per_s"] = peak
                 e["fraction_of_roofline"] = e["samples_per_s"] / peak if peak else None
-                rows.append({"width": width, "threads": t, "frame": name, **e})
+                rows.append({"width": width, "threads": t, "frame": name, "output_input_bits": bits, **e})
                 log.info(f"fast path: width {width}, {t} thread(s), {name} frame: {e['samples_per_s'] / 1e6:.1f} M "
                          f"samples/s from directions, {100 * (e['fraction_of_roofline'] or 0):.0f}% of the roofline "
                          f"({(peak or 0) / 1e6:.1f} M/s)")

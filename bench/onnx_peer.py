@@ -12,12 +12,18 @@ with Exp - 1, sqrt models with Mul(y, y). The matrix products run as onnxruntime
 MatMul(DequantizeLinear(W_l^T int8, s_w)) -> Relu; the output space's decode as above. The clip
 before the quantizer keeps the narrow range [-127, 127] without breaking the Q/DQ pair that
 onnxruntime fuses into integer kernels. QuantizeLinear divides by the scale (the contract
-multiplies by inv_s), so rare ties round differently; bench reports the agreement."""
+multiplies by inv_s), so rare ties round differently; bench reports the agreement.
+
+A wide output-layer input (model.json in_bits 9-12), which no int8 operator holds: in both graphs
+that input is Div(s_in) -> Round (half to even) -> Clip(0, qmax), and the output layer a float
+MatMul of those integers against the int8 weights as floats (exact: every sum is below 2^24),
+then Relu and Mul deq (integer) or Mul s_in·s_w as one deq (qcdq)."""
 from __future__ import annotations
 
 import numpy as np
 
 from pipeline.formats.export import ExportedModel
+from pipeline.reference import INPUT_BITS, output_input_bits, qmax_of
 
 
 GRAPHS = ("integer", "qcdq")
@@ -55,17 +61,44 @@ def build_integer(model: ExportedModel):
     nodes = [helper.make_node("Clip", ["features", "lo_0", "hi_0"], ["xc_0"]),
              helper.make_node("QuantizeLinear", ["xc_0", "s_in_0", "zp"], ["q_0"])]
     last = len(model.weights) - 1
+    wide = output_input_bits(model) > INPUT_BITS
     for l, w in enumerate(model.weights):
-        inits += [numpy_helper.from_array(np.ascontiguousarray(w.T.astype(np.int8)), f"w_{l}"),
-                  numpy_helper.from_array(np.array(np.float32(model.deq[l]), np.float32), f"deq_{l}")]
-        nodes += [helper.make_node("MatMulInteger", [f"q_{l}", f"w_{l}", "zp", "zp"], [f"acc_{l}"]),
-                  helper.make_node("Relu", [f"acc_{l}"], [f"r_{l}"]),
-                  helper.make_node("Cast", [f"r_{l}"], [f"f_{l}"], to=TensorProto.FLOAT),
-                  helper.make_node("Mul", [f"f_{l}", f"deq_{l}"], [f"y_{l}"])]
-        if l < last:
+        inits.append(numpy_helper.from_array(np.array(np.float32(model.deq[l]), np.float32), f"deq_{l}"))
+        if l == last and wide:
+            inits.append(numpy_helper.from_array(np.ascontiguousarray(w.T.astype(np.float32)), f"w_{l}"))
+            nodes += [helper.make_node("MatMul", [f"q_{l}", f"w_{l}"], [f"acc_{l}"]),
+                      helper.make_node("Relu", [f"acc_{l}"], [f"f_{l}"])]
+        else:
+            inits.append(numpy_helper.from_array(np.ascontiguousarray(w.T.astype(np.int8)), f"w_{l}"))
+            nodes += [helper.make_node("MatMulInteger", [f"q_{l}", f"w_{l}", "zp", "zp"], [f"acc_{l}"]),
+                      helper.make_node("Relu", [f"acc_{l}"], [f"r_{l}"]),
+                      helper.make_node("Cast", [f"r_{l}"], [f"f_{l}"], to=TensorProto.FLOAT)]
+        nodes.append(helper.make_node("Mul", [f"f_{l}", f"deq_{l}"], [f"y_{l}"]))
+        if l + 1 == last and wide:
+            inits += _wide_input_inits(model, l + 1)
+            nodes += _wide_input_nodes(f"y_{l}", l + 1, f"q_{l + 1}")
+        elif l < last:
             inits.append(numpy_helper.from_array(np.array(np.float32(model.s_in[l + 1]), np.float32), f"s_in_{l + 1}"))
             nodes.append(helper.make_node("QuantizeLinear", [f"y_{l}", f"s_in_{l + 1}", "zp"], [f"q_{l + 1}"]))
     return _finish(model, nodes, inits, f"y_{last}", "qtp_int8_mlp_integer")
+
+
+def _wide_input_inits(model: ExportedModel, l: int) -> list:
+    from onnx import numpy_helper
+
+    qmax = np.float32(qmax_of(output_input_bits(model)))
+    return [numpy_helper.from_array(np.array(np.float32(model.s_in[l]), np.float32), f"s_in_{l}"),
+            numpy_helper.from_array(np.array(np.float32(0), np.float32), f"lo_{l}"),
+            numpy_helper.from_array(np.array(qmax, np.float32), f"hi_{l}")]
+
+
+def _wide_input_nodes(x: str, l: int, out: str) -> list:
+    """x >= 0 -> its integers of the wide input as floats: Clip(Round(x / s_in), 0, qmax)."""
+    from onnx import helper
+
+    return [helper.make_node("Div", [x, f"s_in_{l}"], [f"z_{l}"]),
+            helper.make_node("Round", [f"z_{l}"], [f"zr_{l}"]),
+            helper.make_node("Clip", [f"zr_{l}", f"lo_{l}", f"hi_{l}"], [out])]
 
 
 def build_model(model: ExportedModel, graph: str = "qcdq"):
@@ -78,8 +111,19 @@ def build_model(model: ExportedModel, graph: str = "qcdq"):
 
     nodes, inits = [], []
     x = "features"
+    last = len(model.weights) - 1
     for l, w in enumerate(model.weights):
         s_in, s_w = np.float32(model.s_in[l]), np.float32(model.s_w[l])
+        if l == last and output_input_bits(model) > INPUT_BITS:   # the wide input's float path
+            inits += _wide_input_inits(model, l) + [
+                numpy_helper.from_array(np.ascontiguousarray(w.T.astype(np.float32)), f"w_{l}"),
+                numpy_helper.from_array(np.array(np.float32(model.deq[l]), np.float32), f"deq_{l}")]
+            nodes += _wide_input_nodes(x, l, f"xq_{l}") + [
+                helper.make_node("MatMul", [f"xq_{l}", f"w_{l}"], [f"mm_{l}"]),
+                helper.make_node("Relu", [f"mm_{l}"], [f"r_{l}"]),
+                helper.make_node("Mul", [f"r_{l}", f"deq_{l}"], [f"a_{l}"])]
+            x = f"a_{l}"
+            continue
         inits += [
             numpy_helper.from_array(np.array(s_in, np.float32), f"s_in_{l}"),
             numpy_helper.from_array(np.array(s_w, np.float32), f"s_w_{l}"),

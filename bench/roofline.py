@@ -75,19 +75,22 @@ def measure(isa: str = "auto", iters: int = 20_000_000, repeats: int = 5, thread
     return out
 
 
-def ops_per_sample(hidden: int, isa: str = "avx2") -> dict:
+def ops_per_sample(hidden: int, isa: str = "avx2", out_bits: int = 8) -> dict:
     """The pair operations and steps one sample of a 24-H-H-H-3 network issues (per 8 lanes)
     on `isa`, and its multiply-adds. AVX2 runs layer 1 as int16 pairs (24 H / 16 of them); the
-    VNNI paths as steps on unsigned bytes (24 H / 32)."""
-    pairs = 24 * hidden / 16 if isa == "avx2" else 0.0
-    steps = (0 if isa == "avx2" else 24 * hidden / 32) + hidden * hidden / 16 + 3 * hidden / 32
+    VNNI paths as steps on unsigned bytes (24 H / 32). A wide output-layer input (out_bits > 8)
+    runs the output layer as int16 pairs too (3 H / 16 of them, in place of 3 H / 32 steps)."""
+    pairs = (24 * hidden / 16 if isa == "avx2" else 0.0) + (3 * hidden / 16 if out_bits > 8 else 0.0)
+    steps = (0 if isa == "avx2" else 24 * hidden / 32) + hidden * hidden / 16 \
+        + (0.0 if out_bits > 8 else 3 * hidden / 32)
     return {"pair": pairs, "step": steps, "macs": 24 * hidden + 2 * hidden * hidden + 3 * hidden}
 
 
-def peak(m: dict, hidden: int, threads: int = 1) -> float:
-    """The roofline in samples per second for width `hidden` on 1 or m['threads'] threads."""
+def peak(m: dict, hidden: int, threads: int = 1, out_bits: int = 8) -> float:
+    """The roofline in samples per second for width `hidden` (and output-layer input bits) on 1
+    or m['threads'] threads."""
     key = "independent_per_s_1" if threads == 1 else f"independent_per_s_{threads}"
-    ops = ops_per_sample(hidden, m["isa"])
+    ops = ops_per_sample(hidden, m["isa"], out_bits)
     ins = m["instructions"]
     per_sample_s = ops["pair"] / ins["pair"][key] + ops["step"] / ins["step"][key]
     return threads / per_sample_s

@@ -22,7 +22,7 @@ from pipeline.console import get_logger
 from pipeline.formats import dataset as ds_format
 from pipeline.formats import export as ef
 from pipeline.io import sha256_file, write_json_atomic
-from pipeline.reference import acc_bound, network_inputs
+from pipeline.reference import INPUT_BITS, acc_bound, network_inputs, output_input_bits
 from pipeline.stage import (Stage, StageContext, StageError, recorded_input_digest, stage_files,
                             stage_main)
 
@@ -288,23 +288,24 @@ def case_nonfinite_features(em, uv, h2, d2):
 
 
 def case_saturation_and_acc(em, feats, dequant_traces, max_saturation: float = 0.01):
-    """Share of each layer's int8 inputs at ±127 (bench.stress_max_saturation bounds it: a
-    clipped input carries no gradient in QAT and loses its magnitude in inference), and the
-    int32 accumulators against their bound."""
+    """Share of each layer's inputs at their clamp, ±127 (the output layer's ±qmax of its bits;
+    bench.stress_max_saturation bounds it: a clipped input carries no gradient in QAT and loses
+    its magnitude in inference), and the int32 accumulators against their bound."""
     tr = dequant_traces["fp32"]
     m = em.model
-    rates = [float(np.mean(np.abs(q.astype(np.int16)) == 127)) for q in tr["q"]]
+    rates = [float(np.mean(np.abs(q.astype(np.int32)) == qm)) for q, qm in zip(tr["q"], tr["qmax"])]
     sat = Case("int8 saturation on real data",
-               f"share of |q| = 127 per layer input <= {max_saturation:g}",
+               f"share of |q| = qmax per layer input (qmax {', '.join(map(str, tr['qmax']))}) <= {max_saturation:g}",
                "layers " + ", ".join(f"{i}: {r:.2e}" for i, r in enumerate(rates)),
                all(r <= max_saturation for r in rates))
     obs_acc = [int(np.max(np.abs(a))) if a.size else 0 for a in tr["acc"]]
-    worst = [int(np.max(np.abs(w.astype(np.int64)).sum(axis=1) * 127)) for w in m.weights]
-    bounds = [acc_bound(w.shape[1]) for w in m.weights]
+    bits = [INPUT_BITS] * (len(m.weights) - 1) + [output_input_bits(m)]
+    worst = [int(np.max(np.abs(w.astype(np.int64)).sum(axis=1) * qm)) for w, qm in zip(m.weights, tr["qmax"])]
+    bounds = [acc_bound(w.shape[1], b) for w, b in zip(m.weights, bits)]
     top = max(bounds)
     ok = all(o <= b for o, b in zip(obs_acc, bounds)) and max(worst) <= top < 2 ** 24
     acc = Case("int32 accumulator bound",
-               f"max |acc| <= in·127·127 (<= {top} < 2^24, exact in fp32 and int32)",
+               f"max |acc| <= in·qmax·127 (<= {top} < 2^24, exact in fp32 and int32)",
                "observed max |acc| per layer " + ", ".join(map(str, obs_acc))
                + "; worst case from the weights " + ", ".join(map(str, worst)), bool(ok))
     return [sat, acc]

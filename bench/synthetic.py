@@ -11,23 +11,27 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.formats.export import FORMAT_VERSION, write_export
-from pipeline.reference import layer_sizes
+from pipeline.reference import INPUT_BITS, layer_sizes, qmax_of
 
 SIZES = layer_sizes(32)
 
 
 def random_export(folder, seed: int = 0, resolution: int = 32, hd_resolution: int = 8,
                   output_space: str = "linear", lift: str = "orthographic", sizes=SIZES,
-                  saturate: float = 0.999, format_version: int = FORMAT_VERSION) -> Path:
-    """Write an export folder; each layer's input scale is the `saturate` quantile of |input| / 127
-    over random samples of the planes (so a few values clip, as after real training). Format 2
-    carries write_export's default synthesis tables."""
+                  saturate: float = 0.999, format_version: int = FORMAT_VERSION,
+                  output_input_bits: int = INPUT_BITS) -> Path:
+    """Write an export folder; each layer's input scale is the `saturate` quantile of |input| /
+    qmax (127; the output layer's input qmax_of(output_input_bits)) over random samples of the
+    planes (so a few values clip, as after real training). Format 2 carries write_export's
+    default synthesis tables."""
     rng = np.random.default_rng(seed)
     c = sizes[0] // 3
     plane_u = rng.normal(0.0, 0.5, (c, resolution, resolution)).astype(np.float32)
     plane_h = rng.normal(0.0, 0.5, (c, hd_resolution, hd_resolution)).astype(np.float32)
     plane_d = rng.normal(0.0, 0.5, (c, hd_resolution, hd_resolution)).astype(np.float32)
     weights, s_in, s_w = [], [], []
+    n_layers = len(sizes) - 1
+    in_bits = [INPUT_BITS] * (n_layers - 1) + [int(output_input_bits)]
     # Calibration inputs: plane values of random texels, ordered [H, U, D] like the features.
     n = 4096
     x = np.concatenate([p.reshape(c, -1)[:, rng.integers(0, p[0].size, n)].T
@@ -38,14 +42,15 @@ def random_export(folder, seed: int = 0, resolution: int = 32, hd_resolution: in
             w_float = np.abs(w_float) * 0.5 + w_float * 0.5   # mostly positive outputs
         sw = np.float32(np.abs(w_float).max() / 127.0)
         w = np.clip(np.rint(w_float / sw), -127, 127).astype(np.int8)
-        si = np.float32(max(np.quantile(np.abs(x), saturate), 1e-6) / 127.0)
+        si = np.float32(max(np.quantile(np.abs(x), saturate), 1e-6) / float(qmax_of(in_bits[l])))
         weights.append(w)
         s_in.append(si)
         s_w.append(sw)
         x = np.maximum(x @ (w.astype(np.float64) * sw).T, 0.0)
     meta = {"lift": lift, "output_space": output_space, "dataset_hash": f"synthetic-{seed}",
             "config_hash": f"synthetic-{seed}", "resolution": resolution, "synthetic": True}
-    write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta, format_version)
+    write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta, format_version,
+                 in_bits=in_bits)
     return Path(folder)
 
 

@@ -64,7 +64,7 @@ class _QtpModel(ctypes.Structure):
                 ("synth_g", ctypes.c_void_p), ("synth_lut", ctypes.c_void_p), ("synth_off", ctypes.c_void_p),
                 ("synth_lut_size", ctypes.c_int32), ("synth_mask", ctypes.c_int32),
                 ("synth_tile_scale", ctypes.c_float), ("plane8", ctypes.c_void_p * 3), ("synth_g8", ctypes.c_void_p),
-                ("flags", ctypes.c_int32), ("synth_lut1", ctypes.c_void_p)]
+                ("flags", ctypes.c_int32), ("synth_lut1", ctypes.c_void_p), ("out_qmax", ctypes.c_int32)]
 
 
 # QtpModel.flags bit 0: every table value is finite with |v| <= 2^100, so an interpolated
@@ -188,6 +188,7 @@ class Emulator:
                 m.plane8[k] = p.ctypes.data
             m.out_space = OUT_SPACE_CODES[model.output_space]
             m.hidden = model.layer_sizes[1]
+            m.out_qmax = ref.qmax_of(ref.output_input_bits(model))
             tables = list(planes)
             if self.synthesis is not None:
                 syn = self.synthesis
@@ -232,18 +233,22 @@ class Emulator:
             raise ValueError(f"dequant={dequant!r}, allowed {DEQUANTS}")
 
     def mlp_trace(self, features, dequant: str = "fp32") -> dict:
-        """The reference's arithmetic with every intermediate: q[l] int8 inputs of layer l,
-        acc[l] int32, y[l] dequantized hidden outputs, half overflow/underflow counts per hidden
-        layer, rgb."""
+        """The reference's arithmetic with every intermediate: q[l] integer inputs of layer l
+        (int8; int16 for a wide output-layer input), acc[l] int32, y[l] dequantized hidden
+        outputs, half overflow/underflow counts per hidden layer, rgb; qmax[l] each input's
+        clamp."""
         self._check_dequant(dequant)
         m = self.model
         f = np.asarray(features, dtype=np.float32).reshape(-1, m.layer_sizes[0])
         q = ref.quantize(np.where(ref.is_finite(f), f, np.float32(0)), m.inv_s_in[0])
         qs, accs, ys, over, under, sub = [], [], [], [], [], []
         n_layers = len(m.weights)
+        out_bits = ref.output_input_bits(m)
+        qmax = [ref.QMAX] * (n_layers - 1) + [ref.qmax_of(out_bits)]
         for l, w in enumerate(m.weights):
-            qs.append(q.astype(np.int8))
-            acc = ref.layer_int8(ref.pack_int8x4(w), ref.pack_int8x4(q))
+            wide = qmax[l] > ref.QMAX
+            qs.append(q.astype(np.int16 if wide else np.int8))
+            acc = ref.layer_wide(w, q) if wide else ref.layer_int8(ref.pack_int8x4(w), ref.pack_int8x4(q))
             accs.append(acc)
             a = np.maximum(acc, 0)
             if l == n_layers - 1:
@@ -256,9 +261,10 @@ class Emulator:
             under.append(int(np.count_nonzero((y32 != 0) & (y16 == 0))))
             sub.append(int(np.count_nonzero((y16 != 0) & (np.abs(y16) < np.float16(2.0 ** -14)))))
             ys.append(y16.astype(np.float32) if dequant == "half" else y32)
-            q = ref.requantize(acc, m.deq[l], m.inv_s_in[l + 1], dequant == "half")
+            q = ref.requantize(acc, m.deq[l], m.inv_s_in[l + 1], dequant == "half", qmax[l + 1])
+        bound = max(ref.acc_bound(n, b) for n, b in zip(m.layer_sizes[:-1], [ref.INPUT_BITS] * (n_layers - 1) + [out_bits]))
         return {"q": qs, "acc": accs, "y": ys, "rgb": rgb, "half_overflow": over, "half_underflow": under,
-                "half_subnormal": sub, "acc_bound": ref.acc_bound(max(m.layer_sizes[:-1]))}
+                "half_subnormal": sub, "acc_bound": bound, "qmax": qmax}
 
     def mlp(self, features, dequant: str = "fp32", out: np.ndarray | None = None) -> np.ndarray:
         """[..., 24] features -> [..., 3] float32 RGB (decoded from log1p or sqrt where the model
@@ -294,6 +300,8 @@ class Emulator:
         hidden width not compiled."""
         if used == -2:
             raise RuntimeError(f"{fn}: hidden width {self.model.layer_sizes[1]} not compiled")
+        if used == -3:
+            raise RuntimeError(f"{fn}: output-layer input clamp {self._cmodel.out_qmax} outside [127, 2047]")
         if used < 0:
             raise RuntimeError(f"{fn}: isa {self.isa!r} not supported here")
 

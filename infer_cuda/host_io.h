@@ -113,6 +113,7 @@ struct HostModel {
     uint32_t inv_s_in_bits[4] = {0, 0, 0, 0};
     uint32_t deq_bits[4] = {0, 0, 0, 0};
     int out_space = 0;  // QTP_OUTPUT_SPACE: 0 linear, 1 log1p, 2 sqrt
+    int out_qmax = 127; // the output layer input's clamp: 2^(QTP_IN_BITS_3 - 1) - 1 (format 3)
     int version = 1;
     // Format 2: synthesis of U (docs/synthesis.md).
     HostPlane synth_g;              // Gaussianized U, U's shape
@@ -138,7 +139,7 @@ inline HostModel load_export(const std::string& dir) {
     const std::vector<uint8_t> htext = read_file(hpath);
     const auto d = parse_defines(std::string(htext.begin(), htext.end()), hpath);
     const uint64_t version = need(d, "QTP_FORMAT_VERSION", hpath);
-    if (version != 1 && version != 2) throw Error(hpath + ": QTP_FORMAT_VERSION is not 1 or 2");
+    if (version < 1 || version > 3) throw Error(hpath + ": QTP_FORMAT_VERSION is not 1, 2 or 3");
     m.version = static_cast<int>(version);
     if (need(d, "QTP_NUM_LAYERS", hpath) != 4) throw Error(hpath + ": QTP_NUM_LAYERS is not 4");
     for (int l = 0; l < 5; ++l) m.sizes[l] = static_cast<int>(need(d, "QTP_SIZE_" + std::to_string(l), hpath));
@@ -156,6 +157,16 @@ inline HostModel load_export(const std::string& dir) {
         m.deq[l] = bits_to_float(m.deq_bits[l]);
         if (!(m.inv_s_in[l] > 0.0f && m.inv_s_in[l] < 3.4e38f) || !(m.deq[l] > 0.0f && m.deq[l] < 3.4e38f))
             throw Error(hpath + ": layer " + std::to_string(l) + " scale is not finite and positive");
+    }
+    // Format 3: each layer input's bits, 8 but for the output layer's (9 to 12 for a wide one).
+    if (version >= 3) {
+        for (int l = 0; l < 4; ++l) {
+            const uint64_t bits = need(d, "QTP_IN_BITS_" + std::to_string(l), hpath);
+            if (l < 3 ? bits != 8 : (bits < 8 || bits > 12))
+                throw Error(hpath + ": QTP_IN_BITS_" + std::to_string(l) + " " + std::to_string(bits) +
+                            (l < 3 ? " is not 8" : " is not in 8..12"));
+            if (l == 3) m.out_qmax = (1 << (bits - 1)) - 1;
+        }
     }
     // QTP_OUTPUT_SPACE (0 linear, 1 log1p, 2 sqrt); exports before it have QTP_OUTPUT_LOG1P only,
     // and a sqrt export leaves that one out, so that an older reader refuses it.

@@ -66,6 +66,9 @@ struct QtpModel {
     // The SIMD path's inverse look-up tables, each row padded with its last entry again
     // ([8][synth_lut_size + 1]), so that the two entries a lerp reads are adjacent.
     const float* synth_lut1;
+    // The output layer input's clamp: 127 (int8), or 2^(b-1) - 1 for a b-bit input, b <= 12
+    // (model.json in_bits); its values then travel as int16.
+    int32_t out_qmax;
 };
 
 }  // extern "C"
@@ -102,9 +105,9 @@ inline float half_round(float f) {
     return u2f(f2u(r) | sign);
 }
 
-inline int32_t quantize(float y, float inv_s) {
+inline int32_t quantize(float y, float inv_s, float qmax = 127.0f) {
     float t = y * inv_s;
-    t = t < -127.0f ? -127.0f : (t > 127.0f ? 127.0f : t);
+    t = t < -qmax ? -qmax : (t > qmax ? qmax : t);
     return static_cast<int32_t>(std::nearbyint(t));   // rounding mode is nearest-even
 }
 
@@ -280,6 +283,7 @@ struct Prepared {
     const int32_t* wl[kLayers];               // per layer: word (o*IN/4 + g)
     int32_t w1[kMaxHid * kIn / 2];            // SIMD layer 1: int16 pairs (w[o][2k], w[o][2k+1])
     int32_t b1[kMaxHid];                      // VNNI layer 1: -128 * sum_k w[o][k] (see qtp_simd.h)
+    int32_t w4p[kOut * kMaxHid / 2];          // SIMD output layer on a wide input: int16 pairs
     int half;
 };
 
@@ -327,7 +331,8 @@ void mlp_block_scalar(const Prepared& P, const uint32_t in0[kGroups0][kBlock], i
                     rgb[s * 3 + o] = decode(y, m.out_space);
                 } else {
                     if (P.half) y = half_round(y);
-                    next[o] = quantize(y, m.inv_s_in[l + 1]);
+                    next[o] = quantize(y, m.inv_s_in[l + 1],
+                                       l == kLayers - 2 ? static_cast<float>(m.out_qmax) : 127.0f);
                 }
             }
             w += n_out * n_in;
@@ -345,6 +350,7 @@ struct FastModel {
     const int32_t* w1;          // layer 1: [H][12] int16 pairs (AVX2)
     const int32_t* wl[kLayers]; // dp4a words per layer (wl[0]: layer 1's, for VNNI)
     const int32_t* b1;          // VNNI layer 1's accumulator start: -128 * sum of each row
+    const int32_t* w4p;         // output layer: [3][H/2] int16 pairs (its wide input)
 };
 struct BatchIn {
     const float *uv, *h2, *d2, *wo, *wi, *features;
@@ -427,12 +433,15 @@ void prepare(Prepared& P, const QtpModel* m, int half) {
         for (int k = 0; k < kIn; ++k) sum += m->weights[o * kIn + k];
         P.b1[o] = -128 * sum;
     }
+    auto pair = [](const int8_t* b) {
+        return static_cast<int32_t>(static_cast<uint32_t>(static_cast<uint16_t>(b[0])) |
+                                    (static_cast<uint32_t>(static_cast<uint16_t>(b[1])) << 16));
+    };
     for (int o = 0; o < hid; ++o)
-        for (int k = 0; k < kIn / 2; ++k) {
-            const int8_t* b = m->weights + o * kIn + 2 * k;
-            P.w1[o * (kIn / 2) + k] = static_cast<int32_t>((static_cast<uint32_t>(static_cast<uint16_t>(b[0]))) |
-                                                           (static_cast<uint32_t>(static_cast<uint16_t>(b[1])) << 16));
-        }
+        for (int k = 0; k < kIn / 2; ++k) P.w1[o * (kIn / 2) + k] = pair(m->weights + o * kIn + 2 * k);
+    const int8_t* w4 = m->weights + off - static_cast<size_t>(kOut) * hid;   // the output layer
+    for (int o = 0; o < kOut; ++o)
+        for (int k = 0; k < hid / 2; ++k) P.w4p[o * (hid / 2) + k] = pair(w4 + o * hid + 2 * k);
 }
 
 using BlockFn = void (*)(const Prepared&, const uint32_t[kGroups0][kBlock], int, float*);
@@ -614,11 +623,13 @@ bool requant_bounded(const QtpModel& m, int half) {
 
 
 // RGB [n][3] of a batch. Returns the ISA used,
-// -1 where the requested ISA is not supported by this CPU, -2 for a hidden width not compiled.
+// -1 where the requested ISA is not supported by this CPU, -2 for a hidden width not compiled,
+// -3 for an output-layer input clamp outside [127, 2047].
 int run(const QtpModel* m, const Inputs& in, int64_t n, int half, float* rgb, int nthreads, int isa) {
     const int used = resolve_isa(isa);
     if (used < 0) return -1;
     if (scalar_block_fn(m->hidden) == nullptr) return -2;
+    if (m->out_qmax < 127 || m->out_qmax > 2047) return -3;
     Prepared P;
     prepare(P, m, half);
     if (used == kScalar) {
@@ -629,7 +640,7 @@ int run(const QtpModel* m, const Inputs& in, int64_t n, int half, float* rgb, in
     const RangeFn fn = simd_range_fn(used, m->hidden, half, m->out_space,
                                      (m->flags & 1) != 0 && requant_bounded(*m, half));
     if (fn == nullptr) return -2;
-    const FastModel F{m, in.lift, P.w1, {P.wl[0], P.wl[1], P.wl[2], P.wl[3]}, P.b1};
+    const FastModel F{m, in.lift, P.w1, {P.wl[0], P.wl[1], P.wl[2], P.wl[3]}, P.b1, P.w4p};
     const BatchIn bin{in.uv, in.h2, in.d2, in.wo, in.wi, in.features};
     parallel(n, nthreads, [&](int64_t b, int64_t e) { fn(F, bin, b, e, rgb); });
     return used;

@@ -29,6 +29,9 @@
 // quantize(y, inv_s) = int(rint(clamp(y * inv_s, -127, 127)))           (rint: nearest even)
 // layer l: acc[o] = sum_i q[i] * w[o][i] in int32 (dp4a over words of 4 int8); a = max(acc, 0)
 //   hidden: y = float(a) * deq_l;  half variant: y = float(half_rn(y));  q' = quantize(y, inv_s_{l+1})
+//   a wide output-layer input (model.json in_bits b in 9..12, Params.out_qmax = 2^(b-1) - 1): the
+//   last hidden layer's q' = int(rint(clamp(y * inv_s_3, -out_qmax, out_qmax))), and the output
+//   layer's acc[o] = sum_i q'[i] * w[o][i] in int32 (layer_wide; |acc| <= 64 * 2047 * 127 < 2^24)
 //   last:   rgb = float(a) * deq_last;  log1p models: rgb = qtp_expm1(rgb); sqrt: rgb = rgb * rgb
 // qtp_expm1(y): y = min(max(y, -87), 88); k = rint(y * 1.44269504); r = (y - k*0.693359375)
 //   - k*(-2.12194440e-4); p = 1.9875691500e-4, then p = p*r + c for c in (1.3981999507e-3,
@@ -75,6 +78,7 @@ struct Params {
     float inv_s_in[kLayers];
     float deq[kLayers];
     int out_space;  // 0 linear, 1 log1p, 2 sqrt
+    int out_qmax;   // the output layer input's clamp: 127 (int8), or 2^(b-1) - 1 for b <= 12 bits
 };
 
 // Directions -> (h2, d2) (reference.network_inputs, docs/contract.md "Directions"): one host and
@@ -320,8 +324,8 @@ QTP_UNROLL
     }
 }
 
-QTP_DEV int quantize(float y, float inv_s) {
-    const float t = fminf(fmaxf(QTP_MUL(y, inv_s), -127.0f), 127.0f);
+QTP_DEV int quantize(float y, float inv_s, float qmax = 127.0f) {
+    const float t = fminf(fmaxf(QTP_MUL(y, inv_s), -qmax), qmax);
     return QTP_F2I_RN(t);
 }
 
@@ -336,10 +340,10 @@ QTP_DEV uint32_t quantize_pack(float4 f, float inv_s) {
 
 // relu, dequantize (fp32 or through half), requantize.
 template <bool HALF>
-QTP_DEV int requantize(int acc, float deq, float inv_s) {
+QTP_DEV int requantize(int acc, float deq, float inv_s, float qmax = 127.0f) {
     float y = QTP_MUL(QTP_I2F_RN(qtp_imax(acc, 0)), deq);
     if (HALF) y = __half2float(__float2half_rn(y));
-    return quantize(y, inv_s);
+    return quantize(y, inv_s, qmax);
 }
 
 // acc[o] = sum_g dp4a(in[g], w[o*IN/4 + g]); w in shared memory, words as in weights.i8.
@@ -350,6 +354,19 @@ QTP_UNROLL
         int a = 0;
 QTP_UNROLL
         for (int g = 0; g < IN / 4; ++g) a = QTP_DP4A(static_cast<int>(in[g]), w[o * (IN / 4) + g], a);
+        acc[o] = a;
+    }
+}
+
+// The output layer on a wide input: acc[o] = sum_i q[i] * w[o * stride + i] over the layer's
+// int8 weight bytes (row o at byte o * stride), q of at most 12 bits; exact in int32.
+template <int IN, int OUT>
+QTP_DEV void layer_wide(const signed char* __restrict__ w, int stride, const int (&q)[IN], int (&acc)[OUT]) {
+QTP_UNROLL
+    for (int o = 0; o < OUT; ++o) {
+        int a = 0;
+QTP_UNROLL
+        for (int i = 0; i < IN; ++i) a += q[i] * static_cast<int>(w[o * stride + i]);
         acc[o] = a;
     }
 }
@@ -471,9 +488,17 @@ QTP_DEV float3 infer_sample(const float in6[6], const Plane& pu, const Plane& ph
     layer_int8<HID, HID>(w + N::kWordOffset1, q, acc);
     requantize_pack<HID, HALF>(acc, prm.deq[1], prm.inv_s_in[2], q);
     layer_int8<HID, HID>(w + N::kWordOffset2, q, acc);
-    requantize_pack<HID, HALF>(acc, prm.deq[2], prm.inv_s_in[3], q);
     int out[kOut];
-    layer_int8<HID, kOut>(w + N::kWordOffset3, q, out);
+    if (prm.out_qmax > 127) {   // a wide output-layer input (a uniform branch)
+        int qw[HID];
+QTP_UNROLL
+        for (int o = 0; o < HID; ++o)
+            qw[o] = requantize<HALF>(acc[o], prm.deq[2], prm.inv_s_in[3], static_cast<float>(prm.out_qmax));
+        layer_wide<HID, kOut>(reinterpret_cast<const signed char*>(w + N::kWordOffset3), HID, qw, out);
+    } else {
+        requantize_pack<HID, HALF>(acc, prm.deq[2], prm.inv_s_in[3], q);
+        layer_int8<HID, kOut>(w + N::kWordOffset3, q, out);
+    }
     return make_float3(output_value(out[0], prm), output_value(out[1], prm), output_value(out[2], prm));
 }
 

@@ -66,6 +66,7 @@ __global__ void __launch_bounds__(kThreads) qtp_kernel_mma(const unsigned char* 
     constexpr int kWarps = kThreads / 32;
     __shared__ uint32_t w[M::kWords];
     __shared__ uint32_t act[kWarps][2][32 * M::kRow];
+    __shared__ short wide[kWarps][32 * HID];   // the wide output-layer input (out_qmax > 127)
     qtp::load_padded(weights + N::kWordOffset0, HID, qtp::kIn / 4, HID, M::kK0, w + M::kW0);
     qtp::load_padded(weights + N::kWordOffset1, HID, HID / 4, HID, M::kKH, w + M::kW1);
     qtp::load_padded(weights + N::kWordOffset2, HID, HID / 4, HID, M::kKH, w + M::kW2);
@@ -92,6 +93,13 @@ __global__ void __launch_bounds__(kThreads) qtp_kernel_mma(const unsigned char* 
                                                             out, base, n);
     qtp::mma_layer<M::kKTH, HID / 8, M::kRow, HALF, false>(b, w + M::kW1, prm.deq[1], prm.inv_s_in[2], bytes_a, prm,
                                                             out, base, n);
+    if (prm.out_qmax > 127) {   // uniform: the output layer on the wide input, per lane
+        qtp::mma_layer<M::kKTH, HID / 8, M::kRow, HALF, false, HID>(a, w + M::kW2, prm.deq[2], prm.inv_s_in[3],
+                                                                     reinterpret_cast<unsigned char*>(wide[warp]),
+                                                                     prm, out, base, n);
+        qtp::mma_wide_output<HID, M::kKH>(wide[warp], w + M::kW3, lane, prm, out, base, n);
+        return;
+    }
     qtp::mma_layer<M::kKTH, HID / 8, M::kRow, HALF, false>(a, w + M::kW2, prm.deq[2], prm.inv_s_in[3], bytes_b, prm,
                                                             out, base, n);
     qtp::mma_layer<M::kKTH, 1, M::kRow, HALF, true>(b, w + M::kW3, 0.0f, 0.0f, nullptr, prm, out, base, n);
@@ -233,6 +241,7 @@ Device upload(const qtp_host::HostModel& m) {
         d.prm.deq[l] = m.deq[l];
     }
     d.prm.out_space = m.out_space;
+    d.prm.out_qmax = m.out_qmax;
     if (m.version >= 2) {
         d.has_synth = true;
         d.sy.g = qtp::Plane{to_device<float4>(m.synth_g.data.data(), m.synth_g.data.size() * 4, "copy synth plane"),
@@ -350,6 +359,7 @@ HostCtx host_context(const qtp_host::HostModel& m) {
         c.prm.deq[l] = m.deq[l];
     }
     c.prm.out_space = m.out_space;
+    c.prm.out_qmax = m.out_qmax;
     if (m.version >= 2) {
         c.sy.g = qtp::Plane{reinterpret_cast<const float4*>(m.synth_g.data.data()), m.synth_g.rows, m.synth_g.cols};
         c.sy.lut = m.synth_lut.data();
@@ -386,6 +396,7 @@ void host_mma_samples(const HostCtx& c, const uint8_t* in, int packing, int lift
     qtp::load_padded_host(words + N::kWordOffset2, HID, HID / 4, HID, M::kKH, w.data() + M::kW2);
     qtp::load_padded_host(words + N::kWordOffset3, qtp::kOut, HID / 4, M::kOutPad, M::kKH, w.data() + M::kW3);
     std::vector<uint32_t> a(32 * M::kRow), b(32 * M::kRow);
+    std::vector<short> wide(32 * HID);
     const long long nn = static_cast<long long>(n);
     const qtp::Params& prm = c.prm;
     for (long long base = 0; base < nn; base += 32) {
@@ -404,6 +415,14 @@ void host_mma_samples(const HostCtx& c, const uint8_t* in, int packing, int lift
                                                                      prm.inv_s_in[1], bb, prm, out, base, nn);
         qtp::mma_layer_host<M::kKTH, HID / 8, M::kRow, HALF, false>(b.data(), w.data() + M::kW1, prm.deq[1],
                                                                      prm.inv_s_in[2], ba, prm, out, base, nn);
+        if (prm.out_qmax > 127) {
+            qtp::mma_layer_host<M::kKTH, HID / 8, M::kRow, HALF, false, HID>(
+                a.data(), w.data() + M::kW2, prm.deq[2], prm.inv_s_in[3], reinterpret_cast<unsigned char*>(wide.data()),
+                prm, out, base, nn);
+            for (int lane = 0; lane < 32; ++lane)
+                qtp::mma_wide_output<HID, M::kKH>(wide.data(), w.data() + M::kW3, lane, prm, out, base, nn);
+            continue;
+        }
         qtp::mma_layer_host<M::kKTH, HID / 8, M::kRow, HALF, false>(a.data(), w.data() + M::kW2, prm.deq[2],
                                                                      prm.inv_s_in[3], bb, prm, out, base, nn);
         qtp::mma_layer_host<M::kKTH, 1, M::kRow, HALF, true>(b.data(), w.data() + M::kW3, 0.0f, 0.0f, nullptr, prm,
@@ -470,7 +489,8 @@ int run(int argc, char** argv) {
     for (int l = 0; l < 4; ++l) json += std::string(l ? ", " : "") + "\"" + qtp_host::hex32(m.inv_s_in_bits[l]) + "\"";
     json += "],\n  \"deq_bits\": [";
     for (int l = 0; l < 4; ++l) json += std::string(l ? ", " : "") + "\"" + qtp_host::hex32(m.deq_bits[l]) + "\"";
-    json += "],\n  \"out_space\": " + std::to_string(m.out_space) + ",\n  \"n_input\": " + std::to_string(n_in) + ",\n";
+    json += "],\n  \"out_space\": " + std::to_string(m.out_space) + ",\n  \"out_qmax\": " + std::to_string(m.out_qmax) +
+            ",\n  \"n_input\": " + std::to_string(n_in) + ",\n";
     if (n_in) json += "  \"packing\": \"" + std::string(qtp_host::kPackingName[packing]) + "\",\n";
     json += "  \"weights_bytes\": " + std::to_string(m.weights.size()) + ",\n";
     json += "  \"format_version\": " + std::to_string(m.version) + ",\n  \"synthesis\": " +

@@ -10,6 +10,11 @@
 // sample, because an mma's output fragment (two outputs of a sample per lane) is not the next
 // layer's input fragment (four consecutive inputs of a sample per lane).
 //
+// A wide output-layer input (Params.out_qmax > 127): the last hidden layer stores its requantized
+// outputs as int16, a row of HID per sample, in a buffer of their own (WROW = HID), and each lane
+// then computes its own sample's three outputs from that row (mma_wide_output, the dp4a
+// kernel's layer_wide): the output layer is 3 x HID products, no tile.
+//
 // Padding: K is rounded up to a multiple of 32 (24 -> 32 for layer 1, 16 -> 32 for H = 16) and the
 // output layer's N from 3 to 8; the padded weights are zero, so whatever the activation buffer
 // holds in the padded columns adds nothing.
@@ -112,12 +117,17 @@ QTP_DEV uint32_t mma_b_word(const uint32_t* W, int lane, int nt, int kt, int r) 
     return W[(8 * nt + frag_b_col(lane)) * (8 * KT) + 8 * kt + frag_b_kword(lane, r)];
 }
 
-template <int ROW, bool HALF, bool LAST>
+// WROW > 0: the wide output-layer input, int16 rows of WROW values (act_out holds them).
+template <int ROW, bool HALF, bool LAST, int WROW = 0>
 QTP_DEV void mma_store(int acc, int lane, int mt, int nt, int r, float deq, float inv_s, unsigned char* act_out,
                        const Params& prm, float* __restrict__ out, long long base, long long n) {
     const int sample = 16 * mt + frag_c_row(lane, r), o = 8 * nt + frag_c_col(lane, r);
     if (LAST) {
         if (o < kOut && base + sample < n) out[3 * (base + sample) + o] = output_value(acc, prm);
+    } else if (WROW > 0) {
+        // requantize gives [0, out_qmax], out_qmax <= 2047: an int16.
+        reinterpret_cast<short*>(act_out)[sample * WROW + o] =
+            static_cast<short>(requantize<HALF>(acc, deq, inv_s, static_cast<float>(prm.out_qmax)));
     } else {
         // requantize gives [0, 127]: its byte is the int8 of the next layer's input.
         act_out[sample * ROW * 4 + o] = static_cast<unsigned char>(requantize<HALF>(acc, deq, inv_s));
@@ -126,7 +136,7 @@ QTP_DEV void mma_store(int acc, int lane, int mt, int nt, int r, float deq, floa
 
 // One layer for the warp's 32 samples: act_in rows [32][kRow] words -> act_out rows (hidden: int8
 // of the requantized outputs) or rgb (last layer). KT: K tiles; NT: N tiles.
-template <int KT, int NT, int ROW, bool HALF, bool LAST>
+template <int KT, int NT, int ROW, bool HALF, bool LAST, int WROW = 0>
 __device__ __forceinline__ void mma_layer(const uint32_t* act_in, const uint32_t* W, float deq, float inv_s,
                                           unsigned char* act_out, const Params& prm, float* __restrict__ out,
                                           long long base, long long n) {
@@ -146,10 +156,25 @@ __device__ __forceinline__ void mma_layer(const uint32_t* act_in, const uint32_t
                 mma_s8(c, a[kt], mma_b_word<KT>(W, lane, nt, kt, 0), mma_b_word<KT>(W, lane, nt, kt, 1));
 #pragma unroll
             for (int r = 0; r < 4; ++r)
-                mma_store<ROW, HALF, LAST>(c[r], lane, mt, nt, r, deq, inv_s, act_out, prm, out, base, n);
+                mma_store<ROW, HALF, LAST, WROW>(c[r], lane, mt, nt, r, deq, inv_s, act_out, prm, out, base, n);
         }
     }
     __syncwarp();
+}
+
+// The output layer on the wide input, for the lane's own sample: its int16 row act[lane][HID]
+// against the padded output weights W3 ([8][KW] words, row o at byte 4 KW o), then the decode.
+template <int HID, int KW>
+QTP_DEV void mma_wide_output(const short* act, const uint32_t* W3, int lane, const Params& prm,
+                             float* __restrict__ out, long long base, long long n) {
+    int q[HID];
+QTP_UNROLL
+    for (int i = 0; i < HID; ++i) q[i] = act[lane * HID + i];
+    int acc[kOut];
+    layer_wide<HID, kOut>(reinterpret_cast<const signed char*>(W3), 4 * KW, q, acc);
+    if (base + lane < n)
+QTP_UNROLL
+        for (int o = 0; o < kOut; ++o) out[3 * (base + lane) + o] = output_value(acc[o], prm);
 }
 
 // -- the host model (qtp_infer --host --kernel mma); host functions only ------------------------------------------
@@ -182,7 +207,7 @@ inline void mma_s8_warp_model(int (&c)[32][4], const uint32_t (&a)[32][4], const
 }
 
 // mma_layer for a warp on the host: every lane's fragments, the warp's mma, every lane's stores.
-template <int KT, int NT, int ROW, bool HALF, bool LAST>
+template <int KT, int NT, int ROW, bool HALF, bool LAST, int WROW = 0>
 void mma_layer_host(const uint32_t* act_in, const uint32_t* W, float deq, float inv_s, unsigned char* act_out,
                     const Params& prm, float* out, long long base, long long n) {
     for (int mt = 0; mt < 2; ++mt) {
@@ -200,7 +225,8 @@ void mma_layer_host(const uint32_t* act_in, const uint32_t* W, float deq, float 
             }
             for (int lane = 0; lane < 32; ++lane)
                 for (int r = 0; r < 4; ++r)
-                    mma_store<ROW, HALF, LAST>(c[lane][r], lane, mt, nt, r, deq, inv_s, act_out, prm, out, base, n);
+                    mma_store<ROW, HALF, LAST, WROW>(c[lane][r], lane, mt, nt, r, deq, inv_s, act_out, prm, out, base,
+                                                     n);
         }
     }
 }

@@ -24,6 +24,11 @@
 //   saturation is the ReLU: a negative accumulator gives a negative t, which rounds to <= 0 and
 //   saturates to 0, as relu-then-requantize does), the clamp to 127 (requant4) and one vpshufb
 //   that transposes the 4x4 bytes of each 128-bit lane into per-sample words.
+// - A wider output-layer input (model.json in_bits 9-12, QtpModel.out_qmax > 127): the last
+//   hidden layer requantizes to int32 clamped to [0, out_qmax] and stores int16 pairs, lane s
+//   holding outputs (2j, 2j+1) of sample s (requant4_wide); the output layer reads those H/2
+//   pair words with the int16-pair product of layer 1 (dot2) against the output weights as
+//   int16 pairs (FastModel.w4p).
 
 using Vf = __m256;
 using Vi = __m256i;
@@ -467,6 +472,27 @@ inline Vi requant4(const Vi acc[4], Vf deq, Vf inv) {
     return _mm256_shuffle_epi8(b, t);
 }
 
+// The same four accumulators -> two int16-pair vectors (the wide output-layer input): dword s
+// of out[0] is (o0, o1) of sample s, of out[1] (o2, o3). q = max(rint(t), 0) is the ReLU (a
+// negative accumulator gives t <= 0), clamped to qmax (an integer, so as in requant4 clamping
+// after rounding is the same when rint(t) fits an int32, BOUNDED). 0 <= q <= 2047: the low
+// half of a dword holds q as int16, and the high half is zero before the shift.
+template <bool HALF, bool BOUNDED>
+inline void requant4_wide(const Vi acc[4], Vf deq, Vf inv, int qmax, Vi out[2]) {
+    const Vi zero = _mm256_setzero_si256(), qi = _mm256_set1_epi32(qmax);
+    const Vf qf = _mm256_set1_ps(static_cast<float>(qmax));
+    Vi q[4];
+    for (int k = 0; k < 4; ++k) {
+        Vf y = _mm256_mul_ps(_mm256_cvtepi32_ps(acc[k]), deq);
+        if (HALF) y = _mm256_cvtph_ps(_mm256_cvtps_ph(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
+        const Vf t = _mm256_mul_ps(y, inv);
+        q[k] = _mm256_max_epi32(_mm256_cvtps_epi32(BOUNDED ? t : _mm256_min_ps(t, qf)), zero);
+        if (BOUNDED) q[k] = _mm256_min_epi32(q[k], qi);
+    }
+    out[0] = _mm256_or_si256(q[0], _mm256_slli_epi32(q[1], 16));
+    out[1] = _mm256_or_si256(q[2], _mm256_slli_epi32(q[3], 16));
+}
+
 // Groups of 8 samples whose MLPs run together, every weight broadcast serving all of them: two
 // where 16 vector registers must hold the 4 x G accumulator chains and the G activation
 // words; with AVX-512's 32 registers, four from width 32 on (the 16 chains keep
@@ -477,12 +503,15 @@ template <int H>
 constexpr int groups_for() { return QTP_DOT == 2 && H >= 32 ? 4 : 2; }
 
 // A layer of H outputs over IN words per group (x[grp][w]), for G groups: layer 1 (PAIRS,
-// int16) or hidden.
+// int16) or hidden. Its outputs as the next layer's words y[grp][o4] (H/4 of them), or, WIDE
+// (the output layer's wide input), as int16 pairs y[grp][2 o4], y[grp][2 o4 + 1] (H/2 of them)
+// clamped to qmax.
 // bias: each output's accumulator start (VNNI layer 1's offset correction), or null for 0.
-template <int H, int IN, bool PAIRS, bool HALF, bool BOUNDED, int G>
-inline void layer(const int32_t* W, const Vi (*x)[16], Vi (*y)[16], float deq_s, float inv_s,
-                  const int32_t* bias = nullptr) {
+template <int H, int IN, bool PAIRS, bool HALF, bool BOUNDED, int G, bool WIDE = false, int YW = 16>
+inline void layer(const int32_t* W, const Vi (*x)[16], Vi (*y)[YW], float deq_s, float inv_s,
+                  const int32_t* bias = nullptr, int qmax = 127) {
     const Vf deq = _mm256_set1_ps(deq_s), inv = _mm256_set1_ps(inv_s);
+    static_assert(YW >= (WIDE ? H / 2 : H / 4), "room for the layer's output words");
     for (int o4 = 0; o4 < H / 4; ++o4) {
         Vi a[G][4];
         for (int grp = 0; grp < G; ++grp)
@@ -500,7 +529,16 @@ inline void layer(const int32_t* W, const Vi (*x)[16], Vi (*y)[16], float deq_s,
                 }
             }
         }
-        for (int grp = 0; grp < G; ++grp) _mm256_store_si256(&y[grp][o4], requant4<HALF, BOUNDED>(a[grp], deq, inv));
+        for (int grp = 0; grp < G; ++grp) {
+            if (WIDE) {
+                Vi w2[2];
+                requant4_wide<HALF, BOUNDED>(a[grp], deq, inv, qmax, w2);
+                _mm256_store_si256(&y[grp][2 * o4], w2[0]);
+                _mm256_store_si256(&y[grp][2 * o4 + 1], w2[1]);
+            } else {
+                _mm256_store_si256(&y[grp][o4], requant4<HALF, BOUNDED>(a[grp], deq, inv));
+            }
+        }
     }
 }
 
@@ -528,9 +566,10 @@ inline Vf decode_v(Vf y) {
     return y;
 }
 
-// The output layer: 3 outputs of G groups, decoded, stored as RGB of 8 G samples.
-template <int IN, int OUT_SPACE, int G>
-inline void output_layer(const int32_t* W, const Vi (*x)[16], float deq_s, float* rgb) {
+// The output layer: 3 outputs of G groups, decoded, stored as RGB of 8 G samples. IN words of
+// four uint8 activations (dot4), or, PAIRS, IN words of two int16 ones (dot2: the wide input).
+template <int IN, int OUT_SPACE, int G, bool PAIRS = false, int XW = 16>
+inline void output_layer(const int32_t* W, const Vi (*x)[XW], float deq_s, float* rgb) {
     Vi a[G][3];
     for (int grp = 0; grp < G; ++grp)
         for (int k = 0; k < 3; ++k) a[grp][k] = _mm256_setzero_si256();
@@ -541,7 +580,7 @@ inline void output_layer(const int32_t* W, const Vi (*x)[16], float deq_s, float
         for (int k = 0; k < 3; ++k) {
             const Vi wk = _mm256_set1_epi32(W[k * IN + g]);
             for (int grp = 0; grp < G; ++grp) {
-                a[grp][k] = dot4(a[grp][k], xs[grp], wk);
+                a[grp][k] = PAIRS ? dot2(a[grp][k], xs[grp], wk) : dot4(a[grp][k], xs[grp], wk);
                 pin(a[grp][k]);
             }
         }
@@ -640,6 +679,14 @@ void mlp_step(const FastModel& F, Vi (*x1)[16], float* rgb) {
     layer<H, kIn / 4, false, HALF, BOUNDED, G>(F.wl[0], x1, ya, m.deq[0], m.inv_s_in[1], F.b1);
 #endif
     layer<H, H / 4, false, HALF, BOUNDED, G>(F.wl[1], ya, yb, m.deq[1], m.inv_s_in[2]);
+    if (m.out_qmax > 127) {   // the wide output-layer input: int16 pairs
+        constexpr int XW = H / 2 > 16 ? H / 2 : 16;
+        alignas(32) Vi yw[G][XW];
+        layer<H, H / 4, false, HALF, BOUNDED, G, true, XW>(F.wl[2], yb, yw, m.deq[2], m.inv_s_in[3], nullptr,
+                                                           m.out_qmax);
+        output_layer<H / 2, OUT_SPACE, G, true, XW>(F.w4p, yw, m.deq[3], rgb);
+        return;
+    }
     layer<H, H / 4, false, HALF, BOUNDED, G>(F.wl[2], yb, ya, m.deq[2], m.inv_s_in[3]);
     output_layer<H / 4, OUT_SPACE, G>(F.wl[3], ya, m.deq[3], rgb);
 }

@@ -24,7 +24,8 @@ import yaml
 from .directions import GRID_PLACEMENTS, LIFTS
 from .errors import EXIT_CONFIG, UserError
 from .formats.export import FORMAT_VERSIONS
-from .reference import CHANNELS, DEQUANTS, EMULATORS, HIDDEN_WIDTHS, OUTPUT_SPACES, PACKINGS
+from .reference import (CHANNELS, DEQUANTS, EMULATORS, HIDDEN_WIDTHS, OUTPUT_INPUT_BITS, OUTPUT_SPACES,
+                        PACKINGS)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIG = REPO_ROOT / "config.yaml"
@@ -100,6 +101,7 @@ class TrainConfig:
     u_resolution: int = spec(lo=0, hi=8192)
     plane_init: float = spec(lo=0.0, hi=10.0)
     hidden: int = spec(choices=HIDDEN_WIDTHS)
+    output_input_bits: int = spec(choices=OUTPUT_INPUT_BITS)
     epochs: int = spec(lo=1, hi=100_000)
     samples_per_epoch: int = spec(lo=1)
     batch_size: int = spec(lo=1, hi=1 << 24)

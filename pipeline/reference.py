@@ -22,6 +22,7 @@ What lives here is a contract between stages, so no stage keeps its own copy:
   | requantize            | requantize            | requant_* (per ISA)              |
   | layer_int8            | layer_int8            | mlp_block_* (per ISA)            |
   | requantize_pack       | requantize_pack       | mlp_block_* (per ISA)            |
+  | layer_wide            | layer_wide            | output_layer (int16 pairs)       |
   | qtp_expm1             | qtp_expm1             | qtp_expm1, expm1_* (per ISA)     |
   | infer_sample          | infer_sample          | run_range                        |
   | qtp_sinpi             | qtp_sinpi             | qtp_sinpi                        |
@@ -46,6 +47,17 @@ WRAPS = {"h": False, "u": True, "d": False}
 HIDDEN_WIDTHS = (16, 32, 64)      # what the native and CUDA kernels are instantiated for
 N_LAYERS = 4
 QMAX = 127                        # narrow signed int8 [-127, 127]
+# The output layer's input may be wider (train.output_input_bits; model.json layers[-1].in_bits):
+# narrow signed b-bit integers [-(2^(b-1)-1), 2^(b-1)-1], held as int16. 12 bits at most, so that
+# every accumulator of a layer of up to 64 inputs stays below 2^24 (64·2047·127 < 2^24): exact in
+# int32 and in fp32 on every path. Every other layer input is int8.
+INPUT_BITS = 8
+OUTPUT_INPUT_BITS = (8, 9, 10, 11, 12)
+
+
+def qmax_of(bits: int) -> int:
+    """Largest magnitude of a narrow signed `bits`-bit integer: 2^(bits-1) - 1."""
+    return (1 << (int(bits) - 1)) - 1
 OUTPUT_SPACES = ("linear", "log1p", "sqrt")
 # The native code's number for each (QTP_OUTPUT_SPACE in quant_params.h, out_space in the kernels).
 OUT_SPACE_CODES = {"linear": 0, "log1p": 1, "sqrt": 2}
@@ -59,9 +71,10 @@ def layer_sizes(hidden: int, channels: int = CHANNELS) -> tuple[int, ...]:
     return (len(PLANES) * channels, hidden, hidden, hidden, 3)
 
 
-def acc_bound(fan_in: int) -> int:
-    """Largest |int32 accumulator| of a layer with fan_in int8 inputs: fan_in·127·127."""
-    return int(fan_in) * QMAX * QMAX
+def acc_bound(fan_in: int, in_bits: int = INPUT_BITS) -> int:
+    """Largest |int32 accumulator| of a layer with fan_in inputs of in_bits bits against int8
+    weights: fan_in·qmax·127 (fan_in·127·127 for int8 inputs)."""
+    return int(fan_in) * qmax_of(in_bits) * QMAX
 
 
 def texel_uv(resolution: int) -> np.ndarray:
@@ -317,11 +330,12 @@ def synth_fetch(plane_g: np.ndarray, lut: np.ndarray, offsets: np.ndarray, tile_
     return keep_finite(out, valid)
 
 
-def quantize(y: np.ndarray, inv_s: np.float32) -> np.ndarray:
-    """int(rint(clamp(y·inv_s, -127, 127))) as int32; a product that overflows to inf clamps."""
+def quantize(y: np.ndarray, inv_s: np.float32, qmax: int = QMAX) -> np.ndarray:
+    """int(rint(clamp(y·inv_s, -qmax, qmax))) as int32 (qmax 127: int8); a product that
+    overflows to inf clamps."""
     with np.errstate(over="ignore", invalid="ignore"):
         t = np.asarray(y, np.float32) * np.float32(inv_s)
-    t = np.minimum(np.maximum(t, np.float32(-QMAX)), np.float32(QMAX))
+    t = np.minimum(np.maximum(t, np.float32(-qmax)), np.float32(qmax))
     return np.rint(t).astype(np.int32)
 
 
@@ -342,14 +356,15 @@ def quantize_pack(f: np.ndarray, inv_s: np.float32) -> np.ndarray:
     return pack_int8x4(quantize(f, inv_s))
 
 
-def requantize(acc: np.ndarray, deq: np.float32, inv_s: np.float32, half: bool) -> np.ndarray:
+def requantize(acc: np.ndarray, deq: np.float32, inv_s: np.float32, half: bool,
+               qmax: int = QMAX) -> np.ndarray:
     """relu, dequantize (fp32, or rounded through half), requantize: y = float(max(acc, 0))·deq;
-    half: y = float(half_rn(y)); q = quantize(y, inv_s)."""
+    half: y = float(half_rn(y)); q = quantize(y, inv_s, qmax)."""
     y = np.maximum(acc, 0).astype(np.float32) * np.float32(deq)
     if half:
         with np.errstate(over="ignore"):
             y = y.astype(np.float16).astype(np.float32)
-    return quantize(y, inv_s)
+    return quantize(y, inv_s, qmax)
 
 
 def layer_int8(w_words: np.ndarray, in_words: np.ndarray) -> np.ndarray:
@@ -359,6 +374,13 @@ def layer_int8(w_words: np.ndarray, in_words: np.ndarray) -> np.ndarray:
     q = unpack_int8x4(in_words).astype(np.float32)
     w = unpack_int8x4(w_words).astype(np.float32)
     return (q @ w.T).astype(np.int32)
+
+
+def layer_wide(w: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """acc[n, o] = Σ_i q[n, i]·w[o, i] in int32 for inputs wider than int8 (w int8 [OUT, IN], q
+    integers [N, IN] of at most 12 bits). A float32 matmul, exact: every partial sum is an
+    integer of magnitude <= IN·2047·127 < 2^24 for IN <= 64."""
+    return (np.asarray(q, np.float32) @ np.asarray(w, np.float32).T).astype(np.int32)
 
 
 def requantize_pack(acc: np.ndarray, deq: np.float32, inv_s: np.float32, half: bool) -> np.ndarray:
@@ -402,12 +424,22 @@ def mlp_from_features(model, f: np.ndarray, dequant: str = "fp32") -> np.ndarray
     f = np.asarray(f, np.float32)
     q = quantize_pack(np.where(is_finite(f), f, np.float32(0)), model.inv_s_in[0])
     last = len(model.weights) - 1
+    out_bits = output_input_bits(model)
     for l, w in enumerate(model.weights):
-        acc = layer_int8(pack_int8x4(w), q)
+        acc = layer_wide(w, q) if l == last and out_bits > INPUT_BITS else layer_int8(pack_int8x4(w), q)
         if l == last:
             rgb = np.maximum(acc, 0).astype(np.float32) * np.float32(model.deq[l])
             return decode(rgb, model.output_space)
-        q = requantize_pack(acc, model.deq[l], model.inv_s_in[l + 1], half)
+        if l + 1 == last and out_bits > INPUT_BITS:
+            q = requantize(acc, model.deq[l], model.inv_s_in[l + 1], half, qmax_of(out_bits))
+        else:
+            q = requantize_pack(acc, model.deq[l], model.inv_s_in[l + 1], half)
+
+
+def output_input_bits(model) -> int:
+    """The bits of the output layer's input (8 unless the export says otherwise)."""
+    bits = getattr(model, "in_bits", None)
+    return int(bits[-1]) if bits else INPUT_BITS
 
 
 def infer_sample(model, uv, h2, d2, dequant: str = "fp32", synthesis=None) -> np.ndarray:

@@ -272,12 +272,15 @@ def test_dry_run_reads_synthesis_tables(binary, export, tmp_path):
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout)
     syn = emu.load(export).model.model_json["synthesis"]
-    assert info["format_version"] == 2 and info["synthesis"] is True
+    assert info["format_version"] == 3 and info["synthesis"] is True and info["out_qmax"] == 127
     assert info["synthesis_tables"] == {"lut_size": syn["lut_size"], "offsets": syn["n_offsets"],
                                         "tile_scale_bits": syn["tile_scale_hex"]}
     v1 = random_export(tmp_path / "v1", seed=2, resolution=16, hd_resolution=8, format_version=1)
     r = _run(binary, "--export", v1, "--dry-run", "--synthesis")
     assert r.returncode == 2 and "format-2" in r.stderr
+    wide = random_export(tmp_path / "wide", seed=2, resolution=16, hd_resolution=8, output_input_bits=11)
+    r = _run(binary, "--export", wide, "--dry-run")
+    assert r.returncode == 0 and json.loads(r.stdout)["out_qmax"] == 1023, r.stderr
 
 
 @pytest.mark.skipif(kernel.gpu_available(), reason="a GPU is present: gpu_check.sh runs for real there")
@@ -287,17 +290,18 @@ def test_gpu_check_says_no_gpu(tmp_path, capsys):
     assert "no NVIDIA GPU" in capsys.readouterr().err and not (tmp_path / "g.json").exists()
 
 
-def _host_cases(binary, tmp_path, hidden, which, n=1 << 14, spaces=("linear", "log1p", "sqrt")):
+def _host_cases(binary, tmp_path, hidden, which, n=1 << 14, spaces=("linear", "log1p", "sqrt"), bits=8):
     """Every output space, packing (and directions), dequant and synthesis on/off through
-    `qtp_infer --host --kernel which`: the cases whose bytes differ from the emulator's."""
+    `qtp_infer --host --kernel which`: the cases whose bytes differ from the emulator's (bits:
+    the output layer's input)."""
     from pipeline.reference import layer_sizes
 
     uv, h2, d2 = _edge_inputs(n, seed=hidden)
     dirs = _edge_directions(seed=hidden, n=n)
     bad = []
     for space in spaces:
-        exp = random_export(tmp_path / space, seed=hidden, resolution=16, hd_resolution=8,
-                            output_space=space, sizes=layer_sizes(hidden))
+        exp = random_export(tmp_path / f"{space}_{bits}", seed=hidden + bits, resolution=16, hd_resolution=8,
+                            output_space=space, sizes=layer_sizes(hidden), output_input_bits=bits)
         ems = {False: emu.load(exp), True: emu.load(exp, synthesis=True)}
         cases = [(p, kernel.pack_inputs(uv, h2, d2, p)) for p in kernel.PACKINGS]
         cases.append(("dirs", kernel.pack_directions(*dirs)))
@@ -337,6 +341,16 @@ def test_host_compiled_kernel_path_equals_emulator(binary, tmp_path, hidden, whi
     time, the lanes' fragments gathered and stored by the kernel's functions, the warp's mma.sync
     by a host model written from the PTX ISA's fragment table."""
     assert _host_cases(binary, tmp_path, hidden, which, n=HOST_SAMPLES) == []
+
+
+@needs_nvcc
+@pytest.mark.parametrize("which", kernel.KERNELS)
+@pytest.mark.parametrize("hidden", (16, 32, 64))
+def test_host_kernel_wide_output_input(binary, tmp_path, hidden, which):
+    """The same comparison for a model whose output layer takes a 12-bit input (format 3,
+    in_bits 12): the dp4a kernel's layer_wide and the mma kernel's int16 rows and per-lane output
+    layer give the emulator's bytes; 2¹² + 5 samples a case."""
+    assert _host_cases(binary, tmp_path, hidden, which, n=(1 << 12) + 5, bits=12) == []
 
 
 @needs_nvcc

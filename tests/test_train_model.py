@@ -55,6 +55,20 @@ def test_narrow_range_activation_quantizer():
     assert ident.act_quant.is_narrow_range
 
 
+def test_wide_output_input_quantizer():
+    """The output layer's 12-bit input quantizer: narrow range [-2047, 2047], the other layers
+    int8; the model's fp32 mode clamps the output layer's input to ±2047 steps."""
+    m = TriplePlaneModel(16, 8, quant="int8", seed=1, output_input_bits=12)
+    assert m.qmaxes == (127, 127, 127, 2047)
+    m.eval()
+    x = torch.linspace(-1e6, 1e6, 40001).reshape(-1, 1)
+    for ident, qmax in zip(m.idents, m.qmaxes):
+        q = ident.act_quant(x).int()
+        assert int(q.min()) == -qmax and int(q.max()) == qmax
+    with pytest.raises(ValueError, match="output_input_bits"):
+        TriplePlaneModel(16, 8, quant="int8", output_input_bits=13)
+
+
 @pytest.mark.parametrize("steps", [3, 301])   # statistics phase, then learned parameter
 @pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize("relu", [False, True])
@@ -160,13 +174,14 @@ def _grads_close(got, ref, name, flips: bool = False):
     assert cos > (0.9999 if flips else 0.99999) or top == 0, f"{name}: cosine {cos}"
 
 
-def test_fused_and_brevitas_loops_give_same_step(native):
+@pytest.mark.parametrize("bits", [8, 12])   # the output layer's input: int8, or 12-bit
+def test_fused_and_brevitas_loops_give_same_step(native, bits):
     """Statistics phase: the fused loop (torch ops, or the native step plus the scales'
     gradient through the percentile) against Brevitas's modules on the same features; loss
     equal to float rounding, gradients too, the statistics buffers equal."""
     torch.manual_seed(0)
-    a = TriplePlaneModel(16, 8, quant="int8", seed=5)
-    b = TriplePlaneModel(16, 8, quant="int8", seed=5)      # same seed: same initial weights
+    a = TriplePlaneModel(16, 8, quant="int8", seed=5, output_input_bits=bits)
+    b = TriplePlaneModel(16, 8, quant="int8", seed=5, output_input_bits=bits)   # same initial weights
     b.use_fast_stats(True)
     FUSED.ensure(True)
     g = torch.Generator().manual_seed(6)
@@ -242,15 +257,17 @@ def test_lr_schedule_restarts():
 _BREVITAS_PAST_STATISTICS: dict = {}
 
 
-def _past_statistics(seed: int = 5, n: int = 16):
-    """Two identical int8 models (a: Brevitas modules, b: fused loop) after Brevitas's 300
-    statistics steps. Brevitas's model does not depend on the fused loop's torch-ops or native
-    path, so its 300 steps run once per session and each call gets a deep copy."""
+def _past_statistics(seed: int = 5, n: int = 16, bits: int = 8):
+    """Two identical int8 models (a: Brevitas modules, b: fused loop; the output layer's input
+    of `bits` bits) after Brevitas's 300 statistics steps. Brevitas's model does not depend on
+    the fused loop's torch-ops or native path, so its 300 steps run once per session and each
+    call gets a deep copy."""
     import copy
 
-    cached = _BREVITAS_PAST_STATISTICS.get((seed, n))
-    a = copy.deepcopy(cached) if cached is not None else TriplePlaneModel(n, 8, quant="int8", seed=seed)
-    b = TriplePlaneModel(n, 8, quant="int8", seed=seed)
+    cached = _BREVITAS_PAST_STATISTICS.get((seed, n, bits))
+    a = copy.deepcopy(cached) if cached is not None else \
+        TriplePlaneModel(n, 8, quant="int8", seed=seed, output_input_bits=bits)
+    b = TriplePlaneModel(n, 8, quant="int8", seed=seed, output_input_bits=bits)
     b.use_fast_stats(True)
     FUSED.ensure(True)
     g = torch.Generator().manual_seed(8)
@@ -261,18 +278,20 @@ def _past_statistics(seed: int = 5, n: int = 16):
                 a(uv, hs, ds, mode="brevitas", sampler="gather")
             b(uv, hs, ds, mode="fused")
     if cached is None:
-        _BREVITAS_PAST_STATISTICS[(seed, n)] = copy.deepcopy(a)
+        _BREVITAS_PAST_STATISTICS[(seed, n, bits)] = copy.deepcopy(a)
     for m in (a, b):
         for ident in m.idents:
             assert ident.act_quant.fused_activation_quant_proxy.tensor_quant.scaling_impl.counter == 300
     return a, b, g
 
 
-def test_fused_loop_after_statistics_phase_matches_brevitas(native):
+@pytest.mark.parametrize("bits", [8, 12])
+def test_fused_loop_after_statistics_phase_matches_brevitas(native, bits):
     """Past the statistics steps the fused loop is one autograd node (torch ops) or one native
     call (MLP, loss and gradients): forward values bit-identical to Brevitas's modules (torch
-    node), loss and gradients to float rounding (both)."""
-    a, b, g = _past_statistics()
+    node), loss and gradients to float rounding (both); with an int8 or a 12-bit output-layer
+    input."""
+    a, b, g = _past_statistics(bits=bits)
     uv, hs, ds = (torch.rand(4096, 2, generator=g) for _ in range(3))
     y = torch.rand(4096, 3, generator=g)
     for step in range(2):
@@ -296,8 +315,9 @@ def _dyadic(g, shape, lo, hi, scale):
     return torch.randint(lo, hi + 1, shape, generator=g).float() * scale
 
 
+@pytest.mark.parametrize("out_qmax", [127, 2047])   # the output layer's input: int8 or 12-bit
 @pytest.mark.parametrize("hidden", HIDDEN_WIDTHS)
-def test_native_mlp_step_matches_torch_node(hidden):
+def test_native_mlp_step_matches_torch_node(hidden, out_qmax):
     """The native step against the torch node, on inputs where every forward value is exact
     in float32 whatever the summation order (features, weights and scales are small dyadic
     numbers): the quantized values, ReLU and clamp masks are then the same, so loss and
@@ -314,7 +334,9 @@ def test_native_mlp_step_matches_torch_node(hidden):
         h = hidden
         w = [_dyadic(g, shape, -8, 8, 2.0 ** -5) for shape in ((h, 24), (h, h), (h, h))]
         w.append(_dyadic(g, (3, h), -2, 8, 2.0 ** -5))
-        s = [torch.tensor(v) for v in (2.0 ** -6, 2.0 ** -5, 2.0 ** -4, 2.0 ** -4)]
+        # The last scale puts the output layer's input past its clamp (127 or 2047 steps).
+        s = [torch.tensor(v) for v in (2.0 ** -6, 2.0 ** -5, 2.0 ** -4, 2.0 ** (-9 if out_qmax == 127 else -13))]
+        qm = (127, 127, 127, out_qmax)
         leaves = [f, *[x.requires_grad_() for x in w], *[x.requires_grad_() for x in s]]
 
         def grads(fn):
@@ -324,9 +346,16 @@ def test_native_mlp_step_matches_torch_node(hidden):
             loss.backward()
             return float(loss), [t.grad.clone() for t in leaves]
 
-        lt, gt = grads(lambda: (quant_mlp(f, s, w) - y).abs().mean())
-        ln, gn = grads(lambda: quant_mlp_l1(f, y, s, w))
-        ln2, gn2 = grads(lambda: quant_mlp_l1(f, y, s, w))
+        lt, gt = grads(lambda: (quant_mlp(f, s, w, qm) - y).abs().mean())
+        ln, gn = grads(lambda: quant_mlp_l1(f, y, s, w, 0, out_qmax))
+        ln2, gn2 = grads(lambda: quant_mlp_l1(f, y, s, w, 0, out_qmax))
+        if b > 1:   # the clamp of the output layer's input is reached, and not everywhere
+            with torch.no_grad():
+                x = f
+                for l in range(3):
+                    x = torch.relu(fake_quant(x, s[l], relu=False) @ w[l].t())
+                z = x / s[3]
+            assert 0 < float((z > out_qmax + 0.5).float().mean()) < 0.5
         assert ln == ln2 and all(torch.equal(x, z) for x, z in zip(gn, gn2))   # deterministic
         assert abs(lt - ln) <= 1e-6 * abs(lt)
         for k, (x, z) in enumerate(zip(gt, gn)):

@@ -182,12 +182,12 @@ def test_tampered_export_refused(smoke, tmp_path):
                 load(d)
         else:
             original = (d / "model.json").read_text()
-            assert '"format_version": 2' in original
-            (d / "model.json").write_text(original.replace('"format_version": 2', '"format_version": 7'))
+            assert '"format_version": 3' in original
+            (d / "model.json").write_text(original.replace('"format_version": 3', '"format_version": 7'))
             with pytest.raises(ExportError, match="model.json.*format_version"):
                 load(d)
-            # A format-2 folder relabelled as format 1 lists files that format 1 does not have.
-            (d / "model.json").write_text(original.replace('"format_version": 2', '"format_version": 1'))
+            # A format-3 folder relabelled as format 1 lists files that format 1 does not have.
+            (d / "model.json").write_text(original.replace('"format_version": 3', '"format_version": 1'))
             with pytest.raises(ExportError, match="model.json.*files lists"):
                 load(d)
 

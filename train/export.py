@@ -11,6 +11,7 @@ import numpy as np
 from pipeline.config import section_hash
 from pipeline.stage import Stage, StageContext, StageError, stage_main
 
+from pipeline.reference import INPUT_BITS
 from pipeline.formats.export import FORMAT_VERSION, ExportError, write_export
 from pipeline.formats.export import load
 from .files import MODEL_FILE
@@ -56,7 +57,8 @@ def _arrays(model) -> dict:
     if not np.array_equal(np.array(s_w, np.float32), s_w2):
         raise ExportError("export: weight scales changed between reads")
     plane_u, plane_h, plane_d = model.planes_numpy()
-    return {"weights": weights, "s_in": s_in, "s_w": np.array(s_w, np.float32),
+    in_bits = [INPUT_BITS] * (len(weights) - 1) + [model.output_input_bits]
+    return {"weights": weights, "s_in": s_in, "s_w": np.array(s_w, np.float32), "in_bits": in_bits,
             "plane_u": plane_u, "plane_h": plane_h, "plane_d": plane_d}
 
 
@@ -72,7 +74,7 @@ def export_model(model: TriplePlaneModel, meta: dict, folder,
         c = synthesis_cfg
         syn = prepare(a["plane_u"], c.tile_scale, c.curve, c.seed, c.n_offsets, c.lut_size)
     write_export(folder, a["weights"], a["s_in"], a["s_w"], a["plane_u"], a["plane_h"],
-                 a["plane_d"], meta, format_version, syn, height=height)
+                 a["plane_d"], meta, format_version, syn, height=height, in_bits=a["in_bits"])
 
 
 def height_map(ctx: StageContext) -> Path:

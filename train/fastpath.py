@@ -27,30 +27,32 @@ from pipeline.reference import HIDDEN_WIDTHS, QMAX, layer_sizes
 
 # --------------------------------------------------------------------------------------------
 # Fused fake quantization (the fast training path). Numerically the op Brevitas's IntQuant
-# performs: q = clamp(round_half_even(x / s), -127, 127); y = q·s; gradients as Brevitas's
-# graph gives them (round is straight-through, the clamp passes gradient where |round| <= 127):
-#   dL/dx = g·[|r| <= 127]     dL/ds = Σ g·(q − [|r| <= 127]·x/s)
+# performs: q = clamp(round_half_even(x / s), -Q, Q); y = q·s; gradients as Brevitas's graph
+# gives them (round is straight-through, the clamp passes gradient where |round| <= Q):
+#   dL/dx = g·[|r| <= Q]     dL/ds = Σ g·(q − [|r| <= Q]·x/s)
+# Q = 127 (int8), or qmax_of(train.output_input_bits) for the output layer's input.
 # The scale s itself comes from the Brevitas quantizer (statistics phase or learned parameter),
 # so its own gradient path (percentile or parameter) is Brevitas's.
 # --------------------------------------------------------------------------------------------
 
-def _fq_forward_math(x: torch.Tensor, s: torch.Tensor, relu: bool):
-    """y = Brevitas fake-quant of x (of relu(x) when relu): clamp(round(x/s), -127, 127)·s."""
+def _fq_forward_math(x: torch.Tensor, s: torch.Tensor, relu: bool, qmax: int = QMAX):
+    """y = Brevitas fake-quant of x (of relu(x) when relu): clamp(round(x/s), -qmax, qmax)·s."""
     if relu:
         x = torch.relu(x)
-    return torch.round(x / s).clamp(-QMAX, QMAX) * s
+    return torch.round(x / s).clamp(-qmax, qmax) * s
 
 
-def _fq_backward_math(g: torch.Tensor, x: torch.Tensor, s: torch.Tensor, relu: bool):
+def _fq_backward_math(g: torch.Tensor, x: torch.Tensor, s: torch.Tensor, relu: bool,
+                      qmax: int = QMAX):
     """Recomputes z = x/s from the saved input (cheaper in memory traffic than saving masks):
-    inside = [|round(z)| <= 127] exactly when |z| < 127.5 (the tie ±127.5 rounds to even ±128);
-    dL/dx = g·inside (·[x > 0] when relu), dL/ds = Σ g·(q − inside·z)."""
+    inside = [|round(z)| <= qmax] exactly when |z| < qmax + 0.5 (the tie rounds to the even
+    qmax + 1, qmax being odd); dL/dx = g·inside (·[x > 0] when relu), dL/ds = Σ g·(q − inside·z)."""
     if relu:
         pos = x > 0
         x = torch.relu(x)
     z = x / s
-    q = torch.round(z).clamp(-QMAX, QMAX)
-    inside = z.abs() < QMAX + 0.5
+    q = torch.round(z).clamp(-qmax, qmax)
+    inside = z.abs() < qmax + 0.5
     gx = torch.where(inside & pos if relu else inside, g, 0.0)
     gs = (g * torch.where(inside, q - z, q)).sum()
     return gx, gs
@@ -120,21 +122,22 @@ FUSED = _FusedKernels()
 
 class _FakeQuant(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, x, s, relu):
+    def forward(ctx, x, s, relu, qmax):
         ctx.save_for_backward(x, s)
-        ctx.relu = relu
-        return FUSED.call("forward", x, s, relu)
+        ctx.relu, ctx.qmax = relu, qmax
+        return FUSED.call("forward", x, s, relu, qmax)
 
     @staticmethod
     def backward(ctx, g):
         x, s = ctx.saved_tensors
-        gx, gs = FUSED.call("backward", g.contiguous(), x, s, ctx.relu)
-        return gx, gs.reshape(s.shape), None
+        gx, gs = FUSED.call("backward", g.contiguous(), x, s, ctx.relu, ctx.qmax)
+        return gx, gs.reshape(s.shape), None, None
 
 
-def fake_quant(x: torch.Tensor, s: torch.Tensor, relu: bool = False) -> torch.Tensor:
-    """Brevitas's fake quantization of x (or of relu(x), fused) with the scale s."""
-    return _FakeQuant.apply(x, s, relu)
+def fake_quant(x: torch.Tensor, s: torch.Tensor, relu: bool = False, qmax: int = QMAX) -> torch.Tensor:
+    """Brevitas's fake quantization of x (or of relu(x), fused) with the scale s, clamped to
+    ±qmax steps."""
+    return _FakeQuant.apply(x, s, relu, int(qmax))
 
 
 class FastAbsPercentile(nn.Module):
@@ -272,7 +275,8 @@ class _NativeTrain:
             lib.qtp_train_fetch_backward.restype = None
             lib.qtp_train_blend_targets.argtypes = [P, I64, P, P, P, I32, P, P, I64, P]
             lib.qtp_train_blend_targets.restype = None
-            lib.qtp_train_mlp_l1_step.argtypes = [P, P, I64, P, P, P, P, P, P, I32, I32, I32]
+            lib.qtp_train_mlp_l1_step.argtypes = [P, P, I64, P, P, P, P, P, P, I32, I32, I32,
+                                                  ctypes.c_float]
             lib.qtp_train_mlp_l1_step.restype = I32
             lib.qtp_train_layer_forward.argtypes = [P, I64, I32, I32, ctypes.c_float, P, P, I32, P, P,
                                                     I32]
@@ -355,17 +359,17 @@ def sample_planes(plane_h, plane_u, plane_d, hs, uv, ds) -> torch.Tensor:
 
 class _QuantMLP(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, f, *scales_and_weights):
+    def forward(ctx, f, qmaxes, *scales_and_weights):
         n = len(scales_and_weights) // 2
         scales, weights = scales_and_weights[:n], scales_and_weights[n:]
         xs, xqs = [], []
         x = f
         for l in range(n):
-            xq = FUSED.call("forward", x, scales[l], l > 0)
+            xq = FUSED.call("forward", x, scales[l], l > 0, qmaxes[l])
             xs.append(x)
             xqs.append(xq)
             x = torch.mm(xq, weights[l].t())
-        ctx.n = n
+        ctx.n, ctx.qmaxes = n, qmaxes
         ctx.save_for_backward(x, *xs, *xqs, *scales, *weights)
         return torch.relu(x)
 
@@ -380,15 +384,21 @@ class _QuantMLP(torch.autograd.Function):
         for l in reversed(range(n)):
             gw[l] = torch.mm(g.t(), xqs[l])
             gxq = torch.mm(g, weights[l])
-            g, gsl = FUSED.call("backward", gxq, xs[l], scales[l], l > 0)
+            g, gsl = FUSED.call("backward", gxq, xs[l], scales[l], l > 0, ctx.qmaxes[l])
             gs[l] = gsl.reshape(scales[l].shape)
-        return (g, *gs, *gw)
+        return (g, None, *gs, *gw)
 
 
-def quant_mlp(f: torch.Tensor, scales, weights) -> torch.Tensor:
-    """relu(fq(...relu(fq(f, s_0)·W_0ᵀ)...)·W_{n-1}ᵀ) with scales s_l (0-dim) and quantized
-    weights W_l [out, in]; one autograd node."""
-    return _QuantMLP.apply(f, *scales, *weights)
+def layer_qmaxes(n_layers: int, out_qmax: int = QMAX) -> tuple:
+    """Each layer input's clamp: 127 for all but the output layer's (out_qmax)."""
+    return (QMAX,) * (n_layers - 1) + (int(out_qmax),)
+
+
+def quant_mlp(f: torch.Tensor, scales, weights, qmaxes=None) -> torch.Tensor:
+    """relu(fq(...relu(fq(f, s_0)·W_0ᵀ)...)·W_{n-1}ᵀ) with scales s_l (0-dim), quantized
+    weights W_l [out, in] and clamps qmaxes[l] (None: all 127); one autograd node."""
+    qmaxes = tuple(int(q) for q in qmaxes) if qmaxes is not None else layer_qmaxes(len(scales))
+    return _QuantMLP.apply(f, qmaxes, *scales, *weights)
 
 
 # --------------------------------------------------------------------------------------------
@@ -443,9 +453,11 @@ def loss_of(d: torch.Tensor, loss_space: int) -> torch.Tensor:
     return (d * d).mean() if int(loss_space) & SQUARED else d.abs().mean()
 
 
-def native_mlp_l1_raw(f: torch.Tensor, target: torch.Tensor, scales, weights, loss_space: int = 0):
+def native_mlp_l1_raw(f: torch.Tensor, target: torch.Tensor, scales, weights, loss_space: int = 0,
+                      out_qmax: int = QMAX):
     """One native call, nothing attached to autograd: (mean loss, dL/df [B,24], [dL/dW_l],
-    [dL/ds_l] as floats) with the scales taken as given numbers."""
+    [dL/ds_l] as floats) with the scales taken as given numbers; out_qmax: the output layer's
+    input clamp."""
     f, target = _f32c(f.detach()), _f32c(target.detach())
     b = f.shape[0]
     w = torch.cat([_f32c(x.detach()).reshape(-1) for x in weights])
@@ -457,10 +469,10 @@ def native_mlp_l1_raw(f: torch.Tensor, target: torch.Tensor, scales, weights, lo
     rc = NATIVE.lib.qtp_train_mlp_l1_step(f.data_ptr(), target.data_ptr(), b, w.data_ptr(),
                                           s.data_ptr(), loss.data_ptr(), gf.data_ptr(),
                                           gw.data_ptr(), gs.data_ptr(), weights[0].shape[0],
-                                          int(loss_space), NATIVE.threads)
+                                          int(loss_space), NATIVE.threads, float(out_qmax))
     if rc != 0:
-        raise ValueError(f"native MLP step: hidden width {weights[0].shape[0]} or loss space "
-                         f"{loss_space} is not compiled")
+        raise ValueError(f"native MLP step: hidden width {weights[0].shape[0]}, loss space "
+                         f"{loss_space} or output-input clamp {out_qmax} is not compiled")
     out_w, off = [], 0
     for x in weights:
         out_w.append(gw[off:off + x.numel()].view(x.shape))
@@ -486,10 +498,10 @@ class Precomputed(torch.autograd.Function):
 
 
 def quant_mlp_l1(f: torch.Tensor, target: torch.Tensor, scales, weights,
-                 loss_space: int = 0) -> torch.Tensor:
-    """mean |quant_mlp(f, scales, weights) - target| as one native call (see
-    native_mlp_available), with gradients for f, the scales and the weights."""
-    loss, gf, gw, gs = native_mlp_l1_raw(f, target, scales, weights, loss_space)
+                 loss_space: int = 0, out_qmax: int = QMAX) -> torch.Tensor:
+    """mean |quant_mlp(f, scales, weights, layer_qmaxes(n, out_qmax)) - target| as one native
+    call (see native_mlp_available), with gradients for f, the scales and the weights."""
+    loss, gf, gw, gs = native_mlp_l1_raw(f, target, scales, weights, loss_space, out_qmax)
     g_s = [torch.tensor(g, dtype=x.dtype).reshape(x.shape) for g, x in zip(gs, scales)]
     return Precomputed.apply(loss, (gf, *g_s, *gw), f, *scales, *weights)
 

@@ -16,10 +16,10 @@ from brevitas.nn import QuantIdentity, QuantLinear
 from brevitas.quant import Int8ActPerTensorFloat, Int8WeightPerTensorFloat
 from pipeline.config import QUANTS
 from pipeline.io import atomic_write
-from pipeline.reference import layer_sizes
+from pipeline.reference import INPUT_BITS, OUTPUT_INPUT_BITS, layer_sizes, qmax_of
 
 from .fastpath import (FUSED, NATIVE, QMAX, FastAbsPercentile, Precomputed,  # noqa: F401
-                       fake_quant, loss_map, loss_of, native_layer_forward, native_mlp_available,
+                       fake_quant, layer_qmaxes, loss_map, loss_of, native_layer_forward, native_mlp_available,
                        native_mlp_l1_raw, propagate_row, quant_mlp, quant_mlp_l1, sample_planes)
 
 
@@ -29,6 +29,16 @@ class Int8NarrowActPerTensorFloat(Int8ActPerTensorFloat):
     Scale: learned fp parameter initialised from the 99.999th percentile of |x| over the
     first 300 training steps (Brevitas's collect_stats_steps)."""
     narrow_range = True
+
+
+def narrow_act_quant(bits: int):
+    """The activation quantizer of a `bits`-bit layer input: Int8NarrowActPerTensorFloat, or the
+    same with a wider integer (the output layer's input, train.output_input_bits): narrow range
+    [-(2^(bits-1)-1), 2^(bits-1)-1], the scale initialised from the same percentile over that
+    many steps."""
+    if bits == INPUT_BITS:
+        return Int8NarrowActPerTensorFloat
+    return type(f"Int{bits}NarrowActPerTensorFloat", (Int8NarrowActPerTensorFloat,), {"bit_width": int(bits)})
 
 
 class Int8NarrowWeightPerTensorFloat(Int8WeightPerTensorFloat):
@@ -85,15 +95,21 @@ def act_scale(ident: QuantIdentity, x: torch.Tensor) -> torch.Tensor:
 
 class TriplePlaneModel(nn.Module):
     """Feature planes U [C,R,R], H and D [C,N,N] + MLP 3C→hidden→hidden→hidden→3.
-    quant='int8': QuantIdentity (narrow int8) before each QuantLinear (narrow int8 weights, no
-    bias); quant='none': the same layers as plain nn.Linear in fp32."""
+    quant='int8': QuantIdentity (narrow int8; the output layer's of output_input_bits bits)
+    before each QuantLinear (narrow int8 weights, no bias); quant='none': the same layers as
+    plain nn.Linear in fp32."""
 
     def __init__(self, resolution: int, hd_resolution: int = 50, channels: int = 8,
-                 hidden: int = 32, quant: str = "int8", seed: int = 0, plane_init: float = 0.01):
+                 hidden: int = 32, quant: str = "int8", seed: int = 0, plane_init: float = 0.01,
+                 output_input_bits: int = INPUT_BITS):
         super().__init__()
         if quant not in QUANTS:
             raise ValueError(f"train.quant: {quant!r} is not one of {', '.join(QUANTS)}")
+        if output_input_bits not in OUTPUT_INPUT_BITS:
+            raise ValueError(f"train.output_input_bits: {output_input_bits!r} is not one of "
+                             f"{', '.join(map(str, OUTPUT_INPUT_BITS))}")
         self.quant = quant
+        self.output_input_bits = int(output_input_bits)
         self.channels = channels
         gen = torch.Generator().manual_seed(int(seed))
         # Small random features break the symmetry between channels; the MLP learns the scale.
@@ -104,10 +120,13 @@ class TriplePlaneModel(nn.Module):
         self.plane_d = nn.Parameter(torch.randn(channels, hd_resolution, hd_resolution, generator=gen) * init)
         sizes = list(layer_sizes(hidden, channels))
         self.sizes = sizes
+        # Each layer input's clamp in steps: 127, the output layer's qmax_of(output_input_bits).
+        self.qmaxes = layer_qmaxes(len(sizes) - 1, qmax_of(output_input_bits))
         linears, idents = [], []
         for l, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:])):
             if quant == "int8":
-                idents.append(QuantIdentity(act_quant=Int8NarrowActPerTensorFloat,
+                bits = output_input_bits if l == len(sizes) - 2 else INPUT_BITS
+                idents.append(QuantIdentity(act_quant=narrow_act_quant(bits),
                                             return_quant_tensor=False))
                 lin = QuantLinear(fan_in, fan_out, bias=False,
                                   weight_quant=Int8NarrowWeightPerTensorFloat,
@@ -159,7 +178,7 @@ class TriplePlaneModel(nn.Module):
         """mode: 'brevitas' (Brevitas modules as they are), 'fused' (Brevitas scales, fused
         fake-quant op; one autograd node for the whole MLP once the scales are learned),
         'fp32' (same weights, nothing rounded: once the activation scales are learned each
-        layer's input keeps its quantizer's clamp to ±127 steps, which a QAT network may rely
+        layer's input keeps its quantizer's clamp to ±qmax steps, which a QAT network may rely
         on, a unit saturating on purpose; before that, and for quant='none', no clamp)."""
         x = f
         if self.quant == "none" or mode == "fp32":
@@ -167,7 +186,7 @@ class TriplePlaneModel(nn.Module):
             scales = [act_scale(ident, f) for ident in self.idents] if clamp else None
             for l, lin in enumerate(self.linears):
                 if clamp:
-                    lim = 127.0 * scales[l].reshape(())
+                    lim = float(self.qmaxes[l]) * scales[l].reshape(())
                     x = torch.clamp(x, -lim, lim)
                 x = torch.relu(F.linear(x, lin.weight))
             return x
@@ -184,17 +203,17 @@ class TriplePlaneModel(nn.Module):
             # The scales do not depend on x here (Brevitas's learned parameter), so act_scale
             # may be called before the layers run.
             scales = [act_scale(ident, f) for ident in self.idents]
-            return quant_mlp(f, scales, weights)
+            return quant_mlp(f, scales, weights, self.qmaxes)
         pre = False   # x holds the previous layer's accumulator, ReLU not yet applied
-        for ident, w in zip(self.idents, weights):
+        for ident, w, qmax in zip(self.idents, weights, self.qmaxes):
             sc = act_tensor_quant(ident).scaling_impl
             if pre and (not sc.training or sc.counter >= sc.collect_stats_steps):
                 # Learned scale: the quantizer never reads x, so the ReLU fuses into it.
-                x = fake_quant(x, act_scale(ident, x), relu=True)
+                x = fake_quant(x, act_scale(ident, x), relu=True, qmax=qmax)
             else:
                 if pre:
                     x = torch.relu(x)   # statistics phase: Brevitas's percentile reads x
-                x = fake_quant(x, act_scale(ident, x))
+                x = fake_quant(x, act_scale(ident, x), qmax=qmax)
             x = F.linear(x, w)
             pre = True
         return torch.relu(x)
@@ -217,7 +236,7 @@ class TriplePlaneModel(nn.Module):
                 if not learned:
                     return self._statistics_phase_l1(f, target, weights, loss_space)
                 scales = [act_scale(ident, f) for ident in self.idents]
-                return quant_mlp_l1(f, target, scales, weights, loss_space)
+                return quant_mlp_l1(f, target, scales, weights, loss_space, self.qmaxes[-1])
         return loss_of(loss_map(self.forward(uv, hs, ds, mode, sampler), loss_space) - target,
                        loss_space)
 
@@ -258,7 +277,7 @@ class TriplePlaneModel(nn.Module):
                 m = fast.rank_from_top(x.shape[0] * wd[l].shape[0])
                 x, value, index = native_layer_forward(x, float(sd), wd[l], l > 0, m)
                 provided = (value, index)
-        loss, gf, gw, gs = native_mlp_l1_raw(f, target, scales, wd, loss_space)
+        loss, gf, gw, gs = native_mlp_l1_raw(f, target, scales, wd, loss_space, self.qmaxes[-1])
         for l in reversed(range(n_layers)):
             s, leaf, flat = caps[l]
             d_stat, = torch.autograd.grad(s, leaf, torch.full_like(s, gs[l]))
@@ -407,7 +426,8 @@ def save_trained(path, model: TriplePlaneModel, meta: dict) -> None:
     payload = {"format": MODEL_FORMAT, "version": MODEL_VERSION,
                "arch": {"resolution": int(model.plane_u.shape[-1]),
                         "hd_resolution": int(model.plane_h.shape[-1]),
-                        "channels": model.channels, "hidden": model.sizes[1], "quant": model.quant},
+                        "channels": model.channels, "hidden": model.sizes[1], "quant": model.quant,
+                        "output_input_bits": model.output_input_bits},
                "state_dict": model.state_dict(), "quantizers": quantizer_state(model),
                "meta": dict(meta)}
     save_torch_atomic(path, payload)
@@ -429,7 +449,8 @@ def load_model_file(path) -> tuple[TriplePlaneModel, dict]:
         raise ValueError(f"{path}: not a {MODEL_FORMAT} version {MODEL_VERSION} file")
     a = payload["arch"]
     model = TriplePlaneModel(a["resolution"], a["hd_resolution"], a["channels"], a["hidden"],
-                             a["quant"], seed=0)
+                             a["quant"], seed=0,
+                             output_input_bits=a.get("output_input_bits", INPUT_BITS))
     model.load_state_dict(payload["state_dict"])
     restore_quantizer_state(model, payload["quantizers"])
     model.eval()

@@ -219,17 +219,20 @@ QTP_INLINE V8 round_even(const V8& x) {
     return r;
 }
 
-// Brevitas's fake quantization: clamp(round_half_even(x / s), -127, 127) * s. Clamping z to
-// ±128 before rounding gives the same value (anything beyond rounds to at least 128 and is
-// clamped to 127).
-QTP_INLINE V8 quantize(const V8& z) { return clamp_abs(round_even(clamp_abs(z, 128.0f)), 127.0f); }
+// Brevitas's fake quantization: clamp(round_half_even(x / s), -qmax, qmax) * s, qmax 127 (int8)
+// or, for a wider output-layer input (train.output_input_bits), up to 2047. Clamping z to
+// ±(qmax + 1) before rounding gives the same value (anything beyond rounds to at least qmax + 1
+// and is clamped to qmax).
+QTP_INLINE V8 quantize(const V8& z, float qmax = 127.0f) {
+    return clamp_abs(round_even(clamp_abs(z, qmax + 1.0f)), qmax);
+}
 
 template <int N, bool Relu>
-QTP_INLINE void fake_quant_row(const float* x, float s, float* xq) {
+QTP_INLINE void fake_quant_row(const float* x, float s, float* xq, float qmax = 127.0f) {
     for (int k = 0; k < N; k += kLanes) {
         V8 v = load8(x + k);
         if (Relu) v = relu_nan(v);
-        store8(xq + k, quantize(v / s) * s);
+        store8(xq + k, quantize(v / s, qmax) * s);
     }
 }
 
@@ -294,17 +297,18 @@ QTP_INLINE void grad_input_x2(const float* ga, const float* gb, const float* w, 
     }
 }
 
-// The fake-quant backward of one row: z = relu(x)/s, q = clamp(round(z)), inside = |z| < 127.5
-// (exactly when |round(z)| <= 127): gx = gxq * inside (* [x > 0] when Relu),
+// The fake-quant backward of one row: z = relu(x)/s, q = clamp(round(z)), inside = |z| < qmax +
+// 0.5 (exactly when |round(z)| <= qmax): gx = gxq * inside (* [x > 0] when Relu),
 // lane += gxq * (inside ? q - z : q) (the scale's gradient, summed per lane).
 template <int In, bool Relu>
-QTP_INLINE void fq_backward_row(const V8* gxq, const float* x, float s, float* gx, V8* lane) {
+QTP_INLINE void fq_backward_row(const V8* gxq, const float* x, float s, float* gx, V8* lane,
+                                float qmax) {
     constexpr int kV = In / kLanes;
-    const V8 zero = splat(0.0f), edge = splat(127.5f);
+    const V8 zero = splat(0.0f), edge = splat(qmax + 0.5f);
     for (int k = 0; k < kV; ++k) {
         const V8 xv = load8(x + k * kLanes);
         const V8 z = (Relu ? relu_nan(xv) : xv) / s;
-        const V8 q = quantize(z);
+        const V8 q = quantize(z, qmax);
         const I8 inside = (z < edge) & (z > -edge);
         const I8 pass = Relu ? (inside & (xv > zero)) : inside;
         store8(gx + k * kLanes, select(pass, gxq[k], zero));
@@ -318,7 +322,7 @@ QTP_INLINE void fq_backward_row(const V8* gxq, const float* x, float s, float* g
 template <int In, int Out, bool Relu>
 QTP_INLINE void layer_backward(int n, const float (*g)[Out], const float (*x)[In],
                            const float (*xq)[In], const float* w, float s, float* gw,
-                           float (*gx)[In], double* gs) {
+                           float (*gx)[In], double* gs, float qmax = 127.0f) {
     constexpr int kV = In / kLanes;
     for (int o = 0; o < Out; o += 2)
         grad_weight_x2<In, Out>(n, g, xq, o, o + 1 < Out ? o + 1 : o, gw);
@@ -327,8 +331,8 @@ QTP_INLINE void layer_backward(int n, const float (*g)[Out], const float (*x)[In
         const int rb = r + 1 < n ? r + 1 : r;   // an odd last row is computed twice, kept once
         V8 ga[kV], gb[kV];
         grad_input_x2<In, Out>(g[r], g[rb], w, ga, gb);
-        fq_backward_row<In, Relu>(ga, x[r], s, gx[r], lane);
-        if (rb != r) fq_backward_row<In, Relu>(gb, x[rb], s, gx[rb], lane);
+        fq_backward_row<In, Relu>(ga, x[r], s, gx[r], lane, qmax);
+        if (rb != r) fq_backward_row<In, Relu>(gb, x[rb], s, gx[rb], lane, qmax);
     }
     double sum = 0.0;
     for (int k = 0; k < kV; ++k)
@@ -355,7 +359,8 @@ QTP_INLINE void forward_pair(const float* xa, const float* xb, bool relu, float 
 // (map: loss_map below, loss_space & 3; target already mapped by the caller), or the mean of
 // its square when loss_space & 4 (train.loss display_l2):
 //   x_0 = features [count][24]; for l = 0..3: xq_l = fq(x_l, s[l]) (fq of relu for l > 0),
-//   x_{l+1} = xq_l . W_l^T; pred = relu(x_4).
+//   x_{l+1} = xq_l . W_l^T; pred = relu(x_4). fq clamps to ±127 steps, and xq_3 (the output
+//   layer's input) to ±qmax_out (127, or more for a wider input: train.output_input_bits).
 // W_l are the Brevitas-quantized weights, row-major [out][in], packed one after the other
 // (24*H + H*H + H*H + H*3 floats); s[l] the activation scales.
 // Outputs: the sum of |map(pred) - target| (double), grad_features [count][24] = dL/dx_0,
@@ -397,7 +402,7 @@ template <int kHid>
 QTP_INLINE void mlp_l1_step(const float* features, const float* target, int64_t begin,
                             int64_t end, int64_t count, const float* w, const float* s,
                             double* loss_sum, float* grad_features, float* grad_w,
-                            double* grad_s, int loss_space) {
+                            double* grad_s, int loss_space, float qmax_out) {
     constexpr int kW0 = kIn * kHid, kW1 = kHid * kHid, kW3 = kHid * kOut;
     constexpr int kWAll = kW0 + 2 * kW1 + kW3;
     const float* w0 = w;
@@ -442,7 +447,7 @@ QTP_INLINE void mlp_l1_step(const float* features, const float* target, int64_t 
             matvec_x2<kHid, kHid>(xq2[r], xq2[rb], wt2, a3[r], a3[rb]);
         }
         for (int r = 0; r < n; ++r) {
-            fake_quant_row<kHid, true>(a3[r], s[3], xq3[r]);
+            fake_quant_row<kHid, true>(a3[r], s[3], xq3[r], qmax_out);
             for (int o = 0; o < kOut; ++o) {          // 32 -> 3: a dot product per output
                 V8 acc = V8{};
                 for (int k = 0; k < kHid; k += kLanes) acc += load8(xq3[r] + k) * load8(w3 + o * kHid + k);
@@ -468,7 +473,8 @@ QTP_INLINE void mlp_l1_step(const float* features, const float* target, int64_t 
             }
         }
         loss += block_loss;
-        layer_backward<kHid, kOut, true>(n, g4, a3, xq3, w3, s[3], gw + kW0 + 2 * kW1, g3, &gs[3]);
+        layer_backward<kHid, kOut, true>(n, g4, a3, xq3, w3, s[3], gw + kW0 + 2 * kW1, g3, &gs[3],
+                                         qmax_out);
         layer_backward<kHid, kHid, true>(n, g3, a2, xq2, w2, s[2], gw + kW0 + kW1, g2, &gs[2]);
         layer_backward<kHid, kHid, true>(n, g2, a1, xq1, w1, s[1], gw + kW0, g1, &gs[1]);
         layer_backward<kIn, kHid, false>(
@@ -529,8 +535,8 @@ QTP_INLINE void layer_forward(const float* x, int64_t count, int32_t in_dim, int
 #define QTP_WIDTH(H)                                                                           \
     QTP_MLP_CLONES void mlp_l1_step_##H(const float* f, const float* t, int64_t b, int64_t e,   \
                                         int64_t n, const float* w, const float* s, double* l,   \
-                                        float* gf, float* gw, double* gs, int ls) {             \
-        mlp_l1_step<H>(f, t, b, e, n, w, s, l, gf, gw, gs, ls);                                \
+                                        float* gf, float* gw, double* gs, int ls, float q) {    \
+        mlp_l1_step<H>(f, t, b, e, n, w, s, l, gf, gw, gs, ls, q);                             \
     }                                                                                          \
     QTP_MLP_CLONES void layer_forward_##H(const float* x, int64_t n, int32_t in_dim, int32_t relu,\
                                           float s, const float* w, float* a, int32_t m,         \
@@ -543,22 +549,24 @@ QTP_WIDTH(64)
 #undef QTP_WIDTH
 
 using StepFn = void (*)(const float*, const float*, int64_t, int64_t, int64_t, const float*,
-                        const float*, double*, float*, float*, double*, int);
+                        const float*, double*, float*, float*, double*, int, float);
 
 }  // namespace
 
 extern "C" {
 
 // The C entry points take the hidden width H and run the instantiation for it (16, 32 or 64);
-// another width (or loss space) leaves the outputs untouched and returns a negative code.
+// another width (or loss space, or a qmax_out outside [127, 2047]) leaves the outputs untouched
+// and returns a negative code. qmax_out: the output layer's input clamp (127 for int8).
 // The step splits its samples over `threads` threads in whole blocks: thread t takes the t-th
 // contiguous part into gradient buffers of its own, which are then summed in thread order, so
 // the result depends on the inputs and the thread count only.
 int32_t qtp_train_mlp_l1_step(const float* features, const float* target, int64_t count,
                               const float* w, const float* s, double* loss_sum,
                               float* grad_features, float* grad_w, double* grad_s,
-                              int32_t hidden, int32_t loss_space, int32_t threads) {
+                              int32_t hidden, int32_t loss_space, int32_t threads, float qmax_out) {
     if (loss_space < 0 || loss_space > 7) return -2;
+    if (!(qmax_out >= 127.0f && qmax_out <= 2047.0f)) return -3;
     StepFn fn = hidden == 16 ? mlp_l1_step_16 : hidden == 32 ? mlp_l1_step_32
               : hidden == 64 ? mlp_l1_step_64 : nullptr;
     if (fn == nullptr) return -1;
@@ -567,7 +575,8 @@ int32_t qtp_train_mlp_l1_step(const float* features, const float* target, int64_
     int t_count = threads < 1 ? 1 : threads;
     if (t_count > blocks) t_count = static_cast<int>(blocks > 0 ? blocks : 1);
     if (t_count == 1) {
-        fn(features, target, 0, count, count, w, s, loss_sum, grad_features, grad_w, grad_s, loss_space);
+        fn(features, target, 0, count, count, w, s, loss_sum, grad_features, grad_w, grad_s, loss_space,
+           qmax_out);
         return 0;
     }
     std::vector<float> gw(static_cast<size_t>(t_count) * n_words);
@@ -581,11 +590,12 @@ int32_t qtp_train_mlp_l1_step(const float* features, const float* target, int64_
     for (int t = 1; t < t_count; ++t) {
         const auto [b, e] = range(t);
         pool.emplace_back(fn, features, target, b, e, count, w, s, &loss[t], grad_features,
-                          gw.data() + t * n_words, gs.data() + t * kLayers, loss_space);
+                          gw.data() + t * n_words, gs.data() + t * kLayers, loss_space, qmax_out);
     }
     {
         const auto [b, e] = range(0);
-        fn(features, target, b, e, count, w, s, &loss[0], grad_features, gw.data(), gs.data(), loss_space);
+        fn(features, target, b, e, count, w, s, &loss[0], grad_features, gw.data(), gs.data(), loss_space,
+           qmax_out);
     }
     for (auto& th : pool) th.join();
     *loss_sum = 0.0;
