@@ -34,6 +34,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -278,8 +279,17 @@ def main(argv=None) -> int:
         reply({"ok": False, "error": f"bpy could not be imported ({e})"})
         return 1
     worker = Worker(bpy, mathutils)
+    try:
+        return serve(worker, reply)
+    finally:                               # its render.exr and folder, also after an error
+        shutil.rmtree(worker.tmp, ignore_errors=True)
+
+
+def serve(worker: Worker, reply) -> int:
+    """Answer requests until quit or end of input."""
+    bpy = worker.bpy
     reply({"ok": True, "ready": True, "blender": bpy.app.version_string,
-           "numpy": np.__version__, "python": sys.version.split()[0]})
+           "numpy": np.__version__, "python": sys.version.split()[0], "tmp": worker.tmp})
     for line in sys.stdin:
         line = line.strip()
         if not line:

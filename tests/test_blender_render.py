@@ -71,6 +71,27 @@ def test_lambertian_texture_is_albedo_cos_over_pi_per_texel(blender, mitsuba):
         assert rel.max() < 0.01, (cls.__name__, float(rel.max()))
 
 
+def test_worker_leaves_no_temporary_folder(blender):
+    """The Blender worker removes its temporary folder (its render.exr) when it quits, and the
+    parent its own: nothing piles up in the system's temporary folder."""
+    from synth import render_blender as rb
+    cls, ident = blender
+    r = 4
+    maps = Maps(np.full((r, r, 3), 0.5, np.float32), np.full((r, r), 0.5, np.float32),
+                np.zeros((r, r), np.float32), 0.5, None, bsdf="diffuse").check("test")
+    rd = cls(maps, 1, tan_max=6.0, options={"samples": 1}, identity=ident)
+    try:
+        rd.render_pairs(np.array([[0.0, 0.0, 1.0]]), np.array([[0.0, 0.0, 1.0]]))
+        w = rd.worker
+        inner = Path(w.info["tmp"])
+        assert (inner / "render.exr").is_file()
+    finally:
+        rd.close()
+    rb._IDLE[(str(w.python), w.threads)].remove(w)     # not back to the pool: closed here
+    w.close()
+    assert not inner.exists() and not w.tmp.exists()
+
+
 def test_ggx_conductor_pair_means_agree_with_mitsuba(blender, mitsuba):
     r = 8
     wo, wi = _pairs()
