@@ -95,7 +95,7 @@ class TrainedModel:
     @torch.no_grad()
     def quant_trace(self, features) -> dict:
         """Brevitas's integers per layer for [N,24] features: q[l] int8 [N, in_l] (input of
-        layer l as Brevitas quantized it), acc[l] int32 [N, out_l] (its float accumulation
+        layer l as Brevitas quantized it; int16 for a wide output-layer input), acc[l] int32 [N, out_l] (its float accumulation
         divided by s_in·s_w and rounded), s_in, s_w float32, and rgb (training space)."""
         m = self.brevitas_model
         if m.quant != "int8":
@@ -107,7 +107,7 @@ class TrainedModel:
         for ident, lin in zip(m.idents, m.linears):
             qt = ident.act_quant(x)
             qw = lin.quant_weight()
-            qs.append(qt.int().to(torch.int8).numpy())
+            qs.append(qt.int().to(torch.int8 if qt.bit_width <= 8 else torch.int16).numpy())
             y = F.linear(qt.value, qw.value)
             scale = (qt.scale * qw.scale).reshape(())
             accs.append(torch.round(y / scale).to(torch.int32).numpy())

@@ -13,7 +13,8 @@ it was measured on:
 - `sweep-table`: build/default/leather/sweep/sweep.json of `make sweep`, a row per point.
 
 A block whose JSON is at its default place and missing is left as it is (with a line saying
-so); a JSON named on the command line must exist. With --check nothing is written; the exit
+so); a JSON named on the command line must exist, and once one is named only the named blocks
+are filled (`--accuracy A` writes the accuracy table and nothing else). With --check nothing is written; the exit
 code is 1 when a block differs from what its JSON gives (a README edited by hand, or a JSON
 newer than it).
 """
@@ -306,8 +307,11 @@ def main(argv=None) -> int:
     except OSError as e:
         raise UserError(f"{readme}: cannot read ({e.strerror})") from None
     new, differs, filled = text, [], 0
+    named = any(getattr(args, b.option) for b in BLOCKS)
     for b in BLOCKS:
         given = getattr(args, b.option)
+        if named and not given:
+            continue
         src = Path(given) if given else b.default(build_root(args.build_dir))
         try:
             doc = read_json(src)

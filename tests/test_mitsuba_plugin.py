@@ -39,6 +39,40 @@ def _psnr(a, b) -> float:
     return metrics.psnr(metrics.display(a), metrics.display(b))
 
 
+def _texels_off_centre(a: dict, root) -> list:
+    """The texels whose rendered centre is not the emulator's value there (rtol 1e-5, the
+    film's rounding); each must be the emulator's value at a uv within 4 ulps of the centre in
+    each coordinate."""
+    import itertools
+
+    import neural_btf
+    from pipeline.formats import dataset as dsf
+    from pipeline.reference import texel_uv
+
+    got, want = a["render_centres"], a["emulator_centres"]
+    off = np.argwhere(np.any(np.abs(got - want) > 1e-5 * np.abs(want) + 1e-7, axis=-1))
+    if not len(off):
+        return []
+    ds = dsf.load(root / "synth")
+    material = neural_btf.load(root / "export")
+    wo, wi = ds.grid_wo[PAIR], ds.grid_wi[PAIR]
+    centres = texel_uv(ds.resolution).reshape(ds.resolution, ds.resolution, 2)
+
+    def step(x, k):
+        for _ in range(abs(k)):
+            x = np.nextafter(x, np.float32(np.sign(k) * 4))
+        return x
+
+    for y, x in off:
+        c = centres[y, x].astype(np.float32)
+        uvs = np.array([[step(c[0], i), step(c[1], j)] for i, j in itertools.product(range(-4, 5), repeat=2)],
+                       np.float32)
+        near = material.eval(uvs, wo, wi)
+        close = np.abs(near - got[y, x]) <= 1e-5 * np.abs(got[y, x]) + 1e-7   # the film's rounding
+        assert np.any(np.all(close, axis=-1)), (int(y), int(x), got[y, x], want[y, x])
+    return [(int(y), int(x)) for y, x in off]
+
+
 def _llvm_available() -> bool:
     from synth.mitsuba_env import find_llvm19
     return find_llvm19() is not None
@@ -49,8 +83,12 @@ def test_plugin_renders_the_grid_pair(variant, smoke_root, tmp_path):
     if variant == "llvm_ad_rgb" and not _llvm_available():
         pytest.skip("LLVM 19 is absent: Mitsuba has no llvm_ad_rgb here (make setup installs it)")
     a = _probe(variant, smoke_root, tmp_path)
-    # Texel centres (no jitter): the emulator's values, to float rounding of the camera's uv.
-    np.testing.assert_allclose(a["render_centres"], a["emulator_centres"], rtol=1e-5, atol=1e-7)
+    # Texel centres (no jitter): the emulator's values at the centres, or, where the camera's
+    # hit point lies a few ulps off the centre and a quantization step flips there (on the
+    # smoke model 1-ulp changes of uv and directions move 18% of texels by more than 1e-5),
+    # the emulator's bytes at a uv within 4 ulps of it.
+    moved = _texels_off_centre(a, smoke_root)
+    assert len(moved) <= 8, moved
     assert a["render_centres"].max() > 0
     # The dataset's image for that pair (the model's own fit of it bounds this: 33.8 dB on
     # smoke, 2 epochs with 15% of each batch at the edge pairs; 35.7 before them).

@@ -161,10 +161,13 @@ def test_make_benchmarks_on_smoke(smoke_build):
     assert infer["export_source"] == "trained" and infer["material"] == "leather"
     ort = infer["backends"]["onnxruntime_qcdq"]
     assert "error" in ort or sum(ort["optimized_graph_ops"].values()) > 0
-    # The integer peer: every matrix product of the graph that ran is an integer op.
+    # The integer peer: every int8 matrix product of the graph that ran is an integer op; a
+    # wide output-layer input (the default, 12 bits) is a float product of integers.
     ops = infer["backends"]["onnxruntime_integer"]["optimized_graph_ops"]
-    assert ops.get("MatMulInteger", 0) + ops.get("com.microsoft.MatMulIntegerToFloat", 0) == 4
-    assert "MatMul" not in ops and "DequantizeLinear" not in ops
+    from infer_cuda import emulator as emu
+    wide = emu.load(smoke_build / "smoke" / "leather" / "export").model.in_bits[-1] > 8
+    assert ops.get("MatMulInteger", 0) + ops.get("com.microsoft.MatMulIntegerToFloat", 0) == 4 - wide
+    assert ops.get("MatMul", 0) == wide and "DequantizeLinear" not in ops
     assert infer["backends"]["onnxruntime_integer"]["mlp"]["equal_fraction_vs_emulator_fp32"] > 0.99
     ev = infer["backends"]["compiled_auto_fp32_evaluate"]
     assert ev["end_to_end"]["bit_diff_vs_infer"] == 0 and ev["evaluate_time_over_network_inputs"] > 0
