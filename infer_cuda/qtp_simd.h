@@ -189,7 +189,7 @@ struct Taps {
 };
 
 // fetch8's coordinate steps for 8 samples; returns the lanes whose coordinates were finite.
-inline Vf taps_v(Vf s0, Vf s1, int rows, int cols, bool wrap, Taps& c) {
+__attribute__((always_inline)) inline Vf taps_v(Vf s0, Vf s1, int rows, int cols, bool wrap, Taps& c) {
     const Vf zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f);
     const Vf valid = _mm256_and_ps(finite_mask(s0), finite_mask(s1));
     s0 = _mm256_and_ps(s0, valid);
@@ -473,24 +473,29 @@ inline Vi requant4(const Vi acc[4], Vf deq, Vf inv) {
 }
 
 // The same four accumulators -> two int16-pair vectors (the wide output-layer input): dword s
-// of out[0] is (o0, o1) of sample s, of out[1] (o2, o3). q = max(rint(t), 0) is the ReLU (a
-// negative accumulator gives t <= 0), clamped to qmax (an integer, so as in requant4 clamping
-// after rounding is the same when rint(t) fits an int32, BOUNDED). 0 <= q <= 2047: the low
-// half of a dword holds q as int16, and the high half is zero before the shift.
+// of out[0] is (o0, o1) of sample s, of out[1] (o2, o3). The int32 values are packed to int16
+// with signed saturation first (monotone, and qmax <= 2047 lies inside int16), then
+// q = min(max(q, 0), qmax) on 16 values at once: the max is the ReLU (a negative accumulator
+// gives t <= 0), and the min after rounding is the clamp whenever rint(t) fits an int32
+// (BOUNDED; otherwise t is clamped to qmax before it is rounded).
 template <bool HALF, bool BOUNDED>
 inline void requant4_wide(const Vi acc[4], Vf deq, Vf inv, int qmax, Vi out[2]) {
-    const Vi zero = _mm256_setzero_si256(), qi = _mm256_set1_epi32(qmax);
     const Vf qf = _mm256_set1_ps(static_cast<float>(qmax));
     Vi q[4];
     for (int k = 0; k < 4; ++k) {
         Vf y = _mm256_mul_ps(_mm256_cvtepi32_ps(acc[k]), deq);
         if (HALF) y = _mm256_cvtph_ps(_mm256_cvtps_ph(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
         const Vf t = _mm256_mul_ps(y, inv);
-        q[k] = _mm256_max_epi32(_mm256_cvtps_epi32(BOUNDED ? t : _mm256_min_ps(t, qf)), zero);
-        if (BOUNDED) q[k] = _mm256_min_epi32(q[k], qi);
+        q[k] = _mm256_cvtps_epi32(BOUNDED ? t : _mm256_min_ps(t, qf));
     }
-    out[0] = _mm256_or_si256(q[0], _mm256_slli_epi32(q[1], 16));
-    out[1] = _mm256_or_si256(q[2], _mm256_slli_epi32(q[3], 16));
+    const Vi zero = _mm256_setzero_si256(), qi = _mm256_set1_epi16(static_cast<int16_t>(qmax));
+    // packs: [o0 s0-3, o1 s0-3 | o0 s4-7, o1 s4-7]; the shuffle makes dword s = (o0, o1) of s.
+    const Vi t = _mm256_setr_epi8(0, 1, 8, 9, 2, 3, 10, 11, 4, 5, 12, 13, 6, 7, 14, 15,
+                                  0, 1, 8, 9, 2, 3, 10, 11, 4, 5, 12, 13, 6, 7, 14, 15);
+    for (int k = 0; k < 2; ++k) {
+        const Vi p = _mm256_packs_epi32(q[2 * k], q[2 * k + 1]);
+        out[k] = _mm256_shuffle_epi8(_mm256_min_epi16(_mm256_max_epi16(p, zero), qi), t);
+    }
 }
 
 // Groups of 8 samples whose MLPs run together, every weight broadcast serving all of them: two
@@ -732,6 +737,14 @@ inline void synth_span(const QtpModel& m, const float* uv, int groups, Vi (*X)[4
 // last block goes through zero-padded copies (zero directions are the pole).
 constexpr int kSpan = 128;
 
+// Samples [b, e) of a [n][k] float array (null: none) into the cache, a line at a time.
+inline void prefetch_span(const float* p, int k, int64_t b, int64_t e) {
+    if (!p || b >= e) return;
+    const char* lo = reinterpret_cast<const char*>(p + k * b);
+    const char* hi = reinterpret_cast<const char*>(p + k * e);
+    for (const char* q = lo; q < hi; q += 64) _mm_prefetch(q, _MM_HINT_T0);
+}
+
 template <int H, bool HALF, int OUT_SPACE, bool FINITE>
 void range(const FastModel& F, const BatchIn& in, int64_t b, int64_t e, float* rgb) {
     constexpr int G = groups_for<H>(), kStep = 8 * G;   // samples per MLP step
@@ -742,6 +755,14 @@ void range(const FastModel& F, const BatchIn& in, int64_t b, int64_t e, float* r
     const bool synth = F.m->synth_g != nullptr && !in.features;
     for (int64_t s0 = b; s0 < e; s0 += kSpan) {
         const int64_t s1 = s0 + kSpan < e ? s0 + kSpan : e;
+        // The next span's inputs into the cache while this one computes: the batch's arrays
+        // stream from memory, and a span's first loads otherwise wait for them.
+        const int64_t n1 = s1 + kSpan < e ? s1 + kSpan : e;
+        prefetch_span(in.uv, 2, s1, n1);
+        prefetch_span(in.wo, 3, s1, n1);
+        prefetch_span(in.wi, 3, s1, n1);
+        prefetch_span(in.h2, 2, s1, n1);
+        prefetch_span(in.d2, 2, s1, n1);
         // Whole MLP steps: a short last one is zero-padded (zero directions are the pole).
         const int64_t r1 = s0 + (s1 - s0 + kStep - 1) / kStep * kStep;
         auto short_n = [s1](int64_t i) { return static_cast<int>(s1 - i < 0 ? 0 : (s1 - i < kBlock ? s1 - i : kBlock)); };
