@@ -59,17 +59,20 @@ def build_library(rev: str, out_dir: Path) -> Path:
                         tuple(files)).build(force=True)
 
 
-def _exports(folder: Path, widths, like: Path | None) -> dict[int, Path]:
+def _exports(folder: Path, widths, like: Path | None, bits: int | None = None) -> dict[int, Path]:
+    """Random exports per width with the trained export's plane shapes and output-layer input
+    bits (`bits` when given; else 8 without a trained export)."""
     from bench.synthetic import random_export
-    from pipeline.reference import layer_sizes
+    from pipeline.reference import INPUT_BITS, layer_sizes, output_input_bits
 
-    res, hd = 128, 50
+    res, hd, trained_bits = 128, 50, INPUT_BITS
     if like is not None and (like / "model.json").is_file():
         from infer_cuda import emulator as emu
         m = emu.load(like).model
-        res, hd = m.plane_u.shape[1], m.plane_h.shape[1]
+        res, hd, trained_bits = m.plane_u.shape[1], m.plane_h.shape[1], output_input_bits(m)
     return {w: random_export(folder / f"w{w}", seed=w, resolution=res, hd_resolution=hd,
-                             sizes=layer_sizes(w)) for w in widths}
+                             sizes=layer_sizes(w), output_input_bits=bits or trained_bits)
+            for w in widths}
 
 
 def worker(lib: str, exports: dict, threads, repeats: int, pixels: int) -> dict:
@@ -161,6 +164,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--repeats", type=int, default=5, help="timed calls per round and case")
     ap.add_argument("--pixels", type=int, default=1920 * 1080)
+    ap.add_argument("--output-input-bits", type=int, default=None,
+                    help="the exports' output-layer input bits (default: the trained export's; a "
+                         "library from before format 3 gives other bytes for more than 8)")
     ap.add_argument("--build-dir", default=None)
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -181,6 +187,10 @@ def main(argv=None) -> int:
         raise UserError(f"--widths: each one of {HIDDEN_WIDTHS}; --threads: each at least 1")
     if args.rounds < 1 or args.repeats < 1 or args.pixels < 1:
         raise UserError("--rounds, --repeats and --pixels must be at least 1")
+    from pipeline.reference import OUTPUT_INPUT_BITS
+    if args.output_input_bits is not None and args.output_input_bits not in OUTPUT_INPUT_BITS:
+        raise UserError(f"--output-input-bits {args.output_input_bits}: one of "
+                        f"{', '.join(map(str, OUTPUT_INPUT_BITS))}")
     r = subprocess.run(["git", "-C", str(REPO_ROOT), "rev-parse", "--verify", f"{args.against}^{{commit}}"],
                        capture_output=True, text=True)
     if r.returncode != 0:
@@ -193,7 +203,8 @@ def main(argv=None) -> int:
         tmp = Path(tmp)
         log.info(f"building the compiled emulator of {args.against} ({against_commit[:12]})")
         base_lib = build_library(against_commit, tmp / "baseline")
-        exports = _exports(tmp / "exports", widths, build / "default" / "leather" / "export")
+        exports = _exports(tmp / "exports", widths, build / "default" / "leather" / "export",
+                           args.output_input_bits)
         samples: dict = {}
         for k in range(args.rounds):
             order = (("baseline", base_lib), ("this", this_lib))
