@@ -93,7 +93,8 @@ def fast_path(export: Path, n: int, warmup: int, repeats: int, seed: int = 0, th
     median of `repeats` interleaved, the output array preallocated (what a renderer reusing its
     buffers sees; a fresh array adds its page faults)."""
     m = roofline.measure()
-    res = {"roofline": m, "roofline_samples_per_s": roofline.summary(m)}
+    res = {"roofline": m,
+           "roofline_samples_per_s": roofline.summary(m, out_bits=ref_output_input_bits(emu.load(export).model))}
     side = int(math.sqrt(n / (16 / 9)))
     w, h = (1920, 1080) if n >= FRAME_1080P else (int(side * 16 / 9), side)
     rng = np.random.default_rng(seed)
@@ -152,6 +153,20 @@ def fast_path(export: Path, n: int, warmup: int, repeats: int, seed: int = 0, th
                                             if "synthesized_over_tiled" in ratios else ""))
     res["ratios"] = syn
     res["threads"] = em.threads
+    # What the output layer's input bits cost: the same random export of the shipped width at 8
+    # and at 12 bits, interleaved, from directions on the random frame, all threads.
+    uv, wo, wi = frames["random"]
+    by_bits = {b: emu.load(random_export(Path(tmp.name) / f"bits{b}", seed=seed,
+                                         resolution=base.model.plane_u.shape[1],
+                                         hd_resolution=base.model.plane_h.shape[1],
+                                         sizes=ref_layer_sizes(hidden), output_input_bits=b))
+               for b in (8, 12)}
+    t_ = [rate(e, k) for e in interleaved([lambda em=e: em.evaluate(uv, wo, wi, out=out)
+                                           for e in by_bits.values()], warmup, repeats)]
+    res["output_input_bits_cost"] = {"width": hidden, "8": t_[0], "12": t_[1],
+                                     "time_12_over_8": t_[1]["median_s"] / t_[0]["median_s"]}
+    log.info(f"fast path: width {hidden}, the output layer's input at 12 bits "
+             f"{res['output_input_bits_cost']['time_12_over_8']:.3f}x the time of 8 bits")
     tmp.cleanup()
     return res
 

@@ -187,6 +187,10 @@ def inference_block(doc: dict, src: str = "build/benchmarks/infer.json",
         if "synthesized_over_tiled" in v:
             figures.append([f"time of synthesized U / tiled U, from directions, {frame} frame",
                             _g(v["synthesized_over_tiled"], 3) + "×"])
+    oc = fp.get("output_input_bits_cost")
+    if oc:
+        figures.append([f"time of a 12-bit output-layer input / int8, width {oc['width']}, from directions",
+                        _g(oc["time_12_over_8"], 3) + "×"])
     isa = s["auto_isa"]
     figures += [
         [f"from network inputs (uv, h2, d2), {isa}, 2 threads", _rate(be.get(f"compiled_{isa}_fp32", {}).get("end_to_end"))],

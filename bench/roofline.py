@@ -96,12 +96,14 @@ def peak(m: dict, hidden: int, threads: int = 1, out_bits: int = 8) -> float:
     return threads / per_sample_s
 
 
-def summary(m: dict, widths=(16, 32, 64)) -> dict:
-    """Peak samples per second per width, on 1 thread and on all of them."""
+def summary(m: dict, widths=(16, 32, 64), out_bits: int = 8) -> dict:
+    """Peak samples per second per width, on 1 thread and on all of them, for networks whose
+    output layer's input has `out_bits` bits."""
     out = {}
     for h in widths:
-        ops = ops_per_sample(h, m["isa"])
-        out[str(h)] = {"1": peak(m, h, 1), str(m["threads"]): peak(m, h, m["threads"]),
+        ops = ops_per_sample(h, m["isa"], out_bits)
+        out[str(h)] = {"1": peak(m, h, 1, out_bits), str(m["threads"]): peak(m, h, m["threads"], out_bits),
+                       "output_input_bits": out_bits,
                        "pairs_per_sample": ops["pair"], "steps_per_sample": ops["step"],
                        "macs_per_sample": ops["macs"]}
     return out
