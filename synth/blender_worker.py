@@ -86,7 +86,9 @@ BSDF_NODES = {"principled": _nodes_principled, "conductor": _nodes_conductor,
 class Worker:
     def __init__(self, bpy, mathutils):
         self.bpy, self.mathutils = bpy, mathutils
-        self.tmp = tempfile.mkdtemp(prefix="qtp-blender-")
+        # qtp-blender-<pid>-...: a folder its process left behind (kill -9) is recognised and
+        # removed by the next worker's parent (synth/render_blender.py sweep_stale_folders).
+        self.tmp = tempfile.mkdtemp(prefix=f"qtp-blender-{os.getpid()}-")
         self.r = 0
         self.view = None
 

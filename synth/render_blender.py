@@ -21,6 +21,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import subprocess
 import tempfile
 import threading
@@ -39,6 +40,10 @@ from .render import MAX_MARGIN, TOP_CLEARANCE, corner_heights, height_field_mesh
 WORKER = Path(__file__).with_name("blender_worker.py")
 UNMAPPED = ("sheen_tint", "spec_tint")   # Mitsuba principled lobes Cycles does not have
 PAIRS_PER_REQUEST = 64     # images per worker request: bounds the answer file, keeps progress
+# Temporary folders: qtp-blender-<pid>-<random>, <pid> the process that made it (the parent's
+# log and HOME, the worker's render.exr). A process killed outright leaves its folder; the next
+# worker started anywhere on the machine removes those whose process is gone.
+TMP_PREFIX = "qtp-blender-"
 log = get_logger("synth")
 
 
@@ -57,12 +62,37 @@ def _worker_digest() -> str:
     return hashlib.sha256(WORKER.read_bytes()).hexdigest()[:16]
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:      # another user's process
+        return True
+    return True
+
+
+def sweep_stale_folders(root=None) -> list:
+    """Remove the temporary folders (TMP_PREFIX<pid>-...) whose process no longer runs: what a
+    kill -9 of a parent or a worker left. A reused pid keeps a folder, which is harmless.
+    Returns the folders removed."""
+    removed = []
+    for d in Path(root or tempfile.gettempdir()).glob(TMP_PREFIX + "*"):
+        pid = d.name[len(TMP_PREFIX):].split("-", 1)[0]
+        if not (pid.isdigit() and d.is_dir()) or _alive(int(pid)):
+            continue
+        shutil.rmtree(d, ignore_errors=True)
+        removed.append(d)
+    return removed
+
+
 class _Worker:
     """One worker process: requests on its stdin, answers on a pipe, its output in a log file."""
 
     def __init__(self, python: Path, threads: int):
         self.python, self.threads = python, threads
-        self.tmp = Path(tempfile.mkdtemp(prefix="qtp-blender-"))
+        sweep_stale_folders()
+        self.tmp = Path(tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{os.getpid()}-"))
         self.log_path = self.tmp / "blender.log"
         self._log = open(self.log_path, "wb")
         read_fd, write_fd = os.pipe()

@@ -92,6 +92,27 @@ def test_worker_leaves_no_temporary_folder(blender):
     assert not inner.exists() and not w.tmp.exists()
 
 
+def test_folders_of_killed_processes_are_swept(tmp_path):
+    """A folder whose process is gone (kill -9 leaves it) is removed by the sweep a worker's
+    start runs; one of a running process, and a folder not named by a pid, stay."""
+    import os
+    import subprocess
+    import sys
+
+    from synth import render_blender as rb
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    stale = tmp_path / f"{rb.TMP_PREFIX}{dead}-abc"
+    (stale / ".cache").mkdir(parents=True)
+    (stale / "blender.log").write_text("left by a killed run")
+    live = tmp_path / f"{rb.TMP_PREFIX}{os.getpid()}-def"
+    other = tmp_path / f"{rb.TMP_PREFIX}xyz"
+    live.mkdir()
+    other.mkdir()
+    assert rb.sweep_stale_folders(tmp_path) == [stale]
+    assert not stale.exists() and live.is_dir() and other.is_dir()
+
+
 def test_ggx_conductor_pair_means_agree_with_mitsuba(blender, mitsuba):
     r = 8
     wo, wi = _pairs()
