@@ -93,8 +93,8 @@ def fast_path(export: Path, n: int, warmup: int, repeats: int, seed: int = 0, th
     median of `repeats` interleaved, the output array preallocated (what a renderer reusing its
     buffers sees; a fresh array adds its page faults)."""
     m = roofline.measure()
-    res = {"roofline": m,
-           "roofline_samples_per_s": roofline.summary(m, out_bits=ref_output_input_bits(emu.load(export).model))}
+    base = emu.load(export)
+    res = {"roofline": m, "roofline_samples_per_s": roofline.summary(m, out_bits=ref_output_input_bits(base.model))}
     side = int(math.sqrt(n / (16 / 9)))
     w, h = (1920, 1080) if n >= FRAME_1080P else (int(side * 16 / 9), side)
     rng = np.random.default_rng(seed)
@@ -105,7 +105,6 @@ def fast_path(export: Path, n: int, warmup: int, repeats: int, seed: int = 0, th
         "scene": scene_frame(w, h)}
     res["frame_pixels"] = [w, h]
     out = np.empty((k, 3), np.float32)
-    base = emu.load(export)
     hidden = base.model.layer_sizes[1]
     tmp = tempfile.TemporaryDirectory(prefix="infer-fast-")
     exports = {}

@@ -22,7 +22,7 @@ from pipeline.console import get_logger
 from pipeline.formats import dataset as ds_format
 from pipeline.formats import export as ef
 from pipeline.io import sha256_file, write_json_atomic
-from pipeline.reference import INPUT_BITS, acc_bound, network_inputs, output_input_bits
+from pipeline.reference import acc_bound, network_inputs
 from pipeline.stage import (Stage, StageContext, StageError, recorded_input_digest, stage_files,
                             stage_main)
 
@@ -299,9 +299,8 @@ def case_saturation_and_acc(em, feats, dequant_traces, max_saturation: float = 0
                "layers " + ", ".join(f"{i}: {r:.2e}" for i, r in enumerate(rates)),
                all(r <= max_saturation for r in rates))
     obs_acc = [int(np.max(np.abs(a))) if a.size else 0 for a in tr["acc"]]
-    bits = [INPUT_BITS] * (len(m.weights) - 1) + [output_input_bits(m)]
     worst = [int(np.max(np.abs(w.astype(np.int64)).sum(axis=1) * qm)) for w, qm in zip(m.weights, tr["qmax"])]
-    bounds = [acc_bound(w.shape[1], b) for w, b in zip(m.weights, bits)]
+    bounds = [acc_bound(w.shape[1], b) for w, b in zip(m.weights, m.in_bits)]
     top = max(bounds)
     ok = all(o <= b for o, b in zip(obs_acc, bounds)) and max(worst) <= top < 2 ** 24
     acc = Case("int32 accumulator bound",

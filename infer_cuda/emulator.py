@@ -243,8 +243,7 @@ class Emulator:
         q = ref.quantize(np.where(ref.is_finite(f), f, np.float32(0)), m.inv_s_in[0])
         qs, accs, ys, over, under, sub = [], [], [], [], [], []
         n_layers = len(m.weights)
-        out_bits = ref.output_input_bits(m)
-        qmax = [ref.QMAX] * (n_layers - 1) + [ref.qmax_of(out_bits)]
+        qmax = [ref.qmax_of(b) for b in m.in_bits]
         for l, w in enumerate(m.weights):
             wide = qmax[l] > ref.QMAX
             qs.append(q.astype(np.int16 if wide else np.int8))
@@ -262,7 +261,7 @@ class Emulator:
             sub.append(int(np.count_nonzero((y16 != 0) & (np.abs(y16) < np.float16(2.0 ** -14)))))
             ys.append(y16.astype(np.float32) if dequant == "half" else y32)
             q = ref.requantize(acc, m.deq[l], m.inv_s_in[l + 1], dequant == "half", qmax[l + 1])
-        bound = max(ref.acc_bound(n, b) for n, b in zip(m.layer_sizes[:-1], [ref.INPUT_BITS] * (n_layers - 1) + [out_bits]))
+        bound = max(ref.acc_bound(n, b) for n, b in zip(m.layer_sizes[:-1], m.in_bits))
         return {"q": qs, "acc": accs, "y": ys, "rgb": rgb, "half_overflow": over, "half_underflow": under,
                 "half_subnormal": sub, "acc_bound": bound, "qmax": qmax}
 

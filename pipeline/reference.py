@@ -437,9 +437,8 @@ def mlp_from_features(model, f: np.ndarray, dequant: str = "fp32") -> np.ndarray
 
 
 def output_input_bits(model) -> int:
-    """The bits of the output layer's input (8 unless the export says otherwise)."""
-    bits = getattr(model, "in_bits", None)
-    return int(bits[-1]) if bits else INPUT_BITS
+    """The bits of the output layer's input (an ExportedModel's in_bits[-1]; 8 before format 3)."""
+    return int(model.in_bits[-1])
 
 
 def infer_sample(model, uv, h2, d2, dequant: str = "fp32", synthesis=None) -> np.ndarray:
