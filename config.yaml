@@ -108,6 +108,15 @@ train:
                              # Twice the budget at today's defaults (epochs=120 restart_first=40,
                              # fabric, 64 validation pairs): 47.66 / 51.41 / 38.78 against 47.68 /
                              # 51.47 / 38.71: fabric's gap to the interpolated grid is not the budget
+  qat_start: 0.0             # share of the epochs that train the float network (fp32) before
+                             # quantization-aware training starts; the activation scales come
+                             # from that epoch's statistics. 64 validation pairs, all (make all
+                             # MATERIAL=m RUN=qs20 SET=train.qat_start=0.34, ring_split_validation;
+                             # 2-core AMD EPYC), 0 -> 0.34 (epoch 20, the first restart): metal
+                             # 64.62 -> 65.43 and at train.seed=1 62.67 -> 65.86 (its entry
+                             # below), leather 44.25 -> 44.56, flat 49.71 -> 49.46, tiles 32.83
+                             # -> 32.48, fabric 51.27 -> 50.38; 0.67 (epoch 40): flat 49.73,
+                             # metal 64.31
   samples_per_epoch: 2097152 # 128 batches; 60 epochs = 126M samples, 0.77 passes over the texel-pairs
   batch_size: 16384
   lr_max: 8.0e-3             # the schedule's peak and floor. 64 validation pairs (all, within
@@ -283,9 +292,12 @@ materials:
   # no edge pairs 61.66 / 60.66 / 64.04, 25.4; share 0.05 63.12 / 61.93 / 65.92, 25.2;
   # 0.05 within the ring only 60.73 / 59.12 / 64.53, 21.7; 0.15 57.72 / 56.70 / 60.13, 21.7;
   # 0.15 within the ring only (the other materials' setting) 60.72 / 59.10 / 64.57, 22.6.
+  # Its first third of the epochs trains the float network (train.qat_start 0.34: validation
+  # 64.62 -> 65.43, and 62.67 -> 65.86 at train.seed=1; the fp32 network of the same budget
+  # gives 66.05): the one material where both seeds gained.
   metal:    {generator: metal,   seed: 14, output_space: sqrt,
              synth: {parallax: none},
-             train: {edge_share: 0.05, interp_within_ring: false}}
+             train: {edge_share: 0.05, interp_within_ring: false, qat_start: 0.34}}
   flat:     {generator: flat,    seed: 15, output_space: sqrt}
 
 profiles:

@@ -103,6 +103,7 @@ class TrainConfig:
     hidden: int = spec(choices=HIDDEN_WIDTHS)
     output_input_bits: int = spec(choices=OUTPUT_INPUT_BITS)
     epochs: int = spec(lo=1, hi=100_000)
+    qat_start: float = spec(lo=0.0, hi=0.9)  # share of the epochs that train the float network first
     samples_per_epoch: int = spec(lo=1)
     batch_size: int = spec(lo=1, hi=1 << 24)
     lr_max: float = spec(lo=0.0, hi=1.0)

@@ -22,7 +22,7 @@ from train.export import export_model
 from pipeline.formats.export import EXPORT_FILES, ExportError, hex_f32
 from bench.backends import load_trained
 from train.model import load_model_file, save_trained
-from train.trainer import TrainingError, train
+from train.trainer import TrainingError, qat_start_epoch, train
 
 from conftest import run_stage_cli
 
@@ -513,3 +513,44 @@ def test_damaged_checkpoint_is_never_resumed(tmp_path):
     _flip_byte(tmp_path / "model.pt")
     with pytest.raises(ValueError, match="model.pt: checksum mismatch"):
         load_model_file(tmp_path / "model.pt")
+
+
+def test_qat_start_trains_the_float_network_first(tmp_path):
+    """train.qat_start: the first epochs of an int8 model are the fp32 network's own training (the
+    same weights and planes, bit for bit, as train.quant=none of the same seed), its activation
+    quantizers untouched; quantization-aware training then starts with Brevitas's statistics
+    phase, ends with learned scales and exports, and a run resumed inside the float phase gives
+    the same bytes."""
+    from train.model import NATIVE
+    if NATIVE.load() is None:
+        pytest.skip("native training library unavailable")
+    ds = fake_dataset()
+    kw = dict(epochs=4, restart_first=4, batch_size=256, samples_per_epoch=256 * 200, hidden=32)
+    tc = small_config(qat_start=0.5, **kw)
+    half = train(ds, tc, "linear", stop_after_epochs=2)
+    flt = train(ds, small_config(quant="none", **kw), "linear", stop_after_epochs=2)
+    for name, p in flt.model.named_parameters():
+        assert torch.equal(p, dict(half.model.named_parameters())[name]), name
+    assert [r["val_psnr"] for r in half.log] == [r["val_psnr"] for r in flt.log]
+    assert all(int(c) == 0 for c in _stat_counters(half.model))
+    res = train(ds, tc, "linear")
+    assert res.model.scales_learned() and all(int(c) >= 300 for c in _stat_counters(res.model))
+    assert res.log[-1]["loss"] < res.log[1]["loss"] * 2
+    export_model(res.model, _meta(ds), tmp_path / "a")
+    key = {"config": "k", "dataset": ds.hash}
+    train(ds, tc, "linear", out=tmp_path / "run", resume_key=key, stop_after_epochs=1)
+    res = train(ds, tc, "linear", out=tmp_path / "run", resume_key=key)
+    assert res.resumed_from == 1
+    export_model(res.model, _meta(ds), tmp_path / "resumed")
+    assert _export_bytes(tmp_path / "resumed") == _export_bytes(tmp_path / "a")
+    assert [qat_start_epoch(small_config(qat_start=f, **kw)) for f in (0, 0.3, 0.5, 0.9)] == [0, 1, 2, 3]
+    assert qat_start_epoch(small_config(qat_start=0.5, quant="none", **kw)) == 0
+    # another start gives another network
+    res = train(ds, small_config(qat_start=0.25, **kw), "linear")
+    export_model(res.model, _meta(ds), tmp_path / "b")
+    assert _export_bytes(tmp_path / "b")["weights.i8"] != _export_bytes(tmp_path / "a")["weights.i8"]
+
+
+def _stat_counters(model):
+    from train.model import act_tensor_quant
+    return [act_tensor_quant(i).scaling_impl.counter for i in model.idents]

@@ -109,6 +109,9 @@ class TriplePlaneModel(nn.Module):
             raise ValueError(f"train.output_input_bits: {output_input_bits!r} is not one of "
                              f"{', '.join(map(str, OUTPUT_INPUT_BITS))}")
         self.quant = quant
+        # True while an int8 model trains its float network first (train.qat_start): its 'fp32'
+        # mode then clamps nothing, since no activation scale exists yet.
+        self.float_phase = False
         self.output_input_bits = int(output_input_bits)
         self.channels = channels
         gen = torch.Generator().manual_seed(int(seed))
@@ -182,7 +185,7 @@ class TriplePlaneModel(nn.Module):
         on, a unit saturating on purpose; before that, and for quant='none', no clamp)."""
         x = f
         if self.quant == "none" or mode == "fp32":
-            clamp = self.quant == "int8" and self.scales_learned()
+            clamp = self.quant == "int8" and not self.float_phase and self.scales_learned()
             scales = [act_scale(ident, f) for ident in self.idents] if clamp else None
             for l, lin in enumerate(self.linears):
                 if clamp:

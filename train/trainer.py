@@ -47,6 +47,14 @@ def lr_at(t_epochs: float, lr_max: float, lr_min: float, first: int, mult: int) 
     return lr_min + (lr_max - lr_min) * 0.5 * (1.0 + math.cos(math.pi * t / period))
 
 
+def qat_start_epoch(tc) -> int:
+    """The first quantization-aware epoch: train.qat_start (a share of train.epochs) rounded to
+    an epoch, and at least one epoch before the end; 0 for quant=none."""
+    if tc.quant != "int8":
+        return 0
+    return min(int(round(float(tc.qat_start) * tc.epochs)), tc.epochs - 1)
+
+
 def epoch_seed(seed: int, epoch: int) -> int:
     """Batches of epoch e depend on (seed, e) only, so a resumed run draws the same batches."""
     return (int(seed) * 1_000_003 + int(epoch) * 7919 + 12345) % (1 << 62)
@@ -88,7 +96,13 @@ def setup_training(dataset, tc, mode: str, log=None, checkpoint: dict | None = N
     if mode in ("fused", "fp32"):
         NATIVE.load(log)
     if checkpoint is not None:
-        model.load_state_dict(checkpoint["model"])
+        # Brevitas leaves a scale out of state_dict until its statistics phase has seen a step
+        # (train.qat_start's float epochs): only those may be missing; restore_quantizer_state
+        # then sets every scale's counter, buffer and value from the checkpoint's own copy.
+        missing, unexpected = model.load_state_dict(checkpoint["model"], strict=False)
+        bad = [k for k in missing if not k.endswith("scaling_impl.value")] + list(unexpected)
+        if bad:
+            raise TrainingError(f"checkpoint does not match the model: {', '.join(bad[:4])}")
         restore_quantizer_state(model, checkpoint["quantizers"])
     if mode == "fused":
         model.use_fast_stats(True)
@@ -232,6 +246,10 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
     if loop not in LOOPS:
         raise TrainingError(f"train.loop: {loop!r} is not one of {', '.join(LOOPS)}")
     mode = "fp32" if tc.quant == "none" else loop
+    # train.qat_start: an int8 model's first epochs train its float network (mode fp32: nothing
+    # rounded or clamped, the activation quantizers not called, so their statistics phase starts
+    # with the first quantization-aware epoch, on the pretrained network's activations).
+    qat_start = qat_start_epoch(tc)
     loss_space = LOSS_SPACES[(tc.loss, output_space)]
     samples = TrainSamples(dataset, output_space, loss_space, tc.interp, tc.mirror_share,
                            tc.interp_cosine, tc.edge_share, tc.interp_within_ring)
@@ -258,6 +276,8 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
                    unit="step", name="train")
     t_run = time.perf_counter()
     for epoch in range(start_epoch, end_epoch):
+        epoch_mode = "fp32" if epoch < qat_start else mode
+        model.float_phase = epoch < qat_start
         gen = torch.Generator().manual_seed(epoch_seed(tc.seed, epoch))
         t0 = time.perf_counter()
         loss_sum, loss_n = 0.0, 0
@@ -269,7 +289,7 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
                 g["lr"] = lr * g.get("lr_scale", 1.0)
             uv, hs, ds, target = next(batches)
             qstate = quantizer_state(model)
-            loss = model.l1_loss(uv, hs, ds, target, mode=mode, loss_space=loss_space)
+            loss = model.l1_loss(uv, hs, ds, target, mode=epoch_mode, loss_space=loss_space)
             opt.zero_grad(set_to_none=True)
             ok = bool(torch.isfinite(loss))
             if ok:
@@ -301,7 +321,7 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
         last = epoch + 1 == tc.epochs or epoch + 1 == end_epoch
         psnr = None
         if (epoch + 1) % tc.eval_every == 0 or last:
-            psnr = eval_psnr(model, held, output_space)
+            psnr = eval_psnr(model, held, output_space, "fp32" if model.float_phase else "brevitas")
         row = {"epoch": epoch + 1, "samples": res.samples, "wall_s": round(wall, 3),
                "loss": float(loss_sum / loss_n) if loss_n else float("nan"),
                "lr": lr,  # of the epoch's last step
@@ -324,6 +344,7 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
         if time_budget_s is not None and wall >= time_budget_s:
             break
     bar.close()
+    model.float_phase = False
     res.wall_s = wall
     res.optimizer = opt
     return res
