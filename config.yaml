@@ -113,10 +113,10 @@ train:
                              # from that epoch's statistics. 64 validation pairs, all (make all
                              # MATERIAL=m RUN=qs20 SET=train.qat_start=0.34, ring_split_validation;
                              # 2-core AMD EPYC), 0 -> 0.34 (epoch 20, the first restart): metal
-                             # 64.62 -> 65.43 and at train.seed=1 62.67 -> 65.86 (its entry
-                             # below), leather 44.25 -> 44.56, flat 49.71 -> 49.46, tiles 32.83
-                             # -> 32.48, fabric 51.27 -> 50.38; 0.67 (epoch 40): flat 49.73,
-                             # metal 64.31
+                             # 64.62 -> 65.43 and at train.seed=1 62.67 -> 65.86, leather 44.25
+                             # -> 44.56 and at seed 1 43.88 -> 44.37 (both use it: their
+                             # entries below); flat 49.71 -> 49.46, tiles 32.83 -> 32.48, fabric
+                             # 51.27 -> 50.38; 0.67 (epoch 40): flat 49.73, metal 64.31
   samples_per_epoch: 2097152 # 128 batches; 60 epochs = 126M samples, 0.77 passes over the texel-pairs
   batch_size: 16384
   lr_max: 8.0e-3             # the schedule's peak and floor. 64 validation pairs (all, within
@@ -272,7 +272,9 @@ materials:
   # RUN=sqrt SET=material.output_space=sqrt`, bench/results.json splits.validation against the
   # default run's), leather linear 42.20 against sqrt 42.23 (within the ring 46.28, 46.36),
   # tiles linear 31.85 against sqrt 31.01 (34.23, 33.20).
-  leather:  {generator: leather, seed: 11, output_space: linear}
+  # leather trains its float network for the first third of the epochs (train.qat_start 0.34;
+  # validation 44.25 -> 44.56, and 43.88 -> 44.37 at train.seed=1; its fp32 network 45.05).
+  leather:  {generator: leather, seed: 11, output_space: linear, train: {qat_start: 0.34}}
   # fabric: width 64 on 64 validation pairs (all / within / beyond the ring; make bench
   # RUN=h64 SET=train.hidden=64, ring_split_validation): 49.30 / 53.89 / 38.41 against 47.68 /
   # 51.47 / 38.71 at width 32. Its weave interpolates almost perfectly between grid directions
