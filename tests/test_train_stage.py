@@ -205,12 +205,18 @@ def test_native_phase_deterministic_and_resumes_byte_identical(tmp_path):
                       channels=8, hidden=32)
     res = train(ds, tc, "linear")
     assert res.native and res.model.scales_learned()
+    _assert_resumed_run_same_bytes(ds, tc, res, tmp_path, stop_after=3)
+
+
+def _assert_resumed_run_same_bytes(ds, tc, res, tmp_path, stop_after: int) -> None:
+    """A run of `tc` stopped after `stop_after` epochs and resumed from its checkpoint exports
+    the bytes of `res`, the same run uninterrupted (saved under tmp_path/a for later checks)."""
     export_model(res.model, _meta(ds), tmp_path / "a")
     key = {"config": "k", "dataset": ds.hash}
-    train(ds, tc, "linear", out=tmp_path / "run", resume_key=key, stop_after_epochs=3)
-    res = train(ds, tc, "linear", out=tmp_path / "run", resume_key=key)
-    assert res.resumed_from == 3
-    export_model(res.model, _meta(ds), tmp_path / "resumed")
+    train(ds, tc, "linear", out=tmp_path / "run", resume_key=key, stop_after_epochs=stop_after)
+    resumed = train(ds, tc, "linear", out=tmp_path / "run", resume_key=key)
+    assert resumed.resumed_from == stop_after
+    export_model(resumed.model, _meta(ds), tmp_path / "resumed")
     assert _export_bytes(tmp_path / "resumed") == _export_bytes(tmp_path / "a")
 
 
@@ -535,14 +541,8 @@ def test_qat_start_trains_the_float_network_first(tmp_path):
     assert all(int(c) == 0 for c in _stat_counters(half.model))
     res = train(ds, tc, "linear")
     assert res.model.scales_learned() and all(int(c) >= 300 for c in _stat_counters(res.model))
-    assert res.log[-1]["loss"] < res.log[1]["loss"] * 2
-    export_model(res.model, _meta(ds), tmp_path / "a")
-    key = {"config": "k", "dataset": ds.hash}
-    train(ds, tc, "linear", out=tmp_path / "run", resume_key=key, stop_after_epochs=1)
-    res = train(ds, tc, "linear", out=tmp_path / "run", resume_key=key)
-    assert res.resumed_from == 1
-    export_model(res.model, _meta(ds), tmp_path / "resumed")
-    assert _export_bytes(tmp_path / "resumed") == _export_bytes(tmp_path / "a")
+    assert res.log[3]["loss"] < res.log[2]["loss"]   # the quantization-aware epochs learn
+    _assert_resumed_run_same_bytes(ds, tc, res, tmp_path, stop_after=1)   # inside the float phase
     assert [qat_start_epoch(small_config(qat_start=f, **kw)) for f in (0, 0.3, 0.5, 0.9)] == [0, 1, 2, 3]
     assert qat_start_epoch(small_config(qat_start=0.5, quant="none", **kw)) == 0
     # another start gives another network
