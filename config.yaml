@@ -273,7 +273,8 @@ materials:
   # default run's), leather linear 42.20 against sqrt 42.23 (within the ring 46.28, 46.36),
   # tiles linear 31.85 against sqrt 31.01 (34.23, 33.20).
   # leather trains its float network for the first third of the epochs (train.qat_start 0.34;
-  # validation 44.25 -> 44.56, and 43.88 -> 44.37 at train.seed=1; its fp32 network 45.05).
+  # validation 44.25 -> 44.56, and 43.88 -> 44.37 at train.seed=1; its fp32 network 45.05:
+  # make train RUN=fp32v SET='train.quant=none train.eval_pairs=64', log.csv's last val_psnr).
   leather:  {generator: leather, seed: 11, output_space: linear, train: {qat_start: 0.34}}
   # fabric: width 64 on 64 validation pairs (all / within / beyond the ring; make bench
   # RUN=h64 SET=train.hidden=64, ring_split_validation): 49.30 / 53.89 / 38.41 against 47.68 /

@@ -143,8 +143,11 @@ def _main(argv) -> int:
     folder = build_root(args.build_dir) / cfg.profile / cfg.material_name / "synth"
     ds = load(folder)           # a missing or broken dataset: one line naming it (cli_main)
     b = cfg.train.batch_size
+    # qat_start 0: each loop's own steps from the first epoch (a material that pretrains its
+    # float network would otherwise time fp32 steps under the int8 loops' names).
     tc = dataclasses.replace(cfg.train, epochs=args.epochs, restart_first=args.epochs,
-                             samples_per_epoch=args.batches_per_epoch * b, eval_every=args.epochs)
+                             samples_per_epoch=args.batches_per_epoch * b, eval_every=args.epochs,
+                             qat_start=0.0)
     out_space = cfg.material.output_space
     log.info(f"{cfg.material_name}: {args.repeats} repeats x {LOOPS}, {args.epochs} epochs x "
              f"{args.batches_per_epoch} batches of {b}, {tc.threads} threads")

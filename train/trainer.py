@@ -276,8 +276,8 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
                    unit="step", name="train")
     t_run = time.perf_counter()
     for epoch in range(start_epoch, end_epoch):
-        epoch_mode = "fp32" if epoch < qat_start else mode
         model.float_phase = epoch < qat_start
+        epoch_mode = "fp32" if model.float_phase else mode
         gen = torch.Generator().manual_seed(epoch_seed(tc.seed, epoch))
         t0 = time.perf_counter()
         loss_sum, loss_n = 0.0, 0
