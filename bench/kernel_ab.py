@@ -2,14 +2,15 @@
 run (`python -m bench.kernel_ab --against COMMIT`, `make kernel-ab AGAINST=COMMIT`).
 
 The earlier library is built from that commit's sources (`git show`, the same compiler flags)
-into a temporary folder. Each round starts one worker process per library, in alternating
-order; a worker loads its library in place of this tree's, then times `evaluate(uv, wo, wi)`
+into a temporary folder, beside that commit's loader (infer_cuda/emulator.py, which lays out
+the planes and fills the model struct as that library reads them). Each round starts one
+worker process per library, in alternating order; a worker loads its library (and the
+baseline's worker its loader) in place of this tree's, then times `evaluate(uv, wo, wi)`
 from directions on one 1920x1080 frame of random inputs, for every width and thread count
 (`repeats` calls each, wall time, output preallocated), and hashes its output bytes. The
 report gives, per width and thread count, each library's median over all its calls, the
 fastest and slowest call, and the ratio of the medians; the output hashes of the two libraries
-must agree (the contract's bytes; a library whose model struct differs from this tree's would
-also show here).
+must agree (the contract's bytes).
 
 Writes build/benchmarks/kernel_ab.{json,md} with the machine, versions and both commits. The
 exports are random ones of the trained export's plane shapes (or of the defaults), one per
@@ -36,15 +37,20 @@ from pipeline.errors import UserError
 log = get_logger("bench.kernel_ab")
 
 
-def build_library(rev: str, out_dir: Path) -> Path:
-    """The compiled emulator of commit `rev`, built from its own sources with this tree's flags."""
+LOADER = Path("infer_cuda/emulator.py")   # what fills the library's model struct
+
+
+def build_library(rev: str, out_dir: Path) -> tuple[Path, Path]:
+    """The compiled emulator of commit `rev`, built from its own sources with this tree's flags,
+    and that commit's loader (infer_cuda/emulator.py), which fills the library's model struct
+    as that library reads it (the struct's layout and the planes' SIMD layout may differ
+    between commits)."""
     from infer_cuda.build import CPU
     from pipeline.native import NativeTarget
 
     src = out_dir / "src"
     files = []
-    for path in CPU.sources:
-        rel = Path(path).resolve().relative_to(REPO_ROOT)
+    for rel in [Path(path).resolve().relative_to(REPO_ROOT) for path in CPU.sources] + [LOADER]:
         r = subprocess.run(["git", "-C", str(REPO_ROOT), "show", f"{rev}:{rel.as_posix()}"],
                            capture_output=True)
         if r.returncode != 0:
@@ -55,8 +61,9 @@ def build_library(rev: str, out_dir: Path) -> Path:
         dst.write_bytes(r.stdout)
         files.append(dst)
     compiled = tuple(src / Path(p).resolve().relative_to(REPO_ROOT) for p in CPU.compiled)
-    return NativeTarget(f"compiled emulator at {rev}", out_dir / "libqtp_cpu.so", compiled,
-                        tuple(files)).build(force=True)
+    lib = NativeTarget(f"compiled emulator at {rev}", out_dir / "libqtp_cpu.so", compiled,
+                       tuple(files[:-1])).build(force=True)
+    return lib, files[-1]
 
 
 def _exports(folder: Path, widths, like: Path | None, bits: int | None = None) -> dict[int, Path]:
@@ -75,9 +82,12 @@ def _exports(folder: Path, widths, like: Path | None, bits: int | None = None) -
             for w in widths}
 
 
-def worker(lib: str, exports: dict, threads, repeats: int, pixels: int) -> dict:
-    """In a process of its own: this library in place of the tree's, every (width, threads)
-    timed `repeats` times on the same frame."""
+def worker(lib: str, exports: dict, threads, repeats: int, pixels: int, loader: str | None = None) -> dict:
+    """In a process of its own: this library in place of the tree's (and, given, its commit's
+    loader in place of infer_cuda.emulator), every (width, threads) timed `repeats` times on
+    the same frame."""
+    import importlib.util
+
     import infer_cuda.build as build
 
     class _Given:
@@ -85,7 +95,13 @@ def worker(lib: str, exports: dict, threads, repeats: int, pixels: int) -> dict:
             return Path(lib)
 
     build.CPU = _Given()
-    from infer_cuda import emulator as emu
+    if loader:
+        spec = importlib.util.spec_from_file_location("infer_cuda.emulator", loader)
+        emu = importlib.util.module_from_spec(spec)
+        sys.modules["infer_cuda.emulator"] = emu
+        spec.loader.exec_module(emu)
+    else:
+        from infer_cuda import emulator as emu
 
     rng = np.random.default_rng(0)
     uv = rng.uniform(0, 1, (pixels, 2)).astype(np.float32)
@@ -107,9 +123,10 @@ def worker(lib: str, exports: dict, threads, repeats: int, pixels: int) -> dict:
     return {"rows": rows}
 
 
-def _run_worker(lib: Path, exports: dict, threads, repeats: int, pixels: int) -> dict:
+def _run_worker(lib: Path, exports: dict, threads, repeats: int, pixels: int, loader: Path | None = None) -> dict:
     spec = json.dumps({"lib": str(lib), "exports": {str(k): str(v) for k, v in exports.items()},
-                       "threads": list(threads), "repeats": repeats, "pixels": pixels})
+                       "threads": list(threads), "repeats": repeats, "pixels": pixels,
+                       "loader": str(loader) if loader else None})
     r = subprocess.run([sys.executable, "-m", "bench.kernel_ab", "--worker", spec], cwd=REPO_ROOT,
                        capture_output=True, text=True)
     if r.returncode != 0:
@@ -172,7 +189,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.worker:
         spec = json.loads(args.worker)
-        res = worker(spec["lib"], spec["exports"], spec["threads"], spec["repeats"], spec["pixels"])
+        res = worker(spec["lib"], spec["exports"], spec["threads"], spec["repeats"], spec["pixels"],
+                     spec.get("loader"))
         print(json.dumps(res))
         return 0
     if not args.against:
@@ -202,14 +220,14 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="kernel-ab-") as tmp:
         tmp = Path(tmp)
         log.info(f"building the compiled emulator of {args.against} ({against_commit[:12]})")
-        base_lib = build_library(against_commit, tmp / "baseline")
+        base_lib, base_loader = build_library(against_commit, tmp / "baseline")
         exports = _exports(tmp / "exports", widths, build / "default" / "leather" / "export",
                            args.output_input_bits)
         samples: dict = {}
         for k in range(args.rounds):
-            order = (("baseline", base_lib), ("this", this_lib))
-            for name, lib in (order if k % 2 == 0 else order[::-1]):
-                res = _run_worker(lib, exports, threads, args.repeats, args.pixels)
+            order = (("baseline", base_lib, base_loader), ("this", this_lib, None))
+            for name, lib, loader in (order if k % 2 == 0 else order[::-1]):
+                res = _run_worker(lib, exports, threads, args.repeats, args.pixels, loader)
                 for row in res["rows"]:
                     key = (name, row["width"], row["threads"])
                     secs, hashes, _ = samples.get(key, ([], [], None))
