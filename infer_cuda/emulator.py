@@ -73,15 +73,20 @@ FLAG_FINITE_TABLES = 1
 _FINITE_BOUND = np.float32(2.0 ** 100)
 
 
-def _simd_layout(plane: np.ndarray) -> np.ndarray:
-    """[C=8, rows, cols] -> [rows, cols, 8] float32, 32-byte aligned: the SIMD path loads a
-    texel's 8 channels at once (qtp_simd.h bilerp)."""
+def _simd_layout(plane: np.ndarray, wrap: bool) -> tuple[np.ndarray, int]:
+    """[C=8, rows, cols] -> [rows + 2, cols + 2, 8] float32, 32-byte aligned, and the address
+    of texel (0, 0) inside it: the SIMD path loads a texel's 8 channels at once, and its
+    border of one texel (wrapped around for a tiled plane, the edge repeated for a clamped
+    one) holds the texels a bilinear footprint reads past the edge (qtp_simd.h Plane8)."""
     c, r, k = plane.shape
-    buf = np.empty(c * r * k + 8, np.float32)
+    padded = np.pad(np.transpose(np.asarray(plane, np.float32), (1, 2, 0)), ((1, 1), (1, 1), (0, 0)),
+                    mode="wrap" if wrap else "edge")
+    n = padded.size
+    buf = np.empty(n + 8, np.float32)
     start = (-buf.ctypes.data % 32) // 4
-    out = buf[start:start + c * r * k].reshape(r, k, c)
-    out[...] = np.transpose(plane, (1, 2, 0))
-    return out
+    out = buf[start:start + n].reshape(padded.shape)
+    out[...] = padded
+    return out, out.ctypes.data + 4 * c * (k + 2 + 1)
 
 
 def _finite_bounded(*arrays) -> bool:
@@ -170,11 +175,11 @@ class Emulator:
             if isa != "auto" and not lib.qtp_isa_supported(ISAS[isa]):
                 raise ValueError(f"emulator isa={isa!r} is not supported by this CPU (have {supported_isas()})")
             self._lib = lib
-            # File layout [2][rows][cols][4] (the scalar path) and [rows][cols][8] (the SIMD
-            # path), kept alive for the C side.
+            # File layout [2][rows][cols][4] (the scalar path) and [rows + 2][cols + 2][8] with
+            # a border (the SIMD path), kept alive for the C side.
             planes = (model.plane_u, model.plane_h, model.plane_d)
             self._planes = [plane_to_file_layout(p) for p in planes]
-            self._planes8 = [_simd_layout(p) for p in planes]
+            self._planes8 = [_simd_layout(p, wrap=k == 0) for k, p in enumerate(planes)]   # U tiles
             self._weights = np.frombuffer(model.weights_bytes, dtype=np.int8).copy()
             m = _QtpModel()
             for k, p in enumerate(self._planes):
@@ -184,19 +189,21 @@ class Emulator:
             for l in range(4):
                 m.inv_s_in[l] = float(model.inv_s_in[l])
                 m.deq[l] = float(model.deq[l])
-            for k, p in enumerate(self._planes8):
-                m.plane8[k] = p.ctypes.data
+            for k, (_, origin) in enumerate(self._planes8):
+                m.plane8[k] = origin
             m.out_space = OUT_SPACE_CODES[model.output_space]
             m.hidden = model.layer_sizes[1]
             m.out_qmax = ref.qmax_of(ref.output_input_bits(model))
             tables = list(planes)
             if self.synthesis is not None:
                 syn = self.synthesis
+                g8, g8_origin = _simd_layout(syn.plane_g, wrap=True)
                 self._synth = (plane_to_file_layout(syn.plane_g), np.ascontiguousarray(syn.lut, np.float32),
-                               np.ascontiguousarray(syn.offsets, np.float32), _simd_layout(syn.plane_g))
+                               np.ascontiguousarray(syn.offsets, np.float32), g8)
                 lut = self._synth[1]
                 self._synth += (np.ascontiguousarray(np.concatenate([lut, lut[:, -1:]], 1)),)
-                m.synth_g, m.synth_lut, m.synth_off, m.synth_g8, m.synth_lut1 = (a.ctypes.data for a in self._synth)
+                m.synth_g, m.synth_lut, m.synth_off, _, m.synth_lut1 = (a.ctypes.data for a in self._synth)
+                m.synth_g8 = g8_origin
                 tables += [syn.plane_g, syn.lut]
                 m.synth_lut_size = syn.lut.shape[1]
                 m.synth_mask = syn.offsets.shape[0] - 1

@@ -56,8 +56,10 @@ struct QtpModel {
     int32_t synth_lut_size;
     int32_t synth_mask;     // offsets - 1 (a power of two minus one)
     float synth_tile_scale;
-    // The SIMD path's copies: u, h, d and the Gaussianized U as [rows][cols][8] (a texel's 8
-    // channels in one 32-byte load), 32-byte aligned.
+    // The SIMD path's copies: u, h, d and the Gaussianized U as [rows + 2][cols + 2][8] (a
+    // texel's 8 channels in one 32-byte load), 32-byte aligned, with a border of one texel (U
+    // and the Gaussianized U wrapped around, H and D their edges repeated; qtp_simd.h Plane8).
+    // Each pointer is at texel (0, 0), inside the border.
     const float* plane8[3];
     const float* synth_g8;
     // Bit 0: every plane (and synthesis table) value is finite with |v| <= 2^100, so no
@@ -626,8 +628,12 @@ bool requant_bounded(const QtpModel& m, int half) {
 // -1 where the requested ISA is not supported by this CPU, -2 for a hidden width not compiled,
 // -3 for an output-layer input clamp outside [127, 2047].
 int run(const QtpModel* m, const Inputs& in, int64_t n, int half, float* rgb, int nthreads, int isa) {
-    const int used = resolve_isa(isa);
+    int used = resolve_isa(isa);
     if (used < 0) return -1;
+    // The SIMD path addresses a plane's texels by int32 byte offsets (qtp_simd.h Taps): a
+    // plane of more than 2^31 bytes in its padded layout (about 8190 x 8190) runs scalar.
+    for (int k = 0; k < 3; ++k)
+        if ((static_cast<int64_t>(m->rows[k]) + 2) * (m->cols[k] + 2) * 32 > INT32_MAX) used = kScalar;
     if (scalar_block_fn(m->hidden) == nullptr) return -2;
     if (m->out_qmax < 127 || m->out_qmax > 2047) return -3;
     Prepared P;

@@ -183,9 +183,25 @@ inline void dirs_n(const float* wo, const float* wi, int lift, float* h2, float*
 }
 
 // ---------------------------------------------------------------- plane fetches (fetch8)
+// A plane in the SIMD layout (QtpModel.plane8): texels [rows + 2][cols + 2][8] with a border of
+// one texel, U and the Gaussianized U wrapped around, H and D their edge texels repeated. A
+// bilinear footprint's top-left texel (x0, y0) is then (floor(x), floor(y)) itself, in
+// [-1, cols - 1] x [-1, rows - 1], and its other three are the next texel and the next row:
+// fetch8's wrap and clamp of the four taps are already in the border. One offset a sample,
+// and its four loads are [p0 + off], [p0 + off + 32], [p1 + off], [p1 + off + 32].
+struct Plane8 {
+    const char* p0;   // texel (0, 0), inside the border
+    const char* p1;   // texel (0, 1): p0 one padded row on
+};
+
+inline Plane8 plane8(const float* origin, int cols) {
+    const char* p = reinterpret_cast<const char*>(origin);
+    return {p, p + 32 * static_cast<int64_t>(cols + 2)};
+}
+
 struct Taps {
-    alignas(32) int32_t off[4][8];   // float offsets of texels (y0,x0) (y0,x1) (y1,x0) (y1,x1), 8 floats each
-    alignas(32) float w[4][8];       // ux, tx, uy, ty
+    alignas(32) int32_t off[8];   // byte offset of texel (x0, y0) from the plane's p0
+    alignas(32) float w[4][8];    // ux, tx, uy, ty
 };
 
 // fetch8's coordinate steps for 8 samples; returns the lanes whose coordinates were finite.
@@ -201,6 +217,8 @@ __attribute__((always_inline)) inline Vf taps_v(Vf s0, Vf s1, int rows, int cols
         s0 = _mm256_min_ps(_mm256_max_ps(s0, zero), one);
         s1 = _mm256_min_ps(_mm256_max_ps(s1, zero), one);
     }
+    // s in [0, 1] (s - floor(s) can round up to 1), so x = s * cols - 0.5 lies in
+    // [-0.5, cols - 0.5] and floor(x) in [-1, cols - 1]: inside the border.
     const Vf half = _mm256_set1_ps(0.5f);
     const Vf x = _mm256_sub_ps(_mm256_mul_ps(s0, _mm256_set1_ps(static_cast<float>(cols))), half);
     const Vf y = _mm256_sub_ps(_mm256_mul_ps(s1, _mm256_set1_ps(static_cast<float>(rows))), half);
@@ -211,38 +229,20 @@ __attribute__((always_inline)) inline Vf taps_v(Vf s0, Vf s1, int rows, int cols
     _mm256_store_ps(c.w[2], _mm256_sub_ps(one, ty));
     _mm256_store_ps(c.w[3], ty);
     const Vi ix = _mm256_cvttps_epi32(xf), iy = _mm256_cvttps_epi32(yf);
-    const Vi one_i = _mm256_set1_epi32(1), zero_i = _mm256_setzero_si256();
-    const Vi colsv = _mm256_set1_epi32(cols), rowsv = _mm256_set1_epi32(rows);
-    Vi x0, x1, y0, y1;
-    const Vi ix1 = _mm256_add_epi32(ix, one_i), iy1 = _mm256_add_epi32(iy, one_i);
-    if (wrap) {
-        x0 = _mm256_blendv_epi8(ix, _mm256_sub_epi32(colsv, one_i), _mm256_cmpgt_epi32(zero_i, ix));
-        x1 = _mm256_and_si256(_mm256_cmpgt_epi32(colsv, ix1), ix1);        // ix+1 >= cols -> 0
-        y0 = _mm256_blendv_epi8(iy, _mm256_sub_epi32(rowsv, one_i), _mm256_cmpgt_epi32(zero_i, iy));
-        y1 = _mm256_and_si256(_mm256_cmpgt_epi32(rowsv, iy1), iy1);
-    } else {
-        x0 = _mm256_max_epi32(ix, zero_i);
-        x1 = _mm256_min_epi32(ix1, _mm256_sub_epi32(colsv, one_i));
-        y0 = _mm256_max_epi32(iy, zero_i);
-        y1 = _mm256_min_epi32(iy1, _mm256_sub_epi32(rowsv, one_i));
-    }
-    const Vi r0 = _mm256_mullo_epi32(y0, colsv), r1 = _mm256_mullo_epi32(y1, colsv);
-    _mm256_store_si256(reinterpret_cast<Vi*>(c.off[0]), _mm256_slli_epi32(_mm256_add_epi32(r0, x0), 3));
-    _mm256_store_si256(reinterpret_cast<Vi*>(c.off[1]), _mm256_slli_epi32(_mm256_add_epi32(r0, x1), 3));
-    _mm256_store_si256(reinterpret_cast<Vi*>(c.off[2]), _mm256_slli_epi32(_mm256_add_epi32(r1, x0), 3));
-    _mm256_store_si256(reinterpret_cast<Vi*>(c.off[3]), _mm256_slli_epi32(_mm256_add_epi32(r1, x1), 3));
+    const Vi texel = _mm256_add_epi32(_mm256_mullo_epi32(iy, _mm256_set1_epi32(cols + 2)), ix);
+    _mm256_store_si256(reinterpret_cast<Vi*>(c.off), _mm256_slli_epi32(texel, 5));
     return valid;
 }
 
-// Sample j's 8 channels from a plane in the SIMD layout [rows][cols][8] (one 32-byte load a
-// texel), fetch8's lerps in its order.
-inline Vf bilerp(const float* P, const Taps& c, int j) {
+// Sample j's 8 channels (one 32-byte load a texel), fetch8's lerps in its order.
+inline Vf bilerp(const Plane8& P, const Taps& c, int j) {
     const Vf ux = _mm256_broadcast_ss(&c.w[0][j]), tx = _mm256_broadcast_ss(&c.w[1][j]);
     const Vf uy = _mm256_broadcast_ss(&c.w[2][j]), ty = _mm256_broadcast_ss(&c.w[3][j]);
-    const Vf top = _mm256_add_ps(_mm256_mul_ps(_mm256_loadu_ps(P + c.off[0][j]), ux),
-                                 _mm256_mul_ps(_mm256_loadu_ps(P + c.off[1][j]), tx));
-    const Vf bot = _mm256_add_ps(_mm256_mul_ps(_mm256_loadu_ps(P + c.off[2][j]), ux),
-                                 _mm256_mul_ps(_mm256_loadu_ps(P + c.off[3][j]), tx));
+    const int64_t o = c.off[j];
+    const Vf top = _mm256_add_ps(_mm256_mul_ps(_mm256_load_ps(reinterpret_cast<const float*>(P.p0 + o)), ux),
+                                 _mm256_mul_ps(_mm256_load_ps(reinterpret_cast<const float*>(P.p0 + o + 32)), tx));
+    const Vf bot = _mm256_add_ps(_mm256_mul_ps(_mm256_load_ps(reinterpret_cast<const float*>(P.p1 + o)), ux),
+                                 _mm256_mul_ps(_mm256_load_ps(reinterpret_cast<const float*>(P.p1 + o + 32)), tx));
     return _mm256_add_ps(_mm256_mul_ps(top, uy), _mm256_mul_ps(bot, ty));
 }
 
@@ -273,11 +273,11 @@ inline void pairs_of_rows(const Vi P[4], Vi keep, Vi* X) {
 
 // The rows of a tiled or clamped plane at 8 samples (their taps computed) -> its 4 pair vectors.
 template <bool FINITE>
-inline void plane_pairs(const float* plane8, const Taps& c, Vf valid, Vf inv, Vi* X) {
+inline void plane_pairs(const Plane8& plane, const Taps& c, Vf valid, Vf inv, Vi* X) {
     Vi P[4];
     for (int m = 0; m < 4; ++m)
-        P[m] = _mm256_packs_epi32(quant_row<FINITE>(bilerp(plane8, c, 2 * m), inv),
-                                  quant_row<FINITE>(bilerp(plane8, c, 2 * m + 1), inv));
+        P[m] = _mm256_packs_epi32(quant_row<FINITE>(bilerp(plane, c, 2 * m), inv),
+                                  quant_row<FINITE>(bilerp(plane, c, 2 * m + 1), inv));
     pairs_of_rows(P, _mm256_castps_si256(valid), X);
 }
 
@@ -291,20 +291,16 @@ inline void feature_pairs(const float* f, int p, Vf inv, Vi* X) {
 }
 
 // ---------------------------------------------------------------- synthesized U (synth_fetch8)
-// Eight pairs of adjacent floats, pair k at T + (lane k of iv) (one unaligned 64-bit load each),
-// split into the first and the second float of each pair, in lane order. Eight scalar loads
-// instead of two 8-element gathers, which on Zen 3 cost several times more for the same floats.
-inline void load_pairs8(const float* T, Vi iv, Vf& first, Vf& second) {
-    const __m128i lo = _mm256_castsi256_si128(iv), hi = _mm256_extracti128_si256(iv, 1);
-    const int64_t q[4] = {_mm_cvtsi128_si64(lo), _mm_extract_epi64(lo, 1), _mm_cvtsi128_si64(hi),
-                          _mm_extract_epi64(hi, 1)};
+// Eight pairs of adjacent floats, pair k at T + idx[k] (one unaligned 64-bit load each), split
+// into the first and the second float of each pair, in lane order. The indices are read from
+// memory as scalars (load ports), not extracted from a vector register (two shuffle-port
+// operations an index); eight scalar loads instead of two 8-element gathers, which on Zen 3
+// cost several times more for the same floats.
+inline void load_pairs8(const float* T, const int32_t* idx, Vf& first, Vf& second) {
     __m128 p[4];
-    for (int k = 0; k < 4; ++k) {
-        const float* a = T + static_cast<int32_t>(q[k]);
-        const float* b = T + (q[k] >> 32);
-        p[k] = _mm_loadh_pi(_mm_castsi128_ps(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(a))),
-                            reinterpret_cast<const __m64*>(b));
-    }
+    for (int k = 0; k < 4; ++k)
+        p[k] = _mm_loadh_pi(_mm_castsi128_ps(_mm_loadl_epi64(reinterpret_cast<const __m128i*>(T + idx[2 * k]))),
+                            reinterpret_cast<const __m64*>(T + idx[2 * k + 1]));
     // p = pairs (0, 1), (2, 3), (4, 5), (6, 7); x = [0 1 | 4 5], y = [2 3 | 6 7]: the even floats
     // of x and y, lane by lane, are the first floats of pairs 0-3 | 4-7, the odd floats the second.
     const Vf x = _mm256_insertf128_ps(_mm256_castps128_ps256(p[0]), p[2], 1);
@@ -364,8 +360,10 @@ inline void synth_setup(const QtpModel& m, Vf u, Vf v, SynthSetup& S) {
         const Vf c0 = _mm256_floor_ps(a0), c1 = _mm256_floor_ps(a1);
         w[k] = _mm256_mul_ps(sinpi_v(_mm256_sub_ps(a0, c0)), sinpi_v(_mm256_sub_ps(a1, c1)));
         const Vi j = _mm256_and_si256(hash_v(_mm256_cvttps_epi32(c0), _mm256_cvttps_epi32(c1), k), mask);
+        alignas(32) int32_t jj[8];
+        _mm256_store_si256(reinterpret_cast<Vi*>(jj), _mm256_slli_epi32(j, 1));
         Vf ox, oy;
-        load_pairs8(m.synth_off, _mm256_slli_epi32(j, 1), ox, oy);
+        load_pairs8(m.synth_off, jj, ox, oy);
         taps_v(_mm256_add_ps(fu, ox), _mm256_add_ps(fv, oy), m.rows[0], m.cols[0], true, S.c[k]);
     }
     const Vf n2 = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(w[0], w[0]), _mm256_mul_ps(w[1], w[1])),
@@ -381,7 +379,7 @@ inline void synth_setup(const QtpModel& m, Vf u, Vf v, SynthSetup& S) {
 // two groups before either's look-ups, so that the 16 samples' chains (texel loads, blend,
 // index) overlap and the look-ups' loads are then all independent of each other.
 inline void synth_index(const QtpModel& m, SynthSetup& S) {
-    const float* G = m.synth_g8;
+    const Plane8 G = plane8(m.synth_g8, m.cols[0]);
     const int n = m.synth_lut_size;
     const Vf zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f), half = _mm256_set1_ps(0.5f);
     const Vf nf = _mm256_set1_ps(static_cast<float>(n)), last = _mm256_set1_ps(static_cast<float>(n - 1));
@@ -409,7 +407,7 @@ inline void synth_pairs(const QtpModel& m, const SynthSetup& S, Vf inv_q, Vi* X)
         // Channel c's row of the padded table is lut[c] and lut[c][n - 1] again, so the two
         // entries a lerp reads, i and min(i + 1, n - 1), are adjacent: one 64-bit load.
         Vf l0, l1;
-        load_pairs8(m.synth_lut1, _mm256_load_si256(reinterpret_cast<const Vi*>(S.idx[j])), l0, l1);
+        load_pairs8(m.synth_lut1, S.idx[j], l0, l1);
         const Vf t = _mm256_load_ps(S.t[j]);
         const Vf f = _mm256_add_ps(_mm256_mul_ps(l0, _mm256_sub_ps(one, t)), _mm256_mul_ps(l1, t));
         rows[j & 1] = quant_row<FINITE>(f, inv_q);
@@ -638,13 +636,13 @@ void fetch16(const FastModel& F, const BlockIn& in, Vi (*x1)[16]) {
         }
         for (int grp = 0; grp < 2; ++grp) {
             Vi* X = x1[grp];
-            plane_pairs<FINITE>(m.plane8[1], t[grp][0], valid[grp][0], inv0, X);
+            plane_pairs<FINITE>(plane8(m.plane8[1], m.cols[1]), t[grp][0], valid[grp][0], inv0, X);
             if (synth) {
                 for (int k = 0; k < 4; ++k) X[4 + k] = _mm256_load_si256(in.upairs + 4 * grp + k);
             } else {
-                plane_pairs<FINITE>(m.plane8[0], t[grp][1], valid[grp][1], inv0, X + 4);
+                plane_pairs<FINITE>(plane8(m.plane8[0], m.cols[0]), t[grp][1], valid[grp][1], inv0, X + 4);
             }
-            plane_pairs<FINITE>(m.plane8[2], t[grp][2], valid[grp][2], inv0, X + 8);
+            plane_pairs<FINITE>(plane8(m.plane8[2], m.cols[2]), t[grp][2], valid[grp][2], inv0, X + 8);
         }
     }
 }

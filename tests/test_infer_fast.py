@@ -1,7 +1,7 @@
 """The fused SIMD path of the compiled emulator (infer_cuda/qtp_simd.h) and its thread pool: the
 numpy reference's bytes from directions, for every ISA this CPU has, every hidden width, both
 dequant variants and every output space, on 10⁶ samples with poles, grazing and non-finite
-directions and uv far outside [0, 1); batch sizes around the 16-sample block, the 32-sample
+directions and uv far outside [0, 1); coordinates on the planes' edges; batch sizes around the 16-sample block, the 32-sample
 MLP step and the 128-sample span; tables that are not finite (the checked path); a caller's
 rounding mode; two Python threads at once; a forked child."""
 from __future__ import annotations
@@ -119,6 +119,30 @@ def test_synthesized_u_from_directions(small_export, data):
         for isa in emu.supported_isas():
             got = emu.load(small_export, isa=isa, synthesis=True).evaluate(uv, wo, wi, dq)
             assert _differ(want, got) == 0, (isa, dq)
+
+
+def test_plane_edges_read_the_border(small_export):
+    """The SIMD path's planes carry a border of one texel (U and the Gaussianized U wrapped, H
+    and D their edges repeated), in place of fetch8's wrap and clamp of each tap: coordinates
+    on and just past every edge, where a footprint reads the border, give the numpy
+    reference's bytes from network inputs, tiled and synthesized."""
+    one = np.float32(1.0)
+    edge = np.array([0.0, -0.0, 1.0, np.nextafter(one, np.float32(0)), np.nextafter(one, np.float32(2)),
+                     np.nextafter(np.float32(0), one), -np.nextafter(np.float32(0), one), -1e-9, 1e-9,
+                     -1.0, 2.0, 1 - 1e-9, 0.5 / 32, 0.5 / 12, 1 - 0.5 / 32, 1 - 0.5 / 12, 3.0, -7.0],
+                    np.float32)
+    g = np.stack(np.meshgrid(edge, edge, indexing="ij"), -1).reshape(-1, 2)
+    rng = np.random.default_rng(5)
+    n = len(g)
+    # Every edge pair as uv, as h2 and as d2, the other inputs random.
+    uv = np.concatenate([g, rng.uniform(0, 1, (2 * n, 2))]).astype(np.float32)
+    h2 = np.concatenate([rng.uniform(0, 1, (n, 2)), g, rng.uniform(0, 1, (n, 2))]).astype(np.float32)
+    d2 = np.concatenate([rng.uniform(0, 1, (2 * n, 2)), g]).astype(np.float32)
+    for synthesis in (None, True):
+        want = emu.load(small_export, impl="numpy", synthesis=synthesis).infer(uv, h2, d2)
+        for isa in emu.supported_isas():
+            got = emu.load(small_export, isa=isa, synthesis=synthesis).infer(uv, h2, d2)
+            assert _differ(want, got) == 0, (isa, synthesis)
 
 
 def test_tables_not_finite_take_the_checked_path(small_export):
