@@ -3,14 +3,16 @@ run (`python -m bench.kernel_ab --against COMMIT`, `make kernel-ab AGAINST=COMMI
 
 The earlier library is built from that commit's sources (`git show`, the same compiler flags)
 into a temporary folder, beside that commit's loader (infer_cuda/emulator.py, which lays out
-the planes and fills the model struct as that library reads them). Each round starts one
-worker process per library, in alternating order; a worker loads its library (and the
-baseline's worker its loader) in place of this tree's, then times `evaluate(uv, wo, wi)`
-from directions on one 1920x1080 frame of random inputs, for every width and thread count
-(`repeats` calls each, wall time, output preallocated), and hashes its output bytes. The
-report gives, per width and thread count, each library's median over all its calls, the
-fastest and slowest call, and the ratio of the medians; the output hashes of the two libraries
-must agree (the contract's bytes).
+the planes and fills the model struct as that library reads them). Each round is one worker
+process that loads both libraries side by side (the baseline through its own loader, under a
+module name of its own), and times `evaluate(uv, wo, wi)` from directions on a 1920x1080
+frame for every width, thread count and frame (random inputs, and a rendered plane): the two
+libraries' calls interleaved, `repeats` each after a warm-up, wall time, output preallocated,
+so that the drift of a shared machine hits both alike (separate processes measured up to 10%
+apart from one run to the next here). The rounds alternate which library goes first. The
+report gives, per case, each library's median over all its calls, the fastest and slowest
+call, and the ratio of the medians; the output hashes of the two libraries must agree (the
+contract's bytes).
 
 Writes build/benchmarks/kernel_ab.{json,md} with the machine, versions and both commits. The
 exports are random ones of the trained export's plane shapes (or of the defaults), one per
@@ -82,67 +84,96 @@ def _exports(folder: Path, widths, like: Path | None, bits: int | None = None) -
             for w in widths}
 
 
-def worker(lib: str, exports: dict, threads, repeats: int, pixels: int, loader: str | None = None) -> dict:
-    """In a process of its own: this library in place of the tree's (and, given, its commit's
-    loader in place of infer_cuda.emulator), every (width, threads) timed `repeats` times on
-    the same frame."""
+def _load_emulator(name: str, lib: str, loader: str | None):
+    """An emulator module bound to library `lib`: this tree's infer_cuda.emulator (loader None),
+    or the module of the file `loader` under a name of its own, its library loaded while
+    infer_cuda.build hands out `lib` (so both live in one process, each with its own handle)."""
     import importlib.util
 
     import infer_cuda.build as build
+
+    if loader is None:
+        from infer_cuda import emulator as emu
+        emu.native_library()
+        return emu
 
     class _Given:
         def build(self, force=False):
             return Path(lib)
 
+    real = build.CPU
     build.CPU = _Given()
-    if loader:
-        spec = importlib.util.spec_from_file_location("infer_cuda.emulator", loader)
+    try:
+        spec = importlib.util.spec_from_file_location(f"kernel_ab_{name}_emulator", loader)
         emu = importlib.util.module_from_spec(spec)
-        sys.modules["infer_cuda.emulator"] = emu
         spec.loader.exec_module(emu)
-    else:
-        from infer_cuda import emulator as emu
+        emu.native_library()
+    finally:
+        build.CPU = real
+    return emu
+
+
+def _frames(pixels: int, names) -> dict:
+    """The frames to time: uniform random inputs, and bench.infer_bench's scene frame (a tiled
+    plane under a perspective camera, one light) of about the same size."""
+    from bench.infer_bench import scene_frame
 
     rng = np.random.default_rng(0)
-    uv = rng.uniform(0, 1, (pixels, 2)).astype(np.float32)
-    wo = rng.normal(size=(pixels, 3)).astype(np.float32)
-    wi = rng.normal(size=(pixels, 3)).astype(np.float32)
-    out = np.empty((pixels, 3), np.float32)
+    frames = {}
+    for name in names:
+        if name == "random":
+            frames[name] = (rng.uniform(0, 1, (pixels, 2)).astype(np.float32),
+                            rng.normal(size=(pixels, 3)).astype(np.float32),
+                            rng.normal(size=(pixels, 3)).astype(np.float32))
+        else:
+            w = max(1, int(round((pixels * 16 / 9) ** 0.5)))
+            frames[name] = tuple(a[:pixels] for a in scene_frame(w, -(-pixels // w)))
+    return frames
+
+
+def worker(libs: list, exports: dict, threads, repeats: int, pixels: int, frames=("random",)) -> dict:
+    """In a process of its own: every library of `libs` ({name, lib, loader}) loaded side by
+    side, and for every (width, threads, frame) their evaluate calls interleaved, `repeats`
+    rounds after a warm-up (bench.timing.interleaved), so that drift of the machine hits both
+    alike; each library's output hashed."""
+    from bench.timing import interleaved
+
+    mods = {e["name"]: _load_emulator(e["name"], e["lib"], e.get("loader")) for e in libs}
+    inputs = _frames(pixels, frames)
     rows = []
     for width, ex in exports.items():
         for t in threads:
-            em = emu.load(Path(ex), threads=t)
-            em.evaluate(uv, wo, wi, out=out)                   # warm-up, not counted
-            times = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                em.evaluate(uv, wo, wi, out=out)
-                times.append(time.perf_counter() - t0)
-            rows.append({"width": int(width), "threads": t, "seconds": times, "isa": em.isa_used,
-                         "sha256": hashlib.sha256(out.tobytes()).hexdigest()})
+            ems = {name: mod.load(Path(ex), threads=t) for name, mod in mods.items()}
+            for frame, (uv, wo, wi) in inputs.items():
+                outs = {name: np.empty((len(uv), 3), np.float32) for name in ems}
+                timed = interleaved([lambda em=em, o=outs[name]: em.evaluate(uv, wo, wi, out=o)
+                                     for name, em in ems.items()], 1, repeats)
+                for (name, em), e in zip(ems.items(), timed):
+                    rows.append({"name": name, "width": int(width), "threads": t, "frame": frame,
+                                 "seconds": e["repeat_s"], "isa": em.isa_used,
+                                 "sha256": hashlib.sha256(outs[name].tobytes()).hexdigest()})
     return {"rows": rows}
 
 
-def _run_worker(lib: Path, exports: dict, threads, repeats: int, pixels: int, loader: Path | None = None) -> dict:
-    spec = json.dumps({"lib": str(lib), "exports": {str(k): str(v) for k, v in exports.items()},
-                       "threads": list(threads), "repeats": repeats, "pixels": pixels,
-                       "loader": str(loader) if loader else None})
+def _run_worker(libs: list, exports: dict, threads, repeats: int, pixels: int, frames) -> dict:
+    spec = json.dumps({"libs": libs, "exports": {str(k): str(v) for k, v in exports.items()},
+                       "threads": list(threads), "repeats": repeats, "pixels": pixels, "frames": list(frames)})
     r = subprocess.run([sys.executable, "-m", "bench.kernel_ab", "--worker", spec], cwd=REPO_ROOT,
                        capture_output=True, text=True)
     if r.returncode != 0:
-        raise UserError(f"bench.kernel_ab: the worker for {lib} failed:\n{r.stderr[-2000:]}")
+        raise UserError(f"bench.kernel_ab: the worker failed:\n{r.stderr[-2000:]}")
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
 def summarize(samples: dict, pixels: int) -> list[dict]:
-    """samples[(name, width, threads)] = (seconds, output hashes, ISA) -> a row per (width,
-    threads)."""
-    keys = sorted({(w, t) for _, w, t in samples})
+    """samples[(name, width, threads, frame)] = (seconds, output hashes, ISA) -> a row per
+    (width, threads, frame)."""
+    keys = sorted({(w, t, f) for _, w, t, f in samples})
     rows = []
-    for w, t in keys:
-        row = {"width": w, "threads": t}
+    for w, t, f in keys:
+        row = {"width": w, "threads": t, "frame": f}
         for name in ("baseline", "this"):
-            secs, hashes, isa = samples[(name, w, t)]
+            secs, hashes, isa = samples[(name, w, t, f)]
             med = float(np.median(secs))
             row[name] = {"median_s": med, "min_s": min(secs), "max_s": max(secs), "calls": len(secs),
                          "samples_per_s": pixels / med, "isa": isa, "sha256": sorted(set(hashes))}
@@ -158,16 +189,17 @@ def markdown(doc: dict) -> str:
              f"Machine: {m.get('cpu')}, {m.get('cpu_count')} cores. This tree: "
              f"{str(doc['commit']['commit'])[:12]}{' (uncommitted changes)' if doc['commit']['dirty'] else ''}; "
              f"baseline: {doc['against']} ({str(doc['against_commit'])[:12]}). {doc['rounds']} rounds, "
-             f"each a worker per library in alternating order, {doc['repeats']} calls per round after a "
-             f"warm-up: evaluate(uv, wo, wi) from directions on a {doc['pixels']:,}-sample frame of random "
-             "inputs, wall time, output preallocated.", "",
-             "| width | threads | ISA | baseline M samples/s (ms per frame, fastest–slowest) | this tree | "
-             "speedup (ratio of medians) | same bytes |", "|---|---|---|---|---|---|---|"]
+             f"each a worker process with both libraries loaded, their calls interleaved, {doc['repeats']} "
+             f"calls each per round after a warm-up: evaluate(uv, wo, wi) from directions on a "
+             f"{doc['pixels']:,}-sample frame (random: uniform inputs; scene: a tiled plane under a "
+             "perspective camera, one light), wall time, output preallocated.", "",
+             "| width | threads | frame | ISA | baseline M samples/s (ms per frame, fastest–slowest) | this tree | "
+             "speedup (ratio of medians) | same bytes |", "|---|---|---|---|---|---|---|---|"]
     for r in doc["rows"]:
         def cell(e):
             return (f"{e['samples_per_s'] / 1e6:.3g} ({e['median_s'] * 1e3:.3g}, "
                     f"{e['min_s'] * 1e3:.3g}–{e['max_s'] * 1e3:.3g})")
-        lines.append(f"| {r['width']} | {r['threads']} | {r['this']['isa']} | {cell(r['baseline'])} | "
+        lines.append(f"| {r['width']} | {r['threads']} | {r['frame']} | {r['this']['isa']} | {cell(r['baseline'])} | "
                      f"{cell(r['this'])} | {r['speedup']:.3f}× | {'yes' if r['same_bytes'] else 'NO'} |")
     return "\n".join(lines) + "\n"
 
@@ -181,6 +213,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--repeats", type=int, default=5, help="timed calls per round and case")
     ap.add_argument("--pixels", type=int, default=1920 * 1080)
+    ap.add_argument("--frames", default="random,scene", help="comma-separated: random, scene")
     ap.add_argument("--output-input-bits", type=int, default=None,
                     help="the exports' output-layer input bits (default: the trained export's; a "
                          "library from before format 3 gives other bytes for more than 8)")
@@ -189,8 +222,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.worker:
         spec = json.loads(args.worker)
-        res = worker(spec["lib"], spec["exports"], spec["threads"], spec["repeats"], spec["pixels"],
-                     spec.get("loader"))
+        res = worker(spec["libs"], spec["exports"], spec["threads"], spec["repeats"], spec["pixels"],
+                     spec["frames"])
         print(json.dumps(res))
         return 0
     if not args.against:
@@ -205,6 +238,9 @@ def main(argv=None) -> int:
         raise UserError(f"--widths: each one of {HIDDEN_WIDTHS}; --threads: each at least 1")
     if args.rounds < 1 or args.repeats < 1 or args.pixels < 1:
         raise UserError("--rounds, --repeats and --pixels must be at least 1")
+    frames = [f for f in args.frames.split(",") if f]
+    if not frames or any(f not in ("random", "scene") for f in frames):
+        raise UserError(f"--frames {args.frames!r}: comma-separated, each random or scene")
     from pipeline.reference import OUTPUT_INPUT_BITS
     if args.output_input_bits is not None and args.output_input_bits not in OUTPUT_INPUT_BITS:
         raise UserError(f"--output-input-bits {args.output_input_bits}: one of "
@@ -224,27 +260,30 @@ def main(argv=None) -> int:
         exports = _exports(tmp / "exports", widths, build / "default" / "leather" / "export",
                            args.output_input_bits)
         samples: dict = {}
+        libs = [{"name": "baseline", "lib": str(base_lib), "loader": str(base_loader)},
+                {"name": "this", "lib": str(this_lib), "loader": None}]
         for k in range(args.rounds):
-            order = (("baseline", base_lib, base_loader), ("this", this_lib, None))
-            for name, lib, loader in (order if k % 2 == 0 else order[::-1]):
-                res = _run_worker(lib, exports, threads, args.repeats, args.pixels, loader)
-                for row in res["rows"]:
-                    key = (name, row["width"], row["threads"])
-                    secs, hashes, _ = samples.get(key, ([], [], None))
-                    samples[key] = (secs + row["seconds"], hashes + [row["sha256"]], row["isa"])
+            res = _run_worker(libs if k % 2 == 0 else libs[::-1], exports, threads, args.repeats,
+                              args.pixels, frames)
+            for row in res["rows"]:
+                key = (row["name"], row["width"], row["threads"], row["frame"])
+                secs, hashes, _ = samples.get(key, ([], [], None))
+                samples[key] = (secs + row["seconds"], hashes + [row["sha256"]], row["isa"])
             log.info(f"round {k + 1}/{args.rounds} done")
     rows = summarize(samples, args.pixels)
     doc = {"against": args.against, "against_commit": against_commit, "commit": commit(),
            "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "rounds": args.rounds,
            "repeats": args.repeats, "pixels": args.pixels, "rows": rows, "machine": machine(),
            "versions": versions(),
-           "what": "evaluate(uv, wo, wi) from directions, random frame, wall time per call"}
+           "frames": frames,
+           "what": "evaluate(uv, wo, wi) from directions, wall time per call, both libraries in one "
+                   "process, calls interleaved"}
     from pipeline.io import write_json_atomic, write_text_atomic
     out = build / "benchmarks"
     write_json_atomic(out / "kernel_ab.json", jsonable(doc))
     write_text_atomic(out / "kernel_ab.md", markdown(doc))
     for row in rows:
-        log.info(f"width {row['width']}, {row['threads']} thread(s): {row['speedup']:.3f}x "
+        log.info(f"width {row['width']}, {row['threads']} thread(s), {row['frame']} frame: {row['speedup']:.3f}x "
                  f"({row['baseline']['samples_per_s'] / 1e6:.3g} -> {row['this']['samples_per_s'] / 1e6:.3g} "
                  f"M samples/s), same bytes: {row['same_bytes']}")
     if not all(r["same_bytes"] for r in rows):

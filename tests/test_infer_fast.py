@@ -288,7 +288,8 @@ def test_roofline_counts_every_multiply_add_once(isa, hidden, bits):
 
 def test_kernel_ab_against_a_commit(tmp_path):
     """bench.kernel_ab builds the compiled emulator of a commit from its own sources and times
-    it beside this tree's, side by side: against HEAD both give the same bytes, every case has
+    it beside this tree's, both loaded in one worker process (the baseline through its
+    commit's own loader): against HEAD both give the same bytes on both frames, every case has
     both medians; a name that is no commit is one clear line."""
     import json
     import subprocess
@@ -300,8 +301,11 @@ def test_kernel_ab_against_a_commit(tmp_path):
     r = subprocess.run(cmd + ["--against", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     doc = json.loads((tmp_path / "benchmarks" / "kernel_ab.json").read_text())
-    (row,) = doc["rows"]
-    assert row["same_bytes"] and row["baseline"]["calls"] == row["this"]["calls"] == 2
-    assert row["speedup"] > 0 and doc["against_commit"] and "| 16 | 1 |" in (tmp_path / "benchmarks" / "kernel_ab.md").read_text()
+    assert sorted(r["frame"] for r in doc["rows"]) == ["random", "scene"]
+    for row in doc["rows"]:
+        assert row["same_bytes"] and row["baseline"]["calls"] == row["this"]["calls"] == 2
+        assert row["speedup"] > 0 and row["width"] == 16 and row["threads"] == 1
+    md = (tmp_path / "benchmarks" / "kernel_ab.md").read_text()
+    assert doc["against_commit"] and "| 16 | 1 | random |" in md and "| 16 | 1 | scene |" in md
     bad = subprocess.run(cmd + ["--against", "no-such-commit"], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "no-such-commit: not a commit" in bad.stderr and "Traceback" not in bad.stderr
