@@ -106,6 +106,7 @@ def _load_emulator(name: str, lib: str, loader: str | None):
     try:
         spec = importlib.util.spec_from_file_location(f"kernel_ab_{name}_emulator", loader)
         emu = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = emu   # as an import would (dataclasses look their module up)
         spec.loader.exec_module(emu)
         emu.native_library()
     finally:
