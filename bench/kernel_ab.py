@@ -132,7 +132,7 @@ def _frames(pixels: int, names) -> dict:
     return frames
 
 
-def worker(libs: list, exports: dict, threads, repeats: int, pixels: int, frames=("random",)) -> dict:
+def worker(libs: list, exports: dict, threads, repeats: int, pixels: int, frames) -> dict:
     """In a process of its own: every library of `libs` ({name, lib, loader}) loaded side by
     side, and for every (width, threads, frame) their evaluate calls interleaved, `repeats`
     rounds after a warm-up (bench.timing.interleaved), so that drift of the machine hits both

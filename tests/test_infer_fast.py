@@ -1,9 +1,10 @@
 """The fused SIMD path of the compiled emulator (infer_cuda/qtp_simd.h) and its thread pool: the
 numpy reference's bytes from directions, for every ISA this CPU has, every hidden width, both
 dequant variants and every output space, on 10⁶ samples with poles, grazing and non-finite
-directions and uv far outside [0, 1); coordinates on the planes' edges; batch sizes around the 16-sample block, the 32-sample
-MLP step and the 128-sample span; tables that are not finite (the checked path); a caller's
-rounding mode; two Python threads at once; a forked child."""
+directions and uv far outside [0, 1); coordinates on the planes' edges; batch sizes around
+the 16-sample block, the 32-sample MLP step and the 128-sample span; tables that are not
+finite (the checked path); a caller's rounding mode; two Python threads at once; a forked
+child."""
 from __future__ import annotations
 
 import ctypes
