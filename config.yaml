@@ -128,6 +128,10 @@ train:
   restart_first: 20          # epochs to the first restart; period doubles after
   restart_mult: 2
   weight_decay: 0.01
+  ema: 0.0                   # the shipped weights are an exponential moving average of the steps'
+                             # (decay per step; 0: the last step's), started again at each restart
+  select_epochs: 0           # the run keeps the best of its last K epochs on the first eval_pairs
+                             # validation pairs (each epoch of the window evaluated); 0: the last
   edge_share: 0.15           # share of each batch at the edge pairs' exact images
   interp_within_ring: true   # continuous pairs (train.interp) within the grid's outer ring only,
                              # where the grid interpolates; beyond it the edge pairs teach. Fabric,
@@ -146,7 +150,7 @@ train:
   plane_decay: 0.01          # the planes' weight decay (AdamW's, decoupled)
   seed: 0
   eval_every: 10             # epochs between validation PSNR evaluations (log.csv)
-  eval_pairs: 16             # validation pairs used for that evaluation
+  eval_pairs: 16             # validation pairs used for that evaluation and select_epochs' choice
   max_bad_steps: 50          # consecutive non-finite steps that stop the run
   threads: 1                 # threads of the native MLP step (torch's ops stay on one). 2 measured
                              # slower end to end here (299k against 320k samples/s): the next batch

@@ -111,6 +111,8 @@ class TrainConfig:
     restart_first: int = spec(lo=1)
     restart_mult: int = spec(lo=1, hi=16)
     weight_decay: float = spec(lo=0.0, hi=10.0)
+    ema: float = spec(lo=0.0, hi=0.99999)   # decay per step of the weights' average; 0: none
+    select_epochs: int = spec(lo=0, hi=100_000)   # the best of the last K epochs on validation pairs
     mirror_share: float = spec(lo=0.0, hi=1.0)
     edge_share: float = spec(lo=0.0, hi=1.0)
     interp_within_ring: bool = spec()

@@ -551,6 +551,81 @@ def test_qat_start_trains_the_float_network_first(tmp_path):
     assert _export_bytes(tmp_path / "b")["weights.i8"] != _export_bytes(tmp_path / "a")["weights.i8"]
 
 
+def test_weight_average(tmp_path):
+    """train.ema: the average follows its closed form (decay min(d, (1+n)/(10+n)) after the
+    start), starts again at a warm restart, is what the run's model and its validation figure
+    hold at the end (not the last step's weights), and a run resumed inside a period, the
+    average in its checkpoint, gives the uninterrupted run's bytes."""
+    from train.model import NATIVE
+    from train.data import EvalSet
+    from train.trainer import WeightAverage, eval_psnr, period_start
+    # closed form, float64, against the float32 average
+    p = torch.nn.Parameter(torch.zeros(3))
+    wa = WeightAverage([p], 0.9)
+    ref, vals = None, [1.0, 4.0, -2.0, 8.0, 0.5, 3.0, 7.0, -1.0, 2.0, 5.0, 6.0, -3.0, 9.0, 1.5]
+    for n, v in enumerate(vals):
+        with torch.no_grad():
+            p.fill_(v)
+        wa.update()
+        ref = v if n == 0 else (lambda d: d * ref + (1 - d) * v)(min(0.9, (1 + n) / (10 + n)))
+        assert abs(float(wa.avg[0][0]) - ref) <= 1e-5 * max(1.0, abs(ref))
+    wa.swap()
+    assert abs(float(p.detach()[0]) - ref) <= 1e-5 * max(1.0, abs(ref))
+    assert float(wa.avg[0][0]) == vals[-1]
+    assert [period_start(e, 2, 2) for e in range(8)] == [0, 0, 2, 2, 2, 2, 6, 6]
+    if NATIVE.load() is None:
+        pytest.skip("native training library unavailable")
+    ds = fake_dataset()
+    # Brevitas's statistics phase ends after 300 steps (epoch 4); the restart is at epoch 5.
+    kw = dict(epochs=6, restart_first=4, restart_mult=1, batch_size=256, samples_per_epoch=256 * 100,
+              hidden=32, qat_start=0.0)
+    tc = small_config(ema=0.99, select_epochs=0, **kw)
+    res = train(ds, tc, "linear")
+    plain = train(ds, small_config(**kw), "linear")
+    for (name, a), b in zip(res.model.named_parameters(), plain.model.parameters()):
+        assert not torch.equal(a, b), name      # the same steps; the model holds their average
+    held = EvalSet(ds, "validation", tc.eval_pairs)
+    assert round(eval_psnr(res.model, held, "linear"), 4) == res.log[-1]["val_psnr"]
+    _assert_resumed_run_same_bytes(ds, tc, res, tmp_path, stop_after=5)   # inside the second period
+
+
+def test_select_epochs_keeps_the_best_of_the_last(tmp_path):
+    """train.select_epochs: the run ships the weights of the best of its last K epochs on the
+    validation pairs (the later on a tie): bit for bit those of the same run stopped after that
+    epoch; a run resumed inside the window gives the same bytes; epochs whose weights an export
+    would not ship (the float phase, Brevitas's statistics phase) are never candidates."""
+    from train.model import NATIVE
+    from train.data import EvalSet
+    from train.trainer import eval_psnr
+    if NATIVE.load() is None:
+        pytest.skip("native training library unavailable")
+    ds = fake_dataset()
+    # the statistics phase's 300 steps end with epoch 3: of the window (epochs 3-6), epochs 4-6
+    # are candidates
+    kw = dict(epochs=6, restart_first=6, batch_size=256, samples_per_epoch=256 * 100, hidden=32,
+              qat_start=0.0, eval_pairs=4)
+    tc = small_config(select_epochs=4, **kw)
+    res = train(ds, tc, "linear")
+    window = {r["epoch"]: r["val_psnr"] for r in res.log[3:]}
+    top = max(window[e] for e in (4, 5, 6))
+    best = max(e for e in (4, 5, 6) if window[e] == top)
+    assert res.selected_epoch == best and round(res.selected_psnr, 4) == window[best]
+    at = train(ds, small_config(**kw), "linear", stop_after_epochs=best)
+    for (name, a), b in zip(res.model.named_parameters(), at.model.parameters()):
+        assert torch.equal(a, b), name
+    held = EvalSet(ds, "validation", tc.eval_pairs)
+    assert round(eval_psnr(res.model, held, "linear"), 4) == window[best]
+    _assert_resumed_run_same_bytes(ds, tc, res, tmp_path, stop_after=5)
+    # float epochs 3-4 and quantization-aware epochs 5-6 in their statistics phase: none counts,
+    # and the run keeps its last weights
+    late = small_config(select_epochs=4, **dict(kw, qat_start=0.67))
+    res = train(ds, late, "linear")
+    last = train(ds, small_config(**dict(kw, qat_start=0.75)), "linear")
+    assert res.selected_epoch is None
+    for a, b in zip(res.model.parameters(), last.model.parameters()):
+        assert torch.equal(a, b)
+
+
 def _stat_counters(model):
     from train.model import act_tensor_quant
     return [act_tensor_quant(i).scaling_impl.counter for i in model.idents]

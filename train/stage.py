@@ -73,6 +73,8 @@ class TrainStage(Stage):
             "stage_wall_s": round(time.perf_counter() - t0, 3),
             "samples_per_s": round(res.samples / res.wall_s, 1) if res.wall_s > 0 else None,
             "final_loss": final.get("loss"), "val_psnr": final.get("val_psnr"),
+            # train.select_epochs: the epoch whose weights model.pt holds, and its figure
+            "selected_epoch": res.selected_epoch, "selected_val_psnr": res.selected_psnr,
             "val_pairs_evaluated": min(tc.eval_pairs, int(dataset.validation_images.shape[0])),
             "bad_steps": res.bad_steps, "resumed_from_epoch": res.resumed_from,
             "dataset_hash": dataset.hash, "config_hash": config_hash,

@@ -55,6 +55,111 @@ def qat_start_epoch(tc) -> int:
     return min(int(round(float(tc.qat_start) * tc.epochs)), tc.epochs - 1)
 
 
+def period_start(epoch: int, first: int, mult: int) -> int:
+    """The epoch at which the cosine period holding `epoch` starts (0, first, first·(1+mult), ...)."""
+    start, period = 0, int(first)
+    while epoch >= start + period:
+        start += period
+        period *= int(mult)
+    return start
+
+
+class WeightAverage:
+    """An exponential moving average of the trainable parameters (train.ema, the decay per step),
+    kept from the start of the current cosine period: a warm restart, and the first
+    quantization-aware step whose activation scales are learned, start it again from the
+    parameters as they are, so the average never mixes a restart's jump or Brevitas's statistics
+    phase (whose scale is overwritten when it ends) into the weights it ships. n updates into a
+    period the decay is min(decay, (1 + n) / (10 + n)): the first steps do not hold the start."""
+
+    def __init__(self, params, decay: float):
+        self.params, self.decay = list(params), float(decay)
+        self.avg: list | None = None
+        self.n = 0
+
+    @torch.no_grad()
+    def reset(self) -> None:
+        self.avg, self.n = None, 0
+
+    @torch.no_grad()
+    def update(self) -> None:
+        if self.avg is None:
+            self.avg, self.n = [p.detach().clone() for p in self.params], 0
+            return
+        self.n += 1
+        d = min(self.decay, (1.0 + self.n) / (10.0 + self.n))
+        torch._foreach_lerp_(self.avg, [p.detach() for p in self.params], 1.0 - d)
+
+    @torch.no_grad()
+    def swap(self) -> None:
+        """Exchange the parameters and the average (twice: back as they were)."""
+        if self.avg is None:
+            return
+        for p, a in zip(self.params, self.avg):
+            t = p.detach().clone()
+            p.copy_(a)
+            a.copy_(t)
+
+    def state(self) -> dict:
+        return {"avg": None if self.avg is None else [a.clone() for a in self.avg], "n": self.n}
+
+    def load(self, state: dict | None) -> None:
+        if not state or state.get("avg") is None:
+            self.reset()
+            return
+        if len(state["avg"]) != len(self.params) or any(
+                a.shape != p.shape for a, p in zip(state["avg"], self.params)):
+            raise TrainingError("checkpoint's weight average does not match the model")
+        self.avg, self.n = [a.clone() for a in state["avg"]], int(state["n"])
+
+
+class Selection:
+    """train.select_epochs: each of the run's last K epochs is evaluated on the validation pairs
+    and the run keeps the weights of the best (the later one on a tie). An int8 network's figure
+    moves by several tenths of a dB from one epoch to the next even at the schedule's floor (a
+    step flips some weights' and activations' roundings), so its last epoch is one draw of that;
+    early stopping on validation pairs picks among the last draws instead. Only epochs whose
+    weights the export would ship count: quantization-aware (for an int8 model) with learned
+    scales."""
+
+    def __init__(self, params, epochs: int, k: int):
+        self.params, self.first = list(params), max(0, int(epochs) - int(k))
+        self.k = int(k)
+        self.best: list | None = None
+        self.psnr: float | None = None
+        self.epoch: int | None = None
+
+    def wants(self, epoch: int) -> bool:
+        return self.k > 0 and epoch >= self.first
+
+    @torch.no_grad()
+    def offer(self, epoch: int, psnr: float) -> None:
+        if self.psnr is None or psnr >= self.psnr:
+            self.best = [p.detach().clone() for p in self.params]
+            self.psnr, self.epoch = float(psnr), int(epoch) + 1
+
+    @torch.no_grad()
+    def restore(self) -> bool:
+        if self.best is None:
+            return False
+        for p, b in zip(self.params, self.best):
+            p.copy_(b)
+        return True
+
+    def state(self) -> dict:
+        return {"best": None if self.best is None else [b.clone() for b in self.best],
+                "psnr": self.psnr, "epoch": self.epoch}
+
+    def load(self, state: dict | None) -> None:
+        if not state or state.get("best") is None:
+            return
+        if len(state["best"]) != len(self.params) or any(
+                b.shape != p.shape for b, p in zip(state["best"], self.params)):
+            raise TrainingError("checkpoint's selected weights do not match the model")
+        self.best = [b.clone() for b in state["best"]]
+        self.psnr, self.epoch = float(state["psnr"]), int(state["epoch"])
+
+
 def epoch_seed(seed: int, epoch: int) -> int:
     """Batches of epoch e depend on (seed, e) only, so a resumed run draws the same batches."""
     return (int(seed) * 1_000_003 + int(epoch) * 7919 + 12345) % (1 << 62)
@@ -120,6 +225,8 @@ class TrainResult:
     wall_s: float = 0.0
     bad_steps: int = 0
     resumed_from: int = 0
+    selected_epoch: int | None = None   # train.select_epochs: the epoch whose weights the run keeps
+    selected_psnr: float | None = None
     compiled: bool = False
     native: bool = False       # the native fetch and MLP step were used
     optimizer: object = None
@@ -260,6 +367,8 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
     ck = _load_checkpoint(ck_path, resume_key, log) if ck_path is not None else None
     model, opt = setup_training(dataset, tc, mode, log, ck)
     params = [p for g in opt.param_groups for p in g["params"]]
+    ema = WeightAverage(params, tc.ema) if tc.ema > 0 else None
+    select = Selection(params, tc.epochs, tc.select_epochs)
     res = TrainResult(model=model, compiled=FUSED.compiled and mode == "fused",
                       native=NATIVE.lib is not None and mode in ("fused", "fp32"))
     start_epoch, wall, bad_run = 0, 0.0, 0
@@ -267,6 +376,9 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
         start_epoch, wall = int(ck["epoch"]), float(ck["wall_s"])
         res.log, res.samples, res.bad_steps = list(ck["log"]), int(ck["samples"]), int(ck["bad_steps"])
         bad_run = int(ck["bad_run"])
+        if ema is not None:
+            ema.load(ck.get("ema"))
+        select.load(ck.get("selection"))
         res.resumed_from = start_epoch
         log.info(f"resuming from {ck_path} after epoch {start_epoch}")
     end_epoch = tc.epochs if stop_after_epochs is None else min(tc.epochs, stop_after_epochs)
@@ -277,7 +389,15 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
     t_run = time.perf_counter()
     for epoch in range(start_epoch, end_epoch):
         model.float_phase = epoch < qat_start
+        if ema is not None and epoch in (qat_start, period_start(epoch, tc.restart_first, tc.restart_mult)):
+            ema.reset()
         epoch_mode = "fp32" if model.float_phase else mode
+        # A candidate of the selection: an epoch of the window whose weights an export would ship,
+        # quantization-aware with scales learned before it began (Brevitas sets the learned scale
+        # from its statistics at the first step after the phase: an epoch that ends the phase
+        # would be evaluated with the statistics, and shipped with the scale).
+        candidate = select.wants(epoch) and (tc.quant == "none" or (not model.float_phase
+                                                                     and model.scales_learned()))
         gen = torch.Generator().manual_seed(epoch_seed(tc.seed, epoch))
         t0 = time.perf_counter()
         loss_sum, loss_n = 0.0, 0
@@ -309,6 +429,10 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
                 continue
             bad_run = 0
             opt.step()
+            # The average starts once the scales no longer read the batch (statistics phase).
+            if ema is not None and (ema.avg is not None or model.float_phase or tc.quant == "none"
+                                    or model.scales_learned()):
+                ema.update()
             loss_sum += float(loss.detach())
             loss_n += 1
             res.samples += tc.batch_size
@@ -320,8 +444,14 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
         wall += time.perf_counter() - t0
         last = epoch + 1 == tc.epochs or epoch + 1 == end_epoch
         psnr = None
-        if (epoch + 1) % tc.eval_every == 0 or last:
+        if (epoch + 1) % tc.eval_every == 0 or last or candidate:
+            if ema is not None:
+                ema.swap()
             psnr = eval_psnr(model, held, output_space, "fp32" if model.float_phase else "brevitas")
+            if candidate:
+                select.offer(epoch, psnr)
+            if ema is not None:
+                ema.swap()
         row = {"epoch": epoch + 1, "samples": res.samples, "wall_s": round(wall, 3),
                "loss": float(loss_sum / loss_n) if loss_n else float("nan"),
                "lr": lr,  # of the epoch's last step
@@ -340,10 +470,17 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
                 "format": CHECKPOINT_FORMAT, "resume_key": resume_key, "epoch": epoch + 1,
                 "model": model.state_dict(), "quantizers": quantizer_state(model),
                 "optimizer": opt.state_dict(), "wall_s": wall, "log": res.log,
-                "samples": res.samples, "bad_steps": res.bad_steps, "bad_run": bad_run})
+                "samples": res.samples, "bad_steps": res.bad_steps, "bad_run": bad_run,
+                "ema": None if ema is None else ema.state(), "selection": select.state()})
         if time_budget_s is not None and wall >= time_budget_s:
             break
     bar.close()
+    if select.restore():    # the best of the last epochs (train.select_epochs)
+        res.selected_epoch, res.selected_psnr = select.epoch, select.psnr
+        log.info(f"kept the weights of epoch {select.epoch} of the last {select.k} "
+                 f"(validation PSNR {select.psnr:.2f} dB)")
+    elif ema is not None:
+        ema.swap()      # the run's weights are the average (train.ema)
     model.float_phase = False
     res.wall_s = wall
     res.optimizer = opt
