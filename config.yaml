@@ -129,9 +129,19 @@ train:
   restart_mult: 2
   weight_decay: 0.01
   ema: 0.0                   # the shipped weights are an exponential moving average of the steps'
-                             # (decay per step; 0: the last step's), started again at each restart
-  select_epochs: 0           # the run keeps the best of its last K epochs on the first eval_pairs
-                             # validation pairs (each epoch of the window evaluated); 0: the last
+                             # (decay per step; 0: the last step's), started again at each restart.
+                             # 0.999 on flat, 64 validation pairs: int8 49.49 -> 47.88 (make bench
+                             # RUN=ema SET=train.ema=0.999), its fp32 network 52.04 -> 52.61 (make
+                             # train SET='train.quant=none train.eval_pairs=64 train.ema=0.999',
+                             # log.csv's last val_psnr): the int8 weights are fitted to their rounding
+  select_epochs: 10          # the run keeps the best of its last K epochs on the first eval_pairs
+                             # validation pairs (each epoch of the window evaluated); 0: the last.
+                             # Chosen on the validation pairs the choice never read, 32-63 (make
+                             # bench RUN=r SET='train.eval_pairs=32 train.select_epochs=0|10', the
+                             # mean of results.json's splits.validation_per_pair[32:]; 2-core AMD
+                             # EPYC, AVX2), 0 -> 10: flat 49.61 -> 49.93, leather 43.92 -> 44.55,
+                             # tiles 32.19 -> 32.00, metal 65.96 -> 66.76, fabric 50.22 -> 51.81;
+                             # mean +0.63 dB
   edge_share: 0.15           # share of each batch at the edge pairs' exact images
   interp_within_ring: true   # continuous pairs (train.interp) within the grid's outer ring only,
                              # where the grid interpolates; beyond it the edge pairs teach. Fabric,
@@ -150,7 +160,7 @@ train:
   plane_decay: 0.01          # the planes' weight decay (AdamW's, decoupled)
   seed: 0
   eval_every: 10             # epochs between validation PSNR evaluations (log.csv)
-  eval_pairs: 16             # validation pairs used for that evaluation and select_epochs' choice
+  eval_pairs: 32             # validation pairs used for that evaluation and select_epochs' choice
   max_bad_steps: 50          # consecutive non-finite steps that stop the run
   threads: 1                 # threads of the native MLP step (torch's ops stay on one). 2 measured
                              # slower end to end here (299k against 320k samples/s): the next batch
