@@ -576,10 +576,11 @@ def test_weight_average(tmp_path):
     if NATIVE.load() is None:
         pytest.skip("native training library unavailable")
     ds = fake_dataset()
-    # Brevitas's statistics phase ends after 300 steps (epoch 4); the restart is at epoch 5.
+    # Brevitas's statistics phase ends with epoch 3 (300 steps): the average starts in epoch
+    # 4, and again at the restart, epoch 5.
     kw = dict(epochs=6, restart_first=4, restart_mult=1, batch_size=256, samples_per_epoch=256 * 100,
-              hidden=32, qat_start=0.0)
-    tc = small_config(ema=0.99, select_epochs=0, **kw)
+              hidden=32, qat_start=0.0, select_epochs=0)
+    tc = small_config(ema=0.99, **kw)
     res = train(ds, tc, "linear")
     plain = train(ds, small_config(**kw), "linear")
     for (name, a), b in zip(res.model.named_parameters(), plain.model.parameters()):
@@ -603,8 +604,8 @@ def test_select_epochs_keeps_the_best_of_the_last(tmp_path):
     # the statistics phase's 300 steps end with epoch 3: of the window (epochs 3-6), epochs 4-6
     # are candidates
     kw = dict(epochs=6, restart_first=6, batch_size=256, samples_per_epoch=256 * 100, hidden=32,
-              qat_start=0.0, eval_pairs=4)
-    tc = small_config(select_epochs=4, **kw)
+              qat_start=0.0, eval_pairs=4, select_epochs=0)
+    tc = small_config(**dict(kw, select_epochs=4))
     res = train(ds, tc, "linear")
     window = {r["epoch"]: r["val_psnr"] for r in res.log[3:]}
     top = max(window[e] for e in (4, 5, 6))
@@ -618,9 +619,9 @@ def test_select_epochs_keeps_the_best_of_the_last(tmp_path):
     _assert_resumed_run_same_bytes(ds, tc, res, tmp_path, stop_after=5)
     # float epochs 3-4 and quantization-aware epochs 5-6 in their statistics phase: none counts,
     # and the run keeps its last weights
-    late = small_config(select_epochs=4, **dict(kw, qat_start=0.67))
+    late = small_config(**dict(kw, qat_start=0.67, select_epochs=4))
     res = train(ds, late, "linear")
-    last = train(ds, small_config(**dict(kw, qat_start=0.75)), "linear")
+    last = train(ds, small_config(**dict(kw, qat_start=0.67)), "linear")
     assert res.selected_epoch is None
     for a, b in zip(res.model.parameters(), last.model.parameters()):
         assert torch.equal(a, b)
