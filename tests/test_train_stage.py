@@ -558,6 +558,7 @@ def test_weight_average(tmp_path):
     average in its checkpoint, gives the uninterrupted run's bytes."""
     from train.model import NATIVE
     from train.data import EvalSet
+    from train.model import load_torch_checked
     from train.trainer import WeightAverage, eval_psnr, period_start
     # closed form, float64, against the float32 average
     p = torch.nn.Parameter(torch.zeros(3))
@@ -582,12 +583,13 @@ def test_weight_average(tmp_path):
               hidden=32, qat_start=0.0, select_epochs=0)
     tc = small_config(ema=0.99, **kw)
     res = train(ds, tc, "linear")
-    plain = train(ds, small_config(**kw), "linear")
-    for (name, a), b in zip(res.model.named_parameters(), plain.model.parameters()):
-        assert not torch.equal(a, b), name      # the same steps; the model holds their average
     held = EvalSet(ds, "validation", tc.eval_pairs)
     assert round(eval_psnr(res.model, held, "linear"), 4) == res.log[-1]["val_psnr"]
     _assert_resumed_run_same_bytes(ds, tc, res, tmp_path, stop_after=5)   # inside the second period
+    # the checkpoint holds the last step's weights; the run's model, their average
+    raw = load_torch_checked(tmp_path / "run" / "checkpoint.pt")["model"]
+    for name, a in res.model.named_parameters():
+        assert not torch.equal(a, raw[name]), name
 
 
 def test_select_epochs_keeps_the_best_of_the_last(tmp_path):
@@ -597,6 +599,7 @@ def test_select_epochs_keeps_the_best_of_the_last(tmp_path):
     would not ship (the float phase, Brevitas's statistics phase) are never candidates."""
     from train.model import NATIVE
     from train.data import EvalSet
+    from train.model import load_torch_checked
     from train.trainer import eval_psnr
     if NATIVE.load() is None:
         pytest.skip("native training library unavailable")
@@ -620,11 +623,12 @@ def test_select_epochs_keeps_the_best_of_the_last(tmp_path):
     # float epochs 3-4 and quantization-aware epochs 5-6 in their statistics phase: none counts,
     # and the run keeps its last weights
     late = small_config(**dict(kw, qat_start=0.67, select_epochs=4))
-    res = train(ds, late, "linear")
-    last = train(ds, small_config(**dict(kw, qat_start=0.67)), "linear")
+    res = train(ds, late, "linear", out=tmp_path / "late", resume_key={"k": 1})
     assert res.selected_epoch is None
-    for a, b in zip(res.model.parameters(), last.model.parameters()):
-        assert torch.equal(a, b)
+    raw = load_torch_checked(tmp_path / "late" / "checkpoint.pt")["model"]
+    for name, a in res.model.named_parameters():
+        if "scaling_impl" not in name:   # in the statistics phase, state_dict holds the statistics
+            assert torch.equal(a, raw[name]), name
 
 
 def _stat_counters(model):
