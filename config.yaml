@@ -104,6 +104,14 @@ train:
                              # 46.36/46.70 -> 49.71/49.52/50.18, tiles 32.16/33.36/29.32 ->
                              # 32.83/34.05/29.94, leather 44.24/46.78/38.24 -> 44.25/46.63/38.61;
                              # fabric keeps 8 (its entry below)
+  weight_scale: tensor       # tensor: one int8 weight scale per layer (max|w|/127) | row: one per
+                             # output row (max|w_j|/127); model.json stores one per row either way.
+                             # 64 validation pairs, all (tensor: make bench MATERIAL=m; row: make
+                             # bench MATERIAL=m RUN=wr SET=train.weight_scale=row;
+                             # ring_split_validation; 2-core AMD EPYC), tensor -> row: flat 49.86
+                             # -> 49.96, tiles 32.23 -> 32.61, fabric 51.67 -> 51.28, leather
+                             # 44.68 -> 45.03, metal 65.74 -> 64.92; mean -0.07, each within the
+                             # spread of two seeds (metal's differ by 2 dB), so one scale stays
   epochs: 60                 # ends at the second warm restart. leather 34.8 (20), 37.1 (40), 37.9 (60)
                              # Twice the budget at today's defaults (epochs=120 restart_first=40,
                              # fabric, 64 validation pairs): 47.66 / 51.41 / 38.78 against 47.68 /
@@ -167,8 +175,9 @@ train:
                              # is already made on the second core
 
 export:
-  format_version: 3          # 2 adds the U plane's synthesis tables (docs/synthesis.md), 3 each layer
-                             # input's bits (a wide output-layer input needs it); 1 and 2 still load
+  format_version: 4          # 2 adds the U plane's synthesis tables (docs/synthesis.md), 3 each layer
+                             # input's bits (a wide output-layer input needs it), 4 a weight scale
+                             # per output row (train.weight_scale=row needs it); 1 to 3 still load
 
 synthesis:
   # Structure-preserving synthesis of U at render time (docs/synthesis.md). Inference tiles U

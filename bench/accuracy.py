@@ -179,7 +179,8 @@ def quantizer_costs(root: Path) -> dict:
         return {}
     s_in, s_w = m.quant_scales()
     w_fp = [lin.weight.detach().float() for lin in m.linears]
-    w_q = [torch.from_numpy(q.astype(np.float32)) * float(s) for q, s in zip(m.int_weights(), s_w)]
+    w_q = [torch.from_numpy(q.astype(np.float32)) * torch.from_numpy(s).reshape(-1, 1)   # row j: s_w[j]
+           for q, s in zip(m.int_weights(), s_w)]
     uv, w_o, w_i = heldout_samples(ds.resolution, wo, wi)
     n = len(uv)
     hs, dd = ref.network_inputs(np.broadcast_to(w_o, (n, 3)), np.broadcast_to(w_i, (n, 3)), tm.lift)

@@ -96,7 +96,8 @@ class TrainedModel:
     def quant_trace(self, features) -> dict:
         """Brevitas's integers per layer for [N,24] features: q[l] int8 [N, in_l] (input of
         layer l as Brevitas quantized it; int16 for a wide output-layer input), acc[l] int32 [N, out_l] (its float accumulation
-        divided by s_in·s_w and rounded), s_in, s_w float32, and rgb (training space)."""
+        divided by s_in·s_w[o] and rounded), s_in float32 [L], s_w float32 [out_l] per layer
+        (each output row's), and rgb (training space)."""
         m = self.brevitas_model
         if m.quant != "int8":
             raise ValueError("quant_trace: model was trained with train.quant=none")
@@ -109,13 +110,12 @@ class TrainedModel:
             qw = lin.quant_weight()
             qs.append(qt.int().to(torch.int8 if qt.bit_width <= 8 else torch.int16).numpy())
             y = F.linear(qt.value, qw.value)
-            scale = (qt.scale * qw.scale).reshape(())
+            scale = qt.scale.reshape(()) * qw.scale.reshape(-1)    # [1] or [out]: row o's
             accs.append(torch.round(y / scale).to(torch.int32).numpy())
             s_in.append(float(qt.scale.reshape(())))
-            s_w.append(float(qw.scale.reshape(())))
+            s_w.append(np.broadcast_to(qw.scale.reshape(-1).numpy().astype(np.float32), (lin.out_features,)).copy())
             x = torch.relu(y)
-        return {"q": qs, "acc": accs, "s_in": np.array(s_in, np.float32),
-                "s_w": np.array(s_w, np.float32), "rgb": x.numpy()}
+        return {"q": qs, "acc": accs, "s_in": np.array(s_in, np.float32), "s_w": s_w, "rgb": x.numpy()}
 
 
 def load_trained(train_folder) -> TrainedModel:

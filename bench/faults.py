@@ -40,8 +40,11 @@ def plant_fault(export_dir: Path, dest: Path, fault: str) -> Path:
     else:
         layer = model["layers"][0]
         zero, inf = np.float32(0.0), np.float32(np.inf)
-        layer.update({"s_in": 0.0, "s_in_hex": ef.f32_hex(zero), "deq": 0.0,
-                      "deq_hex": ef.f32_hex(zero)})
+        layer.update({"s_in": 0.0, "s_in_hex": ef.f32_hex(zero)})
+        if isinstance(layer["deq"], list):      # format 4: one per output row, all zero
+            layer.update({"deq": [0.0] * len(layer["deq"]), "deq_hex": [ef.f32_hex(zero)] * len(layer["deq"])})
+        else:
+            layer.update({"deq": 0.0, "deq_hex": ef.f32_hex(zero)})
         layer["inv_s_in"], layer["inv_s_in_hex"] = "inf", ef.f32_hex(inf)
     write_json_atomic(dest / ef.MODEL_JSON, model)
     return dest
@@ -54,6 +57,7 @@ def plant_in_memory(model, fault: str):
         u = model.plane_u.copy()
         u[0, u.shape[1] // 2, u.shape[2] // 2] = np.nan
         return dataclasses.replace(model, plane_u=u)
-    s_in, inv, deq = model.s_in.copy(), model.inv_s_in.copy(), model.deq.copy()
-    s_in[0], inv[0], deq[0] = 0.0, np.inf, 0.0
+    s_in, inv = model.s_in.copy(), model.inv_s_in.copy()
+    s_in[0], inv[0] = 0.0, np.inf
+    deq = (np.zeros_like(model.deq[0]),) + tuple(model.deq[1:])
     return dataclasses.replace(model, s_in=s_in, inv_s_in=inv, deq=deq)

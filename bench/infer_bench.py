@@ -265,7 +265,7 @@ def run(export: Path | None, samples: int, numpy_samples: int, warmup: int, repe
             run_ort = lambda: sess.run(None, {"features": features})[0]
             ort_out = run_ort()
             o = rate(timed(run_ort, warmup, repeats), samples)
-            step = float(compiled.model.deq[-1])
+            step = np.asarray(compiled.model.deq[-1], np.float32)   # each output channel's step
             r = compiled.mlp(features, "fp32")
             o["equal_fraction_vs_emulator_fp32"] = float(np.mean(ort_out == r))
             o["within_one_step_fraction"] = float(np.mean(np.abs(ort_out - r) <= step * 1.001)) \

@@ -70,7 +70,9 @@ def build_library(rev: str, out_dir: Path) -> tuple[Path, Path]:
 
 def _exports(folder: Path, widths, like: Path | None, bits: int | None = None) -> dict[int, Path]:
     """Random exports per width with the trained export's plane shapes and output-layer input
-    bits (`bits` when given; else 8 without a trained export)."""
+    bits (`bits` when given; else 8 without a trained export). One weight scale per layer, which
+    an emulator from before format 4 reads too (_legacy_scales); one from format 4 on runs the
+    same per-row arithmetic whatever the rows hold."""
     from bench.synthetic import random_export
     from pipeline.reference import INPUT_BITS, layer_sizes, output_input_bits
 
@@ -80,8 +82,24 @@ def _exports(folder: Path, widths, like: Path | None, bits: int | None = None) -
         m = emu.load(like).model
         res, hd, trained_bits = m.plane_u.shape[1], m.plane_h.shape[1], output_input_bits(m)
     return {w: random_export(folder / f"w{w}", seed=w, resolution=res, hd_resolution=hd,
-                             sizes=layer_sizes(w), output_input_bits=bits or trained_bits)
+                             sizes=layer_sizes(w), output_input_bits=bits or trained_bits,
+                             weight_scale="tensor")
             for w in widths}
+
+
+def _legacy_scales(load_export):
+    """This tree's export loader for an emulator from before format 4, which reads one deq and
+    one s_w per layer: the model with those as float32 [L], refused where a layer's rows differ."""
+    import dataclasses
+
+    def load(folder):
+        m = load_export(folder)
+        if any(np.any(r != r[0]) for r in (*m.deq, *m.s_w)):
+            raise UserError(f"{folder}: a weight scale per output row, which the baseline's emulator "
+                            f"(before format 4) cannot run")
+        return dataclasses.replace(m, deq=np.array([r[0] for r in m.deq], np.float32),
+                                   s_w=np.array([r[0] for r in m.s_w], np.float32))
+    return load
 
 
 def _load_emulator(name: str, lib: str, loader: str | None):
@@ -108,6 +126,8 @@ def _load_emulator(name: str, lib: str, loader: str | None):
         emu = importlib.util.module_from_spec(spec)
         sys.modules[spec.name] = emu   # as an import would (dataclasses look their module up)
         spec.loader.exec_module(emu)
+        if not hasattr(emu, "MAX_HIDDEN"):     # before format 4: one deq per layer in its model struct
+            emu.load_export = _legacy_scales(emu.load_export)
         emu.native_library()
     finally:
         build.CPU = real

@@ -63,7 +63,8 @@ def build_integer(model: ExportedModel):
     last = len(model.weights) - 1
     wide = output_input_bits(model) > INPUT_BITS
     for l, w in enumerate(model.weights):
-        inits.append(numpy_helper.from_array(np.array(np.float32(model.deq[l]), np.float32), f"deq_{l}"))
+        # deq_l [out]: output row o's factor, broadcast over the batch by Mul.
+        inits.append(numpy_helper.from_array(np.asarray(model.deq[l], np.float32), f"deq_{l}"))
         if l == last and wide:
             inits.append(numpy_helper.from_array(np.ascontiguousarray(w.T.astype(np.float32)), f"w_{l}"))
             nodes += [helper.make_node("MatMul", [f"q_{l}", f"w_{l}"], [f"acc_{l}"]),
@@ -113,11 +114,11 @@ def build_model(model: ExportedModel, graph: str = "qcdq"):
     x = "features"
     last = len(model.weights) - 1
     for l, w in enumerate(model.weights):
-        s_in, s_w = np.float32(model.s_in[l]), np.float32(model.s_w[l])
+        s_in, s_w = np.float32(model.s_in[l]), np.asarray(model.s_w[l], np.float32)   # s_w [out]
         if l == last and output_input_bits(model) > INPUT_BITS:   # the wide input's float path
             inits += _wide_input_inits(model, l) + [
                 numpy_helper.from_array(np.ascontiguousarray(w.T.astype(np.float32)), f"w_{l}"),
-                numpy_helper.from_array(np.array(np.float32(model.deq[l]), np.float32), f"deq_{l}")]
+                numpy_helper.from_array(np.asarray(model.deq[l], np.float32), f"deq_{l}")]
             nodes += _wide_input_nodes(x, l, f"xq_{l}") + [
                 helper.make_node("MatMul", [f"xq_{l}", f"w_{l}"], [f"mm_{l}"]),
                 helper.make_node("Relu", [f"mm_{l}"], [f"r_{l}"]),
@@ -128,6 +129,7 @@ def build_model(model: ExportedModel, graph: str = "qcdq"):
             numpy_helper.from_array(np.array(s_in, np.float32), f"s_in_{l}"),
             numpy_helper.from_array(np.array(s_w, np.float32), f"s_w_{l}"),
             numpy_helper.from_array(np.array(0, np.int8), f"zp_{l}"),
+            numpy_helper.from_array(np.zeros(s_w.shape, np.int8), f"wzp_{l}"),
             numpy_helper.from_array(np.array(np.float32(-127) * s_in, np.float32), f"lo_{l}"),
             numpy_helper.from_array(np.array(np.float32(127) * s_in, np.float32), f"hi_{l}"),
             numpy_helper.from_array(np.ascontiguousarray(w.T.astype(np.int8)), f"w_{l}"),
@@ -136,7 +138,9 @@ def build_model(model: ExportedModel, graph: str = "qcdq"):
             helper.make_node("Clip", [x, f"lo_{l}", f"hi_{l}"], [f"xc_{l}"]),
             helper.make_node("QuantizeLinear", [f"xc_{l}", f"s_in_{l}", f"zp_{l}"], [f"xq_{l}"]),
             helper.make_node("DequantizeLinear", [f"xq_{l}", f"s_in_{l}", f"zp_{l}"], [f"xd_{l}"]),
-            helper.make_node("DequantizeLinear", [f"w_{l}", f"s_w_{l}", f"zp_{l}"], [f"wd_{l}"]),
+            # Per-axis: w_l^T is [in, out], its scale one per output column (axis 1); the
+            # zero point per axis too, as DequantizeLinear wants its shape to match the scale's.
+            helper.make_node("DequantizeLinear", [f"w_{l}", f"s_w_{l}", f"wzp_{l}"], [f"wd_{l}"], axis=1),
             helper.make_node("MatMul", [f"xd_{l}", f"wd_{l}"], [f"mm_{l}"]),
             helper.make_node("Relu", [f"mm_{l}"], [f"a_{l}"]),
         ]

@@ -58,7 +58,7 @@ def case_export_valid(export_dir: Path):
                     f"refused: {e}", False), None
     bad = {p: int(np.size(a) - np.count_nonzero(np.isfinite(a)))
            for p, a in (("u", m.plane_u), ("h", m.plane_h), ("d", m.plane_d))}
-    scales_ok = all(np.all(np.isfinite(a)) and np.all(a > 0) for a in (m.s_in, m.s_w, m.inv_s_in, m.deq))
+    scales_ok = all(np.all(np.isfinite(a)) and np.all(a > 0) for a in (m.s_in, m.inv_s_in, *m.s_w, *m.deq))
     ok = not any(bad.values()) and scales_ok
     obs = (f"non-finite plane values u/h/d = {bad['u']}/{bad['h']}/{bad['d']}; scales "
            f"{'finite and > 0' if scales_ok else 'NOT all finite and > 0'}")
@@ -327,7 +327,7 @@ def case_mismatch(em, fq_predict, uv, wo, wi):
                     "not run: no trained model (train/ missing)", False)
     emu = em.evaluate(uv, wo, wi, dequant="fp32")
     fq = np.asarray(fq_predict(uv, wo, wi), np.float32)
-    step = float(em.model.deq[-1])
+    step = np.asarray(em.model.deq[-1], np.float64)    # each output channel's step
     if em.output_space == "log1p":
         a, b = np.log1p(np.maximum(emu.astype(np.float64), -0.999999)), np.log1p(np.maximum(fq, -0.999999))
     elif em.output_space == "sqrt":
@@ -335,7 +335,7 @@ def case_mismatch(em, fq_predict, uv, wo, wi):
     else:
         a, b = emu.astype(np.float64), fq.astype(np.float64)
     with np.errstate(invalid="ignore"):
-        diff = np.abs(a - b) / step if step > 0 else np.full(a.shape, np.inf)
+        diff = np.where(step > 0, np.abs(a - b) / np.where(step > 0, step, 1.0), np.inf)
     diff = np.where(np.isfinite(diff), diff, np.inf)
     bad = np.any(diff > 0.5 + 1e-3, axis=1)
     rate = float(np.mean(bad))

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.formats.export import FORMAT_VERSION, write_export
+from pipeline.formats.export import FORMAT_VERSION, ROW_SCALES_VERSION, write_export
 from pipeline.reference import INPUT_BITS, layer_sizes, qmax_of
 
 SIZES = layer_sizes(32)
@@ -19,11 +19,15 @@ SIZES = layer_sizes(32)
 def random_export(folder, seed: int = 0, resolution: int = 32, hd_resolution: int = 8,
                   output_space: str = "linear", lift: str = "orthographic", sizes=SIZES,
                   saturate: float = 0.999, format_version: int = FORMAT_VERSION,
-                  output_input_bits: int = INPUT_BITS) -> Path:
+                  output_input_bits: int = INPUT_BITS, weight_scale: str | None = None) -> Path:
     """Write an export folder; each layer's input scale is the `saturate` quantile of |input| /
     qmax (127; the output layer's input qmax_of(output_input_bits)) over random samples of the
-    planes (so a few values clip, as after real training). Format 2 carries write_export's
-    default synthesis tables."""
+    planes (so a few values clip, as after real training). Weight scales: max|w| / 127 per output
+    row (weight_scale 'row', the default from format 4 on, so that every row dequantizes with
+    its own factor) or over the layer ('tensor', the default before). Format 2 carries
+    write_export's default synthesis tables."""
+    if weight_scale is None:
+        weight_scale = "row" if format_version >= ROW_SCALES_VERSION else "tensor"
     rng = np.random.default_rng(seed)
     c = sizes[0] // 3
     plane_u = rng.normal(0.0, 0.5, (c, resolution, resolution)).astype(np.float32)
@@ -40,13 +44,16 @@ def random_export(folder, seed: int = 0, resolution: int = 32, hd_resolution: in
         w_float = rng.normal(0.0, 1.0 / np.sqrt(sizes[l]), (sizes[l + 1], sizes[l]))
         if l == len(sizes) - 2:
             w_float = np.abs(w_float) * 0.5 + w_float * 0.5   # mostly positive outputs
-        sw = np.float32(np.abs(w_float).max() / 127.0)
-        w = np.clip(np.rint(w_float / sw), -127, 127).astype(np.int8)
+        if weight_scale == "row":
+            sw = (np.abs(w_float).max(axis=1) / 127.0).astype(np.float32)     # [out]
+        else:
+            sw = np.full(sizes[l + 1], np.abs(w_float).max() / 127.0, np.float32)
+        w = np.clip(np.rint(w_float / sw[:, None]), -127, 127).astype(np.int8)
         si = np.float32(max(np.quantile(np.abs(x), saturate), 1e-6) / float(qmax_of(in_bits[l])))
         weights.append(w)
         s_in.append(si)
         s_w.append(sw)
-        x = np.maximum(x @ (w.astype(np.float64) * sw).T, 0.0)
+        x = np.maximum(x @ (w.astype(np.float64) * sw[:, None]).T, 0.0)
     meta = {"lift": lift, "output_space": output_space, "dataset_hash": f"synthetic-{seed}",
             "config_hash": f"synthetic-{seed}", "resolution": resolution, "synthetic": True}
     write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta, format_version,

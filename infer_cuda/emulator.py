@@ -56,10 +56,14 @@ def _as_points(x, name: str) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ compiled path binding
+MAX_HIDDEN = max(ref.HIDDEN_WIDTHS)   # kMaxHid: each layer's deq row in QtpModel
+
+
 class _QtpModel(ctypes.Structure):
     """Mirrors struct QtpModel in qtp_cpu.cpp."""
     _fields_ = [("plane", ctypes.c_void_p * 3), ("rows", ctypes.c_int32 * 3), ("cols", ctypes.c_int32 * 3),
-                ("weights", ctypes.c_void_p), ("inv_s_in", ctypes.c_float * 4), ("deq", ctypes.c_float * 4),
+                ("weights", ctypes.c_void_p), ("inv_s_in", ctypes.c_float * 4),
+                ("deq", (ctypes.c_float * MAX_HIDDEN) * 4),
                 ("out_space", ctypes.c_int32), ("hidden", ctypes.c_int32),
                 ("synth_g", ctypes.c_void_p), ("synth_lut", ctypes.c_void_p), ("synth_off", ctypes.c_void_p),
                 ("synth_lut_size", ctypes.c_int32), ("synth_mask", ctypes.c_int32),
@@ -188,7 +192,8 @@ class Emulator:
             m.weights = self._weights.ctypes.data
             for l in range(4):
                 m.inv_s_in[l] = float(model.inv_s_in[l])
-                m.deq[l] = float(model.deq[l])
+                for j, d in enumerate(np.asarray(model.deq[l], np.float32)):   # output row j's
+                    m.deq[l][j] = float(d)
             for k, (_, origin) in enumerate(self._planes8):
                 m.plane8[k] = origin
             m.out_space = OUT_SPACE_CODES[model.output_space]

@@ -109,9 +109,9 @@ struct HostModel {
     std::vector<int8_t> weights;
     HostPlane plane[3];  // u, h, d
     float inv_s_in[4] = {0, 0, 0, 0};
-    float deq[4] = {0, 0, 0, 0};
+    float deq[4][64] = {};           // deq[l][o]: output row o of layer l (formats 1-3: the layer's one value)
     uint32_t inv_s_in_bits[4] = {0, 0, 0, 0};
-    uint32_t deq_bits[4] = {0, 0, 0, 0};
+    uint32_t deq_bits[4][64] = {};
     int out_space = 0;  // QTP_OUTPUT_SPACE: 0 linear, 1 log1p, 2 sqrt
     int out_qmax = 127; // the output layer input's clamp: 2^(QTP_IN_BITS_3 - 1) - 1 (format 3)
     int version = 1;
@@ -139,7 +139,7 @@ inline HostModel load_export(const std::string& dir) {
     const std::vector<uint8_t> htext = read_file(hpath);
     const auto d = parse_defines(std::string(htext.begin(), htext.end()), hpath);
     const uint64_t version = need(d, "QTP_FORMAT_VERSION", hpath);
-    if (version < 1 || version > 3) throw Error(hpath + ": QTP_FORMAT_VERSION is not 1, 2 or 3");
+    if (version < 1 || version > 4) throw Error(hpath + ": QTP_FORMAT_VERSION is not 1, 2, 3 or 4");
     m.version = static_cast<int>(version);
     if (need(d, "QTP_NUM_LAYERS", hpath) != 4) throw Error(hpath + ": QTP_NUM_LAYERS is not 4");
     for (int l = 0; l < 5; ++l) m.sizes[l] = static_cast<int>(need(d, "QTP_SIZE_" + std::to_string(l), hpath));
@@ -152,11 +152,17 @@ inline HostModel load_export(const std::string& dir) {
     const uint64_t expect_bytes = static_cast<uint64_t>(24 * hid + 2 * hid * hid + 3 * hid);
     for (int l = 0; l < 4; ++l) {
         m.inv_s_in_bits[l] = static_cast<uint32_t>(need(d, "QTP_INV_S_IN_" + std::to_string(l) + "_BITS", hpath));
-        m.deq_bits[l] = static_cast<uint32_t>(need(d, "QTP_DEQ_" + std::to_string(l) + "_BITS", hpath));
         m.inv_s_in[l] = bits_to_float(m.inv_s_in_bits[l]);
-        m.deq[l] = bits_to_float(m.deq_bits[l]);
-        if (!(m.inv_s_in[l] > 0.0f && m.inv_s_in[l] < 3.4e38f) || !(m.deq[l] > 0.0f && m.deq[l] < 3.4e38f))
-            throw Error(hpath + ": layer " + std::to_string(l) + " scale is not finite and positive");
+        if (!(m.inv_s_in[l] > 0.0f && m.inv_s_in[l] < 3.4e38f))
+            throw Error(hpath + ": layer " + std::to_string(l) + " input scale is not finite and positive");
+        // Format 4: QTP_DEQ_<l>_<o>_BITS per output row o; before, QTP_DEQ_<l>_BITS for every row.
+        for (int o = 0; o < m.sizes[l + 1]; ++o) {
+            const std::string key = "QTP_DEQ_" + std::to_string(l) + (version >= 4 ? "_" + std::to_string(o) : "") + "_BITS";
+            m.deq_bits[l][o] = static_cast<uint32_t>(need(d, key, hpath));
+            m.deq[l][o] = bits_to_float(m.deq_bits[l][o]);
+            if (!(m.deq[l][o] > 0.0f && m.deq[l][o] < 3.4e38f))
+                throw Error(hpath + ": " + key + " is not a finite positive float");
+        }
     }
     // Format 3: each layer input's bits, 8 but for the output layer's (9 to 12 for a wide one).
     if (version >= 3) {

@@ -46,7 +46,7 @@ struct QtpModel {
     int32_t cols[3];
     const int8_t* weights;  // 24H + 2H² + 3H bytes, w_l[o][i] at off_l + o*IN_l + i
     float inv_s_in[kLayers];
-    float deq[kLayers];
+    float deq[kLayers][kMaxHid];  // deq[l][j]: output row j of layer l (format 4; one per layer before: every row's)
     int32_t out_space;      // 0 linear, 1 log1p (decode qtp_expm1), 2 sqrt (decode y*y)
     int32_t hidden;         // H: 16, 32 or 64
     // Synthesis of U (docs/synthesis.md); synth_g == NULL: U is tiled.
@@ -328,7 +328,7 @@ void mlp_block_scalar(const Prepared& P, const uint32_t in0[kGroups0][kBlock], i
                 int32_t acc = 0;
                 for (int i = 0; i < n_in; ++i) acc += q[i] * static_cast<int32_t>(w[o * n_in + i]);
                 const int32_t a = acc > 0 ? acc : 0;
-                float y = static_cast<float>(a) * m.deq[l];
+                float y = static_cast<float>(a) * m.deq[l][o];
                 if (l == kLayers - 1) {
                     rgb[s * 3 + o] = decode(y, m.out_space);
                 } else {
@@ -608,16 +608,18 @@ void parallel(int64_t n, int nthreads, F&& body) {
 }
 // The SIMD path's fast requantization (qtp_simd.h requant4<HALF, true>) rounds before it
 // clamps to 127, which equals clamping first whenever rint(t) fits an int32. That holds when
-// every hidden layer's largest t = (|acc| bound * deq, half-rounded in the half variant) * inv
+// every hidden layer's largest t = (|acc| bound * deq[o], half-rounded in the half variant) * inv
 // is finite and below 2^30 (t is monotone in acc); a model whose scales break it takes the
 // checked path (FINITE false), whose requantization clamps first.
 bool requant_bounded(const QtpModel& m, int half) {
     int64_t in = kIn;
     for (int l = 0; l < 3; ++l) {
-        float y = static_cast<float>(in * 127 * 127) * m.deq[l];
-        if (half) y = half_round(y);
-        const float t = y * m.inv_s_in[l + 1];
-        if (!(std::fabs(t) < 1073741824.0f)) return false;
+        for (int o = 0; o < m.hidden; ++o) {
+            float y = static_cast<float>(in * 127 * 127) * m.deq[l][o];
+            if (half) y = half_round(y);
+            const float t = y * m.inv_s_in[l + 1];
+            if (!(std::fabs(t) < 1073741824.0f)) return false;
+        }
         in = m.hidden;
     }
     return true;

@@ -28,11 +28,11 @@
 // features = [H(8) at h2, U(8) at uv, D(8) at d2]
 // quantize(y, inv_s) = int(rint(clamp(y * inv_s, -127, 127)))           (rint: nearest even)
 // layer l: acc[o] = sum_i q[i] * w[o][i] in int32 (dp4a over words of 4 int8); a = max(acc, 0)
-//   hidden: y = float(a) * deq_l;  half variant: y = float(half_rn(y));  q' = quantize(y, inv_s_{l+1})
+//   hidden: y = float(a) * deq_l[o];  half variant: y = float(half_rn(y));  q' = quantize(y, inv_s_{l+1})
 //   a wide output-layer input (model.json in_bits b in 9..12, Params.out_qmax = 2^(b-1) - 1): the
 //   last hidden layer's q' = int(rint(clamp(y * inv_s_3, -out_qmax, out_qmax))), and the output
 //   layer's acc[o] = sum_i q'[i] * w[o][i] in int32 (layer_wide; |acc| <= 64 * 2047 * 127 < 2^24)
-//   last:   rgb = float(a) * deq_last;  log1p models: rgb = qtp_expm1(rgb); sqrt: rgb = rgb * rgb
+//   last:   rgb = float(a) * deq_last[o];  log1p models: rgb = qtp_expm1(rgb); sqrt: rgb = rgb * rgb
 // qtp_expm1(y): y = min(max(y, -87), 88); k = rint(y * 1.44269504); r = (y - k*0.693359375)
 //   - k*(-2.12194440e-4); p = 1.9875691500e-4, then p = p*r + c for c in (1.3981999507e-3,
 //   8.3334519073e-3, 4.1665795894e-2, 1.6666665459e-1, 5.0000001201e-1); e = (p*(r*r) + r) + 1;
@@ -74,9 +74,11 @@ struct Plane {
     int rows, cols;
 };
 
+constexpr int kMaxHid = 64;
+
 struct Params {
     float inv_s_in[kLayers];
-    float deq[kLayers];
+    float deq[kLayers][kMaxHid];  // deq[l][o]: output o of layer l (one weight scale per output row)
     int out_space;  // 0 linear, 1 log1p, 2 sqrt
     int out_qmax;   // the output layer input's clamp: 127 (int8), or 2^(b-1) - 1 for b <= 12 bits
 };
@@ -372,11 +374,13 @@ QTP_UNROLL
 }
 
 template <int OUT, bool HALF>
-QTP_DEV void requantize_pack(const int (&acc)[OUT], float deq, float inv_s, uint32_t (&out)[OUT / 4]) {
+QTP_DEV void requantize_pack(const int (&acc)[OUT], const float* deq, float inv_s, uint32_t (&out)[OUT / 4]) {
 QTP_UNROLL
     for (int o4 = 0; o4 < OUT / 4; ++o4)
-        out[o4] = pack_int8x4(requantize<HALF>(acc[4 * o4], deq, inv_s), requantize<HALF>(acc[4 * o4 + 1], deq, inv_s),
-                              requantize<HALF>(acc[4 * o4 + 2], deq, inv_s), requantize<HALF>(acc[4 * o4 + 3], deq, inv_s));
+        out[o4] = pack_int8x4(requantize<HALF>(acc[4 * o4], deq[4 * o4], inv_s),
+                              requantize<HALF>(acc[4 * o4 + 1], deq[4 * o4 + 1], inv_s),
+                              requantize<HALF>(acc[4 * o4 + 2], deq[4 * o4 + 2], inv_s),
+                              requantize<HALF>(acc[4 * o4 + 3], deq[4 * o4 + 3], inv_s));
 }
 
 QTP_DEV float qtp_expm1(float y) {
@@ -467,9 +471,10 @@ QTP_DEV void feature_words(const float in6[6], const Plane& pu, const Plane& ph,
     q0[4] = quantize_pack(f[0], prm.inv_s_in[0]); q0[5] = quantize_pack(f[1], prm.inv_s_in[0]);
 }
 
-// The output layer's dequantize and decode of one accumulator (step 5).
-QTP_DEV float output_value(int acc, const Params& prm) {
-    const float y = QTP_MUL(QTP_I2F_RN(qtp_imax(acc, 0)), prm.deq[kLayers - 1]);
+// The output layer's dequantize and decode of one output's accumulator (step 5); deq: that
+// output's factor (prm.deq[kLayers - 1][o]).
+QTP_DEV float output_value(int acc, float deq, const Params& prm) {
+    const float y = QTP_MUL(QTP_I2F_RN(qtp_imax(acc, 0)), deq);
     return prm.out_space == 1 ? qtp_expm1(y) : (prm.out_space == 2 ? QTP_MUL(y, y) : y);
 }
 
@@ -493,13 +498,14 @@ QTP_DEV float3 infer_sample(const float in6[6], const Plane& pu, const Plane& ph
         int qw[HID];
 QTP_UNROLL
         for (int o = 0; o < HID; ++o)
-            qw[o] = requantize<HALF>(acc[o], prm.deq[2], prm.inv_s_in[3], static_cast<float>(prm.out_qmax));
+            qw[o] = requantize<HALF>(acc[o], prm.deq[2][o], prm.inv_s_in[3], static_cast<float>(prm.out_qmax));
         layer_wide<HID, kOut>(reinterpret_cast<const signed char*>(w + N::kWordOffset3), HID, qw, out);
     } else {
         requantize_pack<HID, HALF>(acc, prm.deq[2], prm.inv_s_in[3], q);
         layer_int8<HID, kOut>(w + N::kWordOffset3, q, out);
     }
-    return make_float3(output_value(out[0], prm), output_value(out[1], prm), output_value(out[2], prm));
+    const float* d = prm.deq[kLayers - 1];
+    return make_float3(output_value(out[0], d[0], prm), output_value(out[1], d[1], prm), output_value(out[2], d[2], prm));
 }
 
 }  // namespace qtp

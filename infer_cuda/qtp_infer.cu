@@ -43,13 +43,17 @@ __global__ void __launch_bounds__(kThreads) qtp_kernel(const unsigned char* __re
     constexpr int kWords = qtp::Net<HID>::kWeightWords;
     __shared__ int w[kWords];
     for (int i = threadIdx.x; i < kWords; i += blockDim.x) w[i] = weights[i];
+    // The scales in shared memory: the per-row deq arrays are read through pointers
+    // (requantize_pack), which a kernel parameter would have copied to local memory.
+    __shared__ qtp::Params sprm;
+    if (threadIdx.x == 0) sprm = prm;
     __syncthreads();
     const long long i = static_cast<long long>(blockIdx.x) * blockDim.x + threadIdx.x;
     if (i >= n) return;
     // The packing is the same for every thread: a uniform branch.
     float in6[6];
     qtp::decode_input(in + i * qtp::record_bytes(packing), packing, lift, in6);
-    const float3 rgb = qtp::infer_sample<HID, HALF, SYNTH>(in6, pu, ph, pd, w, prm, sy);
+    const float3 rgb = qtp::infer_sample<HID, HALF, SYNTH>(in6, pu, ph, pd, w, sprm, sy);
     out[3 * i] = rgb.x;
     out[3 * i + 1] = rgb.y;
     out[3 * i + 2] = rgb.z;
@@ -75,6 +79,11 @@ __global__ void __launch_bounds__(kThreads) qtp_kernel_mma(const unsigned char* 
     uint32_t* a = act[warp][0];
     uint32_t* b = act[warp][1];
     for (int k = lane; k < 32 * M::kRow; k += 32) a[k] = b[k] = 0u;   // padding columns: defined values
+    // Each output row's deq, read by lane-dependent output index in mma_store: from shared
+    // memory, not indexed into the kernel's parameter struct.
+    __shared__ float deq[qtp::kLayers][qtp::kMaxHid];
+    for (int k = threadIdx.x; k < qtp::kLayers * qtp::kMaxHid; k += blockDim.x)
+        deq[k / qtp::kMaxHid][k % qtp::kMaxHid] = prm.deq[k / qtp::kMaxHid][k % qtp::kMaxHid];
     __syncthreads();
     // Every lane of a warp takes part in the mma, so a lane past the end computes the features
     // of a valid zero input and writes nothing.
@@ -89,20 +98,20 @@ __global__ void __launch_bounds__(kThreads) qtp_kernel_mma(const unsigned char* 
     __syncwarp();
     unsigned char* const bytes_a = reinterpret_cast<unsigned char*>(a);
     unsigned char* const bytes_b = reinterpret_cast<unsigned char*>(b);
-    qtp::mma_layer<M::kKT0, HID / 8, M::kRow, HALF, false>(a, w + M::kW0, prm.deq[0], prm.inv_s_in[1], bytes_b, prm,
+    qtp::mma_layer<M::kKT0, HID / 8, M::kRow, HALF, false>(a, w + M::kW0, deq[0], prm.inv_s_in[1], bytes_b, prm,
                                                             out, base, n);
-    qtp::mma_layer<M::kKTH, HID / 8, M::kRow, HALF, false>(b, w + M::kW1, prm.deq[1], prm.inv_s_in[2], bytes_a, prm,
+    qtp::mma_layer<M::kKTH, HID / 8, M::kRow, HALF, false>(b, w + M::kW1, deq[1], prm.inv_s_in[2], bytes_a, prm,
                                                             out, base, n);
     if (prm.out_qmax > 127) {   // uniform: the output layer on the wide input, per lane
-        qtp::mma_layer<M::kKTH, HID / 8, M::kRow, HALF, false, HID>(a, w + M::kW2, prm.deq[2], prm.inv_s_in[3],
+        qtp::mma_layer<M::kKTH, HID / 8, M::kRow, HALF, false, HID>(a, w + M::kW2, deq[2], prm.inv_s_in[3],
                                                                      reinterpret_cast<unsigned char*>(wide[warp]),
                                                                      prm, out, base, n);
-        qtp::mma_wide_output<HID, M::kKH>(wide[warp], w + M::kW3, lane, prm, out, base, n);
+        qtp::mma_wide_output<HID, M::kKH>(wide[warp], w + M::kW3, deq[3], lane, prm, out, base, n);
         return;
     }
-    qtp::mma_layer<M::kKTH, HID / 8, M::kRow, HALF, false>(a, w + M::kW2, prm.deq[2], prm.inv_s_in[3], bytes_b, prm,
+    qtp::mma_layer<M::kKTH, HID / 8, M::kRow, HALF, false>(a, w + M::kW2, deq[2], prm.inv_s_in[3], bytes_b, prm,
                                                             out, base, n);
-    qtp::mma_layer<M::kKTH, 1, M::kRow, HALF, true>(b, w + M::kW3, 0.0f, 0.0f, nullptr, prm, out, base, n);
+    qtp::mma_layer<M::kKTH, 1, M::kRow, HALF, true>(b, w + M::kW3, deq[3], 0.0f, nullptr, prm, out, base, n);
 }
 
 void check(cudaError_t e, const char* what) {
@@ -238,7 +247,7 @@ Device upload(const qtp_host::HostModel& m) {
     }
     for (int l = 0; l < 4; ++l) {
         d.prm.inv_s_in[l] = m.inv_s_in[l];
-        d.prm.deq[l] = m.deq[l];
+        for (int o = 0; o < qtp::kMaxHid; ++o) d.prm.deq[l][o] = m.deq[l][o];
     }
     d.prm.out_space = m.out_space;
     d.prm.out_qmax = m.out_qmax;
@@ -356,7 +365,7 @@ HostCtx host_context(const qtp_host::HostModel& m) {
         c.p[k] = qtp::Plane{reinterpret_cast<const float4*>(m.plane[k].data.data()), m.plane[k].rows, m.plane[k].cols};
     for (int l = 0; l < 4; ++l) {
         c.prm.inv_s_in[l] = m.inv_s_in[l];
-        c.prm.deq[l] = m.deq[l];
+        for (int o = 0; o < qtp::kMaxHid; ++o) c.prm.deq[l][o] = m.deq[l][o];
     }
     c.prm.out_space = m.out_space;
     c.prm.out_qmax = m.out_qmax;
@@ -420,12 +429,12 @@ void host_mma_samples(const HostCtx& c, const uint8_t* in, int packing, int lift
                 a.data(), w.data() + M::kW2, prm.deq[2], prm.inv_s_in[3], reinterpret_cast<unsigned char*>(wide.data()),
                 prm, out, base, nn);
             for (int lane = 0; lane < 32; ++lane)
-                qtp::mma_wide_output<HID, M::kKH>(wide.data(), w.data() + M::kW3, lane, prm, out, base, nn);
+                qtp::mma_wide_output<HID, M::kKH>(wide.data(), w.data() + M::kW3, prm.deq[3], lane, prm, out, base, nn);
             continue;
         }
         qtp::mma_layer_host<M::kKTH, HID / 8, M::kRow, HALF, false>(a.data(), w.data() + M::kW2, prm.deq[2],
                                                                      prm.inv_s_in[3], bb, prm, out, base, nn);
-        qtp::mma_layer_host<M::kKTH, 1, M::kRow, HALF, true>(b.data(), w.data() + M::kW3, 0.0f, 0.0f, nullptr, prm,
+        qtp::mma_layer_host<M::kKTH, 1, M::kRow, HALF, true>(b.data(), w.data() + M::kW3, prm.deq[3], 0.0f, nullptr, prm,
                                                               out, base, nn);
     }
 }
@@ -488,7 +497,12 @@ int run(int argc, char** argv) {
     json += "},\n  \"inv_s_in_bits\": [";
     for (int l = 0; l < 4; ++l) json += std::string(l ? ", " : "") + "\"" + qtp_host::hex32(m.inv_s_in_bits[l]) + "\"";
     json += "],\n  \"deq_bits\": [";
-    for (int l = 0; l < 4; ++l) json += std::string(l ? ", " : "") + "\"" + qtp_host::hex32(m.deq_bits[l]) + "\"";
+    for (int l = 0; l < 4; ++l) {   // per layer, one per output row
+        json += std::string(l ? ", " : "") + "[";
+        for (int o = 0; o < m.sizes[l + 1]; ++o)
+            json += std::string(o ? ", " : "") + "\"" + qtp_host::hex32(m.deq_bits[l][o]) + "\"";
+        json += "]";
+    }
     json += "],\n  \"out_space\": " + std::to_string(m.out_space) + ",\n  \"out_qmax\": " + std::to_string(m.out_qmax) +
             ",\n  \"n_input\": " + std::to_string(n_in) + ",\n";
     if (n_in) json += "  \"packing\": \"" + std::string(qtp_host::kPackingName[packing]) + "\",\n";

@@ -119,25 +119,25 @@ QTP_DEV uint32_t mma_b_word(const uint32_t* W, int lane, int nt, int kt, int r) 
 
 // WROW > 0: the wide output-layer input, int16 rows of WROW values (act_out holds them).
 template <int ROW, bool HALF, bool LAST, int WROW = 0>
-QTP_DEV void mma_store(int acc, int lane, int mt, int nt, int r, float deq, float inv_s, unsigned char* act_out,
+QTP_DEV void mma_store(int acc, int lane, int mt, int nt, int r, const float* deq, float inv_s, unsigned char* act_out,
                        const Params& prm, float* __restrict__ out, long long base, long long n) {
     const int sample = 16 * mt + frag_c_row(lane, r), o = 8 * nt + frag_c_col(lane, r);
     if (LAST) {
-        if (o < kOut && base + sample < n) out[3 * (base + sample) + o] = output_value(acc, prm);
+        if (o < kOut && base + sample < n) out[3 * (base + sample) + o] = output_value(acc, deq[o], prm);
     } else if (WROW > 0) {
         // requantize gives [0, out_qmax], out_qmax <= 2047: an int16.
         reinterpret_cast<short*>(act_out)[sample * WROW + o] =
-            static_cast<short>(requantize<HALF>(acc, deq, inv_s, static_cast<float>(prm.out_qmax)));
+            static_cast<short>(requantize<HALF>(acc, deq[o], inv_s, static_cast<float>(prm.out_qmax)));
     } else {
         // requantize gives [0, 127]: its byte is the int8 of the next layer's input.
-        act_out[sample * ROW * 4 + o] = static_cast<unsigned char>(requantize<HALF>(acc, deq, inv_s));
+        act_out[sample * ROW * 4 + o] = static_cast<unsigned char>(requantize<HALF>(acc, deq[o], inv_s));
     }
 }
 
 // One layer for the warp's 32 samples: act_in rows [32][kRow] words -> act_out rows (hidden: int8
 // of the requantized outputs) or rgb (last layer). KT: K tiles; NT: N tiles.
 template <int KT, int NT, int ROW, bool HALF, bool LAST, int WROW = 0>
-__device__ __forceinline__ void mma_layer(const uint32_t* act_in, const uint32_t* W, float deq, float inv_s,
+__device__ __forceinline__ void mma_layer(const uint32_t* act_in, const uint32_t* W, const float* deq, float inv_s,
                                           unsigned char* act_out, const Params& prm, float* __restrict__ out,
                                           long long base, long long n) {
     const int lane = threadIdx.x & 31;
@@ -165,7 +165,7 @@ __device__ __forceinline__ void mma_layer(const uint32_t* act_in, const uint32_t
 // The output layer on the wide input, for the lane's own sample: its int16 row act[lane][HID]
 // against the padded output weights W3 ([8][KW] words, row o at byte 4 KW o), then the decode.
 template <int HID, int KW>
-QTP_DEV void mma_wide_output(const short* act, const uint32_t* W3, int lane, const Params& prm,
+QTP_DEV void mma_wide_output(const short* act, const uint32_t* W3, const float* deq, int lane, const Params& prm,
                              float* __restrict__ out, long long base, long long n) {
     int q[HID];
 QTP_UNROLL
@@ -174,7 +174,7 @@ QTP_UNROLL
     layer_wide<HID, kOut>(reinterpret_cast<const signed char*>(W3), 4 * KW, q, acc);
     if (base + lane < n)
 QTP_UNROLL
-        for (int o = 0; o < kOut; ++o) out[3 * (base + lane) + o] = output_value(acc[o], prm);
+        for (int o = 0; o < kOut; ++o) out[3 * (base + lane) + o] = output_value(acc[o], deq[o], prm);
 }
 
 // -- the host model (qtp_infer --host --kernel mma); host functions only ------------------------------------------
@@ -208,7 +208,7 @@ inline void mma_s8_warp_model(int (&c)[32][4], const uint32_t (&a)[32][4], const
 
 // mma_layer for a warp on the host: every lane's fragments, the warp's mma, every lane's stores.
 template <int KT, int NT, int ROW, bool HALF, bool LAST, int WROW = 0>
-void mma_layer_host(const uint32_t* act_in, const uint32_t* W, float deq, float inv_s, unsigned char* act_out,
+void mma_layer_host(const uint32_t* act_in, const uint32_t* W, const float* deq, float inv_s, unsigned char* act_out,
                     const Params& prm, float* out, long long base, long long n) {
     for (int mt = 0; mt < 2; ++mt) {
         uint32_t a[KT][32][4];

@@ -452,11 +452,12 @@ inline Vi dot2(Vi acc, Vi x, Vi w) {
 // first and clamp to 127 once, on the packed bytes (one vpminub for 32 values instead of a
 // vminps per 8); rint is monotone, so min(rint(t), 127) = rint(min(t, 127)). Otherwise clamp
 // each t before rounding, where a t past 2^31 would round to the integer indefinite.
+// deq: the four outputs' dequantization factors (deq[k] for output 4j + k).
 template <bool HALF, bool BOUNDED>
-inline Vi requant4(const Vi acc[4], Vf deq, Vf inv) {
+inline Vi requant4(const Vi acc[4], const Vf deq[4], Vf inv) {
     Vi q[4];
     for (int k = 0; k < 4; ++k) {
-        Vf y = _mm256_mul_ps(_mm256_cvtepi32_ps(acc[k]), deq);
+        Vf y = _mm256_mul_ps(_mm256_cvtepi32_ps(acc[k]), deq[k]);
         if (HALF) y = _mm256_cvtph_ps(_mm256_cvtps_ph(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
         const Vf t = _mm256_mul_ps(y, inv);
         q[k] = _mm256_cvtps_epi32(BOUNDED ? t : _mm256_min_ps(t, _mm256_set1_ps(127.0f)));
@@ -477,11 +478,11 @@ inline Vi requant4(const Vi acc[4], Vf deq, Vf inv) {
 // gives t <= 0), and the min after rounding is the clamp whenever rint(t) fits an int32
 // (BOUNDED; otherwise t is clamped to qmax before it is rounded).
 template <bool HALF, bool BOUNDED>
-inline void requant4_wide(const Vi acc[4], Vf deq, Vf inv, int qmax, Vi out[2]) {
+inline void requant4_wide(const Vi acc[4], const Vf deq[4], Vf inv, int qmax, Vi out[2]) {
     const Vf qf = _mm256_set1_ps(static_cast<float>(qmax));
     Vi q[4];
     for (int k = 0; k < 4; ++k) {
-        Vf y = _mm256_mul_ps(_mm256_cvtepi32_ps(acc[k]), deq);
+        Vf y = _mm256_mul_ps(_mm256_cvtepi32_ps(acc[k]), deq[k]);
         if (HALF) y = _mm256_cvtph_ps(_mm256_cvtps_ph(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
         const Vf t = _mm256_mul_ps(y, inv);
         q[k] = _mm256_cvtps_epi32(BOUNDED ? t : _mm256_min_ps(t, qf));
@@ -509,11 +510,12 @@ constexpr int groups_for() { return QTP_DOT == 2 && H >= 32 ? 4 : 2; }
 // int16) or hidden. Its outputs as the next layer's words y[grp][o4] (H/4 of them), or, WIDE
 // (the output layer's wide input), as int16 pairs y[grp][2 o4], y[grp][2 o4 + 1] (H/2 of them)
 // clamped to qmax.
+// deq_row: each output's dequantization factor (deq_row[o], H of them).
 // bias: each output's accumulator start (VNNI layer 1's offset correction), or null for 0.
 template <int H, int IN, bool PAIRS, bool HALF, bool BOUNDED, int G, bool WIDE = false, int YW = 16>
-inline void layer(const int32_t* W, const Vi (*x)[16], Vi (*y)[YW], float deq_s, float inv_s,
+inline void layer(const int32_t* W, const Vi (*x)[16], Vi (*y)[YW], const float* deq_row, float inv_s,
                   const int32_t* bias = nullptr, int qmax = 127) {
-    const Vf deq = _mm256_set1_ps(deq_s), inv = _mm256_set1_ps(inv_s);
+    const Vf inv = _mm256_set1_ps(inv_s);
     static_assert(YW >= (WIDE ? H / 2 : H / 4), "room for the layer's output words");
     for (int o4 = 0; o4 < H / 4; ++o4) {
         Vi a[G][4];
@@ -532,6 +534,8 @@ inline void layer(const int32_t* W, const Vi (*x)[16], Vi (*y)[YW], float deq_s,
                 }
             }
         }
+        const Vf deq[4] = {_mm256_broadcast_ss(deq_row + 4 * o4), _mm256_broadcast_ss(deq_row + 4 * o4 + 1),
+                           _mm256_broadcast_ss(deq_row + 4 * o4 + 2), _mm256_broadcast_ss(deq_row + 4 * o4 + 3)};
         for (int grp = 0; grp < G; ++grp) {
             if (WIDE) {
                 Vi w2[2];
@@ -572,7 +576,7 @@ inline Vf decode_v(Vf y) {
 // The output layer: 3 outputs of G groups, decoded, stored as RGB of 8 G samples. IN words of
 // four uint8 activations (dot4), or, PAIRS, IN words of two int16 ones (dot2: the wide input).
 template <int IN, int OUT_SPACE, int G, bool PAIRS = false, int XW = 16>
-inline void output_layer(const int32_t* W, const Vi (*x)[XW], float deq_s, float* rgb) {
+inline void output_layer(const int32_t* W, const Vi (*x)[XW], const float* deq_row, float* rgb) {
     Vi a[G][3];
     for (int grp = 0; grp < G; ++grp)
         for (int k = 0; k < 3; ++k) a[grp][k] = _mm256_setzero_si256();
@@ -588,12 +592,12 @@ inline void output_layer(const int32_t* W, const Vi (*x)[XW], float deq_s, float
             }
         }
     }
-    const Vf deq = _mm256_set1_ps(deq_s);
+    const Vf deq[3] = {_mm256_broadcast_ss(deq_row), _mm256_broadcast_ss(deq_row + 1), _mm256_broadcast_ss(deq_row + 2)};
     const Vi zero = _mm256_setzero_si256();
     for (int grp = 0; grp < G; ++grp) {
         Vf r[3];
         for (int k = 0; k < 3; ++k)
-            r[k] = decode_v<OUT_SPACE>(_mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_max_epi32(a[grp][k], zero)), deq));
+            r[k] = decode_v<OUT_SPACE>(_mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_max_epi32(a[grp][k], zero)), deq[k]));
         store_rgb(rgb + 24 * grp, r[0], r[1], r[2]);
     }
 }

@@ -25,7 +25,7 @@ from .directions import GRID_PLACEMENTS, LIFTS
 from .errors import EXIT_CONFIG, UserError
 from .formats.export import FORMAT_VERSIONS
 from .reference import (CHANNELS, DEQUANTS, EMULATORS, HIDDEN_WIDTHS, OUTPUT_INPUT_BITS, OUTPUT_SPACES,
-                        PACKINGS)
+                        PACKINGS, WEIGHT_SCALES)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIG = REPO_ROOT / "config.yaml"
@@ -102,6 +102,7 @@ class TrainConfig:
     plane_init: float = spec(lo=0.0, hi=10.0)
     hidden: int = spec(choices=HIDDEN_WIDTHS)
     output_input_bits: int = spec(choices=OUTPUT_INPUT_BITS)
+    weight_scale: str = spec(choices=WEIGHT_SCALES)   # one weight scale per layer, or per output row
     epochs: int = spec(lo=1, hi=100_000)
     qat_start: float = spec(lo=0.0, hi=0.9)  # share of the epochs that train the float network first
     samples_per_epoch: int = spec(lo=1)

@@ -53,6 +53,10 @@ QMAX = 127                        # narrow signed int8 [-127, 127]
 # int32 and in fp32 on every path. Every other layer input is int8.
 INPUT_BITS = 8
 OUTPUT_INPUT_BITS = (8, 9, 10, 11, 12)
+# The granularity of a layer's weight scale (train.weight_scale): one per layer ("tensor"), or one
+# per output row ("row"). Either way model.json stores s_w and deq per output row (format 4), so
+# every path dequantizes output j of layer l with deq_l[j].
+WEIGHT_SCALES = ("tensor", "row")
 
 
 def qmax_of(bits: int) -> int:
@@ -356,11 +360,17 @@ def quantize_pack(f: np.ndarray, inv_s: np.float32) -> np.ndarray:
     return pack_int8x4(quantize(f, inv_s))
 
 
-def requantize(acc: np.ndarray, deq: np.float32, inv_s: np.float32, half: bool,
+def dequantize(acc: np.ndarray, deq) -> np.ndarray:
+    """relu and dequantize: y[n, o] = float(max(acc[n, o], 0))·deq[o] in fp32, deq the layer's
+    float32 [OUT] (one per output row; a scalar serves every row)."""
+    return np.maximum(acc, 0).astype(np.float32) * np.asarray(deq, np.float32)
+
+
+def requantize(acc: np.ndarray, deq, inv_s: np.float32, half: bool,
                qmax: int = QMAX) -> np.ndarray:
-    """relu, dequantize (fp32, or rounded through half), requantize: y = float(max(acc, 0))·deq;
-    half: y = float(half_rn(y)); q = quantize(y, inv_s, qmax)."""
-    y = np.maximum(acc, 0).astype(np.float32) * np.float32(deq)
+    """relu, dequantize (fp32, or rounded through half), requantize: y = float(max(acc, 0))·deq
+    (deq[o] for output o); half: y = float(half_rn(y)); q = quantize(y, inv_s, qmax)."""
+    y = dequantize(acc, deq)
     if half:
         with np.errstate(over="ignore"):
             y = y.astype(np.float16).astype(np.float32)
@@ -383,7 +393,7 @@ def layer_wide(w: np.ndarray, q: np.ndarray) -> np.ndarray:
     return (np.asarray(q, np.float32) @ np.asarray(w, np.float32).T).astype(np.int32)
 
 
-def requantize_pack(acc: np.ndarray, deq: np.float32, inv_s: np.float32, half: bool) -> np.ndarray:
+def requantize_pack(acc: np.ndarray, deq, inv_s: np.float32, half: bool) -> np.ndarray:
     """A hidden layer's output as the next layer's input words."""
     return pack_int8x4(requantize(acc, deq, inv_s, half))
 
@@ -428,7 +438,7 @@ def mlp_from_features(model, f: np.ndarray, dequant: str = "fp32") -> np.ndarray
     for l, w in enumerate(model.weights):
         acc = layer_wide(w, q) if l == last and out_bits > INPUT_BITS else layer_int8(pack_int8x4(w), q)
         if l == last:
-            rgb = np.maximum(acc, 0).astype(np.float32) * np.float32(model.deq[l])
+            rgb = dequantize(acc, model.deq[l])
             return decode(rgb, model.output_space)
         if l + 1 == last and out_bits > INPUT_BITS:
             q = requantize(acc, model.deq[l], model.inv_s_in[l + 1], half, qmax_of(out_bits))

@@ -20,7 +20,7 @@ def _arrays(seed=0, res=8, hd=4):
     sizes = [24, 32, 32, 32, 3]
     w = [rng.integers(-127, 128, (sizes[l + 1], sizes[l])).astype(np.int8) for l in range(4)]
     s_in = rng.uniform(0.001, 0.1, 4).astype(np.float32)
-    s_w = rng.uniform(0.001, 0.1, 4).astype(np.float32)
+    s_w = [rng.uniform(0.001, 0.1, sizes[l + 1]).astype(np.float32) for l in range(4)]   # per output row
     planes = [rng.normal(size=(8, n, n)).astype(np.float32) for n in (res, hd, hd)]
     return w, s_in, s_w, planes
 
@@ -40,15 +40,20 @@ def test_round_trip_and_scales(export):
         assert a.dtype == b.dtype == np.int8 and np.array_equal(a, b)
     for a, b in zip(planes, (m.plane_u, m.plane_h, m.plane_d)):
         assert np.array_equal(a.view(np.uint32), b.view(np.uint32))
-    assert np.array_equal(m.s_in, s_in) and np.array_equal(m.s_w, s_w)
-    # inv_s_in and deq are fp32 operations done once at export (docs/contract.md).
+    assert m.format_version == 4 and np.array_equal(m.s_in, s_in)
+    assert all(np.array_equal(a, b) for a, b in zip(m.s_w, s_w))
+    # inv_s_in and deq are fp32 operations done once at export (docs/contract.md): deq per row.
     assert np.array_equal(m.inv_s_in, np.float32(1) / s_in)
-    assert np.array_equal(m.deq, s_in * s_w)
+    for l in range(4):
+        assert m.deq[l].dtype == np.float32 and np.array_equal(m.deq[l], s_in[l] * s_w[l])
     model = json.loads((folder / "model.json").read_text())
     for l, e in enumerate(model["layers"]):
-        for key, arr in (("s_in", s_in), ("s_w", s_w), ("inv_s_in", m.inv_s_in), ("deq", m.deq)):
+        for key, arr in (("s_in", s_in), ("inv_s_in", m.inv_s_in)):
             assert int(e[key + "_hex"], 16) == int(arr[l:l + 1].view(np.uint32)[0])
             assert np.float32(e[key]) == arr[l]
+        for key, arr in (("s_w", s_w[l]), ("deq", m.deq[l])):      # one per output row
+            assert [int(h, 16) for h in e[key + "_hex"]] == arr.view(np.uint32).tolist()
+            assert np.array_equal(np.array(e[key], np.float32), arr)
     assert model["planes"]["u"]["addressing"] == "wrap" and model["planes"]["h"]["addressing"] == "clamp"
     assert model["input_order"] == ["h", "u", "d"] and model["output_space"] == "linear"
     assert model["dataset_hash"] == META["dataset_hash"] and model["config_hash"] == META["config_hash"]
@@ -86,8 +91,37 @@ def test_header_matches_json(export):
     defs = dict(re.findall(r"#define (QTP_\w+) (0x[0-9a-f]+|\d+)u?", text))
     for l in range(4):
         assert int(defs[f"QTP_INV_S_IN_{l}_BITS"], 16) == int(m.inv_s_in[l:l + 1].view(np.uint32)[0])
-        assert int(defs[f"QTP_DEQ_{l}_BITS"], 16) == int(m.deq[l:l + 1].view(np.uint32)[0])
+        assert f"QTP_DEQ_{l}_BITS" not in defs      # format 4: one per output row only
+        for j in range(m.layer_sizes[l + 1]):
+            assert int(defs[f"QTP_DEQ_{l}_{j}_BITS"], 16) == int(m.deq[l][j:j + 1].view(np.uint32)[0])
+            assert int(defs[f"QTP_S_W_{l}_{j}_BITS"], 16) == int(m.s_w[l][j:j + 1].view(np.uint32)[0])
     assert int(defs["QTP_WEIGHT_BYTES"]) == 2912 and int(defs["QTP_PLANE_U_ROWS"]) == 8
+    assert "inline constexpr float deq_3[3] = {" in text
+
+
+def test_one_weight_scale_per_layer_in_older_formats(tmp_path):
+    """Format 3 holds one weight scale per layer: the loader gives it to every row (the same
+    arithmetic as format 4 with equal rows), and the writer refuses rows that differ."""
+    w, s_in, s_w, planes = _arrays()
+    per_layer = np.array([r[0] for r in s_w], np.float32)
+    ef.write_export(tmp_path / "v3", w, s_in, per_layer, *planes, META, format_version=3)
+    ef.write_export(tmp_path / "v4", w, s_in, per_layer, *planes, META, format_version=4)
+    m3, m4 = ef.load(tmp_path / "v3"), ef.load(tmp_path / "v4")
+    e3 = json.loads((tmp_path / "v3" / "model.json").read_text())["layers"]
+    assert all(isinstance(e["deq"], float) for e in e3)
+    text3 = (tmp_path / "v3" / "quant_params.h").read_text()
+    assert "#define QTP_DEQ_1_BITS" in text3 and "QTP_DEQ_1_0_BITS" not in text3
+    # The order every format 1-3 header on disk has (the loader compares headers byte for byte).
+    order = re.findall(r"#define (QTP_(?:S_IN|S_W|INV_S_IN|DEQ)_1_BITS)", text3)
+    assert order == ["QTP_S_IN_1_BITS", "QTP_S_W_1_BITS", "QTP_INV_S_IN_1_BITS", "QTP_DEQ_1_BITS"]
+    for l in range(4):
+        assert m3.deq[l].shape == (m3.layer_sizes[l + 1],)
+        assert np.array_equal(m3.deq[l], m4.deq[l]) and np.all(m3.deq[l] == s_in[l] * per_layer[l])
+    with pytest.raises(ef.ExportError, match="per output row"):
+        ef.write_export(tmp_path / "bad", w, s_in, s_w, *planes, META, format_version=3)
+    short = [r[:-1] if l == 2 else r for l, r in enumerate(s_w)]
+    with pytest.raises(ef.ExportError, match="layer 2 s_w has 31 values for 32 output rows"):
+        ef.write_export(tmp_path / "bad2", w, s_in, short, *planes, META)
 
 
 def test_deterministic_bytes(tmp_path):
@@ -135,7 +169,7 @@ def test_refuses_bad_folder(export, case, fname, pattern):
         (folder / "model.json").write_text(json.dumps(m))
     elif case == "hex":
         m = json.loads(p.read_text())
-        m["layers"][1]["deq"] = m["layers"][1]["deq"] * 2
+        m["layers"][1]["deq"][5] = m["layers"][1]["deq"][5] * 2
         p.write_text(json.dumps(m))
     with pytest.raises(ef.ExportError, match=pattern) as e:
         ef.load(folder)
@@ -234,7 +268,8 @@ def test_height_synthesis_tables_round_trip_and_their_checks(tmp_path):
     with pytest.raises(ef.ExportError, match="height_synth.f32: is not the synthesis table"):
         ef.load(folder)
     # Format 1 has no synthesis, so no height tables.
-    ef.write_export(tmp_path / "v1", w, s_in, s_w, *planes, META, format_version=1, height=height)
+    per_layer = [r[0] for r in s_w]      # format 1: one weight scale per layer
+    ef.write_export(tmp_path / "v1", w, s_in, per_layer, *planes, META, format_version=1, height=height)
     m1 = ef.load(tmp_path / "v1")
     assert m1.height_synth is None and not (tmp_path / "v1" / "height_synth.f32").exists()
     with pytest.raises(ef.ExportError, match="no synthesis"):

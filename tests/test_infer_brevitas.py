@@ -13,12 +13,15 @@ from infer_cuda import emulator as emu            # noqa: E402
 from pipeline.formats.export import write_export       # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def brevitas_export(tmp_path_factory):
+@pytest.fixture(scope="module", params=["tensor", "row"])
+def brevitas_export(tmp_path_factory, request):
+    """An export of a Brevitas model with one weight scale per layer, and with one per output
+    row (Brevitas's per-channel quantizer)."""
     from train.model import TriplePlaneModel
 
     torch.manual_seed(0)
-    model = TriplePlaneModel(resolution=16, hd_resolution=8, channels=8, hidden=32, quant="int8", seed=3)
+    model = TriplePlaneModel(resolution=16, hd_resolution=8, channels=8, hidden=32, quant="int8", seed=3,
+                             weight_scale=request.param)
     # Larger plane values than the init, so the activations spread over the int8 range.
     with torch.no_grad():
         for p in (model.plane_u, model.plane_h, model.plane_d):
@@ -70,7 +73,9 @@ def test_emulator_matches_brevitas_fake_quant(brevitas_export):
         flipped |= ~equal.all(axis=1)
         nz = np.mean(q_emu != 0)
         assert nz > 0.2, f"layer {l}: only {nz:.3f} non-zero activations, test would be weak"
-    step = float(em.model.deq[3])
+    if model.weight_scale == "row":     # the rows' scales differ, so each output has its own step
+        assert len(set(em.model.deq[3].tolist())) == 3 and len(set(em.model.deq[1].tolist())) > 16
+    step = np.asarray(em.model.deq[3], np.float64)   # each output channel's step
     diff = np.abs(trace["rgb"].astype(np.float64) - out_brevitas.astype(np.float64))
     far = (diff > step * 1.001).any(axis=1)
     assert not np.any(far & ~flipped), "outputs differ by more than one step without a flip"

@@ -112,7 +112,7 @@ def test_dry_run_refuses_bad_files(binary, export, tmp_path, case, needle):
     elif case == "short_plane":
         (exp / "plane_d.f32").write_bytes((exp / "plane_d.f32").read_bytes()[:-16])
     elif case == "header_define":
-        t = (exp / "quant_params.h").read_text().replace("#define QTP_DEQ_2_BITS", "#define QTP_DEQ_X_BITS")
+        t = (exp / "quant_params.h").read_text().replace("#define QTP_DEQ_2_17_BITS", "#define QTP_DEQ_2_X_BITS")
         (exp / "quant_params.h").write_text(t)
     elif case == "bad_magic":
         b = bytearray(inp.read_bytes())
@@ -272,7 +272,7 @@ def test_dry_run_reads_synthesis_tables(binary, export, tmp_path):
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout)
     syn = emu.load(export).model.model_json["synthesis"]
-    assert info["format_version"] == 3 and info["synthesis"] is True and info["out_qmax"] == 127
+    assert info["format_version"] == 4 and info["synthesis"] is True and info["out_qmax"] == 127
     assert info["synthesis_tables"] == {"lut_size": syn["lut_size"], "offsets": syn["n_offsets"],
                                         "tile_scale_bits": syn["tile_scale_hex"]}
     v1 = random_export(tmp_path / "v1", seed=2, resolution=16, hd_resolution=8, format_version=1)
@@ -281,6 +281,12 @@ def test_dry_run_reads_synthesis_tables(binary, export, tmp_path):
     wide = random_export(tmp_path / "wide", seed=2, resolution=16, hd_resolution=8, output_input_bits=11)
     r = _run(binary, "--export", wide, "--dry-run")
     assert r.returncode == 0 and json.loads(r.stdout)["out_qmax"] == 1023, r.stderr
+    # Format 3 (one weight scale per layer): the host gives the layer's deq to every row.
+    v3 = random_export(tmp_path / "v3", seed=2, resolution=16, hd_resolution=8, format_version=3)
+    r = _run(binary, "--export", v3, "--dry-run")
+    assert r.returncode == 0, r.stderr
+    layers = emu.load(v3).model.model_json["layers"]
+    assert json.loads(r.stdout)["deq_bits"] == [[e["deq_hex"]] * e["out"] for e in layers]
 
 
 @pytest.mark.skipif(kernel.gpu_available(), reason="a GPU is present: gpu_check.sh runs for real there")

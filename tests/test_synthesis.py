@@ -161,7 +161,8 @@ def test_histograms_kept_and_repetition_removed():
 @pytest.fixture(scope="module")
 def exports(tmp_path_factory):
     d = tmp_path_factory.mktemp("synth")
-    v2 = random_export(d / "v2", seed=9, resolution=24, hd_resolution=6)
+    # The current format, with one weight scale per layer as format 1 holds it: the same network.
+    v2 = random_export(d / "v2", seed=9, resolution=24, hd_resolution=6, weight_scale="tensor")
     v1 = random_export(d / "v1", seed=9, resolution=24, hd_resolution=6, format_version=1)
     return v1, v2
 

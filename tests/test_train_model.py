@@ -174,14 +174,20 @@ def _grads_close(got, ref, name, flips: bool = False):
     assert cos > (0.9999 if flips else 0.99999) or top == 0, f"{name}: cosine {cos}"
 
 
-@pytest.mark.parametrize("bits", [8, 12])   # the output layer's input: int8, or 12-bit
-def test_fused_and_brevitas_loops_give_same_step(native, bits):
+# The output layer's input: int8 or 12-bit; the weights' scale: one per layer, or one per row
+# (pairs that cover each value of both, the defaults' pair among them).
+BITS_AND_WEIGHT_SCALES = [(8, "row"), (12, "tensor")]
+
+
+@pytest.mark.parametrize("bits,weight_scale", BITS_AND_WEIGHT_SCALES)
+def test_fused_and_brevitas_loops_give_same_step(native, bits, weight_scale):
     """Statistics phase: the fused loop (torch ops, or the native step plus the scales'
     gradient through the percentile) against Brevitas's modules on the same features; loss
     equal to float rounding, gradients too, the statistics buffers equal."""
     torch.manual_seed(0)
-    a = TriplePlaneModel(16, 8, quant="int8", seed=5, output_input_bits=bits)
-    b = TriplePlaneModel(16, 8, quant="int8", seed=5, output_input_bits=bits)   # same initial weights
+    kw = dict(quant="int8", seed=5, output_input_bits=bits, weight_scale=weight_scale)
+    a = TriplePlaneModel(16, 8, **kw)
+    b = TriplePlaneModel(16, 8, **kw)   # same initial weights
     b.use_fast_stats(True)
     FUSED.ensure(True)
     g = torch.Generator().manual_seed(6)
@@ -257,17 +263,18 @@ def test_lr_schedule_restarts():
 _BREVITAS_PAST_STATISTICS: dict = {}
 
 
-def _past_statistics(seed: int = 5, n: int = 16, bits: int = 8):
+def _past_statistics(seed: int = 5, n: int = 16, bits: int = 8, weight_scale: str = "tensor"):
     """Two identical int8 models (a: Brevitas modules, b: fused loop; the output layer's input
-    of `bits` bits) after Brevitas's 300 statistics steps. Brevitas's model does not depend on
-    the fused loop's torch-ops or native path, so its 300 steps run once per session and each
-    call gets a deep copy."""
+    of `bits` bits; weight scales per layer or per row) after Brevitas's 300 statistics steps.
+    Brevitas's model does not depend on the fused loop's torch-ops or native path, so its 300
+    steps run once per session and each call gets a deep copy."""
     import copy
 
-    cached = _BREVITAS_PAST_STATISTICS.get((seed, n, bits))
+    key = (seed, n, bits, weight_scale)
+    cached = _BREVITAS_PAST_STATISTICS.get(key)
     a = copy.deepcopy(cached) if cached is not None else \
-        TriplePlaneModel(n, 8, quant="int8", seed=seed, output_input_bits=bits)
-    b = TriplePlaneModel(n, 8, quant="int8", seed=seed, output_input_bits=bits)
+        TriplePlaneModel(n, 8, quant="int8", seed=seed, output_input_bits=bits, weight_scale=weight_scale)
+    b = TriplePlaneModel(n, 8, quant="int8", seed=seed, output_input_bits=bits, weight_scale=weight_scale)
     b.use_fast_stats(True)
     FUSED.ensure(True)
     g = torch.Generator().manual_seed(8)
@@ -278,20 +285,22 @@ def _past_statistics(seed: int = 5, n: int = 16, bits: int = 8):
                 a(uv, hs, ds, mode="brevitas", sampler="gather")
             b(uv, hs, ds, mode="fused")
     if cached is None:
-        _BREVITAS_PAST_STATISTICS[(seed, n, bits)] = copy.deepcopy(a)
+        _BREVITAS_PAST_STATISTICS[key] = copy.deepcopy(a)
     for m in (a, b):
         for ident in m.idents:
             assert ident.act_quant.fused_activation_quant_proxy.tensor_quant.scaling_impl.counter == 300
     return a, b, g
 
 
-@pytest.mark.parametrize("bits", [8, 12])
-def test_fused_loop_after_statistics_phase_matches_brevitas(native, bits):
+@pytest.mark.parametrize("bits,weight_scale", BITS_AND_WEIGHT_SCALES)
+def test_fused_loop_after_statistics_phase_matches_brevitas(native, bits, weight_scale):
     """Past the statistics steps the fused loop is one autograd node (torch ops) or one native
     call (MLP, loss and gradients): forward values bit-identical to Brevitas's modules (torch
     node), loss and gradients to float rounding (both); with an int8 or a 12-bit output-layer
-    input."""
-    a, b, g = _past_statistics(bits=bits)
+    input, one weight scale per layer or per output row."""
+    a, b, g = _past_statistics(bits=bits, weight_scale=weight_scale)
+    if weight_scale == "row":
+        assert b.linears[1].quant_weight().scale.numel() == b.sizes[2]
     uv, hs, ds = (torch.rand(4096, 2, generator=g) for _ in range(3))
     y = torch.rand(4096, 3, generator=g)
     for step in range(2):

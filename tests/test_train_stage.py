@@ -110,26 +110,39 @@ def test_export_scales_header_and_round_trip(smoke):
     feats = (torch.randn(1000, 24, generator=g) * 0.2).numpy()
     trace = trained.quant_trace(feats)
     np.testing.assert_array_equal(ex.s_in, trace["s_in"])
-    np.testing.assert_array_equal(ex.s_w, trace["s_w"])
+    assert ex.format_version == 4 and len(ex.s_w) == len(trace["s_w"]) == 4
+    for l in range(4):   # one weight scale per output row (the layer's, repeated, for 'tensor')
+        np.testing.assert_array_equal(ex.s_w[l], trace["s_w"][l])
+        assert ex.s_w[l].shape == (ex.layer_sizes[l + 1],)
+    if model.weight_scale == "tensor":
+        assert all(np.all(r == r[0]) for r in ex.s_w)
     # model.json: floats and hex words agree with the loaded scales
     for l, e in enumerate(ex.model_json["layers"]):
-        for key, arr in (("s_in", ex.s_in), ("s_w", ex.s_w), ("inv_s_in", ex.inv_s_in), ("deq", ex.deq)):
+        for key, arr in (("s_in", ex.s_in), ("inv_s_in", ex.inv_s_in)):
             assert hex_f32(e[key + "_hex"]) == arr[l]
             assert np.float32(e[key]) == arr[l]
+        for key, arr in (("s_w", ex.s_w[l]), ("deq", ex.deq[l])):
+            assert [hex_f32(h) for h in e[key + "_hex"]] == list(arr)
+            assert np.array_equal(np.array(e[key], np.float32), arr)
+        np.testing.assert_array_equal(ex.deq[l], (ex.s_in[l] * ex.s_w[l]).astype(np.float32))
     np.testing.assert_array_equal(ex.inv_s_in, (np.float32(1) / ex.s_in).astype(np.float32))
-    np.testing.assert_array_equal(ex.deq, (ex.s_in * ex.s_w).astype(np.float32))
     # quant_params.h: each #define's bit pattern is the value in model.json
     header = (root / "export" / "quant_params.h").read_text()
     for l in range(4):
-        for name, arr in (("S_IN", ex.s_in), ("S_W", ex.s_w), ("INV_S_IN", ex.inv_s_in), ("DEQ", ex.deq)):
+        for name, arr in (("S_IN", ex.s_in), ("INV_S_IN", ex.inv_s_in)):
             m = re.search(rf"#define QTP_{name}_{l}_BITS (0x[0-9a-f]{{8}})u", header)
             assert m, f"QTP_{name}_{l}_BITS missing"
             assert hex_f32(m.group(1)) == arr[l]
-    # round trip: int8 weights x scale reproduce Brevitas's quantized weights exactly
+        for name, arr in (("S_W", ex.s_w[l]), ("DEQ", ex.deq[l])):
+            for j, v in enumerate(arr):
+                m = re.search(rf"#define QTP_{name}_{l}_{j}_BITS (0x[0-9a-f]{{8}})u", header)
+                assert m, f"QTP_{name}_{l}_{j}_BITS missing"
+                assert hex_f32(m.group(1)) == v
+    # round trip: int8 weights x each row's scale reproduce Brevitas's quantized weights exactly
     with torch.no_grad():
         for l, lin in enumerate(model.linears):
             qw = lin.quant_weight()
-            w = torch.from_numpy(ex.weights[l].astype(np.float32)) * torch.tensor(ex.s_w[l])
+            w = torch.from_numpy(ex.weights[l].astype(np.float32)) * torch.from_numpy(ex.s_w[l]).reshape(-1, 1)
             assert torch.equal(w, qw.value), f"layer {l}"
             assert np.array_equal(ex.weights[l], qw.int().numpy().astype(np.int8))
     # planes as trained
@@ -182,12 +195,12 @@ def test_tampered_export_refused(smoke, tmp_path):
                 load(d)
         else:
             original = (d / "model.json").read_text()
-            assert '"format_version": 3' in original
-            (d / "model.json").write_text(original.replace('"format_version": 3', '"format_version": 7'))
+            assert '"format_version": 4' in original
+            (d / "model.json").write_text(original.replace('"format_version": 4', '"format_version": 7'))
             with pytest.raises(ExportError, match="model.json.*format_version"):
                 load(d)
-            # A format-3 folder relabelled as format 1 lists files that format 1 does not have.
-            (d / "model.json").write_text(original.replace('"format_version": 3', '"format_version": 1'))
+            # A format-4 folder relabelled as format 1 lists files that format 1 does not have.
+            (d / "model.json").write_text(original.replace('"format_version": 4', '"format_version": 1'))
             with pytest.raises(ExportError, match="model.json.*files lists"):
                 load(d)
 

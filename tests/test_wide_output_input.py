@@ -62,7 +62,7 @@ def test_format_carries_the_bits(tmp_path):
     in_bits are refused with the file named."""
     path = random_export(tmp_path / "m", output_input_bits=12)
     m = ef.load(path)
-    assert m.format_version == 3 and m.in_bits == (8, 8, 8, 12)
+    assert m.format_version == 4 and m.in_bits == (8, 8, 8, 12)
     assert "#define QTP_IN_BITS_3 12" in (path / ef.HEADER_FILE).read_text()
     assert [e["in_bits"] for e in json.loads((path / ef.MODEL_JSON).read_text())["layers"]] == [8, 8, 8, 12]
     assert ef.load(random_export(tmp_path / "v2", format_version=2)).in_bits == (8, 8, 8, 8)

@@ -24,10 +24,11 @@ SECTIONS = ("material", "export", "synthesis")
 
 def export_arrays(model: TriplePlaneModel) -> dict:
     """Everything write_export needs, taken from the Brevitas quantizers of `model` (eval mode):
-    weights = quant_weight().int() as int8 [out,in]; s_w = quant_weight().scale; s_in = the
-    activation quantizer's scale (the learned parameter, or the statistics buffer if training
-    stopped within the statistics phase). Checks that the integers times the scales give back
-    Brevitas's fake-quant weights exactly."""
+    weights = quant_weight().int() as int8 [out,in]; s_w = quant_weight().scale, one per output
+    row (train.weight_scale=row) or one for the layer, given to every row; s_in = the activation
+    quantizer's scale (the learned parameter, or the statistics buffer if training stopped within
+    the statistics phase). Checks that the integers times the scales give back Brevitas's
+    fake-quant weights exactly."""
     import torch
 
     if model.quant != "int8":
@@ -47,18 +48,21 @@ def _arrays(model) -> dict:
         w_int = qw.int()
         if int(w_int.abs().max()) > 127:
             raise ExportError(f"export: layer {l} weights exceed the narrow int8 range")
-        scale = qw.scale.reshape(())
+        n_out = w_int.shape[0]
+        if qw.scale.numel() not in (1, n_out):
+            raise ExportError(f"export: layer {l}: {qw.scale.numel()} weight scales for {n_out} output rows")
+        scale = qw.scale.reshape(-1, 1)       # [1, 1] (the layer's) or [out, 1] (each row's)
         if not torch.equal(w_int.to(torch.float32) * scale, qw.value):
             raise ExportError(f"export: layer {l}: int8 weights x scale differ from Brevitas's "
                               f"quantized weights")
         weights.append(w_int.to(torch.int8).numpy().copy())
-        s_w.append(np.float32(scale))
+        s_w.append(np.broadcast_to(scale.reshape(-1).numpy().astype(np.float32), (n_out,)).copy())
     s_in, s_w2 = model.quant_scales()
-    if not np.array_equal(np.array(s_w, np.float32), s_w2):
+    if not all(np.array_equal(a, b) for a, b in zip(s_w, s_w2)):
         raise ExportError("export: weight scales changed between reads")
     plane_u, plane_h, plane_d = model.planes_numpy()
     in_bits = [INPUT_BITS] * (len(weights) - 1) + [model.output_input_bits]
-    return {"weights": weights, "s_in": s_in, "s_w": np.array(s_w, np.float32), "in_bits": in_bits,
+    return {"weights": weights, "s_in": s_in, "s_w": s_w, "in_bits": in_bits,
             "plane_u": plane_u, "plane_h": plane_h, "plane_d": plane_d}
 
 

@@ -13,10 +13,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from brevitas.nn import QuantIdentity, QuantLinear
-from brevitas.quant import Int8ActPerTensorFloat, Int8WeightPerTensorFloat
+from brevitas.quant import Int8ActPerTensorFloat, Int8WeightPerChannelFloat, Int8WeightPerTensorFloat
 from pipeline.config import QUANTS
 from pipeline.io import atomic_write
-from pipeline.reference import INPUT_BITS, OUTPUT_INPUT_BITS, layer_sizes, qmax_of
+from pipeline.reference import INPUT_BITS, OUTPUT_INPUT_BITS, WEIGHT_SCALES, layer_sizes, qmax_of
 
 from .fastpath import (FUSED, NATIVE, QMAX, FastAbsPercentile, Precomputed,  # noqa: F401
                        fake_quant, layer_qmaxes, loss_map, loss_of, native_layer_forward, native_mlp_available,
@@ -45,6 +45,15 @@ class Int8NarrowWeightPerTensorFloat(Int8WeightPerTensorFloat):
     """Per-tensor symmetric signed int8 weights, narrow range, scale = max|w| / 127 (stated
     explicitly although it is Brevitas's default)."""
     narrow_range = True
+
+
+class Int8NarrowWeightPerChannelFloat(Int8WeightPerChannelFloat):
+    """Per-output-row symmetric signed int8 weights, narrow range: row j's scale is
+    max_i |w_ji| / 127 (train.weight_scale=row)."""
+    narrow_range = True
+
+
+WEIGHT_QUANTS = {"tensor": Int8NarrowWeightPerTensorFloat, "row": Int8NarrowWeightPerChannelFloat}
 
 
 # --------------------------------------------------------------------------------------------
@@ -96,19 +105,23 @@ def act_scale(ident: QuantIdentity, x: torch.Tensor) -> torch.Tensor:
 class TriplePlaneModel(nn.Module):
     """Feature planes U [C,R,R], H and D [C,N,N] + MLP 3C→hidden→hidden→hidden→3.
     quant='int8': QuantIdentity (narrow int8; the output layer's of output_input_bits bits)
-    before each QuantLinear (narrow int8 weights, no bias); quant='none': the same layers as
+    before each QuantLinear (narrow int8 weights, no bias; one scale per layer or, weight_scale
+    'row', per output row); quant='none': the same layers as
     plain nn.Linear in fp32."""
 
     def __init__(self, resolution: int, hd_resolution: int = 50, channels: int = 8,
                  hidden: int = 32, quant: str = "int8", seed: int = 0, plane_init: float = 0.01,
-                 output_input_bits: int = INPUT_BITS):
+                 output_input_bits: int = INPUT_BITS, weight_scale: str = "tensor"):
         super().__init__()
         if quant not in QUANTS:
             raise ValueError(f"train.quant: {quant!r} is not one of {', '.join(QUANTS)}")
         if output_input_bits not in OUTPUT_INPUT_BITS:
             raise ValueError(f"train.output_input_bits: {output_input_bits!r} is not one of "
                              f"{', '.join(map(str, OUTPUT_INPUT_BITS))}")
+        if weight_scale not in WEIGHT_SCALES:
+            raise ValueError(f"train.weight_scale: {weight_scale!r} is not one of {', '.join(WEIGHT_SCALES)}")
         self.quant = quant
+        self.weight_scale = weight_scale
         # True while an int8 model trains its float network first (train.qat_start): its 'fp32'
         # mode then clamps nothing, since no activation scale exists yet.
         self.float_phase = False
@@ -132,7 +145,7 @@ class TriplePlaneModel(nn.Module):
                 idents.append(QuantIdentity(act_quant=narrow_act_quant(bits),
                                             return_quant_tensor=False))
                 lin = QuantLinear(fan_in, fan_out, bias=False,
-                                  weight_quant=Int8NarrowWeightPerTensorFloat,
+                                  weight_quant=WEIGHT_QUANTS[weight_scale],
                                   return_quant_tensor=False)
             else:
                 idents.append(nn.Identity())
@@ -330,7 +343,9 @@ class TriplePlaneModel(nn.Module):
     # export helpers ------------------------------------------------------------------------
     @torch.no_grad()
     def quant_scales(self):
-        """(s_in, s_w) per layer as float32, read from the Brevitas quantizers in eval mode."""
+        """(s_in float32 [L], s_w: per layer float32 [out], each output row's weight scale, the
+        layer's one scale repeated for weight_scale 'tensor'), read from the Brevitas quantizers
+        in eval mode."""
         if self.quant != "int8":
             raise ValueError("quant_scales: model was trained with train.quant=none")
         was = self.training
@@ -339,9 +354,10 @@ class TriplePlaneModel(nn.Module):
         for ident, lin in zip(self.idents, self.linears):
             probe = torch.zeros(1, lin.in_features)
             s_in.append(float(act_scale(ident, probe).reshape(())))
-            s_w.append(float(lin.quant_weight().scale.reshape(())))
+            sc = lin.quant_weight().scale.reshape(-1).numpy().astype(np.float32)
+            s_w.append(np.broadcast_to(sc, (lin.out_features,)).copy())
         self.train(was)
-        return np.array(s_in, np.float32), np.array(s_w, np.float32)
+        return np.array(s_in, np.float32), s_w
 
     @torch.no_grad()
     def int_weights(self):
@@ -430,7 +446,8 @@ def save_trained(path, model: TriplePlaneModel, meta: dict) -> None:
                "arch": {"resolution": int(model.plane_u.shape[-1]),
                         "hd_resolution": int(model.plane_h.shape[-1]),
                         "channels": model.channels, "hidden": model.sizes[1], "quant": model.quant,
-                        "output_input_bits": model.output_input_bits},
+                        "output_input_bits": model.output_input_bits,
+                        "weight_scale": model.weight_scale},
                "state_dict": model.state_dict(), "quantizers": quantizer_state(model),
                "meta": dict(meta)}
     save_torch_atomic(path, payload)
@@ -453,7 +470,8 @@ def load_model_file(path) -> tuple[TriplePlaneModel, dict]:
     a = payload["arch"]
     model = TriplePlaneModel(a["resolution"], a["hd_resolution"], a["channels"], a["hidden"],
                              a["quant"], seed=0,
-                             output_input_bits=a.get("output_input_bits", INPUT_BITS))
+                             output_input_bits=a.get("output_input_bits", INPUT_BITS),
+                             weight_scale=a.get("weight_scale", "tensor"))
     model.load_state_dict(payload["state_dict"])
     restore_quantizer_state(model, payload["quantizers"])
     model.eval()

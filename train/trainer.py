@@ -195,7 +195,8 @@ def setup_training(dataset, tc, mode: str, log=None, checkpoint: dict | None = N
     scales), and the percentile would silently be Brevitas's own again (same value, another
     tie-breaking)."""
     model = TriplePlaneModel(tc.u_resolution or dataset.resolution, tc.hd_resolution, tc.channels, tc.hidden,
-                             tc.quant, tc.seed, tc.plane_init, tc.output_input_bits)
+                             tc.quant, tc.seed, tc.plane_init, tc.output_input_bits,
+                             tc.weight_scale)
     if mode == "fused":
         FUSED.ensure(True, log)
     if mode in ("fused", "fp32"):

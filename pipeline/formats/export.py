@@ -16,7 +16,10 @@ model.json      format_version; layers[l] = {in, out, weight_offset, s_in, s_w, 
                 n_offsets, files} (docs/synthesis.md). Format 3 (format 2 and) layers[l].in_bits:
                 the bits of layer l's input, 8 for every layer but the output layer, whose input
                 may have 8 to 12 (pipeline.reference.OUTPUT_INPUT_BITS; int8 otherwise: formats
-                1 and 2 hold int8 inputs only).
+                1 and 2 hold int8 inputs only). Format 4 (format 3 and) a weight scale per
+                output row: layers[l].s_w, s_w_hex, deq and deq_hex are lists of OUT_l values,
+                entry j for output j (formats 1-3: one number for the whole layer, which the
+                loader gives every row).
 weights.i8      int8, layers back to back. Layer l (IN_l inputs, OUT_l outputs) starts at byte
                 off_l = sum_{k<l} OUT_k*IN_k, and w_l[o][i] is byte  off_l + o*IN_l + i  (PyTorch's
                 [out][in]). For 24-32-32-32-3: off = 0, 768, 1792, 2816; total
@@ -29,7 +32,9 @@ plane_X.f32     float32 [2][N_rows][N_cols][4], X in {u, h, d}: channel c of tex
                 [C, N_rows, N_cols]: plane[c, y, x]. The first sampling coordinate picks the column
                 x, the second the row y; texel centres at (i+0.5)/N. U wraps, H and D clamp to edge.
 quant_params.h  generated C/C++/CUDA header: sizes, and every scale as a #define of its bit pattern
-                (QTP_INV_S_IN_<l>_BITS ...) plus a constexpr float in C++ through a bit cast.
+                (QTP_INV_S_IN_<l>_BITS, QTP_DEQ_<l>_BITS; format 4 QTP_DEQ_<l>_<j>_BITS and
+                QTP_S_W_<l>_<j>_BITS for output row j) plus constexpr floats in C++ through a bit
+                cast (qtp_params::inv_s_in[l]; deq[l], or format 4 deq_<l>[j]).
 synth_u.f32     (format 2) the Gaussianized U plane, U's shape and plane_u.f32's layout; wraps.
 synth_lut.f32   (format 2) float32 [C][L]: channel c's inverse look-up table, L = lut_size.
 synth_offsets.f32  (format 2) float32 [n][2]: patch offsets (x, y) in periods of U, n a power of 2.
@@ -58,8 +63,10 @@ infer_cuda/host_io.h    C++ reader of weights.i8, plane_*.f32, synth_*.f32, quan
 infer_cuda/qtp_device.cuh  consumes the weight words and plane layout on the GPU
 bench/onnx_peer.py      load -> ONNX graph of the same int8 network (bench/infer_bench.py)
 
-The scales: inv_s_in = float32(1 / s_in) and deq = float32(s_in * s_w), computed here once in fp32;
-every consumer reads the stored bit patterns and never recomputes them (docs/contract.md).
+The scales: inv_s_in = float32(1 / s_in) and deq = float32(s_in * s_w) (per output row j:
+deq[j] = float32(s_in * s_w[j])), computed here once in fp32; every consumer reads the stored bit
+patterns and never recomputes them (docs/contract.md). In memory (ExportedModel) s_w[l] and deq[l]
+are float32 [OUT_l] in every format.
 """
 from __future__ import annotations
 
@@ -75,9 +82,10 @@ from pipeline.errors import UserError
 from pipeline.reference import INPUT_BITS, OUT_SPACE_CODES, OUTPUT_INPUT_BITS, OUTPUT_SPACES, qmax_of
 from pipeline.io import atomic_write, canonical_json, sha256_bytes, sha256_file, write_json_atomic
 
-FORMAT_VERSION = 3                 # what write_export writes unless told otherwise
-FORMAT_VERSIONS = (1, 2, 3)        # what this module can write and read (export.format_version)
+FORMAT_VERSION = 4                 # what write_export writes unless told otherwise
+FORMAT_VERSIONS = (1, 2, 3, 4)     # what this module can write and read (export.format_version)
 IN_BITS_VERSION = 3                # the first format whose layers say their input's bits
+ROW_SCALES_VERSION = 4             # the first format with a weight scale per output row
 MODEL_JSON = "model.json"
 WEIGHTS_FILE = "weights.i8"
 HEADER_FILE = "quant_params.h"
@@ -110,9 +118,9 @@ class ExportedModel:
     weights: list                 # int8 [out, in] per layer
     in_bits: tuple                # bits of each layer's input (8, ..., 8, 8 to 12)
     s_in: np.ndarray              # float32 [L]
-    s_w: np.ndarray               # float32 [L]
+    s_w: tuple                    # float32 [OUT_l] per layer: output row j's weight scale
     inv_s_in: np.ndarray          # float32 [L], as stored
-    deq: np.ndarray               # float32 [L], as stored
+    deq: tuple                    # float32 [OUT_l] per layer, as stored (s_in[l] * s_w[l][j])
     plane_u: np.ndarray
     plane_h: np.ndarray
     plane_d: np.ndarray
@@ -166,20 +174,41 @@ def plane_from_file_layout(data: np.ndarray, channels: int, rows: int, cols: int
         dtype=np.float32)
 
 
-def _scales(s_in, s_w, n_layers: int):
+def _scales(s_in, s_w, sizes, version: int):
+    """(s_in, s_w, inv_s_in, deq): s_in and inv_s_in float32 [L]; s_w and deq tuples of float32
+    [OUT_l]. Each layer's s_w is one number (the whole layer) or OUT_l numbers (one per output
+    row); a format before ROW_SCALES_VERSION holds one per layer only."""
+    n_layers = len(sizes) - 1
     s_in = np.asarray(s_in, dtype=np.float32).reshape(-1)
-    s_w = np.asarray(s_w, dtype=np.float32).reshape(-1)
-    for name, s in (("s_in", s_in), ("s_w", s_w)):
-        if s.size != n_layers:
-            raise ExportError(f"write_export: {name} has {s.size} values for {n_layers} layers")
-        if not (np.all(np.isfinite(s)) and np.all(s > 0)):
-            raise ExportError(f"write_export: {name} must be finite and > 0, got {s.tolist()}")
+    if s_in.size != n_layers:
+        raise ExportError(f"write_export: s_in has {s_in.size} values for {n_layers} layers")
+    if not (np.all(np.isfinite(s_in)) and np.all(s_in > 0)):
+        raise ExportError(f"write_export: s_in must be finite and > 0, got {s_in.tolist()}")
+    if isinstance(s_w, np.ndarray):
+        s_w = list(s_w.reshape(-1)) if s_w.ndim <= 1 else list(s_w)
+    s_w = list(s_w)
+    if len(s_w) != n_layers:
+        raise ExportError(f"write_export: s_w has {len(s_w)} entries for {n_layers} layers")
+    rows = []
+    for l, sw in enumerate(s_w):
+        sw = np.asarray(sw, dtype=np.float32).reshape(-1)
+        n_out = sizes[l + 1]
+        if sw.size == 1:
+            sw = np.full(n_out, sw[0], np.float32)
+        if sw.size != n_out:
+            raise ExportError(f"write_export: layer {l} s_w has {sw.size} values for {n_out} output rows")
+        if not (np.all(np.isfinite(sw)) and np.all(sw > 0)):
+            raise ExportError(f"write_export: layer {l} s_w must be finite and > 0, got {sw.tolist()}")
+        if version < ROW_SCALES_VERSION and np.any(sw != sw[0]):
+            raise ExportError(f"write_export: layer {l} has a weight scale per output row; format "
+                              f"{version} holds one per layer (write format {ROW_SCALES_VERSION})")
+        rows.append(sw)
     inv_s_in = (np.float32(1.0) / s_in).astype(np.float32)   # fp32 division, stored as is
-    deq = (s_in * s_w).astype(np.float32)                    # fp32 product, stored as is
-    if not (np.all(np.isfinite(inv_s_in)) and np.all(np.isfinite(deq)) and np.all(deq > 0)):
+    deq = tuple((s_in[l] * sw).astype(np.float32) for l, sw in enumerate(rows))  # fp32 products
+    if not (np.all(np.isfinite(inv_s_in)) and all(np.all(np.isfinite(d)) and np.all(d > 0) for d in deq)):
         raise ExportError(f"write_export: scales give non-finite or zero inv_s_in={inv_s_in.tolist()} "
-                          f"deq={deq.tolist()}")
-    return s_in, s_w, inv_s_in, deq
+                          f"deq={[d.tolist() for d in deq]}")
+    return s_in, tuple(rows), inv_s_in, deq
 
 
 def _check_weights(weights) -> tuple:
@@ -256,22 +285,35 @@ def _header_text(sizes, planes_shape: dict, inv_s_in, deq, s_in, s_w, output_spa
                   "#define QTP_SYNTH_OFFSETS %d" % synthesis.offsets.shape[0],
                   "#define QTP_SYNTH_TILE_SCALE_BITS %su /* %r */" % (f32_hex(synthesis.tile_scale),
                                                                   float(synthesis.tile_scale))]
+    rows = version >= ROW_SCALES_VERSION
     for l in range(n_layers):
-        lines += [
-            "#define QTP_S_IN_%d_BITS %su /* %r */" % (l, f32_hex(s_in[l]), float(s_in[l])),
-            "#define QTP_S_W_%d_BITS %su /* %r */" % (l, f32_hex(s_w[l]), float(s_w[l])),
-            "#define QTP_INV_S_IN_%d_BITS %su /* %r */" % (l, f32_hex(inv_s_in[l]), float(inv_s_in[l])),
-            "#define QTP_DEQ_%d_BITS %su /* %r */" % (l, f32_hex(deq[l]), float(deq[l])),
-        ]
+        s_in_def = "#define QTP_S_IN_%d_BITS %su /* %r */" % (l, f32_hex(s_in[l]), float(s_in[l]))
+        inv_def = "#define QTP_INV_S_IN_%d_BITS %su /* %r */" % (l, f32_hex(inv_s_in[l]), float(inv_s_in[l]))
+        if rows:     # format 4: one weight scale and one deq per output row j
+            lines += [s_in_def, inv_def]
+            for j in range(sizes[l + 1]):
+                lines += ["#define QTP_S_W_%d_%d_BITS %su /* %r */" % (l, j, f32_hex(s_w[l][j]), float(s_w[l][j])),
+                          "#define QTP_DEQ_%d_%d_BITS %su /* %r */" % (l, j, f32_hex(deq[l][j]), float(deq[l][j]))]
+        else:        # formats 1-3, in their own order (the loader compares the header byte for byte)
+            lines += [s_in_def,
+                      "#define QTP_S_W_%d_BITS %su /* %r */" % (l, f32_hex(s_w[l][0]), float(s_w[l][0])),
+                      inv_def,
+                      "#define QTP_DEQ_%d_BITS %su /* %r */" % (l, f32_hex(deq[l][0]), float(deq[l][0]))]
     lines += [
         "",
         "#if defined(__cplusplus) && __cplusplus >= 202002L",
         "#include <bit>",
         "namespace qtp_params {",
     ]
-    for what in ("INV_S_IN", "DEQ"):
-        vals = ", ".join("std::bit_cast<float>(QTP_%s_%d_BITS)" % (what, l) for l in range(n_layers))
-        lines.append("inline constexpr float %s[%d] = {%s};" % (what.lower(), n_layers, vals))
+    vals = ", ".join("std::bit_cast<float>(QTP_INV_S_IN_%d_BITS)" % l for l in range(n_layers))
+    lines.append("inline constexpr float inv_s_in[%d] = {%s};" % (n_layers, vals))
+    if rows:
+        for l in range(n_layers):
+            vals = ", ".join("std::bit_cast<float>(QTP_DEQ_%d_%d_BITS)" % (l, j) for j in range(sizes[l + 1]))
+            lines.append("inline constexpr float deq_%d[%d] = {%s};" % (l, sizes[l + 1], vals))
+    else:
+        vals = ", ".join("std::bit_cast<float>(QTP_DEQ_%d_BITS)" % l for l in range(n_layers))
+        lines.append("inline constexpr float deq[%d] = {%s};" % (n_layers, vals))
     lines += ["}  // namespace qtp_params", "#endif", "", "#endif /* QTP_QUANT_PARAMS_H */", ""]
     return "\n".join(lines)
 
@@ -291,7 +333,7 @@ def write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta: di
                           f"knows ({', '.join(map(str, FORMAT_VERSIONS))})")
     ws, sizes = _check_weights(weights)
     n_layers = len(ws)
-    s_in, s_w, inv_s_in, deq = _scales(s_in, s_w, n_layers)
+    s_in, s_w, inv_s_in, deq = _scales(s_in, s_w, sizes, format_version)
     in_bits = _check_in_bits(in_bits, n_layers, format_version, "write_export")
     meta = dict(meta)
     missing = [k for k in REQUIRED_META if k not in meta]
@@ -361,10 +403,14 @@ def write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta: di
         layers.append({
             "in": int(w.shape[1]), "out": int(w.shape[0]), "weight_offset": off,
             "s_in": float(s_in[l]), "s_in_hex": f32_hex(s_in[l]),
-            "s_w": float(s_w[l]), "s_w_hex": f32_hex(s_w[l]),
             "inv_s_in": float(inv_s_in[l]), "inv_s_in_hex": f32_hex(inv_s_in[l]),
-            "deq": float(deq[l]), "deq_hex": f32_hex(deq[l]),
         })
+        if format_version >= ROW_SCALES_VERSION:
+            layers[-1].update({"s_w": [float(x) for x in s_w[l]], "s_w_hex": [f32_hex(x) for x in s_w[l]],
+                               "deq": [float(x) for x in deq[l]], "deq_hex": [f32_hex(x) for x in deq[l]]})
+        else:
+            layers[-1].update({"s_w": float(s_w[l][0]), "s_w_hex": f32_hex(s_w[l][0]),
+                               "deq": float(deq[l][0]), "deq_hex": f32_hex(deq[l][0])})
         if format_version >= IN_BITS_VERSION:
             layers[-1]["in_bits"] = in_bits[l]
         off += w.size
@@ -373,7 +419,10 @@ def write_export(folder, weights, s_in, s_w, plane_u, plane_h, plane_d, meta: di
         "layer_sizes": list(sizes),
         "layers": layers,
         "activation": "relu after every layer, including the last",
-        "quantization": "per-tensor symmetric int8, narrow range [-127,127], round half to even"
+        "quantization": ("symmetric int8, narrow range [-127,127], round half to even; one input "
+                         "scale per layer, " + ("a weight scale per output row"
+                                                if any(np.any(w != w[0]) for w in s_w) else
+                                                "one weight scale per layer"))
                         + ("" if in_bits[-1] == INPUT_BITS else
                            f"; the output layer's input {in_bits[-1]}-bit, narrow range "
                            f"[-{qmax_of(in_bits[-1])},{qmax_of(in_bits[-1])}]"),
@@ -448,17 +497,32 @@ def _check_synthesis(synthesis, u_shape, where) -> None:
         raise ExportError(str(e)) from None
 
 
-def _scale_from(entry: dict, key: str, path) -> np.float32:
+def _scale_from(entry: dict, key: str, path, label: str | None = None) -> np.float32:
+    """entry[key] as float32, checked against its bit pattern entry[key + '_hex']; `label`
+    names it in a message (default: key)."""
+    name = label or key
     try:
         v = hex_f32(entry[key + "_hex"])
         f = np.float32(entry[key])
-    except (KeyError, ValueError, TypeError) as e:
-        _fail(path, f"layer entry lacks a valid {key}/{key}_hex ({e})")
+    except (KeyError, ValueError, TypeError, AttributeError) as e:
+        _fail(path, f"layer entry lacks a valid {name}/{name}_hex ({e})")
     if v != f:
-        _fail(path, f"{key}={entry[key]!r} disagrees with {key}_hex={entry[key + '_hex']}")
+        _fail(path, f"{name}={entry[key]!r} disagrees with {name}_hex={entry[key + '_hex']}")
     if not (np.isfinite(v) and v > 0):
-        _fail(path, f"{key}={float(v)!r} must be finite and > 0")
+        _fail(path, f"{name}={float(v)!r} must be finite and > 0")
     return v
+
+
+def _row_scales_from(entry: dict, key: str, n_out: int, path, layer: int) -> np.ndarray:
+    """Format 4's per-row scale list (key, key_hex): float32 [n_out], each finite, > 0 and its
+    float equal to its bit pattern."""
+    vals, hexes = entry.get(key), entry.get(key + "_hex")
+    if not (isinstance(vals, list) and isinstance(hexes, list) and len(vals) == n_out == len(hexes)):
+        _fail(path, f"layer {layer}: {key}/{key}_hex must be lists of {n_out} values (one per output row)")
+    out = np.empty(n_out, np.float32)
+    for j, (f, h) in enumerate(zip(vals, hexes)):
+        out[j] = _scale_from({key: f, key + "_hex": h}, key, path, f"layer {layer} {key}[{j}]")
+    return out
 
 
 def load(folder) -> ExportedModel:
@@ -549,9 +613,13 @@ def _load_checked(folder: Path, mpath: Path, model: dict, version: int) -> Expor
             _fail(mpath, f"layer {l} entry {e.get('in')}x{e.get('out')} at {e.get('weight_offset')} "
                          f"disagrees with layer_sizes (expected {n_in}x{n_out} at {off})")
         s_in.append(_scale_from(e, "s_in", mpath))
-        s_w.append(_scale_from(e, "s_w", mpath))
         inv_s_in.append(_scale_from(e, "inv_s_in", mpath))
-        deq.append(_scale_from(e, "deq", mpath))
+        if version >= ROW_SCALES_VERSION:
+            s_w.append(_row_scales_from(e, "s_w", n_out, mpath, l))
+            deq.append(_row_scales_from(e, "deq", n_out, mpath, l))
+        else:     # one scale for the whole layer: every row's
+            s_w.append(np.full(n_out, _scale_from(e, "s_w", mpath), np.float32))
+            deq.append(np.full(n_out, _scale_from(e, "deq", mpath), np.float32))
         weights.append(np.frombuffer(wbytes, dtype=np.int8, count=n_in * n_out, offset=off)
                        .reshape(n_out, n_in).copy())
         off += n_in * n_out
@@ -591,8 +659,8 @@ def _load_checked(folder: Path, mpath: Path, model: dict, version: int) -> Expor
     if height is not None and synthesis is not None:
         height_synth = _load_height_synth(folder, mpath, hmeta, raw, height, synthesis)
 
-    s_in, s_w = np.array(s_in, np.float32), np.array(s_w, np.float32)
-    inv_s_in, deq = np.array(inv_s_in, np.float32), np.array(deq, np.float32)
+    s_in, inv_s_in = np.array(s_in, np.float32), np.array(inv_s_in, np.float32)
+    s_w, deq = tuple(s_w), tuple(deq)
     # The header is generated from the same values: any difference means it was edited or stale.
     header = _header_text(sizes, {p: planes[p].shape for p in PLANE_NAMES}, inv_s_in, deq, s_in, s_w,
                           output_space, version, synthesis, in_bits).encode("ascii")
