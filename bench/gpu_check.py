@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 from pathlib import Path
@@ -169,24 +170,26 @@ def compute_capability() -> str | None:
     return cap.replace(".", "") if cap.replace(".", "").isdigit() else None
 
 
-def build_programs(host: bool, folder: Path) -> dict:
+def build_programs(host: bool, folder: Path, program: Path | None = None) -> dict:
     """The two CUDA programs for this check: for the GPU's own arch only, or (host) an sm_90
-    compile-check build; with the build's wall time."""
+    compile-check build; with the build's wall time. `program`: a qtp_infer already built from
+    these sources (make cuda's, or the test suite's compile check), used as it is."""
     import time
 
     from infer_cuda import build
 
     t0 = time.perf_counter()
     if host:
-        exe = build.build_cuda(archs=("90",), output=folder / "qtp_infer", compile_check=True)
-        shell_exe = build.build_shell_cuda(archs=("90",), output=folder / "qtp_shell")
         arch = "90 (compile check, --host)"
+        shell_exe = build.build_shell_cuda(archs=("90",), output=folder / "qtp_shell")
+        exe = program or build.build_cuda(archs=("90",), output=folder / "qtp_infer", compile_check=True)
     else:
-        cc = compute_capability() or "90"
+        arch = compute_capability() or "90"
         out = REPO_ROOT / "build" / "infer_cuda"
-        exe = build.build_cuda(archs=(cc,), output=out / f"qtp_infer_sm{cc}")
-        shell_exe = build.build_shell_cuda(archs=(cc,), output=out / f"qtp_shell_sm{cc}")
-        arch = cc
+        shell_exe = build.build_shell_cuda(archs=(arch,), output=out / f"qtp_shell_sm{arch}")
+        exe = program or build.build_cuda(archs=(arch,), output=out / f"qtp_infer_sm{arch}")
+    if program is not None:
+        arch += f"; qtp_infer given: {program}"
     return {"exe": exe, "shell_exe": shell_exe, "arch": arch, "build_s": time.perf_counter() - t0}
 
 
@@ -206,7 +209,15 @@ def main(argv=None) -> int:
                     help="bits of the output layer's input of the synthetic exports, comma-separated "
                          "(8 to 12; default 8,12: int8 and the widest): each for every width and space")
     ap.add_argument("--out", default=str(REPO_ROOT / "build" / "benchmarks" / "gpu_check.json"))
+    ap.add_argument("--program", default=None,
+                    help="a qtp_infer built from these sources (e.g. make cuda's build/infer_cuda/"
+                         "qtp_infer) to check instead of compiling one")
     args = ap.parse_args(argv)
+    program = None
+    if args.program is not None:
+        program = Path(args.program)
+        if not (program.is_file() and os.access(program, os.X_OK)):
+            ap.error(f"--program {args.program}: not an executable file")
     try:
         widths = [int(w) for w in args.widths.split(",") if w.strip()]
     except ValueError:
@@ -228,7 +239,7 @@ def main(argv=None) -> int:
     n_heldout = args.heldout_pairs if args.heldout_pairs is not None else (1 if args.host else 16)
     res_plane = 32 if args.host else 128
     with tempfile.TemporaryDirectory(prefix="gpu-check-") as tmp:
-        progs = build_programs(args.host, Path(tmp))
+        progs = build_programs(args.host, Path(tmp), program)
         RUN.update(host=args.host, exe=progs["exe"], shell_exe=progs["shell_exe"])
         res = {"mode": "host (the kernels' code on the CPU)" if args.host else "gpu",
                "arch": progs["arch"], "build_s": progs["build_s"], "exports": {}}

@@ -107,13 +107,15 @@ def pytest_unconfigure(config):
         os.environ.pop(CUDA_CHECK_ENV, None)
 
 
-# Files that take over about 45 s, longest first (measured on this 2-core machine). They are
+# Files that take over about 20 s, longest first (measured on this 2-core machine: pytest
+# --durations=0, summed per file; test_infer_native.py's tests wait for the CUDA compile check
+# started with the session, which runs beside the other worker's file meanwhile). They are
 # collected first, so that pytest-xdist hands them out first and the short files fill in at the
 # end, instead of one long file running alone on one worker while the other idles.
-SLOW_FILES = ("test_blender_render.py", "test_ray_executor.py", "test_workflow.py",
-              "test_bench_accuracy.py", "test_sweep.py", "test_train_stage.py",
-              "test_measured_import.py", "test_train_model.py", "test_synth_dataset.py",
-              "test_shell_render.py", "test_shell_trace.py", "test_mitsuba_plugin.py")
+SLOW_FILES = ("test_infer_native.py", "test_blender_render.py", "test_ray_executor.py", "test_workflow.py",
+              "test_train_stage.py", "test_infer_fast.py", "test_train_model.py", "test_sweep.py",
+              "test_mitsuba_plugin.py", "test_measured_import.py", "test_bench_accuracy.py",
+              "test_shell_render.py", "test_synth_dataset.py", "test_shell_trace.py")
 
 
 def pytest_collection_modifyitems(session, config, items):

@@ -373,17 +373,24 @@ def test_a_wrong_fragment_layout_fails_on_the_cpu(tmp_path):
 
 @needs_nvcc
 @pytest.mark.skipif(kernel.gpu_available(), reason="a GPU is present: gpu_check.sh runs for real there")
-def test_gpu_check_dry_run(tmp_path):
+def test_gpu_check_dry_run(binary, tmp_path):
     """make gpu-check-dry: infer_cuda/gpu_check.sh --host runs the script's every comparison
     (both kernels, every packing, dequant, synthesis, directions, held-out inputs, the shell
-    tracer's scenes) through the programs' --host mode of an sm_90 compile-check build: the
-    script itself works where no GPU is, and reports no differing value."""
+    tracer's scenes) through the programs' --host mode of an sm_90 compile-check build (the
+    suite's own, given with --program: make gpu-check-dry compiles one itself): the script
+    itself works where no GPU is, and reports no differing value. A --program that is no
+    program is one clear line."""
     out = tmp_path / "gpu_check_host.json"
-    r = subprocess.run(["bash", "infer_cuda/gpu_check.sh", "--host", "--random", "1024", "--out", str(out)],
-                       cwd=build.HERE.parent, capture_output=True, text=True, timeout=600)
+    cmd = ["bash", "infer_cuda/gpu_check.sh", "--host", "--random", "1024", "--out", str(out)]
+    r = subprocess.run(cmd + ["--program", str(binary)], cwd=build.HERE.parent, capture_output=True,
+                       text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     res = json.loads(out.read_text())
     assert res["mode"].startswith("host") and res["total_differing_values"] == 0
+    assert str(binary) in res["arch"]
+    bad = subprocess.run(cmd + ["--program", str(tmp_path / "none")], cwd=build.HERE.parent,
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "not an executable file" in bad.stderr and "Traceback" not in bad.stderr
     runs = res["exports"]["synthetic_linear"]["random"]
     assert {"dp4a_fp32_fp32", "mma_unorm16_half_synthesis"} <= set(runs) and "frames" not in res
     assert res["shell_tracer"]["synthesized_8_two_level"]["differing_rays"] == 0
