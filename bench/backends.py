@@ -98,6 +98,8 @@ class TrainedModel:
         layer l as Brevitas quantized it; int16 for a wide output-layer input), acc[l] int32 [N, out_l] (its float accumulation
         divided by s_in·s_w[o] and rounded), s_in float32 [L], s_w float32 [out_l] per layer
         (each output row's), and rgb (training space)."""
+        from train.model import row_scales
+
         m = self.brevitas_model
         if m.quant != "int8":
             raise ValueError("quant_trace: model was trained with train.quant=none")
@@ -113,7 +115,7 @@ class TrainedModel:
             scale = qt.scale.reshape(()) * qw.scale.reshape(-1)    # [1] or [out]: row o's
             accs.append(torch.round(y / scale).to(torch.int32).numpy())
             s_in.append(float(qt.scale.reshape(())))
-            s_w.append(np.broadcast_to(qw.scale.reshape(-1).numpy().astype(np.float32), (lin.out_features,)).copy())
+            s_w.append(row_scales(qw.scale, lin.out_features))
             x = torch.relu(y)
         return {"q": qs, "acc": accs, "s_in": np.array(s_in, np.float32), "s_w": s_w, "rgb": x.numpy()}
 

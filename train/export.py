@@ -41,6 +41,7 @@ def export_arrays(model: TriplePlaneModel) -> dict:
 
 def _arrays(model) -> dict:
     import torch
+    from .model import row_scales
 
     weights, s_w = [], []
     for l, lin in enumerate(model.linears):
@@ -56,7 +57,7 @@ def _arrays(model) -> dict:
             raise ExportError(f"export: layer {l}: int8 weights x scale differ from Brevitas's "
                               f"quantized weights")
         weights.append(w_int.to(torch.int8).numpy().copy())
-        s_w.append(np.broadcast_to(scale.reshape(-1).numpy().astype(np.float32), (n_out,)).copy())
+        s_w.append(row_scales(qw.scale, n_out))
     s_in, s_w2 = model.quant_scales()
     if not all(np.array_equal(a, b) for a, b in zip(s_w, s_w2)):
         raise ExportError("export: weight scales changed between reads")

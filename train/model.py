@@ -85,6 +85,12 @@ def sample_plane(plane: torch.Tensor, coords: torch.Tensor, wrap: bool) -> torch
     return out.view(plane.shape[0], -1).t()
 
 
+def row_scales(scale: torch.Tensor, n_out: int) -> np.ndarray:
+    """float32 [n_out]: each output row's weight scale, from a Brevitas weight scale of one
+    element (the layer's, weight_scale 'tensor', repeated) or n_out (weight_scale 'row')."""
+    return np.broadcast_to(scale.detach().reshape(-1).numpy().astype(np.float32), (n_out,)).copy()
+
+
 def act_tensor_quant(ident: QuantIdentity):
     return ident.act_quant.fused_activation_quant_proxy.tensor_quant
 
@@ -354,8 +360,7 @@ class TriplePlaneModel(nn.Module):
         for ident, lin in zip(self.idents, self.linears):
             probe = torch.zeros(1, lin.in_features)
             s_in.append(float(act_scale(ident, probe).reshape(())))
-            sc = lin.quant_weight().scale.reshape(-1).numpy().astype(np.float32)
-            s_w.append(np.broadcast_to(sc, (lin.out_features,)).copy())
+            s_w.append(row_scales(lin.quant_weight().scale, lin.out_features))
         self.train(was)
         return np.array(s_in, np.float32), s_w
 
