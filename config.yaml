@@ -125,6 +125,15 @@ train:
                              # -> 44.56 and at seed 1 43.88 -> 44.37 (both use it: their
                              # entries below); flat 49.71 -> 49.46, tiles 32.83 -> 32.48, fabric
                              # 51.27 -> 50.38; 0.67 (epoch 40): flat 49.73, metal 64.31
+  qat_lr: 0.0                # > 0 (with qat_start > 0): the quantization-aware epochs follow a
+                             # cosine of their own from this rate down to lr_min, a fine-tune of
+                             # the pretrained float network; 0: they keep the schedule's rate.
+                             # flat, 64 validation pairs, all (make bench MATERIAL=flat RUN=qa
+                             # SET='train.qat_start=0.75 train.qat_lr=2e-3'): 49.08 against 49.86;
+                             # qat_start 0.34 (the float network at its first restart, 51.31 on
+                             # the 32 pairs of log.csv) with qat_lr 2e-3: 49.62. Its first
+                             # quantization-aware epochs raise the training loss from 0.0030 to
+                             # 0.0045; it ends at 0.0035, above the 0.0034 of the default run
   samples_per_epoch: 2097152 # 128 batches; 60 epochs = 126M samples, 0.77 passes over the texel-pairs
   batch_size: 16384
   lr_max: 8.0e-3             # the schedule's peak and floor. 64 validation pairs (all, within
@@ -166,6 +175,20 @@ train:
                              # 3 at today's defaults, fabric: 46.74 / 50.28 / 38.34 against 47.68 /
                              # 51.47 / 38.71
   plane_decay: 0.01          # the planes' weight decay (AdamW's, decoupled)
+  scale_lr: 0.1              # the activation quantizers' learned scales' learning rate, a multiple
+                             # of the schedule's (0: kept at the statistics phase's value). The
+                             # scales' parameters are 0.6-4 (Brevitas learns s·qmax), and a step of
+                             # Adam moves one by up to the rate, 8e-3 at the schedule's peak.
+                             # 64 validation pairs, all / within / beyond the ring, worst (1.0:
+                             # make accuracy at e2cb439; 0.1: make bench MATERIAL=m RUN=sl1
+                             # SET=train.scale_lr=0.1, ring_split_validation; 2-core AMD EPYC),
+                             # 1.0 -> 0.1: flat 49.86 / 50.08 / 49.35, 26.6 -> 50.20 / 50.31 /
+                             # 49.95, 25.1; tiles 32.23 / 33.36 / 29.55, 18.2 -> 32.99 / 34.31 /
+                             # 29.85, 22.4; fabric 51.67 / 54.00 / 46.16, 26.4 -> 51.47 / 53.83 /
+                             # 45.88, 25.8; leather 44.68 / 47.42 / 38.19, 18.7 -> 44.80 / 47.54 /
+                             # 38.30, 18.5; metal 65.73 / 64.54 / 68.57, 21.7 -> 66.37 / 65.65 /
+                             # 68.09, 25.2; mean +0.33 dB. flat at 0 (make bench MATERIAL=flat
+                             # RUN=sl0 SET=train.scale_lr=0): 49.46
   seed: 0
   eval_every: 10             # epochs between validation PSNR evaluations (log.csv)
   eval_pairs: 32             # validation pairs used for that evaluation and select_epochs' choice

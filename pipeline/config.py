@@ -105,6 +105,7 @@ class TrainConfig:
     weight_scale: str = spec(choices=WEIGHT_SCALES)   # one weight scale per layer, or per output row
     epochs: int = spec(lo=1, hi=100_000)
     qat_start: float = spec(lo=0.0, hi=0.9)  # share of the epochs that train the float network first
+    qat_lr: float = spec(lo=0.0, hi=1.0)     # >0: the quantization-aware epochs' own cosine from it
     samples_per_epoch: int = spec(lo=1)
     batch_size: int = spec(lo=1, hi=1 << 24)
     lr_max: float = spec(lo=0.0, hi=1.0)
@@ -119,6 +120,7 @@ class TrainConfig:
     interp_within_ring: bool = spec()
     plane_lr: float = spec(lo=0.0, hi=1000.0)
     plane_decay: float = spec(lo=0.0, hi=10.0)
+    scale_lr: float = spec(lo=0.0, hi=1000.0)   # the learned activation scales' rate, a multiple
     seed: int = spec(lo=0)
     eval_every: int = spec(lo=1)
     eval_pairs: int = spec(lo=1)
@@ -567,6 +569,9 @@ def _check_relations(cfg: Config) -> None:
     t = cfg.train
     if t.lr_min > t.lr_max:
         raise ConfigError(f"train.lr_min: {t.lr_min} must not exceed train.lr_max ({t.lr_max})")
+    if 0 < t.qat_lr < t.lr_min:
+        raise ConfigError(f"train.qat_lr: {t.qat_lr} is below train.lr_min ({t.lr_min}), where its "
+                          f"cosine ends (0: the schedule's rate)")
 
 
 def main(argv=None) -> int:

@@ -50,6 +50,7 @@ def _write(tmp_path, text):
     (["train.lr_min=0.1", "train.lr_max=0.01"], "train.lr_min"),
     (["train.lr_max=nan"], "train.lr_max"),                  # NaN passes every comparison
     (["train.qat_start=1"], "train.qat_start"),              # no quantization-aware epoch left
+    (["train.qat_lr=1e-5"], "train.qat_lr"),                 # below lr_min, where its cosine ends
     (["train.lr_min=.nan"], "train.lr_min"),
     (["synth.height_scale=nan"], "synth.height_scale"),
     (["material.params.specular=inf"], "materials.leather.params.specular"),   # a string 'inf'

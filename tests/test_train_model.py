@@ -17,7 +17,7 @@ from train.fastpath import fetch_forward_reference
 from train.model import (FUSED, NATIVE, FastAbsPercentile, Int8NarrowActPerTensorFloat,
                          TriplePlaneModel, act_scale, fake_quant, quant_mlp,
                          quant_mlp_l1, sample_plane, sample_planes)
-from train.trainer import lr_at
+from train.trainer import lr_at, qat_start_epoch, schedule_lr
 from pipeline.reference import HIDDEN_WIDTHS, fetch_bilinear
 
 
@@ -258,6 +258,27 @@ def test_lr_schedule_restarts():
         assert f(restart - 1e-4) == pytest.approx(5e-5, rel=1e-3)
     assert f(40) == pytest.approx((5e-4 + 5e-5) / 2)     # middle of the 40-epoch period
     assert math.isclose(f(100), (5e-4 + 5e-5) / 2)
+
+
+def test_lr_schedule_of_the_quantization_aware_fine_tune():
+    """train.qat_lr: from the first quantization-aware epoch one cosine of its own, qat_lr down
+    to lr_min at the last epoch; before it, and with qat_lr 0 or no float pretraining, the
+    restarts' schedule."""
+    import dataclasses
+
+    from pipeline.config import load_config
+    tc = dataclasses.replace(load_config("default").train, epochs=60, lr_max=8e-3, lr_min=8e-4,
+                             restart_first=20, restart_mult=2, qat_start=0.75, qat_lr=2e-3)
+    start = qat_start_epoch(tc)
+    assert start == 45
+    for t in (0.0, 10.0, 20.0, 44.99):
+        assert schedule_lr(tc, t, start) == lr_at(t, 8e-3, 8e-4, 20, 2)
+    assert schedule_lr(tc, 45, start) == pytest.approx(2e-3)
+    assert schedule_lr(tc, 52.5, start) == pytest.approx((2e-3 + 8e-4) / 2)
+    assert schedule_lr(tc, 59.9999, start) == pytest.approx(8e-4, rel=1e-6)
+    for other in (dataclasses.replace(tc, qat_lr=0.0), dataclasses.replace(tc, qat_start=0.0)):
+        for t in (0.0, 45.0, 52.5):
+            assert schedule_lr(other, t, qat_start_epoch(other)) == lr_at(t, 8e-3, 8e-4, 20, 2)
 
 
 _BREVITAS_PAST_STATISTICS: dict = {}

@@ -644,6 +644,33 @@ def test_select_epochs_keeps_the_best_of_the_last(tmp_path):
             assert torch.equal(a, raw[name]), name
 
 
+def test_scale_lr_is_the_learned_activation_scales_rate():
+    """train.scale_lr: the optimizer group of the activation quantizers' learned scales (and
+    only theirs) takes that multiple of the schedule's rate, as the loop applies it: at 0 a
+    step leaves them where Brevitas's statistics phase put them, at 1 it moves them; weights
+    and planes step either way."""
+    from train.trainer import setup_training
+
+    ds = fake_dataset()
+    for lr_scale in (0.0, 1.0):
+        model, opt = setup_training(ds, small_config(scale_lr=lr_scale), "fp32")
+        names = {id(p): n for n, p in model.named_parameters()}
+        for g in opt.param_groups:
+            kinds = {"scale" if "scaling_impl" in names[id(p)] else "plane" if
+                     names[id(p)].startswith("plane_") else "weight" for p in g["params"]}
+            assert len(kinds) == 1, kinds
+            want = {"scale": lr_scale, "plane": small_config().plane_lr, "weight": 1.0}[kinds.pop()]
+            assert g["lr_scale"] == want
+            for p in g["params"]:
+                g["lr"] = 1e-2 * g["lr_scale"]            # the loop's assignment
+                p.grad = torch.ones_like(p)
+        before = {n: p.detach().clone() for n, p in model.named_parameters()}
+        opt.step()
+        for n, p in model.named_parameters():
+            moved = not torch.equal(before[n], p.detach())
+            assert moved == (lr_scale > 0 or "scaling_impl" not in n), (n, lr_scale)
+
+
 def _stat_counters(model):
     from train.model import act_tensor_quant
     return [act_tensor_quant(i).scaling_impl.counter for i in model.idents]

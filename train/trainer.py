@@ -47,6 +47,18 @@ def lr_at(t_epochs: float, lr_max: float, lr_min: float, first: int, mult: int) 
     return lr_min + (lr_max - lr_min) * 0.5 * (1.0 + math.cos(math.pi * t / period))
 
 
+def schedule_lr(tc, t_epochs: float, qat_start: int) -> float:
+    """The learning rate at fractional epoch t: the SGDR schedule (lr_at), except that with
+    train.qat_lr > 0 and float pretraining (qat_start > 0) the quantization-aware epochs
+    [qat_start, epochs) follow one cosine of their own, from qat_lr down to lr_min: a fine-tune
+    of the pretrained float network at a rate of its own instead of the schedule's."""
+    if qat_start > 0 and tc.qat_lr > 0 and t_epochs >= qat_start:
+        span = max(tc.epochs - qat_start, 1)
+        c = 0.5 * (1.0 + math.cos(math.pi * min((t_epochs - qat_start) / span, 1.0)))
+        return tc.lr_min + (tc.qat_lr - tc.lr_min) * c
+    return lr_at(t_epochs, tc.lr_max, tc.lr_min, tc.restart_first, tc.restart_mult)
+
+
 def qat_start_epoch(tc) -> int:
     """The first quantization-aware epoch: train.qat_start (a share of train.epochs) rounded to
     an epoch, and at least one epoch before the end; 0 for quant=none."""
@@ -176,11 +188,12 @@ def build_optimizer(model: TriplePlaneModel, tc) -> torch.optim.Optimizer:
         else:
             (no_decay if ("act_quant" in name or "scaling_impl" in name) else decay).append(p)
     # lr_scale: each group's multiple of the schedule's learning rate (train.plane_lr for the
-    # planes, whose features each see a small share of the batch's samples).
+    # planes, whose features each see a small share of the batch's samples; train.scale_lr for
+    # the activation quantizers' learned scales).
     groups = [{"params": decay, "weight_decay": tc.weight_decay, "lr_scale": 1.0},
               {"params": planes, "weight_decay": tc.plane_decay, "lr_scale": float(tc.plane_lr)}]
     if no_decay:
-        groups.append({"params": no_decay, "weight_decay": 0.0, "lr_scale": 1.0})
+        groups.append({"params": no_decay, "weight_decay": 0.0, "lr_scale": float(tc.scale_lr)})
     try:   # the fused CPU kernel (one pass per parameter): half the time of the foreach one here
         return torch.optim.AdamW(groups, lr=tc.lr_max, betas=(0.9, 0.999), eps=1e-8, fused=True)
     except (RuntimeError, TypeError, ValueError):
@@ -405,7 +418,7 @@ def train(dataset, tc, output_space: str, out: Path | None = None, resume_key: d
         lr = tc.lr_max
         batches = prefetched(lambda: samples.batch(gen, tc.batch_size), steps)
         for step in _counted(range(steps), bar):
-            lr = lr_at(epoch + step / steps, tc.lr_max, tc.lr_min, tc.restart_first, tc.restart_mult)
+            lr = schedule_lr(tc, epoch + step / steps, qat_start)
             for g in opt.param_groups:
                 g["lr"] = lr * g.get("lr_scale", 1.0)
             uv, hs, ds, target = next(batches)
