@@ -23,6 +23,8 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -42,11 +44,13 @@ log = get_logger("bench.kernel_ab")
 LOADER = Path("infer_cuda/emulator.py")   # what fills the library's model struct
 
 
-def build_library(rev: str, out_dir: Path) -> tuple[Path, Path]:
+def build_library(rev: str, out_dir: Path) -> tuple[Path, Path, str]:
     """The compiled emulator of commit `rev`, built from its own sources with this tree's flags,
     and that commit's loader (infer_cuda/emulator.py), which fills the library's model struct
     as that library reads it (the struct's layout and the planes' SIMD layout may differ
-    between commits)."""
+    between commits); and how the library was had: 'compiled', or 'copied' where the commit's
+    sources are this tree's byte for byte (the same compile: a copy of this tree's build, a
+    file of its own so that both load with their own handles)."""
     from infer_cuda.build import CPU
     from pipeline.native import NativeTarget
 
@@ -62,10 +66,16 @@ def build_library(rev: str, out_dir: Path) -> tuple[Path, Path]:
         dst.parent.mkdir(parents=True, exist_ok=True)
         dst.write_bytes(r.stdout)
         files.append(dst)
+    lib = out_dir / "libqtp_cpu.so"
+    if all(Path(t).read_bytes() == f.read_bytes() for t, f in zip(CPU.sources, files[:-1], strict=True)):
+        log.info(f"the emulator's sources at {rev[:12]} are this tree's: a copy of its build")
+        tmp = lib.with_name(".tmp-" + lib.name)
+        shutil.copyfile(CPU.build(), tmp)
+        os.replace(tmp, lib)
+        return lib, files[-1], "copied"
     compiled = tuple(src / Path(p).resolve().relative_to(REPO_ROOT) for p in CPU.compiled)
-    lib = NativeTarget(f"compiled emulator at {rev}", out_dir / "libqtp_cpu.so", compiled,
-                       tuple(files[:-1])).build(force=True)
-    return lib, files[-1]
+    NativeTarget(f"compiled emulator at {rev}", lib, compiled, tuple(files[:-1])).build(force=True)
+    return lib, files[-1], "compiled"
 
 
 def _exports(folder: Path, widths, like: Path | None, bits: int | None = None) -> dict[int, Path]:
@@ -209,7 +219,9 @@ def markdown(doc: dict) -> str:
     lines = ["# The compiled emulator against an earlier commit (bench.kernel_ab)", "",
              f"Machine: {m.get('cpu')}, {m.get('cpu_count')} cores. This tree: "
              f"{str(doc['commit']['commit'])[:12]}{' (uncommitted changes)' if doc['commit']['dirty'] else ''}; "
-             f"baseline: {doc['against']} ({str(doc['against_commit'])[:12]}). {doc['rounds']} rounds, "
+             f"baseline: {doc['against']} ({str(doc['against_commit'])[:12]}"
+             f"{', its sources this tree’s: a copy of this build' if doc.get('baseline_build') == 'copied' else ''}"
+             f"). {doc['rounds']} rounds, "
              f"each a worker process with both libraries loaded, their calls interleaved, {doc['repeats']} "
              f"calls each per round after a warm-up: evaluate(uv, wo, wi) from directions on a "
              f"{doc['pixels']:,}-sample frame (random: uniform inputs; scene: a tiled plane under a "
@@ -277,7 +289,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="kernel-ab-") as tmp:
         tmp = Path(tmp)
         log.info(f"building the compiled emulator of {args.against} ({against_commit[:12]})")
-        base_lib, base_loader = build_library(against_commit, tmp / "baseline")
+        base_lib, base_loader, base_build = build_library(against_commit, tmp / "baseline")
         exports = _exports(tmp / "exports", widths, build / "default" / "leather" / "export",
                            args.output_input_bits)
         samples: dict = {}
@@ -292,7 +304,8 @@ def main(argv=None) -> int:
                 samples[key] = (secs + row["seconds"], hashes + [row["sha256"]], row["isa"])
             log.info(f"round {k + 1}/{args.rounds} done")
     rows = summarize(samples, args.pixels)
-    doc = {"against": args.against, "against_commit": against_commit, "commit": commit(),
+    doc = {"against": args.against, "against_commit": against_commit, "baseline_build": base_build,
+           "commit": commit(),
            "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "rounds": args.rounds,
            "repeats": args.repeats, "pixels": args.pixels, "rows": rows, "machine": machine(),
            "versions": versions(),

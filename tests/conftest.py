@@ -53,6 +53,10 @@ def _selects_native_tests(config) -> bool:
 
 
 def pytest_configure(config):
+    # pytest-xdist hands out files in the collection's order (SLOW_FILES below), not re-sorted
+    # by how many tests each holds (its default for --dist loadfile/loadscope)
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
     if hasattr(config, "workerinput") or os.environ.get(CUDA_CHECK_ENV):
         return                     # an xdist worker, or a pytest run inside a test
     from infer_cuda import build, kernel
@@ -107,15 +111,19 @@ def pytest_unconfigure(config):
         os.environ.pop(CUDA_CHECK_ENV, None)
 
 
-# Files that take over about 20 s, longest first (measured on this 2-core machine: pytest
-# --durations=0, summed per file; test_infer_native.py's tests wait for the CUDA compile check
-# started with the session, which runs beside the other worker's file meanwhile). They are
-# collected first, so that pytest-xdist hands them out first and the short files fill in at the
-# end, instead of one long file running alone on one worker while the other idles.
-SLOW_FILES = ("test_infer_native.py", "test_blender_render.py", "test_ray_executor.py", "test_workflow.py",
-              "test_train_stage.py", "test_infer_fast.py", "test_train_model.py", "test_sweep.py",
+# Files that take over about 10 s, longest first (measured on this 2-core machine in a fresh
+# clone: pytest --durations=0, summed per file). They are collected first, and pytest-xdist hands
+# files out in that order (pytest_configure turns off its own re-sorting by test count, which
+# had left a 55 s file for the end while the other worker idled), so the short files fill in at
+# the end. test_workflow.py makes the shared smoke build for the files after it; the first
+# tests of test_ray_executor.py, beside it, do not need it.
+SLOW_FILES = ("test_ray_executor.py", "test_workflow.py", "test_infer_native.py", "test_train_stage.py",
+              "test_train_model.py", "test_infer_fast.py", "test_blender_render.py", "test_sweep.py",
               "test_mitsuba_plugin.py", "test_measured_import.py", "test_bench_accuracy.py",
-              "test_shell_render.py", "test_synth_dataset.py", "test_shell_trace.py")
+              "test_shell_render.py", "test_bench_stress.py", "test_pipeline_stage.py",
+              "test_synth_dataset.py", "test_user_errors.py", "test_synthesis.py", "test_import_bench.py",
+              "test_infer_emulator.py", "test_shell_synthesis.py", "test_bench_report.py",
+              "test_shell_trace.py")
 
 
 def pytest_collection_modifyitems(session, config, items):

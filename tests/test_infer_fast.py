@@ -288,10 +288,11 @@ def test_roofline_counts_every_multiply_add_once(isa, hidden, bits):
 
 
 def test_kernel_ab_against_a_commit(tmp_path):
-    """bench.kernel_ab builds the compiled emulator of a commit from its own sources and times
-    it beside this tree's, both loaded in one worker process (the baseline through its
-    commit's own loader): against HEAD both give the same bytes on both frames, every case has
-    both medians; a name that is no commit is one clear line."""
+    """bench.kernel_ab builds the compiled emulator of a commit from its own sources (a copy of
+    this tree's build where they are the same bytes) and times it beside this tree's, both
+    loaded in one worker process (the baseline through its commit's own loader): against HEAD
+    both give the same bytes on both frames, every case has both medians; a name that is no
+    commit is one clear line."""
     import json
     import subprocess
     import sys
@@ -308,5 +309,28 @@ def test_kernel_ab_against_a_commit(tmp_path):
         assert row["speedup"] > 0 and row["width"] == 16 and row["threads"] == 1
     md = (tmp_path / "benchmarks" / "kernel_ab.md").read_text()
     assert doc["against_commit"] and "| 16 | 1 | random |" in md and "| 16 | 1 | scene |" in md
+    # HEAD's emulator sources are this tree's unless they were edited since: then compiled
+    edited = subprocess.run(["git", "diff", "--quiet", "HEAD", "--", "infer_cuda/qtp_cpu.cpp",
+                             "infer_cuda/qtp_simd.h", "infer_cuda/qtp_synth_scalar.h"], cwd=REPO).returncode
+    assert doc["baseline_build"] == ("compiled" if edited else "copied")
     bad = subprocess.run(cmd + ["--against", "no-such-commit"], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert bad.returncode != 0 and "no-such-commit: not a commit" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_kernel_ab_legacy_loader_gives_one_scale_per_layer(tmp_path):
+    """kernel_ab's loader for a baseline emulator from before format 4: an export with one weight
+    scale per layer comes back with deq and s_w as float32 [L] holding each layer's value; one
+    whose rows differ is refused with a line naming the folder."""
+    from bench.kernel_ab import _legacy_scales
+    from pipeline.errors import UserError
+
+    load = _legacy_scales(load_export)
+    one = random_export(tmp_path / "tensor", seed=3, weight_scale="tensor")
+    m, full = load(one), load_export(one)
+    for got, rows in ((m.deq, full.deq), (m.s_w, full.s_w)):
+        assert got.dtype == np.float32 and got.shape == (len(rows),)
+        assert [float(v) for v in got] == [float(r[0]) for r in rows]
+        assert all(np.all(r == r[0]) for r in rows)
+    per_row = random_export(tmp_path / "row", seed=3, weight_scale="row")
+    with pytest.raises(UserError, match="row.*before format 4"):
+        load(per_row)

@@ -124,31 +124,6 @@ def test_material_pipelines_as_ray_tasks(ray_cluster, tmp_path):
         _same(tmp_path / "local" / "smoke" / m / "synth", tmp_path / "ray" / "smoke" / m / "synth")
 
 
-def test_export_trained_in_a_ray_task_is_byte_identical(ray_cluster, smoke_build, tmp_path):
-    """The smoke fixture's dataset, trained and exported again inside a Ray task (fan-out of one
-    material): the export's files have the bytes of the fixture's local export."""
-    from pipeline.fanout import fan_out
-
-    build = tmp_path / "build"
-    shutil.copytree(smoke_build, build, symlinks=True)
-    root = build / "smoke" / "leather"
-    for stage in ("train", "export"):
-        shutil.rmtree(root / stage)
-    cfg = load_config("smoke", "leather", ["pipeline.executor=ray"])
-    res = fan_out(["leather"], "smoke", [], build, cfg, stages=("synth", "train", "train.export"))
-    assert res[0]["rc"] == 0, (root / "pipeline.log").read_text()[-3000:]
-    log = (root / "pipeline.log").read_text()
-    assert "synth: up to date (" in log, log[-2000:]     # the dataset was reused, not rendered again
-    from pipeline.stage import stage_files
-
-    local, ray = smoke_build / "smoke" / "leather" / "export", root / "export"
-    # The export's files; its stamp (paths, times) and resolved config are bookkeeping.
-    fa = {p.relative_to(local).as_posix(): p.read_bytes() for p in stage_files(local)}
-    fb = {p.relative_to(ray).as_posix(): p.read_bytes() for p in stage_files(ray)}
-    assert sorted(fa) == sorted(fb) and len(fa) >= 3
-    assert [k for k in fa if fa[k] != fb[k]] == []
-
-
 def _procs_naming(text: str) -> list[int]:
     out = []
     for d in Path("/proc").iterdir():
@@ -202,6 +177,31 @@ def test_driver_killed_midway_rerun_resumes(tmp_path):
     for m in ("leather", "flat"):
         d = ds.load(build / "smoke" / m / "synth", verify=True)
         assert d.grid_images.shape[0] == 4 ** 4
+
+
+def test_export_trained_in_a_ray_task_is_byte_identical(ray_cluster, smoke_build, tmp_path):
+    """The smoke fixture's dataset, trained and exported again inside a Ray task (fan-out of one
+    material): the export's files have the bytes of the fixture's local export."""
+    from pipeline.fanout import fan_out
+
+    build = tmp_path / "build"
+    shutil.copytree(smoke_build, build, symlinks=True)
+    root = build / "smoke" / "leather"
+    for stage in ("train", "export"):
+        shutil.rmtree(root / stage)
+    cfg = load_config("smoke", "leather", ["pipeline.executor=ray"])
+    res = fan_out(["leather"], "smoke", [], build, cfg, stages=("synth", "train", "train.export"))
+    assert res[0]["rc"] == 0, (root / "pipeline.log").read_text()[-3000:]
+    log = (root / "pipeline.log").read_text()
+    assert "synth: up to date (" in log, log[-2000:]     # the dataset was reused, not rendered again
+    from pipeline.stage import stage_files
+
+    local, ray = smoke_build / "smoke" / "leather" / "export", root / "export"
+    # The export's files; its stamp (paths, times) and resolved config are bookkeeping.
+    fa = {p.relative_to(local).as_posix(): p.read_bytes() for p in stage_files(local)}
+    fb = {p.relative_to(ray).as_posix(): p.read_bytes() for p in stage_files(ray)}
+    assert sorted(fa) == sorted(fb) and len(fa) >= 3
+    assert [k for k in fa if fa[k] != fb[k]] == []
 
 
 def test_blender_render_through_ray_is_byte_identical(ray_cluster, tmp_path):

@@ -74,16 +74,16 @@ def _export_bytes(folder: Path) -> dict:
 
 # ------------------------------------------------------------------ the smoke profile, real CLIs
 @pytest.fixture(scope="module")
-def smoke(tmp_path_factory):
-    build = tmp_path_factory.mktemp("train_smoke")
-    run_stage_cli("synth", build)
-    r_train = run_stage_cli("train", build)
-    run_stage_cli("train.export", build)
-    return build / "smoke" / "leather", r_train, build
+def smoke(smoke_build, tmp_path_factory):
+    """A copy of the session's smoke run (conftest's smoke_build: synth, train and train.export
+    of the smoke profile through the CLIs), which these tests may run stages on."""
+    build = tmp_path_factory.mktemp("train_smoke") / "build"
+    shutil.copytree(smoke_build, build, symlinks=True)
+    return build / "smoke" / "leather", build
 
 
 def test_smoke_training_loss_falls_and_export_loads(smoke):
-    root, _, build = smoke
+    root, build = smoke
     with open(root / "train" / "log.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert [int(r["epoch"]) for r in rows] == [1, 2]
@@ -101,7 +101,7 @@ def test_smoke_training_loss_falls_and_export_loads(smoke):
 
 
 def test_export_scales_header_and_round_trip(smoke):
-    root, _, _ = smoke
+    root, _ = smoke
     model, meta = load_model_file(root / "train" / "model.pt")
     ex = load(root / "export")
     # scales Brevitas used: activation quantizers' scale in eval mode and quant_weight().scale
@@ -151,7 +151,7 @@ def test_export_scales_header_and_round_trip(smoke):
 
 
 def test_predict_api_and_emulator_agree(smoke):
-    root, _, _ = smoke
+    root, _ = smoke
     emulator = pytest.importorskip("infer_cuda.emulator")
     trained = load_trained(root / "train")
     em = emulator.load(root / "export", impl="numpy")
@@ -179,7 +179,7 @@ def test_predict_api_and_emulator_agree(smoke):
 
 
 def test_tampered_export_refused(smoke, tmp_path):
-    root, _, _ = smoke
+    root, _ = smoke
     for case in ("truncate", "checksum", "version"):
         d = tmp_path / case
         shutil.copytree(root / "export", d)
