@@ -54,16 +54,24 @@ def build_shell_cuda(force: bool = False, archs=CUDA_ARCHS, output: Path | None 
 
 
 def build_cuda(force: bool = False, archs=CUDA_ARCHS, output: Path | None = None,
-               compile_check: bool = False, defines=()) -> Path:
+               compile_check: bool = False, defines=(), host_opt: str | None = None) -> Path:
     """The host program for `archs` (default: all three, at build/infer_cuda/qtp_infer), or
     for fewer archs at `output` (a compile check that costs a third per arch left out). With
     compile_check, one instance of each kernel (width 32, half, synthesis: every branch of the
     source compiled and warning-checked, nothing else); its --dry-run and --host work for any
-    export (the host paths hold every width). defines: extra -D macros (a test build)."""
-    if tuple(archs) == CUDA_ARCHS and output is None and not compile_check and not defines:
+    export (the host paths hold every width). defines: extra -D macros (a test build).
+    host_opt: another host optimization level than NVCC_FLAGS' -O3 ("-O0": a test build whose
+    host code only runs a few hundred samples, compiled in a third of the time; the device
+    code's ptxas level is its own and unchanged)."""
+    if (tuple(archs) == CUDA_ARCHS and output is None and not compile_check and not defines
+            and host_opt is None):
         return CUDA.build(force)
-    flags = (cuda_flags(archs) + (("-DQTP_COMPILE_CHECK=1",) if compile_check else ())
-             + tuple(f"-D{d}" for d in defines))
+    flags = cuda_flags(archs)
+    if host_opt is not None:
+        if host_opt not in ("-O0", "-O1", "-O2", "-O3"):
+            raise ValueError(f"build_cuda: host_opt {host_opt!r} is not -O0..-O3")
+        flags = tuple(host_opt if f.startswith("-O") else f for f in flags)
+    flags += (("-DQTP_COMPILE_CHECK=1",) if compile_check else ()) + tuple(f"-D{d}" for d in defines)
     target = NativeTarget(CUDA.name, Path(output) if output else CUDA.output, CUDA.compiled,
                           CUDA.sources, flags, "nvcc")
     return target.build(force)

@@ -363,9 +363,10 @@ def test_host_kernel_wide_output_input(binary, tmp_path, hidden, which):
 def test_a_wrong_fragment_layout_fails_on_the_cpu(tmp_path):
     """A test build whose C fragment swaps c1 and c2 (QTP_FRAG_SWAP_TEST: rows and columns of
     the accumulator exchanged, which the header's static_asserts do not see) must give the wrong
-    bytes through the mma host model, and the dp4a path, which has no fragments, the right ones."""
+    bytes through the mma host model, and the dp4a path, which has no fragments, the right ones.
+    Its host code at -O0 (8 s of nvcc here against 29 at -O3: it runs 600 samples a case)."""
     swapped = build.build_cuda(archs=("90",), output=tmp_path / "swap" / "qtp_infer", compile_check=True,
-                               defines=("QTP_FRAG_SWAP_TEST=1",))
+                               defines=("QTP_FRAG_SWAP_TEST=1",), host_opt="-O0")
     wrong = _host_cases(swapped, tmp_path, 32, "mma", n=600, spaces=("linear",))
     assert len(wrong) == 16, wrong                          # every case of the mma path
     assert _host_cases(swapped, tmp_path, 32, "dp4a", n=600, spaces=("linear",)) == []
