@@ -4,6 +4,7 @@ and the native gather) against the emulator, the native MLP step against autogra
 Brevitas's modules, narrow range, the learning-rate schedule."""
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -24,14 +25,22 @@ from pipeline.reference import HIDDEN_WIDTHS, fetch_bilinear
 @pytest.fixture(params=[False, True], ids=["torch-ops", "native"])
 def native(request):
     """Runs a test with the fast path's torch ops and with the native library (skipped when
-    it cannot be built)."""
+    it cannot be built). The torch ops run the eager fake-quant functions (FUSED.eager): their
+    compiled kernels equal them bit for bit (FUSED._compile checks it on first use, and
+    test_fused_fake_quant_matches_brevitas against Brevitas), and a compile per shape here cost
+    a fresh checkout about 50 s."""
     if request.param and NATIVE.load() is None:
         pytest.skip("native training library unavailable")
     lib = NATIVE.lib
-    if not request.param:
-        NATIVE.lib = None
-    yield request.param
-    NATIVE.lib = lib
+    if request.param:
+        yield True
+        return
+    NATIVE.lib = None
+    try:
+        with FUSED.eager():
+            yield False
+    finally:
+        NATIVE.lib = lib
 
 
 def _trained_ident(n_steps: int, seed: int = 0) -> QuantIdentity:
@@ -73,14 +82,10 @@ def test_wide_output_input_quantizer():
 @pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize("relu", [False, True])
 def test_fused_fake_quant_matches_brevitas(steps, compiled, relu):
-    FUSED.ensure(compiled)
+    FUSED.ensure(compiled, now=True)
     if compiled and not FUSED.compiled:
         pytest.skip("torch.compile unavailable here")
-    fwd, bwd = FUSED.forward, FUSED.backward
-    if not compiled:
-        from train import fastpath as m
-        FUSED.forward, FUSED.backward = m._fq_forward_math, m._fq_backward_math
-    try:
+    with (contextlib.nullcontext() if compiled else FUSED.eager()):
         a, b, c = (_trained_ident(steps, seed=1) for _ in range(3))
         g = torch.Generator().manual_seed(2)
         x = torch.randn(2048, 32, generator=g) * 3
@@ -103,8 +108,6 @@ def test_fused_fake_quant_matches_brevitas(steps, compiled, relu):
         torch.testing.assert_close(gb, ga, rtol=1e-5, atol=1e-5)     # x gradient (Brevitas: g·s/s, + the scale path)
         assert len(gsa) == len(gsb) == 1
         torch.testing.assert_close(gsb[0], gsa[0], rtol=2e-4, atol=1e-4)   # scale gradient (sum order)
-    finally:
-        FUSED.forward, FUSED.backward = fwd, bwd
 
 
 def test_fast_percentile_equals_brevitas():
@@ -363,6 +366,7 @@ def test_native_mlp_step_matches_torch_node(hidden, out_qmax, monkeypatch):
     monkeypatch.setattr(FUSED, "forward", _fq_forward_math)
     monkeypatch.setattr(FUSED, "backward", _fq_backward_math)
     monkeypatch.setattr(FUSED, "compiled", False)
+    monkeypatch.setattr(FUSED, "tried", True)        # nothing compiled on its first call
     g = torch.Generator().manual_seed(11)
     for b in (4096, 1037, 1):
         f = _dyadic(g, (b, 24), -200, 200, 2.0 ** -6).requires_grad_()    # z = f/s0 up to ±200
@@ -487,7 +491,6 @@ def test_native_display_loss_matches_torch(loss_space):
     if NATIVE.load() is None:
         pytest.skip("native training library unavailable")
     from train.fastpath import loss_map
-    FUSED.ensure(True)
     g = torch.Generator().manual_seed(21)
     b = 2048
     f = (torch.rand(b, 24, generator=g) * 2).requires_grad_()
@@ -505,7 +508,8 @@ def test_native_display_loss_matches_torch(loss_space):
         return float(loss.detach()), [t.grad.clone() for t in leaves]
 
     from train.fastpath import loss_of
-    lt, gt = grads(lambda: loss_of(loss_map(quant_mlp(f, s, w), loss_space) - y, loss_space))
+    with FUSED.eager():   # the torch node's reference: its eager functions (see native)
+        lt, gt = grads(lambda: loss_of(loss_map(quant_mlp(f, s, w), loss_space) - y, loss_space))
     ln, gn = grads(lambda: quant_mlp_l1(f, y, s, w, loss_space))
     assert abs(lt - ln) <= 1e-5 * abs(lt)
     for x, z in zip(gt, gn):

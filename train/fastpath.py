@@ -16,6 +16,7 @@ straightforward one in tests/test_train_model.py:
 Scales always come from the Brevitas quantizers; this module only does the arithmetic."""
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
@@ -79,9 +80,24 @@ class _FusedKernels:
         self.forward, self.backward = _fq_forward_math, _fq_backward_math
         self.compiled = False
         self.tried = False
+        self.wanted = False
+        self.log = None
 
-    def ensure(self, enable: bool, log=None) -> None:
-        if self.tried or not enable:
+    def ensure(self, enable: bool, log=None, now: bool = False) -> None:
+        """Ask for the compiled functions: they are compiled at their first call, so a process
+        that never calls them (training with the native library, which runs the whole MLP
+        step itself) does not pay the compile (3 s here with inductor's cache warm, 11 s
+        cold). now: compile at once (a test that inspects `compiled`)."""
+        if not enable:
+            return
+        self.wanted = True
+        if log is not None:
+            self.log = log
+        if now:
+            self._compile()
+
+    def _compile(self) -> None:
+        if self.tried:
             return
         self.tried = True
         try:
@@ -96,14 +112,28 @@ class _FusedKernels:
                 bwd(x, x, s, relu)
             self.forward, self.backward, self.compiled = fwd, bwd, True
         except Exception as e:  # no compiler, unsupported platform: eager is correct, slower
-            if log is not None:
-                log.warning(f"torch.compile of the fused fake-quant failed ({type(e).__name__}: "
-                            f"{str(e).splitlines()[0] if str(e) else ''}); using eager ops")
+            if self.log is not None:
+                self.log.warning(f"torch.compile of the fused fake-quant failed ({type(e).__name__}: "
+                                 f"{str(e).splitlines()[0] if str(e) else ''}); using eager ops")
 
+    @contextlib.contextmanager
+    def eager(self):
+        """The eager functions for the duration (tests of what the fake-quant functions feed,
+        not of their compiled kernels: those equal the eager ones bit for bit, _compile checks
+        it), nothing compiled meanwhile; the state before is restored after."""
+        saved = (self.forward, self.backward, self.compiled, self.tried)
+        self.forward, self.backward, self.compiled, self.tried = _fq_forward_math, _fq_backward_math, False, True
+        try:
+            yield self
+        finally:
+            self.forward, self.backward, self.compiled, self.tried = saved
 
     def call(self, which: str, *args):
         """Run the compiled kernel; if it fails at run time (e.g. a new shape it cannot
-        compile), switch to the eager functions for the rest of the process."""
+        compile), switch to the eager functions for the rest of the process. The first call
+        after ensure compiles them."""
+        if self.wanted and not self.tried:
+            self._compile()
         fn = getattr(self, which)
         if not self.compiled:
             return fn(*args)
