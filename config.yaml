@@ -188,7 +188,12 @@ train:
                              # 45.88, 25.8; leather 44.68 / 47.42 / 38.19, 18.7 -> 44.80 / 47.54 /
                              # 38.30, 18.5; metal 65.73 / 64.54 / 68.57, 21.7 -> 66.37 / 65.65 /
                              # 68.09, 25.2; mean +0.33 dB. flat at 0 (make bench MATERIAL=flat
-                             # RUN=sl0 SET=train.scale_lr=0): 49.46
+                             # RUN=sl0 SET=train.scale_lr=0): 49.46. At train.seed=1 (RUN=s1a
+                             # SET='train.seed=1 train.scale_lr=0.1' against RUN=s1b at 1.0), all,
+                             # 1.0 -> 0.1: flat 49.65 -> 49.23, tiles 33.60 -> 33.20 (worst 21.5 ->
+                             # 15.8), fabric 50.81 -> 50.89, leather 44.44 -> 44.38, metal 65.41 ->
+                             # 65.45; mean -0.15 dB. Over both seeds +0.09 dB, inside their spread:
+                             # no gain shown, none lost; 0.1 stays
   seed: 0
   eval_every: 10             # epochs between validation PSNR evaluations (log.csv)
   eval_pairs: 32             # validation pairs used for that evaluation and select_epochs' choice
