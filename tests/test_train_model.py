@@ -43,6 +43,13 @@ def native(request):
         NATIVE.lib = lib
 
 
+@pytest.fixture
+def eager_fake_quant():
+    """The test on the eager fake-quant functions, nothing compiled (FUSED.eager; see native)."""
+    with FUSED.eager():
+        yield
+
+
 def _trained_ident(n_steps: int, seed: int = 0) -> QuantIdentity:
     """A narrow int8 QuantIdentity after n training-mode forwards (statistics phase below 300)."""
     ident = QuantIdentity(act_quant=Int8NarrowActPerTensorFloat, return_quant_tensor=False)
@@ -350,23 +357,18 @@ def _dyadic(g, shape, lo, hi, scale):
 
 @pytest.mark.parametrize("out_qmax", [127, 2047])   # the output layer's input: int8 or 12-bit
 @pytest.mark.parametrize("hidden", HIDDEN_WIDTHS)
-def test_native_mlp_step_matches_torch_node(hidden, out_qmax, monkeypatch):
+def test_native_mlp_step_matches_torch_node(hidden, out_qmax, eager_fake_quant):
     """The native step against the torch node, on inputs where every forward value is exact
     in float32 whatever the summation order (features, weights and scales are small dyadic
     numbers): the quantized values, ReLU and clamp masks are then the same, so loss and
     gradients agree to the rounding of the backward's sums. Features reach past the clamp;
     batches that are not a multiple of the native block and a single sample are included;
     two calls give the same bytes. The torch node runs the eager fake-quant functions, which
-    the compiled ones equal bit for bit (FUSED.ensure checks it, and
+    the compiled ones equal bit for bit (FUSED._compile checks it, and
     test_fused_fake_quant_matches_brevitas): a compile per shape here cost a fresh checkout
     about a minute."""
-    from train.fastpath import _fq_backward_math, _fq_forward_math
     if NATIVE.load() is None:
         pytest.skip("native training library unavailable")
-    monkeypatch.setattr(FUSED, "forward", _fq_forward_math)
-    monkeypatch.setattr(FUSED, "backward", _fq_backward_math)
-    monkeypatch.setattr(FUSED, "compiled", False)
-    monkeypatch.setattr(FUSED, "tried", True)        # nothing compiled on its first call
     g = torch.Generator().manual_seed(11)
     for b in (4096, 1037, 1):
         f = _dyadic(g, (b, 24), -200, 200, 2.0 ** -6).requires_grad_()    # z = f/s0 up to ±200
