@@ -27,7 +27,11 @@ synth:
                              # Again at today's defaults (tiles, 64 validation pairs, all / within
                              # / beyond, worst; make bench RUN=x, ring_split_validation): 15° 31.99
                              # / 33.77 / 27.78, worst 20.8; 8° (synth.mirror_deg=8) 31.31 / 32.74 /
-                             # 27.91, worst 18.1
+                             # 27.91, worst 18.1. 4096 pairs (synth.mirror_pairs=4096, make bench
+                             # MATERIAL=tiles RUN=mp4; 2-core AMD EPYC with AVX-512): 32.68 / 33.91
+                             # / 29.76, worst 20.1, and with train.mirror_share=0.1 32.57 / 33.81 /
+                             # 29.61, worst 20.7, against 1024's 32.93 / 34.22 / 29.89, worst 20.5
+                             # (its worst pair 49, θh 3.0°, in all three): 1024 stay
   mirror_seed: 9
   edge_pairs: 3072           # E training pairs beyond the grid's outer ring (docs/formats.md; 0:
                              # none), drawn as the test pairs are and kept when the view or the
@@ -142,6 +146,16 @@ train:
                              # 46.32. tiles 5e-4 29.94, 31.91; 4e-3 31.18, 33.43; 8e-3 31.85,
                              # 34.23; 1.6e-2 (floor 1.6e-3): leather 41.87, 45.96, tiles 30.60,
                              # 32.66. Bracketed: 8e-3 is the best measured on both
+                             # The floor alone, 8e-4 -> 8e-5 (64 validation pairs, all / within /
+                             # beyond, make bench MATERIAL=m RUN=l5 SET=train.lr_min=8e-5 against
+                             # RUN=d0, ring_split_validation; 2-core AMD EPYC with AVX-512): flat
+                             # 49.67 / 49.52 / 50.02 -> 50.16 / 50.22 / 50.02, tiles 32.93 / 34.22
+                             # / 29.89 -> 32.61 / 33.88 / 29.60, fabric 51.61 / 53.77 / 46.50 ->
+                             # 51.29 / 53.54 / 45.96, leather 44.51 / 47.16 / 38.24 -> 44.12 /
+                             # 46.87 / 37.61, metal 65.83 / 64.86 / 68.11 -> 66.45 / 65.31 /
+                             # 69.16; mean +0.02 dB. It steadies flat's last epochs (validation
+                             # 48.3-49.9 dB from epoch to epoch at 8e-4, 48.7-50.2 at 8e-5) but
+                             # gains nothing overall: 8e-4 stays
   restart_first: 20          # epochs to the first restart; period doubles after
   restart_mult: 2
   weight_decay: 0.01
