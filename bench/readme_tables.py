@@ -152,7 +152,7 @@ def inference_block(doc: dict, src: str = "build/benchmarks/infer.json",
     rl = fp["roofline"]
     t2 = rl["threads"]
     lines += [f"The roofline's instructions (`bench/roofline.py`; clock {rl['clock_hz'] / 1e9:.2f} GHz "
-              f"from a dependent `vpaddd` chain, {rl['independent_chains']} independent chains):", ""]
+              f"from a dependent chain of scalar adds, {rl['independent_chains']} independent chains):", ""]
     per = (fp.get("roofline_samples_per_s") or {}).get("32") or {}
 
     def counted(k: str) -> str:

@@ -8,8 +8,9 @@ sequences on register operands, on 1 thread and on all threads at once:
   vpmaddwd + vpaddd; VNNI: vpdpbusd), 32 int8 multiply-adds;
 - "pair": layer 1's dot product of two int16, 8 lanes (vpmaddwd + vpaddd; VNNI: vpdpwssd), 16;
 each as independent chains (its throughput: the roofline) and as one dependent chain (its
-latency), beside a dependent vpaddd chain whose one-cycle latency gives the clock. AVX2 runs 6
-chains (its accumulator chain is one vpaddd, 1 cycle); a VNNI instruction accumulates in place,
+latency), beside a dependent chain of scalar adds whose one-cycle latency gives the clock (not
+vpaddd: two cycles on AMD Zen 5). AVX2 runs 6 chains (its accumulator chain is one vpaddd, 1
+or 2 cycles); a VNNI instruction accumulates in place,
 a chain of its own latency (5 cycles on a Xeon with two such instructions a cycle), so it runs 12.
 
 On AVX2 a sample of a 24-H-H-H-3 network issues 1.5 H pair operations (layer 1: H outputs x 12
@@ -71,7 +72,7 @@ def measure(isa: str = "auto", iters: int = 20_000_000, repeats: int = 5, thread
         e["cycles_per_op_independent_1"] = clock / e["independent_per_s_1"]
         e["latency_cycles"] = clock / e["dependent_per_s_1"]
     out["note"] = ("rates are operations per second per thread, best of the repeats; an operation covers 8 lanes: "
-                   "a step is 32 int8 multiply-adds, a pair 16; clock_hz from a dependent vpaddd chain")
+                   "a step is 32 int8 multiply-adds, a pair 16; clock_hz from a dependent chain of scalar adds")
     return out
 
 

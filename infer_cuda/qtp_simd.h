@@ -944,15 +944,16 @@ inline int64_t dot_steps(int64_t iters, bool dependent) {
     return _mm256_extract_epi32(s, 0);
 }
 
-// A dependent chain of vpaddd (one cycle of latency on every x86 core): the clock the other
-// figures run at. iters * 4 additions.
+// A dependent chain of scalar integer adds (one cycle of latency on every x86 core): the clock
+// the other figures run at. iters * 4 additions. Not vpaddd: its latency is two cycles on some
+// cores (AMD Zen 5), which would read half the clock.
 inline int64_t add_chain(int64_t iters) {
-    Vi a = _mm256_set1_epi32(1);
-    const Vi b = _mm256_set1_epi32(3);
+    uint64_t a = 1;
+    const uint64_t b = 3;
     for (int64_t i = 0; i < iters; ++i)
-        asm volatile("vpaddd %[b], %[a], %[a]\n\tvpaddd %[b], %[a], %[a]\n\tvpaddd %[b], %[a], %[a]\n\t"
-                     "vpaddd %[b], %[a], %[a]" : [a] "+x"(a) : [b] "x"(b));
-    return _mm256_extract_epi32(a, 0);
+        asm volatile("add %[b], %[a]\n\tadd %[b], %[a]\n\tadd %[b], %[a]\n\tadd %[b], %[a]"
+                     : [a] "+r"(a) : [b] "r"(b));
+    return static_cast<int64_t>(a);
 }
 
 // Steps done: iters (dependent) or kDotChains * iters; kind 2: the clock's add chain (4 * iters).
