@@ -22,7 +22,7 @@ import numpy as np
 from pipeline import reference as ref
 from pipeline.formats.export import ExportedModel, load as load_export, plane_to_file_layout
 from pipeline.reference import DEQUANTS, EMULATORS as IMPLS, OUT_SPACE_CODES
-ISAS = {"auto": 0, "scalar": 1, "avx2": 2, "avx512_vnni": 3, "avx_vnni": 4}
+ISAS = {"auto": 0, "scalar": 1, "avx2": 2, "avx512_vnni": 3, "avx_vnni": 4, "avx512_vnni_zmm": 5}
 ISA_NAMES = {v: k for k, v in ISAS.items()}
 
 

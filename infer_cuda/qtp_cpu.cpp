@@ -387,10 +387,20 @@ namespace simd_vnni {
 #undef QTP_DOT
 }  // namespace simd_vnni
 #pragma GCC pop_options
+
+#pragma GCC push_options
+#pragma GCC target("avx2,f16c,avx512f,avx512bw,avx512vl,avx512vnni")
+namespace simd_vnni512 {
+#define QTP_DOT 3
+#include "qtp_simd.h"
+#undef QTP_DOT
+}  // namespace simd_vnni512
+#pragma GCC pop_options
 #endif
 
-// kVnni: AVX-512 VNNI (its 256-bit forms, EVEX); kAvxVnni: AVX-VNNI (VEX).
-enum Isa { kAuto = 0, kScalar = 1, kAvx2 = 2, kVnni = 3, kAvxVnni = 4 };
+// kVnni: AVX-512 VNNI (its 256-bit forms, EVEX); kAvxVnni: AVX-VNNI (VEX); kVnni512: AVX-512
+// VNNI with the MLP on zmm registers.
+enum Isa { kAuto = 0, kScalar = 1, kAvx2 = 2, kVnni = 3, kAvxVnni = 4, kVnni512 = 5 };
 
 bool isa_ok(int isa) {
     if (isa == kScalar) return true;
@@ -399,7 +409,7 @@ bool isa_ok(int isa) {
     const bool avx2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("f16c");
     if (isa == kAvx2) return avx2;
     if (isa == kAvxVnni) return avx2 && __builtin_cpu_supports("avxvnni");
-    if (isa == kVnni)
+    if (isa == kVnni || isa == kVnni512)
         return avx2 && __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
                __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512vnni");
 #endif
@@ -408,7 +418,7 @@ bool isa_ok(int isa) {
 
 int resolve_isa(int isa) {
     if (isa != kAuto) return isa_ok(isa) ? isa : -1;
-    if (isa_ok(kVnni)) return kVnni;
+    if (isa_ok(kVnni512)) return kVnni512;
     if (isa_ok(kAvxVnni)) return kAvxVnni;
     if (isa_ok(kAvx2)) return kAvx2;
     return kScalar;
@@ -462,6 +472,7 @@ RangeFn simd_range_fn(int isa, int hid, int half, int out_space, bool finite) {
     if (isa == kAvx2) return simd_avx2::range_fn(hid, half, out_space, finite);
     if (isa == kAvxVnni) return simd_avxvnni::range_fn(hid, half, out_space, finite);
     if (isa == kVnni) return simd_vnni::range_fn(hid, half, out_space, finite);
+    if (isa == kVnni512) return simd_vnni512::range_fn(hid, half, out_space, finite);
 #endif
     (void)isa; (void)hid; (void)half; (void)out_space; (void)finite;
     return nullptr;
@@ -669,6 +680,7 @@ int qtp_dot_chains(int isa) {
     if (used == kAvx2) return simd_avx2::kDotChains;
     if (used == kAvxVnni) return simd_avxvnni::kDotChains;
     if (used == kVnni) return simd_vnni::kDotChains;
+    if (used == kVnni512) return simd_vnni512::kDotChains;
 #endif
     (void)used;
     return 0;
@@ -751,7 +763,8 @@ int qtp_dot_bench(int isa, int kind, int dependent, int64_t iters, int nthreads,
         int64_t r = 0;
         if (used == kAvx2) r = simd_avx2::dot_bench(kind, dependent != 0, iters);
         else if (used == kAvxVnni) r = simd_avxvnni::dot_bench(kind, dependent != 0, iters);
-        else r = simd_vnni::dot_bench(kind, dependent != 0, iters);
+        else if (used == kVnni) r = simd_vnni::dot_bench(kind, dependent != 0, iters);
+        else r = simd_vnni512::dot_bench(kind, dependent != 0, iters);
         secs[t] = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
         sink[t] = r;
     };

@@ -6,7 +6,10 @@
 //   0  AVX2: vpmaddubsw (u8 x s8, adjacent pairs to int16) + vpmaddwd by ones + vpaddd;
 //      layer 1 (signed inputs) vpmaddwd on int16 pairs + vpaddd;
 //   1  AVX-VNNI (VEX): vpdpbusd, layer 1 vpdpwssd;
-//   2  AVX-512 VNNI with VL: the same two instructions on ymm registers.
+//   2  AVX-512 VNNI with VL: the same two instructions on ymm registers;
+//   3  AVX-512 VNNI, the MLP on zmm registers (16 samples a vector, mlp_step512 below): where
+//      the core issues a 512-bit vpdpbusd as fast as a 256-bit one (AMD Zen 5), twice the
+//      multiply-adds a cycle. Everything before layer 1 is path 2's, on ymm.
 // No include guard: it is meant to be included several times.
 //
 // Layout. Samples sit in lanes: a block is two groups of 8 samples, and every weight broadcast
@@ -181,6 +184,130 @@ inline void dirs_n(const float* wo, const float* wi, int lift, float* h2, float*
         _mm256_storeu_ps(d2 + 16 * k + 8, _mm256_permute2f128_ps(dl, dh, 0x31));
     }
 }
+
+#if QTP_DOT == 3
+// ---------------------------------------------------------------- directions on zmm (path 3)
+// dirs_n's operations lane for lane, 16 samples a vector: where the core divides and takes
+// square roots of 512 bits at the rate of 256 (AMD Zen 5), half the divider's time a sample.
+// The ymm blends become mask blends, `and` with a mask zero-masking (both give +0.0).
+using Zf16 = __m512;
+
+inline Zf16 zjoin(Vf lo, Vf hi) {
+    return _mm512_castpd_ps(_mm512_insertf64x4(_mm512_castpd256_pd512(_mm256_castps_pd(lo)), _mm256_castps_pd(hi), 1));
+}
+
+inline Zf16 zatan4(Zf16 q) {
+    const Zf16 s = _mm512_mul_ps(q, q);
+    Zf16 p = _mm512_set1_ps(kAtan4[0]);
+    for (int k = 1; k < 8; ++k) p = _mm512_add_ps(_mm512_mul_ps(p, s), _mm512_set1_ps(kAtan4[k]));
+    return _mm512_mul_ps(p, q);
+}
+
+template <int N>
+inline void znormalize_n(Zf16* x, Zf16* y, Zf16* z) {
+    const Zf16 inf = _mm512_castsi512_ps(_mm512_set1_epi32(0x7f800000));
+    const Zf16 one = _mm512_set1_ps(1.0f), zero = _mm512_setzero_ps();
+    for (int k = 0; k < N; ++k) {
+        const Zf16 n2 = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(x[k], x[k]), _mm512_mul_ps(y[k], y[k])),
+                                      _mm512_mul_ps(z[k], z[k]));
+        const __mmask16 good = _mm512_cmp_ps_mask(n2, zero, _CMP_GT_OQ) & _mm512_cmp_ps_mask(n2, inf, _CMP_LT_OQ);
+        const Zf16 inv = _mm512_div_ps(one, _mm512_sqrt_ps(_mm512_mask_blend_ps(good, one, n2)));
+        x[k] = _mm512_maskz_mov_ps(good, _mm512_mul_ps(x[k], inv));
+        y[k] = _mm512_maskz_mov_ps(good, _mm512_mul_ps(y[k], inv));
+        z[k] = _mm512_mask_blend_ps(good, one, _mm512_mul_ps(z[k], inv));
+    }
+}
+
+template <int N>
+inline void zto_square_n(Zf16* x, Zf16* y, const Zf16* z, int lift, Zf16* s0, Zf16* s1) {
+    const __m512i signbit = _mm512_set1_epi32(static_cast<int>(0x80000000u));
+    const Zf16 one = _mm512_set1_ps(1.0f), zero = _mm512_setzero_ps(), half = _mm512_set1_ps(0.5f);
+    Zf16 rho[N], major[N], minor[N], t[N];
+    __mmask16 xmaj[N];
+    for (int k = 0; k < N; ++k) {
+        if (lift) {
+            const Zf16 kk = _mm512_div_ps(one, _mm512_sqrt_ps(_mm512_add_ps(one, _mm512_abs_ps(z[k]))));
+            x[k] = _mm512_mul_ps(x[k], kk);
+            y[k] = _mm512_mul_ps(y[k], kk);
+        }
+        rho[k] = _mm512_sqrt_ps(_mm512_add_ps(_mm512_mul_ps(x[k], x[k]), _mm512_mul_ps(y[k], y[k])));
+        const __mmask16 out = _mm512_cmp_ps_mask(rho[k], one, _CMP_GT_OQ);
+        if (out) {   // rare (rounding past the disk's edge): the divisions only then
+            const Zf16 safe = _mm512_mask_blend_ps(out, one, rho[k]);
+            x[k] = _mm512_mask_blend_ps(out, x[k], _mm512_div_ps(x[k], safe));
+            y[k] = _mm512_mask_blend_ps(out, y[k], _mm512_div_ps(y[k], safe));
+            rho[k] = _mm512_mask_blend_ps(out, rho[k], one);
+        }
+        xmaj[k] = _mm512_cmp_ps_mask(_mm512_abs_ps(x[k]), _mm512_abs_ps(y[k]), _CMP_GT_OQ);
+        major[k] = _mm512_mask_blend_ps(xmaj[k], y[k], x[k]);
+        minor[k] = _mm512_mask_blend_ps(xmaj[k], x[k], y[k]);
+        const Zf16 den = _mm512_mask_blend_ps(_mm512_cmp_ps_mask(major[k], zero, _CMP_EQ_OQ), major[k], one);
+        t[k] = _mm512_div_ps(minor[k], den);
+    }
+    for (int k = 0; k < N; ++k) t[k] = zatan4(t[k]);
+    for (int k = 0; k < N; ++k) {
+        const Zf16 r = _mm512_mask_blend_ps(_mm512_cmp_ps_mask(major[k], zero, _CMP_LT_OQ), rho[k],
+                                            _mm512_castsi512_ps(_mm512_xor_si512(_mm512_castps_si512(rho[k]), signbit)));
+        const Zf16 rt = _mm512_mul_ps(r, t[k]);
+        const Zf16 a0 = _mm512_mask_blend_ps(xmaj[k], rt, r), a1 = _mm512_mask_blend_ps(xmaj[k], r, rt);
+        s0[k] = _mm512_min_ps(_mm512_max_ps(_mm512_mul_ps(_mm512_add_ps(a0, one), half), zero), one);
+        s1[k] = _mm512_min_ps(_mm512_max_ps(_mm512_mul_ps(_mm512_add_ps(a1, one), half), zero), one);
+    }
+}
+
+// (s0, s1) of 16 samples -> [16][2] at p.
+inline void zstore2(float* p, Zf16 s0, Zf16 s1) {
+    const Zf16 lo = _mm512_unpacklo_ps(s0, s1), hi = _mm512_unpackhi_ps(s0, s1);
+    // lo's 128-bit lane j: samples 4j, 4j + 1 interleaved; hi's: 4j + 2, 4j + 3.
+    const __m512i first = _mm512_setr_epi32(0, 1, 2, 3, 16, 17, 18, 19, 4, 5, 6, 7, 20, 21, 22, 23);
+    const __m512i second = _mm512_setr_epi32(8, 9, 10, 11, 24, 25, 26, 27, 12, 13, 14, 15, 28, 29, 30, 31);
+    _mm512_storeu_ps(p, _mm512_permutex2var_ps(lo, first, hi));
+    _mm512_storeu_ps(p + 16, _mm512_permutex2var_ps(lo, second, hi));
+}
+
+// dirs_n on zmm: N groups of 16 samples (group k's wo, wi [16][3] at 48 k) -> h2, d2 [16 N][2].
+template <int N>
+inline void zdirs_n(const float* wo, const float* wi, int lift, float* h2, float* d2) {
+    Zf16 ox[N], oy[N], oz[N], ix[N], iy[N], iz[N], hx[N], hy[N], hz[N];
+    for (int k = 0; k < N; ++k) {
+        Vf a[3], b[3];
+        deinterleave3(wo + 48 * k, a[0], a[1], a[2]);
+        deinterleave3(wo + 48 * k + 24, b[0], b[1], b[2]);
+        ox[k] = zjoin(a[0], b[0]); oy[k] = zjoin(a[1], b[1]); oz[k] = zjoin(a[2], b[2]);
+        deinterleave3(wi + 48 * k, a[0], a[1], a[2]);
+        deinterleave3(wi + 48 * k + 24, b[0], b[1], b[2]);
+        ix[k] = zjoin(a[0], b[0]); iy[k] = zjoin(a[1], b[1]); iz[k] = zjoin(a[2], b[2]);
+    }
+    znormalize_n<N>(ox, oy, oz);
+    znormalize_n<N>(ix, iy, iz);
+    for (int k = 0; k < N; ++k) {
+        hx[k] = _mm512_add_ps(ox[k], ix[k]);
+        hy[k] = _mm512_add_ps(oy[k], iy[k]);
+        hz[k] = _mm512_add_ps(oz[k], iz[k]);
+    }
+    znormalize_n<N>(hx, hy, hz);
+    const Zf16 one = _mm512_set1_ps(1.0f), zero = _mm512_setzero_ps();
+    Zf16 dx[N], dy[N], dz[N];
+    for (int k = 0; k < N; ++k) {
+        const Zf16 rho = _mm512_sqrt_ps(_mm512_add_ps(_mm512_mul_ps(hx[k], hx[k]), _mm512_mul_ps(hy[k], hy[k])));
+        const __mmask16 ok = _mm512_cmp_ps_mask(rho, zero, _CMP_GT_OQ);
+        const Zf16 safe = _mm512_mask_blend_ps(ok, one, rho);
+        const Zf16 cp = _mm512_mask_blend_ps(ok, one, _mm512_div_ps(hx[k], safe));
+        const Zf16 sp = _mm512_maskz_mov_ps(ok, _mm512_div_ps(hy[k], safe));
+        const Zf16 x = _mm512_add_ps(_mm512_mul_ps(ix[k], cp), _mm512_mul_ps(iy[k], sp));
+        dy[k] = _mm512_sub_ps(_mm512_mul_ps(iy[k], cp), _mm512_mul_ps(ix[k], sp));
+        dx[k] = _mm512_sub_ps(_mm512_mul_ps(x, hz[k]), _mm512_mul_ps(iz[k], rho));
+        dz[k] = _mm512_add_ps(_mm512_mul_ps(x, rho), _mm512_mul_ps(iz[k], hz[k]));
+    }
+    Zf16 h0[N], h1[N], d0[N], d1[N];
+    zto_square_n<N>(hx, hy, hz, lift, h0, h1);
+    zto_square_n<N>(dx, dy, dz, lift, d0, d1);
+    for (int k = 0; k < N; ++k) {
+        zstore2(h2 + 32 * k, h0[k], h1[k]);
+        zstore2(d2 + 32 * k, d0[k], d1[k]);
+    }
+}
+#endif
 
 // ---------------------------------------------------------------- plane fetches (fetch8)
 // A plane in the SIMD layout (QtpModel.plane8): texels [rows + 2][cols + 2][8] with a border of
@@ -503,8 +630,22 @@ inline void requant4_wide(const Vi acc[4], const Vf deq[4], Vf inv, int qmax, Vi
 // two VNNI instructions a cycle busy through their 5-cycle latency, and halve the broadcasts
 // per product and the layer boundaries per sample; at width 16, whose layers are a few
 // products long, the wider step measured slower).
+#if QTP_DOT == 3
+// zmm groups of 16 samples whose MLPs run together (mlp_step512): 16 accumulator chains, for
+// two vpdpbusd a cycle through their 4-5 cycles of latency. At width 16, two groups measured
+// the same as four (Zen 5, 2026-12-25), so every width takes four.
 template <int H>
-constexpr int groups_for() { return QTP_DOT == 2 && H >= 32 ? 4 : 2; }
+constexpr int zgroups_for() { return 4; }
+#endif
+
+template <int H>
+constexpr int groups_for() {
+#if QTP_DOT == 3
+    return 2 * zgroups_for<H>();   // ymm groups of the zmm step: two a zmm group
+#else
+    return QTP_DOT == 2 && H >= 32 ? 4 : 2;
+#endif
+}
 
 // A layer of H outputs over IN words per group (x[grp][w]), for G groups: layer 1 (PAIRS,
 // int16) or hidden. Its outputs as the next layer's words y[grp][o4] (H/4 of them), or, WIDE
@@ -698,6 +839,148 @@ void mlp_step(const FastModel& F, Vi (*x1)[16], float* rgb) {
     output_layer<H / 4, OUT_SPACE, G>(F.wl[3], ya, m.deq[3], rgb);
 }
 
+#if QTP_DOT == 3
+// ---------------------------------------------------------------- the MLP on zmm (path 3)
+// The same products, requantization and bytes as mlp_step, 16 samples a vector: zmm group g
+// is ymm groups 2g (lanes 0-7) and 2g + 1 (lanes 8-15), so lane s is sample 16 g + s. Packs,
+// unsigned packs and byte shuffles work within 128-bit lanes on zmm as on ymm, so requant4's
+// and requant4_wide's transposes are theirs with the pattern repeated four times.
+using Zi = __m512i;
+using Zf = __m512;
+
+inline void zpin(Zi& v) { asm("" : "+v"(v)); }
+
+inline Zi zfour(const int8_t (&b)[16]) {
+    return _mm512_broadcast_i32x4(_mm_loadu_si128(reinterpret_cast<const __m128i*>(b)));
+}
+
+template <bool HALF, bool BOUNDED>
+inline Zf zrescale(Zi acc, Zf deq, Zf inv, Zf cap) {
+    Zf y = _mm512_mul_ps(_mm512_cvtepi32_ps(acc), deq);
+    if (HALF) y = _mm512_cvtph_ps(_mm512_cvtps_ph(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
+    const Zf t = _mm512_mul_ps(y, inv);
+    return BOUNDED ? t : _mm512_min_ps(t, cap);
+}
+
+template <bool HALF, bool BOUNDED>
+inline Zi zrequant4(const Zi acc[4], const Zf deq[4], Zf inv) {
+    static const int8_t order[16] = {0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15};
+    const Zf cap = _mm512_set1_ps(127.0f);
+    Zi q[4];
+    for (int k = 0; k < 4; ++k) q[k] = _mm512_cvtps_epi32(zrescale<HALF, BOUNDED>(acc[k], deq[k], inv, cap));
+    Zi b = _mm512_packus_epi16(_mm512_packs_epi32(q[0], q[1]), _mm512_packs_epi32(q[2], q[3]));
+    if (BOUNDED) b = _mm512_min_epu8(b, _mm512_set1_epi8(127));
+    return _mm512_shuffle_epi8(b, zfour(order));
+}
+
+template <bool HALF, bool BOUNDED>
+inline void zrequant4_wide(const Zi acc[4], const Zf deq[4], Zf inv, int qmax, Zi out[2]) {
+    static const int8_t order[16] = {0, 1, 8, 9, 2, 3, 10, 11, 4, 5, 12, 13, 6, 7, 14, 15};
+    const Zf cap = _mm512_set1_ps(static_cast<float>(qmax));
+    Zi q[4];
+    for (int k = 0; k < 4; ++k) q[k] = _mm512_cvtps_epi32(zrescale<HALF, BOUNDED>(acc[k], deq[k], inv, cap));
+    const Zi zero = _mm512_setzero_si512(), qi = _mm512_set1_epi16(static_cast<int16_t>(qmax));
+    for (int k = 0; k < 2; ++k) {
+        const Zi p = _mm512_packs_epi32(q[2 * k], q[2 * k + 1]);
+        out[k] = _mm512_shuffle_epi8(_mm512_min_epi16(_mm512_max_epi16(p, zero), qi), zfour(order));
+    }
+}
+
+// layer's zmm twin: H outputs over IN words per group, G zmm groups (see layer).
+template <int H, int IN, bool PAIRS, bool HALF, bool BOUNDED, int G, bool WIDE = false, int YW = 16>
+inline void zlayer(const int32_t* W, const Zi (*x)[16], Zi (*y)[YW], const float* deq_row, float inv_s,
+                   const int32_t* bias = nullptr, int qmax = 127) {
+    const Zf inv = _mm512_set1_ps(inv_s);
+    static_assert(YW >= (WIDE ? H / 2 : H / 4), "room for the layer's output words");
+    for (int o4 = 0; o4 < H / 4; ++o4) {
+        Zi a[G][4];
+        for (int grp = 0; grp < G; ++grp)
+            for (int k = 0; k < 4; ++k) a[grp][k] = bias ? _mm512_set1_epi32(bias[4 * o4 + k]) : _mm512_setzero_si512();
+        const int32_t* w = W + 4 * o4 * IN;
+#pragma GCC unroll 16
+        for (int g = 0; g < IN; ++g) {
+            Zi xs[G];
+            for (int grp = 0; grp < G; ++grp) xs[grp] = _mm512_load_si512(&x[grp][g]);
+            for (int k = 0; k < 4; ++k) {
+                const Zi wk = _mm512_set1_epi32(w[k * IN + g]);
+                for (int grp = 0; grp < G; ++grp) {
+                    a[grp][k] = PAIRS ? _mm512_dpwssd_epi32(a[grp][k], xs[grp], wk)
+                                      : _mm512_dpbusd_epi32(a[grp][k], xs[grp], wk);
+                    zpin(a[grp][k]);
+                }
+            }
+        }
+        const Zf deq[4] = {_mm512_set1_ps(deq_row[4 * o4]), _mm512_set1_ps(deq_row[4 * o4 + 1]),
+                           _mm512_set1_ps(deq_row[4 * o4 + 2]), _mm512_set1_ps(deq_row[4 * o4 + 3])};
+        for (int grp = 0; grp < G; ++grp) {
+            if (WIDE) {
+                Zi w2[2];
+                zrequant4_wide<HALF, BOUNDED>(a[grp], deq, inv, qmax, w2);
+                _mm512_store_si512(&y[grp][2 * o4], w2[0]);
+                _mm512_store_si512(&y[grp][2 * o4 + 1], w2[1]);
+            } else {
+                _mm512_store_si512(&y[grp][o4], zrequant4<HALF, BOUNDED>(a[grp], deq, inv));
+            }
+        }
+    }
+}
+
+// output_layer's zmm twin; each zmm group's RGB decoded and stored as its two ymm halves.
+template <int IN, int OUT_SPACE, int G, bool PAIRS = false, int XW = 16>
+inline void zoutput_layer(const int32_t* W, const Zi (*x)[XW], const float* deq_row, float* rgb) {
+    Zi a[G][3];
+    for (int grp = 0; grp < G; ++grp)
+        for (int k = 0; k < 3; ++k) a[grp][k] = _mm512_setzero_si512();
+#pragma GCC unroll 16
+    for (int g = 0; g < IN; ++g) {
+        Zi xs[G];
+        for (int grp = 0; grp < G; ++grp) xs[grp] = _mm512_load_si512(&x[grp][g]);
+        for (int k = 0; k < 3; ++k) {
+            const Zi wk = _mm512_set1_epi32(W[k * IN + g]);
+            for (int grp = 0; grp < G; ++grp) {
+                a[grp][k] = PAIRS ? _mm512_dpwssd_epi32(a[grp][k], xs[grp], wk)
+                                  : _mm512_dpbusd_epi32(a[grp][k], xs[grp], wk);
+                zpin(a[grp][k]);
+            }
+        }
+    }
+    const Zi zero = _mm512_setzero_si512();
+    for (int grp = 0; grp < G; ++grp) {
+        Vf r[2][3];
+        for (int k = 0; k < 3; ++k) {
+            const Zf y = _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_max_epi32(a[grp][k], zero)), _mm512_set1_ps(deq_row[k]));
+            r[0][k] = decode_v<OUT_SPACE>(_mm512_castps512_ps256(y));
+            r[1][k] = decode_v<OUT_SPACE>(_mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(y), 1)));
+        }
+        store_rgb(rgb + 48 * grp, r[0][0], r[0][1], r[0][2]);
+        store_rgb(rgb + 48 * grp + 24, r[1][0], r[1][1], r[1][2]);
+    }
+}
+
+// mlp_step on zmm: 2 G ymm groups' layer-1 pair vectors (x1) -> RGB of their 16 G samples.
+template <int H, bool HALF, int OUT_SPACE, bool BOUNDED, int G>
+void mlp_step512(const FastModel& F, Vi (*x1)[16], float* rgb) {
+    const QtpModel& m = *F.m;
+    alignas(64) Zi z1[G][16], ya[G][16], yb[G][16];
+    for (int grp = 0; grp < 2 * G; ++grp) pairs_to_quads(x1[grp]);
+    for (int grp = 0; grp < G; ++grp)
+        for (int w = 0; w < kIn / 4; ++w)
+            z1[grp][w] = _mm512_inserti64x4(_mm512_castsi256_si512(x1[2 * grp][w]), x1[2 * grp + 1][w], 1);
+    zlayer<H, kIn / 4, false, HALF, BOUNDED, G>(F.wl[0], z1, ya, m.deq[0], m.inv_s_in[1], F.b1);
+    zlayer<H, H / 4, false, HALF, BOUNDED, G>(F.wl[1], ya, yb, m.deq[1], m.inv_s_in[2]);
+    if (m.out_qmax > 127) {   // the wide output-layer input: int16 pairs
+        constexpr int XW = H / 2 > 16 ? H / 2 : 16;
+        alignas(64) Zi yw[G][XW];
+        zlayer<H, H / 4, false, HALF, BOUNDED, G, true, XW>(F.wl[2], yb, yw, m.deq[2], m.inv_s_in[3], nullptr,
+                                                            m.out_qmax);
+        zoutput_layer<H / 2, OUT_SPACE, G, true, XW>(F.w4p, yw, m.deq[3], rgb);
+        return;
+    }
+    zlayer<H, H / 4, false, HALF, BOUNDED, G>(F.wl[2], yb, ya, m.deq[2], m.inv_s_in[3]);
+    zoutput_layer<H / 4, OUT_SPACE, G>(F.wl[3], ya, m.deq[3], rgb);
+}
+#endif
+
 // The network inputs alone (qtp_dir_inputs' tail), h2, d2 of all 16 samples of n <= 16
 // directions: a short block goes through a zero-padded copy (zero directions are the pole).
 inline void dir_block_n(const float* wo, const float* wi, int n, int lift, float* h2, float* d2) {
@@ -771,7 +1054,11 @@ void range(const FastModel& F, const BatchIn& in, int64_t b, int64_t e, float* r
         if (in.wo) {
             int64_t i = s0;
             for (; i + 32 <= s1; i += 32)
+#if QTP_DOT == 3
+                zdirs_n<2>(in.wo + 3 * i, in.wi + 3 * i, F.lift, span_h2 + 2 * (i - s0), span_d2 + 2 * (i - s0));
+#else
                 dirs_n<4>(in.wo + 3 * i, in.wi + 3 * i, F.lift, span_h2 + 2 * (i - s0), span_d2 + 2 * (i - s0));
+#endif
             for (; i < r1; i += kBlock)
                 dir_block_n(in.wo + 3 * i, in.wi + 3 * i, short_n(i), F.lift, span_h2 + 2 * (i - s0),
                             span_d2 + 2 * (i - s0));
@@ -818,10 +1105,15 @@ void range(const FastModel& F, const BatchIn& in, int64_t b, int64_t e, float* r
                 if (synth) bi.upairs = span_u[(i + k - s0) / 8];
                 fetch16<FINITE>(F, bi, x1 + k / 8);
             }
+#if QTP_DOT == 3
+            auto step = mlp_step512<H, HALF, OUT_SPACE, FINITE, G / 2>;
+#else
+            auto step = mlp_step<H, HALF, OUT_SPACE, FINITE, G>;
+#endif
             if (n == kStep) {
-                mlp_step<H, HALF, OUT_SPACE, FINITE, G>(F, x1, rgb + 3 * i);
+                step(F, x1, rgb + 3 * i);
             } else {
-                mlp_step<H, HALF, OUT_SPACE, FINITE, G>(F, x1, out);
+                step(F, x1, out);
                 std::memcpy(rgb + 3 * i, out, sizeof(float) * 3 * n);
             }
         }
@@ -875,6 +1167,39 @@ constexpr int kDotChains = 12;
 // activation operand (the step's latency). AVX2's loops are written in assembly so that the compiler can neither share
 // the products between chains nor spill the accumulators; the VNNI forms are one instruction
 // and go through their intrinsics.
+#if QTP_DOT == 3
+// Path 3's steps, on zmm: KIND 0 vpdpbusd (64 int8 MACs), KIND 1 vpdpwssd (32), the same
+// dependent and independent loops as the VNNI ones below.
+template <int KIND>
+inline Zi zstep(Zi a, Zi x, Zi w) { return KIND == 0 ? _mm512_dpbusd_epi32(a, x, w) : _mm512_dpwssd_epi32(a, x, w); }
+
+template <int KIND>
+inline int64_t dot_steps(int64_t iters, bool dependent) {
+    constexpr auto step = zstep<KIND>;
+    Zi x = _mm512_set1_epi32(0x01020304), w = _mm512_set1_epi32(0x05060708);
+    Zi a0 = _mm512_set1_epi32(1), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0;
+    Zi c6 = a0, c7 = a0, c8 = a0, c9 = a0, c10 = a0, c11 = a0;
+    if (dependent) {
+        for (int64_t i = 0; i < iters; ++i) {
+            a0 = step(a0, a0, w);
+            zpin(a0);
+        }
+    } else {
+        static_assert(kDotChains == 12, "the loop below runs 12 chains");
+        for (int64_t i = 0; i < iters; ++i) {
+            a0 = step(a0, x, w); a1 = step(a1, x, w); a2 = step(a2, x, w); a3 = step(a3, x, w);
+            a4 = step(a4, x, w); a5 = step(a5, x, w); c6 = step(c6, x, w); c7 = step(c7, x, w);
+            c8 = step(c8, x, w); c9 = step(c9, x, w); c10 = step(c10, x, w); c11 = step(c11, x, w);
+            asm("" : "+v"(a0), "+v"(a1), "+v"(a2), "+v"(a3), "+v"(a4), "+v"(a5), "+v"(c6), "+v"(c7),
+                "+v"(c8), "+v"(c9), "+v"(c10), "+v"(c11), "+v"(x));
+        }
+    }
+    const Zi s = _mm512_xor_si512(_mm512_xor_si512(_mm512_xor_si512(a0, a1), _mm512_xor_si512(a2, a3)),
+                                  _mm512_xor_si512(_mm512_xor_si512(a4, a5), _mm512_xor_si512(c6, c7)));
+    const Zi t = _mm512_xor_si512(_mm512_xor_si512(c8, c9), _mm512_xor_si512(c10, c11));
+    return _mm_cvtsi128_si32(_mm512_castsi512_si128(_mm512_xor_si512(s, t)));
+}
+#else
 template <int KIND>
 inline int64_t dot_steps(int64_t iters, bool dependent) {
     Vi x = _mm256_set1_epi32(0x01020304), w = _mm256_set1_epi32(0x05060708);
@@ -943,6 +1268,7 @@ inline int64_t dot_steps(int64_t iters, bool dependent) {
                                   _mm256_xor_si256(a4, a5));
     return _mm256_extract_epi32(s, 0);
 }
+#endif
 
 // A dependent chain of scalar integer adds (one cycle of latency on every x86 core): the clock
 // the other figures run at. iters * 4 additions. Not vpaddd: its latency is two cycles on some
