@@ -130,6 +130,23 @@ def fast_path(export: Path, n: int, warmup: int, repeats: int, seed: int = 0, th
                          f"samples/s from directions, {100 * (e['fraction_of_roofline'] or 0):.0f}% of the roofline "
                          f"({(peak or 0) / 1e6:.1f} M/s)")
     res["evaluate"] = rows
+    # Every SIMD path at the shipped width on all threads, interleaved, each against the
+    # roofline of its own instructions: what the run-time choice of ISA buys here.
+    isas = [i for i in emu.supported_isas() if i != "scalar"]
+    per_isa = {i: emu.load(export, isa=i) for i in isas}
+    roofs = {i: (m if i == m["isa"] else roofline.measure(i)) for i in isas}
+    comp = []
+    for name, f in frames.items():
+        timed_ = interleaved([lambda em=em, f=f: em.evaluate(*f, out=out) for em in per_isa.values()], warmup, repeats)
+        for i, e in zip(isas, timed_):
+            rate(e, k)
+            em = per_isa[i]
+            peak = roofline.peak(roofs[i], hidden, em.threads, ref_output_input_bits(em.model)) \
+                if em.threads in (1, roofs[i]["threads"]) else None
+            e.update(isa=i, frame=name, width=hidden, threads=em.threads, roofline_samples_per_s=peak,
+                     fraction_of_roofline=e["samples_per_s"] / peak if peak else None)
+            comp.append(e)
+    res["isa_comparison"] = {"rows": comp, "rooflines": {i: roofs[i] for i in isas}}
     # From directions against from network inputs, and synthesized U against tiled, at all threads.
     em = base
     syn = {}
@@ -432,7 +449,7 @@ def markdown(res: dict) -> str:
     if fp:
         rl = fp["roofline"]
         sections_extra.append(("Roofline: the kernel's dot-product instructions (bench/roofline.py)", pd.DataFrame([
-            {"instruction": {"step": "hidden layers' int8 step (32 MACs)", "pair": "layer 1's int16 step (16 MACs)"}[k],
+            {"instruction": roofline.instruction_label(k, rl.get("lanes", 8)),
              "G per s, 1 thread": e["independent_per_s_1"] / 1e9,
              f"G per s per thread, {rl['threads']} threads": e[f"independent_per_s_{rl['threads']}"] / 1e9,
              "cycles each (1 thread)": e["cycles_per_op_independent_1"], "latency cycles": e["latency_cycles"]}
@@ -445,6 +462,14 @@ def markdown(res: dict) -> str:
              "roofline M samples/s": (r["roofline_samples_per_s"] or math.nan) / 1e6,
              "fraction of roofline": r["fraction_of_roofline"] if r["fraction_of_roofline"] is not None else math.nan}
             for r in fp["evaluate"]])))
+        ic = (fp.get("isa_comparison") or {}).get("rows")
+        if ic:
+            sections_extra.append(("Every SIMD path at the shipped width, all threads, interleaved, each against "
+                                   "its own roofline", pd.DataFrame([
+                {"isa": r["isa"], "frame": r["frame"], "M samples/s (median)": r["samples_per_s"] / 1e6,
+                 "spread ms": tables.spread([x * 1e3 for x in r["repeat_s"]]),
+                 "roofline M samples/s": (r["roofline_samples_per_s"] or math.nan) / 1e6,
+                 "fraction of roofline": r["fraction_of_roofline"] or math.nan} for r in ic])))
         sections_extra.append(("Ratios of wall time (all threads, interleaved)", pd.DataFrame([
             {"frame": name, "from directions / from network inputs": v["evaluate_over_network_inputs"],
              "synthesized U / tiled U": v.get("synthesized_over_tiled", math.nan)}

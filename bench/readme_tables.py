@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from bench import roofline
 from pipeline.config import REPO_ROOT
 from pipeline.console import get_logger
 from pipeline.errors import UserError
@@ -44,8 +45,6 @@ SWEEP_COLUMNS = ("point", "overrides", "test PSNR (dB)", "against base (dB)", "F
                  "training (s)")
 FAST_COLUMNS = ("width", "threads", "frame", "M samples/s", "spread (ms per frame)",
                 "roofline (M samples/s)", "fraction of the roofline")
-INSTRUCTIONS = {"step": "hidden layers' int8 step (32 multiply-adds)",
-                "pair": "layer 1's int16 pair step (16 multiply-adds)"}
 
 
 def _f(x, digits: int = 2) -> str:
@@ -156,13 +155,13 @@ def inference_block(doc: dict, src: str = "build/benchmarks/infer.json",
     per = (fp.get("roofline_samples_per_s") or {}).get("32") or {}
 
     def counted(k: str) -> str:
-        """How many of the instruction the roofline counts for a width-32 sample (per 8 lanes)."""
+        """How many of the instruction the roofline counts for a width-32 sample (per vector of lanes)."""
         n = per.get(f"{k}s_per_sample")
         return "—" if n is None else _g(n)
 
     lines += _table(("instruction", "G per s, 1 thread", f"G per s per thread, {t2} threads",
                      "cycles each", "latency (cycles)", "counted per width-32 sample"),
-                    [[INSTRUCTIONS.get(k, k), _g(e["independent_per_s_1"] / 1e9),
+                    [[roofline.instruction_label(k, rl.get("lanes", 8)), _g(e["independent_per_s_1"] / 1e9),
                       _g(e[f"independent_per_s_{t2}"] / 1e9), _g(e["cycles_per_op_independent_1"]),
                       _g(e["latency_cycles"]), counted(k)] for k, e in rl["instructions"].items()])
     lines += ["", "`evaluate(uv, wo, wi)` from directions against the roofline of its width "
@@ -178,6 +177,15 @@ def inference_block(doc: dict, src: str = "build/benchmarks/infer.json",
                      _g(roof / 1e6) if roof else "—",
                      f"{frac * 100:.0f}%" if isinstance(frac, (int, float)) else "—"])
     lines += _table(FAST_COLUMNS, rows)
+    ic = (fp.get("isa_comparison") or {}).get("rows")
+    if ic:
+        lines += ["", f"Every SIMD path at width {ic[0]['width']}, {ic[0]['threads']} threads, interleaved, "
+                  "each against the roofline of its own instructions:", ""]
+        lines += _table(("ISA", "frame", "M samples/s", "roofline (M samples/s)", "fraction of the roofline"),
+                        [[r["isa"], r["frame"], _g(r["samples_per_s"] / 1e6),
+                          _g(r["roofline_samples_per_s"] / 1e6) if r.get("roofline_samples_per_s") else "—",
+                          f"{r['fraction_of_roofline'] * 100:.0f}%" if r.get("fraction_of_roofline") else "—"]
+                         for r in ic])
     ratios = fp.get("ratios") or {}
     figures = []
     for frame, v in ratios.items():

@@ -12,6 +12,8 @@ latency), beside a dependent chain of scalar adds whose one-cycle latency gives 
 vpaddd: two cycles on AMD Zen 5). AVX2 runs 6 chains (its accumulator chain is one vpaddd, 1
 or 2 cycles); a VNNI instruction accumulates in place,
 a chain of its own latency (5 cycles on a Xeon with two such instructions a cycle), so it runs 12.
+The zmm path (avx512_vnni_zmm) measures the same instructions on 512-bit registers: 16 lanes,
+a step 64 multiply-adds, a pair 32.
 
 On AVX2 a sample of a 24-H-H-H-3 network issues 1.5 H pair operations (layer 1: H outputs x 12
 int16 pairs, per 8 lanes) and H²/16 + 3H/32 steps; with VNNI layer 1 runs on unsigned bytes
@@ -28,6 +30,23 @@ import os
 from infer_cuda import emulator as emu
 
 KINDS = {"step": 0, "pair": 1, "clock": 2}
+# Samples a vector of each ISA's MLP (every other SIMD path: 8, ymm).
+LANES = {"avx512_vnni_zmm": 16}
+
+
+def lanes(isa: str) -> int:
+    return LANES.get(isa, 8)
+
+
+def instruction_label(kind: str, n: int) -> str:
+    """The roofline's instruction, named with its multiply-adds on n lanes (8 on ymm, 16 on the
+    zmm path)."""
+    reg = "zmm" if n == 16 else "ymm"
+    if kind == "step":
+        return f"int8 step on {reg} ({4 * n} multiply-adds)"
+    if kind == "pair":
+        return f"int16 pair step on {reg} ({2 * n} multiply-adds)"
+    return kind
 
 
 def _threads() -> int:
@@ -58,7 +77,8 @@ def measure(isa: str = "auto", iters: int = 20_000_000, repeats: int = 5, thread
                            f"SIMD dot product to measure")
     threads = threads or _threads()
     chains = lib.qtp_dot_chains(code)
-    out = {"isa": emu.ISA_NAMES[code], "threads": threads, "iters": iters, "repeats": repeats,
+    name_ = emu.ISA_NAMES[code]
+    out = {"isa": name_, "lanes": lanes(name_), "threads": threads, "iters": iters, "repeats": repeats,
            "independent_chains": chains, "instructions": {}}
     for name in ("step", "pair"):
         k = KINDS[name]
@@ -71,20 +91,25 @@ def measure(isa: str = "auto", iters: int = 20_000_000, repeats: int = 5, thread
     for name, e in out["instructions"].items():
         e["cycles_per_op_independent_1"] = clock / e["independent_per_s_1"]
         e["latency_cycles"] = clock / e["dependent_per_s_1"]
-    out["note"] = ("rates are operations per second per thread, best of the repeats; an operation covers 8 lanes: "
-                   "a step is 32 int8 multiply-adds, a pair 16; clock_hz from a dependent chain of scalar adds")
+    n = out["lanes"]
+    out["note"] = (f"rates are operations per second per thread, best of the repeats; an operation covers {n} "
+                   f"lanes: a step is {4 * n} int8 multiply-adds, a pair {2 * n}; clock_hz from a dependent chain "
+                   f"of scalar adds")
     return out
 
 
 def ops_per_sample(hidden: int, isa: str = "avx2", out_bits: int = 8) -> dict:
-    """The pair operations and steps one sample of a 24-H-H-H-3 network issues (per 8 lanes)
-    on `isa`, and its multiply-adds. AVX2 runs layer 1 as int16 pairs (24 H / 16 of them); the
-    VNNI paths as steps on unsigned bytes (24 H / 32). A wide output-layer input (out_bits > 8)
-    runs the output layer as int16 pairs too (3 H / 16 of them, in place of 3 H / 32 steps)."""
+    """The pair operations and steps one sample of a 24-H-H-H-3 network issues on `isa` (an
+    operation covers lanes(isa) samples: 8 on ymm, 16 on zmm), and its multiply-adds. Per 8
+    lanes: AVX2 runs layer 1 as int16 pairs (24 H / 16 of them); the VNNI paths as steps on
+    unsigned bytes (24 H / 32). A wide output-layer input (out_bits > 8) runs the output layer
+    as int16 pairs too (3 H / 16 of them, in place of 3 H / 32 steps). 16 lanes: half as many."""
     pairs = (24 * hidden / 16 if isa == "avx2" else 0.0) + (3 * hidden / 16 if out_bits > 8 else 0.0)
     steps = (0 if isa == "avx2" else 24 * hidden / 32) + hidden * hidden / 16 \
         + (0.0 if out_bits > 8 else 3 * hidden / 32)
-    return {"pair": pairs, "step": steps, "macs": 24 * hidden + 2 * hidden * hidden + 3 * hidden}
+    f = 8 / lanes(isa)
+    return {"pair": pairs * f, "step": steps * f, "macs": 24 * hidden + 2 * hidden * hidden + 3 * hidden,
+            "lanes": lanes(isa)}
 
 
 def peak(m: dict, hidden: int, threads: int = 1, out_bits: int = 8) -> float:

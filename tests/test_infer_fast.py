@@ -274,17 +274,20 @@ def test_dot_micro_benchmark_runs():
 
 
 @pytest.mark.parametrize("bits", [8, 12])
-@pytest.mark.parametrize("isa", ["avx2", "avx_vnni", "avx512_vnni"])
+@pytest.mark.parametrize("isa", ["avx2", "avx_vnni", "avx512_vnni", "avx512_vnni_zmm"])
 @pytest.mark.parametrize("hidden", ref.HIDDEN_WIDTHS)
 def test_roofline_counts_every_multiply_add_once(isa, hidden, bits):
     """The roofline's instruction count of a sample covers the network's multiply-adds exactly
-    (a pair is 16 on 8 lanes, a step 32), with layer 1 as the ISA's kernel runs it: int16 pairs
-    on AVX2, unsigned-byte steps with VNNI; a wide output-layer input (12 bits) as pairs."""
+    (a pair is 2 per lane: 16 on 8 lanes, 32 on the zmm path's 16; a step 4 per lane), with
+    layer 1 as the ISA's kernel runs it: int16 pairs on AVX2, unsigned-byte steps with VNNI; a
+    wide output-layer input (12 bits) as pairs."""
     from bench import roofline
     ops = roofline.ops_per_sample(hidden, isa, bits)
-    assert ops["pair"] * 16 + ops["step"] * 32 == ops["macs"] == 24 * hidden + 2 * hidden ** 2 + 3 * hidden
+    n = 16 if isa == "avx512_vnni_zmm" else 8
+    assert ops["lanes"] == roofline.lanes(isa) == n
+    assert ops["pair"] * 2 * n + ops["step"] * 4 * n == ops["macs"] == 24 * hidden + 2 * hidden ** 2 + 3 * hidden
     assert (ops["pair"] > 0) == (isa == "avx2" or bits > 8)
-    assert ops["pair"] * 16 == 24 * hidden * (isa == "avx2") + 3 * hidden * (bits > 8)
+    assert ops["pair"] * 2 * n == 24 * hidden * (isa == "avx2") + 3 * hidden * (bits > 8)
 
 
 def test_kernel_ab_against_a_commit(tmp_path):

@@ -184,6 +184,13 @@ def test_make_benchmarks_on_smoke(smoke_build):
         if r["fraction_of_roofline"] is not None:
             assert f"{r['fraction_of_roofline'] * 100:.0f}%" in block
     assert "from directions / from network inputs" in block and "synthesized U / tiled U" in block
+    # Every SIMD path this CPU has, on both frames, against the roofline of its own instructions.
+    ic = infer["fast_path"]["isa_comparison"]
+    simd = [i for i in emu.supported_isas() if i != "scalar"]
+    assert sorted((r["isa"], r["frame"]) for r in ic["rows"]) == sorted((i, f) for i in simd for f in ("random", "scene"))
+    for r in ic["rows"]:
+        assert ic["rooflines"][r["isa"]]["isa"] == r["isa"] and r["samples_per_s"] > 0
+        assert f"| {r['isa']} | {r['frame']} |" in block
 
 
 def _make(*args, env=None):
