@@ -95,11 +95,12 @@ def small_export(tmp_path_factory):
     return random_export(tmp_path_factory.mktemp("fast") / "e", seed=3, resolution=32, hd_resolution=12)
 
 
-@pytest.mark.parametrize("n", [1, 15, 16, 17, 31, 32, 33, 127, 128, 129, 1000, 4097, 65_537, 70_001])
+@pytest.mark.parametrize("n", [1, 15, 16, 17, 31, 32, 33, 63, 64, 65, 127, 128, 129, 1000, 4097, 65_537, 70_001])
 def test_batch_sizes(small_export, n):
-    """Sizes around the block (16), the MLP step (16, or 32 with AVX-512's four groups at this
-    export's width 32) and the direction span (128), and odd sizes that split into pool chunks
-    of different lengths, on 1 and 2 threads; synthesized U too."""
+    """Sizes around the block (16), the MLP step (16, 32 with AVX-512's four ymm groups at this
+    export's width 32, 64 on the zmm path's four 16-sample groups) and the direction span (128),
+    and odd sizes that split into pool chunks of different lengths, on 1 and 2 threads;
+    synthesized U too."""
     uv, wo, wi = _inputs(max(n, 256), n)
     uv, wo, wi = uv[:n], wo[:n], wi[:n]
     for synthesis in (None, True):
