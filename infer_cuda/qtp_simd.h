@@ -561,7 +561,8 @@ inline Vi dot4(Vi acc, Vi x, Vi w) {
 // order written (GCC otherwise reassociates the integer sums into trees whose partial sums it
 // spills to the stack). "v", not "x": with AVX-512 any of the 32 vector registers ("x" is only
 // the first 16, and GCC then moves the accumulators into them, a move per product).
-inline void pin(Vi& v) { asm("" : "+v"(v)); }
+template <class T>
+inline void pin(T& v) { asm("" : "+v"(v)); }
 
 // Layer 1: int16 pairs, both signed.
 inline Vi dot2(Vi acc, Vi x, Vi w) {
@@ -572,122 +573,6 @@ inline Vi dot2(Vi acc, Vi x, Vi w) {
 #else
     return _mm256_dpwssd_epi32(acc, x, w);
 #endif
-}
-
-// Four accumulators of one group (outputs 4j..4j+3) -> the group's activation word vector.
-// BOUNDED (the loader's requant_bounded: every |t| < 2^30, so rint(t) fits an int32): round
-// first and clamp to 127 once, on the packed bytes (one vpminub for 32 values instead of a
-// vminps per 8); rint is monotone, so min(rint(t), 127) = rint(min(t, 127)). Otherwise clamp
-// each t before rounding, where a t past 2^31 would round to the integer indefinite.
-// deq: the four outputs' dequantization factors (deq[k] for output 4j + k).
-template <bool HALF, bool BOUNDED>
-inline Vi requant4(const Vi acc[4], const Vf deq[4], Vf inv) {
-    Vi q[4];
-    for (int k = 0; k < 4; ++k) {
-        Vf y = _mm256_mul_ps(_mm256_cvtepi32_ps(acc[k]), deq[k]);
-        if (HALF) y = _mm256_cvtph_ps(_mm256_cvtps_ph(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
-        const Vf t = _mm256_mul_ps(y, inv);
-        q[k] = _mm256_cvtps_epi32(BOUNDED ? t : _mm256_min_ps(t, _mm256_set1_ps(127.0f)));
-    }
-    // packus: [o0 s0-3, o1 s0-3, o2 s0-3, o3 s0-3 | the same for s4-7]; the shuffle makes
-    // dword s = (o0, o1, o2, o3) of sample s.
-    Vi b = _mm256_packus_epi16(_mm256_packs_epi32(q[0], q[1]), _mm256_packs_epi32(q[2], q[3]));
-    if (BOUNDED) b = _mm256_min_epu8(b, _mm256_set1_epi8(127));
-    const Vi t = _mm256_setr_epi8(0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15,
-                                  0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15);
-    return _mm256_shuffle_epi8(b, t);
-}
-
-// The same four accumulators -> two int16-pair vectors (the wide output-layer input): dword s
-// of out[0] is (o0, o1) of sample s, of out[1] (o2, o3). The int32 values are packed to int16
-// with signed saturation first (monotone, and qmax <= 2047 lies inside int16), then
-// q = min(max(q, 0), qmax) on 16 values at once: the max is the ReLU (a negative accumulator
-// gives t <= 0), and the min after rounding is the clamp whenever rint(t) fits an int32
-// (BOUNDED; otherwise t is clamped to qmax before it is rounded).
-template <bool HALF, bool BOUNDED>
-inline void requant4_wide(const Vi acc[4], const Vf deq[4], Vf inv, int qmax, Vi out[2]) {
-    const Vf qf = _mm256_set1_ps(static_cast<float>(qmax));
-    Vi q[4];
-    for (int k = 0; k < 4; ++k) {
-        Vf y = _mm256_mul_ps(_mm256_cvtepi32_ps(acc[k]), deq[k]);
-        if (HALF) y = _mm256_cvtph_ps(_mm256_cvtps_ph(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
-        const Vf t = _mm256_mul_ps(y, inv);
-        q[k] = _mm256_cvtps_epi32(BOUNDED ? t : _mm256_min_ps(t, qf));
-    }
-    const Vi zero = _mm256_setzero_si256(), qi = _mm256_set1_epi16(static_cast<int16_t>(qmax));
-    // packs: [o0 s0-3, o1 s0-3 | o0 s4-7, o1 s4-7]; the shuffle makes dword s = (o0, o1) of s.
-    const Vi t = _mm256_setr_epi8(0, 1, 8, 9, 2, 3, 10, 11, 4, 5, 12, 13, 6, 7, 14, 15,
-                                  0, 1, 8, 9, 2, 3, 10, 11, 4, 5, 12, 13, 6, 7, 14, 15);
-    for (int k = 0; k < 2; ++k) {
-        const Vi p = _mm256_packs_epi32(q[2 * k], q[2 * k + 1]);
-        out[k] = _mm256_shuffle_epi8(_mm256_min_epi16(_mm256_max_epi16(p, zero), qi), t);
-    }
-}
-
-// Groups of 8 samples whose MLPs run together, every weight broadcast serving all of them: two
-// where 16 vector registers must hold the 4 x G accumulator chains and the G activation
-// words; with AVX-512's 32 registers, four from width 32 on (the 16 chains keep
-// two VNNI instructions a cycle busy through their 5-cycle latency, and halve the broadcasts
-// per product and the layer boundaries per sample; at width 16, whose layers are a few
-// products long, the wider step measured slower).
-#if QTP_DOT == 3
-// zmm groups of 16 samples whose MLPs run together (mlp_step512): 16 accumulator chains, for
-// two vpdpbusd a cycle through their 4-5 cycles of latency. At width 16, two groups measured
-// the same as four (Zen 5, 2026-12-25), so every width takes four.
-template <int H>
-constexpr int zgroups_for() { return 4; }
-#endif
-
-template <int H>
-constexpr int groups_for() {
-#if QTP_DOT == 3
-    return 2 * zgroups_for<H>();   // ymm groups of the zmm step: two a zmm group
-#else
-    return QTP_DOT == 2 && H >= 32 ? 4 : 2;
-#endif
-}
-
-// A layer of H outputs over IN words per group (x[grp][w]), for G groups: layer 1 (PAIRS,
-// int16) or hidden. Its outputs as the next layer's words y[grp][o4] (H/4 of them), or, WIDE
-// (the output layer's wide input), as int16 pairs y[grp][2 o4], y[grp][2 o4 + 1] (H/2 of them)
-// clamped to qmax.
-// deq_row: each output's dequantization factor (deq_row[o], H of them).
-// bias: each output's accumulator start (VNNI layer 1's offset correction), or null for 0.
-template <int H, int IN, bool PAIRS, bool HALF, bool BOUNDED, int G, bool WIDE = false, int YW = 16>
-inline void layer(const int32_t* W, const Vi (*x)[16], Vi (*y)[YW], const float* deq_row, float inv_s,
-                  const int32_t* bias = nullptr, int qmax = 127) {
-    const Vf inv = _mm256_set1_ps(inv_s);
-    static_assert(YW >= (WIDE ? H / 2 : H / 4), "room for the layer's output words");
-    for (int o4 = 0; o4 < H / 4; ++o4) {
-        Vi a[G][4];
-        for (int grp = 0; grp < G; ++grp)
-            for (int k = 0; k < 4; ++k) a[grp][k] = bias ? _mm256_set1_epi32(bias[4 * o4 + k]) : _mm256_setzero_si256();
-        const int32_t* w = W + 4 * o4 * IN;
-#pragma GCC unroll 16
-        for (int g = 0; g < IN; ++g) {
-            Vi xs[G];
-            for (int grp = 0; grp < G; ++grp) xs[grp] = _mm256_load_si256(&x[grp][g]);
-            for (int k = 0; k < 4; ++k) {
-                const Vi wk = _mm256_set1_epi32(w[k * IN + g]);
-                for (int grp = 0; grp < G; ++grp) {
-                    a[grp][k] = PAIRS ? dot2(a[grp][k], xs[grp], wk) : dot4(a[grp][k], xs[grp], wk);
-                    pin(a[grp][k]);
-                }
-            }
-        }
-        const Vf deq[4] = {_mm256_broadcast_ss(deq_row + 4 * o4), _mm256_broadcast_ss(deq_row + 4 * o4 + 1),
-                           _mm256_broadcast_ss(deq_row + 4 * o4 + 2), _mm256_broadcast_ss(deq_row + 4 * o4 + 3)};
-        for (int grp = 0; grp < G; ++grp) {
-            if (WIDE) {
-                Vi w2[2];
-                requant4_wide<HALF, BOUNDED>(a[grp], deq, inv, qmax, w2);
-                _mm256_store_si256(&y[grp][2 * o4], w2[0]);
-                _mm256_store_si256(&y[grp][2 * o4 + 1], w2[1]);
-            } else {
-                _mm256_store_si256(&y[grp][o4], requant4<HALF, BOUNDED>(a[grp], deq, inv));
-            }
-        }
-    }
 }
 
 inline Vf expm1_v(Vf y) {
@@ -714,33 +599,214 @@ inline Vf decode_v(Vf y) {
     return y;
 }
 
-// The output layer: 3 outputs of G groups, decoded, stored as RGB of 8 G samples. IN words of
-// four uint8 activations (dot4), or, PAIRS, IN words of two int16 ones (dot2: the wide input).
-template <int IN, int OUT_SPACE, int G, bool PAIRS = false, int XW = 16>
-inline void output_layer(const int32_t* W, const Vi (*x)[XW], const float* deq_row, float* rgb) {
-    Vi a[G][3];
+// The MLP's vector width, the layers below written once against it: V256, 8 samples a vector
+// (every path), and on path 3 V512, 16 (after fetch16). Lane for lane the same operations.
+struct V256 {
+    using I = __m256i;
+    using F = __m256;
+    static constexpr int kLanes = 8;
+    static I load(const I* p) { return _mm256_load_si256(p); }
+    static void store(I* p, I v) { _mm256_store_si256(p, v); }
+    static I set1(int32_t x) { return _mm256_set1_epi32(x); }
+    static I zero() { return _mm256_setzero_si256(); }
+    static F set1f(float x) { return _mm256_set1_ps(x); }
+    static I madd4(I acc, I x, I w) { return dot4(acc, x, w); }
+    static I madd2(I acc, I x, I w) { return dot2(acc, x, w); }
+    // rint(float(acc) * deq (half-rounded: HALF) * inv), t clamped to cap first unless BOUNDED.
+    template <bool HALF, bool BOUNDED>
+    static I rescale(I acc, F deq, F inv, F cap) {
+        F y = _mm256_mul_ps(_mm256_cvtepi32_ps(acc), deq);
+        if (HALF) y = _mm256_cvtph_ps(_mm256_cvtps_ph(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
+        const F t = _mm256_mul_ps(y, inv);
+        return _mm256_cvtps_epi32(BOUNDED ? t : _mm256_min_ps(t, cap));
+    }
+    static I packs32(I a, I b) { return _mm256_packs_epi32(a, b); }
+    static I packus16(I a, I b) { return _mm256_packus_epi16(a, b); }
+    static I min127_u8(I b) { return _mm256_min_epu8(b, _mm256_set1_epi8(127)); }
+    static I clamp16(I p, int qmax) {
+        return _mm256_min_epi16(_mm256_max_epi16(p, zero()), _mm256_set1_epi16(static_cast<int16_t>(qmax)));
+    }
+    // The byte shuffle `order` in every 128-bit lane.
+    static I shuffle_lanes(I b, const int8_t (&order)[16]) {
+        return _mm256_shuffle_epi8(b, _mm256_broadcastsi128_si256(_mm_loadu_si128(reinterpret_cast<const __m128i*>(order))));
+    }
+    // max(acc, 0) * deq as float.
+    static F relu_deq(I acc, float deq) { return _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_max_epi32(acc, zero())), set1f(deq)); }
+    template <int OUT_SPACE>
+    static void decode_store(float* rgb, F r, F g, F b) {
+        store_rgb(rgb, decode_v<OUT_SPACE>(r), decode_v<OUT_SPACE>(g), decode_v<OUT_SPACE>(b));
+    }
+};
+
+#if QTP_DOT == 3
+struct V512 {
+    using I = __m512i;
+    using F = __m512;
+    static constexpr int kLanes = 16;
+    static I load(const I* p) { return _mm512_load_si512(p); }
+    static void store(I* p, I v) { _mm512_store_si512(p, v); }
+    static I set1(int32_t x) { return _mm512_set1_epi32(x); }
+    static I zero() { return _mm512_setzero_si512(); }
+    static F set1f(float x) { return _mm512_set1_ps(x); }
+    static I madd4(I acc, I x, I w) { return _mm512_dpbusd_epi32(acc, x, w); }
+    static I madd2(I acc, I x, I w) { return _mm512_dpwssd_epi32(acc, x, w); }
+    template <bool HALF, bool BOUNDED>
+    static I rescale(I acc, F deq, F inv, F cap) {
+        F y = _mm512_mul_ps(_mm512_cvtepi32_ps(acc), deq);
+        if (HALF) y = _mm512_cvtph_ps(_mm512_cvtps_ph(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
+        const F t = _mm512_mul_ps(y, inv);
+        return _mm512_cvtps_epi32(BOUNDED ? t : _mm512_min_ps(t, cap));
+    }
+    static I packs32(I a, I b) { return _mm512_packs_epi32(a, b); }
+    static I packus16(I a, I b) { return _mm512_packus_epi16(a, b); }
+    static I min127_u8(I b) { return _mm512_min_epu8(b, _mm512_set1_epi8(127)); }
+    static I clamp16(I p, int qmax) {
+        return _mm512_min_epi16(_mm512_max_epi16(p, zero()), _mm512_set1_epi16(static_cast<int16_t>(qmax)));
+    }
+    static I shuffle_lanes(I b, const int8_t (&order)[16]) {
+        return _mm512_shuffle_epi8(b, _mm512_broadcast_i32x4(_mm_loadu_si128(reinterpret_cast<const __m128i*>(order))));
+    }
+    static F relu_deq(I acc, float deq) { return _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_max_epi32(acc, zero())), set1f(deq)); }
+    // Samples 0-7 of the group, then 8-15, each decoded and stored as path 2 stores its groups.
+    static Vf half(F v, int k) {
+        return k ? _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(v), 1)) : _mm512_castps512_ps256(v);
+    }
+    template <int OUT_SPACE>
+    static void decode_store(float* rgb, F r, F g, F b) {
+        for (int k = 0; k < 2; ++k)
+            V256::decode_store<OUT_SPACE>(rgb + 24 * k, half(r, k), half(g, k), half(b, k));
+    }
+};
+#endif
+
+// Four accumulators of one group (outputs 4j..4j+3) -> the group's activation word vector.
+// BOUNDED (the loader's requant_bounded: every |t| < 2^30, so rint(t) fits an int32): round
+// first and clamp to 127 once, on the packed bytes (one vpminub for 32 values instead of a
+// vminps per 8); rint is monotone, so min(rint(t), 127) = rint(min(t, 127)). Otherwise clamp
+// each t before rounding, where a t past 2^31 would round to the integer indefinite.
+// deq: the four outputs' dequantization factors (deq[k] for output 4j + k). Packs, unsigned
+// packs and byte shuffles work within 128-bit lanes, so the transpose is the same on zmm.
+template <class V, bool HALF, bool BOUNDED>
+inline typename V::I requant4(const typename V::I acc[4], const typename V::F deq[4], typename V::F inv) {
+    // packus: [o0 s0-3, o1 s0-3, o2 s0-3, o3 s0-3] in each 128-bit lane (samples 4l..4l+3);
+    // the shuffle makes dword s = (o0, o1, o2, o3) of sample s.
+    static const int8_t order[16] = {0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15};
+    const typename V::F cap = V::set1f(127.0f);
+    typename V::I q[4];
+    for (int k = 0; k < 4; ++k) q[k] = V::template rescale<HALF, BOUNDED>(acc[k], deq[k], inv, cap);
+    typename V::I b = V::packus16(V::packs32(q[0], q[1]), V::packs32(q[2], q[3]));
+    if (BOUNDED) b = V::min127_u8(b);
+    return V::shuffle_lanes(b, order);
+}
+
+// The same four accumulators -> two int16-pair vectors (the wide output-layer input): dword s
+// of out[0] is (o0, o1) of sample s, of out[1] (o2, o3). The int32 values are packed to int16
+// with signed saturation first (monotone, and qmax <= 2047 lies inside int16), then
+// q = min(max(q, 0), qmax) on 16 values at once: the max is the ReLU (a negative accumulator
+// gives t <= 0), and the min after rounding is the clamp whenever rint(t) fits an int32
+// (BOUNDED; otherwise t is clamped to qmax before it is rounded).
+template <class V, bool HALF, bool BOUNDED>
+inline void requant4_wide(const typename V::I acc[4], const typename V::F deq[4], typename V::F inv, int qmax,
+                          typename V::I out[2]) {
+    // packs: [o0 s0-3, o1 s0-3] in each 128-bit lane; the shuffle makes dword s = (o0, o1) of s.
+    static const int8_t order[16] = {0, 1, 8, 9, 2, 3, 10, 11, 4, 5, 12, 13, 6, 7, 14, 15};
+    const typename V::F cap = V::set1f(static_cast<float>(qmax));
+    typename V::I q[4];
+    for (int k = 0; k < 4; ++k) q[k] = V::template rescale<HALF, BOUNDED>(acc[k], deq[k], inv, cap);
+    for (int k = 0; k < 2; ++k) out[k] = V::shuffle_lanes(V::clamp16(V::packs32(q[2 * k], q[2 * k + 1]), qmax), order);
+}
+
+// Groups of 8 samples whose MLPs run together, every weight broadcast serving all of them: two
+// where 16 vector registers must hold the 4 x G accumulator chains and the G activation
+// words; with AVX-512's 32 registers, four from width 32 on (the 16 chains keep
+// two VNNI instructions a cycle busy through their 5-cycle latency, and halve the broadcasts
+// per product and the layer boundaries per sample; at width 16, whose layers are a few
+// products long, the wider step measured slower).
+#if QTP_DOT == 3
+// zmm groups of 16 samples whose MLPs run together (mlp_step512): 16 accumulator chains, for
+// two vpdpbusd a cycle through their 4-5 cycles of latency. At width 16, two groups measured
+// the same as four (Zen 5, 2026-12-25), so every width takes four.
+template <int H>
+constexpr int zgroups_for() { return 4; }
+#endif
+
+template <int H>
+constexpr int groups_for() {
+#if QTP_DOT == 3
+    return 2 * zgroups_for<H>();   // ymm groups of the zmm step: two a zmm group
+#else
+    return QTP_DOT == 2 && H >= 32 ? 4 : 2;
+#endif
+}
+
+// A layer of H outputs over IN words per group (x[grp][w]), for G groups of V::kLanes samples:
+// layer 1 (PAIRS, int16) or hidden. Its outputs as the next layer's words y[grp][o4] (H/4 of
+// them), or, WIDE (the output layer's wide input), as int16 pairs y[grp][2 o4], y[grp][2 o4 + 1]
+// (H/2 of them) clamped to qmax. Every weight broadcast serves all G groups.
+// deq_row: each output's dequantization factor (deq_row[o], H of them).
+// bias: each output's accumulator start (VNNI layer 1's offset correction), or null for 0.
+template <class V, int H, int IN, bool PAIRS, bool HALF, bool BOUNDED, int G, bool WIDE = false, int YW = 16>
+inline void layer(const int32_t* W, const typename V::I (*x)[16], typename V::I (*y)[YW], const float* deq_row,
+                  float inv_s, const int32_t* bias = nullptr, int qmax = 127) {
+    using I = typename V::I;
+    const typename V::F inv = V::set1f(inv_s);
+    static_assert(YW >= (WIDE ? H / 2 : H / 4), "room for the layer's output words");
+    for (int o4 = 0; o4 < H / 4; ++o4) {
+        I a[G][4];
+        for (int grp = 0; grp < G; ++grp)
+            for (int k = 0; k < 4; ++k) a[grp][k] = bias ? V::set1(bias[4 * o4 + k]) : V::zero();
+        const int32_t* w = W + 4 * o4 * IN;
+#pragma GCC unroll 16
+        for (int g = 0; g < IN; ++g) {
+            I xs[G];
+            for (int grp = 0; grp < G; ++grp) xs[grp] = V::load(&x[grp][g]);
+            for (int k = 0; k < 4; ++k) {
+                const I wk = V::set1(w[k * IN + g]);
+                for (int grp = 0; grp < G; ++grp) {
+                    a[grp][k] = PAIRS ? V::madd2(a[grp][k], xs[grp], wk) : V::madd4(a[grp][k], xs[grp], wk);
+                    pin(a[grp][k]);
+                }
+            }
+        }
+        const typename V::F deq[4] = {V::set1f(deq_row[4 * o4]), V::set1f(deq_row[4 * o4 + 1]),
+                                      V::set1f(deq_row[4 * o4 + 2]), V::set1f(deq_row[4 * o4 + 3])};
+        for (int grp = 0; grp < G; ++grp) {
+            if (WIDE) {
+                I w2[2];
+                requant4_wide<V, HALF, BOUNDED>(a[grp], deq, inv, qmax, w2);
+                V::store(&y[grp][2 * o4], w2[0]);
+                V::store(&y[grp][2 * o4 + 1], w2[1]);
+            } else {
+                V::store(&y[grp][o4], requant4<V, HALF, BOUNDED>(a[grp], deq, inv));
+            }
+        }
+    }
+}
+
+// The output layer: 3 outputs of G groups, decoded, stored as RGB of V::kLanes G samples. IN
+// words of four uint8 activations (dot4), or, PAIRS, IN words of two int16 ones (dot2: the
+// wide input).
+template <class V, int IN, int OUT_SPACE, int G, bool PAIRS = false, int XW = 16>
+inline void output_layer(const int32_t* W, const typename V::I (*x)[XW], const float* deq_row, float* rgb) {
+    using I = typename V::I;
+    I a[G][3];
     for (int grp = 0; grp < G; ++grp)
-        for (int k = 0; k < 3; ++k) a[grp][k] = _mm256_setzero_si256();
+        for (int k = 0; k < 3; ++k) a[grp][k] = V::zero();
 #pragma GCC unroll 16
     for (int g = 0; g < IN; ++g) {
-        Vi xs[G];
-        for (int grp = 0; grp < G; ++grp) xs[grp] = _mm256_load_si256(&x[grp][g]);
+        I xs[G];
+        for (int grp = 0; grp < G; ++grp) xs[grp] = V::load(&x[grp][g]);
         for (int k = 0; k < 3; ++k) {
-            const Vi wk = _mm256_set1_epi32(W[k * IN + g]);
+            const I wk = V::set1(W[k * IN + g]);
             for (int grp = 0; grp < G; ++grp) {
-                a[grp][k] = PAIRS ? dot2(a[grp][k], xs[grp], wk) : dot4(a[grp][k], xs[grp], wk);
+                a[grp][k] = PAIRS ? V::madd2(a[grp][k], xs[grp], wk) : V::madd4(a[grp][k], xs[grp], wk);
                 pin(a[grp][k]);
             }
         }
     }
-    const Vf deq[3] = {_mm256_broadcast_ss(deq_row), _mm256_broadcast_ss(deq_row + 1), _mm256_broadcast_ss(deq_row + 2)};
-    const Vi zero = _mm256_setzero_si256();
-    for (int grp = 0; grp < G; ++grp) {
-        Vf r[3];
-        for (int k = 0; k < 3; ++k)
-            r[k] = decode_v<OUT_SPACE>(_mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_max_epi32(a[grp][k], zero)), deq[k]));
-        store_rgb(rgb + 24 * grp, r[0], r[1], r[2]);
-    }
+    for (int grp = 0; grp < G; ++grp)
+        V::template decode_store<OUT_SPACE>(rgb + 3 * V::kLanes * grp, V::relu_deq(a[grp][0], deq_row[0]),
+                                            V::relu_deq(a[grp][1], deq_row[1]), V::relu_deq(a[grp][2], deq_row[2]));
 }
 
 // ---------------------------------------------------------------- one block of 16 samples
@@ -821,143 +887,30 @@ void mlp_step(const FastModel& F, Vi (*x1)[16], float* rgb) {
     const QtpModel& m = *F.m;
     alignas(32) Vi ya[G][16], yb[G][16];
 #if QTP_DOT == 0
-    layer<H, kIn / 2, true, HALF, BOUNDED, G>(F.w1, x1, ya, m.deq[0], m.inv_s_in[1]);
+    layer<V256, H, kIn / 2, true, HALF, BOUNDED, G>(F.w1, x1, ya, m.deq[0], m.inv_s_in[1]);
 #else
     for (int grp = 0; grp < G; ++grp) pairs_to_quads(x1[grp]);
-    layer<H, kIn / 4, false, HALF, BOUNDED, G>(F.wl[0], x1, ya, m.deq[0], m.inv_s_in[1], F.b1);
+    layer<V256, H, kIn / 4, false, HALF, BOUNDED, G>(F.wl[0], x1, ya, m.deq[0], m.inv_s_in[1], F.b1);
 #endif
-    layer<H, H / 4, false, HALF, BOUNDED, G>(F.wl[1], ya, yb, m.deq[1], m.inv_s_in[2]);
+    layer<V256, H, H / 4, false, HALF, BOUNDED, G>(F.wl[1], ya, yb, m.deq[1], m.inv_s_in[2]);
     if (m.out_qmax > 127) {   // the wide output-layer input: int16 pairs
         constexpr int XW = H / 2 > 16 ? H / 2 : 16;
         alignas(32) Vi yw[G][XW];
-        layer<H, H / 4, false, HALF, BOUNDED, G, true, XW>(F.wl[2], yb, yw, m.deq[2], m.inv_s_in[3], nullptr,
-                                                           m.out_qmax);
-        output_layer<H / 2, OUT_SPACE, G, true, XW>(F.w4p, yw, m.deq[3], rgb);
+        layer<V256, H, H / 4, false, HALF, BOUNDED, G, true, XW>(F.wl[2], yb, yw, m.deq[2], m.inv_s_in[3], nullptr,
+                                                                 m.out_qmax);
+        output_layer<V256, H / 2, OUT_SPACE, G, true, XW>(F.w4p, yw, m.deq[3], rgb);
         return;
     }
-    layer<H, H / 4, false, HALF, BOUNDED, G>(F.wl[2], yb, ya, m.deq[2], m.inv_s_in[3]);
-    output_layer<H / 4, OUT_SPACE, G>(F.wl[3], ya, m.deq[3], rgb);
+    layer<V256, H, H / 4, false, HALF, BOUNDED, G>(F.wl[2], yb, ya, m.deq[2], m.inv_s_in[3]);
+    output_layer<V256, H / 4, OUT_SPACE, G>(F.wl[3], ya, m.deq[3], rgb);
 }
 
 #if QTP_DOT == 3
 // ---------------------------------------------------------------- the MLP on zmm (path 3)
-// The same products, requantization and bytes as mlp_step, 16 samples a vector: zmm group g
-// is ymm groups 2g (lanes 0-7) and 2g + 1 (lanes 8-15), so lane s is sample 16 g + s. Packs,
-// unsigned packs and byte shuffles work within 128-bit lanes on zmm as on ymm, so requant4's
-// and requant4_wide's transposes are theirs with the pattern repeated four times.
+// mlp_step on V512: zmm group g is ymm groups 2g (lanes 0-7) and 2g + 1 (lanes 8-15), so lane s
+// is sample 16 g + s.
 using Zi = __m512i;
-using Zf = __m512;
 
-inline void zpin(Zi& v) { asm("" : "+v"(v)); }
-
-inline Zi zfour(const int8_t (&b)[16]) {
-    return _mm512_broadcast_i32x4(_mm_loadu_si128(reinterpret_cast<const __m128i*>(b)));
-}
-
-template <bool HALF, bool BOUNDED>
-inline Zf zrescale(Zi acc, Zf deq, Zf inv, Zf cap) {
-    Zf y = _mm512_mul_ps(_mm512_cvtepi32_ps(acc), deq);
-    if (HALF) y = _mm512_cvtph_ps(_mm512_cvtps_ph(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
-    const Zf t = _mm512_mul_ps(y, inv);
-    return BOUNDED ? t : _mm512_min_ps(t, cap);
-}
-
-template <bool HALF, bool BOUNDED>
-inline Zi zrequant4(const Zi acc[4], const Zf deq[4], Zf inv) {
-    static const int8_t order[16] = {0, 4, 8, 12, 1, 5, 9, 13, 2, 6, 10, 14, 3, 7, 11, 15};
-    const Zf cap = _mm512_set1_ps(127.0f);
-    Zi q[4];
-    for (int k = 0; k < 4; ++k) q[k] = _mm512_cvtps_epi32(zrescale<HALF, BOUNDED>(acc[k], deq[k], inv, cap));
-    Zi b = _mm512_packus_epi16(_mm512_packs_epi32(q[0], q[1]), _mm512_packs_epi32(q[2], q[3]));
-    if (BOUNDED) b = _mm512_min_epu8(b, _mm512_set1_epi8(127));
-    return _mm512_shuffle_epi8(b, zfour(order));
-}
-
-template <bool HALF, bool BOUNDED>
-inline void zrequant4_wide(const Zi acc[4], const Zf deq[4], Zf inv, int qmax, Zi out[2]) {
-    static const int8_t order[16] = {0, 1, 8, 9, 2, 3, 10, 11, 4, 5, 12, 13, 6, 7, 14, 15};
-    const Zf cap = _mm512_set1_ps(static_cast<float>(qmax));
-    Zi q[4];
-    for (int k = 0; k < 4; ++k) q[k] = _mm512_cvtps_epi32(zrescale<HALF, BOUNDED>(acc[k], deq[k], inv, cap));
-    const Zi zero = _mm512_setzero_si512(), qi = _mm512_set1_epi16(static_cast<int16_t>(qmax));
-    for (int k = 0; k < 2; ++k) {
-        const Zi p = _mm512_packs_epi32(q[2 * k], q[2 * k + 1]);
-        out[k] = _mm512_shuffle_epi8(_mm512_min_epi16(_mm512_max_epi16(p, zero), qi), zfour(order));
-    }
-}
-
-// layer's zmm twin: H outputs over IN words per group, G zmm groups (see layer).
-template <int H, int IN, bool PAIRS, bool HALF, bool BOUNDED, int G, bool WIDE = false, int YW = 16>
-inline void zlayer(const int32_t* W, const Zi (*x)[16], Zi (*y)[YW], const float* deq_row, float inv_s,
-                   const int32_t* bias = nullptr, int qmax = 127) {
-    const Zf inv = _mm512_set1_ps(inv_s);
-    static_assert(YW >= (WIDE ? H / 2 : H / 4), "room for the layer's output words");
-    for (int o4 = 0; o4 < H / 4; ++o4) {
-        Zi a[G][4];
-        for (int grp = 0; grp < G; ++grp)
-            for (int k = 0; k < 4; ++k) a[grp][k] = bias ? _mm512_set1_epi32(bias[4 * o4 + k]) : _mm512_setzero_si512();
-        const int32_t* w = W + 4 * o4 * IN;
-#pragma GCC unroll 16
-        for (int g = 0; g < IN; ++g) {
-            Zi xs[G];
-            for (int grp = 0; grp < G; ++grp) xs[grp] = _mm512_load_si512(&x[grp][g]);
-            for (int k = 0; k < 4; ++k) {
-                const Zi wk = _mm512_set1_epi32(w[k * IN + g]);
-                for (int grp = 0; grp < G; ++grp) {
-                    a[grp][k] = PAIRS ? _mm512_dpwssd_epi32(a[grp][k], xs[grp], wk)
-                                      : _mm512_dpbusd_epi32(a[grp][k], xs[grp], wk);
-                    zpin(a[grp][k]);
-                }
-            }
-        }
-        const Zf deq[4] = {_mm512_set1_ps(deq_row[4 * o4]), _mm512_set1_ps(deq_row[4 * o4 + 1]),
-                           _mm512_set1_ps(deq_row[4 * o4 + 2]), _mm512_set1_ps(deq_row[4 * o4 + 3])};
-        for (int grp = 0; grp < G; ++grp) {
-            if (WIDE) {
-                Zi w2[2];
-                zrequant4_wide<HALF, BOUNDED>(a[grp], deq, inv, qmax, w2);
-                _mm512_store_si512(&y[grp][2 * o4], w2[0]);
-                _mm512_store_si512(&y[grp][2 * o4 + 1], w2[1]);
-            } else {
-                _mm512_store_si512(&y[grp][o4], zrequant4<HALF, BOUNDED>(a[grp], deq, inv));
-            }
-        }
-    }
-}
-
-// output_layer's zmm twin; each zmm group's RGB decoded and stored as its two ymm halves.
-template <int IN, int OUT_SPACE, int G, bool PAIRS = false, int XW = 16>
-inline void zoutput_layer(const int32_t* W, const Zi (*x)[XW], const float* deq_row, float* rgb) {
-    Zi a[G][3];
-    for (int grp = 0; grp < G; ++grp)
-        for (int k = 0; k < 3; ++k) a[grp][k] = _mm512_setzero_si512();
-#pragma GCC unroll 16
-    for (int g = 0; g < IN; ++g) {
-        Zi xs[G];
-        for (int grp = 0; grp < G; ++grp) xs[grp] = _mm512_load_si512(&x[grp][g]);
-        for (int k = 0; k < 3; ++k) {
-            const Zi wk = _mm512_set1_epi32(W[k * IN + g]);
-            for (int grp = 0; grp < G; ++grp) {
-                a[grp][k] = PAIRS ? _mm512_dpwssd_epi32(a[grp][k], xs[grp], wk)
-                                  : _mm512_dpbusd_epi32(a[grp][k], xs[grp], wk);
-                zpin(a[grp][k]);
-            }
-        }
-    }
-    const Zi zero = _mm512_setzero_si512();
-    for (int grp = 0; grp < G; ++grp) {
-        Vf r[2][3];
-        for (int k = 0; k < 3; ++k) {
-            const Zf y = _mm512_mul_ps(_mm512_cvtepi32_ps(_mm512_max_epi32(a[grp][k], zero)), _mm512_set1_ps(deq_row[k]));
-            r[0][k] = decode_v<OUT_SPACE>(_mm512_castps512_ps256(y));
-            r[1][k] = decode_v<OUT_SPACE>(_mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(y), 1)));
-        }
-        store_rgb(rgb + 48 * grp, r[0][0], r[0][1], r[0][2]);
-        store_rgb(rgb + 48 * grp + 24, r[1][0], r[1][1], r[1][2]);
-    }
-}
-
-// mlp_step on zmm: 2 G ymm groups' layer-1 pair vectors (x1) -> RGB of their 16 G samples.
 template <int H, bool HALF, int OUT_SPACE, bool BOUNDED, int G>
 void mlp_step512(const FastModel& F, Vi (*x1)[16], float* rgb) {
     const QtpModel& m = *F.m;
@@ -966,18 +919,18 @@ void mlp_step512(const FastModel& F, Vi (*x1)[16], float* rgb) {
     for (int grp = 0; grp < G; ++grp)
         for (int w = 0; w < kIn / 4; ++w)
             z1[grp][w] = _mm512_inserti64x4(_mm512_castsi256_si512(x1[2 * grp][w]), x1[2 * grp + 1][w], 1);
-    zlayer<H, kIn / 4, false, HALF, BOUNDED, G>(F.wl[0], z1, ya, m.deq[0], m.inv_s_in[1], F.b1);
-    zlayer<H, H / 4, false, HALF, BOUNDED, G>(F.wl[1], ya, yb, m.deq[1], m.inv_s_in[2]);
+    layer<V512, H, kIn / 4, false, HALF, BOUNDED, G>(F.wl[0], z1, ya, m.deq[0], m.inv_s_in[1], F.b1);
+    layer<V512, H, H / 4, false, HALF, BOUNDED, G>(F.wl[1], ya, yb, m.deq[1], m.inv_s_in[2]);
     if (m.out_qmax > 127) {   // the wide output-layer input: int16 pairs
         constexpr int XW = H / 2 > 16 ? H / 2 : 16;
         alignas(64) Zi yw[G][XW];
-        zlayer<H, H / 4, false, HALF, BOUNDED, G, true, XW>(F.wl[2], yb, yw, m.deq[2], m.inv_s_in[3], nullptr,
-                                                            m.out_qmax);
-        zoutput_layer<H / 2, OUT_SPACE, G, true, XW>(F.w4p, yw, m.deq[3], rgb);
+        layer<V512, H, H / 4, false, HALF, BOUNDED, G, true, XW>(F.wl[2], yb, yw, m.deq[2], m.inv_s_in[3], nullptr,
+                                                                 m.out_qmax);
+        output_layer<V512, H / 2, OUT_SPACE, G, true, XW>(F.w4p, yw, m.deq[3], rgb);
         return;
     }
-    zlayer<H, H / 4, false, HALF, BOUNDED, G>(F.wl[2], yb, ya, m.deq[2], m.inv_s_in[3]);
-    zoutput_layer<H / 4, OUT_SPACE, G>(F.wl[3], ya, m.deq[3], rgb);
+    layer<V512, H, H / 4, false, HALF, BOUNDED, G>(F.wl[2], yb, ya, m.deq[2], m.inv_s_in[3]);
+    output_layer<V512, H / 4, OUT_SPACE, G>(F.wl[3], ya, m.deq[3], rgb);
 }
 #endif
 
@@ -1182,7 +1135,7 @@ inline int64_t dot_steps(int64_t iters, bool dependent) {
     if (dependent) {
         for (int64_t i = 0; i < iters; ++i) {
             a0 = step(a0, a0, w);
-            zpin(a0);
+            pin(a0);
         }
     } else {
         static_assert(kDotChains == 12, "the loop below runs 12 chains");
