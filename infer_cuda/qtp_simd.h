@@ -80,232 +80,208 @@ inline void store_rgb(float* out, Vf r, Vf g, Vf b) {
 }
 
 // ---------------------------------------------------------------- directions (dir_inputs)
-inline Vf atan4_v(Vf q) {
-    const Vf s = _mm256_mul_ps(q, q);
-    Vf p = _mm256_set1_ps(kAtan4[0]);
-    for (int k = 1; k < 8; ++k) p = _mm256_add_ps(_mm256_mul_ps(p, s), _mm256_set1_ps(kAtan4[k]));
-    return _mm256_mul_ps(p, q);
+// The mapping is written once over the float vector width: F256 (8 samples a vector, every
+// path) or, on path 3, F512 (16: where the core divides and takes square roots of 512 bits at
+// the rate of 256, as AMD Zen 5 does, half the divider's time a sample). A mask M is a vector of
+// all-ones lanes on F256 and a mask register on F512; select(m, a, b) is b where m holds, a
+// elsewhere (blendv, or a mask blend), keep(m, v) is v where m holds and +0.0 elsewhere (an
+// `and`, or zero-masking): the same lanes either way.
+struct F256 {
+    using F = __m256;
+    using M = __m256;
+    static constexpr int kLanes = 8;
+    static F set1(float x) { return _mm256_set1_ps(x); }
+    static F zero() { return _mm256_setzero_ps(); }
+    static F bits(int32_t b) { return _mm256_castsi256_ps(_mm256_set1_epi32(b)); }
+    static F add(F a, F b) { return _mm256_add_ps(a, b); }
+    static F sub(F a, F b) { return _mm256_sub_ps(a, b); }
+    static F mul(F a, F b) { return _mm256_mul_ps(a, b); }
+    static F div(F a, F b) { return _mm256_div_ps(a, b); }
+    static F sqrt(F a) { return _mm256_sqrt_ps(a); }
+    static F min(F a, F b) { return _mm256_min_ps(a, b); }
+    static F max(F a, F b) { return _mm256_max_ps(a, b); }
+    static F abs(F a) { return _mm256_and_ps(a, bits(0x7fffffff)); }
+    static F neg(F a) { return _mm256_xor_ps(a, bits(static_cast<int32_t>(0x80000000u))); }
+    static M gt(F a, F b) { return _mm256_cmp_ps(a, b, _CMP_GT_OQ); }
+    static M lt(F a, F b) { return _mm256_cmp_ps(a, b, _CMP_LT_OQ); }
+    static M eq(F a, F b) { return _mm256_cmp_ps(a, b, _CMP_EQ_OQ); }
+    static M both(M a, M b) { return _mm256_and_ps(a, b); }
+    static bool any(M m) { return _mm256_movemask_ps(m) != 0; }
+    static F select(M m, F a, F b) { return _mm256_blendv_ps(a, b, m); }
+    static F keep(M m, F v) { return _mm256_and_ps(v, m); }
+    // [kLanes][3] floats at p -> x, y, z; (a, b) of kLanes samples -> [kLanes][2] at p.
+    static void load3(const float* p, F& x, F& y, F& z) { deinterleave3(p, x, y, z); }
+    static void store2(float* p, F a, F b) {
+        const F l = _mm256_unpacklo_ps(a, b), h = _mm256_unpackhi_ps(a, b);
+        _mm256_storeu_ps(p, _mm256_permute2f128_ps(l, h, 0x20));
+        _mm256_storeu_ps(p + 8, _mm256_permute2f128_ps(l, h, 0x31));
+    }
+};
+
+#if QTP_DOT == 3
+struct F512 {
+    using F = __m512;
+    using M = __mmask16;
+    static constexpr int kLanes = 16;
+    static F set1(float x) { return _mm512_set1_ps(x); }
+    static F zero() { return _mm512_setzero_ps(); }
+    static F bits(int32_t b) { return _mm512_castsi512_ps(_mm512_set1_epi32(b)); }
+    static F add(F a, F b) { return _mm512_add_ps(a, b); }
+    static F sub(F a, F b) { return _mm512_sub_ps(a, b); }
+    static F mul(F a, F b) { return _mm512_mul_ps(a, b); }
+    static F div(F a, F b) { return _mm512_div_ps(a, b); }
+    static F sqrt(F a) { return _mm512_sqrt_ps(a); }
+    static F min(F a, F b) { return _mm512_min_ps(a, b); }
+    static F max(F a, F b) { return _mm512_max_ps(a, b); }
+    static F abs(F a) { return _mm512_abs_ps(a); }
+    static F neg(F a) {   // integer xor: _mm512_xor_ps needs AVX-512 DQ
+        return _mm512_castsi512_ps(_mm512_xor_si512(_mm512_castps_si512(a), _mm512_set1_epi32(static_cast<int32_t>(0x80000000u))));
+    }
+    static M gt(F a, F b) { return _mm512_cmp_ps_mask(a, b, _CMP_GT_OQ); }
+    static M lt(F a, F b) { return _mm512_cmp_ps_mask(a, b, _CMP_LT_OQ); }
+    static M eq(F a, F b) { return _mm512_cmp_ps_mask(a, b, _CMP_EQ_OQ); }
+    static M both(M a, M b) { return a & b; }
+    static bool any(M m) { return m != 0; }
+    static F select(M m, F a, F b) { return _mm512_mask_blend_ps(m, a, b); }
+    static F keep(M m, F v) { return _mm512_maskz_mov_ps(m, v); }
+    static F join(Vf lo, Vf hi) {
+        return _mm512_castpd_ps(_mm512_insertf64x4(_mm512_castpd256_pd512(_mm256_castps_pd(lo)), _mm256_castps_pd(hi), 1));
+    }
+    static void load3(const float* p, F& x, F& y, F& z) {
+        Vf a[3], b[3];
+        deinterleave3(p, a[0], a[1], a[2]);
+        deinterleave3(p + 24, b[0], b[1], b[2]);
+        x = join(a[0], b[0]);
+        y = join(a[1], b[1]);
+        z = join(a[2], b[2]);
+    }
+    static void store2(float* p, F a, F b) {
+        // unpacklo's 128-bit lane j: samples 4j, 4j + 1 interleaved; unpackhi's: 4j + 2, 4j + 3.
+        const F l = _mm512_unpacklo_ps(a, b), h = _mm512_unpackhi_ps(a, b);
+        const __m512i first = _mm512_setr_epi32(0, 1, 2, 3, 16, 17, 18, 19, 4, 5, 6, 7, 20, 21, 22, 23);
+        const __m512i second = _mm512_setr_epi32(8, 9, 10, 11, 24, 25, 26, 27, 12, 13, 14, 15, 28, 29, 30, 31);
+        _mm512_storeu_ps(p, _mm512_permutex2var_ps(l, first, h));
+        _mm512_storeu_ps(p + 16, _mm512_permutex2var_ps(l, second, h));
+    }
+};
+#endif
+
+template <class V>
+inline typename V::F atan4(typename V::F q) {
+    const typename V::F s = V::mul(q, q);
+    typename V::F p = V::set1(kAtan4[0]);
+    for (int k = 1; k < 8; ++k) p = V::add(V::mul(p, s), V::set1(kAtan4[k]));
+    return V::mul(p, q);
 }
 
 // The direction mapping is one long chain of dependent divisions, square roots and the atan
-// polynomial per 8 samples, too long for the out-of-order window to overlap two of them. So
-// every step below is written for N groups of 8 samples side by side (x[k], k < N): N
+// polynomial per vector of samples, too long for the out-of-order window to overlap two of
+// them. So every step below is written for N vectors side by side (x[k], k < N): N
 // independent chains in flight, each lane's operations those of the scalar path.
-template <int N>
-inline void normalize_n(Vf* x, Vf* y, Vf* z) {
-    const Vf inf = _mm256_castsi256_ps(_mm256_set1_epi32(0x7f800000));
-    const Vf one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps();
+template <class V, int N>
+inline void normalize_n(typename V::F* x, typename V::F* y, typename V::F* z) {
+    using F = typename V::F;
+    const F inf = V::bits(0x7f800000), one = V::set1(1.0f), zero = V::zero();
     for (int k = 0; k < N; ++k) {
-        const Vf n2 = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(x[k], x[k]), _mm256_mul_ps(y[k], y[k])),
-                                    _mm256_mul_ps(z[k], z[k]));
-        const Vf good = _mm256_and_ps(_mm256_cmp_ps(n2, zero, _CMP_GT_OQ), _mm256_cmp_ps(n2, inf, _CMP_LT_OQ));
-        const Vf inv = _mm256_div_ps(one, _mm256_sqrt_ps(_mm256_blendv_ps(one, n2, good)));
-        x[k] = _mm256_and_ps(_mm256_mul_ps(x[k], inv), good);
-        y[k] = _mm256_and_ps(_mm256_mul_ps(y[k], inv), good);
-        z[k] = _mm256_blendv_ps(one, _mm256_mul_ps(z[k], inv), good);
+        const F n2 = V::add(V::add(V::mul(x[k], x[k]), V::mul(y[k], y[k])), V::mul(z[k], z[k]));
+        const typename V::M good = V::both(V::gt(n2, zero), V::lt(n2, inf));
+        const F inv = V::div(one, V::sqrt(V::select(good, one, n2)));
+        x[k] = V::keep(good, V::mul(x[k], inv));
+        y[k] = V::keep(good, V::mul(y[k], inv));
+        z[k] = V::select(good, one, V::mul(z[k], inv));
     }
 }
 
-template <int N>
-inline void to_square_n(Vf* x, Vf* y, const Vf* z, int lift, Vf* s0, Vf* s1) {
-    const Vf absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
-    const Vf signbit = _mm256_castsi256_ps(_mm256_set1_epi32(static_cast<int>(0x80000000u)));
-    const Vf one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps(), half = _mm256_set1_ps(0.5f);
-    Vf rho[N], major[N], minor[N], xmaj[N], t[N];
+template <class V, int N>
+inline void to_square_n(typename V::F* x, typename V::F* y, const typename V::F* z, int lift, typename V::F* s0,
+                        typename V::F* s1) {
+    using F = typename V::F;
+    using M = typename V::M;
+    const F one = V::set1(1.0f), zero = V::zero(), half = V::set1(0.5f);
+    F rho[N], major[N], minor[N], t[N];
+    M xmaj[N];
     for (int k = 0; k < N; ++k) {
         if (lift) {
-            const Vf kk = _mm256_div_ps(one, _mm256_sqrt_ps(_mm256_add_ps(one, _mm256_and_ps(z[k], absmask))));
-            x[k] = _mm256_mul_ps(x[k], kk);
-            y[k] = _mm256_mul_ps(y[k], kk);
+            const F kk = V::div(one, V::sqrt(V::add(one, V::abs(z[k]))));
+            x[k] = V::mul(x[k], kk);
+            y[k] = V::mul(y[k], kk);
         }
-        rho[k] = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(x[k], x[k]), _mm256_mul_ps(y[k], y[k])));
-        const Vf out = _mm256_cmp_ps(rho[k], one, _CMP_GT_OQ);
-        if (_mm256_movemask_ps(out)) {   // rare (rounding past the disk's edge): the divisions only then
-            const Vf safe = _mm256_blendv_ps(one, rho[k], out);
-            x[k] = _mm256_blendv_ps(x[k], _mm256_div_ps(x[k], safe), out);
-            y[k] = _mm256_blendv_ps(y[k], _mm256_div_ps(y[k], safe), out);
-            rho[k] = _mm256_blendv_ps(rho[k], one, out);
+        rho[k] = V::sqrt(V::add(V::mul(x[k], x[k]), V::mul(y[k], y[k])));
+        const M out = V::gt(rho[k], one);
+        if (V::any(out)) {   // rare (rounding past the disk's edge): the divisions only then
+            const F safe = V::select(out, one, rho[k]);
+            x[k] = V::select(out, x[k], V::div(x[k], safe));
+            y[k] = V::select(out, y[k], V::div(y[k], safe));
+            rho[k] = V::select(out, rho[k], one);
         }
-        xmaj[k] = _mm256_cmp_ps(_mm256_and_ps(x[k], absmask), _mm256_and_ps(y[k], absmask), _CMP_GT_OQ);
-        major[k] = _mm256_blendv_ps(y[k], x[k], xmaj[k]);
-        minor[k] = _mm256_blendv_ps(x[k], y[k], xmaj[k]);
-        const Vf den = _mm256_blendv_ps(major[k], one, _mm256_cmp_ps(major[k], zero, _CMP_EQ_OQ));
-        t[k] = _mm256_div_ps(minor[k], den);
+        xmaj[k] = V::gt(V::abs(x[k]), V::abs(y[k]));
+        major[k] = V::select(xmaj[k], y[k], x[k]);
+        minor[k] = V::select(xmaj[k], x[k], y[k]);
+        const F den = V::select(V::eq(major[k], zero), major[k], one);
+        t[k] = V::div(minor[k], den);
     }
-    for (int k = 0; k < N; ++k) t[k] = atan4_v(t[k]);
+    for (int k = 0; k < N; ++k) t[k] = atan4<V>(t[k]);
     for (int k = 0; k < N; ++k) {
-        const Vf r = _mm256_blendv_ps(rho[k], _mm256_xor_ps(rho[k], signbit), _mm256_cmp_ps(major[k], zero, _CMP_LT_OQ));
-        const Vf rt = _mm256_mul_ps(r, t[k]);
-        const Vf a0 = _mm256_blendv_ps(rt, r, xmaj[k]), a1 = _mm256_blendv_ps(r, rt, xmaj[k]);
-        s0[k] = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(_mm256_add_ps(a0, one), half), zero), one);
-        s1[k] = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(_mm256_add_ps(a1, one), half), zero), one);
+        const F r = V::select(V::lt(major[k], zero), rho[k], V::neg(rho[k]));
+        const F rt = V::mul(r, t[k]);
+        const F a0 = V::select(xmaj[k], rt, r), a1 = V::select(xmaj[k], r, rt);
+        s0[k] = V::min(V::max(V::mul(V::add(a0, one), half), zero), one);
+        s1[k] = V::min(V::max(V::mul(V::add(a1, one), half), zero), one);
     }
 }
 
-// dir_inputs of N x 8 samples (group k's wo, wi [8][3] at 24 k), lane for lane the scalar
-// operations, written as h2, d2 [8 N][2].
+// dir_inputs of N x V::kLanes samples (vector k's wo, wi [kLanes][3] at 3 kLanes k), lane for
+// lane the scalar operations, written as h2, d2 [N kLanes][2].
+template <class V, int N>
+inline void dirs_lanes(const float* wo, const float* wi, int lift, float* h2, float* d2) {
+    using F = typename V::F;
+    constexpr int L = V::kLanes;
+    F ox[N], oy[N], oz[N], ix[N], iy[N], iz[N], hx[N], hy[N], hz[N];
+    for (int k = 0; k < N; ++k) {
+        V::load3(wo + 3 * L * k, ox[k], oy[k], oz[k]);
+        V::load3(wi + 3 * L * k, ix[k], iy[k], iz[k]);
+    }
+    normalize_n<V, N>(ox, oy, oz);
+    normalize_n<V, N>(ix, iy, iz);
+    for (int k = 0; k < N; ++k) {
+        hx[k] = V::add(ox[k], ix[k]);
+        hy[k] = V::add(oy[k], iy[k]);
+        hz[k] = V::add(oz[k], iz[k]);
+    }
+    normalize_n<V, N>(hx, hy, hz);
+    const F one = V::set1(1.0f), zero = V::zero();
+    F dx[N], dy[N], dz[N];
+    for (int k = 0; k < N; ++k) {
+        const F rho = V::sqrt(V::add(V::mul(hx[k], hx[k]), V::mul(hy[k], hy[k])));
+        const typename V::M ok = V::gt(rho, zero);
+        const F safe = V::select(ok, one, rho);
+        const F cp = V::select(ok, one, V::div(hx[k], safe));
+        const F sp = V::keep(ok, V::div(hy[k], safe));
+        const F x = V::add(V::mul(ix[k], cp), V::mul(iy[k], sp));
+        dy[k] = V::sub(V::mul(iy[k], cp), V::mul(ix[k], sp));
+        dx[k] = V::sub(V::mul(x, hz[k]), V::mul(iz[k], rho));
+        dz[k] = V::add(V::mul(x, rho), V::mul(iz[k], hz[k]));
+    }
+    F h0[N], h1[N], d0[N], d1[N];
+    to_square_n<V, N>(hx, hy, hz, lift, h0, h1);
+    to_square_n<V, N>(dx, dy, dz, lift, d0, d1);
+    for (int k = 0; k < N; ++k) {
+        V::store2(h2 + 2 * L * k, h0[k], h1[k]);
+        V::store2(d2 + 2 * L * k, d0[k], d1[k]);
+    }
+}
+
+// N groups of 8 samples (ymm; every path's, qtp_dir_inputs' too).
 template <int N>
 inline void dirs_n(const float* wo, const float* wi, int lift, float* h2, float* d2) {
-    Vf ox[N], oy[N], oz[N], ix[N], iy[N], iz[N], hx[N], hy[N], hz[N];
-    for (int k = 0; k < N; ++k) {
-        deinterleave3(wo + 24 * k, ox[k], oy[k], oz[k]);
-        deinterleave3(wi + 24 * k, ix[k], iy[k], iz[k]);
-    }
-    normalize_n<N>(ox, oy, oz);
-    normalize_n<N>(ix, iy, iz);
-    for (int k = 0; k < N; ++k) {
-        hx[k] = _mm256_add_ps(ox[k], ix[k]);
-        hy[k] = _mm256_add_ps(oy[k], iy[k]);
-        hz[k] = _mm256_add_ps(oz[k], iz[k]);
-    }
-    normalize_n<N>(hx, hy, hz);
-    const Vf one = _mm256_set1_ps(1.0f), zero = _mm256_setzero_ps();
-    Vf dx[N], dy[N], dz[N];
-    for (int k = 0; k < N; ++k) {
-        const Vf rho = _mm256_sqrt_ps(_mm256_add_ps(_mm256_mul_ps(hx[k], hx[k]), _mm256_mul_ps(hy[k], hy[k])));
-        const Vf ok = _mm256_cmp_ps(rho, zero, _CMP_GT_OQ);
-        const Vf safe = _mm256_blendv_ps(one, rho, ok);
-        const Vf cp = _mm256_blendv_ps(one, _mm256_div_ps(hx[k], safe), ok);
-        const Vf sp = _mm256_and_ps(_mm256_div_ps(hy[k], safe), ok);
-        const Vf x = _mm256_add_ps(_mm256_mul_ps(ix[k], cp), _mm256_mul_ps(iy[k], sp));
-        dy[k] = _mm256_sub_ps(_mm256_mul_ps(iy[k], cp), _mm256_mul_ps(ix[k], sp));
-        dx[k] = _mm256_sub_ps(_mm256_mul_ps(x, hz[k]), _mm256_mul_ps(iz[k], rho));
-        dz[k] = _mm256_add_ps(_mm256_mul_ps(x, rho), _mm256_mul_ps(iz[k], hz[k]));
-    }
-    Vf h0[N], h1[N], d0[N], d1[N];
-    to_square_n<N>(hx, hy, hz, lift, h0, h1);
-    to_square_n<N>(dx, dy, dz, lift, d0, d1);
-    for (int k = 0; k < N; ++k) {
-        const Vf hl = _mm256_unpacklo_ps(h0[k], h1[k]), hh = _mm256_unpackhi_ps(h0[k], h1[k]);
-        const Vf dl = _mm256_unpacklo_ps(d0[k], d1[k]), dh = _mm256_unpackhi_ps(d0[k], d1[k]);
-        _mm256_storeu_ps(h2 + 16 * k, _mm256_permute2f128_ps(hl, hh, 0x20));
-        _mm256_storeu_ps(h2 + 16 * k + 8, _mm256_permute2f128_ps(hl, hh, 0x31));
-        _mm256_storeu_ps(d2 + 16 * k, _mm256_permute2f128_ps(dl, dh, 0x20));
-        _mm256_storeu_ps(d2 + 16 * k + 8, _mm256_permute2f128_ps(dl, dh, 0x31));
-    }
+    dirs_lanes<F256, N>(wo, wi, lift, h2, d2);
 }
 
 #if QTP_DOT == 3
-// ---------------------------------------------------------------- directions on zmm (path 3)
-// dirs_n's operations lane for lane, 16 samples a vector: where the core divides and takes
-// square roots of 512 bits at the rate of 256 (AMD Zen 5), half the divider's time a sample.
-// The ymm blends become mask blends, `and` with a mask zero-masking (both give +0.0).
-using Zf16 = __m512;
-
-inline Zf16 zjoin(Vf lo, Vf hi) {
-    return _mm512_castpd_ps(_mm512_insertf64x4(_mm512_castpd256_pd512(_mm256_castps_pd(lo)), _mm256_castps_pd(hi), 1));
-}
-
-inline Zf16 zatan4(Zf16 q) {
-    const Zf16 s = _mm512_mul_ps(q, q);
-    Zf16 p = _mm512_set1_ps(kAtan4[0]);
-    for (int k = 1; k < 8; ++k) p = _mm512_add_ps(_mm512_mul_ps(p, s), _mm512_set1_ps(kAtan4[k]));
-    return _mm512_mul_ps(p, q);
-}
-
-template <int N>
-inline void znormalize_n(Zf16* x, Zf16* y, Zf16* z) {
-    const Zf16 inf = _mm512_castsi512_ps(_mm512_set1_epi32(0x7f800000));
-    const Zf16 one = _mm512_set1_ps(1.0f), zero = _mm512_setzero_ps();
-    for (int k = 0; k < N; ++k) {
-        const Zf16 n2 = _mm512_add_ps(_mm512_add_ps(_mm512_mul_ps(x[k], x[k]), _mm512_mul_ps(y[k], y[k])),
-                                      _mm512_mul_ps(z[k], z[k]));
-        const __mmask16 good = _mm512_cmp_ps_mask(n2, zero, _CMP_GT_OQ) & _mm512_cmp_ps_mask(n2, inf, _CMP_LT_OQ);
-        const Zf16 inv = _mm512_div_ps(one, _mm512_sqrt_ps(_mm512_mask_blend_ps(good, one, n2)));
-        x[k] = _mm512_maskz_mov_ps(good, _mm512_mul_ps(x[k], inv));
-        y[k] = _mm512_maskz_mov_ps(good, _mm512_mul_ps(y[k], inv));
-        z[k] = _mm512_mask_blend_ps(good, one, _mm512_mul_ps(z[k], inv));
-    }
-}
-
-template <int N>
-inline void zto_square_n(Zf16* x, Zf16* y, const Zf16* z, int lift, Zf16* s0, Zf16* s1) {
-    const __m512i signbit = _mm512_set1_epi32(static_cast<int>(0x80000000u));
-    const Zf16 one = _mm512_set1_ps(1.0f), zero = _mm512_setzero_ps(), half = _mm512_set1_ps(0.5f);
-    Zf16 rho[N], major[N], minor[N], t[N];
-    __mmask16 xmaj[N];
-    for (int k = 0; k < N; ++k) {
-        if (lift) {
-            const Zf16 kk = _mm512_div_ps(one, _mm512_sqrt_ps(_mm512_add_ps(one, _mm512_abs_ps(z[k]))));
-            x[k] = _mm512_mul_ps(x[k], kk);
-            y[k] = _mm512_mul_ps(y[k], kk);
-        }
-        rho[k] = _mm512_sqrt_ps(_mm512_add_ps(_mm512_mul_ps(x[k], x[k]), _mm512_mul_ps(y[k], y[k])));
-        const __mmask16 out = _mm512_cmp_ps_mask(rho[k], one, _CMP_GT_OQ);
-        if (out) {   // rare (rounding past the disk's edge): the divisions only then
-            const Zf16 safe = _mm512_mask_blend_ps(out, one, rho[k]);
-            x[k] = _mm512_mask_blend_ps(out, x[k], _mm512_div_ps(x[k], safe));
-            y[k] = _mm512_mask_blend_ps(out, y[k], _mm512_div_ps(y[k], safe));
-            rho[k] = _mm512_mask_blend_ps(out, rho[k], one);
-        }
-        xmaj[k] = _mm512_cmp_ps_mask(_mm512_abs_ps(x[k]), _mm512_abs_ps(y[k]), _CMP_GT_OQ);
-        major[k] = _mm512_mask_blend_ps(xmaj[k], y[k], x[k]);
-        minor[k] = _mm512_mask_blend_ps(xmaj[k], x[k], y[k]);
-        const Zf16 den = _mm512_mask_blend_ps(_mm512_cmp_ps_mask(major[k], zero, _CMP_EQ_OQ), major[k], one);
-        t[k] = _mm512_div_ps(minor[k], den);
-    }
-    for (int k = 0; k < N; ++k) t[k] = zatan4(t[k]);
-    for (int k = 0; k < N; ++k) {
-        const Zf16 r = _mm512_mask_blend_ps(_mm512_cmp_ps_mask(major[k], zero, _CMP_LT_OQ), rho[k],
-                                            _mm512_castsi512_ps(_mm512_xor_si512(_mm512_castps_si512(rho[k]), signbit)));
-        const Zf16 rt = _mm512_mul_ps(r, t[k]);
-        const Zf16 a0 = _mm512_mask_blend_ps(xmaj[k], rt, r), a1 = _mm512_mask_blend_ps(xmaj[k], r, rt);
-        s0[k] = _mm512_min_ps(_mm512_max_ps(_mm512_mul_ps(_mm512_add_ps(a0, one), half), zero), one);
-        s1[k] = _mm512_min_ps(_mm512_max_ps(_mm512_mul_ps(_mm512_add_ps(a1, one), half), zero), one);
-    }
-}
-
-// (s0, s1) of 16 samples -> [16][2] at p.
-inline void zstore2(float* p, Zf16 s0, Zf16 s1) {
-    const Zf16 lo = _mm512_unpacklo_ps(s0, s1), hi = _mm512_unpackhi_ps(s0, s1);
-    // lo's 128-bit lane j: samples 4j, 4j + 1 interleaved; hi's: 4j + 2, 4j + 3.
-    const __m512i first = _mm512_setr_epi32(0, 1, 2, 3, 16, 17, 18, 19, 4, 5, 6, 7, 20, 21, 22, 23);
-    const __m512i second = _mm512_setr_epi32(8, 9, 10, 11, 24, 25, 26, 27, 12, 13, 14, 15, 28, 29, 30, 31);
-    _mm512_storeu_ps(p, _mm512_permutex2var_ps(lo, first, hi));
-    _mm512_storeu_ps(p + 16, _mm512_permutex2var_ps(lo, second, hi));
-}
-
-// dirs_n on zmm: N groups of 16 samples (group k's wo, wi [16][3] at 48 k) -> h2, d2 [16 N][2].
+// N groups of 16 samples (zmm, path 3).
 template <int N>
 inline void zdirs_n(const float* wo, const float* wi, int lift, float* h2, float* d2) {
-    Zf16 ox[N], oy[N], oz[N], ix[N], iy[N], iz[N], hx[N], hy[N], hz[N];
-    for (int k = 0; k < N; ++k) {
-        Vf a[3], b[3];
-        deinterleave3(wo + 48 * k, a[0], a[1], a[2]);
-        deinterleave3(wo + 48 * k + 24, b[0], b[1], b[2]);
-        ox[k] = zjoin(a[0], b[0]); oy[k] = zjoin(a[1], b[1]); oz[k] = zjoin(a[2], b[2]);
-        deinterleave3(wi + 48 * k, a[0], a[1], a[2]);
-        deinterleave3(wi + 48 * k + 24, b[0], b[1], b[2]);
-        ix[k] = zjoin(a[0], b[0]); iy[k] = zjoin(a[1], b[1]); iz[k] = zjoin(a[2], b[2]);
-    }
-    znormalize_n<N>(ox, oy, oz);
-    znormalize_n<N>(ix, iy, iz);
-    for (int k = 0; k < N; ++k) {
-        hx[k] = _mm512_add_ps(ox[k], ix[k]);
-        hy[k] = _mm512_add_ps(oy[k], iy[k]);
-        hz[k] = _mm512_add_ps(oz[k], iz[k]);
-    }
-    znormalize_n<N>(hx, hy, hz);
-    const Zf16 one = _mm512_set1_ps(1.0f), zero = _mm512_setzero_ps();
-    Zf16 dx[N], dy[N], dz[N];
-    for (int k = 0; k < N; ++k) {
-        const Zf16 rho = _mm512_sqrt_ps(_mm512_add_ps(_mm512_mul_ps(hx[k], hx[k]), _mm512_mul_ps(hy[k], hy[k])));
-        const __mmask16 ok = _mm512_cmp_ps_mask(rho, zero, _CMP_GT_OQ);
-        const Zf16 safe = _mm512_mask_blend_ps(ok, one, rho);
-        const Zf16 cp = _mm512_mask_blend_ps(ok, one, _mm512_div_ps(hx[k], safe));
-        const Zf16 sp = _mm512_maskz_mov_ps(ok, _mm512_div_ps(hy[k], safe));
-        const Zf16 x = _mm512_add_ps(_mm512_mul_ps(ix[k], cp), _mm512_mul_ps(iy[k], sp));
-        dy[k] = _mm512_sub_ps(_mm512_mul_ps(iy[k], cp), _mm512_mul_ps(ix[k], sp));
-        dx[k] = _mm512_sub_ps(_mm512_mul_ps(x, hz[k]), _mm512_mul_ps(iz[k], rho));
-        dz[k] = _mm512_add_ps(_mm512_mul_ps(x, rho), _mm512_mul_ps(iz[k], hz[k]));
-    }
-    Zf16 h0[N], h1[N], d0[N], d1[N];
-    zto_square_n<N>(hx, hy, hz, lift, h0, h1);
-    zto_square_n<N>(dx, dy, dz, lift, d0, d1);
-    for (int k = 0; k < N; ++k) {
-        zstore2(h2 + 32 * k, h0[k], h1[k]);
-        zstore2(d2 + 32 * k, d0[k], d1[k]);
-    }
+    dirs_lanes<F512, N>(wo, wi, lift, h2, d2);
 }
 #endif
 
