@@ -588,6 +588,8 @@ struct V256 {
     static F set1f(float x) { return _mm256_set1_ps(x); }
     static I madd4(I acc, I x, I w) { return dot4(acc, x, w); }
     static I madd2(I acc, I x, I w) { return dot2(acc, x, w); }
+    static I bxor(I a, I b) { return _mm256_xor_si256(a, b); }
+    static int32_t first(I a) { return _mm256_extract_epi32(a, 0); }
     // rint(float(acc) * deq (half-rounded: HALF) * inv), t clamped to cap first unless BOUNDED.
     template <bool HALF, bool BOUNDED>
     static I rescale(I acc, F deq, F inv, F cap) {
@@ -626,6 +628,8 @@ struct V512 {
     static F set1f(float x) { return _mm512_set1_ps(x); }
     static I madd4(I acc, I x, I w) { return _mm512_dpbusd_epi32(acc, x, w); }
     static I madd2(I acc, I x, I w) { return _mm512_dpwssd_epi32(acc, x, w); }
+    static I bxor(I a, I b) { return _mm512_xor_si512(a, b); }
+    static int32_t first(I a) { return _mm_cvtsi128_si32(_mm512_castsi512_si128(a)); }
     template <bool HALF, bool BOUNDED>
     static I rescale(I acc, F deq, F inv, F cap) {
         F y = _mm512_mul_ps(_mm512_cvtepi32_ps(acc), deq);
@@ -1096,44 +1100,51 @@ constexpr int kDotChains = 12;
 // activation operand (the step's latency). AVX2's loops are written in assembly so that the compiler can neither share
 // the products between chains nor spill the accumulators; the VNNI forms are one instruction
 // and go through their intrinsics.
+#if QTP_DOT != 0
+// The VNNI paths' steps, on the MLP's vector width (ymm, or zmm on path 3: 64 and 32 MACs). One
+// instruction that accumulates in place, so each chain is bound by its latency (4-5 cycles
+// here): 12 chains, enough for two such instructions a cycle.
 #if QTP_DOT == 3
-// Path 3's steps, on zmm: KIND 0 vpdpbusd (64 int8 MACs), KIND 1 vpdpwssd (32), the same
-// dependent and independent loops as the VNNI ones below.
-template <int KIND>
-inline Zi zstep(Zi a, Zi x, Zi w) { return KIND == 0 ? _mm512_dpbusd_epi32(a, x, w) : _mm512_dpwssd_epi32(a, x, w); }
+using VMlp = V512;
+#else
+using VMlp = V256;
+#endif
+
+template <class V, int KIND>
+inline int64_t vnni_steps(int64_t iters, bool dependent) {
+    using I = typename V::I;
+    I x = V::set1(0x01020304), w = V::set1(0x05060708);
+    I a0 = V::set1(1);
+    if (dependent) {
+        for (int64_t i = 0; i < iters; ++i) {
+            a0 = KIND == 0 ? V::madd4(a0, a0, w) : V::madd2(a0, a0, w);
+            pin(a0);
+        }
+        return V::first(a0);
+    }
+    // Twelve named accumulators (an array would live on the stack).
+    I a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0, c6 = a0, c7 = a0, c8 = a0, c9 = a0, c10 = a0, c11 = a0;
+    static_assert(kDotChains == 12, "the loop below runs 12 chains");
+    for (int64_t i = 0; i < iters; ++i) {
+#define QTP_STEP(c) c = KIND == 0 ? V::madd4(c, x, w) : V::madd2(c, x, w)
+        QTP_STEP(a0); QTP_STEP(a1); QTP_STEP(a2); QTP_STEP(a3); QTP_STEP(a4); QTP_STEP(a5);
+        QTP_STEP(c6); QTP_STEP(c7); QTP_STEP(c8); QTP_STEP(c9); QTP_STEP(c10); QTP_STEP(c11);
+#undef QTP_STEP
+        asm("" : "+v"(a0), "+v"(a1), "+v"(a2), "+v"(a3), "+v"(a4), "+v"(a5), "+v"(c6), "+v"(c7),
+            "+v"(c8), "+v"(c9), "+v"(c10), "+v"(c11), "+v"(x));
+    }
+    const I s = V::bxor(V::bxor(V::bxor(a0, a1), V::bxor(a2, a3)), V::bxor(V::bxor(a4, a5), V::bxor(c6, c7)));
+    return V::first(V::bxor(s, V::bxor(V::bxor(c8, c9), V::bxor(c10, c11))));
+}
+#endif
 
 template <int KIND>
 inline int64_t dot_steps(int64_t iters, bool dependent) {
-    constexpr auto step = zstep<KIND>;
-    Zi x = _mm512_set1_epi32(0x01020304), w = _mm512_set1_epi32(0x05060708);
-    Zi a0 = _mm512_set1_epi32(1), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0;
-    Zi c6 = a0, c7 = a0, c8 = a0, c9 = a0, c10 = a0, c11 = a0;
-    if (dependent) {
-        for (int64_t i = 0; i < iters; ++i) {
-            a0 = step(a0, a0, w);
-            pin(a0);
-        }
-    } else {
-        static_assert(kDotChains == 12, "the loop below runs 12 chains");
-        for (int64_t i = 0; i < iters; ++i) {
-            a0 = step(a0, x, w); a1 = step(a1, x, w); a2 = step(a2, x, w); a3 = step(a3, x, w);
-            a4 = step(a4, x, w); a5 = step(a5, x, w); c6 = step(c6, x, w); c7 = step(c7, x, w);
-            c8 = step(c8, x, w); c9 = step(c9, x, w); c10 = step(c10, x, w); c11 = step(c11, x, w);
-            asm("" : "+v"(a0), "+v"(a1), "+v"(a2), "+v"(a3), "+v"(a4), "+v"(a5), "+v"(c6), "+v"(c7),
-                "+v"(c8), "+v"(c9), "+v"(c10), "+v"(c11), "+v"(x));
-        }
-    }
-    const Zi s = _mm512_xor_si512(_mm512_xor_si512(_mm512_xor_si512(a0, a1), _mm512_xor_si512(a2, a3)),
-                                  _mm512_xor_si512(_mm512_xor_si512(a4, a5), _mm512_xor_si512(c6, c7)));
-    const Zi t = _mm512_xor_si512(_mm512_xor_si512(c8, c9), _mm512_xor_si512(c10, c11));
-    return _mm_cvtsi128_si32(_mm512_castsi512_si128(_mm512_xor_si512(s, t)));
-}
+#if QTP_DOT != 0
+    return vnni_steps<VMlp, KIND>(iters, dependent);
 #else
-template <int KIND>
-inline int64_t dot_steps(int64_t iters, bool dependent) {
     Vi x = _mm256_set1_epi32(0x01020304), w = _mm256_set1_epi32(0x05060708);
     Vi a0 = _mm256_set1_epi32(1), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0;
-#if QTP_DOT == 0
     const Vi ones = _mm256_set1_epi16(1);
     if (dependent) {
         for (int64_t i = 0; i < iters; ++i) {
@@ -1169,35 +1180,11 @@ inline int64_t dot_steps(int64_t iters, bool dependent) {
                 : [x] "x"(x), [w] "x"(w)
                 : "xmm8", "xmm9", "xmm10", "xmm11", "xmm12", "xmm13");
     }
-#else
-    // One instruction that accumulates in place, so each chain is bound by its latency (5
-    // cycles here): 12 chains, enough for two such instructions a cycle.
-    if (dependent) {
-        for (int64_t i = 0; i < iters; ++i) {
-            a0 = KIND == 0 ? dot4(a0, a0, w) : dot2(a0, a0, w);
-            pin(a0);
-        }
-    } else {
-        // Twelve named accumulators (an array would live on the stack).
-        Vi c6 = a0, c7 = a0, c8 = a0, c9 = a0, c10 = a0, c11 = a0;
-        static_assert(kDotChains == 12, "the loop below runs 12 chains");
-        for (int64_t i = 0; i < iters; ++i) {
-#define QTP_STEP(c) c = KIND == 0 ? dot4(c, x, w) : dot2(c, x, w)
-            QTP_STEP(a0); QTP_STEP(a1); QTP_STEP(a2); QTP_STEP(a3); QTP_STEP(a4); QTP_STEP(a5);
-            QTP_STEP(c6); QTP_STEP(c7); QTP_STEP(c8); QTP_STEP(c9); QTP_STEP(c10); QTP_STEP(c11);
-#undef QTP_STEP
-            asm("" : "+v"(a0), "+v"(a1), "+v"(a2), "+v"(a3), "+v"(a4), "+v"(a5), "+v"(c6), "+v"(c7),
-                "+v"(c8), "+v"(c9), "+v"(c10), "+v"(c11), "+v"(x));
-        }
-        a0 = _mm256_xor_si256(_mm256_xor_si256(_mm256_xor_si256(a0, c6), _mm256_xor_si256(c7, c8)),
-                              _mm256_xor_si256(_mm256_xor_si256(c9, c10), c11));
-    }
-#endif
     const Vi s = _mm256_xor_si256(_mm256_xor_si256(_mm256_xor_si256(a0, a1), _mm256_xor_si256(a2, a3)),
                                   _mm256_xor_si256(a4, a5));
     return _mm256_extract_epi32(s, 0);
-}
 #endif
+}
 
 // A dependent chain of scalar integer adds (one cycle of latency on every x86 core): the clock
 // the other figures run at. iters * 4 additions. Not vpaddd: its latency is two cycles on some
