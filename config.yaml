@@ -97,8 +97,8 @@ train:
                              # 38.71, on tiles 31.43 / 32.82 / 28.14 against 31.99 / 33.77 / 27.78
   plane_init: 0.01           # std of the planes' random initial features (0.1 traps ~10% of layer-1
                              # inputs in clipping; metal, once kept at 0.1: 46.6 there, 48.3 at 0.01)
-  hidden: 32                 # 16 | 32 | 64 (the widths the kernels are built for). 64 on tiles: no
-                             # gain (22.2 at epoch 30 either way)
+  hidden: 32                 # 16 | 32 | 64 (the widths the kernels are built for). fabric and
+                             # tiles use 64 (their entries below)
   output_input_bits: 12      # bits of the output layer's input (8 to 12; every other layer input
                              # is int8; docs/contract.md): the last hidden layer's activations,
                              # 2047 steps instead of 127. 64 validation pairs, all / within /
@@ -351,7 +351,13 @@ materials:
   # default), and with train.seed=1 50.56 / 52.97 / 44.88 against 50.45 / 52.79 / 44.90: within
   # the two seeds' spread, and the default seed's run is what ships.
   fabric:   {generator: fabric,  seed: 12, output_space: sqrt, train: {hidden: 64, output_input_bits: 8}}
-  tiles:    {generator: tiles,   seed: 13, output_space: linear}
+  # tiles: width 64, as fabric. 64 validation pairs, all / within / beyond the ring, worst pair
+  # (make bench MATERIAL=tiles RUN=h64 SET=train.hidden=64, and with train.seed=1;
+  # ring_split_validation; 2-core AMD EPYC with AVX-512, 2026-12-25): width 32 32.93 / 34.22 /
+  # 29.89, worst 20.5 (seed 1: 33.20, worst 15.8); width 64 34.34 / 35.75 / 31.01, worst 23.0
+  # (seed 1: 34.41 / 35.70 / 31.35, worst 23.7). Both seeds gain 1.2-1.4 dB, and the worst pair
+  # (a near-mirror pair, θh 3°) gains most. Its inference costs what fabric's does.
+  tiles:    {generator: tiles,   seed: 13, output_space: linear, train: {hidden: 64}}
   # metal: its dimples are half a texel deep, and on validation pairs the corrected dataset is
   # worse (48.1 against 49.0 dB uncorrected, 60 epochs): it keeps parallax none. Its batches
   # hold the edge pairs at a share of 0.05, with continuous pairs drawn over the whole square
