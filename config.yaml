@@ -97,8 +97,8 @@ train:
                              # 38.71, on tiles 31.43 / 32.82 / 28.14 against 31.99 / 33.77 / 27.78
   plane_init: 0.01           # std of the planes' random initial features (0.1 traps ~10% of layer-1
                              # inputs in clipping; metal, once kept at 0.1: 46.6 there, 48.3 at 0.01)
-  hidden: 32                 # 16 | 32 | 64 (the widths the kernels are built for). fabric and
-                             # tiles use 64 (their entries below)
+  hidden: 32                 # 16 | 32 | 64 (the widths the kernels are built for). fabric,
+                             # tiles and flat use 64 (their entries below)
   output_input_bits: 12      # bits of the output layer's input (8 to 12; every other layer input
                              # is int8; docs/contract.md): the last hidden layer's activations,
                              # 2047 steps instead of 127. 64 validation pairs, all / within /
@@ -372,7 +372,13 @@ materials:
   metal:    {generator: metal,   seed: 14, output_space: sqrt,
              synth: {parallax: none},
              train: {edge_share: 0.05, interp_within_ring: false, qat_start: 0.34}}
-  flat:     {generator: flat,    seed: 15, output_space: sqrt}
+  # flat: width 64. 64 validation pairs, all / within / beyond the ring, worst pair (make bench
+  # MATERIAL=flat RUN=fh64 SET=train.hidden=64, and with train.seed=1; ring_split_validation;
+  # 2-core AMD EPYC with AVX-512, 2026-12-25): width 32 49.67 / 49.52 / 50.02, worst 24.3 (seed
+  # 1: 49.23); width 64 51.48 / 50.82 / 53.02, worst 31.2 (seed 1: 51.01 / 50.68 / 51.80, worst
+  # 29.9). Its fp32 network gains less (52.64 -> 53.36), so the int8 network's gap to it
+  # narrows (3.0 -> 1.9 dB; docs/model.md).
+  flat:     {generator: flat,    seed: 15, output_space: sqrt, train: {hidden: 64}}
 
 profiles:
   smoke:
