@@ -354,9 +354,9 @@ materials:
   # tiles: width 64, as fabric. 64 validation pairs, all / within / beyond the ring, worst pair
   # (make bench MATERIAL=tiles RUN=h64 SET=train.hidden=64, and with train.seed=1;
   # ring_split_validation; 2-core AMD EPYC with AVX-512, 2026-12-25): width 32 32.93 / 34.22 /
-  # 29.89, worst 20.5 (seed 1: 33.20, worst 15.8); width 64 34.34 / 35.75 / 31.01, worst 23.0
-  # (seed 1: 34.41 / 35.70 / 31.35, worst 23.7). Both seeds gain 1.2-1.4 dB, and the worst pair
-  # (a near-mirror pair, θh 3°) gains most. Its inference costs what fabric's does.
+  # 29.89, worst 20.5 (seed 1: 33.31 / 34.58 / 30.30, worst 22.5); width 64 34.34 / 35.75 /
+  # 31.01, worst 23.0 (seed 1: 34.41 / 35.70 / 31.35, worst 23.7). Both seeds gain 1.1-1.4 dB.
+  # Its inference costs what fabric's does.
   tiles:    {generator: tiles,   seed: 13, output_space: linear, train: {hidden: 64}}
   # metal: its dimples are half a texel deep, and on validation pairs the corrected dataset is
   # worse (48.1 against 49.0 dB uncorrected, 60 epochs): it keeps parallax none. Its batches
@@ -375,9 +375,9 @@ materials:
   # flat: width 64. 64 validation pairs, all / within / beyond the ring, worst pair (make bench
   # MATERIAL=flat RUN=fh64 SET=train.hidden=64, and with train.seed=1; ring_split_validation;
   # 2-core AMD EPYC with AVX-512, 2026-12-25): width 32 49.67 / 49.52 / 50.02, worst 24.3 (seed
-  # 1: 49.23); width 64 51.48 / 50.82 / 53.02, worst 31.2 (seed 1: 51.01 / 50.68 / 51.80, worst
-  # 29.9). Its fp32 network gains less (52.64 -> 53.36), so the int8 network's gap to it
-  # narrows (3.0 -> 1.9 dB; docs/model.md).
+  # 1: 49.91 / 50.08 / 49.50, worst 23.3); width 64 51.48 / 50.82 / 53.02, worst 31.2 (seed 1:
+  # 51.01 / 50.68 / 51.80, worst 29.9). Its fp32 network gains less (52.64 -> 53.36), so the
+  # int8 network's gap to it narrows (3.0 -> 1.9 dB; docs/model.md).
   flat:     {generator: flat,    seed: 15, output_space: sqrt, train: {hidden: 64}}
 
 profiles:
