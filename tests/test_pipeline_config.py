@@ -64,9 +64,10 @@ def test_bad_values_name_the_key(overrides, key):
 
 def test_material_train_keys(tmp_path):
     p = _write(tmp_path, "")
-    flat = "flat:     {generator: flat,    seed: 15, output_space: sqrt}"
-    assert flat in p.read_text()
-    text = p.read_text().replace(flat, flat[:-1] + ", train: {plane_init: 0.5}}")
+    # flat's entry already holds a train table: the key goes in beside its keys
+    flat = next(ln for ln in p.read_text().splitlines() if ln.strip().startswith("flat:"))
+    assert "train: {" in flat and "plane_init" not in flat
+    text = p.read_text().replace(flat, flat.replace("train: {", "train: {plane_init: 0.5, "))
     p.write_text(text)
     assert load_config("smoke", "flat", (), p).train.plane_init == 0.5
     assert load_config("smoke", "flat", ["train.plane_init=0.2"], p).train.plane_init == 0.2
