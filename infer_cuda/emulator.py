@@ -73,8 +73,13 @@ class _QtpModel(ctypes.Structure):
 
 # QtpModel.flags bit 0: every table value is finite with |v| <= 2^100, so an interpolated
 # feature cannot be non-finite and the SIMD path skips that check (qtp_simd.h quant_row).
+# Bit 1: every table a feature is interpolated from (the planes, and with synthesis U's inverse
+# look-up tables) times layer 1's input scale stays within 2^30 in magnitude, so f * inv_s
+# rounds to an int32 and the VNNI paths clamp the integers instead of the floats.
 FLAG_FINITE_TABLES = 1
+FLAG_FEATURES_BOUNDED = 2
 _FINITE_BOUND = np.float32(2.0 ** 100)
+_FEATURE_BOUND = 2.0 ** 30
 
 
 def _simd_layout(plane: np.ndarray, wrap: bool) -> tuple[np.ndarray, int]:
@@ -95,6 +100,13 @@ def _simd_layout(plane: np.ndarray, wrap: bool) -> tuple[np.ndarray, int]:
 
 def _finite_bounded(*arrays) -> bool:
     return all(bool(np.all(np.abs(a) <= _FINITE_BOUND)) for a in arrays)   # NaN compares False
+
+
+def _features_bounded(inv_s: float, *arrays) -> bool:
+    """Whether every feature interpolated from `arrays` (a bilinear or linear blend: within
+    their largest magnitude, up to rounding) times inv_s is below 2^30 in magnitude."""
+    top = max(float(np.max(np.abs(a))) if a.size else 0.0 for a in arrays)
+    return bool(np.isfinite(top)) and top * abs(float(inv_s)) * (1 + 2.0 ** -20) < _FEATURE_BOUND
 
 
 _LIB = None
@@ -200,6 +212,7 @@ class Emulator:
             m.hidden = model.layer_sizes[1]
             m.out_qmax = ref.qmax_of(ref.output_input_bits(model))
             tables = list(planes)
+            feature_tables = list(planes)
             if self.synthesis is not None:
                 syn = self.synthesis
                 g8, g8_origin = _simd_layout(syn.plane_g, wrap=True)
@@ -210,10 +223,13 @@ class Emulator:
                 m.synth_g, m.synth_lut, m.synth_off, _, m.synth_lut1 = (a.ctypes.data for a in self._synth)
                 m.synth_g8 = g8_origin
                 tables += [syn.plane_g, syn.lut]
+                feature_tables.append(syn.lut)
                 m.synth_lut_size = syn.lut.shape[1]
                 m.synth_mask = syn.offsets.shape[0] - 1
                 m.synth_tile_scale = float(syn.tile_scale)
             m.flags = FLAG_FINITE_TABLES if _finite_bounded(*tables) else 0
+            if m.flags and _features_bounded(m.inv_s_in[0], *feature_tables):
+                m.flags |= FLAG_FEATURES_BOUNDED
             self._cmodel = m
 
     @property

@@ -63,7 +63,9 @@ struct QtpModel {
     const float* plane8[3];
     const float* synth_g8;
     // Bit 0: every plane (and synthesis table) value is finite with |v| <= 2^100, so no
-    // interpolated feature can be non-finite (qtp_simd.h skips that check).
+    // interpolated feature can be non-finite (qtp_simd.h skips that check). Bit 1: every
+    // feature times inv_s_in[0] is below 2^30 in magnitude (the VNNI paths clamp it as an
+    // integer, qtp_simd.h quant_row). The fast specialization needs both.
     int32_t flags;
     // The SIMD path's inverse look-up tables, each row padded with its last entry again
     // ([8][synth_lut_size + 1]), so that the two entries a lerp reads are adjacent.
@@ -657,7 +659,7 @@ int run(const QtpModel* m, const Inputs& in, int64_t n, int half, float* rgb, in
         return used;
     }
     const RangeFn fn = simd_range_fn(used, m->hidden, half, m->out_space,
-                                     (m->flags & 1) != 0 && requant_bounded(*m, half));
+                                     (m->flags & 3) == 3 && requant_bounded(*m, half));
     if (fn == nullptr) return -2;
     const FastModel F{m, in.lift, P.w1, {P.wl[0], P.wl[1], P.wl[2], P.wl[3]}, P.b1, P.w4p};
     const BatchIn bin{in.uv, in.h2, in.d2, in.wo, in.wi, in.features};

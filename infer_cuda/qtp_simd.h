@@ -15,12 +15,13 @@
 // Layout. Samples sit in lanes: a block is two groups of 8 samples, and every weight broadcast
 // serves both groups (two independent accumulators per output, four outputs at a time, so eight
 // accumulator chains hide the multiply latency).
-// - Layer 1 reads 12 vectors per group, lane s holding two int16 features of sample s: pair k is
-//   features (2k, 2k+1) of [H(8), U(8), D(8)]. The planes are fetched one sample at a time (8
-//   channels in a ymm: float4 of layer 0 | float4 of layer 1), quantized there, and 8 samples'
-//   rows are turned into the 4 pair vectors of that plane by vpackssdw and three shuffle stages.
-//   AVX2 runs layer 1 on those pairs (vpmaddwd); the VNNI paths turn them into 6 words of
-//   unsigned bytes q + 128 and run vpdpbusd from a corrected accumulator (pairs_to_quads).
+// - Layer 1 on AVX2 reads 12 vectors per group, lane s holding two int16 features of sample s:
+//   pair k is features (2k, 2k+1) of [H(8), U(8), D(8)]. The planes are fetched one sample at a
+//   time (8 channels in a ymm: float4 of layer 0 | float4 of layer 1), quantized there, and 8
+//   samples' rows are turned into the 4 pair vectors of that plane by vpackssdw and three
+//   shuffle stages (pairs_of_rows); AVX2 runs layer 1 on those pairs (vpmaddwd). The VNNI paths
+//   pack the rows on to bytes instead, two words a plane of unsigned bytes q + 128 (6 a group,
+//   words_of_rows), and run vpdpbusd from a corrected accumulator.
 // - Hidden layers read H/4 words per group, lane s holding 4 uint8 activations of sample s (the
 //   dp4a word of outputs 4j..4j+3). Requantization works on four outputs at once: float, scale,
 //   round (MXCSR round-to-nearest-even, set by the caller), vpackssdw + vpackuswb (the unsigned
@@ -351,10 +352,16 @@ inline Vf bilerp(const Plane8& P, const Taps& c, int j) {
 
 // One row of 8 features: non-finite -> 0 (FINITE: the model's tables are known finite and
 // bounded, so every interpolated feature is finite and the check is skipped), then
-// q = clamp(rint(f * inv), -127, 127) as int32.
+// q = clamp(rint(f * inv), -127, 127) as int32. On the VNNI paths with FINITE the clamp is left
+// to words_of_rows, after the packs: FINITE there also means that the loader bounded every
+// feature, |f * inv| < 2^30 (QtpModel.flags bit 1), so rint(t) fits an int32, and rint is
+// monotone, so clamping the integer is clamping t.
 template <bool FINITE>
 inline Vi quant_row(Vf f, Vf inv) {
     if (!FINITE) f = _mm256_and_ps(f, finite_mask(f));
+#if QTP_DOT != 0
+    if (FINITE) return _mm256_cvtps_epi32(_mm256_mul_ps(f, inv));
+#endif
     const Vf t = _mm256_min_ps(_mm256_max_ps(_mm256_mul_ps(f, inv), _mm256_set1_ps(-127.0f)), _mm256_set1_ps(127.0f));
     return _mm256_cvtps_epi32(t);
 }
@@ -374,14 +381,49 @@ inline void pairs_of_rows(const Vi P[4], Vi keep, Vi* X) {
     X[3] = _mm256_and_si256(_mm256_permute2x128_si256(b, d, 0x31), keep);
 }
 
-// The rows of a tiled or clamped plane at 8 samples (their taps computed) -> its 4 pair vectors.
+#if QTP_DOT != 0
+// The VNNI paths' layer 1 reads unsigned bytes: vpdpbusd multiplies unsigned by signed bytes
+// and sums the four products into int32 without an intermediate saturation, so the signed
+// features q in [-127, 127] go in as u = q + 128 in [1, 255] and each accumulator starts at
+// -128 * sum_k w_k: sum_k u_k w_k - 128 sum_k w_k = sum_k q_k w_k, exactly (|each sum| < 2^31).
+// Half the instructions of int16 pairs (vpdpwssd: two products each). AVX2 has no such form:
+// vpmaddubsw saturates its pair sums at int16, which 2 * 255 * 127 passes.
+// Rows packed two by two (as pairs_of_rows takes them) -> the plane's 2 words (lane s:
+// features 4j..4j+3 of sample s as q + 128), lanes masked by keep to q = 0. The int16 rows are
+// packed again to int8 with signed saturation (monotone) and clamped to -127 (the saturation
+// is the clamp to 127), then q + 128 is q ^ 0x80 on a byte.
+inline void words_of_rows(const Vi P[4], Vi keep, Vi* W) {
+    // packs: [s0 c0-3, s1 c0-3, s2 c0-3, s3 c0-3 | s0 c4-7, ..., s3 c4-7] (a dword a sample),
+    // samples 0-3 from P[0], P[1] and 4-7 from P[2], P[3].
+    const Vi lo = _mm256_set1_epi8(-127), bias = _mm256_set1_epi8(static_cast<char>(0x80));
+    const Vi a = _mm256_max_epi8(_mm256_packs_epi16(P[0], P[1]), lo);
+    const Vi b = _mm256_max_epi8(_mm256_packs_epi16(P[2], P[3]), lo);
+    W[0] = _mm256_xor_si256(_mm256_and_si256(_mm256_permute2x128_si256(a, b, 0x20), keep), bias);
+    W[1] = _mm256_xor_si256(_mm256_and_si256(_mm256_permute2x128_si256(a, b, 0x31), keep), bias);
+}
+// Layer 1's input vectors a plane gives a group of 8 samples: 2 words (VNNI) or 4 int16 pairs.
+constexpr int kPlaneVecs = 2;
+#else
+constexpr int kPlaneVecs = 4;
+#endif
+
+// Rows packed two by two -> the plane's kPlaneVecs input vectors, lanes masked by keep.
+inline void plane_vecs_of_rows(const Vi P[4], Vi keep, Vi* X) {
+#if QTP_DOT != 0
+    words_of_rows(P, keep, X);
+#else
+    pairs_of_rows(P, keep, X);
+#endif
+}
+
+// The rows of a tiled or clamped plane at 8 samples (their taps computed) -> its input vectors.
 template <bool FINITE>
 inline void plane_pairs(const Plane8& plane, const Taps& c, Vf valid, Vf inv, Vi* X) {
     Vi P[4];
     for (int m = 0; m < 4; ++m)
         P[m] = _mm256_packs_epi32(quant_row<FINITE>(bilerp(plane, c, 2 * m), inv),
                                   quant_row<FINITE>(bilerp(plane, c, 2 * m + 1), inv));
-    pairs_of_rows(P, _mm256_castps_si256(valid), X);
+    plane_vecs_of_rows(P, _mm256_castps_si256(valid), X);
 }
 
 // Rows already given as floats (the mlp entry point): features f + 24 s + 8 p of sample s.
@@ -390,7 +432,7 @@ inline void feature_pairs(const float* f, int p, Vf inv, Vi* X) {
     for (int m = 0; m < 4; ++m)
         P[m] = _mm256_packs_epi32(quant_row<false>(_mm256_loadu_ps(f + (2 * m) * kIn + 8 * p), inv),
                                   quant_row<false>(_mm256_loadu_ps(f + (2 * m + 1) * kIn + 8 * p), inv));
-    pairs_of_rows(P, _mm256_set1_epi32(-1), X);
+    plane_vecs_of_rows(P, _mm256_set1_epi32(-1), X);
 }
 
 // ---------------------------------------------------------------- synthesized U (synth_fetch8)
@@ -516,7 +558,7 @@ inline void synth_pairs(const QtpModel& m, const SynthSetup& S, Vf inv_q, Vi* X)
         rows[j & 1] = quant_row<FINITE>(f, inv_q);
         if (j & 1) P[j >> 1] = _mm256_packs_epi32(rows[0], rows[1]);
     }
-    pairs_of_rows(P, _mm256_castps_si256(S.valid), X);
+    plane_vecs_of_rows(P, _mm256_castps_si256(S.valid), X);
 }
 
 // ---------------------------------------------------------------- the int8 MLP
@@ -804,7 +846,7 @@ void fetch16(const FastModel& F, const BlockIn& in, Vi (*x1)[16]) {
     const Vf inv0 = _mm256_set1_ps(m.inv_s_in[0]);
     if (in.features) {
         for (int grp = 0; grp < 2; ++grp)
-            for (int p = 0; p < 3; ++p) feature_pairs(in.features + 8 * grp * kIn, p, inv0, x1[grp] + 4 * p);
+            for (int p = 0; p < 3; ++p) feature_pairs(in.features + 8 * grp * kIn, p, inv0, x1[grp] + kPlaneVecs * p);
     } else {
         // Every plane's taps for both groups first, then the fetches: the loads of six
         // independent (plane, group) fetches are in flight together instead of one after the
@@ -829,39 +871,17 @@ void fetch16(const FastModel& F, const BlockIn& in, Vi (*x1)[16]) {
             Vi* X = x1[grp];
             plane_pairs<FINITE>(plane8(m.plane8[1], m.cols[1]), t[grp][0], valid[grp][0], inv0, X);
             if (synth) {
-                for (int k = 0; k < 4; ++k) X[4 + k] = _mm256_load_si256(in.upairs + 4 * grp + k);
+                for (int k = 0; k < kPlaneVecs; ++k) X[kPlaneVecs + k] = _mm256_load_si256(in.upairs + 4 * grp + k);
             } else {
-                plane_pairs<FINITE>(plane8(m.plane8[0], m.cols[0]), t[grp][1], valid[grp][1], inv0, X + 4);
+                plane_pairs<FINITE>(plane8(m.plane8[0], m.cols[0]), t[grp][1], valid[grp][1], inv0, X + kPlaneVecs);
             }
-            plane_pairs<FINITE>(plane8(m.plane8[2], m.cols[2]), t[grp][2], valid[grp][2], inv0, X + 8);
+            plane_pairs<FINITE>(plane8(m.plane8[2], m.cols[2]), t[grp][2], valid[grp][2], inv0, X + 2 * kPlaneVecs);
         }
     }
 }
 
-#if QTP_DOT != 0
-// VNNI's layer 1 on unsigned bytes. vpdpbusd multiplies unsigned by signed bytes and sums the
-// four products into int32 without an intermediate saturation, so the signed features q in
-// [-127, 127] go in as u = q + 128 in [1, 255] and each accumulator starts at -128 * sum_k w_k:
-// sum_k u_k w_k - 128 sum_k w_k = sum_k q_k w_k, exactly (|each sum| < 2^31). Half the
-// instructions of the int16 pairs (vpdpwssd: two products each). AVX2 has no such form:
-// vpmaddubsw saturates its pair sums at int16, which 2 * 255 * 127 passes.
-// The 12 pair vectors of a group (lane s: features 2k, 2k+1 of sample s as int16) -> its 6
-// words (lane s: features 4j..4j+3 of sample s as unsigned bytes), in place.
-inline void pairs_to_quads(Vi* X) {
-    const Vi off = _mm256_set1_epi16(128);
-    // packus per 128-bit lane: samples 0-3 of pair 2j (2 bytes each), then of pair 2j + 1; the
-    // shuffle interleaves them into one dword per sample.
-    const Vi t = _mm256_setr_epi8(0, 1, 8, 9, 2, 3, 10, 11, 4, 5, 12, 13, 6, 7, 14, 15,
-                                  0, 1, 8, 9, 2, 3, 10, 11, 4, 5, 12, 13, 6, 7, 14, 15);
-    for (int j = 0; j < kIn / 4; ++j) {
-        const Vi b = _mm256_packus_epi16(_mm256_add_epi16(X[2 * j], off), _mm256_add_epi16(X[2 * j + 1], off));
-        X[j] = _mm256_shuffle_epi8(b, t);
-    }
-}
-#endif
-
-// The MLP of G groups (layer 1's inputs x1[grp], as pair vectors; VNNI turns them into words
-// in place) -> RGB of their 8 G samples.
+// The MLP of G groups (layer 1's inputs x1[grp]: 12 pair vectors, or on VNNI 6 words) -> RGB of
+// their 8 G samples.
 template <int H, bool HALF, int OUT_SPACE, bool BOUNDED, int G>
 void mlp_step(const FastModel& F, Vi (*x1)[16], float* rgb) {
     const QtpModel& m = *F.m;
@@ -869,7 +889,6 @@ void mlp_step(const FastModel& F, Vi (*x1)[16], float* rgb) {
 #if QTP_DOT == 0
     layer<V256, H, kIn / 2, true, HALF, BOUNDED, G>(F.w1, x1, ya, m.deq[0], m.inv_s_in[1]);
 #else
-    for (int grp = 0; grp < G; ++grp) pairs_to_quads(x1[grp]);
     layer<V256, H, kIn / 4, false, HALF, BOUNDED, G>(F.wl[0], x1, ya, m.deq[0], m.inv_s_in[1], F.b1);
 #endif
     layer<V256, H, H / 4, false, HALF, BOUNDED, G>(F.wl[1], ya, yb, m.deq[1], m.inv_s_in[2]);
@@ -895,7 +914,6 @@ template <int H, bool HALF, int OUT_SPACE, bool BOUNDED, int G>
 void mlp_step512(const FastModel& F, Vi (*x1)[16], float* rgb) {
     const QtpModel& m = *F.m;
     alignas(64) Zi z1[G][16], ya[G][16], yb[G][16];
-    for (int grp = 0; grp < 2 * G; ++grp) pairs_to_quads(x1[grp]);
     for (int grp = 0; grp < G; ++grp)
         for (int w = 0; w < kIn / 4; ++w)
             z1[grp][w] = _mm512_inserti64x4(_mm512_castsi256_si512(x1[2 * grp][w]), x1[2 * grp + 1][w], 1);

@@ -190,6 +190,27 @@ def test_requantization_past_int32_takes_the_checked_path(small_export, dq):
         assert _differ(want, got) == 0, (isa, dq)
 
 
+@pytest.mark.parametrize("synthesis", [None, True])
+def test_features_past_int32_take_the_checked_path(small_export, synthesis):
+    """Finite tables whose features times layer 1's input scale reach past 2^30 (there rint
+    could pass int32, and the VNNI paths' clamp of the packed integers would be wrong): the
+    loader's feature bound is off, the fast specialization is not taken, and the bytes equal
+    the reference's, with tiled and with synthesized U. Most features saturate at +-127."""
+    model = load_export(small_export)
+    inv = model.inv_s_in.copy()
+    inv[0] = np.float32(1e30)
+    model = dataclasses.replace(model, inv_s_in=inv)
+    uv, wo, wi = _inputs(20_000, 6)
+    want = emu.Emulator(model, impl="numpy", synthesis=synthesis).evaluate(uv, wo, wi)
+    assert np.isfinite(want).all()
+    for isa in emu.supported_isas():
+        em = emu.Emulator(model, impl="compiled", isa=isa, synthesis=synthesis)
+        assert em._cmodel.flags == emu.FLAG_FINITE_TABLES
+        assert _differ(want, em.evaluate(uv, wo, wi)) == 0, (isa, synthesis)
+    tame = emu.load(small_export, synthesis=synthesis)._cmodel.flags
+    assert tame == emu.FLAG_FINITE_TABLES | emu.FLAG_FEATURES_BOUNDED
+
+
 def test_callers_rounding_mode_does_not_change_bytes(small_export):
     """The contract needs round-to-nearest-even: a caller that set another rounding mode (here
     upward, through the C library) gets the same bytes; its mode is restored afterwards."""
