@@ -119,12 +119,16 @@ def fast_path(export: Path, n: int, warmup: int, repeats: int, seed: int = 0, th
             em = emu.load(ex, threads=t)
             bits = ref_output_input_bits(em.model)
             peak = roofline.peak(m, width, t, bits) if t in (1, m["threads"]) else None
+            mul_peak = roofline.multiply_pipe_peak(m, width, t, bits, True, em.model.lift != "orthographic",
+                                                   em.model.output_space) if peak else None
             calls = {name: (lambda f=f: em.evaluate(*f, out=out)) for name, f in frames.items()}
             timed_ = interleaved(list(calls.values()), warmup, repeats)
             for (name, _), e in zip(calls.items(), timed_):
                 rate(e, k)
                 e["roofline_samples_per_s"] = peak
                 e["fraction_of_roofline"] = e["samples_per_s"] / peak if peak else None
+                e["multiply_pipe_bound_samples_per_s"] = mul_peak
+                e["fraction_of_multiply_pipe_bound"] = e["samples_per_s"] / mul_peak if mul_peak else None
                 rows.append({"width": width, "threads": t, "frame": name, "output_input_bits": bits, **e})
                 log.info(f"fast path: width {width}, {t} thread(s), {name} frame: {e['samples_per_s'] / 1e6:.1f} M "
                          f"samples/s from directions, {100 * (e['fraction_of_roofline'] or 0):.0f}% of the roofline "
@@ -460,7 +464,9 @@ def markdown(res: dict) -> str:
              "M samples/s (median)": r["samples_per_s"] / 1e6,
              "spread ms": tables.spread([x * 1e3 for x in r["repeat_s"]]),
              "roofline M samples/s": (r["roofline_samples_per_s"] or math.nan) / 1e6,
-             "fraction of roofline": r["fraction_of_roofline"] if r["fraction_of_roofline"] is not None else math.nan}
+             "fraction of roofline": r["fraction_of_roofline"] if r["fraction_of_roofline"] is not None else math.nan,
+             "multiply-pipe bound M samples/s": (r.get("multiply_pipe_bound_samples_per_s") or math.nan) / 1e6,
+             "fraction of it": r.get("fraction_of_multiply_pipe_bound") or math.nan}
             for r in fp["evaluate"]])))
         ic = (fp.get("isa_comparison") or {}).get("rows")
         if ic:
@@ -474,6 +480,14 @@ def markdown(res: dict) -> str:
             {"frame": name, "from directions / from network inputs": v["evaluate_over_network_inputs"],
              "synthesized U / tiled U": v.get("synthesized_over_tiled", math.nan)}
             for name, v in fp["ratios"].items()])))
+        mx = rl.get("mixed")
+        if mx:
+            sections_extra.append(("The roofline's steps with fp32 multiplies beside them (bench/roofline.py)",
+                                   pd.DataFrame([{
+                "fp32 multiplies per int8 steps": f"{mx['muls_per_steps'][0]} per {mx['muls_per_steps'][1]}",
+                "threads": t, "G steps per s per thread": mx[f"steps_per_s_{t}"] / 1e9,
+                "one multiply in steps' time": mx[f"fp32_mul_in_steps_{t}"]}
+                for t in sorted({1, rl["threads"]})])))
     tf = res.get("traced_frame")
     if tf:
         sections_extra.append((f"Traced render, {tf['pixels'][0]}x{tf['pixels'][1]} (neural_render, compiled tracer)",
@@ -487,7 +501,9 @@ def markdown(res: dict) -> str:
              f"Load average before: {', '.join(f'{x:.2f}' for x in res['load_average_before'])}.",
              "Roofline: the samples per second the int8 network would reach if its dot-product instructions ran "
              "at the rate this machine's micro-benchmark measured and nothing else cost anything "
-             "(docs/benchmarks.md); a fraction is a measured rate over it. The scene frame is a tiled plane "
+             "(docs/benchmarks.md); a fraction is a measured rate over it. The multiply-pipe bound counts the "
+             "kernel's fp32 multiplies too, at their measured cost beside the steps (AVX-512 paths). The scene "
+             "frame is a tiled plane "
              "under a perspective camera (coherent uv, one light), the random frame uniform inputs.",
              "GPU: " + (gpu.get("note") or ("ran" if "error" not in gpu else gpu["error"]))]
     for g, o in ops.items():

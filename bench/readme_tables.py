@@ -44,7 +44,8 @@ SWEEP_COLUMNS = ("point", "overrides", "test PSNR (dB)", "against base (dB)", "F
                  "ms per 10⁶ samples (fastest–slowest)", "time against base", "size",
                  "training (s)")
 FAST_COLUMNS = ("width", "threads", "frame", "M samples/s", "spread (ms per frame)",
-                "roofline (M samples/s)", "fraction of the roofline")
+                "roofline (M samples/s)", "fraction of the roofline", "multiply-pipe bound (M samples/s)",
+                "fraction of it")
 
 
 def _f(x, digits: int = 2) -> str:
@@ -164,6 +165,15 @@ def inference_block(doc: dict, src: str = "build/benchmarks/infer.json",
                     [[roofline.instruction_label(k, rl.get("lanes", 8)), _g(e["independent_per_s_1"] / 1e9),
                       _g(e[f"independent_per_s_{t2}"] / 1e9), _g(e["cycles_per_op_independent_1"]),
                       _g(e["latency_cycles"]), counted(k)] for k, e in rl["instructions"].items()])
+    mx = rl.get("mixed")
+    if mx:
+        nm, ns = mx["muls_per_steps"]
+        lines += ["", f"With {nm} fp32 multiplies issued beside each {ns} int8 steps, one multiply costs "
+                  f"{_g(mx['fp32_mul_in_steps_1'])} steps' time on 1 thread and "
+                  f"{_g(mx[f'fp32_mul_in_steps_{t2}'])} on {t2} (about 1: they share the two pipes; the "
+                  "multiply-pipe bound below counts the kernel's own fp32 multiplies as well as its products, "
+                  f"{_g(roofline.fp32_muls_per_sample(32, rl['isa'], True, False))} a width-32 sample from "
+                  "directions with the orthographic lift, `bench/roofline.py`)."]
     lines += ["", "`evaluate(uv, wo, wi)` from directions against the roofline of its width "
               "(random frame: uniform inputs; scene frame: a tiled plane under a perspective "
               "camera, one light):", ""]
@@ -172,10 +182,14 @@ def inference_block(doc: dict, src: str = "build/benchmarks/infer.json",
         sp = [x * 1e3 for x in r.get("repeat_s", [])]
         roof = r.get("roofline_samples_per_s")
         frac = r.get("fraction_of_roofline")
+        mroof = r.get("multiply_pipe_bound_samples_per_s")
+        mfrac = r.get("fraction_of_multiply_pipe_bound")
         rows.append([str(r["width"]), str(r["threads"]), r["frame"], _g(r["samples_per_s"] / 1e6),
                      f"{_g(min(sp))}–{_g(max(sp))}" if sp else "—",
                      _g(roof / 1e6) if roof else "—",
-                     f"{frac * 100:.0f}%" if isinstance(frac, (int, float)) else "—"])
+                     f"{frac * 100:.0f}%" if isinstance(frac, (int, float)) else "—",
+                     _g(mroof / 1e6) if mroof else "—",
+                     f"{mfrac * 100:.0f}%" if isinstance(mfrac, (int, float)) else "—"])
     lines += _table(FAST_COLUMNS, rows)
     ic = (fp.get("isa_comparison") or {}).get("rows")
     if ic:

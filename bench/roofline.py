@@ -17,10 +17,16 @@ a step 64 multiply-adds, a pair 32.
 
 On AVX2 a sample of a 24-H-H-H-3 network issues 1.5 H pair operations (layer 1: H outputs x 12
 int16 pairs, per 8 lanes) and H²/16 + 3H/32 steps; with VNNI layer 1 runs on unsigned bytes
-(qtp_simd.h's pairs_to_quads), 0.75 H steps and no pairs. The roofline per thread is
+(qtp_simd.h's words_of_rows), 0.75 H steps and no pairs. The roofline per thread is
 1 / (pairs / pair rate + steps / step rate), and on T threads T times that at the per-thread
 rates measured with T threads running. A figure's fraction of it is its samples per second over
 the roofline's.
+
+On the AVX-512 paths a third loop ("mixed") issues 8 fp32 multiplies beside each 12 steps. On a
+core whose multiplies share the dot product's pipes (AMD Zen 5) a multiply then costs about a
+step's time, and the kernel's own fp32 multiplies (the bilinear lerps, the quantization of the
+features, the requantization's two scalings, the direction mapping: fp32_muls_per_sample)
+compete with its products: multiply_pipe_peak is the bound that counts them too.
 """
 from __future__ import annotations
 
@@ -29,7 +35,9 @@ import os
 
 from infer_cuda import emulator as emu
 
-KINDS = {"step": 0, "pair": 1, "clock": 2}
+KINDS = {"step": 0, "pair": 1, "clock": 2, "step_with_fp32_mul": 3}
+# The mix of kind 3: fp32 multiplies beside each 12 steps (qtp_simd.h vnni_steps_with_mul).
+MIX_MULS, MIX_STEPS = 8, 12
 # Samples a vector of each ISA's MLP (every other SIMD path: 8, ymm).
 LANES = {"avx512_vnni_zmm": 16}
 
@@ -88,6 +96,9 @@ def measure(isa: str = "auto", iters: int = 20_000_000, repeats: int = 5, thread
         out["instructions"][name] = e
     clock = _rate(lib, code, KINDS["clock"], True, iters // 4, 1, repeats)
     out["clock_hz"] = clock
+    s = ctypes.c_double(0.0)
+    if lib.qtp_dot_bench(code, KINDS["step_with_fp32_mul"], 0, 1000, 1, ctypes.byref(s)) >= 0:
+        out["mixed"] = _mixed(lib, code, iters // chains, threads, repeats, out["instructions"]["step"])
     for name, e in out["instructions"].items():
         e["cycles_per_op_independent_1"] = clock / e["independent_per_s_1"]
         e["latency_cycles"] = clock / e["dependent_per_s_1"]
@@ -96,6 +107,56 @@ def measure(isa: str = "auto", iters: int = 20_000_000, repeats: int = 5, thread
                    f"lanes: a step is {4 * n} int8 multiply-adds, a pair {2 * n}; clock_hz from a dependent chain "
                    f"of scalar adds")
     return out
+
+
+def _mixed(lib, code: int, iters: int, threads: int, repeats: int, step: dict) -> dict:
+    """The steps' rate with MIX_MULS fp32 multiplies issued beside each MIX_STEPS of them, and
+    what one multiply then costs: its seconds (the mixed loop's time less the steps' alone, per
+    multiply) and that in steps' time. About 1 where the multiplies issue on the dot product's
+    pipes (AMD Zen 5), about 0 where they have pipes of their own."""
+    e = {"muls_per_steps": [MIX_MULS, MIX_STEPS]}
+    for t in sorted({1, threads}):
+        rate = _rate(lib, code, KINDS["step_with_fp32_mul"], False, iters, t, repeats)
+        alone = step[f"independent_per_s_{t}"]
+        mul_s = max(0.0, (1 / rate - 1 / alone) * MIX_STEPS / MIX_MULS)
+        e[f"steps_per_s_{t}"] = rate
+        e[f"fp32_mul_s_{t}"] = mul_s
+        e[f"fp32_mul_in_steps_{t}"] = mul_s * alone
+    return e
+
+
+def fp32_muls_per_sample(hidden: int, isa: str, from_directions: bool = True, lift: bool = True,
+                         output_space: str = "linear") -> float:
+    """The fp32 multiply instructions one sample issues in the compiled path (qtp_simd.h, tiled
+    U), counted from the code: per plane 6 in bilerp and 1 in quant_row (a ymm a sample), and
+    2 per 8 samples in taps_v; 2 per requantized value (requant4: y = a * deq, t = y * inv) and 1
+    per output (relu_deq) on the MLP's vectors (lanes(isa) samples); sqrt's decode 3 and
+    log1p's 30 per 8 samples; from directions, dirs_lanes' 56 (60 with the equal-area lift) per
+    vector of lanes(isa) samples: normalize 3 x 6, the half-vector frame 10, to_square 2 x (14,
+    16 lifted)."""
+    n = lanes(isa)
+    muls = 3 * (6 + 1) + 3 * 2 / 8
+    muls += (3 * hidden * 2 + 3) / n
+    muls += {"linear": 0.0, "sqrt": 3 / 8, "log1p": 30 / 8}.get(output_space, 0.0)
+    if from_directions:
+        muls += (60 if lift else 56) / n
+    return muls
+
+
+def multiply_pipe_peak(m: dict, hidden: int, threads: int = 1, out_bits: int = 8, from_directions: bool = True,
+                       lift: bool = True, output_space: str = "linear") -> float | None:
+    """A second bound, for cores whose fp32 multiplies issue on the dot product's pipes: the
+    samples per second if the roofline's instructions and the kernel's fp32 multiplies
+    (fp32_muls_per_sample) ran at the rates of the mixed micro-benchmark and nothing else cost
+    anything. None where the mix was not measured (AVX2, AVX-VNNI)."""
+    mx = m.get("mixed")
+    key = "1" if threads == 1 else str(m["threads"])
+    if not mx or f"fp32_mul_s_{key}" not in mx:
+        return None
+    base = threads / peak(m, hidden, threads, out_bits)
+    per_sample_s = base + fp32_muls_per_sample(hidden, m["isa"], from_directions, lift, output_space) \
+        * mx[f"fp32_mul_s_{key}"]
+    return threads / per_sample_s
 
 
 def ops_per_sample(hidden: int, isa: str = "avx2", out_bits: int = 8) -> dict:

@@ -746,13 +746,16 @@ int qtp_dir_inputs(const float* wo, const float* wi, int64_t n, int lift, float*
 
 // The roofline's micro-benchmark (qtp_simd.h dot_bench) on `nthreads` threads at once, each
 // running `iters` rounds of dot step `kind` (0: the hidden layers' int8 step, 1: layer 1's
-// int16 step, 2: a dependent vpaddd chain, 4 * iters additions, that measures the clock) with
-// the ISA's instructions, as one dependent chain (dependent = 1: iters steps) or
-// qtp_dot_chains(isa) independent ones (that many times iters steps). Writes the wall seconds of the slowest thread;
-// returns the ISA used, -1 if unsupported or scalar.
+// int16 step, 2: a dependent chain of scalar adds, 4 * iters additions, that measures the clock;
+// 3, AVX-512 paths only: kind 0's independent chains with 8 independent fp32 multiplies beside
+// each 12 steps, 23 live vectors, which 16 registers would spill) with the ISA's instructions,
+// as one dependent chain (dependent = 1: iters steps) or qtp_dot_chains(isa) independent ones
+// (that many times iters steps). Writes the wall seconds of the slowest thread; returns the ISA
+// used, -1 if unsupported or scalar, -2 for kind 3 on a path with 16 vector registers.
 int qtp_dot_bench(int isa, int kind, int dependent, int64_t iters, int nthreads, double* seconds) {
     const int used = resolve_isa(isa);
     if (used < 0 || used == kScalar) return -1;
+    if (kind == 3 && used != kVnni && used != kVnni512) return -2;
 #ifdef QTP_X86
     if (nthreads < 1) nthreads = 1;
     std::vector<double> secs(static_cast<size_t>(nthreads), 0.0);

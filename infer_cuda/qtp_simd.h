@@ -628,6 +628,7 @@ struct V256 {
     static I set1(int32_t x) { return _mm256_set1_epi32(x); }
     static I zero() { return _mm256_setzero_si256(); }
     static F set1f(float x) { return _mm256_set1_ps(x); }
+    static F mulf(F a, F b) { return _mm256_mul_ps(a, b); }
     static I madd4(I acc, I x, I w) { return dot4(acc, x, w); }
     static I madd2(I acc, I x, I w) { return dot2(acc, x, w); }
     static I bxor(I a, I b) { return _mm256_xor_si256(a, b); }
@@ -668,6 +669,7 @@ struct V512 {
     static I set1(int32_t x) { return _mm512_set1_epi32(x); }
     static I zero() { return _mm512_setzero_si512(); }
     static F set1f(float x) { return _mm512_set1_ps(x); }
+    static F mulf(F a, F b) { return _mm512_mul_ps(a, b); }
     static I madd4(I acc, I x, I w) { return _mm512_dpbusd_epi32(acc, x, w); }
     static I madd2(I acc, I x, I w) { return _mm512_dpwssd_epi32(acc, x, w); }
     static I bxor(I a, I b) { return _mm512_xor_si512(a, b); }
@@ -1128,6 +1130,39 @@ using VMlp = V512;
 using VMlp = V256;
 #endif
 
+// KIND 3: the throughput loop of KIND 0 with 8 independent fp32 multiplies beside each 12
+// steps (on the same vector width: the requantization's and the lerps' multiplies), so that
+// its rate against KIND 0's says whether the two share their pipes (on AMD Zen 5 they do:
+// vpdpbusd and vmulps issue on the same two). Steps done: 12 an iteration, as KIND 0. The
+// AVX-512 paths only (qtp_dot_bench): 23 live vectors.
+template <class V>
+inline int64_t vnni_steps_with_mul(int64_t iters) {
+    using I = typename V::I;
+    using F = typename V::F;
+    I x = V::set1(0x01020304), w = V::set1(0x05060708);
+    I a0 = V::set1(1), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0, c6 = a0, c7 = a0, c8 = a0, c9 = a0, c10 = a0,
+      c11 = a0;
+    const F m = V::set1f(1.0000001f);
+    F f0 = V::set1f(1.0f), f1 = f0, f2 = f0, f3 = f0, f4 = f0, f5 = f0, f6 = f0, f7 = f0;
+    for (int64_t i = 0; i < iters; ++i) {
+#define QTP_STEP(c) c = V::madd4(c, x, w)
+#define QTP_MUL(f) f = V::mulf(f, m)
+        QTP_STEP(a0); QTP_MUL(f0); QTP_STEP(a1); QTP_STEP(a2); QTP_MUL(f1); QTP_STEP(a3);
+        QTP_STEP(a4); QTP_MUL(f2); QTP_STEP(a5); QTP_MUL(f3); QTP_STEP(c6); QTP_STEP(c7); QTP_MUL(f4);
+        QTP_STEP(c8); QTP_STEP(c9); QTP_MUL(f5); QTP_STEP(c10); QTP_MUL(f6); QTP_STEP(c11); QTP_MUL(f7);
+#undef QTP_MUL
+#undef QTP_STEP
+        asm("" : "+v"(a0), "+v"(a1), "+v"(a2), "+v"(a3), "+v"(a4), "+v"(a5), "+v"(c6), "+v"(c7),
+            "+v"(c8), "+v"(c9), "+v"(c10), "+v"(c11), "+v"(x));
+        asm("" : "+v"(f0), "+v"(f1), "+v"(f2), "+v"(f3), "+v"(f4), "+v"(f5), "+v"(f6), "+v"(f7));
+    }
+    const I s = V::bxor(V::bxor(V::bxor(a0, a1), V::bxor(a2, a3)), V::bxor(V::bxor(a4, a5), V::bxor(c6, c7)));
+    const F p = V::mulf(V::mulf(V::mulf(f0, f1), V::mulf(f2, f3)), V::mulf(V::mulf(f4, f5), V::mulf(f6, f7)));
+    int32_t bits;
+    std::memcpy(&bits, &p, sizeof(bits));
+    return V::first(V::bxor(s, V::bxor(V::bxor(c8, c9), V::bxor(c10, c11)))) ^ bits;
+}
+
 template <class V, int KIND>
 inline int64_t vnni_steps(int64_t iters, bool dependent) {
     using I = typename V::I;
@@ -1159,7 +1194,8 @@ inline int64_t vnni_steps(int64_t iters, bool dependent) {
 template <int KIND>
 inline int64_t dot_steps(int64_t iters, bool dependent) {
 #if QTP_DOT != 0
-    return vnni_steps<VMlp, KIND>(iters, dependent);
+    if (KIND == 3) return vnni_steps_with_mul<VMlp>(iters);
+    return vnni_steps<VMlp, KIND == 3 ? 0 : KIND>(iters, dependent);
 #else
     Vi x = _mm256_set1_epi32(0x01020304), w = _mm256_set1_epi32(0x05060708);
     Vi a0 = _mm256_set1_epi32(1), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0;
@@ -1216,8 +1252,11 @@ inline int64_t add_chain(int64_t iters) {
     return static_cast<int64_t>(a);
 }
 
-// Steps done: iters (dependent) or kDotChains * iters; kind 2: the clock's add chain (4 * iters).
+// Steps done: iters (dependent) or kDotChains * iters; kind 2: the clock's add chain (4 * iters);
+// kind 3 (VNNI paths only): kind 0's independent loop with 8 fp32 multiplies beside each 12
+// steps (12 * iters steps).
 inline int64_t dot_bench(int kind, bool dependent, int64_t iters) {
     if (kind == 2) return add_chain(iters);
+    if (kind == 3) return dot_steps<3>(iters, false);
     return kind == 0 ? dot_steps<0>(iters, dependent) : dot_steps<1>(iters, dependent);
 }

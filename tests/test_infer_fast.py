@@ -293,6 +293,32 @@ def test_dot_micro_benchmark_runs():
     for kind in ("step", "pair"):
         e = r["instructions"][kind]
         assert e["independent_per_s_1"] > e["dependent_per_s_1"] > 0
+    # The mix of steps and fp32 multiplies runs where the path has 32 vector registers.
+    assert ("mixed" in r) == (r["isa"] in ("avx512_vnni", "avx512_vnni_zmm"))
+    if "mixed" in r:
+        mx = r["mixed"]
+        assert mx["muls_per_steps"] == [8, 12] and mx["steps_per_s_1"] > 0 and mx["fp32_mul_s_1"] >= 0
+
+
+def test_multiply_pipe_bound_counts_the_kernels_multiplies():
+    """The second bound: the roofline's time a sample plus its fp32 multiplies at the mixed
+    loop's cost each. A width-32 zmm sample from directions (orthographic lift, linear output)
+    issues 21 + 0.75 multiplies in the fetches, (3 * 32 * 2 + 3) / 16 in the MLP and 56 / 16 in
+    the direction mapping; with a multiply costing a step's time the bound is the roofline of
+    that many more steps, and with a free multiply it is the roofline."""
+    from bench import roofline
+    muls = roofline.fp32_muls_per_sample(32, "avx512_vnni_zmm", True, False, "linear")
+    assert muls == 21 + 0.75 + (3 * 32 * 2 + 3) / 16 + 56 / 16
+    assert roofline.fp32_muls_per_sample(32, "avx512_vnni_zmm", False) == muls - 56 / 16
+    step = 1e9
+    m = {"isa": "avx512_vnni_zmm", "threads": 2,
+         "instructions": {k: {"independent_per_s_1": step, "independent_per_s_2": step} for k in ("step", "pair")},
+         "mixed": {"fp32_mul_s_1": 1 / step, "fp32_mul_s_2": 0.0}}
+    steps = roofline.ops_per_sample(32, "avx512_vnni_zmm", 8)["step"]
+    assert roofline.peak(m, 32, 1) == pytest.approx(step / steps)
+    assert roofline.multiply_pipe_peak(m, 32, 1, 8, True, False) == pytest.approx(step / (steps + muls))
+    assert roofline.multiply_pipe_peak(m, 32, 2, 8, True, False) == pytest.approx(roofline.peak(m, 32, 2))
+    assert roofline.multiply_pipe_peak({**m, "mixed": None}, 32, 1) is None
 
 
 @pytest.mark.parametrize("bits", [8, 12])
