@@ -368,10 +368,18 @@ materials:
   # 0.15 within the ring only (the other materials' setting) 60.72 / 59.10 / 64.57, 22.6.
   # Its first third of the epochs trains the float network (train.qat_start 0.34: validation
   # 64.62 -> 65.43, and 62.67 -> 65.86 at train.seed=1; the fp32 network of the same budget
-  # gives 66.05): the one material where both seeds gained.
+  # gives 66.05): the one material where both seeds gained. Width 64, 64 validation pairs, all /
+  # within / beyond the ring, worst pair (make bench MATERIAL=metal RUN=mh64
+  # SET=train.hidden=64, and with train.seed=1; ring_split_validation; 2-core AMD EPYC with
+  # AVX-512, 2026-12-25): width 32 65.83 / 64.86 / 68.11, worst 21.3 (seed 1: 65.23 / 63.50 /
+  # 69.34, worst 23.4); width 64 66.20 / 64.85 / 69.39, worst 23.2 (seed 1: 65.42 / 64.04 /
+  # 68.68, worst 21.7). Both seeds gain a little (0.37 and 0.19 dB, inside the 0.6 between the
+  # seeds), and the int8 network's gap to the fp32 network of its width narrows: 0.84 -> 0.34
+  # dB on the validation pairs (fp32 66.67 at width 32, 66.54 at 64; python -m train
+  # --set train.quant=none). Its inference costs what fabric's does.
   metal:    {generator: metal,   seed: 14, output_space: sqrt,
              synth: {parallax: none},
-             train: {edge_share: 0.05, interp_within_ring: false, qat_start: 0.34}}
+             train: {edge_share: 0.05, interp_within_ring: false, qat_start: 0.34, hidden: 64}}
   # flat: width 64. 64 validation pairs, all / within / beyond the ring, worst pair (make bench
   # MATERIAL=flat RUN=fh64 SET=train.hidden=64, and with train.seed=1; ring_split_validation;
   # 2-core AMD EPYC with AVX-512, 2026-12-25): width 32 49.67 / 49.52 / 50.02, worst 24.3 (seed
