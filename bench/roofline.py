@@ -131,13 +131,13 @@ def fp32_muls_per_sample(hidden: int, isa: str, from_directions: bool = True, li
     U), counted from the code: per plane 6 in bilerp and 1 in quant_row (a ymm a sample), and
     2 per 8 samples in taps_v; 2 per requantized value (requant4: y = a * deq, t = y * inv) and 1
     per output (relu_deq) on the MLP's vectors (lanes(isa) samples); sqrt's decode 3 and
-    log1p's 30 per 8 samples; from directions, dirs_lanes' 56 (60 with the equal-area lift) per
+    log1p's 33 (expm1_v: 11 a channel) per 8 samples; from directions, dirs_lanes' 56 (60 with the equal-area lift) per
     vector of lanes(isa) samples: normalize 3 x 6, the half-vector frame 10, to_square 2 x (14,
     16 lifted)."""
     n = lanes(isa)
     muls = 3 * (6 + 1) + 3 * 2 / 8
     muls += (3 * hidden * 2 + 3) / n
-    muls += {"linear": 0.0, "sqrt": 3 / 8, "log1p": 30 / 8}.get(output_space, 0.0)
+    muls += {"linear": 0.0, "sqrt": 3 / 8, "log1p": 33 / 8}.get(output_space, 0.0)
     if from_directions:
         muls += (60 if lift else 56) / n
     return muls

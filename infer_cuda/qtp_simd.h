@@ -1194,8 +1194,7 @@ inline int64_t vnni_steps(int64_t iters, bool dependent) {
 template <int KIND>
 inline int64_t dot_steps(int64_t iters, bool dependent) {
 #if QTP_DOT != 0
-    if (KIND == 3) return vnni_steps_with_mul<VMlp>(iters);
-    return vnni_steps<VMlp, KIND == 3 ? 0 : KIND>(iters, dependent);
+    return vnni_steps<VMlp, KIND>(iters, dependent);
 #else
     Vi x = _mm256_set1_epi32(0x01020304), w = _mm256_set1_epi32(0x05060708);
     Vi a0 = _mm256_set1_epi32(1), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0;
@@ -1253,10 +1252,12 @@ inline int64_t add_chain(int64_t iters) {
 }
 
 // Steps done: iters (dependent) or kDotChains * iters; kind 2: the clock's add chain (4 * iters);
-// kind 3 (VNNI paths only): kind 0's independent loop with 8 fp32 multiplies beside each 12
-// steps (12 * iters steps).
+// kind 3 (AVX-512 paths only, qtp_dot_bench refuses the others): kind 0's independent loop
+// with 8 fp32 multiplies beside each 12 steps (12 * iters steps).
 inline int64_t dot_bench(int kind, bool dependent, int64_t iters) {
     if (kind == 2) return add_chain(iters);
-    if (kind == 3) return dot_steps<3>(iters, false);
+#if QTP_DOT != 0
+    if (kind == 3) return vnni_steps_with_mul<VMlp>(iters);
+#endif
     return kind == 0 ? dot_steps<0>(iters, dependent) : dot_steps<1>(iters, dependent);
 }
