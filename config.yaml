@@ -340,7 +340,15 @@ materials:
   # leather trains its float network for the first third of the epochs (train.qat_start 0.34;
   # validation 44.25 -> 44.56, and 43.88 -> 44.37 at train.seed=1; its fp32 network 45.05:
   # make train RUN=fp32v SET='train.quant=none train.eval_pairs=64', log.csv's last val_psnr).
-  leather:  {generator: leather, seed: 11, output_space: linear, train: {qat_start: 0.34}}
+  # leather: width 64, as the others (2-core AMD EPYC with AVX-512, 2026-12-25). 64 validation
+  # pairs, all / within / beyond the ring, worst pair (make bench MATERIAL=leather RUN=lh64
+  # SET=train.hidden=64, and with train.seed=1, ring_split_validation): 44.51 / 47.16 / 38.24,
+  # 19.2 -> 46.05 / 48.76 / 39.63, 19.6; at seed 1 44.34 / 47.26 / 37.41, 18.5 -> 46.77 /
+  # 49.56 / 40.18, 20.7. Its fp32 network gains less (python -m train --build-dir
+  # build/acc_l64 --set train.quant=none --set train.hidden=64, then the 64 pairs: 45.07 ->
+  # 47.05), so the int8 network's gap to it widens, 0.56 -> 1.00 dB. The cost is inference
+  # time (the widths side by side: make sweep MATERIAL=leather); width 32 is the paper's.
+  leather:  {generator: leather, seed: 11, output_space: linear, train: {qat_start: 0.34, hidden: 64}}
   # fabric: width 64 on 64 validation pairs (all / within / beyond the ring; make bench
   # RUN=h64 SET=train.hidden=64, ring_split_validation): 49.30 / 53.89 / 38.41 against 47.68 /
   # 51.47 / 38.71 at width 32. Its weave interpolates almost perfectly between grid directions
