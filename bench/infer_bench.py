@@ -23,6 +23,7 @@ import numpy as np
 
 from bench import roofline
 from bench.results import commit, jsonable, machine, output_json, sized, versions
+from bench.readme_tables import ratio_sets
 from bench.timing import interleaved
 from infer_cuda import emulator as emu
 from bench import onnx_peer
@@ -83,6 +84,31 @@ def scene_frame(w: int, h: int, tiles: float = 8.0, light=(-0.35, 0.5, 0.6)):
     uv = (p[:, :2] * tiles / 2.0).astype(np.float32)
     wi = np.broadcast_to(np.asarray(light, np.float64) / np.linalg.norm(light), d.shape)
     return uv, np.ascontiguousarray(-d, np.float32), np.ascontiguousarray(wi, np.float32)
+
+
+def _ratios(em, export: Path, frames: dict, out: np.ndarray, warmup: int, repeats: int) -> dict:
+    """Per frame: evaluate from directions against infer from the same network inputs, and
+    with synthesis on against tiled (exports with synthesis tables), interleaved."""
+    syn = {}
+    width = em.model.layer_sizes[1]
+    for name, (uv, wo, wi) in frames.items():
+        h2, d2 = em.network_inputs(wo, wi)
+        fns = [lambda: em.evaluate(uv, wo, wi, out=out), lambda: em.infer(uv, h2, d2, out=out)]
+        ratios = {}
+        if em.model.synthesis is not None:
+            es = emu.load(export, synthesis=True)
+            fns.append(lambda: es.evaluate(uv, wo, wi, out=out))
+        t_ = [rate(e, len(uv)) for e in interleaved(fns, warmup, repeats)]
+        ratios["evaluate_over_network_inputs"] = t_[0]["median_s"] / t_[1]["median_s"]
+        if len(t_) > 2:
+            ratios["synthesized_over_tiled"] = t_[2]["median_s"] / t_[0]["median_s"]
+            ratios["synthesized"] = t_[2]
+        ratios["evaluate"], ratios["network_inputs"] = t_[0], t_[1]
+        syn[name] = ratios
+        log.info(f"fast path: width {width}, {name} frame: from directions "
+                 f"{ratios['evaluate_over_network_inputs']:.2f}x the time from network inputs"
+                 + (f", synthesized U {ratios['synthesized_over_tiled']:.2f}x tiled" if "synthesized_over_tiled" in ratios else ""))
+    return syn
 
 
 def fast_path(export: Path, n: int, warmup: int, repeats: int, seed: int = 0, threads=(1, 2)) -> dict:
@@ -151,28 +177,16 @@ def fast_path(export: Path, n: int, warmup: int, repeats: int, seed: int = 0, th
                      fraction_of_roofline=e["samples_per_s"] / peak if peak else None)
             comp.append(e)
     res["isa_comparison"] = {"rows": comp, "rooflines": {i: roofs[i] for i in isas}}
-    # From directions against from network inputs, and synthesized U against tiled, at all threads.
-    em = base
-    syn = {}
-    for name, (uv, wo, wi) in frames.items():
-        h2, d2 = em.network_inputs(wo, wi)
-        fns = [lambda: em.evaluate(uv, wo, wi, out=out), lambda: em.infer(uv, h2, d2, out=out)]
-        ratios = {}
-        if em.model.synthesis is not None:
-            es = emu.load(export, synthesis=True)
-            fns.append(lambda: es.evaluate(uv, wo, wi, out=out))
-        t_ = [rate(e, k) for e in interleaved(fns, warmup, repeats)]
-        ratios["evaluate_over_network_inputs"] = t_[0]["median_s"] / t_[1]["median_s"]
-        if len(t_) > 2:
-            ratios["synthesized_over_tiled"] = t_[2]["median_s"] / t_[0]["median_s"]
-            ratios["synthesized"] = t_[2]
-        ratios["evaluate"], ratios["network_inputs"] = t_[0], t_[1]
-        syn[name] = ratios
-        log.info(f"fast path: {name} frame: from directions {ratios['evaluate_over_network_inputs']:.2f}x the time "
-                 f"from network inputs" + (f", synthesized U {ratios['synthesized_over_tiled']:.2f}x tiled"
-                                            if "synthesized_over_tiled" in ratios else ""))
+    # From directions against from network inputs, and synthesized U against tiled, at all threads:
+    # at the shipped width and, where that is not 32 (the paper's network), at 32 too, since
+    # the per-sample cost of the directions and of the synthesis is the same at every width and
+    # a wider network's longer MLP lowers both ratios.
+    syn = _ratios(base, export, frames, out, warmup, repeats)
+    if hidden != 32:
+        res["ratios_width32"] = _ratios(emu.load(exports[32]), exports[32], frames, out, warmup, repeats)
     res["ratios"] = syn
-    res["threads"] = em.threads
+    res["ratios_width"] = hidden
+    res["threads"] = base.threads
     # What the output layer's input bits cost: the same random export of the shipped width at 8
     # and at 12 bits, interleaved, from directions on the random frame, all threads.
     uv, wo, wi = frames["random"]
@@ -477,9 +491,9 @@ def markdown(res: dict) -> str:
                  "roofline M samples/s": (r["roofline_samples_per_s"] or math.nan) / 1e6,
                  "fraction of roofline": r["fraction_of_roofline"] or math.nan} for r in ic])))
         sections_extra.append(("Ratios of wall time (all threads, interleaved)", pd.DataFrame([
-            {"frame": name, "from directions / from network inputs": v["evaluate_over_network_inputs"],
+            {"width": w, "frame": name, "from directions / from network inputs": v["evaluate_over_network_inputs"],
              "synthesized U / tiled U": v.get("synthesized_over_tiled", math.nan)}
-            for name, v in fp["ratios"].items()])))
+            for w, rs in ratio_sets(fp) for name, v in rs.items()])))
         mx = rl.get("mixed")
         if mx:
             sections_extra.append(("The roofline's steps with fp32 multiplies beside them (bench/roofline.py)",

@@ -48,6 +48,14 @@ FAST_COLUMNS = ("width", "threads", "frame", "M samples/s", "spread (ms per fram
                 "fraction of it")
 
 
+def ratio_sets(fp: dict) -> list:
+    """[(width, {frame: ratios})]: the shipped width's, then width 32's where it was measured apart."""
+    sets = [(fp.get("ratios_width"), fp.get("ratios") or {})]
+    if fp.get("ratios_width32"):
+        sets.append((32, fp["ratios_width32"]))
+    return sets
+
+
 def _f(x, digits: int = 2) -> str:
     if not isinstance(x, (int, float)) or isinstance(x, bool) or not math.isfinite(x):
         return "—"
@@ -200,15 +208,19 @@ def inference_block(doc: dict, src: str = "build/benchmarks/infer.json",
                           _g(r["roofline_samples_per_s"] / 1e6) if r.get("roofline_samples_per_s") else "—",
                           f"{r['fraction_of_roofline'] * 100:.0f}%" if r.get("fraction_of_roofline") else "—"]
                          for r in ic])
-    ratios = fp.get("ratios") or {}
     figures = []
-    for frame, v in ratios.items():
-        figures.append([f"time from directions / from network inputs, {frame} frame",
-                        _g(v.get("evaluate_over_network_inputs"), 3) + "×"])
-    for frame, v in ratios.items():
-        if "synthesized_over_tiled" in v:
-            figures.append([f"time of synthesized U / tiled U, from directions, {frame} frame",
-                            _g(v["synthesized_over_tiled"], 3) + "×"])
+    sets = ratio_sets(fp)
+    for w, ratios in sets:
+        at = f", width {w}" if w else ""
+        for frame, v in ratios.items():
+            figures.append([f"time from directions / from network inputs, {frame} frame{at}",
+                            _g(v.get("evaluate_over_network_inputs"), 3) + "×"])
+    for w, ratios in sets:
+        at = f", width {w}" if w else ""
+        for frame, v in ratios.items():
+            if "synthesized_over_tiled" in v:
+                figures.append([f"time of synthesized U / tiled U, from directions, {frame} frame{at}",
+                                _g(v["synthesized_over_tiled"], 3) + "×"])
     oc = fp.get("output_input_bits_cost")
     if oc:
         figures.append([f"time of a 12-bit output-layer input / int8, width {oc['width']}, from directions",

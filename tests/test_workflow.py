@@ -184,6 +184,13 @@ def test_make_benchmarks_on_smoke(smoke_build):
         if r["fraction_of_roofline"] is not None:
             assert f"{r['fraction_of_roofline'] * 100:.0f}%" in block
     assert "from directions / from network inputs" in block and "synthesized U / tiled U" in block
+    # The ratios at the shipped width, and at the paper's width 32 where the export is another.
+    fp = infer["fast_path"]
+    shipped = emu.load(smoke_build / "smoke" / "leather" / "export").model.layer_sizes[1]
+    assert fp["ratios_width"] == shipped and set(fp["ratios"]) == {"random", "scene"}
+    if shipped != 32:
+        assert set(fp["ratios_width32"]) == {"random", "scene"}
+        assert "random frame, width 32 |" in block and f"random frame, width {shipped} |" in block
     # Every SIMD path this CPU has, on both frames, against the roofline of its own instructions.
     ic = infer["fast_path"]["isa_comparison"]
     simd = [i for i in emu.supported_isas() if i != "scalar"]
