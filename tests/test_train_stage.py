@@ -92,7 +92,8 @@ def test_smoke_training_loss_falls_and_export_loads(smoke):
     assert all(float(r["val_psnr"]) > 5 for r in rows)
     assert int(rows[-1]["samples"]) == 2 * 65536
     ex = load(root / "export")
-    assert ex.layer_sizes == (24, 32, 32, 32, 3)
+    h = load_config(material="leather", profile="smoke").train.hidden   # materials.leather's width
+    assert ex.layer_sizes == (24, h, h, h, 3) and h in (16, 32, 64)
     assert ex.plane_u.shape == (8, 16, 16) and ex.plane_h.shape == (8, 8, 8)
     assert ex.output_space == "linear" and ex.lift == "orthographic"
     # up to date: a second run is skipped
