@@ -293,7 +293,8 @@ sweep:
     small:
       base: []
       hidden16: [train.hidden=16]
-      hidden64: [train.hidden=64]
+      hidden32: [train.hidden=32]  # the paper's width; a point equal to the material's own
+      hidden64: [train.hidden=64]  # settings links the base run's outputs instead of training
       hd50: [train.hd_resolution=50]
       hd100: [train.hd_resolution=100]
       u_half: [train.u_resolution=64]
@@ -302,6 +303,7 @@ sweep:
     large:
       base: []
       hidden16: [train.hidden=16]
+      hidden32: [train.hidden=32]
       hidden64: [train.hidden=64]
       hd50: [train.hd_resolution=50]
       hd100: [train.hd_resolution=100]
