@@ -350,7 +350,13 @@ materials:
   # build/acc_l64 --set train.quant=none --set train.hidden=64, then the 64 pairs: 45.07 ->
   # 47.05), so the int8 network's gap to it widens, 0.56 -> 1.00 dB. The cost is inference
   # time (the widths side by side: make sweep MATERIAL=leather); width 32 is the paper's.
-  leather:  {generator: leather, seed: 11, output_space: linear, train: {qat_start: 0.34, hidden: 64}}
+  # At width 64, one weight scale per output row (train.weight_scale=row, the default's
+  # comment has the measurement at width 32): RUN=lh64wr SET=train.weight_scale=row, and with
+  # train.seed=1 against the two runs above: 46.05 / 48.76 / 39.63 -> 46.48 / 49.21 / 40.03,
+  # seed 1 46.77 / 49.56 / 40.18 -> 46.92 / 49.77 / 40.18; the fp32 network has no weight
+  # scales, so the gap to it narrows with them. Flat at width 64 lost with them (RUN=fwr,
+  # 51.48 -> 50.55) and keeps one scale a layer.
+  leather:  {generator: leather, seed: 11, output_space: linear, train: {qat_start: 0.34, hidden: 64, weight_scale: row}}
   # fabric: width 64 on 64 validation pairs (all / within / beyond the ring; make bench
   # RUN=h64 SET=train.hidden=64, ring_split_validation): 49.30 / 53.89 / 38.41 against 47.68 /
   # 51.47 / 38.71 at width 32. Its weave interpolates almost perfectly between grid directions
