@@ -354,8 +354,8 @@ materials:
   # comment has the measurement at width 32): RUN=lh64wr SET=train.weight_scale=row, and with
   # train.seed=1 against the two runs above: 46.05 / 48.76 / 39.63 -> 46.48 / 49.21 / 40.03,
   # seed 1 46.77 / 49.56 / 40.18 -> 46.92 / 49.77 / 40.18; the fp32 network has no weight
-  # scales, so the gap to it narrows with them. Flat at width 64 lost with them (RUN=fwr,
-  # 51.48 -> 50.55) and keeps one scale a layer.
+  # scales, so the gap to it narrows with them. Flat and fabric at width 64 lost with them
+  # (RUN=fwr, 51.48 -> 50.55; RUN=fabwr, 51.61 -> 51.07) and keep one scale a layer.
   leather:  {generator: leather, seed: 11, output_space: linear, train: {qat_start: 0.34, hidden: 64, weight_scale: row}}
   # fabric: width 64 on 64 validation pairs (all / within / beyond the ring; make bench
   # RUN=h64 SET=train.hidden=64, ring_split_validation): 49.30 / 53.89 / 38.41 against 47.68 /
