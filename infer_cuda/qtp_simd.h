@@ -366,9 +366,10 @@ inline Vi quant_row(Vf f, Vf inv) {
     return _mm256_cvtps_epi32(t);
 }
 
-// Rows packed two by two (P[m] = packs(row 2m, row 2m+1): dwords are int16 channel pairs of one
-// sample) -> the plane's 4 pair vectors, lanes = samples 0..7, masked by keep (lanes whose
-// coordinates were not finite get zero features).
+#if QTP_DOT == 0
+// AVX2's layer 1 reads int16 pairs. Rows packed two by two (P[m] = packs(row 2m, row 2m+1):
+// dwords are int16 channel pairs of one sample) -> the plane's 4 pair vectors, lanes = samples
+// 0..7, masked by keep (lanes whose coordinates were not finite get zero features).
 inline void pairs_of_rows(const Vi P[4], Vi keep, Vi* X) {
     // P[m] = [2m:k0 2m:k1 2m+1:k0 2m+1:k1 | 2m:k2 2m:k3 2m+1:k2 2m+1:k3], k = channel pair.
     const Vi l01 = _mm256_unpacklo_epi32(P[0], P[1]), h01 = _mm256_unpackhi_epi32(P[0], P[1]);
@@ -380,15 +381,16 @@ inline void pairs_of_rows(const Vi P[4], Vi keep, Vi* X) {
     X[2] = _mm256_and_si256(_mm256_permute2x128_si256(a, c, 0x31), keep);
     X[3] = _mm256_and_si256(_mm256_permute2x128_si256(b, d, 0x31), keep);
 }
-
-#if QTP_DOT != 0
+// Layer 1's input vectors a plane gives a group of 8 samples: 4 int16 pairs.
+constexpr int kPlaneVecs = 4;
+#else
 // The VNNI paths' layer 1 reads unsigned bytes: vpdpbusd multiplies unsigned by signed bytes
 // and sums the four products into int32 without an intermediate saturation, so the signed
 // features q in [-127, 127] go in as u = q + 128 in [1, 255] and each accumulator starts at
 // -128 * sum_k w_k: sum_k u_k w_k - 128 sum_k w_k = sum_k q_k w_k, exactly (|each sum| < 2^31).
 // Half the instructions of int16 pairs (vpdpwssd: two products each). AVX2 has no such form:
 // vpmaddubsw saturates its pair sums at int16, which 2 * 255 * 127 passes.
-// Rows packed two by two (as pairs_of_rows takes them) -> the plane's 2 words (lane s:
+// Rows packed two by two (P[m] = packs(row 2m, row 2m+1)) -> the plane's 2 words (lane s:
 // features 4j..4j+3 of sample s as q + 128), lanes masked by keep to q = 0. The int16 rows are
 // packed again to int8 with signed saturation (monotone) and clamped to -127 (the saturation
 // is the clamp to 127), then q + 128 is q ^ 0x80 on a byte.
@@ -401,10 +403,8 @@ inline void words_of_rows(const Vi P[4], Vi keep, Vi* W) {
     W[0] = _mm256_xor_si256(_mm256_and_si256(_mm256_permute2x128_si256(a, b, 0x20), keep), bias);
     W[1] = _mm256_xor_si256(_mm256_and_si256(_mm256_permute2x128_si256(a, b, 0x31), keep), bias);
 }
-// Layer 1's input vectors a plane gives a group of 8 samples: 2 words (VNNI) or 4 int16 pairs.
+// Layer 1's input vectors a plane gives a group of 8 samples: 2 words.
 constexpr int kPlaneVecs = 2;
-#else
-constexpr int kPlaneVecs = 4;
 #endif
 
 // Rows packed two by two -> the plane's kPlaneVecs input vectors, lanes masked by keep.
