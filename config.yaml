@@ -346,9 +346,10 @@ materials:
   # pairs, all / within / beyond the ring, worst pair (make bench MATERIAL=leather RUN=lh64
   # SET=train.hidden=64, and with train.seed=1, ring_split_validation): 44.51 / 47.16 / 38.24,
   # 19.2 -> 46.05 / 48.76 / 39.63, 19.6; at seed 1 44.34 / 47.26 / 37.41, 18.5 -> 46.77 /
-  # 49.56 / 40.18, 20.7. Its fp32 network gains less (python -m train --build-dir
-  # build/acc_l64 --set train.quant=none --set train.hidden=64, then the 64 pairs: 45.07 ->
-  # 47.05), so the int8 network's gap to it widens, 0.56 -> 1.00 dB. The cost is inference
+  # 49.56 / 40.18, 20.7. Its fp32 network gains less (make train
+  # MATERIAL=leather RUN=fp32v64 SET='train.quant=none train.eval_pairs=64', log.csv's last
+  # val_psnr: 45.05 at width 32, RUN=fp32v above, -> 47.05), so the int8 network's gap to it
+  # widens, 0.54 -> 1.00 dB. The cost is inference
   # time (the widths side by side: make sweep MATERIAL=leather); width 32 is the paper's.
   # At width 64, one weight scale per output row (train.weight_scale=row, the default's
   # comment has the measurement at width 32): RUN=lh64wr SET=train.weight_scale=row, and with
