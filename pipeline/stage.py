@@ -242,13 +242,22 @@ def _staging(out: Path, what: str) -> Path:
     return out.parent / f"{TMP_PREFIX}{out.name}.{what}"
 
 
+def _remove(path: Path) -> None:
+    """Delete a stage's folder of outputs; one that is a link (a folder shared from elsewhere)
+    loses the link only, and what it points to stays."""
+    if path.is_symlink():
+        path.unlink()
+    else:
+        shutil.rmtree(path)
+
+
 def _recover(out: Path, log) -> None:
     """Undo what a kill during a forced run left: a half-done staging folder is dropped, and
     previous outputs caught between the two renames of the swap are put back."""
     old, staging = _staging(out, "old"), _staging(out, "force")
     if old.is_dir():
         if out.is_dir():
-            shutil.rmtree(old)
+            _remove(old)
         else:
             old.rename(out)
             log.info(f"{out}: restored the previous outputs (a forced run was interrupted)")
@@ -263,8 +272,8 @@ def _swap_in(staging: Path, out: Path) -> None:
     if out.exists():
         out.rename(old)
     staging.rename(out)
-    if old.exists():
-        shutil.rmtree(old)
+    if old.exists() or old.is_symlink():
+        _remove(old)
 
 
 def is_up_to_date(stage: Stage, ctx: StageContext) -> bool:

@@ -133,6 +133,23 @@ def test_swap_interrupted_between_renames_is_undone(tmp_path):
     assert sorted(p.name for p in root.iterdir() if p.name != ".lock") == ["demo", "demo_runs.txt"]
 
 
+def test_outputs_linked_from_elsewhere_are_replaced_not_deleted(tmp_path):
+    """A stage's folder that is a link to outputs kept elsewhere (a dataset shared between
+    runs): a forced run swaps its new outputs in for the link, and the folder it pointed to
+    keeps every file."""
+    root = tmp_path / "smoke" / "leather"
+    demo(tmp_path)
+    shared = tmp_path / "shared"
+    (root / "demo").rename(shared)
+    (root / "demo").symlink_to(shared, target_is_directory=True)
+    kept = {p.name: p.read_bytes() for p in shared.iterdir()}
+    demo(tmp_path, "--force")
+    assert (root / "demo").is_dir() and not (root / "demo").is_symlink()
+    assert (root / "demo" / "run_number.txt").read_text() == "2"
+    assert {p.name: p.read_bytes() for p in shared.iterdir()} == kept
+    assert not [p.name for p in root.iterdir() if p.name.startswith(".tmp-")]
+
+
 def test_named_runs_keep_apart(tmp_path):
     """Two named runs with different settings, and the default run, leave each other's outputs
     untouched byte for byte; each named run records its overrides."""
