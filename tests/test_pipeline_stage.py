@@ -4,6 +4,7 @@ leaves no stamp and runs again, a forced run killed mid-way leaves the previous 
 runs keep apart."""
 import errno
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -147,6 +148,12 @@ def test_outputs_linked_from_elsewhere_are_replaced_not_deleted(tmp_path):
     assert (root / "demo").is_dir() and not (root / "demo").is_symlink()
     assert (root / "demo" / "run_number.txt").read_text() == "2"
     assert {p.name: p.read_bytes() for p in shared.iterdir()} == kept
+    assert not [p.name for p in root.iterdir() if p.name.startswith(".tmp-")]
+    # a link whose folder has gone is replaced the same way
+    shutil.rmtree(root / "demo")
+    (root / "demo").symlink_to(tmp_path / "gone", target_is_directory=True)
+    demo(tmp_path, "--force")
+    assert (root / "demo").is_dir() and not (root / "demo").is_symlink()
     assert not [p.name for p in root.iterdir() if p.name.startswith(".tmp-")]
 
 
