@@ -269,10 +269,10 @@ def _swap_in(staging: Path, out: Path) -> None:
     """Make the complete outputs in `staging` the stage's outputs: the previous folder is moved
     aside, the new one renamed into place, then the previous one deleted."""
     old = _staging(out, "old")
-    if out.exists() or out.is_symlink():     # a link whose folder is gone is moved aside too
+    if os.path.lexists(out):     # a link whose folder is gone is moved aside too
         out.rename(old)
     staging.rename(out)
-    if old.exists() or old.is_symlink():
+    if os.path.lexists(old):
         _remove(old)
 
 
